@@ -1,0 +1,183 @@
+//! Error codes a command can be refused with, and the faults the controller latches.
+
+use serde::{Deserialize, Serialize};
+
+/// Why the controller refused a command. Closed: every refusal is one of these.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ErrorCode {
+    /// The target is outside the axis's soft limits; nothing moved.
+    OutOfRange {
+        /// Lower soft limit, nm.
+        min_nm: i32,
+        /// Upper soft limit, nm.
+        max_nm: i32,
+    },
+    /// The controller drives no such axis.
+    UnknownAxis,
+    /// The axis is busy (homing, or a stepper move in progress); stop it or wait.
+    Busy,
+    /// The axis must be homed (`Home`) before it accepts absolute or relative moves.
+    NotHomed,
+    /// A fault is latched on the axis; clear its cause, then `ClearFaults`.
+    FaultLatched(Fault),
+    /// The frame's CRC was good but its payload did not decode as a request.
+    BadFrame,
+    /// The host speaks another protocol version.
+    UnsupportedVersion {
+        /// The version this controller speaks.
+        supported: u16,
+    },
+    /// The speed is zero or above the axis's maximum.
+    InvalidSpeed {
+        /// Highest speed accepted, nm/s.
+        max_nm_per_s: u32,
+    },
+    /// The hardware failed while executing (DAC or sensor bus error).
+    Hardware,
+    /// A fault is latched that `ClearFaults` cannot clear yet (its cause persists).
+    FaultPersists(Fault),
+}
+
+impl core::fmt::Display for ErrorCode {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match *self {
+            ErrorCode::OutOfRange { min_nm, max_nm } => {
+                write!(
+                    f,
+                    "target out of range: soft limits are {min_nm}..={max_nm} nm"
+                )
+            }
+            ErrorCode::UnknownAxis => f.write_str("the controller drives no such axis"),
+            ErrorCode::Busy => f.write_str("axis busy: stop it or wait until it settles"),
+            ErrorCode::NotHomed => f.write_str("axis not homed: run `home` on it first"),
+            ErrorCode::FaultLatched(fault) => {
+                write!(
+                    f,
+                    "fault latched ({fault}): remove the cause, then clear faults"
+                )
+            }
+            ErrorCode::BadFrame => f.write_str("the controller could not decode the request"),
+            ErrorCode::UnsupportedVersion { supported } => {
+                write!(
+                    f,
+                    "unsupported protocol version: the controller speaks version {supported}"
+                )
+            }
+            ErrorCode::InvalidSpeed { max_nm_per_s } => {
+                write!(f, "invalid speed: must be 1..={max_nm_per_s} nm/s")
+            }
+            ErrorCode::Hardware => f.write_str("hardware error on the DAC or sensor bus"),
+            ErrorCode::FaultPersists(fault) => {
+                write!(
+                    f,
+                    "fault cannot be cleared while its cause persists ({fault})"
+                )
+            }
+        }
+    }
+}
+
+impl core::error::Error for ErrorCode {}
+
+/// A condition the controller latches: the axis stops and refuses moves until cleared.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Fault {
+    /// The low limit switch closed outside homing.
+    LimitLow,
+    /// The high limit switch closed.
+    LimitHigh,
+    /// The host went silent while the axis moved.
+    Watchdog,
+    /// The DAC or position sensor bus failed.
+    Hardware,
+    /// Homing ran its whole travel without finding the switch.
+    HomingFailed,
+}
+
+impl Fault {
+    /// Every fault, in bit order of [`FaultSet`].
+    pub const ALL: [Fault; 5] = [
+        Fault::LimitLow,
+        Fault::LimitHigh,
+        Fault::Watchdog,
+        Fault::Hardware,
+        Fault::HomingFailed,
+    ];
+
+    const fn bit(self) -> u8 {
+        match self {
+            Fault::LimitLow => 1 << 0,
+            Fault::LimitHigh => 1 << 1,
+            Fault::Watchdog => 1 << 2,
+            Fault::Hardware => 1 << 3,
+            Fault::HomingFailed => 1 << 4,
+        }
+    }
+
+    /// Lower-case name used in JSON.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Fault::LimitLow => "limit_low",
+            Fault::LimitHigh => "limit_high",
+            Fault::Watchdog => "watchdog",
+            Fault::Hardware => "hardware",
+            Fault::HomingFailed => "homing_failed",
+        }
+    }
+}
+
+impl core::fmt::Display for Fault {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A set of [`Fault`]s, one bit each.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct FaultSet(u8);
+
+impl FaultSet {
+    /// No fault.
+    pub const EMPTY: FaultSet = FaultSet(0);
+
+    /// Whether `fault` is in the set.
+    pub const fn contains(self, fault: Fault) -> bool {
+        self.0 & fault.bit() != 0
+    }
+
+    /// Adds `fault`.
+    pub fn insert(&mut self, fault: Fault) {
+        self.0 |= fault.bit();
+    }
+
+    /// Removes `fault`.
+    pub fn remove(&mut self, fault: Fault) {
+        self.0 &= !fault.bit();
+    }
+
+    /// Whether the set is empty.
+    pub const fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+
+    /// The faults in the set, in [`Fault::ALL`] order.
+    pub fn iter(self) -> impl Iterator<Item = Fault> {
+        Fault::ALL.into_iter().filter(move |f| self.contains(*f))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fault_set_insert_remove() {
+        let mut s = FaultSet::EMPTY;
+        s.insert(Fault::Watchdog);
+        s.insert(Fault::LimitHigh);
+        assert!(s.contains(Fault::Watchdog) && s.contains(Fault::LimitHigh));
+        assert!(!s.contains(Fault::LimitLow));
+        s.remove(Fault::Watchdog);
+        assert_eq!(s.iter().collect::<Vec<_>>(), vec![Fault::LimitHigh]);
+    }
+}
