@@ -1,1 +1,32 @@
-//! placeholder
+#![cfg_attr(not(any(test, feature = "std")), no_std)]
+#![forbid(unsafe_code)]
+#![warn(missing_docs)]
+#![doc = include_str!("../README.md")]
+
+//! ## Layering
+//! This crate may use `core`, `zfocus-protocol`, `embedded-hal` 1.0 traits,
+//! `heapless`, `libm`, `postcard` and `crc`. It never names a chip, a register
+//! or a clock: hardware comes in as trait objects of embedded-hal (and
+//! [`PositionSensor`]), time as `now: Instant` arguments.
+
+mod controller;
+mod dac;
+mod no_pin;
+mod outbound;
+mod piezo;
+mod profile;
+mod reply_cache;
+mod sensor;
+mod stepper;
+#[cfg(test)]
+mod test_support;
+mod time;
+mod watchdog;
+
+pub use controller::{Controller, ControllerConfig, FIRMWARE_VERSION};
+pub use dac::{Dac20, DacError, DAC_BITS, DAC_MAX_CODE, DAC_REG_DAC};
+pub use no_pin::NoPin;
+pub use piezo::{PiezoConfig, PiezoHw};
+pub use sensor::PositionSensor;
+pub use stepper::{StepperConfig, StepperHw};
+pub use time::{Duration, Instant};

@@ -1,1 +1,33 @@
-//! placeholder
+#![doc = include_str!("../README.md")]
+#![forbid(unsafe_code)]
+#![warn(missing_docs)]
+
+//! ## Layering
+//! `plant` holds the physics and may use only `std`. `peripherals` implements the
+//! embedded-hal traits (and the firmware's `PositionSensor`) on top of the plant.
+//! `engine` runs the real `zfocus_firmware::Controller` on those peripherals in
+//! controller time, behind the `faults` injectors; `boot` scripts it to a boot state.
+//! `rig` puts the engine on a thread behind the `pty`, driven by the `clock`. Nothing
+//! here reaches into the firmware's internals: only its public API.
+
+mod boot;
+mod clock;
+mod config;
+mod engine;
+mod error;
+mod faults;
+mod peripherals;
+pub mod plant;
+mod pty;
+mod rig;
+
+pub use clock::ClockMode;
+pub use config::{BootState, SimConfig};
+pub use engine::SimLinkStats;
+pub use error::SimError;
+pub use faults::{FaultInjector, FaultRates, FaultStats, LinkFaults};
+pub use peripherals::{
+    DriverLine, LimitSwitch, SimPin, SimSensor, SimSensorError, SimSpi, SimSpiError, SimSwitch,
+};
+pub use plant::{BusFaults, PlantConfig, PlantTruth};
+pub use rig::SimRig;

@@ -1,1 +1,23 @@
-//! placeholder
+#![doc = include_str!("../README.md")]
+#![forbid(unsafe_code)]
+#![warn(missing_docs)]
+
+//! ## Layering
+//! The host may use `zfocus-protocol` everywhere, and `zfocus-hil-sim` /
+//! `zfocus-firmware` only for the simulated rig behind the `sim` feature.
+//! [`link`] owns bytes and the port; [`stage`] owns host units and the meaning of
+//! answers; [`units`] owns conversions. The command line lives in the binary.
+
+pub mod link;
+pub mod stage;
+pub mod units;
+
+#[cfg(test)]
+mod fake_controller;
+
+pub use link::{Link, LinkConfig, LinkCounters, LinkError};
+pub use stage::{
+    AxisDescription, AxisState, SerialStage, Stage, StageError, StageInfo, StageStatus,
+};
+pub use units::UnitError;
+pub use zfocus_protocol::{Axis, AxisKind, AxisSelect, Event, Fault};

@@ -1,0 +1,1080 @@
+//! The controller: receives frames, dispatches commands to the axes, runs them, answers.
+//!
+//! It owns the receive decoder, the reply cache, the link watchdog and the
+//! outbound queue, and the two axes. It sees hardware only through the axes
+//! (embedded-hal traits) and time only through the `now` arguments.
+
+use embedded_hal::digital::{InputPin, OutputPin};
+use embedded_hal::spi::SpiDevice;
+use zfocus_protocol::{
+    encode, Answer, Axis, AxisSelect, Command, ErrorCode, Event, Fault, FirmwareVersion,
+    Frame, FrameDecoder, FrameError, LinkStats, Reply, Request, RigInfo, Status, ToHost,
+    MAX_FRAME_LEN, PROTOCOL_VERSION,
+};
+
+use crate::outbound::Outbound;
+use crate::piezo::{Piezo, PiezoConfig, PiezoHw};
+use crate::reply_cache::{ReplyCache, RequestKey};
+use crate::sensor::PositionSensor;
+use crate::stepper::{Stepper, StepperConfig, StepperHw};
+use crate::time::Instant;
+use crate::watchdog::Watchdog;
+
+/// The firmware's version, from the crate version.
+pub const FIRMWARE_VERSION: FirmwareVersion = FirmwareVersion {
+    major: parse_u8(env!("CARGO_PKG_VERSION_MAJOR")),
+    minor: parse_u8(env!("CARGO_PKG_VERSION_MINOR")),
+    patch: parse_u8(env!("CARGO_PKG_VERSION_PATCH")),
+};
+
+/// Decimal string to `u8`, saturating; stops at the first non-digit.
+const fn parse_u8(s: &str) -> u8 {
+    let bytes = s.as_bytes();
+    let mut value: u32 = 0;
+    let mut i = 0;
+    while i < bytes.len() {
+        let b = bytes[i];
+        if !b.is_ascii_digit() {
+            break;
+        }
+        value = value * 10 + (b - b'0') as u32;
+        if value > u8::MAX as u32 {
+            return u8::MAX;
+        }
+        i += 1;
+    }
+    value as u8
+}
+
+/// Configuration of the whole controller.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ControllerConfig {
+    /// The piezo axis.
+    pub piezo: PiezoConfig,
+    /// The manipulator stepper (ignored when the rig has none).
+    pub stepper: StepperConfig,
+    /// Host silence after which moving axes are stopped, us.
+    pub watchdog_timeout_us: u32,
+}
+
+impl ControllerConfig {
+    /// The reference rig: 100 um piezo, 25 mm / 40 nm-per-step manipulator, 1 s watchdog.
+    pub const fn default_rig() -> Self {
+        ControllerConfig {
+            piezo: PiezoConfig::default_rig(),
+            stepper: StepperConfig::default_rig(),
+            watchdog_timeout_us: 1_000_000,
+        }
+    }
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self::default_rig()
+    }
+}
+
+/// The controller core, generic over its hardware.
+///
+/// `SPI`: the DAC's [`SpiDevice`]; `SENS`: the piezo [`PositionSensor`];
+/// `STEP`, `DIR`, `EN`: stepper [`OutputPin`]s; `LO`, `HI`: limit switch [`InputPin`]s.
+pub struct Controller<SPI, SENS, STEP, DIR, EN, LO, HI> {
+    config: ControllerConfig,
+    piezo: Piezo<SPI, SENS>,
+    stepper: Option<Stepper<STEP, DIR, EN, LO, HI>>,
+    decoder: FrameDecoder<MAX_FRAME_LEN>,
+    frames_ok: u32,
+    retransmissions: u32,
+    cache: ReplyCache,
+    watchdog: Watchdog,
+    outbound: Outbound,
+}
+
+impl<SPI, SENS, STEP, DIR, EN, LO, HI> Controller<SPI, SENS, STEP, DIR, EN, LO, HI>
+where
+    SPI: SpiDevice,
+    SENS: PositionSensor,
+    STEP: OutputPin,
+    DIR: OutputPin,
+    EN: OutputPin,
+    LO: InputPin,
+    HI: InputPin,
+{
+    /// Takes the hardware at `now`: writes the piezo DAC (0 nm, clamped into the soft limits)
+    /// and enables the stepper driver.
+    ///
+    /// `stepper: None` = a rig without a manipulator (its commands answer UnknownAxis).
+    pub fn new(
+        config: ControllerConfig,
+        piezo: PiezoHw<SPI, SENS>,
+        stepper: Option<StepperHw<STEP, DIR, EN, LO, HI>>,
+        now: Instant,
+    ) -> Self {
+        let mut c = Controller {
+            config,
+            piezo: Piezo::new(config.piezo, piezo, now),
+            stepper: stepper.map(|hw| Stepper::new(config.stepper, hw)),
+            decoder: FrameDecoder::new(),
+            frames_ok: 0,
+            retransmissions: 0,
+            cache: ReplyCache::default(),
+            watchdog: Watchdog::new(config.watchdog_timeout_us, now),
+            outbound: Outbound::default(),
+        };
+        c.drain_axis_events();
+        c
+    }
+
+    /// Feed received bytes (any chunking). Complete requests are executed at `now`; replies queued.
+    pub fn handle_bytes(&mut self, bytes: &[u8], now: Instant) {
+        for &byte in bytes {
+            if let Some(outcome) = self.decoder.push::<Request>(byte) {
+                self.on_frame(outcome, now);
+            }
+        }
+    }
+
+    /// Run motion profiles (piezo setpoint slew, stepper step timing), limits, watchdog.
+    pub fn poll(&mut self, now: Instant) {
+        let moving = self.piezo.is_slewing() || self.stepper.as_ref().is_some_and(|s| s.is_active());
+        if moving && self.watchdog.expired(now) {
+            self.watchdog_stop(now);
+        }
+        self.piezo.poll(now);
+        if let Some(s) = self.stepper.as_mut() {
+            s.poll(now);
+        }
+        self.drain_axis_events();
+    }
+
+    /// Earliest time poll() has work to do (next step edge / setpoint update / watchdog deadline), None if idle.
+    pub fn poll_at(&self) -> Option<Instant> {
+        let piezo = self.piezo.poll_at();
+        let stepper = self.stepper.as_ref().and_then(|s| s.poll_at());
+        let moving = self.piezo.is_slewing() || self.stepper.as_ref().is_some_and(|s| s.is_active());
+        let watchdog = moving.then(|| self.watchdog.deadline());
+        [piezo, stepper, watchdog].into_iter().flatten().min()
+    }
+
+    /// Next encoded frame (zfocus_protocol::Frame: a ToHost message, COBS + 0x00 included) to send to the host.
+    pub fn pop_outbound(&mut self) -> Option<Frame> {
+        self.outbound.pop()
+    }
+
+    /// Frames dropped from the outbound queue because it was full (oldest events first).
+    pub fn outbound_dropped(&self) -> u32 {
+        self.outbound.dropped()
+    }
+
+    /// The rig's present state; the same as the GetStatus answer.
+    pub fn status(&self, now: Instant) -> Status {
+        let mut faults = self.piezo.faults();
+        if let Some(s) = &self.stepper {
+            for f in s.faults().iter() {
+                faults.insert(f);
+            }
+        }
+        Status {
+            now_us: now.as_micros(),
+            axes: [
+                Some(self.piezo.status()),
+                self.stepper.as_ref().map(|s| s.status()),
+            ],
+            faults,
+            link: self.link_stats(),
+        }
+    }
+
+    /// The rig's description; the same as the GetInfo answer.
+    pub fn info(&self) -> RigInfo {
+        RigInfo {
+            firmware: FIRMWARE_VERSION,
+            protocol_version: PROTOCOL_VERSION,
+            axes: [
+                Some(self.piezo.info()),
+                self.stepper.as_ref().map(|s| s.info()),
+            ],
+            watchdog_timeout_us: self.config.watchdog_timeout_us,
+        }
+    }
+
+    /// The receive-path counters.
+    fn link_stats(&self) -> LinkStats {
+        let d = self.decoder.stats();
+        LinkStats {
+            frames_ok: self.frames_ok,
+            crc_errors: d.crc_errors,
+            bad_frames: d.oversize.saturating_add(d.malformed),
+            undecodable: d.undecodable,
+            retransmissions: self.retransmissions,
+        }
+    }
+
+    fn on_frame(&mut self, outcome: Result<Request, FrameError>, now: Instant) {
+        match outcome {
+            Ok(request) => {
+                self.watchdog.feed(now);
+                self.frames_ok = self.frames_ok.saturating_add(1);
+                self.on_request(request, now);
+            }
+            Err(FrameError::Undecodable { leading_u16 }) => {
+                // The CRC was good, so the host sent it: it feeds the watchdog.
+                self.watchdog.feed(now);
+                if let Some(seq) = leading_u16 {
+                    if let Some(frame) = encode_reply(seq, Err(ErrorCode::BadFrame)) {
+                        self.outbound.push_reply(frame);
+                    }
+                }
+            }
+            // Counted by the decoder; nobody to answer.
+            Err(FrameError::Crc | FrameError::Oversize | FrameError::Malformed) => {}
+        }
+    }
+
+    fn on_request(&mut self, request: Request, now: Instant) {
+        let key = RequestKey::of(&request);
+        if let Command::Hello { .. } = request.body {
+            // A new session: its sequence numbers owe nothing to the last one.
+            self.cache.clear();
+        } else if let Some(cached) = key.and_then(|k| self.cache.lookup(k)) {
+            let frame = cached.clone();
+            self.retransmissions = self.retransmissions.saturating_add(1);
+            self.outbound.push_reply(frame);
+            return;
+        }
+        let result = self.execute(request.body, now);
+        let frame = encode_reply(request.seq, result);
+        // Events caused by the command go after its reply.
+        if let Some(frame) = frame {
+            if let (Some(k), false) = (key, matches!(request.body, Command::Hello { .. })) {
+                self.cache.store(k, frame.clone());
+            }
+            self.outbound.push_reply(frame);
+        }
+        self.drain_axis_events();
+    }
+
+    fn execute(&mut self, command: Command, now: Instant) -> Result<Answer, ErrorCode> {
+        match command {
+            Command::Hello { protocol_version } => {
+                if protocol_version == PROTOCOL_VERSION {
+                    Ok(Answer::Hello {
+                        protocol_version: PROTOCOL_VERSION,
+                        firmware: FIRMWARE_VERSION,
+                    })
+                } else {
+                    Err(ErrorCode::UnsupportedVersion {
+                        supported: PROTOCOL_VERSION,
+                    })
+                }
+            }
+            Command::GetInfo => Ok(Answer::Info(self.info())),
+            Command::GetStatus => {
+                self.piezo.refresh(now);
+                Ok(Answer::Status(self.status(now)))
+            }
+            Command::MoveTo { axis, position_nm } => match axis {
+                Axis::Piezo => self.piezo.move_to(position_nm, now),
+                Axis::Manipulator => self.stepper_mut()?.move_to(position_nm, now),
+            }
+            .map(|()| Answer::Ack),
+            Command::MoveBy { axis, delta_nm } => match axis {
+                Axis::Piezo => self.piezo.move_by(delta_nm, now),
+                Axis::Manipulator => self.stepper_mut()?.move_by(delta_nm, now),
+            }
+            .map(|()| Answer::Ack),
+            Command::SetSpeed { axis, nm_per_s } => match axis {
+                Axis::Piezo => self.piezo.set_speed(nm_per_s),
+                Axis::Manipulator => self.stepper_mut()?.set_speed(nm_per_s),
+            }
+            .map(|()| Answer::Ack),
+            Command::Stop { axis } => {
+                match axis {
+                    AxisSelect::One(Axis::Piezo) => self.piezo.stop(now),
+                    AxisSelect::One(Axis::Manipulator) => self.stepper_mut()?.stop(),
+                    AxisSelect::All => {
+                        self.piezo.stop(now);
+                        if let Some(s) = self.stepper.as_mut() {
+                            s.stop();
+                        }
+                    }
+                }
+                Ok(Answer::Ack)
+            }
+            Command::Home { axis } => match axis {
+                Axis::Piezo => self.piezo.move_to(0, now),
+                Axis::Manipulator => self.stepper_mut()?.home(now),
+            }
+            .map(|()| Answer::Ack),
+            Command::ClearFaults => {
+                let piezo = self.piezo.clear_faults(now);
+                let stepper = match self.stepper.as_mut() {
+                    Some(s) => s.clear_faults(),
+                    None => Ok(()),
+                };
+                piezo.and(stepper).map(|()| Answer::Ack)
+            }
+            Command::Heartbeat => Ok(Answer::Ack),
+        }
+    }
+
+    fn stepper_mut(&mut self) -> Result<&mut Stepper<STEP, DIR, EN, LO, HI>, ErrorCode> {
+        self.stepper.as_mut().ok_or(ErrorCode::UnknownAxis)
+    }
+
+    /// The host went silent while something moved: stop everything at once.
+    fn watchdog_stop(&mut self, now: Instant) {
+        self.piezo.halt_with(Fault::Watchdog);
+        if let Some(s) = self.stepper.as_mut() {
+            s.halt_with(Fault::Watchdog);
+        }
+        self.push_event(Event::WatchdogStop {
+            at_us: now.as_micros(),
+        });
+    }
+
+    fn drain_axis_events(&mut self) {
+        while let Some(e) = self.piezo.take_event() {
+            self.push_event(e);
+        }
+        while let Some(e) = self.stepper.as_mut().and_then(|s| s.take_event()) {
+            self.push_event(e);
+        }
+    }
+
+    fn push_event(&mut self, event: Event) {
+        if let Ok(frame) = encode(&ToHost::Event(event)) {
+            self.outbound.push_event(frame);
+        }
+    }
+}
+
+/// Encodes a reply frame; `None` only if it would not fit a frame (never for our messages).
+fn encode_reply(seq: u16, result: Result<Answer, ErrorCode>) -> Option<Frame> {
+    encode(&ToHost::Reply(Reply { seq, result })).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::no_pin::NoPin;
+    use crate::piezo::code_for_nm;
+    use crate::test_support::{
+        bench, cobs_encode, decode_all, piezo_hw, stepper_hw, DirPin, EnPin, HighPin, LowPin,
+        Shared, StepPin, TestSensor, TestSpi,
+    };
+    use proptest::prelude::*;
+    use zfocus_protocol::{Answer, AxisStatus};
+
+    type TestController = Controller<TestSpi, TestSensor, StepPin, DirPin, EnPin, LowPin, HighPin>;
+
+    /// A controller on the bench, a clock, and everything it sent.
+    struct Rig {
+        c: TestController,
+        b: Shared,
+        now_us: u64,
+        /// Every message sent, with the time it was taken from the queue.
+        log: Vec<(u64, ToHost)>,
+    }
+
+    impl Rig {
+        fn new(config: ControllerConfig) -> Self {
+            let b = bench();
+            let c = Controller::new(
+                config,
+                piezo_hw(&b),
+                Some(stepper_hw(&b)),
+                Instant::from_micros(0),
+            );
+            Rig {
+                c,
+                b,
+                now_us: 0,
+                log: Vec::new(),
+            }
+        }
+
+        fn homed() -> Self {
+            let mut cfg = ControllerConfig::default_rig();
+            cfg.stepper.needs_homing = false;
+            Rig::new(cfg)
+        }
+
+        fn now(&self) -> Instant {
+            Instant::from_micros(self.now_us)
+        }
+
+        /// Takes every queued frame; returns them and logs them.
+        fn drain(&mut self) -> Vec<ToHost> {
+            let mut out = Vec::new();
+            while let Some(frame) = self.c.pop_outbound() {
+                let msgs = decode_all(&frame);
+                assert_eq!(msgs.len(), 1, "one message per frame");
+                out.extend(msgs);
+            }
+            for m in &out {
+                self.log.push((self.now_us, *m));
+            }
+            out
+        }
+
+        /// Feeds raw bytes now; returns what was sent back.
+        fn feed(&mut self, bytes: &[u8]) -> Vec<ToHost> {
+            self.c.handle_bytes(bytes, self.now());
+            self.drain()
+        }
+
+        /// Sends one request now; returns its reply's result (exactly one reply, same seq).
+        fn send(&mut self, seq: u16, body: Command) -> Result<Answer, ErrorCode> {
+            let frame = encode(&Request { seq, body }).unwrap();
+            let out = self.feed(&frame);
+            let replies: Vec<Reply> = out
+                .iter()
+                .filter_map(|m| match m {
+                    ToHost::Reply(r) => Some(*r),
+                    ToHost::Event(_) => None,
+                })
+                .collect();
+            assert_eq!(replies.len(), 1, "exactly one reply: {out:?}");
+            assert_eq!(replies[0].seq, seq);
+            replies[0].result
+        }
+
+        /// Polls at every deadline up to `end_us`, stamping the bench clock.
+        fn run_to(&mut self, end_us: u64) {
+            for _ in 0..10_000_000 {
+                match self.c.poll_at() {
+                    Some(t) if t.as_micros() <= end_us => {
+                        self.now_us = t.as_micros().max(self.now_us);
+                        self.b.borrow_mut().now_us = self.now_us;
+                        self.c.poll(self.now());
+                        self.drain();
+                    }
+                    _ => {
+                        self.now_us = end_us.max(self.now_us);
+                        self.c.poll(self.now());
+                        self.drain();
+                        return;
+                    }
+                }
+            }
+            panic!("poll_at did not advance");
+        }
+
+        fn events(&self) -> Vec<Event> {
+            self.log
+                .iter()
+                .filter_map(|(_, m)| match m {
+                    ToHost::Event(e) => Some(*e),
+                    ToHost::Reply(_) => None,
+                })
+                .collect()
+        }
+
+        fn steps(&self) -> u64 {
+            self.b.borrow().steps
+        }
+
+        fn dac_writes(&self) -> usize {
+            self.b.borrow().codes.len()
+        }
+
+        fn axis(&self, axis: Axis) -> AxisStatus {
+            self.c.status(self.now()).axes[axis.index()].unwrap()
+        }
+    }
+
+    fn move_to(axis: Axis, position_nm: i32) -> Command {
+        Command::MoveTo { axis, position_nm }
+    }
+
+    #[test]
+    fn hello_checks_the_version() {
+        let mut r = Rig::homed();
+        assert_eq!(
+            r.send(
+                1,
+                Command::Hello {
+                    protocol_version: PROTOCOL_VERSION
+                }
+            ),
+            Ok(Answer::Hello {
+                protocol_version: PROTOCOL_VERSION,
+                firmware: FIRMWARE_VERSION
+            })
+        );
+        assert_eq!(
+            r.send(2, Command::Hello { protocol_version: 99 }),
+            Err(ErrorCode::UnsupportedVersion {
+                supported: PROTOCOL_VERSION
+            })
+        );
+        assert_eq!(
+            FIRMWARE_VERSION,
+            FirmwareVersion {
+                major: 0,
+                minor: 1,
+                patch: 0
+            }
+        );
+    }
+
+    #[test]
+    fn info_describes_the_rig() {
+        let mut r = Rig::new(ControllerConfig::default_rig());
+        let info = r.c.info();
+        assert_eq!(r.send(1, Command::GetInfo), Ok(Answer::Info(info)));
+        assert_eq!(info.watchdog_timeout_us, 1_000_000);
+        let p = info.axes[0].unwrap();
+        assert_eq!((p.min_nm, p.max_nm, p.max_speed_nm_per_s), (0, 100_000, 10_000_000));
+        let m = info.axes[1].unwrap();
+        assert_eq!((m.min_nm, m.max_nm), (0, 25_000_000));
+        assert_eq!((m.resolution_pm, m.max_speed_nm_per_s), (40_000, 2_900_000));
+        assert!(m.needs_homing);
+    }
+
+    #[test]
+    fn status_reply_equals_status() {
+        let mut r = Rig::homed();
+        r.now_us = 1234;
+        let status = r.c.status(r.now());
+        let Ok(Answer::Status(answered)) = r.send(3, Command::GetStatus) else {
+            panic!("status answer");
+        };
+        // The answer counts its own frame.
+        assert_eq!(answered.link.frames_ok, status.link.frames_ok + 1);
+        assert_eq!(answered.axes, status.axes);
+        assert_eq!(answered.now_us, 1234);
+    }
+
+    #[test]
+    fn piezo_move_reaches_target_and_reports_done() {
+        let mut r = Rig::homed();
+        assert_eq!(r.send(1, move_to(Axis::Piezo, 50_000)), Ok(Answer::Ack));
+        r.run_to(100_000);
+        assert_eq!(
+            r.events(),
+            vec![Event::MoveDone {
+                axis: Axis::Piezo,
+                position_nm: 50_000
+            }]
+        );
+        assert_eq!(r.log.last().unwrap().0, 52_000);
+        assert_eq!(*r.b.borrow().codes.last().unwrap(), code_for_nm(50_000, 100_000));
+        let s = r.axis(Axis::Piezo);
+        assert_eq!((s.position_nm, s.target_nm, s.moving), (50_000, 50_000, false));
+    }
+
+    #[test]
+    fn out_of_range_is_refused_with_no_motion() {
+        let mut r = Rig::homed();
+        let writes = r.dac_writes();
+        let piezo_err = Err(ErrorCode::OutOfRange {
+            min_nm: 0,
+            max_nm: 100_000,
+        });
+        let stepper_err = Err(ErrorCode::OutOfRange {
+            min_nm: 0,
+            max_nm: 25_000_000,
+        });
+        assert_eq!(r.send(1, move_to(Axis::Piezo, 100_001)), piezo_err);
+        assert_eq!(r.send(2, move_to(Axis::Piezo, -1)), piezo_err);
+        let by = |axis, delta_nm| Command::MoveBy { axis, delta_nm };
+        assert_eq!(r.send(3, by(Axis::Piezo, i32::MIN)), piezo_err);
+        assert_eq!(r.send(4, move_to(Axis::Manipulator, 25_000_001)), stepper_err);
+        assert_eq!(r.send(5, by(Axis::Manipulator, -40)), stepper_err);
+        assert_eq!(r.send(6, by(Axis::Manipulator, i32::MAX)), stepper_err);
+        r.run_to(2_000_000);
+        assert_eq!(r.steps(), 0);
+        assert_eq!(r.dac_writes(), writes);
+        assert!(r.events().is_empty());
+        assert_eq!(r.axis(Axis::Piezo).target_nm, 0);
+        assert_eq!(r.axis(Axis::Manipulator).target_nm, 0);
+    }
+
+    #[test]
+    fn retransmission_is_answered_identically_without_executing() {
+        let mut r = Rig::homed();
+        let request = Request {
+            seq: 5,
+            body: Command::MoveBy {
+                axis: Axis::Manipulator,
+                delta_nm: 1_000_000,
+            },
+        };
+        let frame = encode(&request).unwrap();
+        r.c.handle_bytes(&frame, r.now());
+        let first = r.c.pop_outbound().unwrap();
+        assert_eq!(r.c.pop_outbound(), None);
+        r.run_to(10_000);
+        r.c.handle_bytes(&frame, r.now());
+        let second = r.c.pop_outbound().unwrap();
+        assert_eq!(first, second);
+        r.run_to(2_000_000);
+        // Executed once: 1 mm, not 2.
+        assert_eq!(r.steps(), 25_000);
+        assert_eq!(r.axis(Axis::Manipulator).position_nm, 1_000_000);
+        // Even after the move finished, the same seq + payload is still a retransmission.
+        r.c.handle_bytes(&frame, r.now());
+        assert_eq!(r.c.pop_outbound(), Some(first));
+        r.run_to(4_000_000);
+        assert_eq!(r.steps(), 25_000);
+        assert_eq!(r.c.status(r.now()).link.retransmissions, 2);
+        // A new seq with the same body is a new command.
+        assert_eq!(
+            r.send(
+                6,
+                Command::MoveBy {
+                    axis: Axis::Manipulator,
+                    delta_nm: 1_000_000
+                }
+            ),
+            Ok(Answer::Ack)
+        );
+        r.run_to(6_000_000);
+        assert_eq!(r.steps(), 50_000);
+    }
+
+    #[test]
+    fn hello_starts_a_fresh_cache() {
+        let mut r = Rig::homed();
+        let body = Command::MoveBy {
+            axis: Axis::Piezo,
+            delta_nm: 1_000,
+        };
+        assert_eq!(r.send(0, body), Ok(Answer::Ack));
+        assert_eq!(
+            r.send(
+                0,
+                Command::Hello {
+                    protocol_version: PROTOCOL_VERSION
+                }
+            ),
+            Ok(Answer::Hello {
+                protocol_version: PROTOCOL_VERSION,
+                firmware: FIRMWARE_VERSION
+            })
+        );
+        // The host restarted at seq 0 with the same command: executed again.
+        assert_eq!(r.send(0, body), Ok(Answer::Ack));
+        assert_eq!(r.axis(Axis::Piezo).target_nm, 2_000);
+        assert_eq!(r.c.status(r.now()).link.retransmissions, 0);
+    }
+
+    #[test]
+    fn undecodable_payload_with_good_crc_gets_bad_frame() {
+        let mut r = Rig::homed();
+        // seq 300 (varint 0xAC 0x02), then command tag 0x7F: not a Command.
+        let payload = [0xAC, 0x02, 0x7F, 0x01];
+        let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC).checksum(&payload);
+        let mut raw = payload.to_vec();
+        raw.extend_from_slice(&crc.to_le_bytes());
+        let out = r.feed(&cobs_encode(&raw));
+        assert_eq!(
+            out,
+            vec![ToHost::Reply(Reply {
+                seq: 300,
+                result: Err(ErrorCode::BadFrame)
+            })]
+        );
+        assert_eq!(r.c.status(r.now()).link.undecodable, 1);
+        // A frame with a bad CRC: counted, never answered.
+        let mut bad = raw.clone();
+        bad[2] ^= 0x01;
+        assert!(r.feed(&cobs_encode(&bad)).is_empty());
+        let link = r.c.status(r.now()).link;
+        assert_eq!((link.crc_errors, link.frames_ok), (1, 0));
+        // Garbage, then a good frame: the good one is answered.
+        let mut bytes = vec![0x13, 0x37, 0x00];
+        bytes.extend_from_slice(&encode(&Request { seq: 9, body: Command::Heartbeat }).unwrap());
+        let out = r.feed(&bytes);
+        assert_eq!(
+            out,
+            vec![ToHost::Reply(Reply {
+                seq: 9,
+                result: Ok(Answer::Ack)
+            })]
+        );
+        assert_eq!(r.c.status(r.now()).link.bad_frames, 1);
+    }
+
+    #[test]
+    fn bytes_in_any_chunking() {
+        let mut r = Rig::homed();
+        let mut stream = Vec::new();
+        for seq in 0..5u16 {
+            stream.extend_from_slice(&encode(&Request { seq, body: Command::Heartbeat }).unwrap());
+        }
+        for chunk in stream.chunks(3) {
+            r.c.handle_bytes(chunk, r.now());
+        }
+        let seqs: Vec<u16> = r
+            .drain()
+            .iter()
+            .filter_map(|m| match m {
+                ToHost::Reply(rep) => Some(rep.seq),
+                ToHost::Event(_) => None,
+            })
+            .collect();
+        assert_eq!(seqs, vec![0, 1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn stepper_refusals_busy_not_homed_invalid_speed() {
+        let mut r = Rig::new(ControllerConfig::default_rig());
+        r.b.borrow_mut().pos_steps = 2_000;
+        assert_eq!(r.send(1, move_to(Axis::Manipulator, 1_000)), Err(ErrorCode::NotHomed));
+        assert_eq!(
+            r.send(
+                2,
+                Command::MoveBy {
+                    axis: Axis::Manipulator,
+                    delta_nm: 1
+                }
+            ),
+            Err(ErrorCode::NotHomed)
+        );
+        assert_eq!(r.send(3, Command::Home { axis: Axis::Manipulator }), Ok(Answer::Ack));
+        assert_eq!(r.send(4, move_to(Axis::Manipulator, 1_000)), Err(ErrorCode::Busy));
+        assert_eq!(r.send(5, Command::Home { axis: Axis::Manipulator }), Err(ErrorCode::Busy));
+        let speed = |axis, nm_per_s| Command::SetSpeed { axis, nm_per_s };
+        assert_eq!(
+            r.send(6, speed(Axis::Manipulator, 0)),
+            Err(ErrorCode::InvalidSpeed {
+                max_nm_per_s: 2_900_000
+            })
+        );
+        assert_eq!(
+            r.send(7, speed(Axis::Manipulator, 2_900_001)),
+            Err(ErrorCode::InvalidSpeed {
+                max_nm_per_s: 2_900_000
+            })
+        );
+        assert_eq!(
+            r.send(8, speed(Axis::Piezo, 10_000_001)),
+            Err(ErrorCode::InvalidSpeed {
+                max_nm_per_s: 10_000_000
+            })
+        );
+        assert_eq!(r.send(9, speed(Axis::Manipulator, 1_000_000)), Ok(Answer::Ack));
+        // The piezo retargets at any time.
+        assert_eq!(r.send(10, move_to(Axis::Piezo, 10_000)), Ok(Answer::Ack));
+        assert_eq!(r.send(11, move_to(Axis::Piezo, 20_000)), Ok(Answer::Ack));
+        r.run_to(1_000_000);
+        assert!(r.events().contains(&Event::Homed {
+            axis: Axis::Manipulator
+        }));
+        let m = r.axis(Axis::Manipulator);
+        assert!(m.homed);
+        assert_eq!((m.position_nm, m.speed_nm_per_s), (100_000, 1_000_000));
+        assert_eq!(r.send(12, move_to(Axis::Manipulator, 1_000)), Ok(Answer::Ack));
+    }
+
+    #[test]
+    fn rig_without_stepper_answers_unknown_axis() {
+        let b = bench();
+        let mut c: Controller<TestSpi, TestSensor, NoPin, NoPin, NoPin, NoPin, NoPin> =
+            Controller::new(ControllerConfig::default_rig(), piezo_hw(&b), None, Instant::from_micros(0));
+        let mut ask = |seq: u16, body: Command| {
+            c.handle_bytes(&encode(&Request { seq, body }).unwrap(), Instant::from_micros(0));
+            let msgs = decode_all(&c.pop_outbound().unwrap());
+            assert_eq!(c.pop_outbound(), None);
+            match msgs.as_slice() {
+                [ToHost::Reply(r)] if r.seq == seq => r.result,
+                other => panic!("{other:?}"),
+            }
+        };
+        let m = Axis::Manipulator;
+        for (seq, body) in [
+            move_to(m, 0),
+            Command::MoveBy { axis: m, delta_nm: 0 },
+            Command::SetSpeed { axis: m, nm_per_s: 1 },
+            Command::Home { axis: m },
+            Command::Stop {
+                axis: AxisSelect::One(m),
+            },
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            assert_eq!(ask(seq as u16, body), Err(ErrorCode::UnknownAxis));
+        }
+        assert_eq!(ask(10, Command::Stop { axis: AxisSelect::All }), Ok(Answer::Ack));
+        assert_eq!(ask(11, Command::ClearFaults), Ok(Answer::Ack));
+        assert_eq!(ask(12, move_to(Axis::Piezo, 1_000)), Ok(Answer::Ack));
+        assert_eq!(c.info().axes[1], None);
+        assert_eq!(c.status(Instant::from_micros(0)).axes[1], None);
+    }
+
+    #[test]
+    fn watchdog_stops_moving_axes_after_timeout_not_before() {
+        let mut r = Rig::homed();
+        assert_eq!(r.send(1, move_to(Axis::Manipulator, 10_000_000)), Ok(Answer::Ack));
+        assert_eq!(r.send(2, move_to(Axis::Piezo, 100_000)), Ok(Answer::Ack));
+        r.run_to(1_000_000);
+        assert!(r.events().iter().all(|e| !matches!(e, Event::WatchdogStop { .. })));
+        assert!(r.axis(Axis::Manipulator).moving);
+        let steps_at_timeout = r.steps();
+        r.run_to(1_000_001);
+        assert!(r.events().contains(&Event::WatchdogStop { at_us: 1_000_001 }));
+        // Stopped at once: no step after the deadline, no ramp.
+        assert_eq!(r.steps(), steps_at_timeout);
+        r.run_to(5_000_000);
+        assert_eq!(r.steps(), steps_at_timeout);
+        let status = r.c.status(r.now());
+        assert!(status.faults.contains(Fault::Watchdog));
+        let m = r.axis(Axis::Manipulator);
+        assert!(!m.moving);
+        assert_eq!(m.fault, Some(Fault::Watchdog));
+        assert_eq!(m.target_nm, m.position_nm);
+        assert_eq!(r.axis(Axis::Piezo).fault, Some(Fault::Watchdog));
+        assert_eq!(
+            r.send(3, move_to(Axis::Piezo, 0)),
+            Err(ErrorCode::FaultLatched(Fault::Watchdog))
+        );
+        assert_eq!(r.send(4, Command::ClearFaults), Ok(Answer::Ack));
+        assert!(r.c.status(r.now()).faults.is_empty());
+        assert_eq!(r.send(5, move_to(Axis::Piezo, 0)), Ok(Answer::Ack));
+    }
+
+    #[test]
+    fn heartbeats_keep_a_long_move_going() {
+        let mut r = Rig::homed();
+        assert_eq!(r.send(1, move_to(Axis::Manipulator, 10_000_000)), Ok(Answer::Ack));
+        for i in 1..=12u16 {
+            r.run_to(u64::from(i) * 500_000);
+            assert_eq!(r.send(1 + i, Command::Heartbeat), Ok(Answer::Ack));
+        }
+        assert_eq!(r.steps(), 250_000);
+        assert_eq!(
+            r.events(),
+            vec![Event::MoveDone {
+                axis: Axis::Manipulator,
+                position_nm: 10_000_000
+            }]
+        );
+    }
+
+    #[test]
+    fn silence_while_idle_is_fine() {
+        let mut r = Rig::homed();
+        assert_eq!(r.c.poll_at(), None);
+        r.run_to(10_000_000);
+        assert!(r.events().is_empty());
+        // A piezo move that finishes well within the timeout, then silence.
+        assert_eq!(r.send(1, move_to(Axis::Piezo, 1_000)), Ok(Answer::Ack));
+        r.run_to(30_000_000);
+        assert_eq!(
+            r.events(),
+            vec![Event::MoveDone {
+                axis: Axis::Piezo,
+                position_nm: 1_000
+            }]
+        );
+        assert_eq!(r.c.poll_at(), None);
+    }
+
+    #[test]
+    fn stop_all_decelerates_the_stepper_and_holds_the_piezo() {
+        let mut r = Rig::homed();
+        let slow = Command::SetSpeed {
+            axis: Axis::Piezo,
+            nm_per_s: 100_000,
+        };
+        assert_eq!(r.send(1, slow), Ok(Answer::Ack));
+        assert_eq!(r.send(2, move_to(Axis::Manipulator, 10_000_000)), Ok(Answer::Ack));
+        assert_eq!(r.send(3, move_to(Axis::Piezo, 100_000)), Ok(Answer::Ack));
+        r.run_to(500_000);
+        assert_eq!(r.send(4, Command::Stop { axis: AxisSelect::All }), Ok(Answer::Ack));
+        let at_stop = r.steps();
+        r.run_to(1_000_000);
+        // 2 mm/s decelerating at 20 mm/s^2: 100 um = 2500 more steps.
+        assert_eq!(r.steps() - at_stop, 2_500);
+        let m = r.axis(Axis::Manipulator);
+        assert!(!m.moving);
+        assert_eq!(m.target_nm, m.position_nm);
+        // 0.1 mm/s for 500 ms: the piezo holds 50 um.
+        let p = r.axis(Axis::Piezo);
+        assert_eq!((p.target_nm, p.position_nm, p.moving), (50_000, 50_000, false));
+        assert_eq!(
+            r.events(),
+            vec![
+                Event::MoveDone {
+                    axis: Axis::Piezo,
+                    position_nm: 50_000
+                },
+                Event::MoveDone {
+                    axis: Axis::Manipulator,
+                    position_nm: m.position_nm
+                }
+            ]
+        );
+    }
+
+    #[test]
+    fn limit_switch_fault_reaches_the_host() {
+        let mut r = Rig::homed();
+        r.b.borrow_mut().high_switch = 1_000;
+        assert_eq!(r.send(1, move_to(Axis::Manipulator, 1_000_000)), Ok(Answer::Ack));
+        r.run_to(1_000_000);
+        assert_eq!(r.steps(), 1_000);
+        assert_eq!(
+            r.events(),
+            vec![Event::Fault {
+                axis: Axis::Manipulator,
+                fault: Fault::LimitHigh
+            }]
+        );
+        assert!(r.c.status(r.now()).faults.contains(Fault::LimitHigh));
+        assert_eq!(
+            r.send(2, move_to(Axis::Manipulator, 0)),
+            Err(ErrorCode::FaultLatched(Fault::LimitHigh))
+        );
+        assert_eq!(r.send(3, Command::ClearFaults), Ok(Answer::Ack));
+        assert_eq!(r.send(4, move_to(Axis::Manipulator, 0)), Ok(Answer::Ack));
+        r.run_to(2_000_000);
+        assert_eq!(r.b.borrow().pos_steps, 0);
+    }
+
+    #[test]
+    fn hardware_fault_persists_until_the_bus_works() {
+        let mut r = Rig::homed();
+        r.b.borrow_mut().sensor_fail = true;
+        assert_eq!(r.send(1, move_to(Axis::Piezo, 1_000)), Ok(Answer::Ack));
+        r.run_to(10_000);
+        assert_eq!(
+            r.events(),
+            vec![Event::Fault {
+                axis: Axis::Piezo,
+                fault: Fault::Hardware
+            }]
+        );
+        assert_eq!(
+            r.send(2, Command::ClearFaults),
+            Err(ErrorCode::FaultPersists(Fault::Hardware))
+        );
+        r.b.borrow_mut().sensor_fail = false;
+        assert_eq!(r.send(3, Command::ClearFaults), Ok(Answer::Ack));
+    }
+
+    #[test]
+    fn home_piezo_moves_to_zero() {
+        let mut r = Rig::homed();
+        assert_eq!(r.send(1, move_to(Axis::Piezo, 2_000)), Ok(Answer::Ack));
+        r.run_to(10_000);
+        assert_eq!(r.send(2, Command::Home { axis: Axis::Piezo }), Ok(Answer::Ack));
+        r.run_to(20_000);
+        assert_eq!(*r.b.borrow().codes.last().unwrap(), 0);
+        assert_eq!(r.axis(Axis::Piezo).position_nm, 0);
+    }
+
+    /// One thing the host (or the line) can do.
+    #[derive(Debug, Clone)]
+    enum Action {
+        Garbage(Vec<u8>),
+        Send(u16, Command),
+        Corrupt(u16, Command, usize, u8),
+        Wait(u32),
+    }
+
+    fn axis_strategy() -> impl Strategy<Value = Axis> {
+        prop_oneof![Just(Axis::Piezo), Just(Axis::Manipulator)]
+    }
+
+    fn position_strategy() -> impl Strategy<Value = i32> {
+        prop_oneof![any::<i32>(), -1_000_000..6_000_000i32, 0..100_000i32]
+    }
+
+    fn command_strategy() -> impl Strategy<Value = Command> {
+        prop_oneof![
+            any::<u16>().prop_map(|v| Command::Hello {
+                protocol_version: v % 3
+            }),
+            Just(Command::GetInfo),
+            Just(Command::GetStatus),
+            (axis_strategy(), position_strategy())
+                .prop_map(|(axis, position_nm)| Command::MoveTo { axis, position_nm }),
+            (axis_strategy(), position_strategy())
+                .prop_map(|(axis, delta_nm)| Command::MoveBy { axis, delta_nm }),
+            (axis_strategy(), prop_oneof![any::<u32>(), 0..3_000_000u32])
+                .prop_map(|(axis, nm_per_s)| Command::SetSpeed { axis, nm_per_s }),
+            prop_oneof![
+                axis_strategy().prop_map(AxisSelect::One),
+                Just(AxisSelect::All)
+            ]
+            .prop_map(|axis| Command::Stop { axis }),
+            axis_strategy().prop_map(|axis| Command::Home { axis }),
+            Just(Command::ClearFaults),
+            Just(Command::Heartbeat),
+        ]
+    }
+
+    fn action_strategy() -> impl Strategy<Value = Action> {
+        prop_oneof![
+            proptest::collection::vec(any::<u8>(), 0..200).prop_map(Action::Garbage),
+            (0..8u16, command_strategy()).prop_map(|(s, c)| Action::Send(s, c)),
+            (0..8u16, command_strategy(), any::<usize>(), 1..=255u8)
+                .prop_map(|(s, c, i, x)| Action::Corrupt(s, c, i, x)),
+            prop_oneof![1..2_000u32, 1..300_000u32, 900_000..1_500_000u32].prop_map(Action::Wait),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+        #[test]
+        fn random_input_never_panics_or_leaves_the_limits(
+            actions in proptest::collection::vec(action_strategy(), 1..24)
+        ) {
+            let mut cfg = ControllerConfig::default_rig();
+            cfg.piezo.min_nm = 10_000;
+            cfg.piezo.max_nm = 90_000;
+            cfg.stepper.max_nm = 5_000_000; // 125_000 steps
+            let mut r = Rig::new(cfg);
+            {
+                let mut b = r.b.borrow_mut();
+                b.pos_steps = 1_000; // unhomed, 40 um above the switch
+                b.pos_min = 1_000;
+                b.pos_max = 1_000;
+            }
+            for action in actions {
+                match action {
+                    Action::Garbage(bytes) => {
+                        r.feed(&bytes);
+                    }
+                    Action::Send(seq, body) => {
+                        // Flush whatever partial frame the garbage left, then exactly one reply.
+                        r.feed(&[0]);
+                        r.send(seq, body);
+                    }
+                    Action::Corrupt(seq, body, i, x) => {
+                        let mut frame = encode(&Request { seq, body }).unwrap().to_vec();
+                        let n = frame.len();
+                        frame[i % n] ^= x;
+                        r.feed(&frame);
+                    }
+                    Action::Wait(us) => {
+                        let end = r.now_us + u64::from(us);
+                        r.run_to(end);
+                    }
+                }
+                let b = r.b.borrow();
+                let lo = code_for_nm(10_000, 100_000);
+                let hi = code_for_nm(90_000, 100_000);
+                prop_assert!(b.codes.iter().all(|&c| (lo..=hi).contains(&c)), "DAC outside soft limits");
+                // Never below the low switch (closed at -1), never above the soft limit.
+                prop_assert!(b.pos_min >= -1, "stepper below the switch: {}", b.pos_min);
+                prop_assert!(b.pos_max <= 125_000, "stepper above the soft limit: {}", b.pos_max);
+                prop_assert_eq!(b.dir_glitches, 0);
+                drop(b);
+                let status = r.c.status(r.now());
+                if std::env::var("PROBE").is_ok() { eprintln!("PROBE steps={} codes={} homed={:?}", r.steps(), r.dac_writes(), status.axes[1].map(|a| a.homed)); }
+                if let Some(m) = status.axes[1] {
+                    if m.homed && !m.moving {
+                        prop_assert!((0..=5_000_000).contains(&m.position_nm));
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,248 @@
+//! Test doubles for the unit tests: a bench of simulated hardware behind the real traits.
+//!
+//! One [`Bench`] (shared through `Rc<RefCell<_>>`) holds the DAC codes written,
+//! an ideal sensor that reads the DAC's position back, and a stepper plant
+//! whose pins move a physical step counter and whose limit switches close at
+//! set positions. Fault switches make the buses fail on demand.
+
+use std::cell::RefCell;
+use std::rc::Rc;
+use std::vec::Vec;
+
+use embedded_hal::digital::{ErrorType as PinErrorType, InputPin, OutputPin};
+use embedded_hal::spi::{ErrorKind, ErrorType as SpiErrorType, Operation, SpiDevice};
+use zfocus_protocol::{FrameDecoder, ToHost};
+
+use crate::dac::{DAC_BITS, DAC_MAX_CODE};
+use crate::piezo::PiezoHw;
+use crate::sensor::PositionSensor;
+use crate::stepper::StepperHw;
+
+/// The simulated hardware.
+#[derive(Debug, Default)]
+pub(crate) struct Bench {
+    /// Every DAC code written, in order.
+    pub(crate) codes: Vec<u32>,
+    /// Make SPI transactions fail.
+    pub(crate) spi_fail: bool,
+    /// Make sensor reads fail.
+    pub(crate) sensor_fail: bool,
+    /// Added to the ideal readback, nm.
+    pub(crate) sensor_offset_nm: i32,
+    /// Piezo range for the ideal readback, nm.
+    pub(crate) range_nm: i32,
+    /// Physical stepper position, steps.
+    pub(crate) pos_steps: i64,
+    /// Steps pulsed.
+    pub(crate) steps: u64,
+    /// `(time, dir_high)` of every step.
+    pub(crate) step_log: Vec<(u64, bool)>,
+    /// Test clock, us, stamped on steps.
+    pub(crate) now_us: u64,
+    pub(crate) dir_high: bool,
+    pub(crate) step_high: bool,
+    pub(crate) enable_high: bool,
+    /// Low switch closed at `pos_steps <= low_switch`.
+    pub(crate) low_switch: i64,
+    /// High switch closed at `pos_steps >= high_switch`.
+    pub(crate) high_switch: i64,
+    /// DIR changes while STEP was high (must never happen).
+    pub(crate) dir_glitches: u32,
+    /// Lowest and highest physical position ever reached, steps.
+    pub(crate) pos_min: i64,
+    pub(crate) pos_max: i64,
+}
+
+pub(crate) type Shared = Rc<RefCell<Bench>>;
+
+/// A bench with the default rig's piezo range and switches beyond 25 mm of travel.
+pub(crate) fn bench() -> Shared {
+    Rc::new(RefCell::new(Bench {
+        range_nm: 100_000,
+        low_switch: -1,
+        high_switch: 625_001,
+        ..Bench::default()
+    }))
+}
+
+pub(crate) struct TestSpi(pub(crate) Shared);
+pub(crate) struct TestSensor(pub(crate) Shared);
+pub(crate) struct StepPin(pub(crate) Shared);
+pub(crate) struct DirPin(pub(crate) Shared);
+pub(crate) struct EnPin(pub(crate) Shared);
+pub(crate) struct LowPin(pub(crate) Shared);
+pub(crate) struct HighPin(pub(crate) Shared);
+
+pub(crate) fn piezo_hw(b: &Shared) -> PiezoHw<TestSpi, TestSensor> {
+    PiezoHw {
+        spi: TestSpi(b.clone()),
+        sensor: TestSensor(b.clone()),
+    }
+}
+
+pub(crate) fn stepper_hw(b: &Shared) -> StepperHw<StepPin, DirPin, EnPin, LowPin, HighPin> {
+    StepperHw {
+        step: StepPin(b.clone()),
+        dir: DirPin(b.clone()),
+        enable: EnPin(b.clone()),
+        limit_low: LowPin(b.clone()),
+        limit_high: HighPin(b.clone()),
+    }
+}
+
+impl SpiErrorType for TestSpi {
+    type Error = ErrorKind;
+}
+
+impl SpiDevice for TestSpi {
+    fn transaction(&mut self, operations: &mut [Operation<'_, u8>]) -> Result<(), ErrorKind> {
+        let mut b = self.0.borrow_mut();
+        if b.spi_fail {
+            return Err(ErrorKind::Other);
+        }
+        for op in operations.iter() {
+            if let Operation::Write(bytes) = op {
+                assert_eq!(bytes.len(), 3, "the DAC takes 24-bit words");
+                let word = u32::from_be_bytes([0, bytes[0], bytes[1], bytes[2]]);
+                assert_eq!(word >> DAC_BITS, 0b0001, "DAC register address");
+                b.codes.push(word & DAC_MAX_CODE);
+            }
+        }
+        Ok(())
+    }
+}
+
+impl PositionSensor for TestSensor {
+    type Error = ();
+
+    fn read_position_nm(&mut self) -> Result<i32, ()> {
+        let b = self.0.borrow();
+        if b.sensor_fail {
+            return Err(());
+        }
+        let code = i64::from(b.codes.last().copied().unwrap_or(0));
+        let range = i64::from(b.range_nm);
+        let nm = (code * range * 2 + i64::from(DAC_MAX_CODE)) / (2 * i64::from(DAC_MAX_CODE));
+        Ok(nm as i32 + b.sensor_offset_nm)
+    }
+}
+
+macro_rules! infallible_pin {
+    ($($t:ty),*) => {$(
+        impl PinErrorType for $t {
+            type Error = core::convert::Infallible;
+        }
+    )*};
+}
+infallible_pin!(StepPin, DirPin, EnPin, LowPin, HighPin);
+
+impl OutputPin for StepPin {
+    fn set_low(&mut self) -> Result<(), Self::Error> {
+        self.0.borrow_mut().step_high = false;
+        Ok(())
+    }
+
+    fn set_high(&mut self) -> Result<(), Self::Error> {
+        let mut b = self.0.borrow_mut();
+        if !b.step_high {
+            let d = if b.dir_high { 1 } else { -1 };
+            b.pos_steps += d;
+            b.pos_min = b.pos_min.min(b.pos_steps);
+            b.pos_max = b.pos_max.max(b.pos_steps);
+            b.steps += 1;
+            let entry = (b.now_us, b.dir_high);
+            b.step_log.push(entry);
+        }
+        b.step_high = true;
+        Ok(())
+    }
+}
+
+impl OutputPin for DirPin {
+    fn set_low(&mut self) -> Result<(), Self::Error> {
+        let mut b = self.0.borrow_mut();
+        if b.step_high {
+            b.dir_glitches += 1;
+        }
+        b.dir_high = false;
+        Ok(())
+    }
+
+    fn set_high(&mut self) -> Result<(), Self::Error> {
+        let mut b = self.0.borrow_mut();
+        if b.step_high {
+            b.dir_glitches += 1;
+        }
+        b.dir_high = true;
+        Ok(())
+    }
+}
+
+impl OutputPin for EnPin {
+    fn set_low(&mut self) -> Result<(), Self::Error> {
+        self.0.borrow_mut().enable_high = false;
+        Ok(())
+    }
+
+    fn set_high(&mut self) -> Result<(), Self::Error> {
+        self.0.borrow_mut().enable_high = true;
+        Ok(())
+    }
+}
+
+impl InputPin for LowPin {
+    fn is_high(&mut self) -> Result<bool, Self::Error> {
+        let b = self.0.borrow();
+        Ok(b.pos_steps <= b.low_switch)
+    }
+
+    fn is_low(&mut self) -> Result<bool, Self::Error> {
+        self.is_high().map(|h| !h)
+    }
+}
+
+impl InputPin for HighPin {
+    fn is_high(&mut self) -> Result<bool, Self::Error> {
+        let b = self.0.borrow();
+        Ok(b.pos_steps >= b.high_switch)
+    }
+
+    fn is_low(&mut self) -> Result<bool, Self::Error> {
+        self.is_high().map(|h| !h)
+    }
+}
+
+/// Decodes every frame in `bytes` as a [`ToHost`]; panics on a bad one (tests only).
+pub(crate) fn decode_all(bytes: &[u8]) -> Vec<ToHost> {
+    let mut d = FrameDecoder::<128>::new();
+    d.feed::<ToHost>(bytes)
+        .map(|r| r.expect("controller frames decode"))
+        .collect()
+}
+
+/// Minimal COBS encoder (test only) for hand-made frames.
+pub(crate) fn cobs_encode(data: &[u8]) -> Vec<u8> {
+    let mut out = vec![0u8];
+    let mut code_idx = 0;
+    let mut code = 1u8;
+    for &byte in data {
+        if byte == 0 {
+            out[code_idx] = code;
+            code_idx = out.len();
+            out.push(0);
+            code = 1;
+        } else {
+            out.push(byte);
+            code += 1;
+            if code == 0xFF {
+                out[code_idx] = code;
+                code_idx = out.len();
+                out.push(0);
+                code = 1;
+            }
+        }
+    }
+    out[code_idx] = code;
+    out.push(0);
+    out
+}

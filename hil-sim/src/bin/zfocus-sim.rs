@@ -1,0 +1,226 @@
+//! `zfocus-sim`: the simulated rig as a stand-alone process behind a pseudo-terminal.
+
+use std::io::Write;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use nix::sys::signal::{SigSet, Signal};
+use zfocus_hil_sim::{BootState, ClockMode, FaultRates, LinkFaults, SimConfig, SimError, SimRig};
+
+/// The zfocus simulated rig: the real controller firmware on a simulated piezo and
+/// manipulator, reached through a pseudo-terminal exactly like hardware.
+#[derive(Debug, Parser)]
+#[command(name = "zfocus-sim", version)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Create the pty, print `port: /dev/pts/N` on stdout and run the rig in real time.
+    ///
+    /// Runs until interrupted (Ctrl-C, SIGINT or SIGTERM), or, with --exit-on-eof,
+    /// until standard input is closed. Point a host at the printed path, e.g.
+    /// `zfocus stage --port /dev/pts/N status`.
+    Serve(ServeArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ServeArgs {
+    /// Seed of every random source (sensor noise, link faults): same seed, same noise.
+    #[arg(long, default_value_t = 1, value_name = "N")]
+    seed: u64,
+    /// Leave the manipulator unhomed at power-up, instead of homing it and parking it at 12.5 mm.
+    #[arg(long)]
+    fresh: bool,
+    /// Probability that a byte has one bit flipped, each direction, in 0..=1 (0.01 = 1%).
+    #[arg(long, default_value_t = 0.0, value_name = "RATE")]
+    corrupt: f64,
+    /// Probability that a byte is lost, each direction, in 0..=1.
+    #[arg(long, default_value_t = 0.0, value_name = "RATE")]
+    drop: f64,
+    /// Probability that a byte is delayed (stalling the bytes behind it), each direction, in 0..=1.
+    #[arg(long, default_value_t = 0.0, value_name = "RATE")]
+    delay: f64,
+    /// Longest delay of a delayed byte, microseconds.
+    #[arg(long, default_value_t = 2_000, value_name = "US")]
+    max_delay_us: u64,
+    /// Also stop when standard input reaches end of file (for a parent process that
+    /// holds a pipe to the rig). Off by default: with stdin closed or /dev/null the
+    /// rig would stop at once.
+    #[arg(long)]
+    exit_on_eof: bool,
+}
+
+/// Why `zfocus-sim` stopped with an error.
+#[derive(Debug, thiserror::Error)]
+enum ServeError {
+    /// A rate flag is not a probability.
+    #[error("{flag} {value}: not a probability; give a number in 0..=1, e.g. {flag} 0.01 for 1%")]
+    Rate {
+        /// The flag.
+        flag: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// Delays were asked for with no length.
+    #[error("--delay {rate} needs --max-delay-us above 0")]
+    ZeroDelay {
+        /// The delay rate.
+        rate: f64,
+    },
+    /// The rig failed.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+}
+
+impl ServeArgs {
+    /// Validates the arguments into the rig's configuration.
+    fn to_config(&self) -> Result<SimConfig, ServeError> {
+        for (flag, value) in [
+            ("--corrupt", self.corrupt),
+            ("--drop", self.drop),
+            ("--delay", self.delay),
+        ] {
+            if !(0.0..=1.0).contains(&value) {
+                return Err(ServeError::Rate { flag, value });
+            }
+        }
+        if self.delay > 0.0 && self.max_delay_us == 0 {
+            return Err(ServeError::ZeroDelay { rate: self.delay });
+        }
+        let rates = FaultRates {
+            drop: self.drop,
+            corrupt: self.corrupt,
+            delay: self.delay,
+            max_delay_us: self.max_delay_us,
+        };
+        let config = SimConfig {
+            seed: self.seed,
+            clock: ClockMode::RealTime,
+            link_faults: LinkFaults::both(rates),
+            boot: if self.fresh {
+                BootState::Fresh
+            } else {
+                BootState::HomedAtMid
+            },
+            ..SimConfig::default()
+        };
+        config.validate()?;
+        Ok(config)
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Cmd::Serve(args) => match serve(&args) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("zfocus-sim: {e}");
+                ExitCode::FAILURE
+            }
+        },
+    }
+}
+
+fn serve(args: &ServeArgs) -> Result<(), ServeError> {
+    let config = args.to_config()?;
+    // Block the stop signals in this thread before any other starts, so every thread
+    // inherits the mask and the signals wait for `sigwait` below (no handler, no unsafe).
+    let mut stop = SigSet::empty();
+    stop.add(Signal::SIGINT);
+    stop.add(Signal::SIGTERM);
+    stop.add(Signal::SIGHUP);
+    stop.thread_block().map_err(|e| SimError::Io {
+        doing: "blocking SIGINT/SIGTERM for an orderly stop",
+        source: e.into(),
+    })?;
+
+    let rig = SimRig::spawn(config)?;
+    let mut out = std::io::stdout().lock();
+    let printed = writeln!(out, "port: {}", rig.port_path()).and_then(|()| out.flush());
+    drop(out);
+    printed.map_err(|source| SimError::Io {
+        doing: "printing the port path",
+        source,
+    })?;
+
+    if args.exit_on_eof {
+        std::thread::spawn(|| {
+            let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
+            // A process-directed signal reaches the `sigwait` in the main thread.
+            let _ = nix::sys::signal::kill(nix::unistd::getpid(), Signal::SIGTERM);
+        });
+    }
+
+    let signal = stop.wait().map_err(|e| SimError::Io {
+        doing: "waiting for a stop signal",
+        source: e.into(),
+    })?;
+    let now = rig.now();
+    if let Ok(link) = rig.link_stats() {
+        eprintln!(
+            "zfocus-sim: {signal:?} at controller time {now}; to controller: {} bytes ({} dropped, {} corrupted); to host: {} bytes ({} dropped, {} corrupted)",
+            link.to_controller.bytes_in,
+            link.to_controller.dropped,
+            link.to_controller.corrupted,
+            link.to_host.bytes_in,
+            link.to_host.dropped,
+            link.to_host.corrupted,
+        );
+    }
+    rig.shutdown();
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> ServeArgs {
+        let mut all = vec!["zfocus-sim", "serve"];
+        all.extend_from_slice(args);
+        match Cli::try_parse_from(all).unwrap().command {
+            Cmd::Serve(a) => a,
+        }
+    }
+
+    #[test]
+    fn defaults_are_a_perfect_link_homed_at_mid() {
+        let c = parse(&[]).to_config().unwrap();
+        assert_eq!(c.seed, 1);
+        assert_eq!(c.boot, BootState::HomedAtMid);
+        assert_eq!(c.clock, ClockMode::RealTime);
+        assert!(c.link_faults.to_controller.is_none() && c.link_faults.to_host.is_none());
+    }
+
+    #[test]
+    fn rates_apply_to_both_directions_and_are_validated() {
+        let c = parse(&[
+            "--seed",
+            "7",
+            "--fresh",
+            "--corrupt",
+            "0.01",
+            "--drop",
+            "0.002",
+        ])
+        .to_config()
+        .unwrap();
+        assert_eq!(c.seed, 7);
+        assert_eq!(c.boot, BootState::Fresh);
+        assert_eq!(c.link_faults.to_host.corrupt, 0.01);
+        assert_eq!(c.link_faults.to_controller.drop, 0.002);
+        let err = parse(&["--corrupt", "1.5"]).to_config().unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("--corrupt") && msg.contains("0..=1"), "{msg}");
+        assert!(parse(&["--drop", "NaN"]).to_config().is_err());
+        let err = parse(&["--delay", "0.1", "--max-delay-us", "0"])
+            .to_config()
+            .unwrap_err();
+        assert!(err.to_string().contains("--max-delay-us"), "{err}");
+        assert!(Cli::try_parse_from(["zfocus-sim", "serve", "--drop", "lots"]).is_err());
+    }
+}

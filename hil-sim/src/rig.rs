@@ -1,0 +1,410 @@
+//! [`SimRig`]: the simulated rig on its own thread, reached through a real pty.
+//!
+//! The thread owns the engine (controller, peripherals, plant, faulty link) and the
+//! pty master. It waits in one `ppoll` on the master and on a wake-up socket, feeds the
+//! host's bytes to the engine at the present controller time, runs the engine to the
+//! clock's time, and writes the engine's output to the master. The handle talks to the
+//! thread through a channel and that socket. This module owns the thread and its loop;
+//! the physics and the controller stay in `engine`.
+
+use std::io::{Read, Write};
+use std::os::fd::AsRawFd;
+use std::os::unix::net::UnixStream;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{mpsc, Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration as WallDuration;
+
+use nix::poll::{PollFd, PollFlags};
+use nix::sys::time::TimeSpec;
+use zfocus_firmware::{Duration, Instant};
+use zfocus_protocol::Status;
+
+use crate::boot::boot;
+use crate::clock::{Clock, ClockMode};
+use crate::config::SimConfig;
+use crate::engine::{Engine, SimLinkStats};
+use crate::error::SimError;
+use crate::plant::{BusFaults, PlantTruth};
+use crate::pty::Pty;
+
+/// Events the engine runs between two looks at the pty and the control channel.
+const EVENT_BUDGET: usize = 20_000;
+
+/// In stepped mode, the pty is looked at after every this much simulated time of an
+/// [`SimRig::advance`], so the host's requests are served while time runs.
+const STEPPED_PTY_PERIOD: Duration = Duration::from_millis(1);
+
+/// Real-time mode: shortest and longest wait between runs of the engine. Events are
+/// simulated at their exact controller times whatever the wait; a short wait only
+/// keeps unsolicited frames (events) punctual.
+const REAL_TIME_MIN_WAIT: WallDuration = WallDuration::from_micros(250);
+const REAL_TIME_MAX_WAIT: WallDuration = WallDuration::from_millis(20);
+
+/// Stepped mode: longest idle wait (the pty and the control channel wake it anyway).
+const STEPPED_MAX_WAIT: WallDuration = WallDuration::from_millis(100);
+
+/// Output the host has not read yet, kept before the oldest bytes are dropped.
+const OUTBOX_LIMIT: usize = 64 * 1024;
+
+/// A snapshot of the rig, taken in the rig thread.
+#[derive(Debug, Clone, Copy)]
+struct Snapshot {
+    truth: PlantTruth,
+    status: Status,
+    link: SimLinkStats,
+}
+
+/// Requests from the handle to the rig thread.
+enum Control {
+    Advance {
+        by: Duration,
+        done: mpsc::Sender<()>,
+    },
+    Snapshot {
+        reply: mpsc::Sender<Snapshot>,
+    },
+    SetBusFaults(BusFaults),
+    Shutdown,
+}
+
+/// A simulated rig: the real controller on simulated peripherals, on its own thread,
+/// behind a pseudo-terminal the host opens by [`SimRig::port_path`].
+///
+/// Dropping it (or [`SimRig::shutdown`]) stops the thread and closes the pty.
+#[derive(Debug)]
+pub struct SimRig {
+    path: String,
+    mode: ClockMode,
+    control: mpsc::Sender<Control>,
+    wake: UnixStream,
+    now_us: Arc<AtomicU64>,
+    thread: Option<JoinHandle<()>>,
+    /// Last snapshot seen, answered when the thread is gone.
+    last: Mutex<Option<Snapshot>>,
+}
+
+impl SimRig {
+    /// Validates `config`, creates the pty, starts the rig thread and boots the rig
+    /// (in simulated time); returns once the port is ready for a host.
+    pub fn spawn(config: SimConfig) -> Result<SimRig, SimError> {
+        config.validate()?;
+        let pty = Pty::open()?;
+        let path = pty.path().to_owned();
+        let (wake, wake_rx) = UnixStream::pair().map_err(|source| SimError::Io {
+            doing: "creating the rig's wake-up socket",
+            source,
+        })?;
+        for s in [&wake, &wake_rx] {
+            s.set_nonblocking(true).map_err(|source| SimError::Io {
+                doing: "making the wake-up socket non-blocking",
+                source,
+            })?;
+        }
+        let (control, control_rx) = mpsc::channel();
+        let (ready_tx, ready_rx) = mpsc::channel();
+        let now_us = Arc::new(AtomicU64::new(0));
+        let thread_now = now_us.clone();
+        let mode = config.clock;
+        let thread = std::thread::Builder::new()
+            .name("zfocus-sim-rig".into())
+            .spawn(move || {
+                let mut engine = Engine::new(&config);
+                if let Err(e) = boot(&mut engine, &config) {
+                    let _ = ready_tx.send(Err(e));
+                    return;
+                }
+                thread_now.store(engine.now().as_micros(), Ordering::Release);
+                let clock = Clock::new(config.clock, engine.now());
+                let _ = ready_tx.send(Ok(()));
+                RigLoop {
+                    engine,
+                    clock,
+                    pty,
+                    wake: wake_rx,
+                    control: control_rx,
+                    now_us: thread_now,
+                    read_buf: [0; 512],
+                }
+                .run();
+            })
+            .map_err(|source| SimError::Io {
+                doing: "starting the rig thread",
+                source,
+            })?;
+        match ready_rx.recv() {
+            Ok(Ok(())) => Ok(SimRig {
+                path,
+                mode,
+                control,
+                wake,
+                now_us,
+                thread: Some(thread),
+                last: Mutex::new(None),
+            }),
+            Ok(Err(e)) => {
+                let _ = thread.join();
+                Err(e)
+            }
+            Err(_) => {
+                let _ = thread.join();
+                Err(SimError::RigStopped)
+            }
+        }
+    }
+
+    /// Path of the serial port to open, e.g. `/dev/pts/3`.
+    pub fn port_path(&self) -> &str {
+        &self.path
+    }
+
+    /// The clock the rig runs on.
+    pub fn clock_mode(&self) -> ClockMode {
+        self.mode
+    }
+
+    /// Controller time the rig has simulated up to.
+    pub fn now(&self) -> Instant {
+        Instant::from_micros(self.now_us.load(Ordering::Acquire))
+    }
+
+    /// Lets `d` of controller time pass, blocking until it has.
+    ///
+    /// Stepped clock: runs the rig for `d` of simulated time (much faster than real time),
+    /// serving requests that arrive meanwhile at the simulated time they are read.
+    /// For a deterministic run, wait for each request's reply before advancing.
+    /// Real-time clock: sleeps for `d`. If the rig thread has stopped, returns at once
+    /// (see [`SimRig::try_advance`]).
+    pub fn advance(&self, d: Duration) {
+        let _ = self.try_advance(d);
+    }
+
+    /// [`SimRig::advance`], reporting a stopped rig thread.
+    pub fn try_advance(&self, d: Duration) -> Result<(), SimError> {
+        if self.mode == ClockMode::RealTime {
+            std::thread::sleep(WallDuration::from_micros(d.as_micros()));
+            return self.alive();
+        }
+        let (done, wait) = mpsc::channel();
+        self.send(Control::Advance { by: d, done })?;
+        wait.recv().map_err(|_| SimError::RigStopped)
+    }
+
+    /// The plant's true state now (the last one seen if the rig thread has stopped).
+    pub fn truth(&self) -> PlantTruth {
+        match self.snapshot() {
+            Ok(s) => s.truth,
+            Err(_) => self.last_snapshot().map(|s| s.truth).unwrap_or_else(|| {
+                // Only reachable if the thread died before any snapshot: report power-up.
+                crate::plant::Plant::new(&crate::plant::PlantConfig::default_rig()).truth()
+            }),
+        }
+    }
+
+    /// [`SimRig::truth`], reporting a stopped rig thread.
+    pub fn try_truth(&self) -> Result<PlantTruth, SimError> {
+        self.snapshot().map(|s| s.truth)
+    }
+
+    /// What the controller would answer to `GetStatus` now (read directly, not over the link).
+    pub fn controller_status(&self) -> Result<Status, SimError> {
+        self.snapshot().map(|s| s.status)
+    }
+
+    /// Counters of the simulated link.
+    pub fn link_stats(&self) -> Result<SimLinkStats, SimError> {
+        self.snapshot().map(|s| s.link)
+    }
+
+    /// Makes the DAC's SPI bus or the position sensor fail (or recover), as a broken cable would.
+    pub fn set_bus_faults(&self, faults: BusFaults) -> Result<(), SimError> {
+        self.send(Control::SetBusFaults(faults))
+    }
+
+    /// Stops the rig thread and closes the pty (also done on drop).
+    pub fn shutdown(mut self) {
+        self.stop();
+    }
+
+    fn snapshot(&self) -> Result<Snapshot, SimError> {
+        let (reply, wait) = mpsc::channel();
+        self.send(Control::Snapshot { reply })?;
+        let snap = wait.recv().map_err(|_| SimError::RigStopped)?;
+        if let Ok(mut last) = self.last.lock() {
+            *last = Some(snap);
+        }
+        Ok(snap)
+    }
+
+    fn last_snapshot(&self) -> Option<Snapshot> {
+        self.last.lock().ok().and_then(|l| *l)
+    }
+
+    fn send(&self, msg: Control) -> Result<(), SimError> {
+        self.control.send(msg).map_err(|_| SimError::RigStopped)?;
+        // A full socket already holds a wake-up: the error can be ignored.
+        let _ = (&self.wake).write(&[1]);
+        Ok(())
+    }
+
+    fn alive(&self) -> Result<(), SimError> {
+        match &self.thread {
+            Some(t) if !t.is_finished() => Ok(()),
+            _ => Err(SimError::RigStopped),
+        }
+    }
+
+    fn stop(&mut self) {
+        if let Some(thread) = self.thread.take() {
+            let _ = self.send(Control::Shutdown);
+            let _ = thread.join();
+        }
+    }
+}
+
+impl Drop for SimRig {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+/// The rig thread's state.
+struct RigLoop {
+    engine: Engine,
+    clock: Clock,
+    pty: Pty,
+    wake: UnixStream,
+    control: mpsc::Receiver<Control>,
+    now_us: Arc<AtomicU64>,
+    read_buf: [u8; 512],
+}
+
+impl RigLoop {
+    fn run(mut self) {
+        loop {
+            // Control first: an advance or a snapshot sees every byte read so far.
+            loop {
+                match self.control.try_recv() {
+                    Ok(Control::Advance { by, done }) => {
+                        self.advance(by);
+                        let _ = done.send(());
+                    }
+                    Ok(Control::Snapshot { reply }) => {
+                        self.catch_up();
+                        let _ = reply.send(Snapshot {
+                            truth: self.engine.truth(),
+                            status: self.engine.status(),
+                            link: self.engine.link_stats(),
+                        });
+                    }
+                    Ok(Control::SetBusFaults(faults)) => {
+                        self.catch_up();
+                        self.engine.set_bus_faults(faults);
+                    }
+                    Ok(Control::Shutdown) | Err(mpsc::TryRecvError::Disconnected) => return,
+                    Err(mpsc::TryRecvError::Empty) => break,
+                }
+            }
+            self.catch_up();
+            self.serve_pty();
+            self.publish_now();
+            let wait = self.wait_time();
+            self.wait(wait);
+        }
+    }
+
+    /// Runs the engine to the clock's time (real time) or just the events due now (stepped).
+    fn catch_up(&mut self) {
+        let target = self.clock.now();
+        self.engine.run_until(target, EVENT_BUDGET);
+    }
+
+    /// Reads what the host sent (handled at the present controller time) and writes
+    /// what the controller sent.
+    fn serve_pty(&mut self) {
+        loop {
+            match self.pty.read_available(&mut self.read_buf) {
+                Ok(0) | Err(_) => break,
+                Ok(n) => self.engine.receive(&self.read_buf[..n]),
+            }
+        }
+        self.flush();
+    }
+
+    fn flush(&mut self) {
+        let outbox = self.engine.outbox();
+        if outbox.is_empty() {
+            return;
+        }
+        let written = self.pty.write_some(outbox).unwrap_or(0);
+        outbox.drain(..written);
+        let excess = outbox.len().saturating_sub(OUTBOX_LIMIT);
+        if excess > 0 {
+            outbox.drain(..excess);
+            self.engine.count_overflow(excess);
+        }
+    }
+
+    /// Stepped clock: run `by` of simulated time, looking at the pty every millisecond.
+    fn advance(&mut self, by: Duration) {
+        let end = self.clock.advance(by);
+        if !self.clock.is_stepped() {
+            return;
+        }
+        self.serve_pty();
+        while self.engine.now() < end {
+            let chunk_end = (self.engine.now() + STEPPED_PTY_PERIOD).min(end);
+            while !self.engine.run_until(chunk_end, EVENT_BUDGET) {}
+            self.serve_pty();
+            self.publish_now();
+        }
+    }
+
+    fn publish_now(&self) {
+        self.now_us
+            .store(self.engine.now().as_micros(), Ordering::Release);
+    }
+
+    /// How long to wait for the host before running the engine again.
+    fn wait_time(&self) -> WallDuration {
+        if self.clock.is_stepped() {
+            // Only the host or the handle can make anything happen.
+            return if self.engine.outbox_is_empty() {
+                STEPPED_MAX_WAIT
+            } else {
+                REAL_TIME_MAX_WAIT
+            };
+        }
+        match self.engine.next_event() {
+            None => REAL_TIME_MAX_WAIT,
+            Some(at) => {
+                let now = self.clock.now();
+                if at <= now {
+                    WallDuration::ZERO
+                } else {
+                    WallDuration::from_micros((at - now).as_micros())
+                        .clamp(REAL_TIME_MIN_WAIT, REAL_TIME_MAX_WAIT)
+                }
+            }
+        }
+    }
+
+    /// Waits until the host sends, the handle calls, or `timeout` passes.
+    fn wait(&mut self, timeout: WallDuration) {
+        if timeout.is_zero() {
+            return;
+        }
+        let mut fds = [
+            PollFd::new(self.pty.master_fd(), PollFlags::POLLIN),
+            PollFd::new(self.wake.as_raw_fd(), PollFlags::POLLIN),
+        ];
+        let ready = nix::poll::ppoll(&mut fds, Some(TimeSpec::from(timeout)), None);
+        let hangup = PollFlags::POLLHUP | PollFlags::POLLERR | PollFlags::POLLNVAL;
+        if ready.is_ok() && fds[0].revents().is_some_and(|r| r.intersects(hangup)) {
+            // Cannot happen while the slave is held open; never spin if it does.
+            std::thread::sleep(timeout);
+        }
+        let mut sink = [0u8; 64];
+        while matches!((&self.wake).read(&mut sink), Ok(n) if n > 0) {}
+    }
+}

@@ -1,0 +1,57 @@
+//! Opening the stage a command talks to: a serial port, or the simulated rig
+//! started inside this process and reached over its pseudo-terminal.
+
+use zfocus::SerialStage;
+
+use super::config::Target;
+
+/// An open stage, and the simulated rig behind it when there is one.
+pub struct Connection {
+    /// The stage. Declared first so it is dropped, and its port closed, before the rig stops.
+    pub stage: SerialStage,
+    /// The port's path.
+    pub port: String,
+    /// Whether `port` is the in-process simulated rig's.
+    pub sim: bool,
+    #[cfg(feature = "sim")]
+    _rig: Option<zfocus_hil_sim::SimRig>,
+}
+
+impl Connection {
+    /// Opens `target`; for [`Target::Sim`] it first starts the simulated rig.
+    pub fn open(target: &Target) -> anyhow::Result<Connection> {
+        match target {
+            Target::Port(path) => Ok(Connection {
+                stage: SerialStage::open(path)?,
+                port: path.clone(),
+                sim: false,
+                #[cfg(feature = "sim")]
+                _rig: None,
+            }),
+            Target::Sim => open_sim(),
+        }
+    }
+}
+
+#[cfg(feature = "sim")]
+fn open_sim() -> anyhow::Result<Connection> {
+    use anyhow::Context as _;
+    use zfocus_hil_sim::{SimConfig, SimRig};
+    // Real time, no link faults, the default rig, manipulator homed and parked mid-travel.
+    let rig = SimRig::spawn(SimConfig::default()).context("cannot start the simulated rig")?;
+    let port = rig.port_path().to_owned();
+    let stage = SerialStage::open(&port)
+        .with_context(|| format!("cannot open the simulated rig's port {port}"))?;
+    Ok(Connection {
+        stage,
+        port,
+        sim: true,
+        _rig: Some(rig),
+    })
+}
+
+#[cfg(not(feature = "sim"))]
+fn open_sim() -> anyhow::Result<Connection> {
+    // config::validate refuses --sim in such a build; this is the backstop.
+    Err(super::config::ConfigError::SimUnavailable.into())
+}

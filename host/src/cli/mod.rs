@@ -1,0 +1,73 @@
+//! The `zfocus` command line: parse ([`args`]), validate into a config
+//! ([`config`]), run ([`run`]), print ([`output`]).
+//!
+//! Exit codes: 0 success, 1 the command failed, 2 the command line was wrong.
+
+use std::ffi::OsString;
+use std::process::ExitCode;
+
+use clap::Parser as _;
+
+pub mod args;
+pub mod config;
+pub mod connect;
+pub mod output;
+pub mod run;
+
+use args::{Cli, TopCommand};
+
+/// Exit code of a command line that does not parse or validate.
+const USAGE: u8 = 2;
+
+/// Runs the command line in `argv` (program name first).
+pub fn main(argv: Vec<OsString>) -> ExitCode {
+    // Known before parsing, so that even a parse error is one JSON object.
+    let json = argv.iter().skip(1).any(|a| a == "--json");
+    let cli = match Cli::try_parse_from(&argv) {
+        Ok(cli) => cli,
+        Err(e) => return parse_error(e, json),
+    };
+    match cli.command {
+        TopCommand::Stage(args) => stage(args),
+    }
+}
+
+fn stage(args: args::StageArgs) -> ExitCode {
+    let json = args.json;
+    let config = match config::validate(args) {
+        Ok(c) => c,
+        Err(e) => {
+            output::print_error(&e.to_string(), json);
+            return ExitCode::from(USAGE);
+        }
+    };
+    match run::run(&config) {
+        Ok(report) => {
+            output::print_report(&report, config.json);
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            // `{:#}` joins the context chain: "what we tried: why it failed".
+            output::print_error(&format!("{e:#}"), config.json);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn parse_error(e: clap::Error, json: bool) -> ExitCode {
+    use clap::error::ErrorKind;
+    let is_request = matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion);
+    if json && !is_request {
+        let rendered = e.render().to_string();
+        let message = rendered.trim().trim_start_matches("error: ");
+        output::print_error(message, true);
+        return ExitCode::from(USAGE);
+    }
+    // Help and version go to stdout with code 0; errors to stderr with code 2.
+    let _ = e.print();
+    if e.use_stderr() {
+        ExitCode::from(USAGE)
+    } else {
+        ExitCode::SUCCESS
+    }
+}

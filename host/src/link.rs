@@ -1,0 +1,962 @@
+//! The serial link client: one request at a time, each answered by exactly one reply.
+//!
+//! Owns the port, sequence numbers, the per-try timeout, bounded retransmission of
+//! the same frame, the `Hello` version check and the queue of unsolicited events.
+//! It speaks only wire units ([`zfocus_protocol`]); unit conversion and the meaning
+//! of answers belong to [`crate::stage`].
+
+use std::collections::VecDeque;
+use std::io::{self, Read, Write};
+use std::sync::atomic::{AtomicU32, Ordering};
+
+// The trait brings `set_timeout` and `clear` into scope for the native port type.
+#[allow(unused_imports)]
+use serialport::SerialPort as _;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use zfocus_protocol::{
+    encode, Answer, Command, ErrorCode, Event, FirmwareVersion, Frame, FrameDecoder, Reply,
+    Request, ToHost, MAX_FRAME_LEN, PROTOCOL_VERSION,
+};
+
+/// Baud rate the port is opened at (pseudo-terminals ignore it).
+pub const BAUD_RATE: u32 = 115_200;
+
+/// Unsolicited events kept until taken; the oldest is dropped beyond this.
+pub const EVENT_QUEUE_LEN: usize = 256;
+
+/// The port type: the native one on Unix, so the exclusive lock can be released on
+/// close (`TIOCEXCL` otherwise outlives our file descriptor while another holds the
+/// tty open, e.g. the simulator's pty, and a non-root reopen fails with EBUSY).
+#[cfg(unix)]
+type Port = serialport::TTYPort;
+#[cfg(not(unix))]
+type Port = Box<dyn serialport::SerialPort>;
+
+/// Timeout and retry policy of a [`Link`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LinkConfig {
+    /// How long one try waits for its reply.
+    pub timeout: Duration,
+    /// How many times a request is sent (the first send included) before giving up; at least 1.
+    pub tries: u32,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        LinkConfig {
+            timeout: Duration::from_millis(100),
+            tries: 5,
+        }
+    }
+}
+
+/// Host-side counters of a [`Link`], since it was opened (reconnects included).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LinkCounters {
+    /// Requests answered.
+    pub replies: u32,
+    /// Frames sent again after a try timed out.
+    pub retransmissions: u32,
+    /// Replies whose seq matched no outstanding request (late answers to an earlier try).
+    pub stale_replies: u32,
+    /// Received frames that were corrupt or did not decode.
+    pub bad_frames: u32,
+    /// Events received.
+    pub events: u32,
+    /// Events dropped because the queue was full.
+    pub events_dropped: u32,
+}
+
+/// What went wrong on the link. Every message names the port and the fix.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    /// No such device file.
+    #[error("serial port {path} does not exist: check the cable or pass --port")]
+    PortMissing {
+        /// The path given.
+        path: String,
+    },
+    /// The device exists but we may not open it.
+    #[error("permission denied on {path}: add yourself to the dialout group (then log in again)")]
+    PermissionDenied {
+        /// The path given.
+        path: String,
+    },
+    /// Another program holds the port exclusively.
+    #[error(
+        "serial port {path} is in use by another program: close it (or the other zfocus) and retry"
+    )]
+    PortBusy {
+        /// The path given.
+        path: String,
+    },
+    /// The path is not a terminal device.
+    #[error("{path} is not a serial port: pass the controller's device, e.g. /dev/ttyACM0")]
+    NotASerialPort {
+        /// The path given.
+        path: String,
+    },
+    /// Opening failed for another reason.
+    #[error("cannot open serial port {path}: {source}")]
+    Open {
+        /// The path given.
+        path: String,
+        /// What serialport reported.
+        source: serialport::Error,
+    },
+    /// Every try of a request timed out.
+    #[error(
+        "no answer from the controller on {path} after {after_tries} tries (timeout {timeout_ms} ms each): \
+         check that it is powered, that the cable is in and that {path} is its port"
+    )]
+    NoAnswer {
+        /// The port.
+        path: String,
+        /// How many times the request was sent.
+        after_tries: u32,
+        /// Timeout of each try, ms.
+        timeout_ms: u64,
+    },
+    /// The controller speaks another protocol version.
+    #[error(
+        "the controller on {path} speaks protocol version {controller}, this host speaks {host}: \
+         flash matching firmware or use a matching zfocus"
+    )]
+    VersionMismatch {
+        /// The port.
+        path: String,
+        /// Our [`PROTOCOL_VERSION`].
+        host: u16,
+        /// The controller's.
+        controller: u16,
+    },
+    /// The controller refused the command.
+    #[error("the controller refused the command: {0}")]
+    Controller(ErrorCode),
+    /// The reply did not fit the request (a protocol bug on one side).
+    #[error("the controller on {path} answered {command} with an unexpected {answer}: host and firmware disagree on the protocol")]
+    UnexpectedAnswer {
+        /// The port.
+        path: String,
+        /// The command sent.
+        command: &'static str,
+        /// The kind of answer received.
+        answer: &'static str,
+    },
+    /// The other end hung up (device unplugged, simulator gone).
+    #[error(
+        "serial port {path} hung up (device unplugged or the controller end closed): reconnect"
+    )]
+    Disconnected {
+        /// The port.
+        path: String,
+    },
+    /// Any other I/O error on an open port.
+    #[error("I/O error on serial port {path}: {source}")]
+    Io {
+        /// The port.
+        path: String,
+        /// The error.
+        source: io::Error,
+    },
+}
+
+/// A session with one controller over one serial port.
+///
+/// Requests are strictly one at a time: [`Link::request`] sends a frame, waits for
+/// the reply with the same seq, and retransmits the *identical* frame after each
+/// timeout so that the controller can recognise the retransmission and answer it
+/// from its cache instead of executing the command twice.
+pub struct Link {
+    path: String,
+    config: LinkConfig,
+    /// `None` only after a failed [`Link::reconnect`].
+    port: Option<Port>,
+    decoder: FrameDecoder<MAX_FRAME_LEN>,
+    next_seq: u16,
+    events: VecDeque<Event>,
+    firmware: FirmwareVersion,
+    counters: LinkCounters,
+}
+
+impl std::fmt::Debug for Link {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Link")
+            .field("path", &self.path)
+            .field("config", &self.config)
+            .field("open", &self.port.is_some())
+            .field("next_seq", &self.next_seq)
+            .field("firmware", &self.firmware)
+            .field("counters", &self.counters)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Link {
+    /// Opens `path` with the default [`LinkConfig`] and says `Hello`.
+    pub fn open(path: &str) -> Result<Link, LinkError> {
+        Link::open_with(path, LinkConfig::default())
+    }
+
+    /// Opens `path` at [`BAUD_RATE`], says `Hello`, and checks the protocol version.
+    pub fn open_with(path: &str, config: LinkConfig) -> Result<Link, LinkError> {
+        let port = open_port(path, config.timeout)?;
+        let mut link = Link {
+            path: path.to_owned(),
+            config,
+            port: Some(port),
+            decoder: FrameDecoder::new(),
+            next_seq: initial_seq(),
+            events: VecDeque::new(),
+            firmware: FirmwareVersion {
+                major: 0,
+                minor: 0,
+                patch: 0,
+            },
+            counters: LinkCounters::default(),
+        };
+        link.hello()?;
+        Ok(link)
+    }
+
+    /// Closes and reopens the port, then says `Hello` again. Queued events are kept.
+    pub fn reconnect(&mut self) -> Result<(), LinkError> {
+        if let Some(mut old) = self.port.take() {
+            release(&mut old);
+        }
+        self.decoder.reset();
+        self.port = Some(open_port(&self.path, self.config.timeout)?);
+        self.hello()
+    }
+
+    /// The port's path.
+    pub fn path(&self) -> &str {
+        &self.path
+    }
+
+    /// The timeout and retry policy.
+    pub fn config(&self) -> LinkConfig {
+        self.config
+    }
+
+    /// The controller's firmware version, from its `Hello` answer.
+    pub fn firmware(&self) -> FirmwareVersion {
+        self.firmware
+    }
+
+    /// Host-side link counters.
+    pub fn counters(&self) -> LinkCounters {
+        self.counters
+    }
+
+    /// The seq the next request will carry.
+    pub fn next_seq(&self) -> u16 {
+        self.next_seq
+    }
+
+    /// Sends one command and returns its answer; a refusal is [`LinkError::Controller`].
+    pub fn request(&mut self, body: Command) -> Result<Answer, LinkError> {
+        let seq = self.next_seq;
+        self.next_seq = self.next_seq.wrapping_add(1);
+        // A Request is at most MAX_PAYLOAD_LEN bytes (asserted by the protocol crate's
+        // tests), so this cannot fail; it is still an error rather than a panic.
+        let frame = encode(&Request { seq, body }).map_err(|_| LinkError::Io {
+            path: self.path.clone(),
+            source: io::Error::new(io::ErrorKind::InvalidInput, "request does not fit a frame"),
+        })?;
+        let tries = self.config.tries.max(1);
+        for attempt in 0..tries {
+            if attempt > 0 {
+                self.counters.retransmissions = self.counters.retransmissions.saturating_add(1);
+            }
+            self.send(&frame)?;
+            if let Some(reply) = self.await_reply(seq)? {
+                self.counters.replies = self.counters.replies.saturating_add(1);
+                return reply.result.map_err(LinkError::Controller);
+            }
+        }
+        Err(LinkError::NoAnswer {
+            path: self.path.clone(),
+            after_tries: tries,
+            timeout_ms: u64::try_from(self.config.timeout.as_millis()).unwrap_or(u64::MAX),
+        })
+    }
+
+    /// Reads for up to `wait`, queueing events and discarding replies nobody waits for.
+    /// Returns how many events were queued.
+    pub fn pump(&mut self, wait: Duration) -> Result<usize, LinkError> {
+        let before = self.counters.events;
+        let deadline = Instant::now() + wait;
+        // No request is outstanding, so no seq can match (None never equals Some).
+        while self.read_until(deadline, None)?.is_some() {}
+        Ok(self.counters.events.wrapping_sub(before) as usize)
+    }
+
+    /// The oldest queued event, if any.
+    pub fn pop_event(&mut self) -> Option<Event> {
+        self.events.pop_front()
+    }
+
+    /// Every queued event, oldest first.
+    pub fn take_events(&mut self) -> Vec<Event> {
+        self.events.drain(..).collect()
+    }
+
+    fn hello(&mut self) -> Result<(), LinkError> {
+        let answer = self.request(Command::Hello {
+            protocol_version: PROTOCOL_VERSION,
+        });
+        match answer {
+            Ok(Answer::Hello {
+                protocol_version,
+                firmware,
+            }) => {
+                if protocol_version != PROTOCOL_VERSION {
+                    return Err(LinkError::VersionMismatch {
+                        path: self.path.clone(),
+                        host: PROTOCOL_VERSION,
+                        controller: protocol_version,
+                    });
+                }
+                self.firmware = firmware;
+                Ok(())
+            }
+            Ok(other) => Err(LinkError::UnexpectedAnswer {
+                path: self.path.clone(),
+                command: "Hello",
+                answer: answer_kind(&other),
+            }),
+            Err(LinkError::Controller(ErrorCode::UnsupportedVersion { supported })) => {
+                Err(LinkError::VersionMismatch {
+                    path: self.path.clone(),
+                    host: PROTOCOL_VERSION,
+                    controller: supported,
+                })
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    fn port(&mut self) -> Result<&mut Port, LinkError> {
+        match self.port.as_mut() {
+            Some(p) => Ok(p),
+            None => Err(LinkError::Disconnected {
+                path: self.path.clone(),
+            }),
+        }
+    }
+
+    fn send(&mut self, frame: &Frame) -> Result<(), LinkError> {
+        let path = self.path.clone();
+        let port = self.port()?;
+        // A leading 0x00 ends whatever partial frame the controller may hold (from
+        // line noise or a host that died mid-frame); its decoder skips empty frames.
+        let mut bytes = [0u8; MAX_FRAME_LEN + 1];
+        let n = frame.len() + 1;
+        bytes[1..n].copy_from_slice(frame);
+        port.write_all(&bytes[..n]).map_err(|e| io_error(&path, e))
+    }
+
+    /// Waits for the reply to `seq` until this try's timeout; `None` if it did not come.
+    fn await_reply(&mut self, seq: u16) -> Result<Option<Reply>, LinkError> {
+        let deadline = Instant::now() + self.config.timeout;
+        self.read_until(deadline, Some(seq))
+    }
+
+    /// Reads and decodes until a reply with seq `want` arrives or `deadline` passes.
+    fn read_until(
+        &mut self,
+        deadline: Instant,
+        want: Option<u16>,
+    ) -> Result<Option<Reply>, LinkError> {
+        let mut buf = [0u8; 256];
+        loop {
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            let path = self.path.clone();
+            let port = self.port()?;
+            // A chunk may end mid-frame; the decoder keeps the partial frame for the
+            // next read (or the next request).
+            port.set_timeout(deadline - now)
+                .map_err(|e| io_error(&path, e.into()))?;
+            let n = match port.read(&mut buf) {
+                Ok(0) => {
+                    return Err(LinkError::Disconnected { path });
+                }
+                Ok(n) => n,
+                Err(e) if e.kind() == io::ErrorKind::TimedOut => return Ok(None),
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(io_error(&path, e)),
+            };
+            if let Some(reply) = self.absorb(&buf[..n], want) {
+                return Ok(Some(reply));
+            }
+        }
+    }
+
+    /// Decodes `bytes`, queueing events; returns the reply with seq `want` if one completes.
+    fn absorb(&mut self, bytes: &[u8], want: Option<u16>) -> Option<Reply> {
+        let mut found = None;
+        for outcome in self.decoder.feed::<ToHost>(bytes) {
+            match outcome {
+                Ok(ToHost::Reply(reply)) if Some(reply.seq) == want && found.is_none() => {
+                    found = Some(reply);
+                }
+                Ok(ToHost::Reply(_)) => {
+                    self.counters.stale_replies = self.counters.stale_replies.saturating_add(1);
+                }
+                Ok(ToHost::Event(event)) => {
+                    self.counters.events = self.counters.events.saturating_add(1);
+                    if self.events.len() >= EVENT_QUEUE_LEN {
+                        self.events.pop_front();
+                        self.counters.events_dropped =
+                            self.counters.events_dropped.saturating_add(1);
+                    }
+                    self.events.push_back(event);
+                }
+                Err(_) => {
+                    self.counters.bad_frames = self.counters.bad_frames.saturating_add(1);
+                }
+            }
+        }
+        found
+    }
+}
+
+impl Drop for Link {
+    fn drop(&mut self) {
+        if let Some(port) = self.port.as_mut() {
+            release(port);
+        }
+    }
+}
+
+/// Name of an answer variant, for error messages.
+pub fn answer_kind(answer: &Answer) -> &'static str {
+    match answer {
+        Answer::Hello { .. } => "Hello",
+        Answer::Info(_) => "Info",
+        Answer::Status(_) => "Status",
+        Answer::Ack => "Ack",
+    }
+}
+
+fn open_port(path: &str, timeout: Duration) -> Result<Port, LinkError> {
+    let builder = serialport::new(path, BAUD_RATE).timeout(timeout);
+    #[cfg(unix)]
+    let opened = builder.open_native();
+    #[cfg(not(unix))]
+    let opened = builder.open();
+    let port = opened.map_err(|e| open_error(path, e))?;
+    // Bytes left in the OS buffer by an earlier session are answers to nobody.
+    port.clear(serialport::ClearBuffer::Input)
+        .map_err(|e| open_error(path, e))?;
+    Ok(port)
+}
+
+/// Releases the exclusive lock so the next open (a reconnect, the next CLI run) works.
+fn release(port: &mut Port) {
+    #[cfg(unix)]
+    {
+        // Best effort: the port is being closed either way.
+        let _ = port.set_exclusive(false);
+    }
+    #[cfg(not(unix))]
+    let _ = port;
+}
+
+/// Maps an open error to the variant whose message says what to do.
+fn open_error(path: &str, e: serialport::Error) -> LinkError {
+    let path_exists = std::path::Path::new(path).exists();
+    match e.kind() {
+        serialport::ErrorKind::Io(io::ErrorKind::NotFound) => LinkError::PortMissing {
+            path: path.to_owned(),
+        },
+        // serialport reports a missing device and EBUSY (the port is locked) alike.
+        serialport::ErrorKind::NoDevice if !path_exists => LinkError::PortMissing {
+            path: path.to_owned(),
+        },
+        serialport::ErrorKind::NoDevice => LinkError::PortBusy {
+            path: path.to_owned(),
+        },
+        serialport::ErrorKind::Io(io::ErrorKind::PermissionDenied) => LinkError::PermissionDenied {
+            path: path.to_owned(),
+        },
+        _ if path_exists && !is_char_device(path) => LinkError::NotASerialPort {
+            path: path.to_owned(),
+        },
+        _ => LinkError::Open {
+            path: path.to_owned(),
+            source: e,
+        },
+    }
+}
+
+#[cfg(unix)]
+fn is_char_device(path: &str) -> bool {
+    use std::os::unix::fs::FileTypeExt;
+    std::fs::metadata(path)
+        .map(|m| m.file_type().is_char_device())
+        .unwrap_or(false)
+}
+
+#[cfg(not(unix))]
+fn is_char_device(_path: &str) -> bool {
+    true
+}
+
+fn io_error(path: &str, e: io::Error) -> LinkError {
+    match e.kind() {
+        // serialport reports POLLHUP (the other end closed) as BrokenPipe.
+        io::ErrorKind::BrokenPipe => LinkError::Disconnected {
+            path: path.to_owned(),
+        },
+        _ => LinkError::Io {
+            path: path.to_owned(),
+            source: e,
+        },
+    }
+}
+
+/// First seq of a link: derived from the process id, the clock and a per-process
+/// counter, so that a restarted host (or a second link in one process) rarely starts
+/// on the seq the controller last executed, which it would answer from its cache.
+fn initial_seq() -> u16 {
+    static OPENED: AtomicU32 = AtomicU32::new(0);
+    let n = OPENED.fetch_add(1, Ordering::Relaxed);
+    let clock = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.subsec_nanos() ^ (d.as_secs() as u32))
+        .unwrap_or(0);
+    seq_seed(std::process::id(), clock, n)
+}
+
+/// Mixes the seq inputs so that a change in any bit changes the result.
+fn seq_seed(pid: u32, clock: u32, opened: u32) -> u16 {
+    let mut x = (u64::from(pid) << 32 | u64::from(clock))
+        ^ u64::from(opened).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    // splitmix64 finaliser: spreads every input bit over the 16 we keep.
+    x ^= x >> 30;
+    x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x ^= x >> 27;
+    x = x.wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^= x >> 31;
+    (x & 0xFFFF) as u16
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicBool, AtomicUsize};
+    use std::sync::Arc;
+
+    use zfocus_protocol::{Axis, Status};
+
+    use super::*;
+    use crate::fake_controller::{
+        healthy_answer, reply, sample_status, FakeController, Outgoing, FAKE_FIRMWARE,
+    };
+
+    fn fast() -> LinkConfig {
+        LinkConfig {
+            timeout: Duration::from_millis(30),
+            tries: 3,
+        }
+    }
+
+    fn status_of(answer: Answer) -> Status {
+        match answer {
+            Answer::Status(s) => s,
+            other => panic!("expected a status, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn open_says_hello_and_reads_firmware() {
+        let fake = FakeController::healthy();
+        let link = Link::open(fake.path()).expect("open");
+        assert_eq!(link.firmware(), FAKE_FIRMWARE);
+        let got = fake.received();
+        assert_eq!(got.len(), 1);
+        assert_eq!(
+            got[0].body,
+            Command::Hello {
+                protocol_version: PROTOCOL_VERSION
+            }
+        );
+        assert_eq!(link.next_seq(), got[0].seq.wrapping_add(1));
+    }
+
+    #[test]
+    fn request_returns_answer_and_seq_increments() {
+        let fake = FakeController::healthy();
+        let mut link = Link::open(fake.path()).expect("open");
+        let s = status_of(link.request(Command::GetStatus).expect("status"));
+        assert_eq!(s, sample_status(false));
+        link.request(Command::Heartbeat).expect("heartbeat");
+        let got = fake.received();
+        assert_eq!(got.len(), 3);
+        assert_eq!(got[1].seq, got[0].seq.wrapping_add(1));
+        assert_eq!(got[2].seq, got[0].seq.wrapping_add(2));
+        assert_eq!(link.counters().replies, 3);
+        assert_eq!(link.counters().retransmissions, 0);
+    }
+
+    #[test]
+    fn lost_requests_are_retransmitted_with_the_same_seq() {
+        let dropped = Arc::new(AtomicUsize::new(0));
+        let fake = {
+            let dropped = Arc::clone(&dropped);
+            FakeController::spawn(move |req| {
+                if req.body == Command::GetStatus && dropped.load(Ordering::Relaxed) < 2 {
+                    dropped.fetch_add(1, Ordering::Relaxed);
+                    return vec![];
+                }
+                vec![Outgoing::Msg(healthy_answer(req))]
+            })
+        };
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        let s = status_of(
+            link.request(Command::GetStatus)
+                .expect("status after retries"),
+        );
+        assert_eq!(s.axes[0].map(|a| a.position_nm), Some(50_001));
+        let statuses: Vec<Request> = fake
+            .received()
+            .into_iter()
+            .filter(|r| r.body == Command::GetStatus)
+            .collect();
+        assert_eq!(statuses.len(), 3, "two lost tries and one answered");
+        assert!(statuses.iter().all(|r| *r == statuses[0]), "{statuses:?}");
+        assert_eq!(link.counters().retransmissions, 2);
+    }
+
+    #[test]
+    fn stale_replies_are_discarded() {
+        // Before each status reply the fake sends a reply to an older seq.
+        let fake = FakeController::spawn(|req| {
+            let mut out = Vec::new();
+            if req.body == Command::GetStatus {
+                out.push(Outgoing::Msg(ToHost::Reply(Reply {
+                    seq: req.seq.wrapping_sub(1),
+                    result: Ok(Answer::Ack),
+                })));
+            }
+            out.push(Outgoing::Msg(healthy_answer(req)));
+            out
+        });
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        let s = status_of(link.request(Command::GetStatus).expect("status"));
+        assert_eq!(s, sample_status(false));
+        assert_eq!(link.counters().stale_replies, 1);
+        assert_eq!(link.counters().retransmissions, 0);
+    }
+
+    #[test]
+    fn a_late_answer_to_a_retried_request_does_not_answer_the_next_one() {
+        // The first try of the first GetStatus is answered late, after the host
+        // has retransmitted; the retransmission is answered too. Both carry the
+        // same seq, so the second copy is stale by the time the Heartbeat goes out.
+        let first = Arc::new(AtomicBool::new(true));
+        let fake = {
+            let first = Arc::clone(&first);
+            FakeController::spawn(move |req| {
+                if req.body == Command::GetStatus && first.swap(false, Ordering::Relaxed) {
+                    return vec![
+                        Outgoing::Sleep(Duration::from_millis(45)),
+                        Outgoing::Msg(healthy_answer(req)),
+                    ];
+                }
+                vec![Outgoing::Msg(healthy_answer(req))]
+            })
+        };
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        status_of(link.request(Command::GetStatus).expect("status"));
+        let hb = link.request(Command::Heartbeat).expect("heartbeat");
+        assert_eq!(hb, Answer::Ack);
+        assert_eq!(link.counters().retransmissions, 1);
+        assert_eq!(link.counters().stale_replies, 1);
+    }
+
+    #[test]
+    fn refusal_of_hello_is_a_version_mismatch() {
+        let fake = FakeController::spawn(|req| {
+            vec![Outgoing::Msg(reply(
+                req,
+                Err(ErrorCode::UnsupportedVersion { supported: 7 }),
+            ))]
+        });
+        let err = Link::open_with(fake.path(), fast()).expect_err("mismatch");
+        match &err {
+            LinkError::VersionMismatch {
+                host, controller, ..
+            } => {
+                assert_eq!((*host, *controller), (PROTOCOL_VERSION, 7));
+            }
+            other => panic!("expected VersionMismatch, got {other:?}"),
+        }
+        assert_eq!(
+            err.to_string(),
+            format!(
+                "the controller on {} speaks protocol version 7, this host speaks 1: \
+                 flash matching firmware or use a matching zfocus",
+                fake.path()
+            )
+        );
+    }
+
+    #[test]
+    fn hello_answer_with_another_version_is_a_mismatch() {
+        let fake = FakeController::spawn(|req| {
+            vec![Outgoing::Msg(reply(
+                req,
+                Ok(Answer::Hello {
+                    protocol_version: 2,
+                    firmware: FAKE_FIRMWARE,
+                }),
+            ))]
+        });
+        let err = Link::open_with(fake.path(), fast()).expect_err("mismatch");
+        assert!(
+            matches!(
+                err,
+                LinkError::VersionMismatch {
+                    host: 1,
+                    controller: 2,
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+    }
+
+    #[test]
+    fn no_answer_after_bounded_tries() {
+        let fake = FakeController::spawn(|req| match req.body {
+            Command::Hello { .. } => vec![Outgoing::Msg(healthy_answer(req))],
+            _ => vec![],
+        });
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        let started = Instant::now();
+        let err = link.request(Command::GetInfo).expect_err("silent");
+        let elapsed = started.elapsed();
+        assert!(
+            matches!(
+                err,
+                LinkError::NoAnswer {
+                    after_tries: 3,
+                    timeout_ms: 30,
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+        assert!(elapsed >= Duration::from_millis(90), "{elapsed:?}");
+        assert_eq!(
+            err.to_string(),
+            format!(
+                "no answer from the controller on {p} after 3 tries (timeout 30 ms each): \
+                 check that it is powered, that the cable is in and that {p} is its port",
+                p = fake.path()
+            )
+        );
+        let infos = fake
+            .received()
+            .into_iter()
+            .filter(|r| r.body == Command::GetInfo)
+            .count();
+        assert_eq!(infos, 3);
+    }
+
+    #[test]
+    fn zero_tries_still_sends_once() {
+        let fake = FakeController::spawn(|req| match req.body {
+            Command::Hello { .. } => vec![Outgoing::Msg(healthy_answer(req))],
+            _ => vec![],
+        });
+        let config = LinkConfig {
+            timeout: Duration::from_millis(20),
+            tries: 0,
+        };
+        let mut link = Link::open_with(fake.path(), config).expect("open");
+        let err = link.request(Command::GetInfo).expect_err("silent");
+        assert!(matches!(err, LinkError::NoAnswer { after_tries: 1, .. }));
+    }
+
+    #[test]
+    fn missing_port_is_named() {
+        let path = "/dev/zfocus-no-such-port";
+        let err = Link::open(path).expect_err("missing");
+        assert!(matches!(err, LinkError::PortMissing { .. }), "{err:?}");
+        assert_eq!(
+            err.to_string(),
+            "serial port /dev/zfocus-no-such-port does not exist: check the cable or pass --port"
+        );
+    }
+
+    #[test]
+    fn a_regular_file_is_not_a_serial_port() {
+        let path = std::env::temp_dir().join(format!("zfocus-link-test-{}", std::process::id()));
+        std::fs::write(&path, b"not a tty").expect("temp file");
+        let path_str = path.to_string_lossy().into_owned();
+        let err = Link::open(&path_str).expect_err("not a tty");
+        let _ = std::fs::remove_file(&path);
+        assert!(matches!(err, LinkError::NotASerialPort { .. }), "{err:?}");
+    }
+
+    #[test]
+    fn open_errors_map_to_their_fix() {
+        let denied = serialport::Error::new(
+            serialport::ErrorKind::Io(io::ErrorKind::PermissionDenied),
+            "Permission denied",
+        );
+        let err = open_error("/dev/ttyUSB0", denied);
+        assert!(matches!(err, LinkError::PermissionDenied { .. }));
+        assert_eq!(
+            err.to_string(),
+            "permission denied on /dev/ttyUSB0: add yourself to the dialout group (then log in again)"
+        );
+        let missing = serialport::Error::new(serialport::ErrorKind::NoDevice, "gone");
+        assert!(matches!(
+            open_error("/dev/zfocus-no-such-port", missing),
+            LinkError::PortMissing { .. }
+        ));
+        // NoDevice on a path that exists is serialport's report of EBUSY.
+        let busy = serialport::Error::new(serialport::ErrorKind::NoDevice, "busy");
+        assert!(matches!(
+            open_error("/dev/null", busy),
+            LinkError::PortBusy { .. }
+        ));
+        let other = serialport::Error::new(serialport::ErrorKind::Unknown, "odd");
+        assert!(matches!(
+            open_error("/dev/null", other),
+            LinkError::Open { .. }
+        ));
+    }
+
+    #[test]
+    fn events_are_queued_in_order() {
+        let fake = FakeController::spawn(|req| {
+            let mut out = Vec::new();
+            if req.body == Command::GetStatus {
+                out.push(Outgoing::Msg(ToHost::Event(Event::MoveDone {
+                    axis: Axis::Piezo,
+                    position_nm: 50_001,
+                })));
+            }
+            out.push(Outgoing::Msg(healthy_answer(req)));
+            if req.body == Command::GetStatus {
+                out.push(Outgoing::Msg(ToHost::Event(Event::Homed {
+                    axis: Axis::Manipulator,
+                })));
+            }
+            out
+        });
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        status_of(link.request(Command::GetStatus).expect("status"));
+        // The second event follows the reply; pump picks it up.
+        link.pump(Duration::from_millis(50)).expect("pump");
+        assert_eq!(
+            link.take_events(),
+            vec![
+                Event::MoveDone {
+                    axis: Axis::Piezo,
+                    position_nm: 50_001
+                },
+                Event::Homed {
+                    axis: Axis::Manipulator
+                }
+            ]
+        );
+        assert_eq!(link.counters().events, 2);
+        assert!(link.pop_event().is_none());
+    }
+
+    #[test]
+    fn garbage_before_a_reply_is_skipped() {
+        let fake = FakeController::spawn(|req| {
+            vec![
+                Outgoing::Raw(vec![0x13, 0x37, 0xFF, 0x00, 0x42, 0x00]),
+                Outgoing::Msg(healthy_answer(req)),
+            ]
+        });
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        status_of(link.request(Command::GetStatus).expect("status"));
+        assert_eq!(
+            link.counters().bad_frames,
+            4,
+            "two garbage frames per request"
+        );
+        assert_eq!(link.counters().retransmissions, 0);
+    }
+
+    #[test]
+    fn reconnect_after_a_silent_spell() {
+        let silent = Arc::new(AtomicBool::new(false));
+        let fake = {
+            let silent = Arc::clone(&silent);
+            FakeController::spawn(move |req| {
+                if silent.load(Ordering::Relaxed) {
+                    vec![]
+                } else {
+                    vec![Outgoing::Msg(healthy_answer(req))]
+                }
+            })
+        };
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        silent.store(true, Ordering::Relaxed);
+        assert!(matches!(
+            link.request(Command::GetStatus),
+            Err(LinkError::NoAnswer { .. })
+        ));
+        silent.store(false, Ordering::Relaxed);
+        link.reconnect().expect("reconnect");
+        status_of(
+            link.request(Command::GetStatus)
+                .expect("status after reconnect"),
+        );
+        let hellos = fake
+            .received()
+            .into_iter()
+            .filter(|r| matches!(r.body, Command::Hello { .. }))
+            .count();
+        assert_eq!(hellos, 2);
+    }
+
+    #[test]
+    fn hang_up_is_reported_then_reconnect_names_the_missing_port() {
+        let mut fake = FakeController::healthy();
+        let path = fake.path().to_owned();
+        let mut link = Link::open_with(&path, fast()).expect("open");
+        fake.hang_up();
+        let err = link.request(Command::GetStatus).expect_err("hung up");
+        assert!(matches!(err, LinkError::Disconnected { .. }), "{err:?}");
+        assert_eq!(
+            err.to_string(),
+            format!(
+                "serial port {path} hung up (device unplugged or the controller end closed): reconnect"
+            )
+        );
+        drop(fake);
+        // The pty is gone once both of its ends are closed, ours included.
+        let err = link.reconnect().expect_err("gone");
+        assert!(
+            matches!(
+                err,
+                LinkError::PortMissing { .. } | LinkError::Open { .. } | LinkError::NoAnswer { .. }
+            ),
+            "{err:?}"
+        );
+    }
+
+    #[test]
+    fn seq_seed_spreads_over_inputs() {
+        let seeds: std::collections::HashSet<u16> =
+            (0..64).map(|n| seq_seed(1234, 5678, n)).collect();
+        assert_eq!(seeds.len(), 64);
+        assert_ne!(seq_seed(1, 0, 0), seq_seed(2, 0, 0));
+        assert_ne!(seq_seed(1, 0, 0), seq_seed(1, 1, 0));
+    }
+}

@@ -1,0 +1,707 @@
+//! The z-stage seen from the host: the [`Stage`] trait in host units (`f64`
+//! micrometres and seconds) and [`SerialStage`], its implementation over a [`Link`].
+//!
+//! Owns unit conversion at the API boundary and the meaning of answers. It must not
+//! touch bytes or the port (that is [`crate::link`]) nor enforce soft limits: the
+//! controller does, and refuses a move outside them without moving.
+
+use std::time::{Duration, Instant};
+
+use zfocus_protocol::{
+    Answer, Axis, AxisKind, AxisSelect, Command, ErrorCode, Event, Fault, FirmwareVersion,
+    LinkStats, RigInfo, Status,
+};
+
+use crate::link::{answer_kind, Link, LinkError};
+use crate::units::{self, UnitError};
+
+/// How often [`Stage::wait_settled`] asks for status. Each `GetStatus` also feeds the
+/// controller's watchdog, which stops moving axes when the host falls silent.
+pub const SETTLE_POLL_PERIOD: Duration = Duration::from_millis(10);
+
+/// Static description of one axis, host units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisDescription {
+    /// Which axis.
+    pub axis: Axis,
+    /// How it is driven.
+    pub kind: AxisKind,
+    /// Lower soft limit, um.
+    pub min_um: f64,
+    /// Upper soft limit, um.
+    pub max_um: f64,
+    /// Smallest commandable increment, um.
+    pub resolution_um: f64,
+    /// Highest speed accepted, um/s.
+    pub max_speed_um_per_s: f64,
+    /// Whether the axis must be homed before it accepts moves.
+    pub needs_homing: bool,
+}
+
+/// Static description of the rig, host units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageInfo {
+    /// Controller firmware version.
+    pub firmware: FirmwareVersion,
+    /// Protocol version the controller speaks.
+    pub protocol_version: u16,
+    /// The axes the controller drives, in wire order.
+    pub axes: Vec<AxisDescription>,
+    /// Host silence after which the controller stops moving axes, s.
+    pub watchdog_timeout_s: f64,
+}
+
+impl StageInfo {
+    /// The description of `axis`, if the controller drives it.
+    pub fn axis(&self, axis: Axis) -> Option<&AxisDescription> {
+        self.axes.iter().find(|a| a.axis == axis)
+    }
+}
+
+/// Present state of one axis, host units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisState {
+    /// Which axis.
+    pub axis: Axis,
+    /// Measured position, um (piezo: sensor readback; manipulator: step count).
+    pub position_um: f64,
+    /// Where the present or last move goes, um.
+    pub target_um: f64,
+    /// Speed of moves, um/s.
+    pub speed_um_per_s: f64,
+    /// A move or homing is in progress.
+    pub moving: bool,
+    /// The axis is referenced (always true for the piezo).
+    pub homed: bool,
+    /// Latched fault, if any.
+    pub fault: Option<Fault>,
+}
+
+/// Present state of the rig, host units.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageStatus {
+    /// Controller clock, s since boot.
+    pub controller_time_s: f64,
+    /// The axes the controller drives, in wire order.
+    pub axes: Vec<AxisState>,
+    /// Every latched fault, on any axis or the link.
+    pub faults: Vec<Fault>,
+    /// The controller's receive counters.
+    pub link: LinkStats,
+}
+
+impl StageStatus {
+    /// The state of `axis`, if the controller drives it.
+    pub fn axis(&self, axis: Axis) -> Option<&AxisState> {
+        self.axes.iter().find(|a| a.axis == axis)
+    }
+}
+
+/// What went wrong with a stage operation. Messages name the input and the fix.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// The link failed (port, timeout, version).
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// A host-unit value does not fit the wire.
+    #[error(transparent)]
+    Value(#[from] UnitError),
+    /// The controller refused the command.
+    #[error("{action} refused: {}", describe_refusal(*.code, *.axis))]
+    Refused {
+        /// What was asked, e.g. "move piezo to 150 um".
+        action: String,
+        /// The axis concerned, if one.
+        axis: Option<Axis>,
+        /// The controller's reason.
+        code: ErrorCode,
+    },
+    /// The controller drives no such axis.
+    #[error("the controller has no {axis} axis (see `zfocus stage info`)")]
+    NoSuchAxis {
+        /// The axis asked for.
+        axis: Axis,
+    },
+    /// Still moving when the wait ran out.
+    #[error("still moving after {timeout_s} s: {where_}; wait longer or stop it")]
+    NotSettled {
+        /// The timeout, s.
+        timeout_s: f64,
+        /// Where each moving axis is and where it goes.
+        where_: String,
+    },
+}
+
+/// Host-unit wording of a controller refusal.
+pub fn describe_refusal(code: ErrorCode, axis: Option<Axis>) -> String {
+    let axis_name = axis.map_or("the axis", Axis::name);
+    match code {
+        ErrorCode::OutOfRange { min_nm, max_nm } => format!(
+            "outside the soft limits of {axis_name}, {:.3}..={:.3} um; nothing moved",
+            units::nm_to_um(min_nm),
+            units::nm_to_um(max_nm)
+        ),
+        ErrorCode::UnknownAxis => {
+            format!("the controller drives no {axis_name} axis (see `zfocus stage info`)")
+        }
+        ErrorCode::Busy => {
+            format!("{axis_name} is busy (moving or homing): wait until it settles, or stop it")
+        }
+        ErrorCode::NotHomed => format!("{axis_name} is not homed: home it first"),
+        ErrorCode::FaultLatched(fault) => format!(
+            "fault {fault} is latched on {axis_name}: remove its cause, then clear faults"
+        ),
+        ErrorCode::BadFrame => {
+            "the controller could not decode the request: host and firmware disagree on the protocol"
+                .to_owned()
+        }
+        ErrorCode::UnsupportedVersion { supported } => format!(
+            "the controller speaks protocol version {supported}: use a matching zfocus or firmware"
+        ),
+        ErrorCode::InvalidSpeed { max_nm_per_s } => format!(
+            "speed must be above 0 and at most {:.3} um/s",
+            units::nm_per_s_to_um_per_s(max_nm_per_s)
+        ),
+        ErrorCode::Hardware => {
+            "hardware error on the DAC or position-sensor bus: check the controller's wiring"
+                .to_owned()
+        }
+        ErrorCode::FaultPersists(fault) => format!(
+            "fault {fault} cannot be cleared while its cause persists (e.g. a limit switch still closed)"
+        ),
+    }
+}
+
+/// A z-stage: the piezo and the manipulator, in host units.
+pub trait Stage {
+    /// Describes the rig: axes, limits, resolution, versions.
+    fn info(&mut self) -> Result<StageInfo, StageError>;
+    /// Positions, motion and faults now.
+    fn status(&mut self) -> Result<StageStatus, StageError>;
+    /// Starts a move of `axis` to `position_um`; returns once the controller accepted it.
+    fn move_to(&mut self, axis: Axis, position_um: f64) -> Result<(), StageError>;
+    /// Starts a move of `axis` by `delta_um` from its present target.
+    fn move_by(&mut self, axis: Axis, delta_um: f64) -> Result<(), StageError>;
+    /// Sets the speed of later moves of `axis`, um/s.
+    fn set_speed(&mut self, axis: Axis, speed_um_per_s: f64) -> Result<(), StageError>;
+    /// Stops `axes` now.
+    fn stop(&mut self, axes: AxisSelect) -> Result<(), StageError>;
+    /// Starts homing `axis` (manipulator: find the low limit switch; piezo: go to 0).
+    fn home(&mut self, axis: Axis) -> Result<(), StageError>;
+    /// Clears latched faults whose cause is gone.
+    fn clear_faults(&mut self) -> Result<(), StageError>;
+    /// Waits until no axis in `axes` moves; errs with where they are after `timeout_s`.
+    fn wait_settled(&mut self, axes: AxisSelect, timeout_s: f64)
+        -> Result<StageStatus, StageError>;
+}
+
+/// A [`Stage`] over a serial [`Link`].
+#[derive(Debug)]
+pub struct SerialStage {
+    link: Link,
+}
+
+impl SerialStage {
+    /// Opens the controller on `path` with the default link settings.
+    pub fn open(path: &str) -> Result<SerialStage, StageError> {
+        Ok(SerialStage::new(Link::open(path)?))
+    }
+
+    /// Wraps an open link.
+    pub fn new(link: Link) -> SerialStage {
+        SerialStage { link }
+    }
+
+    /// The link, e.g. to reconnect or read its counters.
+    pub fn link(&mut self) -> &mut Link {
+        &mut self.link
+    }
+
+    /// Every event received so far and not yet taken, oldest first.
+    pub fn take_events(&mut self) -> Vec<Event> {
+        self.link.take_events()
+    }
+
+    /// Sends a command that answers `Ack`.
+    fn command(
+        &mut self,
+        body: Command,
+        action: String,
+        axis: Option<Axis>,
+    ) -> Result<(), StageError> {
+        match self.link.request(body) {
+            Ok(Answer::Ack) => Ok(()),
+            Ok(other) => Err(self.unexpected(command_name(&body), &other)),
+            Err(LinkError::Controller(code)) => Err(StageError::Refused { action, axis, code }),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    fn unexpected(&self, command: &'static str, answer: &Answer) -> StageError {
+        StageError::Link(LinkError::UnexpectedAnswer {
+            path: self.link.path().to_owned(),
+            command,
+            answer: answer_kind(answer),
+        })
+    }
+
+    fn raw_status(&mut self) -> Result<Status, StageError> {
+        match self.link.request(Command::GetStatus) {
+            Ok(Answer::Status(s)) => Ok(s),
+            Ok(other) => Err(self.unexpected("GetStatus", &other)),
+            Err(LinkError::Controller(code)) => Err(StageError::Refused {
+                action: "status".to_owned(),
+                axis: None,
+                code,
+            }),
+            Err(e) => Err(e.into()),
+        }
+    }
+}
+
+impl Stage for SerialStage {
+    fn info(&mut self) -> Result<StageInfo, StageError> {
+        match self.link.request(Command::GetInfo) {
+            Ok(Answer::Info(info)) => Ok(stage_info(&info)),
+            Ok(other) => Err(self.unexpected("GetInfo", &other)),
+            Err(LinkError::Controller(code)) => Err(StageError::Refused {
+                action: "info".to_owned(),
+                axis: None,
+                code,
+            }),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    fn status(&mut self) -> Result<StageStatus, StageError> {
+        Ok(stage_status(&self.raw_status()?))
+    }
+
+    fn move_to(&mut self, axis: Axis, position_um: f64) -> Result<(), StageError> {
+        let position_nm = units::um_to_nm(target_what(axis), position_um)?;
+        self.command(
+            Command::MoveTo { axis, position_nm },
+            format!("move {axis} to {position_um} um"),
+            Some(axis),
+        )
+    }
+
+    fn move_by(&mut self, axis: Axis, delta_um: f64) -> Result<(), StageError> {
+        let delta_nm = units::um_to_nm(delta_what(axis), delta_um)?;
+        self.command(
+            Command::MoveBy { axis, delta_nm },
+            format!("move {axis} by {delta_um} um"),
+            Some(axis),
+        )
+    }
+
+    fn set_speed(&mut self, axis: Axis, speed_um_per_s: f64) -> Result<(), StageError> {
+        let nm_per_s = units::um_per_s_to_nm_per_s(speed_what(axis), speed_um_per_s)?;
+        self.command(
+            Command::SetSpeed { axis, nm_per_s },
+            format!("set {axis} speed to {speed_um_per_s} um/s"),
+            Some(axis),
+        )
+    }
+
+    fn stop(&mut self, axes: AxisSelect) -> Result<(), StageError> {
+        let (action, axis) = match axes {
+            AxisSelect::One(a) => (format!("stop {a}"), Some(a)),
+            AxisSelect::All => ("stop all axes".to_owned(), None),
+        };
+        self.command(Command::Stop { axis: axes }, action, axis)
+    }
+
+    fn home(&mut self, axis: Axis) -> Result<(), StageError> {
+        self.command(Command::Home { axis }, format!("home {axis}"), Some(axis))
+    }
+
+    fn clear_faults(&mut self) -> Result<(), StageError> {
+        self.command(Command::ClearFaults, "clear faults".to_owned(), None)
+    }
+
+    fn wait_settled(
+        &mut self,
+        axes: AxisSelect,
+        timeout_s: f64,
+    ) -> Result<StageStatus, StageError> {
+        let timeout = units::seconds("settle timeout", timeout_s)?;
+        let deadline = Instant::now() + timeout;
+        loop {
+            let status = self.status()?;
+            if let AxisSelect::One(axis) = axes {
+                if status.axis(axis).is_none() {
+                    return Err(StageError::NoSuchAxis { axis });
+                }
+            }
+            let moving: Vec<&AxisState> = status
+                .axes
+                .iter()
+                .filter(|a| a.moving && selected(axes, a.axis))
+                .collect();
+            if moving.is_empty() {
+                return Ok(status);
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                let where_ = moving
+                    .iter()
+                    .map(|a| {
+                        format!(
+                            "{} at {:.3} um moving to {:.3} um",
+                            a.axis, a.position_um, a.target_um
+                        )
+                    })
+                    .collect::<Vec<_>>()
+                    .join(", ");
+                return Err(StageError::NotSettled { timeout_s, where_ });
+            }
+            std::thread::sleep(SETTLE_POLL_PERIOD.min(deadline - now));
+        }
+    }
+}
+
+fn selected(axes: AxisSelect, axis: Axis) -> bool {
+    match axes {
+        AxisSelect::One(a) => a == axis,
+        AxisSelect::All => true,
+    }
+}
+
+fn target_what(axis: Axis) -> &'static str {
+    match axis {
+        Axis::Piezo => "piezo target",
+        Axis::Manipulator => "manipulator target",
+    }
+}
+
+fn delta_what(axis: Axis) -> &'static str {
+    match axis {
+        Axis::Piezo => "piezo displacement",
+        Axis::Manipulator => "manipulator displacement",
+    }
+}
+
+fn speed_what(axis: Axis) -> &'static str {
+    match axis {
+        Axis::Piezo => "piezo speed",
+        Axis::Manipulator => "manipulator speed",
+    }
+}
+
+fn command_name(body: &Command) -> &'static str {
+    match body {
+        Command::Hello { .. } => "Hello",
+        Command::GetInfo => "GetInfo",
+        Command::GetStatus => "GetStatus",
+        Command::MoveTo { .. } => "MoveTo",
+        Command::MoveBy { .. } => "MoveBy",
+        Command::SetSpeed { .. } => "SetSpeed",
+        Command::Stop { .. } => "Stop",
+        Command::Home { .. } => "Home",
+        Command::ClearFaults => "ClearFaults",
+        Command::Heartbeat => "Heartbeat",
+    }
+}
+
+/// Converts the wire's rig description to host units.
+pub fn stage_info(info: &RigInfo) -> StageInfo {
+    StageInfo {
+        firmware: info.firmware,
+        protocol_version: info.protocol_version,
+        axes: info
+            .axes
+            .iter()
+            .flatten()
+            .map(|a| AxisDescription {
+                axis: a.axis,
+                kind: a.kind,
+                min_um: units::nm_to_um(a.min_nm),
+                max_um: units::nm_to_um(a.max_nm),
+                resolution_um: units::pm_to_um(a.resolution_pm),
+                max_speed_um_per_s: units::nm_per_s_to_um_per_s(a.max_speed_nm_per_s),
+                needs_homing: a.needs_homing,
+            })
+            .collect(),
+        watchdog_timeout_s: units::us_to_s(u64::from(info.watchdog_timeout_us)),
+    }
+}
+
+/// Converts the wire's status to host units.
+pub fn stage_status(status: &Status) -> StageStatus {
+    StageStatus {
+        controller_time_s: units::us_to_s(status.now_us),
+        axes: Axis::ALL
+            .iter()
+            .zip(status.axes.iter())
+            .filter_map(|(&axis, s)| {
+                s.map(|s| AxisState {
+                    axis,
+                    position_um: units::nm_to_um(s.position_nm),
+                    target_um: units::nm_to_um(s.target_nm),
+                    speed_um_per_s: units::nm_per_s_to_um_per_s(s.speed_nm_per_s),
+                    moving: s.moving,
+                    homed: s.homed,
+                    fault: s.fault,
+                })
+            })
+            .collect(),
+        faults: status.faults.iter().collect(),
+        link: status.link,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Arc;
+
+    use zfocus_protocol::{AxisStatus, Request};
+
+    use super::*;
+    use crate::fake_controller::{
+        healthy_answer, reply, sample_info, sample_status, FakeController, Outgoing,
+    };
+    use crate::link::LinkConfig;
+
+    fn stage_on(fake: &FakeController) -> SerialStage {
+        let config = LinkConfig {
+            timeout: Duration::from_millis(50),
+            tries: 3,
+        };
+        SerialStage::new(Link::open_with(fake.path(), config).expect("open"))
+    }
+
+    fn sent_after_hello(fake: &FakeController) -> Vec<Command> {
+        fake.received()
+            .into_iter()
+            .skip(1)
+            .map(|r| r.body)
+            .collect()
+    }
+
+    #[test]
+    fn moves_are_sent_in_rounded_nanometres() {
+        let fake = FakeController::healthy();
+        let mut stage = stage_on(&fake);
+        stage.move_to(Axis::Piezo, 50.0).expect("move to");
+        stage.move_by(Axis::Manipulator, -250.0).expect("move by");
+        stage.move_to(Axis::Piezo, 12.3456).expect("rounded");
+        stage.set_speed(Axis::Manipulator, 2900.0).expect("speed");
+        assert_eq!(
+            sent_after_hello(&fake),
+            vec![
+                Command::MoveTo {
+                    axis: Axis::Piezo,
+                    position_nm: 50_000
+                },
+                Command::MoveBy {
+                    axis: Axis::Manipulator,
+                    delta_nm: -250_000
+                },
+                Command::MoveTo {
+                    axis: Axis::Piezo,
+                    position_nm: 12_346
+                },
+                Command::SetSpeed {
+                    axis: Axis::Manipulator,
+                    nm_per_s: 2_900_000
+                },
+            ]
+        );
+    }
+
+    #[test]
+    fn values_that_do_not_fit_are_refused_before_sending() {
+        let fake = FakeController::healthy();
+        let mut stage = stage_on(&fake);
+        let e = stage.move_to(Axis::Piezo, f64::NAN).expect_err("nan");
+        assert!(matches!(e, StageError::Value(UnitError::NotFinite { .. })));
+        let e = stage
+            .move_by(Axis::Manipulator, 3.0e6)
+            .expect_err("too far");
+        assert!(matches!(
+            e,
+            StageError::Value(UnitError::Unrepresentable { .. })
+        ));
+        assert_eq!(
+            e.to_string(),
+            "manipulator displacement of 3000000 um is outside the representable range \
+             -2147483.648..=2147483.647 um"
+        );
+        let e = stage.set_speed(Axis::Piezo, 0.0).expect_err("zero");
+        assert!(matches!(
+            e,
+            StageError::Value(UnitError::NotPositive { .. })
+        ));
+        assert!(sent_after_hello(&fake).is_empty());
+    }
+
+    #[test]
+    fn refusals_are_worded_in_micrometres() {
+        let fake = FakeController::spawn(|req: &Request| match req.body {
+            Command::MoveTo { .. } => vec![Outgoing::Msg(reply(
+                req,
+                Err(ErrorCode::OutOfRange {
+                    min_nm: 0,
+                    max_nm: 100_000,
+                }),
+            ))],
+            Command::MoveBy { .. } => vec![Outgoing::Msg(reply(req, Err(ErrorCode::NotHomed)))],
+            Command::SetSpeed { .. } => vec![Outgoing::Msg(reply(
+                req,
+                Err(ErrorCode::InvalidSpeed {
+                    max_nm_per_s: 2_900_000,
+                }),
+            ))],
+            _ => vec![Outgoing::Msg(healthy_answer(req))],
+        });
+        let mut stage = stage_on(&fake);
+        let e = stage.move_to(Axis::Piezo, 150.0).expect_err("out of range");
+        assert!(matches!(
+            e,
+            StageError::Refused {
+                code: ErrorCode::OutOfRange { .. },
+                axis: Some(Axis::Piezo),
+                ..
+            }
+        ));
+        assert_eq!(
+            e.to_string(),
+            "move piezo to 150 um refused: outside the soft limits of piezo, \
+             0.000..=100.000 um; nothing moved"
+        );
+        let e = stage
+            .move_by(Axis::Manipulator, -250.0)
+            .expect_err("unhomed");
+        assert_eq!(
+            e.to_string(),
+            "move manipulator by -250 um refused: manipulator is not homed: home it first"
+        );
+        let e = stage
+            .set_speed(Axis::Manipulator, 5000.0)
+            .expect_err("fast");
+        assert_eq!(
+            e.to_string(),
+            "set manipulator speed to 5000 um/s refused: speed must be above 0 and at most 2900.000 um/s"
+        );
+    }
+
+    #[test]
+    fn info_and_status_are_in_host_units() {
+        let fake = FakeController::healthy();
+        let mut stage = stage_on(&fake);
+        let info = stage.info().expect("info");
+        assert_eq!(info, stage_info(&sample_info()));
+        let m = info.axis(Axis::Manipulator).expect("manipulator");
+        assert_eq!(m.max_um, 25_000.0);
+        assert_eq!(m.resolution_um, 0.04);
+        assert_eq!(m.max_speed_um_per_s, 2900.0);
+        assert!(m.needs_homing);
+        assert_eq!(info.watchdog_timeout_s, 1.0);
+        let status = stage.status().expect("status");
+        let p = status.axis(Axis::Piezo).expect("piezo");
+        assert_eq!(p.position_um, 50.001);
+        assert_eq!(p.target_um, 50.0);
+        assert_eq!(p.speed_um_per_s, 500.0);
+        assert_eq!(status.controller_time_s, 2.5);
+        assert_eq!(status.link.frames_ok, 7);
+    }
+
+    #[test]
+    fn wait_settled_polls_until_nothing_moves() {
+        let polls = Arc::new(AtomicUsize::new(0));
+        let fake = {
+            let polls = Arc::clone(&polls);
+            FakeController::spawn(move |req: &Request| {
+                if req.body == Command::GetStatus {
+                    let n = polls.fetch_add(1, Ordering::Relaxed);
+                    let status = sample_status(n < 3);
+                    return vec![Outgoing::Msg(reply(req, Ok(Answer::Status(status))))];
+                }
+                vec![Outgoing::Msg(healthy_answer(req))]
+            })
+        };
+        let mut stage = stage_on(&fake);
+        let started = Instant::now();
+        let status = stage
+            .wait_settled(AxisSelect::One(Axis::Piezo), 2.0)
+            .expect("settles");
+        assert_eq!(polls.load(Ordering::Relaxed), 4);
+        assert_eq!(
+            status.axis(Axis::Piezo).map(|a| a.position_um),
+            Some(50.001)
+        );
+        // Three sleeps between four polls.
+        assert!(started.elapsed() >= 3 * SETTLE_POLL_PERIOD);
+    }
+
+    #[test]
+    fn wait_settled_times_out_saying_where_the_axis_is() {
+        let fake = FakeController::spawn(|req: &Request| {
+            if req.body == Command::GetStatus {
+                return vec![Outgoing::Msg(reply(
+                    req,
+                    Ok(Answer::Status(sample_status(true))),
+                ))];
+            }
+            vec![Outgoing::Msg(healthy_answer(req))]
+        });
+        let mut stage = stage_on(&fake);
+        let e = stage
+            .wait_settled(AxisSelect::All, 0.05)
+            .expect_err("never settles");
+        assert_eq!(
+            e.to_string(),
+            "still moving after 0.05 s: piezo at 12.345 um moving to 50.000 um; wait longer or stop it"
+        );
+        // The manipulator alone is at rest.
+        stage
+            .wait_settled(AxisSelect::One(Axis::Manipulator), 0.05)
+            .expect("manipulator at rest");
+    }
+
+    #[test]
+    fn wait_settled_on_an_absent_axis_is_an_error() {
+        let fake = FakeController::spawn(|req: &Request| {
+            if req.body == Command::GetStatus {
+                let mut status = sample_status(false);
+                status.axes[Axis::Manipulator.index()] = None::<AxisStatus>;
+                return vec![Outgoing::Msg(reply(req, Ok(Answer::Status(status))))];
+            }
+            vec![Outgoing::Msg(healthy_answer(req))]
+        });
+        let mut stage = stage_on(&fake);
+        let e = stage
+            .wait_settled(AxisSelect::One(Axis::Manipulator), 1.0)
+            .expect_err("absent");
+        assert!(matches!(
+            e,
+            StageError::NoSuchAxis {
+                axis: Axis::Manipulator
+            }
+        ));
+        let e = stage
+            .wait_settled(AxisSelect::All, f64::NAN)
+            .expect_err("nan timeout");
+        assert!(matches!(e, StageError::Value(UnitError::NotFinite { .. })));
+    }
+
+    #[test]
+    fn an_unexpected_answer_is_a_protocol_error() {
+        let fake = FakeController::spawn(|req: &Request| match req.body {
+            Command::GetInfo => vec![Outgoing::Msg(reply(req, Ok(Answer::Ack)))],
+            _ => vec![Outgoing::Msg(healthy_answer(req))],
+        });
+        let mut stage = stage_on(&fake);
+        let e = stage.info().expect_err("ack to info");
+        assert!(matches!(
+            e,
+            StageError::Link(LinkError::UnexpectedAnswer {
+                command: "GetInfo",
+                answer: "Ack",
+                ..
+            })
+        ));
+    }
+}

@@ -1,0 +1,9 @@
+//! End-to-end tests: the host's link client against the simulated rig over a real pty,
+//! on the stepped clock so that every run simulates the same microseconds.
+//! A test named `issueN_*` covers issue N.
+
+mod faulty_link;
+mod soft_limits;
+mod stage_moves;
+mod support;
+mod watchdog;
