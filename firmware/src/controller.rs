@@ -7,9 +7,9 @@
 use embedded_hal::digital::{InputPin, OutputPin};
 use embedded_hal::spi::SpiDevice;
 use zfocus_protocol::{
-    encode, Answer, Axis, AxisSelect, Command, ErrorCode, Event, Fault, FirmwareVersion,
-    Frame, FrameDecoder, FrameError, LinkStats, Reply, Request, RigInfo, Status, ToHost,
-    MAX_FRAME_LEN, PROTOCOL_VERSION,
+    encode, Answer, Axis, AxisSelect, Command, ErrorCode, Event, Fault, FirmwareVersion, Frame,
+    FrameDecoder, FrameError, LinkStats, Reply, Request, RigInfo, Status, ToHost, MAX_FRAME_LEN,
+    PROTOCOL_VERSION,
 };
 
 use crate::outbound::Outbound;
@@ -136,7 +136,8 @@ where
 
     /// Run motion profiles (piezo setpoint slew, stepper step timing), limits, watchdog.
     pub fn poll(&mut self, now: Instant) {
-        let moving = self.piezo.is_slewing() || self.stepper.as_ref().is_some_and(|s| s.is_active());
+        let moving =
+            self.piezo.is_slewing() || self.stepper.as_ref().is_some_and(|s| s.is_active());
         if moving && self.watchdog.expired(now) {
             self.watchdog_stop(now);
         }
@@ -151,7 +152,8 @@ where
     pub fn poll_at(&self) -> Option<Instant> {
         let piezo = self.piezo.poll_at();
         let stepper = self.stepper.as_ref().and_then(|s| s.poll_at());
-        let moving = self.piezo.is_slewing() || self.stepper.as_ref().is_some_and(|s| s.is_active());
+        let moving =
+            self.piezo.is_slewing() || self.stepper.as_ref().is_some_and(|s| s.is_active());
         let watchdog = moving.then(|| self.watchdog.deadline());
         [piezo, stepper, watchdog].into_iter().flatten().min()
     }
@@ -504,7 +506,12 @@ mod tests {
             })
         );
         assert_eq!(
-            r.send(2, Command::Hello { protocol_version: 99 }),
+            r.send(
+                2,
+                Command::Hello {
+                    protocol_version: 99
+                }
+            ),
             Err(ErrorCode::UnsupportedVersion {
                 supported: PROTOCOL_VERSION
             })
@@ -526,7 +533,10 @@ mod tests {
         assert_eq!(r.send(1, Command::GetInfo), Ok(Answer::Info(info)));
         assert_eq!(info.watchdog_timeout_us, 1_000_000);
         let p = info.axes[0].unwrap();
-        assert_eq!((p.min_nm, p.max_nm, p.max_speed_nm_per_s), (0, 100_000, 10_000_000));
+        assert_eq!(
+            (p.min_nm, p.max_nm, p.max_speed_nm_per_s),
+            (0, 100_000, 10_000_000)
+        );
         let m = info.axes[1].unwrap();
         assert_eq!((m.min_nm, m.max_nm), (0, 25_000_000));
         assert_eq!((m.resolution_pm, m.max_speed_nm_per_s), (40_000, 2_900_000));
@@ -560,9 +570,15 @@ mod tests {
             }]
         );
         assert_eq!(r.log.last().unwrap().0, 52_000);
-        assert_eq!(*r.b.borrow().codes.last().unwrap(), code_for_nm(50_000, 100_000));
+        assert_eq!(
+            *r.b.borrow().codes.last().unwrap(),
+            code_for_nm(50_000, 100_000)
+        );
         let s = r.axis(Axis::Piezo);
-        assert_eq!((s.position_nm, s.target_nm, s.moving), (50_000, 50_000, false));
+        assert_eq!(
+            (s.position_nm, s.target_nm, s.moving),
+            (50_000, 50_000, false)
+        );
     }
 
     #[test]
@@ -581,7 +597,10 @@ mod tests {
         assert_eq!(r.send(2, move_to(Axis::Piezo, -1)), piezo_err);
         let by = |axis, delta_nm| Command::MoveBy { axis, delta_nm };
         assert_eq!(r.send(3, by(Axis::Piezo, i32::MIN)), piezo_err);
-        assert_eq!(r.send(4, move_to(Axis::Manipulator, 25_000_001)), stepper_err);
+        assert_eq!(
+            r.send(4, move_to(Axis::Manipulator, 25_000_001)),
+            stepper_err
+        );
         assert_eq!(r.send(5, by(Axis::Manipulator, -40)), stepper_err);
         assert_eq!(r.send(6, by(Axis::Manipulator, i32::MAX)), stepper_err);
         r.run_to(2_000_000);
@@ -686,7 +705,13 @@ mod tests {
         assert_eq!((link.crc_errors, link.frames_ok), (1, 0));
         // Garbage, then a good frame: the good one is answered.
         let mut bytes = vec![0x13, 0x37, 0x00];
-        bytes.extend_from_slice(&encode(&Request { seq: 9, body: Command::Heartbeat }).unwrap());
+        bytes.extend_from_slice(
+            &encode(&Request {
+                seq: 9,
+                body: Command::Heartbeat,
+            })
+            .unwrap(),
+        );
         let out = r.feed(&bytes);
         assert_eq!(
             out,
@@ -703,7 +728,13 @@ mod tests {
         let mut r = Rig::homed();
         let mut stream = Vec::new();
         for seq in 0..5u16 {
-            stream.extend_from_slice(&encode(&Request { seq, body: Command::Heartbeat }).unwrap());
+            stream.extend_from_slice(
+                &encode(&Request {
+                    seq,
+                    body: Command::Heartbeat,
+                })
+                .unwrap(),
+            );
         }
         for chunk in stream.chunks(3) {
             r.c.handle_bytes(chunk, r.now());
@@ -723,7 +754,10 @@ mod tests {
     fn stepper_refusals_busy_not_homed_invalid_speed() {
         let mut r = Rig::new(ControllerConfig::default_rig());
         r.b.borrow_mut().pos_steps = 2_000;
-        assert_eq!(r.send(1, move_to(Axis::Manipulator, 1_000)), Err(ErrorCode::NotHomed));
+        assert_eq!(
+            r.send(1, move_to(Axis::Manipulator, 1_000)),
+            Err(ErrorCode::NotHomed)
+        );
         assert_eq!(
             r.send(
                 2,
@@ -734,9 +768,28 @@ mod tests {
             ),
             Err(ErrorCode::NotHomed)
         );
-        assert_eq!(r.send(3, Command::Home { axis: Axis::Manipulator }), Ok(Answer::Ack));
-        assert_eq!(r.send(4, move_to(Axis::Manipulator, 1_000)), Err(ErrorCode::Busy));
-        assert_eq!(r.send(5, Command::Home { axis: Axis::Manipulator }), Err(ErrorCode::Busy));
+        assert_eq!(
+            r.send(
+                3,
+                Command::Home {
+                    axis: Axis::Manipulator
+                }
+            ),
+            Ok(Answer::Ack)
+        );
+        assert_eq!(
+            r.send(4, move_to(Axis::Manipulator, 1_000)),
+            Err(ErrorCode::Busy)
+        );
+        assert_eq!(
+            r.send(
+                5,
+                Command::Home {
+                    axis: Axis::Manipulator
+                }
+            ),
+            Err(ErrorCode::Busy)
+        );
         let speed = |axis, nm_per_s| Command::SetSpeed { axis, nm_per_s };
         assert_eq!(
             r.send(6, speed(Axis::Manipulator, 0)),
@@ -756,7 +809,10 @@ mod tests {
                 max_nm_per_s: 10_000_000
             })
         );
-        assert_eq!(r.send(9, speed(Axis::Manipulator, 1_000_000)), Ok(Answer::Ack));
+        assert_eq!(
+            r.send(9, speed(Axis::Manipulator, 1_000_000)),
+            Ok(Answer::Ack)
+        );
         // The piezo retargets at any time.
         assert_eq!(r.send(10, move_to(Axis::Piezo, 10_000)), Ok(Answer::Ack));
         assert_eq!(r.send(11, move_to(Axis::Piezo, 20_000)), Ok(Answer::Ack));
@@ -767,16 +823,27 @@ mod tests {
         let m = r.axis(Axis::Manipulator);
         assert!(m.homed);
         assert_eq!((m.position_nm, m.speed_nm_per_s), (100_000, 1_000_000));
-        assert_eq!(r.send(12, move_to(Axis::Manipulator, 1_000)), Ok(Answer::Ack));
+        assert_eq!(
+            r.send(12, move_to(Axis::Manipulator, 1_000)),
+            Ok(Answer::Ack)
+        );
     }
 
     #[test]
     fn rig_without_stepper_answers_unknown_axis() {
         let b = bench();
         let mut c: Controller<TestSpi, TestSensor, NoPin, NoPin, NoPin, NoPin, NoPin> =
-            Controller::new(ControllerConfig::default_rig(), piezo_hw(&b), None, Instant::from_micros(0));
+            Controller::new(
+                ControllerConfig::default_rig(),
+                piezo_hw(&b),
+                None,
+                Instant::from_micros(0),
+            );
         let mut ask = |seq: u16, body: Command| {
-            c.handle_bytes(&encode(&Request { seq, body }).unwrap(), Instant::from_micros(0));
+            c.handle_bytes(
+                &encode(&Request { seq, body }).unwrap(),
+                Instant::from_micros(0),
+            );
             let msgs = decode_all(&c.pop_outbound().unwrap());
             assert_eq!(c.pop_outbound(), None);
             match msgs.as_slice() {
@@ -787,8 +854,14 @@ mod tests {
         let m = Axis::Manipulator;
         for (seq, body) in [
             move_to(m, 0),
-            Command::MoveBy { axis: m, delta_nm: 0 },
-            Command::SetSpeed { axis: m, nm_per_s: 1 },
+            Command::MoveBy {
+                axis: m,
+                delta_nm: 0,
+            },
+            Command::SetSpeed {
+                axis: m,
+                nm_per_s: 1,
+            },
             Command::Home { axis: m },
             Command::Stop {
                 axis: AxisSelect::One(m),
@@ -799,7 +872,15 @@ mod tests {
         {
             assert_eq!(ask(seq as u16, body), Err(ErrorCode::UnknownAxis));
         }
-        assert_eq!(ask(10, Command::Stop { axis: AxisSelect::All }), Ok(Answer::Ack));
+        assert_eq!(
+            ask(
+                10,
+                Command::Stop {
+                    axis: AxisSelect::All
+                }
+            ),
+            Ok(Answer::Ack)
+        );
         assert_eq!(ask(11, Command::ClearFaults), Ok(Answer::Ack));
         assert_eq!(ask(12, move_to(Axis::Piezo, 1_000)), Ok(Answer::Ack));
         assert_eq!(c.info().axes[1], None);
@@ -809,14 +890,22 @@ mod tests {
     #[test]
     fn watchdog_stops_moving_axes_after_timeout_not_before() {
         let mut r = Rig::homed();
-        assert_eq!(r.send(1, move_to(Axis::Manipulator, 10_000_000)), Ok(Answer::Ack));
+        assert_eq!(
+            r.send(1, move_to(Axis::Manipulator, 10_000_000)),
+            Ok(Answer::Ack)
+        );
         assert_eq!(r.send(2, move_to(Axis::Piezo, 100_000)), Ok(Answer::Ack));
         r.run_to(1_000_000);
-        assert!(r.events().iter().all(|e| !matches!(e, Event::WatchdogStop { .. })));
+        assert!(r
+            .events()
+            .iter()
+            .all(|e| !matches!(e, Event::WatchdogStop { .. })));
         assert!(r.axis(Axis::Manipulator).moving);
         let steps_at_timeout = r.steps();
         r.run_to(1_000_001);
-        assert!(r.events().contains(&Event::WatchdogStop { at_us: 1_000_001 }));
+        assert!(r
+            .events()
+            .contains(&Event::WatchdogStop { at_us: 1_000_001 }));
         // Stopped at once: no step after the deadline, no ramp.
         assert_eq!(r.steps(), steps_at_timeout);
         r.run_to(5_000_000);
@@ -840,7 +929,10 @@ mod tests {
     #[test]
     fn heartbeats_keep_a_long_move_going() {
         let mut r = Rig::homed();
-        assert_eq!(r.send(1, move_to(Axis::Manipulator, 10_000_000)), Ok(Answer::Ack));
+        assert_eq!(
+            r.send(1, move_to(Axis::Manipulator, 10_000_000)),
+            Ok(Answer::Ack)
+        );
         for i in 1..=12u16 {
             r.run_to(u64::from(i) * 500_000);
             assert_eq!(r.send(1 + i, Command::Heartbeat), Ok(Answer::Ack));
@@ -882,10 +974,21 @@ mod tests {
             nm_per_s: 100_000,
         };
         assert_eq!(r.send(1, slow), Ok(Answer::Ack));
-        assert_eq!(r.send(2, move_to(Axis::Manipulator, 10_000_000)), Ok(Answer::Ack));
+        assert_eq!(
+            r.send(2, move_to(Axis::Manipulator, 10_000_000)),
+            Ok(Answer::Ack)
+        );
         assert_eq!(r.send(3, move_to(Axis::Piezo, 100_000)), Ok(Answer::Ack));
         r.run_to(500_000);
-        assert_eq!(r.send(4, Command::Stop { axis: AxisSelect::All }), Ok(Answer::Ack));
+        assert_eq!(
+            r.send(
+                4,
+                Command::Stop {
+                    axis: AxisSelect::All
+                }
+            ),
+            Ok(Answer::Ack)
+        );
         let at_stop = r.steps();
         r.run_to(1_000_000);
         // 2 mm/s decelerating at 20 mm/s^2: 100 um = 2500 more steps.
@@ -895,7 +998,10 @@ mod tests {
         assert_eq!(m.target_nm, m.position_nm);
         // 0.1 mm/s for 500 ms: the piezo holds 50 um.
         let p = r.axis(Axis::Piezo);
-        assert_eq!((p.target_nm, p.position_nm, p.moving), (50_000, 50_000, false));
+        assert_eq!(
+            (p.target_nm, p.position_nm, p.moving),
+            (50_000, 50_000, false)
+        );
         assert_eq!(
             r.events(),
             vec![
@@ -915,7 +1021,10 @@ mod tests {
     fn limit_switch_fault_reaches_the_host() {
         let mut r = Rig::homed();
         r.b.borrow_mut().high_switch = 1_000;
-        assert_eq!(r.send(1, move_to(Axis::Manipulator, 1_000_000)), Ok(Answer::Ack));
+        assert_eq!(
+            r.send(1, move_to(Axis::Manipulator, 1_000_000)),
+            Ok(Answer::Ack)
+        );
         r.run_to(1_000_000);
         assert_eq!(r.steps(), 1_000);
         assert_eq!(
@@ -962,7 +1071,10 @@ mod tests {
         let mut r = Rig::homed();
         assert_eq!(r.send(1, move_to(Axis::Piezo, 2_000)), Ok(Answer::Ack));
         r.run_to(10_000);
-        assert_eq!(r.send(2, Command::Home { axis: Axis::Piezo }), Ok(Answer::Ack));
+        assert_eq!(
+            r.send(2, Command::Home { axis: Axis::Piezo }),
+            Ok(Answer::Ack)
+        );
         r.run_to(20_000);
         assert_eq!(*r.b.borrow().codes.last().unwrap(), 0);
         assert_eq!(r.axis(Axis::Piezo).position_nm, 0);
@@ -982,99 +1094,143 @@ mod tests {
     }
 
     fn position_strategy() -> impl Strategy<Value = i32> {
-        prop_oneof![any::<i32>(), -1_000_000..6_000_000i32, 0..100_000i32]
+        prop_oneof![
+            1 => any::<i32>(),
+            4 => -100_000..5_200_000i32,
+            3 => 0..100_000i32,
+            1 => -200_000..200_000i32,
+        ]
     }
 
     fn command_strategy() -> impl Strategy<Value = Command> {
         prop_oneof![
-            any::<u16>().prop_map(|v| Command::Hello {
+            1 => any::<u16>().prop_map(|v| Command::Hello {
                 protocol_version: v % 3
             }),
-            Just(Command::GetInfo),
-            Just(Command::GetStatus),
-            (axis_strategy(), position_strategy())
+            1 => Just(Command::GetInfo),
+            1 => Just(Command::GetStatus),
+            4 => (axis_strategy(), position_strategy())
                 .prop_map(|(axis, position_nm)| Command::MoveTo { axis, position_nm }),
-            (axis_strategy(), position_strategy())
+            3 => (axis_strategy(), position_strategy())
                 .prop_map(|(axis, delta_nm)| Command::MoveBy { axis, delta_nm }),
-            (axis_strategy(), prop_oneof![any::<u32>(), 0..3_000_000u32])
+            1 => (axis_strategy(), prop_oneof![1 => any::<u32>(), 3 => 0..3_000_000u32])
                 .prop_map(|(axis, nm_per_s)| Command::SetSpeed { axis, nm_per_s }),
-            prop_oneof![
+            1 => prop_oneof![
                 axis_strategy().prop_map(AxisSelect::One),
                 Just(AxisSelect::All)
             ]
             .prop_map(|axis| Command::Stop { axis }),
-            axis_strategy().prop_map(|axis| Command::Home { axis }),
-            Just(Command::ClearFaults),
-            Just(Command::Heartbeat),
+            1 => axis_strategy().prop_map(|axis| Command::Home { axis }),
+            1 => Just(Command::ClearFaults),
+            1 => Just(Command::Heartbeat),
         ]
     }
 
     fn action_strategy() -> impl Strategy<Value = Action> {
         prop_oneof![
-            proptest::collection::vec(any::<u8>(), 0..200).prop_map(Action::Garbage),
-            (0..8u16, command_strategy()).prop_map(|(s, c)| Action::Send(s, c)),
-            (0..8u16, command_strategy(), any::<usize>(), 1..=255u8)
+            1 => proptest::collection::vec(any::<u8>(), 0..200).prop_map(Action::Garbage),
+            // Few distinct seqs, so retransmissions (same seq and body) happen too.
+            6 => (0..16u16, command_strategy()).prop_map(|(s, c)| Action::Send(s, c)),
+            1 => (0..16u16, command_strategy(), any::<usize>(), 1..=255u8)
                 .prop_map(|(s, c, i, x)| Action::Corrupt(s, c, i, x)),
-            prop_oneof![1..2_000u32, 1..300_000u32, 900_000..1_500_000u32].prop_map(Action::Wait),
+            4 => prop_oneof![1..2_000u32, 1..300_000u32, 900_000..1_500_000u32]
+                .prop_map(Action::Wait),
         ]
     }
 
+    /// Runs `actions` against a rig with narrowed soft limits (piezo 10..=90 um,
+    /// manipulator 0..=5 mm), checking after each that nothing left them.
+    /// `homed`: the manipulator needs no homing and starts at 0 nm (physical 0), and
+    /// `Home` on it is left out, so the stepper may never leave `0..=5 mm` at all.
+    fn check_actions(actions: Vec<Action>, homed: bool) -> Result<(), TestCaseError> {
+        let mut cfg = ControllerConfig::default_rig();
+        cfg.piezo.min_nm = 10_000;
+        cfg.piezo.max_nm = 90_000;
+        cfg.stepper.max_nm = 5_000_000; // 125_000 steps
+        cfg.stepper.needs_homing = !homed;
+        let mut r = Rig::new(cfg);
+        let start = if homed { 0 } else { 1_000 };
+        {
+            let mut b = r.b.borrow_mut();
+            b.pos_steps = start;
+            b.pos_min = start;
+            b.pos_max = start;
+        }
+        let lowest = if homed { 0 } else { -1 };
+        for action in actions {
+            match action {
+                Action::Garbage(bytes) => {
+                    r.feed(&bytes);
+                }
+                Action::Send(
+                    _,
+                    Command::Home {
+                        axis: Axis::Manipulator,
+                    },
+                ) if homed => {}
+                Action::Send(seq, body) => {
+                    // Flush whatever partial frame the garbage left, then exactly one reply.
+                    r.feed(&[0]);
+                    // Any answer will do; `send` checks there is exactly one, with this seq.
+                    let _ = r.send(seq, body);
+                }
+                Action::Corrupt(seq, body, i, x) => {
+                    let mut frame = encode(&Request { seq, body }).unwrap().to_vec();
+                    let n = frame.len();
+                    frame[i % n] ^= x;
+                    r.feed(&frame);
+                }
+                Action::Wait(us) => {
+                    let end = r.now_us + u64::from(us);
+                    r.run_to(end);
+                }
+            }
+            let b = r.b.borrow();
+            let lo = code_for_nm(10_000, 100_000);
+            let hi = code_for_nm(90_000, 100_000);
+            prop_assert!(
+                b.codes.iter().all(|&c| (lo..=hi).contains(&c)),
+                "DAC outside soft limits"
+            );
+            // Never below the soft limit (or the low switch at -1 while homing), never above.
+            prop_assert!(
+                b.pos_min >= lowest,
+                "stepper below {}: {}",
+                lowest,
+                b.pos_min
+            );
+            prop_assert!(
+                b.pos_max <= 125_000,
+                "stepper above the soft limit: {}",
+                b.pos_max
+            );
+            prop_assert_eq!(b.dir_glitches, 0);
+            drop(b);
+            let status = r.c.status(r.now());
+            if let Some(m) = status.axes[1] {
+                if m.homed && !m.moving {
+                    prop_assert!((0..=5_000_000).contains(&m.position_nm));
+                }
+            }
+        }
+        Ok(())
+    }
+
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+        #![proptest_config(ProptestConfig { cases: 128, ..ProptestConfig::default() })]
 
         #[test]
         fn random_input_never_panics_or_leaves_the_limits(
-            actions in proptest::collection::vec(action_strategy(), 1..24)
+            actions in proptest::collection::vec(action_strategy(), 1..40)
         ) {
-            let mut cfg = ControllerConfig::default_rig();
-            cfg.piezo.min_nm = 10_000;
-            cfg.piezo.max_nm = 90_000;
-            cfg.stepper.max_nm = 5_000_000; // 125_000 steps
-            let mut r = Rig::new(cfg);
-            {
-                let mut b = r.b.borrow_mut();
-                b.pos_steps = 1_000; // unhomed, 40 um above the switch
-                b.pos_min = 1_000;
-                b.pos_max = 1_000;
-            }
-            for action in actions {
-                match action {
-                    Action::Garbage(bytes) => {
-                        r.feed(&bytes);
-                    }
-                    Action::Send(seq, body) => {
-                        // Flush whatever partial frame the garbage left, then exactly one reply.
-                        r.feed(&[0]);
-                        r.send(seq, body);
-                    }
-                    Action::Corrupt(seq, body, i, x) => {
-                        let mut frame = encode(&Request { seq, body }).unwrap().to_vec();
-                        let n = frame.len();
-                        frame[i % n] ^= x;
-                        r.feed(&frame);
-                    }
-                    Action::Wait(us) => {
-                        let end = r.now_us + u64::from(us);
-                        r.run_to(end);
-                    }
-                }
-                let b = r.b.borrow();
-                let lo = code_for_nm(10_000, 100_000);
-                let hi = code_for_nm(90_000, 100_000);
-                prop_assert!(b.codes.iter().all(|&c| (lo..=hi).contains(&c)), "DAC outside soft limits");
-                // Never below the low switch (closed at -1), never above the soft limit.
-                prop_assert!(b.pos_min >= -1, "stepper below the switch: {}", b.pos_min);
-                prop_assert!(b.pos_max <= 125_000, "stepper above the soft limit: {}", b.pos_max);
-                prop_assert_eq!(b.dir_glitches, 0);
-                drop(b);
-                let status = r.c.status(r.now());
-                if std::env::var("PROBE").is_ok() { eprintln!("PROBE steps={} codes={} homed={:?}", r.steps(), r.dac_writes(), status.axes[1].map(|a| a.homed)); }
-                if let Some(m) = status.axes[1] {
-                    if m.homed && !m.moving {
-                        prop_assert!((0..=5_000_000).contains(&m.position_nm));
-                    }
-                }
-            }
+            check_actions(actions, false)?;
+        }
+
+        #[test]
+        fn random_input_on_a_homed_rig_stays_within_soft_limits(
+            actions in proptest::collection::vec(action_strategy(), 1..40)
+        ) {
+            check_actions(actions, true)?;
         }
     }
 }

@@ -6,8 +6,8 @@
 //! ## Layering
 //! This crate may use `core`, `zfocus-protocol`, `embedded-hal` 1.0 traits,
 //! `heapless`, `libm`, `postcard` and `crc`. It never names a chip, a register
-//! or a clock: hardware comes in as trait objects of embedded-hal (and
-//! [`PositionSensor`]), time as `now: Instant` arguments.
+//! or a clock: hardware comes in as generic parameters bounded by embedded-hal
+//! traits (and [`PositionSensor`]), time as `now: Instant` arguments.
 
 mod controller;
 mod dac;

@@ -388,7 +388,9 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
     fn slew_setpoint(&self, from_nm: i32, elapsed: Duration) -> i32 {
         let travel = u64::from(self.speed_nm_per_s).saturating_mul(elapsed.as_micros()) / 1_000_000;
         let distance = i64::from(self.target_nm) - i64::from(from_nm);
-        let step = i64::try_from(travel).unwrap_or(i64::MAX).min(distance.abs());
+        let step = i64::try_from(travel)
+            .unwrap_or(i64::MAX)
+            .min(distance.abs());
         let setpoint = i64::from(from_nm) + step * distance.signum();
         // Between from and target, both i32.
         i32::try_from(setpoint).unwrap_or(self.target_nm)
@@ -470,7 +472,11 @@ mod tests {
 
     fn piezo() -> (TestPiezo, Shared) {
         let b = bench();
-        let p = Piezo::new(PiezoConfig::default_rig(), piezo_hw(&b), Instant::from_micros(0));
+        let p = Piezo::new(
+            PiezoConfig::default_rig(),
+            piezo_hw(&b),
+            Instant::from_micros(0),
+        );
         (p, b)
     }
 
@@ -534,7 +540,10 @@ mod tests {
             )]
         );
         let s = p.status();
-        assert_eq!((s.position_nm, s.target_nm, s.moving), (50_000, 50_000, false));
+        assert_eq!(
+            (s.position_nm, s.target_nm, s.moving),
+            (50_000, 50_000, false)
+        );
         assert_eq!(p.poll_at(), None);
     }
 

@@ -80,7 +80,10 @@ mod tests {
         let k1 = RequestKey::of(&req(7, 100)).unwrap();
         let frame = Frame::from_slice(&[1, 2, 3, 0]).unwrap();
         cache.store(k1, frame.clone());
-        assert_eq!(cache.lookup(RequestKey::of(&req(7, 100)).unwrap()), Some(&frame));
+        assert_eq!(
+            cache.lookup(RequestKey::of(&req(7, 100)).unwrap()),
+            Some(&frame)
+        );
         // Same seq, other payload: a new request (e.g. the host restarted its counter).
         assert_eq!(cache.lookup(RequestKey::of(&req(7, 101)).unwrap()), None);
         assert_eq!(cache.lookup(RequestKey::of(&req(8, 100)).unwrap()), None);

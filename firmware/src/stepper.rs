@@ -548,9 +548,12 @@ where
             return;
         };
         let next = match h.phase {
-            HomingPhase::Seek if sw.low => {
-                Some(Homing::new(HomingPhase::Release, last_step, h.period_us, h.limit))
-            }
+            HomingPhase::Seek if sw.low => Some(Homing::new(
+                HomingPhase::Release,
+                last_step,
+                h.period_us,
+                h.limit,
+            )),
             HomingPhase::Release if !sw.low => {
                 self.position_steps = 0;
                 if self.backoff_steps() == 0 {
@@ -714,7 +717,10 @@ where
     /// Steps the seek (or release) may take: 1.2 times the soft travel.
     fn homing_limit(&self) -> u32 {
         let travel = (i64::from(self.cfg.max_nm) - i64::from(self.cfg.min_nm)).max(0);
-        let steps = ceil_div(travel.saturating_mul(6), 5 * i64::from(self.cfg.nm_per_step));
+        let steps = ceil_div(
+            travel.saturating_mul(6),
+            5 * i64::from(self.cfg.nm_per_step),
+        );
         u32::try_from(steps.max(1)).unwrap_or(u32::MAX)
     }
 
@@ -904,7 +910,8 @@ mod tests {
         let (mut s, b) = stepper(homed_cfg());
         s.move_to(400_000, Instant::from_micros(0)).unwrap();
         run(&mut s, &b, 1_000_000);
-        s.move_by(-200_000, Instant::from_micros(1_000_000)).unwrap();
+        s.move_by(-200_000, Instant::from_micros(1_000_000))
+            .unwrap();
         run(&mut s, &b, 2_000_000);
         let bench = b.borrow();
         assert_eq!(bench.steps, 10_000 + 5_000);
@@ -940,12 +947,18 @@ mod tests {
             s.move_to(1_000, Instant::from_micros(0)),
             Err(ErrorCode::NotHomed)
         );
-        assert_eq!(s.move_by(1_000, Instant::from_micros(0)), Err(ErrorCode::NotHomed));
+        assert_eq!(
+            s.move_by(1_000, Instant::from_micros(0)),
+            Err(ErrorCode::NotHomed)
+        );
         // The rig boots somewhere above the switch.
         b.borrow_mut().pos_steps = 1_000;
         s.home(Instant::from_micros(0)).unwrap();
         assert_eq!(s.home(Instant::from_micros(10)), Err(ErrorCode::Busy));
-        assert_eq!(s.move_to(1_000, Instant::from_micros(10)), Err(ErrorCode::Busy));
+        assert_eq!(
+            s.move_to(1_000, Instant::from_micros(10)),
+            Err(ErrorCode::Busy)
+        );
     }
 
     #[test]
@@ -967,7 +980,15 @@ mod tests {
         // 1 mm/s = one step per 40 us, no ramps.
         assert_eq!(bench.step_log[0].0, 40);
         assert!(intervals(&b).iter().all(|&i| i == 40));
-        assert_eq!(events, vec![(7_501 * 40, Event::Homed { axis: Axis::Manipulator })]);
+        assert_eq!(
+            events,
+            vec![(
+                7_501 * 40,
+                Event::Homed {
+                    axis: Axis::Manipulator
+                }
+            )]
+        );
         let st = s.status();
         assert_eq!((st.position_nm, st.target_nm), (100_000, 100_000));
         assert!(st.homed && !st.moving && st.fault.is_none());
@@ -994,7 +1015,8 @@ mod tests {
         b.borrow_mut().pos_steps = -3; // already on the switch
         s.home(Instant::from_micros(0)).unwrap();
         let events = run(&mut s, &b, 1_000_000);
-        assert_eq!(b.borrow().pos_steps, 0 + 2_500); // opens at physical 0
+        // The switch opens at physical 0 (= 0 nm); backoff 2500 steps.
+        assert_eq!(b.borrow().pos_steps, 2_500);
         assert_eq!(s.status().position_nm, 100_000);
         assert_eq!(events.len(), 1);
         assert!(b.borrow().step_log.iter().all(|&(_, d)| d));
@@ -1046,7 +1068,10 @@ mod tests {
             )]
         );
         let st = s.status();
-        assert_eq!((st.position_nm, st.target_nm, st.moving), (400_000, 400_000, false));
+        assert_eq!(
+            (st.position_nm, st.target_nm, st.moving),
+            (400_000, 400_000, false)
+        );
         assert_eq!(st.fault, Some(Fault::LimitHigh));
         assert_eq!(s.poll_at(), None);
         assert_eq!(
@@ -1062,7 +1087,8 @@ mod tests {
         assert_eq!(b.borrow().steps, 10_000);
         // Moving away is allowed.
         assert_eq!(s.clear_faults(), Ok(()));
-        s.move_by(-200_000, Instant::from_micros(2_000_000)).unwrap();
+        s.move_by(-200_000, Instant::from_micros(2_000_000))
+            .unwrap();
         run(&mut s, &b, 4_000_000);
         assert_eq!(s.status().position_nm, 200_000);
         assert_eq!(s.status().fault, None);

@@ -151,3 +151,45 @@ impl Script {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use zfocus_protocol::Fault;
+
+    #[test]
+    fn homed_at_mid_ends_parked_with_a_clean_outbox() {
+        let config = SimConfig::stepped();
+        let mut engine = Engine::new(&config);
+        boot(&mut engine, &config).unwrap();
+        let truth = engine.truth();
+        assert_eq!(truth.manipulator_nm, 12_500_000.0);
+        assert!(truth.now.as_micros() > 5_000_000);
+        assert!(engine.outbox_is_empty(), "boot frames never reach the host");
+        assert_eq!(engine.link_stats().frames_to_host, 0);
+    }
+
+    #[test]
+    fn a_homing_failure_is_reported_as_a_boot_fault() {
+        // Soft limits of 1 mm give homing 1.2 mm to find a switch 3 mm away.
+        let mut config = SimConfig::stepped();
+        config.controller.stepper.max_nm = 1_000_000;
+        let mut engine = Engine::new(&config);
+        match boot(&mut engine, &config) {
+            Err(SimError::BootFault { fault, .. }) => assert_eq!(fault, Fault::HomingFailed),
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn fresh_boot_does_nothing() {
+        let config = SimConfig {
+            boot: BootState::Fresh,
+            ..SimConfig::stepped()
+        };
+        let mut engine = Engine::new(&config);
+        boot(&mut engine, &config).unwrap();
+        assert_eq!(engine.now().as_micros(), 0);
+        assert_eq!(engine.truth().manipulator_nm, 3_000_000.0);
+    }
+}

@@ -132,21 +132,29 @@ impl Engine {
 
     /// The earliest time something happens, if anything is pending.
     pub(crate) fn next_event(&self) -> Option<Instant> {
-        [
-            self.controller.poll_at(),
+        self.next_events().0
+    }
+
+    /// The earliest event, and the controller's own next poll (asked once: it is the
+    /// most expensive call per event).
+    fn next_events(&self) -> (Option<Instant>, Option<Instant>) {
+        let poll_at = self.controller.poll_at();
+        let next = [
+            poll_at,
             self.to_controller.next_release(),
             self.to_host.next_release(),
         ]
         .into_iter()
         .flatten()
-        .min()
+        .min();
+        (next, poll_at)
     }
 
     /// Runs every event up to `until`, then sets the time to `until`. Stops early, and
     /// returns false, after `budget` events (so the caller can attend to its pty).
     pub(crate) fn run_until(&mut self, until: Instant, budget: usize) -> bool {
         let mut events = 0usize;
-        while let Some(next) = self.next_event() {
+        while let (Some(next), poll_at) = self.next_events() {
             let at = self.event_time(next);
             if at > until {
                 break;
@@ -154,7 +162,7 @@ impl Engine {
             if events >= budget {
                 return false;
             }
-            self.step(at);
+            self.step(at, poll_at.is_some_and(|t| t <= at));
             events += 1;
         }
         if until > self.now {
@@ -184,14 +192,15 @@ impl Engine {
     }
 
     /// One event at `at`: deliver arrived bytes, poll if due, route the controller's frames.
-    fn step(&mut self, at: Instant) {
+    /// Work the bytes make due at `at` is polled as the next event, at the same instant.
+    fn step(&mut self, at: Instant, poll_due: bool) {
         self.now = at;
         self.sync_plant(at);
         self.inbound.clear();
         if self.to_controller.release_into(at, &mut self.inbound) > 0 {
             self.controller.handle_bytes(&self.inbound, at);
         }
-        if self.controller.poll_at().is_some_and(|t| t <= at) {
+        if poll_due {
             self.last_poll = match self.last_poll {
                 Some((t, n)) if t == at => Some((t, n + 1)),
                 _ => Some((at, 1)),
@@ -257,5 +266,123 @@ impl Engine {
     /// Makes the DAC or sensor bus fail (or recover).
     pub(crate) fn set_bus_faults(&mut self, faults: BusFaults) {
         self.plant.borrow_mut().bus_faults = faults;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::BootState;
+    use crate::faults::{FaultRates, LinkFaults};
+    use zfocus_protocol::{
+        encode, Answer, Axis, Command, FrameDecoder, Request, ToHost, MAX_FRAME_LEN,
+    };
+
+    fn fresh(link_faults: LinkFaults) -> Engine {
+        Engine::new(&SimConfig {
+            boot: BootState::Fresh,
+            link_faults,
+            ..SimConfig::stepped()
+        })
+    }
+
+    fn send(engine: &mut Engine, seq: u16, body: Command) {
+        engine.receive(&encode(&Request { seq, body }).unwrap());
+    }
+
+    fn replies(engine: &mut Engine) -> Vec<ToHost> {
+        let bytes = std::mem::take(engine.outbox());
+        let mut d = FrameDecoder::<MAX_FRAME_LEN>::new();
+        d.feed::<ToHost>(&bytes).filter_map(Result::ok).collect()
+    }
+
+    #[test]
+    fn a_request_is_answered_at_the_present_time() {
+        let mut e = fresh(LinkFaults::NONE);
+        e.run_for(Duration::from_millis(3));
+        send(&mut e, 7, Command::GetStatus);
+        assert_eq!(e.now().as_micros(), 3_000, "receiving does not move time");
+        match replies(&mut e).as_slice() {
+            [ToHost::Reply(r)] => {
+                assert_eq!(r.seq, 7);
+                match r.result {
+                    Ok(Answer::Status(s)) => assert_eq!(s.now_us, 3_000),
+                    other => panic!("{other:?}"),
+                }
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(e.link_stats().frames_to_host, 1);
+    }
+
+    #[test]
+    fn delayed_bytes_arrive_later_in_simulated_time() {
+        let delay_all = FaultRates {
+            delay: 1.0,
+            max_delay_us: 1_000,
+            ..FaultRates::NONE
+        };
+        let mut e = fresh(LinkFaults {
+            to_controller: delay_all,
+            to_host: FaultRates::NONE,
+        });
+        send(&mut e, 1, Command::Heartbeat);
+        assert!(replies(&mut e).is_empty(), "still on the wire");
+        let due = e.next_event().unwrap();
+        assert!(due.as_micros() >= 1 && due.as_micros() <= 1_000, "{due}");
+        e.run_until(Instant::from_micros(1_000), usize::MAX);
+        assert!(matches!(
+            replies(&mut e).as_slice(),
+            [ToHost::Reply(r)] if r.seq == 1 && r.result == Ok(Answer::Ack)
+        ));
+    }
+
+    #[test]
+    fn same_seed_same_run_at_the_engine_level() {
+        let run = || {
+            let mut e = fresh(LinkFaults::both(FaultRates {
+                corrupt: 0.02,
+                ..FaultRates::NONE
+            }));
+            for seq in 0..50u16 {
+                send(
+                    &mut e,
+                    seq,
+                    Command::MoveTo {
+                        axis: Axis::Piezo,
+                        position_nm: i32::from(seq) * 1_000,
+                    },
+                );
+                e.run_for(Duration::from_millis(2));
+            }
+            (e.truth(), std::mem::take(e.outbox()), e.link_stats())
+        };
+        let (a, out_a, stats_a) = run();
+        let (b, out_b, stats_b) = run();
+        assert_eq!(a, b);
+        assert_eq!(out_a, out_b);
+        assert_eq!(stats_a, stats_b);
+        assert!(
+            stats_a.to_host.corrupted > 0 && a.dac_writes > 100,
+            "{stats_a:?} {a:?}"
+        );
+    }
+
+    #[test]
+    fn budget_bounds_the_events_of_one_call() {
+        let mut e = fresh(LinkFaults::NONE);
+        send(
+            &mut e,
+            1,
+            Command::MoveTo {
+                axis: Axis::Piezo,
+                position_nm: 90_000,
+            },
+        );
+        // 90 um at 1 mm/s is 900 setpoint updates of 100 us: 10 events are not enough.
+        assert!(!e.run_until(Instant::from_micros(100_000), 10));
+        assert!(e.now() < Instant::from_micros(100_000));
+        assert!(e.run_until(Instant::from_micros(100_000), usize::MAX));
+        assert_eq!(e.now().as_micros(), 100_000);
     }
 }

@@ -78,7 +78,10 @@ pub struct SimRig {
     mode: ClockMode,
     control: mpsc::Sender<Control>,
     wake: UnixStream,
+    /// Controller time the thread has simulated up to (stepped clock).
     now_us: Arc<AtomicU64>,
+    /// The thread's clock, read directly on the real-time clock.
+    clock: Clock,
     thread: Option<JoinHandle<()>>,
     /// Last snapshot seen, answered when the thread is gone.
     last: Mutex<Option<Snapshot>>,
@@ -116,7 +119,7 @@ impl SimRig {
                 }
                 thread_now.store(engine.now().as_micros(), Ordering::Release);
                 let clock = Clock::new(config.clock, engine.now());
-                let _ = ready_tx.send(Ok(()));
+                let _ = ready_tx.send(Ok(clock));
                 RigLoop {
                     engine,
                     clock,
@@ -133,15 +136,21 @@ impl SimRig {
                 source,
             })?;
         match ready_rx.recv() {
-            Ok(Ok(())) => Ok(SimRig {
-                path,
-                mode,
-                control,
-                wake,
-                now_us,
-                thread: Some(thread),
-                last: Mutex::new(None),
-            }),
+            Ok(Ok(clock)) => {
+                let rig = SimRig {
+                    path,
+                    mode,
+                    control,
+                    wake,
+                    now_us,
+                    clock,
+                    thread: Some(thread),
+                    last: Mutex::new(None),
+                };
+                // So that `truth()` always has a last known state to fall back on.
+                rig.snapshot()?;
+                Ok(rig)
+            }
             Ok(Err(e)) => {
                 let _ = thread.join();
                 Err(e)
@@ -163,9 +172,13 @@ impl SimRig {
         self.mode
     }
 
-    /// Controller time the rig has simulated up to.
+    /// Controller time: on the stepped clock, the time simulated up to; on the real-time
+    /// clock, the time at which a request sent now is handled.
     pub fn now(&self) -> Instant {
-        Instant::from_micros(self.now_us.load(Ordering::Acquire))
+        match self.clock {
+            Clock::RealTime { .. } => self.clock.now(),
+            Clock::Stepped { .. } => Instant::from_micros(self.now_us.load(Ordering::Acquire)),
+        }
     }
 
     /// Lets `d` of controller time pass, blocking until it has.
@@ -194,8 +207,8 @@ impl SimRig {
     pub fn truth(&self) -> PlantTruth {
         match self.snapshot() {
             Ok(s) => s.truth,
+            // `spawn` took a snapshot, so there is one unless the lock was poisoned.
             Err(_) => self.last_snapshot().map(|s| s.truth).unwrap_or_else(|| {
-                // Only reachable if the thread died before any snapshot: report power-up.
                 crate::plant::Plant::new(&crate::plant::PlantConfig::default_rig()).truth()
             }),
         }
@@ -406,5 +419,48 @@ impl RigLoop {
         }
         let mut sink = [0u8; 64];
         while matches!((&self.wake).read(&mut sink), Ok(n) if n > 0) {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::BootState;
+
+    fn assert_send_sync<T: Send + Sync>() {}
+
+    #[test]
+    fn the_handle_can_be_shared_between_threads() {
+        assert_send_sync::<SimRig>();
+    }
+
+    #[test]
+    fn spawn_refuses_a_bad_config_before_starting_anything() {
+        let mut config = SimConfig::stepped();
+        config.plant.sensor_noise_nm_rms = f64::NAN;
+        assert!(matches!(
+            SimRig::spawn(config),
+            Err(SimError::InvalidPlant {
+                field: "sensor_noise_nm_rms",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn stepped_time_moves_only_in_advance_and_shutdown_stops_the_thread() {
+        let rig = SimRig::spawn(SimConfig {
+            boot: BootState::Fresh,
+            ..SimConfig::stepped()
+        })
+        .unwrap();
+        assert_eq!(rig.clock_mode(), ClockMode::Stepped);
+        std::thread::sleep(WallDuration::from_millis(5));
+        assert_eq!(rig.now().as_micros(), 0);
+        rig.advance(Duration::from_micros(12_345));
+        assert_eq!(rig.now().as_micros(), 12_345);
+        assert_eq!(rig.truth().now.as_micros(), 12_345);
+        assert_eq!(rig.controller_status().unwrap().now_us, 12_345);
+        rig.shutdown();
     }
 }

@@ -112,6 +112,15 @@ fn get_status_over_the_pty() {
 }
 
 #[test]
+fn a_host_can_close_and_reopen_the_port() {
+    let rig = SimRig::spawn(stepped(BootState::Fresh)).unwrap();
+    for _ in 0..3 {
+        let mut host = Host::open(&rig);
+        assert_eq!(host.call(Command::Heartbeat), Ok(Answer::Ack));
+    }
+}
+
+#[test]
 fn piezo_move_to_50_um_settles_within_5_nm() {
     let rig = SimRig::spawn(stepped(BootState::Fresh)).unwrap();
     let mut host = Host::open(&rig);
@@ -334,7 +343,10 @@ fn silent_host_mid_move_trips_the_watchdog() {
     let later = rig.truth();
     // Stopped after ~1 s of silence at 2 mm/s: well short of the 5 mm asked for.
     let moved = stopped.manipulator_nm - start.manipulator_nm;
-    assert!(moved > 1_000_000.0 && moved < 2_500_000.0, "moved {moved} nm");
+    assert!(
+        moved > 1_000_000.0 && moved < 2_500_000.0,
+        "moved {moved} nm"
+    );
     assert_eq!(later.manipulator_nm, stopped.manipulator_nm);
     host.call(Command::Heartbeat).unwrap();
     assert!(

@@ -98,12 +98,14 @@ pub enum LinkError {
         path: String,
     },
     /// Opening failed for another reason.
-    #[error("cannot open serial port {path}: {source}")]
+    // `reason` rather than `source`: the message already includes it, and a chained
+    // report (anyhow's `{:#}`) would print it twice.
+    #[error("cannot open serial port {path}: {reason}: check that it is the controller's port")]
     Open {
         /// The path given.
         path: String,
         /// What serialport reported.
-        source: serialport::Error,
+        reason: serialport::Error,
     },
     /// Every try of a request timed out.
     #[error(
@@ -153,12 +155,12 @@ pub enum LinkError {
         path: String,
     },
     /// Any other I/O error on an open port.
-    #[error("I/O error on serial port {path}: {source}")]
+    #[error("I/O error on serial port {path}: {reason}: check the cable, then reconnect")]
     Io {
         /// The port.
         path: String,
-        /// The error.
-        source: io::Error,
+        /// The error (in the message, not chained; see `Open`).
+        reason: io::Error,
     },
 }
 
@@ -263,7 +265,7 @@ impl Link {
         // tests), so this cannot fail; it is still an error rather than a panic.
         let frame = encode(&Request { seq, body }).map_err(|_| LinkError::Io {
             path: self.path.clone(),
-            source: io::Error::new(io::ErrorKind::InvalidInput, "request does not fit a frame"),
+            reason: io::Error::new(io::ErrorKind::InvalidInput, "request does not fit a frame"),
         })?;
         let tries = self.config.tries.max(1);
         for attempt in 0..tries {
@@ -490,7 +492,7 @@ fn open_error(path: &str, e: serialport::Error) -> LinkError {
         },
         _ => LinkError::Open {
             path: path.to_owned(),
-            source: e,
+            reason: e,
         },
     }
 }
@@ -516,7 +518,7 @@ fn io_error(path: &str, e: io::Error) -> LinkError {
         },
         _ => LinkError::Io {
             path: path.to_owned(),
-            source: e,
+            reason: e,
         },
     }
 }
@@ -559,9 +561,12 @@ mod tests {
         healthy_answer, reply, sample_status, FakeController, Outgoing, FAKE_FIRMWARE,
     };
 
+    /// Tests that count retries use the default 100 ms timeout: a fake's reply takes
+    /// well under 1 ms, so only a deliberate drop or delay causes a retry, even on a
+    /// loaded machine.
     fn fast() -> LinkConfig {
         LinkConfig {
-            timeout: Duration::from_millis(30),
+            timeout: Duration::from_millis(100),
             tries: 3,
         }
     }
@@ -665,7 +670,8 @@ mod tests {
             FakeController::spawn(move |req| {
                 if req.body == Command::GetStatus && first.swap(false, Ordering::Relaxed) {
                     return vec![
-                        Outgoing::Sleep(Duration::from_millis(45)),
+                        // Past the first try's 100 ms, well inside the second's.
+                        Outgoing::Sleep(Duration::from_millis(150)),
                         Outgoing::Msg(healthy_answer(req)),
                     ];
                 }
@@ -747,17 +753,17 @@ mod tests {
                 err,
                 LinkError::NoAnswer {
                     after_tries: 3,
-                    timeout_ms: 30,
+                    timeout_ms: 100,
                     ..
                 }
             ),
             "{err:?}"
         );
-        assert!(elapsed >= Duration::from_millis(90), "{elapsed:?}");
+        assert!(elapsed >= Duration::from_millis(300), "{elapsed:?}");
         assert_eq!(
             err.to_string(),
             format!(
-                "no answer from the controller on {p} after 3 tries (timeout 30 ms each): \
+                "no answer from the controller on {p} after 3 tries (timeout 100 ms each): \
                  check that it is powered, that the cable is in and that {p} is its port",
                 p = fake.path()
             )

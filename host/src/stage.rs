@@ -466,7 +466,8 @@ mod tests {
 
     fn stage_on(fake: &FakeController) -> SerialStage {
         let config = LinkConfig {
-            timeout: Duration::from_millis(50),
+            // Generous: a retry would make the fakes count an extra poll.
+            timeout: Duration::from_millis(200),
             tries: 3,
         };
         SerialStage::new(Link::open_with(fake.path(), config).expect("open"))

@@ -112,12 +112,12 @@ pub enum ConfigError {
     #[error("--timeout-s has no effect with --no-wait: drop one of them")]
     TimeoutWithoutWait,
     /// A number that cannot be used.
-    #[error("{flag}: {source}")]
+    #[error("{flag}: {problem}")]
     Value {
         /// The flag, e.g. "--to-um".
         flag: &'static str,
         /// What is wrong with it.
-        source: UnitError,
+        problem: UnitError,
     },
 }
 
@@ -167,10 +167,10 @@ pub fn validate(args: StageArgs) -> Result<StageConfig, ConfigError> {
                 .map_or(AxisSelect::All, |a| AxisSelect::One(a.into())),
         },
         StageAction::Speed(s) => {
-            units::um_per_s_to_nm_per_s("speed", s.um_per_s).map_err(|source| {
+            units::um_per_s_to_nm_per_s("speed", s.um_per_s).map_err(|problem| {
                 ConfigError::Value {
                     flag: "--um-per-s",
-                    source,
+                    problem,
                 }
             })?;
             Action::Speed {
@@ -203,15 +203,15 @@ fn wait(no_wait: bool, timeout_s: Option<f64>) -> Result<Wait, ConfigError> {
 fn check_um(flag: &'static str, um: f64) -> Result<(), ConfigError> {
     units::um_to_nm("position", um)
         .map(|_| ())
-        .map_err(|source| ConfigError::Value { flag, source })
+        .map_err(|problem| ConfigError::Value { flag, problem })
 }
 
 fn check_seconds(s: f64) -> Result<(), ConfigError> {
     units::seconds("timeout", s)
         .map(|_| ())
-        .map_err(|source| ConfigError::Value {
+        .map_err(|problem| ConfigError::Value {
             flag: "--timeout-s",
-            source,
+            problem,
         })
 }
 
@@ -320,7 +320,7 @@ mod tests {
             e,
             ConfigError::Value {
                 flag: "--to-um",
-                source: UnitError::NotFinite { .. }
+                problem: UnitError::NotFinite { .. }
             }
         ));
         assert_eq!(
@@ -341,7 +341,7 @@ mod tests {
             e,
             ConfigError::Value {
                 flag: "--to-um",
-                source: UnitError::Unrepresentable { .. }
+                problem: UnitError::Unrepresentable { .. }
             }
         ));
     }
@@ -354,7 +354,7 @@ mod tests {
             e,
             ConfigError::Value {
                 flag: "--timeout-s",
-                source: UnitError::NotPositive { .. }
+                problem: UnitError::NotPositive { .. }
             }
         ));
         let e = parse("stage --port /dev/ttyT0 move --axis piezo --to-um 1 --timeout-s -2")

@@ -238,13 +238,15 @@ pub fn report_json(report: &Report) -> serde_json::Value {
             "axes": info.axes.iter().map(|a| to_value(&axis_description_json(a))).collect::<Vec<_>>(),
         }),
         Report::Status { source, status } => {
-            let mut v = to_value(&status_json(status));
-            if let Some(obj) = v.as_object_mut() {
-                obj.insert("command".into(), json!("status"));
-                obj.insert("port".into(), json!(source.port));
-                obj.insert("sim".into(), json!(source.sim));
+            let mut obj = serde_json::Map::new();
+            obj.insert("command".into(), json!("status"));
+            obj.insert("port".into(), json!(source.port));
+            obj.insert("sim".into(), json!(source.sim));
+            // The status's own fields follow at the top level.
+            if let serde_json::Value::Object(fields) = to_value(&status_json(status)) {
+                obj.extend(fields);
             }
-            v
+            serde_json::Value::Object(obj)
         }
         Report::Moved {
             source,

@@ -1,7 +1,5 @@
 //! The host's link and stage against the real controller firmware on the simulated
-//! rig, over its pseudo-terminal (needs the `sim` feature).
-
-#![cfg(feature = "sim")]
+//! rig, over its pseudo-terminal.
 
 use std::time::Duration;
 
@@ -72,8 +70,12 @@ fn soft_limit_refusal_moves_nothing() {
     rig.advance(zfocus_firmware::Duration::from_millis(100));
     let after = stage.status().expect("status");
     assert_eq!(
-        before.axis(Axis::Manipulator).map(|a| (a.position_um, a.target_um)),
-        after.axis(Axis::Manipulator).map(|a| (a.position_um, a.target_um))
+        before
+            .axis(Axis::Manipulator)
+            .map(|a| (a.position_um, a.target_um)),
+        after
+            .axis(Axis::Manipulator)
+            .map(|a| (a.position_um, a.target_um))
     );
     drop(stage);
     rig.shutdown();

@@ -1,0 +1,179 @@
+//! Two-dimensional FFTs on row-major complex frames, built from `rustfft`'s 1-D plans.
+//!
+//! Owns the plans and the transposes; knows nothing about optics. Frames are
+//! `height` rows of `width` samples (`data[y * width + x]`). Transforms are
+//! unnormalised, as `rustfft`'s: `inverse(forward(u)) = width * height * u`.
+
+use std::sync::Arc;
+
+use rustfft::num_complex::Complex32;
+use rustfft::{Fft, FftPlanner};
+
+/// Forward and inverse 2-D plans for one frame size.
+pub(crate) struct Fft2 {
+    width: usize,
+    height: usize,
+    row_forward: Arc<dyn Fft<f32>>,
+    row_inverse: Arc<dyn Fft<f32>>,
+    col_forward: Arc<dyn Fft<f32>>,
+    col_inverse: Arc<dyn Fft<f32>>,
+}
+
+impl Fft2 {
+    /// Plans for frames of `width` x `height` (both >= 1).
+    pub(crate) fn new(width: usize, height: usize) -> Self {
+        let mut planner = FftPlanner::<f32>::new();
+        Self {
+            width,
+            height,
+            row_forward: planner.plan_fft_forward(width),
+            row_inverse: planner.plan_fft_inverse(width),
+            col_forward: planner.plan_fft_forward(height),
+            col_inverse: planner.plan_fft_inverse(height),
+        }
+    }
+
+    /// Length of the scratch buffer every method here needs.
+    pub(crate) fn scratch_len(&self) -> usize {
+        [
+            &self.row_forward,
+            &self.row_inverse,
+            &self.col_forward,
+            &self.col_inverse,
+        ]
+        .iter()
+        .map(|f| f.get_inplace_scratch_len())
+        .max()
+        .unwrap_or(0)
+    }
+
+    /// In-place forward 2-D transform; `tmp` holds one frame.
+    pub(crate) fn forward(&self, data: &mut [Complex32], tmp: &mut [Complex32], scratch: &mut [Complex32]) {
+        self.full(data, tmp, scratch, true);
+    }
+
+    /// In-place inverse 2-D transform (unnormalised); `tmp` holds one frame.
+    pub(crate) fn inverse(&self, data: &mut [Complex32], tmp: &mut [Complex32], scratch: &mut [Complex32]) {
+        self.full(data, tmp, scratch, false);
+    }
+
+    fn full(&self, data: &mut [Complex32], tmp: &mut [Complex32], scratch: &mut [Complex32], forward: bool) {
+        let (row, col) = if forward {
+            (&self.row_forward, &self.col_forward)
+        } else {
+            (&self.row_inverse, &self.col_inverse)
+        };
+        row.process_with_scratch(data, scratch);
+        transpose(data, tmp, self.height, self.width);
+        col.process_with_scratch(tmp, scratch);
+        transpose(tmp, data, self.width, self.height);
+    }
+
+    /// Inverse 2-D transform of a spectrum whose only non-zero rows are the half-open
+    /// row ranges `rows`. The rows of `data` in `rows` are transformed in place (rows
+    /// outside them must be zero and stay untouched); the result goes to `out`
+    /// transposed: `out[x * height + y]`.
+    pub(crate) fn inverse_sparse_rows_transposed(
+        &self,
+        data: &mut [Complex32],
+        rows: &[(usize, usize)],
+        out: &mut [Complex32],
+        scratch: &mut [Complex32],
+    ) {
+        let w = self.width;
+        for &(lo, hi) in rows {
+            if hi > lo {
+                self.row_inverse
+                    .process_with_scratch(&mut data[lo * w..hi * w], scratch);
+            }
+        }
+        transpose(data, out, self.height, self.width);
+        self.col_inverse.process_with_scratch(out, scratch);
+    }
+}
+
+/// Cache-blocked transpose of a `rows` x `cols` row-major matrix into `dst`
+/// (`cols` x `rows`): `dst[c * rows + r] = src[r * cols + c]`.
+pub(crate) fn transpose<T: Copy>(src: &[T], dst: &mut [T], rows: usize, cols: usize) {
+    const B: usize = 32;
+    debug_assert!(src.len() >= rows * cols && dst.len() >= rows * cols);
+    for r0 in (0..rows).step_by(B) {
+        let r1 = (r0 + B).min(rows);
+        for c0 in (0..cols).step_by(B) {
+            let c1 = (c0 + B).min(cols);
+            for r in r0..r1 {
+                let src_row = &src[r * cols..r * cols + cols];
+                for c in c0..c1 {
+                    dst[c * rows + r] = src_row[c];
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(w: usize, h: usize) -> Vec<Complex32> {
+        (0..w * h)
+            .map(|i| Complex32::new((i as f32 * 0.37).sin(), (i as f32 * 0.11).cos()))
+            .collect()
+    }
+
+    #[test]
+    fn forward_then_inverse_is_identity_times_n() {
+        let (w, h) = (24, 20);
+        let f = Fft2::new(w, h);
+        let orig = frame(w, h);
+        let mut data = orig.clone();
+        let mut tmp = vec![Complex32::default(); w * h];
+        let mut scratch = vec![Complex32::default(); f.scratch_len()];
+        f.forward(&mut data, &mut tmp, &mut scratch);
+        f.inverse(&mut data, &mut tmp, &mut scratch);
+        let n = (w * h) as f32;
+        for (a, b) in data.iter().zip(&orig) {
+            assert!((a / n - b).norm() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn sparse_inverse_matches_full_inverse() {
+        let (w, h) = (16, 12);
+        let f = Fft2::new(w, h);
+        let mut spec = frame(w, h);
+        // Rows 3..9 are zero.
+        for v in &mut spec[3 * w..9 * w] {
+            *v = Complex32::default();
+        }
+        let mut full = spec.clone();
+        let mut tmp = vec![Complex32::default(); w * h];
+        let mut scratch = vec![Complex32::default(); f.scratch_len()];
+        f.inverse(&mut full, &mut tmp, &mut scratch);
+        let mut out = vec![Complex32::default(); w * h];
+        f.inverse_sparse_rows_transposed(&mut spec, &[(0, 3), (9, 12)], &mut out, &mut scratch);
+        for y in 0..h {
+            for x in 0..w {
+                assert!((full[y * w + x] - out[x * h + y]).norm() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn a_plane_wave_lands_in_its_bin() {
+        let (w, h) = (8, 8);
+        let f = Fft2::new(w, h);
+        let (p, q) = (2usize, 7usize); // fx = 2 / 8, fy = -1 / 8
+        let mut data: Vec<Complex32> = (0..w * h)
+            .map(|i| {
+                let (x, y) = ((i % w) as f32, (i / w) as f32);
+                let ph = 2.0 * std::f32::consts::PI * (p as f32 * x / w as f32 + q as f32 * y / h as f32);
+                Complex32::from_polar(1.0, ph)
+            })
+            .collect();
+        let mut tmp = vec![Complex32::default(); w * h];
+        let mut scratch = vec![Complex32::default(); f.scratch_len()];
+        f.forward(&mut data, &mut tmp, &mut scratch);
+        assert!((data[q * w + p].re - 64.0).abs() < 1e-3);
+    }
+}
