@@ -149,6 +149,16 @@ pub enum SimSensorError {
     BusFailure,
 }
 
+impl core::fmt::Display for SimSensorError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            SimSensorError::BusFailure => f.write_str("injected position sensor bus failure"),
+        }
+    }
+}
+
+impl core::error::Error for SimSensorError {}
+
 /// The piezo's position readback: true position plus gaussian noise, rounded to nm.
 #[derive(Debug, Clone)]
 pub struct SimSensor {

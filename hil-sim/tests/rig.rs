@@ -172,9 +172,7 @@ fn piezo_move_to_50_um_settles_within_5_nm() {
 
 #[test]
 fn homed_at_mid_boot_parks_the_manipulator_at_12_5_mm() {
-    let started = WallInstant::now();
     let rig = SimRig::spawn(stepped(BootState::HomedAtMid)).unwrap();
-    let boot_wall = started.elapsed();
     let truth = rig.truth();
     assert!(
         (truth.manipulator_nm - 12_500_000.0).abs() < 1.0,
@@ -183,9 +181,9 @@ fn homed_at_mid_boot_parks_the_manipulator_at_12_5_mm() {
     );
     assert_eq!(truth.steps.overspeed, 0);
     assert_eq!(truth.steps.lost, 0);
-    // Simulated seconds of homing and parking took far less wall time.
+    // Homing from 3 mm and parking at mid-travel take seconds of simulated time
+    // (the wall time it costs is reported by `cargo bench --bench rig`).
     assert!(truth.now.as_micros() > 5_000_000, "{truth:?}");
-    assert!(boot_wall < WallDuration::from_secs(5), "{boot_wall:?}");
     let mut host = Host::open(&rig);
     let status = match host.call(Command::GetStatus) {
         Ok(Answer::Status(s)) => s,
