@@ -11,6 +11,7 @@
 
 mod controller;
 mod dac;
+mod limits;
 mod no_pin;
 mod outbound;
 mod piezo;

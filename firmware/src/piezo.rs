@@ -13,6 +13,7 @@ use heapless::Deque;
 use zfocus_protocol::{Axis, AxisInfo, AxisKind, AxisStatus, ErrorCode, Event, Fault, FaultSet};
 
 use crate::dac::{Dac20, DAC_MAX_CODE};
+use crate::limits;
 use crate::sensor::PositionSensor;
 use crate::time::{Duration, Instant};
 
@@ -198,12 +199,7 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
         if let Some(f) = self.faults.iter().next() {
             return Err(ErrorCode::FaultLatched(f));
         }
-        if target_nm < self.cfg.min_nm || target_nm > self.cfg.max_nm {
-            return Err(ErrorCode::OutOfRange {
-                min_nm: self.cfg.min_nm,
-                max_nm: self.cfg.max_nm,
-            });
-        }
+        let target_nm = limits::within(target_nm, self.cfg.min_nm, self.cfg.max_nm)?;
         self.target_nm = target_nm;
         let next = now + self.period();
         self.motion = if target_nm == self.setpoint_nm {
@@ -226,23 +222,14 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
         if let Some(f) = self.faults.iter().next() {
             return Err(ErrorCode::FaultLatched(f));
         }
-        match self.target_nm.checked_add(delta_nm) {
-            Some(t) => self.move_to(t, now),
-            None => Err(ErrorCode::OutOfRange {
-                min_nm: self.cfg.min_nm,
-                max_nm: self.cfg.max_nm,
-            }),
-        }
+        let target_nm =
+            limits::offset_within(self.target_nm, delta_nm, self.cfg.min_nm, self.cfg.max_nm)?;
+        self.move_to(target_nm, now)
     }
 
     /// Sets the slew rate of subsequent moves.
     pub(crate) fn set_speed(&mut self, nm_per_s: u32) -> Result<(), ErrorCode> {
-        if nm_per_s == 0 || nm_per_s > self.cfg.max_speed_nm_per_s {
-            return Err(ErrorCode::InvalidSpeed {
-                max_nm_per_s: self.cfg.max_speed_nm_per_s,
-            });
-        }
-        self.speed_nm_per_s = nm_per_s;
+        self.speed_nm_per_s = limits::speed(nm_per_s, self.cfg.max_speed_nm_per_s)?;
         Ok(())
     }
 

@@ -16,6 +16,7 @@ use embedded_hal::digital::{InputPin, OutputPin};
 use heapless::Deque;
 use zfocus_protocol::{Axis, AxisInfo, AxisKind, AxisStatus, ErrorCode, Event, Fault, FaultSet};
 
+use crate::limits;
 use crate::profile::Trapezoid;
 use crate::time::{Duration, Instant};
 
@@ -329,9 +330,7 @@ where
             min_nm: self.cfg.min_nm,
             max_nm: self.cfg.max_nm,
         };
-        if target_nm < self.cfg.min_nm || target_nm > self.cfg.max_nm {
-            return Err(out_of_range);
-        }
+        limits::within(target_nm, self.cfg.min_nm, self.cfg.max_nm)?;
         let s = i64::from(self.cfg.nm_per_step);
         let min_steps = ceil_div(i64::from(self.cfg.min_nm), s);
         let max_steps = i64::from(self.cfg.max_nm).div_euclid(s);
@@ -371,23 +370,14 @@ where
     /// Starts a profiled move by `delta_nm` from the present target.
     pub(crate) fn move_by(&mut self, delta_nm: i32, now: Instant) -> Result<(), ErrorCode> {
         self.ready_to_move()?;
-        match self.steps_to_nm(self.target_steps).checked_add(delta_nm) {
-            Some(t) => self.move_to(t, now),
-            None => Err(ErrorCode::OutOfRange {
-                min_nm: self.cfg.min_nm,
-                max_nm: self.cfg.max_nm,
-            }),
-        }
+        let base_nm = self.steps_to_nm(self.target_steps);
+        let target_nm = limits::offset_within(base_nm, delta_nm, self.cfg.min_nm, self.cfg.max_nm)?;
+        self.move_to(target_nm, now)
     }
 
     /// Sets the cruise speed of subsequent moves.
     pub(crate) fn set_speed(&mut self, nm_per_s: u32) -> Result<(), ErrorCode> {
-        if nm_per_s == 0 || nm_per_s > self.cfg.max_speed_nm_per_s {
-            return Err(ErrorCode::InvalidSpeed {
-                max_nm_per_s: self.cfg.max_speed_nm_per_s,
-            });
-        }
-        self.speed_nm_per_s = nm_per_s;
+        self.speed_nm_per_s = limits::speed(nm_per_s, self.cfg.max_speed_nm_per_s)?;
         Ok(())
     }
 
