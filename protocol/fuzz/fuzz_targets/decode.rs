@@ -22,7 +22,10 @@ where
         }
     }
     let s = dec.stats();
-    assert_eq!(seen, s.frames + s.crc_errors + s.oversize + s.malformed + s.undecodable);
+    assert_eq!(
+        seen,
+        s.frames + s.crc_errors + s.oversize + s.malformed + s.undecodable
+    );
 }
 
 fuzz_target!(|data: &[u8]| {
