@@ -11,6 +11,7 @@
 //! here reaches into the firmware's internals: only its public API.
 
 mod boot;
+pub mod camera;
 mod clock;
 mod config;
 mod engine;

@@ -5,12 +5,15 @@
 //! ## Layering
 //! The host may use `zfocus-protocol` everywhere, and `zfocus-hil-sim` /
 //! `zfocus-firmware` only for the simulated rig behind the `sim` feature.
-//! [`link`] owns bytes and the port; [`stage`] owns host units and the meaning of
-//! answers; [`units`] owns conversions. The command line lives in the binary.
+//! [`frames`] owns pixels and image files; [`link`] owns bytes and the port;
+//! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions. The command line lives in the binary.
 
+pub mod depth;
+pub mod frames;
 pub mod link;
 pub mod stage;
 pub mod units;
+pub mod vision;
 
 #[cfg(test)]
 mod fake_controller;

@@ -69,6 +69,28 @@ impl Fft2 {
         transpose(tmp, data, self.width, self.height);
     }
 
+    /// Filters `data` in place by a transfer function: forward transform, multiply by
+    /// `transfer_t`, inverse transform. `transfer_t` is in transposed (column-major)
+    /// frequency order, `transfer_t[p * height + q]` for column bin `p` and row bin `q`,
+    /// which saves two of the four transposes.
+    pub(crate) fn filter(
+        &self,
+        data: &mut [Complex32],
+        transfer_t: &[Complex32],
+        tmp: &mut [Complex32],
+        scratch: &mut [Complex32],
+    ) {
+        self.row_forward.process_with_scratch(data, scratch);
+        transpose(data, tmp, self.height, self.width);
+        self.col_forward.process_with_scratch(tmp, scratch);
+        for (u, h) in tmp.iter_mut().zip(transfer_t) {
+            *u *= *h;
+        }
+        self.col_inverse.process_with_scratch(tmp, scratch);
+        transpose(tmp, data, self.width, self.height);
+        self.row_inverse.process_with_scratch(data, scratch);
+    }
+
     /// Inverse 2-D transform of a spectrum whose only non-zero rows are the half-open
     /// row ranges `rows`. The rows of `data` in `rows` are transformed in place (rows
     /// outside them must be zero and stay untouched); the result goes to `out`

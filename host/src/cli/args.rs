@@ -13,7 +13,10 @@ Positions are micrometres (um), speeds um/s, times seconds; the soft limits are 
 controller's (`zfocus stage info`). Every command that talks to a rig takes --port PATH
 (a serial port), or runs the simulated rig inside the process (--sim, the default
 without --port): the real controller firmware on simulated hardware, over a real
-pseudo-terminal. See `zfocus stage --help`.";
+pseudo-terminal. See `zfocus stage --help`.
+
+`zfocus sim` renders frames with the simulated microscope camera (through-focus stacks,
+videos, labelled data sets, contact sheets); see `zfocus sim --help`.";
 
 const STAGE_ABOUT: &str = "\
 Drive the z-stage of a zfocus rig directly.
@@ -54,6 +57,10 @@ pub enum TopCommand {
     /// Drive the z-stage: piezo and manipulator (positions in um; --sim or --port PATH).
     #[command(long_about = STAGE_ABOUT)]
     Stage(StageArgs),
+    /// Render frames with the simulated camera: stacks, videos, data sets, frames, contact sheets (um, s).
+    #[cfg(feature = "sim")]
+    #[command(long_about = super::sim::args::SIM_ABOUT)]
+    Sim(super::sim::args::SimArgs),
 }
 
 /// `zfocus stage`: options shared by every stage subcommand, then the subcommand.

@@ -227,6 +227,8 @@ mod tests {
         let cli = Cli::try_parse_from(argv).expect("parses");
         match cli.command {
             TopCommand::Stage(args) => validate(args),
+            #[allow(unreachable_patterns)]
+            other => panic!("not a stage command: {other:?}"),
         }
     }
 
@@ -292,7 +294,11 @@ mod tests {
     #[test]
     fn empty_port_is_refused() {
         let cli = Cli::try_parse_from(["zfocus", "stage", "--port", "", "info"]).expect("parses");
-        let TopCommand::Stage(args) = cli.command;
+        #[allow(irrefutable_let_patterns)]
+        let TopCommand::Stage(args) = cli.command
+        else {
+            panic!("not a stage command")
+        };
         assert_eq!(validate(args), Err(ConfigError::EmptyPort));
     }
 

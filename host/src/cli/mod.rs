@@ -13,6 +13,8 @@ pub mod config;
 pub mod connect;
 pub mod output;
 pub mod run;
+#[cfg(feature = "sim")]
+pub mod sim;
 
 use args::{Cli, TopCommand};
 
@@ -29,6 +31,8 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
     };
     match cli.command {
         TopCommand::Stage(args) => stage(args),
+        #[cfg(feature = "sim")]
+        TopCommand::Sim(args) => sim::main(args, USAGE),
     }
 }
 

@@ -1,6 +1,8 @@
 //! Integration tests of the `zfocus` host crate, one binary with topical modules:
-//! the command line end to end, and the library against the simulated rig.
+//! the command line end to end, the library against the simulated rig, and frame
+//! sources and writers.
 
 mod cli;
+mod frames;
 #[cfg(feature = "sim")]
 mod stage_sim;

@@ -1,0 +1,354 @@
+//! Rendering frames of one scene: per-pose precomputation and the per-frame pipeline.
+//!
+//! Owns the order of the optical steps; the steps themselves live in `slicing`,
+//! `propagation`, `microscope` and `sensor`.
+//!
+//! Per pose (precomputation), for every source point `s` of the Köhler model: a tilted
+//! unit plane wave enters the body from the top (far from the objective: the light goes
+//! towards `-z`), passes each non-empty slab's screen, and is propagated between
+//! screens by the angular spectrum (multi-slice). The exit field at the lowest screen
+//! plane `z_e` is Fourier transformed, cut by the pupil and stored as
+//! `S_s(f) = U_s(f) exp(i kz(f) z_e)` over the pupil only.
+//!
+//! Per frame at defocus `d`: the focal plane sits at body-local `z = -d`, a distance
+//! `z_e + d` along the light from the exit plane, so the field in focus is
+//! `E_s = IFFT(S_s(f) exp(i kz(f) d))`: forward propagation for `d > 0` (the object
+//! beyond the focal plane), back-propagation in the medium for `d < 0` (the virtual
+//! field that an ideal objective focused inside or above the object images). The
+//! noise-free image is `I = sum_s w_s |E_s|^2` (1 = unobstructed background), then the
+//! sensor adds vignetting, shot and read noise and quantises. Only the pupil bins are
+//! touched before the inverse FFT, whose zero rows are skipped.
+
+use std::time::{Duration, Instant};
+
+use rustfft::num_complex::Complex32;
+
+use super::error::CameraError;
+use super::fft2::transpose;
+use super::microscope::{Camera, Optics};
+use super::propagation::{propagate, PropagationScratch};
+use super::scene::{Pose, Scene};
+use super::sensor::{Frame, Sensor};
+use super::slicing::{Screen, Slicer};
+
+/// Largest |defocus| the renderer accepts, um.
+pub const MAX_DEFOCUS_UM: f64 = 10_000.0;
+
+/// Renders frames of one scene through one camera.
+pub struct SceneRenderer {
+    scene: Scene,
+    camera: Camera,
+    sensor: Sensor,
+    /// The pose the spectra are for (`None` for scenes without a pose).
+    pose: Option<Pose>,
+    /// Per source point, the exit spectrum times the pupil, over the pupil support.
+    spectra: Vec<Vec<Complex32>>,
+    /// Per distinct `|f|` in the pupil, `exp(i kz d)` of the current frame.
+    key_cis: Vec<Complex32>,
+    workers: [Worker; 2],
+    intensity: Vec<f32>,
+    precompute: Duration,
+}
+
+/// One thread's buffers; worker `g` renders the source points with index `i % 2 == g`,
+/// whatever the number of threads, so the sums (and frames) never depend on it.
+struct Worker {
+    spectrum: Vec<Complex32>,
+    field: Vec<Complex32>,
+    scratch: PropagationScratch,
+    acc: Vec<f32>,
+}
+
+impl std::fmt::Debug for SceneRenderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SceneRenderer")
+            .field("scene", &self.scene.name())
+            .field("pose", &self.pose)
+            .field("precompute", &self.precompute)
+            .finish()
+    }
+}
+
+impl SceneRenderer {
+    /// Builds the renderer and precomputes the scene at its default pose ([`Pose::FLAT`]
+    /// for scenes with a pose).
+    pub fn new(scene: Scene, camera: &Camera) -> Result<Self, CameraError> {
+        let o = &camera.optics;
+        let n = o.grid.width * o.grid.height;
+        let worker = || Worker {
+            spectrum: vec![Complex32::default(); n],
+            field: vec![Complex32::default(); n],
+            scratch: PropagationScratch::new(&o.fft, n),
+            acc: vec![0.0; n],
+        };
+        let pose = scene.takes_pose().then_some(Pose::FLAT);
+        let mut r = Self {
+            sensor: Sensor::new(&camera.config),
+            camera: camera.clone(),
+            pose,
+            spectra: Vec::new(),
+            key_cis: vec![Complex32::default(); o.key_kz.len()],
+            workers: [worker(), worker()],
+            intensity: vec![0.0; n],
+            precompute: Duration::ZERO,
+            scene,
+        };
+        r.precompute(pose)?;
+        Ok(r)
+    }
+
+    /// The scene.
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    /// The camera.
+    pub fn camera(&self) -> &Camera {
+        &self.camera
+    }
+
+    /// The pose of the last precomputation.
+    pub fn pose(&self) -> Option<Pose> {
+        self.pose
+    }
+
+    /// Wall time of the last precomputation (multi-slice through the object).
+    pub fn precompute_time(&self) -> Duration {
+        self.precompute
+    }
+
+    /// A camera frame at `defocus_um` (the reference plane's defocus: object z minus
+    /// focal-plane z) and `pose`, with noise drawn from `seed`. The same inputs and seed
+    /// give the same bytes. A new pose triggers a new precomputation.
+    pub fn render(&mut self, defocus_um: f64, pose: Option<Pose>, seed: u64) -> Result<Frame, CameraError> {
+        let mut frame = Frame {
+            width: 0,
+            height: 0,
+            bit_depth: 0,
+            pixels: Vec::new(),
+        };
+        self.render_into(defocus_um, pose, seed, &mut frame)?;
+        Ok(frame)
+    }
+
+    /// [`Self::render`] into an existing frame, reusing its pixel buffer.
+    pub fn render_into(
+        &mut self,
+        defocus_um: f64,
+        pose: Option<Pose>,
+        seed: u64,
+        frame: &mut Frame,
+    ) -> Result<(), CameraError> {
+        self.intensity(defocus_um, pose)?;
+        let g = &self.camera.optics.grid;
+        self.sensor.expose(
+            &self.intensity,
+            &self.camera.optics.vignette,
+            g.width,
+            g.height,
+            seed,
+            frame,
+        );
+        Ok(())
+    }
+
+    /// The noise-free image intensity (row-major, 1 = unobstructed background, before
+    /// vignetting) at `defocus_um` and `pose`.
+    pub fn intensity(&mut self, defocus_um: f64, pose: Option<Pose>) -> Result<&[f32], CameraError> {
+        if !(defocus_um.is_finite() && defocus_um.abs() <= MAX_DEFOCUS_UM) {
+            return Err(CameraError::InvalidParameter {
+                name: "defocus_um",
+                value: defocus_um,
+                expected: "finite, |defocus| <= 10000 um",
+            });
+        }
+        let pose = match pose {
+            Some(_) if !self.scene.takes_pose() => {
+                return Err(CameraError::PoseNotSupported {
+                    scene: self.scene.name(),
+                });
+            }
+            Some(p) => Some(p),
+            None => self.scene.takes_pose().then_some(Pose::FLAT),
+        };
+        if pose != self.pose {
+            self.precompute(pose)?;
+        }
+        self.image(defocus_um);
+        Ok(&self.intensity)
+    }
+
+    fn image(&mut self, defocus_um: f64) {
+        let o: &Optics = &self.camera.optics;
+        for (c, &kz) in self.key_cis.iter_mut().zip(&o.key_kz) {
+            let (s, co) = (kz * defocus_um).sin_cos();
+            *c = Complex32::new(co as f32, s as f32);
+        }
+        let (spectra, key_cis) = (&self.spectra, &self.key_cis);
+        let job = |g: usize, w: &mut Worker| {
+            w.acc.fill(0.0);
+            for (s, spec) in spectra.iter().enumerate().filter(|(s, _)| s % 2 == g) {
+                let weight = o.sources[s].weight;
+                let width = o.grid.width;
+                for &(lo, hi) in &o.row_runs {
+                    w.spectrum[lo * width..hi * width].fill(Complex32::default());
+                }
+                for ((&idx, &key), &v) in o.support.iter().zip(&o.support_key).zip(spec) {
+                    w.spectrum[idx as usize] = v * key_cis[key as usize];
+                }
+                o.fft.inverse_sparse_rows_transposed(
+                    &mut w.spectrum,
+                    &o.row_runs,
+                    &mut w.field,
+                    &mut w.scratch.fft,
+                );
+                for (a, e) in w.acc.iter_mut().zip(&w.field) {
+                    *a += weight * e.norm_sqr();
+                }
+            }
+        };
+        let [w0, w1] = &mut self.workers;
+        if self.camera.config.threads >= 2 && spectra.len() > 1 {
+            std::thread::scope(|scope| {
+                scope.spawn(|| job(1, w1));
+                job(0, w0);
+            });
+        } else {
+            job(0, w0);
+            job(1, w1);
+        }
+        for (a, b) in w0.acc.iter_mut().zip(&w1.acc) {
+            *a += *b;
+        }
+        transpose(&w0.acc, &mut self.intensity, o.grid.width, o.grid.height);
+    }
+
+    fn precompute(&mut self, pose: Option<Pose>) -> Result<(), CameraError> {
+        let start = Instant::now();
+        let body = self.scene.body(pose)?;
+        let o: &Optics = &self.camera.optics;
+        let g = &o.grid;
+        let (w, h) = (g.width, g.height);
+        let threads = self.camera.config.threads;
+        let mut fields: Vec<Vec<Complex32>> = o
+            .sources
+            .iter()
+            .map(|s| {
+                let mut f = Vec::with_capacity(w * h);
+                for i in 0..h {
+                    for j in 0..w {
+                        let cycles = (s.p * j as i64).rem_euclid(w as i64) as f64 / w as f64
+                            + (s.q * i as i64).rem_euclid(h as i64) as f64 / h as f64;
+                        let (sn, cs) = (2.0 * std::f64::consts::PI * cycles).sin_cos();
+                        f.push(Complex32::new(cs as f32, sn as f32));
+                    }
+                }
+                f
+            })
+            .collect();
+
+        let t_s = Instant::now();
+        let mut slicer = Slicer::new(&body, g)?;
+        eprintln!("DBG slicer new {:?}", t_s.elapsed());
+        let mut t_screen = Duration::ZERO; let mut t_prop = Duration::ZERO; let mut nscreen = 0;
+        let dz = body.slicing.slice_um;
+        let mut exit_k = 0i64;
+        if let Some((top, bottom)) = slicer.slab_range(self.scene.name())? {
+            let mut screen = Screen::default();
+            let mut last: Option<(i64, Vec<Complex32>)> = None; // (k, transfer to next)
+            let mut prev_k: Option<i64> = None;
+            for k in (bottom..=top).rev() {
+                let t0 = Instant::now();
+                let nonempty = slicer.screen(k, &mut screen);
+                t_screen += t0.elapsed();
+                if !nonempty {
+                    continue;
+                }
+                nscreen += 1;
+                let t1 = Instant::now();
+                let transfer = match prev_k {
+                    None => None,
+                    Some(pk) => {
+                        let steps = pk - k;
+                        if last.as_ref().map(|l| l.0) != Some(steps) {
+                            last = Some((steps, g.transfer(steps as f64 * dz)));
+                        }
+                        last.as_ref().map(|l| &l.1)
+                    }
+                };
+                let screen = &screen;
+                let step = |field: &mut Vec<Complex32>, scratch: &mut PropagationScratch| {
+                    if let Some(t) = transfer {
+                        propagate(field, t, &o.fft, scratch);
+                    }
+                    screen.apply(field);
+                };
+                for_each_field(&mut fields, &mut self.workers, threads, &step);
+                t_prop += t1.elapsed();
+                prev_k = Some(k);
+            }
+            exit_k = prev_k.unwrap_or(0);
+            eprintln!("DBG slabs {top}..{bottom} nonempty {nscreen} screen {t_screen:?} prop {t_prop:?}");
+        }
+        let z_exit = exit_k as f64 * dz;
+
+        // Exit spectra times the pupil and the propagation from the exit plane to the
+        // reference plane, normalised so that the inverse FFT gives the field.
+        let norm = 1.0 / (w * h) as f64;
+        let phase: Vec<Complex32> = o
+            .key_kz
+            .iter()
+            .map(|&kz| {
+                let (s, c) = (kz * z_exit).sin_cos();
+                Complex32::new((c * norm) as f32, (s * norm) as f32)
+            })
+            .collect();
+        let to_spectrum = |field: &mut Vec<Complex32>, scratch: &mut PropagationScratch| {
+            o.fft.forward(field, &mut scratch.tmp, &mut scratch.fft);
+        };
+        for_each_field(&mut fields, &mut self.workers, threads, &to_spectrum);
+        self.spectra = fields
+            .iter()
+            .map(|f| {
+                o.support
+                    .iter()
+                    .zip(&o.support_key)
+                    .map(|(&i, &k)| f[i as usize] * phase[k as usize])
+                    .collect()
+            })
+            .collect();
+        self.pose = pose;
+        self.precompute = start.elapsed();
+        Ok(())
+    }
+}
+
+/// Runs `f` on every field, splitting them by index parity over one or two threads.
+fn for_each_field<F>(fields: &mut [Vec<Complex32>], workers: &mut [Worker; 2], threads: usize, f: &F)
+where
+    F: Fn(&mut Vec<Complex32>, &mut PropagationScratch) + Sync,
+{
+    let [w0, w1] = workers;
+    let (mut even, mut odd): (Vec<_>, Vec<_>) = (Vec::new(), Vec::new());
+    for (i, field) in fields.iter_mut().enumerate() {
+        if i % 2 == 0 {
+            even.push(field);
+        } else {
+            odd.push(field);
+        }
+    }
+    let run = |group: Vec<&mut Vec<Complex32>>, w: &mut Worker| {
+        for field in group {
+            f(field, &mut w.scratch);
+        }
+    };
+    if threads >= 2 && !odd.is_empty() {
+        std::thread::scope(|scope| {
+            scope.spawn(|| run(odd, w1));
+            run(even, w0);
+        });
+    } else {
+        run(even, w0);
+        run(odd, w1);
+    }
+}

@@ -1,0 +1,284 @@
+//! Object motion along z, and how it combines with the stage into a frame's defocus.
+//!
+//! Owns the trajectories of paper 1's experiments (the piezo stage moved the printed
+//! objects along "sinusoidal, triangular, or random trajectories" in z, in discrete or
+//! continuous mode); knows nothing about optics or the rig's own stage model.
+
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+
+use super::config::positive;
+use super::error::CameraError;
+
+/// The frame's defocus (DESIGN.md): `defocus = z_object - z_focal_plane`, positive when
+/// the object is beyond the focal plane; the object sits on the piezo stage, and moving
+/// the piezo by `+d` moves it by `+d`, so `z_object = object_z_um + stage_z_um`.
+pub fn defocus_um(object_z_um: f64, stage_z_um: f64, focal_plane_z_um: f64) -> f64 {
+    object_z_um + stage_z_um - focal_plane_z_um
+}
+
+/// The object's own z over time, um (its reference plane, relative to the stage).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Trajectory {
+    /// Not moving.
+    Static {
+        /// Constant z.
+        z_um: f64,
+    },
+    /// `center + amplitude * sin(2 pi t / period)`.
+    Sine {
+        /// Mean z.
+        center_um: f64,
+        /// Peak excursion.
+        amplitude_um: f64,
+        /// Period, > 0.
+        period_s: f64,
+    },
+    /// A triangle wave with the sine's phase: from the centre up to `+amplitude` at a
+    /// quarter period, down to `-amplitude` at three quarters, back at one period.
+    Triangle {
+        /// Mean z.
+        center_um: f64,
+        /// Peak excursion.
+        amplitude_um: f64,
+        /// Period, > 0.
+        period_s: f64,
+    },
+    /// A seeded random walk; see [`RandomWalk::new`].
+    RandomWalk(RandomWalk),
+}
+
+impl Trajectory {
+    /// A validated sine.
+    pub fn sine(center_um: f64, amplitude_um: f64, period_s: f64) -> Result<Self, CameraError> {
+        let t = Self::Sine {
+            center_um,
+            amplitude_um,
+            period_s,
+        };
+        t.validate()?;
+        Ok(t)
+    }
+
+    /// A validated triangle.
+    pub fn triangle(center_um: f64, amplitude_um: f64, period_s: f64) -> Result<Self, CameraError> {
+        let t = Self::Triangle {
+            center_um,
+            amplitude_um,
+            period_s,
+        };
+        t.validate()?;
+        Ok(t)
+    }
+
+    /// Checks the parameters, naming the first bad one.
+    pub fn validate(&self) -> Result<(), CameraError> {
+        match *self {
+            Self::Static { z_um } => finite("trajectory.z_um", z_um),
+            Self::Sine {
+                center_um,
+                amplitude_um,
+                period_s,
+            }
+            | Self::Triangle {
+                center_um,
+                amplitude_um,
+                period_s,
+            } => {
+                finite("trajectory.center_um", center_um)?;
+                finite("trajectory.amplitude_um", amplitude_um)?;
+                positive("trajectory.period_s", period_s, "a finite time > 0 s")
+            }
+            Self::RandomWalk(_) => Ok(()), // validated when built
+        }
+    }
+
+    /// z at time `t_s`. Never panics: a trajectory that fails [`Self::validate`], or a
+    /// non-finite `t_s`, gives its centre (or start).
+    pub fn z_um(&self, t_s: f64) -> f64 {
+        match self {
+            Self::Static { z_um } => *z_um,
+            Self::Sine {
+                center_um,
+                amplitude_um,
+                period_s,
+            } => {
+                if !(t_s.is_finite() && *period_s > 0.0) {
+                    return *center_um;
+                }
+                let phase = (t_s / period_s).rem_euclid(1.0);
+                center_um + amplitude_um * (2.0 * std::f64::consts::PI * phase).sin()
+            }
+            Self::Triangle {
+                center_um,
+                amplitude_um,
+                period_s,
+            } => {
+                if !(t_s.is_finite() && *period_s > 0.0) {
+                    return *center_um;
+                }
+                let u = (t_s / period_s).rem_euclid(1.0);
+                let tri = if u < 0.25 {
+                    4.0 * u
+                } else if u < 0.75 {
+                    2.0 - 4.0 * u
+                } else {
+                    4.0 * u - 4.0
+                };
+                center_um + amplitude_um * tri
+            }
+            Self::RandomWalk(w) => w.z_um(t_s),
+        }
+    }
+}
+
+/// A Gaussian random walk in z sampled every `dt_s`, linearly interpolated between
+/// samples, reflected at `[min_um, max_um]` (paper 1 kept its objects between 46 and
+/// 52 um), and fixed by its seed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RandomWalk {
+    dt_s: f64,
+    knots_um: Vec<f64>,
+}
+
+impl RandomWalk {
+    /// Most samples one walk holds (e.g. 1 ms steps for 1000 s).
+    pub const MAX_KNOTS: usize = 1_000_000;
+
+    /// A walk from `start_um` with RMS step `rms_step_um` per `dt_s`, covering
+    /// `duration_s` (after that it holds its last value).
+    pub fn new(
+        start_um: f64,
+        rms_step_um: f64,
+        dt_s: f64,
+        bounds_um: (f64, f64),
+        duration_s: f64,
+        seed: u64,
+    ) -> Result<Self, CameraError> {
+        let (lo, hi) = bounds_um;
+        finite("random_walk.min_um", lo)?;
+        finite("random_walk.max_um", hi)?;
+        if hi <= lo {
+            return Err(CameraError::InvalidParameter {
+                name: "random_walk.max_um",
+                value: hi,
+                expected: "greater than min_um",
+            });
+        }
+        if !(start_um.is_finite() && (lo..=hi).contains(&start_um)) {
+            return Err(CameraError::InvalidParameter {
+                name: "random_walk.start_um",
+                value: start_um,
+                expected: "within [min_um, max_um]",
+            });
+        }
+        if !(rms_step_um.is_finite() && rms_step_um >= 0.0) {
+            return Err(CameraError::InvalidParameter {
+                name: "random_walk.rms_step_um",
+                value: rms_step_um,
+                expected: "finite and >= 0",
+            });
+        }
+        positive("random_walk.dt_s", dt_s, "a finite time > 0 s")?;
+        positive("random_walk.duration_s", duration_s, "a finite time > 0 s")?;
+        let steps = (duration_s / dt_s).ceil();
+        if steps >= Self::MAX_KNOTS as f64 {
+            return Err(CameraError::InvalidParameter {
+                name: "random_walk.duration_s",
+                value: duration_s,
+                expected: "at most 1e6 steps of dt_s",
+            });
+        }
+        let mut rng = SmallRng::seed_from_u64(seed);
+        let mut z = start_um;
+        let mut knots_um = Vec::with_capacity(steps as usize + 1);
+        knots_um.push(z);
+        for _ in 0..steps as usize {
+            let n: f64 = rng.sample(StandardNormal);
+            z += rms_step_um * n;
+            // Reflect (repeatedly, for steps longer than the band).
+            while z < lo || z > hi {
+                z = if z < lo { 2.0 * lo - z } else { 2.0 * hi - z };
+            }
+            knots_um.push(z);
+        }
+        Ok(Self { dt_s, knots_um })
+    }
+
+    /// z at `t_s`: the start before 0, the last sample after the duration.
+    pub fn z_um(&self, t_s: f64) -> f64 {
+        let first = self.knots_um[0];
+        if !t_s.is_finite() || t_s <= 0.0 {
+            return first;
+        }
+        let x = t_s / self.dt_s;
+        let i = x.floor() as usize;
+        if i + 1 >= self.knots_um.len() {
+            return self.knots_um[self.knots_um.len() - 1];
+        }
+        let f = x - i as f64;
+        self.knots_um[i] * (1.0 - f) + self.knots_um[i + 1] * f
+    }
+}
+
+fn finite(name: &'static str, v: f64) -> Result<(), CameraError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(CameraError::InvalidParameter {
+            name,
+            value: v,
+            expected: "finite",
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn periodic_trajectories_hit_their_extremes() {
+        let s = Trajectory::sine(49.0, 3.0, 4.0).unwrap();
+        assert!((s.z_um(1.0) - 52.0).abs() < 1e-12);
+        assert!((s.z_um(3.0) - 46.0).abs() < 1e-12);
+        let t = Trajectory::triangle(49.0, 3.0, 4.0).unwrap();
+        assert!((t.z_um(0.0) - 49.0).abs() < 1e-12);
+        assert!((t.z_um(1.0) - 52.0).abs() < 1e-12);
+        assert!((t.z_um(2.0) - 49.0).abs() < 1e-12);
+        assert!((t.z_um(3.0) - 46.0).abs() < 1e-12);
+        assert!((t.z_um(0.5) - 50.5).abs() < 1e-12);
+        assert!(Trajectory::sine(0.0, 1.0, 0.0).is_err());
+        let bad = Trajectory::Sine {
+            center_um: 1.0,
+            amplitude_um: 1.0,
+            period_s: -1.0,
+        };
+        assert_eq!(bad.z_um(0.3), 1.0);
+    }
+
+    #[test]
+    fn a_random_walk_is_seeded_bounded_and_continuous() {
+        let a = RandomWalk::new(49.0, 0.2, 0.01, (46.0, 52.0), 10.0, 3).unwrap();
+        let b = RandomWalk::new(49.0, 0.2, 0.01, (46.0, 52.0), 10.0, 3).unwrap();
+        let c = RandomWalk::new(49.0, 0.2, 0.01, (46.0, 52.0), 10.0, 4).unwrap();
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        let tr = Trajectory::RandomWalk(a);
+        let mut prev = tr.z_um(0.0);
+        for k in 1..2000 {
+            let z = tr.z_um(k as f64 * 0.005);
+            assert!((46.0..=52.0).contains(&z));
+            assert!((z - prev).abs() < 1.5);
+            prev = z;
+        }
+        assert!(RandomWalk::new(53.0, 0.2, 0.01, (46.0, 52.0), 1.0, 1).is_err());
+    }
+
+    #[test]
+    fn defocus_follows_the_design_convention() {
+        // Object 2 um above its mount, stage at +1, focal plane at 2.5: 0.5 um beyond.
+        assert_eq!(defocus_um(2.0, 1.0, 2.5), 0.5);
+    }
+}

@@ -1,0 +1,91 @@
+//! Focus-measure benchmarks (issue 4 target: the eight spatial measures on a
+//! 256 x 256 8-bit frame in <= 50 us on one core).
+//!
+//! `cargo bench -p zfocus --bench focus`. The frame is deterministic (a seeded
+//! LCG: a blurred-looking ramp with a disc and noise, like a microscope crop),
+//! so runs are comparable.
+
+use std::hint::black_box;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use zfocus::vision::centroid::TrackerConfig;
+use zfocus::vision::{
+    entropy, entropy_map, measure_spatial, FocusMeter, GrayImage, LocateConfig, Roi, RoiTracker,
+};
+
+const W: usize = 256;
+const H: usize = 256;
+
+/// Knuth's MMIX LCG; the top 32 bits of the state.
+struct Lcg(u64);
+
+impl Lcg {
+    fn next_u32(&mut self) -> u32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (self.0 >> 32) as u32
+    }
+}
+
+/// A 256 x 256 frame: a ramp, a darker disc of radius 60 and +-8 of noise.
+fn frame_u8() -> Vec<u8> {
+    let mut rng = Lcg(42);
+    (0..W * H)
+        .map(|i| {
+            let (x, y) = ((i % W) as f64, (i / W) as f64);
+            let disc = if (x - 128.0).powi(2) + (y - 120.0).powi(2) < 3600.0 {
+                -90.0
+            } else {
+                0.0
+            };
+            let noise = f64::from(rng.next_u32() >> 28) - 8.0;
+            (150.0 + 0.2 * x - 0.1 * y + disc + noise).clamp(0.0, 255.0) as u8
+        })
+        .collect()
+}
+
+fn bench(c: &mut Criterion) {
+    let px = frame_u8();
+    let img = GrayImage::new_u8(W, H, &px).unwrap();
+    let px16: Vec<u16> = px.iter().map(|&v| u16::from(v) << 4).collect();
+    let img16 = GrayImage::new_u16(W, H, &px16).unwrap();
+
+    let mut g = c.benchmark_group("focus_256x256");
+    g.bench_function("spatial8_u8", |b| {
+        b.iter(|| measure_spatial(black_box(&img)).unwrap())
+    });
+    g.bench_function("spatial8_u16", |b| {
+        b.iter(|| measure_spatial(black_box(&img16)).unwrap())
+    });
+    g.bench_function("entropy_u8", |b| {
+        b.iter(|| entropy(black_box(&img)).unwrap())
+    });
+    let mut meter = FocusMeter::new();
+    g.bench_function("spectral_u8", |b| {
+        b.iter(|| meter.spectral(black_box(&img)).unwrap())
+    });
+    g.bench_function("all9_u8", |b| {
+        b.iter(|| meter.measure_all(black_box(&img)).unwrap())
+    });
+    g.finish();
+
+    let mut g = c.benchmark_group("vision_256x256");
+    g.bench_function("entropy_map_9x9", |b| {
+        b.iter(|| entropy_map(black_box(&img), 9).unwrap())
+    });
+    let cfg = TrackerConfig {
+        crop_width: 128,
+        crop_height: 128,
+        initial: Some(Roi::new(0, 0, W, H)),
+        locate: LocateConfig::default(),
+    };
+    g.bench_function("locate_and_crop", |b| {
+        b.iter(|| RoiTracker::new(cfg).track(black_box(&img)).unwrap().crop)
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -1,0 +1,122 @@
+//! Gaussian-process depth regression benchmarks (issue 4 targets: fit with
+//! n = 1000, d = 4 in <= 3 s with several starts; prediction with n = 1000:
+//! mean <= 15 us, mean + sigma <= 100 us).
+//!
+//! `cargo bench -p zfocus --bench gpr` (add `-- fit_unscreened` for the fit
+//! without screening, which takes a few minutes). The data are a seeded
+//! synthetic focus sweep (four focus-measure-like curves of the defocus over
+//! +-3 um plus measurement noise), so runs are comparable. At the end the
+//! bench prints the fit's log marginal likelihood and evaluation counts.
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use zfocus::depth::{FitOptions, GpModel};
+
+/// SplitMix64, for a reproducible data set.
+struct Rng(u64);
+
+impl Rng {
+    fn next_f64(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    fn normal(&mut self) -> f64 {
+        let (u1, u2) = (self.next_f64().max(1e-300), self.next_f64());
+        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+    }
+}
+
+/// Four focus-measure-like features of the defocus `z` (um), with 1 %
+/// measurement noise: two peaked (Laplacian-variance-like, Tenengrad-like)
+/// and two asymmetric (entropy-like, modified-Laplacian-like) so the sign of
+/// the defocus is recoverable. The same function as in
+/// `host/tests/data/gpr_reference.py`.
+fn focus_features(z: f64, rng: &mut Rng) -> [f64; 4] {
+    let f = [
+        (-z * z / 2.0).exp(),
+        1.0 / (1.0 + (z / 1.5).powi(2)),
+        0.6 + 0.3 * (z / 1.2).tanh(),
+        0.5 + 0.2 * z / 3.0 + 0.1 * (-(z - 1.0).powi(2)).exp(),
+    ];
+    f.map(|v| v + 0.01 * rng.normal())
+}
+
+fn sweep(n: usize, seed: u64) -> (Vec<[f64; 4]>, Vec<f64>) {
+    let mut rng = Rng(seed);
+    let z: Vec<f64> = (0..n).map(|_| -3.0 + 6.0 * rng.next_f64()).collect();
+    let x = z.iter().map(|&z| focus_features(z, &mut rng)).collect();
+    (x, z)
+}
+
+fn bench(c: &mut Criterion) {
+    let (x, z) = sweep(1000, 1);
+    let opts = FitOptions::default();
+
+    let mut g = c.benchmark_group("gpr_fit_n1000_d4");
+    g.sample_size(10);
+    g.measurement_time(Duration::from_secs(30));
+    g.bench_function("fit_5_starts", |b| {
+        b.iter(|| GpModel::fit(black_box(&x), black_box(&z), &opts).unwrap())
+    });
+    let unscreened = FitOptions {
+        screen_points: None,
+        ..FitOptions::default()
+    };
+    g.bench_function("fit_unscreened_5_starts", |b| {
+        b.iter(|| GpModel::fit(black_box(&x), black_box(&z), &unscreened).unwrap())
+    });
+    g.finish();
+
+    let model = GpModel::fit(&x, &z, &opts).unwrap();
+    let (q, _) = sweep(64, 2);
+    let mut g = c.benchmark_group("gpr_predict_n1000_d4");
+    let mut i = 0;
+    g.bench_function("mean", |b| {
+        b.iter(|| {
+            i = (i + 1) % q.len();
+            model.predict_mean(black_box(&q[i])).unwrap()
+        })
+    });
+    g.bench_function("mean_sigma", |b| {
+        b.iter(|| {
+            i = (i + 1) % q.len();
+            model.predict(black_box(&q[i])).unwrap()
+        })
+    });
+    g.bench_function("mean_sigma_batch64", |b| {
+        b.iter(|| model.predict_batch(black_box(&q)).unwrap())
+    });
+    g.finish();
+
+    let mut g = c.benchmark_group("gpr_lml_n1000_d4");
+    g.sample_size(20);
+    let h = model.hyperparameters().clone();
+    g.bench_function("one_evaluation", |b| {
+        b.iter(|| model.log_marginal_likelihood_at(black_box(&h)).unwrap())
+    });
+    g.finish();
+
+    // Figures for the report: quality and cost of the two fits.
+    for (name, o) in [("screened", &opts), ("unscreened", &unscreened)] {
+        let t = Instant::now();
+        let m = GpModel::fit(&x, &z, o).unwrap();
+        let r = m.fit_report();
+        println!(
+            "gpr fit {name}: {:.2} s, log marginal likelihood {:.6}, {} evaluations, {} gradients, {:?}",
+            t.elapsed().as_secs_f64(),
+            m.log_marginal_likelihood(),
+            r.evaluations,
+            r.gradient_evaluations,
+            m.hyperparameters()
+        );
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

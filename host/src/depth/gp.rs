@@ -1,0 +1,1170 @@
+//! The Gaussian process regressor: fit and predict (paper 1, eqs. 8-9).
+//!
+//! Fit. With `K = K_f + sigma_n^2 I` the training covariance of eq. (8) and
+//! `y` the standardised depths, one evaluation at hyperparameters `theta`
+//! factors `K = L L^T` (Cholesky), solves `alpha = K^-1 y`, and gives the log
+//! marginal likelihood
+//!
+//! `log p(y | X, theta) = -1/2 y^T alpha - sum_i ln L_ii - n/2 ln(2 pi)`
+//!
+//! and its gradient `d/d theta_p = 1/2 tr((alpha alpha^T - K^-1) dK/d theta_p)`
+//! (Rasmussen and Williams 2006, eqs. 2.30 and 5.9: paper 1's ref. 33). The
+//! hyperparameters maximise it by bounded L-BFGS ([`super::optimise`]) from
+//! several deterministic starts.
+//!
+//! Predict. Eq. (9): for a query `x*` with cross-covariances `k* = K(X, x*)`,
+//! the mean is `k*^T alpha` and the variance `k(x*, x*) - v^T v` with
+//! `v = L^-1 k*`. The model keeps `alpha`, `L` packed by rows and the training
+//! inputs divided by their length scales, by feature, so a mean costs `n`
+//! kernel evaluations and a sigma one triangular solve.
+//!
+//! This module owns the numerics of one GP; feature names, scenes and poses
+//! belong to [`super::model`].
+
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::llt;
+use faer::{MatMut, MatRef, Par};
+use serde::{Deserialize, Serialize};
+
+use super::kernel::{self, Columns, HyperBounds, Hyperparameters};
+use super::optimise::{self, LbfgsOptions, Objective};
+use super::scaling::{MinMaxScaler, Standardiser};
+use super::{check_rows, check_targets, GprError};
+
+/// Most training samples a fit accepts: its workspace holds four `n x n`
+/// matrices per thread (8000 samples: 2 GB each), and the fit is `O(n^3)`.
+pub const MAX_TRAINING_SAMPLES: usize = 8000;
+
+/// How to fit: starts, bounds, optimiser and the screening of starts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FitOptions {
+    /// Number of optimiser starts (at least 1): the first is `warm_start` or
+    /// the default point (`c = 1`, `l_k = 0.5`, `sigma_n^2 = 0.05`), the
+    /// others are drawn log-uniformly in `start_box` (clipped to `bounds`).
+    pub starts: usize,
+    /// Seed of the random starts.
+    pub seed: u64,
+    /// Bounds on the hyperparameters (scikit-learn's by default).
+    pub bounds: HyperBounds,
+    /// Where random starts are drawn: a plausible region for inputs in
+    /// `[0, 1]` and standardised targets.
+    pub start_box: HyperBounds,
+    /// The first start, e.g. the hyperparameters of a previous fit.
+    pub warm_start: Option<Hyperparameters>,
+    /// Screening: with more samples than this, every start is optimised on
+    /// this many samples (evenly spaced in target order), and only the best
+    /// `refine` end points are optimised on the whole set. `None` optimises
+    /// every start on the whole set.
+    pub screen_points: Option<usize>,
+    /// How many screened end points are refined on the whole set.
+    pub refine: usize,
+    /// Worker threads for the starts (`None`: all cores).
+    pub threads: Option<usize>,
+    /// Optimiser settings.
+    pub lbfgs: LbfgsOptions,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        Self {
+            starts: 5,
+            seed: 0,
+            bounds: HyperBounds::default(),
+            start_box: HyperBounds {
+                constant: (0.1, 10.0),
+                length_scale: (0.05, 5.0),
+                noise_level: (1e-4, 0.5),
+            },
+            warm_start: None,
+            screen_points: Some(300),
+            refine: 2,
+            threads: None,
+            lbfgs: LbfgsOptions::default(),
+        }
+    }
+}
+
+impl FitOptions {
+    fn validate(&self, d: usize) -> Result<(), GprError> {
+        if self.starts == 0 {
+            return Err(GprError::InvalidOption("starts must be at least 1".into()));
+        }
+        if self.refine == 0 {
+            return Err(GprError::InvalidOption("refine must be at least 1".into()));
+        }
+        if self.screen_points.is_some_and(|m| m < 2) {
+            return Err(GprError::InvalidOption(
+                "screen_points must be at least 2".into(),
+            ));
+        }
+        if self.threads == Some(0) {
+            return Err(GprError::InvalidOption("threads must be at least 1".into()));
+        }
+        self.bounds.validate()?;
+        self.start_box.validate()?;
+        if let Some(w) = &self.warm_start {
+            w.validate(d)?;
+        }
+        let l = &self.lbfgs;
+        if l.memory == 0
+            || l.max_iterations == 0
+            || l.max_evaluations == 0
+            || !(l.gradient_tol >= 0.0)
+            || !(l.relative_f_tol >= 0.0)
+            || !(l.max_step > 0.0)
+        {
+            return Err(GprError::InvalidOption(format!(
+                "optimiser options out of range: {l:?}"
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// How a fit went, kept in the model file for audit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitReport {
+    /// Optimiser starts.
+    pub starts: usize,
+    /// Seed of the random starts.
+    pub seed: u64,
+    /// Samples the starts were screened on (`None`: no screening).
+    pub screen_points: Option<usize>,
+    /// Log marginal likelihood reached from each start (on the screening set
+    /// when screened; `null` where the start failed).
+    pub start_lml: Vec<Option<f64>>,
+    /// Objective evaluations over all starts (Cholesky factorisations).
+    pub evaluations: usize,
+    /// Gradient evaluations over all starts (inverses).
+    pub gradient_evaluations: usize,
+}
+
+/// One prediction (eq. 9), in target units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prediction {
+    /// Predictive mean.
+    pub mean: f64,
+    /// Standard deviation of a new measurement at the query: the posterior
+    /// variance of `f` plus the noise `sigma_n^2` (scikit-learn's `std` for
+    /// this kernel). Use this one to weigh a depth estimate.
+    pub sigma: f64,
+    /// Standard deviation of the latent `f` alone (eq. 9's covariance).
+    pub sigma_f: f64,
+}
+
+/// The buffers of one log-marginal-likelihood evaluation on a fixed training
+/// set; reused across evaluations so the optimiser allocates nothing.
+struct Workspace<'a> {
+    x: &'a Columns,
+    y: &'a [f64],
+    z: Columns,
+    hyper: Hyperparameters,
+    kf: Vec<f64>,
+    l: Vec<f64>,
+    w: Vec<f64>,
+    alpha: Vec<f64>,
+    scratch: Vec<f64>,
+    stack: MemBuffer,
+    grad: Vec<f64>,
+    valid: bool,
+}
+
+impl<'a> Workspace<'a> {
+    fn new(x: &'a Columns, y: &'a [f64]) -> Self {
+        let n = x.n;
+        let req = llt::factor::cholesky_in_place_scratch::<f64>(n, Par::Seq, Default::default())
+            .or(llt::inverse::inverse_scratch::<f64>(n, Par::Seq));
+        Self {
+            x,
+            y,
+            z: x.clone(),
+            hyper: Hyperparameters {
+                constant: 1.0,
+                length_scales: vec![1.0; x.d],
+                noise_level: 1.0,
+            },
+            kf: vec![0.0; n * n],
+            l: vec![0.0; n * n],
+            w: vec![0.0; n * n],
+            alpha: vec![0.0; n],
+            scratch: vec![0.0; n],
+            stack: MemBuffer::new(req),
+            grad: vec![0.0; x.d + 2],
+            valid: false,
+        }
+    }
+
+    /// Log marginal likelihood at `h`, or `None` where `K` is not positive
+    /// definite. Leaves `K_f`, `L` and `alpha` for [`Self::lml_gradient`].
+    fn lml(&mut self, h: &Hyperparameters) -> Option<f64> {
+        let n = self.x.n;
+        self.valid = false;
+        self.hyper.clone_from(h);
+        self.z = self.x.divided_by(&h.length_scales);
+        kernel::rbf_lower(h.constant, &self.z, &mut self.kf);
+        for j in 0..n {
+            let r = j * n + j..(j + 1) * n;
+            self.l[r.clone()].copy_from_slice(&self.kf[r]);
+            self.l[j * n + j] += h.noise_level;
+        }
+        let lmat = MatMut::from_column_major_slice_mut(&mut self.l, n, n);
+        llt::factor::cholesky_in_place(
+            lmat,
+            Default::default(),
+            Par::Seq,
+            MemStack::new(&mut self.stack),
+            Default::default(),
+        )
+        .ok()?;
+        self.alpha.copy_from_slice(self.y);
+        solve_lower_col_major(&self.l, n, &mut self.alpha);
+        solve_upper_from_lower_col_major(&self.l, n, &mut self.alpha);
+        let fit: f64 = self.y.iter().zip(&self.alpha).map(|(a, b)| a * b).sum();
+        let log_det_half: f64 = (0..n).map(|j| self.l[j * n + j].ln()).sum();
+        let lml = -0.5 * fit - log_det_half - 0.5 * n as f64 * (2.0 * std::f64::consts::PI).ln();
+        if !lml.is_finite() {
+            return None;
+        }
+        self.valid = true;
+        Some(lml)
+    }
+
+    /// Gradient of the log marginal likelihood with respect to the
+    /// log-hyperparameters at the point of the last successful [`Self::lml`].
+    fn lml_gradient(&mut self, out: &mut [f64]) {
+        let n = self.x.n;
+        if !self.valid {
+            out.fill(0.0);
+            return;
+        }
+        // W = K^-1 (lower triangle), then G = alpha alpha^T - W in place.
+        let lref = MatRef::from_column_major_slice(&self.l, n, n);
+        let wmat = MatMut::from_column_major_slice_mut(&mut self.w, n, n);
+        llt::inverse::inverse(wmat, lref, Par::Seq, MemStack::new(&mut self.stack));
+        for j in 0..n {
+            let aj = self.alpha[j];
+            for (wv, &ai) in self.w[j * n + j..(j + 1) * n]
+                .iter_mut()
+                .zip(&self.alpha[j..])
+            {
+                *wv = ai * aj - *wv;
+            }
+        }
+        kernel::contract_gradient(
+            self.hyper.noise_level,
+            &self.z,
+            &self.kf,
+            &self.w,
+            &mut self.scratch,
+            out,
+        );
+        for v in out.iter_mut() {
+            *v *= 0.5;
+        }
+    }
+}
+
+/// The optimiser's view: minimise `-log p(y | X, exp(theta))`.
+impl Objective for Workspace<'_> {
+    fn value(&mut self, theta: &[f64]) -> Option<f64> {
+        self.lml(&Hyperparameters::from_log(theta)).map(|v| -v)
+    }
+
+    fn gradient(&mut self, g: &mut [f64]) {
+        let mut grad = std::mem::take(&mut self.grad);
+        self.lml_gradient(&mut grad);
+        for (gi, v) in g.iter_mut().zip(&grad) {
+            *gi = -v;
+        }
+        self.grad = grad;
+    }
+}
+
+/// Solves `L v = b` in place, `L` lower triangular, column-major `n x n`.
+fn solve_lower_col_major(l: &[f64], n: usize, b: &mut [f64]) {
+    for j in 0..n {
+        let col = &l[j * n + j..(j + 1) * n];
+        let vj = b[j] / col[0];
+        b[j] = vj;
+        for (bi, &lij) in b[j + 1..].iter_mut().zip(&col[1..]) {
+            *bi -= lij * vj;
+        }
+    }
+}
+
+/// Solves `L^T x = b` in place, `L` lower triangular, column-major `n x n`.
+fn solve_upper_from_lower_col_major(l: &[f64], n: usize, b: &mut [f64]) {
+    for j in (0..n).rev() {
+        let col = &l[j * n + j..(j + 1) * n];
+        let s = dot8(&col[1..], &b[j + 1..]);
+        b[j] = (b[j] - s) / col[0];
+    }
+}
+
+/// Dot product with eight independent accumulators.
+fn dot8(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0; 8];
+    let ac = a.chunks_exact(8);
+    let bc = b[..a.len()].chunks_exact(8);
+    let (ar, br) = (ac.remainder(), bc.remainder());
+    for (x, y) in ac.zip(bc) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    let mut tail = 0.0;
+    for (x, y) in ar.iter().zip(br) {
+        tail += x * y;
+    }
+    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
+}
+
+/// Samples `m` of the indices `0..y.len()`, evenly spaced in the order of `y`
+/// (ties by index), so a subset spans the whole calibrated depth range.
+fn stratified_subset(y: &[f64], m: usize) -> Vec<usize> {
+    let n = y.len();
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| y[a].total_cmp(&y[b]).then(a.cmp(&b)));
+    let mut idx: Vec<usize> = (0..m)
+        .map(|t| order[((2 * t + 1) * n / (2 * m)).min(n - 1)])
+        .collect();
+    idx.sort_unstable();
+    idx.dedup();
+    idx
+}
+
+/// A fitted Gaussian process: scaling, hyperparameters, training set and the
+/// caches that make prediction cheap.
+///
+/// Build one with [`GpModel::fit`], or load one with [`GpModel::from_json`];
+/// the JSON holds the training set and hyperparameters and the caches are
+/// rebuilt from them, so a round trip predicts bit for bit the same.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "GpModelFile", into = "GpModelFile")]
+pub struct GpModel {
+    scaler: MinMaxScaler,
+    target: Standardiser,
+    hyper: Hyperparameters,
+    lml: f64,
+    fit: FitReport,
+    train_x: Vec<Vec<f64>>,
+    train_y: Vec<f64>,
+    /// Scaled training inputs divided by the length scales, by feature.
+    z: Columns,
+    /// `1 / l_k`, applied to scaled queries.
+    inv_length: Vec<f64>,
+    /// `K^-1 y` (standardised units).
+    alpha: Vec<f64>,
+    /// `c * alpha`, for the mean alone.
+    alpha_c: Vec<f64>,
+    /// Cholesky factor `L`, lower triangle packed by rows: row `i` is
+    /// `L[i, 0..=i]`, starting at `i (i + 1) / 2`.
+    l_rows: Vec<f64>,
+}
+
+/// The serialised form of [`GpModel`]: everything needed to rebuild it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct GpModelFile {
+    scaling: ScalingFile,
+    kernel: Hyperparameters,
+    log_marginal_likelihood: f64,
+    fit: FitReport,
+    training: TrainingFile,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct ScalingFile {
+    input_min: Vec<f64>,
+    input_max: Vec<f64>,
+    target_mean: f64,
+    target_std: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainingFile {
+    inputs: Vec<Vec<f64>>,
+    targets: Vec<f64>,
+}
+
+impl From<GpModel> for GpModelFile {
+    fn from(m: GpModel) -> Self {
+        Self {
+            scaling: ScalingFile {
+                input_min: m.scaler.min,
+                input_max: m.scaler.max,
+                target_mean: m.target.mean,
+                target_std: m.target.std,
+            },
+            kernel: m.hyper,
+            log_marginal_likelihood: m.lml,
+            fit: m.fit,
+            training: TrainingFile {
+                inputs: m.train_x,
+                targets: m.train_y,
+            },
+        }
+    }
+}
+
+impl TryFrom<GpModelFile> for GpModel {
+    type Error = GprError;
+
+    fn try_from(f: GpModelFile) -> Result<Self, GprError> {
+        let scaler = MinMaxScaler {
+            min: f.scaling.input_min,
+            max: f.scaling.input_max,
+        };
+        let target = Standardiser {
+            mean: f.scaling.target_mean,
+            std: f.scaling.target_std,
+        };
+        let x = f.training.inputs;
+        let y = f.training.targets;
+        let (n, d) = check_rows(&x, "training inputs")?;
+        check_targets(&y, n)?;
+        if scaler.dim() != d {
+            return Err(GprError::InvalidModel(format!(
+                "scaling has {} features, the training inputs {d}",
+                scaler.dim()
+            )));
+        }
+        scaler.validate(None)?;
+        target.validate()?;
+        f.kernel.validate(d)?;
+        let model = GpModel::assemble(x, y, scaler, target, f.kernel, f.fit)?;
+        let stored = f.log_marginal_likelihood;
+        if !((model.lml - stored).abs() <= 1e-6 * stored.abs().max(1.0)) {
+            return Err(GprError::InvalidModel(format!(
+                "stored log marginal likelihood {stored} does not match {} recomputed from the training set",
+                model.lml
+            )));
+        }
+        Ok(model)
+    }
+}
+
+impl GpModel {
+    /// Fits a GP to samples `x` (rows of features) and targets `y`.
+    pub fn fit<R: AsRef<[f64]>>(
+        x: &[R],
+        y: &[f64],
+        opts: &FitOptions,
+    ) -> Result<GpModel, GprError> {
+        Self::fit_named(x, y, None, opts)
+    }
+
+    /// As [`fit`](Self::fit), with feature names for the error messages.
+    pub fn fit_named<R: AsRef<[f64]>>(
+        x: &[R],
+        y: &[f64],
+        names: Option<&[String]>,
+        opts: &FitOptions,
+    ) -> Result<GpModel, GprError> {
+        let (n, d) = check_rows(x, "training inputs")?;
+        check_targets(y, n)?;
+        if n < 2 {
+            return Err(GprError::TooFewSamples {
+                what: "a GP fit",
+                needed: 2,
+                found: n,
+            });
+        }
+        if n > MAX_TRAINING_SAMPLES {
+            return Err(GprError::InvalidOption(format!(
+                "{n} training samples, at most {MAX_TRAINING_SAMPLES}: subsample the calibration sweep"
+            )));
+        }
+        opts.validate(d)?;
+        let scaler = MinMaxScaler::fit(x, names)?;
+        let target = Standardiser::fit(y)?;
+        let xs = scaled_columns(&scaler, x, d);
+        let ys: Vec<f64> = y.iter().map(|&v| target.forward(v)).collect();
+
+        let (lo, hi) = opts.bounds.log_bounds(d);
+        let starts = initial_points(opts, d, &lo, &hi);
+        let threads = opts.threads.unwrap_or_else(|| {
+            std::thread::available_parallelism()
+                .map(|p| p.get())
+                .unwrap_or(1)
+        });
+
+        let mut evaluations = 0;
+        let mut gradient_evaluations = 0;
+        let mut tally = |r: &[Option<optimise::Minimum>]| {
+            for m in r.iter().flatten() {
+                evaluations += m.evaluations;
+                gradient_evaluations += m.gradient_evaluations;
+            }
+        };
+        let screen = opts.screen_points.filter(|&m| n > m);
+        let (best, start_lml) = match screen {
+            Some(m) => {
+                let idx = stratified_subset(&ys, m);
+                let sub_x = xs.subset(&idx);
+                let sub_y: Vec<f64> = idx.iter().map(|&i| ys[i]).collect();
+                let screened = optimise::multi_start(
+                    || Workspace::new(&sub_x, &sub_y),
+                    &starts,
+                    &lo,
+                    &hi,
+                    &opts.lbfgs,
+                    threads,
+                );
+                tally(&screened);
+                let start_lml = screened.iter().map(|r| r.as_ref().map(|m| -m.f)).collect();
+                let candidates = best_distinct(&screened, opts.refine);
+                let refined = optimise::multi_start(
+                    || Workspace::new(&xs, &ys),
+                    &candidates,
+                    &lo,
+                    &hi,
+                    &opts.lbfgs,
+                    threads,
+                );
+                tally(&refined);
+                (best_of(&refined), start_lml)
+            }
+            None => {
+                let results = optimise::multi_start(
+                    || Workspace::new(&xs, &ys),
+                    &starts,
+                    &lo,
+                    &hi,
+                    &opts.lbfgs,
+                    threads,
+                );
+                tally(&results);
+                let start_lml = results.iter().map(|r| r.as_ref().map(|m| -m.f)).collect();
+                (best_of(&results), start_lml)
+            }
+        };
+        let best = best.ok_or(GprError::NotPositiveDefinite)?;
+        let report = FitReport {
+            starts: starts.len(),
+            seed: opts.seed,
+            screen_points: screen,
+            start_lml,
+            evaluations,
+            gradient_evaluations,
+        };
+        let x_owned: Vec<Vec<f64>> = x.iter().map(|r| r.as_ref().to_vec()).collect();
+        Self::assemble(
+            x_owned,
+            y.to_vec(),
+            scaler,
+            target,
+            Hyperparameters::from_log(&best.x),
+            report,
+        )
+    }
+
+    /// Builds the model and its prediction caches from a training set and
+    /// hyperparameters: one Cholesky factorisation.
+    fn assemble(
+        train_x: Vec<Vec<f64>>,
+        train_y: Vec<f64>,
+        scaler: MinMaxScaler,
+        target: Standardiser,
+        hyper: Hyperparameters,
+        fit: FitReport,
+    ) -> Result<GpModel, GprError> {
+        let d = scaler.dim();
+        let xs = scaled_columns(&scaler, &train_x, d);
+        let ys: Vec<f64> = train_y.iter().map(|&v| target.forward(v)).collect();
+        let n = xs.n;
+        let mut ws = Workspace::new(&xs, &ys);
+        let lml = ws.lml(&hyper).ok_or(GprError::NotPositiveDefinite)?;
+        let mut l_rows = Vec::with_capacity(n * (n + 1) / 2);
+        for i in 0..n {
+            l_rows.extend((0..=i).map(|j| ws.l[j * n + i]));
+        }
+        let alpha = ws.alpha.clone();
+        let alpha_c = alpha.iter().map(|a| a * hyper.constant).collect();
+        let z = ws.z.clone();
+        let inv_length = hyper.length_scales.iter().map(|l| 1.0 / l).collect();
+        drop(ws);
+        Ok(GpModel {
+            scaler,
+            target,
+            hyper,
+            lml,
+            fit,
+            train_x,
+            train_y,
+            z,
+            inv_length,
+            alpha,
+            alpha_c,
+            l_rows,
+        })
+    }
+
+    /// Number of input features.
+    pub fn dim(&self) -> usize {
+        self.scaler.dim()
+    }
+
+    /// Number of training samples.
+    pub fn len(&self) -> usize {
+        self.train_y.len()
+    }
+
+    /// Always false: a model has at least two training samples.
+    pub fn is_empty(&self) -> bool {
+        self.train_y.is_empty()
+    }
+
+    /// The fitted hyperparameters.
+    pub fn hyperparameters(&self) -> &Hyperparameters {
+        &self.hyper
+    }
+
+    /// Log marginal likelihood of the standardised targets at the fitted
+    /// hyperparameters (natural log, including `-n/2 ln 2 pi`).
+    pub fn log_marginal_likelihood(&self) -> f64 {
+        self.lml
+    }
+
+    /// Log marginal likelihood of this model's training set at other
+    /// hyperparameters (`None` where `K` is not positive definite).
+    pub fn log_marginal_likelihood_at(&self, h: &Hyperparameters) -> Result<Option<f64>, GprError> {
+        h.validate(self.dim())?;
+        let xs = scaled_columns(&self.scaler, &self.train_x, self.dim());
+        let ys: Vec<f64> = self.train_y.iter().map(|&v| self.target.forward(v)).collect();
+        Ok(Workspace::new(&xs, &ys).lml(h))
+    }
+
+    /// The input scaling.
+    pub fn scaler(&self) -> &MinMaxScaler {
+        &self.scaler
+    }
+
+    /// The target standardisation.
+    pub fn standardiser(&self) -> &Standardiser {
+        &self.target
+    }
+
+    /// How the fit went.
+    pub fn fit_report(&self) -> &FitReport {
+        &self.fit
+    }
+
+    /// Training inputs (unscaled) and targets.
+    pub fn training_set(&self) -> (&[Vec<f64>], &[f64]) {
+        (&self.train_x, &self.train_y)
+    }
+
+    fn check_query(&self, x: &[f64]) -> Result<(), GprError> {
+        if x.len() != self.dim() {
+            return Err(GprError::LengthMismatch {
+                what: "features in the query",
+                expected: self.dim(),
+                found: x.len(),
+            });
+        }
+        if let Some(col) = x.iter().position(|v| !v.is_finite()) {
+            return Err(GprError::NonFinite {
+                what: "query",
+                row: 0,
+                col,
+            });
+        }
+        Ok(())
+    }
+
+    /// The query scaled and divided by the length scales (`q` has `d` slots).
+    fn query_point(&self, x: &[f64], q: &mut [f64]) {
+        self.scaler.transform_into(x, q);
+        for (v, s) in q.iter_mut().zip(&self.inv_length) {
+            *v *= s;
+        }
+    }
+
+    /// Predictive mean only (eq. 9), in target units: `n` kernel evaluations.
+    pub fn predict_mean(&self, x: &[f64]) -> Result<f64, GprError> {
+        self.check_query(x)?;
+        let mut q = vec![0.0; self.dim()];
+        self.query_point(x, &mut q);
+        const BLOCK: usize = 64;
+        let n = self.z.n;
+        let mut r2 = [0.0f64; BLOCK];
+        let mut sum = 0.0;
+        let mut start = 0;
+        while start < n {
+            let len = BLOCK.min(n - start);
+            let r2 = &mut r2[..len];
+            r2.fill(0.0);
+            for (k, &qk) in q.iter().enumerate() {
+                for (acc, &zi) in r2.iter_mut().zip(&self.z.col(k)[start..start + len]) {
+                    let dz = qk - zi;
+                    *acc += dz * dz;
+                }
+            }
+            for (&r, &a) in r2.iter().zip(&self.alpha_c[start..start + len]) {
+                sum += (-0.5 * r).exp() * a;
+            }
+            start += len;
+        }
+        Ok(self.target.inverse(sum))
+    }
+
+    /// Predictive mean and standard deviations (eq. 9), in target units.
+    pub fn predict(&self, x: &[f64]) -> Result<Prediction, GprError> {
+        self.check_query(x)?;
+        let mut buf = vec![0.0; self.z.n + self.dim()];
+        Ok(self.predict_checked(x, &mut buf))
+    }
+
+    /// `buf` holds `n + d` values.
+    fn predict_checked(&self, x: &[f64], buf: &mut [f64]) -> Prediction {
+        let n = self.z.n;
+        let (v, q) = buf.split_at_mut(n);
+        self.query_point(x, q);
+        v.fill(0.0);
+        for (k, &qk) in q.iter().enumerate() {
+            for (acc, &zi) in v.iter_mut().zip(self.z.col(k)) {
+                let dz = qk - zi;
+                *acc += dz * dz;
+            }
+        }
+        let c = self.hyper.constant;
+        for r in v.iter_mut() {
+            *r = c * (-0.5 * *r).exp();
+        }
+        let mean_std = dot8(v, &self.alpha);
+        // v <- L^-1 k*, forward substitution on the rows of L.
+        let mut start = 0;
+        for i in 0..n {
+            let row = &self.l_rows[start..start + i + 1];
+            let s = dot8(&row[..i], &v[..i]);
+            v[i] = (v[i] - s) / row[i];
+            start += i + 1;
+        }
+        let explained = dot8(v, v);
+        // Rounding can push the difference below zero near the data.
+        let var_f = (c - explained).max(0.0);
+        let s = self.target.std;
+        Prediction {
+            mean: self.target.inverse(mean_std),
+            sigma: (var_f + self.hyper.noise_level).sqrt() * s,
+            sigma_f: var_f.sqrt() * s,
+        }
+    }
+
+    /// [`predict_mean`](Self::predict_mean) for each row.
+    pub fn predict_mean_batch<R: AsRef<[f64]>>(&self, rows: &[R]) -> Result<Vec<f64>, GprError> {
+        rows.iter().map(|r| self.predict_mean(r.as_ref())).collect()
+    }
+
+    /// [`predict`](Self::predict) for each row, reusing one buffer.
+    pub fn predict_batch<R: AsRef<[f64]>>(&self, rows: &[R]) -> Result<Vec<Prediction>, GprError> {
+        let mut buf = vec![0.0; self.z.n + self.dim()];
+        let mut out = Vec::with_capacity(rows.len());
+        for (row, r) in rows.iter().enumerate() {
+            let r = r.as_ref();
+            self.check_query(r).map_err(|e| match e {
+                GprError::NonFinite { what, col, .. } => GprError::NonFinite { what, row, col },
+                other => other,
+            })?;
+            out.push(self.predict_checked(r, &mut buf));
+        }
+        Ok(out)
+    }
+
+    /// The model as JSON (training set, scaling, hyperparameters, fit report).
+    pub fn to_json(&self) -> Result<String, GprError> {
+        Ok(serde_json::to_string_pretty(self)?)
+    }
+
+    /// A model from [`to_json`](Self::to_json)'s output; checks consistency
+    /// and rebuilds the caches.
+    pub fn from_json(s: &str) -> Result<GpModel, GprError> {
+        // Through the file form, so consistency errors keep their type
+        // instead of becoming serde messages.
+        let file: GpModelFile = serde_json::from_str(s)?;
+        GpModel::try_from(file)
+    }
+}
+
+/// Training inputs min-max scaled, by feature.
+fn scaled_columns<R: AsRef<[f64]>>(scaler: &MinMaxScaler, x: &[R], d: usize) -> Columns {
+    let mut row = vec![0.0; d];
+    let scaled: Vec<Vec<f64>> = x
+        .iter()
+        .map(|r| {
+            scaler.transform_into(r.as_ref(), &mut row);
+            row.clone()
+        })
+        .collect();
+    Columns::from_rows(&scaled, d)
+}
+
+/// Start 0 (warm start or default), then random starts, all in the bounds.
+fn initial_points(opts: &FitOptions, d: usize, lo: &[f64], hi: &[f64]) -> Vec<Vec<f64>> {
+    let first = opts.warm_start.clone().unwrap_or(Hyperparameters {
+        constant: 1.0,
+        length_scales: vec![0.5; d],
+        noise_level: 0.05,
+    });
+    let (blo, bhi) = opts.start_box.log_bounds(d);
+    // The start box clipped to the bounds; where they do not overlap, the bounds.
+    let (slo, shi): (Vec<f64>, Vec<f64>) = (0..lo.len())
+        .map(|i| {
+            let (a, b) = (blo[i].max(lo[i]), bhi[i].min(hi[i]));
+            if a <= b {
+                (a, b)
+            } else {
+                (lo[i], hi[i])
+            }
+        })
+        .unzip();
+    let mut starts = vec![first
+        .to_log()
+        .iter()
+        .zip(lo.iter().zip(hi))
+        .map(|(t, (l, h))| t.clamp(*l, *h))
+        .collect::<Vec<f64>>()];
+    starts.extend(optimise::random_starts(&slo, &shi, opts.starts - 1, opts.seed));
+    starts
+}
+
+/// The lowest objective, ties to the lower start index.
+fn best_of(results: &[Option<optimise::Minimum>]) -> Option<optimise::Minimum> {
+    let mut best: Option<&optimise::Minimum> = None;
+    for m in results.iter().flatten() {
+        if best.is_none_or(|b| m.f < b.f) {
+            best = Some(m);
+        }
+    }
+    best.cloned()
+}
+
+/// Up to `k` end points with the lowest objectives, skipping any within
+/// `1e-3` (log units, every coordinate) of one already taken.
+fn best_distinct(results: &[Option<optimise::Minimum>], k: usize) -> Vec<Vec<f64>> {
+    let mut order: Vec<&optimise::Minimum> = results.iter().flatten().collect();
+    order.sort_by(|a, b| a.f.total_cmp(&b.f));
+    let mut picked: Vec<Vec<f64>> = Vec::new();
+    for m in order {
+        if picked.len() == k {
+            break;
+        }
+        let dup = picked
+            .iter()
+            .any(|p| p.iter().zip(&m.x).all(|(a, b)| (a - b).abs() < 1e-3));
+        if !dup {
+            picked.push(m.x.clone());
+        }
+    }
+    picked
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::depth::rng::SplitMix64;
+
+    fn noisy_sine(n: usize, noise: f64, seed: u64) -> (Vec<Vec<f64>>, Vec<f64>) {
+        let mut r = SplitMix64::new(seed);
+        let mut x = Vec::new();
+        let mut y = Vec::new();
+        for _ in 0..n {
+            let t = r.next_f64();
+            // Box-Muller from two uniforms.
+            let (u1, u2) = (r.next_f64().max(1e-300), r.next_f64());
+            let e = (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos();
+            x.push(vec![t]);
+            y.push((2.0 * std::f64::consts::PI * t).sin() + noise * e);
+        }
+        (x, y)
+    }
+
+    fn single_thread() -> FitOptions {
+        FitOptions {
+            threads: Some(1),
+            ..FitOptions::default()
+        }
+    }
+
+    #[test]
+    fn lml_gradient_matches_finite_differences() {
+        let (n, d) = (40, 3);
+        let mut r = SplitMix64::new(9);
+        let rows: Vec<Vec<f64>> = (0..n)
+            .map(|_| (0..d).map(|_| r.next_f64()).collect())
+            .collect();
+        let y: Vec<f64> = rows
+            .iter()
+            .map(|x| (3.0 * x[0]).sin() + x[1] * x[1] + 0.1 * (r.next_f64() - 0.5))
+            .collect();
+        let xs = Columns::from_rows(&rows, d);
+        let mut ws = Workspace::new(&xs, &y);
+        for theta in [
+            vec![0.2, -1.0, -0.3, 0.5, -3.0],
+            vec![-0.5, 0.1, -2.0, 1.0, -6.0],
+        ] {
+            ws.lml(&Hyperparameters::from_log(&theta)).unwrap();
+            let mut grad = vec![0.0; d + 2];
+            ws.lml_gradient(&mut grad);
+            for p in 0..d + 2 {
+                let h = 1e-5;
+                let mut tp = theta.clone();
+                tp[p] += h;
+                let mut tm = theta.clone();
+                tm[p] -= h;
+                let fp = ws.lml(&Hyperparameters::from_log(&tp)).unwrap();
+                let fm = ws.lml(&Hyperparameters::from_log(&tm)).unwrap();
+                let fd = (fp - fm) / (2.0 * h);
+                assert!(
+                    (grad[p] - fd).abs() <= 1e-5 * fd.abs().max(1e-2),
+                    "theta {theta:?} p {p}: analytic {} fd {fd}",
+                    grad[p]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn cholesky_ignores_the_upper_triangle() {
+        // The workspace only writes the lower triangle; faer must not read
+        // the other half.
+        let rows: Vec<Vec<f64>> = (0..20).map(|i| vec![i as f64 / 19.0]).collect();
+        let y: Vec<f64> = rows.iter().map(|x| x[0] * x[0]).collect();
+        let xs = Columns::from_rows(&rows, 1);
+        let h = Hyperparameters {
+            constant: 1.0,
+            length_scales: vec![0.3],
+            noise_level: 1e-2,
+        };
+        let mut ws = Workspace::new(&xs, &y);
+        let clean = ws.lml(&h).unwrap();
+        ws.kf.fill(f64::NAN);
+        ws.l.fill(f64::NAN);
+        assert_eq!(ws.lml(&h).unwrap(), clean);
+    }
+
+    #[test]
+    fn recovers_a_sine_to_the_noise_level() {
+        let noise = 0.1;
+        let (x, y) = noisy_sine(120, noise, 1);
+        let m = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        let grid: Vec<Vec<f64>> = (0..200).map(|i| vec![0.02 + 0.96 * i as f64 / 199.0]).collect();
+        let rmse_truth = (grid
+            .iter()
+            .map(|g| {
+                let e = m.predict_mean(g).unwrap() - (2.0 * std::f64::consts::PI * g[0]).sin();
+                e * e
+            })
+            .sum::<f64>()
+            / 200.0)
+            .sqrt();
+        // Against the noiseless function the error is well below the noise.
+        assert!(rmse_truth < 0.5 * noise, "rmse {rmse_truth}");
+        // The fitted noise level is close to the true one (standardised units).
+        let s = m.standardiser().std;
+        let sigma_n = m.hyperparameters().noise_level.sqrt() * s;
+        assert!((sigma_n - noise).abs() < 0.03, "sigma_n {sigma_n}");
+        // Predictive sigma at a training point is about the noise.
+        let p = m.predict(&x[10]).unwrap();
+        assert!((p.sigma - noise).abs() < 0.04, "{p:?}");
+        assert!(p.sigma_f < p.sigma);
+    }
+
+    #[test]
+    fn tiny_noise_interpolates_training_points() {
+        let x: Vec<Vec<f64>> = (0..15).map(|i| vec![i as f64 / 14.0]).collect();
+        let y: Vec<f64> = x.iter().map(|v| (3.0 * v[0]).cos() + v[0]).collect();
+        let opts = FitOptions {
+            bounds: HyperBounds {
+                noise_level: (1e-10, 1e-8),
+                ..HyperBounds::default()
+            },
+            ..single_thread()
+        };
+        let m = GpModel::fit(&x, &y, &opts).unwrap();
+        for (xi, yi) in x.iter().zip(&y) {
+            let p = m.predict(xi).unwrap();
+            assert!((p.mean - yi).abs() < 1e-4, "{} vs {yi}", p.mean);
+            assert!(p.sigma_f < 1e-3, "{p:?}");
+            assert!((m.predict_mean(xi).unwrap() - p.mean).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn sigma_grows_away_from_the_data() {
+        let (x, y) = noisy_sine(60, 0.05, 2);
+        let x: Vec<Vec<f64>> = x.into_iter().map(|v| vec![0.5 * v[0]]).collect();
+        let m = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        let mut last = 0.0;
+        for t in [0.25, 0.6, 0.8, 1.2, 3.0] {
+            let p = m.predict(&[t]).unwrap();
+            assert!(p.sigma_f >= last - 1e-12, "t {t}: {p:?}");
+            last = p.sigma_f;
+        }
+        // Far away: the prior (signal plus noise), and the prior mean.
+        let far = m.predict(&[1e6]).unwrap();
+        let h = m.hyperparameters();
+        let s = m.standardiser();
+        assert!((far.sigma - (h.constant + h.noise_level).sqrt() * s.std).abs() < 1e-9);
+        assert!((far.mean - s.mean).abs() < 1e-9);
+    }
+
+    #[test]
+    fn json_round_trip_predicts_identically() {
+        let (x, y) = noisy_sine(50, 0.1, 3);
+        let m = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        let back = GpModel::from_json(&m.to_json().unwrap()).unwrap();
+        assert_eq!(back, m);
+        for t in [0.0, 0.13, 0.5, 0.77, 1.4] {
+            assert_eq!(back.predict(&[t]).unwrap(), m.predict(&[t]).unwrap());
+            assert_eq!(back.predict_mean(&[t]).unwrap(), m.predict_mean(&[t]).unwrap());
+        }
+    }
+
+    #[test]
+    fn tampered_json_is_rejected() {
+        let (x, y) = noisy_sine(20, 0.1, 4);
+        let m = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        let mut v: serde_json::Value = serde_json::from_str(&m.to_json().unwrap()).unwrap();
+        v["training"]["targets"][0] = serde_json::json!(100.0);
+        assert!(matches!(
+            GpModel::from_json(&v.to_string()),
+            Err(GprError::InvalidModel(_))
+        ));
+        let mut v: serde_json::Value = serde_json::from_str(&m.to_json().unwrap()).unwrap();
+        v["kernel"]["length_scales"] = serde_json::json!([0.1, 0.2]);
+        assert!(matches!(
+            GpModel::from_json(&v.to_string()),
+            Err(GprError::LengthMismatch { .. })
+        ));
+        assert!(matches!(GpModel::from_json("{"), Err(GprError::Json(_))));
+    }
+
+    #[test]
+    fn bad_input_is_a_typed_error() {
+        let x = vec![vec![0.0, 1.0], vec![1.0, 1.0], vec![0.5, 1.0]];
+        let y = vec![0.0, 1.0, 2.0];
+        let o = single_thread();
+        assert!(matches!(
+            GpModel::fit(&x, &y, &o),
+            Err(GprError::ConstantFeature { .. })
+        ));
+        let x = vec![vec![0.0, 1.0], vec![1.0, 2.0], vec![0.5, 3.0]];
+        assert!(matches!(
+            GpModel::fit(&x, &y[..2], &o),
+            Err(GprError::LengthMismatch { .. })
+        ));
+        assert!(matches!(
+            GpModel::fit(&x, &[0.0, f64::NAN, 1.0], &o),
+            Err(GprError::NonFinite { row: 1, .. })
+        ));
+        let xi = vec![vec![0.0, 1.0], vec![1.0, f64::INFINITY], vec![0.5, 3.0]];
+        assert!(matches!(
+            GpModel::fit(&xi, &y, &o),
+            Err(GprError::NonFinite { row: 1, col: 1, .. })
+        ));
+        let ragged = vec![vec![0.0, 1.0], vec![1.0], vec![0.5, 3.0]];
+        assert!(matches!(
+            GpModel::fit(&ragged, &y, &o),
+            Err(GprError::LengthMismatch { .. })
+        ));
+        assert!(matches!(
+            GpModel::fit(&x, &[1.0, 1.0, 1.0], &o),
+            Err(GprError::ConstantTarget)
+        ));
+        let empty: Vec<Vec<f64>> = vec![];
+        assert!(matches!(
+            GpModel::fit(&empty, &[], &o),
+            Err(GprError::Empty { .. })
+        ));
+        let zero = FitOptions {
+            starts: 0,
+            ..o.clone()
+        };
+        assert!(matches!(
+            GpModel::fit(&x, &y, &zero),
+            Err(GprError::InvalidOption(_))
+        ));
+        let m = GpModel::fit(&x, &y, &o).unwrap();
+        assert!(matches!(
+            m.predict(&[0.5]),
+            Err(GprError::LengthMismatch { .. })
+        ));
+        assert!(matches!(
+            m.predict_mean(&[0.5, f64::NAN]),
+            Err(GprError::NonFinite { col: 1, .. })
+        ));
+        assert!(matches!(
+            m.predict_batch(&[[0.5, 1.0], [f64::NAN, 1.0]]),
+            Err(GprError::NonFinite { row: 1, col: 0, .. })
+        ));
+        // Huge but finite queries give the prior, not NaN.
+        let p = m.predict(&[1e308, -1e308]).unwrap();
+        assert!(p.mean.is_finite() && p.sigma.is_finite());
+    }
+
+    #[test]
+    fn screening_finds_the_full_search_optimum() {
+        let (x, y) = noisy_sine(160, 0.1, 5);
+        let full = GpModel::fit(
+            &x,
+            &y,
+            &FitOptions {
+                screen_points: None,
+                ..single_thread()
+            },
+        )
+        .unwrap();
+        let screened = GpModel::fit(
+            &x,
+            &y,
+            &FitOptions {
+                screen_points: Some(40),
+                ..single_thread()
+            },
+        )
+        .unwrap();
+        assert_eq!(screened.fit_report().screen_points, Some(40));
+        let (a, b) = (full.log_marginal_likelihood(), screened.log_marginal_likelihood());
+        assert!(b >= a - 1e-6 * a.abs(), "screened {b} vs full {a}");
+    }
+
+    #[test]
+    fn fit_is_deterministic_and_thread_independent() {
+        let (x, y) = noisy_sine(80, 0.1, 6);
+        let a = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        let b = GpModel::fit(
+            &x,
+            &y,
+            &FitOptions {
+                threads: Some(2),
+                ..FitOptions::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn batch_agrees_with_single_predictions() {
+        let (x, y) = noisy_sine(30, 0.1, 7);
+        let m = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        let q: Vec<[f64; 1]> = (0..7).map(|i| [i as f64 / 6.0]).collect();
+        let batch = m.predict_batch(&q).unwrap();
+        let means = m.predict_mean_batch(&q).unwrap();
+        for ((p, mu), qi) in batch.iter().zip(&means).zip(&q) {
+            assert_eq!(*p, m.predict(qi).unwrap());
+            assert!((p.mean - mu).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn stratified_subset_spans_the_targets() {
+        let y: Vec<f64> = (0..100).map(|i| ((i * 37) % 100) as f64).collect();
+        let idx = stratified_subset(&y, 10);
+        assert_eq!(idx.len(), 10);
+        let mut picked: Vec<f64> = idx.iter().map(|&i| y[i]).collect();
+        picked.sort_by(f64::total_cmp);
+        assert_eq!(picked, vec![5.0, 15.0, 25.0, 35.0, 45.0, 55.0, 65.0, 75.0, 85.0, 95.0]);
+    }
+}

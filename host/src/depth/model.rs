@@ -1,0 +1,523 @@
+//! The depth-model file: one calibrated GP with everything needed to predict
+//! and to audit it, and the pose-keyed set of them (paper 1, "Hybrid Model
+//! with Few-Shot Calibration": the GPR is pose-dependent, so one model is
+//! calibrated per out-of-plane pose and chosen by the pose a classifier
+//! reports).
+//!
+//! Layout of a model file (JSON, keys in this order):
+//!
+//! ```text
+//! { "format": "zfocus-gpr-model", "version": 1,
+//!   "scene": "platform-a" | null, "pose": "tilt-0" | null,
+//!   "target": "z_um",
+//!   "features": ["entropy", "tenengrad"],
+//!   "cross_validation": { "folds", "seed", "rmse", "mae", "fold_rmse": [..],
+//!                         "within_2_sigma" } | null,
+//!   "gp": { "scaling": { "input_min": [..], "input_max": [..],
+//!                        "target_mean", "target_std" },
+//!           "kernel": { "constant", "length_scales": [..], "noise_level" },
+//!           "log_marginal_likelihood",
+//!           "fit": { "starts", "seed", "screen_points", "start_lml": [..],
+//!                    "evaluations", "gradient_evaluations" },
+//!           "training": { "inputs": [[..], ..], "targets": [..] } } }
+//! ```
+//!
+//! A model set is `{ "format": "zfocus-gpr-model-set", "version": 1,
+//! "models": { "<pose>": <model>, .. } }`.
+//!
+//! This module owns names, metadata and the file format; the numbers are
+//! [`super::gp`]'s. It must not read or write files itself.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use super::cv::CvSummary;
+use super::features::{select_columns, FeatureChoice};
+use super::gp::{FitOptions, GpModel, GpModelFile, Prediction};
+use super::GprError;
+
+/// The `format` of a single-model file.
+pub const MODEL_FORMAT: &str = "zfocus-gpr-model";
+/// The `format` of a model-set file.
+pub const MODEL_SET_FORMAT: &str = "zfocus-gpr-model-set";
+/// The file-format version this build reads and writes.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// A calibrated depth model: a GP on named features, with the scene and pose
+/// it was calibrated for and its cross-validated error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "DepthModelFile", into = "DepthModelFile")]
+pub struct DepthModel {
+    scene: Option<String>,
+    pose: Option<String>,
+    target: String,
+    features: Vec<String>,
+    cross_validation: Option<CvSummary>,
+    gp: GpModel,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct DepthModelFile {
+    format: String,
+    version: u32,
+    scene: Option<String>,
+    pose: Option<String>,
+    target: String,
+    features: Vec<String>,
+    cross_validation: Option<CvSummary>,
+    gp: GpModelFile,
+}
+
+impl From<DepthModel> for DepthModelFile {
+    fn from(m: DepthModel) -> Self {
+        Self {
+            format: MODEL_FORMAT.into(),
+            version: FORMAT_VERSION,
+            scene: m.scene,
+            pose: m.pose,
+            target: m.target,
+            features: m.features,
+            cross_validation: m.cross_validation,
+            gp: m.gp.into(),
+        }
+    }
+}
+
+impl TryFrom<DepthModelFile> for DepthModel {
+    type Error = GprError;
+
+    fn try_from(f: DepthModelFile) -> Result<Self, GprError> {
+        check_format(&f.format, f.version, MODEL_FORMAT)?;
+        let mut m = DepthModel::new(f.features, GpModel::try_from(f.gp)?)?;
+        m.scene = f.scene;
+        m.pose = f.pose;
+        m.target = f.target;
+        m.cross_validation = f.cross_validation;
+        Ok(m)
+    }
+}
+
+fn check_format(format: &str, version: u32, want: &str) -> Result<(), GprError> {
+    if format != want {
+        return Err(GprError::InvalidModel(format!(
+            "format is {format:?}, expected {want:?}"
+        )));
+    }
+    if version != FORMAT_VERSION {
+        return Err(GprError::InvalidModel(format!(
+            "format version {version}, this build reads version {FORMAT_VERSION}"
+        )));
+    }
+    Ok(())
+}
+
+impl DepthModel {
+    /// Names a fitted GP's inputs (one distinct name per feature). The target
+    /// is `z_um` until [`with_target`](Self::with_target) says otherwise.
+    pub fn new(features: Vec<String>, gp: GpModel) -> Result<Self, GprError> {
+        if features.len() != gp.dim() {
+            return Err(GprError::LengthMismatch {
+                what: "feature names for the model's inputs",
+                expected: gp.dim(),
+                found: features.len(),
+            });
+        }
+        for (i, f) in features.iter().enumerate() {
+            if features[..i].contains(f) {
+                return Err(GprError::InvalidModel(format!(
+                    "feature {f:?} appears twice"
+                )));
+            }
+        }
+        Ok(Self {
+            scene: None,
+            pose: None,
+            target: "z_um".into(),
+            features,
+            cross_validation: None,
+            gp,
+        })
+    }
+
+    /// Chooses features from `rows` (columns named `names`) by `choice` and
+    /// fits a GP to `z` on them.
+    pub fn fit<R: AsRef<[f64]>>(
+        names: &[String],
+        rows: &[R],
+        z: &[f64],
+        choice: &FeatureChoice,
+        opts: &FitOptions,
+    ) -> Result<Self, GprError> {
+        let idx = choice.choose(names, rows)?;
+        let chosen: Vec<String> = idx.iter().map(|&i| names[i].clone()).collect();
+        let x = select_columns(rows, &idx);
+        let gp = GpModel::fit_named(&x, z, Some(&chosen), opts)?;
+        Self::new(chosen, gp)
+    }
+
+    /// Records the scene the model was calibrated on.
+    pub fn with_scene(mut self, scene: impl Into<String>) -> Self {
+        self.scene = Some(scene.into());
+        self
+    }
+
+    /// Records the pose the model was calibrated for.
+    pub fn with_pose(mut self, pose: impl Into<String>) -> Self {
+        self.pose = Some(pose.into());
+        self
+    }
+
+    /// Names the target and its unit (default `z_um`).
+    pub fn with_target(mut self, target: impl Into<String>) -> Self {
+        self.target = target.into();
+        self
+    }
+
+    /// Records a cross-validation of this model's fit.
+    pub fn with_cross_validation(mut self, cv: CvSummary) -> Self {
+        self.cross_validation = Some(cv);
+        self
+    }
+
+    /// The scene calibrated on, if recorded.
+    pub fn scene(&self) -> Option<&str> {
+        self.scene.as_deref()
+    }
+
+    /// The pose calibrated for, if recorded.
+    pub fn pose(&self) -> Option<&str> {
+        self.pose.as_deref()
+    }
+
+    /// Name and unit of the target.
+    pub fn target(&self) -> &str {
+        &self.target
+    }
+
+    /// The input features, in the model's order.
+    pub fn features(&self) -> &[String] {
+        &self.features
+    }
+
+    /// The cross-validation, if recorded.
+    pub fn cross_validation(&self) -> Option<&CvSummary> {
+        self.cross_validation.as_ref()
+    }
+
+    /// The GP.
+    pub fn gp(&self) -> &GpModel {
+        &self.gp
+    }
+
+    /// Checks that `names` are exactly the model's features, in order.
+    pub fn check_features<S: AsRef<str>>(&self, names: &[S]) -> Result<(), GprError> {
+        let same = names.len() == self.features.len()
+            && names.iter().zip(&self.features).all(|(a, b)| a.as_ref() == b);
+        if same {
+            Ok(())
+        } else {
+            Err(self.mismatch(names))
+        }
+    }
+
+    /// Where each of the model's features sits among `available`; a missing
+    /// one is a [`GprError::FeatureMismatch`].
+    pub fn feature_indices<S: AsRef<str>>(&self, available: &[S]) -> Result<Vec<usize>, GprError> {
+        self.features
+            .iter()
+            .map(|f| {
+                available
+                    .iter()
+                    .position(|a| a.as_ref() == f)
+                    .ok_or_else(|| self.mismatch(available))
+            })
+            .collect()
+    }
+
+    fn mismatch<S: AsRef<str>>(&self, names: &[S]) -> GprError {
+        GprError::FeatureMismatch {
+            expected: self.features.clone(),
+            found: names.iter().map(|s| s.as_ref().to_string()).collect(),
+        }
+    }
+
+    /// Prediction for features in the model's order.
+    pub fn predict(&self, x: &[f64]) -> Result<Prediction, GprError> {
+        self.gp.predict(x)
+    }
+
+    /// Predictive mean for features in the model's order.
+    pub fn predict_mean(&self, x: &[f64]) -> Result<f64, GprError> {
+        self.gp.predict_mean(x)
+    }
+
+    /// Prediction from a full measurement vector, taking the model's features
+    /// at `idx` (from [`feature_indices`](Self::feature_indices)).
+    pub fn predict_indexed(&self, idx: &[usize], all: &[f64]) -> Result<Prediction, GprError> {
+        if idx.len() != self.features.len() {
+            return Err(GprError::LengthMismatch {
+                what: "feature indices for the model's inputs",
+                expected: self.features.len(),
+                found: idx.len(),
+            });
+        }
+        let mut x = Vec::with_capacity(idx.len());
+        for &i in idx {
+            let v = all.get(i).ok_or(GprError::LengthMismatch {
+                what: "measurements for the feature indices",
+                expected: i + 1,
+                found: all.len(),
+            })?;
+            x.push(*v);
+        }
+        self.gp.predict(&x)
+    }
+
+    /// The model file as JSON.
+    pub fn to_json(&self) -> Result<String, GprError> {
+        Ok(serde_json::to_string_pretty(self)?)
+    }
+
+    /// A model from its JSON file; checks format, version and consistency.
+    pub fn from_json(s: &str) -> Result<Self, GprError> {
+        // Through the file form, so consistency errors keep their type.
+        let file: DepthModelFile = serde_json::from_str(s)?;
+        DepthModel::try_from(file)
+    }
+}
+
+/// Depth models keyed by pose: the GP is pose-dependent, so each out-of-plane
+/// pose gets its own few-shot calibration, and the pose a classifier reports
+/// chooses the model.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "ModelSetFile", into = "ModelSetFile")]
+pub struct ModelSet {
+    models: BTreeMap<String, DepthModel>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct ModelSetFile {
+    format: String,
+    version: u32,
+    models: BTreeMap<String, DepthModelFile>,
+}
+
+impl From<ModelSet> for ModelSetFile {
+    fn from(s: ModelSet) -> Self {
+        Self {
+            format: MODEL_SET_FORMAT.into(),
+            version: FORMAT_VERSION,
+            models: s
+                .models
+                .into_iter()
+                .map(|(k, m)| (k, m.into()))
+                .collect(),
+        }
+    }
+}
+
+impl TryFrom<ModelSetFile> for ModelSet {
+    type Error = GprError;
+
+    fn try_from(f: ModelSetFile) -> Result<Self, GprError> {
+        check_format(&f.format, f.version, MODEL_SET_FORMAT)?;
+        let mut set = ModelSet::new();
+        for (pose, model) in f.models {
+            set.insert(pose, DepthModel::try_from(model)?)?;
+        }
+        Ok(set)
+    }
+}
+
+impl ModelSet {
+    /// An empty set.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds (or replaces) the model for `pose`. A model that records another
+    /// pose is an error; one that records none is labelled with `pose`.
+    pub fn insert(&mut self, pose: impl Into<String>, model: DepthModel) -> Result<(), GprError> {
+        let pose = pose.into();
+        if let Some(p) = model.pose() {
+            if p != pose {
+                return Err(GprError::InvalidModel(format!(
+                    "model calibrated for pose {p:?} filed under pose {pose:?}"
+                )));
+            }
+        }
+        let model = model.with_pose(pose.clone());
+        self.models.insert(pose, model);
+        Ok(())
+    }
+
+    /// The model for `pose`.
+    pub fn get(&self, pose: &str) -> Result<&DepthModel, GprError> {
+        self.models.get(pose).ok_or_else(|| GprError::UnknownPose {
+            pose: pose.to_string(),
+            available: self.models.keys().cloned().collect(),
+        })
+    }
+
+    /// Poses with a model, in sorted order.
+    pub fn poses(&self) -> impl Iterator<Item = &str> {
+        self.models.keys().map(String::as_str)
+    }
+
+    /// Number of models.
+    pub fn len(&self) -> usize {
+        self.models.len()
+    }
+
+    /// True when the set holds no model.
+    pub fn is_empty(&self) -> bool {
+        self.models.is_empty()
+    }
+
+    /// Prediction with the model of `pose`.
+    pub fn predict(&self, pose: &str, x: &[f64]) -> Result<Prediction, GprError> {
+        self.get(pose)?.predict(x)
+    }
+
+    /// The set as JSON.
+    pub fn to_json(&self) -> Result<String, GprError> {
+        Ok(serde_json::to_string_pretty(self)?)
+    }
+
+    /// A set from its JSON file.
+    pub fn from_json(s: &str) -> Result<Self, GprError> {
+        let file: ModelSetFile = serde_json::from_str(s)?;
+        ModelSet::try_from(file)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::depth::cv::cross_validate;
+
+    fn names(v: &[&str]) -> Vec<String> {
+        v.iter().map(|s| s.to_string()).collect()
+    }
+
+    /// Three synthetic focus measures over z in [-3, 3] um; the middle one is
+    /// nearly flat, so the paper's rule leaves it out.
+    fn sweep(offset_um: f64) -> (Vec<String>, Vec<Vec<f64>>, Vec<f64>) {
+        let z: Vec<f64> = (0..40).map(|i| -3.0 + 6.0 * i as f64 / 39.0).collect();
+        let rows = z
+            .iter()
+            .map(|&z| {
+                let u = z - offset_um;
+                vec![
+                    (-u * u / 4.0).exp(),
+                    1.0 + 0.01 * (u / 3.0).tanh() + if u > 2.9 { 0.5 } else { 0.0 },
+                    0.5 + 0.4 * (u / 2.0).tanh(),
+                ]
+            })
+            .collect();
+        (names(&["laplacian_variance", "entropy", "tenengrad"]), rows, z)
+    }
+
+    fn opts() -> FitOptions {
+        FitOptions {
+            threads: Some(1),
+            ..FitOptions::default()
+        }
+    }
+
+    #[test]
+    fn fit_names_and_round_trips() {
+        let (n, rows, z) = sweep(0.0);
+        let m = DepthModel::fit(&n, &rows, &z, &FeatureChoice::All, &opts()).unwrap();
+        let cv = cross_validate(&select_columns(&rows, &[0, 1, 2]), &z, 4, 1, &opts()).unwrap();
+        let m = m
+            .with_scene("platform-a")
+            .with_cross_validation(CvSummary::from(&cv));
+        let json = m.to_json().unwrap();
+        let back = DepthModel::from_json(&json).unwrap();
+        assert_eq!(back, m);
+        assert_eq!(back.scene(), Some("platform-a"));
+        assert_eq!(back.features(), &n[..]);
+        let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+        let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        assert_eq!(
+            keys,
+            ["format", "version", "scene", "pose", "target", "features", "cross_validation", "gp"]
+        );
+        assert_eq!(v["format"], MODEL_FORMAT);
+        for x in &rows[..5] {
+            assert_eq!(back.predict(x).unwrap(), m.predict(x).unwrap());
+        }
+    }
+
+    #[test]
+    fn paper_rule_and_feature_checks() {
+        let (n, rows, z) = sweep(0.0);
+        let m = DepthModel::fit(&n, &rows, &z, &FeatureChoice::default(), &opts()).unwrap();
+        assert_eq!(m.features(), &names(&["laplacian_variance", "tenengrad"])[..]);
+        assert!(m.check_features(&["laplacian_variance", "tenengrad"]).is_ok());
+        assert!(matches!(
+            m.check_features(&["tenengrad", "laplacian_variance"]),
+            Err(GprError::FeatureMismatch { .. })
+        ));
+        let idx = m.feature_indices(&n).unwrap();
+        assert_eq!(idx, vec![0, 2]);
+        let p = m.predict_indexed(&idx, &rows[7]).unwrap();
+        assert_eq!(p, m.predict(&[rows[7][0], rows[7][2]]).unwrap());
+        assert!((p.mean - z[7]).abs() < 0.05, "{p:?} vs {}", z[7]);
+        assert!(matches!(
+            m.feature_indices(&["entropy", "tenengrad"]),
+            Err(GprError::FeatureMismatch { .. })
+        ));
+        assert!(m.predict_indexed(&[0, 9], &rows[7]).is_err());
+        assert!(m.predict(&rows[7]).is_err());
+    }
+
+    #[test]
+    fn bad_files_are_typed_errors() {
+        let (n, rows, z) = sweep(0.0);
+        let m = DepthModel::fit(&n, &rows, &z, &FeatureChoice::All, &opts()).unwrap();
+        let mut v: serde_json::Value = serde_json::from_str(&m.to_json().unwrap()).unwrap();
+        v["version"] = serde_json::json!(99);
+        assert!(matches!(
+            DepthModel::from_json(&v.to_string()),
+            Err(GprError::InvalidModel(_))
+        ));
+        // Through serde directly the same error arrives as a message.
+        assert!(serde_json::from_value::<DepthModel>(v).is_err());
+        let mut v: serde_json::Value = serde_json::from_str(&m.to_json().unwrap()).unwrap();
+        v["features"] = serde_json::json!(["a", "b"]);
+        assert!(matches!(
+            DepthModel::from_json(&v.to_string()),
+            Err(GprError::LengthMismatch { .. })
+        ));
+        assert!(matches!(DepthModel::from_json("[]"), Err(GprError::Json(_))));
+        assert!(DepthModel::new(names(&["a", "a", "b"]), m.gp().clone()).is_err());
+    }
+
+    #[test]
+    fn model_set_chooses_by_pose() {
+        let mut set = ModelSet::new();
+        for (pose, off) in [("flat", 0.0), ("tilt-30", 0.7)] {
+            let (n, rows, z) = sweep(off);
+            let m = DepthModel::fit(&n, &rows, &z, &FeatureChoice::All, &opts()).unwrap();
+            set.insert(pose, m).unwrap();
+        }
+        assert_eq!(set.poses().collect::<Vec<_>>(), ["flat", "tilt-30"]);
+        assert_eq!(set.get("tilt-30").unwrap().pose(), Some("tilt-30"));
+        // The same measurements mean different depths in different poses.
+        let (_, rows, _) = sweep(0.0);
+        let a = set.predict("flat", &rows[20]).unwrap().mean;
+        let b = set.predict("tilt-30", &rows[20]).unwrap().mean;
+        assert!((b - a - 0.7).abs() < 0.1, "{a} {b}");
+        assert!(matches!(
+            set.get("upside-down"),
+            Err(GprError::UnknownPose { .. })
+        ));
+        let back = ModelSet::from_json(&set.to_json().unwrap()).unwrap();
+        assert_eq!(back, set);
+        let flat = set.get("flat").unwrap().clone();
+        assert!(set.insert("other", flat).is_err());
+    }
+}
