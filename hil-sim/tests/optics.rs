@@ -4,19 +4,19 @@
 //! to a fraction of a second of rendering; the numbers each asserts are in its comment.
 
 use zfocus_hil_sim::camera::{
-    BitDepth, Body, Camera, CameraConfig, CustomScene, Material, Part, PipetteParams, Pose,
-    Scene, SceneRenderer, Shape, Slicing,
+    BitDepth, Body, Camera, CameraConfig, CustomScene, Material, Part, PipetteParams, Pose, Scene,
+    SceneRenderer, Shape, Slicing,
 };
 
 /// A 128 x 128 camera at 0.1 um per pixel (12.8 um field) in water.
-fn small_camera(na: f64, condenser_na: f64, ring: usize) -> Camera {
+fn small_camera(na: f64, condenser_na: f64, points: usize) -> Camera {
     let mut c = CameraConfig::oil_100x();
     c.width_px = 128;
     c.height_px = 128;
     c.pixel_um = 10.0;
     c.na = na;
     c.condenser_na = condenser_na;
-    c.source_ring_points = ring;
+    c.source_points = points;
     Camera::new(c).expect("valid test camera")
 }
 
@@ -27,8 +27,9 @@ fn thin_slicing() -> Slicing {
     }
 }
 
-/// A weak, smooth phase bump: photoresist, 0.05 um high (0.11 rad), sigma 1 um.
-fn phase_bump() -> Scene {
+/// A weak, smooth phase bump of photoresist with sigma 1 um, `height_um` high (0.05 um
+/// is 0.11 rad).
+fn phase_bump(height_um: f64) -> Scene {
     Scene::Custom(CustomScene {
         body: Body {
             material: Material {
@@ -37,7 +38,7 @@ fn phase_bump() -> Scene {
             },
             parts: vec![Part::at(
                 Shape::GaussianBump {
-                    height_um: 0.05,
+                    height_um,
                     sigma_um: 1.0,
                 },
                 [0.0; 3],
@@ -96,7 +97,9 @@ fn spot_radius_um(img: &[f32], w: usize, h: usize, dx: f64) -> f64 {
     for y in 0..h {
         for x in 0..w {
             let d = f64::from((img[y * w + x] - 1.0).abs());
-            let r = ((x as f64 - (w / 2) as f64).powi(2) + (y as f64 - (h / 2) as f64).powi(2)).sqrt() * dx;
+            let r = ((x as f64 - (w / 2) as f64).powi(2) + (y as f64 - (h / 2) as f64).powi(2))
+                .sqrt()
+                * dx;
             by_r.push((r, d));
         }
     }
@@ -146,9 +149,12 @@ fn window(img: &[f64], w: usize, x0: usize, y0: usize, side: usize) -> Vec<f64> 
 
 #[test]
 fn an_in_focus_phase_object_is_invisible_with_an_unlimited_pupil() {
-    // NA = n_medium: the pupil passes every propagating wave.
-    let cam = small_camera(1.33, 0.5, 6);
-    let mut r = SceneRenderer::new(phase_bump(), &cam).unwrap();
+    // NA = n_medium: the pupil passes every propagating wave. The bump is 0.01 um high
+    // (0.022 rad), thin against the 0.25 um screen spacing: the 2% of its phase that the
+    // hat puts on the screen above the reference plane (it is not infinitely thin)
+    // leaves a residual contrast of about (dz / k) 4 phi h / (2 dz sigma^2) = 3e-5.
+    let cam = small_camera(1.33, 0.5, 12);
+    let mut r = SceneRenderer::new(phase_bump(0.01), &cam).unwrap();
     let img = r.intensity(0.0, None).unwrap();
     let contrast = img.iter().map(|v| (v - 1.0).abs()).fold(0.0f32, f32::max);
     println!("in-focus phase bump: max |I - 1| = {contrast:e}");
@@ -156,13 +162,14 @@ fn an_in_focus_phase_object_is_invisible_with_an_unlimited_pupil() {
     // Out of focus the same object is plainly visible.
     let img = r.intensity(1.0, None).unwrap();
     let contrast = img.iter().map(|v| (v - 1.0).abs()).fold(0.0f32, f32::max);
-    assert!(contrast > 1e-2, "defocused contrast {contrast}");
+    println!("the same bump 1 um out of focus: max |I - 1| = {contrast:e}");
+    assert!(contrast > 2e-3, "defocused contrast {contrast}");
 }
 
 #[test]
 fn a_weak_phase_object_reverses_contrast_through_focus() {
-    let cam = small_camera(1.3, 0.5, 6);
-    let mut r = SceneRenderer::new(phase_bump(), &cam).unwrap();
+    let cam = small_camera(1.3, 0.5, 12);
+    let mut r = SceneRenderer::new(phase_bump(0.05), &cam).unwrap();
     for d in [0.25, 0.5, 1.0] {
         let above = {
             let img = r.intensity(d, None).unwrap();
@@ -186,7 +193,7 @@ fn blur_grows_with_defocus_and_with_na() {
     // |d| tan(asin(NA / n)) takes over; within it the spot barely changes.
     let dx = 0.1;
     let mut by_d = Vec::new();
-    let cam = small_camera(0.7, 0.3, 6);
+    let cam = small_camera(0.7, 0.3, 12);
     let mut r = SceneRenderer::new(absorbing_dot(), &cam).unwrap();
     let ds = [0.0, 2.0, 3.0, 4.0, 5.0];
     for d in ds {
@@ -195,13 +202,21 @@ fn blur_grows_with_defocus_and_with_na() {
         by_d.push((plus, minus));
     }
     println!("NA 0.7, |d| = {ds:?} um: half-change radius (+d, -d) {by_d:.3?} um");
-    assert!(by_d.windows(2).all(|p| p[1].0 > p[0].0 && p[1].1 > p[0].1), "{by_d:?}");
+    assert!(
+        by_d.windows(2).all(|p| p[1].0 > p[0].0 && p[1].1 > p[0].1),
+        "{by_d:?}"
+    );
     let mut by_na = Vec::new();
     let nas = [0.4, 0.7, 1.0, 1.3];
     for na in nas {
-        let cam = small_camera(na, 0.3, 6);
+        let cam = small_camera(na, 0.3, 12);
         let mut r = SceneRenderer::new(absorbing_dot(), &cam).unwrap();
-        by_na.push(spot_radius_um(r.intensity(3.0, None).unwrap(), 128, 128, dx));
+        by_na.push(spot_radius_um(
+            r.intensity(3.0, None).unwrap(),
+            128,
+            128,
+            dx,
+        ));
     }
     println!("d = 3 um, NA = {nas:?}: half-change radius {by_na:.3?} um");
     assert!(by_na.windows(2).all(|p| p[1] > p[0]), "{by_na:?}");
@@ -231,7 +246,10 @@ fn frames_are_deterministic_and_honour_the_bit_depth() {
         assert_ne!(fa.pixels, fc.pixels, "another seed, other noise");
         assert_eq!(fa.bit_depth, bits.bits());
         assert!(fa.pixels.iter().all(|&p| p <= bits.max_value()));
-        assert!(fa.pixels.contains(&bits.max_value()), "overexposed pixels clip");
+        assert!(
+            fa.pixels.contains(&bits.max_value()),
+            "overexposed pixels clip"
+        );
     }
 }
 
@@ -254,8 +272,11 @@ fn one_and_two_threads_give_the_same_bytes() {
     assert_eq!(f1, f2);
 }
 
-/// The tilted pipette on a 256 x 256 crop of the 4x camera (416 um field): tip 120 um
-/// left of centre, so 328 um of body rises to the right edge (230 um in z at 35 deg).
+/// The tilted pipette (default geometry: 35 degrees, 2.5 degree taper, ~1 um opening)
+/// on a 256 x 256 crop of the 4x camera (416 um field), tip 120 um left of centre, so
+/// 328 um of body rises to the right edge (230 um above the tip at the edge). Returns
+/// the tip defocus of each frame and, per frame, `[tip-window tenengrad, whole-image
+/// gray variance, whole-image tenengrad]` on the 8-bit frames.
 fn pipette_sweep() -> (Vec<f64>, Vec<[f64; 3]>) {
     let mut c = CameraConfig::air_4x();
     c.width_px = 256;
@@ -267,12 +288,13 @@ fn pipette_sweep() -> (Vec<f64>, Vec<[f64; 3]>) {
     };
     let mut r = SceneRenderer::new(Scene::Pipette(params), &cam).unwrap();
     let (w, h) = (256, 256);
-    // Tip at column 128 - 120 / 1.625 = 54, row 128; a 24 x 24 px (39 um) window.
-    let (tx, ty, side) = (54 - 12, 128 - 12, 24);
+    // Tip at column 128 - 120 / 1.625 = 54, row 128: a 24 x 24 px (39 um) window from
+    // 13 um before the tip to 26 um along the body.
+    let (tx, ty, side) = (54 - 8, 128 - 12, 24);
     let mut ds = Vec::new();
     let mut measures = Vec::new();
-    for k in -40..=30 {
-        let d = 5.0 * k as f64;
+    for k in -20..=15 {
+        let d = 10.0 * k as f64;
         let frame = r.render(d, None, 7).unwrap();
         let img: Vec<f64> = frame.pixels.iter().map(|&p| f64::from(p)).collect();
         let win = window(&img, w, tx, ty, side);
@@ -288,44 +310,41 @@ fn pipette_sweep() -> (Vec<f64>, Vec<[f64; 3]>) {
 
 #[test]
 fn the_tilted_pipette_tip_is_sharp_only_at_its_own_focus() {
+    // Paper 2, Fig. 4: the classical measures peak where the wide body is in focus
+    // (60-90 um off in the paper), not the tip. Here the body rises 230 um within the
+    // field, so they peak further off; the tip window peaks at the tip's own focus.
+    let dof = CameraConfig::air_4x().depth_of_field_um(); // 59.9 um
     let (ds, m) = pipette_sweep();
+    println!("tip defocus | tip-window tenengrad | image gray variance | image tenengrad");
     for (d, v) in ds.iter().zip(&m) {
-        println!("tip defocus {d:+6.1} um: tip-window tenengrad {:10.2}  gray variance {:9.2}  tenengrad {:9.2}", v[0], v[1], v[2]);
+        println!("{d:+7.1} um | {:10.1} | {:8.2} | {:8.1}", v[0], v[1], v[2]);
     }
-    let argmax = |i: usize| {
-        let k = (0..m.len()).max_by(|&a, &b| m[a][i].total_cmp(&m[b][i])).unwrap();
-        ds[k]
+    let peak = |i: usize| {
+        let k = (0..m.len())
+            .max_by(|&a, &b| m[a][i].total_cmp(&m[b][i]))
+            .unwrap();
+        (ds[k], m[k][i])
     };
-    let (tip, var, ten) = (argmax(0), argmax(1), argmax(2));
-    println!("peaks: tip window {tip} um, gray variance {var} um, tenengrad {ten} um");
-    panic!("exploring");
-}
-
-#[test]
-#[ignore]
-fn dump_frames_tmp() {
-    use std::io::Write;
-    let _ = std::fs::create_dir_all("/tmp/camdump");
-    let mut jobs: Vec<(&str, Vec<f64>, Option<Pose>)> = vec![
-        ("platform-a", vec![-8.0, -3.0, -1.0, 0.0, 1.0], None),
-        ("platform-b", vec![-5.0, -1.5, 0.0, 1.0], None),
-        ("robot-a", vec![-1.0, 0.0, 1.0], Some(Pose { pitch_deg: 20.0, roll_deg: 0.0, yaw_deg: 15.0 })),
-        ("robot-b", vec![-1.0, 0.0, 1.0], None),
-        ("pipette", vec![-120.0, -60.0, 0.0, 60.0], None),
-    ];
-    for (name, ds, pose) in jobs.drain(..) {
-        let scene = Scene::by_name(name).unwrap();
-        let cam = Camera::new(scene.camera_config()).unwrap();
-        let t = std::time::Instant::now();
-        let mut r = SceneRenderer::new(scene, &cam).unwrap();
-        println!("{name}: precompute {:?}", t.elapsed());
-        for d in ds {
-            let f = r.render(d, pose, 1).unwrap();
-            let path = format!("/tmp/camdump/{name}_{d}.pgm");
-            let mut file = std::fs::File::create(&path).unwrap();
-            write!(file, "P5\n{} {}\n255\n", f.width, f.height).unwrap();
-            let bytes: Vec<u8> = f.pixels.iter().map(|&p| p as u8).collect();
-            file.write_all(&bytes).unwrap();
-        }
+    let (tip_d, tip_max) = peak(0);
+    let (var_d, _) = peak(1);
+    let (ten_d, _) = peak(2);
+    println!("peaks: tip window {tip_d} um, gray variance {var_d} um, tenengrad {ten_d} um (DOF {dof:.1} um)");
+    assert!(tip_d.abs() <= dof, "the tip window peaks at {tip_d} um");
+    // Sharp only there: more than 2 DOF away the window keeps under 60% of its peak.
+    let far = ds
+        .iter()
+        .zip(&m)
+        .filter(|(d, _)| d.abs() > 2.0 * dof)
+        .map(|(_, v)| v[0])
+        .fold(0.0, f64::max);
+    println!(
+        "tip window beyond 2 DOF: at most {:.0}% of its peak",
+        100.0 * far / tip_max
+    );
+    assert!(far < 0.6 * tip_max, "{far} vs {tip_max}");
+    // The classical whole-image measures peak with the focal plane above the tip, on
+    // the body, more than 2 DOF away from the tip's focus.
+    for (name, d) in [("gray variance", var_d), ("tenengrad", ten_d)] {
+        assert!(d < -2.0 * dof, "{name} peaks at {d} um");
     }
 }

@@ -73,9 +73,10 @@ pub struct CameraConfig {
     pub wavelength_um: f64,
     /// Condenser (illumination) numerical aperture; `<= na` (brightfield).
     pub condenser_na: f64,
-    /// Source points on the ring of the Köhler source model (the centre point is always
-    /// there): 0 (coherent), 4 or 6 are typical, at most 12.
-    pub source_ring_points: usize,
+    /// Source points sampling the condenser aperture (Köhler, Vogel spiral), 1..=64;
+    /// 1 is coherent illumination. About a dozen keep strongly defocused images free of
+    /// the copies a sparse source prints (see the renderer's illumination notes).
+    pub source_points: usize,
     /// Full-well capacity, electrons; the ADC maps it to the largest pixel value.
     pub full_well_e: f64,
     /// Exposure: mean unobstructed background at the centre of the frame, as a fraction
@@ -95,7 +96,7 @@ pub struct CameraConfig {
 impl CameraConfig {
     /// Paper 1's set-up: a 100x / NA 1.3 oil objective (Nikon Ti), water medium,
     /// 6.5 um camera pixels (65 nm at the sample), 256 x 256 ROI, condenser NA 0.5,
-    /// 1 + 6 source points, 8-bit.
+    /// 12 source points, 8-bit.
     pub fn oil_100x() -> Self {
         Self {
             width_px: 256,
@@ -107,7 +108,7 @@ impl CameraConfig {
             medium_index: 1.33,
             wavelength_um: 0.55,
             condenser_na: 0.5,
-            source_ring_points: 6,
+            source_points: 12,
             full_well_e: 10_000.0,
             exposure: 0.6,
             read_noise_e: 6.0,
@@ -119,7 +120,7 @@ impl CameraConfig {
 
     /// Paper 2's set-up: a 4x / NA 0.13 air objective (Nikon Ti2), the pipette in
     /// water, 6.5 um pixels (1.625 um at the sample), 800 x 800 frame, condenser NA 0.1,
-    /// 1 + 4 source points, 8-bit.
+    /// 12 source points, 8-bit.
     pub fn air_4x() -> Self {
         Self {
             width_px: 800,
@@ -131,7 +132,7 @@ impl CameraConfig {
             medium_index: 1.33,
             wavelength_um: 0.55,
             condenser_na: 0.1,
-            source_ring_points: 4,
+            source_points: 12,
             full_well_e: 10_000.0,
             exposure: 0.6,
             read_noise_e: 6.0,
@@ -162,7 +163,11 @@ impl CameraConfig {
         check_size("camera.height_px", self.height_px)?;
         positive("camera.pixel_um", self.pixel_um, "a finite length > 0 um")?;
         positive("camera.magnification", self.magnification, "finite and > 0")?;
-        positive("camera.wavelength_um", self.wavelength_um, "a finite length > 0 um")?;
+        positive(
+            "camera.wavelength_um",
+            self.wavelength_um,
+            "a finite length > 0 um",
+        )?;
         in_range(
             "camera.immersion_index",
             self.immersion_index,
@@ -194,11 +199,11 @@ impl CameraConfig {
                 expected: "in [0, na] (a larger condenser NA is dark field)",
             });
         }
-        if self.source_ring_points > 12 {
+        if !(1..=64).contains(&self.source_points) {
             return Err(CameraError::InvalidParameter {
-                name: "camera.source_ring_points",
-                value: self.source_ring_points as f64,
-                expected: "at most 12",
+                name: "camera.source_points",
+                value: self.source_points as f64,
+                expected: "in 1..=64",
             });
         }
         positive("camera.full_well_e", self.full_well_e, "finite and > 0")?;
@@ -316,6 +321,9 @@ mod tests {
         let mut c = CameraConfig::air_4x();
         c.exposure = f64::NAN;
         assert!(c.validate().is_err());
-        assert_eq!(BitDepth::from_bits(10), Err(CameraError::UnsupportedBitDepth(10)));
+        assert_eq!(
+            BitDepth::from_bits(10),
+            Err(CameraError::UnsupportedBitDepth(10))
+        );
     }
 }

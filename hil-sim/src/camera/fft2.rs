@@ -48,16 +48,33 @@ impl Fft2 {
     }
 
     /// In-place forward 2-D transform; `tmp` holds one frame.
-    pub(crate) fn forward(&self, data: &mut [Complex32], tmp: &mut [Complex32], scratch: &mut [Complex32]) {
+    pub(crate) fn forward(
+        &self,
+        data: &mut [Complex32],
+        tmp: &mut [Complex32],
+        scratch: &mut [Complex32],
+    ) {
         self.full(data, tmp, scratch, true);
     }
 
     /// In-place inverse 2-D transform (unnormalised); `tmp` holds one frame.
-    pub(crate) fn inverse(&self, data: &mut [Complex32], tmp: &mut [Complex32], scratch: &mut [Complex32]) {
+    #[cfg(test)]
+    pub(crate) fn inverse(
+        &self,
+        data: &mut [Complex32],
+        tmp: &mut [Complex32],
+        scratch: &mut [Complex32],
+    ) {
         self.full(data, tmp, scratch, false);
     }
 
-    fn full(&self, data: &mut [Complex32], tmp: &mut [Complex32], scratch: &mut [Complex32], forward: bool) {
+    fn full(
+        &self,
+        data: &mut [Complex32],
+        tmp: &mut [Complex32],
+        scratch: &mut [Complex32],
+        forward: bool,
+    ) {
         let (row, col) = if forward {
             (&self.row_forward, &self.col_forward)
         } else {
@@ -189,7 +206,9 @@ mod tests {
         let mut data: Vec<Complex32> = (0..w * h)
             .map(|i| {
                 let (x, y) = ((i % w) as f32, (i / w) as f32);
-                let ph = 2.0 * std::f32::consts::PI * (p as f32 * x / w as f32 + q as f32 * y / h as f32);
+                let ph = 2.0
+                    * std::f32::consts::PI
+                    * (p as f32 * x / w as f32 + q as f32 * y / h as f32);
                 Complex32::from_polar(1.0, ph)
             })
             .collect();

@@ -189,7 +189,10 @@ impl Shape {
             Shape::Cuboid { size_um } => {
                 let mut iv = (f64::NEG_INFINITY, f64::INFINITY);
                 for a in 0..3 {
-                    iv = intersect(iv, slab_param(o[a], d[a], -0.5 * size_um[a], 0.5 * size_um[a]));
+                    iv = intersect(
+                        iv,
+                        slab_param(o[a], d[a], -0.5 * size_um[a], 0.5 * size_um[a]),
+                    );
                 }
                 push(out, iv);
             }
@@ -259,8 +262,8 @@ impl Shape {
                     let mut run: Option<f64> = None;
                     for i in 0..=N {
                         let t = lo + (i as f64 + 0.5) * step;
-                        let inside = i < N
-                            && contains([o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]]);
+                        let inside =
+                            i < N && contains([o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]]);
                         match (inside, run) {
                             (true, None) => run = Some(t - 0.5 * step),
                             (false, Some(a)) => {
@@ -394,14 +397,22 @@ fn cone_inside(o: [f64; 3], d: [f64; 3], r0: f64, k: f64) -> Vec<(f64, f64)> {
     if a.abs() < 1e-12 {
         // Linear: b t + c <= 0.
         if b.abs() < 1e-12 {
-            return if c <= 0.0 { vec![(-INF, INF)] } else { Vec::new() };
+            return if c <= 0.0 {
+                vec![(-INF, INF)]
+            } else {
+                Vec::new()
+            };
         }
         let t = -c / b;
         return vec![if b > 0.0 { (-INF, t) } else { (t, INF) }];
     }
     let disc = b * b - 4.0 * a * c;
     if disc < 0.0 {
-        return if a > 0.0 { Vec::new() } else { vec![(-INF, INF)] };
+        return if a > 0.0 {
+            Vec::new()
+        } else {
+            vec![(-INF, INF)]
+        };
     }
     let r = disc.sqrt();
     let (t1, t2) = {
@@ -478,10 +489,19 @@ impl Part {
         // Line w = (x, y, t): in local coordinates o + t d, and t is world z.
         let o = apply_transposed(
             &self.rotation,
-            [x - self.offset_um[0], y - self.offset_um[1], -self.offset_um[2]],
+            [
+                x - self.offset_um[0],
+                y - self.offset_um[1],
+                -self.offset_um[2],
+            ],
         );
-        let d = [self.rotation[2][0], self.rotation[2][1], self.rotation[2][2]];
-        self.shape.chord(o, d, out, || self.z_range(), |p| self.shape.contains(p));
+        let d = [
+            self.rotation[2][0],
+            self.rotation[2][1],
+            self.rotation[2][2],
+        ];
+        self.shape
+            .chord(o, d, out, || self.z_range(), |p| self.shape.contains(p));
     }
 
     /// World bounds `[x_min, x_max, y_min, y_max]` of the part's points with
@@ -489,7 +509,12 @@ impl Part {
     pub(crate) fn slab_bounds(&self, z0: f64, z1: f64) -> Option<[f64; 4]> {
         let mut out: Option<[f64; 4]> = None;
         for (lo, hi) in self.shape.local_boxes() {
-            let mut b = [f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY];
+            let mut b = [
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            ];
             let (mut zmin, mut zmax) = (f64::INFINITY, f64::NEG_INFINITY);
             for corner in 0..8 {
                 let c = [
@@ -503,7 +528,12 @@ impl Part {
                     w[1] + self.offset_um[1],
                     w[2] + self.offset_um[2],
                 ];
-                b = [b[0].min(w[0]), b[1].max(w[0]), b[2].min(w[1]), b[3].max(w[1])];
+                b = [
+                    b[0].min(w[0]),
+                    b[1].max(w[0]),
+                    b[2].min(w[1]),
+                    b[3].max(w[1]),
+                ];
                 zmin = zmin.min(w[2]);
                 zmax = zmax.max(w[2]);
             }
@@ -512,7 +542,12 @@ impl Part {
             }
             out = Some(match out {
                 None => b,
-                Some(o) => [o[0].min(b[0]), o[1].max(b[1]), o[2].min(b[2]), o[3].max(b[3])],
+                Some(o) => [
+                    o[0].min(b[0]),
+                    o[1].max(b[1]),
+                    o[2].min(b[2]),
+                    o[3].max(b[3]),
+                ],
             });
         }
         out
@@ -557,7 +592,11 @@ pub struct Slicing {
 
 impl Slicing {
     pub(crate) fn validate(&self) -> Result<(), CameraError> {
-        positive("slicing.slice_um", self.slice_um, "a finite thickness > 0 um")?;
+        positive(
+            "slicing.slice_um",
+            self.slice_um,
+            "a finite thickness > 0 um",
+        )?;
         if !(1..=4).contains(&self.xy_supersample) {
             return Err(CameraError::InvalidParameter {
                 name: "slicing.xy_supersample",
@@ -649,7 +688,10 @@ mod tests {
 
     #[test]
     fn rotations_compose_as_documented() {
-        let m = mul(&rot_z(std::f64::consts::FRAC_PI_2), &rot_x(std::f64::consts::FRAC_PI_2));
+        let m = mul(
+            &rot_z(std::f64::consts::FRAC_PI_2),
+            &rot_x(std::f64::consts::FRAC_PI_2),
+        );
         // x stays x under rot_x, then rot_z takes x to y.
         let v = apply(&m, [1.0, 0.0, 0.0]);
         assert!((v[1] - 1.0).abs() < 1e-12);
@@ -674,6 +716,9 @@ mod tests {
             },
         };
         let e = body.validate().unwrap_err();
-        assert!(e.to_string().contains("shape.tube.inner_radius_um = 2"), "{e}");
+        assert!(
+            e.to_string().contains("shape.tube.inner_radius_um = 2"),
+            "{e}"
+        );
     }
 }

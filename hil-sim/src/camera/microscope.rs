@@ -15,6 +15,70 @@ use super::fft2::Fft2;
 use super::illumination::{source_points, SourcePoint};
 use super::propagation::Grid;
 
+/// The grid on which each source's in-focus field is computed per frame.
+///
+/// The field is band-limited to the pupil (radius `R` bins) and its intensity to `2R`,
+/// so a grid of at least `4R + 1` samples across the same field of view holds the
+/// intensity without aliasing; when that is smaller than the frame (the 100x case:
+/// 160 instead of 256), each source's field is computed there and the summed intensity
+/// is Fourier-interpolated to the frame once (exact, not an approximation). Otherwise
+/// (the 4x case, where the camera itself undersamples the intensity) it is the frame.
+pub(crate) struct FieldGrid {
+    pub(crate) width: usize,
+    pub(crate) height: usize,
+    pub(crate) fft: Fft2,
+    /// Indices of the pupil bins in this grid, in the order of `Optics::support`.
+    pub(crate) support: Vec<u32>,
+    /// Half-open row ranges of this grid's spectrum that hold pupil bins.
+    pub(crate) row_runs: Vec<(usize, usize)>,
+    /// Present when this grid is smaller than the frame.
+    pub(crate) upsample: Option<Upsample>,
+}
+
+/// Fourier interpolation of the intensity from the field grid to the frame.
+pub(crate) struct Upsample {
+    /// `(field-grid index, frame index)` of every intensity frequency bin.
+    pub(crate) map: Vec<(u32, u32)>,
+    /// Half-open row ranges of the frame spectrum that `map` fills.
+    pub(crate) rows: Vec<(usize, usize)>,
+}
+
+/// The smallest `n >= min` of the form `2^a 3^b 5^c` (fast for `rustfft`).
+fn fft_friendly(min: usize) -> usize {
+    (min.max(1)..)
+        .find(|&n| {
+            let mut m = n;
+            for p in [2, 3, 5] {
+                while m % p == 0 {
+                    m /= p;
+                }
+            }
+            m == 1
+        })
+        .unwrap_or(min)
+}
+
+/// Half-open runs of `true` in `used`.
+fn runs(used: &[bool]) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    let mut start = None;
+    for (i, &u) in used.iter().chain([false].iter()).enumerate() {
+        match (u, start) {
+            (true, None) => start = Some(i),
+            (false, Some(s)) => {
+                out.push((s, i));
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+fn wrap(i: i64, n: usize) -> usize {
+    i.rem_euclid(n as i64) as usize
+}
+
 /// A validated camera, cheap to clone.
 #[derive(Clone)]
 pub struct Camera {
@@ -43,8 +107,8 @@ pub(crate) struct Optics {
     /// Shifted axial wavenumber `2 pi (sqrt((n/lambda)^2 - f^2) - n/lambda)`, rad/um,
     /// per distinct `|f|` in the pupil.
     pub(crate) key_kz: Vec<f64>,
-    /// Half-open row ranges of the spectrum that hold support bins.
-    pub(crate) row_runs: Vec<(usize, usize)>,
+    /// Where the per-frame fields are computed.
+    pub(crate) field: FieldGrid,
     pub(crate) sources: Vec<SourcePoint>,
     /// Illumination non-uniformity, row-major, 1 at the centre.
     pub(crate) vignette: Vec<f32>,
@@ -76,8 +140,8 @@ impl Camera {
         // Bins at the same |f| share a defocus phase: key them by the exact integer
         // p^2 h^2 + q^2 w^2 (proportional to |f|^2 (w h dx)^2).
         let mut entries: Vec<(u64, u32)> = Vec::new();
-        let mut rows_used = vec![false; h];
-        for (q, used) in rows_used.iter_mut().enumerate() {
+        let mut bins: Vec<(i64, i64)> = Vec::new();
+        for q in 0..h {
             let fy = grid.fy(q);
             for p in 0..w {
                 let fx = grid.fx(p);
@@ -85,7 +149,7 @@ impl Camera {
                     let (pi, qi) = (Grid::signed_bin(p, w), Grid::signed_bin(q, h));
                     let key = (pi * pi) as u64 * (h * h) as u64 + (qi * qi) as u64 * (w * w) as u64;
                     entries.push((key, (q * w + p) as u32));
-                    *used = true;
+                    bins.push((pi, qi));
                 }
             }
         }
@@ -102,24 +166,52 @@ impl Camera {
             .iter()
             .map(|e| keys.binary_search(&e.0).unwrap_or(0) as u32)
             .collect();
-        let mut row_runs = Vec::new();
-        let mut start = None;
-        for (q, &used) in rows_used.iter().chain([false].iter()).enumerate() {
-            match (used, start) {
-                (true, None) => start = Some(q),
-                (false, Some(s)) => {
-                    row_runs.push((s, q));
-                    start = None;
+
+        // The field grid: 4R + 1 samples per axis if that is smaller than the frame.
+        let rx = bins.iter().map(|b| b.0.unsigned_abs()).max().unwrap_or(0) as usize;
+        let ry = bins.iter().map(|b| b.1.unsigned_abs()).max().unwrap_or(0) as usize;
+        let fw = fft_friendly(4 * rx + 1).min(w);
+        let fh = fft_friendly(4 * ry + 1).min(h);
+        let mut rows_used = vec![false; fh];
+        let field_support = bins
+            .iter()
+            .map(|&(pi, qi)| {
+                rows_used[wrap(qi, fh)] = true;
+                (wrap(qi, fh) * fw + wrap(pi, fw)) as u32
+            })
+            .collect();
+        let upsample = (fw < w || fh < h).then(|| {
+            let (bx, by) = (2 * rx as i64, 2 * ry as i64);
+            let mut map = Vec::new();
+            let mut used = vec![false; h];
+            for qi in -by..=by {
+                used[wrap(qi, h)] = true;
+                for pi in -bx..=bx {
+                    map.push((
+                        (wrap(qi, fh) * fw + wrap(pi, fw)) as u32,
+                        (wrap(qi, h) * w + wrap(pi, w)) as u32,
+                    ));
                 }
-                _ => {}
             }
-        }
+            Upsample {
+                map,
+                rows: runs(&used),
+            }
+        });
+        let field = FieldGrid {
+            width: fw,
+            height: fh,
+            fft: Fft2::new(fw, fh),
+            support: field_support,
+            row_runs: runs(&rows_used),
+            upsample,
+        };
 
         let sources = source_points(
             &grid,
             config.wavelength_um,
             config.condenser_na,
-            config.source_ring_points,
+            config.source_points,
             pupil,
         );
         let vignette = vignette(w, h, config.vignetting);
@@ -132,7 +224,7 @@ impl Camera {
                 support,
                 support_key,
                 key_kz,
-                row_runs,
+                field,
                 sources,
                 vignette,
             }),
@@ -181,11 +273,22 @@ mod tests {
         // pi (NA / lambda / df)^2 = pi * 39.3^2 = 4856 bins.
         let n = o.support.len() as f64;
         assert!((n - 4856.0).abs() < 80.0, "{n}");
-        assert_eq!(o.row_runs.len(), 2);
-        assert_eq!(o.row_runs[0].0, 0);
-        assert_eq!(o.row_runs[1].1, 256);
+        // R = 39 bins: the fields go on a 160 x 160 grid (>= 4 R + 1 = 157).
+        assert_eq!((o.field.width, o.field.height), (160, 160));
+        assert_eq!(o.field.row_runs, vec![(0, 40), (121, 160)]);
+        assert!(o.field.upsample.is_some());
+        let pip = Camera::new(CameraConfig::air_4x()).unwrap();
+        assert_eq!(pip.optics.field.width, 800);
+        assert!(pip.optics.field.upsample.is_none());
         assert!(o.key_kz.len() < o.support.len() / 4);
-        assert_eq!(cam.source_count(), 7);
+        assert_eq!(cam.source_count(), 12);
+    }
+
+    #[test]
+    fn fft_friendly_sizes() {
+        assert_eq!(fft_friendly(157), 160);
+        assert_eq!(fft_friendly(1229), 1250);
+        assert_eq!(fft_friendly(7), 8);
     }
 
     #[test]

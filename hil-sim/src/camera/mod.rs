@@ -11,7 +11,7 @@
 //! # Public API
 //! ```text
 //! CameraConfig { width_px, height_px, pixel_um, magnification, na, immersion_index,
-//!                medium_index, wavelength_um, condenser_na, source_ring_points,
+//!                medium_index, wavelength_um, condenser_na, source_points,
 //!                full_well_e, exposure, read_noise_e, bit_depth: BitDepth, vignetting,
 //!                threads }
 //! CameraConfig::oil_100x() / air_4x() -> CameraConfig      // paper 1 / paper 2 set-ups

@@ -183,7 +183,11 @@ mod tests {
         let mut s = PropagationScratch::new(&fft, field.len());
         propagate(&mut field, &g.transfer(7.0), &fft, &mut s);
         propagate(&mut field, &g.transfer(-7.0), &fft, &mut s);
-        let err: f32 = field.iter().zip(&orig).map(|(a, b)| (a - b).norm()).fold(0.0, f32::max);
+        let err: f32 = field
+            .iter()
+            .zip(&orig)
+            .map(|(a, b)| (a - b).norm())
+            .fold(0.0, f32::max);
         let peak: f32 = orig.iter().map(|u| u.norm()).fold(0.0, f32::max);
         assert!(err < 1e-4 * peak, "max error {err} vs peak {peak}");
     }

@@ -46,6 +46,11 @@ pub struct SceneRenderer {
     /// Per distinct `|f|` in the pupil, `exp(i kz d)` of the current frame.
     key_cis: Vec<Complex32>,
     workers: [Worker; 2],
+    /// Fourier interpolation buffers (field grid spectrum, frame spectrum, frame field).
+    up_in: Vec<Complex32>,
+    up_spec: Vec<Complex32>,
+    up_out: Vec<Complex32>,
+    up_re: Vec<f32>,
     intensity: Vec<f32>,
     precompute: Duration,
 }
@@ -75,12 +80,19 @@ impl SceneRenderer {
     pub fn new(scene: Scene, camera: &Camera) -> Result<Self, CameraError> {
         let o = &camera.optics;
         let n = o.grid.width * o.grid.height;
-        let worker = || Worker {
-            spectrum: vec![Complex32::default(); n],
-            field: vec![Complex32::default(); n],
-            scratch: PropagationScratch::new(&o.fft, n),
-            acc: vec![0.0; n],
+        let nf = o.field.width * o.field.height;
+        let worker = || {
+            let mut scratch = PropagationScratch::new(&o.fft, n);
+            let len = scratch.fft.len().max(o.field.fft.scratch_len());
+            scratch.fft.resize(len, Complex32::default());
+            Worker {
+                spectrum: vec![Complex32::default(); nf],
+                field: vec![Complex32::default(); nf],
+                scratch,
+                acc: vec![0.0; nf],
+            }
         };
+        let up = if o.field.upsample.is_some() { n } else { 0 };
         let pose = scene.takes_pose().then_some(Pose::FLAT);
         let mut r = Self {
             sensor: Sensor::new(&camera.config),
@@ -89,6 +101,10 @@ impl SceneRenderer {
             spectra: Vec::new(),
             key_cis: vec![Complex32::default(); o.key_kz.len()],
             workers: [worker(), worker()],
+            up_in: vec![Complex32::default(); if up > 0 { nf } else { 0 }],
+            up_spec: vec![Complex32::default(); up],
+            up_out: vec![Complex32::default(); up],
+            up_re: vec![0.0; up],
             intensity: vec![0.0; n],
             precompute: Duration::ZERO,
             scene,
@@ -120,7 +136,12 @@ impl SceneRenderer {
     /// A camera frame at `defocus_um` (the reference plane's defocus: object z minus
     /// focal-plane z) and `pose`, with noise drawn from `seed`. The same inputs and seed
     /// give the same bytes. A new pose triggers a new precomputation.
-    pub fn render(&mut self, defocus_um: f64, pose: Option<Pose>, seed: u64) -> Result<Frame, CameraError> {
+    pub fn render(
+        &mut self,
+        defocus_um: f64,
+        pose: Option<Pose>,
+        seed: u64,
+    ) -> Result<Frame, CameraError> {
         let mut frame = Frame {
             width: 0,
             height: 0,
@@ -154,7 +175,11 @@ impl SceneRenderer {
 
     /// The noise-free image intensity (row-major, 1 = unobstructed background, before
     /// vignetting) at `defocus_um` and `pose`.
-    pub fn intensity(&mut self, defocus_um: f64, pose: Option<Pose>) -> Result<&[f32], CameraError> {
+    pub fn intensity(
+        &mut self,
+        defocus_um: f64,
+        pose: Option<Pose>,
+    ) -> Result<&[f32], CameraError> {
         if !(defocus_um.is_finite() && defocus_um.abs() <= MAX_DEFOCUS_UM) {
             return Err(CameraError::InvalidParameter {
                 name: "defocus_um",
@@ -185,20 +210,20 @@ impl SceneRenderer {
             *c = Complex32::new(co as f32, s as f32);
         }
         let (spectra, key_cis) = (&self.spectra, &self.key_cis);
+        let f = &o.field;
         let job = |g: usize, w: &mut Worker| {
             w.acc.fill(0.0);
             for (s, spec) in spectra.iter().enumerate().filter(|(s, _)| s % 2 == g) {
                 let weight = o.sources[s].weight;
-                let width = o.grid.width;
-                for &(lo, hi) in &o.row_runs {
-                    w.spectrum[lo * width..hi * width].fill(Complex32::default());
+                for &(lo, hi) in &f.row_runs {
+                    w.spectrum[lo * f.width..hi * f.width].fill(Complex32::default());
                 }
-                for ((&idx, &key), &v) in o.support.iter().zip(&o.support_key).zip(spec) {
+                for ((&idx, &key), &v) in f.support.iter().zip(&o.support_key).zip(spec) {
                     w.spectrum[idx as usize] = v * key_cis[key as usize];
                 }
-                o.fft.inverse_sparse_rows_transposed(
+                f.fft.inverse_sparse_rows_transposed(
                     &mut w.spectrum,
-                    &o.row_runs,
+                    &f.row_runs,
                     &mut w.field,
                     &mut w.scratch.fft,
                 );
@@ -220,7 +245,38 @@ impl SceneRenderer {
         for (a, b) in w0.acc.iter_mut().zip(&w1.acc) {
             *a += *b;
         }
-        transpose(&w0.acc, &mut self.intensity, o.grid.width, o.grid.height);
+        let (w, h) = (o.grid.width, o.grid.height);
+        match &f.upsample {
+            None => transpose(&w0.acc, &mut self.intensity, f.width, f.height),
+            Some(up) => {
+                // acc is the field-grid intensity, transposed: back to row-major, to the
+                // spectrum, onto the frame's frequency grid, and back.
+                let inv = 1.0 / (f.width * f.height) as f32;
+                for x in 0..f.width {
+                    for y in 0..f.height {
+                        self.up_in[y * f.width + x] = Complex32::new(w0.acc[x * f.height + y], 0.0);
+                    }
+                }
+                f.fft
+                    .forward(&mut self.up_in, &mut w1.field, &mut w1.scratch.fft);
+                for &(lo, hi) in &up.rows {
+                    self.up_spec[lo * w..hi * w].fill(Complex32::default());
+                }
+                for &(m, i) in &up.map {
+                    self.up_spec[i as usize] = self.up_in[m as usize] * inv;
+                }
+                o.fft.inverse_sparse_rows_transposed(
+                    &mut self.up_spec,
+                    &up.rows,
+                    &mut self.up_out,
+                    &mut w1.scratch.fft,
+                );
+                for (r, v) in self.up_re.iter_mut().zip(&self.up_out) {
+                    *r = v.re;
+                }
+                transpose(&self.up_re, &mut self.intensity, w, h);
+            }
+        }
     }
 
     fn precompute(&mut self, pose: Option<Pose>) -> Result<(), CameraError> {
@@ -247,10 +303,7 @@ impl SceneRenderer {
             })
             .collect();
 
-        let t_s = Instant::now();
         let mut slicer = Slicer::new(&body, g)?;
-        eprintln!("DBG slicer new {:?}", t_s.elapsed());
-        let mut t_screen = Duration::ZERO; let mut t_prop = Duration::ZERO; let mut nscreen = 0;
         let dz = body.slicing.slice_um;
         let mut exit_k = 0i64;
         if let Some((top, bottom)) = slicer.slab_range(self.scene.name())? {
@@ -258,14 +311,9 @@ impl SceneRenderer {
             let mut last: Option<(i64, Vec<Complex32>)> = None; // (k, transfer to next)
             let mut prev_k: Option<i64> = None;
             for k in (bottom..=top).rev() {
-                let t0 = Instant::now();
-                let nonempty = slicer.screen(k, &mut screen);
-                t_screen += t0.elapsed();
-                if !nonempty {
+                if !slicer.screen(k, &mut screen) {
                     continue;
                 }
-                nscreen += 1;
-                let t1 = Instant::now();
                 let transfer = match prev_k {
                     None => None,
                     Some(pk) => {
@@ -284,11 +332,9 @@ impl SceneRenderer {
                     screen.apply(field);
                 };
                 for_each_field(&mut fields, &mut self.workers, threads, &step);
-                t_prop += t1.elapsed();
                 prev_k = Some(k);
             }
             exit_k = prev_k.unwrap_or(0);
-            eprintln!("DBG slabs {top}..{bottom} nonempty {nscreen} screen {t_screen:?} prop {t_prop:?}");
         }
         let z_exit = exit_k as f64 * dz;
 
@@ -324,8 +370,12 @@ impl SceneRenderer {
 }
 
 /// Runs `f` on every field, splitting them by index parity over one or two threads.
-fn for_each_field<F>(fields: &mut [Vec<Complex32>], workers: &mut [Worker; 2], threads: usize, f: &F)
-where
+fn for_each_field<F>(
+    fields: &mut [Vec<Complex32>],
+    workers: &mut [Worker; 2],
+    threads: usize,
+    f: &F,
+) where
     F: Fn(&mut Vec<Complex32>, &mut PropagationScratch) + Sync,
 {
     let [w0, w1] = workers;

@@ -116,7 +116,12 @@ mod tests {
         let mut f = frame();
         s.expose(&intensity, &vig, 200, 200, 7, &mut f);
         let mean = f.pixels.iter().map(|&p| p as f64).sum::<f64>() / n as f64;
-        let var = f.pixels.iter().map(|&p| (p as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+        let var = f
+            .pixels
+            .iter()
+            .map(|&p| (p as f64 - mean).powi(2))
+            .sum::<f64>()
+            / n as f64;
         let want_mean = 6553.5;
         let want_var = want_mean + 9.0 + 1.0 / 12.0;
         assert!((mean - want_mean).abs() < 2.0, "{mean}");
@@ -135,8 +140,16 @@ mod tests {
         let mut f = frame();
         s.expose(&vec![1.0; n], &vec![1.0; n], 100, 100, 1, &mut f);
         let mean = f.pixels.iter().map(|&p| p as f64).sum::<f64>() / n as f64;
-        let var = f.pixels.iter().map(|&p| (p as f64 - mean).powi(2)).sum::<f64>() / n as f64;
-        assert!((mean - 8.19).abs() < 0.15 && (var / mean - 1.0).abs() < 0.06, "{mean} {var}");
+        let var = f
+            .pixels
+            .iter()
+            .map(|&p| (p as f64 - mean).powi(2))
+            .sum::<f64>()
+            / n as f64;
+        assert!(
+            (mean - 8.19).abs() < 0.15 && (var / mean - 1.0).abs() < 0.06,
+            "{mean} {var}"
+        );
         // Overexposed: everything clips at 4095.
         s.expose(&vec![1000.0; n], &vec![1.0; n], 100, 100, 1, &mut f);
         assert!(f.pixels.iter().all(|&p| p == 4095));

@@ -3,12 +3,15 @@
 //! Owns the projection approximation within one slab; knows nothing about propagation
 //! or the camera. Multi-slice propagation (Cowley & Moodie, *Acta Cryst.* 10, 609
 //! (1957); in optics the "beam propagation method", e.g. Kamilov et al., *Optica* 2,
-//! 517 (2015)) replaces the object by slabs of thickness `dz`; within slab `k`, which
-//! spans local `z` in `[(k - 1/2) dz, (k + 1/2) dz]`, the object multiplies the field by
-//! `t(x, y) = exp(i k0 (n - n_m) L(x, y) - k0 kappa L(x, y))`, where `L` is the path
-//! length through the object's material inside the slab. The screen acts at the slab's
-//! mid-plane `z = k dz`, so mid-planes sit on whole multiples of `dz` from the body's
-//! reference plane and a thin object at the reference plane is in focus at defocus 0.
+//! 517 (2015)) replaces the object by phase screens `dz` apart, at `z = k dz` from the
+//! body's reference plane; screen `k` multiplies the field by
+//! `t(x, y) = exp(i k0 (n - n_m) L_k(x, y) - k0 kappa L_k(x, y))`, where `L_k` is the
+//! path through the material weighted by the hat `max(0, 1 - |z - k dz| / dz)`: the
+//! material between two screens is shared between them linearly (the weights of all
+//! screens sum to 1, so the screens add up to the projected path). Hard slab edges
+//! instead would cut a tilted wall into strips whose phase jumps at every slab boundary
+//! and print the slab spacing into the image; the hat keeps each screen's phase smooth.
+//! A thin object at the reference plane lies on screen 0 and is in focus at defocus 0.
 //!
 //! `L` is found exactly (the chords of vertical lines through the shapes) at
 //! `xy_supersample^2` sub-pixels and averaged per pixel, so each slab's screen has a
@@ -142,13 +145,15 @@ impl<'a> Slicer<'a> {
                 let subs = (ss * ss) as f64;
                 let l_mean = l_sum / subs;
                 let a = (re * re + im * im).sqrt() / subs;
-                slicer.loss_per_um.push(if coarse && l_mean > 0.0 && a > 0.0 {
-                    (a.ln() / l_mean).min(0.0)
-                } else if coarse && l_mean > 0.0 {
-                    -1e3 // the sub-pixel phases cancel exactly: no light stays in band
-                } else {
-                    0.0
-                });
+                slicer
+                    .loss_per_um
+                    .push(if coarse && l_mean > 0.0 && a > 0.0 {
+                        (a.ln() / l_mean).min(0.0)
+                    } else if coarse && l_mean > 0.0 {
+                        -1e3 // the sub-pixel phases cancel exactly: no light stays in band
+                    } else {
+                        0.0
+                    });
             }
         }
         slicer.footprint = Some(u.map(|v| v as usize));
@@ -171,7 +176,10 @@ impl<'a> Slicer<'a> {
 
     /// Slab indices the body can touch, top (far from the objective, where the light
     /// enters) first: `(k_top, k_bottom)`, or `None` for an empty body.
-    pub(crate) fn slab_range(&self, scene: &'static str) -> Result<Option<(i64, i64)>, CameraError> {
+    pub(crate) fn slab_range(
+        &self,
+        scene: &'static str,
+    ) -> Result<Option<(i64, i64)>, CameraError> {
         if self.footprint.is_none() {
             return Ok(None);
         }
@@ -179,8 +187,8 @@ impl<'a> Slicer<'a> {
             return Ok(None);
         };
         let dz = self.body.slicing.slice_um;
-        let top = (z_max / dz).round() as i64;
-        let bottom = (z_min / dz).round() as i64;
+        let top = (z_max / dz).ceil() as i64;
+        let bottom = (z_min / dz).floor() as i64;
         let slabs = (top - bottom + 1).max(0) as usize;
         if slabs > MAX_SLABS {
             return Err(CameraError::TooManySlices {
@@ -202,13 +210,18 @@ impl<'a> Slicer<'a> {
             return false;
         };
         let dz = self.body.slicing.slice_um;
-        let (z0, z1) = ((k as f64 - 0.5) * dz, (k as f64 + 0.5) * dz);
+        let zk = k as f64 * dz;
+        let (z0, z1) = (zk - dz, zk + dz);
         let rects: Vec<(usize, [i64; 4])> = self
             .body
             .parts
             .iter()
             .enumerate()
-            .filter_map(|(n, p)| p.slab_bounds(z0, z1).and_then(|b| self.pixel_rect(b)).map(|r| (n, r)))
+            .filter_map(|(n, p)| {
+                p.slab_bounds(z0, z1)
+                    .and_then(|b| self.pixel_rect(b))
+                    .map(|r| (n, r))
+            })
             .collect();
         let Some(u) = union_rect(&rects) else {
             return false;
@@ -225,10 +238,15 @@ impl<'a> Slicer<'a> {
                 let base = ((i - fp[2]) * fw + (j - fp[0])) * subs;
                 let mut any = false;
                 for (c, p) in self.path.iter_mut().enumerate() {
-                    let (a, b) = (self.starts[base + c] as usize, self.starts[base + c + 1] as usize);
+                    let (a, b) = (
+                        self.starts[base + c] as usize,
+                        self.starts[base + c + 1] as usize,
+                    );
                     *p = self.chords[a..b]
                         .iter()
-                        .map(|&(lo, hi)| (hi.min(z1) - lo.max(z0)).max(0.0))
+                        .map(|&(lo, hi)| {
+                            dz * (hat_integral((hi - zk) / dz) - hat_integral((lo - zk) / dz))
+                        })
                         .sum();
                     any |= *p > 0.0;
                 }
@@ -248,7 +266,12 @@ impl<'a> Slicer<'a> {
 
 fn union_rect(rects: &[(usize, [i64; 4])]) -> Option<[i64; 4]> {
     rects.iter().map(|r| r.1).reduce(|a, r| {
-        [a[0].min(r[0]), a[1].max(r[1]), a[2].min(r[2]), a[3].max(r[3])]
+        [
+            a[0].min(r[0]),
+            a[1].max(r[1]),
+            a[2].min(r[2]),
+            a[3].max(r[3]),
+        ]
     })
 }
 
@@ -274,6 +297,19 @@ fn merge_into(iv: &mut [(f64, f64)], out: &mut Vec<(f64, f64)>) {
         };
     }
     out.extend(cur);
+}
+
+/// `integral from -inf to u of max(0, 1 - |v|) dv`.
+fn hat_integral(u: f64) -> f64 {
+    if u <= -1.0 {
+        0.0
+    } else if u <= 0.0 {
+        0.5 * (u + 1.0) * (u + 1.0)
+    } else if u < 1.0 {
+        1.0 - 0.5 * (1.0 - u) * (1.0 - u)
+    } else {
+        1.0
+    }
 }
 
 /// `exp(log_amp + i phase)`.
@@ -356,18 +392,32 @@ mod tests {
         assert!(Slicer::new(&body, &g).unwrap().screen(0, &mut screen));
         let centre = 16 * 32 + 16;
         let at = screen.indices.iter().position(|&i| i == centre).unwrap();
-        // Union [-0.5, 0.75] clipped to the slab [-0.5, 0.5]: 1 um, not 1.75.
-        let want = g.k0 * 0.1;
+        // Union [-0.5, 0.75] (not 1.75 um of path), weighted by screen 0's hat over
+        // [-1, 1]: F(0.75) - F(-0.5) = 0.96875 - 0.125.
+        let want = g.k0 * 0.1 * 0.84375;
         assert!((screen.values[at].arg() as f64 - want).abs() < 1e-5);
         // The same cube turned by 45 degrees about x: the vertical chord through the
-        // centre is sqrt(2) um long, clipped to the 1 um slab.
+        // centre is [-1/sqrt(2), 1/sqrt(2)], weighted 1 - (1 - 1/sqrt(2))^2.
         let turned = Body {
-            parts: vec![Part::rotated(cube, rot_x(std::f64::consts::FRAC_PI_4), [0.0; 3])],
+            parts: vec![Part::rotated(
+                cube,
+                rot_x(std::f64::consts::FRAC_PI_4),
+                [0.0; 3],
+            )],
             ..body
         };
         assert!(Slicer::new(&turned, &g).unwrap().screen(0, &mut screen));
         let at = screen.indices.iter().position(|&i| i == centre).unwrap();
+        let want = g.k0 * 0.1 * (1.0 - (1.0 - 0.5f64.sqrt()).powi(2));
         assert!((screen.values[at].arg() as f64 - want).abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_hats_share_a_layer_between_neighbouring_screens() {
+        // A layer from 0.25 to 0.75 um between screens 0 and 1 (dz = 1): halves.
+        let a = hat_integral(0.75) - hat_integral(0.25);
+        let b = hat_integral(0.75 - 1.0) - hat_integral(0.25 - 1.0);
+        assert!((a - 0.25).abs() < 1e-12 && (b - 0.25).abs() < 1e-12);
     }
 
     #[test]

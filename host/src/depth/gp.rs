@@ -986,7 +986,9 @@ mod tests {
             let p = m.predict(xi).unwrap();
             assert!((p.mean - yi).abs() < 1e-4, "{} vs {yi}", p.mean);
             assert!(p.sigma_f < 1e-3, "{p:?}");
-            assert!((m.predict_mean(xi).unwrap() - p.mean).abs() < 1e-12);
+            // With tiny noise alpha is large and cancels: the two summation
+            // orders of the mean agree to rounding of that size only.
+            assert!((m.predict_mean(xi).unwrap() - p.mean).abs() < 1e-7);
         }
     }
 

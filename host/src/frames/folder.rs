@@ -13,6 +13,7 @@ use super::tiff_stack::{TiffStack, DEFAULT_FRAME_INTERVAL_S};
 use super::{check_size, luma, Frame, FrameError, FrameNote, FrameSource, Pixels};
 
 /// The images of one folder.
+#[derive(Debug)]
 pub struct ImageFolder {
     folder: PathBuf,
     files: Vec<PathBuf>,

@@ -135,6 +135,29 @@ impl Frame {
             .get(y as usize * self.width_px as usize + x as usize)
     }
 
+    /// The `width_px` x `height_px` region whose top-left pixel is (`x`, `y`), as a
+    /// frame with the same index, time, bit depth and truth; `None` unless it lies
+    /// wholly inside this frame and is not empty.
+    pub fn crop(&self, x: u32, y: u32, width_px: u32, height_px: u32) -> Option<Frame> {
+        let fits = |o: u32, n: u32, len: u32| n > 0 && o.checked_add(n).is_some_and(|e| e <= len);
+        if !fits(x, width_px, self.width_px) || !fits(y, height_px, self.height_px) {
+            return None;
+        }
+        let w = self.width_px as usize;
+        let rows = (y as usize..(y + height_px) as usize)
+            .map(|r| r * w + x as usize..r * w + (x + width_px) as usize);
+        let pixels = match &self.pixels {
+            Pixels::Gray8(v) => Pixels::Gray8(rows.flat_map(|r| v[r].iter().copied()).collect()),
+            Pixels::Gray16(v) => Pixels::Gray16(rows.flat_map(|r| v[r].iter().copied()).collect()),
+        };
+        Some(Frame {
+            width_px,
+            height_px,
+            pixels,
+            ..self.clone()
+        })
+    }
+
     /// The pixels as `f32` in [0, 1] (divided by [`Frame::max_value`]).
     pub fn to_unit_f32(&self) -> Vec<f32> {
         let scale = 1.0 / f32::from(self.max_value());
@@ -309,6 +332,22 @@ mod tests {
         assert_eq!(f.pixel(1, 0), Some(4095));
         assert_eq!(f.pixel(2, 0), None);
         assert_eq!(f.pixel(0, 1), None);
+    }
+
+    #[test]
+    fn crops_stay_inside_the_frame() {
+        let f = Frame {
+            width_px: 3,
+            height_px: 2,
+            pixels: Pixels::Gray8(vec![0, 1, 2, 3, 4, 5]),
+            ..frame(8, Pixels::Gray8(vec![]))
+        };
+        let c = f.crop(1, 0, 2, 2).unwrap();
+        assert_eq!((c.width_px, c.height_px), (2, 2));
+        assert_eq!(c.pixels, Pixels::Gray8(vec![1, 2, 4, 5]));
+        assert!(f.crop(2, 0, 2, 1).is_none());
+        assert!(f.crop(0, 0, 0, 1).is_none());
+        assert!(f.crop(u32::MAX, 0, 2, 1).is_none());
     }
 
     #[test]

@@ -266,6 +266,18 @@ impl TiffStack {
     }
 }
 
+impl std::fmt::Debug for TiffStack {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TiffStack")
+            .field("path", &self.path)
+            .field("pages", &self.pages)
+            .field("next_page", &self.next_page)
+            .field("size", &self.size)
+            .field("contiguous", &self.contiguous.is_some())
+            .finish()
+    }
+}
+
 impl FrameSource for TiffStack {
     fn next_frame(&mut self) -> Result<Option<Frame>, FrameError> {
         if self.next_page >= self.pages {

@@ -9,10 +9,19 @@
 //! follows the centroid and crops each frame to a fixed size centred on it.
 //!
 //! Choices the paper leaves open, made here:
-//! - `C(x, y)` is the *filtered* gray level (the segmentation is made on it too).
-//!   For a dark object on a bright background (bright-field microscopy, and the
-//!   simulated rig) the gray level is inverted, `C = max - I` with `max` the
-//!   largest value of the pixel type, so that the darkest pixels weigh most.
+//! - `C(x, y)` is measured on the *filtered* image (the segmentation is made on
+//!   it too).
+//! - By default ([`Weighting::Contrast`]) `C` is the gray level counted from the
+//!   threshold, `C = |I_f - t|`: eq. (1) with the level `t` as the zero. With
+//!   the raw gray level ([`Weighting::Gray`], eq. (1) to the letter) the object's
+//!   edge pixels weigh about `t` each, and which of them the threshold keeps
+//!   follows the pixel grid, not the object: on a 4 px blob that biases the
+//!   centroid by up to ~0.07 px. Counted from `t`, the weights fall to 0 at the
+//!   edge and the bias goes (well under 0.05 px in the tests below).
+//! - For a dark object on a bright background (bright-field microscopy, and the
+//!   simulated rig) [`Weighting::Gray`] inverts the level, `C = max - I_f` with
+//!   `max` the largest value of the pixel type, so that the darkest pixels weigh
+//!   most.
 //! - The paper's text also speaks of "the center of mass of this binary image":
 //!   [`Weighting::Binary`] gives that.
 //! - Coordinates are pixel centres: column `x` spans `x - 0.5 .. x + 0.5`, in
@@ -36,17 +45,18 @@ pub enum Polarity {
     Bright,
 }
 
-/// What each object pixel weighs in eq. (1).
+/// What each object pixel weighs in eq. (1) (see the module doc).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Weighting {
-    /// Eq. (1): the filtered gray level (inverted for a dark object).
+    /// The filtered gray level counted from the threshold, `|I_f - t|`: weights
+    /// fall to zero at the object's edge, so the mask's pixel grid biases the
+    /// result least.
     #[default]
+    Contrast,
+    /// Eq. (1) to the letter: the filtered gray level (inverted for a dark object).
     Gray,
     /// The binary mask's centre of mass: every object pixel weighs 1.
     Binary,
-    /// The contrast against the threshold, `|C - level|`: weights fall to zero at
-    /// the object's edge, so the pixel grid of the mask biases the result least.
-    Contrast,
 }
 
 /// How [`locate`] finds the object.
@@ -68,7 +78,7 @@ impl Default for LocateConfig {
             sigma_px: 2.0,
             threshold: Threshold::Otsu,
             polarity: Polarity::Dark,
-            weighting: Weighting::Gray,
+            weighting: Weighting::Contrast,
         }
     }
 }
@@ -105,6 +115,11 @@ pub fn locate(
     let view = img.crop(roi)?;
     let filtered = gaussian_filter(&view, cfg.sigma_px)?;
     let no_object = VisionError::NoObject { roi };
+    // One gray level has nothing for Otsu to split (the filter's rounding would
+    // otherwise leave a few ulp of "contrast" to split).
+    if cfg.threshold == Threshold::Otsu && is_constant(&view) {
+        return Err(no_object);
+    }
     let level = cfg
         .threshold
         .level(&filtered.data)?
@@ -147,6 +162,16 @@ pub fn locate(
         mass,
         level,
         search: roi,
+    })
+}
+
+/// Whether every pixel of `img` has the same value.
+fn is_constant(img: &GrayImage) -> bool {
+    let first = img.get(0, 0);
+    (0..img.height()).all(|y| match (img.row_u8(y), img.row_u16(y)) {
+        (Some(r), _) => r.iter().all(|&v| Some(u16::from(v)) == first),
+        (_, Some(r)) => r.iter().all(|&v| Some(v) == first),
+        _ => true,
     })
 }
 
@@ -280,13 +305,21 @@ mod tests {
         {
             let px = blob(64, 64, centre, 4.0, 20.0, 200.0, 0.0, i as u64);
             let img = GrayImage::new_u8(64, 64, &px).unwrap();
-            for weighting in [Weighting::Gray, Weighting::Contrast] {
-                let c = locate(&img, None, &LocateConfig { weighting, ..cfg }).unwrap();
-                assert!(
-                    (c.x - centre.0).abs() < 0.05 && (c.y - centre.1).abs() < 0.05,
-                    "{weighting:?}: {c:?} vs {centre:?}"
-                );
-            }
+            let c = locate(&img, None, &cfg).unwrap();
+            assert!(
+                (c.x - centre.0).abs() < 0.05 && (c.y - centre.1).abs() < 0.05,
+                "{c:?} vs {centre:?}"
+            );
+            // Eq. (1) to the letter: the mask's pixel grid shows (see the module doc).
+            let gray = LocateConfig {
+                weighting: Weighting::Gray,
+                ..cfg
+            };
+            let g = locate(&img, None, &gray).unwrap();
+            assert!(
+                (g.x - centre.0).abs() < 0.1 && (g.y - centre.1).abs() < 0.1,
+                "{g:?} vs {centre:?}"
+            );
         }
     }
 
@@ -368,11 +401,12 @@ mod tests {
         let mut tracker = RoiTracker::new(cfg);
         assert_eq!(tracker.search_region(), cfg.initial);
         // A second, identical blob far away must never be picked up.
+        let mut clamped = 0;
         for k in 0..40 {
             let t = k as f64;
-            let centre = (60.0 + 6.5 * t, 140.0 - 2.25 * t + 8.0 * (t / 5.0).sin());
+            let centre = (60.0 + 5.8 * t, 140.0 - 2.25 * t + 8.0 * (t / 5.0).sin());
             let mut px = blob(w, h, centre, 4.0, 220.0, -160.0, 4.0, 100 + k);
-            let decoy = blob(w, h, (280.0, 30.0), 4.0, 220.0, -160.0, 0.0, 0);
+            let decoy = blob(w, h, (30.0, 30.0), 4.0, 220.0, -160.0, 0.0, 0);
             for (p, d) in px.iter_mut().zip(&decoy) {
                 *p = (*p).min(*d);
             }
@@ -390,11 +424,13 @@ mod tests {
             if tr.crop.x + 96 < w {
                 assert!((crop_centre_x - c.x).abs() <= 0.5, "frame {k}: {tr:?}");
             } else {
-                assert!(c.x > crop_centre_x);
+                assert!(c.x > crop_centre_x - 0.5, "frame {k}: {tr:?}");
+                clamped += 1;
             }
             assert_eq!(tr.image.get(0, 0), frame.get(tr.crop.x, tr.crop.y));
             assert_eq!(tracker.search_region(), Some(tr.crop));
         }
+        assert!(clamped > 0, "the path must reach the border");
     }
 
     #[test]

@@ -72,42 +72,25 @@ pub fn entropy_map(img: &GrayImage, window: usize) -> Result<EntropyMap, VisionE
         .collect();
 
     let mut values = Vec::with_capacity(w * h);
-    let mut hist = [0usize; 256];
+    let mut win = Window::new(&clog);
+    let bins = &bins[..];
     for y in 0..h {
         let (y0, y1) = (y.saturating_sub(r), (y + r + 1).min(h));
-        hist.fill(0);
-        // `s = sum c log2 c` of the current window, `n` its pixel count.
-        let (mut s, mut n) = (0.0f64, 0usize);
-        let column = |x: usize, add: bool, hist: &mut [usize; 256], s: &mut f64, n: &mut usize| {
-            for yy in y0..y1 {
-                let b = usize::from(bins[yy * w + x]);
-                let c = hist[b];
-                if add {
-                    *s += clog[c + 1] - clog[c];
-                    hist[b] = c + 1;
-                    *n += 1;
-                } else {
-                    *s += clog[c - 1] - clog[c];
-                    hist[b] = c - 1;
-                    *n -= 1;
-                }
-            }
-        };
+        win.clear();
+        let column = |x: usize| (y0..y1).map(move |yy| usize::from(bins[yy * w + x]));
         for x in 0..(r + 1).min(w) {
-            column(x, true, &mut hist, &mut s, &mut n);
+            column(x).for_each(|b| win.add(b));
         }
         for x in 0..w {
-            if x > 0 {
-                if x + r < w {
-                    column(x + r, true, &mut hist, &mut s, &mut n);
-                }
-                if x > r {
-                    column(x - r - 1, false, &mut hist, &mut s, &mut n);
-                }
+            // Out before in: the window never holds more than `k` columns, so no
+            // count passes the table.
+            if x > r {
+                column(x - r - 1).for_each(|b| win.remove(b));
             }
-            // H = -sum (c/n) log2 (c/n) = log2 n - s / n.
-            let nf = n as f64;
-            values.push((nf.log2() - s / nf).max(0.0) as f32);
+            if x > 0 && x + r < w {
+                column(x + r).for_each(|b| win.add(b));
+            }
+            values.push(win.entropy() as f32);
         }
     }
     Ok(EntropyMap {
@@ -116,6 +99,62 @@ pub fn entropy_map(img: &GrayImage, window: usize) -> Result<EntropyMap, VisionE
         window,
         values,
     })
+}
+
+/// The histogram of one window and its running `sum c log2 c`.
+struct Window<'t> {
+    hist: [usize; 256],
+    /// `c log2 c` for every count a window can reach.
+    clog: &'t [f64],
+    /// `sum c log2 c` over the bins.
+    s: f64,
+    /// Pixels in the window.
+    n: usize,
+    /// Bins with a count > 0.
+    occupied: usize,
+}
+
+impl<'t> Window<'t> {
+    fn new(clog: &'t [f64]) -> Self {
+        Window {
+            hist: [0; 256],
+            clog,
+            s: 0.0,
+            n: 0,
+            occupied: 0,
+        }
+    }
+
+    fn clear(&mut self) {
+        self.hist.fill(0);
+        (self.s, self.n, self.occupied) = (0.0, 0, 0);
+    }
+
+    fn add(&mut self, bin: usize) {
+        let c = self.hist[bin];
+        self.s += self.clog[c + 1] - self.clog[c];
+        self.hist[bin] = c + 1;
+        self.n += 1;
+        self.occupied += usize::from(c == 0);
+    }
+
+    fn remove(&mut self, bin: usize) {
+        let c = self.hist[bin];
+        self.s += self.clog[c - 1] - self.clog[c];
+        self.hist[bin] = c - 1;
+        self.n -= 1;
+        self.occupied -= usize::from(c == 1);
+    }
+
+    /// `-sum (c/n) log2 (c/n) = log2 n - s / n`; exactly 0 for one occupied bin
+    /// (where the subtraction would leave rounding), never negative.
+    fn entropy(&self) -> f64 {
+        if self.occupied <= 1 {
+            return 0.0;
+        }
+        let n = self.n as f64;
+        (n.log2() - self.s / n).max(0.0)
+    }
 }
 
 #[cfg(test)]
@@ -156,7 +195,7 @@ mod tests {
                 if x + 4 < w / 2 {
                     assert_eq!(v, 0.0, "flat side ({x}, {y})");
                 }
-                if x >= w / 2 + 4 && (4..h - 4).contains(&y) {
+                if (w / 2 + 4..w - 4).contains(&x) && (4..h - 4).contains(&y) {
                     // 81 draws from 256 values: nearly all distinct.
                     assert!(v > 5.5, "noisy side ({x}, {y}): {v}");
                 }
@@ -175,7 +214,7 @@ mod tests {
     #[test]
     fn sixteen_bit_windows_and_odd_sizes() {
         let (w, h) = (7, 5);
-        let px16: Vec<u16> = (0..w * h).map(|i| (i as u16 * 4099) ^ 0x5a5a).collect();
+        let px16: Vec<u16> = (0..w * h).map(|i| (i as u16).wrapping_mul(4099) ^ 0x5a5a).collect();
         let px8: Vec<u8> = px16.iter().map(|&v| (v >> 8) as u8).collect();
         let img = GrayImage::new_u16(w, h, &px16).unwrap();
         for k in [1, 3, 5, 11] {

@@ -445,9 +445,14 @@ mod tests {
             Roi::centred_clamped(127.5, 127.5, 256, 256, 1000, 800),
             Some(Roi::new(0, 0, 256, 256))
         );
+        // An even window has no centre pixel: 372.5 rounds away from zero.
         assert_eq!(
             Roi::centred_clamped(500.0, 400.0, 256, 256, 1000, 800),
-            Some(Roi::new(372, 272, 256, 256))
+            Some(Roi::new(373, 273, 256, 256))
+        );
+        assert_eq!(
+            Roi::centred_clamped(500.2, 400.7, 255, 255, 1000, 800),
+            Some(Roi::new(373, 274, 255, 255))
         );
         assert_eq!(
             Roi::centred_clamped(-40.0, 790.0, 256, 256, 1000, 800),

@@ -284,7 +284,7 @@ fn errors_name_the_file_and_the_frame() {
 
     // A file that is not there.
     let missing = dir.join("missing.tif");
-    let e = TiffStack::open(&missing).err().expect("missing");
+    let e = TiffStack::open(&missing).expect_err("missing");
     assert!(matches!(e, FrameError::Unreadable { .. }), "{e:?}");
     assert!(
         e.to_string()
@@ -295,7 +295,7 @@ fn errors_name_the_file_and_the_frame() {
     // A file that is not a TIFF.
     let junk = dir.join("junk.tif");
     std::fs::write(&junk, b"this is not a TIFF file at all").unwrap();
-    let e = TiffStack::open(&junk).err().expect("junk");
+    let e = TiffStack::open(&junk).expect_err("junk");
     assert!(
         matches!(e, FrameError::Undecodable { frame: None, .. }),
         "{e:?}"
@@ -384,7 +384,7 @@ fn errors_name_the_file_and_the_frame() {
 
     // A folder without images, and one that does not exist.
     let empty = scratch("errors-empty");
-    let e = ImageFolder::open(&empty).err().expect("empty");
+    let e = ImageFolder::open(&empty).expect_err("empty");
     assert_eq!(
         e.to_string(),
         format!("{} holds no .png, .tif or .tiff images", empty.display())

@@ -44,7 +44,10 @@ impl Pose {
 
     /// Checks the angles, naming the first bad one.
     pub fn validate(&self) -> Result<(), CameraError> {
-        for (name, v) in [("pose.pitch_deg", self.pitch_deg), ("pose.roll_deg", self.roll_deg)] {
+        for (name, v) in [
+            ("pose.pitch_deg", self.pitch_deg),
+            ("pose.roll_deg", self.roll_deg),
+        ] {
             if !(v.is_finite() && v.abs() <= 90.0) {
                 return Err(CameraError::InvalidParameter {
                     name,
@@ -67,7 +70,10 @@ impl Pose {
     pub fn rotation(&self) -> Rotation {
         mul(
             &rot_z(self.yaw_deg.to_radians()),
-            &mul(&rot_y(self.roll_deg.to_radians()), &rot_x(self.pitch_deg.to_radians())),
+            &mul(
+                &rot_y(self.roll_deg.to_radians()),
+                &rot_x(self.pitch_deg.to_radians()),
+            ),
         )
     }
 }
@@ -101,7 +107,8 @@ pub enum Scene {
 
 impl Scene {
     /// The names [`Scene::by_name`] accepts.
-    pub const NAMES: [&'static str; 5] = ["platform-a", "platform-b", "robot-a", "robot-b", "pipette"];
+    pub const NAMES: [&'static str; 5] =
+        ["platform-a", "platform-b", "robot-a", "robot-b", "pipette"];
 
     /// The named scene with its default parameters.
     pub fn by_name(name: &str) -> Result<Self, CameraError> {
@@ -207,7 +214,11 @@ mod tests {
             assert!(!body.parts.is_empty());
         }
         let e = Scene::by_name("platform-c").unwrap_err();
-        assert!(e.to_string().contains("platform-a, platform-b, robot-a, robot-b, pipette"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("platform-a, platform-b, robot-a, robot-b, pipette"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -215,7 +226,9 @@ mod tests {
         let p = Scene::by_name("platform-a").unwrap();
         assert_eq!(
             p.body(Some(Pose::FLAT)),
-            Err(CameraError::PoseNotSupported { scene: "platform-a" })
+            Err(CameraError::PoseNotSupported {
+                scene: "platform-a"
+            })
         );
         let r = Scene::by_name("robot-a").unwrap();
         let bad = Pose {
@@ -229,6 +242,9 @@ mod tests {
         };
         let (lo, hi) = r.body(Some(tilted)).unwrap().z_range().unwrap();
         let (flo, fhi) = r.body(None).unwrap().z_range().unwrap();
-        assert!(hi - lo > 2.0 * (fhi - flo), "pitching spreads the robot in z");
+        assert!(
+            hi - lo > 2.0 * (fhi - flo),
+            "pitching spreads the robot in z"
+        );
     }
 }

@@ -65,7 +65,13 @@ impl Default for PipetteParams {
 
 impl PipetteParams {
     pub(crate) fn pipette(&self) -> Result<Body, CameraError> {
-        in_range("pipette.tilt_deg", self.tilt_deg, 0.0, 80.0, "in [0, 80] degrees")?;
+        in_range(
+            "pipette.tilt_deg",
+            self.tilt_deg,
+            0.0,
+            80.0,
+            "in [0, 80] degrees",
+        )?;
         in_range("pipette.yaw_deg", self.yaw_deg, -1e6, 1e6, "finite")?;
         for v in self.tip_um {
             in_range("pipette.tip_um", v, -1e4, 1e4, "finite, within 10 mm")?;

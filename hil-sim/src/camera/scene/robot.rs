@@ -50,9 +50,19 @@ impl RobotParams {
             [0.0, 0.0, -0.75],
         )];
         for (ux, uy) in [(1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)] {
-            let size = if ux != 0.0 { [4.0, 1.0, 1.0] } else { [1.0, 4.0, 1.0] };
-            parts.push(Part::at(Shape::Cuboid { size_um: size }, [3.5 * ux, 3.5 * uy, 0.0]));
-            parts.push(Part::at(Shape::Sphere { radius_um: 0.9 }, [5.8 * ux, 5.8 * uy, 0.0]));
+            let size = if ux != 0.0 {
+                [4.0, 1.0, 1.0]
+            } else {
+                [1.0, 4.0, 1.0]
+            };
+            parts.push(Part::at(
+                Shape::Cuboid { size_um: size },
+                [3.5 * ux, 3.5 * uy, 0.0],
+            ));
+            parts.push(Part::at(
+                Shape::Sphere { radius_um: 0.9 },
+                [5.8 * ux, 5.8 * uy, 0.0],
+            ));
         }
         Ok(self.posed(parts, pose))
     }
@@ -81,7 +91,10 @@ impl RobotParams {
                 },
                 [3.75 * ux, 0.0, 0.0],
             ));
-            parts.push(Part::at(Shape::Sphere { radius_um: 1.0 }, [5.6 * ux, 0.0, 0.0]));
+            parts.push(Part::at(
+                Shape::Sphere { radius_um: 1.0 },
+                [5.6 * ux, 0.0, 0.0],
+            ));
         }
         // Local +z (the cone's narrow end at 0) turned to world -y, tip at y = 4.25.
         parts.push(Part::rotated(

@@ -802,13 +802,17 @@ mod tests {
         let bad = file.join("data");
         let e = parse(&format!("sim sheet --out {}", bad.display())).unwrap_err();
         assert!(e.to_string().contains("exists and is not a folder"), "{e}");
+        // A folder where the image should go.
+        let folder = file.with_extension("png");
+        std::fs::create_dir_all(&folder).unwrap();
         let e = parse(&format!(
             "sim frame --scene pipette --defocus-um 0 --out {}",
-            std::env::temp_dir().display()
+            folder.display()
         ))
         .unwrap_err();
         assert!(e.to_string().contains("is a folder"), "{e}");
         std::fs::remove_file(&file).unwrap();
+        std::fs::remove_dir(&folder).unwrap();
     }
 
     #[test]

@@ -445,19 +445,34 @@ fn strip_half_range_um(scene: &Scene) -> f64 {
     }
 }
 
+/// For the pipette, a square window (left, top, side px) centred on its tip, inside
+/// the frame.
+fn tip_window(scene: &Scene, frame: &Frame, sample_um: f64) -> Option<(u32, u32, u32)> {
+    let Scene::Pipette(p) = scene else {
+        return None;
+    };
+    let side = 200.min(frame.width_px).min(frame.height_px);
+    // Frame centre plus the tip's offset (x to the right, y down the rows).
+    let cx = f64::from(frame.width_px) / 2.0 + p.tip_um[0] / sample_um;
+    let cy = f64::from(frame.height_px) / 2.0 + p.tip_um[1] / sample_um;
+    let clamp = |c: f64, len: u32| {
+        (c - f64::from(side) / 2.0)
+            .round()
+            .clamp(0.0, f64::from(len - side)) as u32
+    };
+    Some((clamp(cx, frame.width_px), clamp(cy, frame.height_px), side))
+}
+
 /// The sheet file for `scene` in `dir`.
 pub fn sheet_path(dir: &Path, scene: &str) -> PathBuf {
     dir.join(format!("through-focus-{scene}.png"))
 }
 
 fn label_um(d: f64) -> String {
-    // Whole micrometres where they are whole, else one decimal; explicit sign.
-    let text = if (d - d.round()).abs() < 1e-9 {
-        format!("{:.0}", d.round())
-    } else {
-        format!("{d:.2}")
-    };
-    match text.as_str() {
+    // At most two decimals, trailing zeros dropped; explicit sign.
+    let text = format!("{d:.2}");
+    let text = text.trim_end_matches('0').trim_end_matches('.');
+    match text {
         "0" | "-0" => "0 um".to_owned(),
         t if d > 0.0 => format!("+{t} um"),
         t => format!("{t} um"),
@@ -524,6 +539,34 @@ fn sheet(command: &SimCommand) -> anyhow::Result<SimReport> {
         let path = sheet_path(out, name);
         write_png(&path, &sheet)?;
         files.push(path);
+        if let Some((x, y, side)) = tip_window(
+            renderer.scene(),
+            &tiles[0].frame,
+            renderer.camera().sample_um(),
+        ) {
+            // The 4x frame is too large for the tip to show at tile size: a second
+            // sheet of the tip's neighbourhood, at the same defocus values.
+            let crops: Vec<SheetTile> = tiles
+                .iter()
+                .filter_map(|t| {
+                    t.frame.crop(x, y, side, side).map(|frame| SheetTile {
+                        frame,
+                        label: t.label.clone(),
+                    })
+                })
+                .collect();
+            let sheet = ContactSheet {
+                columns: *frames,
+                tile_width_px: *tile_px,
+                title: Some(format!(
+                    "{name} tip ({side} x {side} px around it): defocus -{half} .. +{half} um"
+                )),
+            }
+            .render(&crops)?;
+            let path = out.join(format!("through-focus-{name}-tip.png"));
+            write_png(&path, &sheet)?;
+            files.push(path);
+        }
     }
     bar.finish_and_clear();
     let (w, h, bits, pixel_um) = first.unwrap_or((0, 0, 8, 0.0));
@@ -562,6 +605,7 @@ mod tests {
         assert_eq!(label_um(0.0), "0 um");
         assert_eq!(label_um(-0.0), "0 um");
         assert_eq!(label_um(0.75), "+0.75 um");
+        assert_eq!(label_um(-1.5), "-1.5 um");
         assert_eq!(label_um(120.0), "+120 um");
     }
 }
