@@ -29,6 +29,29 @@ fn precompute_median(name: &str, runs: usize) -> Duration {
     times[runs / 2]
 }
 
+/// CPU seconds used by this process so far (all threads), from `/proc/self/stat`
+/// (Linux; `None` elsewhere). Unlike wall time it hardly moves when other jobs share
+/// the machine.
+fn cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let fields: Vec<&str> = stat.rsplit(')').next()?.split_whitespace().collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+/// Mean CPU and wall time per frame over `frames` frames.
+fn per_frame(r: &mut SceneRenderer, frames: usize, step_um: f64) -> (Option<f64>, f64) {
+    let mut frame = empty_frame();
+    let (c0, t0) = (cpu_s(), Instant::now());
+    for k in 0..frames {
+        r.render_into(k as f64 * step_um, None, k as u64, &mut frame)
+            .expect("renders");
+    }
+    let wall = t0.elapsed().as_secs_f64() / frames as f64;
+    let cpu = c0.zip(cpu_s()).map(|(a, b)| (b - a) / frames as f64);
+    (cpu, wall)
+}
+
 fn empty_frame() -> Frame {
     Frame {
         width: 0,
@@ -48,6 +71,21 @@ fn bench_frames(c: &mut Criterion) {
             camera.source_points,
             precompute_median(name, runs).as_secs_f64() * 1e3
         );
+    }
+
+    for (name, frames, step) in [("platform-a", 300, 0.01), ("pipette", 30, 5.0)] {
+        let (cpu, wall) = per_frame(&mut renderer(name), frames, step);
+        match cpu {
+            Some(cpu) => println!(
+                "{name}: {frames} frames: {:.2} ms wall, {:.2} ms CPU (all threads) per frame",
+                wall * 1e3,
+                cpu * 1e3
+            ),
+            None => println!(
+                "{name}: {frames} frames: {:.2} ms wall per frame",
+                wall * 1e3
+            ),
+        }
     }
 
     let mut group = c.benchmark_group("camera");

@@ -120,7 +120,8 @@ impl CameraConfig {
 
     /// Paper 2's set-up: a 4x / NA 0.13 air objective (Nikon Ti2), the pipette in
     /// water, 6.5 um pixels (1.625 um at the sample), 800 x 800 frame, condenser NA 0.1,
-    /// 12 source points, 8-bit.
+    /// 9 source points (fewer than the 100x preset's 12 to keep an 800 x 800 frame fast;
+    /// 9 already keep the defocused pipette free of source copies), 8-bit.
     pub fn air_4x() -> Self {
         Self {
             width_px: 800,
@@ -132,7 +133,7 @@ impl CameraConfig {
             medium_index: 1.33,
             wavelength_um: 0.55,
             condenser_na: 0.1,
-            source_points: 12,
+            source_points: 9,
             full_well_e: 10_000.0,
             exposure: 0.6,
             read_noise_e: 6.0,

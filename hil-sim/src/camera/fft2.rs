@@ -131,6 +131,48 @@ impl Fft2 {
     }
 }
 
+impl Fft2 {
+    /// Like [`Self::inverse_sparse_rows_transposed`], but instead of storing the field it
+    /// adds `weight * |field|^2` to `acc` (transposed: `acc[x * height + y]`), working
+    /// through the columns in blocks that stay in cache. `block` holds at least
+    /// `COLUMN_BLOCK * height` samples.
+    pub(crate) fn inverse_sparse_rows_accumulate(
+        &self,
+        data: &mut [Complex32],
+        rows: &[(usize, usize)],
+        weight: f32,
+        acc: &mut [f32],
+        block: &mut [Complex32],
+        scratch: &mut [Complex32],
+    ) {
+        let (w, h) = (self.width, self.height);
+        for &(lo, hi) in rows {
+            if hi > lo {
+                self.row_inverse
+                    .process_with_scratch(&mut data[lo * w..hi * w], scratch);
+            }
+        }
+        for c0 in (0..w).step_by(COLUMN_BLOCK) {
+            let c1 = (c0 + COLUMN_BLOCK).min(w);
+            let cols = c1 - c0;
+            let block = &mut block[..cols * h];
+            for r in 0..h {
+                let row = &data[r * w + c0..r * w + c1];
+                for (c, v) in row.iter().enumerate() {
+                    block[c * h + r] = *v;
+                }
+            }
+            self.col_inverse.process_with_scratch(block, scratch);
+            for (a, e) in acc[c0 * h..c1 * h].iter_mut().zip(block.iter()) {
+                *a += weight * e.norm_sqr();
+            }
+        }
+    }
+}
+
+/// Columns per block in [`Fft2::inverse_sparse_rows_accumulate`].
+pub(crate) const COLUMN_BLOCK: usize = 16;
+
 /// Cache-blocked transpose of a `rows` x `cols` row-major matrix into `dst`
 /// (`cols` x `rows`): `dst[c * rows + r] = src[r * cols + c]`.
 pub(crate) fn transpose<T: Copy>(src: &[T], dst: &mut [T], rows: usize, cols: usize) {
@@ -195,6 +237,27 @@ mod tests {
             for x in 0..w {
                 assert!((full[y * w + x] - out[x * h + y]).norm() < 1e-4);
             }
+        }
+    }
+
+    #[test]
+    fn accumulating_matches_the_squared_transposed_inverse() {
+        let (w, h) = (40, 12);
+        let f = Fft2::new(w, h);
+        let mut spec = frame(w, h);
+        for v in &mut spec[4 * w..8 * w] {
+            *v = Complex32::default();
+        }
+        let runs = [(0, 4), (8, 12)];
+        let mut a = spec.clone();
+        let mut out = vec![Complex32::default(); w * h];
+        let mut scratch = vec![Complex32::default(); f.scratch_len()];
+        f.inverse_sparse_rows_transposed(&mut a, &runs, &mut out, &mut scratch);
+        let mut acc = vec![1.0f32; w * h];
+        let mut block = vec![Complex32::default(); COLUMN_BLOCK * h];
+        f.inverse_sparse_rows_accumulate(&mut spec, &runs, 0.5, &mut acc, &mut block, &mut scratch);
+        for (s, o) in acc.iter().zip(&out) {
+            assert!((s - 1.0 - 0.5 * o.norm_sqr()).abs() < 1e-3 * (1.0 + o.norm_sqr()));
         }
     }
 

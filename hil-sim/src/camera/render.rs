@@ -17,7 +17,15 @@
 //! field that an ideal objective focused inside or above the object images). The
 //! noise-free image is `I = sum_s w_s |E_s|^2` (1 = unobstructed background), then the
 //! sensor adds vignetting, shot and read noise and quantises. Only the pupil bins are
-//! touched before the inverse FFT, whose zero rows are skipped.
+//! touched before the inverse FFT, whose zero rows are skipped, and `|E_s|^2` is summed
+//! column block by column block as the FFT finishes them. At 100x the fields are
+//! computed on a 160 x 160 grid, which holds their intensity without aliasing, and the
+//! sum is Fourier-interpolated to the 256 x 256 frame once (see `microscope`).
+//!
+//! Two worker threads split the source points by index parity, each into its own sum,
+//! and the two sums are added in a fixed order: frames do not depend on the thread count
+//! or on scheduling, only on the inputs and the seed (on one build and CPU: `rustfft`
+//! picks its SIMD code at run time).
 
 use std::time::{Duration, Instant};
 
@@ -221,15 +229,14 @@ impl SceneRenderer {
                 for ((&idx, &key), &v) in f.support.iter().zip(&o.support_key).zip(spec) {
                     w.spectrum[idx as usize] = v * key_cis[key as usize];
                 }
-                f.fft.inverse_sparse_rows_transposed(
+                f.fft.inverse_sparse_rows_accumulate(
                     &mut w.spectrum,
                     &f.row_runs,
+                    weight,
+                    &mut w.acc,
                     &mut w.field,
                     &mut w.scratch.fft,
                 );
-                for (a, e) in w.acc.iter_mut().zip(&w.field) {
-                    *a += weight * e.norm_sqr();
-                }
             }
         };
         let [w0, w1] = &mut self.workers;

@@ -10,7 +10,7 @@ use std::cmp::Ordering;
 use std::path::{Path, PathBuf};
 
 use super::tiff_stack::{TiffStack, DEFAULT_FRAME_INTERVAL_S};
-use super::{check_size, luma, Frame, FrameError, FrameNote, FrameSource, Pixels};
+use super::{check_size, luma, Frame, FrameError, FrameNote, FrameSource, Pixels, Sidecar};
 
 /// The images of one folder.
 #[derive(Debug)]
@@ -25,6 +25,8 @@ pub struct ImageFolder {
     next_index: usize,
     size: Option<(u32, u32)>,
     interval_s: f64,
+    /// Rows by file name: capture times and ground truth.
+    sidecar: Option<Sidecar>,
 }
 
 /// Whether `path` names an image this source reads, by its extension.
@@ -83,6 +85,7 @@ impl ImageFolder {
             next_index: 0,
             size: None,
             interval_s: DEFAULT_FRAME_INTERVAL_S,
+            sidecar: None,
         })
     }
 
@@ -92,6 +95,14 @@ impl ImageFolder {
         if interval_s.is_finite() && interval_s > 0.0 {
             self.interval_s = interval_s;
         }
+        self
+    }
+
+    /// Takes each image's capture time (`time_s`) and ground truth from `sidecar`'s row
+    /// whose `file` is the image's file name (the first page, for a multi-page TIFF),
+    /// e.g. the `labels.csv` of `zfocus sim dataset` (see [`Sidecar::beside`]).
+    pub fn with_sidecar(mut self, sidecar: Sidecar) -> ImageFolder {
+        self.sidecar = Some(sidecar);
         self
     }
 
@@ -197,8 +208,49 @@ fn dynamic_to_gray(img: image::DynamicImage) -> Result<(Pixels, Option<String>),
 
 impl FrameSource for ImageFolder {
     fn next_frame(&mut self) -> Result<Option<Frame>, FrameError> {
+        let frame = self.next_untagged()?;
+        Ok(frame.map(|(mut frame, file, first_page)| {
+            let row = self
+                .sidecar
+                .as_ref()
+                .filter(|_| first_page)
+                .and_then(|s| s.file(&file));
+            if let Some(row) = row {
+                if let Some(t) = row.time_s {
+                    frame.timestamp_s = t;
+                    frame.notes.retain(|n| *n != FrameNote::TimestampAssumed);
+                }
+                frame.truth = row.truth;
+            }
+            frame
+        }))
+    }
+
+    fn remaining(&self) -> Option<usize> {
+        // Multi-page TIFFs make the count unknown until they are opened; with only
+        // single-image files it is the number of files left.
+        let tiffs_left = self.files[self.next_file..]
+            .iter()
+            .any(|p| kind(p) == Some(Kind::Tiff));
+        if tiffs_left || self.open_tiff.is_some() {
+            None
+        } else {
+            Some(self.files.len() - self.next_file)
+        }
+    }
+
+    fn describe(&self) -> String {
+        self.folder.display().to_string()
+    }
+}
+
+impl ImageFolder {
+    /// The next frame, its file's name, and whether it is the file's first page.
+    fn next_untagged(&mut self) -> Result<Option<(Frame, String, bool)>, FrameError> {
         loop {
             if let Some(tiff) = self.open_tiff.as_mut() {
+                let first_page = tiff.remaining() == Some(tiff.len());
+                let file = file_name(tiff.path());
                 if let Some(mut frame) = tiff.next_frame()? {
                     self.size = tiff.size();
                     self.next_index += 1;
@@ -206,7 +258,7 @@ impl FrameSource for ImageFolder {
                     if frame.notes.contains(&FrameNote::TimestampAssumed) {
                         frame.timestamp_s = frame.index as f64 * self.interval_s;
                     }
-                    return Ok(Some(frame));
+                    return Ok(Some((frame, file, first_page)));
                 }
                 self.open_tiff = None;
             }
@@ -226,28 +278,17 @@ impl FrameSource for ImageFolder {
                 _ => {
                     let frame = self.read_png(&path)?;
                     self.next_index += 1;
-                    return Ok(Some(frame));
+                    return Ok(Some((frame, file_name(&path), true)));
                 }
             }
         }
     }
+}
 
-    fn remaining(&self) -> Option<usize> {
-        // Multi-page TIFFs make the count unknown until they are opened; with only
-        // single-image files it is the number of files left.
-        let tiffs_left = self.files[self.next_file..]
-            .iter()
-            .any(|p| kind(p) == Some(Kind::Tiff));
-        if tiffs_left || self.open_tiff.is_some() {
-            None
-        } else {
-            Some(self.files.len() - self.next_file)
-        }
-    }
-
-    fn describe(&self) -> String {
-        self.folder.display().to_string()
-    }
+fn file_name(path: &Path) -> String {
+    path.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 /// Natural order of file names: runs of digits compare as numbers (`f2` < `f10`),

@@ -1,6 +1,7 @@
 //! Frames and where they come from: the [`FrameSource`] trait, the [`Frame`] it
 //! yields, and its implementations ([`TiffStack`], [`ImageFolder`] and, with the
-//! `sim` feature, the simulated camera in [`sim_camera`]); the writers that put
+//! `sim` feature, the simulated camera in `sim_camera`); ground truth from CSV
+//! sidecars ([`sidecar`]); the writers that put
 //! frames back on disk ([`write`]) and the contact sheets that show them
 //! ([`contact_sheet`]).
 //!
@@ -11,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 pub mod contact_sheet;
 pub mod folder;
+pub mod sidecar;
 #[cfg(feature = "sim")]
 pub mod sim_camera;
 pub mod tiff_stack;
@@ -18,6 +20,7 @@ pub mod write;
 
 pub use contact_sheet::{ContactSheet, SheetError, SheetTile};
 pub use folder::{natural_cmp, ImageFolder};
+pub use sidecar::{Sidecar, SidecarRow};
 pub use tiff_stack::TiffStack;
 pub use write::{CsvWriter, PngWriter, TiffStackWriter, WriteError};
 
@@ -251,6 +254,16 @@ pub enum FrameError {
     EmptyFolder {
         /// The folder.
         path: PathBuf,
+    },
+    /// A sidecar CSV that cannot be used.
+    #[error("{}, line {line}: {detail}", path.display())]
+    Sidecar {
+        /// The CSV.
+        path: PathBuf,
+        /// The line, from 1.
+        line: usize,
+        /// What is wrong.
+        detail: String,
     },
     /// The simulated camera could not render a frame.
     #[error("the simulated camera cannot render frame {frame}: {detail}")]

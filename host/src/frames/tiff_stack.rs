@@ -16,7 +16,7 @@ use tiff::decoder::{Decoder, DecodingResult};
 use tiff::tags::Tag;
 use tiff::{ColorType, TiffError};
 
-use super::{check_size, luma, Frame, FrameError, FrameNote, FrameSource, Pixels};
+use super::{check_size, luma, Frame, FrameError, FrameNote, FrameSource, Pixels, Sidecar};
 
 /// Micro-Manager's per-image JSON metadata tag.
 const MICRO_MANAGER_TAG: u16 = 51123;
@@ -83,6 +83,8 @@ pub struct TiffStack {
     /// Whether `interval_s` came from the file (ImageJ `finterval`) rather than a guess.
     interval_known: bool,
     contiguous: Option<Contiguous>,
+    /// Rows by frame index: capture times and ground truth.
+    sidecar: Option<Sidecar>,
 }
 
 impl TiffStack {
@@ -98,6 +100,13 @@ impl TiffStack {
         if !self.interval_known && interval_s.is_finite() && interval_s > 0.0 {
             self.interval_s = interval_s;
         }
+        self
+    }
+
+    /// Takes each frame's capture time (`time_s`) and ground truth from `sidecar`'s row
+    /// with that `frame` index, where there is one (see [`Sidecar::beside`]).
+    pub fn with_sidecar(mut self, sidecar: Sidecar) -> TiffStack {
+        self.sidecar = Some(sidecar);
         self
     }
 
@@ -178,6 +187,7 @@ impl TiffStack {
             interval_s,
             interval_known,
             contiguous,
+            sidecar: None,
         })
     }
 
@@ -225,7 +235,11 @@ impl TiffStack {
                 pixels
             }
         };
-        let timestamp_s = match self.micro_manager_time_s() {
+        let row = self.sidecar.as_ref().and_then(|s| s.frame(index));
+        let recorded = row
+            .and_then(|r| r.time_s)
+            .or_else(|| self.micro_manager_time_s());
+        let timestamp_s = match recorded {
             Some(t) => t,
             None => {
                 if !self.interval_known {
@@ -242,7 +256,7 @@ impl TiffStack {
             height_px: dims.1,
             bit_depth: pixels.container_bits(),
             pixels,
-            truth: None,
+            truth: row.and_then(|r| r.truth),
             notes,
         })
     }

@@ -280,7 +280,7 @@ mod tests {
         noise: f64,
         seed: u64,
     ) -> Vec<u8> {
-        let mut rng = crate::vision::focus::tests::Lcg::new(seed);
+        let mut rng = crate::vision::test_images::Lcg::new(seed);
         let mut px = Vec::with_capacity(w * h);
         for y in 0..h {
             for x in 0..w {

@@ -9,27 +9,19 @@
 //! [`VisionError::TooSmall`], never a NaN.
 //!
 //! How: the eight spatial measures come from one sweep down the rows with a
-//! three-row window ([`measure_spatial`]). Every sum is an exact integer (8-bit:
-//! `i32` lanes over chunks of [`CHUNK`] pixels, which the compiler vectorises,
-//! added into `i128`/`u128` totals; 16-bit: `i64` per row into the same totals),
-//! and each measure is one division of exact integers at the end, so the `f64`
-//! result is the definition rounded, to within a few ulp. Variances use
+//! three-row window ([`super::sweep`]) that collects exact integer sums; each
+//! measure is then one division of exact integers, so the `f64` result is the
+//! definition rounded, to within a few ulp. Variances use
 //! `(n * sum(v^2) - sum(v)^2) / n^2` in integers, which has no cancellation.
-//! `spectral` needs a DFT ([`spectral`], rustfft, `f64`).
+//! `spectral` needs a DFT ([`super::spectral`], rustfft, `f64`).
 
 use std::fmt;
 use std::str::FromStr;
-use std::sync::Arc;
 
-use rustfft::num_complex::Complex;
-use rustfft::{Fft, FftPlanner};
-
-use super::image::{GrayImage, Rows, RowsView};
+use super::image::{GrayImage, RowsView};
+use super::spectral::Spectrum;
+use super::sweep::{histogram_u16, histogram_u8, sweep_u16, sweep_u8, Sums};
 use super::VisionError;
-
-/// Pixels per chunk of the 8-bit kernels: the largest per-pixel term (Tenengrad,
-/// `Gx^2 + Gy^2 <= 2 * 1020^2`) times this stays below `i32::MAX`.
-pub const CHUNK: usize = 1024;
 
 /// One of the nine focus measures; [`FocusMeasure::name`] is its JSON key.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -206,27 +198,21 @@ pub fn measure_all(img: &GrayImage) -> Result<FocusMeasures, VisionError> {
 /// The eight spatial measures of `img` in one pass over its pixels.
 pub fn measure_spatial(img: &GrayImage) -> Result<SpatialMeasures, VisionError> {
     check_size(img)?;
-    let mut sums = Sums::new(img.width(), img.height());
-    match img.rows() {
-        RowsView::U8(rows) => accumulate_u8(&rows, &mut sums),
-        RowsView::U16(rows) => accumulate_wide(&rows, |v| usize::from(v >> 8), &mut sums),
-    }
-    Ok(sums.finish())
+    let sums = match img.rows() {
+        RowsView::U8(rows) => sweep_u8(&rows),
+        RowsView::U16(rows) => sweep_u16(&rows),
+    };
+    Ok(finish(&sums))
 }
 
 /// `entropy` alone (the histogram, no other sums).
 pub fn entropy(img: &GrayImage) -> Result<f64, VisionError> {
     check_size(img)?;
-    let mut hist = [[0u64; 256]; 4];
-    match img.rows() {
-        RowsView::U8(rows) => (0..rows.height).for_each(|y| histogram_u8(rows.row(y), &mut hist)),
-        RowsView::U16(rows) => (0..rows.height).for_each(|y| {
-            rows.row(y)
-                .iter()
-                .for_each(|&v| hist[0][usize::from(v >> 8)] += 1)
-        }),
-    }
-    Ok(entropy_of(&merge_histograms(&hist), img.len()))
+    let hist = match img.rows() {
+        RowsView::U8(rows) => histogram_u8(&rows),
+        RowsView::U16(rows) => histogram_u16(&rows),
+    };
+    Ok(entropy_of(&hist, img.len()))
 }
 
 /// `spectral` alone (plans the FFT afresh; use a [`FocusMeter`] over a video).
@@ -244,79 +230,32 @@ fn check_size(img: &GrayImage) -> Result<(), VisionError> {
     Ok(())
 }
 
-/// Exact integer sums over one view, in the spec's terms.
-#[derive(Debug, Clone)]
-struct Sums {
-    width: usize,
-    height: usize,
-    /// Four interleaved histograms (fewer store-to-load stalls), merged at the end.
-    hist: [[u64; 256]; 4],
-    /// `sum I`, all pixels.
-    sum: u128,
-    /// `sum I^2`, all pixels.
-    sum_sq: u128,
-    /// `sum (I(x+2,y) - I(x,y))^2`, `x <= W-3`.
-    brenner: u128,
-    /// `sum I(x)I(x+1) - sum I(x)I(x+2)` (Vollath F4 numerator).
-    vollath: i128,
-    /// `sum L` over the interior.
-    lap: i128,
-    /// `sum L^2` over the interior.
-    lap_sq: u128,
-    /// `sum` of the modified Laplacian over the interior.
-    modlap: u128,
-    /// `sum Gx^2 + Gy^2` over the interior.
-    teng: u128,
-}
+/// Each measure as one rounding of exact integers (see the module doc).
+fn finish(s: &Sums) -> SpatialMeasures {
+    let n = (s.width * s.height) as u128;
+    let ni = ((s.width - 2) * (s.height - 2)) as u128;
+    let nb = ((s.width - 2) * s.height) as u128;
+    let nf = n as f64;
+    let nif = ni as f64;
 
-impl Sums {
-    fn new(width: usize, height: usize) -> Self {
-        Sums {
-            width,
-            height,
-            hist: [[0; 256]; 4],
-            sum: 0,
-            sum_sq: 0,
-            brenner: 0,
-            vollath: 0,
-            lap: 0,
-            lap_sq: 0,
-            modlap: 0,
-            teng: 0,
-        }
+    // N^2 var = N sum I^2 - (sum I)^2 >= 0 (Cauchy-Schwarz), exact.
+    let gray_variance = (n * s.sum_sq - s.sum * s.sum) as f64 / (nf * nf);
+    let normalized_variance = if s.sum == 0 {
+        0.0
+    } else {
+        gray_variance / (s.sum as f64 / nf)
+    };
+    let lap_num = ni as i128 * s.lap_sq as i128 - s.lap * s.lap;
+    SpatialMeasures {
+        entropy: entropy_of(&s.hist, s.width * s.height),
+        gray_variance,
+        normalized_variance,
+        laplacian_variance: lap_num as f64 / (nif * nif),
+        modified_laplacian: s.modlap as f64 / nif,
+        tenengrad: s.teng as f64 / nif,
+        brenner: s.brenner as f64 / nb as f64,
+        vollath_f4: s.vollath as f64 / nf,
     }
-
-    /// Each measure as one rounding of exact integers (see the module doc).
-    fn finish(&self) -> SpatialMeasures {
-        let n = (self.width * self.height) as u128;
-        let ni = ((self.width - 2) * (self.height - 2)) as u128;
-        let nb = ((self.width - 2) * self.height) as u128;
-        let nf = n as f64;
-        let nif = ni as f64;
-
-        // N^2 var = N sum I^2 - (sum I)^2 >= 0 (Cauchy-Schwarz), exact.
-        let gray_variance = (n * self.sum_sq - self.sum * self.sum) as f64 / (nf * nf);
-        let normalized_variance = if self.sum == 0 {
-            0.0
-        } else {
-            gray_variance / (self.sum as f64 / nf)
-        };
-        let lap_num = ni as i128 * self.lap_sq as i128 - self.lap * self.lap;
-        SpatialMeasures {
-            entropy: entropy_of(&merge_histograms(&self.hist), self.width * self.height),
-            gray_variance,
-            normalized_variance,
-            laplacian_variance: lap_num as f64 / (nif * nif),
-            modified_laplacian: self.modlap as f64 / nif,
-            tenengrad: self.teng as f64 / nif,
-            brenner: self.brenner as f64 / nb as f64,
-            vollath_f4: self.vollath as f64 / nf,
-        }
-    }
-}
-
-fn merge_histograms(h: &[[u64; 256]; 4]) -> [u64; 256] {
-    std::array::from_fn(|k| h[0][k] + h[1][k] + h[2][k] + h[3][k])
 }
 
 /// `-sum_{p_k > 0} p_k log2 p_k` with `p_k = count_k / n` (spec: `entropy`).
@@ -329,203 +268,11 @@ fn entropy_of(hist: &[u64; 256], n: usize) -> f64 {
         .fold(0.0, |h, p| h - p * p.log2())
 }
 
-/// Sweeps an 8-bit view: per row the whole-row sums, and for interior rows the
-/// 3x3 stencils over (row above, row, row below).
-fn accumulate_u8(rows: &Rows<u8>, s: &mut Sums) {
-    for y in 0..rows.height {
-        let mid = rows.row(y);
-        histogram_u8(mid, &mut s.hist);
-        let r = row_terms_u8(mid);
-        s.sum += r.sum as u128;
-        s.sum_sq += r.sum_sq as u128;
-        s.brenner += r.brenner as u128;
-        s.vollath += r.vollath as i128;
-        if y >= 1 && y + 1 < rows.height {
-            let t = interior_terms_u8(rows.row(y - 1), mid, rows.row(y + 1));
-            s.lap += t.lap as i128;
-            s.lap_sq += t.lap_sq as u128;
-            s.modlap += t.modlap as u128;
-            s.teng += t.teng as u128;
-        }
-    }
-}
-
-/// Counts one row into four interleaved histograms.
-fn histogram_u8(row: &[u8], hist: &mut [[u64; 256]; 4]) {
-    let mut quads = row.chunks_exact(4);
-    for q in &mut quads {
-        hist[0][usize::from(q[0])] += 1;
-        hist[1][usize::from(q[1])] += 1;
-        hist[2][usize::from(q[2])] += 1;
-        hist[3][usize::from(q[3])] += 1;
-    }
-    for &v in quads.remainder() {
-        hist[0][usize::from(v)] += 1;
-    }
-}
-
-/// Whole-row sums of one 8-bit row.
-#[derive(Debug, Default, Clone, Copy)]
-struct RowTerms {
-    sum: u64,
-    sum_sq: u64,
-    brenner: u64,
-    vollath: i64,
-}
-
-/// `sum I`, `sum I^2`, the Brenner and Vollath F4 sums of one row (`W >= 3`).
-fn row_terms_u8(row: &[u8]) -> RowTerms {
-    let w = row.len();
-    let mut t = RowTerms::default();
-    for c in row.chunks(CHUNK) {
-        // i16 products into i32: the pattern x86 multiplies with `pmaddwd`.
-        let (mut s, mut sq) = (0i32, 0i32);
-        for &v in c {
-            let v = i16::from(v);
-            s += i32::from(v);
-            sq += i32::from(v) * i32::from(v);
-        }
-        t.sum += s as u64;
-        t.sum_sq += sq as u64;
-    }
-    // Pairs two columns apart: x in 0..W-2.
-    let mut lo = 0;
-    while lo < w - 2 {
-        let hi = (lo + CHUNK).min(w - 2);
-        let (a, b, c) = (&row[lo..hi], &row[lo + 1..hi + 1], &row[lo + 2..hi + 2]);
-        let (mut br, mut vo) = (0i32, 0i32);
-        for ((&a, &b), &c) in a.iter().zip(b).zip(c) {
-            let (a, b, c) = (i16::from(a), i16::from(b), i16::from(c));
-            let d = c - a;
-            br += i32::from(d) * i32::from(d);
-            // I(x)I(x+1) - I(x)I(x+2) for x <= W-3; the x = W-2 product is added below.
-            vo += i32::from(a) * i32::from(b - c);
-        }
-        t.brenner += br as u64;
-        t.vollath += i64::from(vo);
-        lo = hi;
-    }
-    t.vollath += i64::from(row[w - 2]) * i64::from(row[w - 1]);
-    t
-}
-
-/// Interior sums of one 8-bit row `m` between `u` (above) and `d` (below).
-#[derive(Debug, Default, Clone, Copy)]
-struct InteriorTerms {
-    lap: i64,
-    lap_sq: u64,
-    modlap: u64,
-    teng: u64,
-}
-
-/// Laplacian, modified Laplacian and Tenengrad sums over `x in 1..=W-2` of row
-/// `m` (three rows of equal length `W >= 3`).
-fn interior_terms_u8(u: &[u8], m: &[u8], d: &[u8]) -> InteriorTerms {
-    let n = m.len() - 2;
-    let mut t = InteriorTerms::default();
-    let mut lo = 0;
-    while lo < n {
-        let hi = (lo + CHUNK).min(n);
-        let c = stencil_chunk_u8([&u[lo..hi + 2], &m[lo..hi + 2], &d[lo..hi + 2]], hi - lo);
-        t.lap += i64::from(c[0]);
-        t.lap_sq += c[1] as u64;
-        t.modlap += c[2] as u64;
-        t.teng += c[3] as u64;
-        lo = hi;
-    }
-    t
-}
-
-/// The 3x3 stencils for `len` output pixels; each row slice is `len + 2` long.
-/// Returns `[sum L, sum L^2, sum modified Laplacian, sum Gx^2 + Gy^2]`, each
-/// within `i32` because `len <= CHUNK`.
-#[inline]
-fn stencil_chunk_u8(rows: [&[u8]; 3], len: usize) -> [i32; 4] {
-    let [u, m, d] = rows;
-    // Nine equal-length shifted slices: the loop below has no bounds checks.
-    let (ul, uc, ur) = (&u[..len], &u[1..len + 1], &u[2..len + 2]);
-    let (ml, mc, mr) = (&m[..len], &m[1..len + 1], &m[2..len + 2]);
-    let (dl, dc, dr) = (&d[..len], &d[1..len + 1], &d[2..len + 2]);
-    let (mut lap, mut lap_sq, mut modlap, mut teng) = (0i32, 0i32, 0i32, 0i32);
-    for i in 0..len {
-        // Every intermediate fits in i16 (|L|, |Gx|, |Gy| <= 1020).
-        let (ul, uc, ur) = (i16::from(ul[i]), i16::from(uc[i]), i16::from(ur[i]));
-        let (ml, mc, mr) = (i16::from(ml[i]), i16::from(mc[i]), i16::from(mr[i]));
-        let (dl, dc, dr) = (i16::from(dl[i]), i16::from(dc[i]), i16::from(dr[i]));
-        let l = ml + mr + uc + dc - 4 * mc;
-        lap += i32::from(l);
-        lap_sq += i32::from(l) * i32::from(l);
-        modlap += i32::from((2 * mc - ml - mr).abs()) + i32::from((2 * mc - uc - dc).abs());
-        let gx = (ur - ul) + 2 * (mr - ml) + (dr - dl);
-        let gy = (dl + 2 * dc + dr) - (ul + 2 * uc + ur);
-        teng += i32::from(gx) * i32::from(gx) + i32::from(gy) * i32::from(gy);
-    }
-    [lap, lap_sq, modlap, teng]
-}
-
-/// Sweeps a view of any integer pixel type with `i64` arithmetic per row (the
-/// 16-bit path; also the reference the 8-bit kernels are tested against).
-fn accumulate_wide<T: Copy + Into<i64>>(rows: &Rows<T>, bin: impl Fn(T) -> usize, s: &mut Sums) {
-    let w = rows.width;
-    for y in 0..rows.height {
-        let mid = rows.row(y);
-        let (mut sum, mut sum_sq, mut br, mut vo) = (0i64, 0i64, 0i64, 0i64);
-        for &v in mid {
-            s.hist[0][bin(v)] += 1;
-            let v: i64 = v.into();
-            sum += v;
-            sum_sq += v * v;
-        }
-        for x in 0..w - 2 {
-            let (a, b, c): (i64, i64, i64) = (mid[x].into(), mid[x + 1].into(), mid[x + 2].into());
-            br += (c - a) * (c - a);
-            vo += a * b - a * c;
-        }
-        vo += mid[w - 2].into() * mid[w - 1].into();
-        s.sum += sum as u128;
-        s.sum_sq += sum_sq as u128;
-        s.brenner += br as u128;
-        s.vollath += i128::from(vo);
-        if y == 0 || y + 1 == rows.height {
-            continue;
-        }
-        let (up, down) = (rows.row(y - 1), rows.row(y + 1));
-        let (mut lap, mut lap_sq, mut modlap, mut teng) = (0i64, 0i64, 0i64, 0i64);
-        for x in 1..w - 1 {
-            let p = |r: &[T], x: usize| -> i64 { r[x].into() };
-            let (ul, uc, ur) = (p(up, x - 1), p(up, x), p(up, x + 1));
-            let (ml, mc, mr) = (p(mid, x - 1), p(mid, x), p(mid, x + 1));
-            let (dl, dc, dr) = (p(down, x - 1), p(down, x), p(down, x + 1));
-            let l = ml + mr + uc + dc - 4 * mc;
-            lap += l;
-            lap_sq += l * l;
-            modlap += (2 * mc - ml - mr).abs() + (2 * mc - uc - dc).abs();
-            let gx = (ur - ul) + 2 * (mr - ml) + (dr - dl);
-            let gy = (dl + 2 * dc + dr) - (ul + 2 * uc + ur);
-            teng += gx * gx + gy * gy;
-        }
-        s.lap += i128::from(lap);
-        s.lap_sq += lap_sq as u128;
-        s.modlap += modlap as u128;
-        s.teng += teng as u128;
-    }
-}
-
 /// Computes the focus measures frame after frame, keeping the FFT plans and
 /// buffers of `spectral` between frames (frames of one size reuse everything).
+#[derive(Debug)]
 pub struct FocusMeter {
-    planner: FftPlanner<f64>,
-    /// Row-pair spectra, `ceil(H/2)` rows of `W`.
-    rows: Vec<Complex<f64>>,
-    /// The half spectrum, column-major: `W/2 + 1` columns of `H`.
-    cols: Vec<Complex<f64>>,
-    scratch: Vec<Complex<f64>>,
-}
-
-impl fmt::Debug for FocusMeter {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("FocusMeter").finish_non_exhaustive()
-    }
+    spectrum: Spectrum,
 }
 
 impl Default for FocusMeter {
@@ -538,10 +285,7 @@ impl FocusMeter {
     /// A meter with no plans yet.
     pub fn new() -> Self {
         FocusMeter {
-            planner: FftPlanner::new(),
-            rows: Vec::new(),
-            cols: Vec::new(),
-            scratch: Vec::new(),
+            spectrum: Spectrum::new(),
         }
     }
 
@@ -551,116 +295,21 @@ impl FocusMeter {
         Ok(spatial.with_spectral(self.spectral(img)?))
     }
 
-    /// The spec's `spectral`: `F = DFT2(I - mu)` over the whole view,
-    /// `r(u,v) = sqrt(fu^2 + fv^2)` with `fu`, `fv` as numpy's `fftfreq(W)`,
-    /// `fftfreq(H)`; `sum r |F|^2 / sum |F|^2`, 0 when `sum |F|^2 == 0`.
-    ///
-    /// The input is real, so two rows go through one complex FFT (as real and
-    /// imaginary part) and only the columns `u = 0..=W/2` are transformed:
-    /// `|F(W-u, H-v)| = |F(u, v)|` and `r` is even in both frequencies, so each
-    /// column `0 < u < W/2` stands for itself and its mirror (weight 2).
+    /// The spec's `spectral` of `img` (see [`FocusMeasures::spectral`]).
     pub fn spectral(&mut self, img: &GrayImage) -> Result<f64, VisionError> {
         check_size(img)?;
-        let (w, h) = (img.width(), img.height());
-        let pairs = h.div_ceil(2);
-        let half = w / 2 + 1;
-        let row_fft = self.planner.plan_fft_forward(w);
-        let col_fft = self.planner.plan_fft_forward(h);
-        let scratch_len = row_fft
-            .get_inplace_scratch_len()
-            .max(col_fft.get_inplace_scratch_len());
-
-        self.rows.clear();
-        self.rows.resize(pairs * w, Complex::new(0.0, 0.0));
-        self.cols.clear();
-        self.cols.resize(half * h, Complex::new(0.0, 0.0));
-        self.scratch.resize(scratch_len, Complex::new(0.0, 0.0));
-
-        match img.rows() {
-            RowsView::U8(r) => pack_row_pairs(&r, &mut self.rows),
-            RowsView::U16(r) => pack_row_pairs(&r, &mut self.rows),
-        }
-        process(&row_fft, &mut self.rows, &mut self.scratch);
-
-        // Split each pair's spectrum Z = A + iB into A = (Z[u] + conj Z[W-u]) / 2
-        // and B = (Z[u] - conj Z[W-u]) / 2i, written column-major.
-        for (k, z) in self.rows.chunks_exact(w).enumerate() {
-            for u in 0..half {
-                let zu = z[u];
-                let zm = z[(w - u) % w].conj();
-                let a = (zu + zm) * 0.5;
-                let b = (zu - zm) * Complex::new(0.0, -0.5);
-                self.cols[u * h + 2 * k] = a;
-                if 2 * k + 1 < h {
-                    self.cols[u * h + 2 * k + 1] = b;
-                }
-            }
-        }
-        process(&col_fft, &mut self.cols, &mut self.scratch);
-
-        let fv2: Vec<f64> = (0..h).map(|v| abs_fftfreq(v, h).powi(2)).collect();
-        let (mut num, mut den) = (0.0f64, 0.0f64);
-        for (u, col) in self.cols.chunks_exact(h).enumerate() {
-            let fu2 = abs_fftfreq(u, w).powi(2);
-            let mirrored = u != 0 && 2 * u != w;
-            let weight = if mirrored { 2.0 } else { 1.0 };
-            let (mut cn, mut cd) = (0.0, 0.0);
-            for (f, &fv2) in col.iter().zip(&fv2) {
-                let p = f.norm_sqr();
-                cn += (fu2 + fv2).sqrt() * p;
-                cd += p;
-            }
-            num += weight * cn;
-            den += weight * cd;
-        }
-        Ok(if den == 0.0 { 0.0 } else { num / den })
-    }
-}
-
-fn process(fft: &Arc<dyn Fft<f64>>, buf: &mut [Complex<f64>], scratch: &mut [Complex<f64>]) {
-    fft.process_with_scratch(buf, &mut scratch[..fft.get_inplace_scratch_len()]);
-}
-
-/// `|fftfreq(n)[k]|`: `min(k, n - k) / n` cycles per pixel.
-fn abs_fftfreq(k: usize, n: usize) -> f64 {
-    k.min(n - k) as f64 / n as f64
-}
-
-/// Rows `2k` and `2k + 1` minus the mean as the real and imaginary parts of row
-/// `k` of `out` (the imaginary part 0 for a last, unpaired row).
-fn pack_row_pairs<T: Copy + Into<f64>>(rows: &Rows<T>, out: &mut [Complex<f64>]) {
-    let (w, h) = (rows.width, rows.height);
-    // The exact integer sum, so that a constant image gives exactly I - mu = 0.
-    let total: f64 = (0..h)
-        .map(|y| rows.row(y).iter().map(|&v| v.into()).sum::<f64>())
-        .sum();
-    let mu = total / (w * h) as f64;
-    for (k, dst) in out.chunks_exact_mut(w).enumerate() {
-        let re = rows.row(2 * k);
-        match (2 * k + 1 < h).then(|| rows.row(2 * k + 1)) {
-            Some(im) => {
-                for ((d, &a), &b) in dst.iter_mut().zip(re).zip(im) {
-                    *d = Complex::new(a.into() - mu, b.into() - mu);
-                }
-            }
-            None => {
-                for (d, &a) in dst.iter_mut().zip(re) {
-                    *d = Complex::new(a.into() - mu, 0.0);
-                }
-            }
-        }
+        Ok(self.spectrum.spectral(img.rows()))
     }
 }
 
 #[cfg(test)]
-pub(crate) mod tests {
+mod tests {
     use super::*;
     use crate::vision::image::Pixels;
     use crate::vision::test_images::{disc_u8, gradient_u16, random_u16, random_u8};
     use crate::vision::Roi;
     use proptest::prelude::*;
 
-    pub(crate) use crate::vision::test_images::Lcg;
 
     // Printed by host/tests/data/focus_reference.py (numpy 2.4.6).
     // (image, checksum sum((i + 1) * p_i), [entropy, gray_variance, normalized_variance,
@@ -988,49 +637,6 @@ pub(crate) mod tests {
         }
     }
 
-    /// The exact sums of the 8-bit fast path and of the i64 reference path.
-    fn both_paths(w: usize, h: usize, px: &[u8]) -> (Sums, Sums) {
-        let img = GrayImage::new_u8(w, h, px).unwrap();
-        let RowsView::U8(rows) = img.rows() else {
-            unreachable!()
-        };
-        let mut fast = Sums::new(w, h);
-        accumulate_u8(&rows, &mut fast);
-        let mut wide = Sums::new(w, h);
-        accumulate_wide(&rows, usize::from, &mut wide);
-        fast.hist = [merge_histograms(&fast.hist), [0; 256], [0; 256], [0; 256]];
-        (fast, wide)
-    }
-
-    fn assert_same_sums(a: &Sums, b: &Sums) {
-        assert_eq!(a.hist, b.hist);
-        assert_eq!(
-            (a.sum, a.sum_sq, a.brenner, a.vollath, a.lap, a.lap_sq, a.modlap, a.teng),
-            (b.sum, b.sum_sq, b.brenner, b.vollath, b.lap, b.lap_sq, b.modlap, b.teng)
-        );
-    }
-
-    #[test]
-    fn the_8_bit_kernels_survive_extreme_images_longer_than_a_chunk() {
-        // 0/255 patterns maximise every term: checkerboard (|L| = 1020), stripes two
-        // wide (Brenner, Vollath) and a step (Sobel |Gx| = 1020).
-        let w = 2 * CHUNK + 37;
-        let h = 5;
-        let patterns: [fn(usize, usize) -> bool; 4] = [
-            |x, y| (x + y) % 2 == 0,
-            |x, _| (x / 2) % 2 == 0,
-            |x, _| x % (CHUNK + 3) > 500,
-            |x, y| (x % 7 + y) % 3 == 0,
-        ];
-        for p in patterns {
-            let px: Vec<u8> = (0..w * h)
-                .map(|i| if p(i % w, i / w) { 255 } else { 0 })
-                .collect();
-            let (fast, wide) = both_paths(w, h, &px);
-            assert_same_sums(&fast, &wide);
-        }
-    }
-
     #[test]
     fn an_8_bit_image_as_16_bit_gives_the_same_measures_but_entropy() {
         let (w, h) = (37, 23);
@@ -1060,16 +666,6 @@ pub(crate) mod tests {
     }
 
     proptest! {
-        #[test]
-        fn fast_and_reference_sums_agree(
-            (w, h, px) in (3usize..80, 3usize..9).prop_flat_map(|(w, h)| {
-                (Just(w), Just(h), proptest::collection::vec(any::<u8>(), w * h))
-            })
-        ) {
-            let (fast, wide) = both_paths(w, h, &px);
-            assert_same_sums(&fast, &wide);
-        }
-
         #[test]
         fn offsets_flips_and_transposes_leave_what_they_should(
             (w, h, px) in (3usize..24, 3usize..24).prop_flat_map(|(w, h)| {

@@ -3,7 +3,8 @@
 //! - [`image`]: the borrowed gray view every function here takes ([`GrayImage`],
 //!   8- or 16-bit, with a row stride so that a crop is a view), and [`Roi`].
 //! - [`focus`]: the nine focus measures of `../shared/spec/focus-measures.md`
-//!   ([`measure_all`], [`FocusMeasures`]); the eight spatial ones in one pass.
+//!   ([`measure_all`], [`FocusMeasures`]); the eight spatial ones in one pass
+//!   (`sweep.rs`: the exact integer sums), `spectral` by FFT (`spectral.rs`).
 //! - [`entropy_map`]: entropy in a sliding window, as an image (paper 1, Fig. 11c).
 //! - [`filter`]: the separable Gaussian filter.
 //! - [`threshold`]: Otsu's threshold and the fixed level.
@@ -19,6 +20,8 @@ pub mod entropy_map;
 pub mod filter;
 pub mod focus;
 pub mod image;
+mod spectral;
+mod sweep;
 pub mod threshold;
 
 #[cfg(test)]

@@ -425,7 +425,7 @@ mod sim {
     use zfocus::frames::sim_camera::{
         renderer_for, FixedStage, Mount, RigStage, SimCamera, SimCameraConfig, StageFn,
     };
-    use zfocus::frames::{FrameSource, TiffStack};
+    use zfocus::frames::{FrameSource, ImageFolder, Sidecar, TiffStack};
     use zfocus::{Axis, AxisSelect, SerialStage, Stage};
     use zfocus_hil_sim::camera::{Scene, Trajectory};
     use zfocus_hil_sim::{SimConfig, SimRig};
@@ -617,8 +617,19 @@ mod sim {
                 "4,0.4,1,1",
             ]
         );
-        // ImageJ sees a z-stack with the step as its spacing; the timestamps follow --fps.
+        // Without the CSV the file has no times (a z-stack): 1 s apart is assumed.
         assert_eq!(frames[4].timestamp_s, 4.0);
+        // With it, each frame gets its time and ground truth back.
+        let sidecar = Sidecar::read(Sidecar::beside(&out).expect("stack.csv")).unwrap();
+        let frames = TiffStack::open(&out)
+            .unwrap()
+            .with_sidecar(sidecar)
+            .read_all()
+            .unwrap();
+        assert_eq!(frames[3].timestamp_s, 0.3);
+        assert!(frames[3].notes.is_empty());
+        let truth = frames[3].truth.unwrap();
+        assert_eq!((truth.defocus_um, truth.stage_z_um), (0.5, Some(0.5)));
         // Same seed, same bytes.
         let again = dir.join("again.tif");
         let o = zfocus(&[
@@ -685,6 +696,19 @@ mod sim {
         assert_eq!(rows[0][0], "c00_0000.png");
         assert_eq!(rows[5][0], "c02_0001.png");
         assert_eq!(rows[5][1], "2");
+        // Read back as a folder with its labels: natural order, truth attached.
+        let sidecar = Sidecar::read(Sidecar::beside(&out).expect("labels.csv")).unwrap();
+        let frames = ImageFolder::open(&out)
+            .unwrap()
+            .with_sidecar(sidecar)
+            .read_all()
+            .unwrap();
+        assert_eq!(frames.len(), 6);
+        for (f, r) in frames.iter().zip(&rows) {
+            let t = f.truth.expect("labelled");
+            assert_eq!(t.defocus_um, r[3].parse::<f64>().unwrap());
+            assert_eq!(t.pose.unwrap().pitch_deg, r[4].parse::<f64>().unwrap());
+        }
     }
 
     #[test]

@@ -50,6 +50,7 @@ pub enum SimAction {
     #[command(long_about = DATASET_ABOUT)]
     Dataset(DatasetArgs),
     /// One frame at a given defocus, as PNG or TIFF.
+    #[command(long_about = FRAME_ABOUT)]
     Frame(FrameArgs),
     /// Through-focus contact sheets: one PNG strip per scene, for the README.
     #[command(long_about = SHEET_ABOUT)]
@@ -302,6 +303,13 @@ pub struct DatasetArgs {
     #[arg(long, value_name = "DIR")]
     pub out: std::path::PathBuf,
 }
+
+const FRAME_ABOUT: &str = "\
+One camera frame of the scene with its reference plane at --defocus-um (the platforms'
+base top, the robots' centre, the pipette's tip opening), written as a gray PNG (.png) or
+a single-page TIFF (.tif, .tiff); 8-bit unless --bit-depth says otherwise.
+
+Example: zfocus sim frame --scene pipette --defocus-um 60 --out frame.png";
 
 /// `zfocus sim frame`.
 #[derive(Debug, Args)]

@@ -262,8 +262,10 @@ fn stack(a: StackArgs) -> Result<SimCommand, SimConfigError> {
             fix: "use a larger --step-um or a shorter range",
         });
     }
+    // Rounded to 1e-9 um (a femtometre, far below any stage's resolution) so that the
+    // CSV reads 0.3 rather than 0.30000000000000004.
     let z_um = (0..=steps as usize)
-        .map(|i| a.z_from_um + i as f64 * a.step_um)
+        .map(|i| ((a.z_from_um + i as f64 * a.step_um) * 1e9).round() / 1e9)
         .collect();
     let out = tiff_out(&a.out)?;
     let csv = out.with_extension("csv");

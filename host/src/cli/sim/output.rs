@@ -25,13 +25,11 @@ pub fn report_json(r: &SimReport) -> serde_json::Value {
 pub fn human(r: &SimReport) -> String {
     let files: Vec<String> = r.files.iter().map(|p| p.display().to_string()).collect();
     let what = if r.frames == 1 { "frame" } else { "frames" };
-    let range = if r.defocus_range_um.0 == r.defocus_range_um.1 {
-        format!("defocus {} um", r.defocus_range_um.0)
+    let (lo, hi) = (um(r.defocus_range_um.0), um(r.defocus_range_um.1));
+    let range = if lo == hi {
+        format!("defocus {lo} um")
     } else {
-        format!(
-            "defocus {} .. {} um",
-            r.defocus_range_um.0, r.defocus_range_um.1
-        )
+        format!("defocus {lo} .. {hi} um")
     };
     format!(
         "sim {}: {} {what} of {} ({}x{} px, {}-bit, {} um/px, {range}) -> {} in {:.2} s\n",
@@ -41,10 +39,21 @@ pub fn human(r: &SimReport) -> String {
         r.width_px,
         r.height_px,
         r.bit_depth,
-        r.pixel_um,
+        um(r.pixel_um),
         files.join(", "),
         r.elapsed_s
     )
+}
+
+/// A length for text: at most four decimals (0.1 nm), trailing zeros dropped.
+fn um(x: f64) -> String {
+    let s = format!("{x:.4}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    if s == "-0" {
+        "0".to_owned()
+    } else {
+        s.to_owned()
+    }
 }
 
 /// Prints `report` as text or as one JSON object.
@@ -86,6 +95,14 @@ mod tests {
         assert_eq!(v["frames"], 3);
         assert_eq!(v["files"][1], "s.csv");
         assert_eq!(v["defocus_min_um"], -1.0);
+    }
+
+    #[test]
+    fn lengths_print_to_a_tenth_of_a_nanometre() {
+        assert_eq!(um(1.9998420884076322), "1.9998");
+        assert_eq!(um(-120.0), "-120");
+        assert_eq!(um(-0.00001), "0");
+        assert_eq!(um(0.065), "0.065");
     }
 
     #[test]
