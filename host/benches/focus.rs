@@ -2,12 +2,17 @@
 //! 256 x 256 8-bit frame in <= 50 us on one core).
 //!
 //! `cargo bench -p zfocus --bench focus`. The frame is deterministic (a seeded
-//! LCG: a blurred-looking ramp with a disc and noise, like a microscope crop),
-//! so runs are comparable.
+//! LCG: a ramp with a dark disc and noise, like a microscope crop), so runs are
+//! comparable.
+//!
+//! Before criterion's statistics, the binary prints the best of many runs of each
+//! kernel: on a shared machine (other builds running) the median includes time
+//! the process spent descheduled, while the minimum is what the code costs.
 
 use std::hint::black_box;
+use std::time::{Duration, Instant};
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, Criterion};
 use zfocus::vision::centroid::TrackerConfig;
 use zfocus::vision::{
     entropy, entropy_map, measure_spatial, FocusMeter, GrayImage, LocateConfig, Roi, RoiTracker,
@@ -87,5 +92,45 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
+/// Best of `runs` calls of `f`.
+fn best_of<R>(runs: usize, mut f: impl FnMut() -> R) -> Duration {
+    (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            black_box(f());
+            t.elapsed()
+        })
+        .min()
+        .unwrap_or_default()
+}
+
+/// The best-of figures (see the crate doc).
+fn print_best_of() {
+    let px = frame_u8();
+    let img = GrayImage::new_u8(W, H, &px).unwrap();
+    let px16: Vec<u16> = px.iter().map(|&v| u16::from(v) << 4).collect();
+    let img16 = GrayImage::new_u16(W, H, &px16).unwrap();
+    let mut meter = FocusMeter::new();
+    let runs = 2000;
+    let us = |d: Duration| d.as_secs_f64() * 1e6;
+    println!("best of {runs} runs, 256 x 256 frame:");
+    let spatial = best_of(runs, || measure_spatial(&img).unwrap());
+    println!("  eight spatial measures, 8-bit  {:8.1} us (target <= 50 us)", us(spatial));
+    let spatial16 = best_of(runs, || measure_spatial(&img16).unwrap());
+    println!("  eight spatial measures, 16-bit {:8.1} us", us(spatial16));
+    println!("  entropy alone, 8-bit           {:8.1} us", us(best_of(runs, || entropy(&img).unwrap())));
+    println!("  spectral, 8-bit                {:8.1} us", us(best_of(runs / 4, || meter.spectral(&img).unwrap())));
+    println!("  all nine, 8-bit                {:8.1} us", us(best_of(runs / 4, || meter.measure_all(&img).unwrap())));
+    println!("  entropy map 9x9, 8-bit         {:8.1} us", us(best_of(50, || entropy_map(&img, 9).unwrap())));
+}
+
 criterion_group!(benches, bench);
-criterion_main!(benches);
+
+fn main() {
+    // Only when benchmarking (not under `cargo test --benches`, which passes no `--bench`).
+    if std::env::args().any(|a| a == "--bench") {
+        print_best_of();
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

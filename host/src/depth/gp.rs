@@ -29,6 +29,7 @@ use serde::{Deserialize, Serialize};
 use super::kernel::{self, Columns, HyperBounds, Hyperparameters};
 use super::optimise::{self, LbfgsOptions, Objective};
 use super::scaling::{MinMaxScaler, Standardiser};
+use super::vector::{dispatch, dot, forward_rows};
 use super::{check_rows, check_targets, GprError};
 
 /// Most training samples a fit accepts: its workspace holds four `n x n`
@@ -296,27 +297,48 @@ fn solve_lower_col_major(l: &[f64], n: usize, b: &mut [f64]) {
 fn solve_upper_from_lower_col_major(l: &[f64], n: usize, b: &mut [f64]) {
     for j in (0..n).rev() {
         let col = &l[j * n + j..(j + 1) * n];
-        let s = dot8(&col[1..], &b[j + 1..]);
+        let s = dot(&col[1..], &b[j + 1..]);
         b[j] = (b[j] - s) / col[0];
     }
 }
 
-/// Dot product with eight independent accumulators.
-fn dot8(a: &[f64], b: &[f64]) -> f64 {
-    let mut acc = [0.0; 8];
-    let ac = a.chunks_exact(8);
-    let bc = b[..a.len()].chunks_exact(8);
-    let (ar, br) = (ac.remainder(), bc.remainder());
-    for (x, y) in ac.zip(bc) {
-        for i in 0..8 {
-            acc[i] += x[i] * y[i];
+/// Queries per block of [`GpModel::predict_batch`].
+const BATCH: usize = 8;
+
+/// Forward substitution `L V = B` for a panel of [`BATCH`] right-hand sides
+/// stored interleaved (`panel[i * BATCH + b]`), `L` packed by rows: each
+/// entry of `L` is loaded once for all of them.
+#[inline(always)]
+fn forward_rows_panel(l_rows: &[f64], panel: &mut [f64], n: usize) {
+    let mut start = 0;
+    for i in 0..n {
+        let row = &l_rows[start..start + i + 1];
+        let (done, rest) = panel.split_at_mut(i * BATCH);
+        // Two sets of accumulators (even and odd j) for instruction-level
+        // parallelism.
+        let mut acc = [[0.0f64; BATCH]; 2];
+        let pairs = row[..i].chunks_exact(2);
+        let tail = pairs.remainder();
+        for (lj, vj) in pairs.zip(done.chunks_exact(2 * BATCH)) {
+            for (h, a) in acc.iter_mut().enumerate() {
+                let l = lj[h];
+                for (s, v) in a.iter_mut().zip(&vj[h * BATCH..(h + 1) * BATCH]) {
+                    *s += l * v;
+                }
+            }
         }
+        if let Some(&l) = tail.first() {
+            let vj = &done[(i - 1) * BATCH..i * BATCH];
+            for (s, v) in acc[0].iter_mut().zip(vj) {
+                *s += l * v;
+            }
+        }
+        let diag = row[i];
+        for (b, v) in rest[..BATCH].iter_mut().enumerate() {
+            *v = (*v - (acc[0][b] + acc[1][b])) / diag;
+        }
+        start += i + 1;
     }
-    let mut tail = 0.0;
-    for (x, y) in ar.iter().zip(br) {
-        tail += x * y;
-    }
-    ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail
 }
 
 /// Samples `m` of the indices `0..y.len()`, evenly spaced in the order of `y`
@@ -683,28 +705,16 @@ impl GpModel {
     /// Predictive mean only (eq. 9), in target units: `n` kernel evaluations.
     pub fn predict_mean(&self, x: &[f64]) -> Result<f64, GprError> {
         self.check_query(x)?;
-        let mut q = vec![0.0; self.dim()];
-        self.query_point(x, &mut q);
-        const BLOCK: usize = 64;
-        let n = self.z.n;
-        let mut r2 = [0.0f64; BLOCK];
-        let mut sum = 0.0;
-        let mut start = 0;
-        while start < n {
-            let len = BLOCK.min(n - start);
-            let r2 = &mut r2[..len];
-            r2.fill(0.0);
-            for (k, &qk) in q.iter().enumerate() {
-                for (acc, &zi) in r2.iter_mut().zip(&self.z.col(k)[start..start + len]) {
-                    let dz = qk - zi;
-                    *acc += dz * dz;
-                }
-            }
-            for (&r, &a) in r2.iter().zip(&self.alpha_c[start..start + len]) {
-                sum += (-0.5 * r).exp() * a;
-            }
-            start += len;
-        }
+        let mut q = [0.0; 16];
+        let mut q_heap;
+        let q = if self.dim() <= q.len() {
+            &mut q[..self.dim()]
+        } else {
+            q_heap = vec![0.0; self.dim()];
+            &mut q_heap[..]
+        };
+        self.query_point(x, q);
+        let sum = kernel::rbf_weighted_sum(&self.z, q, &self.alpha_c);
         Ok(self.target.inverse(sum))
     }
 
@@ -720,27 +730,12 @@ impl GpModel {
         let n = self.z.n;
         let (v, q) = buf.split_at_mut(n);
         self.query_point(x, q);
-        v.fill(0.0);
-        for (k, &qk) in q.iter().enumerate() {
-            for (acc, &zi) in v.iter_mut().zip(self.z.col(k)) {
-                let dz = qk - zi;
-                *acc += dz * dz;
-            }
-        }
         let c = self.hyper.constant;
-        for r in v.iter_mut() {
-            *r = c * (-0.5 * *r).exp();
-        }
-        let mean_std = dot8(v, &self.alpha);
+        kernel::rbf_cross(c, &self.z, q, v);
+        let mean_std = dispatch!(dot(v, &self.alpha));
         // v <- L^-1 k*, forward substitution on the rows of L.
-        let mut start = 0;
-        for i in 0..n {
-            let row = &self.l_rows[start..start + i + 1];
-            let s = dot8(&row[..i], &v[..i]);
-            v[i] = (v[i] - s) / row[i];
-            start += i + 1;
-        }
-        let explained = dot8(v, v);
+        dispatch!(forward_rows(&self.l_rows, v));
+        let explained = dispatch!(dot(v, v));
         // Rounding can push the difference below zero near the data.
         let var_f = (c - explained).max(0.0);
         let s = self.target.std;
@@ -756,17 +751,50 @@ impl GpModel {
         rows.iter().map(|r| self.predict_mean(r.as_ref())).collect()
     }
 
-    /// [`predict`](Self::predict) for each row, reusing one buffer.
+    /// [`predict`](Self::predict) for each row. Queries go through the
+    /// triangular solve eight at a time, so `L` is read once per eight
+    /// (the solve is bound by memory bandwidth at `n = 1000`); the results
+    /// agree with [`predict`](Self::predict) to rounding (the sums run in
+    /// another order).
     pub fn predict_batch<R: AsRef<[f64]>>(&self, rows: &[R]) -> Result<Vec<Prediction>, GprError> {
-        let mut buf = vec![0.0; self.z.n + self.dim()];
-        let mut out = Vec::with_capacity(rows.len());
         for (row, r) in rows.iter().enumerate() {
-            let r = r.as_ref();
-            self.check_query(r).map_err(|e| match e {
+            self.check_query(r.as_ref()).map_err(|e| match e {
                 GprError::NonFinite { what, col, .. } => GprError::NonFinite { what, row, col },
                 other => other,
             })?;
-            out.push(self.predict_checked(r, &mut buf));
+        }
+        let n = self.z.n;
+        let c = self.hyper.constant;
+        let mut q = vec![0.0; self.dim()];
+        let mut k = vec![0.0; n];
+        let mut panel = vec![0.0; n * BATCH];
+        let mut means = [0.0; BATCH];
+        let mut out = Vec::with_capacity(rows.len());
+        for block in rows.chunks(BATCH) {
+            for (b, r) in block.iter().enumerate() {
+                self.query_point(r.as_ref(), &mut q);
+                kernel::rbf_cross(c, &self.z, &q, &mut k);
+                means[b] = dispatch!(dot(&k, &self.alpha));
+                for (i, &v) in k.iter().enumerate() {
+                    panel[i * BATCH + b] = v;
+                }
+            }
+            dispatch!(forward_rows_panel(&self.l_rows, &mut panel, n));
+            let mut explained = [0.0; BATCH];
+            for row in panel.chunks_exact(BATCH) {
+                for (e, v) in explained.iter_mut().zip(row) {
+                    *e += v * v;
+                }
+            }
+            let s = self.target.std;
+            for b in 0..block.len() {
+                let var_f = (c - explained[b]).max(0.0);
+                out.push(Prediction {
+                    mean: self.target.inverse(means[b]),
+                    sigma: (var_f + self.hyper.noise_level).sqrt() * s,
+                    sigma_f: var_f.sqrt() * s,
+                });
+            }
         }
         Ok(out)
     }
@@ -1154,8 +1182,12 @@ mod tests {
         let q: Vec<[f64; 1]> = (0..7).map(|i| [i as f64 / 6.0]).collect();
         let batch = m.predict_batch(&q).unwrap();
         let means = m.predict_mean_batch(&q).unwrap();
+        assert_eq!(batch.len(), 7);
         for ((p, mu), qi) in batch.iter().zip(&means).zip(&q) {
-            assert_eq!(*p, m.predict(qi).unwrap());
+            let single = m.predict(qi).unwrap();
+            assert_eq!(p.mean, single.mean);
+            assert!((p.sigma - single.sigma).abs() <= 1e-9 * single.sigma, "{p:?} {single:?}");
+            assert!((p.sigma_f - single.sigma_f).abs() <= 1e-6 * single.sigma, "{p:?} {single:?}");
             assert!((p.mean - mu).abs() < 1e-12);
         }
     }

@@ -21,6 +21,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::vector::{dispatch, dot, exp_nonpositive, sum, weighted_sq_dist};
 use super::GprError;
 
 /// Kernel hyperparameters in natural (not log) units, inputs scaled to
@@ -223,6 +224,11 @@ impl Columns {
 /// by their length scales): `K_f[i, j] = c * exp(-|z_i - z_j|^2 / 2)`.
 /// The strict upper triangle is left as it was.
 pub(crate) fn rbf_lower(constant: f64, z: &Columns, out: &mut [f64]) {
+    dispatch!(rbf_lower_inline(constant, z, out))
+}
+
+#[inline(always)]
+fn rbf_lower_inline(constant: f64, z: &Columns, out: &mut [f64]) {
     let n = z.n;
     debug_assert_eq!(out.len(), n * n);
     for j in 0..n {
@@ -237,9 +243,63 @@ pub(crate) fn rbf_lower(constant: f64, z: &Columns, out: &mut [f64]) {
             }
         }
         for v in col.iter_mut() {
-            *v = constant * (-0.5 * *v).exp();
+            *v = constant * exp_nonpositive(-0.5 * *v);
         }
     }
+}
+
+/// The cross-covariances `out[i] = c * exp(-|q - z_i|^2 / 2)` of one query
+/// `q` (scaled and divided by the length scales, like `z`) with every
+/// training input.
+pub(crate) fn rbf_cross(constant: f64, z: &Columns, q: &[f64], out: &mut [f64]) {
+    dispatch!(rbf_cross_inline(constant, z, q, out))
+}
+
+#[inline(always)]
+fn rbf_cross_inline(constant: f64, z: &Columns, q: &[f64], out: &mut [f64]) {
+    out.fill(0.0);
+    for (k, &qk) in q.iter().enumerate() {
+        for (acc, &zi) in out.iter_mut().zip(z.col(k)) {
+            let dz = qk - zi;
+            *acc += dz * dz;
+        }
+    }
+    for v in out.iter_mut() {
+        *v = constant * exp_nonpositive(-0.5 * *v);
+    }
+}
+
+/// `sum_i w_i exp(-|q - z_i|^2 / 2)`: the predictive mean's sum without
+/// storing the cross-covariances (`w` is `c * alpha`).
+pub(crate) fn rbf_weighted_sum(z: &Columns, q: &[f64], w: &[f64]) -> f64 {
+    dispatch!(rbf_weighted_sum_inline(z, q, w))
+}
+
+#[inline(always)]
+fn rbf_weighted_sum_inline(z: &Columns, q: &[f64], w: &[f64]) -> f64 {
+    // Blocks small enough to stay in registers and L1.
+    const BLOCK: usize = 128;
+    let n = z.n;
+    let mut r2 = [0.0f64; BLOCK];
+    let mut total = 0.0;
+    let mut start = 0;
+    while start < n {
+        let len = BLOCK.min(n - start);
+        let r2 = &mut r2[..len];
+        r2.fill(0.0);
+        for (k, &qk) in q.iter().enumerate() {
+            for (acc, &zi) in r2.iter_mut().zip(&z.col(k)[start..start + len]) {
+                let dz = qk - zi;
+                *acc += dz * dz;
+            }
+        }
+        for v in r2.iter_mut() {
+            *v = exp_nonpositive(-0.5 * *v);
+        }
+        total += dot(r2, &w[start..start + len]);
+        start += len;
+    }
+    total
 }
 
 /// Contracts a symmetric weight matrix `g` (lower triangle, column-major)
@@ -250,6 +310,18 @@ pub(crate) fn rbf_lower(constant: f64, z: &Columns, out: &mut [f64]) {
 /// `n` values. `out` has `d + 2` entries in the order of
 /// [`Hyperparameters::to_log`].
 pub(crate) fn contract_gradient(
+    noise_level: f64,
+    z: &Columns,
+    kf: &[f64],
+    g: &[f64],
+    scratch: &mut [f64],
+    out: &mut [f64],
+) {
+    dispatch!(contract_gradient_inline(noise_level, z, kf, g, scratch, out))
+}
+
+#[inline(always)]
+fn contract_gradient_inline(
     noise_level: f64,
     z: &Columns,
     kf: &[f64],
@@ -278,40 +350,6 @@ pub(crate) fn contract_gradient(
         }
     }
     out[d + 1] = noise_level * trace_g;
-}
-
-/// Sum with four independent accumulators (so the compiler may vectorise it
-/// without reassociating a single chain).
-fn sum(v: &[f64]) -> f64 {
-    let mut acc = [0.0; 4];
-    let chunks = v.chunks_exact(4);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for (a, x) in acc.iter_mut().zip(c) {
-            *a += x;
-        }
-    }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + rest.iter().sum::<f64>()
-}
-
-/// `sum_i w_i (z_i - z0)^2`, four accumulators.
-fn weighted_sq_dist(w: &[f64], z: &[f64], z0: f64) -> f64 {
-    let mut acc = [0.0; 4];
-    let wc = w.chunks_exact(4);
-    let zc = z[..w.len()].chunks_exact(4);
-    let (wr, zr) = (wc.remainder(), zc.remainder());
-    for (wc, zc) in wc.zip(zc) {
-        for ((a, &wi), &zi) in acc.iter_mut().zip(wc).zip(zc) {
-            let dz = zi - z0;
-            *a += wi * dz * dz;
-        }
-    }
-    let mut tail = 0.0;
-    for (&wi, &zi) in wr.iter().zip(zr) {
-        let dz = zi - z0;
-        tail += wi * dz * dz;
-    }
-    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
 #[cfg(test)]

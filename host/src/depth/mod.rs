@@ -39,6 +39,7 @@ mod rng;
 pub mod scaling;
 #[cfg(test)]
 mod sklearn_check;
+mod vector;
 
 pub use cv::{cross_validate, kfold_indices, CvReport, CvSummary};
 pub use features::{select_columns, FeatureChoice};

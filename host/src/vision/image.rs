@@ -260,6 +260,7 @@ impl<'a, T> Rows<'a, T> {
     }
 
     /// Row `y`; `y < height` (the view's invariant makes the slice in bounds).
+    #[inline(always)]
     pub(crate) fn row(&self, y: usize) -> &'a [T] {
         &self.data[y * self.stride..][..self.width]
     }

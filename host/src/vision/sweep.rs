@@ -32,6 +32,10 @@ use super::image::Rows;
 /// Tenengrad's `Gx^2 + Gy^2 <= 2 * 1020^2`, times 1024 is below `i32::MAX`.
 pub(crate) const CHUNK: usize = 1024;
 
+/// Centres per step of the 8-bit centre loop, each step followed by their
+/// histogram (at most [`CHUNK`]).
+const INTERLEAVE: usize = 64;
+
 /// Exact integer sums over one view, in the spec's terms (`N` pixels, interior
 /// `1 <= x <= W-2`, `1 <= y <= H-2`).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -80,18 +84,36 @@ impl Sums {
 
 /// All sums of an 8-bit view (`W, H >= 3`).
 pub(crate) fn sweep_u8(rows: &Rows<u8>) -> Sums {
-    pulp::Arch::new().dispatch(
-        #[inline(always)]
-        || sweep_u8_inline(rows),
-    )
+    pulp::Arch::new().dispatch(Sweep(rows))
 }
 
 /// All sums of a 16-bit view (`W, H >= 3`).
 pub(crate) fn sweep_u16(rows: &Rows<u16>) -> Sums {
-    pulp::Arch::new().dispatch(
-        #[inline(always)]
-        || sweep_u16_inline(rows),
-    )
+    pulp::Arch::new().dispatch(Sweep(rows))
+}
+
+/// A sweep as a `pulp` operation: `with_simd` runs inside the function compiled
+/// for the detected instruction set, and everything it calls is
+/// `#[inline(always)]` so that it is compiled there too (a named type rather
+/// than a closure, whose inlining across codegen units is not guaranteed).
+struct Sweep<'r, 'a, T>(&'r Rows<'a, T>);
+
+impl pulp::WithSimd for Sweep<'_, '_, u8> {
+    type Output = Sums;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Sums {
+        sweep_u8_inline(self.0)
+    }
+}
+
+impl pulp::WithSimd for Sweep<'_, '_, u16> {
+    type Output = Sums;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Sums {
+        sweep_u16_inline(self.0)
+    }
 }
 
 /// The 256-bin histogram alone (the spec's `entropy` bins).
@@ -115,11 +137,11 @@ fn sweep_u8_inline(rows: &Rows<u8>) -> Sums {
     let mut hist = Histogram::new();
     for y in 0..h {
         let mid = rows.row(y);
-        hist.add_u8(mid);
         if y == 0 || y + 1 == h {
+            hist.add_u8(mid);
             edge_row(mid, &mut s);
         } else {
-            centre_row_u8(rows.row(y - 1), mid, rows.row(y + 1), &mut s);
+            centre_row_u8(rows.row(y - 1), mid, rows.row(y + 1), &mut s, &mut hist);
         }
     }
     s.hist = hist.finish();
@@ -268,12 +290,17 @@ pub(crate) fn laplacian_sum<T: Copy + Into<i64>>(rows: &Rows<T>) -> i128 {
 /// The stencil sums of centre row `m` (between `u` above and `d` below) of an
 /// 8-bit view, and its Brenner and Vollath terms.
 #[inline(always)]
-fn centre_row_u8(u: &[u8], m: &[u8], d: &[u8], s: &mut Sums) {
+fn centre_row_u8(u: &[u8], m: &[u8], d: &[u8], s: &mut Sums, hist: &mut Histogram) {
     let n = m.len() - 2;
+    hist.add_u8(&m[..1]);
+    hist.add_u8(&m[n + 1..]);
     let mut lo = 0;
     while lo < n {
-        let hi = (lo + CHUNK).min(n);
+        let hi = (lo + INTERLEAVE).min(n);
         let c = centre_chunk_u8([&u[lo..hi + 2], &m[lo..hi + 2], &d[lo..hi + 2]]);
+        // The histogram (loads and stores) of the same centres right after their
+        // vector work, so that the CPU overlaps the two.
+        hist.add_u8(&m[lo + 1..hi + 1]);
         s.lap_sq += c.lap_sq as u128;
         s.teng += c.teng as u128;
         s.brenner += c.brenner as u128;
