@@ -115,13 +115,28 @@ fn print_best_of() {
     let us = |d: Duration| d.as_secs_f64() * 1e6;
     println!("best of {runs} runs, 256 x 256 frame:");
     let spatial = best_of(runs, || measure_spatial(&img).unwrap());
-    println!("  eight spatial measures, 8-bit  {:8.1} us (target <= 50 us)", us(spatial));
+    println!(
+        "  eight spatial measures, 8-bit  {:8.1} us (target <= 50 us)",
+        us(spatial)
+    );
     let spatial16 = best_of(runs, || measure_spatial(&img16).unwrap());
     println!("  eight spatial measures, 16-bit {:8.1} us", us(spatial16));
-    println!("  entropy alone, 8-bit           {:8.1} us", us(best_of(runs, || entropy(&img).unwrap())));
-    println!("  spectral, 8-bit                {:8.1} us", us(best_of(runs / 4, || meter.spectral(&img).unwrap())));
-    println!("  all nine, 8-bit                {:8.1} us", us(best_of(runs / 4, || meter.measure_all(&img).unwrap())));
-    println!("  entropy map 9x9, 8-bit         {:8.1} us", us(best_of(50, || entropy_map(&img, 9).unwrap())));
+    println!(
+        "  entropy alone, 8-bit           {:8.1} us",
+        us(best_of(runs, || entropy(&img).unwrap()))
+    );
+    println!(
+        "  spectral, 8-bit                {:8.1} us",
+        us(best_of(runs / 4, || meter.spectral(&img).unwrap()))
+    );
+    println!(
+        "  all nine, 8-bit                {:8.1} us",
+        us(best_of(runs / 4, || meter.measure_all(&img).unwrap()))
+    );
+    println!(
+        "  entropy map 9x9, 8-bit         {:8.1} us",
+        us(best_of(50, || entropy_map(&img, 9).unwrap()))
+    );
 }
 
 criterion_group!(benches, bench);

@@ -18,8 +18,9 @@
 //!   [`TiffStack`]. [`frame_view`] borrows a [`Frame`]'s pixels as the
 //!   [`GrayImage`] the vision code takes (no copy). To measure frames from another
 //!   source (the simulated camera, a live camera), call
-//!   [`MeasureWriter::write_frame`] with a name, the frame index and the view;
-//!   [`measure_frames`] does that for frames already in memory.
+//!   [`MeasureWriter::write_frame`] with a name, the frame index and the view,
+//!   then [`MeasureWriter::finish`] (the tests' `measure_frames` shows the loop
+//!   for frames already in memory).
 //!
 //! Output (stdout): the default is a table for people; `--csv` a header and one
 //! row per frame (`file,index,entropy,...`, columns in the spec's order, numbers
@@ -204,7 +205,7 @@ pub fn main(args: MeasureArgs, usage: u8) -> ExitCode {
 /// Measures every frame of every FILE in `config`, writing to `out`; returns the
 /// number of frames.
 pub fn run(config: &MeasureConfig, out: &mut dyn Write) -> Result<usize, MeasureError> {
-    let mut writer = MeasureWriter::new(out, config.format, config.roi)?;
+    let mut writer = MeasureWriter::new(out, config.format, config.roi);
     for path in &config.files {
         let mut source = open_source(path)?;
         let name = path.display().to_string();
@@ -239,21 +240,6 @@ pub fn frame_view(frame: &Frame) -> Result<GrayImage<'_>, VisionError> {
     }
 }
 
-/// Measures the frames of an iterator of `(file, index, view)` and writes them
-/// to `out`; returns the number of frames.
-pub fn measure_frames<'a, S: AsRef<str>>(
-    frames: impl IntoIterator<Item = (S, usize, GrayImage<'a>)>,
-    format: Format,
-    roi: Option<Roi>,
-    out: &mut dyn Write,
-) -> Result<usize, MeasureError> {
-    let mut writer = MeasureWriter::new(out, format, roi)?;
-    for (file, index, img) in frames {
-        writer.write_frame(file.as_ref(), index, &img)?;
-    }
-    writer.finish()
-}
-
 /// One output row: the frame and its measures (JSON keys of the spec).
 #[derive(Debug, Clone, Serialize)]
 struct Row {
@@ -276,38 +262,46 @@ pub struct MeasureWriter<'w> {
 
 /// Width of the table's file column (longer names push their row to the right).
 const FILE_COLUMN: usize = 24;
-/// Width of each number column of the table.
-const NUMBER_COLUMN: usize = 14;
+/// Narrowest number column of the table (six significant digits in scientific
+/// notation with a sign: `-1.23456e-5`); a column is as wide as its name if that
+/// is wider.
+const NUMBER_COLUMN: usize = 11;
+
+/// Width of the table column of measure `m`.
+fn column_width(m: FocusMeasure) -> usize {
+    m.name().len().max(NUMBER_COLUMN)
+}
 
 impl<'w> MeasureWriter<'w> {
-    /// A writer to `out`; the table and CSV headers are written at once.
-    pub fn new(
-        out: &'w mut dyn Write,
-        format: Format,
-        roi: Option<Roi>,
-    ) -> Result<MeasureWriter<'w>, MeasureError> {
-        match format {
-            Format::Csv => {
-                let names: Vec<&str> = FocusMeasure::ALL.iter().map(|m| m.name()).collect();
-                writeln!(out, "file,index,{}", names.join(","))?;
-            }
-            Format::Table => {
-                write!(out, "{:<FILE_COLUMN$} {:>5}", "file", "index")?;
-                for m in FocusMeasure::ALL {
-                    write!(out, " {:>NUMBER_COLUMN$}", m.name())?;
-                }
-                writeln!(out)?;
-            }
-            Format::Json => {}
-        }
-        Ok(MeasureWriter {
+    /// A writer to `out` (nothing is written until the first frame is measured,
+    /// so a command that fails on its first frame prints no header).
+    pub fn new(out: &'w mut dyn Write, format: Format, roi: Option<Roi>) -> MeasureWriter<'w> {
+        MeasureWriter {
             out,
             format,
             roi,
             meter: FocusMeter::new(),
             rows: Vec::new(),
             written: 0,
-        })
+        }
+    }
+
+    /// The table or CSV header.
+    fn write_header(&mut self) -> io::Result<()> {
+        match self.format {
+            Format::Csv => {
+                let names: Vec<&str> = FocusMeasure::ALL.iter().map(|m| m.name()).collect();
+                writeln!(self.out, "file,index,{}", names.join(","))
+            }
+            Format::Table => {
+                write!(self.out, "{:<FILE_COLUMN$} {:>5}", "file", "index")?;
+                for m in FocusMeasure::ALL {
+                    write!(self.out, " {:>width$}", m.name(), width = column_width(m))?;
+                }
+                writeln!(self.out)
+            }
+            Format::Json => Ok(()),
+        }
     }
 
     /// Measures frame `index` of `file` (the ROI, if one was given) and writes
@@ -340,6 +334,9 @@ impl<'w> MeasureWriter<'w> {
             .meter
             .measure_all(&view.map_err(frame_error)?)
             .map_err(frame_error)?;
+        if self.written == 0 {
+            self.write_header()?;
+        }
         match self.format {
             Format::Json => self.rows.push(Row {
                 file: file.to_owned(),
@@ -355,8 +352,9 @@ impl<'w> MeasureWriter<'w> {
             }
             Format::Table => {
                 write!(self.out, "{file:<FILE_COLUMN$} {index:>5}")?;
-                for v in measures.values() {
-                    write!(self.out, " {:>NUMBER_COLUMN$}", significant(v))?;
+                for m in FocusMeasure::ALL {
+                    let width = column_width(m);
+                    write!(self.out, " {:>width$}", significant(measures.get(m)))?;
                 }
                 writeln!(self.out)?;
             }
@@ -366,19 +364,17 @@ impl<'w> MeasureWriter<'w> {
     }
 
     /// Writes what is left (the JSON object) and returns the number of frames.
-    pub fn finish(self) -> Result<usize, MeasureError> {
+    pub fn finish(mut self) -> Result<usize, MeasureError> {
+        if self.written == 0 {
+            self.write_header()?;
+        }
         if self.format == Format::Json {
             #[derive(Serialize)]
             struct Frames<'r> {
                 frames: &'r [Row],
             }
-            serde_json::to_writer(
-                &mut *self.out,
-                &Frames {
-                    frames: &self.rows,
-                },
-            )
-            .map_err(io::Error::from)?;
+            serde_json::to_writer(&mut *self.out, &Frames { frames: &self.rows })
+                .map_err(io::Error::from)?;
             writeln!(self.out)?;
         }
         self.out.flush()?;
@@ -413,6 +409,21 @@ fn significant(v: f64) -> String {
 mod tests {
     use super::*;
 
+    /// Measures the frames of an iterator of `(file, index, view)` and writes them
+    /// to `out`; returns the number of frames.
+    fn measure_frames<'a, S: AsRef<str>>(
+        frames: impl IntoIterator<Item = (S, usize, GrayImage<'a>)>,
+        format: Format,
+        roi: Option<Roi>,
+        out: &mut dyn Write,
+    ) -> Result<usize, MeasureError> {
+        let mut writer = MeasureWriter::new(out, format, roi);
+        for (file, index, img) in frames {
+            writer.write_frame(file.as_ref(), index, &img)?;
+        }
+        writer.finish()
+    }
+
     fn args(roi: Option<&str>, json: bool, csv: bool) -> MeasureArgs {
         MeasureArgs {
             roi: roi.map(str::to_owned),
@@ -441,10 +452,20 @@ mod tests {
         let c = validate(args(Some("1,2,30,40"), false, true)).unwrap();
         assert_eq!(c.roi, Some(Roi::new(1, 2, 30, 40)));
         assert_eq!(c.format, Format::Csv);
-        assert_eq!(validate(args(None, true, false)).unwrap().format, Format::Json);
-        assert_eq!(validate(args(None, false, false)).unwrap().format, Format::Table);
+        assert_eq!(
+            validate(args(None, true, false)).unwrap().format,
+            Format::Json
+        );
+        assert_eq!(
+            validate(args(None, false, false)).unwrap().format,
+            Format::Table
+        );
         let e = validate(args(Some("1,2,3"), false, false)).unwrap_err();
-        assert!(e.to_string().starts_with("--roi: ROI `1,2,3` is not `x,y,w,h`"), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("--roi: ROI `1,2,3` is not `x,y,w,h`"),
+            "{e}"
+        );
         let e = validate(args(Some("0,0,2,10"), false, false)).unwrap_err();
         assert_eq!(
             e.to_string(),
@@ -463,7 +484,12 @@ mod tests {
         let v: serde_json::Value = serde_json::from_str(&text).unwrap();
         let rows = v["frames"].as_array().unwrap();
         assert_eq!(rows.len(), 2);
-        let keys: Vec<&str> = rows[1].as_object().unwrap().keys().map(String::as_str).collect();
+        let keys: Vec<&str> = rows[1]
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(String::as_str)
+            .collect();
         let mut want = vec!["file", "index"];
         want.extend(FocusMeasure::ALL.iter().map(|m| m.name()));
         assert_eq!(keys, want);
@@ -507,7 +533,10 @@ mod tests {
         let text = render(Format::Json, Some(roi), &[("a.tif", 0, img)]);
         let v: serde_json::Value = serde_json::from_str(&text).unwrap();
         let m = zfocus::vision::measure_all(&img.crop(roi).unwrap()).unwrap();
-        assert_eq!(v["frames"][0]["gray_variance"].as_f64(), Some(m.gray_variance));
+        assert_eq!(
+            v["frames"][0]["gray_variance"].as_f64(),
+            Some(m.gray_variance)
+        );
 
         let small = pixels(20, 10, 6);
         let frames = [
@@ -531,8 +560,27 @@ mod tests {
         let frames = [("tiny.tif", 2, GrayImage::new_u8(4, 2, &a).unwrap())];
         let mut out = Vec::new();
         let e = measure_frames(frames, Format::Json, None, &mut out).unwrap_err();
-        assert!(e.to_string().starts_with("tiny.tif, frame 2: image is 4x2 px"), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("tiny.tif, frame 2: image is 4x2 px"),
+            "{e}"
+        );
         assert!(out.is_empty(), "JSON is written only at the end");
+        for format in [Format::Table, Format::Csv] {
+            let mut out = Vec::new();
+            assert!(measure_frames(frames, format, None, &mut out).is_err());
+            assert!(
+                out.is_empty(),
+                "{format:?}: no header before a failed first frame"
+            );
+        }
+    }
+
+    #[test]
+    fn no_frames_still_gives_well_formed_output() {
+        let none: [(&str, usize, GrayImage); 0] = [];
+        assert_eq!(render(Format::Json, None, &none), "{\"frames\":[]}\n");
+        assert!(render(Format::Csv, None, &none).starts_with("file,index,entropy,"));
     }
 
     #[test]
@@ -553,7 +601,11 @@ mod tests {
         let path = dir.join("stack.tif");
         let mut w = TiffStackWriter::create(&path, None).unwrap();
         let pages: Vec<Vec<u16>> = (0..3)
-            .map(|k| (0..24 * 16).map(|i| ((i * 37 + k * 1001) % 4096) as u16).collect())
+            .map(|k| {
+                (0..24 * 16)
+                    .map(|i| ((i * 37 + k * 1001) % 4096) as u16)
+                    .collect()
+            })
             .collect();
         for (k, p) in pages.iter().enumerate() {
             w.write(&Frame {
@@ -580,7 +632,10 @@ mod tests {
         for (k, p) in pages.iter().enumerate() {
             let m = zfocus::vision::measure_all(&GrayImage::new_u16(24, 16, p).unwrap()).unwrap();
             assert_eq!(v["frames"][k]["index"], k);
-            assert_eq!(v["frames"][k]["laplacian_variance"].as_f64(), Some(m.laplacian_variance));
+            assert_eq!(
+                v["frames"][k]["laplacian_variance"].as_f64(),
+                Some(m.laplacian_variance)
+            );
         }
         let missing = MeasureConfig {
             files: vec![dir.join("missing.tif")],

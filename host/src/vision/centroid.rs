@@ -267,30 +267,44 @@ impl RoiTracker {
 mod tests {
     use super::*;
 
-    /// A `w x h` 8-bit frame: background `bg` plus a Gaussian spot of peak `amp`
-    /// (negative: dark) and standard deviation `s` at `(cx, cy)`, with seeded
-    /// noise of +-`noise` gray values.
-    fn blob(
-        w: usize,
-        h: usize,
-        (cx, cy): (f64, f64),
-        s: f64,
-        bg: f64,
-        amp: f64,
-        noise: f64,
-        seed: u64,
-    ) -> Vec<u8> {
+    /// A Gaussian spot on a flat background, gray values (8-bit).
+    #[derive(Clone, Copy)]
+    struct Spot {
+        /// Centre, pixels.
+        centre: (f64, f64),
+        /// Standard deviation, pixels.
+        sigma: f64,
+        /// Background level.
+        background: f64,
+        /// Peak above the background (negative: a dark spot).
+        peak: f64,
+    }
+
+    /// A `w x h` 8-bit frame of `spot` with seeded noise of +-`noise` gray values.
+    fn blob(w: usize, h: usize, spot: Spot, noise: f64, seed: u64) -> Vec<u8> {
         let mut rng = crate::vision::test_images::Lcg::new(seed);
+        let (cx, cy) = spot.centre;
         let mut px = Vec::with_capacity(w * h);
         for y in 0..h {
             for x in 0..w {
                 let r2 = (x as f64 - cx).powi(2) + (y as f64 - cy).powi(2);
                 let n = (rng.next_f64() * 2.0 - 1.0) * noise;
-                let v = bg + amp * (-r2 / (2.0 * s * s)).exp() + n;
+                let v =
+                    spot.background + spot.peak * (-r2 / (2.0 * spot.sigma * spot.sigma)).exp() + n;
                 px.push(v.round().clamp(0.0, 255.0) as u8);
             }
         }
         px
+    }
+
+    /// A spot at `centre` of `sigma` px, `background` and `peak` gray values.
+    fn spot(centre: (f64, f64), sigma: f64, background: f64, peak: f64) -> Spot {
+        Spot {
+            centre,
+            sigma,
+            background,
+            peak,
+        }
     }
 
     #[test]
@@ -303,7 +317,7 @@ mod tests {
             .into_iter()
             .enumerate()
         {
-            let px = blob(64, 64, centre, 4.0, 20.0, 200.0, 0.0, i as u64);
+            let px = blob(64, 64, spot(centre, 4.0, 20.0, 200.0), 0.0, i as u64);
             let img = GrayImage::new_u8(64, 64, &px).unwrap();
             let c = locate(&img, None, &cfg).unwrap();
             assert!(
@@ -326,7 +340,7 @@ mod tests {
     #[test]
     fn centroid_of_a_dark_noisy_blob_in_a_box_is_within_0_05_px() {
         let centre = (150.4, 90.6);
-        let px = blob(256, 192, centre, 5.0, 200.0, -150.0, 6.0, 7);
+        let px = blob(256, 192, spot(centre, 5.0, 200.0, -150.0), 6.0, 7);
         let img = GrayImage::new_u8(256, 192, &px).unwrap();
         let search = Roi::new(110, 50, 80, 80);
         let c = locate(&img, Some(search), &LocateConfig::default()).unwrap();
@@ -351,7 +365,7 @@ mod tests {
     #[test]
     fn fixed_level_and_16_bit_frames() {
         let centre = (20.25, 11.5);
-        let px8 = blob(40, 24, centre, 3.0, 10.0, 240.0, 0.0, 1);
+        let px8 = blob(40, 24, spot(centre, 3.0, 10.0, 240.0), 0.0, 1);
         let px: Vec<u16> = px8.iter().map(|&v| u16::from(v) * 256).collect();
         let img = GrayImage::new_u16(40, 24, &px).unwrap();
         let cfg = LocateConfig {
@@ -405,8 +419,8 @@ mod tests {
         for k in 0..40 {
             let t = k as f64;
             let centre = (60.0 + 5.8 * t, 140.0 - 2.25 * t + 8.0 * (t / 5.0).sin());
-            let mut px = blob(w, h, centre, 4.0, 220.0, -160.0, 4.0, 100 + k);
-            let decoy = blob(w, h, (30.0, 30.0), 4.0, 220.0, -160.0, 0.0, 0);
+            let mut px = blob(w, h, spot(centre, 4.0, 220.0, -160.0), 4.0, 100 + k);
+            let decoy = blob(w, h, spot((30.0, 30.0), 4.0, 220.0, -160.0), 0.0, 0);
             for (p, d) in px.iter_mut().zip(&decoy) {
                 *p = (*p).min(*d);
             }
@@ -435,7 +449,7 @@ mod tests {
 
     #[test]
     fn tracker_errors_leave_its_state() {
-        let px = blob(64, 64, (30.0, 30.0), 3.0, 200.0, -150.0, 0.0, 0);
+        let px = blob(64, 64, spot((30.0, 30.0), 3.0, 200.0, -150.0), 0.0, 0);
         let frame = GrayImage::new_u8(64, 64, &px).unwrap();
         let mut big = RoiTracker::new(TrackerConfig::default());
         assert!(matches!(

@@ -214,7 +214,9 @@ mod tests {
     #[test]
     fn sixteen_bit_windows_and_odd_sizes() {
         let (w, h) = (7, 5);
-        let px16: Vec<u16> = (0..w * h).map(|i| (i as u16).wrapping_mul(4099) ^ 0x5a5a).collect();
+        let px16: Vec<u16> = (0..w * h)
+            .map(|i| (i as u16).wrapping_mul(4099) ^ 0x5a5a)
+            .collect();
         let px8: Vec<u8> = px16.iter().map(|&v| (v >> 8) as u8).collect();
         let img = GrayImage::new_u16(w, h, &px16).unwrap();
         for k in [1, 3, 5, 11] {

@@ -310,7 +310,6 @@ mod tests {
     use crate::vision::Roi;
     use proptest::prelude::*;
 
-
     // Printed by host/tests/data/focus_reference.py (numpy 2.4.6).
     // (image, checksum sum((i + 1) * p_i), [entropy, gray_variance, normalized_variance,
     //  laplacian_variance, modified_laplacian, tenengrad, brenner, vollath_f4, spectral])

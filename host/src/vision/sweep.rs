@@ -32,10 +32,6 @@ use super::image::Rows;
 /// Tenengrad's `Gx^2 + Gy^2 <= 2 * 1020^2`, times 1024 is below `i32::MAX`.
 pub(crate) const CHUNK: usize = 1024;
 
-/// Centres per step of the 8-bit centre loop, each step followed by their
-/// histogram (at most [`CHUNK`]).
-const INTERLEAVE: usize = 64;
-
 /// Exact integer sums over one view, in the spec's terms (`N` pixels, interior
 /// `1 <= x <= W-2`, `1 <= y <= H-2`).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -137,11 +133,11 @@ fn sweep_u8_inline(rows: &Rows<u8>) -> Sums {
     let mut hist = Histogram::new();
     for y in 0..h {
         let mid = rows.row(y);
+        hist.add_u8(mid);
         if y == 0 || y + 1 == h {
-            hist.add_u8(mid);
             edge_row(mid, &mut s);
         } else {
-            centre_row_u8(rows.row(y - 1), mid, rows.row(y + 1), &mut s, &mut hist);
+            centre_row_u8(rows.row(y - 1), mid, rows.row(y + 1), &mut s);
         }
     }
     s.hist = hist.finish();
@@ -290,17 +286,12 @@ pub(crate) fn laplacian_sum<T: Copy + Into<i64>>(rows: &Rows<T>) -> i128 {
 /// The stencil sums of centre row `m` (between `u` above and `d` below) of an
 /// 8-bit view, and its Brenner and Vollath terms.
 #[inline(always)]
-fn centre_row_u8(u: &[u8], m: &[u8], d: &[u8], s: &mut Sums, hist: &mut Histogram) {
+fn centre_row_u8(u: &[u8], m: &[u8], d: &[u8], s: &mut Sums) {
     let n = m.len() - 2;
-    hist.add_u8(&m[..1]);
-    hist.add_u8(&m[n + 1..]);
     let mut lo = 0;
     while lo < n {
-        let hi = (lo + INTERLEAVE).min(n);
+        let hi = (lo + CHUNK).min(n);
         let c = centre_chunk_u8([&u[lo..hi + 2], &m[lo..hi + 2], &d[lo..hi + 2]]);
-        // The histogram (loads and stores) of the same centres right after their
-        // vector work, so that the CPU overlaps the two.
-        hist.add_u8(&m[lo + 1..hi + 1]);
         s.lap_sq += c.lap_sq as u128;
         s.teng += c.teng as u128;
         s.brenner += c.brenner as u128;
@@ -401,7 +392,10 @@ fn centre_row_u16(u: &[u16], m: &[u16], d: &[u16], s: &mut Sums) {
 /// The sums straight from the definitions, pixel by pixel in `i64`: the oracle
 /// the fast sweeps are tested against.
 #[cfg(test)]
-pub(crate) fn reference_sums<T: Copy + Into<i64>>(rows: &Rows<T>, bin: impl Fn(T) -> usize) -> Sums {
+pub(crate) fn reference_sums<T: Copy + Into<i64>>(
+    rows: &Rows<T>,
+    bin: impl Fn(T) -> usize,
+) -> Sums {
     let (w, h) = (rows.width, rows.height);
     let mut s = Sums::new(w, h);
     let p = |x: usize, y: usize| -> i64 { rows.row(y)[x].into() };
@@ -460,7 +454,10 @@ mod tests {
         let RowsView::U16(rows) = img.rows() else {
             unreachable!()
         };
-        (sweep_u16(&rows), reference_sums(&rows, |v| usize::from(v >> 8)))
+        (
+            sweep_u16(&rows),
+            reference_sums(&rows, |v| usize::from(v >> 8)),
+        )
     }
 
     #[test]
@@ -487,7 +484,10 @@ mod tests {
     #[test]
     fn extreme_16_bit_images() {
         let (w, h) = (301, 4);
-        for p in [|x: usize, y: usize| (x + y) % 2 == 0, |x, _| (x / 2) % 2 == 0] {
+        for p in [
+            |x: usize, y: usize| (x + y) % 2 == 0,
+            |x, _| (x / 2) % 2 == 0,
+        ] {
             let px: Vec<u16> = (0..w * h)
                 .map(|i| if p(i % w, i / w) { u16::MAX } else { 0 })
                 .collect();
