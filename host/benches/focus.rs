@@ -13,9 +13,9 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, Criterion};
-use zfocus::vision::centroid::TrackerConfig;
 use zfocus::vision::{
     entropy, entropy_map, measure_spatial, FocusMeter, GrayImage, LocateConfig, Roi, RoiTracker,
+    TrackerConfig,
 };
 
 const W: usize = 256;

@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use super::kernel::{self, Columns, HyperBounds, Hyperparameters};
 use super::optimise::{self, LbfgsOptions, Objective};
 use super::scaling::{MinMaxScaler, Standardiser};
-use super::vector::{dispatch, dot, forward_rows};
+use super::vector::{dot, dot_simd, simd_fn, LowerRows};
 use super::{check_rows, check_targets, GprError};
 
 /// Most training samples a fit accepts: its workspace holds four `n x n`
@@ -305,39 +305,21 @@ fn solve_upper_from_lower_col_major(l: &[f64], n: usize, b: &mut [f64]) {
 /// Queries per block of [`GpModel::predict_batch`].
 const BATCH: usize = 8;
 
-/// Forward substitution `L V = B` for a panel of [`BATCH`] right-hand sides
-/// stored interleaved (`panel[i * BATCH + b]`), `L` packed by rows: each
-/// entry of `L` is loaded once for all of them.
-#[inline(always)]
-fn forward_rows_panel(l_rows: &[f64], panel: &mut [f64], n: usize) {
-    let mut start = 0;
-    for i in 0..n {
-        let row = &l_rows[start..start + i + 1];
-        let (done, rest) = panel.split_at_mut(i * BATCH);
-        // Two sets of accumulators (even and odd j) for instruction-level
-        // parallelism.
-        let mut acc = [[0.0f64; BATCH]; 2];
-        let pairs = row[..i].chunks_exact(2);
-        let tail = pairs.remainder();
-        for (lj, vj) in pairs.zip(done.chunks_exact(2 * BATCH)) {
-            for (h, a) in acc.iter_mut().enumerate() {
-                let l = lj[h];
-                for (s, v) in a.iter_mut().zip(&vj[h * BATCH..(h + 1) * BATCH]) {
-                    *s += l * v;
-                }
-            }
-        }
-        if let Some(&l) = tail.first() {
-            let vj = &done[(i - 1) * BATCH..i * BATCH];
-            for (s, v) in acc[0].iter_mut().zip(vj) {
-                *s += l * v;
-            }
-        }
-        let diag = row[i];
-        for (b, v) in rest[..BATCH].iter_mut().enumerate() {
-            *v = (*v - (acc[0][b] + acc[1][b])) / diag;
-        }
-        start += i + 1;
+simd_fn! {
+    /// With `k` the cross-covariances of a query (padded to
+    /// [`LowerRows::padded_len`] with zeros): the mean's `k . alpha`, and
+    /// `|L^-1 k|^2` for its variance (`k` is overwritten with `L^-1 k`).
+    fn solve_for_sigma<'a>(alpha: &'a [f64], l: &'a LowerRows, k: &'a mut [f64]) -> (f64, f64) {
+        let mean = dot(alpha, k);
+        l.forward(k);
+        (mean, dot(k, k))
+    }
+}
+
+simd_fn! {
+    /// [`LowerRows::forward_panel`] for [`BATCH`] right-hand sides.
+    fn forward_panel<'a>(l: &'a LowerRows, panel: &'a mut [f64]) -> () {
+        l.forward_panel::<BATCH>(panel)
     }
 }
 
@@ -379,9 +361,8 @@ pub struct GpModel {
     alpha: Vec<f64>,
     /// `c * alpha`, for the mean alone.
     alpha_c: Vec<f64>,
-    /// Cholesky factor `L`, lower triangle packed by rows: row `i` is
-    /// `L[i, 0..=i]`, starting at `i (i + 1) / 2`.
-    l_rows: Vec<f64>,
+    /// Cholesky factor `L`, by rows for forward substitution.
+    l_rows: LowerRows,
 }
 
 /// The serialised form of [`GpModel`]: everything needed to rebuild it.
@@ -596,10 +577,7 @@ impl GpModel {
         let n = xs.n;
         let mut ws = Workspace::new(&xs, &ys);
         let lml = ws.lml(&hyper).ok_or(GprError::NotPositiveDefinite)?;
-        let mut l_rows = Vec::with_capacity(n * (n + 1) / 2);
-        for i in 0..n {
-            l_rows.extend((0..=i).map(|j| ws.l[j * n + i]));
-        }
+        let l_rows = LowerRows::from_col_major(&ws.l, n);
         let alpha = ws.alpha.clone();
         let alpha_c = alpha.iter().map(|a| a * hyper.constant).collect();
         let z = ws.z.clone();
@@ -721,29 +699,22 @@ impl GpModel {
     /// Predictive mean and standard deviations (eq. 9), in target units.
     pub fn predict(&self, x: &[f64]) -> Result<Prediction, GprError> {
         self.check_query(x)?;
-        let mut buf = vec![0.0; self.z.n + self.dim()];
-        Ok(self.predict_checked(x, &mut buf))
-    }
-
-    /// `buf` holds `n + d` values.
-    fn predict_checked(&self, x: &[f64], buf: &mut [f64]) -> Prediction {
         let n = self.z.n;
-        let (v, q) = buf.split_at_mut(n);
-        self.query_point(x, q);
+        let mut q = vec![0.0; self.dim()];
+        self.query_point(x, &mut q);
+        // k* padded with zeros to whole blocks for the forward substitution.
+        let mut k = vec![0.0; self.l_rows.padded_len()];
         let c = self.hyper.constant;
-        kernel::rbf_cross(c, &self.z, q, v);
-        let mean_std = dispatch!(dot(v, &self.alpha));
-        // v <- L^-1 k*, forward substitution on the rows of L.
-        dispatch!(forward_rows(&self.l_rows, v));
-        let explained = dispatch!(dot(v, v));
+        kernel::rbf_cross(c, &self.z, &q, &mut k[..n]);
+        let (mean_std, explained) = solve_for_sigma(&self.alpha, &self.l_rows, &mut k);
         // Rounding can push the difference below zero near the data.
         let var_f = (c - explained).max(0.0);
         let s = self.target.std;
-        Prediction {
+        Ok(Prediction {
             mean: self.target.inverse(mean_std),
             sigma: (var_f + self.hyper.noise_level).sqrt() * s,
             sigma_f: var_f.sqrt() * s,
-        }
+        })
     }
 
     /// [`predict_mean`](Self::predict_mean) for each row.
@@ -774,12 +745,12 @@ impl GpModel {
             for (b, r) in block.iter().enumerate() {
                 self.query_point(r.as_ref(), &mut q);
                 kernel::rbf_cross(c, &self.z, &q, &mut k);
-                means[b] = dispatch!(dot(&k, &self.alpha));
+                means[b] = dot_simd(&k, &self.alpha);
                 for (i, &v) in k.iter().enumerate() {
                     panel[i * BATCH + b] = v;
                 }
             }
-            dispatch!(forward_rows_panel(&self.l_rows, &mut panel, n));
+            forward_panel(&self.l_rows, &mut panel);
             let mut explained = [0.0; BATCH];
             for row in panel.chunks_exact(BATCH) {
                 for (e, v) in explained.iter_mut().zip(row) {

@@ -21,7 +21,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::vector::{dispatch, dot, exp_nonpositive, sum, weighted_sq_dist};
+use super::vector::{dot, exp_nonpositive, simd_fn, sum, weighted_sq_dist};
 use super::GprError;
 
 /// Kernel hyperparameters in natural (not log) units, inputs scaled to
@@ -219,12 +219,14 @@ impl Columns {
     }
 }
 
-/// Fills the lower triangle (`i >= j`) of the column-major `n x n` matrix
-/// `out` with the RBF part `K_f` of the kernel on `z` (inputs already divided
-/// by their length scales): `K_f[i, j] = c * exp(-|z_i - z_j|^2 / 2)`.
-/// The strict upper triangle is left as it was.
-pub(crate) fn rbf_lower(constant: f64, z: &Columns, out: &mut [f64]) {
-    dispatch!(rbf_lower_inline(constant, z, out))
+simd_fn! {
+    /// Fills the lower triangle (`i >= j`) of the column-major `n x n` matrix
+    /// `out` with the RBF part `K_f` of the kernel on `z` (inputs already divided
+    /// by their length scales): `K_f[i, j] = c * exp(-|z_i - z_j|^2 / 2)`.
+    /// The strict upper triangle is left as it was.
+    pub(crate) fn rbf_lower<'a>(constant: f64, z: &'a Columns, out: &'a mut [f64]) -> () {
+        rbf_lower_inline(constant, z, out)
+    }
 }
 
 #[inline(always)]
@@ -248,11 +250,13 @@ fn rbf_lower_inline(constant: f64, z: &Columns, out: &mut [f64]) {
     }
 }
 
-/// The cross-covariances `out[i] = c * exp(-|q - z_i|^2 / 2)` of one query
-/// `q` (scaled and divided by the length scales, like `z`) with every
-/// training input.
-pub(crate) fn rbf_cross(constant: f64, z: &Columns, q: &[f64], out: &mut [f64]) {
-    dispatch!(rbf_cross_inline(constant, z, q, out))
+simd_fn! {
+    /// The cross-covariances `out[i] = c * exp(-|q - z_i|^2 / 2)` of one query
+    /// `q` (scaled and divided by the length scales, like `z`) with every
+    /// training input.
+    pub(crate) fn rbf_cross<'a>(constant: f64, z: &'a Columns, q: &'a [f64], out: &'a mut [f64]) -> () {
+        rbf_cross_inline(constant, z, q, out)
+    }
 }
 
 #[inline(always)]
@@ -269,10 +273,12 @@ fn rbf_cross_inline(constant: f64, z: &Columns, q: &[f64], out: &mut [f64]) {
     }
 }
 
-/// `sum_i w_i exp(-|q - z_i|^2 / 2)`: the predictive mean's sum without
-/// storing the cross-covariances (`w` is `c * alpha`).
-pub(crate) fn rbf_weighted_sum(z: &Columns, q: &[f64], w: &[f64]) -> f64 {
-    dispatch!(rbf_weighted_sum_inline(z, q, w))
+simd_fn! {
+    /// `sum_i w_i exp(-|q - z_i|^2 / 2)`: the predictive mean's sum without
+    /// storing the cross-covariances (`w` is `c * alpha`).
+    pub(crate) fn rbf_weighted_sum<'a>(z: &'a Columns, q: &'a [f64], w: &'a [f64]) -> f64 {
+        rbf_weighted_sum_inline(z, q, w)
+    }
 }
 
 #[inline(always)]
@@ -302,22 +308,24 @@ fn rbf_weighted_sum_inline(z: &Columns, q: &[f64], w: &[f64]) -> f64 {
     total
 }
 
-/// Contracts a symmetric weight matrix `g` (lower triangle, column-major)
-/// with the derivatives of the kernel matrix with respect to the
-/// log-hyperparameters: `out[p] = sum_ij g_ij dK_ij / d theta_p`.
-///
-/// `kf` is the RBF part from [`rbf_lower`] on the same `z`; `scratch` needs
-/// `n` values. `out` has `d + 2` entries in the order of
-/// [`Hyperparameters::to_log`].
-pub(crate) fn contract_gradient(
-    noise_level: f64,
-    z: &Columns,
-    kf: &[f64],
-    g: &[f64],
-    scratch: &mut [f64],
-    out: &mut [f64],
-) {
-    dispatch!(contract_gradient_inline(noise_level, z, kf, g, scratch, out))
+simd_fn! {
+    /// Contracts a symmetric weight matrix `g` (lower triangle, column-major)
+    /// with the derivatives of the kernel matrix with respect to the
+    /// log-hyperparameters: `out[p] = sum_ij g_ij dK_ij / d theta_p`.
+    ///
+    /// `kf` is the RBF part from [`rbf_lower`] on the same `z`; `scratch` needs
+    /// `n` values. `out` has `d + 2` entries in the order of
+    /// [`Hyperparameters::to_log`].
+    pub(crate) fn contract_gradient<'a>(
+        noise_level: f64,
+        z: &'a Columns,
+        kf: &'a [f64],
+        g: &'a [f64],
+        scratch: &'a mut [f64],
+        out: &'a mut [f64],
+    ) -> () {
+        contract_gradient_inline(noise_level, z, kf, g, scratch, out)
+    }
 }
 
 #[inline(always)]

@@ -9,11 +9,11 @@
 //! [`VisionError::TooSmall`], never a NaN.
 //!
 //! How: the eight spatial measures come from one sweep down the rows with a
-//! three-row window ([`super::sweep`]) that collects exact integer sums; each
+//! three-row window (`sweep.rs`) that collects exact integer sums; each
 //! measure is then one division of exact integers, so the `f64` result is the
 //! definition rounded, to within a few ulp. Variances use
 //! `(n * sum(v^2) - sum(v)^2) / n^2` in integers, which has no cancellation.
-//! `spectral` needs a DFT ([`super::spectral`], rustfft, `f64`).
+//! `spectral` needs a DFT (`spectral.rs`, rustfft, `f64`).
 
 use std::fmt;
 use std::str::FromStr;

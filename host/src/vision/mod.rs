@@ -5,7 +5,7 @@
 //! - [`focus`]: the nine focus measures of `../shared/spec/focus-measures.md`
 //!   ([`measure_all`], [`FocusMeasures`]); the eight spatial ones in one pass
 //!   (`sweep.rs`: the exact integer sums), `spectral` by FFT (`spectral.rs`).
-//! - [`entropy_map`]: entropy in a sliding window, as an image (paper 1, Fig. 11c).
+//! - [`entropy_map`](mod@entropy_map): entropy in a sliding window, as an image (paper 1, Fig. 11c).
 //! - [`filter`]: the separable Gaussian filter.
 //! - [`threshold`]: Otsu's threshold and the fixed level.
 //! - [`centroid`]: 2D position (paper 1, "2D Position Estimation", eq. 1) and the
@@ -27,7 +27,9 @@ pub mod threshold;
 #[cfg(test)]
 mod test_images;
 
-pub use centroid::{locate, Centroid, LocateConfig, Polarity, RoiTracker, Tracked, Weighting};
+pub use centroid::{
+    locate, Centroid, LocateConfig, Polarity, RoiTracker, Tracked, TrackerConfig, Weighting,
+};
 pub use entropy_map::{entropy_map, EntropyMap};
 pub use filter::{gaussian_filter, FloatImage};
 pub use focus::{

@@ -27,8 +27,10 @@ pub(crate) struct Spectrum {
     /// The half spectrum, column-major: `W/2 + 1` columns of `H`.
     cols: Vec<Complex<f64>>,
     scratch: Vec<Complex<f64>>,
-    /// `fftfreq(H)^2`, for the last height seen.
-    fv2: Vec<f64>,
+    /// `r(u, v)` of the half spectrum, column-major like `cols`, for the size in
+    /// `radius_size` (recomputed when the size changes).
+    radius: Vec<f64>,
+    radius_size: (usize, usize),
 }
 
 impl fmt::Debug for Spectrum {
@@ -44,7 +46,8 @@ impl Spectrum {
             rows: Vec::new(),
             cols: Vec::new(),
             scratch: Vec::new(),
-            fv2: Vec::new(),
+            radius: Vec::new(),
+            radius_size: (0, 0),
         }
     }
 
@@ -66,8 +69,14 @@ impl Spectrum {
         self.cols.clear();
         self.cols.resize(half * h, zero);
         self.scratch.resize(scratch_len, zero);
-        if self.fv2.len() != h {
-            self.fv2 = (0..h).map(|v| abs_fftfreq(v, h).powi(2)).collect();
+        if self.radius_size != (w, h) {
+            self.radius = (0..half)
+                .flat_map(|u| {
+                    let fu = abs_fftfreq(u, w);
+                    (0..h).map(move |v| (fu * fu + abs_fftfreq(v, h).powi(2)).sqrt())
+                })
+                .collect();
+            self.radius_size = (w, h);
         }
 
         match view {
@@ -91,13 +100,17 @@ impl Spectrum {
         process(&col_fft, &mut self.cols, &mut self.scratch);
 
         let (mut num, mut den) = (0.0f64, 0.0f64);
-        for (u, col) in self.cols.chunks_exact(h).enumerate() {
-            let fu2 = abs_fftfreq(u, w).powi(2);
+        for (u, (col, r)) in self
+            .cols
+            .chunks_exact(h)
+            .zip(self.radius.chunks_exact(h))
+            .enumerate()
+        {
             let weight = if u != 0 && 2 * u != w { 2.0 } else { 1.0 };
             let (mut cn, mut cd) = (0.0, 0.0);
-            for (f, &fv2) in col.iter().zip(&self.fv2) {
+            for (f, &r) in col.iter().zip(r) {
                 let p = f.norm_sqr();
-                cn += (fu2 + fv2).sqrt() * p;
+                cn += r * p;
                 cd += p;
             }
             num += weight * cn;

@@ -3,16 +3,19 @@
 //! the definitions in `../shared/spec/focus-measures.md` need, exactly, as
 //! integers ([`Sums`]). [`super::focus`] turns them into the measures.
 //!
-//! Per row `y`, the row goes into the histogram; for `1 <= y <= H-2` one loop
-//! over the centre pixels `x = 1..=W-2` computes, from the nine neighbours,
-//! `h = 2I - I(x-1,y) - I(x+1,y)` and `v = 2I - I(x,y-1) - I(x,y+1)` (so
-//! `L = -(h + v)` and the modified Laplacian is `|h| + |v|`), the Sobel `Gx`,
-//! `Gy`, and the row's Brenner and Vollath terms at that centre
-//! (`(I(x+1) - I(x-1))^2` and `I(x-1) (I(x) - I(x+1))`); the first and last rows
-//! add their Brenner and Vollath terms on their own. Sums that need no stencil
-//! come cheaper: `sum I` and `sum I^2` of an 8-bit view from its histogram, and
-//! `sum L` by telescoping (a sum of second differences is a difference of first
-//! differences at the ends: `O(W + H)` work, see [`laplacian_sum`]).
+//! Per row `y`, the row goes into the histogram, and one loop over its centres
+//! `x = 1..=W-2` computes the horizontal halves of the separable Sobel kernels,
+//! `S = I(x-1) + 2I(x) + I(x+1)` and `D = I(x+1) - I(x-1)` (kept for the last
+//! three rows), and the row's Brenner (`sum D^2`) and Vollath terms. Then for the
+//! centre row `y - 1` one loop computes, from its own and its neighbours' `S`
+//! and `D`, `h = 2I - I(x-1,y) - I(x+1,y) = 4I - S` and
+//! `v = 2I - I(x,y-1) - I(x,y+1)` (so `L = -(h + v)` and the modified Laplacian
+//! is `|h| + |v|`), `Gx = D(y-1) + 2D(y) + D(y+1)` and `Gy = S(y+1) - S(y-1)`.
+//! Sums that need no stencil come cheaper: `sum I` and `sum I^2` of an 8-bit
+//! view from its histogram, and `sum L` by telescoping (a sum of second
+//! differences is a difference of first differences at the ends: `O(W + H)`
+//! work, see [`laplacian_sum`]). The 16-bit sweep does the same in one loop per
+//! centre row, from the nine neighbours.
 //!
 //! Speed: the 8-bit centre loop does all its arithmetic in `i16` (every value
 //! fits: `|h|, |v| <= 510`, `|L|, |Gx|, |Gy| <= 1020`) and accumulates products
@@ -131,13 +134,30 @@ fn sweep_u8_inline(rows: &Rows<u8>) -> Sums {
     let (w, h) = (rows.width, rows.height);
     let mut s = Sums::new(w, h);
     let mut hist = Histogram::new();
+    // The horizontal Sobel terms of the last three rows (a ring), centres 1..=W-2.
+    let n = w - 2;
+    let mut smooth = vec![0i16; 3 * n];
+    let mut diff = vec![0i16; 3 * n];
     for y in 0..h {
-        let mid = rows.row(y);
-        hist.add_u8(mid);
-        if y == 0 || y + 1 == h {
-            edge_row(mid, &mut s);
-        } else {
-            centre_row_u8(rows.row(y - 1), mid, rows.row(y + 1), &mut s);
+        let row = rows.row(y);
+        hist.add_u8(row);
+        let k = y % 3;
+        horizontal_u8(
+            row,
+            &mut smooth[k * n..(k + 1) * n],
+            &mut diff[k * n..(k + 1) * n],
+            &mut s,
+        );
+        if y >= 2 {
+            // Row y - 1 is now a centre row: rows y - 2, y - 1, y are in the ring.
+            let ring = |r: usize| (r % 3) * n..(r % 3 + 1) * n;
+            let (a, b, c) = (ring(y - 2), ring(y - 1), ring(y));
+            centre_row_u8(
+                [rows.row(y - 2), rows.row(y - 1), row],
+                [&smooth[a.clone()], &smooth[b.clone()], &smooth[c.clone()]],
+                [&diff[a], &diff[b], &diff[c]],
+                &mut s,
+            );
         }
     }
     s.hist = hist.finish();
@@ -283,24 +303,65 @@ pub(crate) fn laplacian_sum<T: Copy + Into<i64>>(rows: &Rows<T>) -> i128 {
     total
 }
 
-/// The stencil sums of centre row `m` (between `u` above and `d` below) of an
-/// 8-bit view, and its Brenner and Vollath terms.
+/// One 8-bit row's horizontal terms at the centres `x = 1..=W-2`: the Sobel
+/// smoothing `S = I(x-1) + 2I(x) + I(x+1)` and difference `D = I(x+1) - I(x-1)`
+/// (into `smooth` and `diff`, `W - 2` long), and the row's Brenner (`sum D^2`)
+/// and Vollath F4 (`sum I(x-1) (I(x) - I(x+1))` plus `I(W-2) I(W-1)`) sums.
 #[inline(always)]
-fn centre_row_u8(u: &[u8], m: &[u8], d: &[u8], s: &mut Sums) {
-    let n = m.len() - 2;
+fn horizontal_u8(row: &[u8], smooth: &mut [i16], diff: &mut [i16], s: &mut Sums) {
+    let n = row.len() - 2;
+    let (l, c, r) = (&row[..n], &row[1..n + 1], &row[2..n + 2]);
+    let (smooth, diff) = (&mut smooth[..n], &mut diff[..n]);
+    for i in 0..n {
+        let (l, c, r) = (i16::from(l[i]), i16::from(c[i]), i16::from(r[i]));
+        smooth[i] = l + c + c + r;
+        diff[i] = r - l;
+    }
+    // Plain dot products (each on its own loop: the shape LLVM turns into
+    // `pmaddwd`), in chunks that keep them within i32 (each term <= 255^2).
     let mut lo = 0;
     while lo < n {
         let hi = (lo + CHUNK).min(n);
-        let c = centre_chunk_u8([&u[lo..hi + 2], &m[lo..hi + 2], &d[lo..hi + 2]]);
+        let brenner: i32 = diff[lo..hi]
+            .iter()
+            .map(|&d| i32::from(d) * i32::from(d))
+            .sum();
+        let vollath: i32 = l[lo..hi]
+            .iter()
+            .zip(&c[lo..hi])
+            .zip(&r[lo..hi])
+            .map(|((&l, &c), &r)| i32::from(l) * (i32::from(c) - i32::from(r)))
+            .sum();
+        s.brenner += brenner as u128;
+        s.vollath += i128::from(vollath);
+        lo = hi;
+    }
+    let w = row.len();
+    s.vollath += i128::from(i32::from(row[w - 2]) * i32::from(row[w - 1]));
+}
+
+/// The stencil sums of the centre row of `rows` (above, centre, below; `W` long)
+/// from the three rows' horizontal terms (`W - 2` long): with `h = 4I - S` (the
+/// horizontal second difference), `v = 2I - I(y-1) - I(y+1)`,
+/// `Gx = D(y-1) + 2D(y) + D(y+1)` and `Gy = S(y+1) - S(y-1)` (the Sobel kernels
+/// are separable), the sums of `(h + v)^2` (`= L^2`), `Gx^2 + Gy^2` and
+/// `|h| + |v|`.
+#[inline(always)]
+fn centre_row_u8(rows: [&[u8]; 3], smooth: [&[i16]; 3], diff: [&[i16]; 3], s: &mut Sums) {
+    let n = rows[1].len() - 2;
+    let mut lo = 0;
+    while lo < n {
+        let hi = (lo + CHUNK).min(n);
+        let c = centre_chunk_u8(
+            rows.map(|r| &r[lo + 1..hi + 1]),
+            smooth.map(|r| &r[lo..hi]),
+            diff.map(|r| &r[lo..hi]),
+        );
         s.lap_sq += c.lap_sq as u128;
         s.teng += c.teng as u128;
-        s.brenner += c.brenner as u128;
-        s.vollath += i128::from(c.vollath);
         s.modlap += c.modlap as u128;
         lo = hi;
     }
-    let w = m.len();
-    s.vollath += i128::from(i32::from(m[w - 2]) * i32::from(m[w - 1]));
 }
 
 /// Sums of one chunk of centres, each within `i32` (see [`CHUNK`]).
@@ -308,47 +369,37 @@ fn centre_row_u8(u: &[u8], m: &[u8], d: &[u8], s: &mut Sums) {
 struct ChunkSums {
     lap_sq: i32,
     teng: i32,
-    brenner: i32,
-    vollath: i32,
     modlap: i32,
 }
 
-/// The centre loop: rows of `len + 2` pixels, `len <= CHUNK` centres.
+/// The centre loop over equal-length slices (`<= CHUNK`): the pixels at the
+/// centres of the rows above, at and below, and the three rows' `S` and `D`.
 #[inline(always)]
-fn centre_chunk_u8(rows: [&[u8]; 3]) -> ChunkSums {
-    let [u, m, d] = rows;
-    let len = m.len() - 2;
-    // Nine equal-length shifted slices: no bounds checks in the loop.
-    let (ul, uc, ur) = (&u[..len], &u[1..len + 1], &u[2..len + 2]);
-    let (ml, mc, mr) = (&m[..len], &m[1..len + 1], &m[2..len + 2]);
-    let (dl, dc, dr) = (&d[..len], &d[1..len + 1], &d[2..len + 2]);
-    let (mut lap_sq, mut teng, mut brenner, mut vollath, mut modlap) = (0i32, 0, 0, 0, 0);
+fn centre_chunk_u8(px: [&[u8]; 3], smooth: [&[i16]; 3], diff: [&[i16]; 3]) -> ChunkSums {
+    let len = px[1].len();
+    // Equal lengths, stated once: no bounds checks in the loop.
+    let [uc, mc, dc] = px.map(|r| &r[..len]);
+    let [su, sm, sd] = smooth.map(|r| &r[..len]);
+    let [du, dm, dd] = diff.map(|r| &r[..len]);
+    let (mut lap_sq, mut teng, mut modlap) = (0i32, 0i32, 0i32);
     for i in 0..len {
-        let (ul, uc, ur) = (i16::from(ul[i]), i16::from(uc[i]), i16::from(ur[i]));
-        let (ml, mc, mr) = (i16::from(ml[i]), i16::from(mc[i]), i16::from(mr[i]));
-        let (dl, dc, dr) = (i16::from(dl[i]), i16::from(dc[i]), i16::from(dr[i]));
-        let mc2 = mc + mc;
-        let h = mc2 - ml - mr;
-        let v = mc2 - uc - dc;
+        let (uc, mc, dc) = (i16::from(uc[i]), i16::from(mc[i]), i16::from(dc[i]));
+        // All in i16: |h|, |v| <= 510, |L|, |Gx|, |Gy| <= 1020.
+        let h = 4 * mc - sm[i];
+        let v = mc + mc - uc - dc;
         // -L; only its square is summed here (sum L is telescoped).
         let l = h + v;
-        let dm = mr - ml;
-        let gx = (ur - ul) + dm + dm + (dr - dl);
-        let gy = (dl + dc + dc + dr) - (ul + uc + uc + ur);
-        let dv = mc - mr;
+        let gx = du[i] + dm[i] + dm[i] + dd[i];
+        let gy = sd[i] - su[i];
         // Each product's operands are used by it alone: the shape LLVM turns into
         // `pmaddwd` (a value that is also summed plainly defeats it).
         lap_sq += i32::from(l) * i32::from(l);
         teng += i32::from(gx) * i32::from(gx) + i32::from(gy) * i32::from(gy);
-        brenner += i32::from(dm) * i32::from(dm);
-        vollath += i32::from(ml) * i32::from(dv);
         modlap += i32::from(h.abs() + v.abs());
     }
     ChunkSums {
         lap_sq,
         teng,
-        brenner,
-        vollath,
         modlap,
     }
 }
@@ -441,12 +492,20 @@ mod tests {
     use crate::vision::test_images::{random_u16, random_u8};
     use proptest::prelude::*;
 
+    /// The dispatched sweep (AVX2 where the CPU has it) and the reference; also
+    /// checks the copy compiled for baseline x86-64, called directly.
     fn sums_u8(w: usize, h: usize, px: &[u8]) -> (Sums, Sums) {
         let img = GrayImage::new_u8(w, h, px).unwrap();
         let RowsView::U8(rows) = img.rows() else {
             unreachable!()
         };
-        (sweep_u8(&rows), reference_sums(&rows, usize::from))
+        let fast = sweep_u8(&rows);
+        assert_eq!(
+            fast,
+            sweep_u8_inline(&rows),
+            "dispatched and baseline copies"
+        );
+        (fast, reference_sums(&rows, usize::from))
     }
 
     fn sums_u16(w: usize, h: usize, px: &[u16]) -> (Sums, Sums) {
@@ -454,10 +513,13 @@ mod tests {
         let RowsView::U16(rows) = img.rows() else {
             unreachable!()
         };
-        (
-            sweep_u16(&rows),
-            reference_sums(&rows, |v| usize::from(v >> 8)),
-        )
+        let fast = sweep_u16(&rows);
+        assert_eq!(
+            fast,
+            sweep_u16_inline(&rows),
+            "dispatched and baseline copies"
+        );
+        (fast, reference_sums(&rows, |v| usize::from(v >> 8)))
     }
 
     #[test]
