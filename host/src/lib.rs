@@ -8,13 +8,12 @@
 //! [`frames`] owns pixels and image files; [`link`] owns bytes and the port;
 //! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions. The command line lives in the binary.
 
-// In progress (issue 4), not yet compiled: `depth` (GPR) and `vision` (focus measures,
-// localisation); their files are in src/depth/ and src/vision/, with cli/measure.rs and
-// benches/{focus,gpr}.rs. Re-enable with `pub mod depth;` / `pub mod vision;`.
+pub mod depth;
 pub mod frames;
 pub mod link;
 pub mod stage;
 pub mod units;
+pub mod vision;
 
 #[cfg(test)]
 mod fake_controller;

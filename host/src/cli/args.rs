@@ -57,6 +57,9 @@ pub enum TopCommand {
     /// Drive the z-stage: piezo and manipulator (positions in um; --sim or --port PATH).
     #[command(long_about = STAGE_ABOUT)]
     Stage(StageArgs),
+    /// Print every focus measure of every frame of image files (TIFF stacks, PNG/TIFF folders).
+    #[command(long_about = super::measure::MEASURE_ABOUT)]
+    Measure(super::measure::MeasureArgs),
     /// Render frames with the simulated camera: stacks, videos, data sets, frames, contact sheets (um, s).
     #[cfg(feature = "sim")]
     #[command(long_about = super::sim::args::SIM_ABOUT)]

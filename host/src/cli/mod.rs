@@ -11,6 +11,7 @@ use clap::Parser as _;
 pub mod args;
 pub mod config;
 pub mod connect;
+pub mod measure;
 pub mod output;
 pub mod run;
 #[cfg(feature = "sim")]
@@ -31,6 +32,7 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
     };
     match cli.command {
         TopCommand::Stage(args) => stage(args),
+        TopCommand::Measure(args) => measure::main(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Sim(args) => sim::main(args, USAGE),
     }

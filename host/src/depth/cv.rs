@@ -190,7 +190,10 @@ mod tests {
         assert_eq!(a.fold_rmse.len(), 5);
         assert!(a.rmse < 0.1, "{a:?}");
         assert!(a.mae <= a.rmse);
-        assert!(a.held_out.iter().all(|p| p.mean.is_finite() && p.sigma > 0.0));
+        assert!(a
+            .held_out
+            .iter()
+            .all(|p| p.mean.is_finite() && p.sigma > 0.0));
         let s = CvSummary::from(&a);
         assert_eq!(s.rmse, a.rmse);
         assert!(matches!(

@@ -207,7 +207,10 @@ mod tests {
         assert!(FeatureChoice::Named(names(&["a", "a"]))
             .choose(&n, &rows)
             .is_err());
-        assert_eq!("auto".parse::<FeatureChoice>().unwrap(), FeatureChoice::default());
+        assert_eq!(
+            "auto".parse::<FeatureChoice>().unwrap(),
+            FeatureChoice::default()
+        );
         assert_eq!("all".parse::<FeatureChoice>().unwrap(), FeatureChoice::All);
         assert!(",".parse::<FeatureChoice>().is_err());
         assert!(FeatureChoice::All.choose(&names(&["a"]), &rows).is_err());

@@ -110,9 +110,12 @@ impl FitOptions {
         if l.memory == 0
             || l.max_iterations == 0
             || l.max_evaluations == 0
-            || !(l.gradient_tol >= 0.0)
-            || !(l.relative_f_tol >= 0.0)
-            || !(l.max_step > 0.0)
+            || l.gradient_tol.is_nan()
+            || l.gradient_tol < 0.0
+            || l.relative_f_tol.is_nan()
+            || l.relative_f_tol < 0.0
+            || l.max_step.is_nan()
+            || l.max_step <= 0.0
         {
             return Err(GprError::InvalidOption(format!(
                 "optimiser options out of range: {l:?}"
@@ -141,7 +144,7 @@ pub struct FitReport {
 }
 
 /// One prediction (eq. 9), in target units.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Prediction {
     /// Predictive mean.
     pub mean: f64,
@@ -436,7 +439,8 @@ impl TryFrom<GpModelFile> for GpModel {
         f.kernel.validate(d)?;
         let model = GpModel::assemble(x, y, scaler, target, f.kernel, f.fit)?;
         let stored = f.log_marginal_likelihood;
-        if !((model.lml - stored).abs() <= 1e-6 * stored.abs().max(1.0)) {
+        let diff = (model.lml - stored).abs();
+        if diff.is_nan() || diff > 1e-6 * stored.abs().max(1.0) {
             return Err(GprError::InvalidModel(format!(
                 "stored log marginal likelihood {stored} does not match {} recomputed from the training set",
                 model.lml
@@ -630,7 +634,11 @@ impl GpModel {
     pub fn log_marginal_likelihood_at(&self, h: &Hyperparameters) -> Result<Option<f64>, GprError> {
         h.validate(self.dim())?;
         let xs = scaled_columns(&self.scaler, &self.train_x, self.dim());
-        let ys: Vec<f64> = self.train_y.iter().map(|&v| self.target.forward(v)).collect();
+        let ys: Vec<f64> = self
+            .train_y
+            .iter()
+            .map(|&v| self.target.forward(v))
+            .collect();
         Ok(Workspace::new(&xs, &ys).lml(h))
     }
 
@@ -823,7 +831,12 @@ fn initial_points(opts: &FitOptions, d: usize, lo: &[f64], hi: &[f64]) -> Vec<Ve
         .zip(lo.iter().zip(hi))
         .map(|(t, (l, h))| t.clamp(*l, *h))
         .collect::<Vec<f64>>()];
-    starts.extend(optimise::random_starts(&slo, &shi, opts.starts - 1, opts.seed));
+    starts.extend(optimise::random_starts(
+        &slo,
+        &shi,
+        opts.starts - 1,
+        opts.seed,
+    ));
     starts
 }
 
@@ -947,7 +960,9 @@ mod tests {
         let noise = 0.1;
         let (x, y) = noisy_sine(120, noise, 1);
         let m = GpModel::fit(&x, &y, &single_thread()).unwrap();
-        let grid: Vec<Vec<f64>> = (0..200).map(|i| vec![0.02 + 0.96 * i as f64 / 199.0]).collect();
+        let grid: Vec<Vec<f64>> = (0..200)
+            .map(|i| vec![0.02 + 0.96 * i as f64 / 199.0])
+            .collect();
         let rmse_truth = (grid
             .iter()
             .map(|g| {
@@ -1018,7 +1033,10 @@ mod tests {
         assert_eq!(back, m);
         for t in [0.0, 0.13, 0.5, 0.77, 1.4] {
             assert_eq!(back.predict(&[t]).unwrap(), m.predict(&[t]).unwrap());
-            assert_eq!(back.predict_mean(&[t]).unwrap(), m.predict_mean(&[t]).unwrap());
+            assert_eq!(
+                back.predict_mean(&[t]).unwrap(),
+                m.predict_mean(&[t]).unwrap()
+            );
         }
     }
 
@@ -1126,7 +1144,10 @@ mod tests {
         )
         .unwrap();
         assert_eq!(screened.fit_report().screen_points, Some(40));
-        let (a, b) = (full.log_marginal_likelihood(), screened.log_marginal_likelihood());
+        let (a, b) = (
+            full.log_marginal_likelihood(),
+            screened.log_marginal_likelihood(),
+        );
         assert!(b >= a - 1e-6 * a.abs(), "screened {b} vs full {a}");
     }
 
@@ -1157,8 +1178,14 @@ mod tests {
         for ((p, mu), qi) in batch.iter().zip(&means).zip(&q) {
             let single = m.predict(qi).unwrap();
             assert_eq!(p.mean, single.mean);
-            assert!((p.sigma - single.sigma).abs() <= 1e-9 * single.sigma, "{p:?} {single:?}");
-            assert!((p.sigma_f - single.sigma_f).abs() <= 1e-6 * single.sigma, "{p:?} {single:?}");
+            assert!(
+                (p.sigma - single.sigma).abs() <= 1e-9 * single.sigma,
+                "{p:?} {single:?}"
+            );
+            assert!(
+                (p.sigma_f - single.sigma_f).abs() <= 1e-6 * single.sigma,
+                "{p:?} {single:?}"
+            );
             assert!((p.mean - mu).abs() < 1e-12);
         }
     }
@@ -1170,6 +1197,9 @@ mod tests {
         assert_eq!(idx.len(), 10);
         let mut picked: Vec<f64> = idx.iter().map(|&i| y[i]).collect();
         picked.sort_by(f64::total_cmp);
-        assert_eq!(picked, vec![5.0, 15.0, 25.0, 35.0, 45.0, 55.0, 65.0, 75.0, 85.0, 95.0]);
+        assert_eq!(
+            picked,
+            vec![5.0, 15.0, 25.0, 35.0, 45.0, 55.0, 65.0, 75.0, 85.0, 95.0]
+        );
     }
 }

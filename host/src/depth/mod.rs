@@ -88,7 +88,9 @@ pub enum GprError {
         feature: String,
     },
     /// Every training target is the same: nothing to regress.
-    #[error("the training targets are all equal; the calibration sweep must cover more than one depth")]
+    #[error(
+        "the training targets are all equal; the calibration sweep must cover more than one depth"
+    )]
     ConstantTarget,
     /// Too few samples for what was asked (a fit, or k folds).
     #[error("{what}: needs at least {needed} samples, has {found}")]
@@ -107,6 +109,15 @@ pub enum GprError {
         expected: Vec<String>,
         /// The features offered.
         found: Vec<String>,
+    },
+    /// A model applied to frames (or crops) of another size than it was
+    /// calibrated on.
+    #[error("the model was calibrated on {}x{} px frames but these are {}x{} px; crop to the calibrated size or recalibrate", expected[0], expected[1], found[0], found[1])]
+    FrameSizeMismatch {
+        /// Calibrated `[width, height]`.
+        expected: [u32; 2],
+        /// Offered `[width, height]`.
+        found: [u32; 2],
     },
     /// A named feature that the data does not have.
     #[error("unknown feature {name:?}; available: [{}]", available.join(", "))]

@@ -9,6 +9,7 @@
 //! ```text
 //! { "format": "zfocus-gpr-model", "version": 1,
 //!   "scene": "platform-a" | null, "pose": "tilt-0" | null,
+//!   "frame_size_px": [256, 256] | null,
 //!   "target": "z_um",
 //!   "features": ["entropy", "tenengrad"],
 //!   "cross_validation": { "folds", "seed", "rmse", "mae", "fold_rmse": [..],
@@ -51,6 +52,7 @@ pub const FORMAT_VERSION: u32 = 1;
 pub struct DepthModel {
     scene: Option<String>,
     pose: Option<String>,
+    frame_size_px: Option<[u32; 2]>,
     target: String,
     features: Vec<String>,
     cross_validation: Option<CvSummary>,
@@ -63,6 +65,8 @@ struct DepthModelFile {
     version: u32,
     scene: Option<String>,
     pose: Option<String>,
+    #[serde(default)]
+    frame_size_px: Option<[u32; 2]>,
     target: String,
     features: Vec<String>,
     cross_validation: Option<CvSummary>,
@@ -76,6 +80,7 @@ impl From<DepthModel> for DepthModelFile {
             version: FORMAT_VERSION,
             scene: m.scene,
             pose: m.pose,
+            frame_size_px: m.frame_size_px,
             target: m.target,
             features: m.features,
             cross_validation: m.cross_validation,
@@ -92,6 +97,7 @@ impl TryFrom<DepthModelFile> for DepthModel {
         let mut m = DepthModel::new(f.features, GpModel::try_from(f.gp)?)?;
         m.scene = f.scene;
         m.pose = f.pose;
+        m.frame_size_px = f.frame_size_px;
         m.target = f.target;
         m.cross_validation = f.cross_validation;
         Ok(m)
@@ -133,6 +139,7 @@ impl DepthModel {
         Ok(Self {
             scene: None,
             pose: None,
+            frame_size_px: None,
             target: "z_um".into(),
             features,
             cross_validation: None,
@@ -168,6 +175,13 @@ impl DepthModel {
         self
     }
 
+    /// Records the size (width, height, pixels) of the frames or ROI crops
+    /// whose focus measures the model was calibrated on.
+    pub fn with_frame_size(mut self, width_px: u32, height_px: u32) -> Self {
+        self.frame_size_px = Some([width_px, height_px]);
+        self
+    }
+
     /// Names the target and its unit (default `z_um`).
     pub fn with_target(mut self, target: impl Into<String>) -> Self {
         self.target = target.into();
@@ -188,6 +202,26 @@ impl DepthModel {
     /// The pose calibrated for, if recorded.
     pub fn pose(&self) -> Option<&str> {
         self.pose.as_deref()
+    }
+
+    /// Frame (or crop) size calibrated on, if recorded: `[width, height]`.
+    pub fn frame_size_px(&self) -> Option<[u32; 2]> {
+        self.frame_size_px
+    }
+
+    /// Checks that frames of `width_px x height_px` suit the model: focus
+    /// measures depend on the crop size, so a model calibrated on one size
+    /// does not apply to another. Passes when no size was recorded.
+    pub fn check_frame_size(&self, width_px: u32, height_px: u32) -> Result<(), GprError> {
+        match self.frame_size_px {
+            Some(expected) if expected != [width_px, height_px] => {
+                Err(GprError::FrameSizeMismatch {
+                    expected,
+                    found: [width_px, height_px],
+                })
+            }
+            _ => Ok(()),
+        }
     }
 
     /// Name and unit of the target.
@@ -213,7 +247,10 @@ impl DepthModel {
     /// Checks that `names` are exactly the model's features, in order.
     pub fn check_features<S: AsRef<str>>(&self, names: &[S]) -> Result<(), GprError> {
         let same = names.len() == self.features.len()
-            && names.iter().zip(&self.features).all(|(a, b)| a.as_ref() == b);
+            && names
+                .iter()
+                .zip(&self.features)
+                .all(|(a, b)| a.as_ref() == b);
         if same {
             Ok(())
         } else {
@@ -308,11 +345,7 @@ impl From<ModelSet> for ModelSetFile {
         Self {
             format: MODEL_SET_FORMAT.into(),
             version: FORMAT_VERSION,
-            models: s
-                .models
-                .into_iter()
-                .map(|(k, m)| (k, m.into()))
-                .collect(),
+            models: s.models.into_iter().map(|(k, m)| (k, m.into())).collect(),
         }
     }
 }
@@ -416,7 +449,11 @@ mod tests {
                 ]
             })
             .collect();
-        (names(&["laplacian_variance", "entropy", "tenengrad"]), rows, z)
+        (
+            names(&["laplacian_variance", "entropy", "tenengrad"]),
+            rows,
+            z,
+        )
     }
 
     fn opts() -> FitOptions {
@@ -433,17 +470,34 @@ mod tests {
         let cv = cross_validate(&select_columns(&rows, &[0, 1, 2]), &z, 4, 1, &opts()).unwrap();
         let m = m
             .with_scene("platform-a")
+            .with_frame_size(256, 256)
             .with_cross_validation(CvSummary::from(&cv));
         let json = m.to_json().unwrap();
         let back = DepthModel::from_json(&json).unwrap();
         assert_eq!(back, m);
         assert_eq!(back.scene(), Some("platform-a"));
+        assert_eq!(back.frame_size_px(), Some([256, 256]));
+        assert!(back.check_frame_size(256, 256).is_ok());
+        assert!(matches!(
+            back.check_frame_size(128, 256),
+            Err(GprError::FrameSizeMismatch { .. })
+        ));
         assert_eq!(back.features(), &n[..]);
         let v: serde_json::Value = serde_json::from_str(&json).unwrap();
         let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
         assert_eq!(
             keys,
-            ["format", "version", "scene", "pose", "target", "features", "cross_validation", "gp"]
+            [
+                "format",
+                "version",
+                "scene",
+                "pose",
+                "frame_size_px",
+                "target",
+                "features",
+                "cross_validation",
+                "gp"
+            ]
         );
         assert_eq!(v["format"], MODEL_FORMAT);
         for x in &rows[..5] {
@@ -455,8 +509,13 @@ mod tests {
     fn paper_rule_and_feature_checks() {
         let (n, rows, z) = sweep(0.0);
         let m = DepthModel::fit(&n, &rows, &z, &FeatureChoice::default(), &opts()).unwrap();
-        assert_eq!(m.features(), &names(&["laplacian_variance", "tenengrad"])[..]);
-        assert!(m.check_features(&["laplacian_variance", "tenengrad"]).is_ok());
+        assert_eq!(
+            m.features(),
+            &names(&["laplacian_variance", "tenengrad"])[..]
+        );
+        assert!(m
+            .check_features(&["laplacian_variance", "tenengrad"])
+            .is_ok());
         assert!(matches!(
             m.check_features(&["tenengrad", "laplacian_variance"]),
             Err(GprError::FeatureMismatch { .. })
@@ -492,7 +551,10 @@ mod tests {
             DepthModel::from_json(&v.to_string()),
             Err(GprError::LengthMismatch { .. })
         ));
-        assert!(matches!(DepthModel::from_json("[]"), Err(GprError::Json(_))));
+        assert!(matches!(
+            DepthModel::from_json("[]"),
+            Err(GprError::Json(_))
+        ));
         assert!(DepthModel::new(names(&["a", "a", "b"]), m.gp().clone()).is_err());
     }
 

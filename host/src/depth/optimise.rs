@@ -398,10 +398,7 @@ mod tests {
     }
 
     fn rosen(hole: bool) -> Rosen {
-        Rosen {
-            last: vec![],
-            hole,
-        }
+        Rosen { last: vec![], hole }
     }
 
     #[test]

@@ -36,7 +36,11 @@ fn reference_data() -> (Split, Split) {
         let mut cols = line.split(',');
         let set = cols.next().unwrap();
         let v: Vec<f64> = cols.map(|c| c.parse().unwrap()).collect();
-        let part = if set == "train" { &mut train } else { &mut test };
+        let part = if set == "train" {
+            &mut train
+        } else {
+            &mut test
+        };
         part.0.push(v[1..].to_vec());
         part.1.push(v[0]);
     }

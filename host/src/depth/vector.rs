@@ -23,8 +23,8 @@ pub(crate) fn exp_nonpositive(x: f64) -> f64 {
     // 1.5 * 2^52: adding it rounds to an integer held in the low mantissa bits.
     const SHIFT: f64 = 6_755_399_441_055_744.0;
     // ln 2 split so that k * LN2_HI is exact for |k| < 2^21 (fdlibm's split).
-    const LN2_HI: f64 = 6.931_471_803_691_238_164_90e-1;
-    const LN2_LO: f64 = 1.908_214_929_270_587_700_02e-10;
+    const LN2_HI: f64 = f64::from_bits(0x3fe6_2e42_fee0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3dea_39ef_3579_3c76);
     // Taylor coefficients 1/13! .. 1/2!; |r| <= ln(2)/2 makes the truncation
     // error below 1e-17.
     const C: [f64; 12] = [
@@ -53,11 +53,7 @@ pub(crate) fn exp_nonpositive(x: f64) -> f64 {
     p = p * r + 1.0;
     p = p * r + 1.0;
     // 2^k from the integer in t's low bits: k + 1023 in the exponent field.
-    let bits = t
-        .to_bits()
-        .wrapping_sub(SHIFT.to_bits())
-        .wrapping_add(1023)
-        << 52;
+    let bits = t.to_bits().wrapping_sub(SHIFT.to_bits()).wrapping_add(1023) << 52;
     p * f64::from_bits(bits)
 }
 
@@ -298,7 +294,10 @@ mod tests {
             worst = worst.max(((a - b) / b).abs());
             x -= 0.000_731;
         }
-        assert!(worst <= 2.0 * f64::EPSILON, "worst relative error {worst:e}");
+        assert!(
+            worst <= 2.0 * f64::EPSILON,
+            "worst relative error {worst:e}"
+        );
         assert_eq!(exp_nonpositive(0.0), 1.0);
         assert!(exp_nonpositive(-1e300) < 1e-307);
         assert!(exp_nonpositive(f64::NEG_INFINITY) < 1e-307);
@@ -326,7 +325,11 @@ mod tests {
         assert!((dot_simd(&a, &b) - naive).abs() < 1e-13);
         assert_eq!(dot_simd(&a, &b), dot(&a, &b));
         assert!((sum(&a) - a.iter().sum::<f64>()).abs() < 1e-13);
-        let wsd: f64 = a.iter().zip(&b).map(|(w, z)| w * (z - 0.2) * (z - 0.2)).sum();
+        let wsd: f64 = a
+            .iter()
+            .zip(&b)
+            .map(|(w, z)| w * (z - 0.2) * (z - 0.2))
+            .sum();
         assert!((weighted_sq_dist(&a, &b, 0.2) - wsd).abs() < 1e-13);
     }
 
@@ -338,7 +341,11 @@ mod tests {
         let mut l = vec![f64::NAN; n * n];
         for j in 0..n {
             for i in j..n {
-                l[j * n + i] = if i == j { 2.0 } else { ((i * 7 + j * 3) % 5) as f64 * 0.1 - 0.2 };
+                l[j * n + i] = if i == j {
+                    2.0
+                } else {
+                    ((i * 7 + j * 3) % 5) as f64 * 0.1 - 0.2
+                };
             }
         }
         let x: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin()).collect();

@@ -31,6 +31,12 @@ Re-run (needs `pip install scikit-learn numpy`):
 and paste the printed constants into host/src/depth/sklearn_check.rs, whose test
 asserts that zfocus's fit is no worse: log marginal likelihood >= scikit-learn's
 (minus 1e-6 relative) and test RMSE within 1 % of scikit-learn's.
+
+    python3 host/tests/data/gpr_reference.py bench      # the n = 1000, d = 4 data of
+                                                        # host/benches/gpr.rs (same
+                                                        # SplitMix64 stream), fitted by
+                                                        # scikit-learn: its LML and time,
+                                                        # to set beside the bench's figures
 """
 
 import csv
@@ -122,5 +128,58 @@ def fit():
     print(f"const SKLEARN_TEST_RMSE_UM: f64 = {rmse!r};")
 
 
+def splitmix_uniforms(seed):
+    """The SplitMix64 stream of host/benches/gpr.rs, as floats in [0, 1)."""
+    mask = (1 << 64) - 1
+    state = seed
+    while True:
+        state = (state + 0x9E3779B97F4A7C15) & mask
+        z = state
+        z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & mask
+        z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & mask
+        yield ((z ^ (z >> 31)) >> 11) / float(1 << 53)
+
+
+def bench_data(n=1000, seed=1):
+    """host/benches/gpr.rs's `sweep(n, seed)`, draw for draw."""
+    import math
+
+    u = splitmix_uniforms(seed)
+
+    def normal():
+        u1, u2 = max(next(u), 1e-300), next(u)
+        return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+    z = [-3.0 + 6.0 * next(u) for _ in range(n)]
+    x = []
+    for zi in z:
+        f = [
+            math.exp(-zi * zi / 2.0),
+            1.0 / (1.0 + (zi / 1.5) * (zi / 1.5)),
+            0.6 + 0.3 * math.tanh(zi / 1.2),
+            0.5 + 0.2 * zi / 3.0 + 0.1 * math.exp(-((zi - 1.0) * (zi - 1.0))),
+        ]
+        x.append([v + 0.01 * normal() for v in f])
+    return np.array(x), np.array(z)
+
+
+def bench():
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+    x, z = bench_data()
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    xs = (x - lo) / (hi - lo)
+    ys = (z - z.mean()) / z.std()
+    kernel = ConstantKernel(1.0) * RBF(length_scale=[1.0] * 4) + WhiteKernel(1.0)
+    gpr = GaussianProcessRegressor(
+        kernel=kernel, alpha=0.0, n_restarts_optimizer=5, normalize_y=False, random_state=0
+    )
+    t = time.perf_counter()
+    gpr.fit(xs, ys)
+    print(f"scikit-learn n=1000 d=4: fit {time.perf_counter() - t:.1f} s, "
+          f"log marginal likelihood {gpr.log_marginal_likelihood_value_:.6f}, kernel {gpr.kernel_}")
+
+
 if __name__ == "__main__":
-    {"generate": generate, "fit": fit}[sys.argv[1] if len(sys.argv) > 1 else "fit"]()
+    {"generate": generate, "fit": fit, "bench": bench}[sys.argv[1] if len(sys.argv) > 1 else "fit"]()
