@@ -8,9 +8,11 @@
 //! [`frames`] owns pixels and image files; [`link`] owns bytes and the port;
 //! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions. The command line lives in the binary.
 
+pub mod calibrate;
 pub mod depth;
 pub mod frames;
 pub mod link;
+pub mod report;
 pub mod stage;
 pub mod units;
 pub mod vision;

@@ -60,6 +60,12 @@ pub enum TopCommand {
     /// Print every focus measure of every frame of image files (TIFF stacks, PNG/TIFF folders).
     #[command(long_about = super::measure::MEASURE_ABOUT)]
     Measure(super::measure::MeasureArgs),
+    /// Calibrate a GPR depth-from-focus model from a z-stack or a simulated piezo sweep.
+    #[command(long_about = super::calibrate::CALIBRATE_ABOUT)]
+    Calibrate(super::calibrate::CalibrateArgs),
+    /// Estimate depth in every frame of a stack or video with a calibrated model.
+    #[command(long_about = super::calibrate::ANALYZE_ABOUT)]
+    Analyze(super::calibrate::AnalyzeArgs),
     /// Render frames with the simulated camera: stacks, videos, data sets, frames, contact sheets (um, s).
     #[cfg(feature = "sim")]
     #[command(long_about = super::sim::args::SIM_ABOUT)]

@@ -9,6 +9,7 @@ use std::process::ExitCode;
 use clap::Parser as _;
 
 pub mod args;
+pub mod calibrate;
 pub mod config;
 pub mod connect;
 pub mod measure;
@@ -33,6 +34,8 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
     match cli.command {
         TopCommand::Stage(args) => stage(args),
         TopCommand::Measure(args) => measure::main(args, USAGE),
+        TopCommand::Calibrate(args) => calibrate::main_calibrate(args, USAGE),
+        TopCommand::Analyze(args) => calibrate::main_analyze(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Sim(args) => sim::main(args, USAGE),
     }

@@ -1,0 +1,660 @@
+//! Calibration and analysis of depth from focus (paper 1, "Gaussian Process
+//! Regression" and its calibration sweep): frames -> ROI -> focus measures ->
+//! a [`DepthModel`], and a model applied to new frames.
+//!
+//! - [`FeatureExtractor`]: where each frame is measured (the whole frame, a
+//!   fixed ROI, or a crop that follows the object, paper 1's "2D Position
+//!   Estimation") and the nine focus measures there.
+//! - [`ZTable`]: the depth of every calibration frame, read from a CSV (the
+//!   `stack.csv` of `zfocus sim stack`, or a real piezo sweep's log).
+//! - [`calibrate`]: features + depths -> a fitted, cross-validated model.
+//! - [`analyze_frames`]: a model over frames, in parallel, with accuracy
+//!   figures against ground truth where it is known.
+//!
+//! This module owns the glue between frames, vision and depth; it does not
+//! parse command lines or draw (see `crate::report`).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::depth::{cross_validate, CvReport, DepthModel, FeatureChoice, FitOptions, GprError};
+use crate::frames::{Frame, Pixels};
+use crate::vision::{
+    FocusMeasure, FocusMeter, GrayImage, Roi, RoiTracker, TrackerConfig, VisionError,
+};
+
+/// What can go wrong calibrating or analysing; each names the file or frame.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrateError {
+    /// A frame could not be measured.
+    #[error("frame {index}: {source}")]
+    Vision {
+        /// The frame's index in its source.
+        index: usize,
+        /// Why.
+        #[source]
+        source: VisionError,
+    },
+    /// A frame of another size than the first.
+    #[error("frame {index} is {found_w}x{found_h} px but the first frame is {w}x{h} px; every frame must have the same size")]
+    FrameSize {
+        /// The frame's index.
+        index: usize,
+        /// Its width.
+        found_w: u32,
+        /// Its height.
+        found_h: u32,
+        /// The first frame's width.
+        w: u32,
+        /// The first frame's height.
+        h: u32,
+    },
+    /// The depth file cannot be read or makes no sense.
+    #[error("{}: {detail}", path.display())]
+    ZFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, with the line where there is one.
+        detail: String,
+    },
+    /// As many depths as frames are needed.
+    #[error("{} has {z} depths but the stack has {frames} frames; they must match one to one", path.display())]
+    ZCount {
+        /// The depth file.
+        path: PathBuf,
+        /// Depths in it.
+        z: usize,
+        /// Frames in the stack.
+        frames: usize,
+    },
+    /// A non-finite focus measure (a blank or saturated frame).
+    #[error("frame {index}: focus measure {measure} is not finite ({value}); is the frame blank?")]
+    NonFinite {
+        /// The frame.
+        index: usize,
+        /// The measure's name.
+        measure: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// The regression failed.
+    #[error(transparent)]
+    Gpr(#[from] GprError),
+}
+
+/// Where in each frame the focus measures are taken.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Region {
+    /// The whole frame.
+    Whole,
+    /// The same rectangle of every frame.
+    Fixed(Roi),
+    /// A crop of a fixed size that follows the object's intensity-weighted
+    /// centroid (paper 1, eq. 1) from frame to frame.
+    Track(TrackerConfig),
+}
+
+/// Measures frames one after another (the tracker has state).
+pub struct FeatureExtractor {
+    region: Region,
+    tracker: Option<RoiTracker>,
+    meter: FocusMeter,
+    spectral: bool,
+    first_size: Option<(u32, u32)>,
+}
+
+/// The measures of one frame and where they were taken.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measured {
+    /// The nine measures in the order of [`FocusMeasure::ALL`]; `spectral` is
+    /// 0 when the extractor was told not to compute it.
+    pub values: [f64; 9],
+    /// The measured rectangle, frame coordinates.
+    pub roi: Roi,
+}
+
+/// The names of the nine measures, in the order of [`FocusMeasure::ALL`].
+pub fn measure_names() -> Vec<String> {
+    FocusMeasure::ALL
+        .iter()
+        .map(|m| m.name().to_string())
+        .collect()
+}
+
+/// A frame's pixels as a borrowed view (no copy).
+pub fn frame_view(frame: &Frame) -> Result<GrayImage<'_>, VisionError> {
+    let (w, h) = (frame.width_px as usize, frame.height_px as usize);
+    match &frame.pixels {
+        Pixels::Gray8(p) => GrayImage::new_u8(w, h, p),
+        Pixels::Gray16(p) => GrayImage::new_u16(w, h, p),
+    }
+}
+
+impl FeatureExtractor {
+    /// An extractor over `region`; `spectral: false` skips the FFT measure
+    /// (the others are one pass over the pixels, the spectral one an FFT).
+    pub fn new(region: Region, spectral: bool) -> Self {
+        let tracker = match region {
+            Region::Track(cfg) => Some(RoiTracker::new(cfg)),
+            _ => None,
+        };
+        FeatureExtractor {
+            region,
+            tracker,
+            meter: FocusMeter::new(),
+            spectral,
+            first_size: None,
+        }
+    }
+
+    /// The size of the rectangle every frame is measured on, once known.
+    pub fn measured_size(&self, frame_w: u32, frame_h: u32) -> [u32; 2] {
+        match self.region {
+            Region::Whole => [frame_w, frame_h],
+            Region::Fixed(r) => [r.width as u32, r.height as u32],
+            Region::Track(c) => [c.crop_width as u32, c.crop_height as u32],
+        }
+    }
+
+    /// Measures `frame`.
+    pub fn measure(&mut self, frame: &Frame) -> Result<Measured, CalibrateError> {
+        let index = frame.index;
+        let size = (frame.width_px, frame.height_px);
+        match self.first_size {
+            None => self.first_size = Some(size),
+            Some((w, h)) if (w, h) != size => {
+                return Err(CalibrateError::FrameSize {
+                    index,
+                    found_w: size.0,
+                    found_h: size.1,
+                    w,
+                    h,
+                })
+            }
+            Some(_) => {}
+        }
+        let vision = |source| CalibrateError::Vision { index, source };
+        let full = frame_view(frame).map_err(vision)?;
+        let (view, roi) = match (&self.region, self.tracker.as_mut()) {
+            (Region::Fixed(r), _) => (full.crop(*r).map_err(vision)?, *r),
+            (Region::Track(_), Some(t)) => {
+                let tracked = t.track(&full).map_err(vision)?;
+                (tracked.image, tracked.crop)
+            }
+            _ => (full, full.bounds()),
+        };
+        let spatial = crate::vision::measure_spatial(&view).map_err(vision)?;
+        let spectral = if self.spectral {
+            self.meter.spectral(&view).map_err(vision)?
+        } else {
+            0.0
+        };
+        let values = spatial.with_spectral(spectral).values();
+        for (m, v) in FocusMeasure::ALL.iter().zip(values) {
+            if !v.is_finite() {
+                return Err(CalibrateError::NonFinite {
+                    index,
+                    measure: m.name(),
+                    value: v,
+                });
+            }
+        }
+        Ok(Measured { values, roi })
+    }
+}
+
+/// The depth of every calibration frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ZTable {
+    /// The file it was read from.
+    pub path: PathBuf,
+    /// The column used.
+    pub column: String,
+    /// One depth per frame, in frame order, um.
+    pub z_um: Vec<f64>,
+}
+
+/// Columns tried, in order, when none is named: the simulated truth, then a
+/// stage log's position.
+pub const Z_COLUMNS: [&str; 3] = ["defocus_um", "stage_z_um", "z_um"];
+
+impl ZTable {
+    /// Reads `path`: a CSV with a header. The depth column is `column`, or the
+    /// first of [`Z_COLUMNS`] present. Rows are put in frame order by a `frame`
+    /// column where there is one (each index once, 0..n), else taken in file
+    /// order. Every value must be a finite number.
+    pub fn read(path: &Path, column: Option<&str>) -> Result<ZTable, CalibrateError> {
+        let err = |detail: String| CalibrateError::ZFile {
+            path: path.to_owned(),
+            detail,
+        };
+        let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+        let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+        let (_, header) = lines.next().ok_or_else(|| err("the file is empty".into()))?;
+        let names: Vec<&str> = header.split(',').map(str::trim).collect();
+        let col_name = match column {
+            Some(c) => c.to_string(),
+            None => Z_COLUMNS
+                .iter()
+                .find(|c| names.contains(c))
+                .ok_or_else(|| {
+                    err(format!(
+                        "no depth column: expected one of {} (or name one with --z-column); the header is {header:?}",
+                        Z_COLUMNS.join(", ")
+                    ))
+                })?
+                .to_string(),
+        };
+        let zi = names.iter().position(|n| *n == col_name).ok_or_else(|| {
+            err(format!(
+                "no column {col_name:?}; the header is {header:?}"
+            ))
+        })?;
+        let fi = names.iter().position(|n| *n == "frame");
+        let mut rows: Vec<(usize, f64)> = Vec::new();
+        for (lineno, line) in lines {
+            let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+            let at = |i: usize| {
+                cells.get(i).copied().ok_or_else(|| {
+                    err(format!(
+                        "line {}: {} columns, the header has {}",
+                        lineno + 1,
+                        cells.len(),
+                        names.len()
+                    ))
+                })
+            };
+            let z: f64 = at(zi)?.parse().map_err(|_| {
+                err(format!(
+                    "line {}: {col_name} = {:?} is not a number",
+                    lineno + 1,
+                    cells[zi]
+                ))
+            })?;
+            if !z.is_finite() {
+                return Err(err(format!(
+                    "line {}: {col_name} = {z} is not finite",
+                    lineno + 1
+                )));
+            }
+            let frame = match fi {
+                Some(fi) => at(fi)?.parse::<usize>().map_err(|_| {
+                    err(format!(
+                        "line {}: frame = {:?} is not a frame index",
+                        lineno + 1,
+                        cells[fi]
+                    ))
+                })?,
+                None => rows.len(),
+            };
+            rows.push((frame, z));
+        }
+        if rows.is_empty() {
+            return Err(err("no rows after the header".into()));
+        }
+        rows.sort_by_key(|r| r.0);
+        for (i, (f, _)) in rows.iter().enumerate() {
+            if *f != i {
+                return Err(err(format!(
+                    "frame indices must be 0..{} each once; index {i} is {}",
+                    rows.len(),
+                    if *f > i { "missing" } else { "repeated" }
+                )));
+            }
+        }
+        Ok(ZTable {
+            path: path.to_owned(),
+            column: col_name,
+            z_um: rows.into_iter().map(|r| r.1).collect(),
+        })
+    }
+}
+
+/// How to calibrate.
+#[derive(Debug, Clone)]
+pub struct CalibrateOptions {
+    /// Which measures become features.
+    pub features: FeatureChoice,
+    /// Folds of the cross-validation (0: none).
+    pub folds: usize,
+    /// Seed of the folds.
+    pub cv_seed: u64,
+    /// The fit.
+    pub fit: FitOptions,
+    /// The scene (or sample) the model is for, for the model file.
+    pub scene: Option<String>,
+    /// The pose it was calibrated at, for a pose-keyed set.
+    pub pose: Option<String>,
+}
+
+impl Default for CalibrateOptions {
+    fn default() -> Self {
+        CalibrateOptions {
+            features: FeatureChoice::default(),
+            folds: 5,
+            cv_seed: 0,
+            fit: FitOptions::default(),
+            scene: None,
+            pose: None,
+        }
+    }
+}
+
+/// A calibration's model and what it measured about itself.
+pub struct Calibration {
+    /// The model, ready to write (`to_json`).
+    pub model: DepthModel,
+    /// Cross-validation, when folds were asked for.
+    pub cv: Option<CvReport>,
+    /// Wall time of the full fit, seconds.
+    pub fit_time_s: f64,
+    /// Wall time of the cross-validation, seconds.
+    pub cv_time_s: f64,
+}
+
+/// The summary `calibrate --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrationSummary {
+    /// Calibration frames.
+    pub samples: usize,
+    /// Features used, in order.
+    pub features: Vec<String>,
+    /// Constant (signal variance) of the kernel, standardised target units.
+    pub constant: f64,
+    /// ARD length scales, one per feature (scaled input units).
+    pub length_scales: Vec<f64>,
+    /// White-noise level (standardised target units squared).
+    pub noise_level: f64,
+    /// Log marginal likelihood of the fit.
+    pub log_marginal_likelihood: f64,
+    /// k-fold cross-validated RMSE, um.
+    pub cv_rmse_um: Option<f64>,
+    /// k-fold cross-validated mean absolute error, um.
+    pub cv_mae_um: Option<f64>,
+    /// Fraction of held-out depths within 2 sigma.
+    pub cv_within_2_sigma: Option<f64>,
+    /// Folds.
+    pub folds: usize,
+    /// Fit time, seconds.
+    pub fit_time_s: f64,
+    /// Cross-validation time, seconds.
+    pub cv_time_s: f64,
+}
+
+impl Calibration {
+    /// The figures of the fit.
+    pub fn summary(&self) -> CalibrationSummary {
+        let gp = self.model.gp();
+        let h = gp.hyperparameters();
+        CalibrationSummary {
+            samples: gp.len(),
+            features: self.model.features().to_vec(),
+            constant: h.constant,
+            length_scales: h.length_scales.clone(),
+            noise_level: h.noise_level,
+            log_marginal_likelihood: gp.log_marginal_likelihood(),
+            cv_rmse_um: self.cv.as_ref().map(|c| c.rmse),
+            cv_mae_um: self.cv.as_ref().map(|c| c.mae),
+            cv_within_2_sigma: self.cv.as_ref().map(|c| c.within_2_sigma),
+            folds: self.cv.as_ref().map_or(0, |c| c.folds),
+            fit_time_s: self.fit_time_s,
+            cv_time_s: self.cv_time_s,
+        }
+    }
+}
+
+/// Fits a depth model to `rows` (the nine measures per frame, named `names`)
+/// against `z_um`, and cross-validates it with `opts.folds` folds.
+///
+/// `frame_size` is the measured rectangle's size, recorded so the model
+/// refuses frames of another size.
+pub fn calibrate(
+    names: &[String],
+    rows: &[[f64; 9]],
+    z_um: &[f64],
+    frame_size: [u32; 2],
+    opts: &CalibrateOptions,
+) -> Result<Calibration, CalibrateError> {
+    if rows.len() != z_um.len() {
+        return Err(GprError::LengthMismatch {
+            what: "depths for the calibration frames",
+            expected: rows.len(),
+            found: z_um.len(),
+        }
+        .into());
+    }
+    let t0 = Instant::now();
+    let mut model = DepthModel::fit(names, rows, z_um, &opts.features, &opts.fit)?
+        .with_frame_size(frame_size[0], frame_size[1])
+        .with_target("defocus_um");
+    if let Some(s) = &opts.scene {
+        model = model.with_scene(s.clone());
+    }
+    if let Some(p) = &opts.pose {
+        model = model.with_pose(p.clone());
+    }
+    let fit_time_s = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let idx = model.feature_indices(names)?;
+    let x: Vec<Vec<f64>> = rows
+        .iter()
+        .map(|r| idx.iter().map(|&i| r[i]).collect())
+        .collect();
+    let cv = if opts.folds > 0 {
+        // Each fold re-optimises from the full fit's optimum (one start).
+        let cv_opts = FitOptions {
+            starts: 1,
+            warm_start: Some(model.gp().hyperparameters().clone()),
+            ..opts.fit.clone()
+        };
+        let report = cross_validate(&x, z_um, opts.folds, opts.cv_seed, &cv_opts)?;
+        model = model.with_cross_validation((&report).into());
+        Some(report)
+    } else {
+        None
+    };
+    Ok(Calibration {
+        model,
+        cv,
+        fit_time_s,
+        cv_time_s: t1.elapsed().as_secs_f64(),
+    })
+}
+
+/// One analysed frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct DepthRow {
+    /// The frame's index.
+    pub index: usize,
+    /// Its capture time, s.
+    pub time_s: f64,
+    /// Estimated depth (defocus), um.
+    pub depth_um: f64,
+    /// Predictive standard deviation, um.
+    pub sigma_um: f64,
+    /// True depth where known, um.
+    pub truth_um: Option<f64>,
+}
+
+/// Accuracy against ground truth.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Accuracy {
+    /// Frames with truth.
+    pub frames: usize,
+    /// Root mean square error, um.
+    pub rmse_um: f64,
+    /// Mean absolute error, um.
+    pub mae_um: f64,
+    /// Fraction of frames whose truth is within 2 sigma of the estimate.
+    pub within_2_sigma: f64,
+}
+
+/// Accuracy of `rows` that have truth; `None` if none has.
+pub fn accuracy(rows: &[DepthRow]) -> Option<Accuracy> {
+    let (mut n, mut sq, mut abs, mut inside) = (0usize, 0.0, 0.0, 0usize);
+    for r in rows {
+        if let Some(t) = r.truth_um {
+            let e = r.depth_um - t;
+            n += 1;
+            sq += e * e;
+            abs += e.abs();
+            if e.abs() <= 2.0 * r.sigma_um {
+                inside += 1;
+            }
+        }
+    }
+    (n > 0).then(|| Accuracy {
+        frames: n,
+        rmse_um: (sq / n as f64).sqrt(),
+        mae_um: abs / n as f64,
+        within_2_sigma: inside as f64 / n as f64,
+    })
+}
+
+/// Applies `model` to `frames`, measuring each on `region`, on `threads`
+/// threads (a tracked region is sequential: each crop follows the last).
+/// `truth` overrides the frames' own ground truth where given (one per frame).
+pub fn analyze_frames(
+    model: &DepthModel,
+    frames: &[Frame],
+    region: Region,
+    truth: Option<&[f64]>,
+    threads: usize,
+) -> Result<Vec<DepthRow>, CalibrateError> {
+    let names = measure_names();
+    let idx = model.feature_indices(&names)?;
+    let spectral = idx.iter().any(|&i| names[i] == FocusMeasure::Spectral.name());
+    if let Some(f) = frames.first() {
+        let probe = FeatureExtractor::new(region, false);
+        let [w, h] = probe.measured_size(f.width_px, f.height_px);
+        model.check_frame_size(w, h)?;
+    }
+    let one = |ex: &mut FeatureExtractor, i: usize, f: &Frame| -> Result<DepthRow, CalibrateError> {
+        let m = ex.measure(f)?;
+        let p = model.predict_indexed(&idx, &m.values)?;
+        Ok(DepthRow {
+            index: f.index,
+            time_s: f.timestamp_s,
+            depth_um: p.mean,
+            sigma_um: p.sigma,
+            truth_um: truth
+                .and_then(|t| t.get(i).copied())
+                .or(f.truth.map(|t| t.defocus_um)),
+        })
+    };
+    let threads = if matches!(region, Region::Track(_)) {
+        1
+    } else {
+        threads.clamp(1, 64)
+    };
+    if threads == 1 || frames.len() < 2 * threads {
+        let mut ex = FeatureExtractor::new(region, spectral);
+        return frames
+            .iter()
+            .enumerate()
+            .map(|(i, f)| one(&mut ex, i, f))
+            .collect();
+    }
+    let chunk = frames.len().div_ceil(threads);
+    let parts: Vec<Result<Vec<DepthRow>, CalibrateError>> = std::thread::scope(|s| {
+        let handles: Vec<_> = frames
+            .chunks(chunk)
+            .enumerate()
+            .map(|(c, part)| {
+                let one = &one;
+                s.spawn(move || {
+                    let mut ex = FeatureExtractor::new(region, spectral);
+                    part.iter()
+                        .enumerate()
+                        .map(|(j, f)| one(&mut ex, c * chunk + j, f))
+                        .collect()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| unreachable_join()))
+            .collect()
+    });
+    let mut out = Vec::with_capacity(frames.len());
+    for p in parts {
+        out.extend(p?);
+    }
+    Ok(out)
+}
+
+// A worker panicked: re-raise it on this thread (nothing in the workers is
+// expected to panic; this keeps the panic's meaning instead of hiding it).
+fn unreachable_join() -> Result<Vec<DepthRow>, CalibrateError> {
+    panic!("an analysis worker thread panicked")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(name: &str, text: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("zfocus-ztable-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn z_table_reads_the_sim_csv_in_frame_order() {
+        let p = write(
+            "a.csv",
+            "frame,time_s,stage_z_um,defocus_um\n1,0.1,50.5,0.5\n0,0,50,0\n2,0.2,51,1\n",
+        );
+        let t = ZTable::read(&p, None).unwrap();
+        assert_eq!(t.column, "defocus_um");
+        assert_eq!(t.z_um, vec![0.0, 0.5, 1.0]);
+        let t = ZTable::read(&p, Some("stage_z_um")).unwrap();
+        assert_eq!(t.z_um, vec![50.0, 50.5, 51.0]);
+    }
+
+    #[test]
+    fn z_table_errors_name_the_line() {
+        let bad = [
+            ("e.csv", "", "empty"),
+            ("h.csv", "frame,foo\n0,1\n", "no depth column"),
+            ("n.csv", "z_um\n1\nabc\n", "line 3: z_um = \"abc\" is not a number"),
+            ("i.csv", "z_um\n1\nNaN\n", "line 3: z_um = NaN is not finite"),
+            ("m.csv", "frame,z_um\n0,1\n2,3\n", "index 1 is missing"),
+            ("r.csv", "frame,z_um\n0,1\n0,3\n", "index 1 is repeated"),
+            ("s.csv", "frame,z_um\n0\n", "line 2: 1 columns"),
+        ];
+        for (name, text, want) in bad {
+            let e = ZTable::read(&write(name, text), None).unwrap_err().to_string();
+            assert!(e.contains(want), "{name}: {e}");
+            assert!(e.contains(name), "{name}: {e}");
+        }
+        let e = ZTable::read(&write("c.csv", "z_um\n1\n"), Some("depth")).unwrap_err();
+        assert!(e.to_string().contains("no column \"depth\""), "{e}");
+    }
+
+    #[test]
+    fn accuracy_counts_only_frames_with_truth() {
+        let row = |d, s, t| DepthRow {
+            index: 0,
+            time_s: 0.0,
+            depth_um: d,
+            sigma_um: s,
+            truth_um: t,
+        };
+        let rows = [
+            row(1.0, 0.1, Some(1.1)),
+            row(0.0, 0.1, Some(0.3)),
+            row(5.0, 1.0, None),
+        ];
+        let a = accuracy(&rows).unwrap();
+        assert_eq!(a.frames, 2);
+        assert!((a.rmse_um - (0.05f64).sqrt()).abs() < 1e-12);
+        assert!((a.mae_um - 0.2).abs() < 1e-12);
+        assert_eq!(a.within_2_sigma, 0.5);
+        assert!(accuracy(&rows[2..]).is_none());
+    }
+}

@@ -1,0 +1,762 @@
+//! `zfocus calibrate`: a GPR depth model from a z-stack (paper 1's calibration
+//! sweep), from a recorded stack or by sweeping the simulated rig's piezo.
+//!
+//! `zfocus analyze`: such a model applied to the frames of a stack or video.
+//!
+//! Parse (clap), validate (before anything is opened), run, print (a table, or
+//! one JSON object with `--json`). Exit codes like the rest of the CLI.
+
+use std::io::IsTerminal as _;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{bail, Context as _};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+
+use zfocus::calibrate::{
+    accuracy, analyze_frames, calibrate, measure_names, Accuracy, Calibration, CalibrateOptions,
+    DepthRow, FeatureExtractor, Region, ZTable,
+};
+use zfocus::depth::{DepthModel, FeatureChoice, FitOptions, ModelSet};
+use zfocus::frames::{Frame, FrameSource};
+use zfocus::report::{normalise, Band, Chart, Mark, Series};
+use zfocus::vision::{Roi, TrackerConfig};
+
+use super::measure::open_source;
+use super::output::print_error;
+
+/// `long_about` of `zfocus calibrate`.
+pub const CALIBRATE_ABOUT: &str = "\
+Calibrate a depth-from-focus model (paper 1): focus measures of every frame of a
+z-stack, a Gaussian process regression (constant x RBF with one length scale per
+feature + white noise) from those measures to the depth, its hyperparameters by
+maximising the log marginal likelihood from several starts, and a k-fold
+cross-validated RMSE. The model file (JSON) holds everything needed to predict and
+to audit: features, scaling, hyperparameters, training set, CV figures, scene.
+
+Where the stack comes from:
+  --stack stack.tif [--z stack.csv]   a recorded multi-page TIFF (or a folder of
+        images) and its depths: a CSV with a header, one row per frame (a `frame`
+        column orders them), depth column defocus_um, stage_z_um or z_um (or
+        --z-column NAME). Without --z, the CSV beside the stack (stack.csv).
+  --sim --scene platform-a --z-from-um -3 --z-to-um 3 --step-um 0.01
+        sweeps the simulated rig's piezo over that defocus range (through the real
+        controller over its pseudo-terminal) and renders a frame at each step.
+
+Features: --features auto (paper 1's rule: the two measures with the highest
+variance after min-max scaling), all, or a list: entropy,tenengrad,... (the keys
+of `zfocus measure`).
+
+Where in each frame: the whole frame (default), --roi x,y,w,h, or --track
+(--crop 256x256): a crop that follows the object's intensity-weighted centroid.
+
+Examples:
+  zfocus sim stack --scene platform-a --z-from-um -3 --z-to-um 3 --step-um 0.01 --out stack.tif
+  zfocus calibrate --stack stack.tif --features all --out model.json --report report/
+  zfocus calibrate --sim --scene platform-a --z-from-um -3 --z-to-um 3 --step-um 0.006 --out model.json --json";
+
+/// `long_about` of `zfocus analyze`.
+pub const ANALYZE_ABOUT: &str = "\
+Estimate the depth of the object in every frame of a stack or video with a model
+from `zfocus calibrate`: the same focus measures on the same region, then the GPR's
+predictive mean and standard deviation. Writes --out CSV with the columns
+frame,time_s,depth_um,sigma_um[,truth_um].
+
+With --truth CSV (a depth column as for calibrate, one row per frame) it prints the
+RMSE, the MAE and the fraction of frames whose truth lies within 2 sigma. Frames of
+another size than the model was calibrated on, or a model whose features are not
+focus measures, are refused. A model-set file (models keyed by pose) needs --pose.
+
+Example:
+  zfocus sim video --scene platform-a --trajectory sine --amplitude-um 2 --period-s 5 --fps 50 --duration-s 20 --out video.tif
+  zfocus analyze --model model.json video.tif --truth video.csv --out depth.csv --report report/";
+
+/// Where calibration frames come from and where they are measured.
+#[derive(Debug, Clone, Args)]
+pub struct RegionArgs {
+    /// Measure only this rectangle of every frame: x,y,width,height in pixels.
+    #[arg(long, value_name = "x,y,w,h", conflicts_with = "track")]
+    pub roi: Option<String>,
+    /// Follow the object: measure a crop centred on its intensity-weighted centroid.
+    #[arg(long)]
+    pub track: bool,
+    /// Size of the tracking crop, WxH pixels.
+    #[arg(long, value_name = "WxH", default_value = "256x256", requires = "track")]
+    pub crop: String,
+}
+
+/// `zfocus calibrate`: the command line.
+#[derive(Debug, Clone, Args)]
+pub struct CalibrateArgs {
+    /// A recorded z-stack: a multi-page TIFF or a folder of images.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["sim", "port"])]
+    pub stack: Option<PathBuf>,
+    /// The stack's depths (CSV); default: the CSV beside the stack.
+    #[arg(long, value_name = "CSV", requires = "stack")]
+    pub z: Option<PathBuf>,
+    /// The depth column of the CSV (default: defocus_um, stage_z_um or z_um).
+    #[arg(long, value_name = "NAME")]
+    pub z_column: Option<String>,
+    /// Sweep the simulated rig's piezo and render the frames.
+    #[arg(long, conflicts_with = "port")]
+    pub sim: bool,
+    /// A controller's serial port (hardware sweep).
+    #[arg(long, value_name = "PATH")]
+    pub port: Option<String>,
+    /// Scene of the simulated sweep (platform-a, platform-b, robot-a, robot-b, pipette).
+    #[arg(long, default_value = "platform-a")]
+    pub scene: String,
+    /// Start of the sweep, defocus um.
+    #[arg(long, default_value_t = -3.0, allow_negative_numbers = true)]
+    pub z_from_um: f64,
+    /// End of the sweep, defocus um.
+    #[arg(long, default_value_t = 3.0, allow_negative_numbers = true)]
+    pub z_to_um: f64,
+    /// Step of the sweep, um.
+    #[arg(long, default_value_t = 0.01)]
+    pub step_um: f64,
+    /// Seed of the simulated camera's noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Features: auto, all, or a comma-separated list of measures.
+    #[arg(long, default_value = "auto")]
+    pub features: String,
+    /// Folds of the cross-validation (0: none).
+    #[arg(long, default_value_t = 5)]
+    pub folds: usize,
+    /// Optimiser starts of the fit.
+    #[arg(long, default_value_t = 5)]
+    pub starts: usize,
+    /// Where in each frame.
+    #[command(flatten)]
+    pub region: RegionArgs,
+    /// The model file to write (JSON).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Also write plots (PNG and SVG) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `zfocus analyze`: the command line.
+#[derive(Debug, Clone, Args)]
+pub struct AnalyzeArgs {
+    /// The model file from `zfocus calibrate`.
+    #[arg(long, value_name = "FILE")]
+    pub model: PathBuf,
+    /// For a model-set file: the pose whose model to use.
+    #[arg(long)]
+    pub pose: Option<String>,
+    /// The stack or video (multi-page TIFF, or a folder of images).
+    #[arg(value_name = "FILE")]
+    pub input: PathBuf,
+    /// True depths, one row per frame (CSV, as for calibrate --z).
+    #[arg(long, value_name = "CSV")]
+    pub truth: Option<PathBuf>,
+    /// The depth column of the truth CSV.
+    #[arg(long, value_name = "NAME")]
+    pub z_column: Option<String>,
+    /// Where in each frame (must match the calibration).
+    #[command(flatten)]
+    pub region: RegionArgs,
+    /// Worker threads (default: all cores; a tracked region uses one).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// The per-frame CSV to write.
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
+    /// Also write plots (PNG and SVG) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn region(args: &RegionArgs) -> anyhow::Result<Region> {
+    if let Some(s) = &args.roi {
+        let roi: Roi = s.parse().map_err(|e| anyhow::anyhow!("--roi: {e}"))?;
+        if roi.width < 3 || roi.height < 3 {
+            bail!("--roi {roi} is smaller than the 3x3 px the focus measures need");
+        }
+        return Ok(Region::Fixed(roi));
+    }
+    if args.track {
+        let (w, h) = args
+            .crop
+            .split_once('x')
+            .and_then(|(w, h)| Some((w.trim().parse().ok()?, h.trim().parse().ok()?)))
+            .filter(|&(w, h): &(usize, usize)| w >= 3 && h >= 3)
+            .ok_or_else(|| {
+                anyhow::anyhow!("--crop {:?}: expected WxH in pixels, at least 3x3, e.g. 256x256", args.crop)
+            })?;
+        return Ok(Region::Track(TrackerConfig {
+            crop_width: w,
+            crop_height: h,
+            ..TrackerConfig::default()
+        }));
+    }
+    Ok(Region::Whole)
+}
+
+fn progress(len: usize, what: &str) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len as u64);
+    if let Ok(s) = ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} frames, {eta} left") {
+        bar.set_style(s.progress_chars("=> "));
+    }
+    bar.set_message(what.to_owned());
+    bar
+}
+
+/// Validated `zfocus calibrate`.
+struct CalibrateConfig {
+    source: Source,
+    z_column: Option<String>,
+    region: Region,
+    options: CalibrateOptions,
+    out: PathBuf,
+    report: Option<PathBuf>,
+    json: bool,
+}
+
+enum Source {
+    Stack { path: PathBuf, z: PathBuf },
+    Sim { scene: String, positions: Vec<f64>, seed: u64 },
+}
+
+/// Most frames a calibration takes (the fit is O(n^3)).
+const MAX_FRAMES: usize = zfocus::depth::gp::MAX_TRAINING_SAMPLES;
+
+fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
+    let features: FeatureChoice = a.features.parse().map_err(|e| anyhow::anyhow!("--features: {e}"))?;
+    if let FeatureChoice::Named(names) = &features {
+        let known = measure_names();
+        if let Some(n) = names.iter().find(|n| !known.contains(n)) {
+            bail!("--features: unknown measure {n:?}; the measures are {}", known.join(", "));
+        }
+    }
+    if a.folds == 1 {
+        bail!("--folds 1: cross-validation needs at least 2 folds (0 turns it off)");
+    }
+    if a.starts == 0 {
+        bail!("--starts must be at least 1");
+    }
+    let source = if let Some(path) = a.stack {
+        let z = match a.z {
+            Some(z) => z,
+            None => zfocus::frames::Sidecar::beside(&path).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "no --z given and no CSV beside {} (expected {}); give the depths with --z FILE",
+                    path.display(),
+                    path.with_extension("csv").display()
+                )
+            })?,
+        };
+        Source::Stack { path, z }
+    } else if a.port.is_some() {
+        bail!(
+            "calibrate --port: zfocus has no driver for a hardware camera yet, so it cannot \
+             sweep a real rig itself; record the z-stack with your acquisition software and \
+             its z log, then run `zfocus calibrate --stack stack.tif --z z.csv`"
+        );
+    } else if a.sim {
+        #[cfg(feature = "sim")]
+        zfocus_hil_sim::camera::Scene::by_name(&a.scene)
+            .map_err(|e| anyhow::anyhow!("--scene: {e}"))?;
+        let (from, to, step) = (a.z_from_um, a.z_to_um, a.step_um);
+        if !(from.is_finite() && to.is_finite()) || from >= to {
+            bail!("--z-from-um {from} must be below --z-to-um {to}");
+        }
+        if !(step.is_finite() && step > 0.0) {
+            bail!("--step-um {step} must be a positive number");
+        }
+        if from.abs().max(to.abs()) > 40.0 {
+            bail!("--z-from-um/--z-to-um reach {} um from focus; the piezo sweep is centred at 50 um of its 0..100 um travel, so stay within +-40 um", from.abs().max(to.abs()));
+        }
+        let n = ((to - from) / step + 1e-9).floor() as usize + 1;
+        if n > MAX_FRAMES {
+            bail!("the sweep has {n} frames; at most {MAX_FRAMES} can be fitted: use a larger --step-um");
+        }
+        let positions = (0..n).map(|i| from + i as f64 * step).collect();
+        Source::Sim { scene: a.scene, positions, seed: a.seed }
+    } else {
+        bail!("nothing to calibrate on: give --stack FILE (a recorded z-stack) or --sim (sweep the simulated rig)");
+    };
+    let scene = match &source {
+        Source::Sim { scene, .. } => Some(scene.clone()),
+        Source::Stack { .. } => None,
+    };
+    Ok(CalibrateConfig {
+        source,
+        z_column: a.z_column,
+        region: region(&a.region)?,
+        options: CalibrateOptions {
+            features,
+            folds: a.folds,
+            fit: FitOptions {
+                starts: a.starts,
+                ..FitOptions::default()
+            },
+            scene,
+            ..CalibrateOptions::default()
+        },
+        out: a.out,
+        report: a.report,
+        json: a.json,
+    })
+}
+
+/// Runs `zfocus calibrate`; returns the exit code.
+pub fn main_calibrate(args: CalibrateArgs, usage: u8) -> ExitCode {
+    let json = args.json;
+    let config = match validate_calibrate(args) {
+        Ok(c) => c,
+        Err(e) => {
+            print_error(&format!("{e:#}"), json);
+            return ExitCode::from(usage);
+        }
+    };
+    match run_calibrate(&config) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            print_error(&format!("{e:#}"), json);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Frames and their depths.
+struct Sweep {
+    frames: Vec<Frame>,
+    z_um: Vec<f64>,
+    what: String,
+}
+
+fn load_stack(path: &Path, z: &Path, column: Option<&str>) -> anyhow::Result<Sweep> {
+    let table = ZTable::read(z, column)?;
+    let mut source = open_source(path)?;
+    let frames = source.read_all()?;
+    if frames.len() != table.z_um.len() {
+        return Err(zfocus::calibrate::CalibrateError::ZCount {
+            path: z.to_owned(),
+            z: table.z_um.len(),
+            frames: frames.len(),
+        }
+        .into());
+    }
+    if frames.len() > MAX_FRAMES {
+        bail!("{} has {} frames; at most {MAX_FRAMES} can be fitted", path.display(), frames.len());
+    }
+    Ok(Sweep {
+        frames,
+        z_um: table.z_um,
+        what: format!("{} ({} column {})", path.display(), z.display(), table.column),
+    })
+}
+
+#[cfg(feature = "sim")]
+fn sim_sweep(scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep> {
+    use zfocus::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+    use zfocus::{Axis, AxisSelect, SerialStage, Stage as _};
+    use zfocus_hil_sim::camera::{Scene, Trajectory};
+    use zfocus_hil_sim::{SimConfig, SimRig};
+
+    let scene_v = Scene::by_name(scene)?;
+    let mount = Mount::for_scene(&scene_v);
+    let renderer = renderer_for(scene_v).context("cannot set up the simulated camera")?;
+    let rig = SimRig::spawn(SimConfig::default()).context("cannot start the simulated rig")?;
+    let mut stage = SerialStage::open(rig.port_path()).context("cannot open the simulated rig's port")?;
+    let (axis, centre_um) = match mount {
+        Mount::Piezo => (Axis::Piezo, 50.0),
+        Mount::Manipulator => (Axis::Manipulator, 12_500.0),
+    };
+    let mut camera = SimCamera::new(
+        renderer,
+        RigStage::new(&rig),
+        SimCameraConfig {
+            object: Trajectory::Static { z_um: 0.0 },
+            focal_plane_z_um: centre_um,
+            mount,
+            pose: None,
+            fps: 1000.0,
+            frames: None,
+            seed,
+        },
+    );
+    let bar = progress(positions.len(), "sweep");
+    let mut frames = Vec::with_capacity(positions.len());
+    let mut z_um = Vec::with_capacity(positions.len());
+    for (i, &z) in positions.iter().enumerate() {
+        stage
+            .move_to(axis, centre_um + z)
+            .with_context(|| format!("sweep step {i}: moving to defocus {z} um"))?;
+        stage
+            .wait_settled(AxisSelect::One(axis), 30.0)
+            .with_context(|| format!("sweep step {i}: waiting for the stage"))?;
+        let frame = camera
+            .next_frame()?
+            .context("the simulated camera stopped")?;
+        let truth = frame.truth.map(|t| t.defocus_um).context("a simulated frame without truth")?;
+        z_um.push(truth);
+        frames.push(frame);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    drop(camera);
+    drop(stage);
+    Ok(Sweep {
+        frames,
+        z_um,
+        what: format!("simulated sweep of {scene}, {} frames", positions.len()),
+    })
+}
+
+#[cfg(not(feature = "sim"))]
+fn sim_sweep(_: &str, _: &[f64], _: u64) -> anyhow::Result<Sweep> {
+    bail!("this zfocus was built without the simulated rig (feature `sim`)")
+}
+
+fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
+    let sweep = match &c.source {
+        Source::Stack { path, z } => load_stack(path, z, c.z_column.as_deref())?,
+        Source::Sim { scene, positions, seed } => sim_sweep(scene, positions, *seed)?,
+    };
+    let first = sweep.frames.first().context("the stack has no frames")?;
+    let mut ex = FeatureExtractor::new(c.region, true);
+    let size = ex.measured_size(first.width_px, first.height_px);
+    let bar = progress(sweep.frames.len(), "measure");
+    let mut rows = Vec::with_capacity(sweep.frames.len());
+    for f in &sweep.frames {
+        rows.push(ex.measure(f)?.values);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let names = measure_names();
+    let cal = calibrate(&names, &rows, &sweep.z_um, size, &c.options)
+        .with_context(|| format!("calibrating on {}", sweep.what))?;
+    write_model(&c.out, &cal.model)?;
+    let mut written = vec![c.out.display().to_string()];
+    if let Some(dir) = &c.report {
+        for p in calibration_plots(dir, &names, &rows, &sweep.z_um, &cal)? {
+            written.push(p.display().to_string());
+        }
+    }
+    let s = cal.summary();
+    if c.json {
+        println!(
+            "{}",
+            json!({ "source": sweep.what, "model": c.out, "fit": s, "written": written })
+        );
+    } else {
+        println!("calibrated on {}", sweep.what);
+        println!("  features          {}", s.features.join(", "));
+        println!("  constant          {:.6}", s.constant);
+        let ls: Vec<String> = s.length_scales.iter().map(|l| format!("{l:.4}")).collect();
+        println!("  length scales     {}", ls.join(", "));
+        println!("  noise level       {:.3e}", s.noise_level);
+        println!("  log marginal lik. {:.3}", s.log_marginal_likelihood);
+        match (s.cv_rmse_um, s.cv_mae_um, s.cv_within_2_sigma) {
+            (Some(r), Some(m), Some(w)) => println!(
+                "  {}-fold CV         RMSE {r:.4} um, MAE {m:.4} um, {:.1} % within 2 sigma",
+                s.folds,
+                w * 100.0
+            ),
+            _ => println!("  cross-validation  off (--folds 0)"),
+        }
+        println!("  fit time          {:.3} s (CV {:.3} s)", s.fit_time_s, s.cv_time_s);
+        for w in &written {
+            println!("wrote {w}");
+        }
+    }
+    Ok(())
+}
+
+fn write_model(path: &Path, model: &DepthModel) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    let text = model.to_json()?;
+    std::fs::write(path, text).with_context(|| format!("cannot write the model {}", path.display()))
+}
+
+fn calibration_plots(
+    dir: &Path,
+    names: &[String],
+    rows: &[[f64; 9]],
+    z: &[f64],
+    cal: &Calibration,
+) -> anyhow::Result<Vec<PathBuf>> {
+    let mut order: Vec<usize> = (0..z.len()).collect();
+    order.sort_by(|&a, &b| z[a].total_cmp(&z[b]));
+    let mut out = Vec::new();
+    let series = names
+        .iter()
+        .enumerate()
+        .map(|(j, n)| {
+            let col: Vec<f64> = order.iter().map(|&i| rows[i][j]).collect();
+            let norm = normalise(&col);
+            Series {
+                name: n.clone(),
+                points: order.iter().zip(norm).map(|(&i, v)| (z[i], v)).collect(),
+                mark: Mark::Line,
+            }
+        })
+        .collect();
+    out.extend(
+        Chart {
+            title: "Focus measures against depth (min-max normalised)".into(),
+            x_label: "defocus z (um)".into(),
+            y_label: "normalised measure".into(),
+            series,
+            band: None,
+        }
+        .write(dir, "focus_measures")?,
+    );
+    if let Some(cv) = &cal.cv {
+        let held: Vec<_> = order.iter().map(|&i| (z[i], cv.held_out[i])).collect();
+        out.extend(
+            Chart {
+                title: format!("GPR, {}-fold held-out estimates (RMSE {:.3} um)", cv.folds, cv.rmse),
+                x_label: "true z (um)".into(),
+                y_label: "estimated z (um)".into(),
+                series: vec![
+                    Series {
+                        name: "estimate".into(),
+                        points: held.iter().map(|(t, p)| (*t, p.mean)).collect(),
+                        mark: Mark::Dots,
+                    },
+                    Series {
+                        name: "truth".into(),
+                        points: held.iter().map(|(t, _)| (*t, *t)).collect(),
+                        mark: Mark::Line,
+                    },
+                ],
+                band: Some(Band {
+                    name: "+-2 sigma".into(),
+                    points: held
+                        .iter()
+                        .map(|(t, p)| (*t, p.mean - 2.0 * p.sigma, p.mean + 2.0 * p.sigma))
+                        .collect(),
+                }),
+            }
+            .write(dir, "gpr_fit")?,
+        );
+        out.extend(
+            Chart {
+                title: "Held-out residuals against depth".into(),
+                x_label: "true z (um)".into(),
+                y_label: "estimate - truth (um)".into(),
+                series: vec![Series {
+                    name: "residual".into(),
+                    points: held.iter().map(|(t, p)| (*t, p.mean - t)).collect(),
+                    mark: Mark::Dots,
+                }],
+                band: Some(Band {
+                    name: "+-2 sigma".into(),
+                    points: held.iter().map(|(t, p)| (*t, -2.0 * p.sigma, 2.0 * p.sigma)).collect(),
+                }),
+            }
+            .write(dir, "residuals")?,
+        );
+    }
+    Ok(out)
+}
+
+/// Runs `zfocus analyze`; returns the exit code.
+pub fn main_analyze(args: AnalyzeArgs, usage: u8) -> ExitCode {
+    let json = args.json;
+    let reg = match region(&args.region) {
+        Ok(r) => r,
+        Err(e) => {
+            print_error(&format!("{e:#}"), json);
+            return ExitCode::from(usage);
+        }
+    };
+    if args.threads == Some(0) {
+        print_error("--threads must be at least 1", json);
+        return ExitCode::from(usage);
+    }
+    match run_analyze(&args, reg) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            print_error(&format!("{e:#}"), json);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn load_model(path: &Path, pose: Option<&str>) -> anyhow::Result<DepthModel> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the model {}", path.display()))?;
+    match pose {
+        None => DepthModel::from_json(&text).with_context(|| {
+            format!("{} is not a zfocus depth model (a model set needs --pose)", path.display())
+        }),
+        Some(p) => {
+            let set = ModelSet::from_json(&text)
+                .with_context(|| format!("{} is not a zfocus model set", path.display()))?;
+            Ok(set.get(p)?.clone())
+        }
+    }
+}
+
+fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
+    let model = load_model(&a.model, a.pose.as_deref())?;
+    let t0 = Instant::now();
+    let mut source = open_source(&a.input)?;
+    let frames = source.read_all()?;
+    let read_s = t0.elapsed().as_secs_f64();
+    if frames.is_empty() {
+        bail!("{} has no frames", a.input.display());
+    }
+    let truth = match &a.truth {
+        Some(p) => {
+            let t = ZTable::read(p, a.z_column.as_deref())?;
+            if t.z_um.len() != frames.len() {
+                return Err(zfocus::calibrate::CalibrateError::ZCount {
+                    path: p.clone(),
+                    z: t.z_um.len(),
+                    frames: frames.len(),
+                }
+                .into());
+            }
+            Some(t.z_um)
+        }
+        None => None,
+    };
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let t1 = Instant::now();
+    let rows = analyze_frames(&model, &frames, reg, truth.as_deref(), threads)
+        .with_context(|| format!("analysing {}", a.input.display()))?;
+    let analyse_s = t1.elapsed().as_secs_f64();
+    write_depth_csv(&a.out, &rows)?;
+    let acc = accuracy(&rows);
+    let mut written = vec![a.out.display().to_string()];
+    if let Some(dir) = &a.report {
+        for p in analysis_plots(dir, &rows, acc.as_ref())? {
+            written.push(p.display().to_string());
+        }
+    }
+    let n = rows.len();
+    let fps = n as f64 / analyse_s.max(1e-9);
+    if a.json {
+        println!(
+            "{}",
+            json!({
+                "input": a.input, "model": a.model, "frames": n,
+                "read_s": read_s, "analyse_s": analyse_s, "frames_per_s": fps,
+                "accuracy": acc, "written": written,
+            })
+        );
+    } else {
+        println!("analysed {n} frames of {} with {}", a.input.display(), a.model.display());
+        println!("  read {read_s:.3} s; measure + predict {analyse_s:.3} s ({fps:.0} frames/s)");
+        if let Some(acc) = acc {
+            print_accuracy(&acc);
+        }
+        for w in &written {
+            println!("wrote {w}");
+        }
+    }
+    Ok(())
+}
+
+fn print_accuracy(a: &Accuracy) {
+    println!(
+        "  against truth     RMSE {:.4} um, MAE {:.4} um, {:.1} % within 2 sigma ({} frames)",
+        a.rmse_um,
+        a.mae_um,
+        a.within_2_sigma * 100.0,
+        a.frames
+    );
+}
+
+fn write_depth_csv(path: &Path, rows: &[DepthRow]) -> anyhow::Result<()> {
+    use std::fmt::Write as _;
+    let truth = rows.iter().any(|r| r.truth_um.is_some());
+    let mut s = String::from(if truth {
+        "frame,time_s,depth_um,sigma_um,truth_um\n"
+    } else {
+        "frame,time_s,depth_um,sigma_um\n"
+    });
+    for r in rows {
+        let _ = write!(s, "{},{},{},{}", r.index, r.time_s, r.depth_um, r.sigma_um);
+        if truth {
+            match r.truth_um {
+                Some(t) => {
+                    let _ = write!(s, ",{t}");
+                }
+                None => s.push(','),
+            }
+        }
+        s.push('\n');
+    }
+    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    std::fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn analysis_plots(dir: &Path, rows: &[DepthRow], acc: Option<&Accuracy>) -> anyhow::Result<Vec<PathBuf>> {
+    let mut series = vec![Series {
+        name: "estimate".into(),
+        points: rows.iter().map(|r| (r.time_s, r.depth_um)).collect(),
+        mark: Mark::Line,
+    }];
+    if acc.is_some() {
+        series.push(Series {
+            name: "truth".into(),
+            points: rows.iter().filter_map(|r| Some((r.time_s, r.truth_um?))).collect(),
+            mark: Mark::Line,
+        });
+    }
+    let title = match acc {
+        Some(a) => format!("Depth against time (RMSE {:.3} um)", a.rmse_um),
+        None => "Depth against time".into(),
+    };
+    let mut out = Chart {
+        title,
+        x_label: "time (s)".into(),
+        y_label: "defocus (um)".into(),
+        series,
+        band: Some(Band {
+            name: "+-2 sigma".into(),
+            points: rows
+                .iter()
+                .map(|r| (r.time_s, r.depth_um - 2.0 * r.sigma_um, r.depth_um + 2.0 * r.sigma_um))
+                .collect(),
+        }),
+    }
+    .write(dir, "depth_vs_time")?;
+    if acc.is_some() {
+        out.extend(
+            Chart {
+                title: "Residual against time".into(),
+                x_label: "time (s)".into(),
+                y_label: "estimate - truth (um)".into(),
+                series: vec![Series {
+                    name: "residual".into(),
+                    points: rows
+                        .iter()
+                        .filter_map(|r| Some((r.time_s, r.depth_um - r.truth_um?)))
+                        .collect(),
+                    mark: Mark::Dots,
+                }],
+                band: None,
+            }
+            .write(dir, "residual_vs_time")?,
+        );
+    }
+    Ok(out)
+}

@@ -1,0 +1,256 @@
+//! Report plots (PNG and SVG, drawn with `plotters`): what `--report DIR`
+//! writes for `zfocus calibrate` and `zfocus analyze`.
+//!
+//! - `focus_measures.{png,svg}`: every focus measure, min-max normalised,
+//!   against z (paper 1, Fig. 2a).
+//! - `gpr_fit.{png,svg}`: held-out (cross-validated) GPR estimates against
+//!   the true z, with their +-2 sigma band.
+//! - `residuals.{png,svg}`: estimate minus truth against z.
+//! - `depth_vs_time.{png,svg}` (analyze): the estimate, its +-2 sigma band
+//!   and the truth over time (paper 1, Fig. 6).
+//!
+//! This module draws; it computes nothing that a caller cannot check.
+
+use std::path::{Path, PathBuf};
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+/// Drawing failed (usually: the folder cannot be written).
+#[derive(Debug, thiserror::Error)]
+#[error("cannot write the plot {}: {detail}", path.display())]
+pub struct ReportError {
+    /// The file.
+    pub path: PathBuf,
+    /// Why.
+    pub detail: String,
+}
+
+/// How a series is drawn.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mark {
+    /// A polyline through the points in order.
+    Line,
+    /// A small dot at each point.
+    Dots,
+}
+
+/// One named series of a chart.
+#[derive(Debug, Clone)]
+pub struct Series {
+    /// Its legend entry.
+    pub name: String,
+    /// `(x, y)` points.
+    pub points: Vec<(f64, f64)>,
+    /// Line or dots.
+    pub mark: Mark,
+}
+
+/// A shaded band `lo..hi` over x (a +-2 sigma interval), drawn under the series.
+#[derive(Debug, Clone)]
+pub struct Band {
+    /// Its legend entry.
+    pub name: String,
+    /// `(x, lo, hi)`, in increasing x.
+    pub points: Vec<(f64, f64, f64)>,
+}
+
+/// One chart: title, axis labels, series and an optional band.
+#[derive(Debug, Clone)]
+pub struct Chart {
+    /// Title above the plot.
+    pub title: String,
+    /// Label of the x axis, with units.
+    pub x_label: String,
+    /// Label of the y axis, with units.
+    pub y_label: String,
+    /// The series, drawn in order.
+    pub series: Vec<Series>,
+    /// A band under the series.
+    pub band: Option<Band>,
+}
+
+const SIZE: (u32, u32) = (900, 560);
+
+impl Chart {
+    /// Writes `DIR/STEM.png` and `DIR/STEM.svg`; returns both paths.
+    pub fn write(&self, dir: &Path, stem: &str) -> Result<Vec<PathBuf>, ReportError> {
+        std::fs::create_dir_all(dir).map_err(|e| ReportError {
+            path: dir.to_owned(),
+            detail: e.to_string(),
+        })?;
+        let png = dir.join(format!("{stem}.png"));
+        let svg = dir.join(format!("{stem}.svg"));
+        {
+            let root = BitMapBackend::new(&png, SIZE).into_drawing_area();
+            self.draw(&root).map_err(|detail| ReportError {
+                path: png.clone(),
+                detail,
+            })?;
+            root.present().map_err(|e| ReportError {
+                path: png.clone(),
+                detail: e.to_string(),
+            })?;
+        }
+        {
+            let root = SVGBackend::new(&svg, SIZE).into_drawing_area();
+            self.draw(&root).map_err(|detail| ReportError {
+                path: svg.clone(),
+                detail,
+            })?;
+            root.present().map_err(|e| ReportError {
+                path: svg.clone(),
+                detail: e.to_string(),
+            })?;
+        }
+        Ok(vec![png, svg])
+    }
+
+    /// The data's extent, padded by 5 %, never empty.
+    fn ranges(&self) -> (std::ops::Range<f64>, std::ops::Range<f64>) {
+        let mut xs = (f64::INFINITY, f64::NEG_INFINITY);
+        let mut ys = (f64::INFINITY, f64::NEG_INFINITY);
+        let mut add = |x: f64, y: f64| {
+            if x.is_finite() && y.is_finite() {
+                xs = (xs.0.min(x), xs.1.max(x));
+                ys = (ys.0.min(y), ys.1.max(y));
+            }
+        };
+        for s in &self.series {
+            for &(x, y) in &s.points {
+                add(x, y);
+            }
+        }
+        if let Some(b) = &self.band {
+            for &(x, lo, hi) in &b.points {
+                add(x, lo);
+                add(x, hi);
+            }
+        }
+        let pad = |(lo, hi): (f64, f64)| {
+            if !lo.is_finite() {
+                return 0.0..1.0;
+            }
+            let span = (hi - lo).max(1e-9 * lo.abs().max(1.0));
+            (lo - 0.05 * span)..(hi + 0.05 * span)
+        };
+        (pad(xs), pad(ys))
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
+        let e = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
+        root.fill(&WHITE).map_err(e)?;
+        let (xr, yr) = self.ranges();
+        let mut chart = ChartBuilder::on(root)
+            .caption(&self.title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(42)
+            .y_label_area_size(64)
+            .build_cartesian_2d(xr, yr)
+            .map_err(e)?;
+        chart
+            .configure_mesh()
+            .x_desc(&self.x_label)
+            .y_desc(&self.y_label)
+            .light_line_style(WHITE.mix(0.0))
+            .draw()
+            .map_err(e)?;
+        if let Some(b) = &self.band {
+            let mut poly: Vec<(f64, f64)> = b.points.iter().map(|&(x, _, hi)| (x, hi)).collect();
+            poly.extend(b.points.iter().rev().map(|&(x, lo, _)| (x, lo)));
+            let fill = BLUE.mix(0.18);
+            chart
+                .draw_series(std::iter::once(Polygon::new(poly, fill.filled())))
+                .map_err(e)?
+                .label(&b.name)
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 16, y + 5)], fill.filled()));
+        }
+        for (i, s) in self.series.iter().enumerate() {
+            let color = Palette99::pick(i).to_rgba();
+            let pts = s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite());
+            let anno = match s.mark {
+                Mark::Line => chart
+                    .draw_series(LineSeries::new(pts, color.stroke_width(2)))
+                    .map_err(e)?,
+                Mark::Dots => chart
+                    .draw_series(pts.map(|p| Circle::new(p, 2, color.filled())))
+                    .map_err(e)?,
+            };
+            anno.label(&s.name).legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(3))
+            });
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(e)?;
+        Ok(())
+    }
+}
+
+/// Each column of `values` min-max normalised to [0, 1] (a constant column
+/// becomes 0).
+pub fn normalise(values: &[f64]) -> Vec<f64> {
+    let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let span = hi - lo;
+    values
+        .iter()
+        .map(|v| if span > 0.0 { (v - lo) / span } else { 0.0 })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn writes_png_and_svg_with_the_data() {
+        let dir = std::env::temp_dir().join(format!("zfocus-report-{}", std::process::id()));
+        let chart = Chart {
+            title: "test".into(),
+            x_label: "z (um)".into(),
+            y_label: "value".into(),
+            series: vec![Series {
+                name: "line".into(),
+                points: (0..50).map(|i| (i as f64, (i as f64 * 0.2).sin())).collect(),
+                mark: Mark::Line,
+            }],
+            band: Some(Band {
+                name: "band".into(),
+                points: (0..50).map(|i| (i as f64, -1.0, 1.0)).collect(),
+            }),
+        };
+        let paths = chart.write(&dir, "t").unwrap();
+        let png = image::open(&paths[0]).unwrap().to_rgb8();
+        assert_eq!(png.dimensions(), SIZE);
+        // Not blank: the band and the line put colour on the white.
+        let coloured = png.pixels().filter(|p| p.0 != [255, 255, 255]).count();
+        assert!(coloured > 5_000, "{coloured} non-white pixels");
+        let svg = std::fs::read_to_string(&paths[1]).unwrap();
+        assert!(svg.contains("<svg") && svg.contains("z (um)"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn normalise_maps_to_unit_range() {
+        assert_eq!(normalise(&[2.0, 4.0, 3.0]), vec![0.0, 1.0, 0.5]);
+        assert_eq!(normalise(&[1.0, 1.0]), vec![0.0, 0.0]);
+    }
+
+    #[test]
+    fn an_unwritable_folder_is_an_error_naming_it() {
+        let chart = Chart {
+            title: String::new(),
+            x_label: String::new(),
+            y_label: String::new(),
+            series: vec![],
+            band: None,
+        };
+        let e = chart.write(Path::new("/proc/zfocus-no"), "x").unwrap_err();
+        assert!(e.to_string().contains("/proc/zfocus-no"), "{e}");
+    }
+}
