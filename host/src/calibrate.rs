@@ -231,8 +231,13 @@ impl ZTable {
             detail,
         };
         let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
-        let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-        let (_, header) = lines.next().ok_or_else(|| err("the file is empty".into()))?;
+        let mut lines = text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty());
+        let (_, header) = lines
+            .next()
+            .ok_or_else(|| err("the file is empty".into()))?;
         let names: Vec<&str> = header.split(',').map(str::trim).collect();
         let col_name = match column {
             Some(c) => c.to_string(),
@@ -247,11 +252,10 @@ impl ZTable {
                 })?
                 .to_string(),
         };
-        let zi = names.iter().position(|n| *n == col_name).ok_or_else(|| {
-            err(format!(
-                "no column {col_name:?}; the header is {header:?}"
-            ))
-        })?;
+        let zi = names
+            .iter()
+            .position(|n| *n == col_name)
+            .ok_or_else(|| err(format!("no column {col_name:?}; the header is {header:?}")))?;
         let fi = names.iter().position(|n| *n == "frame");
         let mut rows: Vec<(usize, f64)> = Vec::new();
         for (lineno, line) in lines {
@@ -525,25 +529,28 @@ pub fn analyze_frames(
 ) -> Result<Vec<DepthRow>, CalibrateError> {
     let names = measure_names();
     let idx = model.feature_indices(&names)?;
-    let spectral = idx.iter().any(|&i| names[i] == FocusMeasure::Spectral.name());
+    let spectral = idx
+        .iter()
+        .any(|&i| names[i] == FocusMeasure::Spectral.name());
     if let Some(f) = frames.first() {
         let probe = FeatureExtractor::new(region, false);
         let [w, h] = probe.measured_size(f.width_px, f.height_px);
         model.check_frame_size(w, h)?;
     }
-    let one = |ex: &mut FeatureExtractor, i: usize, f: &Frame| -> Result<DepthRow, CalibrateError> {
-        let m = ex.measure(f)?;
-        let p = model.predict_indexed(&idx, &m.values)?;
-        Ok(DepthRow {
-            index: f.index,
-            time_s: f.timestamp_s,
-            depth_um: p.mean,
-            sigma_um: p.sigma,
-            truth_um: truth
-                .and_then(|t| t.get(i).copied())
-                .or(f.truth.map(|t| t.defocus_um)),
-        })
-    };
+    let one =
+        |ex: &mut FeatureExtractor, i: usize, f: &Frame| -> Result<DepthRow, CalibrateError> {
+            let m = ex.measure(f)?;
+            let p = model.predict_indexed(&idx, &m.values)?;
+            Ok(DepthRow {
+                index: f.index,
+                time_s: f.timestamp_s,
+                depth_um: p.mean,
+                sigma_um: p.sigma,
+                truth_um: truth
+                    .and_then(|t| t.get(i).copied())
+                    .or(f.truth.map(|t| t.defocus_um)),
+            })
+        };
     let threads = if matches!(region, Region::Track(_)) {
         1
     } else {
@@ -621,14 +628,24 @@ mod tests {
         let bad = [
             ("e.csv", "", "empty"),
             ("h.csv", "frame,foo\n0,1\n", "no depth column"),
-            ("n.csv", "z_um\n1\nabc\n", "line 3: z_um = \"abc\" is not a number"),
-            ("i.csv", "z_um\n1\nNaN\n", "line 3: z_um = NaN is not finite"),
+            (
+                "n.csv",
+                "z_um\n1\nabc\n",
+                "line 3: z_um = \"abc\" is not a number",
+            ),
+            (
+                "i.csv",
+                "z_um\n1\nNaN\n",
+                "line 3: z_um = NaN is not finite",
+            ),
             ("m.csv", "frame,z_um\n0,1\n2,3\n", "index 1 is missing"),
             ("r.csv", "frame,z_um\n0,1\n0,3\n", "index 1 is repeated"),
             ("s.csv", "frame,z_um\n0\n", "line 2: 1 columns"),
         ];
         for (name, text, want) in bad {
-            let e = ZTable::read(&write(name, text), None).unwrap_err().to_string();
+            let e = ZTable::read(&write(name, text), None)
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(want), "{name}: {e}");
             assert!(e.contains(name), "{name}: {e}");
         }

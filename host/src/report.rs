@@ -167,7 +167,11 @@ impl Chart {
         }
         for (i, s) in self.series.iter().enumerate() {
             let color = Palette99::pick(i).to_rgba();
-            let pts = s.points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite());
+            let pts = s
+                .points
+                .iter()
+                .copied()
+                .filter(|(x, y)| x.is_finite() && y.is_finite());
             let anno = match s.mark {
                 Mark::Line => chart
                     .draw_series(LineSeries::new(pts, color.stroke_width(2)))
@@ -216,7 +220,9 @@ mod tests {
             y_label: "value".into(),
             series: vec![Series {
                 name: "line".into(),
-                points: (0..50).map(|i| (i as f64, (i as f64 * 0.2).sin())).collect(),
+                points: (0..50)
+                    .map(|i| (i as f64, (i as f64 * 0.2).sin()))
+                    .collect(),
                 mark: Mark::Line,
             }],
             band: Some(Band {

@@ -17,7 +17,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use zfocus::calibrate::{
-    accuracy, analyze_frames, calibrate, measure_names, Accuracy, Calibration, CalibrateOptions,
+    accuracy, analyze_frames, calibrate, measure_names, Accuracy, CalibrateOptions, Calibration,
     DepthRow, FeatureExtractor, Region, ZTable,
 };
 use zfocus::depth::{DepthModel, FeatureChoice, FitOptions, ModelSet};
@@ -84,7 +84,12 @@ pub struct RegionArgs {
     #[arg(long)]
     pub track: bool,
     /// Size of the tracking crop, WxH pixels.
-    #[arg(long, value_name = "WxH", default_value = "256x256", requires = "track")]
+    #[arg(
+        long,
+        value_name = "WxH",
+        default_value = "256x256",
+        requires = "track"
+    )]
     pub crop: String,
 }
 
@@ -194,7 +199,10 @@ fn region(args: &RegionArgs) -> anyhow::Result<Region> {
             .and_then(|(w, h)| Some((w.trim().parse().ok()?, h.trim().parse().ok()?)))
             .filter(|&(w, h): &(usize, usize)| w >= 3 && h >= 3)
             .ok_or_else(|| {
-                anyhow::anyhow!("--crop {:?}: expected WxH in pixels, at least 3x3, e.g. 256x256", args.crop)
+                anyhow::anyhow!(
+                    "--crop {:?}: expected WxH in pixels, at least 3x3, e.g. 256x256",
+                    args.crop
+                )
             })?;
         return Ok(Region::Track(TrackerConfig {
             crop_width: w,
@@ -210,7 +218,9 @@ fn progress(len: usize, what: &str) -> ProgressBar {
         return ProgressBar::hidden();
     }
     let bar = ProgressBar::new(len as u64);
-    if let Ok(s) = ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} frames, {eta} left") {
+    if let Ok(s) =
+        ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} frames, {eta} left")
+    {
         bar.set_style(s.progress_chars("=> "));
     }
     bar.set_message(what.to_owned());
@@ -229,19 +239,32 @@ struct CalibrateConfig {
 }
 
 enum Source {
-    Stack { path: PathBuf, z: PathBuf },
-    Sim { scene: String, positions: Vec<f64>, seed: u64 },
+    Stack {
+        path: PathBuf,
+        z: PathBuf,
+    },
+    Sim {
+        scene: String,
+        positions: Vec<f64>,
+        seed: u64,
+    },
 }
 
 /// Most frames a calibration takes (the fit is O(n^3)).
 const MAX_FRAMES: usize = zfocus::depth::gp::MAX_TRAINING_SAMPLES;
 
 fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
-    let features: FeatureChoice = a.features.parse().map_err(|e| anyhow::anyhow!("--features: {e}"))?;
+    let features: FeatureChoice = a
+        .features
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--features: {e}"))?;
     if let FeatureChoice::Named(names) = &features {
         let known = measure_names();
         if let Some(n) = names.iter().find(|n| !known.contains(n)) {
-            bail!("--features: unknown measure {n:?}; the measures are {}", known.join(", "));
+            bail!(
+                "--features: unknown measure {n:?}; the measures are {}",
+                known.join(", ")
+            );
         }
     }
     if a.folds == 1 {
@@ -287,7 +310,11 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
             bail!("the sweep has {n} frames; at most {MAX_FRAMES} can be fitted: use a larger --step-um");
         }
         let positions = (0..n).map(|i| from + i as f64 * step).collect();
-        Source::Sim { scene: a.scene, positions, seed: a.seed }
+        Source::Sim {
+            scene: a.scene,
+            positions,
+            seed: a.seed,
+        }
     } else {
         bail!("nothing to calibrate on: give --stack FILE (a recorded z-stack) or --sim (sweep the simulated rig)");
     };
@@ -354,12 +381,21 @@ fn load_stack(path: &Path, z: &Path, column: Option<&str>) -> anyhow::Result<Swe
         .into());
     }
     if frames.len() > MAX_FRAMES {
-        bail!("{} has {} frames; at most {MAX_FRAMES} can be fitted", path.display(), frames.len());
+        bail!(
+            "{} has {} frames; at most {MAX_FRAMES} can be fitted",
+            path.display(),
+            frames.len()
+        );
     }
     Ok(Sweep {
         frames,
         z_um: table.z_um,
-        what: format!("{} ({} column {})", path.display(), z.display(), table.column),
+        what: format!(
+            "{} ({} column {})",
+            path.display(),
+            z.display(),
+            table.column
+        ),
     })
 }
 
@@ -374,7 +410,8 @@ fn sim_sweep(scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep>
     let mount = Mount::for_scene(&scene_v);
     let renderer = renderer_for(scene_v).context("cannot set up the simulated camera")?;
     let rig = SimRig::spawn(SimConfig::default()).context("cannot start the simulated rig")?;
-    let mut stage = SerialStage::open(rig.port_path()).context("cannot open the simulated rig's port")?;
+    let mut stage =
+        SerialStage::open(rig.port_path()).context("cannot open the simulated rig's port")?;
     let (axis, centre_um) = match mount {
         Mount::Piezo => (Axis::Piezo, 50.0),
         Mount::Manipulator => (Axis::Manipulator, 12_500.0),
@@ -405,7 +442,10 @@ fn sim_sweep(scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep>
         let frame = camera
             .next_frame()?
             .context("the simulated camera stopped")?;
-        let truth = frame.truth.map(|t| t.defocus_um).context("a simulated frame without truth")?;
+        let truth = frame
+            .truth
+            .map(|t| t.defocus_um)
+            .context("a simulated frame without truth")?;
         z_um.push(truth);
         frames.push(frame);
         bar.inc(1);
@@ -428,7 +468,11 @@ fn sim_sweep(_: &str, _: &[f64], _: u64) -> anyhow::Result<Sweep> {
 fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
     let sweep = match &c.source {
         Source::Stack { path, z } => load_stack(path, z, c.z_column.as_deref())?,
-        Source::Sim { scene, positions, seed } => sim_sweep(scene, positions, *seed)?,
+        Source::Sim {
+            scene,
+            positions,
+            seed,
+        } => sim_sweep(scene, positions, *seed)?,
     };
     let first = sweep.frames.first().context("the stack has no frames")?;
     let mut ex = FeatureExtractor::new(c.region, true);
@@ -472,7 +516,10 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
             ),
             _ => println!("  cross-validation  off (--folds 0)"),
         }
-        println!("  fit time          {:.3} s (CV {:.3} s)", s.fit_time_s, s.cv_time_s);
+        println!(
+            "  fit time          {:.3} s (CV {:.3} s)",
+            s.fit_time_s, s.cv_time_s
+        );
         for w in &written {
             println!("wrote {w}");
         }
@@ -525,7 +572,10 @@ fn calibration_plots(
         let held: Vec<_> = order.iter().map(|&i| (z[i], cv.held_out[i])).collect();
         out.extend(
             Chart {
-                title: format!("GPR, {}-fold held-out estimates (RMSE {:.3} um)", cv.folds, cv.rmse),
+                title: format!(
+                    "GPR, {}-fold held-out estimates (RMSE {:.3} um)",
+                    cv.folds, cv.rmse
+                ),
                 x_label: "true z (um)".into(),
                 y_label: "estimated z (um)".into(),
                 series: vec![
@@ -562,7 +612,10 @@ fn calibration_plots(
                 }],
                 band: Some(Band {
                     name: "+-2 sigma".into(),
-                    points: held.iter().map(|(t, p)| (*t, -2.0 * p.sigma, 2.0 * p.sigma)).collect(),
+                    points: held
+                        .iter()
+                        .map(|(t, p)| (*t, -2.0 * p.sigma, 2.0 * p.sigma))
+                        .collect(),
                 }),
             }
             .write(dir, "residuals")?,
@@ -595,11 +648,20 @@ pub fn main_analyze(args: AnalyzeArgs, usage: u8) -> ExitCode {
 }
 
 fn load_model(path: &Path, pose: Option<&str>) -> anyhow::Result<DepthModel> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read the model {}", path.display()))?;
+    let bytes =
+        std::fs::read(path).with_context(|| format!("cannot read the model {}", path.display()))?;
+    let text = String::from_utf8(bytes).map_err(|_| {
+        anyhow::anyhow!(
+            "{} is not a zfocus depth model (not a JSON text file)",
+            path.display()
+        )
+    })?;
     match pose {
         None => DepthModel::from_json(&text).with_context(|| {
-            format!("{} is not a zfocus depth model (a model set needs --pose)", path.display())
+            format!(
+                "{} is not a zfocus depth model (a model set needs --pose)",
+                path.display()
+            )
         }),
         Some(p) => {
             let set = ModelSet::from_json(&text)
@@ -660,7 +722,11 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
             })
         );
     } else {
-        println!("analysed {n} frames of {} with {}", a.input.display(), a.model.display());
+        println!(
+            "analysed {n} frames of {} with {}",
+            a.input.display(),
+            a.model.display()
+        );
         println!("  read {read_s:.3} s; measure + predict {analyse_s:.3} s ({fps:.0} frames/s)");
         if let Some(acc) = acc {
             print_accuracy(&acc);
@@ -708,7 +774,11 @@ fn write_depth_csv(path: &Path, rows: &[DepthRow]) -> anyhow::Result<()> {
     std::fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))
 }
 
-fn analysis_plots(dir: &Path, rows: &[DepthRow], acc: Option<&Accuracy>) -> anyhow::Result<Vec<PathBuf>> {
+fn analysis_plots(
+    dir: &Path,
+    rows: &[DepthRow],
+    acc: Option<&Accuracy>,
+) -> anyhow::Result<Vec<PathBuf>> {
     let mut series = vec![Series {
         name: "estimate".into(),
         points: rows.iter().map(|r| (r.time_s, r.depth_um)).collect(),
@@ -717,7 +787,10 @@ fn analysis_plots(dir: &Path, rows: &[DepthRow], acc: Option<&Accuracy>) -> anyh
     if acc.is_some() {
         series.push(Series {
             name: "truth".into(),
-            points: rows.iter().filter_map(|r| Some((r.time_s, r.truth_um?))).collect(),
+            points: rows
+                .iter()
+                .filter_map(|r| Some((r.time_s, r.truth_um?)))
+                .collect(),
             mark: Mark::Line,
         });
     }
@@ -734,7 +807,13 @@ fn analysis_plots(dir: &Path, rows: &[DepthRow], acc: Option<&Accuracy>) -> anyh
             name: "+-2 sigma".into(),
             points: rows
                 .iter()
-                .map(|r| (r.time_s, r.depth_um - 2.0 * r.sigma_um, r.depth_um + 2.0 * r.sigma_um))
+                .map(|r| {
+                    (
+                        r.time_s,
+                        r.depth_um - 2.0 * r.sigma_um,
+                        r.depth_um + 2.0 * r.sigma_um,
+                    )
+                })
                 .collect(),
         }),
     }

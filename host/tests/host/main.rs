@@ -2,6 +2,8 @@
 //! the command line end to end, the library against the simulated rig, and frame
 //! sources and writers.
 
+#[cfg(feature = "sim")]
+mod calibrate;
 mod cli;
 mod frames;
 #[cfg(feature = "sim")]
