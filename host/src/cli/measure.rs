@@ -55,7 +55,15 @@ top-left corner); it must lie inside every frame and be at least 3x3 px.
 
 --json prints exactly one JSON object: {\"frames\": [{\"file\": ..., \"index\": ...,
 \"entropy\": ..., ...}]}; errors as {\"error\": \"...\"}. --csv prints a header and one
-row per frame.";
+row per frame.
+
+--entropy-map DIR also writes each frame's local-entropy map (paper 1, Fig. 11c: the
+histogram entropy of the --window x --window neighbourhood of every pixel, 0 bits
+black to 8 bits white) as DIR/<file stem>-<frame>.png, over the --roi if given.
+
+Example:
+  zfocus measure --csv stack.tif > measures.csv
+  zfocus measure --roi 64,64,128,128 --entropy-map maps/ frame.png";
 
 /// `zfocus measure`: the command line.
 #[derive(Debug, Clone, Args)]
@@ -71,6 +79,14 @@ pub struct MeasureArgs {
     /// Print CSV: a header, then one row per frame.
     #[arg(long)]
     pub csv: bool,
+
+    /// Also write each frame's local-entropy map as a PNG into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub entropy_map: Option<PathBuf>,
+
+    /// Side of the entropy map's window, pixels (odd).
+    #[arg(long, value_name = "PX", default_value_t = 9)]
+    pub window: usize,
 
     /// TIFF stacks or folders of images.
     #[arg(value_name = "FILE", required = true)]
@@ -97,6 +113,8 @@ pub struct MeasureConfig {
     pub format: Format,
     /// The inputs, in order.
     pub files: Vec<PathBuf>,
+    /// Where to write entropy maps, and their window (odd, pixels).
+    pub entropy_map: Option<(PathBuf, usize)>,
 }
 
 impl MeasureConfig {
@@ -152,6 +170,17 @@ pub enum MeasureError {
     /// A file or folder that cannot be read.
     #[error(transparent)]
     Source(#[from] FrameError),
+    /// `--window` even or zero.
+    #[error("--window {0}: the entropy window must be odd and at least 1 px, e.g. 9")]
+    Window(usize),
+    /// An entropy map could not be written.
+    #[error("cannot write the entropy map {path}: {detail}")]
+    EntropyMap {
+        /// The file.
+        path: String,
+        /// Why.
+        detail: String,
+    },
     /// Writing the output failed (e.g. a closed pipe).
     #[error("cannot write the output: {0}")]
     Output(#[from] io::Error),
@@ -174,10 +203,14 @@ pub fn validate(args: MeasureArgs) -> Result<MeasureConfig, MeasureError> {
         (_, true) => Format::Csv,
         _ => Format::Table,
     };
+    if args.window % 2 == 0 {
+        return Err(MeasureError::Window(args.window));
+    }
     Ok(MeasureConfig {
         roi,
         format,
         files: args.files,
+        entropy_map: args.entropy_map.map(|d| (d, args.window)),
     })
 }
 
@@ -216,9 +249,54 @@ pub fn run(config: &MeasureConfig, out: &mut dyn Write) -> Result<usize, Measure
                 source,
             })?;
             writer.write_frame(&name, frame.index, &view)?;
+            if let Some((dir, window)) = &config.entropy_map {
+                write_entropy_map(dir, *window, path, &frame, config.roi, &view)?;
+            }
         }
     }
     writer.finish()
+}
+
+/// Writes `DIR/<stem>-<index>.png`: the entropy map of `view` (its `roi` if given).
+fn write_entropy_map(
+    dir: &Path,
+    window: usize,
+    input: &Path,
+    frame: &Frame,
+    roi: Option<Roi>,
+    view: &GrayImage,
+) -> Result<(), MeasureError> {
+    let name = input.display().to_string();
+    let frame_err = |source| MeasureError::Frame {
+        file: name.clone(),
+        index: frame.index,
+        source,
+    };
+    let region = match roi {
+        Some(r) => view.crop(r).map_err(frame_err)?,
+        None => *view,
+    };
+    let map = zfocus::vision::entropy_map(&region, window).map_err(frame_err)?;
+    let stem = input
+        .file_stem()
+        .map_or_else(|| "frame".into(), |s| s.to_string_lossy().into_owned());
+    let path = dir.join(format!("{stem}-{:04}.png", frame.index));
+    let fail = |detail: String| MeasureError::EntropyMap {
+        path: path.display().to_string(),
+        detail,
+    };
+    std::fs::create_dir_all(dir).map_err(|e| fail(e.to_string()))?;
+    let image = Frame {
+        index: frame.index,
+        timestamp_s: frame.timestamp_s,
+        width_px: map.width as u32,
+        height_px: map.height as u32,
+        bit_depth: 8,
+        pixels: Pixels::Gray8(map.to_u8()),
+        truth: None,
+        notes: Vec::new(),
+    };
+    zfocus::frames::write::write_png(&path, &image).map_err(|e| fail(e.to_string()))
 }
 
 /// A FILE as a frame source: a folder is an [`ImageFolder`], anything else a
@@ -429,6 +507,8 @@ mod tests {
             roi: roi.map(str::to_owned),
             json,
             csv,
+            entropy_map: None,
+            window: 9,
             files: vec![PathBuf::from("a.tif")],
         }
     }
@@ -471,6 +551,10 @@ mod tests {
             e.to_string(),
             "--roi 0,0,2,10 is 2x10 px: the focus measures need at least 3x3 px; give a larger rectangle"
         );
+        let mut even = args(None, false, false);
+        even.window = 8;
+        let e = validate(even).unwrap_err();
+        assert!(e.to_string().starts_with("--window 8: "), "{e}");
     }
 
     #[test]
@@ -621,13 +705,29 @@ mod tests {
             .unwrap();
         }
         w.finish().unwrap();
+        let maps = dir.join("maps");
         let config = MeasureConfig {
             roi: None,
             format: Format::Json,
             files: vec![path.clone()],
+            entropy_map: Some((maps.clone(), 5)),
         };
         let mut out = Vec::new();
         assert_eq!(run(&config, &mut out).unwrap(), 3);
+        // One entropy map per page, equal to the library's map of that page.
+        for (k, p) in pages.iter().enumerate() {
+            let png = image::open(maps.join(format!("stack-{k:04}.png")))
+                .unwrap()
+                .to_luma8();
+            assert_eq!(png.dimensions(), (24, 16));
+            let want =
+                zfocus::vision::entropy_map(&GrayImage::new_u16(24, 16, p).unwrap(), 5).unwrap();
+            assert_eq!(png.as_raw(), &want.to_u8());
+            assert!(
+                png.as_raw().iter().any(|&v| v > 0),
+                "page {k}: an all-black map"
+            );
+        }
         let v: serde_json::Value = serde_json::from_slice(&out).unwrap();
         for (k, p) in pages.iter().enumerate() {
             let m = zfocus::vision::measure_all(&GrayImage::new_u16(24, 16, p).unwrap()).unwrap();
@@ -639,6 +739,7 @@ mod tests {
         }
         let missing = MeasureConfig {
             files: vec![dir.join("missing.tif")],
+            entropy_map: None,
             ..config
         };
         let e = run(&missing, &mut Vec::new()).unwrap_err();
