@@ -126,6 +126,18 @@ pub struct CalibrateArgs {
     /// Seed of the simulated camera's noise.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Out-of-plane pitch of a simulated robot during the sweep, degrees.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub pitch_deg: f64,
+    /// Out-of-plane roll of a simulated robot during the sweep, degrees.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub roll_deg: f64,
+    /// The pose this model is for (a label, e.g. pitch10_roll0), recorded in the model.
+    #[arg(long, value_name = "LABEL")]
+    pub pose: Option<String>,
+    /// Also file the model under --pose in this model set (created if missing).
+    #[arg(long, value_name = "SET", requires = "pose")]
+    pub add_to: Option<PathBuf>,
     /// Features: auto, all, or a comma-separated list of measures.
     #[arg(long, default_value = "auto")]
     pub features: String,
@@ -234,6 +246,7 @@ struct CalibrateConfig {
     region: Region,
     options: CalibrateOptions,
     out: PathBuf,
+    add_to: Option<PathBuf>,
     report: Option<PathBuf>,
     json: bool,
 }
@@ -247,6 +260,8 @@ enum Source {
         scene: String,
         positions: Vec<f64>,
         seed: u64,
+        pitch_deg: f64,
+        roll_deg: f64,
     },
 }
 
@@ -310,10 +325,17 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
             bail!("the sweep has {n} frames; at most {MAX_FRAMES} can be fitted: use a larger --step-um");
         }
         let positions = (0..n).map(|i| from + i as f64 * step).collect();
+        for (flag, v) in [("--pitch-deg", a.pitch_deg), ("--roll-deg", a.roll_deg)] {
+            if !v.is_finite() || v.abs() > 90.0 {
+                bail!("{flag} {v}: expected an angle within +-90 degrees");
+            }
+        }
         Source::Sim {
             scene: a.scene,
             positions,
             seed: a.seed,
+            pitch_deg: a.pitch_deg,
+            roll_deg: a.roll_deg,
         }
     } else {
         bail!("nothing to calibrate on: give --stack FILE (a recorded z-stack) or --sim (sweep the simulated rig)");
@@ -334,9 +356,11 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
                 ..FitOptions::default()
             },
             scene,
+            pose: a.pose,
             ..CalibrateOptions::default()
         },
         out: a.out,
+        add_to: a.add_to,
         report: a.report,
         json: a.json,
     })
@@ -400,8 +424,14 @@ fn load_stack(path: &Path, z: &Path, column: Option<&str>) -> anyhow::Result<Swe
 }
 
 #[cfg(feature = "sim")]
-fn sim_sweep(scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep> {
+fn sim_sweep(
+    scene: &str,
+    positions: &[f64],
+    seed: u64,
+    (pitch_deg, roll_deg): (f64, f64),
+) -> anyhow::Result<Sweep> {
     use zfocus::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+    use zfocus::frames::Pose;
     use zfocus::{Axis, AxisSelect, SerialStage, Stage as _};
     use zfocus_hil_sim::camera::{Scene, Trajectory};
     use zfocus_hil_sim::{SimConfig, SimRig};
@@ -423,7 +453,11 @@ fn sim_sweep(scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep>
             object: Trajectory::Static { z_um: 0.0 },
             focal_plane_z_um: centre_um,
             mount,
-            pose: None,
+            pose: Some(Pose {
+                pitch_deg,
+                roll_deg,
+                yaw_deg: 0.0,
+            }),
             fps: 1000.0,
             frames: None,
             seed,
@@ -461,7 +495,7 @@ fn sim_sweep(scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep>
 }
 
 #[cfg(not(feature = "sim"))]
-fn sim_sweep(_: &str, _: &[f64], _: u64) -> anyhow::Result<Sweep> {
+fn sim_sweep(_: &str, _: &[f64], _: u64, _: (f64, f64)) -> anyhow::Result<Sweep> {
     bail!("this zfocus was built without the simulated rig (feature `sim`)")
 }
 
@@ -472,7 +506,9 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
             scene,
             positions,
             seed,
-        } => sim_sweep(scene, positions, *seed)?,
+            pitch_deg,
+            roll_deg,
+        } => sim_sweep(scene, positions, *seed, (*pitch_deg, *roll_deg))?,
     };
     let first = sweep.frames.first().context("the stack has no frames")?;
     let mut ex = FeatureExtractor::new(c.region, true);
@@ -489,6 +525,10 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
         .with_context(|| format!("calibrating on {}", sweep.what))?;
     write_model(&c.out, &cal.model)?;
     let mut written = vec![c.out.display().to_string()];
+    if let (Some(set_path), Some(pose)) = (&c.add_to, &c.options.pose) {
+        add_to_set(set_path, pose, &cal.model)?;
+        written.push(set_path.display().to_string());
+    }
     if let Some(dir) = &c.report {
         for p in calibration_plots(dir, &names, &rows, &sweep.z_um, &cal)? {
             written.push(p.display().to_string());
@@ -502,6 +542,9 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
         );
     } else {
         println!("calibrated on {}", sweep.what);
+        if let Some(p) = &c.options.pose {
+            println!("  pose              {p}");
+        }
         println!("  features          {}", s.features.join(", "));
         println!("  constant          {:.6}", s.constant);
         let ls: Vec<String> = s.length_scales.iter().map(|l| format!("{l:.4}")).collect();
@@ -525,6 +568,22 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Files `model` under `pose` in the model set at `path` (a new set if there is no
+/// file), replacing an earlier model for that pose.
+fn add_to_set(path: &Path, pose: &str, model: &DepthModel) -> anyhow::Result<()> {
+    let mut set = if path.exists() {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read the model set {}", path.display()))?;
+        ModelSet::from_json(&text)
+            .with_context(|| format!("{} is not a zfocus model set", path.display()))?
+    } else {
+        ModelSet::new()
+    };
+    set.insert(pose, model.clone())?;
+    std::fs::write(path, set.to_json()?)
+        .with_context(|| format!("cannot write the model set {}", path.display()))
 }
 
 fn write_model(path: &Path, model: &DepthModel) -> anyhow::Result<()> {

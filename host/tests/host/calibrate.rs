@@ -330,3 +330,60 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
     let e = json_of(&o)["error"].as_str().unwrap().to_owned();
     assert!(e.contains("is not a zfocus depth model"), "{e}");
 }
+
+#[test]
+fn pose_keyed_models_go_into_one_set() {
+    let dir = Scratch::new("set");
+    let set = dir.path("robot-a.json");
+    for (pitch, label) in [("0", "pitch0"), ("10", "pitch10")] {
+        let o = zfocus(&[
+            "calibrate",
+            "--sim",
+            "--scene",
+            "robot-a",
+            "--pitch-deg",
+            pitch,
+            "--z-from-um",
+            "-1",
+            "--z-to-um",
+            "1",
+            "--step-um",
+            "0.2",
+            "--folds",
+            "0",
+            "--pose",
+            label,
+            "--add-to",
+            &set,
+            "--out",
+            &dir.path(&format!("{label}.json")),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+    }
+    let file: Value = serde_json::from_str(&std::fs::read_to_string(&set).unwrap()).unwrap();
+    let models = file["models"].as_object().unwrap();
+    assert_eq!(models.keys().collect::<Vec<_>>(), ["pitch0", "pitch10"]);
+    assert_eq!(models["pitch10"]["pose"], "pitch10");
+    assert_eq!(models["pitch10"]["scene"], "robot-a");
+    // The two poses image differently, so their training inputs differ.
+    assert_ne!(
+        models["pitch0"]["gp"]["training"]["inputs"],
+        models["pitch10"]["gp"]["training"]["inputs"]
+    );
+    let stack = dir.path("s.tif");
+    sim_stack(&stack, "-0.5", "0.5", "0.5", "4");
+    let out = dir.path("d.csv");
+    let o = zfocus(&[
+        "analyze", "--model", &set, "--pose", "pitch20", &stack, "--out", &out, "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = json_of(&o)["error"].as_str().unwrap().to_owned();
+    assert!(
+        e.contains("pitch20") && e.contains("pitch0, pitch10"),
+        "{e}"
+    );
+    let o = zfocus(&["analyze", "--model", &set, &stack, "--out", &out, "--json"]);
+    let e = json_of(&o)["error"].as_str().unwrap().to_owned();
+    assert!(e.contains("needs --pose"), "{e}");
+}
