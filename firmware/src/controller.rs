@@ -6,16 +6,24 @@
 
 use embedded_hal::digital::{InputPin, OutputPin};
 use embedded_hal::spi::SpiDevice;
+use heapless::Deque;
 use zfocus_protocol::{
-    encode, Answer, Axis, AxisSelect, Command, ErrorCode, Event, Fault, FirmwareVersion, Frame,
-    FrameDecoder, FrameError, LinkStats, Reply, Request, RigInfo, Status, ToHost, MAX_FRAME_LEN,
+    encode, Answer, Axis, AxisSelect, Command, ErrorCode, Event, Fault, FilterTuning,
+    FirmwareVersion, FocusState, Frame, FrameDecoder, FrameError, LinkStats, LockTuning,
+    LostReason, Rejection, Reply, Request, RigInfo, Status, ToHost, MAX_FRAME_LEN,
     PROTOCOL_VERSION,
 };
 
+use crate::focus_lock::{
+    default_lock_tuning, validate_lock_tuning, FocusLock, LockChange, LockInput,
+};
+use crate::fusion::{DepthFusion, FrameMeasurement};
+use crate::kalman::{default_filter_tuning, validate_filter_tuning};
 use crate::outbound::Outbound;
 use crate::piezo::{Piezo, PiezoConfig, PiezoHw};
 use crate::reply_cache::{ReplyCache, RequestKey};
 use crate::sensor::PositionSensor;
+use crate::stage_history::StageHistory;
 use crate::stepper::{Stepper, StepperConfig, StepperHw};
 use crate::time::Instant;
 use crate::watchdog::Watchdog;
@@ -46,24 +54,38 @@ const fn parse_u8(s: &str) -> u8 {
     value as u8
 }
 
+/// Knots of piezo path kept for latency correction. A focus-lock correction per frame makes
+/// about two knots (slew, hold), so 48 knots cover about 24 frames: 240 ms at 100 frames/s,
+/// far more than a camera's exposure-to-arrival latency.
+pub const STAGE_HISTORY_KNOTS: usize = 48;
+
 /// Configuration of the whole controller.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+// Not `Eq`: the filter and lock tunings are `f32`.
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ControllerConfig {
     /// The piezo axis.
     pub piezo: PiezoConfig,
     /// The manipulator stepper (ignored when the rig has none).
     pub stepper: StepperConfig,
-    /// Host silence after which moving axes are stopped, us.
+    /// Host silence after which moving axes are stopped (and an active focus lock with
+    /// them), us.
     pub watchdog_timeout_us: u32,
+    /// The depth filter at boot (invalid values: the defaults).
+    pub filter: FilterTuning,
+    /// The focus lock at boot (invalid values: the defaults).
+    pub lock: LockTuning,
 }
 
 impl ControllerConfig {
-    /// The reference rig: 100 um piezo, 25 mm / 40 nm-per-step manipulator, 1 s watchdog.
+    /// The reference rig: 100 um piezo, 25 mm / 40 nm-per-step manipulator, 1 s watchdog,
+    /// the default filter and lock tunings.
     pub const fn default_rig() -> Self {
         ControllerConfig {
             piezo: PiezoConfig::default_rig(),
             stepper: StepperConfig::default_rig(),
             watchdog_timeout_us: 1_000_000,
+            filter: default_filter_tuning(),
+            lock: default_lock_tuning(),
         }
     }
 }
@@ -88,6 +110,11 @@ pub struct Controller<SPI, SENS, STEP, DIR, EN, LO, HI> {
     cache: ReplyCache,
     watchdog: Watchdog,
     outbound: Outbound,
+    fusion: DepthFusion,
+    history: StageHistory<STAGE_HISTORY_KNOTS>,
+    lock: FocusLock,
+    /// Focus-lock events, sent after the reply of the command that caused them.
+    lock_events: Deque<Event, 2>,
 }
 
 impl<SPI, SENS, STEP, DIR, EN, LO, HI> Controller<SPI, SENS, STEP, DIR, EN, LO, HI>
@@ -120,7 +147,12 @@ where
             cache: ReplyCache::default(),
             watchdog: Watchdog::new(config.watchdog_timeout_us, now),
             outbound: Outbound::default(),
+            fusion: DepthFusion::new(config.filter),
+            history: StageHistory::new(),
+            lock: FocusLock::new(config.lock),
+            lock_events: Deque::new(),
         };
+        c.observe_piezo(now);
         c.drain_axis_events();
         c
     }
@@ -136,26 +168,73 @@ where
 
     /// Run motion profiles (piezo setpoint slew, stepper step timing), limits, watchdog.
     pub fn poll(&mut self, now: Instant) {
-        let moving =
-            self.piezo.is_slewing() || self.stepper.as_ref().is_some_and(|s| s.is_active());
-        if moving && self.watchdog.expired(now) {
+        if self.guarded() && self.watchdog.expired(now) {
             self.watchdog_stop(now);
         }
+        if let Some(change) = self.lock.poll(now) {
+            self.on_lock_change(change, now);
+        }
         self.piezo.poll(now);
+        self.observe_piezo(now);
         if let Some(s) = self.stepper.as_mut() {
             s.poll(now);
         }
         self.drain_axis_events();
     }
 
-    /// Earliest time poll() has work to do (next step edge / setpoint update / watchdog deadline), None if idle.
+    /// Earliest time poll() has work to do (next step edge / setpoint update / focus-lock
+    /// timeout / watchdog deadline), None if idle.
     pub fn poll_at(&self) -> Option<Instant> {
         let piezo = self.piezo.poll_at();
         let stepper = self.stepper.as_ref().and_then(|s| s.poll_at());
-        let moving =
-            self.piezo.is_slewing() || self.stepper.as_ref().is_some_and(|s| s.is_active());
-        let watchdog = moving.then(|| self.watchdog.deadline());
-        [piezo, stepper, watchdog].into_iter().flatten().min()
+        let watchdog = self.guarded().then(|| self.watchdog.deadline());
+        [piezo, stepper, watchdog, self.lock.poll_at()]
+            .into_iter()
+            .flatten()
+            .min()
+    }
+
+    /// What the watchdog guards: an axis in motion, or a focus lock that may move the piezo.
+    fn guarded(&self) -> bool {
+        self.piezo.is_slewing()
+            || self.stepper.as_ref().is_some_and(|s| s.is_active())
+            || self.lock.is_active()
+    }
+
+    /// The filter and focus-lock state; the same as the GetFocusState answer.
+    pub fn focus_state(&self, now: Instant) -> FocusState {
+        let f = self.fusion.filter();
+        let [defocus_nm, rate_nm_per_s] = f.state();
+        let p = f.covariance();
+        let stats = f.stats();
+        let (lock, lost_reason) = self.lock.phase();
+        FocusState {
+            now_us: now.as_micros(),
+            filter_time_us: self.fusion.time().map(Instant::as_micros),
+            defocus_nm,
+            rate_nm_per_s,
+            covariance: [p[0][0], p[0][1], p[1][1]],
+            defocus_now_nm: self
+                .fusion
+                .defocus_at(now, &self.history)
+                .unwrap_or(defocus_nm),
+            accepted: stats.accepted,
+            outliers: stats.outliers,
+            invalid: stats.invalid,
+            lock,
+            lost_reason,
+            target_defocus_nm: self.lock.target_defocus_nm(),
+        }
+    }
+
+    /// The depth fusion (filter, counters), read-only.
+    pub fn fusion(&self) -> &DepthFusion {
+        &self.fusion
+    }
+
+    /// The focus lock, read-only.
+    pub fn focus_lock(&self) -> &FocusLock {
+        &self.lock
     }
 
     /// Next encoded frame (zfocus_protocol::Frame: a ToHost message, COBS + 0x00 included) to send to the host.
@@ -217,6 +296,8 @@ where
             Ok(request) => {
                 self.watchdog.feed(now);
                 self.frames_ok = self.frames_ok.saturating_add(1);
+                // The path was flat up to now; a command may start a slew from here.
+                self.observe_piezo(now);
                 self.on_request(request, now);
             }
             Err(FrameError::Undecodable { leading_u16 }) => {
@@ -276,12 +357,12 @@ where
                 Ok(Answer::Status(self.status(now)))
             }
             Command::MoveTo { axis, position_nm } => match axis {
-                Axis::Piezo => self.piezo.move_to(position_nm, now),
+                Axis::Piezo => self.piezo_free()?.move_to(position_nm, now),
                 Axis::Manipulator => self.stepper_mut()?.move_to(position_nm, now),
             }
             .map(|()| Answer::Ack),
             Command::MoveBy { axis, delta_nm } => match axis {
-                Axis::Piezo => self.piezo.move_by(delta_nm, now),
+                Axis::Piezo => self.piezo_free()?.move_by(delta_nm, now),
                 Axis::Manipulator => self.stepper_mut()?.move_by(delta_nm, now),
             }
             .map(|()| Answer::Ack),
@@ -292,9 +373,14 @@ where
             .map(|()| Answer::Ack),
             Command::Stop { axis } => {
                 match axis {
-                    AxisSelect::One(Axis::Piezo) => self.piezo.stop(now),
+                    AxisSelect::One(Axis::Piezo) => {
+                        // Stopping the piezo releases the focus lock too.
+                        self.lock.release();
+                        self.piezo.stop(now);
+                    }
                     AxisSelect::One(Axis::Manipulator) => self.stepper_mut()?.stop(),
                     AxisSelect::All => {
+                        self.lock.release();
                         self.piezo.stop(now);
                         if let Some(s) = self.stepper.as_mut() {
                             s.stop();
@@ -304,7 +390,7 @@ where
                 Ok(Answer::Ack)
             }
             Command::Home { axis } => match axis {
-                Axis::Piezo => self.piezo.move_to(0, now),
+                Axis::Piezo => self.piezo_free()?.move_to(0, now),
                 Axis::Manipulator => self.stepper_mut()?.home(now),
             }
             .map(|()| Answer::Ack),
@@ -317,7 +403,130 @@ where
                 piezo.and(stepper).map(|()| Answer::Ack)
             }
             Command::Heartbeat => Ok(Answer::Ack),
+            Command::Measurement {
+                frame_time_us,
+                kind,
+                value_nm,
+                variance_nm2,
+            } => {
+                let m = FrameMeasurement {
+                    frame_time: Instant::from_micros(frame_time_us),
+                    kind,
+                    value_nm: value_nm as f32,
+                    variance_nm2,
+                };
+                self.on_measurement(&m, now)
+                    .map(|()| Answer::Ack)
+                    .map_err(ErrorCode::MeasurementRejected)
+            }
+            Command::FocusLock {
+                enable,
+                target_defocus_nm,
+            } => {
+                if enable {
+                    if let Some(f) = self.piezo.faults().iter().next() {
+                        return Err(ErrorCode::FaultLatched(f));
+                    }
+                    self.lock.engage(target_defocus_nm, now);
+                } else if self.lock.is_engaged() {
+                    self.lock.release();
+                    self.piezo.stop(now);
+                }
+                Ok(Answer::Ack)
+            }
+            Command::SetFilterTuning(t) => {
+                validate_filter_tuning(&t).map_err(|field| ErrorCode::InvalidTuning { field })?;
+                self.fusion.retune(t);
+                Ok(Answer::Ack)
+            }
+            Command::SetLockTuning(t) => {
+                validate_lock_tuning(&t).map_err(|field| ErrorCode::InvalidTuning { field })?;
+                self.lock.retune(t);
+                Ok(Answer::Ack)
+            }
+            Command::GetFocusState => Ok(Answer::FocusState(self.focus_state(now))),
         }
+    }
+
+    /// The piezo, if the focus lock does not own it.
+    fn piezo_free(&mut self) -> Result<&mut Piezo<SPI, SENS>, ErrorCode> {
+        if self.lock.is_engaged() {
+            return Err(ErrorCode::Busy);
+        }
+        Ok(&mut self.piezo)
+    }
+
+    /// Records the piezo setpoint in the history (after anything that may have moved it).
+    fn observe_piezo(&mut self, now: Instant) {
+        self.history.observe(now, self.piezo.setpoint_nm());
+    }
+
+    /// Fuses a measurement; an engaged lock then corrects the piezo (or counts the outlier).
+    fn on_measurement(&mut self, m: &FrameMeasurement, now: Instant) -> Result<(), Rejection> {
+        self.observe_piezo(now);
+        match self.fusion.fuse(m, &self.history, now) {
+            Ok(()) => {}
+            Err(Rejection::Outlier) => {
+                if let Some(change) = self.lock.on_outlier(now) {
+                    self.on_lock_change(change, now);
+                }
+                return Err(Rejection::Outlier);
+            }
+            Err(why) => return Err(why),
+        }
+        if !self.lock.is_engaged() || !self.piezo.faults().is_empty() {
+            // A faulted piezo cannot re-acquire; the lock stays lost until faults clear.
+            return Ok(());
+        }
+        let Some(defocus_now_nm) = self.fusion.defocus_at(now, &self.history) else {
+            return Ok(());
+        };
+        let (min_nm, max_nm) = self.piezo.limits_nm();
+        let input = LockInput {
+            defocus_now_nm,
+            rate_nm_per_s: self.fusion.filter().state()[1],
+            piezo_setpoint_nm: self.piezo.setpoint_nm(),
+            piezo_target_nm: self.piezo.target_nm(),
+            min_nm,
+            max_nm,
+        };
+        let (target, change) = self.lock.on_fused(now, input);
+        if let Some(change) = change {
+            self.on_lock_change(change, now);
+        }
+        if let Some(target) = target {
+            if target != self.piezo.target_nm() && self.piezo.move_quietly(target, now).is_err() {
+                if let Some(change) = self.lock.lose(now, LostReason::PiezoFault) {
+                    self.on_lock_change(change, now);
+                }
+            }
+        }
+        self.observe_piezo(now);
+        Ok(())
+    }
+
+    /// Queues the lock's news; a lost lock holds the piezo where it is and forgets the
+    /// estimate (it is stale by the time measurements return).
+    fn on_lock_change(&mut self, change: LockChange, now: Instant) {
+        let event = match change {
+            LockChange::Locked => Event::FocusLocked {
+                at_us: now.as_micros(),
+                piezo_nm: self.piezo.target_nm(),
+            },
+            LockChange::Lost(reason) => {
+                self.piezo.stop(now);
+                self.fusion.reset();
+                Event::FocusLost {
+                    at_us: now.as_micros(),
+                    reason,
+                    piezo_nm: self.piezo.setpoint_nm(),
+                }
+            }
+        };
+        if self.lock_events.is_full() {
+            let _ = self.lock_events.pop_front();
+        }
+        let _ = self.lock_events.push_back(event);
     }
 
     fn stepper_mut(&mut self) -> Result<&mut Stepper<STEP, DIR, EN, LO, HI>, ErrorCode> {
@@ -326,6 +535,9 @@ where
 
     /// The host went silent while something moved: stop everything at once.
     fn watchdog_stop(&mut self, now: Instant) {
+        if let Some(change) = self.lock.lose(now, LostReason::Watchdog) {
+            self.on_lock_change(change, now);
+        }
         self.piezo.halt_with(Fault::Watchdog);
         if let Some(s) = self.stepper.as_mut() {
             s.halt_with(Fault::Watchdog);
@@ -336,6 +548,9 @@ where
     }
 
     fn drain_axis_events(&mut self) {
+        while let Some(e) = self.lock_events.pop_front() {
+            self.push_event(e);
+        }
         while let Some(e) = self.piezo.take_event() {
             self.push_event(e);
         }

@@ -11,6 +11,9 @@
 
 mod controller;
 mod dac;
+mod focus_lock;
+mod fusion;
+mod kalman;
 mod limits;
 mod no_pin;
 mod outbound;
@@ -18,16 +21,25 @@ mod piezo;
 mod profile;
 mod reply_cache;
 mod sensor;
+mod stage_history;
 mod stepper;
 #[cfg(test)]
 mod test_support;
 mod time;
 mod watchdog;
 
-pub use controller::{Controller, ControllerConfig, FIRMWARE_VERSION};
+pub use controller::{Controller, ControllerConfig, FIRMWARE_VERSION, STAGE_HISTORY_KNOTS};
 pub use dac::{Dac20, DacError, DAC_BITS, DAC_MAX_CODE, DAC_REG_DAC};
+pub use focus_lock::{
+    default_lock_tuning, validate_lock_tuning, FocusLock, LockChange, LockInput, LockState,
+};
+pub use fusion::{DepthFusion, FrameMeasurement, MAX_GAP};
+pub use kalman::{
+    default_filter_tuning, validate_filter_tuning, FilterStats, Innovation, KalmanFilter,
+};
 pub use no_pin::NoPin;
 pub use piezo::{PiezoConfig, PiezoHw};
 pub use sensor::PositionSensor;
+pub use stage_history::{StageHistory, StagePath};
 pub use stepper::{StepperConfig, StepperHw};
 pub use time::{Duration, Instant};

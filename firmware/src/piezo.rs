@@ -118,6 +118,9 @@ pub(crate) struct Piezo<SPI, SENS> {
     last_read: Instant,
     faults: FaultSet,
     motion: Motion,
+    /// Whether the present move ends with `MoveDone` (host moves do; focus-lock corrections,
+    /// 100 a second, do not).
+    report_done: bool,
     events: Deque<Event, 4>,
 }
 
@@ -137,6 +140,7 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
             last_read: now,
             faults: FaultSet::EMPTY,
             motion: Motion::Idle,
+            report_done: true,
             events: Deque::new(),
         };
         if piezo.write_setpoint(start).is_ok() {
@@ -184,9 +188,25 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
     }
 
     /// Last setpoint written to the DAC, nm.
-    #[cfg(test)]
     pub(crate) fn setpoint_nm(&self) -> i32 {
         self.setpoint_nm
+    }
+
+    /// Where the present or last move goes, nm.
+    pub(crate) fn target_nm(&self) -> i32 {
+        self.target_nm
+    }
+
+    /// Soft limits `(min, max)`, nm.
+    pub(crate) fn limits_nm(&self) -> (i32, i32) {
+        (self.cfg.min_nm, self.cfg.max_nm)
+    }
+
+    /// Like [`Piezo::move_to`], but the move ends without `MoveDone` (focus-lock corrections).
+    pub(crate) fn move_quietly(&mut self, target_nm: i32, now: Instant) -> Result<(), ErrorCode> {
+        self.move_to(target_nm, now)?;
+        self.report_done = false;
+        Ok(())
     }
 
     /// Next event, if any.
@@ -201,6 +221,7 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
         }
         let target_nm = limits::within(target_nm, self.cfg.min_nm, self.cfg.max_nm)?;
         self.target_nm = target_nm;
+        self.report_done = true;
         let next = now + self.period();
         self.motion = if target_nm == self.setpoint_nm {
             Motion::Settling {
@@ -359,10 +380,12 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
         let since = in_tolerance_since.unwrap_or(now);
         if now - since >= Duration::from_micros(u64::from(self.cfg.settle_time_us)) {
             self.motion = Motion::Idle;
-            self.push_event(Event::MoveDone {
-                axis: Axis::Piezo,
-                position_nm: self.readback_nm,
-            });
+            if self.report_done {
+                self.push_event(Event::MoveDone {
+                    axis: Axis::Piezo,
+                    position_nm: self.readback_nm,
+                });
+            }
         } else {
             self.motion = Motion::Settling {
                 in_tolerance_since: Some(since),

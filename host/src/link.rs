@@ -443,6 +443,7 @@ pub fn answer_kind(answer: &Answer) -> &'static str {
         Answer::Info(_) => "Info",
         Answer::Status(_) => "Status",
         Answer::Ack => "Ack",
+        Answer::FocusState(_) => "FocusState",
     }
 }
 

@@ -169,6 +169,13 @@ pub fn describe_refusal(code: ErrorCode, axis: Option<Axis>) -> String {
         ErrorCode::FaultPersists(fault) => format!(
             "fault {fault} cannot be cleared while its cause persists (e.g. a limit switch still closed)"
         ),
+        ErrorCode::MeasurementRejected(why) => {
+            format!("the controller did not fuse the depth measurement: {why}")
+        }
+        ErrorCode::InvalidTuning { field } => format!(
+            "tuning value {} is out of its range; nothing changed",
+            field.name()
+        ),
     }
 }
 
@@ -401,6 +408,11 @@ fn command_name(body: &Command) -> &'static str {
         Command::Home { .. } => "Home",
         Command::ClearFaults => "ClearFaults",
         Command::Heartbeat => "Heartbeat",
+        Command::Measurement { .. } => "Measurement",
+        Command::FocusLock { .. } => "FocusLock",
+        Command::SetFilterTuning(_) => "SetFilterTuning",
+        Command::SetLockTuning(_) => "SetLockTuning",
+        Command::GetFocusState => "GetFocusState",
     }
 }
 

@@ -2,6 +2,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::messages::Rejection;
+
 /// Why the controller refused a command. Closed: every refusal is one of these.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum ErrorCode {
@@ -36,6 +38,53 @@ pub enum ErrorCode {
     Hardware,
     /// A fault is latched that `ClearFaults` cannot clear yet (its cause persists).
     FaultPersists(Fault),
+    /// A depth measurement was not fused, for this reason.
+    MeasurementRejected(Rejection),
+    /// A tuning value is out of its documented range (`field` names it); nothing changed.
+    InvalidTuning {
+        /// The offending field, as in [`crate::FilterTuning`] / [`crate::LockTuning`].
+        field: TuningField,
+    },
+}
+
+/// A field of [`crate::FilterTuning`] or [`crate::LockTuning`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum TuningField {
+    /// `FilterTuning::process_noise_nm2_per_s3`.
+    ProcessNoise,
+    /// `FilterTuning::gate_sigma`.
+    GateSigma,
+    /// `FilterTuning::initial_rate_variance_nm2_per_s2`.
+    InitialRateVariance,
+    /// `LockTuning::kp`.
+    Kp,
+    /// `LockTuning::ki_per_s`.
+    Ki,
+    /// `LockTuning::lock_frames`.
+    LockFrames,
+    /// `LockTuning::lost_timeout_us`.
+    LostTimeout,
+    /// `LockTuning::max_outliers`.
+    MaxOutliers,
+    /// `LockTuning::max_step_nm`.
+    MaxStep,
+}
+
+impl TuningField {
+    /// The field's name on the wire structs.
+    pub const fn name(self) -> &'static str {
+        match self {
+            TuningField::ProcessNoise => "process_noise_nm2_per_s3",
+            TuningField::GateSigma => "gate_sigma",
+            TuningField::InitialRateVariance => "initial_rate_variance_nm2_per_s2",
+            TuningField::Kp => "kp",
+            TuningField::Ki => "ki_per_s",
+            TuningField::LockFrames => "lock_frames",
+            TuningField::LostTimeout => "lost_timeout_us",
+            TuningField::MaxOutliers => "max_outliers",
+            TuningField::MaxStep => "max_step_nm",
+        }
+    }
 }
 
 impl core::fmt::Display for ErrorCode {
@@ -71,6 +120,16 @@ impl core::fmt::Display for ErrorCode {
                 write!(
                     f,
                     "fault cannot be cleared while its cause persists ({fault})"
+                )
+            }
+            ErrorCode::MeasurementRejected(why) => {
+                write!(f, "measurement not fused: {why}")
+            }
+            ErrorCode::InvalidTuning { field } => {
+                write!(
+                    f,
+                    "tuning value {} is out of range; nothing changed",
+                    field.name()
                 )
             }
         }

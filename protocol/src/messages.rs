@@ -56,7 +56,7 @@ pub enum AxisSelect {
 }
 
 /// Host -> controller: one command with its sequence number.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Request {
     /// Sequence number chosen by the host; a retransmission reuses it and is
     /// answered from the controller's cache without being executed again.
@@ -66,7 +66,8 @@ pub struct Request {
 }
 
 /// What the host asks the controller to do.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+// Not `Eq`: measurements and tunings carry `f32`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Command {
     /// Open a session: the host's protocol version. Answered with [`Answer::Hello`].
     Hello {
@@ -116,11 +117,198 @@ pub enum Command {
     ClearFaults,
     /// Keep the link watchdog fed; does nothing else.
     Heartbeat,
-    // Appended later by the depth-fusion work: `Measurement { .. }`, `FocusLock { .. }`.
+    /// One depth measurement of one camera frame, for the controller's Kalman filter.
+    /// Answered [`Answer::Ack`] when fused, or
+    /// [`ErrorCode::MeasurementRejected`] (with the reason) when not; rejections are counted in
+    /// [`FocusState`].
+    Measurement {
+        /// Middle of the frame's exposure on the controller's clock ([`Status::now_us`]), us.
+        /// Must not be later than the controller's clock, nor earlier than the last fused frame.
+        frame_time_us: u64,
+        /// What `value_nm` measures.
+        kind: MeasurementKind,
+        /// The measured defocus (absolute) or defocus change (increment), nm.
+        value_nm: i32,
+        /// Variance of `value_nm`, nm^2; finite and > 0.
+        variance_nm2: f32,
+    },
+    /// Engage (or release) the focus lock: the controller drives the piezo so that the
+    /// filtered defocus stays at `target_defocus_nm`. While engaged, host piezo moves are
+    /// refused with [`ErrorCode::Busy`]; `Stop` on the piezo releases the lock.
+    FocusLock {
+        /// Engage (`true`) or release (`false`, the piezo holds where it is).
+        enable: bool,
+        /// Defocus to hold, nm (0 = object in the focal plane).
+        target_defocus_nm: i32,
+    },
+    /// Retune the depth filter; resets it (the next absolute measurement starts it afresh).
+    SetFilterTuning(FilterTuning),
+    /// Retune the focus lock controller; allowed at any time, takes effect at the next frame.
+    SetLockTuning(LockTuning),
+    /// Report the filter and focus-lock state. Answered with [`Answer::FocusState`].
+    GetFocusState,
+}
+
+/// What a [`Command::Measurement`] measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum MeasurementKind {
+    /// The defocus itself (paper 1's `z_d`, or a GPR depth `z_g`).
+    Absolute,
+    /// The change of defocus since an earlier frame (paper 1's `z_g(t+1) - z_g(t)`),
+    /// stage motion included: the controller removes the stage's own motion itself.
+    Increment {
+        /// Exposure time of the earlier frame, controller clock, us (earlier than `frame_time_us`).
+        from_frame_time_us: u64,
+    },
+}
+
+/// Why a [`Command::Measurement`] was not fused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Rejection {
+    /// The value or variance is NaN or infinite.
+    NotFinite,
+    /// The variance is zero or negative.
+    BadVariance,
+    /// Beyond the Mahalanobis gate of the filter's prediction (counted as an outlier).
+    Outlier,
+    /// The frame is older than the last fused frame (or an increment spans no time).
+    OutOfOrder,
+    /// The frame time is later than the controller's clock.
+    InFuture,
+    /// The frame is older than the controller's stage-position history.
+    BeyondHistory,
+    /// An increment arrived before any absolute measurement started the filter.
+    NotStarted,
+}
+
+impl Rejection {
+    /// Lower-case name used in JSON.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Rejection::NotFinite => "not_finite",
+            Rejection::BadVariance => "bad_variance",
+            Rejection::Outlier => "outlier",
+            Rejection::OutOfOrder => "out_of_order",
+            Rejection::InFuture => "in_future",
+            Rejection::BeyondHistory => "beyond_history",
+            Rejection::NotStarted => "not_started",
+        }
+    }
+}
+
+impl core::fmt::Display for Rejection {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Tuning of the controller's depth Kalman filter.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FilterTuning {
+    /// Spectral density `q` of the white-acceleration process noise, nm^2/s^3; finite, > 0.
+    pub process_noise_nm2_per_s3: f32,
+    /// Mahalanobis gate, in standard deviations of the innovation; finite, > 0.
+    pub gate_sigma: f32,
+    /// Variance of the defocus rate when the filter starts, (nm/s)^2; finite, > 0.
+    pub initial_rate_variance_nm2_per_s2: f32,
+}
+
+/// Tuning of the focus lock controller.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LockTuning {
+    /// Proportional gain on the predicted defocus error (1 = correct it fully each frame); in `0..=1.5`.
+    pub kp: f32,
+    /// Integral gain, 1/s; finite, >= 0.
+    pub ki_per_s: f32,
+    /// How far ahead of `now` the defocus is predicted for the correction, us.
+    pub lookahead_us: u32,
+    /// The lock counts as locked while the estimated error is within this, nm.
+    pub lock_tolerance_nm: u32,
+    /// Consecutive frames within tolerance before `Locked`; at least 1.
+    pub lock_frames: u8,
+    /// No fused measurement for this long: the lock is lost, us; at least 1.
+    pub lost_timeout_us: u32,
+    /// This many consecutive outliers: the lock is lost; at least 1.
+    pub max_outliers: u8,
+    /// Largest piezo correction per frame, nm; at least 1.
+    pub max_step_nm: u32,
+}
+
+/// The focus lock's phase.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum LockPhase {
+    /// Not engaged; the piezo obeys host moves.
+    Idle,
+    /// Engaged, converging on the target.
+    Acquiring,
+    /// Engaged and within tolerance.
+    Locked,
+    /// Engaged, but measurements stopped or kept failing the gate: holding position.
+    Lost,
+}
+
+/// Why the focus lock was lost.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum LostReason {
+    /// No measurement was fused for the configured time.
+    Timeout,
+    /// Too many consecutive measurements failed the gate.
+    Outliers,
+    /// The piezo refused the correction (a latched fault).
+    PiezoFault,
+    /// The link watchdog stopped every axis.
+    Watchdog,
+}
+
+impl LostReason {
+    /// Lower-case name used in JSON.
+    pub const fn name(self) -> &'static str {
+        match self {
+            LostReason::Timeout => "timeout",
+            LostReason::Outliers => "outliers",
+            LostReason::PiezoFault => "piezo_fault",
+            LostReason::Watchdog => "watchdog",
+        }
+    }
+}
+
+impl core::fmt::Display for LostReason {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The depth filter's estimate and the focus lock's state (the [`Command::GetFocusState`] answer).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FocusState {
+    /// Controller clock, us.
+    pub now_us: u64,
+    /// Exposure time of the last fused frame, us; `None` until the filter has started.
+    pub filter_time_us: Option<u64>,
+    /// Filtered defocus at `filter_time_us`, nm.
+    pub defocus_nm: f32,
+    /// Filtered rate of the object's own defocus change (stage motion excluded), nm/s.
+    pub rate_nm_per_s: f32,
+    /// Covariance of the estimate: `[var(defocus) nm^2, cov nm^2/s, var(rate) nm^2/s^2]`.
+    pub covariance: [f32; 3],
+    /// Defocus predicted at `now_us` (rate and stage motion since the frame applied), nm.
+    pub defocus_now_nm: f32,
+    /// Measurements fused since boot.
+    pub accepted: u32,
+    /// Measurements rejected by the gate since boot.
+    pub outliers: u32,
+    /// Measurements rejected for any other reason since boot.
+    pub invalid: u32,
+    /// The lock's phase.
+    pub lock: LockPhase,
+    /// Why it was lost, in [`LockPhase::Lost`].
+    pub lost_reason: Option<LostReason>,
+    /// The defocus the lock holds, nm.
+    pub target_defocus_nm: i32,
 }
 
 /// Controller -> host: the answer to one [`Request`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Reply {
     /// The request's sequence number.
     pub seq: u16,
@@ -129,7 +317,8 @@ pub struct Reply {
 }
 
 /// A successful answer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+// Not `Eq`: the focus state carries `f32`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Answer {
     /// The session is open.
     Hello {
@@ -144,10 +333,12 @@ pub enum Answer {
     Status(Status),
     /// The command was accepted (motion commands: the move has started).
     Ack,
+    /// The filter and focus-lock state.
+    FocusState(FocusState),
 }
 
 /// Everything the controller sends: replies and unsolicited events.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum ToHost {
     /// Answer to a request.
     Reply(Reply),
@@ -182,6 +373,22 @@ pub enum Event {
     Homed {
         /// The axis.
         axis: Axis,
+    },
+    /// The focus lock reached [`LockPhase::Locked`].
+    FocusLocked {
+        /// Controller time, us.
+        at_us: u64,
+        /// Piezo target when locked, nm.
+        piezo_nm: i32,
+    },
+    /// The focus lock was lost ([`LockPhase::Lost`]); the piezo holds `piezo_nm`.
+    FocusLost {
+        /// Controller time, us.
+        at_us: u64,
+        /// Why.
+        reason: LostReason,
+        /// Where the piezo holds, nm.
+        piezo_nm: i32,
     },
 }
 

@@ -62,6 +62,24 @@ fn worst_info() -> RigInfo {
     }
 }
 
+/// The largest focus state: every varint at its widest.
+fn worst_focus_state() -> FocusState {
+    FocusState {
+        now_us: u64::MAX,
+        filter_time_us: Some(u64::MAX),
+        defocus_nm: f32::MAX,
+        rate_nm_per_s: f32::MAX,
+        covariance: [f32::MAX; 3],
+        defocus_now_nm: f32::MAX,
+        accepted: u32::MAX,
+        outliers: u32::MAX,
+        invalid: u32::MAX,
+        lock: LockPhase::Lost,
+        lost_reason: Some(LostReason::Watchdog),
+        target_defocus_nm: i32::MIN,
+    }
+}
+
 /// One request per command, with the widest field values.
 fn requests() -> Vec<Request> {
     let seq = u16::MAX;
@@ -94,6 +112,40 @@ fn requests() -> Vec<Request> {
         },
         Command::ClearFaults,
         Command::Heartbeat,
+        Command::Measurement {
+            frame_time_us: u64::MAX,
+            kind: MeasurementKind::Absolute,
+            value_nm: i32::MIN,
+            variance_nm2: f32::MAX,
+        },
+        Command::Measurement {
+            frame_time_us: u64::MAX,
+            kind: MeasurementKind::Increment {
+                from_frame_time_us: u64::MAX,
+            },
+            value_nm: i32::MIN,
+            variance_nm2: f32::MAX,
+        },
+        Command::FocusLock {
+            enable: true,
+            target_defocus_nm: i32::MIN,
+        },
+        Command::SetFilterTuning(FilterTuning {
+            process_noise_nm2_per_s3: f32::MAX,
+            gate_sigma: f32::MAX,
+            initial_rate_variance_nm2_per_s2: f32::MAX,
+        }),
+        Command::SetLockTuning(LockTuning {
+            kp: f32::MAX,
+            ki_per_s: f32::MAX,
+            lookahead_us: u32::MAX,
+            lock_tolerance_nm: u32::MAX,
+            lock_frames: u8::MAX,
+            lost_timeout_us: u32::MAX,
+            max_outliers: u8::MAX,
+            max_step_nm: u32::MAX,
+        }),
+        Command::GetFocusState,
     ];
     bodies
         .into_iter()
@@ -116,6 +168,7 @@ fn to_host() -> Vec<ToHost> {
         Answer::Info(worst_info()),
         Answer::Status(worst_status()),
         Answer::Ack,
+        Answer::FocusState(worst_focus_state()),
     ];
     let errors = [
         ErrorCode::OutOfRange {
@@ -135,6 +188,10 @@ fn to_host() -> Vec<ToHost> {
         },
         ErrorCode::Hardware,
         ErrorCode::FaultPersists(Fault::HomingFailed),
+        ErrorCode::MeasurementRejected(Rejection::NotStarted),
+        ErrorCode::InvalidTuning {
+            field: TuningField::MaxStep,
+        },
     ];
     let events = [
         Event::MoveDone {
@@ -148,6 +205,15 @@ fn to_host() -> Vec<ToHost> {
         },
         Event::Homed {
             axis: Axis::Manipulator,
+        },
+        Event::FocusLocked {
+            at_us: u64::MAX,
+            piezo_nm: i32::MIN,
+        },
+        Event::FocusLost {
+            at_us: u64::MAX,
+            reason: LostReason::Watchdog,
+            piezo_nm: i32::MIN,
         },
     ];
     let mut out: Vec<ToHost> = answers
@@ -218,16 +284,26 @@ fn frame_sizes_are_the_wire_budget() {
         .iter()
         .map(|r| encode(r).expect("fits").len())
         .collect();
-    // Hello, GetInfo, GetStatus, MoveTo, MoveBy, SetSpeed, Stop(One), Stop(All), Home, ClearFaults, Heartbeat
-    assert_eq!(req_sizes, vec![13, 10, 10, 16, 16, 16, 12, 11, 11, 10, 10]);
+    // Hello, GetInfo, GetStatus, MoveTo, MoveBy, SetSpeed, Stop(One), Stop(All), Home, ClearFaults,
+    // Heartbeat, Measurement(Absolute), Measurement(Increment), FocusLock, SetFilterTuning,
+    // SetLockTuning, GetFocusState. A measurement per frame at 100 frames/s with realistic
+    // values (5-byte times) is about 22 B + a 12 B Ack: 3.4 kB/s of the link's 11.5 kB/s.
+    assert_eq!(
+        req_sizes,
+        vec![13, 10, 10, 16, 16, 16, 12, 11, 11, 10, 10, 30, 40, 16, 22, 40, 10]
+    );
     let host_sizes: Vec<usize> = to_host()
         .iter()
         .map(|m| encode(m).expect("fits").len())
         .collect();
-    // Hello, Info, Status, Ack | 10 errors | 4 events
+    // Hello, Info, Status, Ack, FocusState | 12 errors | 6 events. The focus state has its own
+    // command: inside Status it would make a 168 B frame, over the 128 B budget.
     assert_eq!(
         host_sizes,
-        vec![18, 71, 88, 12, 22, 12, 12, 12, 13, 12, 15, 17, 12, 13, 14, 18, 10, 9]
+        vec![
+            18, 71, 88, 12, 80, 22, 12, 12, 12, 13, 12, 15, 17, 12, 13, 13, 13, 14, 18, 10, 9, 23,
+            24
+        ]
     );
     let largest = *host_sizes
         .iter()

@@ -1,0 +1,488 @@
+//! The focus lock: a state machine and a PI controller with rate feed-forward on the
+//! filtered defocus, producing piezo targets.
+//!
+//! `Idle -> Acquiring -> Locked`, and `Lost` when fused measurements stop for
+//! `lost_timeout_us` or `max_outliers` in a row fail the filter's gate; a lost lock holds
+//! (the controller stops the piezo where it is) until a measurement is fused again, which
+//! re-acquires. Each fused measurement yields one correction:
+//!
+//! ```text
+//! e  = defocus(now) + rate * lookahead + (piezo target - piezo setpoint) - target defocus
+//! I += e * dt                          (|ki I| <= max_step: no wind-up)
+//! piezo target += clamp(-(kp e + ki I), +-max_step), clamped into the soft limits
+//! ```
+//!
+//! `e` is the error expected once the piezo has reached its present target, so a slew still
+//! in progress is not corrected twice; moving the piezo by `+d` moves the defocus by `+d`, so
+//! `kp = 1` cancels the predicted error in one frame. This module computes targets only: it
+//! owns no hardware, and the controller applies them through the piezo's slew limit.
+
+use zfocus_protocol::{LockPhase, LockTuning, LostReason, TuningField};
+
+use crate::time::{Duration, Instant};
+
+/// The lock tuning the controller boots with (tuned on the 100 frames/s plant of the tests).
+pub const fn default_lock_tuning() -> LockTuning {
+    LockTuning {
+        kp: 0.8,
+        ki_per_s: 2.0,
+        lookahead_us: 5_000,
+        lock_tolerance_nm: 100,
+        lock_frames: 3,
+        lost_timeout_us: 250_000,
+        max_outliers: 10,
+        max_step_nm: 5_000,
+    }
+}
+
+/// Checks the documented ranges of `t`; names the first field out of range.
+pub fn validate_lock_tuning(t: &LockTuning) -> Result<(), TuningField> {
+    if !(t.kp.is_finite() && t.kp > 0.0 && t.kp <= 1.5) {
+        return Err(TuningField::Kp);
+    }
+    if !(t.ki_per_s.is_finite() && t.ki_per_s >= 0.0) {
+        return Err(TuningField::Ki);
+    }
+    if t.lock_frames == 0 {
+        return Err(TuningField::LockFrames);
+    }
+    if t.lost_timeout_us == 0 {
+        return Err(TuningField::LostTimeout);
+    }
+    if t.max_outliers == 0 {
+        return Err(TuningField::MaxOutliers);
+    }
+    if t.max_step_nm == 0 {
+        return Err(TuningField::MaxStep);
+    }
+    Ok(())
+}
+
+/// The lock's state, with what each state needs to know.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LockState {
+    /// Not engaged.
+    Idle,
+    /// Engaged since `since`; `good_frames` consecutive frames were within tolerance.
+    Acquiring {
+        /// When acquisition started.
+        since: Instant,
+        /// Consecutive frames within tolerance.
+        good_frames: u8,
+    },
+    /// Within tolerance since `since`; `bad_frames` consecutive frames were outside it
+    /// (`lock_frames` of them fall back to acquiring).
+    Locked {
+        /// When the lock was reached.
+        since: Instant,
+        /// Consecutive frames outside tolerance.
+        bad_frames: u8,
+    },
+    /// Lost at `since`, for `reason`; holding position.
+    Lost {
+        /// When it was lost.
+        since: Instant,
+        /// Why.
+        reason: LostReason,
+    },
+}
+
+/// A transition the host hears about.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LockChange {
+    /// Reached [`LockState::Locked`].
+    Locked,
+    /// Entered [`LockState::Lost`].
+    Lost(LostReason),
+}
+
+/// What the controller knows when a measurement has been fused.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LockInput {
+    /// Filtered defocus carried to now (latency and stage motion corrected), nm.
+    pub defocus_now_nm: f32,
+    /// Filtered rate of the object's own defocus change, nm/s.
+    pub rate_nm_per_s: f32,
+    /// The piezo's present setpoint, nm.
+    pub piezo_setpoint_nm: i32,
+    /// Where the piezo is slewing to (or holds), nm.
+    pub piezo_target_nm: i32,
+    /// Piezo soft limits, nm.
+    pub min_nm: i32,
+    /// Piezo soft limits, nm.
+    pub max_nm: i32,
+}
+
+/// The focus lock.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FocusLock {
+    tuning: LockTuning,
+    state: LockState,
+    target_defocus_nm: i32,
+    /// Integral of the error, nm s.
+    integral_nm_s: f32,
+    last_fused: Instant,
+    outliers_in_row: u8,
+    /// The error of the last correction, nm.
+    last_error_nm: f32,
+}
+
+impl FocusLock {
+    /// An idle lock; invalid tuning falls back to [`default_lock_tuning`].
+    pub fn new(tuning: LockTuning) -> Self {
+        FocusLock {
+            tuning: match validate_lock_tuning(&tuning) {
+                Ok(()) => tuning,
+                Err(_) => default_lock_tuning(),
+            },
+            state: LockState::Idle,
+            target_defocus_nm: 0,
+            integral_nm_s: 0.0,
+            last_fused: Instant::from_micros(0),
+            outliers_in_row: 0,
+            last_error_nm: 0.0,
+        }
+    }
+
+    /// The state.
+    pub fn state(&self) -> LockState {
+        self.state
+    }
+
+    /// The state as the wire reports it, with the reason when lost.
+    pub fn phase(&self) -> (LockPhase, Option<LostReason>) {
+        match self.state {
+            LockState::Idle => (LockPhase::Idle, None),
+            LockState::Acquiring { .. } => (LockPhase::Acquiring, None),
+            LockState::Locked { .. } => (LockPhase::Locked, None),
+            LockState::Lost { reason, .. } => (LockPhase::Lost, Some(reason)),
+        }
+    }
+
+    /// The defocus held, nm.
+    pub fn target_defocus_nm(&self) -> i32 {
+        self.target_defocus_nm
+    }
+
+    /// The error of the last correction, nm.
+    pub fn last_error_nm(&self) -> f32 {
+        self.last_error_nm
+    }
+
+    /// The tuning in use.
+    pub fn tuning(&self) -> LockTuning {
+        self.tuning
+    }
+
+    /// Engaged in any state but `Idle` (host piezo moves are refused).
+    pub fn is_engaged(&self) -> bool {
+        self.state != LockState::Idle
+    }
+
+    /// Acquiring or locked: driving the piezo, and watching for silence.
+    pub fn is_active(&self) -> bool {
+        matches!(
+            self.state,
+            LockState::Acquiring { .. } | LockState::Locked { .. }
+        )
+    }
+
+    /// Replaces a valid tuning (the caller validated it).
+    pub fn retune(&mut self, tuning: LockTuning) {
+        if validate_lock_tuning(&tuning).is_ok() {
+            self.tuning = tuning;
+        }
+    }
+
+    /// Engages at `now`, holding `target_defocus_nm`: acquiring afresh.
+    pub fn engage(&mut self, target_defocus_nm: i32, now: Instant) {
+        self.target_defocus_nm = target_defocus_nm;
+        self.acquire(now);
+    }
+
+    /// Releases the lock.
+    pub fn release(&mut self) {
+        self.state = LockState::Idle;
+    }
+
+    fn acquire(&mut self, now: Instant) {
+        self.state = LockState::Acquiring {
+            since: now,
+            good_frames: 0,
+        };
+        self.integral_nm_s = 0.0;
+        self.last_fused = now;
+        self.outliers_in_row = 0;
+    }
+
+    /// A measurement was fused at `now`: the new piezo target (if engaged) and any transition.
+    /// A lost lock re-acquires here.
+    pub fn on_fused(
+        &mut self,
+        now: Instant,
+        input: LockInput,
+    ) -> (Option<i32>, Option<LockChange>) {
+        match self.state {
+            LockState::Idle => return (None, None),
+            LockState::Lost { .. } => self.acquire(now),
+            LockState::Acquiring { .. } | LockState::Locked { .. } => {}
+        }
+        let t = self.tuning;
+        let dt_s = ((now - self.last_fused)
+            .as_micros()
+            .min(u64::from(t.lost_timeout_us)) as f32)
+            * 1e-6;
+        self.last_fused = now;
+        self.outliers_in_row = 0;
+        let pending =
+            (i64::from(input.piezo_target_nm) - i64::from(input.piezo_setpoint_nm)) as f32;
+        let lookahead_s = t.lookahead_us as f32 * 1e-6;
+        let e = input.defocus_now_nm + input.rate_nm_per_s * lookahead_s + pending
+            - self.target_defocus_nm as f32;
+        if !e.is_finite() {
+            return (None, None);
+        }
+        self.last_error_nm = e;
+        let max_step = t.max_step_nm as f32;
+        self.integral_nm_s += e * dt_s;
+        if t.ki_per_s > 0.0 {
+            let bound = max_step / t.ki_per_s;
+            self.integral_nm_s = self.integral_nm_s.clamp(-bound, bound);
+        } else {
+            self.integral_nm_s = 0.0;
+        }
+        let correction = (-(t.kp * e + t.ki_per_s * self.integral_nm_s)).clamp(-max_step, max_step);
+        let (lo, hi) = (
+            input.min_nm.min(input.max_nm),
+            input.max_nm.max(input.min_nm),
+        );
+        let wanted = libm::roundf(input.piezo_target_nm as f32 + correction);
+        // Clamped in f32 first, so the conversion cannot saturate wrongly.
+        let target = (wanted.clamp(lo as f32, hi as f32) as i32).clamp(lo, hi);
+        let within = e.abs() <= t.lock_tolerance_nm as f32;
+        let change = self.advance(now, within);
+        (Some(target), change)
+    }
+
+    fn advance(&mut self, now: Instant, within: bool) -> Option<LockChange> {
+        let frames = self.tuning.lock_frames;
+        match self.state {
+            LockState::Acquiring { since, good_frames } => {
+                let good = if within {
+                    good_frames.saturating_add(1)
+                } else {
+                    0
+                };
+                if good >= frames {
+                    self.state = LockState::Locked {
+                        since: now,
+                        bad_frames: 0,
+                    };
+                    return Some(LockChange::Locked);
+                }
+                self.state = LockState::Acquiring {
+                    since,
+                    good_frames: good,
+                };
+            }
+            LockState::Locked { since, bad_frames } => {
+                let bad = if within {
+                    0
+                } else {
+                    bad_frames.saturating_add(1)
+                };
+                self.state = if bad >= frames {
+                    LockState::Acquiring {
+                        since: now,
+                        good_frames: 0,
+                    }
+                } else {
+                    LockState::Locked {
+                        since,
+                        bad_frames: bad,
+                    }
+                };
+            }
+            LockState::Idle | LockState::Lost { .. } => {}
+        }
+        None
+    }
+
+    /// A measurement failed the gate at `now`.
+    pub fn on_outlier(&mut self, now: Instant) -> Option<LockChange> {
+        if !self.is_active() {
+            return None;
+        }
+        self.outliers_in_row = self.outliers_in_row.saturating_add(1);
+        if self.outliers_in_row >= self.tuning.max_outliers {
+            return self.lose(now, LostReason::Outliers);
+        }
+        None
+    }
+
+    /// Loses the lock for `reason` if it is active.
+    pub fn lose(&mut self, now: Instant, reason: LostReason) -> Option<LockChange> {
+        if !self.is_active() {
+            return None;
+        }
+        self.state = LockState::Lost { since: now, reason };
+        Some(LockChange::Lost(reason))
+    }
+
+    /// Checks the silence timeout.
+    pub fn poll(&mut self, now: Instant) -> Option<LockChange> {
+        match self.poll_at() {
+            Some(deadline) if now >= deadline => self.lose(now, LostReason::Timeout),
+            _ => None,
+        }
+    }
+
+    /// When the silence timeout expires, if active.
+    pub fn poll_at(&self) -> Option<Instant> {
+        self.is_active().then(|| {
+            self.last_fused
+                + Duration::from_micros(u64::from(self.tuning.lost_timeout_us))
+                + Duration::from_micros(1)
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(us: u64) -> Instant {
+        Instant::from_micros(us)
+    }
+
+    fn input(defocus_now_nm: f32, piezo_nm: i32) -> LockInput {
+        LockInput {
+            defocus_now_nm,
+            rate_nm_per_s: 0.0,
+            piezo_setpoint_nm: piezo_nm,
+            piezo_target_nm: piezo_nm,
+            min_nm: 0,
+            max_nm: 100_000,
+        }
+    }
+
+    fn tuning() -> LockTuning {
+        LockTuning {
+            kp: 1.0,
+            ki_per_s: 0.0,
+            ..default_lock_tuning()
+        }
+    }
+
+    #[test]
+    fn idle_does_nothing() {
+        let mut l = FocusLock::new(tuning());
+        assert_eq!(l.on_fused(at(0), input(2_000.0, 50_000)), (None, None));
+        assert_eq!(l.poll_at(), None);
+        assert_eq!(l.on_outlier(at(0)), None);
+    }
+
+    #[test]
+    fn acquires_then_locks_after_lock_frames() {
+        let mut l = FocusLock::new(tuning());
+        l.engage(0, at(0));
+        // 2 um beyond focus: move the piezo -2 um at once (kp = 1).
+        assert_eq!(
+            l.on_fused(at(10_000), input(2_000.0, 50_000)),
+            (Some(48_000), None)
+        );
+        assert_eq!(
+            l.on_fused(at(20_000), input(30.0, 48_000)),
+            (Some(47_970), None)
+        );
+        assert_eq!(l.on_fused(at(30_000), input(-20.0, 47_970)).1, None);
+        assert_eq!(
+            l.on_fused(at(40_000), input(10.0, 47_990)).1,
+            Some(LockChange::Locked)
+        );
+        assert_eq!(l.phase(), (LockPhase::Locked, None));
+        // A slew in progress counts: 500 nm still to go makes the error 0.
+        let mut pending = input(-500.0, 47_000);
+        pending.piezo_target_nm = 47_500;
+        assert_eq!(l.on_fused(at(50_000), pending), (Some(47_500), None));
+    }
+
+    #[test]
+    fn corrections_respect_max_step_and_soft_limits() {
+        let mut l = FocusLock::new(tuning());
+        l.engage(0, at(0));
+        assert_eq!(l.on_fused(at(1), input(9_000.0, 50_000)).0, Some(45_000));
+        assert_eq!(l.on_fused(at(2), input(-4_000.0, 98_000)).0, Some(100_000));
+        assert_eq!(l.on_fused(at(3), input(4_000.0, 1_000)).0, Some(0));
+        assert_eq!(l.on_fused(at(4), input(f32::NAN, 1_000)).0, None);
+    }
+
+    #[test]
+    fn integral_removes_a_steady_bias() {
+        // kp 0.5, ki 20/s: a plant whose defocus is 100 nm + piezo offset; after 200 frames
+        // the error is gone.
+        let mut l = FocusLock::new(LockTuning {
+            kp: 0.5,
+            ki_per_s: 20.0,
+            ..default_lock_tuning()
+        });
+        l.engage(0, at(0));
+        let mut piezo = 50_000;
+        for k in 1..=200u64 {
+            let defocus = 100.0 + (piezo - 50_000) as f32;
+            piezo = l.on_fused(at(k * 10_000), input(defocus, piezo)).0.unwrap();
+        }
+        assert!((piezo - 49_900).abs() <= 1, "piezo {piezo}");
+    }
+
+    #[test]
+    fn silence_and_outliers_lose_the_lock_then_a_measurement_reacquires() {
+        let mut l = FocusLock::new(tuning());
+        l.engage(0, at(0));
+        l.on_fused(at(10_000), input(0.0, 50_000));
+        assert_eq!(l.poll_at(), Some(at(260_001)));
+        assert_eq!(l.poll(at(260_000)), None);
+        assert_eq!(
+            l.poll(at(260_001)),
+            Some(LockChange::Lost(LostReason::Timeout))
+        );
+        assert_eq!(l.phase(), (LockPhase::Lost, Some(LostReason::Timeout)));
+        assert_eq!(l.poll_at(), None);
+        assert!(l.is_engaged() && !l.is_active());
+        // Measurements return: acquiring again, and a correction.
+        assert_eq!(
+            l.on_fused(at(500_000), input(100.0, 50_000)),
+            (Some(49_900), None)
+        );
+        assert_eq!(l.phase().0, LockPhase::Acquiring);
+        for k in 1..10u64 {
+            assert_eq!(l.on_outlier(at(500_000 + k)), None);
+        }
+        assert_eq!(
+            l.on_outlier(at(600_000)),
+            Some(LockChange::Lost(LostReason::Outliers))
+        );
+        l.release();
+        assert_eq!(l.phase(), (LockPhase::Idle, None));
+    }
+
+    #[test]
+    fn tuning_ranges_are_checked() {
+        let bad = |f: fn(&mut LockTuning)| {
+            let mut t = default_lock_tuning();
+            f(&mut t);
+            validate_lock_tuning(&t)
+        };
+        assert_eq!(bad(|t| t.kp = 0.0), Err(TuningField::Kp));
+        assert_eq!(bad(|t| t.kp = 1.6), Err(TuningField::Kp));
+        assert_eq!(bad(|t| t.ki_per_s = f32::NAN), Err(TuningField::Ki));
+        assert_eq!(bad(|t| t.lock_frames = 0), Err(TuningField::LockFrames));
+        assert_eq!(
+            bad(|t| t.lost_timeout_us = 0),
+            Err(TuningField::LostTimeout)
+        );
+        assert_eq!(bad(|t| t.max_outliers = 0), Err(TuningField::MaxOutliers));
+        assert_eq!(bad(|t| t.max_step_nm = 0), Err(TuningField::MaxStep));
+        assert_eq!(bad(|_| {}), Ok(()));
+    }
+}

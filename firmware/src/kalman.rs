@@ -1,0 +1,505 @@
+//! The depth Kalman filter: state `[defocus, rate]`, scalar measurements, Joseph-form update.
+//!
+//! This is paper 1's filter (eqs. 10-11), generalised to irregular frame times and to a
+//! moving stage. The state is `x = [d, v]`: `d` the defocus (nm, object minus focal plane,
+//! stage motion included) and `v` the rate of the object's *own* defocus change (nm/s, stage
+//! motion excluded). One step over `dt` seconds with a known stage displacement `u` nm is
+//!
+//! ```text
+//! x(t) = F x(t-dt) + B u + w,   F = [[1, dt], [0, 1]],   B = [1, 0]^T          (eq. 10)
+//! Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]   (white acceleration of spectral density q)
+//! ```
+//!
+//! and each measurement is scalar, `z = h x + e`, `e ~ N(0, r)` with its own `r`:
+//! an absolute defocus has `h = [1, 0]` (eq. 11, first row: `z_d`), a defocus increment
+//! over `span` seconds has `h = [0, span]` (eq. 11, second row: `z_g(t+1) - z_g(t)`).
+//! Paper 1's model, `A = [[1, 1], [0, 1]]` and `[z_d, dz_g] = I x + noise`, is the case
+//! `dt = span = 1` with both rows fused at the same time stamp: two sequential scalar
+//! updates with independent noise equal the joint update with `H = I` and diagonal `R`
+//! (checked against a joint-update reference in `tests/kalman_reference.rs`).
+//!
+//! This module owns the numbers only: no time stamps, no stage, no link (see `fusion.rs`).
+
+use zfocus_protocol::{FilterTuning, Rejection, TuningField};
+
+/// The filter tuning the controller boots with.
+///
+/// `q = 1e5 nm^2/s^3`: the lowest tracking error for a 1 um/s drift plus a 0.5 um, 0.2 Hz
+/// sine seen at 100 frames/s with 50 nm noise (a numpy sweep over `1e4..1e7` gave 16 nm RMS at
+/// `1e5`, 19 nm at `1e6`, 28 nm at `1e4`). Faster objects need a larger `q`.
+pub const fn default_filter_tuning() -> FilterTuning {
+    FilterTuning {
+        process_noise_nm2_per_s3: 1.0e5,
+        gate_sigma: 5.0,
+        // (20 um/s)^2: no rate is known when the filter starts.
+        initial_rate_variance_nm2_per_s2: 4.0e8,
+    }
+}
+
+/// Checks every field of `t` is finite and > 0; names the first that is not.
+pub fn validate_filter_tuning(t: &FilterTuning) -> Result<(), TuningField> {
+    let positive = |v: f32| v.is_finite() && v > 0.0;
+    if !positive(t.process_noise_nm2_per_s3) {
+        return Err(TuningField::ProcessNoise);
+    }
+    if !positive(t.gate_sigma) {
+        return Err(TuningField::GateSigma);
+    }
+    if !positive(t.initial_rate_variance_nm2_per_s2) {
+        return Err(TuningField::InitialRateVariance);
+    }
+    Ok(())
+}
+
+/// Counters of what the filter did with its measurements.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FilterStats {
+    /// Measurements fused (the one that started the filter included).
+    pub accepted: u32,
+    /// Measurements beyond the Mahalanobis gate.
+    pub outliers: u32,
+    /// Measurements rejected for any other reason.
+    pub invalid: u32,
+}
+
+/// The result of fusing one measurement.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Innovation {
+    /// Measurement minus prediction, in the measurement's unit.
+    pub residual: f32,
+    /// Innovation variance `S = h P h^T + r`.
+    pub variance: f32,
+    /// Squared Mahalanobis distance `residual^2 / S`.
+    pub distance2: f32,
+}
+
+/// The `[defocus, rate]` Kalman filter (f32, no heap).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KalmanFilter {
+    tuning: FilterTuning,
+    /// `[defocus nm, rate nm/s]`.
+    x: [f32; 2],
+    /// Covariance `[P00, P01, P11]` (symmetric, so `P10 = P01`).
+    p: [f32; 3],
+    started: bool,
+    stats: FilterStats,
+}
+
+impl KalmanFilter {
+    /// A filter that has not started; invalid tuning falls back to [`default_filter_tuning`].
+    pub fn new(tuning: FilterTuning) -> Self {
+        let tuning = match validate_filter_tuning(&tuning) {
+            Ok(()) => tuning,
+            Err(_) => default_filter_tuning(),
+        };
+        KalmanFilter {
+            tuning,
+            x: [0.0; 2],
+            p: [0.0; 3],
+            started: false,
+            stats: FilterStats::default(),
+        }
+    }
+
+    /// The tuning in use.
+    pub fn tuning(&self) -> FilterTuning {
+        self.tuning
+    }
+
+    /// Forgets the estimate (the next [`KalmanFilter::start`] begins afresh); keeps the counters.
+    pub fn reset(&mut self) {
+        self.started = false;
+        self.x = [0.0; 2];
+        self.p = [0.0; 3];
+    }
+
+    /// Whether an absolute measurement has started the filter.
+    pub fn is_started(&self) -> bool {
+        self.started
+    }
+
+    /// `[defocus nm, rate nm/s]`.
+    pub fn state(&self) -> [f32; 2] {
+        self.x
+    }
+
+    /// Covariance `[[P00, P01], [P01, P11]]` (nm^2, nm^2/s, nm^2/s^2).
+    pub fn covariance(&self) -> [[f32; 2]; 2] {
+        [[self.p[0], self.p[1]], [self.p[1], self.p[2]]]
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> FilterStats {
+        self.stats
+    }
+
+    /// Puts back counters saved before a retune.
+    pub(crate) fn restore_stats(&mut self, stats: FilterStats) {
+        self.stats = stats;
+    }
+
+    /// Counts a rejection decided outside the filter (time stamps, stage history) and returns it.
+    pub fn count_rejection(&mut self, why: Rejection) -> Rejection {
+        match why {
+            Rejection::Outlier => self.stats.outliers = self.stats.outliers.saturating_add(1),
+            _ => self.stats.invalid = self.stats.invalid.saturating_add(1),
+        }
+        why
+    }
+
+    /// Starts the filter from an absolute defocus `z_nm` of variance `r_nm2`:
+    /// `x = [z, 0]`, `P = diag(r, initial rate variance)`. Not gated.
+    pub fn start(&mut self, z_nm: f32, r_nm2: f32) -> Result<(), Rejection> {
+        check_measurement(z_nm, r_nm2).map_err(|why| self.count_rejection(why))?;
+        self.x = [z_nm, 0.0];
+        self.p = [r_nm2, 0.0, self.tuning.initial_rate_variance_nm2_per_s2];
+        self.started = true;
+        self.stats.accepted = self.stats.accepted.saturating_add(1);
+        Ok(())
+    }
+
+    /// Eq. 10: advances the state by `dt_s` seconds and applies the stage displacement
+    /// `stage_delta_nm` (control input `B u`). A negative or non-finite `dt_s` counts as 0;
+    /// a non-finite displacement as none. If the covariance overflows, the filter resets.
+    pub fn predict(&mut self, dt_s: f32, stage_delta_nm: f32) {
+        let dt = if dt_s.is_finite() && dt_s > 0.0 {
+            dt_s
+        } else {
+            0.0
+        };
+        let u = if stage_delta_nm.is_finite() {
+            stage_delta_nm
+        } else {
+            0.0
+        };
+        let q = self.tuning.process_noise_nm2_per_s3;
+        let [a, b, c] = self.p;
+        self.x = [self.x[0] + dt * self.x[1] + u, self.x[1]];
+        // F P F^T + Q, written out for the 2x2 case.
+        let dt2 = dt * dt;
+        self.p = [
+            a + 2.0 * dt * b + dt2 * c + q * dt2 * dt / 3.0,
+            b + dt * c + q * dt2 / 2.0,
+            c + q * dt,
+        ];
+        if !(self.x.iter().chain(&self.p).all(|v| v.is_finite())) {
+            self.reset();
+        }
+    }
+
+    /// Eq. 11, first row: fuses an absolute defocus `z_nm` of variance `r_nm2`.
+    pub fn update_absolute(&mut self, z_nm: f32, r_nm2: f32) -> Result<Innovation, Rejection> {
+        self.update([1.0, 0.0], z_nm, r_nm2)
+    }
+
+    /// Eq. 11, second row: fuses the object's own defocus change `dz_nm` (stage motion already
+    /// removed) over the last `span_s` seconds, variance `r_nm2`: `h = [0, span]`.
+    pub fn update_increment(
+        &mut self,
+        dz_nm: f32,
+        r_nm2: f32,
+        span_s: f32,
+    ) -> Result<Innovation, Rejection> {
+        if !(span_s.is_finite() && span_s > 0.0) {
+            return Err(self.count_rejection(Rejection::OutOfOrder));
+        }
+        self.update([0.0, span_s], dz_nm, r_nm2)
+    }
+
+    /// Fuses the scalar measurement `z = h x + e`, `var(e) = r`, with the Mahalanobis gate
+    /// `(z - h x)^2 / S <= gate_sigma^2` and the Joseph-form covariance update
+    /// `P = (I - K h) P (I - K h)^T + K r K^T`, which keeps `P` symmetric positive definite
+    /// for any gain (unlike `(I - K h) P`).
+    pub fn update(&mut self, h: [f32; 2], z: f32, r: f32) -> Result<Innovation, Rejection> {
+        check_measurement(z, r).map_err(|why| self.count_rejection(why))?;
+        if !h.iter().all(|v| v.is_finite()) {
+            return Err(self.count_rejection(Rejection::NotFinite));
+        }
+        if !self.started {
+            return Err(self.count_rejection(Rejection::NotStarted));
+        }
+        let [a, b, c] = self.p;
+        let ph = [a * h[0] + b * h[1], b * h[0] + c * h[1]];
+        let s = h[0] * ph[0] + h[1] * ph[1] + r;
+        let residual = z - (h[0] * self.x[0] + h[1] * self.x[1]);
+        let distance2 = residual * residual / s;
+        let innovation = Innovation {
+            residual,
+            variance: s,
+            distance2,
+        };
+        if !(s.is_finite() && s > 0.0 && distance2.is_finite()) {
+            return Err(self.count_rejection(Rejection::NotFinite));
+        }
+        let gate = self.tuning.gate_sigma;
+        if distance2 > gate * gate {
+            return Err(self.count_rejection(Rejection::Outlier));
+        }
+        let k = [ph[0] / s, ph[1] / s];
+        let x = [self.x[0] + k[0] * residual, self.x[1] + k[1] * residual];
+        // A = I - K h.
+        let a00 = 1.0 - k[0] * h[0];
+        let a01 = -k[0] * h[1];
+        let a10 = -k[1] * h[0];
+        let a11 = 1.0 - k[1] * h[1];
+        // M = A P.
+        let m00 = a00 * a + a01 * b;
+        let m01 = a00 * b + a01 * c;
+        let m10 = a10 * a + a11 * b;
+        let m11 = a10 * b + a11 * c;
+        // A P A^T + K r K^T; only one off-diagonal is computed, so P stays exactly symmetric.
+        let p = [
+            m00 * a00 + m01 * a01 + r * k[0] * k[0],
+            m00 * a10 + m01 * a11 + r * k[0] * k[1],
+            m10 * a10 + m11 * a11 + r * k[1] * k[1],
+        ];
+        if !(x.iter().chain(&p).all(|v| v.is_finite())) {
+            return Err(self.count_rejection(Rejection::NotFinite));
+        }
+        self.x = x;
+        self.p = keep_positive_definite(p);
+        self.stats.accepted = self.stats.accepted.saturating_add(1);
+        Ok(innovation)
+    }
+}
+
+/// Value finite, variance finite and > 0.
+fn check_measurement(z: f32, r: f32) -> Result<(), Rejection> {
+    if !(z.is_finite() && r.is_finite()) {
+        return Err(Rejection::NotFinite);
+    }
+    if r <= 0.0 {
+        return Err(Rejection::BadVariance);
+    }
+    Ok(())
+}
+
+/// Rounding can leave a Joseph-form result a hair off positive definite when one direction is
+/// nearly certain; pull it back (diagonals above 0, correlation below 1). A no-op for every
+/// well-conditioned covariance, so it never changes results that the reference check sees.
+fn keep_positive_definite(p: [f32; 3]) -> [f32; 3] {
+    let a = p[0].max(f32::MIN_POSITIVE);
+    let c = p[2].max(f32::MIN_POSITIVE);
+    let bound = libm::sqrtf(a) * libm::sqrtf(c) * (1.0 - 1e-6);
+    [a, p[1].clamp(-bound, bound), c]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn tuning(q: f32, gate: f32) -> FilterTuning {
+        FilterTuning {
+            process_noise_nm2_per_s3: q,
+            gate_sigma: gate,
+            initial_rate_variance_nm2_per_s2: 1.0e6,
+        }
+    }
+
+    /// A deterministic N(0, 1) sequence (xorshift + Box-Muller), so the tests need no RNG crate.
+    struct Gauss(u64);
+
+    impl Gauss {
+        fn uniform(&mut self) -> f64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        }
+
+        fn next(&mut self) -> f64 {
+            let (u1, u2) = (self.uniform(), self.uniform());
+            (-2.0 * u1.ln()).sqrt() * (2.0 * core::f64::consts::PI * u2).cos()
+        }
+    }
+
+    fn is_spd(p: [[f32; 2]; 2]) -> bool {
+        p[0][1] == p[1][0]
+            && p[0][0] > 0.0
+            && p[1][1] > 0.0
+            && f64::from(p[0][0]) * f64::from(p[1][1]) > f64::from(p[0][1]).powi(2)
+    }
+
+    #[test]
+    fn converges_to_a_constant() {
+        // A static object 1234 nm out of focus, sigma 50 nm, 100 frames/s.
+        let mut f = KalmanFilter::new(tuning(1.0, 5.0));
+        let mut g = Gauss(0x1234_5678);
+        f.start(1234.0 + 50.0 * g.next() as f32, 2500.0).unwrap();
+        for _ in 1..200 {
+            f.predict(0.01, 0.0);
+            f.update_absolute(1234.0 + 50.0 * g.next() as f32, 2500.0)
+                .unwrap();
+        }
+        let [d, v] = f.state();
+        let p = f.covariance();
+        // A line fitted to 200 samples of sigma 50 has an end-point sigma of
+        // 50 * sqrt((4n - 2) / (n (n + 1))) = 7.05 nm; the filter's own sigma agrees.
+        let sigma = p[0][0].sqrt();
+        println!("defocus {d} nm, rate {v} nm/s, sigma {sigma} nm");
+        assert!((sigma - 7.05).abs() < 0.3, "sigma {sigma}");
+        assert!((d - 1234.0).abs() < 3.0 * 7.05, "defocus {d}");
+        assert!(
+            v.abs() < 3.0 * 50.0 * 12f32.sqrt() / (200f32.powf(1.5) * 0.01),
+            "rate {v}"
+        );
+        assert_eq!(f.stats().accepted, 200);
+    }
+
+    #[test]
+    fn tracks_a_ramp_and_learns_its_rate() {
+        // 1 um/s, no noise, from a start that knows no rate.
+        let mut f = KalmanFilter::new(tuning(1.0e5, 5.0));
+        f.start(0.0, 2500.0).unwrap();
+        for k in 1..=300 {
+            f.predict(0.01, 0.0);
+            f.update_absolute(10.0 * k as f32, 2500.0).unwrap();
+        }
+        let [d, v] = f.state();
+        assert!((d - 3000.0).abs() < 2.0, "defocus {d}");
+        assert!((v - 1000.0).abs() < 10.0, "rate {v}");
+    }
+
+    #[test]
+    fn stage_motion_is_a_control_input() {
+        let mut f = KalmanFilter::new(tuning(1.0e3, 5.0));
+        f.start(500.0, 100.0).unwrap();
+        let p_before = f.covariance();
+        // The stage moved +2 um: the defocus follows exactly, the rate and P do not notice.
+        f.predict(0.0, 2000.0);
+        assert_eq!(f.state(), [2500.0, 0.0]);
+        assert_eq!(f.covariance(), p_before);
+    }
+
+    #[test]
+    fn increments_alone_set_the_rate() {
+        let mut f = KalmanFilter::new(tuning(1.0, 5.0));
+        f.start(0.0, 100.0).unwrap();
+        // 20 nm per 10 ms frame: 2 um/s.
+        for _ in 0..50 {
+            f.predict(0.01, 0.0);
+            f.update_increment(20.0, 4.0, 0.01).unwrap();
+        }
+        let [_, v] = f.state();
+        assert!((v - 2000.0).abs() < 5.0, "rate {v}");
+    }
+
+    #[test]
+    fn gate_rejects_a_ten_sigma_outlier_and_counts_it() {
+        let mut f = KalmanFilter::new(tuning(1.0e3, 5.0));
+        f.start(0.0, 2500.0).unwrap();
+        for _ in 0..20 {
+            f.predict(0.01, 0.0);
+            f.update_absolute(0.0, 2500.0).unwrap();
+        }
+        f.predict(0.01, 0.0);
+        let before = (f.state(), f.covariance());
+        let s = f.covariance()[0][0] + 2500.0;
+        let outlier = 10.0 * s.sqrt();
+        assert_eq!(f.update_absolute(outlier, 2500.0), Err(Rejection::Outlier));
+        assert_eq!((f.state(), f.covariance()), before, "state untouched");
+        assert_eq!(f.stats().outliers, 1);
+        // 4.9 sigma passes a 5-sigma gate.
+        let inn = f.update_absolute(4.9 * s.sqrt(), 2500.0).unwrap();
+        assert!((inn.distance2 - 24.01).abs() < 0.01, "{}", inn.distance2);
+        assert_eq!(
+            f.stats(),
+            FilterStats {
+                accepted: 22,
+                outliers: 1,
+                invalid: 0
+            }
+        );
+    }
+
+    #[test]
+    fn non_finite_and_bad_variance_are_rejected() {
+        let mut f = KalmanFilter::new(tuning(1.0e3, 5.0));
+        assert_eq!(f.start(f32::NAN, 1.0), Err(Rejection::NotFinite));
+        assert_eq!(f.start(0.0, 0.0), Err(Rejection::BadVariance));
+        assert!(!f.is_started());
+        assert_eq!(f.update_absolute(1.0, 1.0), Err(Rejection::NotStarted));
+        f.start(0.0, 1.0).unwrap();
+        let before = (f.state(), f.covariance());
+        assert_eq!(f.update_absolute(f32::NAN, 1.0), Err(Rejection::NotFinite));
+        assert_eq!(
+            f.update_absolute(f32::INFINITY, 1.0),
+            Err(Rejection::NotFinite)
+        );
+        assert_eq!(f.update_absolute(1.0, f32::NAN), Err(Rejection::NotFinite));
+        assert_eq!(f.update_absolute(1.0, -1.0), Err(Rejection::BadVariance));
+        assert_eq!(
+            f.update_increment(1.0, 1.0, f32::NAN),
+            Err(Rejection::OutOfOrder)
+        );
+        assert_eq!((f.state(), f.covariance()), before);
+        assert_eq!(f.stats().invalid, 8);
+        // A non-finite prediction step is ignored rather than poisoning the state.
+        f.predict(f32::NAN, f32::INFINITY);
+        assert_eq!((f.state(), f.covariance()), before);
+    }
+
+    #[test]
+    fn invalid_tuning_is_named() {
+        assert_eq!(
+            validate_filter_tuning(&tuning(0.0, 5.0)),
+            Err(TuningField::ProcessNoise)
+        );
+        assert_eq!(
+            validate_filter_tuning(&tuning(1.0, f32::NAN)),
+            Err(TuningField::GateSigma)
+        );
+        assert_eq!(validate_filter_tuning(&default_filter_tuning()), Ok(()));
+        assert_eq!(
+            KalmanFilter::new(tuning(-1.0, 5.0)).tuning(),
+            default_filter_tuning()
+        );
+    }
+
+    /// One thing done to the filter.
+    #[derive(Debug, Clone)]
+    enum Step {
+        Predict(f32, f32),
+        Absolute(f32, f32),
+        Increment(f32, f32, f32),
+    }
+
+    fn step_strategy() -> impl Strategy<Value = Step> {
+        let dt = prop_oneof![0.0..0.05f32, 0.0..10.0f32, Just(0.0f32)];
+        let var = prop_oneof![1e-3..1e-1f32, 1.0..1e4f32, 1e4..1e8f32];
+        prop_oneof![
+            (dt.clone(), -1e5..1e5f32).prop_map(|(dt, u)| Step::Predict(dt, u)),
+            (-1e5..1e5f32, var.clone()).prop_map(|(z, r)| Step::Absolute(z, r)),
+            (-1e4..1e4f32, var, 1e-4..1.0f32).prop_map(|(z, r, s)| Step::Increment(z, r, s)),
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+        /// Whatever is fed in (any gate outcome), P stays symmetric positive definite and finite.
+        #[test]
+        fn covariance_stays_symmetric_positive_definite(
+            q in prop_oneof![1e-3..1.0f32, 1.0..1e7f32],
+            gate in prop_oneof![0.5..5.0f32, Just(1e6f32)],
+            start in (-1e5..1e5f32, 1e-2..1e6f32),
+            steps in proptest::collection::vec(step_strategy(), 1..200),
+        ) {
+            let mut f = KalmanFilter::new(tuning(q, gate));
+            f.start(start.0, start.1).unwrap();
+            for s in steps {
+                match s {
+                    Step::Predict(dt, u) => f.predict(dt, u),
+                    Step::Absolute(z, r) => { let _ = f.update_absolute(z, r); }
+                    Step::Increment(z, r, span) => { let _ = f.update_increment(z, r, span); }
+                }
+                if f.is_started() {
+                    let p = f.covariance();
+                    prop_assert!(is_spd(p), "not SPD: {:?}", p);
+                    prop_assert!(f.state().iter().all(|v| v.is_finite()));
+                }
+            }
+        }
+    }
+}
