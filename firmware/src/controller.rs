@@ -1338,6 +1338,52 @@ mod tests {
             1 => axis_strategy().prop_map(|axis| Command::Home { axis }),
             1 => Just(Command::ClearFaults),
             1 => Just(Command::Heartbeat),
+            5 => focus_command_strategy(),
+        ]
+    }
+
+    /// Measurements (often far outside the piezo's reach, so the lock saturates), lock
+    /// engagement, and tunings with any bits (NaN and negative included).
+    fn focus_command_strategy() -> impl Strategy<Value = Command> {
+        let kind = prop_oneof![
+            3 => Just(MeasurementKind::Absolute),
+            1 => (0..3_000_000u64).prop_map(|from_frame_time_us| MeasurementKind::Increment {
+                from_frame_time_us
+            }),
+        ];
+        let variance = prop_oneof![4 => 1.0..1e6f32, 1 => any::<f32>()];
+        prop_oneof![
+            6 => (0..3_000_000u64, kind, position_strategy(), variance).prop_map(
+                |(frame_time_us, kind, value_nm, variance_nm2)| Command::Measurement {
+                    frame_time_us,
+                    kind,
+                    value_nm,
+                    variance_nm2,
+                }
+            ),
+            2 => (any::<bool>(), -5_000..5_000i32).prop_map(|(enable, target_defocus_nm)| {
+                Command::FocusLock {
+                    enable,
+                    target_defocus_nm,
+                }
+            }),
+            1 => (any::<f32>(), any::<f32>(), any::<f32>()).prop_map(|(q, g, v)| {
+                Command::SetFilterTuning(FilterTuning {
+                    process_noise_nm2_per_s3: q,
+                    gate_sigma: g,
+                    initial_rate_variance_nm2_per_s2: v,
+                })
+            }),
+            1 => (0.0..2.0f32, any::<u8>(), any::<u32>()).prop_map(|(kp, n, us)| {
+                Command::SetLockTuning(LockTuning {
+                    kp,
+                    lock_frames: n,
+                    lost_timeout_us: us % 2_000_000,
+                    max_step_nm: us % 200_000,
+                    ..default_lock_tuning()
+                })
+            }),
+            1 => Just(Command::GetFocusState),
         ]
     }
 
