@@ -470,4 +470,33 @@ proptest! {
             prop_assert_eq!(decode_all::<Request>(&frame), vec![Ok(req)]);
         }
     }
+
+    /// Any measurement, NaN and infinite variances included, decodes to the same bits.
+    #[test]
+    fn arbitrary_measurements_round_trip(
+        seq in any::<u16>(),
+        frame_time_us in any::<u64>(),
+        from in proptest::option::of(any::<u64>()),
+        value_nm in any::<i32>(),
+        variance_bits in any::<u32>(),
+    ) {
+        let kind = match from {
+            Some(from_frame_time_us) => MeasurementKind::Increment { from_frame_time_us },
+            None => MeasurementKind::Absolute,
+        };
+        let body = Command::Measurement {
+            frame_time_us,
+            kind,
+            value_nm,
+            variance_nm2: f32::from_bits(variance_bits),
+        };
+        let frame = encode(&Request { seq, body }).expect("fits");
+        prop_assert!(frame.len() <= 40);
+        let back = decode_all::<Request>(&frame);
+        prop_assert_eq!(back.len(), 1);
+        let Ok(Request { seq: s, body: Command::Measurement { frame_time_us: t, kind: k, value_nm: v, variance_nm2: r } }) = back[0] else {
+            return Err(TestCaseError::fail(format!("{:?}", back[0])));
+        };
+        prop_assert_eq!((s, t, k, v, r.to_bits()), (seq, frame_time_us, kind, value_nm, variance_bits));
+    }
 }

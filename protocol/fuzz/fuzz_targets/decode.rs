@@ -18,7 +18,10 @@ where
             let mut again = FrameDecoder::<MAX_FRAME_LEN>::new();
             let back: Vec<_> = again.feed::<T>(&frame).collect();
             assert_eq!(back.len(), 1);
-            assert_eq!(back[0].as_ref().ok(), Some(&msg));
+            let back = back[0].as_ref().expect("a re-encoded message decodes");
+            // Compared as frames, not values: a measurement or tuning carrying a NaN `f32` is
+            // not equal to itself, but must still decode and re-encode to the same bytes.
+            assert_eq!(encode(back).expect("fits"), frame);
         }
     }
     let s = dec.stats();
