@@ -145,7 +145,7 @@ mod tests {
     }
 
     #[test]
-    fn a_hold_then_a_slew_is_four_knots() {
+    fn a_hold_then_a_slew_is_three_knots() {
         let mut h = StageHistory::<8>::new();
         h.observe(at(0), 1_000);
         // Held until 10 ms, then a 1 mm/s slew in 100 us updates to 11 um at 20 ms, then held.
