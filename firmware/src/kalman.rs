@@ -24,12 +24,16 @@ use zfocus_protocol::{FilterTuning, Rejection, TuningField};
 
 /// The filter tuning the controller boots with.
 ///
-/// `q = 1e5 nm^2/s^3`: the lowest tracking error for a 1 um/s drift plus a 0.5 um, 0.2 Hz
-/// sine seen at 100 frames/s with 50 nm noise (a numpy sweep over `1e4..1e7` gave 16 nm RMS at
-/// `1e5`, 19 nm at `1e6`, 28 nm at `1e4`). Faster objects need a larger `q`.
+/// `q = 1e6 nm^2/s^3`, a compromise between the two motions of issue 5. For the lock's
+/// 1 um/s drift plus a 0.5 um, 0.2 Hz sine at 100 frames/s with 50 nm noise, a numpy sweep
+/// over `1e4..1e7` gave 16 nm RMS at `1e5`, 19 nm at `1e6`, 28 nm at `1e4`. For paper 1's
+/// tracking experiment (a 2 um, 5 s sine at 50 frames/s, 50-100 nm noise; host
+/// `fusion` tests) the fused/raw RMSE ratio is 1.01 at `1e5`, 0.51-0.56 at `1e6`-`3e6` and
+/// 0.66-0.75 at `1e8`: `1e5` lags that sine by as much as the noise. Faster objects need a
+/// larger `q` (`SetFilterTuning`, `zfocus fuse --process-noise`).
 pub const fn default_filter_tuning() -> FilterTuning {
     FilterTuning {
-        process_noise_nm2_per_s3: 1.0e5,
+        process_noise_nm2_per_s3: 1.0e6,
         gate_sigma: 5.0,
         // (20 um/s)^2: no rate is known when the filter starts.
         initial_rate_variance_nm2_per_s2: 4.0e8,

@@ -11,6 +11,7 @@
 pub mod calibrate;
 pub mod depth;
 pub mod frames;
+pub mod fusion;
 pub mod link;
 pub mod report;
 pub mod stage;

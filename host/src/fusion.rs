@@ -1,0 +1,388 @@
+//! Offline depth fusion: the controller's own Kalman filter
+//! (`zfocus_firmware::DepthFusion`, paper 1, eqs. 10-11) run over a recorded
+//! CSV of per-frame depth measurements, so a filter can be tuned on the desk
+//! and the numbers are the ones the controller would compute.
+//!
+//! Input columns (a header, one row per frame; others ignored):
+//! - `time_s`: exposure time of the frame, s (increasing);
+//! - `depth_um`: the measured defocus, um (e.g. `zfocus analyze`'s output);
+//! - `sigma_um`: its standard deviation, um (> 0);
+//! - `stage_um` (optional): the stage position at exposure, um; the filter
+//!   treats its changes as a known control input. Without it the stage is
+//!   taken as still;
+//! - `truth_um` (optional): the true defocus, for the RMSE figures;
+//! - `frame` (optional): the frame index (default: the row number).
+//!
+//! This module owns the CSV and the bookkeeping around the firmware filter;
+//! the filter itself is the firmware's.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+use zfocus_firmware::{DepthFusion, FrameMeasurement, Instant, StagePath};
+use zfocus_protocol::{FilterTuning, MeasurementKind};
+
+/// A CSV that cannot be fused; every variant names the file and the line.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {detail}", path.display())]
+pub struct FuseError {
+    /// The file.
+    pub path: PathBuf,
+    /// What is wrong.
+    pub detail: String,
+}
+
+/// One recorded frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Recorded {
+    /// Frame index.
+    pub frame: usize,
+    /// Exposure time, s.
+    pub time_s: f64,
+    /// Measured defocus, um.
+    pub depth_um: f64,
+    /// Its standard deviation, um.
+    pub sigma_um: f64,
+    /// Stage position at exposure, um (0 when not recorded).
+    pub stage_um: f64,
+    /// True defocus, um, where known.
+    pub truth_um: Option<f64>,
+}
+
+/// Reads the measurements CSV at `path` (columns in the module docs).
+pub fn read_measurements(path: &Path) -> Result<Vec<Recorded>, FuseError> {
+    let err = |detail: String| FuseError {
+        path: path.to_owned(),
+        detail,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let (_, header) = lines
+        .next()
+        .ok_or_else(|| err("the file is empty".into()))?;
+    let names: Vec<&str> = header.split(',').map(str::trim).collect();
+    let col = |n: &str| names.iter().position(|c| *c == n);
+    let need = |n: &str| {
+        col(n).ok_or_else(|| {
+            err(format!(
+                "no column {n:?}; needed: time_s, depth_um, sigma_um (optional: stage_um, truth_um, frame); the header is {header:?}"
+            ))
+        })
+    };
+    let (ti, di, si) = (need("time_s")?, need("depth_um")?, need("sigma_um")?);
+    let (stage_i, truth_i, frame_i) = (col("stage_um"), col("truth_um"), col("frame"));
+    let mut out: Vec<Recorded> = Vec::new();
+    for (lineno, line) in lines {
+        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+        let line_no = lineno + 1;
+        let num = |i: usize, name: &str| -> Result<f64, FuseError> {
+            let c = cells.get(i).ok_or_else(|| {
+                err(format!(
+                    "line {line_no}: {} columns, the header has {}",
+                    cells.len(),
+                    names.len()
+                ))
+            })?;
+            let v: f64 = c
+                .parse()
+                .map_err(|_| err(format!("line {line_no}: {name} = {c:?} is not a number")))?;
+            if v.is_finite() {
+                Ok(v)
+            } else {
+                Err(err(format!("line {line_no}: {name} = {v} is not finite")))
+            }
+        };
+        let time_s = num(ti, "time_s")?;
+        let sigma_um = num(si, "sigma_um")?;
+        if sigma_um <= 0.0 {
+            return Err(err(format!(
+                "line {line_no}: sigma_um = {sigma_um} must be > 0"
+            )));
+        }
+        if let Some(prev) = out.last() {
+            if time_s < prev.time_s {
+                return Err(err(format!(
+                    "line {line_no}: time_s = {time_s} is earlier than the row before ({}); rows must be in time order",
+                    prev.time_s
+                )));
+            }
+        }
+        let truth_um = match truth_i {
+            // An empty cell: no truth for this frame.
+            Some(i) if cells.get(i).is_some_and(|c| !c.is_empty()) => Some(num(i, "truth_um")?),
+            _ => None,
+        };
+        let frame = match frame_i {
+            Some(i) => num(i, "frame")? as usize,
+            None => out.len(),
+        };
+        out.push(Recorded {
+            frame,
+            time_s,
+            depth_um: num(di, "depth_um")?,
+            sigma_um,
+            stage_um: match stage_i {
+                Some(i) => num(i, "stage_um")?,
+                None => 0.0,
+            },
+            truth_um,
+        });
+    }
+    if out.is_empty() {
+        return Err(err("no rows after the header".into()));
+    }
+    Ok(out)
+}
+
+/// The recorded stage path: linear between the frames' positions.
+struct RecordedStage<'a> {
+    /// `(time us, position nm)`, in time order.
+    knots: &'a [(u64, f32)],
+}
+
+impl StagePath for RecordedStage<'_> {
+    fn position_nm_at(&self, t: Instant) -> Option<f32> {
+        let t = t.as_micros();
+        let first = self.knots.first()?;
+        if t < first.0 {
+            return None;
+        }
+        let i = self.knots.partition_point(|k| k.0 <= t);
+        if i >= self.knots.len() {
+            return self.knots.last().map(|k| k.1);
+        }
+        let (a, b) = (self.knots[i - 1], self.knots[i]);
+        let f = (t - a.0) as f32 / (b.0 - a.0).max(1) as f32;
+        Some(a.1 + f * (b.1 - a.1))
+    }
+}
+
+/// One fused frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Fused {
+    /// Frame index.
+    pub frame: usize,
+    /// Exposure time, s.
+    pub time_s: f64,
+    /// The measurement, um.
+    pub raw_um: f64,
+    /// The filtered defocus at this frame, um (`None` before the filter starts).
+    pub fused_um: Option<f64>,
+    /// Its standard deviation, um.
+    pub fused_sigma_um: Option<f64>,
+    /// The filtered rate of the object's own defocus change, um/s.
+    pub rate_um_per_s: Option<f64>,
+    /// `fused`, or why the filter rejected the measurement (`outlier`, ...).
+    pub status: &'static str,
+    /// True defocus, um, where known.
+    pub truth_um: Option<f64>,
+}
+
+/// Figures of a fused run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct FuseSummary {
+    /// Frames.
+    pub frames: usize,
+    /// Measurements fused.
+    pub accepted: u32,
+    /// Measurements beyond the gate.
+    pub outliers: u32,
+    /// Measurements rejected for other reasons.
+    pub invalid: u32,
+    /// RMSE of the raw measurements against truth, um.
+    pub raw_rmse_um: Option<f64>,
+    /// RMSE of the fused estimate against truth, um (frames where it exists).
+    pub fused_rmse_um: Option<f64>,
+}
+
+/// Runs the firmware's filter over `rows` with `tuning`; each measurement is
+/// fused as it would be on arrival right after its exposure.
+pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary) {
+    let t0 = rows.first().map_or(0.0, |r| r.time_s);
+    // Controller time starts at 1 s so that nothing is at the clock's origin.
+    let us = |t: f64| 1_000_000 + ((t - t0) * 1e6).round() as u64;
+    let knots: Vec<(u64, f32)> = rows
+        .iter()
+        .map(|r| (us(r.time_s), (r.stage_um * 1000.0) as f32))
+        .collect();
+    let stage = RecordedStage { knots: &knots };
+    let mut fusion = DepthFusion::new(tuning);
+    let mut out = Vec::with_capacity(rows.len());
+    for r in rows {
+        let t = Instant::from_micros(us(r.time_s));
+        let sigma_nm = r.sigma_um * 1000.0;
+        let m = FrameMeasurement {
+            frame_time: t,
+            kind: MeasurementKind::Absolute,
+            value_nm: (r.depth_um * 1000.0) as f32,
+            variance_nm2: (sigma_nm * sigma_nm) as f32,
+        };
+        let status = match fusion.fuse(&m, &stage, t) {
+            Ok(()) => "fused",
+            Err(why) => why.name(),
+        };
+        let started = fusion.time().is_some();
+        let [d, v] = fusion.filter().state();
+        let p = fusion.filter().covariance();
+        out.push(Fused {
+            frame: r.frame,
+            time_s: r.time_s,
+            raw_um: r.depth_um,
+            fused_um: started.then(|| f64::from(d) / 1000.0),
+            fused_sigma_um: started.then(|| f64::from(p[0][0].max(0.0)).sqrt() / 1000.0),
+            rate_um_per_s: started.then(|| f64::from(v) / 1000.0),
+            status,
+            truth_um: r.truth_um,
+        });
+    }
+    let stats = fusion.filter().stats();
+    let rmse = |f: &dyn Fn(&Fused) -> Option<(f64, f64)>| {
+        let e: Vec<f64> = out.iter().filter_map(f).map(|(a, b)| a - b).collect();
+        (!e.is_empty()).then(|| (e.iter().map(|x| x * x).sum::<f64>() / e.len() as f64).sqrt())
+    };
+    let summary = FuseSummary {
+        frames: out.len(),
+        accepted: stats.accepted,
+        outliers: stats.outliers,
+        invalid: stats.invalid,
+        raw_rmse_um: rmse(&|f| Some((f.raw_um, f.truth_um?))),
+        fused_rmse_um: rmse(&|f| Some((f.fused_um?, f.truth_um?))),
+    };
+    (out, summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A seeded normal deviate (Box-Muller on SplitMix64).
+    struct Rng(u64);
+    impl Rng {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn normal(&mut self) -> f64 {
+            let (a, b) = (self.uniform().max(1e-300), self.uniform());
+            (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
+        }
+    }
+
+    fn sine_rows(sigma: f64, stage: impl Fn(f64) -> f64) -> Vec<Recorded> {
+        let mut rng = Rng(7);
+        (0..1500)
+            .map(|i| {
+                let t = i as f64 / 50.0;
+                let truth = 2.0 * (2.0 * std::f64::consts::PI * t / 5.0).sin() + stage(t);
+                Recorded {
+                    frame: i,
+                    time_s: t,
+                    depth_um: truth + sigma * rng.normal(),
+                    sigma_um: sigma,
+                    stage_um: stage(t),
+                    truth_um: Some(truth),
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_filter_beats_the_raw_measurements_on_a_sine() {
+        let rows = sine_rows(0.1, |_| 0.0);
+        let (fused, s) = fuse(&rows, zfocus_firmware::default_filter_tuning());
+        assert_eq!(fused.len(), 1500);
+        assert_eq!(s.accepted, 1500, "{s:?}");
+        let (raw, f) = (s.raw_rmse_um.unwrap(), s.fused_rmse_um.unwrap());
+        assert!((raw - 0.1).abs() < 0.01, "raw RMSE {raw}");
+        assert!(f < 0.7 * raw, "fused RMSE {f} vs raw {raw}");
+        // The rate follows the sine's derivative, 2 um * 2 pi / 5 s = 2.5 um/s peak.
+        let peak = fused
+            .iter()
+            .filter_map(|r| r.rate_um_per_s)
+            .skip(100)
+            .fold(0.0f64, |a, v| a.max(v.abs()));
+        assert!((peak - 2.513).abs() < 0.6, "peak rate {peak}");
+    }
+
+    #[test]
+    fn stage_motion_is_a_known_input() {
+        // The stage ramps 1 um/s; defocus includes it. With the stage column the filter
+        // attributes the ramp to the stage and the object's own rate stays the sine's.
+        let rows = sine_rows(0.05, |t| t);
+        let (fused, s) = fuse(&rows, zfocus_firmware::default_filter_tuning());
+        assert!(
+            s.fused_rmse_um.unwrap() < 0.7 * s.raw_rmse_um.unwrap(),
+            "{s:?}"
+        );
+        let mean_rate: f64 = fused
+            .iter()
+            .skip(250)
+            .filter_map(|r| r.rate_um_per_s)
+            .sum::<f64>()
+            / (fused.len() - 250) as f64;
+        assert!(
+            mean_rate.abs() < 0.1,
+            "mean own rate {mean_rate} um/s (the stage's is 1)"
+        );
+    }
+
+    #[test]
+    fn an_outlier_is_rejected_and_counted() {
+        let mut rows = sine_rows(0.05, |_| 0.0);
+        rows[700].depth_um += 5.0;
+        let (fused, s) = fuse(&rows, zfocus_firmware::default_filter_tuning());
+        assert_eq!(s.outliers, 1);
+        assert_eq!(fused[700].status, "outlier");
+        let e = (fused[700].fused_um.unwrap() - fused[700].truth_um.unwrap()).abs();
+        assert!(e < 0.2, "the outlier moved the estimate by {e} um");
+    }
+
+    #[test]
+    fn bad_csvs_name_the_line() {
+        let dir = std::env::temp_dir().join(format!("zfocus-fuse-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let cases = [
+            ("a.csv", "time_s,depth_um\n0,1\n", "no column \"sigma_um\""),
+            (
+                "b.csv",
+                "time_s,depth_um,sigma_um\n0,1,0\n",
+                "line 2: sigma_um = 0 must be > 0",
+            ),
+            (
+                "c.csv",
+                "time_s,depth_um,sigma_um\n0,x,1\n",
+                "line 2: depth_um = \"x\" is not a number",
+            ),
+            (
+                "d.csv",
+                "time_s,depth_um,sigma_um\n1,1,1\n0,1,1\n",
+                "line 3: time_s = 0 is earlier",
+            ),
+            ("e.csv", "time_s,depth_um,sigma_um\n0,inf,1\n", "not finite"),
+            ("f.csv", "time_s,depth_um,sigma_um\n", "no rows"),
+        ];
+        for (name, text, want) in cases {
+            let p = dir.join(name);
+            std::fs::write(&p, text).unwrap();
+            let e = read_measurements(&p).unwrap_err().to_string();
+            assert!(e.contains(want) && e.contains(name), "{name}: {e}");
+        }
+        let p = dir.join("ok.csv");
+        std::fs::write(
+            &p,
+            "frame,time_s,depth_um,sigma_um,truth_um\n0,0,1,0.1,\n1,0.02,1.1,0.1,1\n",
+        )
+        .unwrap();
+        let rows = read_measurements(&p).unwrap();
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[0].truth_um, None);
+        assert_eq!(rows[1].truth_um, Some(1.0));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
