@@ -91,6 +91,14 @@ pub struct CameraConfig {
     pub vignetting: f64,
     /// Worker threads per frame, 1 or 2. The result does not depend on it.
     pub threads: usize,
+    /// Guard band, pixels simulated on every side of the frame and cropped away. The
+    /// angular-spectrum propagation is periodic over the simulated field, so light that
+    /// leaves one side re-enters at the other: an object that leaves the field (the
+    /// pipette) would print its defocused edge onto the opposite side of the frame.
+    /// Light from an object `dz` out of focus spreads `dz tan(asin(NA / n))`, so a guard
+    /// band wider than that keeps the wrap-around out of the frame. 0 simulates exactly
+    /// the frame (objects that stay inside it need no guard band).
+    pub guard_px: usize,
 }
 
 impl CameraConfig {
@@ -115,13 +123,17 @@ impl CameraConfig {
             bit_depth: BitDepth::Eight,
             vignetting: 0.08,
             threads: 2,
+            guard_px: 0,
         }
     }
 
     /// Paper 2's set-up: a 4x / NA 0.13 air objective (Nikon Ti2), the pipette in
     /// water, 6.5 um pixels (1.625 um at the sample), 800 x 800 frame, condenser NA 0.1,
     /// 9 source points (fewer than the 100x preset's 12 to keep an 800 x 800 frame fast;
-    /// 9 already keep the defocused pipette free of source copies), 8-bit.
+    /// 9 already keep the defocused pipette free of source copies), 8-bit, and an
+    /// 80 px (130 um) guard band: the pipette leaves the field ~670 um above its tip, and
+    /// at a tip defocus of +-120 um light from the body at the edge spreads < 80 um
+    /// (NA 0.13 in water: tan = 0.098), so the simulated field is 960 x 960.
     pub fn air_4x() -> Self {
         Self {
             width_px: 800,
@@ -140,6 +152,7 @@ impl CameraConfig {
             bit_depth: BitDepth::Eight,
             vignetting: 0.15,
             threads: 2,
+            guard_px: 80,
         }
     }
 
@@ -234,6 +247,15 @@ impl CameraConfig {
                 name: "camera.threads",
                 value: self.threads as f64,
                 expected: "1 or 2",
+            });
+        }
+        if self.guard_px > MAX_SIDE_PX
+            || self.width_px.max(self.height_px) + 2 * self.guard_px > MAX_SIDE_PX
+        {
+            return Err(CameraError::InvalidParameter {
+                name: "camera.guard_px",
+                value: self.guard_px as f64,
+                expected: "small enough that the frame side + 2 x guard <= 4096 pixels",
             });
         }
         Ok(())

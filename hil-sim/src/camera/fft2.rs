@@ -132,45 +132,67 @@ impl Fft2 {
 }
 
 impl Fft2 {
-    /// Like [`Self::inverse_sparse_rows_transposed`], but instead of storing the field it
-    /// adds `weight * |field|^2` to `acc` (transposed: `acc[x * height + y]`), working
-    /// through the columns in blocks that stay in cache. `block` holds at least
-    /// `COLUMN_BLOCK * height` samples.
-    pub(crate) fn inverse_sparse_rows_accumulate(
+    /// Inverse 2-D transform of a spectrum whose only non-zero rows are `rows`
+    /// (ascending), adding `weight * |field|^2` over a window of the result to `acc`.
+    ///
+    /// `fill(i, row)` must write every sample of row `rows[i]` of the spectrum; each row
+    /// is filled and transformed while it is in cache, and the other rows of `data` are
+    /// never written, so they must be (and stay) zero. The window is `window.2` columns
+    /// from column `window.0` and `window.3` rows from row `window.1`; `acc` holds it
+    /// transposed, `acc[(x - x0) * window.3 + (y - y0)]`. Columns outside the window are
+    /// never transformed. `block` holds at least `COLUMN_BLOCK * height` samples.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn inverse_rows_accumulate<F: FnMut(usize, &mut [Complex32])>(
         &self,
         data: &mut [Complex32],
-        rows: &[(usize, usize)],
+        rows: &[usize],
+        mut fill: F,
         weight: f32,
         acc: &mut [f32],
+        window: (usize, usize, usize, usize),
         block: &mut [Complex32],
         scratch: &mut [Complex32],
     ) {
         let (w, h) = (self.width, self.height);
-        for &(lo, hi) in rows {
-            if hi > lo {
-                self.row_inverse
-                    .process_with_scratch(&mut data[lo * w..hi * w], scratch);
-            }
+        let (x0, y0, wc, hr) = window;
+        debug_assert!(x0 + wc <= w && y0 + hr <= h && acc.len() >= wc * hr);
+        for (i, &r) in rows.iter().enumerate() {
+            let row = &mut data[r * w..(r + 1) * w];
+            fill(i, row);
+            self.row_inverse.process_with_scratch(row, scratch);
         }
-        for c0 in (0..w).step_by(COLUMN_BLOCK) {
-            let c1 = (c0 + COLUMN_BLOCK).min(w);
+        for c0 in (x0..x0 + wc).step_by(COLUMN_BLOCK) {
+            let c1 = (c0 + COLUMN_BLOCK).min(x0 + wc);
             let cols = c1 - c0;
             let block = &mut block[..cols * h];
+            // Zero rows are written as zeros rather than read from `data`.
+            let mut next = rows.iter().peekable();
             for r in 0..h {
-                let row = &data[r * w + c0..r * w + c1];
-                for (c, v) in row.iter().enumerate() {
-                    block[c * h + r] = *v;
+                if next.peek() == Some(&&r) {
+                    next.next();
+                    let row = &data[r * w + c0..r * w + c1];
+                    for (c, v) in row.iter().enumerate() {
+                        block[c * h + r] = *v;
+                    }
+                } else {
+                    for c in 0..cols {
+                        block[c * h + r] = Complex32::default();
+                    }
                 }
             }
             self.col_inverse.process_with_scratch(block, scratch);
-            for (a, e) in acc[c0 * h..c1 * h].iter_mut().zip(block.iter()) {
-                *a += weight * e.norm_sqr();
+            for c in 0..cols {
+                let src = &block[c * h + y0..c * h + y0 + hr];
+                let x = c0 - x0 + c;
+                for (a, e) in acc[x * hr..(x + 1) * hr].iter_mut().zip(src) {
+                    *a += weight * e.norm_sqr();
+                }
             }
         }
     }
 }
 
-/// Columns per block in [`Fft2::inverse_sparse_rows_accumulate`].
+/// Columns per block in [`Fft2::inverse_rows_accumulate`].
 pub(crate) const COLUMN_BLOCK: usize = 16;
 
 /// Cache-blocked transpose of a `rows` x `cols` row-major matrix into `dst`
@@ -241,23 +263,38 @@ mod tests {
     }
 
     #[test]
-    fn accumulating_matches_the_squared_transposed_inverse() {
-        let (w, h) = (40, 12);
+    fn the_windowed_accumulation_matches_the_full_inverse() {
+        let (w, h) = (40, 30);
         let f = Fft2::new(w, h);
         let mut spec = frame(w, h);
-        for v in &mut spec[4 * w..8 * w] {
-            *v = Complex32::default();
+        let rows: Vec<usize> = (0..h).filter(|r| !(5..20).contains(r)).collect();
+        for r in 5..20 {
+            spec[r * w..(r + 1) * w].fill(Complex32::default());
         }
-        let runs = [(0, 4), (8, 12)];
-        let mut a = spec.clone();
-        let mut out = vec![Complex32::default(); w * h];
+        let mut full = spec.clone();
+        let mut tmp = vec![Complex32::default(); w * h];
         let mut scratch = vec![Complex32::default(); f.scratch_len()];
-        f.inverse_sparse_rows_transposed(&mut a, &runs, &mut out, &mut scratch);
-        let mut acc = vec![1.0f32; w * h];
+        f.inverse(&mut full, &mut tmp, &mut scratch);
+        let (x0, y0, wc, hr) = (7, 3, 21, 17); // two column blocks, the second partial
+        let mut acc = vec![1.0f32; wc * hr];
+        let mut data = vec![Complex32::default(); w * h];
         let mut block = vec![Complex32::default(); COLUMN_BLOCK * h];
-        f.inverse_sparse_rows_accumulate(&mut spec, &runs, 0.5, &mut acc, &mut block, &mut scratch);
-        for (s, o) in acc.iter().zip(&out) {
-            assert!((s - 1.0 - 0.5 * o.norm_sqr()).abs() < 1e-3 * (1.0 + o.norm_sqr()));
+        f.inverse_rows_accumulate(
+            &mut data,
+            &rows,
+            |i, row| row.copy_from_slice(&spec[rows[i] * w..(rows[i] + 1) * w]),
+            0.5,
+            &mut acc,
+            (x0, y0, wc, hr),
+            &mut block,
+            &mut scratch,
+        );
+        for x in 0..wc {
+            for y in 0..hr {
+                let e = full[(y + y0) * w + x + x0].norm_sqr();
+                let a = acc[x * hr + y];
+                assert!((a - 1.0 - 0.5 * e).abs() < 1e-3 * (1.0 + e), "{x} {y}");
+            }
         }
     }
 

@@ -27,10 +27,12 @@ pub(crate) struct FieldGrid {
     pub(crate) width: usize,
     pub(crate) height: usize,
     pub(crate) fft: Fft2,
-    /// Indices of the pupil bins in this grid, in the order of `Optics::support`.
-    pub(crate) support: Vec<u32>,
-    /// Half-open row ranges of this grid's spectrum that hold pupil bins.
-    pub(crate) row_runs: Vec<(usize, usize)>,
+    /// The rows that hold pupil bins, ascending, and for each the half-open range of
+    /// `support` (and `Optics::support`) in it: the support is in row-major order.
+    pub(crate) rows: Vec<usize>,
+    pub(crate) row_spans: Vec<(usize, usize)>,
+    /// Column of each support bin in this grid.
+    pub(crate) support_col: Vec<u32>,
     /// Present when this grid is smaller than the frame.
     pub(crate) upsample: Option<Upsample>,
 }
@@ -110,8 +112,20 @@ pub(crate) struct Optics {
     /// Where the per-frame fields are computed.
     pub(crate) field: FieldGrid,
     pub(crate) sources: Vec<SourcePoint>,
-    /// Illumination non-uniformity, row-major, 1 at the centre.
+    /// Illumination non-uniformity over the frame, row-major, 1 at the centre.
     pub(crate) vignette: Vec<f32>,
+    /// Where the frame sits in the simulated field (`grid`).
+    pub(crate) frame: FrameWindow,
+}
+
+/// The frame's window in the simulated field: `width` x `height` samples from column
+/// `x0`, row `y0` (the guard band is the rest).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct FrameWindow {
+    pub(crate) width: usize,
+    pub(crate) height: usize,
+    pub(crate) x0: usize,
+    pub(crate) y0: usize,
 }
 
 impl Camera {
@@ -119,9 +133,14 @@ impl Camera {
     pub fn new(config: CameraConfig) -> Result<Self, CameraError> {
         config.validate()?;
         let dx = config.sample_um();
+        // The simulated field: the frame plus its guard band, padded to a fast FFT size.
+        let padded = |n: usize| match config.guard_px {
+            0 => n,
+            g => fft_friendly(n + 2 * g),
+        };
         let grid = Grid {
-            width: config.width_px,
-            height: config.height_px,
+            width: padded(config.width_px),
+            height: padded(config.height_px),
             dx_um: dx,
             n_over_lambda: config.medium_index / config.wavelength_um,
             k0: 2.0 * std::f64::consts::PI / config.wavelength_um,
@@ -172,13 +191,9 @@ impl Camera {
         let ry = bins.iter().map(|b| b.1.unsigned_abs()).max().unwrap_or(0) as usize;
         let fw = fft_friendly(4 * rx + 1).min(w);
         let fh = fft_friendly(4 * ry + 1).min(h);
-        let mut rows_used = vec![false; fh];
-        let field_support = bins
+        let field_support: Vec<u32> = bins
             .iter()
-            .map(|&(pi, qi)| {
-                rows_used[wrap(qi, fh)] = true;
-                (wrap(qi, fh) * fw + wrap(pi, fw)) as u32
-            })
+            .map(|&(pi, qi)| (wrap(qi, fh) * fw + wrap(pi, fw)) as u32)
             .collect();
         let upsample = (fw < w || fh < h).then(|| {
             let (bx, by) = (2 * rx as i64, 2 * ry as i64);
@@ -198,12 +213,25 @@ impl Camera {
                 rows: runs(&used),
             }
         });
+        debug_assert!(field_support.windows(2).all(|p| p[0] < p[1]));
+        let (mut rows, mut row_spans) = (Vec::new(), Vec::new());
+        for (k, &i) in field_support.iter().enumerate() {
+            let r = i as usize / fw;
+            if rows.last() != Some(&r) {
+                rows.push(r);
+                row_spans.push((k, k));
+            }
+            if let Some(span) = row_spans.last_mut() {
+                span.1 = k + 1;
+            }
+        }
         let field = FieldGrid {
             width: fw,
             height: fh,
             fft: Fft2::new(fw, fh),
-            support: field_support,
-            row_runs: runs(&rows_used),
+            support_col: field_support.iter().map(|&i| i % fw as u32).collect(),
+            rows,
+            row_spans,
             upsample,
         };
 
@@ -214,7 +242,15 @@ impl Camera {
             config.source_points,
             pupil,
         );
-        let vignette = vignette(w, h, config.vignetting);
+        let (fw_px, fh_px) = (config.width_px, config.height_px);
+        let vignette = vignette(fw_px, fh_px, config.vignetting);
+        // The frame is centred on the optical axis (grid column width / 2).
+        let frame = FrameWindow {
+            width: fw_px,
+            height: fh_px,
+            x0: w / 2 - fw_px / 2,
+            y0: h / 2 - fh_px / 2,
+        };
         let fft = Fft2::new(w, h);
         Ok(Self {
             config,
@@ -227,6 +263,7 @@ impl Camera {
                 field,
                 sources,
                 vignette,
+                frame,
             }),
         })
     }
@@ -275,10 +312,23 @@ mod tests {
         assert!((n - 4856.0).abs() < 80.0, "{n}");
         // R = 39 bins: the fields go on a 160 x 160 grid (>= 4 R + 1 = 157).
         assert_eq!((o.field.width, o.field.height), (160, 160));
-        assert_eq!(o.field.row_runs, vec![(0, 40), (121, 160)]);
+        let rows: Vec<usize> = (0..40).chain(121..160).collect();
+        assert_eq!(o.field.rows, rows);
+        assert_eq!(o.field.row_spans.last().map(|s| s.1), Some(o.support.len()));
         assert!(o.field.upsample.is_some());
         let pip = Camera::new(CameraConfig::air_4x()).unwrap();
-        assert_eq!(pip.optics.field.width, 800);
+        // 800 + 2 x 80 guard pixels = 960 = 2^6 3 5.
+        assert_eq!((pip.optics.grid.width, pip.optics.field.width), (960, 960));
+        assert_eq!(
+            pip.optics.frame,
+            FrameWindow {
+                width: 800,
+                height: 800,
+                x0: 80,
+                y0: 80
+            }
+        );
+        assert_eq!(pip.optics.vignette.len(), 800 * 800);
         assert!(pip.optics.field.upsample.is_none());
         assert!(o.key_kz.len() < o.support.len() / 4);
         assert_eq!(cam.source_count(), 12);

@@ -60,6 +60,9 @@ pub struct SceneRenderer {
     up_out: Vec<Complex32>,
     up_re: Vec<f32>,
     intensity: Vec<f32>,
+    /// Where the scene appears shifted to in the frame, pixels (see
+    /// [`SceneRenderer::set_shift_px`]).
+    shift_px: [i64; 2],
     precompute: Duration,
 }
 
@@ -89,6 +92,13 @@ impl SceneRenderer {
         let o = &camera.optics;
         let n = o.grid.width * o.grid.height;
         let nf = o.field.width * o.field.height;
+        let frame_n = o.frame.width * o.frame.height;
+        // Without interpolation the workers sum the frame window only.
+        let acc_n = if o.field.upsample.is_some() {
+            nf
+        } else {
+            frame_n
+        };
         let worker = || {
             let mut scratch = PropagationScratch::new(&o.fft, n);
             let len = scratch.fft.len().max(o.field.fft.scratch_len());
@@ -97,7 +107,7 @@ impl SceneRenderer {
                 spectrum: vec![Complex32::default(); nf],
                 field: vec![Complex32::default(); nf],
                 scratch,
-                acc: vec![0.0; nf],
+                acc: vec![0.0; acc_n],
             }
         };
         let up = if o.field.upsample.is_some() { n } else { 0 };
@@ -113,7 +123,8 @@ impl SceneRenderer {
             up_spec: vec![Complex32::default(); up],
             up_out: vec![Complex32::default(); up],
             up_re: vec![0.0; up],
-            intensity: vec![0.0; n],
+            intensity: vec![0.0; frame_n],
+            shift_px: [0, 0],
             precompute: Duration::ZERO,
             scene,
         };
@@ -139,6 +150,47 @@ impl SceneRenderer {
     /// Wall time of the last precomputation (multi-slice through the object).
     pub fn precompute_time(&self) -> Duration {
         self.precompute
+    }
+
+    /// Shifts the scene by whole pixels in the frame (`+x` right, `+y` down) for the
+    /// frames that follow, without a new precomputation: the frame's window moves within
+    /// the simulated field, into the guard band ([`crate::camera::CameraConfig::guard_px`]),
+    /// which shrinks on the side it moves to by as much. At most the guard band either
+    /// way; `[0, 0]` (the default) is the centred frame.
+    pub fn set_shift_px(&mut self, shift_px: [i64; 2]) -> Result<(), CameraError> {
+        let o = &self.camera.optics;
+        for (s, name, x0, side, grid) in [
+            (
+                shift_px[0],
+                "shift_px.x",
+                o.frame.x0,
+                o.frame.width,
+                o.grid.width,
+            ),
+            (
+                shift_px[1],
+                "shift_px.y",
+                o.frame.y0,
+                o.frame.height,
+                o.grid.height,
+            ),
+        ] {
+            let origin = x0 as i64 - s;
+            if origin < 0 || origin + side as i64 > grid as i64 {
+                return Err(CameraError::InvalidParameter {
+                    name,
+                    value: s as f64,
+                    expected: "within the camera's guard band (camera.guard_px)",
+                });
+            }
+        }
+        self.shift_px = shift_px;
+        Ok(())
+    }
+
+    /// The current shift, pixels.
+    pub fn shift_px(&self) -> [i64; 2] {
+        self.shift_px
     }
 
     /// A camera frame at `defocus_um` (the reference plane's defocus: object z minus
@@ -169,12 +221,12 @@ impl SceneRenderer {
         frame: &mut Frame,
     ) -> Result<(), CameraError> {
         self.intensity(defocus_um, pose)?;
-        let g = &self.camera.optics.grid;
+        let fw = &self.camera.optics.frame;
         self.sensor.expose(
             &self.intensity,
             &self.camera.optics.vignette,
-            g.width,
-            g.height,
+            fw.width,
+            fw.height,
             seed,
             frame,
         );
@@ -219,21 +271,40 @@ impl SceneRenderer {
         }
         let (spectra, key_cis) = (&self.spectra, &self.key_cis);
         let f = &o.field;
+        let fr = &o.frame;
+        // The frame's window in the simulated field.
+        let (x0, y0) = (
+            (fr.x0 as i64 - self.shift_px[0]) as usize,
+            (fr.y0 as i64 - self.shift_px[1]) as usize,
+        );
+        // Without interpolation the field grid is the simulated field: sum the window
+        // only; with it, sum the whole field grid and crop after interpolating.
+        let window = match f.upsample {
+            None => (x0, y0, fr.width, fr.height),
+            Some(_) => (0, 0, f.width, f.height),
+        };
         let job = |g: usize, w: &mut Worker| {
             w.acc.fill(0.0);
             for (s, spec) in spectra.iter().enumerate().filter(|(s, _)| s % 2 == g) {
                 let weight = o.sources[s].weight;
-                for &(lo, hi) in &f.row_runs {
-                    w.spectrum[lo * f.width..hi * f.width].fill(Complex32::default());
-                }
-                for ((&idx, &key), &v) in f.support.iter().zip(&o.support_key).zip(spec) {
-                    w.spectrum[idx as usize] = v * key_cis[key as usize];
-                }
-                f.fft.inverse_sparse_rows_accumulate(
+                let fill = |i: usize, row: &mut [Complex32]| {
+                    row.fill(Complex32::default());
+                    let (a, b) = f.row_spans[i];
+                    for ((&col, &key), &v) in f.support_col[a..b]
+                        .iter()
+                        .zip(&o.support_key[a..b])
+                        .zip(&spec[a..b])
+                    {
+                        row[col as usize] = v * key_cis[key as usize];
+                    }
+                };
+                f.fft.inverse_rows_accumulate(
                     &mut w.spectrum,
-                    &f.row_runs,
+                    &f.rows,
+                    fill,
                     weight,
                     &mut w.acc,
+                    window,
                     &mut w.field,
                     &mut w.scratch.fft,
                 );
@@ -254,10 +325,12 @@ impl SceneRenderer {
         }
         let (w, h) = (o.grid.width, o.grid.height);
         match &f.upsample {
-            None => transpose(&w0.acc, &mut self.intensity, f.width, f.height),
+            // acc is the frame window, transposed.
+            None => transpose(&w0.acc, &mut self.intensity, fr.width, fr.height),
             Some(up) => {
                 // acc is the field-grid intensity, transposed: back to row-major, to the
-                // spectrum, onto the frame's frequency grid, and back.
+                // spectrum, onto the simulated field's frequency grid, and back; then
+                // the frame's window is cut out.
                 let inv = 1.0 / (f.width * f.height) as f32;
                 for x in 0..f.width {
                     for y in 0..f.height {
@@ -278,10 +351,17 @@ impl SceneRenderer {
                     &mut self.up_out,
                     &mut w1.scratch.fft,
                 );
-                for (r, v) in self.up_re.iter_mut().zip(&self.up_out) {
-                    *r = v.re;
+                // up_out[x * h + y]: columns x0.. of the field, rows y0.. of each.
+                for x in 0..fr.width {
+                    let col = &self.up_out[(x + x0) * h + y0..(x + x0) * h + y0 + fr.height];
+                    for (r, v) in self.up_re[x * fr.height..(x + 1) * fr.height]
+                        .iter_mut()
+                        .zip(col)
+                    {
+                        *r = v.re;
+                    }
                 }
-                transpose(&self.up_re, &mut self.intensity, w, h);
+                transpose(&self.up_re, &mut self.intensity, fr.width, fr.height);
             }
         }
     }
