@@ -348,3 +348,60 @@ fn the_tilted_pipette_tip_is_sharp_only_at_its_own_focus() {
         assert!(d < -2.0 * dof, "{name} peaks at {d} um");
     }
 }
+
+/// Largest deviation from the background (1) and standard deviation of the noise-free
+/// intensity over the `cols` columns at the left edge of a `w`-wide frame.
+fn left_strip(img: &[f32], w: usize, cols: usize) -> (f64, f64) {
+    let strip: Vec<f64> = img
+        .chunks(w)
+        .flat_map(|row| row[..cols].iter().map(|&v| f64::from(v)))
+        .collect();
+    let mean = strip.iter().sum::<f64>() / strip.len() as f64;
+    let std = (strip.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / strip.len() as f64).sqrt();
+    let dev = strip.iter().map(|v| (v - 1.0).abs()).fold(0.0, f64::max);
+    (dev, std)
+}
+
+#[test]
+fn the_pipette_does_not_wrap_around_to_the_far_edge() {
+    // Issue 3, wrap-around: the pipette leaves the frame at the right edge, 230 um above
+    // its tip (256 x 256 crop of the 4x camera, tip 120 um left of centre). The
+    // propagation is periodic over the simulated field, so without a guard band the
+    // defocused body at the right edge reappears at the left edge, 88 um from the tip.
+    // With the preset's guard band the left edge stays background: its noise-free
+    // intensity stays within one sigma of the sensor noise of the background (shot and
+    // read noise, 1.3%), and its standard deviation under a quarter of that.
+    let params = PipetteParams {
+        tip_um: [-120.0, 0.0],
+        ..PipetteParams::default()
+    };
+    let (w, cols) = (256, 16);
+    let strips = |guard_px: usize| -> Vec<(f64, f64)> {
+        let mut c = CameraConfig::air_4x();
+        c.width_px = w;
+        c.height_px = w;
+        c.guard_px = guard_px;
+        let cam = Camera::new(c).unwrap();
+        let mut r = SceneRenderer::new(Scene::Pipette(params.clone()), &cam).unwrap();
+        [-120.0, 0.0, 120.0]
+            .iter()
+            .map(|&d| left_strip(r.intensity(d, None).unwrap(), w, cols))
+            .collect()
+    };
+    let guard = CameraConfig::air_4x().guard_px;
+    let (with, without) = (strips(guard), strips(0));
+    println!("left {cols} columns at d = -120, 0, +120 um, (max |I - 1|, std):");
+    println!("  guard {guard} px: {with:.4?}");
+    println!("  no guard: {without:.4?}");
+    let c = CameraConfig::air_4x();
+    let background_e = c.exposure * c.full_well_e;
+    let noise = (background_e + c.read_noise_e.powi(2)).sqrt() / background_e;
+    println!("  sensor noise of the background: {noise:.4}");
+    for &(dev, std) in &with {
+        assert!(dev < noise && std < 0.25 * noise, "{dev} {std} vs {noise}");
+    }
+    // The check sees the wrap-around where there is one: structure above the noise.
+    for &(_, std) in &without {
+        assert!(std > noise, "{std} vs {noise}");
+    }
+}

@@ -193,7 +193,7 @@ impl Fft2 {
 }
 
 /// Columns per block in [`Fft2::inverse_rows_accumulate`].
-pub(crate) const COLUMN_BLOCK: usize = 16;
+pub(crate) const COLUMN_BLOCK: usize = 32;
 
 /// Cache-blocked transpose of a `rows` x `cols` row-major matrix into `dst`
 /// (`cols` x `rows`): `dst[c * rows + r] = src[r * cols + c]`.

@@ -82,9 +82,11 @@ impl Sensor {
                 };
                 shot + self.read_noise_e * z
             };
+            // Clamped first, so adding 0.5 and truncating rounds half away from zero as
+            // `round` does, without its libm call.
             frame
                 .pixels
-                .push((electrons * inv_gain).round().clamp(0.0, max) as u16);
+                .push(((electrons * inv_gain).clamp(0.0, max) + 0.5) as u16);
         }
     }
 }

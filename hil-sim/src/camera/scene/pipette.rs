@@ -19,7 +19,9 @@ use crate::camera::geometry::{mul, rot_y, rot_z, Body, Material, Part, Shape, Sl
 /// - tilted 35 degrees to the sample plane (injection pipettes are mounted at 30-45
 ///   degrees), body rising away from the objective towards +x (yaw 0), tip 300 um left
 ///   of the field centre;
-/// - 10 um slices (a sixth of the 4x depth of field), 3 x 3 sub-pixels.
+/// - 20 um slices (a third of the 4x depth of field: the images of a layer focused
+///   +-10 um apart barely differ at a 60 um depth of field, and the hat-weighted screens
+///   interpolate between them), 3 x 3 sub-pixels.
 ///
 /// Reference plane: the centre of the tip opening, so defocus is the tip's defocus.
 #[derive(Debug, Clone, PartialEq)]
@@ -56,7 +58,7 @@ impl Default for PipetteParams {
             taper_deg: 2.5,
             length_um: 3000.0,
             slicing: Slicing {
-                slice_um: 10.0,
+                slice_um: 20.0,
                 xy_supersample: 3,
             },
         }
