@@ -135,12 +135,15 @@ impl Fft2 {
     /// Inverse 2-D transform of a spectrum whose only non-zero rows are `rows`
     /// (ascending), adding `weight * |field|^2` over a window of the result to `acc`.
     ///
-    /// `fill(i, row)` must write every sample of row `rows[i]` of the spectrum; each row
-    /// is filled and transformed while it is in cache, and the other rows of `data` are
-    /// never written, so they must be (and stay) zero. The window is `window.2` columns
-    /// from column `window.0` and `window.3` rows from row `window.1`; `acc` holds it
-    /// transposed, `acc[(x - x0) * window.3 + (y - y0)]`. Columns outside the window are
-    /// never transformed. `block` holds at least `COLUMN_BLOCK * height` samples.
+    /// `fill(i, row)` must write every sample of row `rows[i]` of the spectrum. Rows are
+    /// filled and transformed [`TILE_ROWS`] at a time while they are in cache, and each
+    /// tile is written transposed into `data` (`data[x * height + row]`, one cache line
+    /// per column), so the column transforms read `data` in order. Only the window's
+    /// columns are written and transformed, and only the listed rows: the other rows of
+    /// `data` must be (and stay) zero. The window is `window.2` columns from column
+    /// `window.0` and `window.3` rows from row `window.1`; `acc` holds it transposed,
+    /// `acc[(x - x0) * window.3 + (y - y0)]`. `block` holds at least [`Self::block_len`]
+    /// samples.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn inverse_rows_accumulate<F: FnMut(usize, &mut [Complex32])>(
         &self,
@@ -156,44 +159,56 @@ impl Fft2 {
         let (w, h) = (self.width, self.height);
         let (x0, y0, wc, hr) = window;
         debug_assert!(x0 + wc <= w && y0 + hr <= h && acc.len() >= wc * hr);
-        for (i, &r) in rows.iter().enumerate() {
-            let row = &mut data[r * w..(r + 1) * w];
-            fill(i, row);
-            self.row_inverse.process_with_scratch(row, scratch);
-        }
-        for c0 in (x0..x0 + wc).step_by(COLUMN_BLOCK) {
-            let c1 = (c0 + COLUMN_BLOCK).min(x0 + wc);
-            let cols = c1 - c0;
-            let block = &mut block[..cols * h];
-            // Zero rows are written as zeros rather than read from `data`.
-            let mut next = rows.iter().peekable();
-            for r in 0..h {
-                if next.peek() == Some(&&r) {
-                    next.next();
-                    let row = &data[r * w + c0..r * w + c1];
-                    for (c, v) in row.iter().enumerate() {
-                        block[c * h + r] = *v;
+        let (tile, cols) = block.split_at_mut(TILE_ROWS * w);
+        for (t, chunk) in rows.chunks(TILE_ROWS).enumerate() {
+            for k in 0..chunk.len() {
+                let row = &mut tile[k * w..(k + 1) * w];
+                fill(t * TILE_ROWS + k, row);
+                self.row_inverse.process_with_scratch(row, scratch);
+            }
+            let n = chunk.len();
+            let r0 = chunk[0];
+            if chunk[n - 1] - r0 == n - 1 {
+                for x in x0..x0 + wc {
+                    let dst = &mut data[x * h + r0..x * h + r0 + n];
+                    for (k, d) in dst.iter_mut().enumerate() {
+                        *d = tile[k * w + x];
                     }
-                } else {
-                    for c in 0..cols {
-                        block[c * h + r] = Complex32::default();
+                }
+            } else {
+                for x in x0..x0 + wc {
+                    for (k, &r) in chunk.iter().enumerate() {
+                        data[x * h + r] = tile[k * w + x];
                     }
                 }
             }
+        }
+        for c0 in (x0..x0 + wc).step_by(COLUMN_BLOCK) {
+            let c1 = (c0 + COLUMN_BLOCK).min(x0 + wc);
+            let block = &mut cols[..(c1 - c0) * h];
+            block.copy_from_slice(&data[c0 * h..c1 * h]);
             self.col_inverse.process_with_scratch(block, scratch);
-            for c in 0..cols {
-                let src = &block[c * h + y0..c * h + y0 + hr];
+            for (c, col) in block.chunks_exact(h).enumerate() {
                 let x = c0 - x0 + c;
-                for (a, e) in acc[x * hr..(x + 1) * hr].iter_mut().zip(src) {
+                for (a, e) in acc[x * hr..(x + 1) * hr].iter_mut().zip(&col[y0..y0 + hr]) {
                     *a += weight * e.norm_sqr();
                 }
             }
         }
     }
+
+    /// Length of the `block` buffer [`Self::inverse_rows_accumulate`] needs.
+    pub(crate) fn block_len(&self) -> usize {
+        TILE_ROWS * self.width + COLUMN_BLOCK * self.height
+    }
 }
 
+/// Rows per tile in [`Fft2::inverse_rows_accumulate`]: 8 complex samples, one cache line
+/// per column when the tile is written transposed.
+pub(crate) const TILE_ROWS: usize = 8;
+
 /// Columns per block in [`Fft2::inverse_rows_accumulate`].
-pub(crate) const COLUMN_BLOCK: usize = 32;
+pub(crate) const COLUMN_BLOCK: usize = 8;
 
 /// Cache-blocked transpose of a `rows` x `cols` row-major matrix into `dst`
 /// (`cols` x `rows`): `dst[c * rows + r] = src[r * cols + c]`.
@@ -278,7 +293,7 @@ mod tests {
         let (x0, y0, wc, hr) = (7, 3, 21, 17); // two column blocks, the second partial
         let mut acc = vec![1.0f32; wc * hr];
         let mut data = vec![Complex32::default(); w * h];
-        let mut block = vec![Complex32::default(); COLUMN_BLOCK * h];
+        let mut block = vec![Complex32::default(); f.block_len()];
         f.inverse_rows_accumulate(
             &mut data,
             &rows,

@@ -27,14 +27,23 @@ pub(crate) struct FieldGrid {
     pub(crate) width: usize,
     pub(crate) height: usize,
     pub(crate) fft: Fft2,
-    /// The rows that hold pupil bins, ascending, and for each the half-open range of
-    /// `support` (and `Optics::support`) in it: the support is in row-major order.
+    /// The rows that hold pupil bins, ascending.
     pub(crate) rows: Vec<usize>,
-    pub(crate) row_spans: Vec<(usize, usize)>,
-    /// Column of each support bin in this grid.
-    pub(crate) support_col: Vec<u32>,
+    /// Per row in `rows`, where its bins start in `Optics::support` (which is in
+    /// row-major order here too) and how many have non-negative and negative column
+    /// frequencies: a row of the pupil disc is one run of signed bins, so they fill
+    /// columns `0..n_pos` and `width - n_neg..width` of the row.
+    pub(crate) row_spans: Vec<RowSpan>,
     /// Present when this grid is smaller than the frame.
     pub(crate) upsample: Option<Upsample>,
+}
+
+/// One spectrum row's pupil bins (see [`FieldGrid::row_spans`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct RowSpan {
+    pub(crate) start: usize,
+    pub(crate) n_pos: usize,
+    pub(crate) n_neg: usize,
 }
 
 /// Fourier interpolation of the intensity from the field grid to the frame.
@@ -214,22 +223,37 @@ impl Camera {
             }
         });
         debug_assert!(field_support.windows(2).all(|p| p[0] < p[1]));
-        let (mut rows, mut row_spans) = (Vec::new(), Vec::new());
-        for (k, &i) in field_support.iter().enumerate() {
+        let (mut rows, mut row_spans) = (Vec::new(), Vec::<RowSpan>::new());
+        for (k, (&i, &(pi, _))) in field_support.iter().zip(&bins).enumerate() {
             let r = i as usize / fw;
             if rows.last() != Some(&r) {
                 rows.push(r);
-                row_spans.push((k, k));
+                row_spans.push(RowSpan {
+                    start: k,
+                    n_pos: 0,
+                    n_neg: 0,
+                });
             }
             if let Some(span) = row_spans.last_mut() {
-                span.1 = k + 1;
+                // Bins come in column order: 0, 1, .., then the negative ones.
+                let col = i as usize % fw;
+                if pi >= 0 {
+                    debug_assert_eq!(col, span.n_pos);
+                    span.n_pos += 1;
+                } else {
+                    debug_assert_eq!(col, fw - (-pi) as usize);
+                    span.n_neg += 1;
+                }
             }
         }
+        // Each row's negative bins must end at the last column (a run of signed bins).
+        debug_assert!(row_spans.iter().zip(&rows).all(|(s, &r)| {
+            s.n_neg == 0 || field_support[s.start + s.n_pos] as usize == r * fw + fw - s.n_neg
+        }));
         let field = FieldGrid {
             width: fw,
             height: fh,
             fft: Fft2::new(fw, fh),
-            support_col: field_support.iter().map(|&i| i % fw as u32).collect(),
             rows,
             row_spans,
             upsample,
@@ -314,7 +338,13 @@ mod tests {
         assert_eq!((o.field.width, o.field.height), (160, 160));
         let rows: Vec<usize> = (0..40).chain(121..160).collect();
         assert_eq!(o.field.rows, rows);
-        assert_eq!(o.field.row_spans.last().map(|s| s.1), Some(o.support.len()));
+        let last = o.field.row_spans.last().unwrap();
+        assert_eq!(last.start + last.n_pos + last.n_neg, o.support.len());
+        // Row 0 of the disc: signed columns -39..=39.
+        assert_eq!(
+            (o.field.row_spans[0].n_pos, o.field.row_spans[0].n_neg),
+            (40, 39)
+        );
         assert!(o.field.upsample.is_some());
         let pip = Camera::new(CameraConfig::air_4x()).unwrap();
         // 800 + 2 x 80 guard pixels = 960 = 2^6 3 5.

@@ -53,6 +53,8 @@ pub struct SceneRenderer {
     spectra: Vec<Vec<Complex32>>,
     /// Per distinct `|f|` in the pupil, `exp(i kz d)` of the current frame.
     key_cis: Vec<Complex32>,
+    /// The same per pupil bin (in `Optics::support` order), shared by all sources.
+    bin_cis: Vec<Complex32>,
     workers: [Worker; 2],
     /// Fourier interpolation buffers (field grid spectrum, frame spectrum, frame field).
     up_in: Vec<Complex32>,
@@ -70,6 +72,7 @@ pub struct SceneRenderer {
 /// whatever the number of threads, so the sums (and frames) never depend on it.
 struct Worker {
     spectrum: Vec<Complex32>,
+    block: Vec<Complex32>,
     field: Vec<Complex32>,
     scratch: PropagationScratch,
     acc: Vec<f32>,
@@ -105,6 +108,7 @@ impl SceneRenderer {
             scratch.fft.resize(len, Complex32::default());
             Worker {
                 spectrum: vec![Complex32::default(); nf],
+                block: vec![Complex32::default(); o.field.fft.block_len()],
                 field: vec![Complex32::default(); nf],
                 scratch,
                 acc: vec![0.0; acc_n],
@@ -118,6 +122,7 @@ impl SceneRenderer {
             pose,
             spectra: Vec::new(),
             key_cis: vec![Complex32::default(); o.key_kz.len()],
+            bin_cis: vec![Complex32::default(); o.support.len()],
             workers: [worker(), worker()],
             up_in: vec![Complex32::default(); if up > 0 { nf } else { 0 }],
             up_spec: vec![Complex32::default(); up],
@@ -269,7 +274,10 @@ impl SceneRenderer {
             let (s, co) = (kz * defocus_um).sin_cos();
             *c = Complex32::new(co as f32, s as f32);
         }
-        let (spectra, key_cis) = (&self.spectra, &self.key_cis);
+        for (c, &key) in self.bin_cis.iter_mut().zip(&o.support_key) {
+            *c = self.key_cis[key as usize];
+        }
+        let (spectra, cis) = (&self.spectra, &self.bin_cis);
         let f = &o.field;
         let fr = &o.frame;
         // The frame's window in the simulated field.
@@ -288,14 +296,17 @@ impl SceneRenderer {
             for (s, spec) in spectra.iter().enumerate().filter(|(s, _)| s % 2 == g) {
                 let weight = o.sources[s].weight;
                 let fill = |i: usize, row: &mut [Complex32]| {
-                    row.fill(Complex32::default());
-                    let (a, b) = f.row_spans[i];
-                    for ((&col, &key), &v) in f.support_col[a..b]
-                        .iter()
-                        .zip(&o.support_key[a..b])
-                        .zip(&spec[a..b])
-                    {
-                        row[col as usize] = v * key_cis[key as usize];
+                    let span = f.row_spans[i];
+                    let (a, m) = (span.start, span.start + span.n_pos);
+                    let b = m + span.n_neg;
+                    let (pos, rest) = row.split_at_mut(span.n_pos);
+                    let (gap, neg) = rest.split_at_mut(rest.len() - span.n_neg);
+                    for ((r, &v), &c) in pos.iter_mut().zip(&spec[a..m]).zip(&cis[a..m]) {
+                        *r = v * c;
+                    }
+                    gap.fill(Complex32::default());
+                    for ((r, &v), &c) in neg.iter_mut().zip(&spec[m..b]).zip(&cis[m..b]) {
+                        *r = v * c;
                     }
                 };
                 f.fft.inverse_rows_accumulate(
@@ -305,7 +316,7 @@ impl SceneRenderer {
                     weight,
                     &mut w.acc,
                     window,
-                    &mut w.field,
+                    &mut w.block,
                     &mut w.scratch.fft,
                 );
             }
