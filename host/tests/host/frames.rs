@@ -14,12 +14,46 @@ use zfocus::frames::{
     WriteError,
 };
 
-/// A fresh, empty folder for one test.
-fn scratch(name: &str) -> PathBuf {
+/// A fresh, empty folder for one test, removed with everything in it when the test
+/// ends (also when it fails: the guard is dropped while the panic unwinds).
+fn scratch(name: &str) -> Scratch {
     let dir = std::env::temp_dir().join(format!("zfocus-frames-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).expect("scratch folder");
-    dir
+    Scratch(dir)
+}
+
+/// See [`scratch`].
+struct Scratch(PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+#[test]
+fn scratch_folders_are_removed_when_the_test_ends() {
+    // Issue 3: tests left /tmp/zfocus-frames-* folders behind.
+    let dir = scratch("cleanup");
+    std::fs::write(dir.join("f.txt"), b"x").unwrap();
+    let path = dir.to_path_buf();
+    assert!(path.join("f.txt").is_file());
+    drop(dir);
+    assert!(!path.exists(), "{} is left behind", path.display());
 }
 
 fn frame(index: usize, w: u32, h: u32, pixels: Pixels, bit_depth: u8) -> Frame {
@@ -604,19 +638,24 @@ mod sim {
 
         let frames = TiffStack::open(&out).unwrap().read_all().unwrap();
         assert_eq!(frames.len(), 5);
+        // Issue 3: the stack is a piezo sweep of the simulated rig about its focal plane
+        // (the piezo's mid-travel, 50 um): stage_z_um is the rig's true piezo position at
+        // each exposure, within the piezo's 5 nm of the commanded 50 + z, and the
+        // defocus is that position minus 50 um.
         let csv = std::fs::read_to_string(dir.join("sub/stack.csv")).unwrap();
-        let rows: Vec<&str> = csv.lines().collect();
-        assert_eq!(
-            rows,
-            [
-                "frame,time_s,stage_z_um,defocus_um",
-                "0,0,-1,-1",
-                "1,0.1,-0.5,-0.5",
-                "2,0.2,0,0",
-                "3,0.3,0.5,0.5",
-                "4,0.4,1,1",
-            ]
-        );
+        let mut lines = csv.lines();
+        assert_eq!(lines.next(), Some("frame,time_s,stage_z_um,defocus_um"));
+        let rows: Vec<Vec<f64>> = lines
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect();
+        assert_eq!(rows.len(), 5);
+        for (i, r) in rows.iter().enumerate() {
+            let z = -1.0 + 0.5 * i as f64;
+            assert_eq!(r[0], i as f64, "{r:?}");
+            assert!((r[1] - 0.1 * i as f64).abs() < 1e-9, "{r:?}");
+            assert!((r[2] - (50.0 + z)).abs() <= 0.005, "frame {i}: {r:?}");
+            assert!((r[3] - (r[2] - 50.0)).abs() < 1e-9, "frame {i}: {r:?}");
+        }
         // Without the CSV the file has no times (a z-stack): 1 s apart is assumed.
         assert_eq!(frames[4].timestamp_s, 4.0);
         // With it, each frame gets its time and ground truth back.
@@ -629,7 +668,10 @@ mod sim {
         assert_eq!(frames[3].timestamp_s, 0.3);
         assert!(frames[3].notes.is_empty());
         let truth = frames[3].truth.unwrap();
-        assert_eq!((truth.defocus_um, truth.stage_z_um), (0.5, Some(0.5)));
+        assert_eq!(
+            (truth.defocus_um, truth.stage_z_um),
+            (rows[3][3], Some(rows[3][2]))
+        );
         // Same seed, same bytes.
         let again = dir.join("again.tif");
         let o = zfocus(&[
@@ -708,6 +750,129 @@ mod sim {
             let t = f.truth.expect("labelled");
             assert_eq!(t.defocus_um, r[3].parse::<f64>().unwrap());
             assert_eq!(t.pose.unwrap().pitch_deg, r[4].parse::<f64>().unwrap());
+        }
+    }
+
+    #[test]
+    fn sim_video_holds_the_rigs_piezo_and_moves_the_object() {
+        // Issue 3: the video's stage is the simulated rig's piezo, held at the focal
+        // plane (50 um) + --stage-z-um; stage_z_um is its true position.
+        let dir = scratch("cli-video");
+        let out = dir.join("video.tif");
+        let o = zfocus(&[
+            "sim",
+            "video",
+            "--scene",
+            "platform-a",
+            "--trajectory",
+            "sine",
+            "--amplitude-um",
+            "1",
+            "--period-s",
+            "0.2",
+            "--stage-z-um",
+            "0.3",
+            "--fps",
+            "20",
+            "--duration-s",
+            "0.2",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let csv = std::fs::read_to_string(dir.join("video.csv")).unwrap();
+        let mut lines = csv.lines();
+        assert_eq!(
+            lines.next(),
+            Some("frame,time_s,object_z_um,stage_z_um,defocus_um")
+        );
+        let rows: Vec<Vec<f64>> = lines
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect();
+        assert_eq!(rows.len(), 4);
+        for (i, r) in rows.iter().enumerate() {
+            let t = 0.05 * i as f64;
+            let object = (2.0 * std::f64::consts::PI * t / 0.2).sin();
+            assert!((r[1] - t).abs() < 1e-9, "{r:?}");
+            assert!((r[2] - object).abs() < 1e-4, "frame {i}: {r:?}");
+            assert!((r[3] - 50.3).abs() <= 0.005, "frame {i}: {r:?}");
+            assert!(
+                (r[4] - (r[2] + r[3] - 50.0)).abs() < 1e-4,
+                "frame {i}: {r:?}"
+            );
+        }
+        assert_eq!(TiffStack::open(&out).unwrap().read_all().unwrap().len(), 4);
+    }
+
+    #[test]
+    fn sim_dataset_varies_the_pipettes_angle_and_position() {
+        // Issue 3: a pipette data set must not be one image with noise; each image draws
+        // an in-plane angle and a shift, and labels.csv records them.
+        let dir = scratch("cli-dataset-pipette");
+        let out = dir.join("data");
+        let o = zfocus(&[
+            "sim",
+            "dataset",
+            "--scene",
+            "pipette",
+            "--from-um",
+            "-30",
+            "--to-um",
+            "30",
+            "--spacing-um",
+            "60",
+            "--per-class",
+            "2",
+            "--seed",
+            "7",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let csv = std::fs::read_to_string(out.join("labels.csv")).unwrap();
+        let mut lines = csv.lines();
+        assert_eq!(
+            lines.next(),
+            Some("file,class,class_center_um,defocus_um,yaw_deg,tip_x_um,tip_y_um")
+        );
+        let rows: Vec<Vec<f64>> = lines
+            .map(|l| l.split(',').skip(3).map(|v| v.parse().unwrap()).collect())
+            .collect();
+        assert_eq!(rows.len(), 4);
+        // The default pipette: yaw 0, tip at (-300, 0) um; +-4 degrees, +-20 px of 1.625 um.
+        for r in &rows {
+            assert!(r[1].abs() <= 4.0, "{r:?}");
+            assert!((r[2] + 300.0).abs() <= 32.5 && r[3].abs() <= 32.5, "{r:?}");
+        }
+        for (i, a) in rows.iter().enumerate() {
+            for b in &rows[i + 1..] {
+                assert_ne!(a[1..], b[1..], "two images share a pose");
+            }
+        }
+        // The images show it: the pipette's tip moves with the label. The darkest column
+        // of the mean over rows is the tip's dark core's, near the labelled tip.
+        for (n, r) in rows.iter().enumerate() {
+            let file = out.join(format!("c{:02}_{:04}.png", n / 2, n % 2));
+            let img = image::open(&file).expect("a PNG").to_luma8();
+            let (w, h) = img.dimensions();
+            let row_y = (f64::from(h) / 2.0 + r[3] / 1.625).round() as u32;
+            let tip_col = f64::from(w) / 2.0 + r[2] / 1.625;
+            // Along the pipette's row, the frame left of the tip is background and the
+            // body starts at the tip: the first column well below the background.
+            let line: Vec<f64> = (0..w)
+                .map(|x| {
+                    (row_y - 2..=row_y + 2)
+                        .map(|y| f64::from(img.get_pixel(x, y).0[0]))
+                        .sum::<f64>()
+                        / 5.0
+                })
+                .collect();
+            let background = line[..100].iter().sum::<f64>() / 100.0;
+            let first = line.iter().position(|&v| v < background - 20.0).unwrap() as f64;
+            assert!(
+                (first - tip_col).abs() < 15.0,
+                "image {n}: {first} vs {tip_col}"
+            );
         }
     }
 

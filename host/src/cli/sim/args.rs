@@ -95,10 +95,13 @@ pub struct PoseArgs {
 }
 
 const STACK_ABOUT: &str = "\
-Through-focus z-stack, the paper's piezo calibration sweep: the stage carrying the object
-(the piezo for platforms and robots, the manipulator for the pipette) steps from
---z-from-um to --z-to-um in --step-um steps, both ends included, with the focal plane at
-z = 0, so each frame's defocus equals its stage z. Frame i is exposed at i / --fps s.
+Through-focus z-stack, the paper's piezo calibration sweep on the simulated rig: the
+controller moves the axis carrying the object (the piezo for platforms and robots, the
+manipulator for the pipette) from --z-from-um to --z-to-um in --step-um steps, both ends
+included, relative to the focal plane, which sits at the middle of the axis's travel
+(piezo 50 um, manipulator 12500 um). Frame i is exposed at i / --fps s (the move to it is
+commanded after frame i - 1) and rendered at the axis's true position then: stage_z_um is
+that position, defocus_um that position minus the focal plane's.
 
 Writes --out (a multi-page TIFF, .tif or .tiff, with ImageJ metadata: opens in ImageJ /
 Fiji as a z-stack with the spacing set) and a CSV beside it with the same name and .csv:
@@ -144,8 +147,10 @@ pub struct StackArgs {
 
 const VIDEO_ABOUT: &str = "\
 A video of the object moving along z on a still stage (paper 1's tracking experiments):
-the object's z follows --trajectory about --center-um, the stage sits at --stage-z-um, the
-focal plane at 0, so defocus = object z + stage z. Frame i is exposed at i / --fps s;
+the object's z follows --trajectory about --center-um; the simulated rig holds the axis
+carrying it at --stage-z-um from the focal plane (the middle of the axis's travel: piezo
+50 um, manipulator 12500 um), so defocus = object z + stage offset. stage_z_um in the CSV
+is the axis's true position at each exposure. Frame i is exposed at i / --fps s;
 --duration-s times --fps frames are written.
 
 Trajectories: static (at --center-um), sine and triangle (--amplitude-um, --period-s),
@@ -221,7 +226,8 @@ pub struct VideoArgs {
     )]
     pub rms_step_um: f64,
 
-    /// Where the stage (and so the object's zero) sits relative to the focal plane, um.
+    /// Where the stage (and so the object's zero) sits relative to the focal plane, um
+    /// (the simulated rig's axis is held at its focal plane plus this).
     #[arg(
         long,
         value_name = "UM",

@@ -8,13 +8,15 @@ use std::time::Instant;
 use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressStyle};
 use zfocus::frames::sim_camera::{
-    camera_pose, to_frame, FixedStage, Mount, SimCamera, SimCameraConfig, StageFn,
+    camera_pose, to_frame, Mount, RigStage, SimCamera, SimCameraConfig,
 };
 use zfocus::frames::write::{write_png, ImageJMeta, StackAxis};
 use zfocus::frames::{
     ContactSheet, CsvWriter, Frame, FrameSource, GroundTruth, Pose, SheetTile, TiffStackWriter,
 };
+use zfocus::{Axis, SerialStage, Stage as _};
 use zfocus_hil_sim::camera::{frame_seed, Camera, RandomWalk, Scene, SceneRenderer, Trajectory};
+use zfocus_hil_sim::{SimConfig as RigConfig, SimRig};
 
 use super::config::{CameraSetup, Motion, SimCommand, SimConfig};
 
@@ -59,7 +61,11 @@ pub fn run(config: &SimConfig) -> anyhow::Result<SimReport> {
 
 /// The scene's renderer with its own camera preset at `bit_depth`.
 fn renderer(setup: &CameraSetup) -> anyhow::Result<SceneRenderer> {
-    let scene = Scene::by_name(setup.scene)?;
+    renderer_for_scene(Scene::by_name(setup.scene)?, setup)
+}
+
+/// [`renderer`] for a scene with its own parameters.
+fn renderer_for_scene(scene: Scene, setup: &CameraSetup) -> anyhow::Result<SceneRenderer> {
     let mut camera = scene.camera_config();
     camera.bit_depth = setup.bit_depth;
     let camera = Camera::new(camera)
@@ -134,6 +140,7 @@ fn record<T: zfocus::frames::sim_camera::StageTruth>(
     csv: &Path,
     header: &[&str],
     row: impl Fn(&Frame, &GroundTruth) -> Vec<String>,
+    mut before_frame: impl FnMut(usize) -> anyhow::Result<()>,
 ) -> anyhow::Result<SimReport> {
     create_parent(out)?;
     let pixel_um = camera.renderer().camera().sample_um();
@@ -150,7 +157,11 @@ fn record<T: zfocus::frames::sim_camera::StageTruth>(
     let mut range = Range::new();
     let mut shape = (0, 0, 8);
     let mut n = 0;
-    while let Some(frame) = camera.next_frame()? {
+    while camera.remaining() != Some(0) {
+        before_frame(n)?;
+        let Some(frame) = camera.next_frame()? else {
+            break;
+        };
         let truth = frame
             .truth
             .context("the simulated camera gave a frame without ground truth")?;
@@ -193,23 +204,20 @@ fn stack(command: &SimCommand) -> anyhow::Result<SimReport> {
     };
     let renderer = renderer(camera)?;
     let mount = Mount::for_scene(renderer.scene());
-    let positions = z_um.clone();
-    let fps = *fps;
-    // The stage is at the i-th position for frame i (exposed at i / fps); the object
-    // rides it, so whichever axis carries it gets the sweep.
-    let sweep = StageFn(move |t_s: f64| {
-        let i = ((t_s * fps).round().max(0.0) as usize).min(positions.len() - 1);
-        (positions[i], positions[i])
-    });
+    let mut rig = BoundRig::start(mount)?;
+    let focal = rig.focal_plane_um;
+    // Settle at the first position before the first exposure (camera time 0).
+    rig.move_and_settle(focal + z_um[0])?;
+    let (sim, stage, axis) = (&rig.rig, &mut rig.stage, rig.axis);
     let cam = SimCamera::new(
         renderer,
-        sweep,
+        RigStage::new(sim),
         SimCameraConfig {
             object: Trajectory::Static { z_um: 0.0 },
-            focal_plane_z_um: 0.0,
+            focal_plane_z_um: focal,
             mount,
             pose: *pose,
-            fps,
+            fps: *fps,
             frames: Some(z_um.len()),
             seed: camera.seed,
         },
@@ -217,7 +225,7 @@ fn stack(command: &SimCommand) -> anyhow::Result<SimReport> {
     let has_pose = pose.is_some();
     let mut header = vec!["frame", "time_s", "stage_z_um", "defocus_um"];
     header.extend_from_slice(pose_header(has_pose));
-    record(
+    let report = record(
         "stack",
         camera.scene,
         cam,
@@ -238,7 +246,81 @@ fn stack(command: &SimCommand) -> anyhow::Result<SimReport> {
             r.extend(pose_fields(t.pose));
             r
         },
-    )
+        // Frame i's move is commanded after frame i - 1's exposure; the rig runs to
+        // frame i's exposure time (1 / fps later) before it is rendered.
+        |i| {
+            if i > 0 {
+                stage
+                    .move_to(axis, focal + z_um[i])
+                    .with_context(|| format!("cannot move the simulated {axis:?} for frame {i}"))?;
+            }
+            Ok(())
+        },
+    )?;
+    rig.shutdown();
+    Ok(report)
+}
+
+/// A simulated rig (stepped clock: deterministic, faster than real time) and its stage,
+/// for `stack` and `video`: the object rides the axis that carries it, and the frames
+/// render the axis's true position at each exposure.
+struct BoundRig {
+    rig: SimRig,
+    stage: SerialStage,
+    axis: Axis,
+    /// The focal plane, in the axis's coordinates: the middle of its soft limits (the
+    /// piezo's mid-travel, the manipulator's park position), so sweeps have room on both
+    /// sides.
+    focal_plane_um: f64,
+}
+
+impl BoundRig {
+    fn start(mount: Mount) -> anyhow::Result<BoundRig> {
+        let rig = SimRig::spawn(RigConfig::stepped()).context("cannot start the simulated rig")?;
+        let mut stage =
+            SerialStage::open(rig.port_path()).context("cannot open the simulated rig's port")?;
+        let axis = match mount {
+            Mount::Piezo => Axis::Piezo,
+            Mount::Manipulator => Axis::Manipulator,
+        };
+        let info = stage
+            .info()
+            .context("cannot read the simulated rig's axes")?;
+        let d = info
+            .axis(axis)
+            .with_context(|| format!("the simulated rig has no {axis:?} axis"))?;
+        let focal_plane_um = 0.5 * (d.min_um + d.max_um);
+        Ok(BoundRig {
+            rig,
+            stage,
+            axis,
+            focal_plane_um,
+        })
+    }
+
+    /// Moves to `position_um` and runs the rig until the axis has settled.
+    fn move_and_settle(&mut self, position_um: f64) -> anyhow::Result<()> {
+        let axis = self.axis;
+        self.stage
+            .move_to(axis, position_um)
+            .with_context(|| format!("cannot move the simulated {axis:?} to {position_um} um"))?;
+        for _ in 0..200 {
+            self.rig.advance(zfocus_firmware::Duration::from_millis(10));
+            let status = self
+                .stage
+                .status()
+                .context("cannot read the simulated rig")?;
+            if status.axis(axis).is_some_and(|a| !a.moving) {
+                return Ok(());
+            }
+        }
+        anyhow::bail!("the simulated {axis:?} did not settle at {position_um} um within 2 s")
+    }
+
+    fn shutdown(self) {
+        drop(self.stage);
+        self.rig.shutdown();
+    }
 }
 
 fn video(command: &SimCommand) -> anyhow::Result<SimReport> {
@@ -274,15 +356,15 @@ fn video(command: &SimCommand) -> anyhow::Result<SimReport> {
             camera.seed,
         )?),
     };
+    let mut rig = BoundRig::start(mount)?;
+    let focal = rig.focal_plane_um;
+    rig.move_and_settle(focal + stage_z_um)?;
     let cam = SimCamera::new(
         renderer,
-        FixedStage {
-            piezo_um: *stage_z_um,
-            manipulator_um: *stage_z_um,
-        },
+        RigStage::new(&rig.rig),
         SimCameraConfig {
             object,
-            focal_plane_z_um: 0.0,
+            focal_plane_z_um: focal,
             mount,
             pose: *pose,
             fps: *fps,
@@ -292,7 +374,7 @@ fn video(command: &SimCommand) -> anyhow::Result<SimReport> {
     );
     let mut header = vec!["frame", "time_s", "object_z_um", "stage_z_um", "defocus_um"];
     header.extend_from_slice(pose_header(pose.is_some()));
-    record(
+    let report = record(
         "video",
         camera.scene,
         cam,
@@ -304,19 +386,22 @@ fn video(command: &SimCommand) -> anyhow::Result<SimReport> {
         csv,
         &header,
         |f, t| {
-            let stage = t.stage_z_um.unwrap_or(0.0);
-            // defocus = object z + stage z - focal plane (0).
+            let stage = t.stage_z_um.unwrap_or(focal);
+            // defocus = object z + stage z - focal plane.
             let mut r = vec![
                 f.index.to_string(),
                 num(f.timestamp_s),
-                num(t.defocus_um - stage),
+                num(t.defocus_um - (stage - focal)),
                 num(stage),
                 num(t.defocus_um),
             ];
             r.extend(pose_fields(t.pose));
             r
         },
-    )
+        |_| Ok(()),
+    )?;
+    rig.shutdown();
+    Ok(report)
 }
 
 /// A uniform number in [0, 1) from `seed`, stream `salt`, draw `n`: 53 bits of a
@@ -324,6 +409,34 @@ fn video(command: &SimCommand) -> anyhow::Result<SimReport> {
 fn uniform(seed: u64, salt: u64, n: u64) -> f64 {
     let h = frame_seed(seed ^ salt.wrapping_mul(0xD1B5_4A32_D192_ED03), n);
     (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Pipette data sets: the in-plane angles the pipette takes, relative to the scene's
+/// (each one multi-slice precomputation, so a few), and the largest shift of the
+/// pipette in the frame in each direction, pixels (free: the frame's window moves
+/// within the camera's guard band). With the shift drawn per image, no two images show
+/// the pipette at the same place and angle, so a classifier cannot learn one image.
+const PIPETTE_YAWS_DEG: [f64; 5] = [-4.0, -2.0, 0.0, 2.0, 4.0];
+const PIPETTE_MAX_SHIFT_PX: i64 = 20;
+
+/// The pose of one pipette image: angle index into [`PIPETTE_YAWS_DEG`] and shift.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PipetteDraw {
+    yaw: usize,
+    shift_px: [i64; 2],
+}
+
+impl PipetteDraw {
+    fn new(seed: u64, n: u64) -> PipetteDraw {
+        let k = PIPETTE_YAWS_DEG.len();
+        let span = 2 * PIPETTE_MAX_SHIFT_PX + 1;
+        let pick = |salt: u64, m: usize| ((uniform(seed, salt, n) * m as f64) as usize).min(m - 1);
+        let shift = |salt: u64| pick(salt, span as usize) as i64 - PIPETTE_MAX_SHIFT_PX;
+        PipetteDraw {
+            yaw: pick(5, k),
+            shift_px: [shift(6), shift(7)],
+        }
+    }
 }
 
 fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
@@ -338,19 +451,35 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
     else {
         unreachable!("dataset() is called for data sets only")
     };
-    let mut renderer = renderer(camera)?;
-    let takes_pose = renderer.scene().takes_pose();
+    let scene = Scene::by_name(camera.scene)?;
+    let pipette = match &scene {
+        Scene::Pipette(p) => Some(p.clone()),
+        _ => None,
+    };
+    let takes_pose = scene.takes_pose();
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create the folder {}", out.display()))?;
     let digits = per_class.saturating_sub(1).to_string().len().max(4);
     let mut header = vec!["file", "class", "class_center_um", "defocus_um"];
     header.extend_from_slice(pose_header(takes_pose));
+    if pipette.is_some() {
+        header.extend_from_slice(&["yaw_deg", "tip_x_um", "tip_y_um"]);
+    }
     let labels = out.join("labels.csv");
     let mut table = CsvWriter::create(&labels, &header)?;
     let total = centers_um.len() * per_class;
-    let bar = progress(total, "dataset");
-    let mut range = Range::new();
-    let mut shape = (0, 0, 8);
+
+    // Every image's draw first; pipette images are then rendered angle by angle (one
+    // precomputation each) and the labels written in image order.
+    struct Item {
+        class: usize,
+        j: usize,
+        center: f64,
+        defocus_um: f64,
+        pose: Option<Pose>,
+        pipette: Option<PipetteDraw>,
+    }
+    let mut items = Vec::with_capacity(total);
     for (class, &center) in centers_um.iter().enumerate() {
         for j in 0..*per_class {
             let n = (class * per_class + j) as u64;
@@ -361,25 +490,81 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
                 roll_deg: (2.0 * uniform(camera.seed, 3, n) - 1.0) * max_tilt_deg,
                 yaw_deg: 360.0 * uniform(camera.seed, 4, n),
             });
-            let rendered = renderer
-                .render(
-                    defocus_um,
-                    pose.map(camera_pose),
-                    frame_seed(camera.seed, n),
-                )
-                .with_context(|| format!("cannot render image {n} (class {class})"))?;
-            let frame = to_frame(rendered, n as usize, 0.0, None);
-            let file = format!("c{class:02}_{j:0digits$}.png");
-            write_png(out.join(&file), &frame)?;
-            let mut row = vec![file, class.to_string(), num(center), num(defocus_um)];
-            row.extend(pose_fields(pose));
-            table.write_row(&row)?;
-            range.add(defocus_um);
-            shape = (frame.width_px, frame.height_px, frame.bit_depth);
-            bar.inc(1);
+            let pipette = pipette.as_ref().map(|_| PipetteDraw::new(camera.seed, n));
+            items.push(Item {
+                class,
+                j,
+                center,
+                defocus_um,
+                pose,
+                pipette,
+            });
         }
     }
+    let mut order: Vec<usize> = (0..total).collect();
+    order.sort_by_key(|&n| items[n].pipette.map(|p| p.yaw));
+
+    let bar = progress(total, "dataset");
+    let mut range = Range::new();
+    let mut shape = (0, 0, 8);
+    let mut rows: Vec<Vec<String>> = vec![Vec::new(); total];
+    let mut current: Option<(Option<usize>, SceneRenderer)> = None;
+    let mut pixel_um = 0.0;
+    for n in order {
+        let item = &items[n];
+        let yaw = item.pipette.map(|p| p.yaw);
+        if current.as_ref().map(|c| c.0) != Some(yaw) {
+            let scene = match (&pipette, yaw) {
+                (Some(p), Some(k)) => Scene::Pipette(zfocus_hil_sim::camera::PipetteParams {
+                    yaw_deg: p.yaw_deg + PIPETTE_YAWS_DEG[k],
+                    ..p.clone()
+                }),
+                _ => scene.clone(),
+            };
+            current = Some((yaw, renderer_for_scene(scene, camera)?));
+        }
+        let Some((_, renderer)) = current.as_mut() else {
+            unreachable!("a renderer was just made")
+        };
+        pixel_um = renderer.camera().sample_um();
+        let mut pipette_fields = Vec::new();
+        if let (Some(p), Some(d)) = (&pipette, item.pipette) {
+            renderer
+                .set_shift_px(d.shift_px)
+                .with_context(|| format!("cannot shift the pipette of image {n}"))?;
+            pipette_fields = vec![
+                num(p.yaw_deg + PIPETTE_YAWS_DEG[d.yaw]),
+                num(p.tip_um[0] + d.shift_px[0] as f64 * pixel_um),
+                num(p.tip_um[1] + d.shift_px[1] as f64 * pixel_um),
+            ];
+        }
+        let rendered = renderer
+            .render(
+                item.defocus_um,
+                item.pose.map(camera_pose),
+                frame_seed(camera.seed, n as u64),
+            )
+            .with_context(|| format!("cannot render image {n} (class {})", item.class))?;
+        let frame = to_frame(rendered, n, 0.0, None);
+        let file = format!("c{:02}_{:0digits$}.png", item.class, item.j);
+        write_png(out.join(&file), &frame)?;
+        let mut row = vec![
+            file,
+            item.class.to_string(),
+            num(item.center),
+            num(item.defocus_um),
+        ];
+        row.extend(pose_fields(item.pose));
+        row.extend(pipette_fields);
+        rows[n] = row;
+        range.add(item.defocus_um);
+        shape = (frame.width_px, frame.height_px, frame.bit_depth);
+        bar.inc(1);
+    }
     bar.finish_and_clear();
+    for row in &rows {
+        table.write_row(row)?;
+    }
     table.finish()?;
     Ok(SimReport {
         command: "dataset",
@@ -388,7 +573,7 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
         width_px: shape.0,
         height_px: shape.1,
         bit_depth: shape.2,
-        pixel_um: renderer.camera().sample_um(),
+        pixel_um,
         files: vec![out.clone(), labels],
         defocus_range_um: (range.0, range.1),
         elapsed_s: 0.0,
@@ -597,6 +782,25 @@ mod tests {
         assert_eq!(uniform(7, 1, 3), a[3]);
         assert_ne!(uniform(8, 1, 3), a[3]);
         assert_ne!(uniform(7, 2, 3), a[3]);
+    }
+
+    #[test]
+    fn pipette_draws_cover_every_angle_and_stay_in_the_guard_band() {
+        let draws: Vec<PipetteDraw> = (0..2000).map(|n| PipetteDraw::new(7, n)).collect();
+        for k in 0..PIPETTE_YAWS_DEG.len() {
+            assert!(draws.iter().any(|d| d.yaw == k), "angle {k} never drawn");
+        }
+        let m = PIPETTE_MAX_SHIFT_PX;
+        for axis in 0..2 {
+            let s: Vec<i64> = draws.iter().map(|d| d.shift_px[axis]).collect();
+            assert!(s.iter().all(|v| (-m..=m).contains(v)));
+            assert!(s.contains(&-m) && s.contains(&m), "axis {axis}");
+        }
+        // The preset's guard band holds the largest shift.
+        let guard = zfocus_hil_sim::camera::CameraConfig::air_4x().guard_px as i64;
+        assert!(m <= guard / 2, "{m} vs {guard}");
+        assert_eq!(PipetteDraw::new(7, 11), draws[11]);
+        assert_ne!(PipetteDraw::new(8, 11), draws[11]);
     }
 
     #[test]
