@@ -132,46 +132,83 @@ impl Fft2 {
 }
 
 impl Fft2 {
-    /// Like [`Self::inverse_sparse_rows_transposed`], but instead of storing the field it
-    /// adds `weight * |field|^2` to `acc` (transposed: `acc[x * height + y]`), working
-    /// through the columns in blocks that stay in cache. `block` holds at least
-    /// `COLUMN_BLOCK * height` samples.
-    pub(crate) fn inverse_sparse_rows_accumulate(
+    /// Inverse 2-D transform of a spectrum whose only non-zero rows are `rows`
+    /// (ascending), adding `weight * |field|^2` over a window of the result to `acc`.
+    ///
+    /// `fill(i, row)` must write every sample of row `rows[i]` of the spectrum. Rows are
+    /// filled and transformed [`TILE_ROWS`] at a time while they are in cache, and each
+    /// tile is written transposed into `data` (`data[x * height + row]`, one cache line
+    /// per column), so the column transforms read `data` in order. Only the window's
+    /// columns are written and transformed, and only the listed rows: the other rows of
+    /// `data` must be (and stay) zero. The window is `window.2` columns from column
+    /// `window.0` and `window.3` rows from row `window.1`; `acc` holds it transposed,
+    /// `acc[(x - x0) * window.3 + (y - y0)]`. `block` holds at least [`Self::block_len`]
+    /// samples.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn inverse_rows_accumulate<F: FnMut(usize, &mut [Complex32])>(
         &self,
         data: &mut [Complex32],
-        rows: &[(usize, usize)],
+        rows: &[usize],
+        mut fill: F,
         weight: f32,
         acc: &mut [f32],
+        window: (usize, usize, usize, usize),
         block: &mut [Complex32],
         scratch: &mut [Complex32],
     ) {
         let (w, h) = (self.width, self.height);
-        for &(lo, hi) in rows {
-            if hi > lo {
-                self.row_inverse
-                    .process_with_scratch(&mut data[lo * w..hi * w], scratch);
+        let (x0, y0, wc, hr) = window;
+        debug_assert!(x0 + wc <= w && y0 + hr <= h && acc.len() >= wc * hr);
+        let (tile, cols) = block.split_at_mut(TILE_ROWS * w);
+        for (t, chunk) in rows.chunks(TILE_ROWS).enumerate() {
+            for k in 0..chunk.len() {
+                let row = &mut tile[k * w..(k + 1) * w];
+                fill(t * TILE_ROWS + k, row);
+                self.row_inverse.process_with_scratch(row, scratch);
             }
-        }
-        for c0 in (0..w).step_by(COLUMN_BLOCK) {
-            let c1 = (c0 + COLUMN_BLOCK).min(w);
-            let cols = c1 - c0;
-            let block = &mut block[..cols * h];
-            for r in 0..h {
-                let row = &data[r * w + c0..r * w + c1];
-                for (c, v) in row.iter().enumerate() {
-                    block[c * h + r] = *v;
+            let n = chunk.len();
+            let r0 = chunk[0];
+            if chunk[n - 1] - r0 == n - 1 {
+                for x in x0..x0 + wc {
+                    let dst = &mut data[x * h + r0..x * h + r0 + n];
+                    for (k, d) in dst.iter_mut().enumerate() {
+                        *d = tile[k * w + x];
+                    }
+                }
+            } else {
+                for x in x0..x0 + wc {
+                    for (k, &r) in chunk.iter().enumerate() {
+                        data[x * h + r] = tile[k * w + x];
+                    }
                 }
             }
+        }
+        for c0 in (x0..x0 + wc).step_by(COLUMN_BLOCK) {
+            let c1 = (c0 + COLUMN_BLOCK).min(x0 + wc);
+            let block = &mut cols[..(c1 - c0) * h];
+            block.copy_from_slice(&data[c0 * h..c1 * h]);
             self.col_inverse.process_with_scratch(block, scratch);
-            for (a, e) in acc[c0 * h..c1 * h].iter_mut().zip(block.iter()) {
-                *a += weight * e.norm_sqr();
+            for (c, col) in block.chunks_exact(h).enumerate() {
+                let x = c0 - x0 + c;
+                for (a, e) in acc[x * hr..(x + 1) * hr].iter_mut().zip(&col[y0..y0 + hr]) {
+                    *a += weight * e.norm_sqr();
+                }
             }
         }
     }
+
+    /// Length of the `block` buffer [`Self::inverse_rows_accumulate`] needs.
+    pub(crate) fn block_len(&self) -> usize {
+        TILE_ROWS * self.width + COLUMN_BLOCK * self.height
+    }
 }
 
-/// Columns per block in [`Fft2::inverse_sparse_rows_accumulate`].
-pub(crate) const COLUMN_BLOCK: usize = 16;
+/// Rows per tile in [`Fft2::inverse_rows_accumulate`]: 8 complex samples, one cache line
+/// per column when the tile is written transposed.
+pub(crate) const TILE_ROWS: usize = 8;
+
+/// Columns per block in [`Fft2::inverse_rows_accumulate`].
+pub(crate) const COLUMN_BLOCK: usize = 8;
 
 /// Cache-blocked transpose of a `rows` x `cols` row-major matrix into `dst`
 /// (`cols` x `rows`): `dst[c * rows + r] = src[r * cols + c]`.
@@ -241,23 +278,38 @@ mod tests {
     }
 
     #[test]
-    fn accumulating_matches_the_squared_transposed_inverse() {
-        let (w, h) = (40, 12);
+    fn the_windowed_accumulation_matches_the_full_inverse() {
+        let (w, h) = (40, 30);
         let f = Fft2::new(w, h);
         let mut spec = frame(w, h);
-        for v in &mut spec[4 * w..8 * w] {
-            *v = Complex32::default();
+        let rows: Vec<usize> = (0..h).filter(|r| !(5..20).contains(r)).collect();
+        for r in 5..20 {
+            spec[r * w..(r + 1) * w].fill(Complex32::default());
         }
-        let runs = [(0, 4), (8, 12)];
-        let mut a = spec.clone();
-        let mut out = vec![Complex32::default(); w * h];
+        let mut full = spec.clone();
+        let mut tmp = vec![Complex32::default(); w * h];
         let mut scratch = vec![Complex32::default(); f.scratch_len()];
-        f.inverse_sparse_rows_transposed(&mut a, &runs, &mut out, &mut scratch);
-        let mut acc = vec![1.0f32; w * h];
-        let mut block = vec![Complex32::default(); COLUMN_BLOCK * h];
-        f.inverse_sparse_rows_accumulate(&mut spec, &runs, 0.5, &mut acc, &mut block, &mut scratch);
-        for (s, o) in acc.iter().zip(&out) {
-            assert!((s - 1.0 - 0.5 * o.norm_sqr()).abs() < 1e-3 * (1.0 + o.norm_sqr()));
+        f.inverse(&mut full, &mut tmp, &mut scratch);
+        let (x0, y0, wc, hr) = (7, 3, 21, 17); // two column blocks, the second partial
+        let mut acc = vec![1.0f32; wc * hr];
+        let mut data = vec![Complex32::default(); w * h];
+        let mut block = vec![Complex32::default(); f.block_len()];
+        f.inverse_rows_accumulate(
+            &mut data,
+            &rows,
+            |i, row| row.copy_from_slice(&spec[rows[i] * w..(rows[i] + 1) * w]),
+            0.5,
+            &mut acc,
+            (x0, y0, wc, hr),
+            &mut block,
+            &mut scratch,
+        );
+        for x in 0..wc {
+            for y in 0..hr {
+                let e = full[(y + y0) * w + x + x0].norm_sqr();
+                let a = acc[x * hr + y];
+                assert!((a - 1.0 - 0.5 * e).abs() < 1e-3 * (1.0 + e), "{x} {y}");
+            }
         }
     }
 
