@@ -8,8 +8,9 @@
 use std::time::{Duration, Instant};
 
 use zfocus_protocol::{
-    Answer, Axis, AxisKind, AxisSelect, Command, ErrorCode, Event, Fault, FirmwareVersion,
-    LinkStats, RigInfo, Status,
+    Answer, Axis, AxisKind, AxisSelect, Command, ErrorCode, Event, Fault, FilterTuning,
+    FirmwareVersion, FocusState, LinkStats, LockTuning, MeasurementKind, Rejection, RigInfo,
+    Status,
 };
 
 use crate::link::{answer_kind, Link, LinkError};
@@ -240,6 +241,83 @@ impl SerialStage {
             Ok(Answer::Ack) => Ok(()),
             Ok(other) => Err(self.unexpected(command_name(&body), &other)),
             Err(LinkError::Controller(code)) => Err(StageError::Refused { action, axis, code }),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// Sends one depth measurement for the controller's filter: `frame_time_us` on the
+    /// controller's clock, `value_um` the defocus (or its increment), `sigma_um` its standard
+    /// deviation. `Ok(Err(why))` when the filter rejected it (an outlier, out of order, ...).
+    pub fn send_measurement(
+        &mut self,
+        frame_time_us: u64,
+        kind: MeasurementKind,
+        value_um: f64,
+        sigma_um: f64,
+    ) -> Result<Result<(), Rejection>, StageError> {
+        let value_nm = units::um_to_nm("measured defocus", value_um)?;
+        let sigma_nm = sigma_um * 1000.0;
+        let body = Command::Measurement {
+            frame_time_us,
+            kind,
+            value_nm,
+            variance_nm2: (sigma_nm * sigma_nm) as f32,
+        };
+        match self.link.request(body) {
+            Ok(Answer::Ack) => Ok(Ok(())),
+            Ok(other) => Err(self.unexpected("Measurement", &other)),
+            Err(LinkError::Controller(ErrorCode::MeasurementRejected(why))) => Ok(Err(why)),
+            Err(LinkError::Controller(code)) => Err(StageError::Refused {
+                action: "measurement".to_owned(),
+                axis: None,
+                code,
+            }),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// Engages the focus lock at `target_um` of defocus, or releases it (the piezo holds).
+    pub fn focus_lock(&mut self, enable: bool, target_um: f64) -> Result<(), StageError> {
+        let target_defocus_nm = units::um_to_nm("lock target", target_um)?;
+        let action = if enable {
+            format!("focus lock at {target_um} um")
+        } else {
+            "focus lock release".to_owned()
+        };
+        self.command(
+            Command::FocusLock {
+                enable,
+                target_defocus_nm,
+            },
+            action,
+            Some(Axis::Piezo),
+        )
+    }
+
+    /// Retunes the controller's depth filter (it restarts at the next measurement).
+    pub fn set_filter_tuning(&mut self, t: FilterTuning) -> Result<(), StageError> {
+        self.command(
+            Command::SetFilterTuning(t),
+            "filter tuning".to_owned(),
+            None,
+        )
+    }
+
+    /// Retunes the focus lock.
+    pub fn set_lock_tuning(&mut self, t: LockTuning) -> Result<(), StageError> {
+        self.command(Command::SetLockTuning(t), "lock tuning".to_owned(), None)
+    }
+
+    /// The filter's estimate and the lock's phase.
+    pub fn focus_state(&mut self) -> Result<FocusState, StageError> {
+        match self.link.request(Command::GetFocusState) {
+            Ok(Answer::FocusState(f)) => Ok(f),
+            Ok(other) => Err(self.unexpected("GetFocusState", &other)),
+            Err(LinkError::Controller(code)) => Err(StageError::Refused {
+                action: "focus state".to_owned(),
+                axis: None,
+                code,
+            }),
             Err(e) => Err(e.into()),
         }
     }

@@ -47,6 +47,14 @@ pub enum Trajectory {
     },
     /// A seeded random walk; see [`RandomWalk::new`].
     RandomWalk(RandomWalk),
+    /// Another trajectory plus a steady drift: `base(t) + rate * t` (a slowly sinking
+    /// sample, thermal drift of the stage).
+    Drift {
+        /// The motion the drift adds to.
+        base: Box<Trajectory>,
+        /// Drift rate, um/s.
+        rate_um_per_s: f64,
+    },
 }
 
 impl Trajectory {
@@ -91,6 +99,13 @@ impl Trajectory {
                 positive("trajectory.period_s", period_s, "a finite time > 0 s")
             }
             Self::RandomWalk(_) => Ok(()), // validated when built
+            Self::Drift {
+                ref base,
+                rate_um_per_s,
+            } => {
+                finite("trajectory.rate_um_per_s", rate_um_per_s)?;
+                base.validate()
+            }
         }
     }
 
@@ -129,6 +144,17 @@ impl Trajectory {
                 center_um + amplitude_um * tri
             }
             Self::RandomWalk(w) => w.z_um(t_s),
+            Self::Drift {
+                base,
+                rate_um_per_s,
+            } => {
+                let drift = if t_s.is_finite() {
+                    rate_um_per_s * t_s
+                } else {
+                    0.0
+                };
+                base.z_um(t_s) + drift
+            }
         }
     }
 }
@@ -260,6 +286,12 @@ mod tests {
 
     #[test]
     fn a_random_walk_is_seeded_bounded_and_continuous() {
+        let d = Trajectory::Drift {
+            base: Box::new(Trajectory::sine(1.0, 0.5, 5.0).unwrap()),
+            rate_um_per_s: 1.0,
+        };
+        assert!((d.z_um(1.25) - (1.5 + 1.25)).abs() < 1e-12);
+        assert_eq!(d.z_um(f64::NAN), 1.0);
         let a = RandomWalk::new(49.0, 0.2, 0.01, (46.0, 52.0), 10.0, 3).unwrap();
         let b = RandomWalk::new(49.0, 0.2, 0.01, (46.0, 52.0), 10.0, 3).unwrap();
         let c = RandomWalk::new(49.0, 0.2, 0.01, (46.0, 52.0), 10.0, 4).unwrap();

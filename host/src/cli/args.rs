@@ -66,6 +66,14 @@ pub enum TopCommand {
     /// Estimate depth in every frame of a stack or video with a calibrated model.
     #[command(long_about = super::calibrate::ANALYZE_ABOUT)]
     Analyze(super::calibrate::AnalyzeArgs),
+    /// Run the controller's depth filter over recorded per-frame measurements (CSV).
+    #[cfg(feature = "sim")]
+    #[command(long_about = super::track::FUSE_ABOUT)]
+    Fuse(super::track::FuseArgs),
+    /// Track a moving object's depth on the simulated rig, optionally with the focus lock.
+    #[cfg(feature = "sim")]
+    #[command(long_about = super::track::TRACK_ABOUT)]
+    Track(super::track::TrackArgs),
     /// Render frames with the simulated camera: stacks, videos, data sets, frames, contact sheets (um, s).
     #[cfg(feature = "sim")]
     #[command(long_about = super::sim::args::SIM_ABOUT)]

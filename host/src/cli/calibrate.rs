@@ -386,9 +386,9 @@ pub fn main_calibrate(args: CalibrateArgs, usage: u8) -> ExitCode {
 }
 
 /// Frames and their depths.
-struct Sweep {
-    frames: Vec<Frame>,
-    z_um: Vec<f64>,
+pub(super) struct Sweep {
+    pub(super) frames: Vec<Frame>,
+    pub(super) z_um: Vec<f64>,
     what: String,
 }
 
@@ -423,8 +423,10 @@ fn load_stack(path: &Path, z: &Path, column: Option<&str>) -> anyhow::Result<Swe
     })
 }
 
+/// Sweeps the simulated rig's piezo (the manipulator for the pipette) over `positions`
+/// (defocus, um) and renders a frame at each.
 #[cfg(feature = "sim")]
-fn sim_sweep(
+pub(super) fn sim_sweep(
     scene: &str,
     positions: &[f64],
     seed: u64,

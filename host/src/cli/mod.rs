@@ -17,6 +17,8 @@ pub mod output;
 pub mod run;
 #[cfg(feature = "sim")]
 pub mod sim;
+#[cfg(feature = "sim")]
+pub mod track;
 
 use args::{Cli, TopCommand};
 
@@ -36,6 +38,10 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
         TopCommand::Measure(args) => measure::main(args, USAGE),
         TopCommand::Calibrate(args) => calibrate::main_calibrate(args, USAGE),
         TopCommand::Analyze(args) => calibrate::main_analyze(args, USAGE),
+        #[cfg(feature = "sim")]
+        TopCommand::Fuse(args) => track::main_fuse(args, USAGE),
+        #[cfg(feature = "sim")]
+        TopCommand::Track(args) => track::main_track(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Sim(args) => sim::main(args, USAGE),
     }

@@ -1,0 +1,756 @@
+//! `zfocus fuse`: the controller's Kalman filter over a recorded CSV of
+//! per-frame measurements (offline tuning).
+//!
+//! `zfocus track`: the whole loop on the simulated rig, one frame at a time:
+//! camera frame -> focus measures -> GPR depth -> `Measurement` to the
+//! controller, whose filter fuses it; with `--lock` the controller's focus
+//! lock drives the piezo to hold the object in focus.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{bail, Context as _};
+use clap::Args;
+use serde::Serialize;
+use serde_json::json;
+
+use zfocus::fusion::{fuse, read_measurements, FuseSummary, Fused};
+use zfocus::report::{Band, Chart, Mark, Series};
+
+use super::output::print_error;
+
+/// `long_about` of `zfocus fuse`.
+pub const FUSE_ABOUT: &str = "\
+Run the controller's depth filter (the firmware's own Kalman filter, paper 1 eqs.
+10-11: state [defocus, rate], white-acceleration process noise, Mahalanobis gate)
+over a recorded CSV of per-frame measurements, to tune it offline.
+
+Input columns (a header, one row per frame, in time order; others are ignored):
+  time_s     exposure time of the frame, s
+  depth_um   the measured defocus, um (e.g. `zfocus analyze --out`'s depth_um)
+  sigma_um   its standard deviation, um (> 0)
+  stage_um   optional: stage position at exposure, um (a known input to the filter)
+  truth_um   optional: the true defocus, for the RMSE figures
+  frame      optional: the frame index
+
+Output (--out): frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um
+(status: fused, or why the measurement was rejected: outlier, not_finite, ...).
+
+Example:
+  zfocus analyze --model model.json video.tif --truth video.csv --out depth.csv
+  zfocus fuse --input depth.csv --process-noise 1e6 --out fused.csv --json";
+
+/// `long_about` of `zfocus track`.
+pub const TRACK_ABOUT: &str = "\
+Track a moving object's depth on the simulated rig (paper 1's experiment): the
+object moves in z along --trajectory; every frame is rendered at the true object
+and piezo positions at its exposure time, measured (focus measures + the GPR
+model), and sent to the controller as a Measurement stamped with the exposure
+time; the controller's Kalman filter fuses it. The rig runs on its virtual clock,
+so --fps is honoured exactly whatever this machine's speed.
+
+Without --lock the piezo stays put and the output compares the raw GPR depth and
+the fused estimate with the truth. With --lock the controller's focus lock moves
+the piezo to hold the object at --target-um of defocus; the output adds the RMS
+residual defocus after lock, the time to lock and the number of lock losses.
+
+The GPR model: --model FILE (from `zfocus calibrate`, calibrated on the same
+scene and frame size), or, without it, a calibration sweep of the rig's piezo
+over +-3 um in 0.01 um steps with four features (entropy, laplacian_variance,
+modified_laplacian, tenengrad), done first.
+
+Example:
+  zfocus track --sim --scene platform-a --trajectory sine --amplitude-um 2 --period-s 5 --duration-s 30 --json
+  zfocus track --sim --trajectory sine --amplitude-um 0.5 --period-s 5 --drift-um-per-s 1 --fps 100 --start-um 2 --lock --out trace.csv --report report/";
+
+/// `zfocus fuse`: the command line.
+#[derive(Debug, Clone, Args)]
+pub struct FuseArgs {
+    /// The measurements CSV.
+    #[arg(long, value_name = "CSV")]
+    pub input: PathBuf,
+    /// Process noise q of the white-acceleration model, nm^2/s^3.
+    #[arg(long, value_name = "Q")]
+    pub process_noise: Option<f32>,
+    /// Outlier gate, standard deviations of the innovation.
+    #[arg(long, value_name = "SIGMAS")]
+    pub gate_sigma: Option<f32>,
+    /// The fused CSV to write.
+    #[arg(long, value_name = "CSV")]
+    pub out: PathBuf,
+    /// Also write plots (PNG and SVG) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn tuning(q: Option<f32>, gate: Option<f32>) -> anyhow::Result<zfocus_protocol::FilterTuning> {
+    let mut t = zfocus_firmware::default_filter_tuning();
+    if let Some(q) = q {
+        t.process_noise_nm2_per_s3 = q;
+    }
+    if let Some(g) = gate {
+        t.gate_sigma = g;
+    }
+    zfocus_firmware::validate_filter_tuning(&t).map_err(|field| {
+        anyhow::anyhow!(
+            "filter tuning: {field:?} is out of range (--process-noise and --gate-sigma must be finite and > 0)"
+        )
+    })?;
+    Ok(t)
+}
+
+/// Runs `zfocus fuse`; returns the exit code.
+pub fn main_fuse(args: FuseArgs, usage: u8) -> ExitCode {
+    let t = match tuning(args.process_noise, args.gate_sigma) {
+        Ok(t) => t,
+        Err(e) => {
+            print_error(&format!("{e:#}"), args.json);
+            return ExitCode::from(usage);
+        }
+    };
+    match run_fuse(&args, t) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            print_error(&format!("{e:#}"), args.json);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run_fuse(a: &FuseArgs, t: zfocus_protocol::FilterTuning) -> anyhow::Result<()> {
+    let rows = read_measurements(&a.input)?;
+    let (fused, summary) = fuse(&rows, t);
+    write_fused(&a.out, &fused)?;
+    let mut written = vec![a.out.display().to_string()];
+    if let Some(dir) = &a.report {
+        let trace: Vec<TraceRow> = fused.iter().map(TraceRow::from_fused).collect();
+        for p in trace_plots(dir, &trace)? {
+            written.push(p.display().to_string());
+        }
+    }
+    if a.json {
+        println!(
+            "{}",
+            json!({"input": a.input, "tuning": t, "summary": summary, "written": written})
+        );
+    } else {
+        print_summary(&summary);
+        for w in &written {
+            println!("wrote {w}");
+        }
+    }
+    Ok(())
+}
+
+fn print_summary(s: &FuseSummary) {
+    println!(
+        "fused {} frames: {} accepted, {} outliers, {} invalid",
+        s.frames, s.accepted, s.outliers, s.invalid
+    );
+    if let (Some(r), Some(f)) = (s.raw_rmse_um, s.fused_rmse_um) {
+        println!(
+            "  RMSE against truth: raw {r:.4} um, fused {f:.4} um ({:.2} x raw)",
+            f / r
+        );
+    }
+}
+
+fn opt(v: Option<f64>) -> String {
+    v.map_or_else(String::new, |v| v.to_string())
+}
+
+fn write_fused(path: &Path, rows: &[Fused]) -> anyhow::Result<()> {
+    use std::fmt::Write as _;
+    let mut s =
+        String::from("frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um\n");
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "{},{},{},{},{},{},{},{}",
+            r.frame,
+            r.time_s,
+            r.raw_um,
+            opt(r.fused_um),
+            opt(r.fused_sigma_um),
+            opt(r.rate_um_per_s),
+            r.status,
+            opt(r.truth_um)
+        );
+    }
+    write_file(path, &s)
+}
+
+fn write_file(path: &Path, text: &str) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// One frame of a trace, for the plots.
+#[derive(Debug, Clone, Copy, Serialize)]
+struct TraceRow {
+    time_s: f64,
+    truth_um: Option<f64>,
+    raw_um: f64,
+    fused_um: Option<f64>,
+    fused_sigma_um: Option<f64>,
+}
+
+impl TraceRow {
+    fn from_fused(f: &Fused) -> TraceRow {
+        TraceRow {
+            time_s: f.time_s,
+            truth_um: f.truth_um,
+            raw_um: f.raw_um,
+            fused_um: f.fused_um,
+            fused_sigma_um: f.fused_sigma_um,
+        }
+    }
+}
+
+/// Depth against time (truth, raw, fused with +-2 sigma) and residual histograms.
+fn trace_plots(dir: &Path, rows: &[TraceRow]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut series = Vec::new();
+    if rows.iter().any(|r| r.truth_um.is_some()) {
+        series.push(Series {
+            name: "truth".into(),
+            points: rows
+                .iter()
+                .filter_map(|r| Some((r.time_s, r.truth_um?)))
+                .collect(),
+            mark: Mark::Line,
+        });
+    }
+    series.push(Series {
+        name: "raw".into(),
+        points: rows.iter().map(|r| (r.time_s, r.raw_um)).collect(),
+        mark: Mark::Dots,
+    });
+    series.push(Series {
+        name: "fused".into(),
+        points: rows
+            .iter()
+            .filter_map(|r| Some((r.time_s, r.fused_um?)))
+            .collect(),
+        mark: Mark::Line,
+    });
+    let band = Band {
+        name: "fused +-2 sigma".into(),
+        points: rows
+            .iter()
+            .filter_map(|r| {
+                let (f, s) = (r.fused_um?, r.fused_sigma_um?);
+                Some((r.time_s, f - 2.0 * s, f + 2.0 * s))
+            })
+            .collect(),
+    };
+    let mut out = Chart {
+        title: "Depth against time".into(),
+        x_label: "time (s)".into(),
+        y_label: "defocus (um)".into(),
+        series,
+        band: Some(band),
+    }
+    .write(dir, "depth_vs_time")?;
+    let raw: Vec<f64> = rows
+        .iter()
+        .filter_map(|r| Some(r.raw_um - r.truth_um?))
+        .collect();
+    let fused: Vec<f64> = rows
+        .iter()
+        .filter_map(|r| Some(r.fused_um? - r.truth_um?))
+        .collect();
+    if !raw.is_empty() {
+        let lim = raw
+            .iter()
+            .chain(&fused)
+            .fold(0.0f64, |a, v| a.max(v.abs()))
+            .max(1e-6);
+        out.extend(
+            Chart {
+                title: "Residuals (estimate - truth)".into(),
+                x_label: "residual (um)".into(),
+                y_label: "frames per bin".into(),
+                series: vec![
+                    Series {
+                        name: "raw".into(),
+                        points: histogram(&raw, lim, 41),
+                        mark: Mark::Line,
+                    },
+                    Series {
+                        name: "fused".into(),
+                        points: histogram(&fused, lim, 41),
+                        mark: Mark::Line,
+                    },
+                ],
+                band: None,
+            }
+            .write(dir, "residual_histogram")?,
+        );
+    }
+    Ok(out)
+}
+
+/// Counts of `v` in `bins` equal bins over `-lim..lim`, as (bin centre, count).
+fn histogram(v: &[f64], lim: f64, bins: usize) -> Vec<(f64, f64)> {
+    let mut counts = vec![0usize; bins];
+    let w = 2.0 * lim / bins as f64;
+    for x in v {
+        let i = (((x + lim) / w).floor().max(0.0) as usize).min(bins - 1);
+        counts[i] += 1;
+    }
+    counts
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| (-lim + (i as f64 + 0.5) * w, c as f64))
+        .collect()
+}
+
+/// `zfocus track`: the command line.
+#[derive(Debug, Clone, Args)]
+pub struct TrackArgs {
+    /// Run on the simulated rig (the only rig `track` drives so far).
+    #[arg(long)]
+    pub sim: bool,
+    /// Scene (a static object of paper 1: platform-a, platform-b).
+    #[arg(long, default_value = "platform-a")]
+    pub scene: String,
+    /// The object's motion in z.
+    #[arg(long, value_enum, default_value = "sine")]
+    pub trajectory: super::sim::args::TrajectoryArg,
+    /// Amplitude of the motion, um.
+    #[arg(long, default_value_t = 2.0)]
+    pub amplitude_um: f64,
+    /// Period of the sine or triangle, s.
+    #[arg(long, default_value_t = 5.0)]
+    pub period_s: f64,
+    /// RMS step of the random walk per frame, um.
+    #[arg(long, default_value_t = 0.02)]
+    pub rms_step_um: f64,
+    /// A steady drift added to the motion, um/s.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub drift_um_per_s: f64,
+    /// Defocus of the motion's centre at the start, um.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub start_um: f64,
+    /// Length of the run, s.
+    #[arg(long, default_value_t = 30.0)]
+    pub duration_s: f64,
+    /// Camera frame rate, frames/s.
+    #[arg(long, default_value_t = 50.0)]
+    pub fps: f64,
+    /// Time from exposure to the measurement reaching the controller, ms.
+    #[arg(long, default_value_t = 3.0)]
+    pub latency_ms: f64,
+    /// Engage the controller's focus lock.
+    #[arg(long)]
+    pub lock: bool,
+    /// Defocus the lock holds, um.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub target_um: f64,
+    /// A GPR model from `zfocus calibrate` (default: calibrate first on the rig).
+    #[arg(long, value_name = "FILE")]
+    pub model: Option<PathBuf>,
+    /// Process noise of the controller's filter, nm^2/s^3.
+    #[arg(long, value_name = "Q")]
+    pub process_noise: Option<f32>,
+    /// Seed of the camera noise (and the random walk).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Per-frame trace CSV.
+    #[arg(long, value_name = "CSV")]
+    pub out: Option<PathBuf>,
+    /// Plots (PNG and SVG) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<PathBuf>,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Figures of a tracking run.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackSummary {
+    /// Frames.
+    pub frames: usize,
+    /// RMSE of the raw GPR depth against truth, um.
+    pub raw_rmse_um: f64,
+    /// RMSE of the controller's fused depth against truth, um.
+    pub fused_rmse_um: Option<f64>,
+    /// Fused / raw.
+    pub fused_over_raw: Option<f64>,
+    /// Measurements fused, outliers, others rejected.
+    pub accepted: u32,
+    /// Outliers.
+    pub outliers: u32,
+    /// Other rejections.
+    pub invalid: u32,
+    /// Lock only: RMS true defocus minus target after the lock first engaged, um.
+    pub lock_rms_residual_um: Option<f64>,
+    /// Lock only: frames until the controller first reported Locked.
+    pub frames_to_lock: Option<usize>,
+    /// Lock only: times the lock was lost.
+    pub lock_losses: Option<usize>,
+}
+
+/// Runs `zfocus track`; returns the exit code.
+pub fn main_track(args: TrackArgs, usage: u8) -> ExitCode {
+    if let Err(e) = validate_track(&args) {
+        print_error(&format!("{e:#}"), args.json);
+        return ExitCode::from(usage);
+    }
+    match run_track(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            print_error(&format!("{e:#}"), args.json);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
+    if !a.sim {
+        bail!("track runs on the simulated rig only so far: add --sim (a hardware camera driver does not exist yet)");
+    }
+    if !a.scene.starts_with("platform") {
+        bail!("--scene {}: track follows the static platforms (platform-a, platform-b); the robots need a pose and the pipette rides the manipulator", a.scene);
+    }
+    for (flag, v) in [
+        ("--amplitude-um", a.amplitude_um),
+        ("--period-s", a.period_s),
+        ("--duration-s", a.duration_s),
+        ("--fps", a.fps),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            bail!("{flag} {v} must be a positive number");
+        }
+    }
+    if !(a.latency_ms.is_finite() && (0.0..1000.0 / a.fps).contains(&a.latency_ms)) {
+        bail!(
+            "--latency-ms {} must be >= 0 and shorter than a frame ({:.1} ms)",
+            a.latency_ms,
+            1000.0 / a.fps
+        );
+    }
+    let frames = a.duration_s * a.fps;
+    if frames > 100_000.0 {
+        bail!("{frames} frames is too many: shorten --duration-s or lower --fps");
+    }
+    let reach = a.start_um.abs() + a.amplitude_um + a.drift_um_per_s.abs() * a.duration_s;
+    if !a.lock && reach > 3.0 {
+        bail!("the object would reach {reach:.2} um of defocus; the calibration covers +-3 um, so keep |--start-um| + amplitude + |drift| x duration <= 3 (or use --lock)");
+    }
+    if a.lock && reach > 45.0 {
+        bail!("the object would travel {reach:.2} um; the piezo's range is 100 um around its 50 um centre");
+    }
+    Ok(())
+}
+
+#[derive(Debug, Clone, Copy, Serialize)]
+struct TrackRow {
+    frame: usize,
+    time_s: f64,
+    truth_um: f64,
+    raw_um: f64,
+    raw_sigma_um: f64,
+    fused_um: Option<f64>,
+    fused_sigma_um: Option<f64>,
+    piezo_um: f64,
+    status: &'static str,
+    lock: &'static str,
+}
+
+fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
+    use zfocus::calibrate::{calibrate, measure_names, CalibrateOptions, FeatureExtractor, Region};
+    use zfocus::depth::{DepthModel, FeatureChoice, FitOptions};
+    use zfocus::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+    use zfocus::frames::FrameSource as _;
+    use zfocus::{Axis, SerialStage, Stage as _};
+    use zfocus_firmware::Duration;
+    use zfocus_hil_sim::camera::{RandomWalk, Scene, Trajectory};
+    use zfocus_hil_sim::{SimConfig, SimRig};
+    use zfocus_protocol::{LockPhase, MeasurementKind};
+
+    let model = match &a.model {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read the model {}", p.display()))?;
+            DepthModel::from_json(&text)
+                .with_context(|| format!("{} is not a zfocus depth model", p.display()))?
+        }
+        None => {
+            let positions: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
+            let sweep =
+                super::calibrate::sim_sweep(&a.scene, &positions, a.seed + 1000, (0.0, 0.0))?;
+            let mut ex = FeatureExtractor::new(Region::Whole, false);
+            let mut rows = Vec::with_capacity(sweep.frames.len());
+            for f in &sweep.frames {
+                rows.push(ex.measure(f)?.values);
+            }
+            let first = &sweep.frames[0];
+            let opts = CalibrateOptions {
+                features: FeatureChoice::Named(
+                    [
+                        "entropy",
+                        "laplacian_variance",
+                        "modified_laplacian",
+                        "tenengrad",
+                    ]
+                    .map(String::from)
+                    .to_vec(),
+                ),
+                folds: 0,
+                fit: FitOptions::default(),
+                scene: Some(a.scene.clone()),
+                ..CalibrateOptions::default()
+            };
+            calibrate(
+                &measure_names(),
+                &rows,
+                &sweep.z_um,
+                [first.width_px, first.height_px],
+                &opts,
+            )?
+            .model
+        }
+    };
+    let names = measure_names();
+    let idx = model.feature_indices(&names)?;
+    let spectral = idx.iter().any(|&i| names[i] == "spectral");
+
+    let scene = Scene::by_name(&a.scene)?;
+    let renderer = renderer_for(scene).context("cannot set up the simulated camera")?;
+    let rig = SimRig::spawn(SimConfig::stepped()).context("cannot start the simulated rig")?;
+    let mut stage = SerialStage::open(rig.port_path()).context("cannot open the rig's port")?;
+    if let Some(q) = a.process_noise {
+        stage.set_filter_tuning(tuning(Some(q), None)?)?;
+    }
+    const CENTRE_UM: f64 = 50.0;
+    stage.move_to(Axis::Piezo, CENTRE_UM)?;
+    rig.try_advance(Duration::from_micros(200_000))?;
+    let n = (a.duration_s * a.fps).round() as usize;
+    let centre = a.start_um;
+    let base = match a.trajectory {
+        super::sim::args::TrajectoryArg::Static => Trajectory::Static { z_um: centre },
+        super::sim::args::TrajectoryArg::Sine => Trajectory::Sine {
+            center_um: centre,
+            amplitude_um: a.amplitude_um,
+            period_s: a.period_s,
+        },
+        super::sim::args::TrajectoryArg::Triangle => Trajectory::Triangle {
+            center_um: centre,
+            amplitude_um: a.amplitude_um,
+            period_s: a.period_s,
+        },
+        super::sim::args::TrajectoryArg::RandomWalk => Trajectory::RandomWalk(RandomWalk::new(
+            centre,
+            a.rms_step_um,
+            1.0 / a.fps,
+            (centre - a.amplitude_um, centre + a.amplitude_um),
+            a.duration_s,
+            a.seed,
+        )?),
+    };
+    let object = if a.drift_um_per_s != 0.0 {
+        Trajectory::Drift {
+            base: Box::new(base),
+            rate_um_per_s: a.drift_um_per_s,
+        }
+    } else {
+        base
+    };
+    let rig_stage = RigStage::new(&rig);
+    let start_us = rig.now().as_micros();
+    let mut camera = SimCamera::new(
+        renderer,
+        rig_stage,
+        SimCameraConfig {
+            object,
+            focal_plane_z_um: CENTRE_UM,
+            mount: Mount::Piezo,
+            pose: None,
+            fps: a.fps,
+            frames: Some(n),
+            seed: a.seed,
+        },
+    );
+    if a.lock {
+        stage.focus_lock(true, a.target_um)?;
+    }
+    let mut ex = FeatureExtractor::new(Region::Whole, spectral);
+    let latency = Duration::from_micros((a.latency_ms * 1000.0).round() as u64);
+    let mut rows = Vec::with_capacity(n);
+    let mut frames_to_lock = None;
+    let mut losses = 0usize;
+    let mut last_phase = LockPhase::Idle;
+    while let Some(frame) = camera.next_frame()? {
+        let truth = frame.truth.context("a simulated frame without truth")?;
+        let m = ex.measure(&frame)?;
+        let p = model.predict_indexed(&idx, &m.values)?;
+        rig.try_advance(latency)?;
+        let frame_time_us = start_us + (frame.timestamp_s * 1e6).round() as u64;
+        let status = match stage.send_measurement(
+            frame_time_us,
+            MeasurementKind::Absolute,
+            p.mean,
+            p.sigma,
+        )? {
+            Ok(()) => "fused",
+            Err(why) => why.name(),
+        };
+        let fs = stage.focus_state()?;
+        let fused = fs.filter_time_us.map(|_| f64::from(fs.defocus_nm) / 1000.0);
+        let fused_sigma = fs
+            .filter_time_us
+            .map(|_| f64::from(fs.covariance[0].max(0.0)).sqrt() / 1000.0);
+        if fs.lock == LockPhase::Locked && frames_to_lock.is_none() {
+            frames_to_lock = Some(rows.len() + 1);
+        }
+        if fs.lock == LockPhase::Lost && last_phase != LockPhase::Lost {
+            losses += 1;
+        }
+        last_phase = fs.lock;
+        rows.push(TrackRow {
+            frame: frame.index,
+            time_s: frame.timestamp_s,
+            truth_um: truth.defocus_um,
+            raw_um: p.mean,
+            raw_sigma_um: p.sigma,
+            fused_um: fused,
+            fused_sigma_um: fused_sigma,
+            piezo_um: truth.stage_z_um.unwrap_or(f64::NAN),
+            status,
+            lock: match fs.lock {
+                LockPhase::Idle => "idle",
+                LockPhase::Acquiring => "acquiring",
+                LockPhase::Locked => "locked",
+                LockPhase::Lost => "lost",
+            },
+        });
+    }
+    let fs = stage.focus_state()?;
+    if a.lock {
+        stage.focus_lock(false, 0.0)?;
+    }
+    drop(camera);
+    drop(stage);
+    let rmse = |e: &[f64]| (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt();
+    let raw_e: Vec<f64> = rows.iter().map(|r| r.raw_um - r.truth_um).collect();
+    let fused_e: Vec<f64> = rows
+        .iter()
+        .filter_map(|r| Some(r.fused_um? - r.truth_um))
+        .collect();
+    let raw_rmse = rmse(&raw_e);
+    let fused_rmse = (!fused_e.is_empty()).then(|| rmse(&fused_e));
+    let lock_rms = a.lock.then(|| {
+        let after: Vec<f64> = rows
+            .iter()
+            .skip(frames_to_lock.unwrap_or(rows.len()))
+            .map(|r| r.truth_um - a.target_um)
+            .collect();
+        if after.is_empty() {
+            f64::NAN
+        } else {
+            rmse(&after)
+        }
+    });
+    let summary = TrackSummary {
+        frames: rows.len(),
+        raw_rmse_um: raw_rmse,
+        fused_rmse_um: fused_rmse,
+        fused_over_raw: fused_rmse.map(|f| f / raw_rmse),
+        accepted: fs.accepted,
+        outliers: fs.outliers,
+        invalid: fs.invalid,
+        lock_rms_residual_um: lock_rms.filter(|v| v.is_finite()),
+        frames_to_lock: if a.lock { frames_to_lock } else { None },
+        lock_losses: a.lock.then_some(losses),
+    };
+    let mut written = Vec::new();
+    if let Some(out) = &a.out {
+        use std::fmt::Write as _;
+        let mut s = String::from(
+            "frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,piezo_um,status,lock\n",
+        );
+        for r in &rows {
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{},{},{},{}",
+                r.frame,
+                r.time_s,
+                r.truth_um,
+                r.raw_um,
+                r.raw_sigma_um,
+                opt(r.fused_um),
+                opt(r.fused_sigma_um),
+                r.piezo_um,
+                r.status,
+                r.lock
+            );
+        }
+        write_file(out, &s)?;
+        written.push(out.display().to_string());
+    }
+    if let Some(dir) = &a.report {
+        let trace: Vec<TraceRow> = rows
+            .iter()
+            .map(|r| TraceRow {
+                time_s: r.time_s,
+                truth_um: Some(r.truth_um),
+                raw_um: r.raw_um,
+                fused_um: r.fused_um,
+                fused_sigma_um: r.fused_sigma_um,
+            })
+            .collect();
+        for p in trace_plots(dir, &trace)? {
+            written.push(p.display().to_string());
+        }
+    }
+    if a.json {
+        println!(
+            "{}",
+            json!({"scene": a.scene, "lock": a.lock, "summary": summary, "written": written})
+        );
+    } else {
+        println!(
+            "tracked {} frames of {} ({:?}, {} um, {} s) at {} frames/s{}",
+            summary.frames,
+            a.scene,
+            a.trajectory,
+            a.amplitude_um,
+            a.period_s,
+            a.fps,
+            if a.lock { ", focus lock on" } else { "" }
+        );
+        println!(
+            "  RMSE against truth: raw GPR {:.4} um, fused {} ({} accepted, {} outliers, {} invalid)",
+            summary.raw_rmse_um,
+            summary
+                .fused_rmse_um
+                .map_or("-".into(), |f| format!("{f:.4} um, {:.2} x raw", f / raw_rmse)),
+            summary.accepted,
+            summary.outliers,
+            summary.invalid
+        );
+        if a.lock {
+            println!(
+                "  lock: {} frames to lock, residual defocus RMS {} after, {} losses",
+                summary
+                    .frames_to_lock
+                    .map_or("never".into(), |f| f.to_string()),
+                summary
+                    .lock_rms_residual_um
+                    .map_or("-".into(), |v| format!("{v:.4} um")),
+                losses
+            );
+        }
+        for w in &written {
+            println!("wrote {w}");
+        }
+    }
+    Ok(())
+}
