@@ -358,6 +358,9 @@ pub struct TrackArgs {
     /// Process noise of the controller's filter, nm^2/s^3.
     #[arg(long, value_name = "Q")]
     pub process_noise: Option<f32>,
+    /// Fraction of serial bytes corrupted (one bit flipped), each direction, e.g. 0.01.
+    #[arg(long, default_value_t = 0.0)]
+    pub corrupt: f64,
     /// Seed of the camera noise (and the random walk).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -395,6 +398,8 @@ pub struct TrackSummary {
     pub frames_to_lock: Option<usize>,
     /// Lock only: times the lock was lost.
     pub lock_losses: Option<usize>,
+    /// Requests the host had to send again (lost or corrupted frames).
+    pub retries: u64,
 }
 
 /// Runs `zfocus track`; returns the exit code.
@@ -428,6 +433,9 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
         if !(v.is_finite() && v > 0.0) {
             bail!("{flag} {v} must be a positive number");
         }
+    }
+    if !(a.corrupt.is_finite() && (0.0..0.2).contains(&a.corrupt)) {
+        bail!("--corrupt {} must be a fraction in 0..0.2", a.corrupt);
     }
     if !(a.latency_ms.is_finite() && (0.0..1000.0 / a.fps).contains(&a.latency_ms)) {
         bail!(
@@ -524,8 +532,26 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
 
     let scene = Scene::by_name(&a.scene)?;
     let renderer = renderer_for(scene).context("cannot set up the simulated camera")?;
-    let rig = SimRig::spawn(SimConfig::stepped()).context("cannot start the simulated rig")?;
-    let mut stage = SerialStage::open(rig.port_path()).context("cannot open the rig's port")?;
+    let config = SimConfig {
+        seed: a.seed,
+        link_faults: zfocus_hil_sim::LinkFaults::both(zfocus_hil_sim::FaultRates {
+            corrupt: a.corrupt,
+            ..zfocus_hil_sim::FaultRates::NONE
+        }),
+        ..SimConfig::stepped()
+    };
+    let rig = SimRig::spawn(config).context("cannot start the simulated rig")?;
+    // The simulated controller answers in microseconds of wall time (its clock stands
+    // still meanwhile), so a lost frame is retried quickly.
+    let link = zfocus::Link::open_with(
+        rig.port_path(),
+        zfocus::LinkConfig {
+            timeout: std::time::Duration::from_millis(20),
+            tries: 10,
+        },
+    )
+    .context("cannot open the rig's port")?;
+    let mut stage = SerialStage::new(link);
     if let Some(q) = a.process_noise {
         stage.set_filter_tuning(tuning(Some(q), None)?)?;
     }
@@ -636,6 +662,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
     if a.lock {
         stage.focus_lock(false, 0.0)?;
     }
+    let retries = u64::from(stage.link().counters().retransmissions);
     drop(camera);
     drop(stage);
     let rmse = |e: &[f64]| (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt();
@@ -669,6 +696,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         lock_rms_residual_um: lock_rms.filter(|v| v.is_finite()),
         frames_to_lock: if a.lock { frames_to_lock } else { None },
         lock_losses: a.lock.then_some(losses),
+        retries,
     };
     let mut written = Vec::new();
     if let Some(out) = &a.out {

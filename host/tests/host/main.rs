@@ -8,3 +8,5 @@ mod cli;
 mod frames;
 #[cfg(feature = "sim")]
 mod stage_sim;
+#[cfg(feature = "sim")]
+mod track;
