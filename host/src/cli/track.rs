@@ -737,6 +737,22 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         for p in trace_plots(dir, &trace)? {
             written.push(p.display().to_string());
         }
+        if a.lock {
+            let chart = Chart {
+                title: "Piezo under the focus lock".into(),
+                x_label: "time (s)".into(),
+                y_label: "piezo position (um)".into(),
+                series: vec![Series {
+                    name: "piezo (true, at exposure)".into(),
+                    points: rows.iter().map(|r| (r.time_s, r.piezo_um)).collect(),
+                    mark: Mark::Line,
+                }],
+                band: None,
+            };
+            for p in chart.write(dir, "piezo_vs_time")? {
+                written.push(p.display().to_string());
+            }
+        }
     }
     if a.json {
         println!(
