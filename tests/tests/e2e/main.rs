@@ -3,6 +3,7 @@
 //! A test named `issueN_*` covers issue N.
 
 mod faulty_link;
+mod focus_lock;
 mod soft_limits;
 mod stage_moves;
 mod support;
