@@ -108,9 +108,13 @@ pub struct CalibrateArgs {
     /// Sweep the simulated rig's piezo and render the frames.
     #[arg(long, conflicts_with = "port")]
     pub sim: bool,
-    /// A controller's serial port (hardware sweep).
+    /// A controller's serial port: sweep its piezo through the Stage trait.
     #[arg(long, value_name = "PATH")]
     pub port: Option<String>,
+    /// The camera of a --port sweep: sim:SCENE (the simulated camera, rendering at the
+    /// position the controller reports); there is no hardware camera driver yet.
+    #[arg(long, value_name = "CAMERA", requires = "port")]
+    pub camera: Option<String>,
     /// Scene of the simulated sweep (platform-a, platform-b, robot-a, robot-b, pipette).
     #[arg(long, default_value = "platform-a")]
     pub scene: String,
@@ -263,6 +267,12 @@ enum Source {
         pitch_deg: f64,
         roll_deg: f64,
     },
+    Port {
+        port: String,
+        scene: String,
+        positions: Vec<f64>,
+        seed: u64,
+    },
 }
 
 /// Most frames a calibration takes (the fit is O(n^3)).
@@ -300,31 +310,36 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
             })?,
         };
         Source::Stack { path, z }
-    } else if a.port.is_some() {
-        bail!(
-            "calibrate --port: zfocus has no driver for a hardware camera yet, so it cannot \
-             sweep a real rig itself; record the z-stack with your acquisition software and \
-             its z log, then run `zfocus calibrate --stack stack.tif --z z.csv`"
-        );
+    } else if let Some(port) = &a.port {
+        let scene = match a.camera.as_deref() {
+            Some(c) if c.starts_with("sim:") => c["sim:".len()..].to_string(),
+            Some(c) => bail!(
+                "--camera {c:?}: the only camera so far is sim:SCENE (the simulated camera, \
+                 rendering at the position the controller reports); zfocus has no driver for \
+                 a hardware camera yet: record the stack with your acquisition software and \
+                 run `zfocus calibrate --stack stack.tif --z z.csv`"
+            ),
+            None => bail!(
+                "calibrate --port needs --camera: zfocus has no driver for a hardware camera \
+                 yet, so use --camera sim:SCENE (the simulated camera on this stage), or \
+                 record the stack with your acquisition software and run \
+                 `zfocus calibrate --stack stack.tif --z z.csv`"
+            ),
+        };
+        #[cfg(feature = "sim")]
+        zfocus_hil_sim::camera::Scene::by_name(&scene)
+            .map_err(|e| anyhow::anyhow!("--camera sim:{scene}: {e}"))?;
+        Source::Port {
+            port: port.clone(),
+            scene,
+            positions: sweep_positions(a.z_from_um, a.z_to_um, a.step_um)?,
+            seed: a.seed,
+        }
     } else if a.sim {
         #[cfg(feature = "sim")]
         zfocus_hil_sim::camera::Scene::by_name(&a.scene)
             .map_err(|e| anyhow::anyhow!("--scene: {e}"))?;
-        let (from, to, step) = (a.z_from_um, a.z_to_um, a.step_um);
-        if !(from.is_finite() && to.is_finite()) || from >= to {
-            bail!("--z-from-um {from} must be below --z-to-um {to}");
-        }
-        if !(step.is_finite() && step > 0.0) {
-            bail!("--step-um {step} must be a positive number");
-        }
-        if from.abs().max(to.abs()) > 40.0 {
-            bail!("--z-from-um/--z-to-um reach {} um from focus; the piezo sweep is centred at 50 um of its 0..100 um travel, so stay within +-40 um", from.abs().max(to.abs()));
-        }
-        let n = ((to - from) / step + 1e-9).floor() as usize + 1;
-        if n > MAX_FRAMES {
-            bail!("the sweep has {n} frames; at most {MAX_FRAMES} can be fitted: use a larger --step-um");
-        }
-        let positions = (0..n).map(|i| from + i as f64 * step).collect();
+        let positions = sweep_positions(a.z_from_um, a.z_to_um, a.step_um)?;
         for (flag, v) in [("--pitch-deg", a.pitch_deg), ("--roll-deg", a.roll_deg)] {
             if !v.is_finite() || v.abs() > 90.0 {
                 bail!("{flag} {v}: expected an angle within +-90 degrees");
@@ -342,6 +357,7 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
     };
     let scene = match &source {
         Source::Sim { scene, .. } => Some(scene.clone()),
+        Source::Port { scene, .. } => Some(scene.clone()),
         Source::Stack { .. } => None,
     };
     Ok(CalibrateConfig {
@@ -364,6 +380,30 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
         report: a.report,
         json: a.json,
     })
+}
+
+/// The defocus positions of a sweep from `from` to `to` (inclusive) in steps of `step`, um.
+fn sweep_positions(from: f64, to: f64, step: f64) -> anyhow::Result<Vec<f64>> {
+    if !(from.is_finite() && to.is_finite()) || from >= to {
+        bail!("--z-from-um {from} must be below --z-to-um {to}");
+    }
+    if !(step.is_finite() && step > 0.0) {
+        bail!("--step-um {step} must be a positive number");
+    }
+    if from.abs().max(to.abs()) > 40.0 {
+        bail!(
+            "--z-from-um/--z-to-um reach {} um from focus; the piezo sweep is centred at 50 um \
+             of its 0..100 um travel, so stay within +-40 um",
+            from.abs().max(to.abs())
+        );
+    }
+    let n = ((to - from) / step + 1e-9).floor() as usize + 1;
+    if n > MAX_FRAMES {
+        bail!(
+            "the sweep has {n} frames; at most {MAX_FRAMES} can be fitted: use a larger --step-um"
+        );
+    }
+    Ok((0..n).map(|i| from + i as f64 * step).collect())
 }
 
 /// Runs `zfocus calibrate`; returns the exit code.
@@ -496,6 +536,86 @@ pub(super) fn sim_sweep(
     })
 }
 
+/// Sweeps the piezo of the controller on `port` through the [`zfocus::Stage`] trait,
+/// with the simulated camera rendering each frame where the controller's sensor says
+/// the piezo is (the object in focus at the sweep's centre, 50 um).
+#[cfg(feature = "sim")]
+fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep> {
+    use zfocus::frames::sim_camera::{
+        renderer_for, Mount, SimCamera, SimCameraConfig, StageSample, StageTruth,
+    };
+    use zfocus::{Axis, AxisSelect, SerialStage, Stage};
+    use zfocus_hil_sim::camera::{Scene, Trajectory};
+
+    /// Where the controller reports the axes, as the camera's stage truth.
+    struct Readback(SerialStage);
+    impl StageTruth for Readback {
+        fn sample(&mut self, t_s: f64) -> Result<StageSample, String> {
+            let s = self.0.status().map_err(|e| e.to_string())?;
+            let at = |axis| s.axis(axis).map_or(f64::NAN, |a| a.position_um);
+            Ok(StageSample {
+                t_s,
+                piezo_um: at(Axis::Piezo),
+                manipulator_um: at(Axis::Manipulator),
+            })
+        }
+    }
+
+    let scene_v = Scene::by_name(scene)?;
+    if Mount::for_scene(&scene_v) != Mount::Piezo {
+        bail!(
+            "--camera sim:{scene}: a --port sweep moves the piezo; {scene} rides the manipulator"
+        );
+    }
+    let renderer = renderer_for(scene_v).context("cannot set up the simulated camera")?;
+    let stage = SerialStage::open(port).with_context(|| format!("cannot open {port}"))?;
+    let centre_um = 50.0;
+    let mut camera = SimCamera::new(
+        renderer,
+        Readback(stage),
+        SimCameraConfig {
+            object: Trajectory::Static { z_um: 0.0 },
+            focal_plane_z_um: centre_um,
+            mount: Mount::Piezo,
+            pose: None,
+            fps: 1000.0,
+            frames: None,
+            seed,
+        },
+    );
+    let bar = progress(positions.len(), "sweep");
+    let mut frames = Vec::with_capacity(positions.len());
+    let mut z_um = Vec::with_capacity(positions.len());
+    for (i, &z) in positions.iter().enumerate() {
+        let stage = &mut camera.stage_mut().0;
+        stage
+            .move_to(Axis::Piezo, centre_um + z)
+            .with_context(|| format!("sweep step {i}: moving the piezo to {} um", centre_um + z))?;
+        stage
+            .wait_settled(AxisSelect::One(Axis::Piezo), 30.0)
+            .with_context(|| format!("sweep step {i}: waiting for the piezo"))?;
+        let frame = camera.next_frame()?.context("the camera stopped")?;
+        let z_read = frame.truth.map(|t| t.defocus_um).filter(|z| z.is_finite());
+        z_um.push(z_read.context("the controller reports no piezo position")?);
+        frames.push(frame);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    Ok(Sweep {
+        frames,
+        z_um,
+        what: format!(
+            "piezo sweep of the controller on {port} with the simulated {scene} camera, {} frames",
+            positions.len()
+        ),
+    })
+}
+
+#[cfg(not(feature = "sim"))]
+fn port_sweep(_: &str, _: &str, _: &[f64], _: u64) -> anyhow::Result<Sweep> {
+    bail!("this zfocus was built without the simulated camera (feature `sim`)")
+}
+
 #[cfg(not(feature = "sim"))]
 fn sim_sweep(_: &str, _: &[f64], _: u64, _: (f64, f64)) -> anyhow::Result<Sweep> {
     bail!("this zfocus was built without the simulated rig (feature `sim`)")
@@ -511,6 +631,12 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
             pitch_deg,
             roll_deg,
         } => sim_sweep(scene, positions, *seed, (*pitch_deg, *roll_deg))?,
+        Source::Port {
+            port,
+            scene,
+            positions,
+            seed,
+        } => port_sweep(port, scene, positions, *seed)?,
     };
     let first = sweep.frames.first().context("the stack has no frames")?;
     let mut ex = FeatureExtractor::new(c.region, true);

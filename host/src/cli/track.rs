@@ -542,12 +542,14 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
     };
     let rig = SimRig::spawn(config).context("cannot start the simulated rig")?;
     // The simulated controller answers in microseconds of wall time (its clock stands
-    // still meanwhile), so a lost frame is retried quickly.
+    // still meanwhile), so a lost frame is retried quickly. With 1 % of bytes corrupted an
+    // 80 B focus-state reply arrives damaged 55 % of the time: 10 tries would fail one
+    // request in 400 (0.55^10), 40 tries one in 10^10.
     let link = zfocus::Link::open_with(
         rig.port_path(),
         zfocus::LinkConfig {
             timeout: std::time::Duration::from_millis(20),
-            tries: 10,
+            tries: 40,
         },
     )
     .context("cannot open the rig's port")?;

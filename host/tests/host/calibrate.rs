@@ -387,3 +387,59 @@ fn pose_keyed_models_go_into_one_set() {
     let e = json_of(&o)["error"].as_str().unwrap().to_owned();
     assert!(e.contains("needs --pose"), "{e}");
 }
+
+#[test]
+fn calibrate_sweeps_a_controller_on_a_serial_port() {
+    // A controller on a pty, as `zfocus-sim serve` gives one: the sweep goes through the
+    // Stage trait over the serial link, and the camera renders where the sensor says.
+    let rig = zfocus_hil_sim::SimRig::spawn(zfocus_hil_sim::SimConfig::default()).unwrap();
+    let dir = Scratch::new("port");
+    let model = dir.path("m.json");
+    let port = rig.port_path().to_owned();
+    let o = zfocus(&[
+        "calibrate",
+        "--port",
+        &port,
+        "--camera",
+        "sim:platform-a",
+        "--z-from-um",
+        "-1",
+        "--z-to-um",
+        "1",
+        "--step-um",
+        "0.1",
+        "--folds",
+        "3",
+        "--out",
+        &model,
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+    let v = json_of(&o);
+    assert_eq!(v["fit"]["samples"], 21);
+    assert!(v["source"].as_str().unwrap().contains(&port));
+    let file: Value = serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
+    let z = file["gp"]["training"]["targets"].as_array().unwrap();
+    for (i, t) in z.iter().enumerate() {
+        let want = -1.0 + 0.1 * i as f64;
+        assert!((t.as_f64().unwrap() - want).abs() < 0.005, "step {i}: {t}");
+    }
+    // The piezo ends where the sweep left it, at 51 um; nothing else moved.
+    let truth = rig.truth();
+    assert!(
+        (truth.piezo_nm - 51_000.0).abs() < 5.0,
+        "{}",
+        truth.piezo_nm
+    );
+    assert!(
+        (truth.manipulator_nm - 12_500_000.0).abs() < 100.0,
+        "{}",
+        truth.manipulator_nm
+    );
+    let o = zfocus(&["calibrate", "--port", &port, "--out", &model, "--json"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(json_of(&o)["error"]
+        .as_str()
+        .unwrap()
+        .contains("needs --camera"));
+}
