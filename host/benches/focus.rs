@@ -92,19 +92,23 @@ fn bench(c: &mut Criterion) {
     g.finish();
 }
 
-/// Best of `runs` calls of `f`.
-fn best_of<R>(runs: usize, mut f: impl FnMut() -> R) -> Duration {
-    (0..runs)
+/// Best and median of `runs` calls of `f`.
+fn best_of<R>(runs: usize, mut f: impl FnMut() -> R) -> (Duration, Duration) {
+    let mut times: Vec<Duration> = (0..runs)
         .map(|_| {
             let t = Instant::now();
             black_box(f());
             t.elapsed()
         })
-        .min()
-        .unwrap_or_default()
+        .collect();
+    times.sort_unstable();
+    (
+        times.first().copied().unwrap_or_default(),
+        times.get(runs / 2).copied().unwrap_or_default(),
+    )
 }
 
-/// The best-of figures (see the crate doc).
+/// The best-of figures (see the crate doc), with the median of the same runs.
 fn print_best_of() {
     let px = frame_u8();
     let img = GrayImage::new_u8(W, H, &px).unwrap();
@@ -112,30 +116,44 @@ fn print_best_of() {
     let img16 = GrayImage::new_u16(W, H, &px16).unwrap();
     let mut meter = FocusMeter::new();
     let runs = 2000;
-    let us = |d: Duration| d.as_secs_f64() * 1e6;
+    let line = |name: &str, (best, median): (Duration, Duration), note: &str| {
+        let us = |d: Duration| d.as_secs_f64() * 1e6;
+        println!(
+            "  {name:<31} {:8.1} us   median {:8.1} us{note}",
+            us(best),
+            us(median)
+        );
+    };
     println!("best of {runs} runs, 256 x 256 frame:");
-    let spatial = best_of(runs, || measure_spatial(&img).unwrap());
-    println!(
-        "  eight spatial measures, 8-bit  {:8.1} us (target <= 50 us)",
-        us(spatial)
+    line(
+        "eight spatial measures, 8-bit",
+        best_of(runs, || measure_spatial(&img).unwrap()),
+        " (target <= 50 us)",
     );
-    let spatial16 = best_of(runs, || measure_spatial(&img16).unwrap());
-    println!("  eight spatial measures, 16-bit {:8.1} us", us(spatial16));
-    println!(
-        "  entropy alone, 8-bit           {:8.1} us",
-        us(best_of(runs, || entropy(&img).unwrap()))
+    line(
+        "eight spatial measures, 16-bit",
+        best_of(runs, || measure_spatial(&img16).unwrap()),
+        "",
     );
-    println!(
-        "  spectral, 8-bit                {:8.1} us",
-        us(best_of(runs / 4, || meter.spectral(&img).unwrap()))
+    line(
+        "entropy alone, 8-bit",
+        best_of(runs, || entropy(&img).unwrap()),
+        "",
     );
-    println!(
-        "  all nine, 8-bit                {:8.1} us",
-        us(best_of(runs / 4, || meter.measure_all(&img).unwrap()))
+    line(
+        "spectral, 8-bit",
+        best_of(runs / 4, || meter.spectral(&img).unwrap()),
+        "",
     );
-    println!(
-        "  entropy map 9x9, 8-bit         {:8.1} us",
-        us(best_of(50, || entropy_map(&img, 9).unwrap()))
+    line(
+        "all nine, 8-bit",
+        best_of(runs / 4, || meter.measure_all(&img).unwrap()),
+        "",
+    );
+    line(
+        "entropy map 9x9, 8-bit",
+        best_of(50, || entropy_map(&img, 9).unwrap()),
+        "",
     );
 }
 
