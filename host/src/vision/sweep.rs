@@ -417,6 +417,9 @@ mod avx2 {
         teng: __m256i,
         ml16: __m256i,
         ml32: __m256i,
+        /// Blocks since the last widening of `ml16`.
+        pending: u32,
+        /// Blocks since the last spill.
         blocks: u32,
         totals: [i64; 5],
     }
@@ -431,21 +434,24 @@ mod avx2 {
                 teng: k.zero(),
                 ml16: k.zero(),
                 ml32: k.zero(),
+                pending: 0,
                 blocks: 0,
                 totals: [0; 5],
             }
         }
 
-        /// After each block: widen or spill when the lanes could overflow next.
+        /// Before `n <= WIDEN` blocks: widen or spill first if the lanes could
+        /// overflow in them (the checks stay out of the block loop).
         #[inline(always)]
-        fn tick(&mut self, k: K) {
-            self.blocks += 1;
-            if self.blocks % WIDEN == 0 {
+        fn make_room(&mut self, k: K, n: u32) {
+            if self.pending + n > WIDEN {
                 self.widen(k);
             }
-            if self.blocks == SPILL {
+            if self.blocks + n > SPILL {
                 self.spill(k);
             }
+            self.pending += n;
+            self.blocks += n;
         }
 
         #[inline(always)]
@@ -453,6 +459,7 @@ mod avx2 {
             // Lanes are at most 32640: signed i16 pairs summed into i32.
             self.ml32 = k.add32(self.ml32, k.madd(self.ml16, k.splat(1)));
             self.ml16 = k.zero();
+            self.pending = 0;
         }
 
         #[inline(always)]
@@ -562,35 +569,41 @@ mod avx2 {
         let (cur_full, cur_tail) = cur.split_at_mut(full);
         let (mid_full, mid_tail) = mid.split_at(full);
         let (up_full, up_tail) = up.split_at(full);
-        for (b, ((c, m), u)) in cur_full.iter_mut().zip(mid_full).zip(up_full).enumerate() {
-            let x0 = 1 + b * BLOCK;
-            let bytes: &[u8; BLOCK] = row[x0..x0 + BLOCK].try_into().unwrap();
-            hist.count_block(bytes);
-            block::<CENTRE, false>(k, row, x0, masks, c, m, u, acc);
-            acc.tick(k);
+        let groups = cur_full
+            .chunks_mut(WIDEN as usize)
+            .zip(mid_full.chunks(WIDEN as usize))
+            .zip(up_full.chunks(WIDEN as usize));
+        // Blocks from x0 = 1, each reading bytes x0 - 1 ..= x0 + 32.
+        let mut windows = row[..full * BLOCK + 2].windows(BLOCK + 2).step_by(BLOCK);
+        for ((cur, mid), up) in groups {
+            acc.make_room(k, cur.len() as u32);
+            for (((c, m), u), win) in cur.iter_mut().zip(mid).zip(up).zip(&mut windows) {
+                let win: &[u8; BLOCK + 2] = win.try_into().unwrap();
+                hist.count_block(win[1..BLOCK + 1].try_into().unwrap());
+                block::<CENTRE, false>(k, win, masks, c, m, u, acc);
+            }
         }
         if tail {
+            acc.make_room(k, 1);
+            let win: &[u8; BLOCK + 2] = row[tail_x0 - 1..tail_x0 + BLOCK + 1].try_into().unwrap();
             block::<CENTRE, true>(
                 k,
-                row,
-                tail_x0,
+                win,
                 masks,
                 &mut cur_tail[0],
                 &mid_tail[0],
                 &up_tail[0],
                 acc,
             );
-            acc.tick(k);
         }
     }
 
-    /// One block of 32 centres from `x0`: see the module doc.
-    #[allow(clippy::too_many_arguments)]
+    /// One block of 32 centres `x0..x0 + 32` from the bytes `x0 - 1 ..= x0 + 32`:
+    /// see the module doc.
     #[inline(always)]
     fn block<const CENTRE: bool, const MASK: bool>(
         k: K,
-        row: &[u8],
-        x0: usize,
+        win: &[u8; BLOCK + 2],
         masks: &[__m256i; 2],
         cur: &mut Slot,
         mid: &Slot,
@@ -598,8 +611,8 @@ mod avx2 {
         acc: &mut Acc,
     ) {
         let low = k.splat(0xff);
-        let a = load(row, x0 - 1);
-        let b = load(row, x0 + 1);
+        let a = load(win, 0);
+        let b = load(win, 2);
         let (a_lo, a_hi) = (k.and(a, low), k.high_bytes(a));
         let (b_lo, b_hi) = (k.and(b, low), k.high_bytes(b));
         // (left, centre, right) of the even and of the odd centres.
