@@ -17,15 +17,21 @@
 //! work, see [`laplacian_sum`]). The 16-bit sweep does the same in one loop per
 //! centre row, from the nine neighbours.
 //!
-//! Speed: the 8-bit centre loop does all its arithmetic in `i16` (every value
-//! fits: `|h|, |v| <= 510`, `|L|, |Gx|, |Gy| <= 1020`) and accumulates products
-//! into `i32`, which x86 multiplies eight at a time (`pmaddwd`); each sum stays
-//! in `i32` for [`CHUNK`] pixels, then moves to `i64`/`i128`. The sweep is
-//! compiled twice, for baseline x86-64 (SSE2) and for AVX2, and the AVX2 copy
-//! runs where the CPU has it: `pulp::Arch::dispatch` does the feature check and
-//! the `#[target_feature]` call, so this crate keeps `forbid(unsafe_code)`. The
-//! code is the same plain Rust in both copies; only the vector width differs,
-//! and the integer results are identical.
+//! Speed: where the CPU has AVX2 (and the view is at least 34 pixels wide),
+//! the 8-bit sweep is [`avx2`], written with explicit intrinsics through
+//! `pulp`'s safe wrappers: 32 centres per step in `i16` lanes, squares summed by
+//! `pmaddwd` into `i32` lanes that spill into `i64` before they could overflow,
+//! and the histogram counted in the same loop (about 40 us for 256 x 256 on the
+//! development machine, against 70-110 us before; the issue-4 target is 50 us).
+//! Elsewhere the portable sweep below runs: its centre loop does all its
+//! arithmetic in `i16` (every value fits: `|h|, |v| <= 510`,
+//! `|L|, |Gx|, |Gy| <= 1020`) and accumulates products into `i32`, each sum
+//! staying in `i32` for [`CHUNK`] pixels, then moving to `i64`/`i128`. It is
+//! compiled twice, for baseline x86-64 (SSE2) and for AVX2, and
+//! `pulp::Arch::dispatch` does the feature check and the `#[target_feature]`
+//! call, so this crate keeps `forbid(unsafe_code)`; the 16-bit sweep runs the
+//! same way. All paths give identical integer sums (the tests compare each with
+//! the pixel-by-pixel definition).
 //!
 //! This module owns the sums only; it knows no measure names and no floats.
 
