@@ -671,15 +671,18 @@ fn edge_row<T: Copy + Into<i64>>(row: &[T], s: &mut Sums) {
 /// and the same down a column, so only the two outermost rows and columns count.
 pub(crate) fn laplacian_sum<T: Copy + Into<i64>>(rows: &Rows<T>) -> i128 {
     let (w, h) = (rows.width, rows.height);
-    let p = |x: usize, y: usize| -> i64 { rows.row(y)[x].into() };
-    let mut total = 0i128;
-    for y in 1..h - 1 {
-        total += i128::from(p(0, y) - p(1, y) - p(w - 2, y) + p(w - 1, y));
-    }
-    for x in 1..w - 1 {
-        total += i128::from(p(x, 0) - p(x, 1) - p(x, h - 2) + p(x, h - 1));
-    }
-    total
+    // Along the rows: the two outermost columns of each interior row.
+    let ends = |y: usize| -> i128 {
+        let r = rows.row(y);
+        let p = |x: usize| -> i64 { r[x].into() };
+        i128::from(p(0) - p(1) - p(w - 2) + p(w - 1))
+    };
+    // Down the columns: the interior of the two outermost rows at each end.
+    let inner = |y: usize| -> i128 {
+        let sum: i64 = rows.row(y)[1..w - 1].iter().map(|&v| v.into()).sum();
+        i128::from(sum)
+    };
+    (1..h - 1).map(ends).sum::<i128>() + inner(0) - inner(1) - inner(h - 2) + inner(h - 1)
 }
 
 /// One 8-bit row's horizontal terms at the centres `x = 1..=W-2`: the Sobel
