@@ -17,15 +17,21 @@
 //! work, see [`laplacian_sum`]). The 16-bit sweep does the same in one loop per
 //! centre row, from the nine neighbours.
 //!
-//! Speed: the 8-bit centre loop does all its arithmetic in `i16` (every value
-//! fits: `|h|, |v| <= 510`, `|L|, |Gx|, |Gy| <= 1020`) and accumulates products
-//! into `i32`, which x86 multiplies eight at a time (`pmaddwd`); each sum stays
-//! in `i32` for [`CHUNK`] pixels, then moves to `i64`/`i128`. The sweep is
-//! compiled twice, for baseline x86-64 (SSE2) and for AVX2, and the AVX2 copy
-//! runs where the CPU has it: `pulp::Arch::dispatch` does the feature check and
-//! the `#[target_feature]` call, so this crate keeps `forbid(unsafe_code)`. The
-//! code is the same plain Rust in both copies; only the vector width differs,
-//! and the integer results are identical.
+//! Speed: where the CPU has AVX2 (and the view is at least 34 pixels wide),
+//! the 8-bit sweep is [`avx2`], written with explicit intrinsics through
+//! `pulp`'s safe wrappers: 32 centres per step in `i16` lanes, squares summed by
+//! `pmaddwd` into `i32` lanes that spill into `i64` before they could overflow,
+//! and the histogram counted in the same loop (about 40 us for 256 x 256 on the
+//! development machine, against 70-110 us before; the issue-4 target is 50 us).
+//! Elsewhere the portable sweep below runs: its centre loop does all its
+//! arithmetic in `i16` (every value fits: `|h|, |v| <= 510`,
+//! `|L|, |Gx|, |Gy| <= 1020`) and accumulates products into `i32`, each sum
+//! staying in `i32` for [`CHUNK`] pixels, then moving to `i64`/`i128`. It is
+//! compiled twice, for baseline x86-64 (SSE2) and for AVX2, and
+//! `pulp::Arch::dispatch` does the feature check and the `#[target_feature]`
+//! call, so this crate keeps `forbid(unsafe_code)`; the 16-bit sweep runs the
+//! same way. All paths give identical integer sums (the tests compare each with
+//! the pixel-by-pixel definition).
 //!
 //! This module owns the sums only; it knows no measure names and no floats.
 
@@ -83,6 +89,12 @@ impl Sums {
 
 /// All sums of an 8-bit view (`W, H >= 3`).
 pub(crate) fn sweep_u8(rows: &Rows<u8>) -> Sums {
+    #[cfg(target_arch = "x86_64")]
+    if rows.width >= avx2::BLOCK + 2 {
+        if let Some(simd) = pulp::x86::V3::try_new() {
+            return avx2::sweep_u8(simd, rows);
+        }
+    }
     pulp::Arch::new().dispatch(Sweep(rows))
 }
 
@@ -161,14 +173,19 @@ fn sweep_u8_inline(rows: &Rows<u8>) -> Sums {
         }
     }
     s.hist = hist.finish();
-    // For 8 bits the bin is the value: sum I and sum I^2 are exact from the counts.
+    moments_from_histogram(&mut s);
+    s.lap = laplacian_sum(rows);
+    s
+}
+
+/// `sum I` and `sum I^2` of an 8-bit view from its histogram (the bin is the
+/// value), exactly.
+fn moments_from_histogram(s: &mut Sums) {
     for (v, &c) in s.hist.iter().enumerate() {
         let (v, c) = (v as u128, u128::from(c));
         s.sum += v * c;
         s.sum_sq += v * v * c;
     }
-    s.lap = laplacian_sum(rows);
-    s
 }
 
 #[inline(always)]
@@ -228,6 +245,12 @@ impl Histogram {
     #[inline(always)]
     fn add_u8(&mut self, row: &[u8]) {
         self.make_room(row.len());
+        self.count_u8(row);
+    }
+
+    /// Counts `row` (room made by the caller).
+    #[inline(always)]
+    fn count_u8(&mut self, row: &[u8]) {
         let c = &mut self.counts;
         let mut octets = row.chunks_exact(8);
         for o in &mut octets {
@@ -237,6 +260,14 @@ impl Histogram {
         }
         for &v in octets.remainder() {
             c[0][usize::from(v)] += 1;
+        }
+    }
+
+    /// Counts one block of 32 pixels (room made by the caller).
+    #[inline(always)]
+    fn count_block(&mut self, bytes: &[u8; 32]) {
+        for (j, &v) in bytes.iter().enumerate() {
+            self.counts[j % 8][usize::from(v)] += 1;
         }
     }
 
@@ -271,6 +302,354 @@ impl Histogram {
     }
 }
 
+/// The 8-bit sweep written for AVX2 with explicit intrinsics (`pulp`'s safe
+/// wrappers; the crate stays `forbid(unsafe_code)`): the same sums as
+/// [`sweep_u8_inline`], bit for bit, in about half the instructions.
+///
+/// The row is taken in blocks of [`avx2::BLOCK`] centres. Two unaligned 32-byte
+/// loads per row and block, at `x0 - 1` and `x0 + 1`, read as 16-bit words,
+/// split with a mask and a shift into the left, centre and right neighbours of
+/// the block's even centres (`x0 + 2k`) and of its odd centres (`x0 + 2k + 1`),
+/// sixteen `i16` lanes each: no byte shuffles. Every sum is over all centres, so
+/// the lane order does not matter. Each new row `y` gives its horizontal terms
+/// (`S`, `D`, the centre `I` and `h = 2I - I(x-1) - I(x+1)`, kept in a ring of
+/// three rows), its Brenner and Vollath terms and its histogram counts (scalar,
+/// in the same loop, so that the scalar increments overlap the vector
+/// arithmetic); then centre row `y - 1` takes `Gx`, `Gy`, `v` and `L` from the
+/// ring. A last block that does not fit is taken ending at `W - 2`, with a lane
+/// mask zeroing the centres the blocks before it already counted.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use core::arch::x86_64::__m256i;
+
+    use pulp::x86::V3;
+
+    use super::{Histogram, Sums};
+    use crate::vision::image::Rows;
+
+    /// Centres per block: two vectors of sixteen `i16` lanes.
+    pub(super) const BLOCK: usize = 32;
+
+    /// Blocks between spills of the `i32` lanes into `i64`: per block a lane of
+    /// the Tenengrad accumulator grows by at most `2 * 2 * (2 * 1020^2)` (two
+    /// `pmaddwd` pairs of two squares, two lane sets), so 256 blocks stay below
+    /// `2^31`; the other `i32` sums grow less.
+    const SPILL: u32 = 256;
+
+    /// Blocks between widenings of the `i16` modified-Laplacian lanes: per block
+    /// at most `2 * (510 + 510)`, so 16 blocks stay below `2^15`.
+    const WIDEN: u32 = 16;
+
+    /// The AVX2 sweep; `W >= BLOCK + 2`, `H >= 3`.
+    pub(super) fn sweep_u8(simd: V3, rows: &Rows<u8>) -> Sums {
+        pulp::Simd::vectorize(simd, Op { simd, rows })
+    }
+
+    struct Op<'r, 'a> {
+        simd: V3,
+        rows: &'r Rows<'a, u8>,
+    }
+
+    impl pulp::WithSimd for Op<'_, '_> {
+        type Output = Sums;
+
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _simd: S) -> Sums {
+            sweep(K(self.simd), self.rows)
+        }
+    }
+
+    /// The handful of AVX2 operations the sweep uses, on `__m256i`.
+    #[derive(Clone, Copy)]
+    struct K(V3);
+
+    impl K {
+        #[inline(always)]
+        fn add(self, a: __m256i, b: __m256i) -> __m256i {
+            self.0.avx2._mm256_add_epi16(a, b)
+        }
+        #[inline(always)]
+        fn sub(self, a: __m256i, b: __m256i) -> __m256i {
+            self.0.avx2._mm256_sub_epi16(a, b)
+        }
+        #[inline(always)]
+        fn abs(self, a: __m256i) -> __m256i {
+            self.0.avx2._mm256_abs_epi16(a)
+        }
+        #[inline(always)]
+        fn and(self, a: __m256i, b: __m256i) -> __m256i {
+            self.0.avx2._mm256_and_si256(a, b)
+        }
+        /// `a[2i] b[2i] + a[2i+1] b[2i+1]` as `i32` lanes (`pmaddwd`).
+        #[inline(always)]
+        fn madd(self, a: __m256i, b: __m256i) -> __m256i {
+            self.0.avx2._mm256_madd_epi16(a, b)
+        }
+        #[inline(always)]
+        fn add32(self, a: __m256i, b: __m256i) -> __m256i {
+            self.0.avx2._mm256_add_epi32(a, b)
+        }
+        #[inline(always)]
+        fn high_bytes(self, a: __m256i) -> __m256i {
+            self.0.avx2._mm256_srli_epi16::<8>(a)
+        }
+        #[inline(always)]
+        fn splat(self, v: i16) -> __m256i {
+            self.0.avx._mm256_set1_epi16(v)
+        }
+        #[inline(always)]
+        fn zero(self) -> __m256i {
+            self.0.avx._mm256_setzero_si256()
+        }
+    }
+
+    /// 32 bytes from `bytes[at..]` as one vector.
+    #[inline(always)]
+    fn load(bytes: &[u8], at: usize) -> __m256i {
+        let a: [u8; 32] = bytes[at..at + 32].try_into().unwrap();
+        pulp::cast(a)
+    }
+
+    /// A row's horizontal terms at one block, per lane set (even centres, odd
+    /// centres): `S`, `D`, `I`, `h`.
+    type Slot = [[__m256i; 4]; 2];
+
+    /// The vector accumulators (`i32` lanes, but `ml16`: `i16`), and the exact
+    /// totals they spill into.
+    struct Acc {
+        brenner: __m256i,
+        vollath: __m256i,
+        lap_sq: __m256i,
+        teng: __m256i,
+        ml16: __m256i,
+        ml32: __m256i,
+        /// Blocks since the last widening of `ml16`.
+        pending: u32,
+        /// Blocks since the last spill.
+        blocks: u32,
+        totals: [i64; 5],
+    }
+
+    impl Acc {
+        #[inline(always)]
+        fn new(k: K) -> Self {
+            Acc {
+                brenner: k.zero(),
+                vollath: k.zero(),
+                lap_sq: k.zero(),
+                teng: k.zero(),
+                ml16: k.zero(),
+                ml32: k.zero(),
+                pending: 0,
+                blocks: 0,
+                totals: [0; 5],
+            }
+        }
+
+        /// Before `n <= WIDEN` blocks: widen or spill first if the lanes could
+        /// overflow in them (the checks stay out of the block loop).
+        #[inline(always)]
+        fn make_room(&mut self, k: K, n: u32) {
+            if self.pending + n > WIDEN {
+                self.widen(k);
+            }
+            if self.blocks + n > SPILL {
+                self.spill(k);
+            }
+            self.pending += n;
+            self.blocks += n;
+        }
+
+        #[inline(always)]
+        fn widen(&mut self, k: K) {
+            // Lanes are at most 32640: signed i16 pairs summed into i32.
+            self.ml32 = k.add32(self.ml32, k.madd(self.ml16, k.splat(1)));
+            self.ml16 = k.zero();
+            self.pending = 0;
+        }
+
+        #[inline(always)]
+        fn spill(&mut self, k: K) {
+            self.widen(k);
+            let lanes = [
+                &mut self.brenner,
+                &mut self.vollath,
+                &mut self.lap_sq,
+                &mut self.teng,
+                &mut self.ml32,
+            ];
+            for (total, lane) in self.totals.iter_mut().zip(lanes) {
+                let v: [i32; 8] = pulp::cast(*lane);
+                *total += v.iter().map(|&x| i64::from(x)).sum::<i64>();
+                *lane = k.zero();
+            }
+            self.blocks = 0;
+        }
+    }
+
+    #[inline(always)]
+    fn sweep(k: K, rows: &Rows<u8>) -> Sums {
+        let (w, h) = (rows.width, rows.height);
+        let n = w - 2;
+        let full = n / BLOCK;
+        // A last, overlapping block ending at centre W - 2, if the blocks leave
+        // centres over; its own ring slot (its lanes are other centres).
+        let tail = n % BLOCK != 0;
+        let slots = full + usize::from(tail);
+        let done = 1 + full * BLOCK;
+        let tail_x0 = w - 1 - BLOCK;
+        // Lane masks of the last block: keep centres >= `done`.
+        let mask = |parity: usize| -> __m256i {
+            let m: [i16; 16] = core::array::from_fn(|i| {
+                if tail_x0 + 2 * i + parity >= done {
+                    -1
+                } else {
+                    0
+                }
+            });
+            pulp::cast(m)
+        };
+        let masks = [mask(0), mask(1)];
+
+        let zero_slot: Slot = [[k.zero(); 4]; 2];
+        // Rows y, y - 1, y - 2.
+        let mut ring = [
+            vec![zero_slot; slots],
+            vec![zero_slot; slots],
+            vec![zero_slot; slots],
+        ];
+        let mut acc = Acc::new(k);
+        let mut hist = Histogram::new();
+        let mut vollath_ends = 0i64;
+        for y in 0..h {
+            let row = rows.row(y);
+            hist.make_room(w);
+            ring.rotate_right(1);
+            let [cur, mid, up] = &mut ring;
+            if y >= 2 {
+                row_blocks::<true>(
+                    k, row, full, tail, tail_x0, &masks, cur, mid, up, &mut acc, &mut hist,
+                );
+            } else {
+                row_blocks::<false>(
+                    k, row, full, tail, tail_x0, &masks, cur, mid, up, &mut acc, &mut hist,
+                );
+            }
+            hist.count_u8(&row[..1]);
+            hist.count_u8(&row[done..]);
+            vollath_ends += i64::from(row[w - 2]) * i64::from(row[w - 1]);
+        }
+        acc.spill(k);
+
+        let mut s = Sums::new(w, h);
+        let [brenner, vollath, lap_sq, teng, modlap] = acc.totals;
+        s.brenner = brenner as u128;
+        s.vollath = i128::from(vollath + vollath_ends);
+        s.lap_sq = lap_sq as u128;
+        s.teng = teng as u128;
+        s.modlap = modlap as u128;
+        s.hist = hist.finish();
+        super::moments_from_histogram(&mut s);
+        s.lap = super::laplacian_sum(rows);
+        s
+    }
+
+    /// One row's blocks: its horizontal terms into `cur`, its Brenner, Vollath
+    /// and histogram terms; with `CENTRE`, the stencil sums of the row above
+    /// (`mid`, with `up` above it).
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn row_blocks<const CENTRE: bool>(
+        k: K,
+        row: &[u8],
+        full: usize,
+        tail: bool,
+        tail_x0: usize,
+        masks: &[__m256i; 2],
+        cur: &mut [Slot],
+        mid: &[Slot],
+        up: &[Slot],
+        acc: &mut Acc,
+        hist: &mut Histogram,
+    ) {
+        let (cur_full, cur_tail) = cur.split_at_mut(full);
+        let (mid_full, mid_tail) = mid.split_at(full);
+        let (up_full, up_tail) = up.split_at(full);
+        let groups = cur_full
+            .chunks_mut(WIDEN as usize)
+            .zip(mid_full.chunks(WIDEN as usize))
+            .zip(up_full.chunks(WIDEN as usize));
+        // Blocks from x0 = 1, each reading bytes x0 - 1 ..= x0 + 32.
+        let mut windows = row[..full * BLOCK + 2].windows(BLOCK + 2).step_by(BLOCK);
+        for ((cur, mid), up) in groups {
+            acc.make_room(k, cur.len() as u32);
+            for (((c, m), u), win) in cur.iter_mut().zip(mid).zip(up).zip(&mut windows) {
+                let win: &[u8; BLOCK + 2] = win.try_into().unwrap();
+                hist.count_block(win[1..BLOCK + 1].try_into().unwrap());
+                block::<CENTRE, false>(k, win, masks, c, m, u, acc);
+            }
+        }
+        if tail {
+            acc.make_room(k, 1);
+            let win: &[u8; BLOCK + 2] = row[tail_x0 - 1..tail_x0 + BLOCK + 1].try_into().unwrap();
+            block::<CENTRE, true>(
+                k,
+                win,
+                masks,
+                &mut cur_tail[0],
+                &mid_tail[0],
+                &up_tail[0],
+                acc,
+            );
+        }
+    }
+
+    /// One block of 32 centres `x0..x0 + 32` from the bytes `x0 - 1 ..= x0 + 32`:
+    /// see the module doc.
+    #[inline(always)]
+    fn block<const CENTRE: bool, const MASK: bool>(
+        k: K,
+        win: &[u8; BLOCK + 2],
+        masks: &[__m256i; 2],
+        cur: &mut Slot,
+        mid: &Slot,
+        up: &Slot,
+        acc: &mut Acc,
+    ) {
+        let low = k.splat(0xff);
+        let a = load(win, 0);
+        let b = load(win, 2);
+        let (a_lo, a_hi) = (k.and(a, low), k.high_bytes(a));
+        let (b_lo, b_hi) = (k.and(b, low), k.high_bytes(b));
+        // (left, centre, right) of the even and of the odd centres.
+        let sets = [(a_lo, a_hi, b_lo), (a_hi, b_lo, b_hi)];
+        for (p, (l, c, r)) in sets.into_iter().enumerate() {
+            let keep = |v: __m256i| if MASK { k.and(v, masks[p]) } else { v };
+            let lr = k.add(l, r);
+            let c2 = k.add(c, c);
+            let s = k.add(lr, c2);
+            let h = k.sub(c2, lr);
+            let d = k.sub(r, l);
+            // Brenner: D^2; Vollath F4: I(x-1) (I(x) - I(x+1)).
+            acc.brenner = k.add32(acc.brenner, k.madd(keep(d), d));
+            acc.vollath = k.add32(acc.vollath, k.madd(l, keep(k.sub(c, r))));
+            cur[p] = [s, d, c, h];
+            if CENTRE {
+                let [su, du, cu, _] = up[p];
+                let [_, dm, cm, hm] = mid[p];
+                let gx = k.add(k.add(du, d), k.add(dm, dm));
+                let gy = k.sub(s, su);
+                let v = k.sub(k.add(cm, cm), k.add(cu, c));
+                let lap = k.add(hm, v);
+                acc.lap_sq = k.add32(acc.lap_sq, k.madd(keep(lap), lap));
+                let g2 = k.add32(k.madd(keep(gx), gx), k.madd(keep(gy), gy));
+                acc.teng = k.add32(acc.teng, g2);
+                acc.ml16 = k.add(acc.ml16, keep(k.add(k.abs(hm), k.abs(v))));
+            }
+        }
+    }
+}
+
 /// Brenner and Vollath F4 terms of a row with no rows around it (the first and
 /// the last), scalar: two rows per frame.
 fn edge_row<T: Copy + Into<i64>>(row: &[T], s: &mut Sums) {
@@ -292,15 +671,18 @@ fn edge_row<T: Copy + Into<i64>>(row: &[T], s: &mut Sums) {
 /// and the same down a column, so only the two outermost rows and columns count.
 pub(crate) fn laplacian_sum<T: Copy + Into<i64>>(rows: &Rows<T>) -> i128 {
     let (w, h) = (rows.width, rows.height);
-    let p = |x: usize, y: usize| -> i64 { rows.row(y)[x].into() };
-    let mut total = 0i128;
-    for y in 1..h - 1 {
-        total += i128::from(p(0, y) - p(1, y) - p(w - 2, y) + p(w - 1, y));
-    }
-    for x in 1..w - 1 {
-        total += i128::from(p(x, 0) - p(x, 1) - p(x, h - 2) + p(x, h - 1));
-    }
-    total
+    // Along the rows: the two outermost columns of each interior row.
+    let ends = |y: usize| -> i128 {
+        let r = rows.row(y);
+        let p = |x: usize| -> i64 { r[x].into() };
+        i128::from(p(0) - p(1) - p(w - 2) + p(w - 1))
+    };
+    // Down the columns: the interior of the two outermost rows at each end.
+    let inner = |y: usize| -> i128 {
+        let sum: i64 = rows.row(y)[1..w - 1].iter().map(|&v| v.into()).sum();
+        i128::from(sum)
+    };
+    (1..h - 1).map(ends).sum::<i128>() + inner(0) - inner(1) - inner(h - 2) + inner(h - 1)
 }
 
 /// One 8-bit row's horizontal terms at the centres `x = 1..=W-2`: the Sobel
@@ -544,6 +926,28 @@ mod tests {
     }
 
     #[test]
+    fn extreme_8_bit_images_over_many_blocks() {
+        // Enough 32-centre blocks for the AVX2 sweep to spill its `i32` lanes more
+        // than once with every term at its bound, with and without a last partial
+        // block, and a width of exactly one block.
+        let patterns: [fn(usize, usize) -> bool; 4] = [
+            |x, y| (x + y) % 2 == 0,
+            |x, _| (x / 2) % 2 == 0,
+            |x, _| x % 2 == 0 || x % 5 == 0,
+            |x, y| (x / 3 + y) % 2 == 0,
+        ];
+        for (w, h) in [(34, 600), (35, 300), (66, 300), (1026, 20), (1000, 20)] {
+            for p in patterns {
+                let px: Vec<u8> = (0..w * h)
+                    .map(|i| if p(i % w, i / w) { 255 } else { 0 })
+                    .collect();
+                let (fast, reference) = sums_u8(w, h, &px);
+                assert_eq!(fast, reference, "{w}x{h}");
+            }
+        }
+    }
+
+    #[test]
     fn extreme_16_bit_images() {
         let (w, h) = (301, 4);
         for p in [
@@ -581,6 +985,16 @@ mod tests {
         #[test]
         fn the_8_bit_sweep_is_the_definition(
             (w, h, px) in (3usize..90, 3usize..9).prop_flat_map(|(w, h)| {
+                (Just(w), Just(h), proptest::collection::vec(any::<u8>(), w * h))
+            })
+        ) {
+            let (fast, reference) = sums_u8(w, h, &px);
+            prop_assert_eq!(fast, reference);
+        }
+
+        #[test]
+        fn the_8_bit_sweep_is_the_definition_on_wide_rows(
+            (w, h, px) in (30usize..300, 3usize..7).prop_flat_map(|(w, h)| {
                 (Just(w), Just(h), proptest::collection::vec(any::<u8>(), w * h))
             })
         ) {
