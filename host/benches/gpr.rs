@@ -92,6 +92,21 @@ fn bench(c: &mut Criterion) {
     g.bench_function("mean_sigma_batch64", |b| {
         b.iter(|| model.predict_batch(black_box(&q)).unwrap())
     });
+    let mut fast = model.clone();
+    let t = Instant::now();
+    fast.prepare_fast_variance().unwrap();
+    println!(
+        "fast variance: eigendecomposition {:.3} s, {} of {} eigenvectors kept",
+        t.elapsed().as_secs_f64(),
+        fast.fast_variance_rank().unwrap(),
+        fast.len()
+    );
+    g.bench_function("mean_sigma_fast", |b| {
+        b.iter(|| {
+            i = (i + 1) % q.len();
+            fast.predict(black_box(&q[i])).unwrap()
+        })
+    });
     g.finish();
 
     let mut g = c.benchmark_group("gpr_lml_n1000_d4");

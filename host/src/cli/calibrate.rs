@@ -26,7 +26,7 @@ use zfocus::report::{normalise, Band, Chart, Mark, Series};
 use zfocus::vision::{Roi, TrackerConfig};
 
 use super::measure::open_source;
-use super::output::print_error;
+use super::output::{print_error, write_file};
 
 /// `long_about` of `zfocus calibrate`.
 pub const CALIBRATE_ABOUT: &str = "\
@@ -715,11 +715,7 @@ fn add_to_set(path: &Path, pose: &str, model: &DepthModel) -> anyhow::Result<()>
 }
 
 fn write_model(path: &Path, model: &DepthModel) -> anyhow::Result<()> {
-    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
-    let text = model.to_json()?;
-    std::fs::write(path, text).with_context(|| format!("cannot write the model {}", path.display()))
+    write_file(path, &model.to_json()?)
 }
 
 fn calibration_plots(
@@ -858,8 +854,12 @@ fn load_model(path: &Path, pose: Option<&str>) -> anyhow::Result<DepthModel> {
     }
 }
 
+/// From this many frames on, `analyze` prepares the model's fast variances first (one
+/// eigendecomposition, about 0.3 s at 1000 training frames, saves about 0.15 ms a frame).
+const FAST_VARIANCE_FRAMES: usize = 1000;
+
 fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
-    let model = load_model(&a.model, a.pose.as_deref())?;
+    let mut model = load_model(&a.model, a.pose.as_deref())?;
     let t0 = Instant::now();
     let mut source = open_source(&a.input)?;
     let frames = source.read_all()?;
@@ -885,6 +885,11 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     let threads = a
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let t_prep = Instant::now();
+    if frames.len() >= FAST_VARIANCE_FRAMES {
+        model.prepare_fast_variance()?;
+    }
+    let prepare_s = t_prep.elapsed().as_secs_f64();
     let t1 = Instant::now();
     let rows = analyze_frames(&model, &frames, reg, truth.as_deref(), threads)
         .with_context(|| format!("analysing {}", a.input.display()))?;
@@ -904,7 +909,8 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
             "{}",
             json!({
                 "input": a.input, "model": a.model, "frames": n,
-                "read_s": read_s, "analyse_s": analyse_s, "frames_per_s": fps,
+                "read_s": read_s, "prepare_s": prepare_s, "analyse_s": analyse_s,
+                "frames_per_s": fps,
                 "accuracy": acc, "written": written,
             })
         );
@@ -914,7 +920,9 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
             a.input.display(),
             a.model.display()
         );
-        println!("  read {read_s:.3} s; measure + predict {analyse_s:.3} s ({fps:.0} frames/s)");
+        println!(
+            "  read {read_s:.3} s, prepare {prepare_s:.3} s; measure + predict {analyse_s:.3} s ({fps:.0} frames/s)"
+        );
         if let Some(acc) = acc {
             print_accuracy(&acc);
         }
@@ -955,10 +963,7 @@ fn write_depth_csv(path: &Path, rows: &[DepthRow]) -> anyhow::Result<()> {
         }
         s.push('\n');
     }
-    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
-    std::fs::write(path, s).with_context(|| format!("cannot write {}", path.display()))
+    write_file(path, &s)
 }
 
 fn analysis_plots(

@@ -482,6 +482,15 @@ pub fn human(report: &Report) -> String {
     }
 }
 
+/// Writes `text` to `path`, creating its folder first; errors name the file.
+pub fn write_file(path: &std::path::Path, text: &str) -> anyhow::Result<()> {
+    use anyhow::Context as _;
+    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+}
+
 #[cfg(test)]
 mod tests {
     use zfocus_protocol::FirmwareVersion;

@@ -17,7 +17,7 @@ use serde_json::json;
 use zfocus::fusion::{fuse, read_measurements, FuseSummary, Fused};
 use zfocus::report::{Band, Chart, Mark, Series};
 
-use super::output::print_error;
+use super::output::{print_error, write_file};
 
 /// `long_about` of `zfocus fuse`.
 pub const FUSE_ABOUT: &str = "\
@@ -181,13 +181,6 @@ fn write_fused(path: &Path, rows: &[Fused]) -> anyhow::Result<()> {
         );
     }
     write_file(path, &s)
-}
-
-fn write_file(path: &Path, text: &str) -> anyhow::Result<()> {
-    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    }
-    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
 }
 
 /// One frame of a trace, for the plots.
@@ -526,6 +519,10 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             .model
         }
     };
+    let mut model = model;
+    if a.duration_s * a.fps >= 1000.0 {
+        model.prepare_fast_variance()?;
+    }
     let names = measure_names();
     let idx = model.feature_indices(&names)?;
     let spectral = idx.iter().any(|&i| names[i] == "spectral");

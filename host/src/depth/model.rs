@@ -244,6 +244,12 @@ impl DepthModel {
         &self.gp
     }
 
+    /// Prepares fast predictive variances ([`GpModel::prepare_fast_variance`]): worth it
+    /// before a few thousand predictions.
+    pub fn prepare_fast_variance(&mut self) -> Result<(), GprError> {
+        self.gp.prepare_fast_variance()
+    }
+
     /// Checks that `names` are exactly the model's features, in order.
     pub fn check_features<S: AsRef<str>>(&self, names: &[S]) -> Result<(), GprError> {
         let same = names.len() == self.features.len()

@@ -275,6 +275,21 @@ macro_rules! simd_fn {
 pub(crate) use simd_fn;
 
 simd_fn! {
+    /// Projections `p_i = u_i . k` of `k` on the rows `u_i` of `u` (`lam.len()` rows of
+    /// `k.len()` values): returns `(sum p_i^2 / lam_i, sum p_i^2)`.
+    pub(crate) fn project_rows<'a>(u: &'a [f64], lam: &'a [f64], k: &'a [f64]) -> (f64, f64) {
+        let mut explained = 0.0;
+        let mut captured = 0.0;
+        for (row, &l) in u.chunks_exact(k.len()).zip(lam) {
+            let p = dot(row, k);
+            explained += p * p / l;
+            captured += p * p;
+        }
+        (explained, captured)
+    }
+}
+
+simd_fn! {
     /// [`dot`], dispatched.
     pub(crate) fn dot_simd<'a>(a: &'a [f64], b: &'a [f64]) -> f64 {
         dot(a, b)

@@ -3,28 +3,10 @@
 //! and bad input is a clear error with nothing half written.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use serde_json::Value;
 
-fn zfocus(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_zfocus"))
-        .args(args)
-        .output()
-        .expect("run zfocus")
-}
-
-fn json_of(o: &Output) -> Value {
-    let text = String::from_utf8_lossy(&o.stdout);
-    let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(
-        lines.len(),
-        1,
-        "stdout {text:?}, stderr {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    serde_json::from_str(lines[0]).expect("one JSON object")
-}
+use crate::support::{one_json_object as json_of, zfocus};
 
 /// A scratch folder removed when dropped.
 struct Scratch(PathBuf);

@@ -1,34 +1,9 @@
 //! End-to-end runs of the `zfocus` binary: help, argument errors, and (with the
 //! `sim` feature) the issue-2 examples against the simulated rig.
 
-use std::process::{Command, Output};
-
 use serde_json::Value;
 
-fn zfocus(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_zfocus"))
-        .args(args)
-        .output()
-        .expect("run zfocus")
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-/// stdout must be exactly one JSON object (one line).
-fn one_json_object(o: &Output) -> Value {
-    let text = stdout(o);
-    let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(lines.len(), 1, "stdout: {text:?} stderr: {}", stderr(o));
-    let v: Value = serde_json::from_str(lines[0]).expect("valid JSON");
-    assert!(v.is_object(), "{v}");
-    v
-}
+use crate::support::{one_json_object, stderr, stdout, zfocus};
 
 #[test]
 fn help_explains_units_limits_and_sim_at_every_level() {

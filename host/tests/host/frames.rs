@@ -453,9 +453,6 @@ fn a_stack_writer_refuses_odd_frames() {
 
 #[cfg(feature = "sim")]
 mod sim {
-    use std::process::{Command, Output};
-
-    use serde_json::Value;
     use zfocus::frames::sim_camera::{
         renderer_for, FixedStage, Mount, RigStage, SimCamera, SimCameraConfig, StageFn,
     };
@@ -559,24 +556,7 @@ mod sim {
         assert_eq!(f.truth.unwrap().defocus_um, 0.5);
     }
 
-    fn zfocus(args: &[&str]) -> Output {
-        Command::new(env!("CARGO_BIN_EXE_zfocus"))
-            .args(args)
-            .output()
-            .expect("run zfocus")
-    }
-
-    fn one_json_object(o: &Output) -> Value {
-        let text = String::from_utf8_lossy(&o.stdout);
-        let lines: Vec<&str> = text.lines().collect();
-        assert_eq!(
-            lines.len(),
-            1,
-            "stdout {text:?}, stderr {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        serde_json::from_str(lines[0]).expect("JSON")
-    }
+    use crate::support::{one_json_object, zfocus};
 
     #[test]
     fn sim_frame_writes_one_png() {

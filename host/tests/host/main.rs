@@ -8,5 +8,6 @@ mod cli;
 mod frames;
 #[cfg(feature = "sim")]
 mod stage_sim;
+mod support;
 #[cfg(feature = "sim")]
 mod track;

@@ -2,28 +2,7 @@
 //! GPR -> Measurement -> the controller's filter (and lock) on the simulated rig,
 //! and the same filter offline over a CSV.
 
-use std::process::{Command, Output};
-
-use serde_json::Value;
-
-fn zfocus(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_zfocus"))
-        .args(args)
-        .output()
-        .expect("run zfocus")
-}
-
-fn json_of(o: &Output) -> Value {
-    let text = String::from_utf8_lossy(&o.stdout);
-    let lines: Vec<&str> = text.lines().collect();
-    assert_eq!(
-        lines.len(),
-        1,
-        "stdout {text:?}, stderr {}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    serde_json::from_str(lines[0]).expect("one JSON object")
-}
+use crate::support::{one_json_object as json_of, zfocus};
 
 #[test]
 fn tracking_a_sine_the_fused_estimate_beats_the_raw_gpr() {
