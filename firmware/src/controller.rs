@@ -1478,7 +1478,11 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 128, ..ProptestConfig::default() })]
+        #![proptest_config(ProptestConfig {
+            cases: 128,
+            rng_seed: proptest::test_runner::RngSeed::Fixed(0x5eed_c0de),
+            ..ProptestConfig::default()
+        })]
 
         #[test]
         fn random_input_never_panics_or_leaves_the_limits(

@@ -188,7 +188,11 @@ impl KalmanFilter {
         ];
         if !(self.x.iter().chain(&self.p).all(|v| v.is_finite())) {
             self.reset();
+            return;
         }
+        // A nearly singular P (a tiny defocus variance next to a large rate variance)
+        // propagates to a determinant that f32 rounding can push below zero.
+        self.p = keep_positive_definite(self.p);
     }
 
     /// Eq. 11, first row: fuses an absolute defocus `z_nm` of variance `r_nm2`.
@@ -461,6 +465,17 @@ mod tests {
         );
     }
 
+    #[test]
+    fn a_nearly_singular_covariance_stays_positive_definite_after_predict() {
+        // Found by the proptest below: a tiny defocus variance, an increment that pins
+        // the rate, then a prediction; f32 rounding made the determinant negative.
+        let mut f = KalmanFilter::new(tuning(0.001, 1e6));
+        f.start(0.0, 0.01).unwrap();
+        let _ = f.update_increment(0.0, 26_957_708.0, 0.370_699_55);
+        f.predict(0.325_601_9, 0.0);
+        assert!(is_spd(f.covariance()), "{:?}", f.covariance());
+    }
+
     /// One thing done to the filter.
     #[derive(Debug, Clone)]
     enum Step {
@@ -480,7 +495,12 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+        // A fixed seed: the same cases on every run (a failure is reproducible, never luck).
+        #![proptest_config(ProptestConfig {
+            cases: 256,
+            rng_seed: proptest::test_runner::RngSeed::Fixed(0x5eed_ca1f),
+            ..ProptestConfig::default()
+        })]
 
         /// Whatever is fed in (any gate outcome), P stays symmetric positive definite and finite.
         #[test]
