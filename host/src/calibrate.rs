@@ -379,6 +379,8 @@ pub struct CalibrationSummary {
     pub cv_mae_um: Option<f64>,
     /// Fraction of held-out depths within 2 sigma.
     pub cv_within_2_sigma: Option<f64>,
+    /// RMS of the held-out residuals over their sigma (1 = calibrated sigma).
+    pub cv_residual_over_sigma: Option<f64>,
     /// Folds.
     pub folds: usize,
     /// Fit time, seconds.
@@ -402,6 +404,7 @@ impl Calibration {
             cv_rmse_um: self.cv.as_ref().map(|c| c.rmse),
             cv_mae_um: self.cv.as_ref().map(|c| c.mae),
             cv_within_2_sigma: self.cv.as_ref().map(|c| c.within_2_sigma),
+            cv_residual_over_sigma: self.cv.as_ref().map(|c| c.residual_over_sigma),
             folds: self.cv.as_ref().map_or(0, |c| c.folds),
             fit_time_s: self.fit_time_s,
             cv_time_s: self.cv_time_s,

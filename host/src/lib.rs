@@ -1,5 +1,5 @@
 #![doc = include_str!("../README.md")]
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)] // the one exception: opening ONNX Runtime in cnn::backend (SAFETY notes there)
 #![warn(missing_docs)]
 
 //! ## Layering
@@ -9,6 +9,7 @@
 //! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions. The command line lives in the binary.
 
 pub mod calibrate;
+pub mod cnn;
 pub mod depth;
 pub mod frames;
 pub mod fusion;

@@ -66,6 +66,9 @@ pub enum TopCommand {
     /// Estimate depth in every frame of a stack or video with a calibrated model.
     #[command(long_about = super::calibrate::ANALYZE_ABOUT)]
     Analyze(super::calibrate::AnalyzeArgs),
+    /// Classify frames with a CNN (ONNX, via ort on tract or ONNX Runtime): depth class, pose.
+    #[command(long_about = super::classify::CLASSIFY_ABOUT)]
+    Classify(super::classify::ClassifyArgs),
     /// Run the controller's depth filter over recorded per-frame measurements (CSV).
     #[cfg(feature = "sim")]
     #[command(long_about = super::track::FUSE_ABOUT)]

@@ -681,9 +681,11 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
         println!("  log marginal lik. {:.3}", s.log_marginal_likelihood);
         match (s.cv_rmse_um, s.cv_mae_um, s.cv_within_2_sigma) {
             (Some(r), Some(m), Some(w)) => println!(
-                "  {}-fold CV         RMSE {r:.4} um, MAE {m:.4} um, {:.1} % within 2 sigma",
+                "  {}-fold CV         RMSE {r:.4} um, MAE {m:.4} um, {:.1} % within 2 sigma, \
+                 residual/sigma {:.2}",
                 s.folds,
-                w * 100.0
+                w * 100.0,
+                s.cv_residual_over_sigma.unwrap_or(f64::NAN)
             ),
             _ => println!("  cross-validation  off (--folds 0)"),
         }

@@ -10,6 +10,7 @@ use clap::Parser as _;
 
 pub mod args;
 pub mod calibrate;
+pub mod classify;
 pub mod config;
 pub mod connect;
 pub mod measure;
@@ -38,6 +39,7 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
         TopCommand::Measure(args) => measure::main(args, USAGE),
         TopCommand::Calibrate(args) => calibrate::main_calibrate(args, USAGE),
         TopCommand::Analyze(args) => calibrate::main_analyze(args, USAGE),
+        TopCommand::Classify(args) => classify::main_classify(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Fuse(args) => track::main_fuse(args, USAGE),
         #[cfg(feature = "sim")]

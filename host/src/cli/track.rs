@@ -57,7 +57,16 @@ residual defocus after lock, the time to lock and the number of lock losses.
 The GPR model: --model FILE (from `zfocus calibrate`, calibrated on the same
 scene and frame size), or, without it, a calibration sweep of the rig's piezo
 over +-3 um in 0.01 um steps with four features (entropy, laplacian_variance,
-modified_laplacian, tenengrad), done first.
+modified_laplacian, tenengrad), with 5-fold cross-validation, done first.
+
+The measurement's variance is (sigma x --sigma-scale)^2, sigma being the GPR's
+predictive sigma. With `auto` (the default) the scale is the model's cross-validated
+RMS of residual / sigma: the GP's sigma includes its fitted noise level and is
+several times the real error on these smooth focus curves, which would make the
+filter trust the measurements too little and lag the motion.
+
+Output (--out): frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,
+piezo_um,status,lock (raw_sigma_um is the scaled sigma that was sent).
 
 Example:
   zfocus track --sim --scene platform-a --trajectory sine --amplitude-um 2 --period-s 5 --duration-s 30 --json
@@ -351,6 +360,12 @@ pub struct TrackArgs {
     /// Process noise of the controller's filter, nm^2/s^3.
     #[arg(long, value_name = "Q")]
     pub process_noise: Option<f32>,
+    /// Factor on the GPR's sigma before it is sent as the measurement's variance:
+    /// `auto` takes the model's cross-validated RMS of residual / sigma (the GP's sigma
+    /// overestimates its error on smooth focus curves), a number sets it, 1 sends the
+    /// raw sigma.
+    #[arg(long, value_name = "auto|X", default_value = "auto")]
+    pub sigma_scale: String,
     /// Fraction of serial bytes corrupted (one bit flipped), each direction, e.g. 0.01.
     #[arg(long, default_value_t = 0.0)]
     pub corrupt: f64,
@@ -393,6 +408,8 @@ pub struct TrackSummary {
     pub lock_losses: Option<usize>,
     /// Requests the host had to send again (lost or corrupted frames).
     pub retries: u64,
+    /// The factor applied to the GPR's sigma (`--sigma-scale`).
+    pub sigma_scale: f64,
 }
 
 /// Runs `zfocus track`; returns the exit code.
@@ -425,6 +442,15 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
     ] {
         if !(v.is_finite() && v > 0.0) {
             bail!("{flag} {v} must be a positive number");
+        }
+    }
+    if a.sigma_scale != "auto" {
+        match a.sigma_scale.parse::<f64>() {
+            Ok(v) if v.is_finite() && v > 0.0 => {}
+            _ => bail!(
+                "--sigma-scale {}: give `auto` or a positive number",
+                a.sigma_scale
+            ),
         }
     }
     if !(a.corrupt.is_finite() && (0.0..0.2).contains(&a.corrupt)) {
@@ -504,7 +530,8 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
                     .map(String::from)
                     .to_vec(),
                 ),
-                folds: 0,
+                // Cross-validated, for the sigma calibration (--sigma-scale auto).
+                folds: 5,
                 fit: FitOptions::default(),
                 scene: Some(a.scene.clone()),
                 ..CalibrateOptions::default()
@@ -520,6 +547,18 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         }
     };
     let mut model = model;
+    let sigma_scale = match a.sigma_scale.as_str() {
+        "auto" => match model.cross_validation().and_then(|c| c.residual_over_sigma) {
+            Some(r) if r.is_finite() && r > 0.0 => r,
+            _ => {
+                if !a.json {
+                    eprintln!("note: the model has no cross-validated sigma calibration (calibrated with --folds 0 or by an older zfocus): sending the GPR's sigma unscaled");
+                }
+                1.0
+            }
+        },
+        v => v.parse::<f64>().context("--sigma-scale")?,
+    };
     if a.duration_s * a.fps >= 1000.0 {
         model.prepare_fast_variance()?;
     }
@@ -622,7 +661,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             frame_time_us,
             MeasurementKind::Absolute,
             p.mean,
-            p.sigma,
+            p.sigma * sigma_scale,
         )? {
             Ok(()) => "fused",
             Err(why) => why.name(),
@@ -644,7 +683,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             time_s: frame.timestamp_s,
             truth_um: truth.defocus_um,
             raw_um: p.mean,
-            raw_sigma_um: p.sigma,
+            raw_sigma_um: p.sigma * sigma_scale,
             fused_um: fused,
             fused_sigma_um: fused_sigma,
             piezo_um: truth.stage_z_um.unwrap_or(f64::NAN),
@@ -696,6 +735,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         frames_to_lock: if a.lock { frames_to_lock } else { None },
         lock_losses: a.lock.then_some(losses),
         retries,
+        sigma_scale,
     };
     let mut written = Vec::new();
     if let Some(out) = &a.out {
@@ -778,6 +818,10 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             summary.accepted,
             summary.outliers,
             summary.invalid
+        );
+        println!(
+            "  measurement sigma: GPR sigma x {:.3} (--sigma-scale {})",
+            summary.sigma_scale, a.sigma_scale
         );
         if a.lock {
             println!(

@@ -28,6 +28,10 @@ pub struct CvReport {
     pub fold_rmse: Vec<f64>,
     /// Fraction of held-out targets within two predictive sigmas.
     pub within_2_sigma: f64,
+    /// RMS of the standardised held-out residuals `(mean - target) / sigma`: 1 for a
+    /// calibrated sigma, below 1 where sigma overestimates the error. See
+    /// [`CvSummary::residual_over_sigma`].
+    pub residual_over_sigma: f64,
     /// The held-out prediction of every sample, in the input order.
     pub held_out: Vec<Prediction>,
 }
@@ -47,6 +51,13 @@ pub struct CvSummary {
     pub fold_rmse: Vec<f64>,
     /// Fraction of held-out targets within two predictive sigmas.
     pub within_2_sigma: f64,
+    /// RMS of the standardised held-out residuals `(mean - target) / sigma`. The
+    /// GP's sigma includes the fitted noise level, which on smooth focus curves
+    /// overestimates the real error several times (0.2-0.4 here on simulated sweeps);
+    /// `track` multiplies sigma by this to send a calibrated variance to the filter.
+    /// Absent (`None`) in model files written before it existed.
+    #[serde(default)]
+    pub residual_over_sigma: Option<f64>,
 }
 
 impl From<&CvReport> for CvSummary {
@@ -58,6 +69,7 @@ impl From<&CvReport> for CvSummary {
             mae: r.mae,
             fold_rmse: r.fold_rmse.clone(),
             within_2_sigma: r.within_2_sigma,
+            residual_over_sigma: Some(r.residual_over_sigma),
         }
     }
 }
@@ -143,6 +155,11 @@ pub fn cross_validate<R: AsRef<[f64]>>(
         .zip(y)
         .filter(|(p, t)| (p.mean - *t).abs() <= 2.0 * p.sigma)
         .count();
+    let z2 = held_out
+        .iter()
+        .zip(y)
+        .map(|(p, t)| ((p.mean - t) / p.sigma).powi(2))
+        .sum::<f64>();
     Ok(CvReport {
         folds,
         seed,
@@ -150,6 +167,7 @@ pub fn cross_validate<R: AsRef<[f64]>>(
         mae,
         fold_rmse,
         within_2_sigma: within as f64 / n as f64,
+        residual_over_sigma: (z2 / n as f64).sqrt(),
         held_out,
     })
 }

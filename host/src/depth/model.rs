@@ -13,7 +13,7 @@
 //!   "target": "z_um",
 //!   "features": ["entropy", "tenengrad"],
 //!   "cross_validation": { "folds", "seed", "rmse", "mae", "fold_rmse": [..],
-//!                         "within_2_sigma" } | null,
+//!                         "within_2_sigma", "residual_over_sigma" } | null,
 //!   "gp": { "scaling": { "input_min": [..], "input_max": [..],
 //!                        "target_mean", "target_std" },
 //!           "kernel": { "constant", "length_scales": [..], "noise_level" },

@@ -89,6 +89,42 @@ impl ImageFolder {
         })
     }
 
+    /// The given image files (`.png`, `.tif`, `.tiff`), read in the order given, as one
+    /// source; e.g. the FILE arguments of `zfocus classify`. Every file must exist and be
+    /// one of those kinds.
+    pub fn from_files(files: Vec<PathBuf>) -> Result<ImageFolder, FrameError> {
+        let Some(first) = files.first() else {
+            return Err(FrameError::EmptyFolder {
+                path: PathBuf::from("(no files given)"),
+            });
+        };
+        for f in &files {
+            if !f.is_file() {
+                return Err(FrameError::Unreadable {
+                    path: f.clone(),
+                    source: std::io::Error::new(std::io::ErrorKind::NotFound, "not a file"),
+                });
+            }
+            if !is_image(f) {
+                return Err(FrameError::Undecodable {
+                    path: f.clone(),
+                    frame: None,
+                    detail: "not a .png, .tif or .tiff file".into(),
+                });
+            }
+        }
+        Ok(ImageFolder {
+            folder: first.parent().map(Path::to_owned).unwrap_or_default(),
+            files,
+            next_file: 0,
+            open_tiff: None,
+            next_index: 0,
+            size: None,
+            interval_s: DEFAULT_FRAME_INTERVAL_S,
+            sidecar: None,
+        })
+    }
+
     /// Sets the interval between frames, seconds, for files that record no capture
     /// time (the timestamp is then `index * interval_s`). Ignored unless finite and > 0.
     pub fn with_frame_interval_s(mut self, interval_s: f64) -> ImageFolder {

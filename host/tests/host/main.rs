@@ -5,6 +5,7 @@
 #[cfg(feature = "sim")]
 mod calibrate;
 mod cli;
+mod cnn;
 mod frames;
 #[cfg(feature = "sim")]
 mod stage_sim;
