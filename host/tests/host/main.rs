@@ -7,6 +7,8 @@ mod calibrate;
 mod cli;
 mod frames;
 #[cfg(feature = "sim")]
+mod sim_dataset;
+#[cfg(feature = "sim")]
 mod stage_sim;
 mod support;
 #[cfg(feature = "sim")]

@@ -264,15 +264,23 @@ A labelled data set for depth classification (paper 2): depth classes are interv
 width --spacing-um centred on --from-um, --from-um + --spacing-um, ..., --to-um (paper 2:
 -120 .. 120 um every 30 um, 9 classes). Each class gets --per-class images whose defocus is
 drawn uniformly within its interval [centre - spacing/2, centre + spacing/2), from --seed.
+--depth-jitter-um narrows that interval to [centre - J/2, centre + J/2); 0 puts every image
+exactly at its class centre, like a stage stepped in discrete levels (paper 1's discrete
+data set, paper 2's images every 30 um).
 For robot scenes each image also gets a random pose: pitch and roll uniform in
-+- --max-tilt-deg, yaw uniform in [0, 360).
++- --max-tilt-deg, yaw uniform in [0, 360). --pose-step-deg S draws pitch and roll from
+the grid -max, -max + S, ..., +max instead (paper 1's pose database, 10-degree steps), and
+--yaw-deg fixes the yaw of every image (paper 1 collects its database at yaw 0 and
+generates planar rotations from it). All draws come from --seed.
 
 Writes into the folder --out (created if missing): c<class>_<n>.png (class from 0, two
 digits; n from 0, four or more digits) and labels.csv: file, class, class_center_um,
 defocus_um (and pitch_deg, roll_deg, yaw_deg for robots).
 
 Example: zfocus sim dataset --scene pipette --from-um -120 --to-um 120 --spacing-um 30 \\
-             --per-class 200 --seed 7 --out data/   (1800 images)";
+             --per-class 200 --seed 7 --out data/   (1800 images)
+         zfocus sim dataset --scene robot-a --from-um -5 --to-um 5 --spacing-um 1 \\
+             --depth-jitter-um 0.2 --pose-step-deg 10 --yaw-deg 0 --per-class 100 --out robot/";
 
 /// `zfocus sim dataset`.
 #[derive(Debug, Args)]
@@ -304,6 +312,18 @@ pub struct DatasetArgs {
         allow_negative_numbers = true
     )]
     pub max_tilt_deg: f64,
+
+    /// Width of the defocus interval drawn around each class centre, um, in [0, --spacing-um]; 0 = at the centre (default: --spacing-um).
+    #[arg(long, value_name = "UM", allow_negative_numbers = true)]
+    pub depth_jitter_um: Option<f64>,
+
+    /// Robot scenes: draw pitch and roll from the grid -max, -max + S, ..., +max (S > 0 divides --max-tilt-deg) instead of uniformly.
+    #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
+    pub pose_step_deg: Option<f64>,
+
+    /// Robot scenes: the yaw of every image, degrees (default: uniform in [0, 360)).
+    #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
+    pub yaw_deg: Option<f64>,
 
     /// Output folder (created if missing).
     #[arg(long, value_name = "DIR")]

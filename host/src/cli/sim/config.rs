@@ -99,6 +99,12 @@ pub enum SimCommand {
         per_class: usize,
         /// Largest random pitch / roll (robots), degrees.
         max_tilt_deg: f64,
+        /// Width of the defocus interval around each centre, um (0: at the centre).
+        depth_jitter_um: f64,
+        /// Pitch / roll grid step (robots), degrees; `None`: uniform.
+        pose_step_deg: Option<f64>,
+        /// Fixed yaw (robots), degrees; `None`: uniform in [0, 360).
+        yaw_deg: Option<f64>,
         /// The folder.
         out: PathBuf,
     },
@@ -398,6 +404,35 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
             expected: "in [0, 90] degrees",
         });
     }
+    let depth_jitter_um = a.depth_jitter_um.unwrap_or(a.spacing_um);
+    if !(depth_jitter_um.is_finite() && (0.0..=a.spacing_um).contains(&depth_jitter_um)) {
+        return Err(SimConfigError::OutOfRange {
+            flag: "--depth-jitter-um",
+            value: depth_jitter_um,
+            expected: "in [0, --spacing-um] um",
+        });
+    }
+    for (flag, v) in [("--pose-step-deg", a.pose_step_deg), ("--yaw-deg", a.yaw_deg)] {
+        if v.is_some() && !takes_pose {
+            return Err(SimConfigError::NoPose {
+                flag,
+                scene: camera.scene,
+            });
+        }
+        if let Some(v) = v {
+            finite(flag, v)?;
+        }
+    }
+    if let Some(step) = a.pose_step_deg {
+        let steps = a.max_tilt_deg / step;
+        if !(step > 0.0 && (steps - steps.round()).abs() < 1e-9) {
+            return Err(SimConfigError::OutOfRange {
+                flag: "--pose-step-deg",
+                value: step,
+                expected: "above 0 and dividing --max-tilt-deg into whole steps",
+            });
+        }
+    }
     let centers_um = (0..classes as usize)
         .map(|k| a.from_um + k as f64 * a.spacing_um)
         .collect();
@@ -408,6 +443,9 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
         spacing_um: a.spacing_um,
         per_class: a.per_class,
         max_tilt_deg: a.max_tilt_deg,
+        depth_jitter_um,
+        pose_step_deg: a.pose_step_deg,
+        yaw_deg: a.yaw_deg,
         out,
     })
 }

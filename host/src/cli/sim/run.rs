@@ -439,13 +439,30 @@ impl PipetteDraw {
     }
 }
 
+/// A pitch or roll from the uniform draw `u` in [0, 1): uniform in +-`max_deg`, or,
+/// with a grid step, one of the grid's points -max, -max + step, ..., +max, each
+/// equally likely.
+fn tilt(u: f64, max_deg: f64, step_deg: Option<f64>) -> f64 {
+    match step_deg {
+        None => (2.0 * u - 1.0) * max_deg,
+        Some(step) => {
+            let points = (2.0 * max_deg / step).round() as usize + 1;
+            let k = ((u * points as f64) as usize).min(points - 1);
+            -max_deg + k as f64 * step
+        }
+    }
+}
+
 fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
     let SimCommand::Dataset {
         camera,
         centers_um,
-        spacing_um,
+        spacing_um: _,
         per_class,
         max_tilt_deg,
+        depth_jitter_um,
+        pose_step_deg,
+        yaw_deg,
         out,
     } = command
     else {
@@ -483,12 +500,13 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
     for (class, &center) in centers_um.iter().enumerate() {
         for j in 0..*per_class {
             let n = (class * per_class + j) as u64;
-            // Uniform within [centre - spacing/2, centre + spacing/2).
-            let defocus_um = center + (uniform(camera.seed, 1, n) - 0.5) * spacing_um;
+            // Uniform within [centre - jitter/2, centre + jitter/2) (jitter: the
+            // spacing unless narrowed), so the default fills each class interval.
+            let defocus_um = center + (uniform(camera.seed, 1, n) - 0.5) * depth_jitter_um;
             let pose = takes_pose.then(|| Pose {
-                pitch_deg: (2.0 * uniform(camera.seed, 2, n) - 1.0) * max_tilt_deg,
-                roll_deg: (2.0 * uniform(camera.seed, 3, n) - 1.0) * max_tilt_deg,
-                yaw_deg: 360.0 * uniform(camera.seed, 4, n),
+                pitch_deg: tilt(uniform(camera.seed, 2, n), *max_tilt_deg, *pose_step_deg),
+                roll_deg: tilt(uniform(camera.seed, 3, n), *max_tilt_deg, *pose_step_deg),
+                yaw_deg: yaw_deg.unwrap_or_else(|| 360.0 * uniform(camera.seed, 4, n)),
             });
             let pipette = pipette.as_ref().map(|_| PipetteDraw::new(camera.seed, n));
             items.push(Item {
@@ -501,8 +519,23 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
             });
         }
     }
+    // A new pose (or pipette angle) costs a precomputation: render the images pose by
+    // pose. Each image's noise comes from its own index, so the order changes no byte.
     let mut order: Vec<usize> = (0..total).collect();
-    order.sort_by_key(|&n| items[n].pipette.map(|p| p.yaw));
+    order.sort_by(|&a, &b| {
+        let key = |n: usize| {
+            let p = items[n].pose.unwrap_or_default();
+            (items[n].pipette.map(|d| d.yaw), [p.pitch_deg, p.roll_deg, p.yaw_deg])
+        };
+        let (ka, kb) = (key(a), key(b));
+        ka.0.cmp(&kb.0).then_with(|| {
+            ka.1.iter()
+                .zip(kb.1.iter())
+                .map(|(x, y)| x.total_cmp(y))
+                .find(|o| o.is_ne())
+                .unwrap_or(std::cmp::Ordering::Equal)
+        })
+    });
 
     let bar = progress(total, "dataset");
     let mut range = Range::new();
@@ -801,6 +834,19 @@ mod tests {
         assert!(m <= guard / 2, "{m} vs {guard}");
         assert_eq!(PipetteDraw::new(7, 11), draws[11]);
         assert_ne!(PipetteDraw::new(8, 11), draws[11]);
+    }
+
+    #[test]
+    fn tilts_on_a_grid_hit_every_point_and_nothing_else() {
+        let grid: Vec<f64> = (0..1000).map(|n| tilt(uniform(3, 2, n), 20.0, Some(10.0))).collect();
+        for p in [-20.0, -10.0, 0.0, 10.0, 20.0] {
+            let share = grid.iter().filter(|&&t| t == p).count() as f64 / 1000.0;
+            assert!((share - 0.2).abs() < 0.05, "{p}: {share}");
+        }
+        assert!(grid.iter().all(|t| [-20.0, -10.0, 0.0, 10.0, 20.0].contains(t)));
+        assert_eq!(tilt(0.999_999, 20.0, Some(10.0)), 20.0);
+        assert_eq!(tilt(0.0, 20.0, Some(10.0)), -20.0);
+        assert_eq!(tilt(0.25, 20.0, None), -10.0);
     }
 
     #[test]

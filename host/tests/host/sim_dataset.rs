@@ -1,0 +1,176 @@
+//! `zfocus sim dataset`'s pose-database options (`--pose-step-deg`, `--yaw-deg`,
+//! `--depth-jitter-um`), end to end through the binary: the labels they promise and
+//! the errors a user gets for values that make no sense.
+
+use std::path::PathBuf;
+
+use crate::support::{one_json_object, stderr, zfocus};
+
+/// A scratch folder for one test, removed when the test ends.
+struct Scratch(PathBuf);
+
+impl Scratch {
+    fn new(name: &str) -> Scratch {
+        let dir = std::env::temp_dir().join(format!(
+            "zfocus-sim-dataset-{}-{name}",
+            std::process::id()
+        ));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).expect("scratch folder");
+        Scratch(dir)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// labels.csv's data rows, split at commas.
+fn rows(dir: &std::path::Path) -> Vec<Vec<String>> {
+    let csv = std::fs::read_to_string(dir.join("labels.csv")).expect("labels.csv");
+    csv.lines()
+        .skip(1)
+        .map(|l| l.split(',').map(str::to_owned).collect())
+        .collect()
+}
+
+fn robot_grid(out: &str, seed: &str) -> std::process::Output {
+    zfocus(&[
+        "sim",
+        "dataset",
+        "--scene",
+        "robot-b",
+        "--from-um",
+        "-1",
+        "--to-um",
+        "1",
+        "--spacing-um",
+        "1",
+        "--per-class",
+        "8",
+        "--max-tilt-deg",
+        "20",
+        "--pose-step-deg",
+        "10",
+        "--yaw-deg",
+        "0",
+        "--depth-jitter-um",
+        "0",
+        "--seed",
+        seed,
+        "--out",
+        out,
+        "--json",
+    ])
+}
+
+#[test]
+fn a_pose_database_has_grid_poses_fixed_yaw_and_depths_at_the_centres() {
+    let dir = Scratch::new("grid");
+    let out = dir.0.join("data");
+    let o = robot_grid(out.to_str().unwrap(), "11");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(one_json_object(&o)["frames"], 24);
+    let rows = rows(&out);
+    assert_eq!(rows.len(), 24);
+    let mut tilts = std::collections::BTreeSet::new();
+    for r in &rows {
+        let centre: f64 = r[2].parse().unwrap();
+        let defocus: f64 = r[3].parse().unwrap();
+        assert_eq!(defocus, centre, "{r:?}");
+        for angle in [&r[4], &r[5]] {
+            let a: f64 = angle.parse().unwrap();
+            assert!([-20.0, -10.0, 0.0, 10.0, 20.0].contains(&a), "{r:?}");
+            tilts.insert(angle.clone());
+        }
+        assert_eq!(r[6].parse::<f64>().unwrap(), 0.0, "{r:?}");
+    }
+    // 48 draws from 5 grid points: more than one point is used.
+    assert!(tilts.len() >= 3, "{tilts:?}");
+
+    // The same seed gives the same labels; another seed other poses.
+    let again = dir.0.join("again");
+    assert!(robot_grid(again.to_str().unwrap(), "11").status.success());
+    assert_eq!(rows, self::rows(&again));
+    let other = dir.0.join("other");
+    assert!(robot_grid(other.to_str().unwrap(), "12").status.success());
+    assert_ne!(rows, self::rows(&other));
+}
+
+#[test]
+fn a_narrow_jitter_keeps_depths_near_the_centres() {
+    let dir = Scratch::new("jitter");
+    let out = dir.0.join("data");
+    let o = zfocus(&[
+        "sim",
+        "dataset",
+        "--scene",
+        "robot-a",
+        "--from-um",
+        "-1",
+        "--to-um",
+        "1",
+        "--spacing-um",
+        "1",
+        "--per-class",
+        "4",
+        "--depth-jitter-um",
+        "0.2",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for r in rows(&out) {
+        let centre: f64 = r[2].parse().unwrap();
+        let defocus: f64 = r[3].parse().unwrap();
+        assert!((defocus - centre).abs() <= 0.1, "{r:?}");
+        // No --yaw-deg: yaw stays random; no --pose-step-deg: tilts are uniform.
+        let yaw: f64 = r[6].parse().unwrap();
+        assert!((0.0..360.0).contains(&yaw), "{r:?}");
+    }
+}
+
+#[test]
+fn bad_pose_database_options_name_the_flag() {
+    let dir = Scratch::new("errors");
+    let out = dir.0.join("data");
+    let out = out.to_str().unwrap();
+    let base = [
+        "sim",
+        "dataset",
+        "--from-um",
+        "-1",
+        "--to-um",
+        "1",
+        "--spacing-um",
+        "1",
+        "--per-class",
+        "1",
+        "--out",
+        out,
+    ];
+    let cases: [(&[&str], &str); 4] = [
+        (
+            &["--scene", "robot-a", "--pose-step-deg", "7"],
+            "--pose-step-deg",
+        ),
+        (
+            &["--scene", "robot-a", "--depth-jitter-um", "2"],
+            "--depth-jitter-um",
+        ),
+        (&["--scene", "pipette", "--yaw-deg", "0"], "--yaw-deg"),
+        (
+            &["--scene", "pipette", "--pose-step-deg", "10"],
+            "--pose-step-deg",
+        ),
+    ];
+    for (extra, flag) in cases {
+        let args: Vec<&str> = base.iter().chain(extra.iter()).copied().collect();
+        let o = zfocus(&args);
+        assert!(!o.status.success(), "{args:?}");
+        assert!(stderr(&o).contains(flag), "{args:?}: {}", stderr(&o));
+    }
+    assert!(!std::path::Path::new(out).exists());
+}

@@ -1,0 +1,85 @@
+#!/usr/bin/env bash
+# Regenerates every data set with the zfocus simulator and retrains every model in
+# models/ from scratch, with fixed seeds. Run from the repository root:
+#
+#   python3 -m venv /work/venv-torch
+#   /work/venv-torch/bin/pip install torch onnx onnxscript onnxruntime==1.31.1 numpy pillow
+#   cargo build --release
+#   bash models/train/train_all.sh            # DATA=/work/data-models PY=/work/venv-torch/bin/python
+#
+# Stages can be run alone: bash models/train/train_all.sh data|pipette|robot-a|robot-b|golden|cards
+# Data sets go to $DATA (outside the repository); nothing here is needed to build or
+# test the Rust code. Heavy steps run under nice; torch uses at most 2 threads.
+set -euo pipefail
+
+ROOT=$(cd "$(dirname "$0")/../.." && pwd)
+DATA=${DATA:-/work/data-models}
+PY=${PY:-/work/venv-torch/bin/python}
+ZFOCUS=${ZFOCUS:-$ROOT/target/release/zfocus}
+TRAIN=$ROOT/models/train
+OUT=$ROOT/models
+STAGE=${1:-all}
+mkdir -p "$DATA"
+
+dataset() { # name, then sim dataset arguments; skipped when the folder is complete
+  local name=$1; shift
+  if [[ -f $DATA/$name/labels.csv ]]; then echo "data: $name exists"; return; fi
+  echo "data: $name: zfocus sim dataset $*"
+  nice -n 10 "$ZFOCUS" sim dataset "$@" --out "$DATA/$name"
+}
+
+PIPETTE="--scene pipette --from-um -120 --to-um 120 --spacing-um 30"
+ROBOT="--from-um -5 --to-um 5 --spacing-um 1 --max-tilt-deg 20"
+DB="--pose-step-deg 10 --depth-jitter-um 0.2"
+
+data() {
+  # Pipette (paper 2). Training and test seeds never overlap.
+  dataset pipette-train    $PIPETTE --per-class 300 --seed 11
+  dataset pipette-test     $PIPETTE --per-class 100 --seed 911
+  dataset pipette-test-c   $PIPETTE --per-class 50  --seed 912 --depth-jitter-um 0
+  # Robot A (paper 1): the yaw-0 pose database, pitch/roll on a 10-degree grid, depth
+  # levels 1 um apart with +-0.1 um of stage jitter.
+  dataset robot-a-train    --scene robot-a $ROBOT $DB --yaw-deg 0 --per-class 200 --seed 21
+  dataset robot-a-test     --scene robot-a $ROBOT $DB --yaw-deg 0 --per-class 60  --seed 921
+  dataset robot-a-test-u   --scene robot-a $ROBOT --pose-step-deg 10 --yaw-deg 0 --per-class 40 --seed 922
+  dataset robot-a-test-yaw --scene robot-a $ROBOT $DB --per-class 10 --seed 923
+  # Robot B: 20% of robot A's training set (440 of 2200 images).
+  dataset robot-b-train    --scene robot-b $ROBOT $DB --yaw-deg 0 --per-class 40  --seed 31
+  dataset robot-b-test     --scene robot-b $ROBOT $DB --yaw-deg 0 --per-class 60  --seed 931
+  dataset robot-b-test-u   --scene robot-b $ROBOT --pose-step-deg 10 --yaw-deg 0 --per-class 40 --seed 932
+  dataset robot-b-test-yaw --scene robot-b $ROBOT $DB --per-class 10 --seed 933
+}
+
+pipette() {
+  for loss in wloss ce; do
+    name=pipette-depth; [[ $loss == ce ]] && name=pipette-depth-ce
+    nice -n 10 "$PY" "$TRAIN/pipette.py" --loss $loss --name $name --out "$OUT" --seed 1 \
+      --train "$DATA/pipette-train" --test "$DATA/pipette-test" --test-discrete "$DATA/pipette-test-c"
+  done
+}
+
+robot_a() {
+  nice -n 10 "$PY" "$TRAIN/robot.py" a --name robot-a --out "$OUT" --weights-dir "$DATA/weights" \
+    --zfocus "$ZFOCUS" --seed 1 --train "$DATA/robot-a-train" --test "$DATA/robot-a-test" \
+    --test-uniform "$DATA/robot-a-test-u" --test-yaw "$DATA/robot-a-test-yaw"
+}
+
+robot_b() {
+  nice -n 10 "$PY" "$TRAIN/robot.py" b --base "$DATA/weights/robot-a.pt" --name robot-b --out "$OUT" \
+    --weights-dir "$DATA/weights" --zfocus "$ZFOCUS" --seed 1 --train "$DATA/robot-b-train" \
+    --test "$DATA/robot-b-test" --test-uniform "$DATA/robot-b-test-u" --test-yaw "$DATA/robot-b-test-yaw"
+}
+
+golden() { "$PY" "$TRAIN/export.py" golden --data "$DATA" --out "$OUT"; }
+cards() { "$PY" "$TRAIN/export.py" cards --out "$OUT"; }
+
+case $STAGE in
+  data) data ;;
+  pipette) pipette ;;
+  robot-a) robot_a ;;
+  robot-b) robot_b ;;
+  golden) golden ;;
+  cards) cards ;;
+  all) data; pipette; robot_a; robot_b; golden; cards ;;
+  *) echo "unknown stage $STAGE (data|pipette|robot-a|robot-b|golden|cards|all)" >&2; exit 2 ;;
+esac
