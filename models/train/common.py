@@ -207,12 +207,14 @@ def metrics_markdown(m: dict, names) -> str:
 
 
 def torch_setup(seed: int):
-    """Fixed seeds, deterministic kernels, at most 2 threads (the machine is shared)."""
+    """Fixed seeds, deterministic kernels, 1 thread by default (ZFOCUS_TORCH_THREADS):
+    on a shared, oversubscribed 2-core machine two spinning OpenMP threads trained 5x
+    slower than one."""
     import random
 
     import torch
 
-    torch.set_num_threads(int(os.environ.get("ZFOCUS_TORCH_THREADS", "2")))
+    torch.set_num_threads(int(os.environ.get("ZFOCUS_TORCH_THREADS", "1")))
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
@@ -441,7 +443,7 @@ def fit(model, x, targets: dict, loss_fn, epochs: int, lr: float, batch: int, se
             loss.backward()
             opt.step()
             sched.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
             count += len(idx)
         log(f"epoch {epoch + 1}/{epochs}: loss {total / count:.4f} ({time.perf_counter() - t0:.0f} s)")
     return time.perf_counter() - t0

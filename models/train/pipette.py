@@ -26,21 +26,21 @@ def make_net():
     import torch.nn as nn
 
     class PipetteNet(nn.Module):
-        """A small ResNet: 3x3 stem (stride 2) and max-pool, three basic blocks
-        (16, 32, 64 channels; 25 -> 13 -> 7 px), a 1x1 "pooling" convolution and global
-        average pooling, one linear layer of 9 logits."""
+        """A small ResNet: a 4x4 stride-4 convolution stem (24 channels, 25 px), two
+        basic blocks (32, 64 channels; 13 -> 7 px), a 1x1 "pooling" convolution and
+        global average pooling, one linear layer of 9 logits."""
 
         def __init__(self):
             super().__init__()
+            # A 4x4 stride-4 stem (100 -> 25 px): on 2 shared cores, full-resolution
+            # feature maps cost most of the training time for little gain.
             self.stem = nn.Sequential(
-                nn.Conv2d(1, 16, 3, 2, 1, bias=False),
-                nn.BatchNorm2d(16),
+                nn.Conv2d(1, 24, 4, 4, 0, bias=False),
+                nn.BatchNorm2d(24),
                 nn.ReLU(inplace=True),
-                nn.MaxPool2d(2),
             )
             self.layers = nn.Sequential(
-                common.basic_block(16, 16, 1),
-                common.basic_block(16, 32, 2),
+                common.basic_block(24, 32, 2),
                 common.basic_block(32, 64, 2),
             )
             self.pool = nn.Sequential(

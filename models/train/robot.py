@@ -37,27 +37,28 @@ def tilt_centres(max_tilt_deg: float):
 
 
 def make_net(n_tilt: int, n_depth: int, n_yaw: int):
+    import torch
     import torch.nn as nn
 
     class RobotNet(nn.Module):
-        """Convolutions shared by both hierarchies: a 3x3 stem and max-pool (25 px),
+        """Convolutions shared by both hierarchies: a 2x2 stride-2 stem (25 px),
         two ResNet basic blocks (32 and 64 channels; 13 and 7 px).
 
         Hierarchy 1, `pool1` (1x1 convolution, BN, ReLU, global average pooling) then
-        linear heads `pitch`, `roll`, `depth`. Hierarchy 2, `pool2` (1x1 convolution to
-        16 channels, BN, ReLU, kept spatial: where the arms point is the rotation) then
-        a two-layer head `yaw`."""
+        linear heads `pitch`, `roll`, `depth`. Hierarchy 2, `pool2a` / `pool2b` (1x1
+        convolutions of both blocks' maps to 8 and 16 channels, BN, ReLU, kept spatial:
+        where the arms point is the rotation) then a two-layer head `yaw`."""
 
         def __init__(self):
             super().__init__()
-            self.convs = nn.Sequential(
-                nn.Conv2d(1, 16, 3, 1, 1, bias=False),
+            # A 2x2 stride-2 stem (50 -> 25 px): cheap to train on shared cores.
+            self.convs1 = nn.Sequential(
+                nn.Conv2d(1, 16, 2, 2, 0, bias=False),
                 nn.BatchNorm2d(16),
                 nn.ReLU(inplace=True),
-                nn.MaxPool2d(2),
                 common.basic_block(16, 32, 2),
-                common.basic_block(32, 64, 2),
             )
+            self.convs2 = common.basic_block(32, 64, 2)
             self.pool1 = nn.Sequential(
                 nn.Conv2d(64, 64, 1, bias=False),
                 nn.BatchNorm2d(64),
@@ -68,22 +69,41 @@ def make_net(n_tilt: int, n_depth: int, n_yaw: int):
             self.pitch = nn.Linear(64, n_tilt)
             self.roll = nn.Linear(64, n_tilt)
             self.depth = nn.Linear(64, n_depth)
-            self.pool2 = nn.Sequential(
-                nn.Conv2d(64, 16, 1, bias=False),
-                nn.BatchNorm2d(16),
-                nn.ReLU(inplace=True),
-                nn.Flatten(),
+            # Hierarchy 2 reads both blocks' maps: 5 degrees is one input pixel at
+            # the end of an arm, finer than the 7 px map alone resolves.
+            self.pool2a = nn.Sequential(
+                nn.Conv2d(32, 8, 1, bias=False), nn.BatchNorm2d(8), nn.ReLU(inplace=True), nn.Flatten()
             )
-            self.yaw = nn.Sequential(nn.Linear(16 * 7 * 7, 64), nn.ReLU(inplace=True), nn.Linear(64, n_yaw))
+            self.pool2b = nn.Sequential(
+                nn.Conv2d(64, 16, 1, bias=False), nn.BatchNorm2d(16), nn.ReLU(inplace=True), nn.Flatten()
+            )
+            self.yaw = nn.Sequential(
+                nn.Linear(8 * 13 * 13 + 16 * 7 * 7, 64), nn.ReLU(inplace=True), nn.Linear(64, n_yaw)
+            )
+
+        def convs(self, x):
+            """The frozen part for transfer and Hierarchy 2: both blocks' maps."""
+            f1 = self.convs1(x)
+            return f1, self.convs2(f1)
 
         def hierarchy1(self, f):
-            p = self.pool1(f)
+            p = self.pool1(f[1])
             return self.pitch(p), self.roll(p), self.depth(p)
+
+        def hierarchy2(self, f):
+            return self.yaw(torch.cat([self.pool2a(f[0]), self.pool2b(f[1])], dim=1))
 
         def forward(self, x):
             f = self.convs(x)
             pitch, roll, depth = self.hierarchy1(f)
-            return pitch, roll, depth, self.yaw(self.pool2(f))
+            return pitch, roll, depth, self.hierarchy2(f)
+
+        def conv_parameters(self):
+            return list(self.convs1.parameters()) + list(self.convs2.parameters())
+
+        def conv_eval(self):
+            self.convs1.eval()
+            self.convs2.eval()
 
     return RobotNet()
 
@@ -92,15 +112,18 @@ OUTPUTS = ["pitch", "roll", "depth", "yaw"]
 
 
 def rotate_frames(frames_u8: np.ndarray, angles_deg: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Rotates raw frames [N, H, W] about their centre by angles_deg (counter-clockwise
-    on screen, the simulator's positive yaw; checked against rendered frames by
-    `check_rotation_sign`), bilinear, with a random sub-pixel shift of up to half a pixel
+    """Rotates raw frames [N, H, W] about their centre by angles_deg (positive:
+    counter-clockwise on screen; the simulator's positive yaw turns the robot clockwise
+    on screen, which `check_rotation_sign` finds at training time), bilinear, with a random sub-pixel shift of up to half a pixel
     so that every image, 0 degrees included, is resampled the same way. Borders:
     reflection (the robots sit in the middle of a plain background). Returns float
     0..255, which `preprocess_batch` takes like the u8 frames."""
     import torch
     import torch.nn.functional as F
 
+    if len(frames_u8) > 256:  # in chunks, to bound the memory of the sampling grids
+        return np.concatenate([rotate_frames(frames_u8[s : s + 256], angles_deg[s : s + 256], rng)
+                               for s in range(0, len(frames_u8), 256)])
     n, h, w = frames_u8.shape
     x = torch.from_numpy(frames_u8.astype(np.float32))[:, None]
     a = torch.from_numpy(np.deg2rad(angles_deg).astype(np.float32))
@@ -134,12 +157,18 @@ def check_rotation_sign(frame0: np.ndarray, frame_yaw: np.ndarray, yaw_deg: floa
     return out
 
 
-def features(model, x: np.ndarray, batch: int = 256) -> np.ndarray:
+def features(model, x: np.ndarray, batch: int = 256):
+    """Both blocks' maps for inputs x, as two arrays."""
     import torch
 
     model.eval()
+    a, b = [], []
     with torch.no_grad():
-        return np.concatenate([model.convs(torch.from_numpy(x[s : s + batch])).numpy() for s in range(0, len(x), batch)])
+        for s in range(0, len(x), batch):
+            f1, f2 = model.convs(torch.from_numpy(x[s : s + batch]))
+            a.append(f1.numpy())
+            b.append(f2.numpy())
+    return np.concatenate(a), np.concatenate(b)
 
 
 def fit_yaw(model, frames, rng, period, sign, epochs, seed, copies, lr=3e-3):
@@ -161,21 +190,30 @@ def fit_yaw(model, frames, rng, period, sign, epochs, seed, copies, lr=3e-3):
         xs = common.preprocess_batch(rotate_frames(frames, ang, rng), crop, block)
         feats.append(features(model, xs))
         labels.append(m[c])
-    f = np.concatenate(feats)
+    f1 = np.concatenate([f[0] for f in feats])
+    f2 = np.concatenate([f[1] for f in feats]).reshape(len(f1), -1)
+    # One array for fit(): both maps flattened side by side, split again in Head.
+    f = np.concatenate([f1.reshape(len(f1), -1), f2], axis=1)
+    s1, s2 = f1.shape[1:], feats[0][1].shape[1:]
     y = np.concatenate(labels).astype(np.int64)
-    for p in model.convs.parameters():
+    for p in model.conv_parameters():
         p.requires_grad_(False)
 
     class Head(torch.nn.Module):
         def __init__(self, net):
             super().__init__()
-            self.pool2, self.yaw = net.pool2, net.yaw
+            self.net = net
+            self.n1 = int(np.prod(s1))
 
         def forward(self, f):
-            return self.yaw(self.pool2(f))
+            a = f[:, : self.n1].reshape(-1, *s1)
+            b = f[:, self.n1 :].reshape(-1, *s2)
+            return self.net.hierarchy2((a, b))
 
     head = Head(model)
-    t = common.fit(head, f, {"yaw": y}, lambda o, t, e: F.cross_entropy(o, t["yaw"]), epochs, lr, 128, seed)
+    params = [p for n_, p in model.named_parameters() if n_.startswith(("pool2", "yaw"))]
+    t = common.fit(head, f, {"yaw": y}, lambda o, t, e: F.cross_entropy(o, t["yaw"]), epochs, lr, 128, seed,
+                   params=params)
     return t, len(f)
 
 
@@ -251,8 +289,8 @@ def main():
     ap.add_argument("--zfocus", default="target/release/zfocus")
     ap.add_argument("--max-tilt-deg", type=float, default=20.0)
     ap.add_argument("--epochs", type=int, default=20)
-    ap.add_argument("--yaw-epochs", type=int, default=12)
-    ap.add_argument("--yaw-copies", type=int, default=4)
+    ap.add_argument("--yaw-epochs", type=int, default=30)
+    ap.add_argument("--yaw-copies", type=int, default=10)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=1)
@@ -303,13 +341,13 @@ def main():
         # start from robot A's and are fine-tuned on B's (small) data.
         state = torch.load(a.base)
         model.load_state_dict({k: v for k, v in state.items() if not k.startswith(("pool2", "yaw"))}, strict=False)
-        for p in model.convs.parameters():
+        for p in model.conv_parameters():
             p.requires_grad_(False)
         h1_params = [p for n_, p in model.named_parameters() if n_.startswith(("pool1", "pitch", "roll", "depth"))]
 
         class H1Frozen(H1):
             def forward(self, x):
-                self.net.convs.eval()  # frozen: BN statistics stay robot A's
+                self.net.conv_eval()  # frozen: BN statistics stay robot A's
                 with torch.no_grad():
                     f = self.net.convs(x)
                 return (*self.net.hierarchy1(f), None)

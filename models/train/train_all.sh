@@ -7,7 +7,7 @@
 #   cargo build --release
 #   bash models/train/train_all.sh            # DATA=/work/data-models PY=/work/venv-torch/bin/python
 #
-# Stages can be run alone: bash models/train/train_all.sh data|pipette|robot-a|robot-b|golden|cards
+# Stages can be run alone: bash models/train/train_all.sh data|data-pipette|data-robot|pipette|robot-a|robot-b|golden|cards
 # Data sets go to $DATA (outside the repository); nothing here is needed to build or
 # test the Rust code. Heavy steps run under nice; torch uses at most 2 threads.
 set -euo pipefail
@@ -32,22 +32,25 @@ PIPETTE="--scene pipette --from-um -120 --to-um 120 --spacing-um 30"
 ROBOT="--from-um -5 --to-um 5 --spacing-um 1 --max-tilt-deg 20"
 DB="--pose-step-deg 10 --depth-jitter-um 0.2"
 
-data() {
+data_pipette() {
   # Pipette (paper 2). Training and test seeds never overlap.
   dataset pipette-train    $PIPETTE --per-class 300 --seed 11
-  dataset pipette-test     $PIPETTE --per-class 100 --seed 911
-  dataset pipette-test-c   $PIPETTE --per-class 50  --seed 912 --depth-jitter-um 0
+  dataset pipette-test     $PIPETTE --per-class 80  --seed 911
+  dataset pipette-test-c   $PIPETTE --per-class 30  --seed 912 --depth-jitter-um 0
+}
+
+data_robot() {
   # Robot A (paper 1): the yaw-0 pose database, pitch/roll on a 10-degree grid, depth
   # levels 1 um apart with +-0.1 um of stage jitter.
   dataset robot-a-train    --scene robot-a $ROBOT $DB --yaw-deg 0 --per-class 200 --seed 21
-  dataset robot-a-test     --scene robot-a $ROBOT $DB --yaw-deg 0 --per-class 60  --seed 921
-  dataset robot-a-test-u   --scene robot-a $ROBOT --pose-step-deg 10 --yaw-deg 0 --per-class 40 --seed 922
-  dataset robot-a-test-yaw --scene robot-a $ROBOT $DB --per-class 10 --seed 923
+  dataset robot-a-test     --scene robot-a $ROBOT $DB --yaw-deg 0 --per-class 50  --seed 921
+  dataset robot-a-test-u   --scene robot-a $ROBOT --pose-step-deg 10 --yaw-deg 0 --per-class 30 --seed 922
+  dataset robot-a-test-yaw --scene robot-a $ROBOT $DB --per-class 8 --seed 923
   # Robot B: 20% of robot A's training set (440 of 2200 images).
   dataset robot-b-train    --scene robot-b $ROBOT $DB --yaw-deg 0 --per-class 40  --seed 31
-  dataset robot-b-test     --scene robot-b $ROBOT $DB --yaw-deg 0 --per-class 60  --seed 931
-  dataset robot-b-test-u   --scene robot-b $ROBOT --pose-step-deg 10 --yaw-deg 0 --per-class 40 --seed 932
-  dataset robot-b-test-yaw --scene robot-b $ROBOT $DB --per-class 10 --seed 933
+  dataset robot-b-test     --scene robot-b $ROBOT $DB --yaw-deg 0 --per-class 50  --seed 931
+  dataset robot-b-test-u   --scene robot-b $ROBOT --pose-step-deg 10 --yaw-deg 0 --per-class 30 --seed 932
+  dataset robot-b-test-yaw --scene robot-b $ROBOT $DB --per-class 8 --seed 933
 }
 
 pipette() {
@@ -74,12 +77,14 @@ golden() { "$PY" "$TRAIN/export.py" golden --data "$DATA" --out "$OUT"; }
 cards() { "$PY" "$TRAIN/export.py" cards --out "$OUT"; }
 
 case $STAGE in
-  data) data ;;
+  data) data_pipette; data_robot ;;
+  data-pipette) data_pipette ;;
+  data-robot) data_robot ;;
   pipette) pipette ;;
   robot-a) robot_a ;;
   robot-b) robot_b ;;
   golden) golden ;;
   cards) cards ;;
-  all) data; pipette; robot_a; robot_b; golden; cards ;;
+  all) data_pipette; data_robot; pipette; robot_a; robot_b; golden; cards ;;
   *) echo "unknown stage $STAGE (data|pipette|robot-a|robot-b|golden|cards|all)" >&2; exit 2 ;;
 esac

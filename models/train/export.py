@@ -1,0 +1,424 @@
+"""Golden vectors for the Rust tests and the model cards, from the trained models and
+the results the training scripts wrote (models/train-results/*.json).
+
+  python export.py golden --data /work/data-models --out models/
+  python export.py cards --out models/
+
+The data-set commands in the cards are read from train_all.sh, so the cards say what
+the script does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+import common
+
+HERE = Path(__file__).resolve().parent
+
+# Which test images become golden vectors: (model, data set, files).
+GOLDEN = {
+    "pipette-depth": ("pipette-test", ["c01_0000.png", "c06_0000.png"]),
+    "pipette-depth-ce": ("pipette-test", ["c01_0000.png", "c06_0000.png"]),
+    "robot-a": ("robot-a-test", ["c00_0000.png", "c05_0000.png", "c10_0000.png"]),
+    "robot-b": ("robot-b-test", ["c01_0000.png", "c05_0001.png", "c09_0000.png"]),
+}
+
+
+def golden(data: Path, out: Path):
+    td = out / "testdata"
+    td.mkdir(parents=True, exist_ok=True)
+    for model, (folder, files) in GOLDEN.items():
+        onnx_path = out / f"{model}.onnx"
+        if not onnx_path.exists():
+            print(f"golden: {model}: no model yet, skipped")
+            continue
+        meta = json.loads((out / f"{model}.json").read_text())
+        crop, block = tuple(meta["input"]["crop"]), meta["input"]["block"]
+        prefix = "pipette" if model.startswith("pipette") else model
+        pngs = []
+        for f in files:
+            dst = td / f"{prefix}-{f}"
+            if not dst.exists():
+                # The same pixels, re-encoded at maximum compression (pipette frames:
+                # 314 -> 289 KB).
+                src = common.read_gray_png(data / folder / f)
+                Image.fromarray(src).save(dst, optimize=True)
+                assert np.array_equal(common.read_gray_png(dst), src)
+            pngs.append(dst)
+        common.write_golden(onnx_path, pngs, crop, block, td / f"{model}.golden.json", model)
+        print(f"golden: {model}: {[p.name for p in pngs]}")
+
+
+def recipes():
+    """name -> the `zfocus sim dataset` command train_all.sh runs for it."""
+    text = (HERE / "train_all.sh").read_text()
+    env = dict(re.findall(r'^([A-Z]+)="([^"]*)"', text, re.M))
+    out = {}
+    for m in re.finditer(r"^\s*dataset\s+(\S+)\s+(.*)$", text, re.M):
+        args = re.sub(r"\$([A-Z]+)", lambda v: env.get(v.group(1), v.group(0)), m.group(2))
+        out[m.group(1)] = " ".join(f"zfocus sim dataset {args.split('#')[0]} --out $DATA/{m.group(1)}".split())
+    return out
+
+
+def fmt_ms(t):
+    return f"{t['net_ms']:.3f} ms network, {t['with_preprocess_ms']:.3f} ms with the numpy preprocessing"
+
+
+def names_of(centres, unit):
+    return [f"{c:+g} {unit}" if c != 0 else f"0 {unit}" for c in centres]
+
+
+def data_section(names, rec, counts):
+    lines = ["| data set | images | command |", "|---|---|---|"]
+    for n in names:
+        lines.append(f"| `{n}` | {counts.get(n, '?')} | `{rec[n]}` |")
+    return "\n".join(lines)
+
+
+def count(folder):
+    p = Path(folder) / "labels.csv"
+    return sum(1 for _ in open(p)) - 1 if p.exists() else "?"
+
+
+CONTRACT = """The input is `input`, f32 [N, 1, {h}, {w}]: the 8-bit gray frame as floats 0..255,
+its central crop of {ch} x {cw} px (top-left corner at ((H0 - {ch}) // 2, (W0 - {cw}) // 2)),
+the plain mean of each {b} x {b} block, then paper 1's eq. 12: minus the mean of that
+{h} x {w} image, divided by 128 (`preprocess` in `models/train/common.py`; computed in
+f64, cast to f32). Outputs are raw logits (no softmax), f32 [N, K] per head."""
+
+
+def pipette_cards(out: Path, rec):
+    r = {k: json.loads((out / "train-results" / f"{k}.json").read_text())
+         for k in ["pipette-depth", "pipette-depth-ce"] if (out / "train-results" / f"{k}.json").exists()}
+    if not r:
+        return
+    from pipette import CENTRES_UM
+
+    names = names_of(CENTRES_UM, "um")
+    w = r.get("pipette-depth")
+    c = r.get("pipette-depth-ce")
+    any_ = w or c
+    data_names = ["pipette-train", "pipette-test", "pipette-test-c"]
+    counts = {n: count(Path(any_["train_folder"]).parent / n) for n in data_names}
+
+    def summary(x, label):
+        u = x["tests"]["uniform"]
+        d = x["tests"].get("discrete")
+        s = (f"| {label} | {100 * u['accuracy']:.2f}% | {u['errors']} | {u['non_adjacent_errors']} | "
+             f"{(100 * d['accuracy']):.2f}% | {d['non_adjacent_errors']} |" if d else "")
+        return s
+
+    rows = ["| model | accuracy, test (uniform in class) | errors | non-adjacent | accuracy, test at class centres | non-adjacent |",
+            "|---|---|---|---|---|---|"]
+    if w:
+        rows.append(summary(w, "`pipette-depth` (WLoss)"))
+    if c:
+        rows.append(summary(c, "`pipette-depth-ce` (cross-entropy)"))
+
+    for key, x in r.items():
+        loss = "WLoss (paper 2, eqs. 2-3)" if x["loss"] == "wloss" else "plain cross-entropy (paper 2, eq. 1): the ablation of `pipette-depth`"
+        other = "pipette-depth-ce" if key == "pipette-depth" else "pipette-depth"
+        u, d = x["tests"]["uniform"], x["tests"].get("discrete")
+        target = ""
+        if key == "pipette-depth":
+            ok = u["accuracy"] >= 0.98 and u["non_adjacent_errors"] == 0
+            target = (f"\n**Issue 6 target** (accuracy >= 98% on a fresh test set, all errors to adjacent classes): "
+                      f"{'met' if ok else 'NOT met'} on the main test set ({100 * u['accuracy']:.2f}%, "
+                      f"{u['non_adjacent_errors']} non-adjacent errors)"
+                      + (f"; on the class-centre test set {100 * d['accuracy']:.2f}%, {d['non_adjacent_errors']} non-adjacent." if d else ".")
+                      + "\n")
+        text = f"""# Model card: `{key}`
+
+Paper 2's pipette depth classifier: one 4x / NA 0.13 frame of the simulated glass
+micropipette (scene `pipette`) -> one of 9 depth classes. Loss: {loss}.
+The companion model is [`{other}`]({other}.md); both were trained on the same images
+with the same seeds, network, optimiser and epochs, and differ only in the loss.
+{target}
+## Summary: WLoss beside its cross-entropy ablation
+
+{chr(10).join(rows)}
+
+## Files
+
+- `models/{key}.onnx`: {x['onnx_bytes']} bytes ({x['onnx_bytes'] / 1024:.0f} KiB), opset 17, one file, batch dimension dynamic
+  (`N`); onnxruntime matches torch to {x['onnx_max_abs_err']:.1e} (max |difference| of logits, 64 images).
+- `models/{key}.json`: the metadata `zfocus classify` reads.
+- `models/testdata/{key}.golden.json` with `models/testdata/pipette-*.png`: golden vectors.
+
+## Input and preprocessing
+
+{CONTRACT.format(h=100, w=100, ch=800, cw=800, b=8)}
+
+Frames are 800 x 800 px at 1.625 um/px, so the crop is the whole frame and the input is
+the frame downsampled 8x (13 um per input pixel).
+
+## Classes
+
+One head, output `depth`, 9 logits in this order: class centres
+{CENTRES_UM} um (defocus of the pipette tip: object z minus focal-plane z), each
+class 30 um wide (centre +- 15 um); `circular: null`.
+
+## Architecture
+
+A small ResNet ({x['params']} parameters): 3x3 convolution (16 channels, stride 2) + BN +
+ReLU + 2x2 max-pool (100 -> 25 px); ResNet basic blocks of 16 (25 px), 32 (stride 2,
+13 px) and 64 channels (stride 2, 7 px), each two 3x3 convolutions with BN and an
+identity or 1x1 shortcut; a 1x1 convolution (64) + BN + ReLU and global average pooling;
+one linear layer to 9 logits. (Paper 2 used ResNet-34, 85 MB; this one is sized for
+{100 if True else ''} frames/s on one core.)
+
+## Loss
+
+"""
+        if x["loss"] == "wloss":
+            text += """WLoss = -(1/N) sum_n W_n log P_n,i with W_n = |L_i^2 - L_n^2| + 1 (paper 2, eqs. 2-3),
+L_i the true and L_n the predicted (arg-max) label. **L is the class index 1..9** (paper
+2: "-120 um is class 1, +120 um class 9"), not the class centre in units of the spacing
+(-4..4): with centres, L^2 is symmetric about 0, so confusing -30 um with +30 um (or
+-120 with +120) would weigh 1, like a correct answer, although those are the errors
+farthest apart in depth that a defocus-symmetric blur invites. With indices W grows with
+the distance between the classes (and, as in the paper, more steeply towards class 9).
+W depends on the arg-max, which has no gradient: it is a per-image weight (detached).
+"""
+        else:
+            text += "Plain cross-entropy, -(1/N) sum_n log P_n,i (paper 2, eq. 1).\n"
+        text += f"""
+## Training
+
+Adam (weight decay 1e-4), one-cycle learning rate up to {x['lr']}, batch {x['batch']},
+{x['epochs']} epochs, torch seed {x['torch_seed']} (`torch.manual_seed`, deterministic
+kernels, batch order from numpy seed {x['torch_seed']}), 2 torch threads. No augmentation
+beyond what the simulator draws (per image: pipette angle among -4..+4 degrees, a shift
+of up to +-20 px, sensor noise). Training time on this machine (2 cores, shared with two
+other jobs): **{x['train_s'] / 60:.1f} min** for {x['train_images']} images.
+
+Data sets (`$DATA` = /work/data-models; seeds: training 11, tests 911 and 912, never used
+for training). The simulator draws each image's defocus uniformly within its class
+interval unless `--depth-jitter-um 0` puts it at the class centre (paper 2 took its
+images at the centres, every 30 um):
+
+{data_section(data_names, rec, counts)}
+
+## Test-set metrics
+
+### Main test set (`pipette-test`, seed 911, defocus uniform within each class)
+
+{common.metrics_markdown(u, names)}
+"""
+        if d:
+            text += f"""
+### Test set at the class centres (`pipette-test-c`, seed 912, as paper 2's data)
+
+{common.metrics_markdown(d, names)}
+"""
+        text += f"""
+## Speed
+
+onnxruntime {ort_version()} (Python), batch 1, 1 intra-op thread: {fmt_ms(x['timing'])}
+(median; the machine was shared). The Rust side measures tract and ONNX Runtime.
+"""
+        (out / f"{key}.md").write_text(text)
+        print(f"card: {key}.md")
+
+
+def ort_version():
+    import onnxruntime
+
+    return onnxruntime.__version__
+
+
+def robot_cards(out: Path, rec):
+    from robot import DEPTH_CENTRES_UM, YAW_PERIOD_DEG, YAW_WIDTH_DEG
+
+    for key in ["robot-a", "robot-b"]:
+        p = out / "train-results" / f"{key}.json"
+        if not p.exists():
+            continue
+        x = json.loads(p.read_text())
+        tilts = x["tilt_centres_deg"]
+        period = YAW_PERIOD_DEG[x["scene"]]
+        k = int(round(period / YAW_WIDTH_DEG))
+        db = x["tests"]["database"]
+        uni = x["tests"].get("uniform")
+        ry = x["tests"].get("rendered_yaw")
+        data_names = [f"{key}-train", f"{key}-test", f"{key}-test-u", f"{key}-test-yaw"]
+        counts = {n: count(Path(x["train_folder"]).parent / n) for n in data_names}
+        if key == "robot-a":
+            tgt = [("pose (pitch and roll both right)", db["pose_accuracy"], 0.995),
+                   ("depth level", db["depth"]["accuracy"], 0.98),
+                   ("planar rotation", db["yaw"]["accuracy"], 0.995)]
+        else:
+            tgt = [("pose (pitch and roll both right)", db["pose_accuracy"], 0.99),
+                   ("depth level", db["depth"]["accuracy"], 0.95)]
+        trows = ["| quantity | test accuracy | target | |", "|---|---|---|---|"]
+        for n, v, t in tgt:
+            trows.append(f"| {n} | {100 * v:.2f}% | >= {100 * t:.1f}% | {'met' if v >= t else '**NOT met**'} |")
+        extra = ["| test set | pose | pitch | roll | depth level | planar rotation |", "|---|---|---|---|---|---|"]
+
+        def pct(v):
+            return f"{100 * v:.2f}%"
+
+        extra.append(f"| `{key}-test` (database, yaw 0; rotation: software-rotated copies) | {pct(db['pose_accuracy'])} | "
+                     f"{pct(db['pitch']['accuracy'])} | {pct(db['roll']['accuracy'])} | {pct(db['depth']['accuracy'])} | {pct(db['yaw']['accuracy'])} |")
+        if uni:
+            extra.append(f"| `{key}-test-u` (depth uniform within each 1 um class) | {pct(uni['pose_accuracy'])} | "
+                         f"{pct(uni['pitch']['accuracy'])} | {pct(uni['roll']['accuracy'])} | {pct(uni['depth']['accuracy'])} | - |")
+        if ry:
+            e = ry["yaw_abs_err_deg"]
+            extra.append(f"| `{key}-test-yaw` (rendered at random yaw) | - | - | - | - | {pct(ry['yaw']['accuracy'])} "
+                         f"(class of the nearest centre; non-adjacent errors {ry['yaw']['non_adjacent_errors']}; "
+                         f"|error| mean {e['mean']:.2f}, max {e['max']:.2f} deg) |")
+        transfer = ""
+        if key == "robot-b":
+            transfer = f"""
+## Transfer (paper 1, "Domain Adaption")
+
+Starts from [`robot-a`](robot-a.md): its convolutions (`convs`: stem and both residual
+blocks, BN statistics included) are copied and **frozen**; Hierarchy 1's pooling stage
+(`pool1`: 1x1 convolution, BN, global average pooling) and the pitch / roll / depth
+heads start from robot A's and are fine-tuned ({x.get('trainable_params_h1', '?')}
+trainable parameters) on **20% of the data**: {x['train_images']} images of robot B,
+against robot A's 2200. Hierarchy 2 (`pool2` and `yaw`, 72 classes over 360 degrees,
+as robot B's pointer makes every yaw distinguishable) is trained anew on the same frozen
+convolutions from software rotations of those {x['train_images']} images.
+"""
+        yaw_note = ("Robot A is four-fold symmetric, so its yaw is identifiable only modulo 90 degrees: 18 classes "
+                    "0, 5, ..., 85 degrees, `circular: 90`." if key == "robot-a" else
+                    "Robot B has a pointer, so every yaw is distinguishable: 72 classes 0, 5, ..., 355 degrees, `circular: 360`.")
+        text = f"""# Model card: `{key}`
+
+Paper 1's multitask microrobot model (Hierarchical Semi-Supervised ResNet) for scene
+`{x['scene']}` (100x / NA 1.3 oil, 65 nm/px, 256 x 256 px frames): out-of-plane pose
+(pitch and roll), depth level and planar rotation (yaw) from one frame.
+
+## Targets (issue 6), on the fresh pose-database test set
+
+{chr(10).join(trows)}
+
+All test sets:
+
+{chr(10).join(extra)}
+
+The database test set is paper 1's protocol: a discrete data set (depth levels 1 um
+apart, stage jitter +-0.1 um, pitch and roll on the 10-degree grid, yaw 0), planar
+rotation tested on software-rotated copies of its frames at 5-degree steps (paper 1
+self-generates its rotation data). The other two rows are harder, honest extras: depths
+drawn uniformly over each whole 1 um class (so half the images lie within 0.25 um of a
+class boundary), and frames the simulator rendered at continuous random yaw (the class
+is that of the nearest 5-degree centre, so frames near +-2.5 degrees from a centre are
+a coin toss).
+{transfer}
+## Files
+
+- `models/{key}.onnx`: {x['onnx_bytes']} bytes ({x['onnx_bytes'] / 1024:.0f} KiB), opset 17, one file, batch dimension dynamic;
+  onnxruntime matches torch to {x['onnx_max_abs_err']:.1e}.
+- `models/{key}.json`: the metadata `zfocus classify` reads.
+- `models/testdata/{key}.golden.json` with `models/testdata/{key}-*.png`: golden vectors.
+
+## Input and preprocessing
+
+{CONTRACT.format(h=50, w=50, ch=250, cw=250, b=5)}
+
+The 256 x 256 frame is cropped to its central 250 x 250 px and averaged in 5 x 5 blocks
+(50 x 50, eq. 12's 2500 pixels). The robot must be centred in the frame, as paper 1
+crops around its centroid.
+
+## Classes (outputs, in logit order)
+
+- `pitch`, `roll` (`pitch_deg`, `roll_deg`): centres {tilts} degrees, 10 degrees wide;
+  the scene's pose range is +-20 degrees (`sim dataset --max-tilt-deg` default). The
+  pose is R = Rz(yaw) Ry(roll) Rx(pitch), so pitch and roll are the tilts of the robot
+  before its planar rotation; the heads were trained at yaw 0 (paper 1's database) and
+  are meant for frames at yaw 0 (or de-rotated by the yaw head). For robot A, with yaw
+  unknown, pitch and roll are ambiguous by its four-fold symmetry.
+- `depth` (`depth_um`): depth levels {[int(z) for z in DEPTH_CENTRES_UM]} um (defocus of the
+  robot's centre), 1 um wide. Range: +-5 um is the band in which the 100x image of a
+  robot a few um thick still changes with defocus (depth of field 0.5 um; the contact
+  sheets show -3..+3 um) and matches paper 1's working range of a few um (46..52 um);
+  11 levels keep the classes 1 um apart as in paper 1.
+- `yaw` (`yaw_deg`): {yaw_note} Centres are multiples of 5 degrees, 5 degrees wide.
+
+## Architecture
+
+{x['params']} parameters. Shared convolutions `convs`: 3x3 convolution (16) + BN + ReLU +
+2x2 max-pool (50 -> 25 px), ResNet basic blocks of 32 (stride 2, 13 px) and 64 channels
+(stride 2, 7 px). Hierarchy 1: `pool1` = 1x1 convolution (64) + BN + ReLU + global
+average pooling, then linear heads `pitch`, `roll`, `depth`. Hierarchy 2: `pool2` = 1x1
+convolution (16) + BN + ReLU, kept spatial (7 x 7 x 16: where the arms point is the
+rotation), then linear 784 -> 64, ReLU, linear 64 -> {k} (`yaw`).
+
+## Training
+
+Hierarchy 1 (pitch, roll, depth: sum of three cross-entropies) on the yaw-0 database:
+Adam (weight decay 1e-4), one-cycle learning rate up to {x['lr']}, batch {x['batch']},
+{x['epochs']} epochs, **{x['h1_train_s'] / 60:.1f} min**. Hierarchy 2 (paper 1: "fixing all the
+parameters of the convolutional blocks"): the convolutions frozen, `pool2` and `yaw`
+trained on {x['yaw_train_images']} self-generated images (each training frame rotated in software by
+a random multiple of 5 degrees{' plus a random multiple of 90' if key == 'robot-a' else ''},
+bilinear, reflected borders, a random sub-pixel shift so that 0-degree copies are
+resampled like the others; the rotation sign was checked against a frame the simulator
+rendered at yaw 30), {x['yaw_epochs']} epochs, **{x['yaw_train_s'] / 60:.1f} min**. Torch seed
+{x['torch_seed']}, deterministic kernels, 2 threads, on this machine (2 cores, shared).
+
+Data sets (`$DATA` = /work/data-models; test seeds are never used for training):
+
+{data_section(data_names, rec, counts)}
+
+## Test-set metrics (`{key}-test`)
+
+### Pitch
+
+{common.metrics_markdown(db['pitch'], names_of(tilts, 'deg'))}
+
+### Roll
+
+{common.metrics_markdown(db['roll'], names_of(tilts, 'deg'))}
+
+### Depth level
+
+{common.metrics_markdown(db['depth'], names_of(DEPTH_CENTRES_UM, 'um'))}
+
+### Planar rotation (software-rotated copies of the test frames; neighbours wrap around)
+
+{common.metrics_markdown(db['yaw'], names_of([YAW_WIDTH_DEG * i for i in range(k)], 'deg'))}
+"""
+        if uni:
+            text += f"""
+### Depth level, depths uniform within each class (`{key}-test-u`)
+
+{common.metrics_markdown(uni['depth'], names_of(DEPTH_CENTRES_UM, 'um'))}
+"""
+        text += f"""
+## Speed
+
+onnxruntime {ort_version()} (Python), batch 1, 1 intra-op thread: {fmt_ms(x['timing'])}
+(median, all four heads; the machine was shared).
+"""
+        (out / f"{key}.md").write_text(text)
+        print(f"card: {key}.md")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("what", choices=["golden", "cards"])
+    ap.add_argument("--data", default="/work/data-models")
+    ap.add_argument("--out", required=True)
+    a = ap.parse_args()
+    out = Path(a.out)
+    if a.what == "golden":
+        golden(Path(a.data), out)
+    else:
+        rec = recipes()
+        pipette_cards(out, rec)
+        robot_cards(out, rec)
+
+
+if __name__ == "__main__":
+    main()
