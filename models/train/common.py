@@ -57,6 +57,8 @@ def preprocess_batch(frames_u8: np.ndarray, crop, block: int) -> np.ndarray:
     """[N, H0, W0] u8 (or float 0..255) -> [N, 1, h, w] f32; the same arithmetic as
     `preprocess`, vectorised (tested equal to it in `self_check`)."""
     f = np.asarray(frames_u8)
+    if len(f) > 64:  # in chunks: 2700 pipette frames in f64 would take 14 GB
+        return np.concatenate([preprocess_batch(f[s : s + 64], crop, block) for s in range(0, len(f), 64)])
     n, h0, w0 = f.shape
     ch, cw = crop
     top, left = (h0 - ch) // 2, (w0 - cw) // 2

@@ -167,12 +167,14 @@ class 30 um wide (centre +- 15 um); `circular: null`.
 
 ## Architecture
 
-A small ResNet ({x['params']} parameters): 3x3 convolution (16 channels, stride 2) + BN +
-ReLU + 2x2 max-pool (100 -> 25 px); ResNet basic blocks of 16 (25 px), 32 (stride 2,
-13 px) and 64 channels (stride 2, 7 px), each two 3x3 convolutions with BN and an
-identity or 1x1 shortcut; a 1x1 convolution (64) + BN + ReLU and global average pooling;
-one linear layer to 9 logits. (Paper 2 used ResNet-34, 85 MB; this one is sized for
-{100 if True else ''} frames/s on one core.)
+A small ResNet ({x['params']} parameters): a 4x4 stride-4 convolution (24 channels) + BN +
+ReLU (100 -> 25 px); ResNet basic blocks of 32 (stride 2, 13 px) and 64 channels
+(stride 2, 7 px), each two 3x3 convolutions with BN and a 1x1 projection shortcut; a 1x1
+convolution (64) + BN + ReLU and global average pooling; one linear layer to 9 logits.
+Paper 2 used ResNet-34 (85 MB, 30 frames/s on its GPU-less set-up); this network is sized
+for the issue's budget of >= 100 frames/s on one core with tract, and for training in
+minutes on two shared cores (a first version with a 3x3 stride-2 stem and a 16-channel
+block at 25 px trained about 3x slower per image).
 
 ## Loss
 
@@ -280,12 +282,12 @@ def robot_cards(out: Path, rec):
             transfer = f"""
 ## Transfer (paper 1, "Domain Adaption")
 
-Starts from [`robot-a`](robot-a.md): its convolutions (`convs`: stem and both residual
-blocks, BN statistics included) are copied and **frozen**; Hierarchy 1's pooling stage
+Starts from [`robot-a`](robot-a.md): its convolutions (`convs1`, `convs2`: stem and both
+residual blocks, BN statistics included) are copied and **frozen**; Hierarchy 1's pooling stage
 (`pool1`: 1x1 convolution, BN, global average pooling) and the pitch / roll / depth
 heads start from robot A's and are fine-tuned ({x.get('trainable_params_h1', '?')}
 trainable parameters) on **20% of the data**: {x['train_images']} images of robot B,
-against robot A's 2200. Hierarchy 2 (`pool2` and `yaw`, 72 classes over 360 degrees,
+against robot A's 2200. Hierarchy 2 (`pool2a`, `pool2b` and `yaw`, 72 classes over 360 degrees,
 as robot B's pointer makes every yaw distinguishable) is trained anew on the same frozen
 convolutions from software rotations of those {x['train_images']} images.
 """
@@ -347,19 +349,22 @@ crops around its centroid.
 
 ## Architecture
 
-{x['params']} parameters. Shared convolutions `convs`: 3x3 convolution (16) + BN + ReLU +
-2x2 max-pool (50 -> 25 px), ResNet basic blocks of 32 (stride 2, 13 px) and 64 channels
-(stride 2, 7 px). Hierarchy 1: `pool1` = 1x1 convolution (64) + BN + ReLU + global
-average pooling, then linear heads `pitch`, `roll`, `depth`. Hierarchy 2: `pool2` = 1x1
-convolution (16) + BN + ReLU, kept spatial (7 x 7 x 16: where the arms point is the
-rotation), then linear 784 -> 64, ReLU, linear 64 -> {k} (`yaw`).
+{x['params']} parameters. Shared convolutions (`convs1`, `convs2`): a 2x2 stride-2
+convolution (16) + BN + ReLU (50 -> 25 px), ResNet basic blocks of 32 (stride 2, 13 px)
+and 64 channels (stride 2, 7 px), each two 3x3 convolutions with BN and a 1x1 projection
+shortcut. Hierarchy 1: `pool1` = 1x1 convolution (64) + BN + ReLU + global average
+pooling, then linear heads `pitch`, `roll`, `depth`. Hierarchy 2: `pool2a` / `pool2b` =
+1x1 convolutions of the two blocks' maps to 8 and 16 channels + BN + ReLU, kept spatial
+(13 x 13 x 8 and 7 x 7 x 16: where the arms point is the rotation, and 5 degrees is about
+one input pixel at the end of an arm), then linear 2136 -> 64, ReLU, linear 64 -> {k}
+(`yaw`).
 
 ## Training
 
 Hierarchy 1 (pitch, roll, depth: sum of three cross-entropies) on the yaw-0 database:
 Adam (weight decay 1e-4), one-cycle learning rate up to {x['lr']}, batch {x['batch']},
 {x['epochs']} epochs, **{x['h1_train_s'] / 60:.1f} min**. Hierarchy 2 (paper 1: "fixing all the
-parameters of the convolutional blocks"): the convolutions frozen, `pool2` and `yaw`
+parameters of the convolutional blocks"): the convolutions frozen, `pool2a`, `pool2b` and `yaw`
 trained on {x['yaw_train_images']} self-generated images (each training frame rotated in software by
 a random multiple of 5 degrees{' plus a random multiple of 90' if key == 'robot-a' else ''},
 bilinear, reflected borders, a random sub-pixel shift so that 0-degree copies are

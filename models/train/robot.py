@@ -41,23 +41,24 @@ def make_net(n_tilt: int, n_depth: int, n_yaw: int):
     import torch.nn as nn
 
     class RobotNet(nn.Module):
-        """Convolutions shared by both hierarchies: a 2x2 stride-2 stem (25 px),
+        """Convolutions shared by both hierarchies (`stem`, `convs1`, `convs2`): a 2x2
+        stride-2 stem (25 px),
         two ResNet basic blocks (32 and 64 channels; 13 and 7 px).
 
         Hierarchy 1, `pool1` (1x1 convolution, BN, ReLU, global average pooling) then
-        linear heads `pitch`, `roll`, `depth`. Hierarchy 2, `pool2a` / `pool2b` (1x1
-        convolutions of both blocks' maps to 8 and 16 channels, BN, ReLU, kept spatial:
+        linear heads `pitch`, `roll`, `depth`. Hierarchy 2, `pool2` (1x1 convolutions of
+        the stem's and both blocks' maps to 4, 8 and 16 channels, BN, ReLU, kept spatial:
         where the arms point is the rotation) then a two-layer head `yaw`."""
 
         def __init__(self):
             super().__init__()
             # A 2x2 stride-2 stem (50 -> 25 px): cheap to train on shared cores.
-            self.convs1 = nn.Sequential(
+            self.stem = nn.Sequential(
                 nn.Conv2d(1, 16, 2, 2, 0, bias=False),
                 nn.BatchNorm2d(16),
                 nn.ReLU(inplace=True),
-                common.basic_block(16, 32, 2),
             )
+            self.convs1 = common.basic_block(16, 32, 2)
             self.convs2 = common.basic_block(32, 64, 2)
             self.pool1 = nn.Sequential(
                 nn.Conv2d(64, 64, 1, bias=False),
@@ -69,29 +70,30 @@ def make_net(n_tilt: int, n_depth: int, n_yaw: int):
             self.pitch = nn.Linear(64, n_tilt)
             self.roll = nn.Linear(64, n_tilt)
             self.depth = nn.Linear(64, n_depth)
-            # Hierarchy 2 reads both blocks' maps: 5 degrees is one input pixel at
-            # the end of an arm, finer than the 7 px map alone resolves.
-            self.pool2a = nn.Sequential(
-                nn.Conv2d(32, 8, 1, bias=False), nn.BatchNorm2d(8), nn.ReLU(inplace=True), nn.Flatten()
-            )
-            self.pool2b = nn.Sequential(
-                nn.Conv2d(64, 16, 1, bias=False), nn.BatchNorm2d(16), nn.ReLU(inplace=True), nn.Flatten()
-            )
+            # Hierarchy 2 reads all three maps (25, 13, 7 px): 5 degrees is about one
+            # input pixel at the end of an arm, finer than the 7 px map alone resolves.
+            def squeeze(cin, cout):
+                return nn.Sequential(
+                    nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True), nn.Flatten()
+                )
+
+            self.pool2 = nn.ModuleList([squeeze(16, 4), squeeze(32, 8), squeeze(64, 16)])
             self.yaw = nn.Sequential(
-                nn.Linear(8 * 13 * 13 + 16 * 7 * 7, 64), nn.ReLU(inplace=True), nn.Linear(64, n_yaw)
+                nn.Linear(4 * 25 * 25 + 8 * 13 * 13 + 16 * 7 * 7, 64), nn.ReLU(inplace=True), nn.Linear(64, n_yaw)
             )
 
         def convs(self, x):
-            """The frozen part for transfer and Hierarchy 2: both blocks' maps."""
-            f1 = self.convs1(x)
-            return f1, self.convs2(f1)
+            """The frozen part for transfer and Hierarchy 2: the three maps."""
+            f0 = self.stem(x)
+            f1 = self.convs1(f0)
+            return f0, f1, self.convs2(f1)
 
         def hierarchy1(self, f):
-            p = self.pool1(f[1])
+            p = self.pool1(f[-1])
             return self.pitch(p), self.roll(p), self.depth(p)
 
         def hierarchy2(self, f):
-            return self.yaw(torch.cat([self.pool2a(f[0]), self.pool2b(f[1])], dim=1))
+            return self.yaw(torch.cat([pool(m) for pool, m in zip(self.pool2, f)], dim=1))
 
         def forward(self, x):
             f = self.convs(x)
@@ -99,11 +101,11 @@ def make_net(n_tilt: int, n_depth: int, n_yaw: int):
             return pitch, roll, depth, self.hierarchy2(f)
 
         def conv_parameters(self):
-            return list(self.convs1.parameters()) + list(self.convs2.parameters())
+            return [p for m in (self.stem, self.convs1, self.convs2) for p in m.parameters()]
 
         def conv_eval(self):
-            self.convs1.eval()
-            self.convs2.eval()
+            for m in (self.stem, self.convs1, self.convs2):
+                m.eval()
 
     return RobotNet()
 
@@ -158,17 +160,18 @@ def check_rotation_sign(frame0: np.ndarray, frame_yaw: np.ndarray, yaw_deg: floa
 
 
 def features(model, x: np.ndarray, batch: int = 256):
-    """Both blocks' maps for inputs x, as two arrays."""
+    """The three maps for inputs x, flattened side by side, as f16 (memory), and their
+    shapes."""
     import torch
 
     model.eval()
-    a, b = [], []
+    out, shapes = [], None
     with torch.no_grad():
         for s in range(0, len(x), batch):
-            f1, f2 = model.convs(torch.from_numpy(x[s : s + batch]))
-            a.append(f1.numpy())
-            b.append(f2.numpy())
-    return np.concatenate(a), np.concatenate(b)
+            fs = model.convs(torch.from_numpy(x[s : s + batch]))
+            shapes = [tuple(f.shape[1:]) for f in fs]
+            out.append(np.concatenate([f.reshape(len(f), -1).numpy() for f in fs], axis=1).astype(np.float16))
+    return np.concatenate(out), shapes
 
 
 def fit_yaw(model, frames, rng, period, sign, epochs, seed, copies, lr=3e-3):
@@ -190,25 +193,23 @@ def fit_yaw(model, frames, rng, period, sign, epochs, seed, copies, lr=3e-3):
         xs = common.preprocess_batch(rotate_frames(frames, ang, rng), crop, block)
         feats.append(features(model, xs))
         labels.append(m[c])
-    f1 = np.concatenate([f[0] for f in feats])
-    f2 = np.concatenate([f[1] for f in feats]).reshape(len(f1), -1)
-    # One array for fit(): both maps flattened side by side, split again in Head.
-    f = np.concatenate([f1.reshape(len(f1), -1), f2], axis=1)
-    s1, s2 = f1.shape[1:], feats[0][1].shape[1:]
+    f = np.concatenate([f for f, _ in feats])
+    shapes = feats[0][1]
     y = np.concatenate(labels).astype(np.int64)
     for p in model.conv_parameters():
         p.requires_grad_(False)
 
     class Head(torch.nn.Module):
+        """Hierarchy 2 on the stored maps (f16, flattened side by side)."""
+
         def __init__(self, net):
             super().__init__()
             self.net = net
-            self.n1 = int(np.prod(s1))
+            self.sizes = [int(np.prod(sh)) for sh in shapes]
 
         def forward(self, f):
-            a = f[:, : self.n1].reshape(-1, *s1)
-            b = f[:, self.n1 :].reshape(-1, *s2)
-            return self.net.hierarchy2((a, b))
+            parts = torch.split(f.float(), self.sizes, dim=1)
+            return self.net.hierarchy2([p.reshape(-1, *sh) for p, sh in zip(parts, shapes)])
 
     head = Head(model)
     params = [p for n_, p in model.named_parameters() if n_.startswith(("pool2", "yaw"))]
@@ -290,7 +291,7 @@ def main():
     ap.add_argument("--max-tilt-deg", type=float, default=20.0)
     ap.add_argument("--epochs", type=int, default=20)
     ap.add_argument("--yaw-epochs", type=int, default=30)
-    ap.add_argument("--yaw-copies", type=int, default=10)
+    ap.add_argument("--yaw-copies", type=int, default=12)
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=1)
