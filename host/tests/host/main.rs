@@ -8,6 +8,8 @@ mod cli;
 mod cnn;
 mod frames;
 #[cfg(feature = "sim")]
+mod sim_dataset;
+#[cfg(feature = "sim")]
 mod stage_sim;
 mod support;
 #[cfg(feature = "sim")]
