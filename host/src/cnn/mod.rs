@@ -215,7 +215,7 @@ impl Classifier {
             if data.len() != n * k {
                 return Err(CnnError::Run(format!(
                     "output {:?} has shape {:?}, not [{n}, {k}]",
-                    h.output, **shape
+                    h.output, &**shape
                 )));
             }
             heads.push(data.to_vec());
