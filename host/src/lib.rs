@@ -8,6 +8,7 @@
 //! [`frames`] owns pixels and image files; [`link`] owns bytes and the port;
 //! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions. The command line lives in the binary.
 
+pub mod autofocus;
 pub mod calibrate;
 pub mod depth;
 pub mod frames;

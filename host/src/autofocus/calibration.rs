@@ -1,0 +1,68 @@
+//! The GPR depth model for `single-shot` and `lock`, calibrated on the rig it will
+//! focus: a sweep of the axis through the [`Stage`] trait around the position where
+//! the object is in focus, one [`Camera`] frame per step, labelled with the commanded
+//! offset from that position (paper 1's calibration sweep).
+
+use crate::calibrate::{calibrate, measure_names, CalibrateOptions, FeatureExtractor, Region};
+use crate::depth::{DepthModel, FeatureChoice, FitOptions};
+use crate::stage::Stage;
+use zfocus_protocol::{Axis, AxisSelect};
+
+use super::{AutofocusError, Camera};
+
+/// The four features of paper 1 (M1-M4), the model `track` calibrates too.
+pub const FEATURES: [&str; 4] = [
+    "entropy",
+    "laplacian_variance",
+    "modified_laplacian",
+    "tenengrad",
+];
+
+/// How to sweep.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepOptions {
+    /// The axis position at which the object is in focus, um.
+    pub focus_um: f64,
+    /// The sweep covers `focus_um +- half_range_um`, um.
+    pub half_range_um: f64,
+    /// Step, um.
+    pub step_um: f64,
+    /// Scene name, recorded in the model.
+    pub scene: Option<String>,
+}
+
+/// Sweeps `axis` over `focus_um +- half_range_um` and fits a 4-feature GPR model of
+/// defocus; leaves the axis back at `focus_um`.
+pub fn calibrate_sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
+    stage: &mut S,
+    camera: &mut C,
+    axis: Axis,
+    o: &SweepOptions,
+) -> Result<DepthModel, AutofocusError> {
+    let half = super::positive("sweep half_range_um", o.half_range_um)?;
+    let step = super::positive("sweep step_um", o.step_um)?;
+    let n = (2.0 * half / step).round() as usize + 1;
+    let mut ex = FeatureExtractor::new(Region::Whole, false);
+    let mut rows = Vec::with_capacity(n);
+    let mut z_um = Vec::with_capacity(n);
+    let mut size = [0, 0];
+    for i in 0..n {
+        let offset = -half + 2.0 * half * i as f64 / (n - 1).max(1) as f64;
+        stage.move_to(axis, o.focus_um + offset)?;
+        stage.wait_settled(AxisSelect::One(axis), 5.0)?;
+        let frame = camera.capture()?;
+        size = ex.measured_size(frame.width_px, frame.height_px);
+        rows.push(ex.measure(&frame)?.values);
+        z_um.push(offset);
+    }
+    stage.move_to(axis, o.focus_um)?;
+    stage.wait_settled(AxisSelect::One(axis), 5.0)?;
+    let opts = CalibrateOptions {
+        features: FeatureChoice::Named(FEATURES.map(String::from).to_vec()),
+        folds: 0,
+        fit: FitOptions::default(),
+        scene: o.scene.clone(),
+        ..CalibrateOptions::default()
+    };
+    Ok(calibrate(&measure_names(), &rows, &z_um, size, &opts)?.model)
+}

@@ -1,0 +1,231 @@
+//! The simulated rig as an autofocus target (`sim` feature): [`SteppedStage`], the
+//! controller over its pty with waits that run the rig's virtual clock, and
+//! [`RigCamera`], the simulated camera rendering at the plant's true position.
+//!
+//! On the stepped clock nothing moves unless the host lets simulated time pass, so a
+//! [`Stage::wait_settled`] that only polled (as [`SerialStage`]'s does in wall time)
+//! would never see a move end; [`SteppedStage`] advances the clock between polls
+//! instead, and adds the plant's settling time (the piezo lags its drive by 1 ms).
+
+use zfocus_firmware::Duration;
+use zfocus_hil_sim::camera::{Scene, Trajectory};
+use zfocus_hil_sim::{SimError, SimRig};
+use zfocus_protocol::{Axis, AxisSelect, FocusState, Rejection};
+
+use super::{AutofocusError, Camera, FocusLockStage};
+use crate::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+use crate::frames::{Frame, FrameError, FrameSource as _};
+use crate::link::{Link, LinkConfig};
+use crate::stage::{SerialStage, Stage, StageError, StageInfo, StageStatus};
+
+/// Simulated time between status polls while waiting for a move, us.
+const POLL_US: u64 = 1_000;
+/// Simulated time allowed after the controller's profile ends: ten of the piezo's 1 ms
+/// time constants (a hardware stage's settle delay).
+const PLANT_SETTLE_US: u64 = 10_000;
+
+/// A [`SerialStage`] on a stepped-clock [`SimRig`] whose waits run the rig's clock.
+pub struct SteppedStage<'r> {
+    stage: SerialStage,
+    rig: &'r SimRig,
+}
+
+fn sim_error(e: SimError) -> StageError {
+    StageError::Link(crate::link::LinkError::Io {
+        path: "the simulated rig".to_owned(),
+        reason: std::io::Error::other(format!("advancing its virtual clock: {e}")),
+    })
+}
+
+impl<'r> SteppedStage<'r> {
+    /// Opens the rig's port (short timeouts: the simulated controller answers at once).
+    pub fn open(rig: &'r SimRig) -> Result<SteppedStage<'r>, StageError> {
+        let link = Link::open_with(
+            rig.port_path(),
+            LinkConfig {
+                timeout: std::time::Duration::from_millis(100),
+                tries: 10,
+            },
+        )?;
+        Ok(SteppedStage {
+            stage: SerialStage::new(link),
+            rig,
+        })
+    }
+
+    /// The stage underneath.
+    pub fn inner(&mut self) -> &mut SerialStage {
+        &mut self.stage
+    }
+
+    fn advance_us(&self, us: u64) -> Result<(), StageError> {
+        self.rig
+            .try_advance(Duration::from_micros(us))
+            .map_err(sim_error)
+    }
+}
+
+impl Stage for SteppedStage<'_> {
+    fn info(&mut self) -> Result<StageInfo, StageError> {
+        self.stage.info()
+    }
+    fn status(&mut self) -> Result<StageStatus, StageError> {
+        self.stage.status()
+    }
+    fn move_to(&mut self, axis: Axis, position_um: f64) -> Result<(), StageError> {
+        self.stage.move_to(axis, position_um)
+    }
+    fn move_by(&mut self, axis: Axis, delta_um: f64) -> Result<(), StageError> {
+        self.stage.move_by(axis, delta_um)
+    }
+    fn set_speed(&mut self, axis: Axis, speed_um_per_s: f64) -> Result<(), StageError> {
+        self.stage.set_speed(axis, speed_um_per_s)
+    }
+    fn stop(&mut self, axes: AxisSelect) -> Result<(), StageError> {
+        self.stage.stop(axes)
+    }
+    fn home(&mut self, axis: Axis) -> Result<(), StageError> {
+        self.stage.home(axis)
+    }
+    fn clear_faults(&mut self) -> Result<(), StageError> {
+        self.stage.clear_faults()
+    }
+
+    /// Polls every millisecond of simulated time, then lets the plant settle; the
+    /// timeout is simulated time too.
+    fn wait_settled(
+        &mut self,
+        axes: AxisSelect,
+        timeout_s: f64,
+    ) -> Result<StageStatus, StageError> {
+        crate::units::seconds("settle timeout", timeout_s)?;
+        let polls = (timeout_s * 1e6 / POLL_US as f64).ceil() as u64;
+        for _ in 0..polls {
+            let status = self.stage.status()?;
+            let moving = status.axes.iter().any(|a| {
+                a.moving
+                    && match axes {
+                        AxisSelect::One(x) => x == a.axis,
+                        AxisSelect::All => true,
+                    }
+            });
+            if !moving {
+                self.advance_us(PLANT_SETTLE_US)?;
+                return self.stage.status();
+            }
+            self.advance_us(POLL_US)?;
+        }
+        // The wall-clock wait reports where the axes are; it finds them still moving.
+        self.stage.wait_settled(axes, 0.0)
+    }
+}
+
+impl FocusLockStage for SteppedStage<'_> {
+    fn focus_lock(&mut self, enable: bool, target_um: f64) -> Result<(), StageError> {
+        self.stage.focus_lock(enable, target_um)
+    }
+    fn send_depth(
+        &mut self,
+        frame_time_us: u64,
+        defocus_um: f64,
+        sigma_um: f64,
+    ) -> Result<Result<(), Rejection>, StageError> {
+        FocusLockStage::send_depth(&mut self.stage, frame_time_us, defocus_um, sigma_um)
+    }
+    fn focus_state(&mut self) -> Result<FocusState, StageError> {
+        self.stage.focus_state()
+    }
+}
+
+/// The simulated camera on a rig: a static object on the piezo, in focus when the
+/// piezo is at `focus_um`; frames at the camera's frame slots, rendered where the
+/// plant truly is then.
+pub struct RigCamera<'r> {
+    camera: SimCamera<RigStage<'r>>,
+    rig: &'r SimRig,
+    start_us: u64,
+    focus_um: f64,
+}
+
+/// How the rig's camera is set up.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RigCameraConfig {
+    /// Piezo position at which the object is in focus, um.
+    pub focus_um: f64,
+    /// Frame rate: frame `i` is exposed no earlier than `i / fps` after the start, s^-1.
+    pub fps: f64,
+    /// Seed of the sensor noise.
+    pub seed: u64,
+}
+
+impl<'r> RigCamera<'r> {
+    /// A camera on `rig` looking at `scene` (a static object on the piezo).
+    pub fn new(
+        rig: &'r SimRig,
+        scene: Scene,
+        c: RigCameraConfig,
+    ) -> Result<RigCamera<'r>, AutofocusError> {
+        if Mount::for_scene(&scene) != Mount::Piezo {
+            return Err(AutofocusError::NotOnPiezo {
+                scene: scene.name().to_owned(),
+            });
+        }
+        let renderer = renderer_for(scene).map_err(|e| FrameError::Render {
+            frame: 0,
+            detail: e.to_string(),
+        })?;
+        let stage = RigStage::new(rig);
+        let start_us = rig.now().as_micros();
+        let camera = SimCamera::new(
+            renderer,
+            stage,
+            SimCameraConfig {
+                object: Trajectory::Static { z_um: 0.0 },
+                focal_plane_z_um: c.focus_um,
+                mount: Mount::Piezo,
+                pose: None,
+                fps: c.fps,
+                frames: None,
+                seed: c.seed,
+            },
+        );
+        Ok(RigCamera {
+            camera,
+            rig,
+            start_us,
+            focus_um: c.focus_um,
+        })
+    }
+}
+
+impl Camera for RigCamera<'_> {
+    fn capture(&mut self) -> Result<Frame, AutofocusError> {
+        self.camera
+            .next_frame()?
+            .ok_or(AutofocusError::CameraStopped)
+    }
+
+    fn controller_time_us(&self, frame: &Frame) -> Option<u64> {
+        Some(self.start_us + (frame.timestamp_s * 1e6).round() as u64)
+    }
+
+    fn true_defocus_um(&mut self) -> Result<Option<f64>, AutofocusError> {
+        let t = self.rig.try_truth().map_err(|e| FrameError::StageTruth {
+            frame: 0,
+            detail: e.to_string(),
+        })?;
+        Ok(Some(t.piezo_nm / 1000.0 - self.focus_um))
+    }
+}
+
+/// `n` starting defoci uniform in `-max_um..=max_um`, from `seed` (the camera's seeded
+/// hash, so the same seed gives the same starts in every build).
+pub fn seeded_starts(seed: u64, n: usize, max_um: f64) -> Vec<f64> {
+    (0..n as u64)
+        .map(|i| {
+            let u = (zfocus_hil_sim::camera::frame_seed(seed ^ 0xa5f0_c3e1, i) >> 11) as f64
+                / (1u64 << 53) as f64;
+            max_um * (2.0 * u - 1.0)
+        })
+        .collect()
+}
