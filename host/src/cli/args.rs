@@ -78,6 +78,10 @@ pub enum TopCommand {
     #[cfg(feature = "sim")]
     #[command(long_about = super::sim::args::SIM_ABOUT)]
     Sim(super::sim::args::SimArgs),
+    /// Bring an object into focus with the piezo (zstack, brent, coarse-fine, single-shot, lock), or benchmark them.
+    #[cfg(feature = "sim")]
+    #[command(long_about = super::autofocus::AUTOFOCUS_ABOUT)]
+    Autofocus(super::autofocus::AutofocusArgs),
 }
 
 /// `zfocus stage`: options shared by every stage subcommand, then the subcommand.

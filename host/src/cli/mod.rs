@@ -9,6 +9,8 @@ use std::process::ExitCode;
 use clap::Parser as _;
 
 pub mod args;
+#[cfg(feature = "sim")]
+pub mod autofocus;
 pub mod calibrate;
 pub mod config;
 pub mod connect;
@@ -44,6 +46,8 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
         TopCommand::Track(args) => track::main_track(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Sim(args) => sim::main(args, USAGE),
+        #[cfg(feature = "sim")]
+        TopCommand::Autofocus(args) => autofocus::main(args, USAGE),
     }
 }
 

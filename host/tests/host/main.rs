@@ -3,6 +3,8 @@
 //! sources and writers.
 
 #[cfg(feature = "sim")]
+mod autofocus;
+#[cfg(feature = "sim")]
 mod calibrate;
 mod cli;
 mod frames;

@@ -1,0 +1,443 @@
+//! `zfocus autofocus`: one autofocus run, or the benchmark of every strategy, on the
+//! simulated rig (issue 7). The strategies live in [`zfocus::autofocus`]; this file
+//! parses, validates, sets the rig up and prints.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context as _};
+use clap::{Args, ValueEnum};
+use serde_json::json;
+
+use zfocus::autofocus::bench::{bench, BenchReport, SUCCESS_UM};
+use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
+use zfocus::autofocus::rig::{seeded_starts, RigCamera, RigCameraConfig, SteppedStage};
+use zfocus::autofocus::{
+    run, BrentOptions, CoarseFineOptions, DepthEstimator, FocuserConfig, LockOptions, Outcome,
+    SingleShotOptions, Strategy, ZStackOptions,
+};
+use zfocus::depth::DepthModel;
+use zfocus::vision::FocusMeasure;
+use zfocus::{Axis, AxisSelect, Stage as _};
+
+use super::output::print_error;
+
+/// `long_about` of `zfocus autofocus`.
+pub const AUTOFOCUS_ABOUT: &str = "\
+Bring a static object into focus with the piezo, on the simulated rig, by one of five
+strategies, and report frames used, stage travel, time (on the controller's clock and
+this host's), the final true defocus and the final focus score.
+
+The object starts --start-um of defocus away (defocus = z_object - z_focal_plane;
+positive: beyond the focal plane); the piezo is at --focus-at-um + --start-um and the
+object is in focus at --focus-at-um (default 50 um, mid-travel).
+
+Strategies:
+  zstack       --steps frames evenly over --range-um (default 10 um, 0.5 um apart),
+               a Gaussian fitted to the scores, a move to its peak
+  brent        Brent's method on the score over start +- range/2 to --tolerance-um
+               (Micro-Manager OughtaFocus defaults: 10 um, 1 um)
+  coarse-fine  2 um steps (at most 3 each way) then 0.2 um steps (at most 11), each
+               pass stopping at the first fall (Micro-Manager JAF)
+  single-shot  one frame -> GPR defocus -> one move -> one verifying frame; again only
+               while the estimate is beyond --tolerance-um (default 0.05 um)
+  lock         the controller's focus lock, fed one GPR depth a frame, until Locked
+
+The searches score frames with --measure (default laplacian_variance, the most nearly
+unimodal of the nine on the platforms). single-shot and lock need a GPR model:
+--model FILE (from `zfocus calibrate`, same scene and frame size) or, without it, a
+calibration sweep of the piezo over +-3 um in 0.02 um steps done first, on the same
+rig, not counted in the run.
+
+A plan that needs the piezo outside its soft limits (0..100 um) is refused before
+anything moves, with the range in the message.
+
+--bench runs every strategy --runs times from the same seeded starts (|d0| <= 
+--max-start-um) and prints per strategy the success rate (|d| <= 0.1 um), the median
+and largest frame count, the median and 90th-percentile final |error|, and each
+strategy's frames per single-shot frame.
+
+Examples:
+  zfocus autofocus --sim --scene platform-a --start-um 2 --strategy single-shot
+  zfocus autofocus --sim --start-um -1.5 --strategy brent --measure tenengrad --json
+  zfocus autofocus --sim --bench --runs 20 --seed 7";
+
+/// A strategy on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum StrategyArg {
+    /// Evenly spaced frames and a Gaussian fit.
+    Zstack,
+    /// Brent's method on the focus score.
+    Brent,
+    /// A coarse then a fine hill climb.
+    CoarseFine,
+    /// GPR defocus, one move, one verifying frame.
+    SingleShot,
+    /// The controller's focus lock.
+    Lock,
+}
+
+/// `zfocus autofocus`: the command line.
+#[derive(Debug, Clone, Args)]
+pub struct AutofocusArgs {
+    /// Run on the simulated rig (the only rig with a camera so far).
+    #[arg(long)]
+    pub sim: bool,
+    /// Scene: a static object on the piezo (platform-a, platform-b, robot-a, robot-b).
+    #[arg(long, default_value = "platform-a")]
+    pub scene: String,
+    /// Defocus at the start, um (not with --bench).
+    #[arg(long, value_name = "UM", allow_negative_numbers = true)]
+    pub start_um: Option<f64>,
+    /// The strategy (not with --bench, which runs them all).
+    #[arg(long, value_enum)]
+    pub strategy: Option<StrategyArg>,
+    /// Focus measure the searches score with.
+    #[arg(long, default_value = "laplacian_variance")]
+    pub measure: String,
+    /// A GPR model from `zfocus calibrate` (default: calibrate first on the rig).
+    #[arg(long, value_name = "FILE")]
+    pub model: Option<PathBuf>,
+    /// zstack, brent: length of the searched range, um (default 10).
+    #[arg(long, value_name = "UM", allow_negative_numbers = true)]
+    pub range_um: Option<f64>,
+    /// zstack: spacing of the frames, um (default 0.5).
+    #[arg(long, value_name = "UM", allow_negative_numbers = true)]
+    pub step_um: Option<f64>,
+    /// brent: position tolerance (default 1 um); single-shot: |estimated defocus| accepted (default 0.05 um).
+    #[arg(long, value_name = "UM", allow_negative_numbers = true)]
+    pub tolerance_um: Option<f64>,
+    /// Piezo position at which the object is in focus, um.
+    #[arg(
+        long,
+        value_name = "UM",
+        default_value_t = 50.0,
+        allow_negative_numbers = true
+    )]
+    pub focus_at_um: f64,
+    /// Camera frame rate, frames/s.
+    #[arg(long, default_value_t = 50.0)]
+    pub fps: f64,
+    /// Seed of the camera noise (and of the benchmark's starts).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Benchmark every strategy from seeded random starts.
+    #[arg(long)]
+    pub bench: bool,
+    /// Benchmark: runs per strategy.
+    #[arg(long, default_value_t = 20)]
+    pub runs: usize,
+    /// Benchmark: largest |starting defocus|, um.
+    #[arg(long, value_name = "UM", default_value_t = 3.0)]
+    pub max_start_um: f64,
+    /// Print exactly one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What to do, validated.
+struct Config {
+    scene: zfocus_hil_sim::camera::Scene,
+    measure: FocusMeasure,
+    /// One run from this start, or the benchmark.
+    mode: Mode,
+    model: Option<PathBuf>,
+    focus_at_um: f64,
+    fps: f64,
+    seed: u64,
+    json: bool,
+}
+
+enum Mode {
+    One {
+        start_um: f64,
+        strategy: Strategy,
+    },
+    Bench {
+        starts_um: Vec<f64>,
+        strategies: Vec<Strategy>,
+    },
+}
+
+fn strategy(a: &AutofocusArgs, s: StrategyArg) -> Strategy {
+    match s {
+        StrategyArg::Zstack => {
+            let d = ZStackOptions::default();
+            Strategy::ZStack(ZStackOptions {
+                range_um: a.range_um.unwrap_or(d.range_um),
+                step_um: a.step_um.unwrap_or(d.step_um),
+            })
+        }
+        StrategyArg::Brent => {
+            let d = BrentOptions::default();
+            Strategy::Brent(BrentOptions {
+                range_um: a.range_um.unwrap_or(d.range_um),
+                tolerance_um: a.tolerance_um.unwrap_or(d.tolerance_um),
+                ..d
+            })
+        }
+        StrategyArg::CoarseFine => Strategy::CoarseFine(CoarseFineOptions::default()),
+        StrategyArg::SingleShot => {
+            let d = SingleShotOptions::default();
+            Strategy::SingleShot(SingleShotOptions {
+                tolerance_um: a.tolerance_um.unwrap_or(d.tolerance_um),
+                ..d
+            })
+        }
+        StrategyArg::Lock => Strategy::Lock(LockOptions::default()),
+    }
+}
+
+fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
+    if !a.sim {
+        bail!("autofocus runs on the simulated rig only so far: add --sim (zfocus has no hardware camera driver yet)");
+    }
+    let scene = zfocus_hil_sim::camera::Scene::by_name(&a.scene)
+        .map_err(|e| anyhow::anyhow!("--scene {}: {e}", a.scene))?;
+    if matches!(scene, zfocus_hil_sim::camera::Scene::Pipette(_)) {
+        bail!("--scene pipette: the pipette rides the manipulator; autofocus moves the piezo under a sample (platform-a, platform-b, robot-a, robot-b)");
+    }
+    let measure: FocusMeasure = a
+        .measure
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--measure: {e}"))?;
+    for (flag, v) in [
+        ("--range-um", a.range_um),
+        ("--step-um", a.step_um),
+        ("--tolerance-um", a.tolerance_um),
+    ] {
+        if let Some(v) = v {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{flag} {v} must be a positive number of micrometres");
+            }
+        }
+    }
+    if !(a.fps.is_finite() && a.fps > 0.0 && a.fps <= 10_000.0) {
+        bail!(
+            "--fps {} must be a frame rate in (0, 10000] frames/s",
+            a.fps
+        );
+    }
+    if !a.focus_at_um.is_finite() {
+        bail!("--focus-at-um {} must be a finite position", a.focus_at_um);
+    }
+    let mode = if a.bench {
+        if a.start_um.is_some() || a.strategy.is_some() {
+            bail!("--bench runs every strategy from seeded starts: drop --start-um and --strategy (or drop --bench for one run)");
+        }
+        if !(1..=1000).contains(&a.runs) {
+            bail!("--runs {} must be 1..=1000", a.runs);
+        }
+        if !(a.max_start_um.is_finite() && a.max_start_um > 0.0 && a.max_start_um <= 20.0) {
+            bail!("--max-start-um {} must be in (0, 20] um", a.max_start_um);
+        }
+        Mode::Bench {
+            starts_um: seeded_starts(a.seed, a.runs, a.max_start_um),
+            strategies: [
+                StrategyArg::SingleShot,
+                StrategyArg::Lock,
+                StrategyArg::CoarseFine,
+                StrategyArg::Brent,
+                StrategyArg::Zstack,
+            ]
+            .map(|s| strategy(a, s))
+            .to_vec(),
+        }
+    } else {
+        let Some(s) = a.strategy else {
+            bail!("--strategy is missing: zstack, brent, coarse-fine, single-shot or lock (or --bench for all)");
+        };
+        let Some(start_um) = a.start_um else {
+            bail!("--start-um is missing: the defocus to start from, um (e.g. --start-um 2)");
+        };
+        if !(start_um.is_finite() && start_um.abs() <= 40.0) {
+            bail!("--start-um {start_um} must be a defocus within +-40 um");
+        }
+        Mode::One {
+            start_um,
+            strategy: strategy(a, s),
+        }
+    };
+    Ok(Config {
+        scene,
+        measure,
+        mode,
+        model: a.model.clone(),
+        focus_at_um: a.focus_at_um,
+        fps: a.fps,
+        seed: a.seed,
+        json: a.json,
+    })
+}
+
+/// Runs `zfocus autofocus`; returns the exit code.
+pub fn main(args: AutofocusArgs, usage: u8) -> ExitCode {
+    let config = match validate(&args) {
+        Ok(c) => c,
+        Err(e) => {
+            print_error(&format!("{e:#}"), args.json);
+            return ExitCode::from(usage);
+        }
+    };
+    match execute(&config) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            print_error(&format!("{e:#}"), config.json);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn execute(c: &Config) -> anyhow::Result<()> {
+    use zfocus_hil_sim::{SimConfig, SimRig};
+
+    let needs_model = match &c.mode {
+        Mode::One { strategy, .. } => strategy.needs_model(),
+        Mode::Bench { .. } => true,
+    };
+    let rig = SimRig::spawn(SimConfig {
+        seed: c.seed,
+        ..SimConfig::stepped()
+    })
+    .context("cannot start the simulated rig")?;
+    let mut stage = SteppedStage::open(&rig).context("cannot open the rig's port")?;
+    let mut camera = RigCamera::new(
+        &rig,
+        c.scene.clone(),
+        RigCameraConfig {
+            focus_um: c.focus_at_um,
+            fps: c.fps,
+            seed: c.seed,
+        },
+    )?;
+    let estimator = if needs_model {
+        let model = match &c.model {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("cannot read the model {}", p.display()))?;
+                DepthModel::from_json(&text)
+                    .with_context(|| format!("{} is not a zfocus depth model", p.display()))?
+            }
+            None => calibrate_sweep(
+                &mut stage,
+                &mut camera,
+                Axis::Piezo,
+                &SweepOptions {
+                    focus_um: c.focus_at_um,
+                    half_range_um: 3.0,
+                    step_um: 0.02,
+                    scene: Some(c.scene.name().to_owned()),
+                },
+            )
+            .context("calibrating the GPR model on the rig")?,
+        };
+        Some(DepthEstimator::new(model)?)
+    } else {
+        None
+    };
+    let fc = FocuserConfig {
+        axis: Axis::Piezo,
+        measure: c.measure,
+    };
+    match &c.mode {
+        Mode::One { start_um, strategy } => {
+            let start = c.focus_at_um + start_um;
+            stage
+                .move_to(Axis::Piezo, start)
+                .with_context(|| format!("placing the object {start_um} um off focus"))?;
+            stage.wait_settled(AxisSelect::One(Axis::Piezo), 5.0)?;
+            let o = run(&mut stage, &mut camera, estimator.as_ref(), fc, strategy)?;
+            print_outcome(c, *start_um, &o);
+        }
+        Mode::Bench {
+            starts_um,
+            strategies,
+        } => {
+            let report = bench(
+                &mut stage,
+                &mut camera,
+                estimator.as_ref(),
+                fc,
+                c.focus_at_um,
+                starts_um,
+                strategies,
+                |_, _, _| {},
+            )?;
+            print_bench(c, &report);
+        }
+    }
+    Ok(())
+}
+
+fn opt_um(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:+.4} um"))
+}
+
+fn print_outcome(c: &Config, start_um: f64, o: &Outcome) {
+    if c.json {
+        println!(
+            "{}",
+            json!({"scene": c.scene.name(), "start_um": start_um, "outcome": o})
+        );
+        return;
+    }
+    println!(
+        "{} on {} from {start_um:+} um: {} frames{}, travel {:.3} um, {:.3} s on the rig ({:.2} s here){}",
+        o.strategy,
+        c.scene.name(),
+        o.frames,
+        if o.closing_frame { " (+1 closing frame for the score)" } else { "" },
+        o.travel_um,
+        o.elapsed_s,
+        o.wall_s,
+        if o.converged { "" } else { "; did not converge" }
+    );
+    println!(
+        "  final: piezo {:.4} um, true defocus {}, {} {:.4}",
+        o.final_um,
+        opt_um(o.final_defocus_um),
+        o.measure,
+        o.final_score
+    );
+}
+
+fn print_bench(c: &Config, r: &BenchReport) {
+    if c.json {
+        println!(
+            "{}",
+            json!({"scene": c.scene.name(), "seed": c.seed, "success_um": SUCCESS_UM, "bench": r})
+        );
+        return;
+    }
+    println!(
+        "{} runs per strategy on {} from seeded starts (seed {}), |d0| <= {:.2} um; success: |d| <= {SUCCESS_UM} um",
+        r.starts_um.len(),
+        c.scene.name(),
+        c.seed,
+        r.starts_um.iter().fold(0.0f64, |m, v| m.max(v.abs())),
+    );
+    println!(
+        "{:<12} {:>8} {:>14} {:>16} {:>16} {:>10} {:>12}",
+        "strategy",
+        "success",
+        "frames med/max",
+        "|error| med um",
+        "|error| p90 um",
+        "travel um",
+        "x single-shot"
+    );
+    for s in &r.strategies {
+        println!(
+            "{:<12} {:>7.0}% {:>9}/{:<4} {:>16.4} {:>16.4} {:>10.2} {:>12}",
+            s.strategy,
+            100.0 * s.success_rate,
+            s.frames_median,
+            s.frames_max,
+            s.error_median_um,
+            s.error_p90_um,
+            s.travel_mean_um,
+            s.frames_vs_single_shot
+                .map_or("-".into(), |x| format!("{x:.1}"))
+        );
+    }
+}

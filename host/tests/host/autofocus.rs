@@ -1,0 +1,302 @@
+//! `zfocus autofocus` (issue 7): the strategies on the simulated rig through the
+//! `Stage` trait and the `Camera`, with the rig's truth as the referee, and the
+//! command line. One GPR calibration (a 301-frame sweep) is shared by the binary.
+
+use std::sync::OnceLock;
+
+use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
+use zfocus::autofocus::rig::{RigCamera, RigCameraConfig, SteppedStage};
+use zfocus::autofocus::{
+    run, AutofocusError, BrentOptions, DepthEstimator, FocuserConfig, LockOptions, Outcome,
+    SingleShotOptions, Strategy, ZStackOptions,
+};
+use zfocus::depth::DepthModel;
+use zfocus::{Axis, AxisSelect, Stage as _};
+use zfocus_hil_sim::camera::Scene;
+use zfocus_hil_sim::{SimConfig, SimRig};
+
+use crate::support::{one_json_object, zfocus};
+
+const FOCUS_UM: f64 = 50.0;
+
+/// The platform-a model, calibrated once on a rig of its own.
+fn model() -> &'static DepthModel {
+    static MODEL: OnceLock<DepthModel> = OnceLock::new();
+    MODEL.get_or_init(|| {
+        let rig = SimRig::spawn(SimConfig {
+            seed: 1000,
+            ..SimConfig::stepped()
+        })
+        .expect("rig");
+        let mut stage = SteppedStage::open(&rig).expect("stage");
+        let mut camera = camera(&rig, FOCUS_UM, 1000);
+        calibrate_sweep(
+            &mut stage,
+            &mut camera,
+            Axis::Piezo,
+            &SweepOptions {
+                focus_um: FOCUS_UM,
+                half_range_um: 3.0,
+                step_um: 0.02,
+                scene: Some("platform-a".into()),
+            },
+        )
+        .expect("calibration")
+    })
+}
+
+fn camera(rig: &SimRig, focus_um: f64, seed: u64) -> RigCamera<'_> {
+    RigCamera::new(
+        rig,
+        Scene::by_name("platform-a").expect("scene"),
+        RigCameraConfig {
+            focus_um,
+            fps: 50.0,
+            seed,
+        },
+    )
+    .expect("camera")
+}
+
+fn piezo_um(rig: &SimRig) -> f64 {
+    rig.truth().piezo_nm / 1000.0
+}
+
+/// One run of `strategy` from `start_um` of defocus, the object in focus at `focus_um`.
+fn run_from(
+    start_um: f64,
+    focus_um: f64,
+    strategy: &Strategy,
+    with_model: bool,
+) -> (Result<Outcome, AutofocusError>, f64, f64) {
+    let rig = SimRig::spawn(SimConfig::stepped()).expect("rig");
+    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let mut cam = camera(&rig, focus_um, 7);
+    stage.move_to(Axis::Piezo, focus_um + start_um).unwrap();
+    stage
+        .wait_settled(AxisSelect::One(Axis::Piezo), 5.0)
+        .unwrap();
+    let estimator = with_model.then(|| DepthEstimator::new(model().clone()).expect("estimator"));
+    let before = piezo_um(&rig);
+    let r = run(
+        &mut stage,
+        &mut cam,
+        estimator.as_ref(),
+        FocuserConfig::default(),
+        strategy,
+    );
+    let after = piezo_um(&rig);
+    (r, before, after)
+}
+
+#[test]
+fn single_shot_reaches_focus_in_two_frames_from_either_side() {
+    for start in [2.0, -2.5] {
+        let (r, before, after) = run_from(
+            start,
+            FOCUS_UM,
+            &Strategy::SingleShot(SingleShotOptions::default()),
+            true,
+        );
+        let o = r.expect("single-shot");
+        let d = o.final_defocus_um.expect("truth");
+        // Issue 7: |d| <= 0.1 um in <= 2 frames from |d0| <= 3 um (3 allowed here).
+        assert!(d.abs() <= 0.1, "from {start}: ended {d} um off: {o:?}");
+        assert!(o.frames <= 3, "from {start}: {} frames", o.frames);
+        assert!(o.converged);
+        // The sign: +2 um of defocus (object beyond the focal plane) moves the piezo
+        // down by about 2 um, -2.5 um moves it up by about 2.5 um.
+        assert!(
+            ((after - before) + start).abs() < 0.15,
+            "from {start}: piezo {before} -> {after}"
+        );
+        assert!((o.travel_um - start.abs()).abs() < 0.2, "{o:?}");
+        assert!(
+            !o.closing_frame,
+            "the verifying frame is at the final position"
+        );
+    }
+}
+
+#[test]
+fn brent_converges_within_its_tolerance() {
+    let opts = BrentOptions::default();
+    let (r, _, _) = run_from(1.5, FOCUS_UM, &Strategy::Brent(opts), false);
+    let o = r.expect("brent");
+    assert!(o.converged, "{:?}", o.details);
+    let d = o.final_defocus_um.expect("truth");
+    // Within the 1 um tolerance of focus (the laplacian_variance peak of platform-a
+    // lies about 0.3 um beyond the focal plane).
+    assert!(
+        d.abs() <= opts.tolerance_um,
+        "ended {d} um off: {:?}",
+        o.details
+    );
+    assert!(
+        (2..=30).contains(&o.frames),
+        "{} frames: {:?}",
+        o.frames,
+        o.details
+    );
+    // Every frame was inside the searched interval.
+    for s in &o.trace {
+        assert!((s.z_um - (FOCUS_UM + 1.5)).abs() <= 5.0 + 1e-9, "{s:?}");
+    }
+}
+
+#[test]
+fn zstack_takes_its_frames_and_moves_to_the_fitted_peak() {
+    let (r, _, _) = run_from(
+        -1.0,
+        FOCUS_UM,
+        &Strategy::ZStack(ZStackOptions::default()),
+        false,
+    );
+    let o = r.expect("zstack");
+    assert_eq!(o.frames, 21);
+    assert!(o.converged, "{:?}", o.details);
+    let d = o.final_defocus_um.expect("truth");
+    assert!(d.abs() <= 0.5, "ended {d} um off: {:?}", o.details);
+    // It ends with a move to the fit's peak, so the score needs one closing frame.
+    assert!(o.closing_frame);
+}
+
+#[test]
+fn a_search_outside_the_stage_range_is_refused_before_any_motion() {
+    // The object in focus 3 um above the piezo's lower limit: a 10 um z-stack from
+    // 1 um off would need -3..7 um.
+    let (r, before, after) = run_from(1.0, 3.0, &Strategy::ZStack(ZStackOptions::default()), false);
+    let e = r.expect_err("out of range");
+    assert!(matches!(e, AutofocusError::OutOfRange { .. }), "{e}");
+    let msg = e.to_string();
+    assert!(msg.contains("-1.000..=9.000 um"), "{msg}");
+    assert!(msg.contains("0.000..=100.000 um"), "{msg}");
+    assert!(msg.contains("refused before moving"), "{msg}");
+    assert!((after - before).abs() < 1e-6, "moved {before} -> {after}");
+}
+
+#[test]
+fn the_lock_brings_the_object_into_focus_and_says_when() {
+    let (r, _, _) = run_from(1.0, FOCUS_UM, &Strategy::Lock(LockOptions::default()), true);
+    let o = r.expect("lock");
+    assert!(o.converged, "{:?}", o.details);
+    assert_eq!(o.details["phase"], "locked");
+    assert!(o.frames <= 15, "{} frames", o.frames);
+    let d = o.final_defocus_um.expect("truth");
+    assert!(d.abs() <= 0.1, "ended {d} um off");
+}
+
+#[test]
+fn strategies_that_need_a_model_say_so() {
+    let (r, before, after) = run_from(
+        1.0,
+        FOCUS_UM,
+        &Strategy::SingleShot(SingleShotOptions::default()),
+        false,
+    );
+    let e = r.expect_err("no model");
+    assert!(e.to_string().contains("needs a GPR depth model"), "{e}");
+    assert_eq!(before, after);
+}
+
+#[test]
+fn the_command_line_runs_single_shot_and_prints_one_json_object() {
+    let dir = std::env::temp_dir().join(format!("zfocus-af-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("model.json");
+    std::fs::write(&path, model().to_json().unwrap()).unwrap();
+    let o = zfocus(&[
+        "autofocus",
+        "--sim",
+        "--scene",
+        "platform-a",
+        "--start-um",
+        "2",
+        "--strategy",
+        "single-shot",
+        "--model",
+        path.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+    let v = one_json_object(&o);
+    let out = &v["outcome"];
+    assert_eq!(out["strategy"], "single-shot");
+    assert!(out["frames"].as_u64().unwrap() <= 3, "{v}");
+    assert!(
+        out["final_defocus_um"].as_f64().unwrap().abs() <= 0.1,
+        "{v}"
+    );
+    for key in ["travel_um", "elapsed_s", "wall_s", "final_score"] {
+        assert!(out[key].is_number(), "{key}: {v}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn the_command_line_refuses_bad_input_with_a_reason() {
+    for (args, needle) in [
+        (
+            &["autofocus", "--sim", "--start-um", "1", "--json"][..],
+            "--strategy is missing",
+        ),
+        (
+            &["autofocus", "--sim", "--strategy", "brent", "--json"][..],
+            "--start-um is missing",
+        ),
+        (
+            &[
+                "autofocus",
+                "--start-um",
+                "1",
+                "--strategy",
+                "brent",
+                "--json",
+            ][..],
+            "add --sim",
+        ),
+        (
+            &[
+                "autofocus",
+                "--sim",
+                "--start-um",
+                "1",
+                "--strategy",
+                "brent",
+                "--measure",
+                "sharpness",
+                "--json",
+            ][..],
+            "unknown focus measure `sharpness`",
+        ),
+        (
+            &["autofocus", "--sim", "--bench", "--start-um", "1", "--json"][..],
+            "drop --start-um and --strategy",
+        ),
+        (
+            &[
+                "autofocus",
+                "--sim",
+                "--start-um",
+                "1",
+                "--strategy",
+                "zstack",
+                "--range-um",
+                "-2",
+                "--json",
+            ][..],
+            "--range-um -2 must be a positive",
+        ),
+    ] {
+        let o = zfocus(args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}");
+        let v = one_json_object(&o);
+        let e = v["error"].as_str().unwrap();
+        assert!(e.contains(needle), "{args:?}: {e}");
+    }
+    let o = zfocus(&["autofocus", "--help"]);
+    assert!(o.status.success());
+    let help = String::from_utf8_lossy(&o.stdout);
+    assert!(help
+        .contains("zfocus autofocus --sim --scene platform-a --start-um 2 --strategy single-shot"));
+}
