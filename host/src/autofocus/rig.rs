@@ -115,8 +115,20 @@ impl Stage for SteppedStage<'_> {
             }
             self.advance_us(POLL_US)?;
         }
-        // The wall-clock wait reports where the axes are; it finds them still moving.
-        self.stage.wait_settled(axes, 0.0)
+        let status = self.stage.status()?;
+        let where_ = status
+            .axes
+            .iter()
+            .filter(|a| a.moving)
+            .map(|a| {
+                format!(
+                    "{} at {:.3} um moving to {:.3} um",
+                    a.axis, a.position_um, a.target_um
+                )
+            })
+            .collect::<Vec<_>>()
+            .join(", ");
+        Err(StageError::NotSettled { timeout_s, where_ })
     }
 }
 

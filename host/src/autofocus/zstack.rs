@@ -59,7 +59,7 @@ pub fn fit_gaussian(z: &[f64], y: &[f64]) -> Option<GaussianFit> {
             (a.min(v), b.max(v))
         });
     let span = hi - lo;
-    if !(span > 0.0) {
+    if span.is_nan() || span <= 0.0 {
         return None;
     }
     let spacing = span / (z.len() - 1) as f64;
