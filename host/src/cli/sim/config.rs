@@ -412,7 +412,10 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
             expected: "in [0, --spacing-um] um",
         });
     }
-    for (flag, v) in [("--pose-step-deg", a.pose_step_deg), ("--yaw-deg", a.yaw_deg)] {
+    for (flag, v) in [
+        ("--pose-step-deg", a.pose_step_deg),
+        ("--yaw-deg", a.yaw_deg),
+    ] {
         if v.is_some() && !takes_pose {
             return Err(SimConfigError::NoPose {
                 flag,

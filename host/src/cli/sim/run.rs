@@ -525,7 +525,10 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
     order.sort_by(|&a, &b| {
         let key = |n: usize| {
             let p = items[n].pose.unwrap_or_default();
-            (items[n].pipette.map(|d| d.yaw), [p.pitch_deg, p.roll_deg, p.yaw_deg])
+            (
+                items[n].pipette.map(|d| d.yaw),
+                [p.pitch_deg, p.roll_deg, p.yaw_deg],
+            )
         };
         let (ka, kb) = (key(a), key(b));
         ka.0.cmp(&kb.0).then_with(|| {
@@ -838,12 +841,16 @@ mod tests {
 
     #[test]
     fn tilts_on_a_grid_hit_every_point_and_nothing_else() {
-        let grid: Vec<f64> = (0..1000).map(|n| tilt(uniform(3, 2, n), 20.0, Some(10.0))).collect();
+        let grid: Vec<f64> = (0..1000)
+            .map(|n| tilt(uniform(3, 2, n), 20.0, Some(10.0)))
+            .collect();
         for p in [-20.0, -10.0, 0.0, 10.0, 20.0] {
             let share = grid.iter().filter(|&&t| t == p).count() as f64 / 1000.0;
             assert!((share - 0.2).abs() < 0.05, "{p}: {share}");
         }
-        assert!(grid.iter().all(|t| [-20.0, -10.0, 0.0, 10.0, 20.0].contains(t)));
+        assert!(grid
+            .iter()
+            .all(|t| [-20.0, -10.0, 0.0, 10.0, 20.0].contains(t)));
         assert_eq!(tilt(0.999_999, 20.0, Some(10.0)), 20.0);
         assert_eq!(tilt(0.0, 20.0, Some(10.0)), -20.0);
         assert_eq!(tilt(0.25, 20.0, None), -10.0);
