@@ -196,7 +196,7 @@ W depends on the arg-max, which has no gradient: it is a per-image weight (detac
 
 Adam (weight decay 1e-4), one-cycle learning rate up to {x['lr']}, batch {x['batch']},
 {x['epochs']} epochs, torch seed {x['torch_seed']} (`torch.manual_seed`, deterministic
-kernels, batch order from numpy seed {x['torch_seed']}), 2 torch threads. No augmentation
+kernels, batch order from numpy seed {x['torch_seed']}), 1 torch thread. No augmentation
 beyond what the simulator draws (per image: pipette angle among -4..+4 degrees, a shift
 of up to +-20 px, sensor noise). Training time on this machine (2 cores, shared with two
 other jobs): **{x['train_s'] / 60:.1f} min** for {x['train_images']} images.
@@ -220,14 +220,59 @@ images at the centres, every 30 um):
 
 {common.metrics_markdown(d, names)}
 """
+        b = boundary_errors(out / f"{key}.onnx", Path(u["folder"]))
+        wl, ce = r.get("pipette-depth"), r.get("pipette-depth-ce")
         text += f"""
+## Where the errors are
+
+{'Every error is to an adjacent class.' if u['non_adjacent_errors'] == 0 and (not d or d['non_adjacent_errors'] == 0) else 'Some errors are not to an adjacent class (see the tables).'} On the main test set, where defocus is drawn
+uniformly over each 30 um class, the misclassified images lie close to a class boundary:
+their distance to the nearest boundary has median {b['median_um']:.1f} um, {100 * b['within_3']:.0f}% are within
+3 um and {100 * b['within_5']:.0f}% within 5 um of it (the images overall: {100 * b['all_within_5']:.0f}% within 5 um).
+A classifier of a continuous quantity cannot avoid such errors unless its depth
+resolution is much finer than the class width; at the class centres (paper 2's
+protocol: images taken every 30 um) the same network reaches the second accuracy in
+the table above.
+
+WLoss against cross-entropy: with the same network, data, seeds and 40 epochs,
+{'WLoss ' + ('helped' if wl and ce and wl['tests']['uniform']['accuracy'] > ce['tests']['uniform']['accuracy'] else 'did not help') if wl and ce else ''}
+({f"{100 * wl['tests']['uniform']['accuracy']:.2f}% vs {100 * ce['tests']['uniform']['accuracy']:.2f}% uniform, {100 * wl['tests']['discrete']['accuracy']:.2f}% vs {100 * ce['tests']['discrete']['accuracy']:.2f}% at the centres" if wl and ce else ''}).
+Paper 2's gain from WLoss (80.2% -> 96.1%) was over a ResNet-34 whose cross-entropy
+errors W penalises by their distance; here cross-entropy already makes no non-adjacent
+errors, so W has little to correct, and its large weights near class 9 (up to 81) are a
+likely reason it trains worse (untested).
+
 ## Speed
 
 onnxruntime {ort_version()} (Python), batch 1, 1 intra-op thread: {fmt_ms(x['timing'])}
-(median; the machine was shared). The Rust side measures tract and ONNX Runtime.
+(median; the machine was shared; the numpy preprocessing of an 800 x 800 frame in f64
+dominates and is not what the Rust side will spend). The Rust side measures tract and
+ONNX Runtime.
 """
         (out / f"{key}.md").write_text(text)
         print(f"card: {key}.md")
+
+
+def boundary_errors(onnx_path: Path, folder: Path) -> dict:
+    """For a pipette test folder: how far the misclassified images are from the nearest
+    class boundary (defocus truth from labels.csv)."""
+    from pipette import CENTRES_UM, WIDTH_UM
+
+    data = common.load_dataset(folder)
+    x = common.preprocess_batch(data.frames, common.PIPETTE_CROP, common.PIPETTE_BLOCK)
+    sess = common.ort_session(onnx_path, 1)
+    (logits,) = sess.run(["depth"], {"input": x})
+    wrong = logits.argmax(1) != data.labels["class"]
+    d = data.labels["defocus_um"]
+    edges = np.array([c + WIDTH_UM / 2 for c in CENTRES_UM[:-1]])
+    dist = np.abs(d[:, None] - edges[None, :]).min(axis=1)
+    e = dist[wrong]
+    return {
+        "median_um": float(np.median(e)) if len(e) else 0.0,
+        "within_3": float((e <= 3).mean()) if len(e) else 0.0,
+        "within_5": float((e <= 5).mean()) if len(e) else 0.0,
+        "all_within_5": float((dist <= 5).mean()),
+    }
 
 
 def ort_version():
@@ -276,7 +321,7 @@ def robot_cards(out: Path, rec):
             e = ry["yaw_abs_err_deg"]
             extra.append(f"| `{key}-test-yaw` (rendered at random yaw) | - | - | - | - | {pct(ry['yaw']['accuracy'])} "
                          f"(class of the nearest centre; non-adjacent errors {ry['yaw']['non_adjacent_errors']}; "
-                         f"|error| mean {e['mean']:.2f}, max {e['max']:.2f} deg) |")
+                         f"abs. error mean {e['mean']:.2f}, max {e['max']:.2f} deg) |")
         transfer = ""
         if key == "robot-b":
             transfer = f"""
@@ -370,7 +415,7 @@ a random multiple of 5 degrees{' plus a random multiple of 90' if key == 'robot-
 bilinear, reflected borders, a random sub-pixel shift so that 0-degree copies are
 resampled like the others; the rotation sign was checked against a frame the simulator
 rendered at yaw 30), {x['yaw_epochs']} epochs, **{x['yaw_train_s'] / 60:.1f} min**. Torch seed
-{x['torch_seed']}, deterministic kernels, 2 threads, on this machine (2 cores, shared).
+{x['torch_seed']}, deterministic kernels, 1 thread, on this machine (2 cores, shared).
 
 Data sets (`$DATA` = /work/data-models; test seeds are never used for training):
 

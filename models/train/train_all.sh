@@ -69,7 +69,7 @@ robot_a() {
 
 robot_b() {
   nice -n 10 "$PY" "$TRAIN/robot.py" b --base "$DATA/weights/robot-a.pt" --name robot-b --out "$OUT" \
-    --weights-dir "$DATA/weights" --zfocus "$ZFOCUS" --seed 1 --train "$DATA/robot-b-train" \
+    --weights-dir "$DATA/weights" --zfocus "$ZFOCUS" --seed 1 --epochs 200 --train "$DATA/robot-b-train" \
     --test "$DATA/robot-b-test" --test-uniform "$DATA/robot-b-test-u" --test-yaw "$DATA/robot-b-test-yaw"
 }
 
