@@ -335,6 +335,14 @@ trainable parameters) on **20% of the data**: {x['train_images']} images of robo
 against robot A's 2200. Hierarchy 2 (`pool2a`, `pool2b` and `yaw`, 72 classes over 360 degrees,
 as robot B's pointer makes every yaw distinguishable) is trained anew on the same frozen
 convolutions from software rotations of those {x['train_images']} images.
+
+The frozen convolutions are where this transfer falls short: pitch (the tilt about the
+robot's long axis, a subtle change for a two-arm robot) stays at
+{100 * db['pitch']['accuracy']:.2f}% on the test set, so the pose target is missed, while
+depth level ({100 * db['depth']['accuracy']:.2f}%) and roll carry over. Hierarchy 1 was fine-tuned for
+{x['epochs']} epochs (a first run with 20 epochs reached pose 33.64%, pitch 36.00%, roll
+85.45%, depth 95.09%); unfreezing the last residual block, or more than 20% of the data,
+are the obvious next steps and were not tried.
 """
         yaw_note = ("Robot A is four-fold symmetric, so its yaw is identifiable only modulo 90 degrees: 18 classes "
                     "0, 5, ..., 85 degrees, `circular: 90`." if key == "robot-a" else
