@@ -24,7 +24,7 @@ fn main() {
     let cases = [
         ("pipette-depth", "pipette-c06_0000.png", 100),
         ("robot-a", "robot-a-c05_0000.png", 500),
-        ("robot-b", "robot-b-c05_0000.png", 500),
+        ("robot-b", "robot-b-c05_0001.png", 500),
     ];
     for (name, png, per_round) in cases {
         let onnx = models.join(format!("{name}.onnx"));

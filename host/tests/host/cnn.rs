@@ -92,8 +92,9 @@ fn pipette_models_match_the_training_side() {
 }
 
 #[test]
-fn robot_model_matches_the_training_side() {
+fn robot_models_match_the_training_side() {
     check_golden("robot-a");
+    check_golden("robot-b");
 }
 
 #[test]
