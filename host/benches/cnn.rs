@@ -42,13 +42,14 @@ fn main() {
         };
         let load_ms = t.elapsed().as_secs_f64() * 1e3;
         let png = models.join("testdata").join(png);
-        let frame = match ImageFolder::from_files(vec![png.clone()]).and_then(|mut s| s.next_frame()) {
-            Ok(Some(f)) => f,
-            _ => {
-                println!("{name}: cannot read {}", png.display());
-                continue;
-            }
-        };
+        let frame =
+            match ImageFolder::from_files(vec![png.clone()]).and_then(|mut s| s.next_frame()) {
+                Ok(Some(f)) => f,
+                _ => {
+                    println!("{name}: cannot read {}", png.display());
+                    continue;
+                }
+            };
         for _ in 0..10 {
             c.classify(&frame).expect("classify");
         }

@@ -87,7 +87,11 @@ fn frames_of(path: &Path) -> anyhow::Result<Vec<(String, Frame)>> {
     let mut out = Vec::new();
     if path.is_dir() {
         let mut source = ImageFolder::open(path)?;
-        let files: Vec<String> = source.files().iter().map(|f| f.display().to_string()).collect();
+        let files: Vec<String> = source
+            .files()
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect();
         let single_pages = files.len();
         let mut frames = Vec::new();
         while let Some(f) = source.next_frame()? {

@@ -64,7 +64,9 @@ static CHOSEN: OnceLock<Chosen> = OnceLock::new();
 
 /// Sets up the engine (once per process) and returns it with ort's environment. A
 /// second call with another explicit choice than the first is an error.
-pub fn init(choice: BackendChoice) -> Result<(&'static Backend, &'static ort::environment::Environment), CnnError> {
+pub fn init(
+    choice: BackendChoice,
+) -> Result<(&'static Backend, &'static ort::environment::Environment), CnnError> {
     if let Some(c) = CHOSEN.get() {
         return agree(c, choice);
     }
@@ -82,10 +84,12 @@ pub fn init(choice: BackendChoice) -> Result<(&'static Backend, &'static ort::en
             }
         },
     };
-    let environment = ort::init()
-        .with_name("zfocus")
-        .build()
-        .map_err(|e| CnnError::Backend(format!("{}: cannot create the environment: {e}", backend.name())))?;
+    let environment = ort::init().with_name("zfocus").build().map_err(|e| {
+        CnnError::Backend(format!(
+            "{}: cannot create the environment: {e}",
+            backend.name()
+        ))
+    })?;
     // Another thread may have won the race; then its choice stands (set_api kept its API).
     let c = CHOSEN.get_or_init(|| Chosen {
         backend,
@@ -94,7 +98,10 @@ pub fn init(choice: BackendChoice) -> Result<(&'static Backend, &'static ort::en
     agree(c, choice)
 }
 
-fn agree(c: &'static Chosen, choice: BackendChoice) -> Result<(&'static Backend, &'static ort::environment::Environment), CnnError> {
+fn agree(
+    c: &'static Chosen,
+    choice: BackendChoice,
+) -> Result<(&'static Backend, &'static ort::environment::Environment), CnnError> {
     let ok = match choice {
         BackendChoice::Auto => true,
         BackendChoice::Tract => c.backend == Backend::Tract,
@@ -120,7 +127,10 @@ pub fn onnxruntime_candidates() -> Vec<PathBuf> {
     if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
         out.push(PathBuf::from(p));
     }
-    if let Some(dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(PathBuf::from)) {
+    if let Some(dir) = std::env::current_exe()
+        .ok()
+        .and_then(|e| e.parent().map(PathBuf::from))
+    {
         for n in NAMES {
             out.push(dir.join(n));
         }

@@ -107,7 +107,10 @@ impl ModelCard {
     pub fn check(&self) -> Result<(), String> {
         let i = &self.input;
         if i.channels != 1 {
-            return Err(format!("input.channels {}: only gray (1) frames are supported", i.channels));
+            return Err(format!(
+                "input.channels {}: only gray (1) frames are supported",
+                i.channels
+            ));
         }
         if i.block == 0 || i.height == 0 || i.width == 0 {
             return Err("input.block, height and width must be above 0".into());
@@ -121,21 +124,34 @@ impl ModelCard {
             ));
         }
         if i.normalise != "eq12" {
-            return Err(format!("input.normalise {:?}: only \"eq12\" is known", i.normalise));
+            return Err(format!(
+                "input.normalise {:?}: only \"eq12\" is known",
+                i.normalise
+            ));
         }
         if self.heads.is_empty() {
             return Err("no heads".into());
         }
         for h in &self.heads {
             if h.centres.len() < 2 {
-                return Err(format!("head {:?} has {} classes; at least 2", h.output, h.centres.len()));
+                return Err(format!(
+                    "head {:?} has {} classes; at least 2",
+                    h.output,
+                    h.centres.len()
+                ));
             }
-            if !h.centres.iter().all(|c| c.is_finite()) || !(h.width.is_finite() && h.width > 0.0) {
-                return Err(format!("head {:?}: centres and width must be finite, width > 0", h.output));
+            if !(h.centres.iter().all(|c| c.is_finite()) && h.width.is_finite() && h.width > 0.0) {
+                return Err(format!(
+                    "head {:?}: centres and width must be finite, width > 0",
+                    h.output
+                ));
             }
             if let Some(p) = h.circular {
                 if !(p.is_finite() && p > 0.0) {
-                    return Err(format!("head {:?}: circular period {p} must be > 0", h.output));
+                    return Err(format!(
+                        "head {:?}: circular period {p} must be > 0",
+                        h.output
+                    ));
                 }
             }
         }

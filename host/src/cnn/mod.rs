@@ -288,11 +288,7 @@ fn check_graph(session: &Session, card: &ModelCard) -> Result<(), String> {
                 return Err(format!("input {:?} is {ty:?}, not f32", spec.name));
             }
             let dims: &[i64] = shape;
-            let fits = dims.len() == 4
-                && dims[1..]
-                    .iter()
-                    .zip(want)
-                    .all(|(&d, w)| d == w || d < 0);
+            let fits = dims.len() == 4 && dims[1..].iter().zip(want).all(|(&d, w)| d == w || d < 0);
             if !fits {
                 return Err(format!(
                     "input {:?} has shape {dims:?}; the card says [N, {}, {}, {}]",
@@ -334,10 +330,7 @@ fn check_graph(session: &Session, card: &ModelCard) -> Result<(), String> {
 /// Softmax, argmax, and the probability-weighted mean and spread of one head.
 pub fn interpret(head: &HeadSpec, logits: &[f32]) -> HeadResult {
     let max = logits.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
-    let mut p: Vec<f64> = logits
-        .iter()
-        .map(|&l| f64::from(l - max).exp())
-        .collect();
+    let mut p: Vec<f64> = logits.iter().map(|&l| f64::from(l - max).exp()).collect();
     let total: f64 = p.iter().sum();
     if total.is_finite() && total > 0.0 {
         for v in &mut p {
@@ -348,11 +341,14 @@ pub fn interpret(head: &HeadSpec, logits: &[f32]) -> HeadResult {
         let u = 1.0 / p.len() as f64;
         p.iter_mut().for_each(|v| *v = u);
     }
-    let (class, confidence) = p
-        .iter()
-        .copied()
-        .enumerate()
-        .fold((0, f64::NEG_INFINITY), |a, (i, v)| if v > a.1 { (i, v) } else { a });
+    let (class, confidence) =
+        p.iter()
+            .copied()
+            .enumerate()
+            .fold(
+                (0, f64::NEG_INFINITY),
+                |a, (i, v)| if v > a.1 { (i, v) } else { a },
+            );
     let c = &head.centres;
     let (mean, spread) = match head.circular {
         None => {

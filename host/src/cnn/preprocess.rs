@@ -34,8 +34,8 @@ pub fn preprocess_into(frame: &Frame, spec: &InputSpec, out: &mut [f32]) -> Resu
     };
     let mut blocks = vec![0.0f64; h * w];
     match &frame.pixels {
-        Pixels::Gray8(p) => accumulate(p, w0, top, left, b, w, &mut blocks, |v| f64::from(v)),
-        Pixels::Gray16(p) => accumulate(p, w0, top, left, b, w, &mut blocks, |v| f64::from(v)),
+        Pixels::Gray8(p) => accumulate(p, w0, top, left, b, w, &mut blocks, f64::from),
+        Pixels::Gray16(p) => accumulate(p, w0, top, left, b, w, &mut blocks, f64::from),
     }
     let per_block = scale / (b * b) as f64;
     let mean = blocks.iter().sum::<f64>() * per_block / (h * w) as f64;

@@ -42,8 +42,7 @@ fn close(a: f64, b: f64, tol: f64) -> bool {
 /// Every golden case of `model`: the input checksums and every head's logits.
 fn check_golden(model: &str) {
     let golden: Value = serde_json::from_str(
-        &std::fs::read_to_string(models().join(format!("testdata/{model}.golden.json")))
-            .unwrap(),
+        &std::fs::read_to_string(models().join(format!("testdata/{model}.golden.json"))).unwrap(),
     )
     .unwrap();
     let tol = golden["tolerance"].as_f64().unwrap();
@@ -53,13 +52,23 @@ fn check_golden(model: &str) {
     let cases = golden["cases"].as_array().unwrap();
     assert!(cases.len() >= 2);
     for case in cases {
-        let frame = read(&models().join("testdata").join(case["file"].as_str().unwrap()));
+        let frame = read(
+            &models()
+                .join("testdata")
+                .join(case["file"].as_str().unwrap()),
+        );
         let input = c.preprocess(std::slice::from_ref(&frame)).unwrap();
         let sum: f64 = input.iter().map(|&v| f64::from(v)).sum();
         let sum_sq: f64 = input.iter().map(|&v| f64::from(v).powi(2)).sum();
         // The sum of a zero-mean image is ~1e-6: compare it absolutely.
-        assert!((sum - case["input_sum"].as_f64().unwrap()).abs() < 1e-3, "{case}: sum {sum}");
-        assert!(close(sum_sq, case["input_sum_sq"].as_f64().unwrap(), tol), "{case}: {sum_sq}");
+        assert!(
+            (sum - case["input_sum"].as_f64().unwrap()).abs() < 1e-3,
+            "{case}: sum {sum}"
+        );
+        assert!(
+            close(sum_sq, case["input_sum_sq"].as_f64().unwrap(), tol),
+            "{case}: {sum_sq}"
+        );
         let logits = c.logits(&input, 1).unwrap();
         let result = c.classify(&frame).unwrap();
         for ((head, got), r) in c.card().heads.iter().zip(&logits).zip(&result.heads) {
@@ -71,12 +80,19 @@ fn check_golden(model: &str) {
                 .collect();
             assert_eq!(got.len(), want.len());
             for (g, w) in got.iter().zip(&want) {
-                assert!(close(f64::from(*g), *w, tol), "{model} {}: {got:?} vs {want:?}", head.output);
+                assert!(
+                    close(f64::from(*g), *w, tol),
+                    "{model} {}: {got:?} vs {want:?}",
+                    head.output
+                );
             }
             let argmax = want
                 .iter()
                 .enumerate()
-                .fold((0, f64::NEG_INFINITY), |a, (i, &v)| if v > a.1 { (i, v) } else { a })
+                .fold(
+                    (0, f64::NEG_INFINITY),
+                    |a, (i, &v)| if v > a.1 { (i, v) } else { a },
+                )
                 .0;
             assert_eq!(r.class, argmax);
             assert_eq!(r.centre, head.centres[argmax]);
@@ -100,10 +116,14 @@ fn robot_models_match_the_training_side() {
 #[test]
 fn a_batch_equals_single_frames() {
     let mut c = Classifier::load(&models().join("robot-a.onnx"), backend()).unwrap();
-    let frames: Vec<Frame> = ["robot-a-c00_0000.png", "robot-a-c05_0000.png", "robot-a-c10_0000.png"]
-        .iter()
-        .map(|f| read(&models().join("testdata").join(f)))
-        .collect();
+    let frames: Vec<Frame> = [
+        "robot-a-c00_0000.png",
+        "robot-a-c05_0000.png",
+        "robot-a-c10_0000.png",
+    ]
+    .iter()
+    .map(|f| read(&models().join("testdata").join(f)))
+    .collect();
     let batch = c.classify_batch(&frames).unwrap();
     assert_eq!(batch.len(), 3);
     for (f, b) in frames.iter().zip(&batch) {
@@ -188,18 +208,38 @@ fn classify_prints_the_backend_and_every_head() {
     let frames = v["frames"].as_array().unwrap();
     assert_eq!(frames.len(), 2);
     let heads = frames[0]["heads"].as_array().unwrap();
-    let names: Vec<&str> = heads.iter().map(|h| h["quantity"].as_str().unwrap()).collect();
+    let names: Vec<&str> = heads
+        .iter()
+        .map(|h| h["quantity"].as_str().unwrap())
+        .collect();
     assert_eq!(names, ["pitch_deg", "roll_deg", "depth_um", "yaw_deg"]);
     assert_eq!(heads[2]["probabilities"].as_array().unwrap().len(), 11);
     assert_eq!(frames[0]["heads"], frames[1]["heads"]);
 
     // Text mode names the backend on stderr.
-    let o = zfocus(&["classify", "--model", model.to_str().unwrap(), "--backend", &b, png.to_str().unwrap()]);
+    let o = zfocus(&[
+        "classify",
+        "--model",
+        model.to_str().unwrap(),
+        "--backend",
+        &b,
+        png.to_str().unwrap(),
+    ]);
     assert!(o.status.success());
-    assert!(stderr(&o).starts_with(&format!("backend: {b}")), "{}", stderr(&o));
+    assert!(
+        stderr(&o).starts_with(&format!("backend: {b}")),
+        "{}",
+        stderr(&o)
+    );
 
     // A missing model: one JSON error, exit 1.
-    let o = zfocus(&["classify", "--model", "/nonexistent/m.onnx", "--json", png.to_str().unwrap()]);
+    let o = zfocus(&[
+        "classify",
+        "--model",
+        "/nonexistent/m.onnx",
+        "--json",
+        png.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1));
     let v = one_json_object(&o);
     assert!(v["error"].as_str().unwrap().contains("m.json"), "{v}");
@@ -210,7 +250,18 @@ fn classify_prints_the_backend_and_every_head() {
 fn onnxruntime_without_the_feature_says_how_to_get_it() {
     let png = models().join("testdata/robot-a-c05_0000.png");
     let model = models().join("robot-a.onnx");
-    let o = zfocus(&["classify", "--model", model.to_str().unwrap(), "--backend", "onnxruntime", png.to_str().unwrap()]);
+    let o = zfocus(&[
+        "classify",
+        "--model",
+        model.to_str().unwrap(),
+        "--backend",
+        "onnxruntime",
+        png.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1));
-    assert!(stderr(&o).contains("--features onnxruntime"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("--features onnxruntime"),
+        "{}",
+        stderr(&o)
+    );
 }
