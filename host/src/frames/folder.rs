@@ -77,8 +77,12 @@ impl ImageFolder {
             };
             natural_cmp(&name(a), &name(b))
         });
-        Ok(ImageFolder {
-            folder: folder.to_owned(),
+        Ok(ImageFolder::of(folder.to_owned(), files))
+    }
+
+    fn of(folder: PathBuf, files: Vec<PathBuf>) -> ImageFolder {
+        ImageFolder {
+            folder,
             files,
             next_file: 0,
             open_tiff: None,
@@ -86,7 +90,7 @@ impl ImageFolder {
             size: None,
             interval_s: DEFAULT_FRAME_INTERVAL_S,
             sidecar: None,
-        })
+        }
     }
 
     /// The given image files (`.png`, `.tif`, `.tiff`), read in the order given, as one
@@ -113,16 +117,8 @@ impl ImageFolder {
                 });
             }
         }
-        Ok(ImageFolder {
-            folder: first.parent().map(Path::to_owned).unwrap_or_default(),
-            files,
-            next_file: 0,
-            open_tiff: None,
-            next_index: 0,
-            size: None,
-            interval_s: DEFAULT_FRAME_INTERVAL_S,
-            sidecar: None,
-        })
+        let folder = first.parent().map(Path::to_owned).unwrap_or_default();
+        Ok(ImageFolder::of(folder, files))
     }
 
     /// Sets the interval between frames, seconds, for files that record no capture
