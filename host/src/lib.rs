@@ -16,6 +16,7 @@ pub mod frames;
 pub mod fusion;
 pub mod link;
 pub mod report;
+pub mod servo;
 pub mod stage;
 pub mod units;
 pub mod vision;

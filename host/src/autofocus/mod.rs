@@ -162,6 +162,12 @@ pub enum AutofocusError {
         /// The scene's name.
         scene: String,
     },
+    /// The simulated scene's object is not held by the manipulator.
+    #[error("scene {scene} lies on the piezo; the pipette camera needs the pipette scene")]
+    NotOnManipulator {
+        /// The scene's name.
+        scene: String,
+    },
     /// The lock strategy needs exposure times on the controller's clock.
     #[error("the camera's frames carry no controller time; the focus lock needs exposure times on the controller's clock")]
     NoFrameTime,

@@ -157,6 +157,8 @@ pub struct RigCamera<'r> {
     rig: &'r SimRig,
     start_us: u64,
     focus_um: f64,
+    mount: Mount,
+    object: Trajectory,
 }
 
 /// How the rig's camera is set up.
@@ -177,11 +179,57 @@ impl<'r> RigCamera<'r> {
         scene: Scene,
         c: RigCameraConfig,
     ) -> Result<RigCamera<'r>, AutofocusError> {
+        RigCamera::moving(rig, scene, c, Trajectory::Static { z_um: 0.0 })
+    }
+
+    /// A camera on `rig` looking at an object on the piezo that moves by itself along
+    /// `object` (relative to the piezo; time 0 is now), e.g. a drifting sample.
+    pub fn moving(
+        rig: &'r SimRig,
+        scene: Scene,
+        c: RigCameraConfig,
+        object: Trajectory,
+    ) -> Result<RigCamera<'r>, AutofocusError> {
         if Mount::for_scene(&scene) != Mount::Piezo {
             return Err(AutofocusError::NotOnPiezo {
                 scene: scene.name().to_owned(),
             });
         }
+        RigCamera::build(rig, scene, c, Mount::Piezo, object)
+    }
+
+    /// A camera on `rig` looking at the pipette held by the manipulator, whose tip is in
+    /// focus when the manipulator is at `c.focus_um`.
+    pub fn pipette(
+        rig: &'r SimRig,
+        scene: Scene,
+        c: RigCameraConfig,
+    ) -> Result<RigCamera<'r>, AutofocusError> {
+        if Mount::for_scene(&scene) != Mount::Manipulator {
+            return Err(AutofocusError::NotOnManipulator {
+                scene: scene.name().to_owned(),
+            });
+        }
+        RigCamera::build(
+            rig,
+            scene,
+            c,
+            Mount::Manipulator,
+            Trajectory::Static { z_um: 0.0 },
+        )
+    }
+
+    fn build(
+        rig: &'r SimRig,
+        scene: Scene,
+        c: RigCameraConfig,
+        mount: Mount,
+        object: Trajectory,
+    ) -> Result<RigCamera<'r>, AutofocusError> {
+        object.validate().map_err(|e| FrameError::Render {
+            frame: 0,
+            detail: e.to_string(),
+        })?;
         let renderer = renderer_for(scene).map_err(|e| FrameError::Render {
             frame: 0,
             detail: e.to_string(),
@@ -192,9 +240,9 @@ impl<'r> RigCamera<'r> {
             renderer,
             stage,
             SimCameraConfig {
-                object: Trajectory::Static { z_um: 0.0 },
+                object: object.clone(),
                 focal_plane_z_um: c.focus_um,
-                mount: Mount::Piezo,
+                mount,
                 pose: None,
                 fps: c.fps,
                 frames: None,
@@ -206,6 +254,8 @@ impl<'r> RigCamera<'r> {
             rig,
             start_us,
             focus_um: c.focus_um,
+            mount,
+            object,
         })
     }
 }
@@ -226,7 +276,12 @@ impl Camera for RigCamera<'_> {
             frame: 0,
             detail: e.to_string(),
         })?;
-        Ok(Some(t.piezo_nm / 1000.0 - self.focus_um))
+        let mount_um = match self.mount {
+            Mount::Piezo => t.piezo_nm,
+            Mount::Manipulator => t.manipulator_nm,
+        } / 1000.0;
+        let t_s = t.now.as_micros().saturating_sub(self.start_us) as f64 / 1e6;
+        Ok(Some(self.object.z_um(t_s) + mount_um - self.focus_um))
     }
 }
 

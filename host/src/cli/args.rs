@@ -85,6 +85,10 @@ pub enum TopCommand {
     #[cfg(feature = "sim")]
     #[command(long_about = super::autofocus::AUTOFOCUS_ABOUT)]
     Autofocus(super::autofocus::AutofocusArgs),
+    /// Bring a micropipette's tip into focus with the manipulator (classifier, then a fine search), or benchmark it.
+    #[cfg(feature = "sim")]
+    #[command(long_about = super::servo::SERVO_ABOUT)]
+    Servo(super::servo::ServoArgs),
 }
 
 /// `zfocus stage`: options shared by every stage subcommand, then the subcommand.

@@ -19,6 +19,8 @@ pub mod measure;
 pub mod output;
 pub mod run;
 #[cfg(feature = "sim")]
+pub mod servo;
+#[cfg(feature = "sim")]
 pub mod sim;
 #[cfg(feature = "sim")]
 pub mod track;
@@ -50,6 +52,8 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
         TopCommand::Sim(args) => sim::main(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Autofocus(args) => autofocus::main(args, USAGE),
+        #[cfg(feature = "sim")]
+        TopCommand::Servo(args) => servo::main(args, USAGE),
     }
 }
 

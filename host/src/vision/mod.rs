@@ -23,6 +23,7 @@ pub mod image;
 mod spectral;
 mod sweep;
 pub mod threshold;
+pub mod tip;
 
 #[cfg(test)]
 mod test_images;
@@ -38,6 +39,7 @@ pub use focus::{
 };
 pub use image::{GrayImage, Pixels, Roi, RoiParseError};
 pub use threshold::{otsu_threshold, Threshold};
+pub use tip::{locate_tip, Tip, TipConfig, TipError};
 
 /// Why a vision function cannot give an answer. Every variant names the sizes or
 /// values involved.

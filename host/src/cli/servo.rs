@@ -1,0 +1,386 @@
+//! `zfocus servo`: bring the simulated pipette's tip into focus with the manipulator,
+//! once or as a benchmark from seeded starts (issue 7). The servo lives in
+//! [`zfocus::servo`]; this file parses, validates, sets the rig up and prints.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{bail, Context as _};
+use clap::Args;
+use serde_json::json;
+
+use zfocus::autofocus::rig::{seeded_starts, RigCamera, RigCameraConfig, SteppedStage};
+use zfocus::cnn::{BackendChoice, Classifier};
+use zfocus::servo::{
+    bench, calibrate_roi_offset, ServoBench, ServoOptions, ServoOutcome,
+    SUCCESS_UM,
+};
+
+use super::output::print_error;
+
+/// `long_about` of `zfocus servo`.
+pub const SERVO_ABOUT: &str = "\
+Bring a micropipette's tip into the focal plane with the manipulator's z-axis, on the
+simulated rig (paper 2's pipette under a 4x / NA 0.13 objective, 55 um depth of field).
+
+1. coarse: the depth classifier (--model) reads one frame; the manipulator moves by the
+   probability-weighted depth, aiming --approach-margin-um above the focal plane so the
+   tip always ends its approach from above; again until the class is the central one;
+2. fine: the tip is found from the pipette's outline, a --roi-px square around it is
+   scored (Laplacian variance) at the present height and 15 and 30 um below, and the
+   tip moves to the Gaussian peak of the scores, corrected by --roi-offset-um;
+3. verify: one more frame, which must show the tip in the central class.
+
+Safety: the tip is never sent below --floor-um (the dish bottom; default 150 um below
+the focal plane): such a move is refused before anything moves and the run stops.
+Within --slow-zone-um of the floor the manipulator moves at --slow-speed-um-s. The run
+stops, and says why, when the classifier's confidence falls below --min-confidence or
+the tip leaves the frame. Only the manipulator moves.
+
+Positions: the manipulator's z grows upwards; the tip is in focus at --focus-at-um
+(default 12500 um, where the simulated rig parks the manipulator); a tip defocus of
++110 um means 110 um above the focal plane.
+
+--roi-offset-um: the tip defocus at which the tip region looks sharpest (the region
+also holds some of the rising pipette). Default `auto`: measured first on the rig, by
+the fine search itself from 5 known heights 4..16 um above focus (15 frames, not
+counted in the runs); or a number (the simulated pipette's is about -14.7 um).
+
+--bench runs --runs times from seeded starts uniform in +-120 um and prints the success
+rate (|tip defocus| <= 5 um), the frames per run, the final error and the lowest
+position reached relative to the floor.
+
+Examples:
+  zfocus servo --sim --start-um 110
+  zfocus servo --sim --start-um -80 --json
+  zfocus servo --sim --bench --runs 20 --seed 3";
+
+/// `zfocus servo`: the command line.
+#[derive(Debug, Clone, Args)]
+pub struct ServoArgs {
+    /// Run on the simulated rig (the only rig with a camera so far).
+    #[arg(long)]
+    pub sim: bool,
+    /// Tip defocus at the start, um (not with --bench).
+    #[arg(long, value_name = "UM", allow_negative_numbers = true)]
+    pub start_um: Option<f64>,
+    /// The depth classifier (ONNX, with its .json card beside it).
+    #[arg(long, value_name = "FILE", default_value = "models/pipette-depth.onnx")]
+    pub model: PathBuf,
+    /// Inference engine.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: BackendChoice,
+    /// Manipulator position at which the tip is in focus, um.
+    #[arg(long, value_name = "UM", default_value_t = 12_500.0)]
+    pub focus_at_um: f64,
+    /// The lowest manipulator position the tip may reach, um (default: focus - 150).
+    #[arg(long, value_name = "UM", allow_negative_numbers = true)]
+    pub floor_um: Option<f64>,
+    /// Coarse moves aim this far above the focal plane, um.
+    #[arg(long, value_name = "UM", default_value_t = 10.0)]
+    pub approach_margin_um: f64,
+    /// Within this distance of the floor the manipulator moves slowly, um.
+    #[arg(long, value_name = "UM", default_value_t = 50.0)]
+    pub slow_zone_um: f64,
+    /// Speed near the floor, um/s.
+    #[arg(long, value_name = "UM_PER_S", default_value_t = 50.0)]
+    pub slow_speed_um_s: f64,
+    /// Speed elsewhere, um/s.
+    #[arg(long, value_name = "UM_PER_S", default_value_t = 1000.0)]
+    pub speed_um_s: f64,
+    /// Stop when the classifier's top probability falls below this.
+    #[arg(long, default_value_t = 0.25)]
+    pub min_confidence: f64,
+    /// Side of the tip-centred region, pixels.
+    #[arg(long, default_value_t = 32)]
+    pub roi_px: usize,
+    /// Tip defocus at which the tip region is sharpest, um, or `auto` (measure it).
+    #[arg(long, value_name = "UM|auto", default_value = "auto", allow_hyphen_values = true)]
+    pub roi_offset_um: String,
+    /// Seed of the camera noise (and of the benchmark's starts).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Benchmark from seeded random starts in +-120 um.
+    #[arg(long)]
+    pub bench: bool,
+    /// Benchmark: runs.
+    #[arg(long, default_value_t = 20)]
+    pub runs: usize,
+    /// Print exactly one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// What to do, validated.
+pub struct Config {
+    starts_um: Vec<f64>,
+    bench: bool,
+    model: PathBuf,
+    backend: BackendChoice,
+    focus_at_um: f64,
+    /// `None`: measure it.
+    roi_offset_um: Option<f64>,
+    options: ServoOptions,
+    seed: u64,
+    json: bool,
+}
+
+/// The classifier's trained range, um: starts beyond it are outside what it knows.
+const MAX_START_UM: f64 = 120.0;
+
+fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
+    if !a.sim {
+        bail!("servo runs on the simulated rig only so far: add --sim (zfocus has no hardware camera driver yet)");
+    }
+    if !(a.focus_at_um.is_finite() && (200.0..=24_800.0).contains(&a.focus_at_um)) {
+        bail!(
+            "--focus-at-um {} must lie in 200..=24800 um (the manipulator's 25 mm travel, with room for the floor and the starts)",
+            a.focus_at_um
+        );
+    }
+    let floor_um = a.floor_um.unwrap_or(a.focus_at_um - 150.0);
+    let mut options = ServoOptions::with_floor(floor_um);
+    options.approach_margin_um = a.approach_margin_um;
+    options.slow_zone_um = a.slow_zone_um;
+    options.slow_speed_um_per_s = a.slow_speed_um_s;
+    options.speed_um_per_s = a.speed_um_s;
+    options.min_confidence = a.min_confidence;
+    options.roi_px = a.roi_px;
+    let roi_offset_um = match a.roi_offset_um.as_str() {
+        "auto" => None,
+        v => {
+            let x: f64 = v
+                .parse()
+                .map_err(|_| anyhow::anyhow!("--roi-offset-um {v}: a number of um or `auto`"))?;
+            if !(x.is_finite() && x.abs() <= 50.0) {
+                bail!("--roi-offset-um {x} must be within +-50 um");
+            }
+            options.roi_peak_offset_um = x;
+            Some(x)
+        }
+    };
+    // The library checks the rest of the options; check them here too, so that a bad
+    // value is a usage error before the rig starts.
+    options.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let starts_um = if a.bench {
+        if a.start_um.is_some() {
+            bail!("--bench runs from seeded starts: drop --start-um (or drop --bench for one run)");
+        }
+        if !(1..=1000).contains(&a.runs) {
+            bail!("--runs {} must be 1..=1000", a.runs);
+        }
+        seeded_starts(a.seed, a.runs, MAX_START_UM)
+    } else {
+        let Some(s) = a.start_um else {
+            bail!("--start-um is missing: the tip's defocus to start from, um (e.g. --start-um 110), or --bench");
+        };
+        if !(s.is_finite() && s.abs() <= MAX_START_UM) {
+            bail!("--start-um {s} must be within +-{MAX_START_UM} um (the classifier's range)");
+        }
+        vec![s]
+    };
+    if let Some(lowest) = starts_um
+        .iter()
+        .map(|s| a.focus_at_um + s)
+        .reduce(f64::min)
+    {
+        if lowest < floor_um {
+            bail!(
+                "a start at {lowest:.1} um lies below the floor at {floor_um:.1} um: raise --floor-um's margin or start higher"
+            );
+        }
+    }
+    Ok(Config {
+        starts_um,
+        bench: a.bench,
+        model: a.model.clone(),
+        backend: a.backend,
+        focus_at_um: a.focus_at_um,
+        roi_offset_um,
+        options,
+        seed: a.seed,
+        json: a.json,
+    })
+}
+
+/// Runs `zfocus servo`; returns the exit code.
+pub fn main(args: ServoArgs, usage: u8) -> ExitCode {
+    let config = match validate(&args) {
+        Ok(c) => c,
+        Err(e) => {
+            print_error(&format!("{e:#}"), args.json);
+            return ExitCode::from(usage);
+        }
+    };
+    match execute(&config) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::FAILURE,
+        Err(e) => {
+            print_error(&format!("{e:#}"), config.json);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// The result of [`run_on_rig`].
+pub struct RigServo {
+    /// The backend's description.
+    pub backend: String,
+    /// The region offset used, um, and whether it was measured.
+    pub roi_offset_um: f64,
+    /// Whether [`Self::roi_offset_um`] was measured by a sweep.
+    pub roi_offset_measured: bool,
+    /// One run, or the benchmark.
+    pub bench: ServoBench,
+}
+
+/// Spawns a rig, loads the classifier and runs the servo from each start.
+pub fn run_on_rig(c: &Config) -> anyhow::Result<RigServo> {
+    use zfocus_hil_sim::camera::Scene;
+    use zfocus_hil_sim::{SimConfig, SimRig};
+
+    let mut classifier = Classifier::load(&c.model, c.backend)
+        .with_context(|| format!("cannot load the depth classifier {}", c.model.display()))?;
+    let rig = SimRig::spawn(SimConfig {
+        seed: c.seed,
+        ..SimConfig::stepped()
+    })
+    .context("cannot start the simulated rig")?;
+    let mut stage = SteppedStage::open(&rig).context("cannot open the rig's port")?;
+    let mut camera = RigCamera::pipette(
+        &rig,
+        Scene::by_name("pipette")?,
+        RigCameraConfig {
+            focus_um: c.focus_at_um,
+            fps: 10.0,
+            seed: c.seed,
+        },
+    )?;
+    let mut options = c.options;
+    let measured = c.roi_offset_um.is_none();
+    if measured {
+        options.roi_peak_offset_um = calibrate_roi_offset(&mut stage, &mut camera, c.focus_at_um, &options)
+        .context("measuring the tip region's focus offset")?;
+    }
+    let report = bench(
+        &mut stage,
+        &mut camera,
+        &mut classifier,
+        c.focus_at_um,
+        &c.starts_um,
+        &options,
+        |i, o| {
+            if c.bench && !c.json {
+                eprintln!(
+                    "run {:>3}: {:+7.1} um -> {} in {} frames",
+                    i + 1,
+                    c.starts_um[i],
+                    opt_um(o.final_defocus_um),
+                    o.frames
+                );
+            }
+        },
+    )?;
+    Ok(RigServo {
+        backend: classifier.backend().describe(),
+        roi_offset_um: options.roi_peak_offset_um,
+        roi_offset_measured: measured,
+        bench: report,
+    })
+}
+
+fn execute(c: &Config) -> anyhow::Result<bool> {
+    let r = run_on_rig(c)?;
+    if c.bench {
+        print_bench(c, &r);
+        Ok(true)
+    } else {
+        let o = &r.bench.outcomes[0];
+        print_outcome(c, &r, o);
+        Ok(o.converged)
+    }
+}
+
+fn opt_um(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:+.2} um"))
+}
+
+fn print_outcome(c: &Config, r: &RigServo, o: &ServoOutcome) {
+    if c.json {
+        println!(
+            "{}",
+            json!({"backend": r.backend, "roi_offset_um": r.roi_offset_um,
+                   "roi_offset_measured": r.roi_offset_measured, "outcome": o})
+        );
+        return;
+    }
+    println!("classifier: {} on {}", c.model.display(), r.backend);
+    println!(
+        "{:>5} {:<7} {:>11} {:>10} {:>8} {:>6} {:>12} {:>12}",
+        "frame", "phase", "z um", "class um", "mean um", "conf", "roi score", "true d um"
+    );
+    for s in &o.trace {
+        println!(
+            "{:>5} {:<7} {:>11.2} {:>10} {:>8} {:>6} {:>12} {:>12}",
+            s.frame,
+            s.phase,
+            s.z_um,
+            s.class.map_or("-".into(), |k| format!("{:+.0}", k.centre_um)),
+            s.class.map_or("-".into(), |k| format!("{:+.1}", k.mean_um)),
+            s.class.map_or("-".into(), |k| format!("{:.2}", k.confidence)),
+            s.roi_score.map_or("-".into(), |v| format!("{v:.1}")),
+            s.true_defocus_um.map_or("-".into(), |v| format!("{v:+.2}")),
+        );
+    }
+    println!(
+        "{} in {} frames ({} coarse moves), travel {:.1} um, {:.2} s on the rig ({:.2} s here)",
+        match &o.stopped {
+            None => "in focus".to_owned(),
+            Some(s) => format!("stopped: {s}"),
+        },
+        o.frames,
+        o.coarse_moves,
+        o.travel_um,
+        o.elapsed_s,
+        o.wall_s
+    );
+    println!(
+        "  tip defocus {} -> {}; lowest position {:.2} um, floor {:.2} um",
+        opt_um(o.start_defocus_um),
+        opt_um(o.final_defocus_um),
+        o.lowest_um,
+        o.floor_um
+    );
+}
+
+fn print_bench(c: &Config, r: &RigServo) {
+    let b = &r.bench;
+    if c.json {
+        println!(
+            "{}",
+            json!({"seed": c.seed, "success_um": SUCCESS_UM, "backend": r.backend,
+                   "roi_offset_um": r.roi_offset_um, "bench": b})
+        );
+        return;
+    }
+    println!(
+        "{} servo runs from seeded starts in +-{MAX_START_UM} um (seed {}), {}; success: |tip defocus| <= {SUCCESS_UM} um",
+        b.runs, c.seed, r.backend
+    );
+    println!(
+        "success {:.0}% ({} of {}), {} within 5 frames; frames median {} max {}",
+        100.0 * b.success_rate,
+        b.successes,
+        b.runs,
+        b.within_5_frames,
+        b.frames_median,
+        b.frames_max
+    );
+    println!(
+        "final |defocus|: median {:.2} um, p90 {:.2} um, max {:.2} um; lowest position {:.1} um above the floor",
+        b.error_median_um, b.error_p90_um, b.error_max_um, b.lowest_above_floor_um
+    );
+    for s in &b.stops {
+        println!("  stopped: {s}");
+    }
+}
