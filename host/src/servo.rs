@@ -6,7 +6,8 @@
 //!    centres weighted by their softmax probabilities, paper 2's classes 30 um apart),
 //!    aiming [`ServoOptions::approach_margin_um`] *above* the focal plane, so the tip
 //!    always finishes its approach from above. Repeat until the class is the central
-//!    one.
+//!    one (or, after a move, the class just above it with its weighted depth inside it:
+//!    the fine search below reaches it).
 //! 2. **Fine**: the tip is found in the image from the pipette's outline
 //!    ([`crate::vision::locate_tip`]); a focus measure over a small tip-centred region
 //!    is scored at the present height and [`ServoOptions::fine_step_um`] and twice that
@@ -125,19 +126,25 @@ pub struct ServoOptions {
 pub const SIM_ROI_PEAK_OFFSET_UM: f64 = -14.7;
 
 impl ServoOptions {
-    /// Defaults around a floor at `floor_um`: a 10 um approach margin, 50 um/s within
+    /// Defaults around a floor at `floor_um`: a 12 um approach margin, 50 um/s within
     /// 50 um of the floor and 1 mm/s elsewhere, stop below 25 % confidence, 4 coarse
-    /// moves, fine steps of 15 um, a 32 px region scored by the Laplacian variance.
+    /// moves, fine steps of 25 um, a 32 px region scored by the Laplacian variance.
+    ///
+    /// The step and the margin go together. A coarse move lands `margin +- 12` um above
+    /// focus (the classifier's probability-weighted depth is off by up to 12 um), and
+    /// on the simulated pipette the three-point search finds the region's peak to
+    /// +-1.5 um from anywhere 2..26 um above focus with 25 um steps (but from only
+    /// -6..+18 um with 15 um steps).
     pub fn with_floor(floor_um: f64) -> ServoOptions {
         ServoOptions {
             floor_um,
-            approach_margin_um: 10.0,
+            approach_margin_um: 12.0,
             slow_zone_um: 50.0,
             slow_speed_um_per_s: 50.0,
             speed_um_per_s: 1000.0,
             min_confidence: 0.25,
             max_coarse: 4,
-            fine_step_um: 15.0,
+            fine_step_um: 25.0,
             roi_px: 32,
             measure: FocusMeasure::LaplacianVariance,
             roi_peak_offset_um: SIM_ROI_PEAK_OFFSET_UM,
@@ -224,7 +231,9 @@ pub enum ServoError {
     #[error("depth classifier: {0}")]
     Cnn(#[from] CnnError),
     /// The model has no depth head.
-    #[error("{0} has no depth_um head: the servo needs a depth classifier (models/pipette-depth.onnx)")]
+    #[error(
+        "{0} has no depth_um head: the servo needs a depth classifier (models/pipette-depth.onnx)"
+    )]
     NoDepthHead(String),
     /// An option out of range.
     #[error("servo {name} {value} must be {need}")]
@@ -437,7 +446,12 @@ impl<S: Stage + ?Sized, C: Camera + ?Sized, K: DepthClassifier + ?Sized> Run<'_,
         let img = frame_view(frame).map_err(|e| lost(e.to_string()))?;
         let roi = tip
             .roi(self.o.roi_px, 0.0, img.width(), img.height())
-            .ok_or_else(|| lost(format!("the frame is smaller than the {} px region", self.o.roi_px)))?;
+            .ok_or_else(|| {
+                lost(format!(
+                    "the frame is smaller than the {} px region",
+                    self.o.roi_px
+                ))
+            })?;
         let crop = img.crop(roi).map_err(|e| lost(e.to_string()))?;
         let m = measure_all(&crop).map_err(|e| lost(e.to_string()))?;
         Ok(m.get(self.o.measure))
@@ -539,8 +553,23 @@ impl<S: Stage + ?Sized, C: Camera + ?Sized, K: DepthClassifier + ?Sized> Run<'_,
                     moves: self.coarse_moves,
                 }));
             };
-            if c.central {
-                break step;
+            // After a coarse move aimed above focus, the class just above the central
+            // one with its weighted depth inside it is close enough: the fine search
+            // starts from the top down and reaches 26 um above focus.
+            let just_above = self.coarse_moves > 0
+                && (c.centre_um - c.width_um).abs() < 1e-6
+                && c.mean_um <= c.width_um;
+            if c.central || just_above {
+                if self.coarse_moves > 0 {
+                    break step;
+                }
+                // Central from the start: the tip is anywhere within the class, so place
+                // it as a coarse move would (no extra frame: the fine search's first
+                // frame is taken there).
+                let target = self.z_um - c.mean_um + self.o.approach_margin_um;
+                stop_on!(self.move_to("the move above focus", target));
+                let first = stop_on!(self.observe("fine", false, true));
+                break first;
             }
             if self.coarse_moves >= self.o.max_coarse {
                 return Ok(Err(StopReason::NoConvergence {
@@ -581,7 +610,9 @@ pub fn gaussian_peak(points: &[(f64, f64)], step: f64) -> f64 {
     }
     let (lo, hi) = points
         .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| (l.min(p.0), h.max(p.0)));
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), p| {
+            (l.min(p.0), h.max(p.0))
+        });
     let [(x1, y1), (x2, y2), (x3, y3)] = [
         (points[0].0, points[0].1.ln()),
         (points[1].0, points[1].1.ln()),
@@ -677,8 +708,58 @@ where
     })
 }
 
+/// The fine search alone, from where the manipulator is now (a tip already near focus):
+/// three frames, and the height at which the tip region is sharpest, um (subtract
+/// [`ServoOptions::roi_peak_offset_um`] for the tip's focus); `Err` is a safety stop.
+pub fn fine_search<S, C>(
+    stage: &mut S,
+    camera: &mut C,
+    options: &ServoOptions,
+) -> Result<Result<f64, StopReason>, ServoError>
+where
+    S: Stage + ?Sized,
+    C: Camera + ?Sized,
+{
+    options.validate()?;
+    struct NoClassifier;
+    impl DepthClassifier for NoClassifier {
+        fn depth(&mut self, _: &Frame) -> Result<DepthClass, ServoError> {
+            Err(ServoError::Setup(
+                "the fine search classifies no frame".into(),
+            ))
+        }
+    }
+    let info = stage.info()?;
+    let desc = *info
+        .axis(AXIS)
+        .ok_or_else(|| ServoError::Setup("the controller has no manipulator axis".into()))?;
+    let status = stage.status()?;
+    let z = status
+        .axis(AXIS)
+        .map(|a| a.target_um)
+        .ok_or_else(|| ServoError::Setup("the controller reports no manipulator state".into()))?;
+    let mut run = Run {
+        stage,
+        camera,
+        classifier: &mut NoClassifier,
+        o: *options,
+        min_um: desc.min_um,
+        max_um: desc.max_um,
+        z_um: z,
+        lowest_um: z,
+        travel_um: 0.0,
+        coarse_moves: 0,
+        trace: Vec::new(),
+    };
+    let first = match run.observe("fine", false, true)? {
+        Ok(s) => s.roi_score.unwrap_or(f64::NAN),
+        Err(stop) => return Ok(Err(stop)),
+    };
+    run.fine_peak(first)
+}
+
 /// Heights above focus, um, from which [`calibrate_roi_offset`] runs the fine search.
-pub const CALIBRATION_STARTS_UM: [f64; 5] = [4.0, 7.0, 10.0, 13.0, 16.0];
+pub const CALIBRATION_STARTS_UM: [f64; 5] = [4.0, 9.0, 14.0, 19.0, 24.0];
 
 /// Measures [`ServoOptions::roi_peak_offset_um`] by the servo's own fine search: from
 /// each height `focus_um + CALIBRATION_STARTS_UM[i]` (the approach margin and the
@@ -697,40 +778,16 @@ where
     S: Stage + ?Sized,
     C: Camera + ?Sized,
 {
-    options.validate()?;
-    struct NoClassifier;
-    impl DepthClassifier for NoClassifier {
-        fn depth(&mut self, _: &Frame) -> Result<DepthClass, ServoError> {
-            Err(ServoError::Setup("no classifier in the calibration".into()))
-        }
-    }
-    let info = stage.info()?;
-    let desc = *info
-        .axis(AXIS)
-        .ok_or_else(|| ServoError::Setup("the controller has no manipulator axis".into()))?;
     let mut peaks = Vec::new();
     for d in CALIBRATION_STARTS_UM {
         place(stage, focus_um + d, options)?;
-        let mut run = Run {
-            stage: &mut *stage,
-            camera: &mut *camera,
-            classifier: &mut NoClassifier,
-            o: *options,
-            min_um: desc.min_um,
-            max_um: desc.max_um,
-            z_um: focus_um + d,
-            lowest_um: focus_um + d,
-            travel_um: 0.0,
-            coarse_moves: 0,
-            trace: Vec::new(),
-        };
-        let first = match run.observe("fine", false, true)? {
-            Ok(s) => s.roi_score.unwrap_or(f64::NAN),
-            Err(stop) => return Err(ServoError::Setup(stop.to_string())),
-        };
-        match run.fine_peak(first)? {
+        match fine_search(stage, camera, options)? {
             Ok(z) if z.is_finite() => peaks.push(z - focus_um),
-            Ok(_) => return Err(ServoError::Setup("the tip region could not be scored".into())),
+            Ok(_) => {
+                return Err(ServoError::Setup(
+                    "the tip region could not be scored".into(),
+                ))
+            }
             Err(stop) => return Err(ServoError::Setup(stop.to_string())),
         }
     }
@@ -849,7 +906,10 @@ pub fn place<S: Stage + ?Sized>(
     };
     stage.set_speed(AXIS, speed)?;
     stage.move_to(AXIS, z_um)?;
-    stage.wait_settled(AxisSelect::One(AXIS), 2.0 + 1.5 * (z_um - from).abs() / speed)?;
+    stage.wait_settled(
+        AxisSelect::One(AXIS),
+        2.0 + 1.5 * (z_um - from).abs() / speed,
+    )?;
     Ok(())
 }
 
@@ -861,7 +921,10 @@ mod tests {
     fn the_gaussian_peak_of_a_sampled_gaussian_is_exact() {
         let g = |z: f64| 100.0 * (-(z + 7.0) * (z + 7.0) / (2.0 * 25.0 * 25.0)).exp();
         for z0 in [10.0, 0.0, -12.0] {
-            let pts: Vec<_> = [z0, z0 - 15.0, z0 - 30.0].iter().map(|&z| (z, g(z))).collect();
+            let pts: Vec<_> = [z0, z0 - 15.0, z0 - 30.0]
+                .iter()
+                .map(|&z| (z, g(z)))
+                .collect();
             let p = gaussian_peak(&pts, 15.0);
             assert!((p + 7.0).abs() < 1e-6, "from {z0}: {p}");
         }

@@ -89,6 +89,10 @@ pub enum TopCommand {
     #[cfg(feature = "sim")]
     #[command(long_about = super::servo::SERVO_ABOUT)]
     Servo(super::servo::ServoArgs),
+    /// The whole story on the simulated rig: calibrate, autofocus vs brent and zstack, focus lock on a drift, pipette servo; a report folder.
+    #[cfg(feature = "sim")]
+    #[command(long_about = super::demo::DEMO_ABOUT)]
+    Demo(super::demo::DemoArgs),
 }
 
 /// `zfocus stage`: options shared by every stage subcommand, then the subcommand.

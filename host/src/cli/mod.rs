@@ -15,6 +15,8 @@ pub mod calibrate;
 pub mod classify;
 pub mod config;
 pub mod connect;
+#[cfg(feature = "sim")]
+pub mod demo;
 pub mod measure;
 pub mod output;
 pub mod run;
@@ -54,6 +56,8 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
         TopCommand::Autofocus(args) => autofocus::main(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Servo(args) => servo::main(args, USAGE),
+        #[cfg(feature = "sim")]
+        TopCommand::Demo(args) => demo::main(args, USAGE),
     }
 }
 

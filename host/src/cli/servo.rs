@@ -12,8 +12,7 @@ use serde_json::json;
 use zfocus::autofocus::rig::{seeded_starts, RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::cnn::{BackendChoice, Classifier};
 use zfocus::servo::{
-    bench, calibrate_roi_offset, ServoBench, ServoOptions, ServoOutcome,
-    SUCCESS_UM,
+    bench, calibrate_roi_offset, ServoBench, ServoOptions, ServoOutcome, SUCCESS_UM,
 };
 
 use super::output::print_error;
@@ -27,7 +26,7 @@ simulated rig (paper 2's pipette under a 4x / NA 0.13 objective, 55 um depth of 
    probability-weighted depth, aiming --approach-margin-um above the focal plane so the
    tip always ends its approach from above; again until the class is the central one;
 2. fine: the tip is found from the pipette's outline, a --roi-px square around it is
-   scored (Laplacian variance) at the present height and 15 and 30 um below, and the
+   scored (Laplacian variance) at the present height and 25 and 50 um below, and the
    tip moves to the Gaussian peak of the scores, corrected by --roi-offset-um;
 3. verify: one more frame, which must show the tip in the central class.
 
@@ -43,7 +42,7 @@ Positions: the manipulator's z grows upwards; the tip is in focus at --focus-at-
 
 --roi-offset-um: the tip defocus at which the tip region looks sharpest (the region
 also holds some of the rising pipette). Default `auto`: measured first on the rig, by
-the fine search itself from 5 known heights 4..16 um above focus (15 frames, not
+the fine search itself from 5 known heights 4..24 um above focus (15 frames, not
 counted in the runs); or a number (the simulated pipette's is about -14.7 um).
 
 --bench runs --runs times from seeded starts uniform in +-120 um and prints the success
@@ -77,7 +76,7 @@ pub struct ServoArgs {
     #[arg(long, value_name = "UM", allow_negative_numbers = true)]
     pub floor_um: Option<f64>,
     /// Coarse moves aim this far above the focal plane, um.
-    #[arg(long, value_name = "UM", default_value_t = 10.0)]
+    #[arg(long, value_name = "UM", default_value_t = 12.0)]
     pub approach_margin_um: f64,
     /// Within this distance of the floor the manipulator moves slowly, um.
     #[arg(long, value_name = "UM", default_value_t = 50.0)]
@@ -95,7 +94,12 @@ pub struct ServoArgs {
     #[arg(long, default_value_t = 32)]
     pub roi_px: usize,
     /// Tip defocus at which the tip region is sharpest, um, or `auto` (measure it).
-    #[arg(long, value_name = "UM|auto", default_value = "auto", allow_hyphen_values = true)]
+    #[arg(
+        long,
+        value_name = "UM|auto",
+        default_value = "auto",
+        allow_hyphen_values = true
+    )]
     pub roi_offset_um: String,
     /// Seed of the camera noise (and of the benchmark's starts).
     #[arg(long, default_value_t = 1)]
@@ -128,7 +132,8 @@ pub struct Config {
 /// The classifier's trained range, um: starts beyond it are outside what it knows.
 const MAX_START_UM: f64 = 120.0;
 
-fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
+/// Checks the command line into a [`Config`].
+pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
     if !a.sim {
         bail!("servo runs on the simulated rig only so far: add --sim (zfocus has no hardware camera driver yet)");
     }
@@ -179,11 +184,7 @@ fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
         }
         vec![s]
     };
-    if let Some(lowest) = starts_um
-        .iter()
-        .map(|s| a.focus_at_um + s)
-        .reduce(f64::min)
-    {
+    if let Some(lowest) = starts_um.iter().map(|s| a.focus_at_um + s).reduce(f64::min) {
         if lowest < floor_um {
             bail!(
                 "a start at {lowest:.1} um lies below the floor at {floor_um:.1} um: raise --floor-um's margin or start higher"
@@ -259,8 +260,9 @@ pub fn run_on_rig(c: &Config) -> anyhow::Result<RigServo> {
     let mut options = c.options;
     let measured = c.roi_offset_um.is_none();
     if measured {
-        options.roi_peak_offset_um = calibrate_roi_offset(&mut stage, &mut camera, c.focus_at_um, &options)
-        .context("measuring the tip region's focus offset")?;
+        options.roi_peak_offset_um =
+            calibrate_roi_offset(&mut stage, &mut camera, c.focus_at_um, &options)
+                .context("measuring the tip region's focus offset")?;
     }
     let report = bench(
         &mut stage,
@@ -325,9 +327,11 @@ fn print_outcome(c: &Config, r: &RigServo, o: &ServoOutcome) {
             s.frame,
             s.phase,
             s.z_um,
-            s.class.map_or("-".into(), |k| format!("{:+.0}", k.centre_um)),
+            s.class
+                .map_or("-".into(), |k| format!("{:+.0}", k.centre_um)),
             s.class.map_or("-".into(), |k| format!("{:+.1}", k.mean_um)),
-            s.class.map_or("-".into(), |k| format!("{:.2}", k.confidence)),
+            s.class
+                .map_or("-".into(), |k| format!("{:.2}", k.confidence)),
             s.roi_score.map_or("-".into(), |v| format!("{v:.1}")),
             s.true_defocus_um.map_or("-".into(), |v| format!("{v:+.2}")),
         );

@@ -211,8 +211,7 @@ pub fn locate_tip(img: &GrayImage, cfg: &TipConfig) -> Result<Tip, TipError> {
     }
     let (tx, ty) = (tx / k.max(1) as f64, ty / k.max(1) as f64);
     let margin = b as f64;
-    if tx < margin || ty < margin || tx > (w - 1) as f64 - margin || ty > (h - 1) as f64 - margin
-    {
+    if tx < margin || ty < margin || tx > (w - 1) as f64 - margin || ty > (h - 1) as f64 - margin {
         return Err(TipError::LeftFrame {
             x_px: tx,
             y_px: ty,
@@ -338,7 +337,10 @@ fn fit(s: &mut Surface, p: &[f32], w: usize, samples: &[(usize, usize)], keep: &
 /// Solves the 6 x 6 system in the augmented matrix `m` by elimination with partial
 /// pivoting; `None` if it is (numerically) singular.
 fn solve6(mut m: [[f64; 7]; 6]) -> Option<[f64; 6]> {
-    let scale = m.iter().map(|r| r[..6].iter().fold(0f64, |a, v| a.max(v.abs()))).fold(0f64, f64::max);
+    let scale = m
+        .iter()
+        .map(|r| r[..6].iter().fold(0f64, |a, v| a.max(v.abs())))
+        .fold(0f64, f64::max);
     for col in 0..6 {
         let piv = (col..6).max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs()))?;
         if m[piv][col].abs() <= 1e-12 * scale.max(1e-300) {
@@ -431,7 +433,9 @@ mod tests {
                         val -= 50.0;
                     }
                 }
-                state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
                 let r = ((state >> 33) as f64 / (1u64 << 31) as f64) - 0.5;
                 out[y * w + x] = (val + noise * r * 3.46).clamp(0.0, 255.0) as u8;
             }

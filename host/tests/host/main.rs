@@ -8,7 +8,11 @@ mod autofocus;
 mod calibrate;
 mod cli;
 mod cnn;
+#[cfg(feature = "sim")]
+mod demo;
 mod frames;
+#[cfg(feature = "sim")]
+mod servo;
 #[cfg(feature = "sim")]
 mod sim_dataset;
 #[cfg(feature = "sim")]
