@@ -375,6 +375,51 @@ struct Run<'a, S: ?Sized, C: ?Sized, K: ?Sized> {
 const AXIS: Axis = Axis::Manipulator;
 
 impl<S: Stage + ?Sized, C: Camera + ?Sized, K: DepthClassifier + ?Sized> Run<'_, S, C, K> {
+    /// Reads the manipulator's limits and position: the start of a run. Also checks
+    /// the options, that the axis is homed and that the start is not below the floor.
+    fn open<'a>(
+        stage: &'a mut S,
+        camera: &'a mut C,
+        classifier: &'a mut K,
+        o: &ServoOptions,
+    ) -> Result<Run<'a, S, C, K>, ServoError> {
+        o.validate()?;
+        let info = stage.info()?;
+        let desc = *info.axis(AXIS).ok_or_else(|| {
+            ServoError::Setup(
+                "the controller has no manipulator axis (see `zfocus stage info`)".into(),
+            )
+        })?;
+        let status = stage.status()?;
+        let state = *status.axis(AXIS).ok_or_else(|| {
+            ServoError::Setup("the controller reports no manipulator state".into())
+        })?;
+        if !state.homed {
+            return Err(ServoError::Setup(
+                "the manipulator is not homed: `zfocus stage home manipulator` first".into(),
+            ));
+        }
+        if state.target_um < o.floor_um {
+            return Err(ServoError::Setup(format!(
+                "the manipulator is at {:.2} um, below the floor at {:.2} um: raise it by hand or lower --floor-um",
+                state.target_um, o.floor_um
+            )));
+        }
+        Ok(Run {
+            stage,
+            camera,
+            classifier,
+            o: *o,
+            min_um: desc.min_um,
+            max_um: desc.max_um,
+            z_um: state.target_um,
+            lowest_um: state.target_um,
+            travel_um: 0.0,
+            coarse_moves: 0,
+            trace: Vec::new(),
+        })
+    }
+
     fn capture(&mut self) -> Result<(Frame, Option<f64>), ServoError> {
         let frame = self.camera.capture()?;
         let truth = frame.truth.map(|t| t.defocus_um);
@@ -383,7 +428,7 @@ impl<S: Stage + ?Sized, C: Camera + ?Sized, K: DepthClassifier + ?Sized> Run<'_,
 
     /// Refuses a position below the floor or outside the soft limits.
     fn check(&self, what: &str, z_um: f64) -> Result<(), StopReason> {
-        if !(z_um >= self.o.floor_um) {
+        if !(z_um.is_finite() && z_um >= self.o.floor_um) {
             return Err(StopReason::BelowFloor {
                 what: what.to_owned(),
                 z_um,
@@ -640,41 +685,11 @@ where
     C: Camera + ?Sized,
     K: DepthClassifier + ?Sized,
 {
-    options.validate()?;
     let started = Instant::now();
-    let info = stage.info()?;
-    let desc = *info.axis(AXIS).ok_or_else(|| {
-        ServoError::Setup("the controller has no manipulator axis (see `zfocus stage info`)".into())
-    })?;
-    let status = stage.status()?;
-    let state = *status
-        .axis(AXIS)
-        .ok_or_else(|| ServoError::Setup("the controller reports no manipulator state".into()))?;
-    if !state.homed {
-        return Err(ServoError::Setup(
-            "the manipulator is not homed: `zfocus stage home manipulator` first".into(),
-        ));
-    }
-    if state.target_um < options.floor_um {
-        return Err(ServoError::Setup(format!(
-            "the manipulator is at {:.2} um, below the floor at {:.2} um: raise it by hand or lower --floor-um",
-            state.target_um, options.floor_um
-        )));
-    }
+    let start_time_s = stage.status()?.controller_time_s;
     let start_defocus_um = camera.true_defocus_um()?;
-    let mut run = Run {
-        stage,
-        camera,
-        classifier,
-        o: *options,
-        min_um: desc.min_um,
-        max_um: desc.max_um,
-        z_um: state.target_um,
-        lowest_um: state.target_um,
-        travel_um: 0.0,
-        coarse_moves: 0,
-        trace: Vec::new(),
-    };
+    let mut run = Run::open(stage, camera, classifier, options)?;
+    let start_um = run.z_um;
     let result = run.servo();
     let stopped = match result {
         Ok(Ok(())) => None,
@@ -696,13 +711,13 @@ where
         frames: run.trace.len(),
         coarse_moves: run.coarse_moves,
         travel_um: run.travel_um,
-        start_um: state.target_um,
+        start_um,
         final_um: run.z_um,
         lowest_um: run.lowest_um,
         floor_um: options.floor_um,
         start_defocus_um,
         final_defocus_um,
-        elapsed_s: end.controller_time_s - status.controller_time_s,
+        elapsed_s: end.controller_time_s - start_time_s,
         wall_s: started.elapsed().as_secs_f64(),
         trace: run.trace,
     })
@@ -720,7 +735,6 @@ where
     S: Stage + ?Sized,
     C: Camera + ?Sized,
 {
-    options.validate()?;
     struct NoClassifier;
     impl DepthClassifier for NoClassifier {
         fn depth(&mut self, _: &Frame) -> Result<DepthClass, ServoError> {
@@ -729,28 +743,8 @@ where
             ))
         }
     }
-    let info = stage.info()?;
-    let desc = *info
-        .axis(AXIS)
-        .ok_or_else(|| ServoError::Setup("the controller has no manipulator axis".into()))?;
-    let status = stage.status()?;
-    let z = status
-        .axis(AXIS)
-        .map(|a| a.target_um)
-        .ok_or_else(|| ServoError::Setup("the controller reports no manipulator state".into()))?;
-    let mut run = Run {
-        stage,
-        camera,
-        classifier: &mut NoClassifier,
-        o: *options,
-        min_um: desc.min_um,
-        max_um: desc.max_um,
-        z_um: z,
-        lowest_um: z,
-        travel_um: 0.0,
-        coarse_moves: 0,
-        trace: Vec::new(),
-    };
+    let mut none = NoClassifier;
+    let mut run = Run::open(stage, camera, &mut none, options)?;
     let first = match run.observe("fine", false, true)? {
         Ok(s) => s.roi_score.unwrap_or(f64::NAN),
         Err(stop) => return Ok(Err(stop)),
@@ -891,7 +885,7 @@ pub fn place<S: Stage + ?Sized>(
     z_um: f64,
     options: &ServoOptions,
 ) -> Result<(), ServoError> {
-    if !(z_um >= options.floor_um) {
+    if !(z_um.is_finite() && z_um >= options.floor_um) {
         return Err(ServoError::Setup(format!(
             "the start at {z_um:.2} um is below the floor at {:.2} um",
             options.floor_um

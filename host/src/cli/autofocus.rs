@@ -20,7 +20,7 @@ use zfocus::depth::DepthModel;
 use zfocus::vision::FocusMeasure;
 use zfocus::{Axis, AxisSelect, Stage as _};
 
-use super::output::print_error;
+use super::output::run_command;
 
 /// `long_about` of `zfocus autofocus`.
 pub const AUTOFOCUS_ABOUT: &str = "\
@@ -272,20 +272,12 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
 
 /// Runs `zfocus autofocus`; returns the exit code.
 pub fn main(args: AutofocusArgs, usage: u8) -> ExitCode {
-    let config = match validate(&args) {
-        Ok(c) => c,
-        Err(e) => {
-            print_error(&format!("{e:#}"), args.json);
-            return ExitCode::from(usage);
-        }
-    };
-    match execute(&config) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            print_error(&format!("{e:#}"), config.json);
-            ExitCode::FAILURE
-        }
-    }
+    run_command(
+        args.json,
+        usage,
+        || validate(&args),
+        |c| execute(c).map(|()| true),
+    )
 }
 
 fn execute(c: &Config) -> anyhow::Result<()> {

@@ -25,7 +25,7 @@ use zfocus::report::{Chart, Mark, Series};
 use zfocus::servo::ServoOutcome;
 use zfocus::{Axis, AxisSelect, Stage as _};
 
-use super::output::print_error;
+use super::output::run_command;
 
 /// `long_about` of `zfocus demo`.
 pub const DEMO_ABOUT: &str = "\
@@ -82,27 +82,23 @@ const SERVO_START_UM: f64 = 110.0;
 
 /// Runs `zfocus demo`; returns the exit code.
 pub fn main(args: DemoArgs, usage: u8) -> ExitCode {
-    if args.out.as_os_str().is_empty() {
-        print_error("--out must name a folder", args.json);
-        return ExitCode::from(usage);
-    }
-    if !args.model.is_file() {
-        print_error(
-            &format!(
-                "--model {}: no such file (run from the repository root, or point --model at models/pipette-depth.onnx)",
-                args.model.display()
-            ),
-            args.json,
-        );
-        return ExitCode::from(usage);
-    }
-    match execute(&args) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            print_error(&format!("{e:#}"), args.json);
-            ExitCode::FAILURE
-        }
-    }
+    run_command(
+        args.json,
+        usage,
+        || {
+            if args.out.as_os_str().is_empty() {
+                bail!("--out must name a folder");
+            }
+            if !args.model.is_file() {
+                bail!(
+                    "--model {}: no such file (run from the repository root, or point --model at models/pipette-depth.onnx)",
+                    args.model.display()
+                );
+            }
+            Ok(())
+        },
+        |()| execute(&args).map(|()| true),
+    )
 }
 
 /// Prints a line unless the output is JSON.

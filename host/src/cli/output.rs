@@ -106,6 +106,34 @@ pub fn print_report(report: &Report, json: bool) {
     }
 }
 
+/// The shape of a command: `validate` the command line (an error is a usage error,
+/// exit code `usage`), then `execute` (exit 0 when it returns `true`; 1 when it
+/// returns `false`, a run that finished but did not succeed, or fails). Errors print
+/// with their context chain, as one JSON object under `--json`.
+pub fn run_command<C>(
+    json: bool,
+    usage: u8,
+    validate: impl FnOnce() -> anyhow::Result<C>,
+    execute: impl FnOnce(&C) -> anyhow::Result<bool>,
+) -> std::process::ExitCode {
+    use std::process::ExitCode;
+    let config = match validate() {
+        Ok(c) => c,
+        Err(e) => {
+            print_error(&format!("{e:#}"), json);
+            return ExitCode::from(usage);
+        }
+    };
+    match execute(&config) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::FAILURE,
+        Err(e) => {
+            print_error(&format!("{e:#}"), json);
+            ExitCode::FAILURE
+        }
+    }
+}
+
 /// Prints an error: `{"error": ...}` on stdout with `--json`, else `error: ...` on stderr.
 pub fn print_error(message: &str, json: bool) {
     if json {

@@ -15,7 +15,7 @@ use zfocus::servo::{
     bench, calibrate_roi_offset, ServoBench, ServoOptions, ServoOutcome, SUCCESS_UM,
 };
 
-use super::output::print_error;
+use super::output::run_command;
 
 /// `long_about` of `zfocus servo`.
 pub const SERVO_ABOUT: &str = "\
@@ -204,23 +204,9 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
     })
 }
 
-/// Runs `zfocus servo`; returns the exit code.
+/// Runs `zfocus servo`; returns the exit code (1 when the run stopped short of focus).
 pub fn main(args: ServoArgs, usage: u8) -> ExitCode {
-    let config = match validate(&args) {
-        Ok(c) => c,
-        Err(e) => {
-            print_error(&format!("{e:#}"), args.json);
-            return ExitCode::from(usage);
-        }
-    };
-    match execute(&config) {
-        Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::FAILURE,
-        Err(e) => {
-            print_error(&format!("{e:#}"), config.json);
-            ExitCode::FAILURE
-        }
-    }
+    run_command(args.json, usage, || validate(&args), execute)
 }
 
 /// The result of [`run_on_rig`].

@@ -347,11 +347,12 @@ fn solve6(mut m: [[f64; 7]; 6]) -> Option<[f64; 6]> {
             return None;
         }
         m.swap(col, piv);
-        for r in 0..6 {
+        let pivot = m[col];
+        for (r, row) in m.iter_mut().enumerate() {
             if r != col {
-                let f = m[r][col] / m[col][col];
-                for c in col..7 {
-                    m[r][c] -= f * m[col][c];
+                let f = row[col] / pivot[col];
+                for (v, p) in row[col..].iter_mut().zip(&pivot[col..]) {
+                    *v -= f * p;
                 }
             }
         }
