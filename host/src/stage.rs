@@ -429,24 +429,35 @@ impl Stage for SerialStage {
             }
             let now = Instant::now();
             if now >= deadline {
-                let where_ = moving
-                    .iter()
-                    .map(|a| {
-                        format!(
-                            "{} at {:.3} um moving to {:.3} um",
-                            a.axis, a.position_um, a.target_um
-                        )
-                    })
-                    .collect::<Vec<_>>()
-                    .join(", ");
-                return Err(StageError::NotSettled { timeout_s, where_ });
+                return Err(StageError::not_settled(&status, axes, timeout_s));
             }
             std::thread::sleep(SETTLE_POLL_PERIOD.min(deadline - now));
         }
     }
 }
 
-fn selected(axes: AxisSelect, axis: Axis) -> bool {
+impl StageError {
+    /// [`StageError::NotSettled`] for the axes of `axes` that `status` shows moving,
+    /// after a wait of `timeout_s`.
+    pub fn not_settled(status: &StageStatus, axes: AxisSelect, timeout_s: f64) -> StageError {
+        let where_ = status
+            .axes
+            .iter()
+            .filter(|a| a.moving && selected(axes, a.axis))
+            .map(|a| {
+                format!(
+                    "{} at {:.3} um moving to {:.3} um",
+                    a.axis, a.position_um, a.target_um
+                )
+            })
+            .collect::<Vec<_>>()
+            .join(", ");
+        StageError::NotSettled { timeout_s, where_ }
+    }
+}
+
+/// Whether `axis` is one of `axes`.
+pub fn selected(axes: AxisSelect, axis: Axis) -> bool {
     match axes {
         AxisSelect::One(a) => a == axis,
         AxisSelect::All => true,

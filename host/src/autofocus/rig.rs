@@ -102,33 +102,18 @@ impl Stage for SteppedStage<'_> {
         let polls = (timeout_s * 1e6 / POLL_US as f64).ceil() as u64;
         for _ in 0..polls {
             let status = self.stage.status()?;
-            let moving = status.axes.iter().any(|a| {
-                a.moving
-                    && match axes {
-                        AxisSelect::One(x) => x == a.axis,
-                        AxisSelect::All => true,
-                    }
-            });
-            if !moving {
+            if !status
+                .axes
+                .iter()
+                .any(|a| a.moving && crate::stage::selected(axes, a.axis))
+            {
                 self.advance_us(PLANT_SETTLE_US)?;
                 return self.stage.status();
             }
             self.advance_us(POLL_US)?;
         }
         let status = self.stage.status()?;
-        let where_ = status
-            .axes
-            .iter()
-            .filter(|a| a.moving)
-            .map(|a| {
-                format!(
-                    "{} at {:.3} um moving to {:.3} um",
-                    a.axis, a.position_um, a.target_um
-                )
-            })
-            .collect::<Vec<_>>()
-            .join(", ");
-        Err(StageError::NotSettled { timeout_s, where_ })
+        Err(StageError::not_settled(&status, axes, timeout_s))
     }
 }
 

@@ -137,6 +137,11 @@ fn a_move_below_the_floor_is_refused_before_it_is_made() {
     assert!(o.lowest_um >= FOCUS_UM - 10.0, "{o:?}");
     let truth_um = rig.truth().manipulator_nm / 1000.0;
     assert!(truth_um >= FOCUS_UM - 10.0, "the tip is at {truth_um} um");
+    // Every move here ran within 50 um of the floor: at the slow speed.
+    assert!(o.travel_um > 0.0, "{o:?}");
+    let status = stage.status().expect("status");
+    let m = status.axis(zfocus::Axis::Manipulator).expect("manipulator");
+    assert_eq!(m.speed_um_per_s, 50.0);
     // A start below the floor is refused outright.
     let err = place(&mut stage, FOCUS_UM - 11.0, &options).unwrap_err();
     assert!(err.to_string().contains("below the floor"), "{err}");
@@ -216,6 +221,8 @@ fn a_collapsed_confidence_stops_the_run() {
     let status = stage.status().expect("status");
     let m = status.axis(zfocus::Axis::Manipulator).expect("manipulator");
     assert!(!m.moving);
+    // The one move ran 100 um or more above the floor: at the cruise speed.
+    assert_eq!(m.speed_um_per_s, 1000.0);
     // The controller rounds to its 40 nm steps.
     assert!(
         (m.target_um - o.final_um).abs() <= 0.04,
