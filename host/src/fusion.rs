@@ -138,9 +138,16 @@ pub fn read_measurements(path: &Path) -> Result<Vec<Recorded>, FuseError> {
 }
 
 /// The recorded stage path: linear between the frames' positions.
-struct RecordedStage<'a> {
+pub(crate) struct RecordedStage<'a> {
     /// `(time us, position nm)`, in time order.
     knots: &'a [(u64, f32)],
+}
+
+impl<'a> RecordedStage<'a> {
+    /// The path through `knots`, `(time us, position nm)` in time order.
+    pub(crate) fn new(knots: &'a [(u64, f32)]) -> Self {
+        RecordedStage { knots }
+    }
 }
 
 impl StagePath for RecordedStage<'_> {

@@ -14,6 +14,7 @@ pub mod cnn;
 pub mod depth;
 pub mod frames;
 pub mod fusion;
+pub mod hybrid;
 pub mod link;
 pub mod report;
 pub mod stage;

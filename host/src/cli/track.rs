@@ -19,6 +19,8 @@ use zfocus::report::{Band, Chart, Mark, Series};
 
 use super::output::{print_error, write_file};
 
+pub mod estimator;
+
 /// `long_about` of `zfocus fuse`.
 pub const FUSE_ABOUT: &str = "\
 Run the controller's depth filter (the firmware's own Kalman filter, paper 1 eqs.
@@ -318,9 +320,32 @@ pub struct TrackArgs {
     /// Run on the simulated rig (the only rig `track` drives so far).
     #[arg(long)]
     pub sim: bool,
-    /// Scene (a static object of paper 1: platform-a, platform-b).
+    /// Scene: a static platform of paper 1 (platform-a, platform-b) or a microrobot
+    /// (robot-a, robot-b).
     #[arg(long, default_value = "platform-a")]
     pub scene: String,
+    /// What turns a frame into the controller's measurements (robots: any; platforms: gpr).
+    #[arg(long, value_enum, default_value = "gpr")]
+    pub estimator: estimator::EstimatorArg,
+    /// The CNN and the comparison.
+    #[command(flatten)]
+    pub cnn: estimator::CnnArgs,
+    /// Robots: a pose-keyed GPR model set (`zfocus calibrate --pose pitchP_rollR --add-to
+    /// SET`). Poses it lacks are calibrated on the simulated rig when first needed and
+    /// written back to it. Default: calibrate in memory.
+    #[arg(long, value_name = "SET")]
+    pub gpr_set: Option<PathBuf>,
+    /// Robots: the pose of the gpr estimator's model (default: the 10-degree grid pose
+    /// nearest to --pitch-deg / --roll-deg, the operator's nominal pose).
+    #[arg(long, value_name = "LABEL")]
+    pub gpr_pose: Option<String>,
+    /// Robots: the robot's true out-of-plane pitch, degrees (any value; the CNN's classes
+    /// and the GPRs' poses are 10 degrees apart).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub pitch_deg: f64,
+    /// Robots: the robot's true out-of-plane roll, degrees.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub roll_deg: f64,
     /// The object's motion in z.
     #[arg(long, value_enum, default_value = "sine")]
     pub trajectory: super::sim::args::TrajectoryArg,
@@ -354,7 +379,7 @@ pub struct TrackArgs {
     /// Defocus the lock holds, um.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub target_um: f64,
-    /// A GPR model from `zfocus calibrate` (default: calibrate first on the rig).
+    /// Platforms: a GPR model from `zfocus calibrate` (default: calibrate first on the rig).
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
     /// Process noise of the controller's filter, nm^2/s^3.
@@ -408,8 +433,18 @@ pub struct TrackSummary {
     pub lock_losses: Option<usize>,
     /// Requests the host had to send again (lost or corrupted frames).
     pub retries: u64,
-    /// The factor applied to the GPR's sigma (`--sigma-scale`).
+    /// The factor applied to the GPR's sigma (`--sigma-scale`; robots: the gpr pose's model).
     pub sigma_scale: f64,
+    /// What fed the controller (`--estimator`).
+    pub estimator: zfocus::hybrid::Estimator,
+    /// Robots: the gpr estimator's pose model.
+    pub gpr_pose: Option<String>,
+    /// Robots: poses whose GPR was calibrated during the run.
+    pub calibrated_poses: Vec<String>,
+    /// Robots: frames whose CNN pose had no GPR (no increment sent).
+    pub frames_without_gpr: usize,
+    /// `--compare`: the three estimators replayed through the filter on the same frames.
+    pub compare: Option<Vec<zfocus::hybrid::EstimatorFigures>>,
 }
 
 /// Runs `zfocus track`; returns the exit code.
@@ -431,8 +466,45 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
     if !a.sim {
         bail!("track runs on the simulated rig only so far: add --sim (a hardware camera driver does not exist yet)");
     }
-    if !a.scene.starts_with("platform") {
-        bail!("--scene {}: track follows the static platforms (platform-a, platform-b); the robots need a pose and the pipette rides the manipulator", a.scene);
+    let robot = a.scene.starts_with("robot");
+    if !(robot || a.scene.starts_with("platform")) {
+        bail!("--scene {}: track follows the platforms (platform-a, platform-b) and the robots (robot-a, robot-b); the pipette rides the manipulator (see `zfocus servo`)", a.scene);
+    }
+    let kind: zfocus::hybrid::Estimator = a.estimator.into();
+    if !robot && (kind.needs_cnn() || a.cnn.compare) {
+        bail!(
+            "--estimator {kind}{}: there is no CNN for {} (models/ has the robots' and the pipette's); use --estimator gpr on a platform, or --scene robot-a",
+            if a.cnn.compare { " / --compare" } else { "" },
+            a.scene
+        );
+    }
+    if !robot {
+        for (flag, set) in [
+            ("--gpr-set", a.gpr_set.is_some()),
+            ("--gpr-pose", a.gpr_pose.is_some()),
+            ("--cnn-model", a.cnn.cnn_model.is_some()),
+            ("--pitch-deg", a.pitch_deg != 0.0),
+            ("--roll-deg", a.roll_deg != 0.0),
+        ] {
+            if set {
+                bail!("{flag} is for the robots (robot-a, robot-b), not {}", a.scene);
+            }
+        }
+    }
+    if robot && a.model.is_some() {
+        bail!("--model is the platforms' single GPR; a robot's GPRs are pose-keyed: use --gpr-set SET");
+    }
+    if robot {
+        for (flag, v) in [("--pitch-deg", a.pitch_deg), ("--roll-deg", a.roll_deg)] {
+            if !(v.is_finite() && v.abs() <= 25.0) {
+                bail!("{flag} {v}: the robots' CNN knows poses within +-20 degrees (classes 10 degrees wide); keep |{flag}| <= 25");
+            }
+        }
+        if let Some(p) = &a.cnn.cnn_model {
+            if !p.is_file() {
+                bail!("--cnn-model {}: no such file", p.display());
+            }
+        }
     }
     for (flag, v) in [
         ("--amplitude-um", a.amplitude_um),
@@ -468,8 +540,9 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
         bail!("{frames} frames is too many: shorten --duration-s or lower --fps");
     }
     let reach = a.start_um.abs() + a.amplitude_um + a.drift_um_per_s.abs() * a.duration_s;
-    if !a.lock && reach > 3.0 {
-        bail!("the object would reach {reach:.2} um of defocus; the calibration covers +-3 um, so keep |--start-um| + amplitude + |drift| x duration <= 3 (or use --lock)");
+    let limit = if robot { 4.5 } else { 3.0 };
+    if !a.lock && reach > limit {
+        bail!("the object would reach {reach:.2} um of defocus; the calibration covers +-{} um, so keep |--start-um| + amplitude + |drift| x duration <= {limit} (or use --lock)", if robot { 5 } else { 3 });
     }
     if a.lock && reach > 45.0 {
         bail!("the object would travel {reach:.2} um; the piezo's range is 100 um around its 50 um centre");
@@ -491,82 +564,147 @@ struct TrackRow {
     lock: &'static str,
 }
 
-fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
+/// The platforms' GPR: `--model FILE`, or a calibration sweep of the rig's piezo over +-3
+/// um in 0.01 um steps with four features and 5-fold cross-validation.
+fn platform_model(a: &TrackArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
     use zfocus::calibrate::{calibrate, measure_names, CalibrateOptions, FeatureExtractor, Region};
     use zfocus::depth::{DepthModel, FeatureChoice, FitOptions};
+    if let Some(p) = &a.model {
+        let text = std::fs::read_to_string(p)
+            .with_context(|| format!("cannot read the model {}", p.display()))?;
+        return DepthModel::from_json(&text)
+            .with_context(|| format!("{} is not a zfocus depth model", p.display()));
+    }
+    let positions: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
+    let sweep = super::calibrate::sim_sweep(&a.scene, &positions, a.seed + 1000, (0.0, 0.0))?;
+    let mut ex = FeatureExtractor::new(Region::Whole, false);
+    let mut rows = Vec::with_capacity(sweep.frames.len());
+    for f in &sweep.frames {
+        rows.push(ex.measure(f)?.values);
+    }
+    let first = &sweep.frames[0];
+    let opts = CalibrateOptions {
+        features: FeatureChoice::Named(estimator::TRACK_FEATURES.map(String::from).to_vec()),
+        // Cross-validated, for the sigma calibration (--sigma-scale auto).
+        folds: 5,
+        fit: FitOptions::default(),
+        scene: Some(a.scene.clone()),
+        ..CalibrateOptions::default()
+    };
+    Ok(calibrate(
+        &measure_names(),
+        &rows,
+        &sweep.z_um,
+        [first.width_px, first.height_px],
+        &opts,
+    )?
+    .model)
+}
+
+/// `set` with every model's fast variances prepared when `fast` (long runs).
+fn prepare(set: zfocus::depth::ModelSet, fast: bool) -> anyhow::Result<zfocus::depth::ModelSet> {
+    if !fast {
+        return Ok(set);
+    }
+    let mut out = zfocus::depth::ModelSet::new();
+    for pose in set.poses() {
+        let mut m = set.get(pose)?.clone();
+        m.prepare_fast_variance()?;
+        out.insert(pose, m)?;
+    }
+    Ok(out)
+}
+
+fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
+    use zfocus::calibrate::Region;
+    use zfocus::depth::ModelSet;
     use zfocus::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
-    use zfocus::frames::FrameSource as _;
+    use zfocus::frames::{FrameSource as _, Pose};
+    use zfocus::hybrid::{
+        Calibrator, DepthEstimator, Estimator, EstimatorConfig, Kind, PoseKey, RunFrame,
+        SigmaScale,
+    };
     use zfocus::{Axis, SerialStage, Stage as _};
     use zfocus_firmware::Duration;
     use zfocus_hil_sim::camera::{RandomWalk, Scene, Trajectory};
     use zfocus_hil_sim::{SimConfig, SimRig};
     use zfocus_protocol::{LockPhase, MeasurementKind};
 
-    let model = match &a.model {
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read the model {}", p.display()))?;
-            DepthModel::from_json(&text)
-                .with_context(|| format!("{} is not a zfocus depth model", p.display()))?
-        }
-        None => {
-            let positions: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
-            let sweep =
-                super::calibrate::sim_sweep(&a.scene, &positions, a.seed + 1000, (0.0, 0.0))?;
-            let mut ex = FeatureExtractor::new(Region::Whole, false);
-            let mut rows = Vec::with_capacity(sweep.frames.len());
-            for f in &sweep.frames {
-                rows.push(ex.measure(f)?.values);
-            }
-            let first = &sweep.frames[0];
-            let opts = CalibrateOptions {
-                features: FeatureChoice::Named(
-                    [
-                        "entropy",
-                        "laplacian_variance",
-                        "modified_laplacian",
-                        "tenengrad",
-                    ]
-                    .map(String::from)
-                    .to_vec(),
-                ),
-                // Cross-validated, for the sigma calibration (--sigma-scale auto).
-                folds: 5,
-                fit: FitOptions::default(),
-                scene: Some(a.scene.clone()),
-                ..CalibrateOptions::default()
-            };
-            calibrate(
-                &measure_names(),
-                &rows,
-                &sweep.z_um,
-                [first.width_px, first.height_px],
-                &opts,
-            )?
-            .model
-        }
-    };
-    let mut model = model;
-    let sigma_scale = match a.sigma_scale.as_str() {
-        "auto" => match model.cross_validation().and_then(|c| c.residual_over_sigma) {
-            Some(r) if r.is_finite() && r > 0.0 => r,
-            _ => {
-                if !a.json {
-                    eprintln!("note: the model has no cross-validated sigma calibration (calibrated with --folds 0 or by an older zfocus): sending the GPR's sigma unscaled");
-                }
-                1.0
-            }
-        },
-        v => v.parse::<f64>().context("--sigma-scale")?,
-    };
-    if a.duration_s * a.fps >= 1000.0 {
-        model.prepare_fast_variance()?;
-    }
-    let names = measure_names();
-    let idx = model.feature_indices(&names)?;
-    let spectral = idx.iter().any(|&i| names[i] == "spectral");
-
     let scene = Scene::by_name(&a.scene)?;
+    let robot = scene.takes_pose();
+    let kind: Estimator = a.estimator.into();
+    let sigma_cfg = match a.sigma_scale.as_str() {
+        "auto" => SigmaScale::Auto,
+        v => SigmaScale::Fixed(v.parse::<f64>().context("--sigma-scale")?),
+    };
+    let mut estimators = vec![kind];
+    if a.cnn.compare {
+        estimators = Estimator::ALL.to_vec();
+    }
+    let classifier = if estimators.iter().any(|e| e.needs_cnn()) {
+        let path = estimator::cnn_path(&a.cnn, Some(&a.scene))?;
+        let c = estimator::load_cnn(&path, a.cnn.backend)?;
+        if !a.json {
+            eprintln!("backend: {}", c.backend().describe());
+        }
+        Some(c)
+    } else {
+        None
+    };
+    let nominal = PoseKey::nearest(a.pitch_deg, a.roll_deg, 10.0);
+    let (set, gpr_pose, calibrator): (ModelSet, String, Option<Calibrator>) = if robot {
+        let set = match &a.gpr_set {
+            Some(p) if p.exists() => estimator::read_gpr_set(p, &nominal.label())?,
+            _ => ModelSet::new(),
+        };
+        let scene_name = a.scene.clone();
+        let seed = a.seed + 1000;
+        let quiet = a.json;
+        let cal: Calibrator = Box::new(move |key: PoseKey| {
+            if !quiet {
+                eprintln!("calibrating the GPR for pose {key} (few-shot sweep on the simulated rig)");
+            }
+            estimator::calibrate_robot_pose(&scene_name, key, seed).map_err(|e| e.into())
+        });
+        let pose = a.gpr_pose.clone().unwrap_or_else(|| nominal.label());
+        (set, pose, Some(cal))
+    } else {
+        let model = platform_model(a)?;
+        let mut set = ModelSet::new();
+        set.insert("platform", model)?;
+        (set, "platform".to_owned(), None)
+    };
+    let fast = a.duration_s * a.fps >= 1000.0;
+    let mut est = DepthEstimator::new(
+        EstimatorConfig {
+            estimators: estimators.clone(),
+            cnn_depth: a.cnn.cnn_depth.into(),
+            sigma_scale: sigma_cfg,
+            gpr_pose: Some(gpr_pose.clone()),
+            region: Region::Whole,
+        },
+        classifier,
+        prepare(set, fast)?,
+        calibrator,
+    )?;
+    let sigma_scale = est
+        .models()
+        .get(&gpr_pose)
+        .map_or(1.0, |m| sigma_cfg.for_model(m));
+    if matches!(sigma_cfg, SigmaScale::Auto)
+        && !robot
+        && est
+            .models()
+            .get(&gpr_pose)
+            .ok()
+            .and_then(|m| m.cross_validation())
+            .and_then(|c| c.residual_over_sigma)
+            .is_none()
+        && !a.json
+    {
+        eprintln!("note: the model has no cross-validated sigma calibration (calibrated with --folds 0 or by an older zfocus): sending the GPR's sigma unscaled");
+    }
+
     let renderer = renderer_for(scene).context("cannot set up the simulated camera")?;
     let config = SimConfig {
         seed: a.seed,
@@ -636,7 +774,11 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             object,
             focal_plane_z_um: CENTRE_UM,
             mount: Mount::Piezo,
-            pose: None,
+            pose: robot.then_some(Pose {
+                pitch_deg: a.pitch_deg,
+                roll_deg: a.roll_deg,
+                yaw_deg: 0.0,
+            }),
             fps: a.fps,
             frames: Some(n),
             seed: a.seed,
@@ -645,27 +787,41 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
     if a.lock {
         stage.focus_lock(true, a.target_um)?;
     }
-    let mut ex = FeatureExtractor::new(Region::Whole, spectral);
     let latency = Duration::from_micros((a.latency_ms * 1000.0).round() as u64);
     let mut rows = Vec::with_capacity(n);
+    let mut run = Vec::with_capacity(if a.cnn.compare { n } else { 0 });
     let mut frames_to_lock = None;
     let mut losses = 0usize;
     let mut last_phase = LockPhase::Idle;
+    let mut prev_time_us = None;
     while let Some(frame) = camera.next_frame()? {
         let truth = frame.truth.context("a simulated frame without truth")?;
-        let m = ex.measure(&frame)?;
-        let p = model.predict_indexed(&idx, &m.values)?;
+        let e = est.estimate(&frame)?;
         rig.try_advance(latency)?;
         let frame_time_us = start_us + (frame.timestamp_s * 1e6).round() as u64;
-        let status = match stage.send_measurement(
-            frame_time_us,
-            MeasurementKind::Absolute,
-            p.mean,
-            p.sigma * sigma_scale,
-        )? {
-            Ok(()) => "fused",
-            Err(why) => why.name(),
-        };
+        let mut status = "none";
+        let mut raw_sigma = f64::NAN;
+        for m in e.measurements(kind) {
+            let wire = match (m.kind, prev_time_us) {
+                (Kind::Absolute, _) => {
+                    raw_sigma = m.sigma_um;
+                    MeasurementKind::Absolute
+                }
+                (Kind::Increment, Some(from)) => MeasurementKind::Increment {
+                    from_frame_time_us: from,
+                },
+                (Kind::Increment, None) => continue,
+            };
+            let s = match stage.send_measurement(frame_time_us, wire, m.value_um, m.sigma_um)? {
+                Ok(()) => "fused",
+                Err(why) => why.name(),
+            };
+            // One status per frame: the first rejection, else fused.
+            if status == "none" || status == "fused" {
+                status = s;
+            }
+        }
+        prev_time_us = Some(frame_time_us);
         let fs = stage.focus_state()?;
         let fused = fs.filter_time_us.map(|_| f64::from(fs.defocus_nm) / 1000.0);
         let fused_sigma = fs
@@ -682,8 +838,8 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             frame: frame.index,
             time_s: frame.timestamp_s,
             truth_um: truth.defocus_um,
-            raw_um: p.mean,
-            raw_sigma_um: p.sigma * sigma_scale,
+            raw_um: e.raw_um(kind).unwrap_or(f64::NAN),
+            raw_sigma_um: raw_sigma,
             fused_um: fused,
             fused_sigma_um: fused_sigma,
             piezo_um: truth.stage_z_um.unwrap_or(f64::NAN),
@@ -695,6 +851,13 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
                 LockPhase::Lost => "lost",
             },
         });
+        if a.cnn.compare {
+            run.push(RunFrame {
+                time_s: frame.timestamp_s,
+                stage_um: truth.stage_z_um.unwrap_or(CENTRE_UM),
+                estimate: e,
+            });
+        }
     }
     let fs = stage.focus_state()?;
     if a.lock {
@@ -703,8 +866,25 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
     let retries = u64::from(stage.link().counters().retransmissions);
     drop(camera);
     drop(stage);
+    if let (Some(p), false) = (&a.gpr_set, est.calibrated().is_empty()) {
+        write_file(p, &est.models().to_json()?)?;
+    }
+    let compared = a.cnn.compare.then(|| {
+        let truth: Vec<f64> = rows.iter().map(|r| r.truth_um).collect();
+        let t = a
+            .process_noise
+            .map_or(Ok(zfocus_firmware::default_filter_tuning()), |q| {
+                tuning(Some(q), None)
+            });
+        t.map(|t| zfocus::hybrid::compare(&Estimator::ALL, &run, &truth, t))
+    });
+    let compared = compared.transpose()?;
     let rmse = |e: &[f64]| (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt();
-    let raw_e: Vec<f64> = rows.iter().map(|r| r.raw_um - r.truth_um).collect();
+    let raw_e: Vec<f64> = rows
+        .iter()
+        .map(|r| r.raw_um - r.truth_um)
+        .filter(|e| e.is_finite())
+        .collect();
     let fused_e: Vec<f64> = rows
         .iter()
         .filter_map(|r| Some(r.fused_um? - r.truth_um))
@@ -736,6 +916,11 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         lock_losses: a.lock.then_some(losses),
         retries,
         sigma_scale,
+        estimator: kind,
+        gpr_pose: robot.then(|| gpr_pose.clone()),
+        calibrated_poses: est.calibrated().iter().map(|k| k.label()).collect(),
+        frames_without_gpr: est.frames_without_gpr(),
+        compare: compared.clone(),
     };
     let mut written = Vec::new();
     if let Some(out) = &a.out {
@@ -810,7 +995,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             if a.lock { ", focus lock on" } else { "" }
         );
         println!(
-            "  RMSE against truth: raw GPR {:.4} um, fused {} ({} accepted, {} outliers, {} invalid)",
+            "  RMSE against truth: raw {:.4} um, fused {} ({} accepted, {} outliers, {} invalid)",
             summary.raw_rmse_um,
             summary
                 .fused_rmse_um
@@ -820,9 +1005,13 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             summary.invalid
         );
         println!(
-            "  measurement sigma: GPR sigma x {:.3} (--sigma-scale {})",
-            summary.sigma_scale, a.sigma_scale
+            "  estimator {}; measurement sigma: GPR sigma x {:.3} (--sigma-scale {})",
+            kind, summary.sigma_scale, a.sigma_scale
         );
+        if let Some(figs) = &summary.compare {
+            println!("  the three estimators on these frames, through the controller's filter:");
+            estimator::print_compare(figs);
+        }
         if a.lock {
             println!(
                 "  lock: {} frames to lock, residual defocus RMS {} after, {} losses",

@@ -812,6 +812,40 @@ impl GpModel {
         })
     }
 
+    /// The change `f(x1) - f(x2)` between two queries from their joint posterior (eq. 9 with
+    /// two test points): mean `m1 - m2`, and `sigma` from `var1 + var2 - 2 cov12` of the
+    /// latent `f` plus the noise of both observations (`sigma_f` without it). Near each
+    /// other in feature space the two are strongly correlated, so the change is known much
+    /// better than either value (paper 1's depth increment).
+    pub fn predict_difference(&self, x1: &[f64], x2: &[f64]) -> Result<Prediction, GprError> {
+        self.check_query(x1)?;
+        self.check_query(x2)?;
+        let n = self.z.n;
+        let c = self.hyper.constant;
+        let mut q1 = vec![0.0; self.dim()];
+        let mut q2 = vec![0.0; self.dim()];
+        self.query_point(x1, &mut q1);
+        self.query_point(x2, &mut q2);
+        let mut k1 = vec![0.0; self.l_rows.padded_len()];
+        let mut k2 = vec![0.0; self.l_rows.padded_len()];
+        kernel::rbf_cross(c, &self.z, &q1, &mut k1[..n]);
+        kernel::rbf_cross(c, &self.z, &q2, &mut k2[..n]);
+        // v = L^-1 k: k*^T K^-1 k* = v1 . v2.
+        let (m1, e1) = solve_for_sigma(&self.alpha, &self.l_rows, &mut k1);
+        let (m2, e2) = solve_for_sigma(&self.alpha, &self.l_rows, &mut k2);
+        let e12: f64 = k1[..n].iter().zip(&k2[..n]).map(|(a, b)| a * b).sum();
+        let d2: f64 = q1.iter().zip(&q2).map(|(a, b)| (a - b) * (a - b)).sum();
+        let k12 = c * (-0.5 * d2).exp();
+        // var(f1 - f2) = (c - e1) + (c - e2) - 2 (k12 - e12); rounding can push it below 0.
+        let var_f = ((c - e1) + (c - e2) - 2.0 * (k12 - e12)).max(0.0);
+        let s = self.target.std;
+        Ok(Prediction {
+            mean: (m1 - m2) * s,
+            sigma: (var_f + 2.0 * self.hyper.noise_level).sqrt() * s,
+            sigma_f: var_f.sqrt() * s,
+        })
+    }
+
     /// [`predict_mean`](Self::predict_mean) for each row.
     pub fn predict_mean_batch<R: AsRef<[f64]>>(&self, rows: &[R]) -> Result<Vec<f64>, GprError> {
         rows.iter().map(|r| self.predict_mean(r.as_ref())).collect()

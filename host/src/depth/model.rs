@@ -317,6 +317,35 @@ impl DepthModel {
         self.gp.predict(&x)
     }
 
+    /// The change of depth between two full measurement vectors (this frame's and an
+    /// earlier one's), from the joint posterior ([`GpModel::predict_difference`]).
+    pub fn predict_difference_indexed(
+        &self,
+        idx: &[usize],
+        now: &[f64],
+        before: &[f64],
+    ) -> Result<Prediction, GprError> {
+        let pick = |all: &[f64]| -> Result<Vec<f64>, GprError> {
+            if idx.len() != self.features.len() {
+                return Err(GprError::LengthMismatch {
+                    what: "feature indices for the model's inputs",
+                    expected: self.features.len(),
+                    found: idx.len(),
+                });
+            }
+            idx.iter()
+                .map(|&i| {
+                    all.get(i).copied().ok_or(GprError::LengthMismatch {
+                        what: "measurements for the feature indices",
+                        expected: i + 1,
+                        found: all.len(),
+                    })
+                })
+                .collect()
+        };
+        self.gp.predict_difference(&pick(now)?, &pick(before)?)
+    }
+
     /// The model file as JSON.
     pub fn to_json(&self) -> Result<String, GprError> {
         Ok(serde_json::to_string_pretty(self)?)

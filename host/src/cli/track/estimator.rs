@@ -1,0 +1,203 @@
+//! The `--estimator gpr|cnn|hybrid` options that `track` and `analyze` share (paper 1,
+//! Fig. 5; [`zfocus::hybrid`]), their validation, and the robots' pose-keyed GPR set on
+//! the simulated rig (few-shot calibration sweeps, one per pose, on first use).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context as _};
+use clap::{Args, ValueEnum};
+
+use zfocus::cnn::{BackendChoice, Classifier};
+use zfocus::depth::{DepthModel, ModelSet};
+use zfocus::hybrid::{CnnDepth, Estimator, EstimatorFigures};
+
+/// `--estimator`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum EstimatorArg {
+    /// A fixed pose's GPR from the focus measures: absolute depth (Table 2's GPR-based model).
+    Gpr,
+    /// The CNN's depth level: absolute depth, variance spread^2 + width^2/12 (Table 2's ResNet).
+    Cnn,
+    /// Both (paper 1, Fig. 5): the CNN's depth level (absolute) and the increment of the GPR
+    /// the CNN's pose selects, fused by the controller's Kalman filter (eq. 11).
+    Hybrid,
+}
+
+impl From<EstimatorArg> for Estimator {
+    fn from(e: EstimatorArg) -> Estimator {
+        match e {
+            EstimatorArg::Gpr => Estimator::Gpr,
+            EstimatorArg::Cnn => Estimator::Cnn,
+            EstimatorArg::Hybrid => Estimator::Hybrid,
+        }
+    }
+}
+
+/// `--cnn-depth`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CnnDepthArg {
+    /// The most probable depth level's centre (paper 1's z_d).
+    Level,
+    /// The probability-weighted mean of the level centres.
+    Mean,
+}
+
+impl From<CnnDepthArg> for CnnDepth {
+    fn from(c: CnnDepthArg) -> CnnDepth {
+        match c {
+            CnnDepthArg::Level => CnnDepth::Level,
+            CnnDepthArg::Mean => CnnDepth::Mean,
+        }
+    }
+}
+
+/// The CNN side of `--estimator`.
+#[derive(Debug, Clone, Args)]
+pub struct CnnArgs {
+    /// The CNN (ONNX, its .json card beside it) for --estimator cnn|hybrid and --compare
+    /// (default: models/SCENE.onnx, e.g. models/robot-a.onnx).
+    #[arg(long, value_name = "ONNX")]
+    pub cnn_model: Option<PathBuf>,
+    /// Inference engine of the CNN.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: BackendChoice,
+    /// Which CNN depth is measured: the level's centre (paper 1) or the probability-weighted mean.
+    #[arg(long, value_enum, default_value = "level")]
+    pub cnn_depth: CnnDepthArg,
+    /// Also replay all three estimators (gpr, cnn, hybrid) through the controller's filter on
+    /// the same frames, and print their RMSEs side by side (needs the truth).
+    #[arg(long)]
+    pub compare: bool,
+}
+
+/// The CNN model file: `--cnn-model`, or `models/<scene>.onnx` when `scene` is given and
+/// the file is there.
+pub fn cnn_path(a: &CnnArgs, scene: Option<&str>) -> anyhow::Result<PathBuf> {
+    if let Some(p) = &a.cnn_model {
+        if !p.is_file() {
+            bail!(
+                "--cnn-model {}: no such file (the robots' CNNs are models/robot-a.onnx and models/robot-b.onnx)",
+                p.display()
+            );
+        }
+        return Ok(p.clone());
+    }
+    let Some(scene) = scene else {
+        bail!("no --cnn-model given: pass the CNN, e.g. --cnn-model models/robot-a.onnx");
+    };
+    let p = Path::new("models").join(format!("{scene}.onnx"));
+    if !p.is_file() {
+        bail!(
+            "no --cnn-model given and {} is not here (run from the repository's root, or pass --cnn-model)",
+            p.display()
+        );
+    }
+    Ok(p)
+}
+
+/// Loads the CNN at `path`, checking it is a robot model (depth level and pose heads).
+pub fn load_cnn(path: &Path, backend: BackendChoice) -> anyhow::Result<Classifier> {
+    let c = Classifier::load(path, backend)
+        .with_context(|| format!("cannot load the CNN {}", path.display()))?;
+    Ok(c)
+}
+
+/// Reads a GPR file that is either a model set or a single model (a set of one, filed
+/// under its pose or `fallback_label`).
+pub fn read_gpr_set(path: &Path, fallback_label: &str) -> anyhow::Result<ModelSet> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the GPR models {}", path.display()))?;
+    if let Ok(set) = ModelSet::from_json(&text) {
+        return Ok(set);
+    }
+    let model = DepthModel::from_json(&text).with_context(|| {
+        format!(
+            "{} is neither a zfocus model set nor a depth model",
+            path.display()
+        )
+    })?;
+    let mut set = ModelSet::new();
+    let label = model.pose().unwrap_or(fallback_label).to_owned();
+    set.insert(label, model)?;
+    Ok(set)
+}
+
+/// Prints the three estimators' figures side by side.
+pub fn print_compare(figs: &[EstimatorFigures]) {
+    println!("  estimator   raw RMSE (um)   fused RMSE (um)   accepted  outliers  invalid");
+    for f in figs {
+        let o = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
+        println!(
+            "  {:<10}  {:>13}   {:>15}   {:>8}  {:>8}  {:>7}",
+            f.estimator.name(),
+            o(f.raw_rmse_um),
+            o(f.fused_rmse_um),
+            f.accepted,
+            f.outliers,
+            f.invalid
+        );
+    }
+}
+
+/// Few-shot calibration of a robot's GPR at one pose on the simulated rig (paper 1: "for a
+/// microrobot with a specific pose, a series of images with various depth levels"): a
+/// piezo sweep over +-[`ROBOT_SWEEP_UM`] in [`ROBOT_STEP_UM`] steps,
+/// all nine focus measures, 5-fold cross-validation (for `--sigma-scale auto`).
+#[cfg(feature = "sim")]
+pub fn calibrate_robot_pose(
+    scene: &str,
+    pose: zfocus::hybrid::PoseKey,
+    seed: u64,
+) -> anyhow::Result<DepthModel> {
+    use zfocus::calibrate::{calibrate, measure_names, CalibrateOptions, FeatureExtractor, Region};
+    use zfocus::depth::{FeatureChoice, FitOptions};
+    let n = (2.0 * ROBOT_SWEEP_UM / ROBOT_STEP_UM).round() as usize;
+    let positions: Vec<f64> = (0..=n)
+        .map(|i| -ROBOT_SWEEP_UM + ROBOT_STEP_UM * i as f64)
+        .collect();
+    let sweep = super::super::calibrate::sim_sweep(
+        scene,
+        &positions,
+        seed,
+        (f64::from(pose.pitch_deg), f64::from(pose.roll_deg)),
+    )?;
+    // All nine measures, spectral included: paper 1 takes more measures for accuracy, and
+    // the increments need a GPR whose frame-to-frame noise is small (4 measures: CV RMSE
+    // about 0.1 um on robot-a, all nine: about 0.01 um).
+    let mut ex = FeatureExtractor::new(Region::Whole, true);
+    let mut rows = Vec::with_capacity(sweep.frames.len());
+    for f in &sweep.frames {
+        rows.push(ex.measure(f)?.values);
+    }
+    let first = sweep.frames.first().context("the sweep has no frames")?;
+    let opts = CalibrateOptions {
+        features: FeatureChoice::All,
+        folds: 5,
+        fit: FitOptions::default(),
+        scene: Some(scene.to_owned()),
+        pose: Some(pose.label()),
+        ..CalibrateOptions::default()
+    };
+    Ok(calibrate(
+        &measure_names(),
+        &rows,
+        &sweep.z_um,
+        [first.width_px, first.height_px],
+        &opts,
+    )?
+    .model)
+}
+
+/// The focus measures of track's built-in calibrations.
+pub const TRACK_FEATURES: [&str; 4] = [
+    "entropy",
+    "laplacian_variance",
+    "modified_laplacian",
+    "tenengrad",
+];
+
+/// Half range of a robot pose's calibration sweep, um (the CNN's depth levels span +-5).
+pub const ROBOT_SWEEP_UM: f64 = 5.0;
+
+/// Step of a robot pose's calibration sweep, um.
+pub const ROBOT_STEP_UM: f64 = 0.05;

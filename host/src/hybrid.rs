@@ -1,0 +1,796 @@
+//! Paper 1's hybrid GPR-ResNet depth estimate for microrobots (Fig. 5, eqs. 10-11), and
+//! its two halves on their own, as the controller's measurements.
+//!
+//! Per frame (Fig. 5): the focus measures of the frame are taken; the ResNet
+//! ([`crate::cnn::Classifier`]) gives the out-of-plane pose (pitch, roll) and the depth
+//! level `z_d`; the pose selects the pose-specific GPR of a [`ModelSet`] (few-shot
+//! calibration, one model per pose), which regresses the depth `z_g` from the focus
+//! measures; the depth level and the GPR's depth increment `z_g(t) - z_g(t-1)` are the two
+//! rows of eq. 11, fused by the controller's Kalman filter (state `[x, v]`, eq. 10: the
+//! firmware's `DepthFusion`, `MeasurementKind::Absolute` for the first row and
+//! `MeasurementKind::Increment` for the second).
+//!
+//! [`Estimator`] chooses what a frame becomes:
+//! - `gpr`: the GPR of one fixed pose alone, `Absolute` (mean, sigma x scale): the
+//!   "GPR-based model" of Table 2. Absolute, not increments: increments alone cannot start
+//!   the filter, nor hold its depth.
+//! - `cnn`: the depth level alone, `Absolute` at the class centre (paper 1's `z_d`) or at
+//!   the probability-weighted mean, variance `spread^2 + width^2 / 12` (the spread of the
+//!   class probabilities plus the variance of a uniform position within a class): the
+//!   "ResNet model" of Table 2.
+//! - `hybrid`: both rows of eq. 11 each frame: the `cnn` measurement, and the increment of
+//!   the GPR the CNN's pose selects. Both terms of the increment come from the same model
+//!   (this frame's pose), so a change of the pose class between frames does not turn into a
+//!   jump; its variance comes from the two frames' joint GPR posterior (eq. 9 with two test
+//!   points: `var_t + var_{t-1} - 2 cov + 2 sigma_n^2`, times the sigma scale squared), so
+//!   the strong correlation of consecutive frames' errors is not counted as noise.
+//!
+//! [`replay`] runs the firmware's own filter over a run's measurements (offline, as
+//! `zfocus fuse` does), so the three estimators can be compared on the same frames.
+//!
+//! This module owns the per-frame estimate and the measurement rule; it must not touch the
+//! link or a stage (the caller sends the measurements), nor train anything.
+
+use std::error::Error as StdError;
+use std::fmt;
+use std::str::FromStr;
+
+use serde::Serialize;
+use zfocus_firmware::{DepthFusion, FrameMeasurement, Instant};
+use zfocus_protocol::{FilterTuning, MeasurementKind};
+
+use crate::calibrate::{measure_names, CalibrateError, FeatureExtractor, Region};
+use crate::cnn::{Classifier, CnnError, Quantity};
+use crate::depth::{DepthModel, GprError, ModelSet, Prediction};
+use crate::frames::Frame;
+use crate::fusion::RecordedStage;
+
+/// What turns a frame into the controller's depth measurements.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Estimator {
+    /// A fixed pose's GPR, absolute depth.
+    Gpr,
+    /// The CNN's depth level, absolute depth.
+    Cnn,
+    /// The CNN's depth level (absolute) and the pose-selected GPR's increment (paper 1, Fig. 5).
+    Hybrid,
+}
+
+impl Estimator {
+    /// All three, in Table 2's order.
+    pub const ALL: [Estimator; 3] = [Estimator::Gpr, Estimator::Cnn, Estimator::Hybrid];
+
+    /// `gpr`, `cnn` or `hybrid`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Estimator::Gpr => "gpr",
+            Estimator::Cnn => "cnn",
+            Estimator::Hybrid => "hybrid",
+        }
+    }
+
+    /// Needs the CNN.
+    pub fn needs_cnn(self) -> bool {
+        self != Estimator::Gpr
+    }
+}
+
+impl fmt::Display for Estimator {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Estimator {
+    type Err = HybridError;
+
+    fn from_str(s: &str) -> Result<Self, HybridError> {
+        match s {
+            "gpr" => Ok(Estimator::Gpr),
+            "cnn" => Ok(Estimator::Cnn),
+            "hybrid" => Ok(Estimator::Hybrid),
+            _ => Err(HybridError::UnknownEstimator(s.to_owned())),
+        }
+    }
+}
+
+/// Which depth the CNN's measurement carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CnnDepth {
+    /// The most probable depth level's centre (paper 1's `z_d`).
+    Level,
+    /// The probability-weighted mean of the level centres.
+    Mean,
+}
+
+/// The factor on a GPR's sigma before it is sent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SigmaScale {
+    /// Each model's cross-validated RMS of residual / sigma (1 when it has none).
+    Auto,
+    /// This factor for every model.
+    Fixed(f64),
+}
+
+impl SigmaScale {
+    /// The factor for `model`.
+    pub fn for_model(self, model: &DepthModel) -> f64 {
+        match self {
+            SigmaScale::Fixed(x) => x,
+            SigmaScale::Auto => model
+                .cross_validation()
+                .and_then(|c| c.residual_over_sigma)
+                .filter(|r| r.is_finite() && *r > 0.0)
+                .unwrap_or(1.0),
+        }
+    }
+}
+
+/// An out-of-plane pose class, whole degrees, and its model-set label `pitch{P}_roll{R}`
+/// (e.g. `pitch10_roll-20`): the label `zfocus calibrate --pose` must use for the CNN to
+/// find the model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+pub struct PoseKey {
+    /// Pitch, degrees.
+    pub pitch_deg: i32,
+    /// Roll, degrees.
+    pub roll_deg: i32,
+}
+
+impl PoseKey {
+    /// The pose class nearest to `(pitch, roll)` on a grid of `step_deg` (paper 1: 10 degrees).
+    pub fn nearest(pitch_deg: f64, roll_deg: f64, step_deg: f64) -> PoseKey {
+        let snap = |v: f64| ((v / step_deg).round() * step_deg).round() as i32;
+        PoseKey {
+            pitch_deg: snap(pitch_deg),
+            roll_deg: snap(roll_deg),
+        }
+    }
+
+    /// The model-set label.
+    pub fn label(self) -> String {
+        format!("pitch{}_roll{}", self.pitch_deg, self.roll_deg)
+    }
+
+    /// Parses a label made by [`PoseKey::label`].
+    pub fn parse(label: &str) -> Option<PoseKey> {
+        let rest = label.strip_prefix("pitch")?;
+        let (p, r) = rest.split_once("_roll")?;
+        Some(PoseKey {
+            pitch_deg: p.parse().ok()?,
+            roll_deg: r.parse().ok()?,
+        })
+    }
+}
+
+impl fmt::Display for PoseKey {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.label())
+    }
+}
+
+/// A boxed error from a model source the caller supplies (e.g. a calibration sweep).
+pub type SourceError = Box<dyn StdError + Send + Sync>;
+
+/// Calibrates the GPR of a pose the set lacks (e.g. a sweep of the simulated rig).
+pub type Calibrator = Box<dyn FnMut(PoseKey) -> Result<DepthModel, SourceError>>;
+
+/// Why the estimate cannot be made.
+#[derive(Debug, thiserror::Error)]
+pub enum HybridError {
+    /// Not `gpr`, `cnn` or `hybrid`.
+    #[error("unknown estimator {0:?}: use gpr, cnn or hybrid")]
+    UnknownEstimator(String),
+    /// The estimator needs the CNN and none was given.
+    #[error("--estimator {0} needs a CNN model (the robots' are models/robot-a.onnx and models/robot-b.onnx)")]
+    NoClassifier(Estimator),
+    /// The CNN lacks a head the estimate needs.
+    #[error("the CNN {model} has no {head} head; the hybrid needs depth_um, pitch_deg and roll_deg (a robot model)")]
+    MissingHead {
+        /// The model's name.
+        model: String,
+        /// The quantity.
+        head: &'static str,
+    },
+    /// The estimator needs a GPR and the set is empty with no way to calibrate.
+    #[error("--estimator {0} needs a GPR model set (from `zfocus calibrate --pose pitchP_rollR --add-to SET`)")]
+    NoGpr(Estimator),
+    /// No fixed pose was chosen for the `gpr` estimator and the set has several.
+    #[error("the GPR model set has {} poses ({}); say which one the gpr estimator uses (--gpr-pose)", .0.len(), .0.join(", "))]
+    GprPoseNeeded(Vec<String>),
+    /// The classifier failed.
+    #[error(transparent)]
+    Cnn(#[from] CnnError),
+    /// A GPR failed or a pose has no model.
+    #[error(transparent)]
+    Gpr(#[from] GprError),
+    /// A frame could not be measured.
+    #[error(transparent)]
+    Features(#[from] CalibrateError),
+    /// Calibrating a missing pose failed.
+    #[error("calibrating the GPR for pose {pose}: {source}")]
+    Calibration {
+        /// The pose.
+        pose: PoseKey,
+        /// Why.
+        source: SourceError,
+    },
+}
+
+/// What the CNN said about a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CnnEstimate {
+    /// The depth the measurement carries (level or mean, [`CnnDepth`]), um.
+    pub depth_um: f64,
+    /// Its standard deviation: `sqrt(spread^2 + width^2 / 12)`, um.
+    pub sigma_um: f64,
+    /// The most probable depth level, um.
+    pub level_um: f64,
+    /// The most probable pose class.
+    pub pose: PoseKey,
+    /// The depth level's probability.
+    pub confidence: f64,
+}
+
+/// The pose-selected GPR's depth increment from the previous frame.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct IncrementEstimate {
+    /// `z_g(t) - z_g(t-1)`, both with this frame's pose model, um.
+    pub value_um: f64,
+    /// Its standard deviation (scaled), um.
+    pub sigma_um: f64,
+    /// The pose whose model gave it.
+    pub pose: String,
+}
+
+/// Everything estimated from one frame (only what the configuration asked for).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FrameEstimate {
+    /// The CNN's depth level and pose.
+    pub cnn: Option<CnnEstimate>,
+    /// The fixed pose's GPR depth (mean, sigma x scale), um.
+    pub gpr: Option<Prediction>,
+    /// The pose-selected GPR's increment (none on the first frame, or when the set has no
+    /// model for the CNN's pose and none can be calibrated).
+    pub increment: Option<IncrementEstimate>,
+}
+
+/// What one measurement measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kind {
+    /// The defocus (eq. 11, row 1).
+    Absolute,
+    /// The defocus change since the previous frame (eq. 11, row 2).
+    Increment,
+}
+
+/// One measurement for the controller.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Measurement {
+    /// Absolute or increment from the previous frame.
+    pub kind: Kind,
+    /// Defocus or its change, um.
+    pub value_um: f64,
+    /// Standard deviation, um.
+    pub sigma_um: f64,
+}
+
+impl FrameEstimate {
+    /// The measurements estimator `e` sends for this frame, in the order to send them
+    /// (absolute first, so that the first frame starts the filter).
+    pub fn measurements(&self, e: Estimator) -> Vec<Measurement> {
+        let abs = |value_um, sigma_um| Measurement {
+            kind: Kind::Absolute,
+            value_um,
+            sigma_um,
+        };
+        let mut out = Vec::with_capacity(2);
+        match e {
+            Estimator::Gpr => out.extend(self.gpr.map(|p| abs(p.mean, p.sigma))),
+            Estimator::Cnn => out.extend(self.cnn.map(|c| abs(c.depth_um, c.sigma_um))),
+            Estimator::Hybrid => {
+                out.extend(self.cnn.map(|c| abs(c.depth_um, c.sigma_um)));
+                out.extend(self.increment.as_ref().map(|i| Measurement {
+                    kind: Kind::Increment,
+                    value_um: i.value_um,
+                    sigma_um: i.sigma_um,
+                }));
+            }
+        }
+        out
+    }
+
+    /// The single-frame depth estimator `e` reports (the hybrid's is the CNN's anchor), um.
+    pub fn raw_um(&self, e: Estimator) -> Option<f64> {
+        match e {
+            Estimator::Gpr => self.gpr.map(|p| p.mean),
+            Estimator::Cnn | Estimator::Hybrid => self.cnn.map(|c| c.depth_um),
+        }
+    }
+}
+
+/// How [`DepthEstimator`] is set up.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimatorConfig {
+    /// The estimators whose inputs to compute each frame (the one sent, plus any compared).
+    pub estimators: Vec<Estimator>,
+    /// Level or mean for the CNN's measurement.
+    pub cnn_depth: CnnDepth,
+    /// Factor on the GPRs' sigma.
+    pub sigma_scale: SigmaScale,
+    /// The pose label of the `gpr` estimator's model (`None`: the set's only model).
+    pub gpr_pose: Option<String>,
+    /// Where the focus measures are taken.
+    pub region: Region,
+}
+
+/// The per-frame estimator: focus measures, the CNN and the pose-keyed GPRs.
+pub struct DepthEstimator {
+    config: EstimatorConfig,
+    classifier: Option<Classifier>,
+    set: ModelSet,
+    calibrator: Option<Calibrator>,
+    extractor: FeatureExtractor,
+    names: Vec<String>,
+    gpr_pose: Option<String>,
+    prev: Option<[f64; 9]>,
+    calibrated: Vec<PoseKey>,
+    missing: usize,
+}
+
+impl fmt::Debug for DepthEstimator {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("DepthEstimator")
+            .field("config", &self.config)
+            .field("classifier", &self.classifier)
+            .field("poses", &self.set.poses().collect::<Vec<_>>())
+            .finish()
+    }
+}
+
+impl DepthEstimator {
+    /// An estimator over `classifier` and the GPRs of `set`; `calibrator`, when given,
+    /// supplies the model of a pose the set lacks (it is then added to the set). Checks up
+    /// front that each estimator asked for has what it needs.
+    pub fn new(
+        config: EstimatorConfig,
+        classifier: Option<Classifier>,
+        set: ModelSet,
+        calibrator: Option<Calibrator>,
+    ) -> Result<DepthEstimator, HybridError> {
+        for &e in &config.estimators {
+            if e.needs_cnn() && classifier.is_none() {
+                return Err(HybridError::NoClassifier(e));
+            }
+            if e != Estimator::Cnn && set.is_empty() && calibrator.is_none() {
+                return Err(HybridError::NoGpr(e));
+            }
+        }
+        if let Some(c) = &classifier {
+            for q in [Quantity::DepthUm, Quantity::PitchDeg, Quantity::RollDeg] {
+                if !c.card().heads.iter().any(|h| h.quantity == q) {
+                    return Err(HybridError::MissingHead {
+                        model: c.card().name.clone(),
+                        head: q.name(),
+                    });
+                }
+            }
+        }
+        let gpr_pose = if config.estimators.contains(&Estimator::Gpr) {
+            match &config.gpr_pose {
+                Some(p) => {
+                    if calibrator.is_none() || PoseKey::parse(p).is_none() {
+                        set.get(p)?;
+                    }
+                    Some(p.clone())
+                }
+                None if set.len() == 1 => set.poses().next().map(str::to_owned),
+                None => return Err(HybridError::GprPoseNeeded(set.poses().map(String::from).collect())),
+            }
+        } else {
+            None
+        };
+        // A calibrator may add models that use the spectral measure; measure it then too.
+        let spectral = calibrator.is_some()
+            || set
+                .poses()
+                .filter_map(|p| set.get(p).ok())
+                .any(|m| m.features().iter().any(|f| f == "spectral"));
+        Ok(DepthEstimator {
+            extractor: FeatureExtractor::new(config.region, spectral),
+            config,
+            classifier,
+            set,
+            calibrator,
+            names: measure_names(),
+            gpr_pose,
+            prev: None,
+            calibrated: Vec::new(),
+            missing: 0,
+        })
+    }
+
+    /// The GPR models (including any calibrated on the way).
+    pub fn models(&self) -> &ModelSet {
+        &self.set
+    }
+
+    /// Poses calibrated by the calibrator during the run, in order.
+    pub fn calibrated(&self) -> &[PoseKey] {
+        &self.calibrated
+    }
+
+    /// Frames whose CNN pose had no GPR (no increment for them).
+    pub fn frames_without_gpr(&self) -> usize {
+        self.missing
+    }
+
+    /// The classifier.
+    pub fn classifier(&self) -> Option<&Classifier> {
+        self.classifier.as_ref()
+    }
+
+    /// The `gpr` estimator's pose label.
+    pub fn gpr_pose(&self) -> Option<&str> {
+        self.gpr_pose.as_deref()
+    }
+
+    /// Forgets the previous frame (the next frame gives no increment).
+    pub fn restart(&mut self) {
+        self.prev = None;
+    }
+
+    /// The model for `label`, calibrating it when missing and possible.
+    fn model(&mut self, label: &str) -> Result<Option<&DepthModel>, HybridError> {
+        if self.set.get(label).is_err() {
+            let (Some(cal), Some(key)) = (self.calibrator.as_mut(), PoseKey::parse(label)) else {
+                return Ok(None);
+            };
+            let model = cal(key).map_err(|source| HybridError::Calibration { pose: key, source })?;
+            let model = if model.pose().is_some_and(|p| p != label) {
+                // The calibrator labelled it otherwise: the set's key is the CNN's label.
+                model.with_pose(label)
+            } else {
+                model
+            };
+            self.set.insert(label, model)?;
+            self.calibrated.push(key);
+        }
+        Ok(self.set.get(label).ok())
+    }
+
+    fn predict(&mut self, label: &str, x: &[f64]) -> Result<Option<Prediction>, HybridError> {
+        let scale = self.config.sigma_scale;
+        let names = self.names.clone();
+        let Some(m) = self.model(label)? else {
+            return Ok(None);
+        };
+        let idx = m.feature_indices(&names)?;
+        let p = m.predict_indexed(&idx, x)?;
+        let k = scale.for_model(m);
+        Ok(Some(Prediction {
+            mean: p.mean,
+            sigma: p.sigma * k,
+            sigma_f: p.sigma_f * k,
+        }))
+    }
+
+    /// The pose model's depth change from `before` to `now` (joint posterior, eq. 9), sigma
+    /// scaled as the absolute depths are.
+    fn predict_difference(
+        &mut self,
+        label: &str,
+        now: &[f64],
+        before: &[f64],
+    ) -> Result<Option<Prediction>, HybridError> {
+        let scale = self.config.sigma_scale;
+        let names = self.names.clone();
+        let Some(m) = self.model(label)? else {
+            return Ok(None);
+        };
+        let idx = m.feature_indices(&names)?;
+        let d = m.predict_difference_indexed(&idx, now, before)?;
+        let k = scale.for_model(m);
+        Ok(Some(Prediction {
+            mean: d.mean,
+            sigma: d.sigma * k,
+            sigma_f: d.sigma_f * k,
+        }))
+    }
+
+    /// Estimates `frame`: focus measures, then what the configured estimators need.
+    pub fn estimate(&mut self, frame: &Frame) -> Result<FrameEstimate, HybridError> {
+        let want = |e| self.config.estimators.contains(&e);
+        let (want_gpr, want_cnn, want_hybrid) =
+            (want(Estimator::Gpr), want(Estimator::Cnn), want(Estimator::Hybrid));
+        let features = self.extractor.measure(frame)?.values;
+        let cnn = match self.classifier.as_mut() {
+            Some(c) if want_cnn || want_hybrid => {
+                let r = c.classify(frame)?;
+                let name = c.card().name.clone();
+                let head = |q: Quantity| {
+                    r.get(q).ok_or(HybridError::MissingHead {
+                        model: name.clone(),
+                        head: q.name(),
+                    })
+                };
+                let (d, p, ro) = (
+                    head(Quantity::DepthUm)?,
+                    head(Quantity::PitchDeg)?,
+                    head(Quantity::RollDeg)?,
+                );
+                let width = c
+                    .card()
+                    .heads
+                    .iter()
+                    .find(|h| h.quantity == Quantity::DepthUm)
+                    .map_or(0.0, |h| h.width);
+                Some(CnnEstimate {
+                    depth_um: match self.config.cnn_depth {
+                        CnnDepth::Level => d.centre,
+                        CnnDepth::Mean => d.mean,
+                    },
+                    sigma_um: (d.spread * d.spread + width * width / 12.0).sqrt(),
+                    level_um: d.centre,
+                    pose: PoseKey {
+                        pitch_deg: p.centre.round() as i32,
+                        roll_deg: ro.centre.round() as i32,
+                    },
+                    confidence: d.confidence,
+                })
+            }
+            _ => None,
+        };
+        let gpr = match self.gpr_pose.clone() {
+            Some(label) if want_gpr => self.predict(&label, &features)?,
+            _ => None,
+        };
+        let increment = match (cnn, self.prev) {
+            (Some(c), Some(prev)) if want_hybrid => {
+                let label = c.pose.label();
+                match self.predict_difference(&label, &features, &prev)? {
+                    Some(d) => Some(IncrementEstimate {
+                        value_um: d.mean,
+                        sigma_um: d.sigma,
+                        pose: label,
+                    }),
+                    None => {
+                        self.missing += 1;
+                        None
+                    }
+                }
+            }
+            _ => None,
+        };
+        self.prev = Some(features);
+        Ok(FrameEstimate {
+            cnn,
+            gpr,
+            increment,
+        })
+    }
+}
+
+/// One frame of a run, for [`replay`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunFrame {
+    /// Exposure time, s.
+    pub time_s: f64,
+    /// Stage (mount) position at exposure, um (a known input to the filter).
+    pub stage_um: f64,
+    /// The estimate.
+    pub estimate: FrameEstimate,
+}
+
+/// The firmware filter's output over a run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Replayed {
+    /// Fused defocus per frame, um (`None` before the filter starts).
+    pub fused_um: Vec<Option<f64>>,
+    /// Its standard deviation, um.
+    pub fused_sigma_um: Vec<Option<f64>>,
+    /// Measurements fused.
+    pub accepted: u32,
+    /// Beyond the gate.
+    pub outliers: u32,
+    /// Rejected otherwise.
+    pub invalid: u32,
+}
+
+/// Microseconds on a replay clock that starts at 1 s (nothing at the clock's origin).
+fn replay_us(t_s: f64, t0_s: f64) -> u64 {
+    1_000_000 + ((t_s - t0_s) * 1e6).round() as u64
+}
+
+/// Runs the controller's filter (`zfocus_firmware::DepthFusion`, eqs. 10-11) over the
+/// measurements estimator `e` makes of `frames`, each fused right after its exposure.
+pub fn replay(e: Estimator, frames: &[RunFrame], tuning: FilterTuning) -> Replayed {
+    let t0 = frames.first().map_or(0.0, |f| f.time_s);
+    let knots: Vec<(u64, f32)> = frames
+        .iter()
+        .map(|f| (replay_us(f.time_s, t0), (f.stage_um * 1000.0) as f32))
+        .collect();
+    let stage = RecordedStage::new(&knots);
+    let mut fusion = DepthFusion::new(tuning);
+    let mut out = Replayed {
+        fused_um: Vec::with_capacity(frames.len()),
+        fused_sigma_um: Vec::with_capacity(frames.len()),
+        accepted: 0,
+        outliers: 0,
+        invalid: 0,
+    };
+    let mut prev_us = None;
+    for f in frames {
+        let t_us = replay_us(f.time_s, t0);
+        let t = Instant::from_micros(t_us);
+        for m in f.estimate.measurements(e) {
+            let kind = match (m.kind, prev_us) {
+                (Kind::Absolute, _) => MeasurementKind::Absolute,
+                (Kind::Increment, Some(from)) => MeasurementKind::Increment {
+                    from_frame_time_us: from,
+                },
+                (Kind::Increment, None) => continue,
+            };
+            let sigma_nm = m.sigma_um * 1000.0;
+            // Rejections are counted by the filter itself.
+            let _ = fusion.fuse(
+                &FrameMeasurement {
+                    frame_time: t,
+                    kind,
+                    value_nm: (m.value_um * 1000.0) as f32,
+                    variance_nm2: (sigma_nm * sigma_nm) as f32,
+                },
+                &stage,
+                t,
+            );
+        }
+        prev_us = Some(t_us);
+        let started = fusion.time().is_some();
+        let [d, _] = fusion.filter().state();
+        let p = fusion.filter().covariance();
+        out.fused_um.push(started.then(|| f64::from(d) / 1000.0));
+        out.fused_sigma_um
+            .push(started.then(|| f64::from(p[0][0].max(0.0)).sqrt() / 1000.0));
+    }
+    let s = fusion.filter().stats();
+    out.accepted = s.accepted;
+    out.outliers = s.outliers;
+    out.invalid = s.invalid;
+    out
+}
+
+/// Root-mean-square of `estimate - truth` over the frames with an estimate; `None` if none.
+pub fn rmse(estimate: &[Option<f64>], truth: &[f64]) -> Option<f64> {
+    let e: Vec<f64> = estimate
+        .iter()
+        .zip(truth)
+        .filter_map(|(e, t)| Some(e.as_ref()? - t))
+        .collect();
+    (!e.is_empty()).then(|| (e.iter().map(|x| x * x).sum::<f64>() / e.len() as f64).sqrt())
+}
+
+/// One estimator's figures on a run with known truth.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EstimatorFigures {
+    /// The estimator.
+    pub estimator: Estimator,
+    /// RMSE of its single-frame depth (the hybrid's: the CNN anchor), um.
+    pub raw_rmse_um: Option<f64>,
+    /// RMSE of the filter's fused depth, um.
+    pub fused_rmse_um: Option<f64>,
+    /// Measurements fused.
+    pub accepted: u32,
+    /// Outliers.
+    pub outliers: u32,
+    /// Other rejections.
+    pub invalid: u32,
+}
+
+/// Replays every estimator in `which` over `frames` and scores it against `truth_um`.
+pub fn compare(
+    which: &[Estimator],
+    frames: &[RunFrame],
+    truth_um: &[f64],
+    tuning: FilterTuning,
+) -> Vec<EstimatorFigures> {
+    which
+        .iter()
+        .map(|&e| {
+            let r = replay(e, frames, tuning);
+            let raw: Vec<Option<f64>> = frames.iter().map(|f| f.estimate.raw_um(e)).collect();
+            EstimatorFigures {
+                estimator: e,
+                raw_rmse_um: rmse(&raw, truth_um),
+                fused_rmse_um: rmse(&r.fused_um, truth_um),
+                accepted: r.accepted,
+                outliers: r.outliers,
+                invalid: r.invalid,
+            }
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pose_labels_round_trip_and_snap() {
+        let k = PoseKey::nearest(7.2, -14.9, 10.0);
+        assert_eq!(k, PoseKey { pitch_deg: 10, roll_deg: -10 });
+        assert_eq!(k.label(), "pitch10_roll-10");
+        assert_eq!(PoseKey::parse(&k.label()), Some(k));
+        assert_eq!(PoseKey::parse("p10_r0"), None);
+        assert_eq!(PoseKey::parse("pitch1_rollx"), None);
+    }
+
+    #[test]
+    fn estimator_names() {
+        for e in Estimator::ALL {
+            assert_eq!(e.name().parse::<Estimator>().unwrap(), e);
+        }
+        assert!("kalman".parse::<Estimator>().is_err());
+    }
+
+    fn frame_est(cnn: f64, gpr: f64, inc: Option<f64>) -> FrameEstimate {
+        FrameEstimate {
+            cnn: Some(CnnEstimate {
+                depth_um: cnn,
+                sigma_um: 0.3,
+                level_um: cnn,
+                pose: PoseKey { pitch_deg: 0, roll_deg: 0 },
+                confidence: 1.0,
+            }),
+            gpr: Some(Prediction {
+                mean: gpr,
+                sigma: 0.05,
+                sigma_f: 0.05,
+            }),
+            increment: inc.map(|v| IncrementEstimate {
+                value_um: v,
+                sigma_um: 0.01,
+                pose: "pitch0_roll0".into(),
+            }),
+        }
+    }
+
+    #[test]
+    fn measurement_rules() {
+        let f = frame_est(1.0, 1.2, Some(0.02));
+        let m = f.measurements(Estimator::Hybrid);
+        assert_eq!(m.len(), 2);
+        assert_eq!((m[0].kind, m[0].value_um), (Kind::Absolute, 1.0));
+        assert_eq!((m[1].kind, m[1].value_um), (Kind::Increment, 0.02));
+        let m = f.measurements(Estimator::Gpr);
+        assert_eq!((m.len(), m[0].kind, m[0].value_um), (1, Kind::Absolute, 1.2));
+        assert_eq!(f.measurements(Estimator::Cnn)[0].sigma_um, 0.3);
+        assert_eq!(f.raw_um(Estimator::Hybrid), Some(1.0));
+    }
+
+    /// A ramp seen by a quantised "CNN" (levels 1 um apart) and exact increments: the
+    /// increments let the filter average the staircase, so the hybrid beats the CNN alone
+    /// (eq. 11 with both rows against the first row only).
+    #[test]
+    fn increments_beat_the_staircase() {
+        let truth: Vec<f64> = (0..500).map(|i| -2.0 + 0.008 * i as f64).collect();
+        let frames: Vec<RunFrame> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, &z)| RunFrame {
+                time_s: i as f64 * 0.02,
+                stage_um: 0.0,
+                estimate: frame_est(z.round(), z, (i > 0).then_some(0.008)),
+            })
+            .collect();
+        let mut tuning = zfocus_firmware::default_filter_tuning();
+        tuning.process_noise_nm2_per_s3 = 1e8;
+        let figs = compare(&[Estimator::Cnn, Estimator::Hybrid], &frames, &truth, tuning);
+        let (cnn, hyb) = (figs[0].fused_rmse_um.unwrap(), figs[1].fused_rmse_um.unwrap());
+        assert!(figs[0].raw_rmse_um.unwrap() > 0.25, "{figs:?}");
+        assert!(hyb < 0.5 * cnn, "hybrid {hyb} vs cnn {cnn}");
+        assert_eq!(figs[1].accepted, 999, "{figs:?}");
+    }
+}
