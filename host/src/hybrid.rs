@@ -321,6 +321,9 @@ pub struct EstimatorConfig {
     pub cnn_depth: CnnDepth,
     /// Factor on the GPRs' sigma.
     pub sigma_scale: SigmaScale,
+    /// A further factor on the increments' sigma only: the joint posterior knows nothing of
+    /// the pose mismatch between the robot and the nearest calibrated pose (1: none).
+    pub increment_sigma_scale: f64,
     /// The pose label of the `gpr` estimator's model (`None`: the set's only model).
     pub gpr_pose: Option<String>,
     /// Where the focus measures are taken.
@@ -388,7 +391,11 @@ impl DepthEstimator {
                     Some(p.clone())
                 }
                 None if set.len() == 1 => set.poses().next().map(str::to_owned),
-                None => return Err(HybridError::GprPoseNeeded(set.poses().map(String::from).collect())),
+                None => {
+                    return Err(HybridError::GprPoseNeeded(
+                        set.poses().map(String::from).collect(),
+                    ))
+                }
             }
         } else {
             None
@@ -449,7 +456,8 @@ impl DepthEstimator {
             let (Some(cal), Some(key)) = (self.calibrator.as_mut(), PoseKey::parse(label)) else {
                 return Ok(None);
             };
-            let model = cal(key).map_err(|source| HybridError::Calibration { pose: key, source })?;
+            let model =
+                cal(key).map_err(|source| HybridError::Calibration { pose: key, source })?;
             let model = if model.pose().is_some_and(|p| p != label) {
                 // The calibrator labelled it otherwise: the set's key is the CNN's label.
                 model.with_pose(label)
@@ -487,13 +495,14 @@ impl DepthEstimator {
         before: &[f64],
     ) -> Result<Option<Prediction>, HybridError> {
         let scale = self.config.sigma_scale;
+        let extra = self.config.increment_sigma_scale;
         let names = self.names.clone();
         let Some(m) = self.model(label)? else {
             return Ok(None);
         };
         let idx = m.feature_indices(&names)?;
         let d = m.predict_difference_indexed(&idx, now, before)?;
-        let k = scale.for_model(m);
+        let k = scale.for_model(m) * extra;
         Ok(Some(Prediction {
             mean: d.mean,
             sigma: d.sigma * k,
@@ -504,8 +513,11 @@ impl DepthEstimator {
     /// Estimates `frame`: focus measures, then what the configured estimators need.
     pub fn estimate(&mut self, frame: &Frame) -> Result<FrameEstimate, HybridError> {
         let want = |e| self.config.estimators.contains(&e);
-        let (want_gpr, want_cnn, want_hybrid) =
-            (want(Estimator::Gpr), want(Estimator::Cnn), want(Estimator::Hybrid));
+        let (want_gpr, want_cnn, want_hybrid) = (
+            want(Estimator::Gpr),
+            want(Estimator::Cnn),
+            want(Estimator::Hybrid),
+        );
         let features = self.extractor.measure(frame)?.values;
         let cnn = match self.classifier.as_mut() {
             Some(c) if want_cnn || want_hybrid => {
@@ -689,6 +701,22 @@ pub struct EstimatorFigures {
     pub invalid: u32,
 }
 
+/// RMS over the frames with an increment of `(increment - true change) / sigma`: 1 when the
+/// increments' sigma is right, above 1 when it is too small.
+pub fn increment_z_rms(frames: &[RunFrame], truth_um: &[f64]) -> Option<f64> {
+    let z: Vec<f64> = frames
+        .iter()
+        .zip(truth_um)
+        .enumerate()
+        .skip(1)
+        .filter_map(|(i, (f, t))| {
+            let inc = f.estimate.increment.as_ref()?;
+            Some((inc.value_um - (t - truth_um[i - 1])) / inc.sigma_um)
+        })
+        .collect();
+    (!z.is_empty()).then(|| (z.iter().map(|v| v * v).sum::<f64>() / z.len() as f64).sqrt())
+}
+
 /// Replays every estimator in `which` over `frames` and scores it against `truth_um`.
 pub fn compare(
     which: &[Estimator],
@@ -720,7 +748,13 @@ mod tests {
     #[test]
     fn pose_labels_round_trip_and_snap() {
         let k = PoseKey::nearest(7.2, -14.9, 10.0);
-        assert_eq!(k, PoseKey { pitch_deg: 10, roll_deg: -10 });
+        assert_eq!(
+            k,
+            PoseKey {
+                pitch_deg: 10,
+                roll_deg: -10
+            }
+        );
         assert_eq!(k.label(), "pitch10_roll-10");
         assert_eq!(PoseKey::parse(&k.label()), Some(k));
         assert_eq!(PoseKey::parse("p10_r0"), None);
@@ -741,7 +775,10 @@ mod tests {
                 depth_um: cnn,
                 sigma_um: 0.3,
                 level_um: cnn,
-                pose: PoseKey { pitch_deg: 0, roll_deg: 0 },
+                pose: PoseKey {
+                    pitch_deg: 0,
+                    roll_deg: 0,
+                },
                 confidence: 1.0,
             }),
             gpr: Some(Prediction {
@@ -765,7 +802,10 @@ mod tests {
         assert_eq!((m[0].kind, m[0].value_um), (Kind::Absolute, 1.0));
         assert_eq!((m[1].kind, m[1].value_um), (Kind::Increment, 0.02));
         let m = f.measurements(Estimator::Gpr);
-        assert_eq!((m.len(), m[0].kind, m[0].value_um), (1, Kind::Absolute, 1.2));
+        assert_eq!(
+            (m.len(), m[0].kind, m[0].value_um),
+            (1, Kind::Absolute, 1.2)
+        );
         assert_eq!(f.measurements(Estimator::Cnn)[0].sigma_um, 0.3);
         assert_eq!(f.raw_um(Estimator::Hybrid), Some(1.0));
     }
@@ -787,8 +827,16 @@ mod tests {
             .collect();
         let mut tuning = zfocus_firmware::default_filter_tuning();
         tuning.process_noise_nm2_per_s3 = 1e8;
-        let figs = compare(&[Estimator::Cnn, Estimator::Hybrid], &frames, &truth, tuning);
-        let (cnn, hyb) = (figs[0].fused_rmse_um.unwrap(), figs[1].fused_rmse_um.unwrap());
+        let figs = compare(
+            &[Estimator::Cnn, Estimator::Hybrid],
+            &frames,
+            &truth,
+            tuning,
+        );
+        let (cnn, hyb) = (
+            figs[0].fused_rmse_um.unwrap(),
+            figs[1].fused_rmse_um.unwrap(),
+        );
         assert!(figs[0].raw_rmse_um.unwrap() > 0.25, "{figs:?}");
         assert!(hyb < 0.5 * cnn, "hybrid {hyb} vs cnn {cnn}");
         assert_eq!(figs[1].accepted, 999, "{figs:?}");

@@ -70,9 +70,18 @@ RMSE, the MAE and the fraction of frames whose truth lies within 2 sigma. Frames
 another size than the model was calibrated on, or a model whose features are not
 focus measures, are refused. A model-set file (models keyed by pose) needs --pose.
 
+With --estimator gpr|cnn|hybrid (paper 1, Fig. 5; see `zfocus track --help`) each frame
+becomes the controller's measurements as in `track`, and the controller's Kalman filter
+(the firmware's code) runs over them, the stage taken as still: --model is then a model
+or a pose-keyed set (the hybrid needs the set: the CNN's pose picks the model, labels
+pitchP_rollR), --pose the gpr estimator's pose, --cnn-model the CNN. It writes
+frame,time_s,raw_um,fused_um,fused_sigma_um,cnn_pose,truth_um; --compare runs all three
+estimators on the frames and prints their RMSEs side by side (with --truth).
+
 Example:
   zfocus sim video --scene platform-a --trajectory sine --amplitude-um 2 --period-s 5 --fps 50 --duration-s 20 --out video.tif
-  zfocus analyze --model model.json video.tif --truth video.csv --out depth.csv --report report/";
+  zfocus analyze --model model.json video.tif --truth video.csv --out depth.csv --report report/
+  zfocus analyze --estimator hybrid --compare --model set.json --pose pitch0_roll0 --cnn-model models/robot-a.onnx robot.tif --truth robot.csv --z-column defocus_um --out depth.csv";
 
 /// Where calibration frames come from and where they are measured.
 #[derive(Debug, Clone, Args)]
@@ -168,12 +177,27 @@ pub struct CalibrateArgs {
 /// `zfocus analyze`: the command line.
 #[derive(Debug, Clone, Args)]
 pub struct AnalyzeArgs {
-    /// The model file from `zfocus calibrate`.
+    /// The model file from `zfocus calibrate` (with --estimator: a model or a pose-keyed
+    /// model set; not needed for --estimator cnn).
     #[arg(long, value_name = "FILE")]
-    pub model: PathBuf,
-    /// For a model-set file: the pose whose model to use.
+    pub model: Option<PathBuf>,
+    /// For a model-set file: the pose whose model to use (the gpr estimator's pose).
     #[arg(long)]
     pub pose: Option<String>,
+    /// Estimate as `track --estimator` does (paper 1, Fig. 5) and run the controller's filter
+    /// over the measurements: gpr, cnn (needs --cnn-model) or hybrid (--cnn-model, and a
+    /// pose-keyed set as --model). Without it: the GPR's per-frame depth, as before.
+    #[arg(long, value_enum)]
+    pub estimator: Option<super::track::estimator::EstimatorArg>,
+    /// The CNN and the comparison (with --estimator).
+    #[command(flatten)]
+    pub cnn: super::track::estimator::CnnArgs,
+    /// With --estimator: process noise of the filter, nm^2/s^3 (default: the controller's).
+    #[arg(long, value_name = "Q")]
+    pub process_noise: Option<f32>,
+    /// With --estimator: the frame rate, when the frames carry no times (a folder of images).
+    #[arg(long)]
+    pub fps: Option<f64>,
     /// The stack or video (multi-page TIFF, or a folder of images).
     #[arg(value_name = "FILE")]
     pub input: PathBuf,
@@ -823,6 +847,10 @@ pub fn main_analyze(args: AnalyzeArgs, usage: u8) -> ExitCode {
         print_error("--threads must be at least 1", json);
         return ExitCode::from(usage);
     }
+    if let Err(e) = validate_analyze_estimator(&args) {
+        print_error(&format!("{e:#}"), json);
+        return ExitCode::from(usage);
+    }
     match run_analyze(&args, reg) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -861,7 +889,13 @@ fn load_model(path: &Path, pose: Option<&str>) -> anyhow::Result<DepthModel> {
 const FAST_VARIANCE_FRAMES: usize = 1000;
 
 fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
-    let mut model = load_model(&a.model, a.pose.as_deref())?;
+    if a.estimator.is_some() || a.cnn.compare {
+        return run_analyze_estimator(a, reg);
+    }
+    let path = a.model.as_ref().context(
+        "--model is needed: a GPR model from `zfocus calibrate` (or use --estimator cnn --cnn-model ONNX)",
+    )?;
+    let mut model = load_model(path, a.pose.as_deref())?;
     let t0 = Instant::now();
     let mut source = open_source(&a.input)?;
     let frames = source.read_all()?;
@@ -910,7 +944,7 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
         println!(
             "{}",
             json!({
-                "input": a.input, "model": a.model, "frames": n,
+                "input": a.input, "model": path, "frames": n,
                 "read_s": read_s, "prepare_s": prepare_s, "analyse_s": analyse_s,
                 "frames_per_s": fps,
                 "accuracy": acc, "written": written,
@@ -920,7 +954,7 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
         println!(
             "analysed {n} frames of {} with {}",
             a.input.display(),
-            a.model.display()
+            path.display()
         );
         println!(
             "  read {read_s:.3} s, prepare {prepare_s:.3} s; measure + predict {analyse_s:.3} s ({fps:.0} frames/s)"
@@ -1032,4 +1066,186 @@ fn analysis_plots(
         );
     }
     Ok(out)
+}
+
+/// The `--estimator` flags of `analyze`, checked before anything is read.
+fn validate_analyze_estimator(a: &AnalyzeArgs) -> anyhow::Result<()> {
+    use zfocus::hybrid::Estimator;
+    let Some(kind) = a.estimator.map(Estimator::from) else {
+        if a.cnn.compare {
+            bail!("--compare needs --estimator (gpr, cnn or hybrid)");
+        }
+        for (flag, set) in [
+            ("--cnn-model", a.cnn.cnn_model.is_some()),
+            ("--process-noise", a.process_noise.is_some()),
+            ("--fps", a.fps.is_some()),
+        ] {
+            if set {
+                bail!("{flag} goes with --estimator gpr|cnn|hybrid");
+            }
+        }
+        return Ok(());
+    };
+    let needs_cnn = kind.needs_cnn() || a.cnn.compare;
+    if needs_cnn && a.cnn.cnn_model.is_none() {
+        bail!(
+            "--estimator {kind}{} needs the CNN: --cnn-model models/robot-a.onnx (or robot-b)",
+            if a.cnn.compare { " --compare" } else { "" }
+        );
+    }
+    if (kind != Estimator::Cnn || a.cnn.compare) && a.model.is_none() {
+        bail!("--estimator {kind}{} needs the GPR: --model FILE (a pose-keyed set from `zfocus calibrate --pose pitchP_rollR --add-to SET` for the hybrid)", if a.cnn.compare { " --compare" } else { "" });
+    }
+    if let Some(f) = a.fps {
+        if !(f.is_finite() && f > 0.0) {
+            bail!("--fps {f} must be a positive number");
+        }
+    }
+    if let Some(q) = a.process_noise {
+        if !(q.is_finite() && q > 0.0) {
+            bail!("--process-noise {q} must be finite and > 0");
+        }
+    }
+    Ok(())
+}
+
+/// `analyze --estimator`: each frame through [`zfocus::hybrid::DepthEstimator`], the
+/// measurements through the controller's filter (the stage taken as still).
+fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
+    use super::track::estimator;
+    use zfocus::hybrid::{DepthEstimator, Estimator, EstimatorConfig, RunFrame, SigmaScale};
+    let kind = a.estimator.map_or(Estimator::Gpr, Estimator::from);
+    let estimators = if a.cnn.compare {
+        Estimator::ALL.to_vec()
+    } else {
+        vec![kind]
+    };
+    let set = match &a.model {
+        Some(p) => estimator::read_gpr_set(p, a.pose.as_deref().unwrap_or("model"))?,
+        None => ModelSet::new(),
+    };
+    let classifier = if estimators.iter().any(|e| e.needs_cnn()) {
+        let path = estimator::cnn_path(&a.cnn, None)?;
+        let c = estimator::load_cnn(&path, a.cnn.backend)?;
+        if !a.json {
+            eprintln!("backend: {}", c.backend().describe());
+        }
+        Some(c)
+    } else {
+        None
+    };
+    let mut est = DepthEstimator::new(
+        EstimatorConfig {
+            estimators: estimators.clone(),
+            cnn_depth: a.cnn.cnn_depth.into(),
+            sigma_scale: SigmaScale::Auto,
+            increment_sigma_scale: a.cnn.increment_sigma_scale,
+            gpr_pose: a.pose.clone(),
+            region: reg,
+        },
+        classifier,
+        set,
+        None,
+    )?;
+    let mut source = open_source(&a.input)?;
+    let frames = source.read_all()?;
+    if frames.is_empty() {
+        bail!("{} has no frames", a.input.display());
+    }
+    let times: Vec<f64> = match a.fps {
+        Some(f) => (0..frames.len()).map(|i| i as f64 / f).collect(),
+        None => frames.iter().map(|f| f.timestamp_s).collect(),
+    };
+    if let Some(i) = times.windows(2).position(|w| !(w[1] > w[0])) {
+        bail!(
+            "{}: frame {} is not later than frame {} ({} s, {} s); the filter needs the frames' times: pass --fps",
+            a.input.display(),
+            i + 1,
+            i,
+            times[i + 1],
+            times[i]
+        );
+    }
+    let truth = match &a.truth {
+        Some(p) => {
+            let t = ZTable::read(p, a.z_column.as_deref())?;
+            if t.z_um.len() != frames.len() {
+                return Err(zfocus::calibrate::CalibrateError::ZCount {
+                    path: p.clone(),
+                    z: t.z_um.len(),
+                    frames: frames.len(),
+                }
+                .into());
+            }
+            Some(t.z_um)
+        }
+        None => None,
+    };
+    let mut run = Vec::with_capacity(frames.len());
+    for (f, &t) in frames.iter().zip(&times) {
+        let e = est
+            .estimate(f)
+            .with_context(|| format!("frame {} of {}", f.index, a.input.display()))?;
+        run.push(RunFrame {
+            time_s: t,
+            stage_um: 0.0,
+            estimate: e,
+        });
+    }
+    let tuning = {
+        let mut t = zfocus_firmware::default_filter_tuning();
+        if let Some(q) = a.process_noise {
+            t.process_noise_nm2_per_s3 = q;
+        }
+        t
+    };
+    let fused = zfocus::hybrid::replay(kind, &run, tuning);
+    {
+        use std::fmt::Write as _;
+        let mut s = String::from("frame,time_s,raw_um,fused_um,fused_sigma_um,cnn_pose,truth_um\n");
+        let o = |v: Option<f64>| v.map_or_else(String::new, |v| v.to_string());
+        for (i, r) in run.iter().enumerate() {
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{}",
+                frames[i].index,
+                r.time_s,
+                o(r.estimate.raw_um(kind)),
+                o(fused.fused_um[i]),
+                o(fused.fused_sigma_um[i]),
+                r.estimate.cnn.map_or_else(String::new, |c| c.pose.label()),
+                o(truth.as_ref().map(|t| t[i]))
+            );
+        }
+        write_file(&a.out, &s)?;
+    }
+    let figures = truth
+        .as_ref()
+        .map(|t| zfocus::hybrid::compare(&estimators, &run, t, tuning));
+    if a.json {
+        println!(
+            "{}",
+            json!({
+                "input": a.input, "model": a.model, "estimator": kind, "frames": run.len(),
+                "accepted": fused.accepted, "outliers": fused.outliers, "invalid": fused.invalid,
+                "gpr_pose": est.gpr_pose(), "frames_without_gpr": est.frames_without_gpr(),
+                "compare": figures, "written": [a.out.display().to_string()],
+            })
+        );
+    } else {
+        println!(
+            "analysed {} frames of {} with --estimator {kind} ({} accepted, {} outliers, {} invalid)",
+            run.len(),
+            a.input.display(),
+            fused.accepted,
+            fused.outliers,
+            fused.invalid
+        );
+        if let Some(f) = &figures {
+            println!("  against truth, through the controller's filter:");
+            estimator::print_compare(f);
+        }
+        println!("wrote {}", a.out.display());
+    }
+    Ok(())
 }

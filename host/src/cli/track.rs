@@ -2,9 +2,11 @@
 //! per-frame measurements (offline tuning).
 //!
 //! `zfocus track`: the whole loop on the simulated rig, one frame at a time:
-//! camera frame -> focus measures -> GPR depth -> `Measurement` to the
-//! controller, whose filter fuses it; with `--lock` the controller's focus
-//! lock drives the piezo to hold the object in focus.
+//! camera frame -> focus measures -> GPR depth (or, for the robots, the CNN's
+//! depth level and the pose-selected GPR's increment: `--estimator`,
+//! [`zfocus::hybrid`]) -> `Measurement`s to the controller, whose filter fuses
+//! them; with `--lock` the controller's focus lock drives the piezo to hold the
+//! object in focus.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -67,12 +69,33 @@ RMS of residual / sigma: the GP's sigma includes its fitted noise level and is
 several times the real error on these smooth focus curves, which would make the
 filter trust the measurements too little and lag the motion.
 
+Robots (--scene robot-a|robot-b; paper 1, Fig. 5) and --estimator:
+  gpr     the GPR of one pose (--gpr-pose, default the 10-degree grid pose nearest to
+          --pitch-deg/--roll-deg) from the focus measures, sent as absolute depths.
+  cnn     the CNN's depth level (--cnn-model, default models/SCENE.onnx), absolute, variance
+          spread^2 + width^2/12 (--cnn-depth level: the class centre, paper 1's z_d; mean:
+          the probability-weighted mean).
+  hybrid  each frame both rows of paper 1's eq. 11: the CNN's depth level (absolute) and
+          the depth increment since the previous frame of the GPR that the CNN's pose
+          selects (an Increment measurement; its sigma from the GPR's joint posterior of
+          the two frames, eq. 9, times --increment-sigma-scale). The controller's Kalman
+          filter (eq. 10) fuses them.
+The robot sits at --pitch-deg/--roll-deg, anywhere, not only on the CNN's 10-degree grid.
+The pose-keyed GPRs come from --gpr-set SET (from `zfocus calibrate --pose pitchP_rollR
+--add-to SET`); a pose the set lacks is calibrated when first needed by a few-shot sweep
+of a separate simulated rig at that pose (+-5 um in 0.05 um steps, all nine focus
+measures) and written back to SET. --compare replays all three estimators through the
+controller's filter (the firmware's own code) on the same frames and prints their RMSEs
+side by side. Platforms take --estimator gpr only (there is no platform CNN).
+
 Output (--out): frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,
-piezo_um,status,lock (raw_sigma_um is the scaled sigma that was sent).
+piezo_um,status,lock (raw_sigma_um is the scaled sigma that was sent; for cnn and hybrid
+raw_um is the CNN's depth).
 
 Example:
   zfocus track --sim --scene platform-a --trajectory sine --amplitude-um 2 --period-s 5 --duration-s 30 --json
-  zfocus track --sim --trajectory sine --amplitude-um 0.5 --period-s 5 --drift-um-per-s 1 --fps 100 --start-um 2 --lock --out trace.csv --report report/";
+  zfocus track --sim --trajectory sine --amplitude-um 0.5 --period-s 5 --drift-um-per-s 1 --fps 100 --start-um 2 --lock --out trace.csv --report report/
+  zfocus track --sim --scene robot-a --estimator hybrid --compare --pitch-deg 7 --roll-deg -4 --amplitude-um 3 --period-s 10 --duration-s 10 --process-noise 1e9 --gpr-set robot-a-gprs.json";
 
 /// `zfocus fuse`: the command line.
 #[derive(Debug, Clone, Args)]
@@ -445,6 +468,8 @@ pub struct TrackSummary {
     pub frames_without_gpr: usize,
     /// `--compare`: the three estimators replayed through the filter on the same frames.
     pub compare: Option<Vec<zfocus::hybrid::EstimatorFigures>>,
+    /// `--compare`: RMS of (GPR increment - true change) / its sigma (1: the sigma is right).
+    pub increment_z_rms: Option<f64>,
 }
 
 /// Runs `zfocus track`; returns the exit code.
@@ -487,7 +512,10 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
             ("--roll-deg", a.roll_deg != 0.0),
         ] {
             if set {
-                bail!("{flag} is for the robots (robot-a, robot-b), not {}", a.scene);
+                bail!(
+                    "{flag} is for the robots (robot-a, robot-b), not {}",
+                    a.scene
+                );
             }
         }
     }
@@ -621,8 +649,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
     use zfocus::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
     use zfocus::frames::{FrameSource as _, Pose};
     use zfocus::hybrid::{
-        Calibrator, DepthEstimator, Estimator, EstimatorConfig, Kind, PoseKey, RunFrame,
-        SigmaScale,
+        Calibrator, DepthEstimator, Estimator, EstimatorConfig, Kind, PoseKey, RunFrame, SigmaScale,
     };
     use zfocus::{Axis, SerialStage, Stage as _};
     use zfocus_firmware::Duration;
@@ -662,7 +689,9 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         let quiet = a.json;
         let cal: Calibrator = Box::new(move |key: PoseKey| {
             if !quiet {
-                eprintln!("calibrating the GPR for pose {key} (few-shot sweep on the simulated rig)");
+                eprintln!(
+                    "calibrating the GPR for pose {key} (few-shot sweep on the simulated rig)"
+                );
             }
             estimator::calibrate_robot_pose(&scene_name, key, seed).map_err(|e| e.into())
         });
@@ -680,6 +709,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             estimators: estimators.clone(),
             cnn_depth: a.cnn.cnn_depth.into(),
             sigma_scale: sigma_cfg,
+            increment_sigma_scale: a.cnn.increment_sigma_scale,
             gpr_pose: Some(gpr_pose.clone()),
             region: Region::Whole,
         },
@@ -921,6 +951,10 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         calibrated_poses: est.calibrated().iter().map(|k| k.label()).collect(),
         frames_without_gpr: est.frames_without_gpr(),
         compare: compared.clone(),
+        increment_z_rms: zfocus::hybrid::increment_z_rms(
+            &run,
+            &rows.iter().map(|r| r.truth_um).collect::<Vec<_>>(),
+        ),
     };
     let mut written = Vec::new();
     if let Some(out) = &a.out {
@@ -981,7 +1015,13 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
     if a.json {
         println!(
             "{}",
-            json!({"scene": a.scene, "lock": a.lock, "summary": summary, "written": written})
+            json!({
+                "scene": a.scene, "lock": a.lock,
+                "args": {"seed": a.seed, "pitch_deg": a.pitch_deg, "roll_deg": a.roll_deg,
+                         "trajectory": format!("{:?}", a.trajectory), "amplitude_um": a.amplitude_um,
+                         "period_s": a.period_s, "duration_s": a.duration_s, "fps": a.fps},
+                "summary": summary, "written": written
+            })
         );
     } else {
         println!(
@@ -997,9 +1037,10 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         println!(
             "  RMSE against truth: raw {:.4} um, fused {} ({} accepted, {} outliers, {} invalid)",
             summary.raw_rmse_um,
-            summary
-                .fused_rmse_um
-                .map_or("-".into(), |f| format!("{f:.4} um, {:.2} x raw", f / raw_rmse)),
+            summary.fused_rmse_um.map_or("-".into(), |f| format!(
+                "{f:.4} um, {:.2} x raw",
+                f / raw_rmse
+            )),
             summary.accepted,
             summary.outliers,
             summary.invalid
@@ -1011,6 +1052,9 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         if let Some(figs) = &summary.compare {
             println!("  the three estimators on these frames, through the controller's filter:");
             estimator::print_compare(figs);
+            if let Some(z) = summary.increment_z_rms {
+                println!("  GPR increments: RMS of (error / sigma) {z:.2} (1 = sigma right)");
+            }
         }
         if a.lock {
             println!(

@@ -10,6 +10,8 @@ mod cli;
 mod cnn;
 mod frames;
 #[cfg(feature = "sim")]
+mod hybrid;
+#[cfg(feature = "sim")]
 mod sim_dataset;
 #[cfg(feature = "sim")]
 mod stage_sim;

@@ -64,6 +64,10 @@ pub struct CnnArgs {
     /// Which CNN depth is measured: the level's centre (paper 1) or the probability-weighted mean.
     #[arg(long, value_enum, default_value = "level")]
     pub cnn_depth: CnnDepthArg,
+    /// Hybrid: a factor on the GPR increments' sigma (their joint-posterior sigma knows
+    /// nothing of the mismatch between the robot's pose and the calibrated one).
+    #[arg(long, default_value_t = 1.0, value_name = "X")]
+    pub increment_sigma_scale: f64,
     /// Also replay all three estimators (gpr, cnn, hybrid) through the controller's filter on
     /// the same frames, and print their RMSEs side by side (needs the truth).
     #[arg(long)]

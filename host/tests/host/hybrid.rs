@@ -1,0 +1,292 @@
+//! Issue 6: paper 1's hybrid GPR-CNN depth estimate (Fig. 5) against its halves on the
+//! same simulated robot-a trajectory (Table 2's ordering, hybrid < CNN < GPR), the same
+//! estimators on a recorded video (`analyze --estimator`), and the combinations that
+//! are refused. Deterministic: fixed seeds, the rig's virtual clock.
+
+use std::path::{Path, PathBuf};
+
+use serde_json::Value;
+
+use super::support::{one_json_object, stderr, zfocus};
+
+fn robot_a() -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../models/robot-a.onnx")
+        .display()
+        .to_string()
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("zfocus-hybrid-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn figures(compare: &Value) -> [(f64, f64); 3] {
+    let get = |name: &str| {
+        let f = compare
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|f| f["estimator"] == name)
+            .unwrap_or_else(|| panic!("no {name} in {compare}"));
+        (
+            f["raw_rmse_um"].as_f64().unwrap(),
+            f["fused_rmse_um"].as_f64().unwrap(),
+        )
+    };
+    [get("gpr"), get("cnn"), get("hybrid")]
+}
+
+/// The README's run: robot-a at an off-grid pose (7, -4 degrees: between the calibrated
+/// 10-degree poses), a 3 um sine, 10 s at 50 frames/s. Measured when written: fused RMSE
+/// gpr 0.283, cnn 0.273, hybrid 0.189 um; the controller's own hybrid 0.189 um.
+#[test]
+fn issue_6_hybrid_beats_cnn_beats_gpr_on_robot_a() {
+    let model = robot_a();
+    let o = zfocus(&[
+        "track",
+        "--sim",
+        "--scene",
+        "robot-a",
+        "--estimator",
+        "hybrid",
+        "--compare",
+        "--cnn-model",
+        &model,
+        "--backend",
+        "tract",
+        "--pitch-deg",
+        "7",
+        "--roll-deg",
+        "-4",
+        "--trajectory",
+        "sine",
+        "--amplitude-um",
+        "3",
+        "--period-s",
+        "10",
+        "--duration-s",
+        "10",
+        "--process-noise",
+        "1e9",
+        "--seed",
+        "1",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = one_json_object(&o);
+    let s = &v["summary"];
+    assert_eq!(s["frames"], 500);
+    assert_eq!(s["estimator"], "hybrid");
+    assert_eq!(s["gpr_pose"], "pitch10_roll0", "{s}");
+    let [(gpr_raw, gpr), (cnn_raw, cnn), (_, hybrid)] = figures(&s["compare"]);
+    // Table 2's ordering, on the fused estimates.
+    assert!(
+        hybrid < cnn && cnn < gpr,
+        "gpr {gpr}, cnn {cnn}, hybrid {hybrid}"
+    );
+    // The numbers, with margins: the CNN's 1 um levels give about width / sqrt(12) = 0.29;
+    // the GPR calibrated 3-4 degrees away from the pose is biased; the hybrid is well below
+    // both.
+    assert!((0.24..0.31).contains(&cnn), "cnn {cnn}");
+    assert!((0.24..0.33).contains(&cnn_raw), "cnn raw {cnn_raw}");
+    assert!(
+        (0.2..0.4).contains(&gpr) && (0.2..0.4).contains(&gpr_raw),
+        "gpr {gpr} {gpr_raw}"
+    );
+    assert!(hybrid < 0.8 * cnn, "hybrid {hybrid} vs cnn {cnn}");
+    // The controller fused the same measurements the replay did.
+    let controller = s["fused_rmse_um"].as_f64().unwrap();
+    assert!(
+        (controller - hybrid).abs() < 0.01,
+        "controller {controller}, replay {hybrid}"
+    );
+    // One absolute and one increment a frame (the first frame has no increment).
+    assert_eq!(s["accepted"], 999, "{s}");
+    assert_eq!(s["frames_without_gpr"], 0);
+    let calibrated = s["calibrated_poses"].as_array().unwrap();
+    assert!(calibrated.iter().any(|p| p == "pitch10_roll0"), "{s}");
+}
+
+/// `analyze --estimator` on a recorded video and a pose-keyed set from `calibrate --pose
+/// --add-to`: all three estimators run through the filter, with finite figures.
+#[test]
+fn analyze_runs_the_estimators_on_a_recorded_video() {
+    let d = tmp("analyze");
+    let (video, set) = (d.join("v.tif"), d.join("set.json"));
+    let (video, set) = (video.to_str().unwrap(), set.to_str().unwrap());
+    let o = zfocus(&[
+        "sim",
+        "video",
+        "--scene",
+        "robot-a",
+        "--trajectory",
+        "sine",
+        "--amplitude-um",
+        "2",
+        "--period-s",
+        "4",
+        "--fps",
+        "50",
+        "--duration-s",
+        "2",
+        "--out",
+        video,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let m = d.join("m.json");
+    let o = zfocus(&[
+        "calibrate",
+        "--sim",
+        "--scene",
+        "robot-a",
+        "--z-from-um",
+        "-3",
+        "--z-to-um",
+        "3",
+        "--step-um",
+        "0.05",
+        "--features",
+        "all",
+        "--pose",
+        "pitch0_roll0",
+        "--add-to",
+        set,
+        "--out",
+        m.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let truth = d.join("v.csv");
+    let out = d.join("depth.csv");
+    let o = zfocus(&[
+        "analyze",
+        "--estimator",
+        "hybrid",
+        "--compare",
+        "--model",
+        set,
+        "--pose",
+        "pitch0_roll0",
+        "--cnn-model",
+        &robot_a(),
+        "--backend",
+        "tract",
+        video,
+        "--truth",
+        truth.to_str().unwrap(),
+        "--z-column",
+        "defocus_um",
+        "--process-noise",
+        "1e9",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = one_json_object(&o);
+    assert_eq!(v["frames"], 100);
+    let figs = figures(&v["compare"]);
+    for (raw, fused) in figs {
+        assert!(
+            raw.is_finite() && fused.is_finite() && fused < 0.6,
+            "{figs:?}"
+        );
+    }
+    // At the calibrated pose the GPR is accurate (CV RMSE about 0.01 um).
+    assert!(figs[0].1 < 0.1, "{figs:?}");
+    let csv = std::fs::read_to_string(&out).unwrap();
+    assert!(csv.starts_with("frame,time_s,raw_um,fused_um,fused_sigma_um,cnn_pose,truth_um\n"));
+    assert_eq!(csv.lines().count(), 101);
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+#[test]
+fn bad_estimator_combinations_are_refused() {
+    let d = tmp("errors");
+    let missing = d.join("nope.onnx");
+    let missing = missing.to_str().unwrap();
+    let out = d.join("o.csv");
+    let out = out.to_str().unwrap();
+    let base = ["track", "--sim", "--duration-s", "1", "--json"];
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec!["--scene", "platform-a", "--estimator", "cnn"],
+            "there is no CNN for platform-a",
+        ),
+        (
+            vec!["--scene", "platform-b", "--estimator", "gpr", "--compare"],
+            "there is no CNN for platform-b",
+        ),
+        (
+            vec!["--scene", "platform-a", "--gpr-set", "s.json"],
+            "--gpr-set is for the robots",
+        ),
+        (
+            vec![
+                "--scene",
+                "robot-a",
+                "--estimator",
+                "cnn",
+                "--cnn-model",
+                missing,
+            ],
+            "no such file",
+        ),
+        (
+            vec!["--scene", "robot-a", "--model", "m.json"],
+            "use --gpr-set",
+        ),
+        (
+            vec!["--scene", "robot-a", "--pitch-deg", "40"],
+            "--pitch-deg 40",
+        ),
+        (vec!["--scene", "pipette"], "--scene pipette"),
+    ];
+    for (extra, want) in cases {
+        let mut args: Vec<&str> = base.to_vec();
+        args.extend(extra.iter());
+        let o = zfocus(&args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        let v = one_json_object(&o);
+        let e = v["error"].as_str().unwrap();
+        assert!(e.contains(want), "{args:?}: {e}");
+    }
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec!["--estimator", "cnn"], "needs the CNN: --cnn-model"),
+        (
+            vec!["--estimator", "hybrid", "--cnn-model", missing],
+            "needs the GPR: --model",
+        ),
+        (vec!["--compare"], "--compare needs --estimator"),
+        (
+            vec!["--cnn-model", missing],
+            "--cnn-model goes with --estimator",
+        ),
+    ];
+    for (extra, want) in cases {
+        let mut args = vec!["analyze", "x.tif", "--out", out, "--json"];
+        args.extend(extra.iter());
+        let o = zfocus(&args);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        let e = one_json_object(&o)["error"].as_str().unwrap().to_owned();
+        assert!(e.contains(want), "{args:?}: {e}");
+    }
+    // A missing CNN file found at run time (after validation): exit 1, named.
+    let o = zfocus(&[
+        "analyze",
+        "--estimator",
+        "cnn",
+        "--cnn-model",
+        missing,
+        "x.tif",
+        "--out",
+        out,
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = one_json_object(&o)["error"].as_str().unwrap().to_owned();
+    assert!(e.contains("nope.onnx") && e.contains("no such file"), "{e}");
+    std::fs::remove_dir_all(&d).unwrap();
+}
