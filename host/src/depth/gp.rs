@@ -1145,6 +1145,34 @@ mod tests {
     }
 
     #[test]
+    fn the_difference_of_two_queries_uses_their_joint_posterior() {
+        let (x, y) = noisy_sine(120, 0.1, 3);
+        let m = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        let (a, b) = (vec![0.3], vec![0.31]);
+        let (pa, pb) = (m.predict(&a).unwrap(), m.predict(&b).unwrap());
+        let d = m.predict_difference(&a, &b).unwrap();
+        assert!((d.mean - (pa.mean - pb.mean)).abs() < 1e-9, "{d:?}");
+        // Close queries are strongly correlated: the change is known far better than
+        // either value, but never better than the two observations' noise.
+        let independent = pa.sigma_f.hypot(pb.sigma_f);
+        assert!(d.sigma_f < 0.2 * independent, "{d:?} vs {independent}");
+        let s = m.standardiser().std;
+        let sigma_n = m.hyperparameters().noise_level.sqrt() * s;
+        assert!((d.sigma - d.sigma_f.hypot(sigma_n * 2f64.sqrt())).abs() < 1e-9);
+        // A query against itself: no latent change at all.
+        let z = m.predict_difference(&a, &a).unwrap();
+        assert!(z.mean.abs() < 1e-12 && z.sigma_f < 1e-6 * s, "{z:?}");
+        // Far apart, the two are nearly independent.
+        let far = m.predict_difference(&[0.05], &[0.95]).unwrap();
+        let (p1, p2) = (m.predict(&[0.05]).unwrap(), m.predict(&[0.95]).unwrap());
+        assert!(
+            (far.sigma_f - p1.sigma_f.hypot(p2.sigma_f)).abs() < 0.05 * far.sigma_f.max(1e-9),
+            "{far:?}"
+        );
+        assert!(m.predict_difference(&[f64::NAN], &a).is_err());
+    }
+
+    #[test]
     fn tiny_noise_interpolates_training_points() {
         let x: Vec<Vec<f64>> = (0..15).map(|i| vec![i as f64 / 14.0]).collect();
         let y: Vec<f64> = x.iter().map(|v| (3.0 * v[0]).cos() + v[0]).collect();
