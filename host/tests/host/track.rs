@@ -162,9 +162,10 @@ fn fuse_runs_the_controller_filter_over_a_csv() {
 fn track_refuses_what_it_cannot_do() {
     for (args, want) in [
         (vec!["track", "--json"], "add --sim"),
+        // The robots are tracked since issue 6's hybrid estimator; the pipette is not.
         (
-            vec!["track", "--sim", "--scene", "robot-a", "--json"],
-            "static platforms",
+            vec!["track", "--sim", "--scene", "pipette", "--json"],
+            "the pipette rides the manipulator",
         ),
         (
             vec!["track", "--sim", "--amplitude-um", "5", "--json"],
