@@ -1156,7 +1156,11 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
         Some(f) => (0..frames.len()).map(|i| i as f64 / f).collect(),
         None => frames.iter().map(|f| f.timestamp_s).collect(),
     };
-    if let Some(i) = times.windows(2).position(|w| !(w[1] > w[0])) {
+    // NaN times fail too.
+    if let Some(i) = times
+        .windows(2)
+        .position(|w| w[1].partial_cmp(&w[0]) != Some(std::cmp::Ordering::Greater))
+    {
         bail!(
             "{}: frame {} is not later than frame {} ({} s, {} s); the filter needs the frames' times: pass --fps",
             a.input.display(),
