@@ -685,7 +685,6 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             _ => ModelSet::new(),
         };
         let scene_name = a.scene.clone();
-        let seed = a.seed + 1000;
         let quiet = a.json;
         let cal: Calibrator = Box::new(move |key: PoseKey| {
             if !quiet {
@@ -693,6 +692,11 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
                     "calibrating the GPR for pose {key} (few-shot sweep on the simulated rig)"
                 );
             }
+            // The sweep's noise seed depends on the pose alone, so a cached set is the same
+            // whichever run calibrated a pose first.
+            let seed = 1000
+                + 1000 * u64::from((key.pitch_deg + 90).unsigned_abs())
+                + u64::from((key.roll_deg + 90).unsigned_abs());
             estimator::calibrate_robot_pose(&scene_name, key, seed).map_err(|e| e.into())
         });
         let pose = a.gpr_pose.clone().unwrap_or_else(|| nominal.label());
