@@ -20,7 +20,11 @@ RUNS="1 7 -4
 2 -13 6
 3 3 14
 4 -6 -8
-5 16 2"
+5 16 2
+6 -3 5
+7 12 -15
+8 -17 -2
+9 9 9"
 out=$(mktemp)
 while read -r seed pitch roll; do
   "$ZFOCUS" track --sim --scene robot-a --trajectory sine --amplitude-um 3 --period-s 10 \
