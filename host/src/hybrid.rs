@@ -198,7 +198,7 @@ pub enum HybridError {
     #[error("--estimator {0} needs a GPR model set (from `zfocus calibrate --pose pitchP_rollR --add-to SET`)")]
     NoGpr(Estimator),
     /// No fixed pose was chosen for the `gpr` estimator and the set has several.
-    #[error("the GPR model set has {} poses ({}); say which one the gpr estimator uses (--gpr-pose)", .0.len(), .0.join(", "))]
+    #[error("the GPR model set has {} poses ({}); say which one the gpr estimator uses (track --gpr-pose, analyze --pose)", .0.len(), .0.join(", "))]
     GprPoseNeeded(Vec<String>),
     /// The classifier failed.
     #[error(transparent)]

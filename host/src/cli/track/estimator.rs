@@ -99,11 +99,10 @@ pub fn cnn_path(a: &CnnArgs, scene: Option<&str>) -> anyhow::Result<PathBuf> {
     Ok(p)
 }
 
-/// Loads the CNN at `path`, checking it is a robot model (depth level and pose heads).
+/// Loads the CNN at `path` (its heads are checked by `DepthEstimator::new`).
 pub fn load_cnn(path: &Path, backend: BackendChoice) -> anyhow::Result<Classifier> {
-    let c = Classifier::load(path, backend)
-        .with_context(|| format!("cannot load the CNN {}", path.display()))?;
-    Ok(c)
+    Classifier::load(path, backend)
+        .with_context(|| format!("cannot load the CNN {}", path.display()))
 }
 
 /// Reads a GPR file that is either a model set or a single model (a set of one, filed
