@@ -12,6 +12,8 @@ mod cnn;
 mod demo;
 mod frames;
 #[cfg(feature = "sim")]
+mod hybrid;
+#[cfg(feature = "sim")]
 mod servo;
 #[cfg(feature = "sim")]
 mod sim_dataset;
