@@ -423,8 +423,10 @@ def fit(model, x, targets: dict, loss_fn, epochs: int, lr: float, batch: int, se
     n = len(x)
     steps = epochs * ((n + batch - 1) // batch)
     params = list(model.parameters()) if params is None else list(params)
+    # params may also be parameter groups (dicts with "params" and an own peak "lr").
+    max_lr = [g.get("lr", lr) for g in params] if params and isinstance(params[0], dict) else lr
     opt = torch.optim.Adam(params, lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps, pct_start=0.2)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=max_lr, total_steps=steps, pct_start=0.2)
     gen = np.random.default_rng(seed)
     t0 = time.perf_counter()
     ts = {k: torch.from_numpy(v) for k, v in targets.items()}

@@ -8,6 +8,8 @@ transfer to a second robot.
 
   # robot B: robot A's convolutions frozen; pooling stage and heads fine-tuned on 20%
   # of B's data, then B's own Hierarchy 2 on the same frozen convolutions
+  # (--unfreeze 1|2: the last one or two residual blocks fine-tuned too, at
+  # --conv-lr-scale x the heads' rate; --augment-shift-px: random shifts in training)
   python robot.py b --base models/robot-a.pt --train DIR --test DIR ...
 
 Writes <out>/<name>.onnx, <name>.json, <out>/train-results/<name>.json, and the torch
@@ -295,6 +297,12 @@ def main():
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--unfreeze", type=int, default=0, choices=[0, 1, 2],
+                    help="robot B: fine-tune the last K residual blocks too (0: convolutions frozen)")
+    ap.add_argument("--conv-lr-scale", type=float, default=0.1,
+                    help="robot B: peak learning rate of the unfrozen blocks, relative to --lr")
+    ap.add_argument("--augment-shift-px", type=int, default=0,
+                    help="Hierarchy 1: shift each training frame by up to this many raw pixels (0: none)")
     a = ap.parse_args()
 
     torch = common.torch_setup(a.seed)
@@ -335,26 +343,60 @@ def main():
             return (*self.net.hierarchy1(self.net.convs(x)), None)
 
     if a.robot == "a":
-        h1_params = None
+        h1_params = h1_fit_params = None
         h1_model = H1(model)
     else:
         # Domain adaption: robot A's convolutions, frozen; pooling stage and heads
         # start from robot A's and are fine-tuned on B's (small) data.
         state = torch.load(a.base)
+        # --unfreeze K: the last K residual blocks (convs2, then convs1), batch norms
+        # included, are fine-tuned too, at --conv-lr-scale times the heads' peak rate.
         model.load_state_dict({k: v for k, v in state.items() if not k.startswith(("pool2", "yaw"))}, strict=False)
         for p in model.conv_parameters():
             p.requires_grad_(False)
-        h1_params = [p for n_, p in model.named_parameters() if n_.startswith(("pool1", "pitch", "roll", "depth"))]
+        blocks = [model.convs1, model.convs2]
+        tuned = blocks[len(blocks) - a.unfreeze:] if a.unfreeze else []
+        for m in tuned:
+            for p in m.parameters():
+                p.requires_grad_(True)
+        head_params = [p for n_, p in model.named_parameters() if n_.startswith(("pool1", "pitch", "roll", "depth"))]
+        conv_params = [p for m in tuned for p in m.parameters()]
+        h1_params = head_params + conv_params
+        groups = [{"params": head_params, "lr": a.lr}]
+        if conv_params:
+            groups.append({"params": conv_params, "lr": a.lr * a.conv_lr_scale})
 
         class H1Frozen(H1):
             def forward(self, x):
-                self.net.conv_eval()  # frozen: BN statistics stay robot A's
+                n = self.net
+                n.conv_eval()  # frozen: BN statistics stay robot A's
+                for m in tuned:  # ... except in the blocks being fine-tuned
+                    m.train(self.training)
                 with torch.no_grad():
-                    f = self.net.convs(x)
-                return (*self.net.hierarchy1(f), None)
+                    f0 = n.stem(x)
+                    f1 = n.convs1(f0) if n.convs1 not in tuned else None
+                if f1 is None:
+                    f1 = n.convs1(f0)
+                f2 = n.convs2(f1)
+                return (*n.hierarchy1((f0, f1, f2)), None)
 
         h1_model = H1Frozen(model)
-    h1_s = common.fit(h1_model, x, targets, h1_loss, a.epochs, a.lr, a.batch, a.seed, params=h1_params)
+        h1_fit_params = groups
+    h1_x, h1_aug = x, None
+    if a.augment_shift_px:
+        # Augmentation: each raw frame moved by a random whole number of pixels (up to
+        # --augment-shift-px each way, the robot off-centre in the crop), then preprocessed.
+        s_px = a.augment_shift_px
+        assert s_px <= (train.frames.shape[1] - crop[0]) // 2, "shift would bring wrapped pixels into the crop"
+
+        def h1_aug(frames, gen):
+            d = gen.integers(-s_px, s_px + 1, size=(len(frames), 2))
+            moved = np.stack([np.roll(f, (int(dy), int(dx)), axis=(0, 1)) for f, (dy, dx) in zip(frames, d)])
+            return common.preprocess_batch(moved, crop, block)
+
+        h1_x = train.frames
+    h1_s = common.fit(h1_model, h1_x, targets, h1_loss, a.epochs, a.lr, a.batch, a.seed, params=h1_fit_params,
+                      augment=h1_aug)
 
     sign = yaw_sign(train, scene, wdir, a.zfocus)
     yaw_s, yaw_n = fit_yaw(model, train.frames, rng, period, sign, a.yaw_epochs, a.seed + 1, a.yaw_copies)
@@ -380,6 +422,9 @@ def main():
     if a.robot == "b":
         results["base"] = str(a.base)
         results["trainable_params_h1"] = int(sum(p.numel() for p in h1_params))
+        results["unfreeze_blocks"] = a.unfreeze
+        results["augment_shift_px"] = a.augment_shift_px
+        results["conv_lr"] = a.lr * a.conv_lr_scale if a.unfreeze else None
     eval_rng = np.random.default_rng(10_000 + a.seed)
     test = common.load_dataset(a.test)
     results["tests"]["database"] = evaluate(model, test, tilts, period, "rotated", eval_rng, sign)
