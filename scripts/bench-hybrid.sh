@@ -6,6 +6,12 @@
 # and the medians.
 #
 #   scripts/bench-hybrid.sh [ZFOCUS] [extra track flags...]
+#   scripts/bench-hybrid.sh [ZFOCUS] --tune [extra track flags...]
+#
+# --tune chooses `--increment-sigma-scale` on runs of their own (other seeds, other
+# poses): for each candidate scale it prints the median fused hybrid RMSE over the tuning
+# runs, the lowest, and the smallest scale within 1 % of the lowest (the choice: larger
+# scales tend to the CNN alone). The benchmark's runs are never used to choose it.
 #
 # ZFOCUS defaults to target/debug/zfocus. The pose-keyed GPR set is cached in
 # ${GPR_SET:-target/bench-hybrid-gpr.json} (poses missing from it are calibrated on the
@@ -14,9 +20,14 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ZFOCUS=${1:-target/debug/zfocus}
 shift || true
+TUNE=0
+if [[ "${1:-}" == "--tune" ]]; then
+  TUNE=1
+  shift
+fi
 SET=${GPR_SET:-target/bench-hybrid-gpr.json}
 # seed pitch roll
-RUNS="1 7 -4
+BENCH="1 7 -4
 2 -13 6
 3 3 14
 4 -6 -8
@@ -25,13 +36,52 @@ RUNS="1 7 -4
 7 12 -15
 8 -17 -2
 9 9 9"
+TUNING="21 -8 3
+22 4 -12
+23 14 7
+24 -2 -16
+25 -15 12"
+SCALES="1 1.5 2 3 4 6"
+
+# runs RUNS FLAGS... -> one JSON line per run on stdout
+runs() {
+  local table=$1
+  shift
+  while read -r seed pitch roll; do
+    "$ZFOCUS" track --sim --scene robot-a --trajectory sine --amplitude-um 3 --period-s 10 \
+      --duration-s 10 --process-noise 1e9 --pitch-deg "$pitch" --roll-deg "$roll" \
+      --seed "$seed" --compare --gpr-set "$SET" --json "$@" \
+      | python3 -c 'import json,sys; print(json.dumps(json.load(sys.stdin)))'
+  done <<< "$table"
+}
+
+if [[ $TUNE == 1 ]]; then
+  out=$(mktemp)
+  for k in $SCALES; do
+    runs "$TUNING" --increment-sigma-scale "$k" "$@" \
+      | python3 -c '
+import json, statistics, sys
+h = [next(f for f in json.loads(l)["summary"]["compare"] if f["estimator"] == "hybrid")["fused_rmse_um"] for l in sys.stdin]
+print(sys.argv[1], statistics.median(h), " ".join(f"{x:.4f}" for x in h))' "$k" >> "$out"
+  done
+  python3 - "$out" <<'PY'
+import sys
+rows = [l.split() for l in open(sys.argv[1])]
+print(f"{'scale':>6} | {'median hybrid':>13} | runs")
+for r in rows:
+    print(f"{r[0]:>6} | {float(r[1]):13.4f} | {' '.join(r[2:])}")
+best = min(rows, key=lambda r: float(r[1]))
+print(f"lowest median on the tuning runs: --increment-sigma-scale {best[0]} ({float(best[1]):.4f} um)")
+# Larger scales tend to the CNN alone: take the smallest scale within 1 % of the best.
+pick = next(r for r in rows if float(r[1]) <= 1.01 * float(best[1]))
+print(f"chosen (the smallest within 1 % of it): --increment-sigma-scale {pick[0]} ({float(pick[1]):.4f} um)")
+PY
+  rm -f "$out"
+  exit 0
+fi
+
 out=$(mktemp)
-while read -r seed pitch roll; do
-  "$ZFOCUS" track --sim --scene robot-a --trajectory sine --amplitude-um 3 --period-s 10 \
-    --duration-s 10 --process-noise 1e9 --pitch-deg "$pitch" --roll-deg "$roll" \
-    --seed "$seed" --compare --gpr-set "$SET" --json "$@" \
-    | python3 -c 'import json,sys; d=json.load(sys.stdin); print(json.dumps(d))' >> "$out"
-done <<< "$RUNS"
+runs "$BENCH" "$@" >> "$out"
 python3 - "$out" <<'PY'
 import json, statistics, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
@@ -49,7 +99,13 @@ for r in rows:
           f"{c['cnn']['raw_rmse_um']:8.4f} {c['cnn']['fused_rmse_um']:7.4f} | {c['hybrid']['fused_rmse_um']:7.4f}")
 m = statistics.median
 print(f"{'median':>17} | {m(raw['gpr']):8.4f} {m(fused['gpr']):7.4f} | {m(raw['cnn']):8.4f} {m(fused['cnn']):7.4f} | {m(fused['hybrid']):7.4f}")
-wins = sum(h < c < g for g, c, h in zip(fused["gpr"], fused["cnn"], fused["hybrid"]))
-print(f"hybrid < cnn < gpr (fused) in {wins} of {len(rows)} runs")
+pooled = {k: (sum(x * x for x in v) / len(v)) ** 0.5 for k, v in fused.items()}
+print(f"{'pooled RMSE':>17} | {'':8} {pooled['gpr']:7.4f} | {'':8} {pooled['cnn']:7.4f} | {pooled['hybrid']:7.4f}")
+order = m(fused["hybrid"]) < m(fused["cnn"]) < m(fused["gpr"])
+print(f"medians: hybrid < cnn < gpr: {'yes' if order else 'no'}")
+g, c, h = fused["gpr"], fused["cnn"], fused["hybrid"]
+print(f"per run: hybrid < cnn in {sum(a < b for a, b in zip(h, c))} of {len(rows)}, "
+      f"cnn < gpr in {sum(a < b for a, b in zip(c, g))}, "
+      f"hybrid < cnn < gpr in {sum(a < b < d for a, b, d in zip(h, c, g))}")
 PY
 rm -f "$out"

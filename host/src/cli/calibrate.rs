@@ -449,6 +449,42 @@ pub fn main_calibrate(args: CalibrateArgs, usage: u8) -> ExitCode {
     }
 }
 
+/// Fits a GPR to a sweep for the built-in calibrations of `track`: the chosen `features`
+/// of each frame's focus measures (the spectral measure taken when `spectral`), 5-fold
+/// cross-validation (for `--sigma-scale auto`), labelled with `scene` and `pose`.
+#[cfg(feature = "sim")]
+pub(super) fn fit_sweep(
+    sweep: &Sweep,
+    features: FeatureChoice,
+    spectral: bool,
+    scene: &str,
+    pose: Option<String>,
+) -> anyhow::Result<DepthModel> {
+    let mut ex = FeatureExtractor::new(Region::Whole, spectral);
+    let rows = sweep
+        .frames
+        .iter()
+        .map(|f| Ok(ex.measure(f)?.values))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let first = sweep.frames.first().context("the sweep has no frames")?;
+    let opts = CalibrateOptions {
+        features,
+        folds: 5,
+        fit: FitOptions::default(),
+        scene: Some(scene.to_owned()),
+        pose,
+        ..CalibrateOptions::default()
+    };
+    Ok(calibrate(
+        &measure_names(),
+        &rows,
+        &sweep.z_um,
+        [first.width_px, first.height_px],
+        &opts,
+    )?
+    .model)
+}
+
 /// Frames and their depths.
 pub(super) struct Sweep {
     pub(super) frames: Vec<Frame>,
@@ -903,21 +939,7 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     if frames.is_empty() {
         bail!("{} has no frames", a.input.display());
     }
-    let truth = match &a.truth {
-        Some(p) => {
-            let t = ZTable::read(p, a.z_column.as_deref())?;
-            if t.z_um.len() != frames.len() {
-                return Err(zfocus::calibrate::CalibrateError::ZCount {
-                    path: p.clone(),
-                    z: t.z_um.len(),
-                    frames: frames.len(),
-                }
-                .into());
-            }
-            Some(t.z_um)
-        }
-        None => None,
-    };
+    let truth = read_truth(a.truth.as_deref(), a.z_column.as_deref(), frames.len())?;
     let threads = a
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -967,6 +989,28 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// `--truth`: the true z of each frame (column `z_column`, default as `ZTable` reads it),
+/// which must have one row per frame.
+fn read_truth(
+    path: Option<&Path>,
+    z_column: Option<&str>,
+    frames: usize,
+) -> anyhow::Result<Option<Vec<f64>>> {
+    let Some(p) = path else {
+        return Ok(None);
+    };
+    let t = ZTable::read(p, z_column)?;
+    if t.z_um.len() != frames {
+        return Err(zfocus::calibrate::CalibrateError::ZCount {
+            path: p.to_path_buf(),
+            z: t.z_um.len(),
+            frames,
+        }
+        .into());
+    }
+    Ok(Some(t.z_um))
 }
 
 fn print_accuracy(a: &Accuracy) {
@@ -1170,21 +1214,7 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
             times[i]
         );
     }
-    let truth = match &a.truth {
-        Some(p) => {
-            let t = ZTable::read(p, a.z_column.as_deref())?;
-            if t.z_um.len() != frames.len() {
-                return Err(zfocus::calibrate::CalibrateError::ZCount {
-                    path: p.clone(),
-                    z: t.z_um.len(),
-                    frames: frames.len(),
-                }
-                .into());
-            }
-            Some(t.z_um)
-        }
-        None => None,
-    };
+    let truth = read_truth(a.truth.as_deref(), a.z_column.as_deref(), frames.len())?;
     let mut run = Vec::with_capacity(frames.len());
     for (f, &t) in frames.iter().zip(&times) {
         let e = est

@@ -595,8 +595,7 @@ struct TrackRow {
 /// The platforms' GPR: `--model FILE`, or a calibration sweep of the rig's piezo over +-3
 /// um in 0.01 um steps with four features and 5-fold cross-validation.
 fn platform_model(a: &TrackArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
-    use zfocus::calibrate::{calibrate, measure_names, CalibrateOptions, FeatureExtractor, Region};
-    use zfocus::depth::{DepthModel, FeatureChoice, FitOptions};
+    use zfocus::depth::{DepthModel, FeatureChoice};
     if let Some(p) = &a.model {
         let text = std::fs::read_to_string(p)
             .with_context(|| format!("cannot read the model {}", p.display()))?;
@@ -605,28 +604,13 @@ fn platform_model(a: &TrackArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
     }
     let positions: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
     let sweep = super::calibrate::sim_sweep(&a.scene, &positions, a.seed + 1000, (0.0, 0.0))?;
-    let mut ex = FeatureExtractor::new(Region::Whole, false);
-    let mut rows = Vec::with_capacity(sweep.frames.len());
-    for f in &sweep.frames {
-        rows.push(ex.measure(f)?.values);
-    }
-    let first = &sweep.frames[0];
-    let opts = CalibrateOptions {
-        features: FeatureChoice::Named(estimator::TRACK_FEATURES.map(String::from).to_vec()),
-        // Cross-validated, for the sigma calibration (--sigma-scale auto).
-        folds: 5,
-        fit: FitOptions::default(),
-        scene: Some(a.scene.clone()),
-        ..CalibrateOptions::default()
-    };
-    Ok(calibrate(
-        &measure_names(),
-        &rows,
-        &sweep.z_um,
-        [first.width_px, first.height_px],
-        &opts,
-    )?
-    .model)
+    super::calibrate::fit_sweep(
+        &sweep,
+        FeatureChoice::Named(estimator::TRACK_FEATURES.map(String::from).to_vec()),
+        false,
+        &a.scene,
+        None,
+    )
 }
 
 /// `set` with every model's fast variances prepared when `fast` (long runs).

@@ -40,13 +40,13 @@ fn figures(compare: &Value) -> [(f64, f64); 3] {
 }
 
 /// The README's run: robot-a at an off-grid pose (7, -4 degrees: between the calibrated
-/// 10-degree poses), a 3 um sine, 10 s at 50 frames/s. Measured when written: fused RMSE
-/// gpr 0.224, cnn 0.273, hybrid 0.172 um; the controller's own hybrid the same.
+/// 10-degree poses), a 3 um sine, 10 s at 50 frames/s, the defaults (the CNN's
+/// probability-weighted depth, increments' sigma x 3). Measured when written: fused RMSE
+/// gpr 0.224, cnn 0.211, hybrid 0.157 um; the controller's own hybrid the same.
 ///
-/// Table 2's full ordering (hybrid < CNN < GPR) is not asserted: on this run the GPR of
-/// the nearest pose beats the CNN (0.224 against 0.273 um), and over the benchmark's poses
-/// the two trade places (README, scripts/bench-hybrid.sh). What holds is the hybrid below
-/// both, which is asserted.
+/// Table 2's ordering, hybrid < CNN < GPR, holds on this run and is asserted; over the
+/// benchmark's poses it holds on the medians, not in every run (README,
+/// scripts/bench-hybrid.sh).
 #[test]
 fn issue_6_hybrid_beats_cnn_and_gpr_on_robot_a() {
     let model = robot_a();
@@ -87,20 +87,21 @@ fn issue_6_hybrid_beats_cnn_and_gpr_on_robot_a() {
     assert_eq!(s["estimator"], "hybrid");
     assert_eq!(s["gpr_pose"], "pitch10_roll0", "{s}");
     let [(gpr_raw, gpr), (cnn_raw, cnn), (_, hybrid)] = figures(&s["compare"]);
-    // The hybrid below both halves, on the fused estimates, by a clear margin.
+    // Table 2's ordering on the fused estimates, the hybrid by a clear margin.
     assert!(
-        hybrid < 0.85 * cnn.min(gpr),
+        hybrid < 0.85 * cnn && cnn < gpr,
         "gpr {gpr}, cnn {cnn}, hybrid {hybrid}"
     );
-    // The numbers, with margins: the CNN's 1 um levels give about width / sqrt(12) = 0.29;
-    // the GPR calibrated 3-4 degrees away from the robot's pose is biased.
-    assert!((0.24..0.31).contains(&cnn), "cnn {cnn}");
-    assert!((0.24..0.33).contains(&cnn_raw), "cnn raw {cnn_raw}");
+    // The numbers, with margins: the CNN's probability-weighted depth is finer than its 1 um
+    // levels (width / sqrt(12) = 0.29); the GPR calibrated 3-4 degrees away from the
+    // robot's pose is biased.
+    assert!((0.17..0.25).contains(&cnn), "cnn {cnn}");
+    assert!((0.16..0.25).contains(&cnn_raw), "cnn raw {cnn_raw}");
     assert!(
         (0.15..0.4).contains(&gpr) && (0.15..0.4).contains(&gpr_raw),
         "gpr {gpr} {gpr_raw}"
     );
-    assert!((0.12..0.22).contains(&hybrid), "hybrid {hybrid}");
+    assert!((0.12..0.2).contains(&hybrid), "hybrid {hybrid}");
     // The controller fused the same measurements the replay did.
     let controller = s["fused_rmse_um"].as_f64().unwrap();
     assert!(

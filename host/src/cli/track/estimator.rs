@@ -61,12 +61,15 @@ pub struct CnnArgs {
     /// Inference engine of the CNN.
     #[arg(long, value_enum, default_value = "auto")]
     pub backend: BackendChoice,
-    /// Which CNN depth is measured: the level's centre (paper 1) or the probability-weighted mean.
-    #[arg(long, value_enum, default_value = "level")]
+    /// Which CNN depth is measured: the probability-weighted mean of the level centres (a
+    /// continuous estimate, finer than the levels), or the most probable level's centre
+    /// (paper 1's z_d, quantised to the 1 um levels).
+    #[arg(long, value_enum, default_value = "mean")]
     pub cnn_depth: CnnDepthArg,
-    /// Hybrid: a factor on the GPR increments' sigma (their joint-posterior sigma knows
-    /// nothing of the mismatch between the robot's pose and the calibrated one).
-    #[arg(long, default_value_t = 1.0, value_name = "X")]
+    /// Hybrid: a factor on the GPR increments' sigma. Their joint-posterior sigma knows
+    /// nothing of the mismatch between the robot's pose and the calibrated one; 3 was chosen
+    /// on tuning runs of their own (`scripts/bench-hybrid.sh --tune`).
+    #[arg(long, default_value_t = 3.0, value_name = "X")]
     pub increment_sigma_scale: f64,
     /// Also replay all three estimators (gpr, cnn, hybrid) through the controller's filter on
     /// the same frames, and print their RMSEs side by side (needs the truth).
@@ -152,8 +155,6 @@ pub fn calibrate_robot_pose(
     pose: zfocus::hybrid::PoseKey,
     seed: u64,
 ) -> anyhow::Result<DepthModel> {
-    use zfocus::calibrate::{calibrate, measure_names, CalibrateOptions, FeatureExtractor, Region};
-    use zfocus::depth::{FeatureChoice, FitOptions};
     let n = (2.0 * ROBOT_SWEEP_UM / ROBOT_STEP_UM).round() as usize;
     let positions: Vec<f64> = (0..=n)
         .map(|i| -ROBOT_SWEEP_UM + ROBOT_STEP_UM * i as f64)
@@ -167,28 +168,13 @@ pub fn calibrate_robot_pose(
     // All nine measures, spectral included: paper 1 takes more measures for accuracy, and
     // the increments need a GPR whose frame-to-frame noise is small (4 measures: CV RMSE
     // about 0.1 um on robot-a, all nine: about 0.01 um).
-    let mut ex = FeatureExtractor::new(Region::Whole, true);
-    let mut rows = Vec::with_capacity(sweep.frames.len());
-    for f in &sweep.frames {
-        rows.push(ex.measure(f)?.values);
-    }
-    let first = sweep.frames.first().context("the sweep has no frames")?;
-    let opts = CalibrateOptions {
-        features: FeatureChoice::All,
-        folds: 5,
-        fit: FitOptions::default(),
-        scene: Some(scene.to_owned()),
-        pose: Some(pose.label()),
-        ..CalibrateOptions::default()
-    };
-    Ok(calibrate(
-        &measure_names(),
-        &rows,
-        &sweep.z_um,
-        [first.width_px, first.height_px],
-        &opts,
-    )?
-    .model)
+    super::super::calibrate::fit_sweep(
+        &sweep,
+        zfocus::depth::FeatureChoice::All,
+        true,
+        scene,
+        Some(pose.label()),
+    )
 }
 
 /// The focus measures of track's built-in calibrations.
