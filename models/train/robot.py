@@ -38,7 +38,19 @@ def tilt_centres(max_tilt_deg: float):
     return [10.0 * i for i in range(-k, k + 1)]
 
 
-def make_net(n_tilt: int, n_depth: int, n_yaw: int):
+ARCHS = {
+    # The first shipped network: Hierarchy 2 reads the stem's 25 px map at full resolution.
+    "full": {"widths": (16, 32, 64), "yaw_pool0": False, "h1_spatial": 0},
+    # Faster (tract): the stem's map average-pooled to 13 px before the yaw head (a 2812-
+    # instead of a 4636-input linear layer), and Hierarchy 1 also reads a spatial 1x1
+    # squeeze of the last map (8 x 7 x 7) beside the global average (pitch is where the
+    # robot's parts sit, which global pooling blurs); convolutions half as wide (8, 16, 32
+    # channels: about a quarter of the multiply-adds).
+    "fast": {"widths": (8, 16, 32), "yaw_pool0": True, "h1_spatial": 8},
+}
+
+
+def make_net(n_tilt: int, n_depth: int, n_yaw: int, arch: str = "full"):
     import torch
     import torch.nn as nn
 
@@ -54,24 +66,33 @@ def make_net(n_tilt: int, n_depth: int, n_yaw: int):
 
         def __init__(self):
             super().__init__()
+            cfg = ARCHS[arch]
+            w0, w1, w2 = cfg["widths"]
             # A 2x2 stride-2 stem (50 -> 25 px): cheap to train on shared cores.
             self.stem = nn.Sequential(
-                nn.Conv2d(1, 16, 2, 2, 0, bias=False),
-                nn.BatchNorm2d(16),
+                nn.Conv2d(1, w0, 2, 2, 0, bias=False),
+                nn.BatchNorm2d(w0),
                 nn.ReLU(inplace=True),
             )
-            self.convs1 = common.basic_block(16, 32, 2)
-            self.convs2 = common.basic_block(32, 64, 2)
+            self.convs1 = common.basic_block(w0, w1, 2)
+            self.convs2 = common.basic_block(w1, w2, 2)
             self.pool1 = nn.Sequential(
-                nn.Conv2d(64, 64, 1, bias=False),
+                nn.Conv2d(w2, 64, 1, bias=False),
                 nn.BatchNorm2d(64),
                 nn.ReLU(inplace=True),
                 nn.AdaptiveAvgPool2d(1),
                 nn.Flatten(),
             )
-            self.pitch = nn.Linear(64, n_tilt)
-            self.roll = nn.Linear(64, n_tilt)
-            self.depth = nn.Linear(64, n_depth)
+            hs = cfg["h1_spatial"]
+            self.pool1s = None
+            if hs:
+                self.pool1s = nn.Sequential(
+                    nn.Conv2d(w2, hs, 1, bias=False), nn.BatchNorm2d(hs), nn.ReLU(inplace=True), nn.Flatten()
+                )
+            n1 = 64 + hs * 7 * 7
+            self.pitch = nn.Linear(n1, n_tilt)
+            self.roll = nn.Linear(n1, n_tilt)
+            self.depth = nn.Linear(n1, n_depth)
             # Hierarchy 2 reads all three maps (25, 13, 7 px): 5 degrees is about one
             # input pixel at the end of an arm, finer than the 7 px map alone resolves.
             def squeeze(cin, cout):
@@ -79,9 +100,14 @@ def make_net(n_tilt: int, n_depth: int, n_yaw: int):
                     nn.Conv2d(cin, cout, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True), nn.Flatten()
                 )
 
-            self.pool2 = nn.ModuleList([squeeze(16, 4), squeeze(32, 8), squeeze(64, 16)])
+            s0 = squeeze(w0, 4)
+            n0 = 4 * 25 * 25
+            if cfg["yaw_pool0"]:  # 25 -> 13 px, 3x3 windows, stride 2
+                s0 = nn.Sequential(*list(s0)[:-1], nn.AvgPool2d(3, 2, 1), nn.Flatten())
+                n0 = 4 * 13 * 13
+            self.pool2 = nn.ModuleList([s0, squeeze(w1, 8), squeeze(w2, 16)])
             self.yaw = nn.Sequential(
-                nn.Linear(4 * 25 * 25 + 8 * 13 * 13 + 16 * 7 * 7, 64), nn.ReLU(inplace=True), nn.Linear(64, n_yaw)
+                nn.Linear(n0 + 8 * 13 * 13 + 16 * 7 * 7, 64), nn.ReLU(inplace=True), nn.Linear(64, n_yaw)
             )
 
         def convs(self, x):
@@ -92,6 +118,8 @@ def make_net(n_tilt: int, n_depth: int, n_yaw: int):
 
         def hierarchy1(self, f):
             p = self.pool1(f[-1])
+            if self.pool1s is not None:
+                p = torch.cat([p, self.pool1s(f[-1])], dim=1)
             return self.pitch(p), self.roll(p), self.depth(p)
 
         def hierarchy2(self, f):
@@ -303,6 +331,10 @@ def main():
                     help="robot B: peak learning rate of the unfrozen blocks, relative to --lr")
     ap.add_argument("--augment-shift-px", type=int, default=0,
                     help="Hierarchy 1: shift each training frame by up to this many raw pixels (0: none)")
+    ap.add_argument("--arch", default="full", choices=sorted(ARCHS),
+                    help="network variant (robot B: must be the --base network's)")
+    ap.add_argument("--unfreeze-stem", action="store_true",
+                    help="robot B with --unfreeze 2: fine-tune the stem too (all convolutions)")
     a = ap.parse_args()
 
     torch = common.torch_setup(a.seed)
@@ -328,7 +360,7 @@ def main():
         "depth": common.class_of(lab["defocus_um"], DEPTH_CENTRES_UM),
     }
     print(f"train: {len(x)} images from {a.train}")
-    model = make_net(len(tilts), len(DEPTH_CENTRES_UM), n_yaw)
+    model = make_net(len(tilts), len(DEPTH_CENTRES_UM), n_yaw, a.arch)
 
     def h1_loss(o, t, e):
         p, r, d, _ = o
@@ -356,6 +388,9 @@ def main():
             p.requires_grad_(False)
         blocks = [model.convs1, model.convs2]
         tuned = blocks[len(blocks) - a.unfreeze:] if a.unfreeze else []
+        if a.unfreeze_stem:  # every convolution fine-tuned (still started from robot A's)
+            assert a.unfreeze == 2, "--unfreeze-stem needs --unfreeze 2"
+            tuned = [model.stem] + tuned
         for m in tuned:
             for p in m.parameters():
                 p.requires_grad_(True)
@@ -373,8 +408,10 @@ def main():
                 for m in tuned:  # ... except in the blocks being fine-tuned
                     m.train(self.training)
                 with torch.no_grad():
+                    f0 = n.stem(x) if n.stem not in tuned else None
+                    f1 = n.convs1(f0) if f0 is not None and n.convs1 not in tuned else None
+                if f0 is None:
                     f0 = n.stem(x)
-                    f1 = n.convs1(f0) if n.convs1 not in tuned else None
                 if f1 is None:
                     f1 = n.convs1(f0)
                 f2 = n.convs2(f1)
@@ -413,6 +450,7 @@ def main():
         "lr": a.lr,
         "batch": a.batch,
         "torch_seed": a.seed,
+        "arch": a.arch,
         "rotation_sign": sign,
         "h1_train_s": h1_s,
         "yaw_train_s": yaw_s,
@@ -423,6 +461,7 @@ def main():
         results["base"] = str(a.base)
         results["trainable_params_h1"] = int(sum(p.numel() for p in h1_params))
         results["unfreeze_blocks"] = a.unfreeze
+        results["unfreeze_stem"] = bool(a.unfreeze_stem)
         results["augment_shift_px"] = a.augment_shift_px
         results["conv_lr"] = a.lr * a.conv_lr_scale if a.unfreeze else None
     eval_rng = np.random.default_rng(10_000 + a.seed)
