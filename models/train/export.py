@@ -43,15 +43,39 @@ ROBOT_B_RUNS = """Transfer variants tried (same 440 images, torch seed 1; figure
 | `--unfreeze 2` (lr x0.1), shifts of up to 3 px, 200 epochs | 90.55% | 92.18% | 98.36% | 100.00% | 99.27% |
 | `--unfreeze 2` (lr x0.1), shifts of up to 3 px, 400 epochs | 92.18% | 93.45% | 98.73% | 100.00% | 99.45% |
 | `--unfreeze 2` (lr x0.3), shifts of up to 3 px, 400 epochs | 93.45% | 94.91% | 98.55% | 100.00% | 99.45% |
-
-None meets pose >= 99%, so the shipped model is still the frozen one (train_all.sh's
-default) and the flags stay off.
+| from the `--arch fast` robot A (8/16/32 channels): `--unfreeze 2` (lr x0.3), shifts of up to 3 px, 200 epochs (**shipped**) | 84.18% | 85.64% | 98.36% | 100.00% | 98.00% |
+| from the `--arch fast` robot A: as above plus the stem unfrozen (`--unfreeze-stem`), 400 epochs | stopped at epoch 21 of 400 (out of time) | | | | |
+None meets pose >= 99%. The shipped model is the `--arch fast` transfer: better than
+the first shipped (frozen, 64.91% pose) on pose and depth, and fast on tract, though
+below the best wide-network variant (93.45%, not shipped as it is as slow as robot A's
+first network) and with planar rotation 98.00% instead of 99.64% (not an issue 6
+target for robot B). Its base is the `--arch fast` robot A network, whose weights
+train_all.sh trains (`robot-a-fast` stage) but which is not shipped as `robot-a.onnx`
+(its rotation, 98.55%, is below the shipped 99.45%).
 
 Pitch (the tilt about the robot's long axis, a subtle change for a two-arm robot) is the
 head that needs robot B's own features: with frozen convolutions it stays near 66%.
 Unfrozen blocks fit the 440 images almost perfectly (training loss ~0.01) and generalise
 only partly; the shift augmentation helps most. The test set was used to choose among
 these variants, so their figures are slightly optimistic."""
+
+
+# The robot A networks trained (train_all.sh runs the one shipped); figures on robot-a-test,
+# speed from `cargo bench -p zfocus --bench cnn` (tract, batch 1, 1 thread, preprocessing
+# included, the machine shared).
+ROBOT_A_RUNS = """
+## Runs
+
+| network | pose | depth level | rotation | rendered-yaw rotation | file | ORT ms (net, Python) |
+|---|---|---|---|---|---|---|
+| `--arch full` (**shipped**: 16/32/64 channels, yaw head on the full 25 px stem map) | 100.00% | 100.00% | 99.45% | 51.14% | 1478 KiB | 0.41 |
+| `--arch fast` (8/16/32 channels, stem map pooled to 13 px for the yaw head, spatial Hierarchy 1 branch; H1 8.3 min, H2 10.9 min on the loaded machine; `train-results/robot-a-fast.json`) | 100.00% | 100.00% | 98.55% (8 errors, all adjacent) | 40.91% | 835 KiB | 0.22 |
+
+The fast network is not shipped as `robot-a.onnx`: its rotation falls from 99.45% to
+98.55%, so it would trade one missed target (tract speed) for a worse miss. It is robot
+B's transfer base (`train_all.sh robot-a-fast`). Not tried for lack of time: the fast
+convolutions with the unpooled 25 px stem map in the yaw head, or 12/24/48 channels.
+"""
 
 
 def golden(data: Path, out: Path):
@@ -304,6 +328,32 @@ def ort_version():
     return onnxruntime.__version__
 
 
+def architecture(x, k):
+    """The card's architecture paragraph for train-results x (robot.py's --arch)."""
+    arch = x.get("arch", "full")
+    if arch == "full":
+        return f"""{x['params']} parameters (`--arch full`). Shared convolutions: `stem`, a 2x2 stride-2
+convolution (16) + BN + ReLU (50 -> 25 px), then `convs1`, `convs2`, ResNet basic blocks of
+32 (stride 2, 13 px) and 64 channels (stride 2, 7 px), each two 3x3 convolutions with BN
+and a 1x1 projection shortcut. Hierarchy 1: `pool1` = 1x1 convolution (64) + BN + ReLU +
+global average pooling, then linear heads `pitch`, `roll`, `depth`. Hierarchy 2: `pool2` =
+1x1 convolutions of the three maps to 4, 8 and 16 channels + BN + ReLU, kept spatial
+(25 x 25 x 4, 13 x 13 x 8 and 7 x 7 x 16: where the arms point is the rotation, and 5
+degrees is about one input pixel at the end of an arm), then linear 4636 -> 64, ReLU,
+linear 64 -> {k} (`yaw`)."""
+    return f"""{x['params']} parameters (`--arch fast`, made for tract's speed). Shared convolutions: `stem`, a
+2x2 stride-2 convolution (8) + BN + ReLU (50 -> 25 px), then `convs1`, `convs2`, ResNet
+basic blocks of 16 (stride 2, 13 px) and 32 channels (stride 2, 7 px), each two 3x3
+convolutions with BN and a 1x1 projection shortcut (a quarter of the first network's
+multiply-adds). Hierarchy 1: `pool1` = 1x1 convolution (64) + BN + ReLU + global average
+pooling, beside `pool1s` = 1x1 convolution (8) + BN + ReLU kept spatial (7 x 7 x 8: where
+the robot's parts sit, which the global average blurs), both into linear heads `pitch`,
+`roll`, `depth` (456 inputs). Hierarchy 2: `pool2` = 1x1 convolutions of the three maps to
+4, 8 and 16 channels + BN + ReLU, kept spatial, the stem's map average-pooled (3x3 windows,
+stride 2) to 13 x 13 (13 x 13 x 4, 13 x 13 x 8 and 7 x 7 x 16: where the arms point is the
+rotation), then linear 2812 -> 64, ReLU, linear 64 -> {k} (`yaw`)."""
+
+
 def robot_cards(out: Path, rec):
     from robot import DEPTH_CENTRES_UM, YAW_PERIOD_DEG, YAW_WIDTH_DEG
 
@@ -365,12 +415,12 @@ residual blocks, BN statistics included) are copied and **frozen**; fine-tuned a
             transfer = f"""
 ## Transfer (paper 1, "Domain Adaption")
 
-Starts from [`robot-a`](robot-a.md): {what}
-(`pool1`: 1x1 convolution, BN, global average pooling) and the pitch / roll / depth
+Starts from {"the `--arch fast` robot A network (see [`robot-a`](robot-a.md), Runs; not the shipped `robot-a.onnx`)" if x.get('arch') == 'fast' else "[`robot-a`](robot-a.md)"}: {what}
+(`pool1`{' and `pool1s`' if x.get('arch') == 'fast' else ''}: 1x1 convolutions, BN{', global average pooling' if x.get('arch') != 'fast' else ''}) and the pitch / roll / depth
 heads, which start from robot A's ({x.get('trainable_params_h1', '?')}
 trainable parameters), on **20% of the data**: {x['train_images']} images of robot B,
 against robot A's 2200. Hierarchy 1 was fine-tuned for {x['epochs']} epochs. Hierarchy 2
-(`pool2a`, `pool2b` and `yaw`, 72 classes over 360 degrees, as robot B's pointer makes
+(`pool2` and `yaw`, 72 classes over 360 degrees, as robot B's pointer makes
 every yaw distinguishable) is then trained anew on the (now fixed) convolutions from
 software rotations of those {x['train_images']} images.
 
@@ -401,7 +451,7 @@ drawn uniformly over each whole 1 um class (so half the images lie within 0.25 u
 class boundary), and frames the simulator rendered at continuous random yaw (the class
 is that of the nearest 5-degree centre, so frames near +-2.5 degrees from a centre are
 a coin toss).
-{transfer}
+{transfer}{ROBOT_A_RUNS if key == "robot-a" else ""}
 ## Files
 
 - `models/{key}.onnx`: {x['onnx_bytes']} bytes ({x['onnx_bytes'] / 1024:.0f} KiB), opset 17, one file, batch dimension dynamic;
@@ -434,22 +484,14 @@ crops around its centroid.
 
 ## Architecture
 
-{x['params']} parameters. Shared convolutions (`convs1`, `convs2`): a 2x2 stride-2
-convolution (16) + BN + ReLU (50 -> 25 px), ResNet basic blocks of 32 (stride 2, 13 px)
-and 64 channels (stride 2, 7 px), each two 3x3 convolutions with BN and a 1x1 projection
-shortcut. Hierarchy 1: `pool1` = 1x1 convolution (64) + BN + ReLU + global average
-pooling, then linear heads `pitch`, `roll`, `depth`. Hierarchy 2: `pool2a` / `pool2b` =
-1x1 convolutions of the two blocks' maps to 8 and 16 channels + BN + ReLU, kept spatial
-(13 x 13 x 8 and 7 x 7 x 16: where the arms point is the rotation, and 5 degrees is about
-one input pixel at the end of an arm), then linear 2136 -> 64, ReLU, linear 64 -> {k}
-(`yaw`).
+{architecture(x, k)}
 
 ## Training
 
 Hierarchy 1 (pitch, roll, depth: sum of three cross-entropies) on the yaw-0 database:
 Adam (weight decay 1e-4), one-cycle learning rate up to {x['lr']}, batch {x['batch']},
 {x['epochs']} epochs, **{x['h1_train_s'] / 60:.1f} min**. Hierarchy 2 (paper 1: "fixing all the
-parameters of the convolutional blocks"): the convolutions frozen, `pool2a`, `pool2b` and `yaw`
+parameters of the convolutional blocks"): the convolutions frozen, `pool2` and `yaw`
 trained on {x['yaw_train_images']} self-generated images (each training frame rotated in software by
 a random multiple of 5 degrees{' plus a random multiple of 90' if key == 'robot-a' else ''},
 bilinear, reflected borders, a random sub-pixel shift so that 0-degree copies are

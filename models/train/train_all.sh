@@ -7,7 +7,7 @@
 #   cargo build --release
 #   bash models/train/train_all.sh            # DATA=/work/data-models PY=/work/venv-torch/bin/python
 #
-# Stages can be run alone: bash models/train/train_all.sh data|data-pipette|data-robot|pipette|robot-a|robot-b|golden|cards
+# Stages can be run alone: bash models/train/train_all.sh data|data-pipette|data-robot|pipette|robot-a|robot-a-fast|robot-b|golden|cards
 # Data sets go to $DATA (outside the repository); nothing here is needed to build or
 # test the Rust code. Heavy steps run under nice; torch uses at most 2 threads.
 set -euo pipefail
@@ -67,9 +67,18 @@ robot_a() {
     --test-uniform "$DATA/robot-a-test-u" --test-yaw "$DATA/robot-a-test-yaw"
 }
 
+robot_a_fast() {
+  # The --arch fast robot A network: robot B's base (its ONNX is not shipped: rotation
+  # 98.55% < the shipped 99.45%); written to $DATA/robot-a-fast, weights $DATA/weights-fast.
+  nice -n 10 "$PY" "$TRAIN/robot.py" a --arch fast --name robot-a --out "$DATA/robot-a-fast" \
+    --weights-dir "$DATA/weights-fast" --zfocus "$ZFOCUS" --seed 1 --train "$DATA/robot-a-train" \
+    --test "$DATA/robot-a-test" --test-uniform "$DATA/robot-a-test-u" --test-yaw "$DATA/robot-a-test-yaw"
+}
+
 robot_b() {
-  nice -n 10 "$PY" "$TRAIN/robot.py" b --base "$DATA/weights/robot-a.pt" --name robot-b --out "$OUT" \
-    --weights-dir "$DATA/weights" --zfocus "$ZFOCUS" --seed 1 --epochs 200 --train "$DATA/robot-b-train" \
+  nice -n 10 "$PY" "$TRAIN/robot.py" b --arch fast --base "$DATA/weights-fast/robot-a.pt" --name robot-b --out "$OUT" \
+    --weights-dir "$DATA/weights" --zfocus "$ZFOCUS" --seed 1 --epochs 200 --unfreeze 2 --conv-lr-scale 0.3 \
+    --augment-shift-px 3 --yaw-epochs 20 --train "$DATA/robot-b-train" \
     --test "$DATA/robot-b-test" --test-uniform "$DATA/robot-b-test-u" --test-yaw "$DATA/robot-b-test-yaw"
 }
 
@@ -82,9 +91,10 @@ case $STAGE in
   data-robot) data_robot ;;
   pipette) pipette ;;
   robot-a) robot_a ;;
-  robot-b) robot_b ;;
+  robot-a-fast) robot_a_fast ;;
+  robot-b) robot_b ;;  # needs the robot-a-fast stage first
   golden) golden ;;
   cards) cards ;;
-  all) data_pipette; data_robot; pipette; robot_a; robot_b; golden; cards ;;
-  *) echo "unknown stage $STAGE (data|pipette|robot-a|robot-b|golden|cards|all)" >&2; exit 2 ;;
+  all) data_pipette; data_robot; pipette; robot_a; robot_a_fast; robot_b; golden; cards ;;
+  *) echo "unknown stage $STAGE (data|pipette|robot-a|robot-a-fast|robot-b|golden|cards|all)" >&2; exit 2 ;;
 esac
