@@ -49,7 +49,9 @@ None meets pose >= 99%. The shipped model is the `--arch fast` transfer: better 
 the first shipped (frozen, 64.91% pose) on pose and depth, and fast on tract, though
 below the best wide-network variant (93.45%, not shipped as it is as slow as robot A's
 first network) and with planar rotation 98.00% instead of 99.64% (not an issue 6
-target for robot B). Its base is the `--arch fast` robot A network, whose weights
+target for robot B). On tract (`cargo bench -p zfocus --bench cnn`, two runs on the
+shared machine) it runs at 991 and 836 frames/s against 416 and 581 for the first
+network. Its base is the `--arch fast` robot A network, whose weights
 train_all.sh trains (`robot-a-fast` stage) but which is not shipped as `robot-a.onnx`
 (its rotation, 98.55%, is below the shipped 99.45%).
 
@@ -75,6 +77,9 @@ The fast network is not shipped as `robot-a.onnx`: its rotation falls from 99.45
 98.55%, so it would trade one missed target (tract speed) for a worse miss. It is robot
 B's transfer base (`train_all.sh robot-a-fast`). Not tried for lack of time: the fast
 convolutions with the unpooled 25 px stem map in the yaw head, or 12/24/48 channels.
+Speed on tract (`cargo bench -p zfocus --bench cnn`, batch 1, 1 thread, preprocessing
+included, medians of 7 rounds, two runs on the shared machine): full 406 and 581
+frames/s, fast 891 and 906 frames/s.
 """
 
 
