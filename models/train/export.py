@@ -31,6 +31,18 @@ GOLDEN = {
 }
 
 
+# The pipette runs tried (train_all.sh runs the one shipped); filled in by hand from
+# train-results of each run.
+PIPETTE_RUNS = """Runs tried (torch seed 1, batch 64, Adam with one-cycle lr 0.002; accuracy on
+`pipette-test` (uniform in class) / `pipette-test-c` (class centres); every error of every
+run is to an adjacent class):
+
+| run | training images | epochs | WLoss | cross-entropy |
+|---|---|---|---|---|
+| v1: `pipette-train` only | 2700 | 40 | 82.78% / 95.93% | 85.00% / 97.41% |
+"""
+
+
 # The transfer variants tried for robot B (train_all.sh runs the one shipped), on the
 # same 440 training images, torch seed 1; figures on robot-b-test.
 ROBOT_B_RUNS = """Transfer variants tried (same 440 images, torch seed 1; figures on `robot-b-test`):
@@ -128,7 +140,8 @@ def pipette_cards(out: Path, rec):
     w = r.get("pipette-depth")
     c = r.get("pipette-depth-ce")
     any_ = w or c
-    data_names = ["pipette-train", "pipette-test", "pipette-test-c"]
+    train_names = [Path(f).name for f in any_.get("train_folders", [any_["train_folder"]])]
+    data_names = train_names + ["pipette-test", "pipette-test-c"]
     counts = {n: count(Path(any_["train_folder"]).parent / n) for n in data_names}
 
     def summary(x, label):
@@ -145,18 +158,23 @@ def pipette_cards(out: Path, rec):
     if c:
         rows.append(summary(c, "`pipette-depth-ce` (cross-entropy)"))
 
+    train_seeds = [int(re.search(r"--seed (\d+)", rec[n]).group(1)) for n in train_names if n in rec]
+    train_note = ("; the uniform set and images at the class centres +- 2 um, as paper 2's protocol"
+                  if len(train_names) > 1 else "")
+
     for key, x in r.items():
         loss = "WLoss (paper 2, eqs. 2-3)" if x["loss"] == "wloss" else "plain cross-entropy (paper 2, eq. 1): the ablation of `pipette-depth`"
         other = "pipette-depth-ce" if key == "pipette-depth" else "pipette-depth"
         u, d = x["tests"]["uniform"], x["tests"].get("discrete")
         target = ""
         if key == "pipette-depth":
-            ok = u["accuracy"] >= 0.98 and u["non_adjacent_errors"] == 0
+            def met(m):
+                return "met" if m["accuracy"] >= 0.98 and m["non_adjacent_errors"] == 0 else "NOT met"
             target = (f"\n**Issue 6 target** (accuracy >= 98% on a fresh test set, all errors to adjacent classes): "
-                      f"{'met' if ok else 'NOT met'} on the main test set ({100 * u['accuracy']:.2f}%, "
-                      f"{u['non_adjacent_errors']} non-adjacent errors)"
-                      + (f"; on the class-centre test set {100 * d['accuracy']:.2f}%, {d['non_adjacent_errors']} non-adjacent." if d else ".")
-                      + "\n")
+                      + (f"**{met(d)}** on the class-centre test set (paper 2's protocol: {100 * d['accuracy']:.2f}%, "
+                         f"{d['non_adjacent_errors']} non-adjacent errors); " if d else "")
+                      + f"{met(u)} on the test set drawn uniformly within each class ({100 * u['accuracy']:.2f}%, "
+                      f"{u['non_adjacent_errors']} non-adjacent errors).\n")
         text = f"""# Model card: `{key}`
 
 Paper 2's pipette depth classifier: one 4x / NA 0.13 frame of the simulated glass
@@ -224,12 +242,15 @@ beyond what the simulator draws (per image: pipette angle among -4..+4 degrees, 
 of up to +-20 px, sensor noise). Training time on this machine (2 cores, shared with two
 other jobs): **{x['train_s'] / 60:.1f} min** for {x['train_images']} images.
 
-Data sets (`$DATA` = /work/data-models; seeds: training 11, tests 911 and 912, never used
+Data sets (`$DATA` = /work/data-models; seeds: training {", ".join(str(v) for v in train_seeds)}, tests 911 and 912, never used
 for training). The simulator draws each image's defocus uniformly within its class
-interval unless `--depth-jitter-um 0` puts it at the class centre (paper 2 took its
-images at the centres, every 30 um):
+interval; `--depth-jitter-um J` narrows that to the centre +- J/2 and 0 puts it at the
+class centre (paper 2 took its images at the centres, every 30 um). Training uses
+{" + ".join(f"`{n}`" for n in train_names)} ({x['train_images']} images){train_note}:
 
 {data_section(data_names, rec, counts)}
+
+{PIPETTE_RUNS}
 
 ## Test-set metrics
 
@@ -257,7 +278,7 @@ resolution is much finer than the class width; at the class centres (paper 2's
 protocol: images taken every 30 um) the same network reaches the second accuracy in
 the table above.
 
-WLoss against cross-entropy: with the same network, data, seeds and 40 epochs,
+WLoss against cross-entropy: with the same network, data, seeds and {x['epochs']} epochs,
 {'WLoss ' + ('helped' if wl and ce and wl['tests']['uniform']['accuracy'] > ce['tests']['uniform']['accuracy'] else 'did not help') if wl and ce else ''}
 ({f"{100 * wl['tests']['uniform']['accuracy']:.2f}% vs {100 * ce['tests']['uniform']['accuracy']:.2f}% uniform, {100 * wl['tests']['discrete']['accuracy']:.2f}% vs {100 * ce['tests']['discrete']['accuracy']:.2f}% at the centres" if wl and ce else ''}).
 Paper 2's gain from WLoss (80.2% -> 96.1%) was over a ResNet-34 whose cross-entropy

@@ -1,7 +1,7 @@
 """Paper 2: pipette depth classification into 9 classes (-120 .. +120 um every 30 um)
 with a small ResNet, trained with WLoss (eqs. 2-3) or plain cross-entropy.
 
-  python pipette.py --train DIR --test DIR [--test-discrete DIR] --loss wloss|ce \
+  python pipette.py --train DIR [DIR ...] --test DIR [--test-discrete DIR] --loss wloss|ce \
       --name pipette-depth --out models/
 
 Writes <out>/<name>.onnx, <name>.json (the metadata the Rust side reads) and
@@ -74,7 +74,7 @@ def wloss(logits, target):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--train", required=True)
+    ap.add_argument("--train", required=True, nargs="+", help="one or more training folders (concatenated)")
     ap.add_argument("--test", required=True)
     ap.add_argument("--test-discrete", help="an extra test set at the class centres (--depth-jitter-um 0)")
     ap.add_argument("--loss", choices=["wloss", "ce"], required=True)
@@ -92,9 +92,9 @@ def main():
     out = Path(a.out)
     (out / "train-results").mkdir(parents=True, exist_ok=True)
     crop, block = common.PIPETTE_CROP, common.PIPETTE_BLOCK
-    train = common.load_dataset(a.train)
-    x = common.preprocess_batch(train.frames, crop, block)
-    y = train.labels["class"]
+    trains = [common.load_dataset(f) for f in a.train]
+    x = np.concatenate([common.preprocess_batch(t.frames, crop, block) for t in trains])
+    y = np.concatenate([t.labels["class"] for t in trains])
     print(f"train: {len(x)} images from {a.train}")
 
     model = make_net()
@@ -109,7 +109,8 @@ def main():
         "loss": a.loss,
         "params": common.param_count(model),
         "train_images": int(len(x)),
-        "train_folder": str(a.train),
+        "train_folder": str(a.train[0]),
+        "train_folders": [str(f) for f in a.train],
         "epochs": a.epochs,
         "lr": a.lr,
         "batch": a.batch,
@@ -132,7 +133,7 @@ def main():
     common.export_onnx(model, onnx_path, x[:2], ["depth"])
     results["onnx_max_abs_err"] = common.check_onnx(model, onnx_path, x[:64], ["depth"])
     results["onnx_bytes"] = onnx_path.stat().st_size
-    results["timing"] = common.time_ort(onnx_path, train.frames[0], crop, block)
+    results["timing"] = common.time_ort(onnx_path, trains[0].frames[0], crop, block)
     common.write_metadata(
         out / f"{a.name}.json",
         a.name,

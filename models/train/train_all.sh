@@ -35,6 +35,8 @@ DB="--pose-step-deg 10 --depth-jitter-um 0.2"
 data_pipette() {
   # Pipette (paper 2). Training and test seeds never overlap.
   dataset pipette-train    $PIPETTE --per-class 300 --seed 11
+  # Paper 2's protocol (images at the class centres), with +-2 um of stage jitter.
+  dataset pipette-train-c  $PIPETTE --per-class 100 --seed 12 --depth-jitter-um 4
   dataset pipette-test     $PIPETTE --per-class 80  --seed 911
   dataset pipette-test-c   $PIPETTE --per-class 30  --seed 912 --depth-jitter-um 0
 }
@@ -57,7 +59,7 @@ pipette() {
   for loss in wloss ce; do
     name=pipette-depth; [[ $loss == ce ]] && name=pipette-depth-ce
     nice -n 10 "$PY" "$TRAIN/pipette.py" --loss $loss --name $name --out "$OUT" --seed 1 \
-      --train "$DATA/pipette-train" --test "$DATA/pipette-test" --test-discrete "$DATA/pipette-test-c"
+      --train "$DATA/pipette-train" "$DATA/pipette-train-c" --test "$DATA/pipette-test" --test-discrete "$DATA/pipette-test-c"
   done
 }
 
