@@ -40,7 +40,13 @@ run is to an adjacent class):
 | run | training images | epochs | WLoss | cross-entropy |
 |---|---|---|---|---|
 | v1: `pipette-train` only | 2700 | 40 | 82.78% / 95.93% | 85.00% / 97.41% |
-"""
+| v2 (shipped): `pipette-train` + `pipette-train-c` | 3600 | 40 | 87.92% / 98.52% | 88.33% / 98.15% |
+
+v2 adds 900 images at the class centres +- 2 um (paper 2's data set is 100 z-stacks of
+9 images at the centres, i.e. 900 images) to the 2700 drawn uniformly within each class;
+network, optimiser, seeds and epochs are unchanged. Both test sets improved for both
+losses. The test sets were looked at after each run (two runs), so the figures are
+slightly optimistic."""
 
 
 # The transfer variants tried for robot B (train_all.sh runs the one shipped), on the
@@ -159,7 +165,7 @@ def pipette_cards(out: Path, rec):
         rows.append(summary(c, "`pipette-depth-ce` (cross-entropy)"))
 
     train_seeds = [int(re.search(r"--seed (\d+)", rec[n]).group(1)) for n in train_names if n in rec]
-    train_note = ("; the uniform set and images at the class centres +- 2 um, as paper 2's protocol"
+    train_note = (": the uniform set plus images at the class centres +- 2 um, as in paper 2's protocol"
                   if len(train_names) > 1 else "")
 
     for key, x in r.items():
@@ -246,7 +252,7 @@ Data sets (`$DATA` = /work/data-models; seeds: training {", ".join(str(v) for v 
 for training). The simulator draws each image's defocus uniformly within its class
 interval; `--depth-jitter-um J` narrows that to the centre +- J/2 and 0 puts it at the
 class centre (paper 2 took its images at the centres, every 30 um). Training uses
-{" + ".join(f"`{n}`" for n in train_names)} ({x['train_images']} images){train_note}:
+{" + ".join(f"`{n}`" for n in train_names)} ({x['train_images']} images{train_note}):
 
 {data_section(data_names, rec, counts)}
 
@@ -278,13 +284,14 @@ resolution is much finer than the class width; at the class centres (paper 2's
 protocol: images taken every 30 um) the same network reaches the second accuracy in
 the table above.
 
-WLoss against cross-entropy: with the same network, data, seeds and {x['epochs']} epochs,
-{'WLoss ' + ('helped' if wl and ce and wl['tests']['uniform']['accuracy'] > ce['tests']['uniform']['accuracy'] else 'did not help') if wl and ce else ''}
-({f"{100 * wl['tests']['uniform']['accuracy']:.2f}% vs {100 * ce['tests']['uniform']['accuracy']:.2f}% uniform, {100 * wl['tests']['discrete']['accuracy']:.2f}% vs {100 * ce['tests']['discrete']['accuracy']:.2f}% at the centres" if wl and ce else ''}).
-Paper 2's gain from WLoss (80.2% -> 96.1%) was over a ResNet-34 whose cross-entropy
-errors W penalises by their distance; here cross-entropy already makes no non-adjacent
-errors, so W has little to correct, and its large weights near class 9 (up to 81) are a
-likely reason it trains worse (untested).
+WLoss against cross-entropy, with the same network, data, seeds and {x['epochs']} epochs
+({f"WLoss {100 * wl['tests']['uniform']['accuracy']:.2f}% vs cross-entropy {100 * ce['tests']['uniform']['accuracy']:.2f}% uniform, {100 * wl['tests']['discrete']['accuracy']:.2f}% vs {100 * ce['tests']['discrete']['accuracy']:.2f}% at the centres" if wl and ce else ''}):
+the two are within a few images of each other (WLoss one image ahead of 270 at the
+centres, cross-entropy three ahead of 720 uniform; with the v1 data cross-entropy led on
+both), a difference of the size of seed-to-seed noise (not measured). Paper 2's gain
+from WLoss (80.2% -> 96.1%) was over a ResNet-34 whose cross-entropy errors W penalises
+by their distance; here cross-entropy already makes no non-adjacent errors, so W has
+little to correct.
 
 ## Speed
 
