@@ -8,10 +8,12 @@
 #   scripts/bench-hybrid.sh [ZFOCUS] [extra track flags...]
 #   scripts/bench-hybrid.sh [ZFOCUS] --tune [extra track flags...]
 #
-# --tune chooses `--increment-sigma-scale` on runs of their own (other seeds, other
-# poses): for each candidate scale it prints the median fused hybrid RMSE over the tuning
-# runs, the lowest, and the smallest scale within 1 % of the lowest (the choice: larger
-# scales tend to the CNN alone). The benchmark's runs are never used to choose it.
+# --tune chooses `--increment-sigma-scale` and `--increment-gate` together on runs of
+# their own (other seeds, other poses): for each pair it prints the median fused hybrid
+# RMSE over the tuning runs, the lowest, and the choice: of the pairs within 1 % of the
+# lowest, the smallest scale, then the widest gate (both ways the hybrid trusts its GPR
+# increments more; the other way it tends to the CNN alone). The benchmark's runs are
+# never used to choose them.
 #
 # ZFOCUS defaults to target/debug/zfocus. The pose-keyed GPR set is cached in
 # ${GPR_SET:-target/bench-hybrid-gpr.json} (poses missing from it are calibrated on the
@@ -41,7 +43,8 @@ TUNING="21 -8 3
 23 14 7
 24 -2 -16
 25 -15 12"
-SCALES="1 1.5 2 3 4 6"
+SCALES="1 2 3 4"
+GATES="none 0.5 0.75 1 1.5 2"
 
 # runs RUNS FLAGS... -> one JSON line per run on stdout
 runs() {
@@ -58,23 +61,27 @@ runs() {
 if [[ $TUNE == 1 ]]; then
   out=$(mktemp)
   for k in $SCALES; do
-    runs "$TUNING" --increment-sigma-scale "$k" "$@" \
-      | python3 -c '
+    for g in $GATES; do
+      runs "$TUNING" --increment-sigma-scale "$k" --increment-gate "$g" "$@" \
+        | python3 -c '
 import json, statistics, sys
 h = [next(f for f in json.loads(l)["summary"]["compare"] if f["estimator"] == "hybrid")["fused_rmse_um"] for l in sys.stdin]
-print(sys.argv[1], statistics.median(h), " ".join(f"{x:.4f}" for x in h))' "$k" >> "$out"
+print(sys.argv[1], sys.argv[2], statistics.median(h), " ".join(f"{x:.4f}" for x in h))' "$k" "$g" >> "$out"
+    done
   done
   python3 - "$out" <<'PY'
-import sys
+import math, sys
 rows = [l.split() for l in open(sys.argv[1])]
-print(f"{'scale':>6} | {'median hybrid':>13} | runs")
+print(f"{'scale':>6} {'gate':>5} | {'median hybrid':>13} | runs")
 for r in rows:
-    print(f"{r[0]:>6} | {float(r[1]):13.4f} | {' '.join(r[2:])}")
-best = min(rows, key=lambda r: float(r[1]))
-print(f"lowest median on the tuning runs: --increment-sigma-scale {best[0]} ({float(best[1]):.4f} um)")
-# Larger scales tend to the CNN alone: take the smallest scale within 1 % of the best.
-pick = next(r for r in rows if float(r[1]) <= 1.01 * float(best[1]))
-print(f"chosen (the smallest within 1 % of it): --increment-sigma-scale {pick[0]} ({float(pick[1]):.4f} um)")
+    print(f"{r[0]:>6} {r[1]:>5} | {float(r[2]):13.4f} | {' '.join(r[3:])}")
+best = min(rows, key=lambda r: float(r[2]))
+print(f"lowest median on the tuning runs: scale {best[0]}, gate {best[1]} ({float(best[2]):.4f} um)")
+# Within 1 % of the lowest: the smallest scale, then the widest gate (none is widest).
+near = [r for r in rows if float(r[2]) <= 1.01 * float(best[2])]
+width = lambda g: math.inf if g == "none" else float(g)
+pick = min(near, key=lambda r: (float(r[0]), -width(r[1])))
+print(f"chosen (within 1 % of it: smallest scale, then widest gate): --increment-sigma-scale {pick[0]} --increment-gate {pick[1]} ({float(pick[2]):.4f} um)")
 PY
   rm -f "$out"
   exit 0

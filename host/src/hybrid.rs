@@ -324,6 +324,12 @@ pub struct EstimatorConfig {
     /// A further factor on the increments' sigma only: the joint posterior knows nothing of
     /// the pose mismatch between the robot and the nearest calibrated pose (1: none).
     pub increment_sigma_scale: f64,
+    /// Hybrid: drop an increment when its pose model's absolute depth, at this frame or the
+    /// previous one, is more than this many standard deviations from the CNN's (`None`: keep
+    /// every increment). Near the focal plane a model calibrated a few degrees from the
+    /// robot's pose can fold (its depth mirrored about focus); the CNN's depth, which does
+    /// not fold, shows it.
+    pub increment_gate: Option<f64>,
     /// The pose label of the `gpr` estimator's model (`None`: the set's only model).
     pub gpr_pose: Option<String>,
     /// Where the focus measures are taken.
@@ -340,8 +346,11 @@ pub struct DepthEstimator {
     names: Vec<String>,
     gpr_pose: Option<String>,
     prev: Option<[f64; 9]>,
+    /// Whether the previous frame's pose model agreed with the CNN (see `increment_gate`).
+    prev_agrees: bool,
     calibrated: Vec<PoseKey>,
     missing: usize,
+    gated: usize,
 }
 
 impl fmt::Debug for DepthEstimator {
@@ -415,8 +424,10 @@ impl DepthEstimator {
             names: measure_names(),
             gpr_pose,
             prev: None,
+            prev_agrees: true,
             calibrated: Vec::new(),
             missing: 0,
+            gated: 0,
         })
     }
 
@@ -435,6 +446,11 @@ impl DepthEstimator {
         self.missing
     }
 
+    /// Increments dropped by the gate (`EstimatorConfig::increment_gate`).
+    pub fn increments_gated(&self) -> usize {
+        self.gated
+    }
+
     /// The classifier.
     pub fn classifier(&self) -> Option<&Classifier> {
         self.classifier.as_ref()
@@ -448,6 +464,7 @@ impl DepthEstimator {
     /// Forgets the previous frame (the next frame gives no increment).
     pub fn restart(&mut self) {
         self.prev = None;
+        self.prev_agrees = true;
     }
 
     /// The model for `label`, calibrating it when missing and possible.
@@ -560,10 +577,25 @@ impl DepthEstimator {
             Some(label) if want_gpr => self.predict(&label, &features)?,
             _ => None,
         };
+        // The gate: does this frame's pose model agree with the CNN on the absolute depth?
+        let agrees = match (cnn, self.config.increment_gate) {
+            (Some(c), Some(k)) if want_hybrid => match self.predict(&c.pose.label(), &features)? {
+                Some(p) => {
+                    let s = (p.sigma * p.sigma + c.sigma_um * c.sigma_um).sqrt();
+                    (p.mean - c.depth_um).abs() <= k * s
+                }
+                None => true,
+            },
+            _ => true,
+        };
         let increment = match (cnn, self.prev) {
             (Some(c), Some(prev)) if want_hybrid => {
                 let label = c.pose.label();
                 match self.predict_difference(&label, &features, &prev)? {
+                    Some(_) if !(agrees && self.prev_agrees) => {
+                        self.gated += 1;
+                        None
+                    }
                     Some(d) => Some(IncrementEstimate {
                         value_um: d.mean,
                         sigma_um: d.sigma,
@@ -578,6 +610,7 @@ impl DepthEstimator {
             _ => None,
         };
         self.prev = Some(features);
+        self.prev_agrees = agrees;
         Ok(FrameEstimate {
             cnn,
             gpr,

@@ -47,6 +47,10 @@ ARCHS = {
     # robot's parts sit, which global pooling blurs); convolutions half as wide (8, 16, 32
     # channels: about a quarter of the multiply-adds).
     "fast": {"widths": (8, 16, 32), "yaw_pool0": True, "h1_spatial": 8},
+    # The fast convolutions and Hierarchy 1, with the yaw head reading the stem's 25 px
+    # map unpooled as "full" does (5 degrees is about one input pixel at an arm's end).
+    # Same parameter names as "fast" outside the yaw head, so `--h2-from` a fast network.
+    "fast-yaw25": {"widths": (8, 16, 32), "yaw_pool0": False, "h1_spatial": 8},
 }
 
 
@@ -335,6 +339,11 @@ def main():
                     help="network variant (robot B: must be the --base network's)")
     ap.add_argument("--unfreeze-stem", action="store_true",
                     help="robot B with --unfreeze 2: fine-tune the stem too (all convolutions)")
+    ap.add_argument("--augment-rotate-deg", type=float, default=0.0,
+                    help="Hierarchy 1: also turn each training frame by a random angle within +-this "
+                         "(a planar rotation leaves pitch, roll and depth unchanged; 0: none)")
+    ap.add_argument("--h2-from", help="torch weights (.pt) of a trained network of the same convolutions: keep "
+                                      "its convolutions and Hierarchy 1, train Hierarchy 2 only")
     a = ap.parse_args()
 
     torch = common.torch_setup(a.seed)
@@ -374,7 +383,14 @@ def main():
         def forward(self, x):
             return (*self.net.hierarchy1(self.net.convs(x)), None)
 
-    if a.robot == "a":
+    if a.h2_from:
+        # Hierarchy 1 as trained before (same convolutions and heads); the yaw head anew.
+        state = torch.load(a.h2_from)
+        missing, unexpected = model.load_state_dict(
+            {k: v for k, v in state.items() if not k.startswith(("pool2", "yaw"))}, strict=False)
+        assert not unexpected and all(k.startswith(("pool2", "yaw")) for k in missing), (missing, unexpected)
+        h1_params = []
+    elif a.robot == "a":
         h1_params = h1_fit_params = None
         h1_model = H1(model)
     else:
@@ -420,20 +436,25 @@ def main():
         h1_model = H1Frozen(model)
         h1_fit_params = groups
     h1_x, h1_aug = x, None
-    if a.augment_shift_px:
+    if a.augment_shift_px or a.augment_rotate_deg:
         # Augmentation: each raw frame moved by a random whole number of pixels (up to
         # --augment-shift-px each way, the robot off-centre in the crop), then preprocessed.
         s_px = a.augment_shift_px
         assert s_px <= (train.frames.shape[1] - crop[0]) // 2, "shift would bring wrapped pixels into the crop"
 
         def h1_aug(frames, gen):
+            if a.augment_rotate_deg:
+                ang = gen.uniform(-a.augment_rotate_deg, a.augment_rotate_deg, size=len(frames))
+                frames = rotate_frames(frames, ang, gen)
             d = gen.integers(-s_px, s_px + 1, size=(len(frames), 2))
             moved = np.stack([np.roll(f, (int(dy), int(dx)), axis=(0, 1)) for f, (dy, dx) in zip(frames, d)])
             return common.preprocess_batch(moved, crop, block)
 
         h1_x = train.frames
-    h1_s = common.fit(h1_model, h1_x, targets, h1_loss, a.epochs, a.lr, a.batch, a.seed, params=h1_fit_params,
-                      augment=h1_aug)
+    h1_s = 0.0
+    if not a.h2_from:
+        h1_s = common.fit(h1_model, h1_x, targets, h1_loss, a.epochs, a.lr, a.batch, a.seed, params=h1_fit_params,
+                          augment=h1_aug)
 
     sign = yaw_sign(train, scene, wdir, a.zfocus)
     yaw_s, yaw_n = fit_yaw(model, train.frames, rng, period, sign, a.yaw_epochs, a.seed + 1, a.yaw_copies)
@@ -452,6 +473,8 @@ def main():
         "torch_seed": a.seed,
         "arch": a.arch,
         "rotation_sign": sign,
+        "h2_from": a.h2_from,
+        "augment_rotate_deg": a.augment_rotate_deg,
         "h1_train_s": h1_s,
         "yaw_train_s": yaw_s,
         "tilt_centres_deg": tilts,

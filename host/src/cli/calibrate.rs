@@ -1140,6 +1140,7 @@ fn validate_analyze_estimator(a: &AnalyzeArgs) -> anyhow::Result<()> {
     if (kind != Estimator::Cnn || a.cnn.compare) && a.model.is_none() {
         bail!("--estimator {kind}{} needs the GPR: --model FILE (a pose-keyed set from `zfocus calibrate --pose pitchP_rollR --add-to SET` for the hybrid)", if a.cnn.compare { " --compare" } else { "" });
     }
+    a.cnn.validate()?;
     if let Some(f) = a.fps {
         if !(f.is_finite() && f > 0.0) {
             bail!("--fps {f} must be a positive number");
@@ -1184,6 +1185,7 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
             cnn_depth: a.cnn.cnn_depth.into(),
             sigma_scale: SigmaScale::Auto,
             increment_sigma_scale: a.cnn.increment_sigma_scale,
+            increment_gate: a.cnn.increment_gate.0,
             gpr_pose: a.pose.clone(),
             region: reg,
         },
@@ -1263,6 +1265,7 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
                 "input": a.input, "model": a.model, "estimator": kind, "frames": run.len(),
                 "accepted": fused.accepted, "outliers": fused.outliers, "invalid": fused.invalid,
                 "gpr_pose": est.gpr_pose(), "frames_without_gpr": est.frames_without_gpr(),
+                "increments_gated": est.increments_gated(),
                 "compare": figures, "written": [a.out.display().to_string()],
             })
         );

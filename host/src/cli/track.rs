@@ -466,6 +466,8 @@ pub struct TrackSummary {
     pub calibrated_poses: Vec<String>,
     /// Robots: frames whose CNN pose had no GPR (no increment sent).
     pub frames_without_gpr: usize,
+    /// Robots: increments dropped by `--increment-gate`.
+    pub increments_gated: usize,
     /// `--compare`: the three estimators replayed through the filter on the same frames.
     pub compare: Option<Vec<zfocus::hybrid::EstimatorFigures>>,
     /// `--compare`: RMS of (GPR increment - true change) / its sigma (1: the sigma is right).
@@ -544,6 +546,7 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
             bail!("{flag} {v} must be a positive number");
         }
     }
+    a.cnn.validate()?;
     if a.sigma_scale != "auto" {
         match a.sigma_scale.parse::<f64>() {
             Ok(v) if v.is_finite() && v > 0.0 => {}
@@ -698,6 +701,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             cnn_depth: a.cnn.cnn_depth.into(),
             sigma_scale: sigma_cfg,
             increment_sigma_scale: a.cnn.increment_sigma_scale,
+            increment_gate: a.cnn.increment_gate.0,
             gpr_pose: Some(gpr_pose.clone()),
             region: Region::Whole,
         },
@@ -938,6 +942,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         gpr_pose: robot.then(|| gpr_pose.clone()),
         calibrated_poses: est.calibrated().iter().map(|k| k.label()).collect(),
         frames_without_gpr: est.frames_without_gpr(),
+        increments_gated: est.increments_gated(),
         compare: compared.clone(),
         increment_z_rms: zfocus::hybrid::increment_z_rms(
             &run,

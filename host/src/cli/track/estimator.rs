@@ -71,10 +71,47 @@ pub struct CnnArgs {
     /// on tuning runs of their own (`scripts/bench-hybrid.sh --tune`).
     #[arg(long, default_value_t = 3.0, value_name = "X")]
     pub increment_sigma_scale: f64,
+    /// Hybrid: drop an increment when its pose model's absolute depth (this frame's or the
+    /// previous one's) is more than K standard deviations from the CNN's depth: near focus,
+    /// a model calibrated a few degrees from the robot's pose can fold. `none`: keep every
+    /// increment. The default was chosen with the scale above, on the same tuning runs.
+    #[arg(long, value_name = "K|none", default_value = GATE_DEFAULT, value_parser = parse_gate)]
+    pub increment_gate: Gate,
     /// Also replay all three estimators (gpr, cnn, hybrid) through the controller's filter on
     /// the same frames, and print their RMSEs side by side (needs the truth).
     #[arg(long)]
     pub compare: bool,
+}
+
+/// `--increment-gate`'s default (`scripts/bench-hybrid.sh --tune`).
+const GATE_DEFAULT: &str = "none";
+
+/// `--increment-gate`: a number of standard deviations, or no gate (`None`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gate(pub Option<f64>);
+
+/// `--increment-gate K|none`: a positive number of standard deviations, or no gate.
+fn parse_gate(s: &str) -> Result<Gate, String> {
+    if s == "none" {
+        return Ok(Gate(None));
+    }
+    match s.parse::<f64>() {
+        Ok(k) if k.is_finite() && k > 0.0 => Ok(Gate(Some(k))),
+        _ => Err(format!(
+            "`{s}`: give a positive number of standard deviations, or `none`"
+        )),
+    }
+}
+
+impl CnnArgs {
+    /// Checks the numbers (`--increment-gate` is checked as it is parsed).
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let x = self.increment_sigma_scale;
+        if !(x.is_finite() && x > 0.0) {
+            bail!("--increment-sigma-scale {x} must be a positive number");
+        }
+        Ok(())
+    }
 }
 
 /// The CNN model file: `--cnn-model`, or `models/<scene>.onnx` when `scene` is given and
