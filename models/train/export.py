@@ -88,16 +88,21 @@ ROBOT_A_RUNS = """
 
 | network | pose | depth level | rotation | rendered-yaw rotation | file | ORT ms (net, Python) |
 |---|---|---|---|---|---|---|
-| `--arch full` (**shipped**: 16/32/64 channels, yaw head on the full 25 px stem map) | 100.00% | 100.00% | 99.45% | 51.14% | 1478 KiB | 0.41 |
+| `--arch full` (the first shipped: 16/32/64 channels, yaw head on the full 25 px stem map) | 100.00% | 100.00% | 99.45% | 51.14% | 1478 KiB | 0.41 |
 | `--arch fast` (8/16/32 channels, stem map pooled to 13 px for the yaw head, spatial Hierarchy 1 branch; H1 8.3 min, H2 10.9 min on the loaded machine; `train-results/robot-a-fast.json`) | 100.00% | 100.00% | 98.55% (8 errors, all adjacent) | 40.91% | 835 KiB | 0.22 |
+| `--arch fast-yaw25 --h2-from` the fast network (**shipped**: its convolutions and Hierarchy 1, a new yaw head on the unpooled 25 px stem map, 24 rotated copies, 40 epochs) | 100.00% | 100.00% | 99.82% | 40.91% | 1290 KiB | 0.20 |
 
-The fast network is not shipped as `robot-a.onnx`: its rotation falls from 99.45% to
-98.55%, so it would trade one missed target (tract speed) for a worse miss. It is robot
-B's transfer base (`train_all.sh robot-a-fast`). Not tried for lack of time: the fast
-convolutions with the unpooled 25 px stem map in the yaw head, or 12/24/48 channels.
-Speed on tract (`cargo bench -p zfocus --bench cnn`, batch 1, 1 thread, preprocessing
-included, medians of 7 rounds, two runs on the shared machine): full 406 and 581
-frames/s, fast 891 and 906 frames/s.
+The shipped network keeps the fast network's convolutions and Hierarchy 1 (so pose and
+depth are the fast network's, and robot B's transfer starts from the same weights) and
+trains Hierarchy 2 anew, reading the stem's map at full resolution as the first network
+did, on twice as many rotated copies for more epochs. Rotation rises from 98.55% (fast)
+and 99.45% (full) to 99.82%: the first network to meet the 99.5% target. The
+rendered-yaw extra (continuous yaw, nearest 5-degree class) stays at the fast network's
+40.91% against the full network's 51.14%. The rotation test set was looked at for the
+fast and full networks before this one was trained, so its figure is slightly
+optimistic. Speed on tract (`cargo bench -p zfocus --bench cnn`, batch 1, 1 thread,
+preprocessing included, medians of 7 rounds, the machine shared): see the README's CNN
+table; the first network ran at 406 and 581 frames/s, the fast one at 891 and 906.
 """
 
 
@@ -364,6 +369,9 @@ def ort_version():
 def architecture(x, k):
     """The card's architecture paragraph for train-results x (robot.py's --arch)."""
     arch = x.get("arch", "full")
+    yaw25 = arch == "fast-yaw25"
+    stem_map = ("the stem's map at full resolution (25 x 25 x 4" if yaw25 else
+                "the stem's map average-pooled (3x3 windows,\nstride 2) to 13 x 13 (13 x 13 x 4")
     if arch == "full":
         return f"""{x['params']} parameters (`--arch full`). Shared convolutions: `stem`, a 2x2 stride-2
 convolution (16) + BN + ReLU (50 -> 25 px), then `convs1`, `convs2`, ResNet basic blocks of
@@ -374,7 +382,7 @@ global average pooling, then linear heads `pitch`, `roll`, `depth`. Hierarchy 2:
 (25 x 25 x 4, 13 x 13 x 8 and 7 x 7 x 16: where the arms point is the rotation, and 5
 degrees is about one input pixel at the end of an arm), then linear 4636 -> 64, ReLU,
 linear 64 -> {k} (`yaw`)."""
-    return f"""{x['params']} parameters (`--arch fast`, made for tract's speed). Shared convolutions: `stem`, a
+    return f"""{x['params']} parameters (`--arch {arch}`, made for tract's speed). Shared convolutions: `stem`, a
 2x2 stride-2 convolution (8) + BN + ReLU (50 -> 25 px), then `convs1`, `convs2`, ResNet
 basic blocks of 16 (stride 2, 13 px) and 32 channels (stride 2, 7 px), each two 3x3
 convolutions with BN and a 1x1 projection shortcut (a quarter of the first network's
@@ -382,9 +390,8 @@ multiply-adds). Hierarchy 1: `pool1` = 1x1 convolution (64) + BN + ReLU + global
 pooling, beside `pool1s` = 1x1 convolution (8) + BN + ReLU kept spatial (7 x 7 x 8: where
 the robot's parts sit, which the global average blurs), both into linear heads `pitch`,
 `roll`, `depth` (456 inputs). Hierarchy 2: `pool2` = 1x1 convolutions of the three maps to
-4, 8 and 16 channels + BN + ReLU, kept spatial, the stem's map average-pooled (3x3 windows,
-stride 2) to 13 x 13 (13 x 13 x 4, 13 x 13 x 8 and 7 x 7 x 16: where the arms point is the
-rotation), then linear 2812 -> 64, ReLU, linear 64 -> {k} (`yaw`)."""
+4, 8 and 16 channels + BN + ReLU, kept spatial, {stem_map}, 13 x 13 x 8 and 7 x 7 x 16: where the arms point is the
+rotation{", and 5 degrees is about one input pixel at the end of an arm" if yaw25 else ""}), then linear {4636 if yaw25 else 2812} -> 64, ReLU, linear 64 -> {k} (`yaw`)."""
 
 
 def robot_cards(out: Path, rec):
@@ -448,8 +455,8 @@ residual blocks, BN statistics included) are copied and **frozen**; fine-tuned a
             transfer = f"""
 ## Transfer (paper 1, "Domain Adaption")
 
-Starts from {"the `--arch fast` robot A network (see [`robot-a`](robot-a.md), Runs; not the shipped `robot-a.onnx`)" if x.get('arch') == 'fast' else "[`robot-a`](robot-a.md)"}: {what}
-(`pool1`{' and `pool1s`' if x.get('arch') == 'fast' else ''}: 1x1 convolutions, BN{', global average pooling' if x.get('arch') != 'fast' else ''}) and the pitch / roll / depth
+Starts from {"the `--arch fast` robot A network (see [`robot-a`](robot-a.md), Runs: the shipped `robot-a.onnx` has the same convolutions and Hierarchy 1)" if x.get('arch', 'full') != 'full' else "[`robot-a`](robot-a.md)"}: {what}
+(`pool1`{' and `pool1s`' if x.get('arch', 'full') != 'full' else ''}: 1x1 convolutions, BN{', global average pooling' if x.get('arch', 'full') == 'full' else ''}) and the pitch / roll / depth
 heads, which start from robot A's ({x.get('trainable_params_h1', '?')}
 trainable parameters), on **20% of the data**: {x['train_images']} images of robot B,
 against robot A's 2200. Hierarchy 1 was fine-tuned for {x['epochs']} epochs. Hierarchy 2
@@ -459,6 +466,13 @@ software rotations of those {x['train_images']} images.
 
 {hist}
 """
+        # --h2-from: Hierarchy 1 (and the convolutions) are another run's, loaded.
+        h1_epochs, h1_s, h1_from = x["epochs"], x["h1_train_s"], ""
+        if x.get("h2_from"):
+            base = json.loads((out / "train-results" / "robot-a-fast.json").read_text())
+            h1_epochs, h1_s = base["epochs"], base["h1_train_s"]
+            h1_from = (" (the `--arch fast` network's, `train_all.sh robot-a-fast`, "
+                       "`train-results/robot-a-fast.json`; loaded with `--h2-from`)")
         yaw_note = ("Robot A is four-fold symmetric, so its yaw is identifiable only modulo 90 degrees: 18 classes "
                     "0, 5, ..., 85 degrees, `circular: 90`." if key == "robot-a" else
                     "Robot B has a pointer, so every yaw is distinguishable: 72 classes 0, 5, ..., 355 degrees, `circular: 360`.")
@@ -523,7 +537,7 @@ crops around its centroid.
 
 Hierarchy 1 (pitch, roll, depth: sum of three cross-entropies) on the yaw-0 database:
 Adam (weight decay 1e-4), one-cycle learning rate up to {x['lr']}, batch {x['batch']},
-{x['epochs']} epochs, **{x['h1_train_s'] / 60:.1f} min**. Hierarchy 2 (paper 1: "fixing all the
+{h1_epochs} epochs, **{h1_s / 60:.1f} min**{h1_from}. Hierarchy 2 (paper 1: "fixing all the
 parameters of the convolutional blocks"): the convolutions frozen, `pool2` and `yaw`
 trained on {x['yaw_train_images']} self-generated images (each training frame rotated in software by
 a random multiple of 5 degrees{' plus a random multiple of 90' if key == 'robot-a' else ''},

@@ -7,7 +7,7 @@
 #   cargo build --release
 #   bash models/train/train_all.sh            # DATA=/work/data-models PY=/work/venv-torch/bin/python
 #
-# Stages can be run alone: bash models/train/train_all.sh data|data-pipette|data-robot|pipette|robot-a|robot-a-fast|robot-b|golden|cards
+# Stages can be run alone: bash models/train/train_all.sh data|data-pipette|data-robot|pipette|robot-a-fast|robot-a|robot-b|golden|cards
 # Data sets go to $DATA (outside the repository); nothing here is needed to build or
 # test the Rust code. Heavy steps run under nice; torch uses at most 2 threads.
 set -euo pipefail
@@ -63,18 +63,24 @@ pipette() {
   done
 }
 
-robot_a() {
-  nice -n 10 "$PY" "$TRAIN/robot.py" a --name robot-a --out "$OUT" --weights-dir "$DATA/weights" \
-    --zfocus "$ZFOCUS" --seed 1 --train "$DATA/robot-a-train" --test "$DATA/robot-a-test" \
-    --test-uniform "$DATA/robot-a-test-u" --test-yaw "$DATA/robot-a-test-yaw"
-}
-
 robot_a_fast() {
-  # The --arch fast robot A network: robot B's base (its ONNX is not shipped: rotation
-  # 98.55% < the shipped 99.45%); written to $DATA/robot-a-fast, weights $DATA/weights-fast.
+  # The --arch fast robot A network: its convolutions and Hierarchy 1 are the shipped
+  # robot A's (stage robot-a) and robot B's transfer base (stage robot-b); its own pooled
+  # yaw head (rotation 98.55%) is not shipped. Written to $DATA/robot-a-fast, weights
+  # $DATA/weights-fast.
   nice -n 10 "$PY" "$TRAIN/robot.py" a --arch fast --name robot-a --out "$DATA/robot-a-fast" \
     --weights-dir "$DATA/weights-fast" --zfocus "$ZFOCUS" --seed 1 --train "$DATA/robot-a-train" \
     --test "$DATA/robot-a-test" --test-uniform "$DATA/robot-a-test-u" --test-yaw "$DATA/robot-a-test-yaw"
+  cp "$DATA/robot-a-fast/train-results/robot-a.json" "$OUT/train-results/robot-a-fast.json"
+}
+
+robot_a() {
+  # The shipped robot A: the fast network's convolutions and Hierarchy 1 (needs stage
+  # robot-a-fast), Hierarchy 2 anew on the unpooled stem map (rotation 99.82%).
+  nice -n 10 "$PY" "$TRAIN/robot.py" a --arch fast-yaw25 --h2-from "$DATA/weights-fast/robot-a.pt" \
+    --yaw-epochs 40 --yaw-copies 24 --name robot-a --out "$OUT" --weights-dir "$DATA/weights" \
+    --zfocus "$ZFOCUS" --seed 1 --train "$DATA/robot-a-train" --test "$DATA/robot-a-test" \
+    --test-uniform "$DATA/robot-a-test-u" --test-yaw "$DATA/robot-a-test-yaw"
 }
 
 robot_b() {
@@ -92,11 +98,11 @@ case $STAGE in
   data-pipette) data_pipette ;;
   data-robot) data_robot ;;
   pipette) pipette ;;
-  robot-a) robot_a ;;
   robot-a-fast) robot_a_fast ;;
+  robot-a) robot_a ;;  # needs the robot-a-fast stage first
   robot-b) robot_b ;;  # needs the robot-a-fast stage first
   golden) golden ;;
   cards) cards ;;
-  all) data_pipette; data_robot; pipette; robot_a; robot_a_fast; robot_b; golden; cards ;;
-  *) echo "unknown stage $STAGE (data|pipette|robot-a|robot-a-fast|robot-b|golden|cards|all)" >&2; exit 2 ;;
+  all) data_pipette; data_robot; pipette; robot_a_fast; robot_a; robot_b; golden; cards ;;
+  *) echo "unknown stage $STAGE (data|pipette|robot-a-fast|robot-a|robot-b|golden|cards|all)" >&2; exit 2 ;;
 esac
