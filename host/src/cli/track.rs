@@ -78,8 +78,11 @@ Robots (--scene robot-a|robot-b; paper 1, Fig. 5) and --estimator:
   hybrid  each frame both rows of paper 1's eq. 11: the CNN's depth level (absolute) and
           the depth increment since the previous frame of the GPR that the CNN's pose
           selects (an Increment measurement; its sigma from the GPR's joint posterior of
-          the two frames, eq. 9, times --increment-sigma-scale). The controller's Kalman
-          filter (eq. 10) fuses them.
+          the two frames, eq. 9, times --increment-sigma-scale). An increment is dropped
+          when its pose model's absolute depth, at this frame or the previous one, is more
+          than --increment-gate sigmas from the CNN's (the model folds near focus when the
+          robot is a few degrees from its pose). The controller's Kalman filter (eq. 10)
+          fuses them.
 The robot sits at --pitch-deg/--roll-deg, anywhere, not only on the CNN's 10-degree grid.
 The pose-keyed GPRs come from --gpr-set SET (from `zfocus calibrate --pose pitchP_rollR
 --add-to SET`); a pose the set lacks is calibrated when first needed by a few-shot sweep

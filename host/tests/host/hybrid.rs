@@ -41,8 +41,9 @@ fn figures(compare: &Value) -> [(f64, f64); 3] {
 
 /// The README's run: robot-a at an off-grid pose (7, -4 degrees: between the calibrated
 /// 10-degree poses), a 3 um sine, 10 s at 50 frames/s, the defaults (the CNN's
-/// probability-weighted depth, increments' sigma x 3). Measured when written: fused RMSE
-/// gpr 0.224, cnn 0.211, hybrid 0.157 um; the controller's own hybrid the same.
+/// probability-weighted depth, increments' sigma x 2, gate 1.5 sigma). Measured when
+/// written: fused RMSE gpr 0.224, cnn 0.210, hybrid 0.161 um; the controller's own hybrid
+/// the same.
 ///
 /// Table 2's ordering, hybrid < CNN < GPR, holds on this run and is asserted; over the
 /// benchmark's poses it holds on the medians, not in every run (README,
@@ -108,11 +109,78 @@ fn issue_6_hybrid_beats_cnn_and_gpr_on_robot_a() {
         (controller - hybrid).abs() < 0.01,
         "controller {controller}, replay {hybrid}"
     );
-    // One absolute and one increment a frame (the first frame has no increment).
-    assert_eq!(s["accepted"], 999, "{s}");
+    // One absolute and one increment a frame (the first frame has no increment), less the
+    // increments the gate dropped (none on this run when written).
+    let gated = s["increments_gated"].as_u64().unwrap();
+    assert!(gated < 25, "{s}");
+    assert_eq!(s["accepted"].as_u64().unwrap(), 999 - gated, "{s}");
     assert_eq!(s["frames_without_gpr"], 0);
     let calibrated = s["calibrated_poses"].as_array().unwrap();
     assert!(calibrated.iter().any(|p| p == "pitch10_roll0"), "{s}");
+}
+
+/// The hybrid on robot-a at (-13, 6) degrees, between the grid's poses and far from the
+/// gpr estimator's (-10, 10): its selected pose models fold near focus. With the default
+/// gate (1.5 sigma) the increments whose model disagrees with the CNN are dropped; without
+/// it (`--increment-gate none`) they pull the hybrid above the CNN. Measured when written:
+/// cnn 0.203; hybrid 0.202 with the gate (65 increments dropped), 0.251 without.
+#[test]
+fn the_gate_drops_increments_of_a_folding_pose_model() {
+    let model = robot_a();
+    let run = |gate: &str| {
+        let o = zfocus(&[
+            "track",
+            "--sim",
+            "--scene",
+            "robot-a",
+            "--estimator",
+            "hybrid",
+            "--compare",
+            "--cnn-model",
+            &model,
+            "--backend",
+            "tract",
+            "--pitch-deg",
+            "-13",
+            "--roll-deg",
+            "6",
+            "--trajectory",
+            "sine",
+            "--amplitude-um",
+            "3",
+            "--period-s",
+            "10",
+            "--duration-s",
+            "10",
+            "--process-noise",
+            "1e9",
+            "--seed",
+            "2",
+            "--increment-gate",
+            gate,
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        one_json_object(&o)["summary"].clone()
+    };
+    let (on, off) = (run("1.5"), run("none"));
+    let gated = on["increments_gated"].as_u64().unwrap();
+    assert_eq!(off["increments_gated"], 0);
+    assert_eq!(off["accepted"], 999, "{off}");
+    assert!((30..150).contains(&gated), "{on}");
+    assert_eq!(on["accepted"].as_u64().unwrap(), 999 - gated, "{on}");
+    let [_, (_, cnn), (_, hybrid_on)] = figures(&on["compare"]);
+    let [_, (_, cnn_off), (_, hybrid_off)] = figures(&off["compare"]);
+    // The CNN is the same either way; the gate decides whether the hybrid beats it.
+    assert!((cnn - cnn_off).abs() < 1e-9, "{cnn} {cnn_off}");
+    assert!(
+        hybrid_off > 1.1 * cnn,
+        "hybrid without the gate {hybrid_off}, cnn {cnn}"
+    );
+    assert!(
+        hybrid_on < 1.02 * cnn && hybrid_on < 0.9 * hybrid_off,
+        "hybrid with the gate {hybrid_on}, without {hybrid_off}, cnn {cnn}"
+    );
 }
 
 /// `analyze --estimator` on a recorded video and a pose-keyed set from `calibrate --pose
@@ -248,6 +316,14 @@ fn bad_estimator_combinations_are_refused() {
             "--pitch-deg 40",
         ),
         (vec!["--scene", "pipette"], "--scene pipette"),
+        (
+            vec!["--scene", "robot-a", "--increment-sigma-scale", "0"],
+            "--increment-sigma-scale 0 must be a positive number",
+        ),
+        (
+            vec!["--scene", "robot-a", "--increment-gate=-1"],
+            "give a positive number of standard deviations, or `none`",
+        ),
     ];
     for (extra, want) in cases {
         let mut args: Vec<&str> = base.to_vec();

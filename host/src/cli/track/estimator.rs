@@ -67,9 +67,9 @@ pub struct CnnArgs {
     #[arg(long, value_enum, default_value = "mean")]
     pub cnn_depth: CnnDepthArg,
     /// Hybrid: a factor on the GPR increments' sigma. Their joint-posterior sigma knows
-    /// nothing of the mismatch between the robot's pose and the calibrated one; 3 was chosen
-    /// on tuning runs of their own (`scripts/bench-hybrid.sh --tune`).
-    #[arg(long, default_value_t = 3.0, value_name = "X")]
+    /// nothing of the mismatch between the robot's pose and the calibrated one; 2 was chosen
+    /// with --increment-gate on tuning runs of their own (`scripts/bench-hybrid.sh --tune`).
+    #[arg(long, default_value_t = 2.0, value_name = "X")]
     pub increment_sigma_scale: f64,
     /// Hybrid: drop an increment when its pose model's absolute depth (this frame's or the
     /// previous one's) is more than K standard deviations from the CNN's depth: near focus,
@@ -84,7 +84,7 @@ pub struct CnnArgs {
 }
 
 /// `--increment-gate`'s default (`scripts/bench-hybrid.sh --tune`).
-const GATE_DEFAULT: &str = "none";
+const GATE_DEFAULT: &str = "1.5";
 
 /// `--increment-gate`: a number of standard deviations, or no gate (`None`).
 #[derive(Debug, Clone, Copy, PartialEq)]
