@@ -40,13 +40,32 @@ run is to an adjacent class):
 | run | training images | epochs | WLoss | cross-entropy |
 |---|---|---|---|---|
 | v1: `pipette-train` only | 2700 | 40 | 82.78% / 95.93% | 85.00% / 97.41% |
-| v2 (shipped): `pipette-train` + `pipette-train-c` | 3600 | 40 | 87.92% / 98.52% | 88.33% / 98.15% |
+| v2: `pipette-train` + `pipette-train-c` | 3600 | 40 | 87.92% / 98.52% | 88.33% / 98.15% |
+| v3 (shipped): v2 + `--aux-reg 1.0` | 3600 | 40 | 90.56% / 98.52% | 89.58% / 99.26% |
 
 v2 adds 900 images at the class centres +- 2 um (paper 2's data set is 100 z-stacks of
 9 images at the centres, i.e. 900 images) to the 2700 drawn uniformly within each class;
 network, optimiser, seeds and epochs are unchanged. Both test sets improved for both
-losses. The test sets were looked at after each run (two runs), so the figures are
-slightly optimistic."""
+losses. v3 adds the training-only regression term (see Loss) to v2's recipe; network,
+data, optimiser, seeds and epochs are unchanged, and the ONNX graph (one output
+`depth`) has the same size and cost.
+
+The variants of v3 were compared without the test sets, on a validation split: 540
+images (a fixed random 20%) held out of `pipette-train`, trained with WLoss on the
+other 2160 + the 900 of `pipette-train-c` (`pipette.py --val-frac 0.2`):
+
+| variant (WLoss, 40 epochs unless said) | validation accuracy (540) | multiply-adds | ONNX | train time |
+|---|---|---|---|---|
+| v2's recipe | 86.67% | 6.1 M | 315 KiB | 5.6 min |
+| `--aux-reg 1.0` (shipped as v3) | 87.78% | 6.1 M | 315 KiB | 5.1 min |
+| `--aux-reg 1.0 --widths 32,48,96` | 87.78% | 13.2 M | 692 KiB | 9.9 min |
+
+The wider network was no better on the validation split at twice the cost, so it was not
+trained further. The test sets were looked at after each full run (v1, v2, v3; and for
+the v3 run before its validation check), so the figures are slightly optimistic; the
+validation gain of the regression term (6 of 540 images) is smaller than v3's gain on
+the test set (19 of 720), and differences of a few images are of the size of
+seed-to-seed noise (not measured)."""
 
 
 # The transfer variants tried for robot B (train_all.sh runs the one shipped), on the
@@ -243,14 +262,7 @@ class 30 um wide (centre +- 15 um); `circular: null`.
 
 ## Architecture
 
-A small ResNet ({x['params']} parameters): a 4x4 stride-4 convolution (24 channels) + BN +
-ReLU (100 -> 25 px); ResNet basic blocks of 32 (stride 2, 13 px) and 64 channels
-(stride 2, 7 px), each two 3x3 convolutions with BN and a 1x1 projection shortcut; a 1x1
-convolution (64) + BN + ReLU and global average pooling; one linear layer to 9 logits.
-Paper 2 used ResNet-34 (85 MB, 30 frames/s on its GPU-less set-up); this network is sized
-for the issue's budget of >= 100 frames/s on one core with tract, and for training in
-minutes on two shared cores (a first version with a 3x3 stride-2 stem and a 16-channel
-block at 25 px trained about 3x slower per image).
+{pipette_architecture(x)}
 
 ## Loss
 
@@ -267,6 +279,17 @@ W depends on the arg-max, which has no gradient: it is a per-image weight (detac
 """
         else:
             text += "Plain cross-entropy, -(1/N) sum_n log P_n,i (paper 2, eq. 1).\n"
+        if x.get("aux_reg", 0) > 0:
+            text += f"""
+Plus {x['aux_reg']} x an auxiliary regression term (`--aux-reg {x['aux_reg']}`): a second linear
+layer on the same {x.get('widths', [24, 32, 64])[2]} pooled features predicts the defocus in class widths
+(`defocus_um` / 30, -4.5 .. 4.5), trained with smooth-L1 (beta {x['aux_beta']:g} class widths =
+{30 * x['aux_beta']:g} um). The classes cut a continuous depth and the errors sit at the class
+boundaries; the classification loss only tells an image which side of a boundary it is on,
+the regression term also asks the shared features to order images by depth within a
+class. The regression layer is used only in training: the ONNX graph has the one output
+`depth` (9 logits), as before.
+"""
         text += f"""
 ## Training
 
@@ -315,12 +338,7 @@ the table above.
 
 WLoss against cross-entropy, with the same network, data, seeds and {x['epochs']} epochs
 ({f"WLoss {100 * wl['tests']['uniform']['accuracy']:.2f}% vs cross-entropy {100 * ce['tests']['uniform']['accuracy']:.2f}% uniform, {100 * wl['tests']['discrete']['accuracy']:.2f}% vs {100 * ce['tests']['discrete']['accuracy']:.2f}% at the centres" if wl and ce else ''}):
-the two are within a few images of each other (WLoss one image ahead of 270 at the
-centres, cross-entropy three ahead of 720 uniform; with the v1 data cross-entropy led on
-both), a difference of the size of seed-to-seed noise (not measured). Paper 2's gain
-from WLoss (80.2% -> 96.1%) was over a ResNet-34 whose cross-entropy errors W penalises
-by their distance; here cross-entropy already makes no non-adjacent errors, so W has
-little to correct.
+{wl_vs_ce(wl, ce)}
 
 ## Speed
 
@@ -331,6 +349,46 @@ ONNX Runtime.
 """
         (out / f"{key}.md").write_text(text)
         print(f"card: {key}.md")
+
+
+def pipette_architecture(x):
+    """The card's architecture paragraph for pipette train-results x (pipette.py's
+    --stem and --widths; older results: the defaults)."""
+    stem = x.get("stem", "4s4")
+    c0, c1, c2 = x.get("widths", [24, 32, 64])
+    k, st = int(stem[0]), int(stem[2])
+    s0 = (100 - k) // st + 1
+    s1 = (s0 - 1) // 2 + 1
+    s2 = (s1 - 1) // 2 + 1
+    macs = f", {x['macs'] / 1e6:.1f} M multiply-adds per frame" if "macs" in x else ""
+    return f"""A small ResNet ({x['params']} parameters{macs}): a {k}x{k} stride-{st} convolution ({c0} channels) + BN +
+ReLU (100 -> {s0} px); ResNet basic blocks of {c1} (stride 2, {s1} px) and {c2} channels
+(stride 2, {s2} px), each two 3x3 convolutions with BN and a 1x1 projection shortcut; a 1x1
+convolution ({c2}) + BN + ReLU and global average pooling; one linear layer to 9 logits.
+Paper 2 used ResNet-34 (85 MB, 30 frames/s on its GPU-less set-up); this network is sized
+for the issue's budget of >= 100 frames/s on one core with tract, and for training in
+minutes on two shared cores (a first version with a 3x3 stride-2 stem and a 16-channel
+block at 25 px trained about 3x slower per image)."""
+
+
+def wl_vs_ce(wl, ce):
+    """The card's sentence on WLoss against its cross-entropy ablation."""
+    if not (wl and ce):
+        return ""
+    du = round((wl["tests"]["uniform"]["accuracy"] - ce["tests"]["uniform"]["accuracy"]) * wl["tests"]["uniform"]["n"])
+    dd = round((wl["tests"]["discrete"]["accuracy"] - ce["tests"]["discrete"]["accuracy"]) * wl["tests"]["discrete"]["n"])
+
+    def side(d, n, what):
+        if d == 0:
+            return f"level on the {n} images {what}"
+        lead = "WLoss" if d > 0 else "cross-entropy"
+        return f"{lead} {abs(d)} image{'s' if abs(d) != 1 else ''} ahead of {n} {what}"
+
+    return (f"""{side(du, wl['tests']['uniform']['n'], 'uniform')}, {side(dd, wl['tests']['discrete']['n'], 'at the centres')};
+a difference of the size of seed-to-seed noise (not measured). Paper 2's gain
+from WLoss (80.2% -> 96.1%) was over a ResNet-34 whose cross-entropy errors W penalises
+by their distance; here cross-entropy already makes no non-adjacent errors, so W has
+little to correct.""")
 
 
 def boundary_errors(onnx_path: Path, folder: Path) -> dict:
