@@ -41,31 +41,35 @@ run is to an adjacent class):
 |---|---|---|---|---|
 | v1: `pipette-train` only | 2700 | 40 | 82.78% / 95.93% | 85.00% / 97.41% |
 | v2: `pipette-train` + `pipette-train-c` | 3600 | 40 | 87.92% / 98.52% | 88.33% / 98.15% |
-| v3 (shipped): v2 + `--aux-reg 1.0` | 3600 | 40 | 90.56% / 98.52% | 89.58% / 99.26% |
+| v3: v2 + `--aux-reg 1.0` | 3600 | 40 | 90.56% / 98.52% | 89.58% / 99.26% |
+| v4 (shipped): v3 + `--epochs 80` | 3600 | 80 | 89.72% / 99.26% | 88.33% / 98.89% |
 
 v2 adds 900 images at the class centres +- 2 um (paper 2's data set is 100 z-stacks of
 9 images at the centres, i.e. 900 images) to the 2700 drawn uniformly within each class;
 network, optimiser, seeds and epochs are unchanged. Both test sets improved for both
 losses. v3 adds the training-only regression term (see Loss) to v2's recipe; network,
 data, optimiser, seeds and epochs are unchanged, and the ONNX graph (one output
-`depth`) has the same size and cost.
+`depth`) has the same size and cost. v4 trains v3 for 80 epochs instead of 40 (the
+one-cycle schedule stretched to match), chosen on the validation split below.
 
-The variants of v3 were compared without the test sets, on a validation split: 540
+The variants were compared without the test sets, on a validation split: 540
 images (a fixed random 20%) held out of `pipette-train`, trained with WLoss on the
 other 2160 + the 900 of `pipette-train-c` (`pipette.py --val-frac 0.2`):
 
 | variant (WLoss, 40 epochs unless said) | validation accuracy (540) | multiply-adds | ONNX | train time |
 |---|---|---|---|---|
 | v2's recipe | 86.67% | 6.1 M | 315 KiB | 5.6 min |
-| `--aux-reg 1.0` (shipped as v3) | 87.78% | 6.1 M | 315 KiB | 5.1 min |
+| `--aux-reg 1.0` (v3) | 87.78% | 6.1 M | 315 KiB | 5.1 min |
 | `--aux-reg 1.0 --widths 32,48,96` | 87.78% | 13.2 M | 692 KiB | 9.9 min |
+| `--aux-reg 1.0 --epochs 80` (shipped as v4) | 89.63% | 6.1 M | 315 KiB | 9.8 min |
 
 The wider network was no better on the validation split at twice the cost, so it was not
-trained further. The test sets were looked at after each full run (v1, v2, v3; and for
-the v3 run before its validation check), so the figures are slightly optimistic; the
-validation gain of the regression term (6 of 540 images) is smaller than v3's gain on
-the test set (19 of 720), and differences of a few images are of the size of
-seed-to-seed noise (not measured)."""
+trained further; 80 epochs gained 10 of 540 validation images over 40 and were kept. The
+test sets were looked at after each full run (v1, v2, v3, v4; v3's before its
+validation check), so the figures are slightly optimistic. Gains of a few images are of
+the size of seed-to-seed noise (not measured): the regression term gained 6 of 540
+validation images and 19 of 720 test images (WLoss); 80 epochs gained 10 of 540
+validation images but lost 6 of 720 test images (WLoss; cross-entropy lost 9)."""
 
 
 # The transfer variants tried for robot B (train_all.sh runs the one shipped), on the

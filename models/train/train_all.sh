@@ -58,8 +58,9 @@ data_robot() {
 pipette() {
   for loss in wloss ce; do
     name=pipette-depth; [[ $loss == ce ]] && name=pipette-depth-ce
-    # --aux-reg 1.0: a training-only regression of the defocus beside the classes (pipette.py aux_loss).
-    nice -n 10 "$PY" "$TRAIN/pipette.py" --loss $loss --name $name --out "$OUT" --seed 1 --aux-reg 1.0 \
+    # --aux-reg 1.0: a training-only regression of the defocus beside the classes (pipette.py aux_loss);
+    # --epochs 80: chosen on a validation split of pipette-train (pipette.py --val-frac 0.2).
+    nice -n 10 "$PY" "$TRAIN/pipette.py" --loss $loss --name $name --out "$OUT" --seed 1 --aux-reg 1.0 --epochs 80 \
       --train "$DATA/pipette-train" "$DATA/pipette-train-c" --test "$DATA/pipette-test" --test-discrete "$DATA/pipette-test-c"
   done
 }
