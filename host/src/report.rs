@@ -70,6 +70,44 @@ pub struct Chart {
     pub band: Option<Band>,
 }
 
+impl Series {
+    /// A series drawn as a polyline.
+    pub fn line(name: impl Into<String>, points: Vec<(f64, f64)>) -> Self {
+        Self {
+            name: name.into(),
+            points,
+            mark: Mark::Line,
+        }
+    }
+
+    /// A series drawn as dots.
+    pub fn dots(name: impl Into<String>, points: Vec<(f64, f64)>) -> Self {
+        Self {
+            name: name.into(),
+            points,
+            mark: Mark::Dots,
+        }
+    }
+}
+
+impl Chart {
+    /// A chart of `series` without a band.
+    pub fn new(
+        title: impl Into<String>,
+        x_label: impl Into<String>,
+        y_label: impl Into<String>,
+        series: Vec<Series>,
+    ) -> Self {
+        Self {
+            title: title.into(),
+            x_label: x_label.into(),
+            y_label: y_label.into(),
+            series,
+            band: None,
+        }
+    }
+}
+
 const SIZE: (u32, u32) = (900, 560);
 
 impl Chart {

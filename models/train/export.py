@@ -502,12 +502,18 @@ def robot_cards(out: Path, rec):
             nb = x.get("unfreeze_blocks", 0)
             tuned = {1: "`convs2`, the last residual block", 2: "`convs1` and `convs2`, both residual blocks"}.get(nb)
             if tuned:
-                sh = x.get("augment_shift_px", 0)
-                aug = (f", each training frame shifted by a random whole number of pixels (up to {sh} each way) "
-                       "before preprocessing" if sh else "")
-                what = f"""its convolutions are copied; the stem{' and `convs1` stay' if nb == 1 else ' stays'}
+                sh, rot = x.get("augment_shift_px", 0), x.get("augment_rotate_deg", 0.0)
+                aug = (f", each training frame {f'rotated by a random angle within +-{rot:g} degrees and ' if rot else ''}"
+                       f"shifted by a random whole number of pixels (up to {sh} each way) before preprocessing"
+                       if sh else "")
+                if x.get("unfreeze_stem"):
+                    frozen = """its convolutions are copied, and all of them, the stem, `convs1` and `convs2`
+(none **frozen**; BN included, their statistics re-estimated on robot B),"""
+                else:
+                    frozen = f"""its convolutions are copied; the stem{' and `convs1` stay' if nb == 1 else ' stays'}
 **frozen** (BN statistics included), while {tuned} (BN included, their statistics
-re-estimated on robot B) are fine-tuned at a peak learning rate of {x['conv_lr']:g}
+re-estimated on robot B)"""
+                what = f"""{frozen} are fine-tuned at a peak learning rate of {x['conv_lr']:g}
 ({x['conv_lr'] / x['lr']:g} x the heads' {x['lr']:g}){aug}, together with Hierarchy 1's pooling stage"""
                 hist = ROBOT_B_RUNS
             else:

@@ -824,16 +824,8 @@ fn calibration_plots(
                 x_label: "true z (um)".into(),
                 y_label: "estimated z (um)".into(),
                 series: vec![
-                    Series {
-                        name: "estimate".into(),
-                        points: held.iter().map(|(t, p)| (*t, p.mean)).collect(),
-                        mark: Mark::Dots,
-                    },
-                    Series {
-                        name: "truth".into(),
-                        points: held.iter().map(|(t, _)| (*t, *t)).collect(),
-                        mark: Mark::Line,
-                    },
+                    Series::dots("estimate", held.iter().map(|(t, p)| (*t, p.mean)).collect()),
+                    Series::line("truth", held.iter().map(|(t, _)| (*t, *t)).collect()),
                 ],
                 band: Some(Band {
                     name: "+-2 sigma".into(),
@@ -850,11 +842,10 @@ fn calibration_plots(
                 title: "Held-out residuals against depth".into(),
                 x_label: "true z (um)".into(),
                 y_label: "estimate - truth (um)".into(),
-                series: vec![Series {
-                    name: "residual".into(),
-                    points: held.iter().map(|(t, p)| (*t, p.mean - t)).collect(),
-                    mark: Mark::Dots,
-                }],
+                series: vec![Series::dots(
+                    "residual",
+                    held.iter().map(|(t, p)| (*t, p.mean - t)).collect(),
+                )],
                 band: Some(Band {
                     name: "+-2 sigma".into(),
                     points: held
@@ -1051,11 +1042,10 @@ fn analysis_plots(
     rows: &[DepthRow],
     acc: Option<&Accuracy>,
 ) -> anyhow::Result<Vec<PathBuf>> {
-    let mut series = vec![Series {
-        name: "estimate".into(),
-        points: rows.iter().map(|r| (r.time_s, r.depth_um)).collect(),
-        mark: Mark::Line,
-    }];
+    let mut series = vec![Series::line(
+        "estimate",
+        rows.iter().map(|r| (r.time_s, r.depth_um)).collect(),
+    )];
     if acc.is_some() {
         series.push(Series {
             name: "truth".into(),

@@ -21,7 +21,7 @@ use zfocus::autofocus::{
     Strategy, ZStackOptions,
 };
 use zfocus::cnn::BackendChoice;
-use zfocus::report::{Chart, Mark, Series};
+use zfocus::report::{Chart, Series};
 use zfocus::servo::ServoOutcome;
 use zfocus::{Axis, AxisSelect, Stage as _};
 
@@ -356,28 +356,14 @@ fn write_report(
         }
     }
     files.push(write(dir, "autofocus.csv", &csv)?);
-    files.extend(
-        Chart {
-            title: format!("Autofocus from {START_UM:+} um: true defocus at each frame"),
-            x_label: "frame".into(),
-            y_label: "true defocus (um)".into(),
-            series: outcomes
-                .iter()
-                .map(|o| Series {
-                    name: o.strategy.into(),
-                    points: o
-                        .trace
-                        .iter()
-                        .enumerate()
-                        .filter_map(|(i, s)| Some(((i + 1) as f64, s.true_defocus_um?)))
-                        .collect(),
-                    mark: Mark::Line,
-                })
-                .collect(),
-            band: None,
-        }
-        .write(dir, "autofocus")?,
-    );
+    let traces = outcomes.iter().map(|o| {
+        let points = o.trace.iter().enumerate();
+        let points = points.filter_map(|(i, s)| Some(((i + 1) as f64, s.true_defocus_um?)));
+        Series::line(o.strategy, points.collect())
+    });
+    let title = format!("Autofocus from {START_UM:+} um: true defocus at each frame");
+    let chart = Chart::new(title, "frame", "true defocus (um)", traces.collect());
+    files.extend(chart.write(dir, "autofocus")?);
     // The lock.
     let mut csv =
         String::from("frame,time_s,drift_um,estimate_um,sigma_um,true_defocus_um,piezo_um,phase\n");
@@ -396,38 +382,23 @@ fn write_report(
         );
     }
     files.push(write(dir, "lock.csv", &csv)?);
-    files.extend(
-        Chart {
-            title: "Focus lock on a drifting platform".into(),
-            x_label: "time (s)".into(),
-            y_label: "um".into(),
-            series: vec![
-                Series {
-                    name: "drift (defocus without the lock)".into(),
-                    points: lock
-                        .iter()
-                        .map(|r| (r.time_s, drift.z_um(r.time_s)))
-                        .collect(),
-                    mark: Mark::Line,
-                },
-                Series {
-                    name: "true defocus with the lock".into(),
-                    points: lock
-                        .iter()
-                        .filter_map(|r| Some((r.time_s, r.true_defocus_um?)))
-                        .collect(),
-                    mark: Mark::Line,
-                },
-                Series {
-                    name: "GPR estimate".into(),
-                    points: lock.iter().map(|r| (r.time_s, r.estimate_um)).collect(),
-                    mark: Mark::Dots,
-                },
-            ],
-            band: None,
-        }
-        .write(dir, "lock")?,
+    let drift_only = lock.iter().map(|r| (r.time_s, drift.z_um(r.time_s)));
+    let locked = lock
+        .iter()
+        .filter_map(|r| Some((r.time_s, r.true_defocus_um?)));
+    let estimate = lock.iter().map(|r| (r.time_s, r.estimate_um));
+    let series = vec![
+        Series::line("drift (defocus without the lock)", drift_only.collect()),
+        Series::line("true defocus with the lock", locked.collect()),
+        Series::dots("GPR estimate", estimate.collect()),
+    ];
+    let chart = Chart::new(
+        "Focus lock on a drifting platform",
+        "time (s)",
+        "um",
+        series,
     );
+    files.extend(chart.write(dir, "lock")?);
     // The servo.
     let mut csv =
         String::from("frame,phase,z_um,class_um,mean_um,confidence,roi_score,true_defocus_um\n");
@@ -446,24 +417,12 @@ fn write_report(
         );
     }
     files.push(write(dir, "servo.csv", &csv)?);
-    files.extend(
-        Chart {
-            title: format!("Pipette servo from {SERVO_START_UM:+} um: tip defocus at each frame"),
-            x_label: "frame".into(),
-            y_label: "tip defocus (um)".into(),
-            series: vec![Series {
-                name: "true tip defocus".into(),
-                points: servo
-                    .trace
-                    .iter()
-                    .filter_map(|s| Some((s.frame as f64, s.true_defocus_um?)))
-                    .collect(),
-                mark: Mark::Line,
-            }],
-            band: None,
-        }
-        .write(dir, "servo")?,
-    );
+    let tip = servo.trace.iter();
+    let tip = tip.filter_map(|s| Some((s.frame as f64, s.true_defocus_um?)));
+    let title = format!("Pipette servo from {SERVO_START_UM:+} um: tip defocus at each frame");
+    let series = vec![Series::line("true tip defocus", tip.collect())];
+    let chart = Chart::new(title, "frame", "tip defocus (um)", series);
+    files.extend(chart.write(dir, "servo")?);
     Ok(files)
 }
 

@@ -255,11 +255,10 @@ fn trace_plots(dir: &Path, rows: &[TraceRow]) -> anyhow::Result<Vec<PathBuf>> {
             mark: Mark::Line,
         });
     }
-    series.push(Series {
-        name: "raw".into(),
-        points: rows.iter().map(|r| (r.time_s, r.raw_um)).collect(),
-        mark: Mark::Dots,
-    });
+    series.push(Series::dots(
+        "raw",
+        rows.iter().map(|r| (r.time_s, r.raw_um)).collect(),
+    ));
     series.push(Series {
         name: "fused".into(),
         points: rows
@@ -301,24 +300,15 @@ fn trace_plots(dir: &Path, rows: &[TraceRow]) -> anyhow::Result<Vec<PathBuf>> {
             .fold(0.0f64, |a, v| a.max(v.abs()))
             .max(1e-6);
         out.extend(
-            Chart {
-                title: "Residuals (estimate - truth)".into(),
-                x_label: "residual (um)".into(),
-                y_label: "frames per bin".into(),
-                series: vec![
-                    Series {
-                        name: "raw".into(),
-                        points: histogram(&raw, lim, 41),
-                        mark: Mark::Line,
-                    },
-                    Series {
-                        name: "fused".into(),
-                        points: histogram(&fused, lim, 41),
-                        mark: Mark::Line,
-                    },
+            Chart::new(
+                "Residuals (estimate - truth)",
+                "residual (um)",
+                "frames per bin",
+                vec![
+                    Series::line("raw", histogram(&raw, lim, 41)),
+                    Series::line("fused", histogram(&fused, lim, 41)),
                 ],
-                band: None,
-            }
+            )
             .write(dir, "residual_histogram")?,
         );
     }
@@ -992,17 +982,15 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             written.push(p.display().to_string());
         }
         if a.lock {
-            let chart = Chart {
-                title: "Piezo under the focus lock".into(),
-                x_label: "time (s)".into(),
-                y_label: "piezo position (um)".into(),
-                series: vec![Series {
-                    name: "piezo (true, at exposure)".into(),
-                    points: rows.iter().map(|r| (r.time_s, r.piezo_um)).collect(),
-                    mark: Mark::Line,
-                }],
-                band: None,
-            };
+            let chart = Chart::new(
+                "Piezo under the focus lock",
+                "time (s)",
+                "piezo position (um)",
+                vec![Series::line(
+                    "piezo (true, at exposure)",
+                    rows.iter().map(|r| (r.time_s, r.piezo_um)).collect(),
+                )],
+            );
             for p in chart.write(dir, "piezo_vs_time")? {
                 written.push(p.display().to_string());
             }

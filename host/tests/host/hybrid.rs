@@ -39,19 +39,12 @@ fn figures(compare: &Value) -> [(f64, f64); 3] {
     [get("gpr"), get("cnn"), get("hybrid")]
 }
 
-/// The README's run: robot-a at an off-grid pose (7, -4 degrees: between the calibrated
-/// 10-degree poses), a 3 um sine, 10 s at 50 frames/s, the defaults (the CNN's
-/// probability-weighted depth, increments' sigma x 2, gate 1.5 sigma). Measured when
-/// written: fused RMSE gpr 0.224, cnn 0.210, hybrid 0.161 um; the controller's own hybrid
-/// the same.
-///
-/// Table 2's ordering, hybrid < CNN < GPR, holds on this run and is asserted; over the
-/// benchmark's poses it holds on the medians, not in every run (README,
-/// scripts/bench-hybrid.sh).
-#[test]
-fn issue_6_hybrid_beats_cnn_and_gpr_on_robot_a() {
+/// `track --sim` on robot-a with `--estimator hybrid --compare` (tract, a 3 um sine of
+/// 10 s period, 10 s at 50 frames/s, the filter trusting each measurement) at the pose
+/// and seed given, plus `extra` arguments; the JSON summary.
+fn hybrid_run(pitch: &str, roll: &str, seed: &str, extra: &[&str]) -> Value {
     let model = robot_a();
-    let o = zfocus(&[
+    let mut args = vec![
         "track",
         "--sim",
         "--scene",
@@ -64,9 +57,9 @@ fn issue_6_hybrid_beats_cnn_and_gpr_on_robot_a() {
         "--backend",
         "tract",
         "--pitch-deg",
-        "7",
+        pitch,
         "--roll-deg",
-        "-4",
+        roll,
         "--trajectory",
         "sine",
         "--amplitude-um",
@@ -78,12 +71,27 @@ fn issue_6_hybrid_beats_cnn_and_gpr_on_robot_a() {
         "--process-noise",
         "1e9",
         "--seed",
-        "1",
+        seed,
         "--json",
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let o = zfocus(&args);
     assert!(o.status.success(), "{}", stderr(&o));
-    let v = one_json_object(&o);
-    let s = &v["summary"];
+    one_json_object(&o)["summary"].clone()
+}
+
+/// The README's run: robot-a at an off-grid pose (7, -4 degrees: between the calibrated
+/// 10-degree poses), a 3 um sine, 10 s at 50 frames/s, the defaults (the CNN's
+/// probability-weighted depth, increments' sigma x 2, gate 1.5 sigma). Measured when
+/// written: fused RMSE gpr 0.224, cnn 0.210, hybrid 0.161 um; the controller's own hybrid
+/// the same.
+///
+/// Table 2's ordering, hybrid < CNN < GPR, holds on this run and is asserted; over the
+/// benchmark's poses it holds on the medians, not in every run (README,
+/// scripts/bench-hybrid.sh).
+#[test]
+fn issue_6_hybrid_beats_cnn_and_gpr_on_robot_a() {
+    let s = &hybrid_run("7", "-4", "1", &[]);
     assert_eq!(s["frames"], 500);
     assert_eq!(s["estimator"], "hybrid");
     assert_eq!(s["gpr_pose"], "pitch10_roll0", "{s}");
@@ -126,43 +134,7 @@ fn issue_6_hybrid_beats_cnn_and_gpr_on_robot_a() {
 /// cnn 0.203; hybrid 0.202 with the gate (65 increments dropped), 0.251 without.
 #[test]
 fn the_gate_drops_increments_of_a_folding_pose_model() {
-    let model = robot_a();
-    let run = |gate: &str| {
-        let o = zfocus(&[
-            "track",
-            "--sim",
-            "--scene",
-            "robot-a",
-            "--estimator",
-            "hybrid",
-            "--compare",
-            "--cnn-model",
-            &model,
-            "--backend",
-            "tract",
-            "--pitch-deg",
-            "-13",
-            "--roll-deg",
-            "6",
-            "--trajectory",
-            "sine",
-            "--amplitude-um",
-            "3",
-            "--period-s",
-            "10",
-            "--duration-s",
-            "10",
-            "--process-noise",
-            "1e9",
-            "--seed",
-            "2",
-            "--increment-gate",
-            gate,
-            "--json",
-        ]);
-        assert!(o.status.success(), "{}", stderr(&o));
-        one_json_object(&o)["summary"].clone()
-    };
+    let run = |gate: &str| hybrid_run("-13", "6", "2", &["--increment-gate", gate]);
     let (on, off) = (run("1.5"), run("none"));
     let gated = on["increments_gated"].as_u64().unwrap();
     assert_eq!(off["increments_gated"], 0);
