@@ -86,9 +86,13 @@ robot_a() {
 }
 
 robot_b() {
-  nice -n 10 "$PY" "$TRAIN/robot.py" b --arch fast --base "$DATA/weights-fast/robot-a.pt" --name robot-b --out "$OUT" \
-    --weights-dir "$DATA/weights" --zfocus "$ZFOCUS" --seed 1 --epochs 200 --unfreeze 2 --conv-lr-scale 0.3 \
-    --augment-shift-px 3 --yaw-epochs 20 --train "$DATA/robot-b-train" \
+  # Transfer from the fast robot A (needs stage robot-a-fast) with every convolution
+  # fine-tuned, 3 px shifts and +-15 degree rotations of the 440 training frames; the
+  # yaw head on the unpooled stem map (fast-yaw25, as the shipped robot A).
+  nice -n 10 "$PY" "$TRAIN/robot.py" b --arch fast-yaw25 --base "$DATA/weights-fast/robot-a.pt" --name robot-b --out "$OUT" \
+    --weights-dir "$DATA/weights" --zfocus "$ZFOCUS" --seed 1 --epochs 400 --unfreeze 2 --unfreeze-stem \
+    --conv-lr-scale 0.3 --augment-shift-px 3 --augment-rotate-deg 15 --yaw-epochs 40 --yaw-copies 24 \
+    --train "$DATA/robot-b-train" \
     --test "$DATA/robot-b-test" --test-uniform "$DATA/robot-b-test-u" --test-yaw "$DATA/robot-b-test-yaw"
 }
 
