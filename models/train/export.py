@@ -87,6 +87,7 @@ ROBOT_B_RUNS = """Transfer variants tried (same 440 images, torch seed 1; figure
 | from the `--arch fast` robot A (8/16/32 channels): `--unfreeze 2` (lr x0.3), shifts of up to 3 px, 200 epochs (shipped before) | 84.18% | 85.64% | 98.36% | 100.00% | 98.00% |
 | from the `--arch fast` robot A: every convolution fine-tuned (`--unfreeze 2 --unfreeze-stem`, lr x0.3), shifts of up to 3 px and rotations within +-5 degrees (`--augment-rotate-deg 5`), 400 epochs | 92.18% | 92.91% | 99.27% | 100.00% | 97.09% |
 | as above with rotations within +-15 degrees, and the yaw head on the unpooled 25 px stem map as the shipped robot A's (`--arch fast-yaw25`, 24 rotated copies, 40 epochs) (**shipped**) | 95.27% | 96.00% | 99.27% | 100.00% | 99.64% |
+| as the shipped, rotations within +-30 degrees | 95.09% | 95.09% | 100.00% | 100.00% | 99.64% (uniform-in-class set: pose 90.91%, against 94.24%) |
 
 None meets pose >= 99%. The shipped model is the fast transfer with every convolution
 fine-tuned and rotation augmentation: 11 points above the one it replaced (84.18%) and
