@@ -591,20 +591,20 @@ impl DepthEstimator {
         let increment = match (cnn, self.prev) {
             (Some(c), Some(prev)) if want_hybrid => {
                 let label = c.pose.label();
-                match self.predict_difference(&label, &features, &prev)? {
-                    Some(_) if !(agrees && self.prev_agrees) => {
-                        self.gated += 1;
-                        None
-                    }
-                    Some(d) => Some(IncrementEstimate {
-                        value_um: d.mean,
-                        sigma_um: d.sigma,
-                        pose: label,
-                    }),
-                    None => {
-                        self.missing += 1;
-                        None
-                    }
+                if self.model(&label)?.is_none() {
+                    self.missing += 1;
+                    None
+                } else if !(agrees && self.prev_agrees) {
+                    // Gated: the joint posterior is not worth computing.
+                    self.gated += 1;
+                    None
+                } else {
+                    self.predict_difference(&label, &features, &prev)?
+                        .map(|d| IncrementEstimate {
+                            value_um: d.mean,
+                            sigma_um: d.sigma,
+                            pose: label,
+                        })
                 }
             }
             _ => None,

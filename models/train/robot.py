@@ -436,7 +436,7 @@ def main():
         h1_model = H1Frozen(model)
         h1_fit_params = groups
     h1_x, h1_aug = x, None
-    if a.augment_shift_px or a.augment_rotate_deg:
+    if (a.augment_shift_px or a.augment_rotate_deg) and not a.h2_from:  # --h2-from: no Hierarchy 1 training
         # Augmentation: each raw frame moved by a random whole number of pixels (up to
         # --augment-shift-px each way, the robot off-centre in the crop), then preprocessed.
         s_px = a.augment_shift_px

@@ -1130,7 +1130,6 @@ fn validate_analyze_estimator(a: &AnalyzeArgs) -> anyhow::Result<()> {
     if (kind != Estimator::Cnn || a.cnn.compare) && a.model.is_none() {
         bail!("--estimator {kind}{} needs the GPR: --model FILE (a pose-keyed set from `zfocus calibrate --pose pitchP_rollR --add-to SET` for the hybrid)", if a.cnn.compare { " --compare" } else { "" });
     }
-    a.cnn.validate()?;
     if let Some(f) = a.fps {
         if !(f.is_finite() && f > 0.0) {
             bail!("--fps {f} must be a positive number");

@@ -539,7 +539,6 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
             bail!("{flag} {v} must be a positive number");
         }
     }
-    a.cnn.validate()?;
     if a.sigma_scale != "auto" {
         match a.sigma_scale.parse::<f64>() {
             Ok(v) if v.is_finite() && v > 0.0 => {}

@@ -290,7 +290,7 @@ fn bad_estimator_combinations_are_refused() {
         (vec!["--scene", "pipette"], "--scene pipette"),
         (
             vec!["--scene", "robot-a", "--increment-sigma-scale", "0"],
-            "--increment-sigma-scale 0 must be a positive number",
+            "`0`: give a positive factor on the increments' sigma",
         ),
         (
             vec!["--scene", "robot-a", "--increment-gate=-1"],

@@ -1,5 +1,5 @@
-//! `zfocus sim dataset`'s pose-database options (`--pose-step-deg`, `--yaw-deg`,
-//! `--depth-jitter-um`), end to end through the binary: the labels they promise and
+//! `zfocus sim dataset`'s pose-database options (`--pose-step-deg`, `--pose-cycle`,
+//! `--yaw-deg`, `--depth-jitter-um`), end to end through the binary: the labels they promise and
 //! the errors a user gets for values that make no sense.
 
 use std::path::PathBuf;
@@ -98,6 +98,48 @@ fn a_pose_database_has_grid_poses_fixed_yaw_and_depths_at_the_centres() {
 }
 
 #[test]
+fn a_cycled_pose_database_covers_every_cell_in_every_class() {
+    let dir = Scratch::new("cycle");
+    let out = dir.0.join("data");
+    let o = zfocus(&[
+        "sim",
+        "dataset",
+        "--scene",
+        "robot-b",
+        "--from-um",
+        "-1",
+        "--to-um",
+        "0",
+        "--spacing-um",
+        "1",
+        "--per-class",
+        "27",
+        "--pose-step-deg",
+        "10",
+        "--pose-cycle",
+        "--yaw-deg",
+        "0",
+        "--depth-jitter-um",
+        "0",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows = rows(&out);
+    assert_eq!(rows.len(), 54);
+    for class in ["0", "1"] {
+        let mut cells = std::collections::BTreeMap::new();
+        for r in rows.iter().filter(|r| r[1] == class) {
+            *cells.entry((r[4].clone(), r[5].clone())).or_insert(0) += 1;
+        }
+        // 5 x 5 cells, 27 images: every cell once, two of them twice.
+        assert_eq!(cells.len(), 25, "class {class}: {cells:?}");
+        assert_eq!(cells.values().filter(|&&c| c == 2).count(), 2, "{cells:?}");
+        assert!(cells.values().all(|&c| c == 1 || c == 2), "{cells:?}");
+    }
+}
+
+#[test]
 fn a_narrow_jitter_keeps_depths_near_the_centres() {
     let dir = Scratch::new("jitter");
     let out = dir.0.join("data");
@@ -149,7 +191,7 @@ fn bad_pose_database_options_name_the_flag() {
         "--out",
         out,
     ];
-    let cases: [(&[&str], &str); 4] = [
+    let cases: [(&[&str], &str); 5] = [
         (
             &["--scene", "robot-a", "--pose-step-deg", "7"],
             "--pose-step-deg",
@@ -163,6 +205,8 @@ fn bad_pose_database_options_name_the_flag() {
             &["--scene", "pipette", "--pose-step-deg", "10"],
             "--pose-step-deg",
         ),
+        // --pose-cycle walks the grid that --pose-step-deg defines.
+        (&["--scene", "robot-a", "--pose-cycle"], "--pose-step-deg"),
     ];
     for (extra, flag) in cases {
         let args: Vec<&str> = base.iter().chain(extra.iter()).copied().collect();

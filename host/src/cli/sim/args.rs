@@ -269,8 +269,10 @@ exactly at its class centre, like a stage stepped in discrete levels (paper 1's 
 data set, paper 2's images every 30 um).
 For robot scenes each image also gets a random pose: pitch and roll uniform in
 +- --max-tilt-deg, yaw uniform in [0, 360). --pose-step-deg S draws pitch and roll from
-the grid -max, -max + S, ..., +max instead (paper 1's pose database, 10-degree steps), and
---yaw-deg fixes the yaw of every image (paper 1 collects its database at yaw 0 and
+the grid -max, -max + S, ..., +max instead (paper 1's pose database, 10-degree steps);
+--pose-cycle then walks the grid's pitch-roll cells in turn (image n: cell n mod cells)
+rather than drawing them, so that a small data set still covers every cell at every
+depth class. --yaw-deg fixes the yaw of every image (paper 1 collects its database at yaw 0 and
 generates planar rotations from it). All draws come from --seed.
 
 Writes into the folder --out (created if missing): c<class>_<n>.png (class from 0, two
@@ -320,6 +322,10 @@ pub struct DatasetArgs {
     /// Robot scenes: draw pitch and roll from the grid -max, -max + S, ..., +max (S > 0 divides --max-tilt-deg) instead of uniformly.
     #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
     pub pose_step_deg: Option<f64>,
+
+    /// With --pose-step-deg: give image n of the data set the grid's pitch-roll cell n mod cells (pitch-major) instead of a random one, so every class covers every cell once --per-class reaches the cell count (a pose database collected cell by cell).
+    #[arg(long, requires = "pose_step_deg")]
+    pub pose_cycle: bool,
 
     /// Robot scenes: the yaw of every image, degrees (default: uniform in [0, 360)).
     #[arg(long, value_name = "DEG", allow_negative_numbers = true)]

@@ -103,6 +103,8 @@ pub enum SimCommand {
         depth_jitter_um: f64,
         /// Pitch / roll grid step (robots), degrees; `None`: uniform.
         pose_step_deg: Option<f64>,
+        /// Walk the pitch-roll grid's cells in turn rather than drawing them.
+        pose_cycle: bool,
         /// Fixed yaw (robots), degrees; `None`: uniform in [0, 360).
         yaw_deg: Option<f64>,
         /// The folder.
@@ -448,6 +450,7 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
         max_tilt_deg: a.max_tilt_deg,
         depth_jitter_um,
         pose_step_deg: a.pose_step_deg,
+        pose_cycle: a.pose_cycle,
         yaw_deg: a.yaw_deg,
         out,
     })

@@ -453,6 +453,15 @@ fn tilt(u: f64, max_deg: f64, step_deg: Option<f64>) -> f64 {
     }
 }
 
+/// Pitch and roll of grid cell `k` (pitch-major, each from -max in `step` steps), for
+/// `--pose-cycle`; `k` wraps at the cell count.
+fn grid_cell(k: usize, max_deg: f64, step_deg: f64) -> (f64, f64) {
+    let points = (2.0 * max_deg / step_deg).round() as usize + 1;
+    let k = k % (points * points);
+    let at = |i: usize| -max_deg + i as f64 * step_deg;
+    (at(k / points), at(k % points))
+}
+
 fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
     let SimCommand::Dataset {
         camera,
@@ -462,6 +471,7 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
         max_tilt_deg,
         depth_jitter_um,
         pose_step_deg,
+        pose_cycle,
         yaw_deg,
         out,
     } = command
@@ -503,10 +513,19 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
             // Uniform within [centre - jitter/2, centre + jitter/2) (jitter: the
             // spacing unless narrowed), so the default fills each class interval.
             let defocus_um = center + (uniform(camera.seed, 1, n) - 0.5) * depth_jitter_um;
-            let pose = takes_pose.then(|| Pose {
-                pitch_deg: tilt(uniform(camera.seed, 2, n), *max_tilt_deg, *pose_step_deg),
-                roll_deg: tilt(uniform(camera.seed, 3, n), *max_tilt_deg, *pose_step_deg),
-                yaw_deg: yaw_deg.unwrap_or_else(|| 360.0 * uniform(camera.seed, 4, n)),
+            let pose = takes_pose.then(|| {
+                let (pitch_deg, roll_deg) = match pose_step_deg {
+                    Some(step) if *pose_cycle => grid_cell(n as usize, *max_tilt_deg, *step),
+                    _ => (
+                        tilt(uniform(camera.seed, 2, n), *max_tilt_deg, *pose_step_deg),
+                        tilt(uniform(camera.seed, 3, n), *max_tilt_deg, *pose_step_deg),
+                    ),
+                };
+                Pose {
+                    pitch_deg,
+                    roll_deg,
+                    yaw_deg: yaw_deg.unwrap_or_else(|| 360.0 * uniform(camera.seed, 4, n)),
+                }
             });
             let pipette = pipette.as_ref().map(|_| PipetteDraw::new(camera.seed, n));
             items.push(Item {
@@ -854,6 +873,22 @@ mod tests {
         assert_eq!(tilt(0.999_999, 20.0, Some(10.0)), 20.0);
         assert_eq!(tilt(0.0, 20.0, Some(10.0)), -20.0);
         assert_eq!(tilt(0.25, 20.0, None), -10.0);
+    }
+
+    #[test]
+    fn grid_cells_run_pitch_major_and_wrap() {
+        assert_eq!(grid_cell(0, 20.0, 10.0), (-20.0, -20.0));
+        assert_eq!(grid_cell(1, 20.0, 10.0), (-20.0, -10.0));
+        assert_eq!(grid_cell(5, 20.0, 10.0), (-10.0, -20.0));
+        assert_eq!(grid_cell(24, 20.0, 10.0), (20.0, 20.0));
+        assert_eq!(grid_cell(25, 20.0, 10.0), (-20.0, -20.0));
+        let cells: std::collections::BTreeSet<(i64, i64)> = (0..25)
+            .map(|k| grid_cell(k, 20.0, 10.0))
+            .map(|(p, r)| (p as i64, r as i64))
+            .collect();
+        assert_eq!(cells.len(), 25);
+        // A zero tilt range has one cell.
+        assert_eq!(grid_cell(7, 0.0, 10.0), (0.0, 0.0));
     }
 
     #[test]

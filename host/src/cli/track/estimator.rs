@@ -69,7 +69,7 @@ pub struct CnnArgs {
     /// Hybrid: a factor on the GPR increments' sigma. Their joint-posterior sigma knows
     /// nothing of the mismatch between the robot's pose and the calibrated one; 2 was chosen
     /// with --increment-gate on tuning runs of their own (`scripts/bench-hybrid.sh --tune`).
-    #[arg(long, default_value_t = 2.0, value_name = "X")]
+    #[arg(long, default_value_t = 2.0, value_name = "X", value_parser = parse_scale)]
     pub increment_sigma_scale: f64,
     /// Hybrid: drop an increment when its pose model's absolute depth (this frame's or the
     /// previous one's) is more than K standard deviations from the CNN's depth: near focus,
@@ -103,14 +103,13 @@ fn parse_gate(s: &str) -> Result<Gate, String> {
     }
 }
 
-impl CnnArgs {
-    /// Checks the numbers (`--increment-gate` is checked as it is parsed).
-    pub fn validate(&self) -> anyhow::Result<()> {
-        let x = self.increment_sigma_scale;
-        if !(x.is_finite() && x > 0.0) {
-            bail!("--increment-sigma-scale {x} must be a positive number");
-        }
-        Ok(())
+/// `--increment-sigma-scale X`: a positive, finite factor.
+fn parse_scale(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(x) if x.is_finite() && x > 0.0 => Ok(x),
+        _ => Err(format!(
+            "`{s}`: give a positive factor on the increments' sigma"
+        )),
     }
 }
 
