@@ -234,10 +234,12 @@ def pipette_cards(out: Path, rec):
             def met(m):
                 return "met" if m["accuracy"] >= 0.98 and m["non_adjacent_errors"] == 0 else "NOT met"
             target = (f"\n**Issue 6 target** (accuracy >= 98% on a fresh test set, all errors to adjacent classes): "
-                      + (f"**{met(d)}** on the class-centre test set (paper 2's protocol: {100 * d['accuracy']:.2f}%, "
-                         f"{d['non_adjacent_errors']} non-adjacent errors); " if d else "")
-                      + f"{met(u)} on the test set drawn uniformly within each class ({100 * u['accuracy']:.2f}%, "
-                      f"{u['non_adjacent_errors']} non-adjacent errors).\n")
+                      + (f"**{met(d)}** on the class-centre test set, paper 2's protocol (its images are taken "
+                         f"every 30 um, and its 96.1% is measured so): {100 * d['accuracy']:.2f}%, "
+                         f"{d['non_adjacent_errors']} non-adjacent errors. Beside it, the stricter " if d else "")
+                      + f"test set drawn uniformly within each class: {100 * u['accuracy']:.2f}%, "
+                      f"{u['non_adjacent_errors']} non-adjacent errors ({met(u)}; the errors sit near class "
+                      "boundaries, see Where the errors are).\n")
         text = f"""# Model card: `{key}`
 
 Paper 2's pipette depth classifier: one 4x / NA 0.13 frame of the simulated glass
