@@ -34,20 +34,36 @@ fn rows(dir: &std::path::Path) -> Vec<Vec<String>> {
         .collect()
 }
 
-fn robot_grid(out: &str, seed: &str) -> std::process::Output {
-    zfocus(&[
+/// `zfocus sim dataset` of `scene` with depth classes 1 um apart from -1 um to `to_um`,
+/// `per_class` images each, `extra` flags, into `out`.
+fn sim_dataset(
+    out: &str,
+    scene: &str,
+    to_um: &str,
+    per_class: &str,
+    extra: &[&str],
+) -> std::process::Output {
+    let mut args = vec![
         "sim",
         "dataset",
         "--scene",
-        "robot-b",
+        scene,
         "--from-um",
         "-1",
         "--to-um",
-        "1",
+        to_um,
         "--spacing-um",
         "1",
         "--per-class",
-        "8",
+        per_class,
+    ];
+    args.extend_from_slice(extra);
+    args.extend(["--out", out]);
+    zfocus(&args)
+}
+
+fn robot_grid(out: &str, seed: &str) -> std::process::Output {
+    let grid = [
         "--max-tilt-deg",
         "20",
         "--pose-step-deg",
@@ -58,10 +74,9 @@ fn robot_grid(out: &str, seed: &str) -> std::process::Output {
         "0",
         "--seed",
         seed,
-        "--out",
-        out,
         "--json",
-    ])
+    ];
+    sim_dataset(out, "robot-b", "1", "8", &grid)
 }
 
 #[test]
@@ -101,19 +116,7 @@ fn a_pose_database_has_grid_poses_fixed_yaw_and_depths_at_the_centres() {
 fn a_cycled_pose_database_covers_every_cell_in_every_class() {
     let dir = Scratch::new("cycle");
     let out = dir.0.join("data");
-    let o = zfocus(&[
-        "sim",
-        "dataset",
-        "--scene",
-        "robot-b",
-        "--from-um",
-        "-1",
-        "--to-um",
-        "0",
-        "--spacing-um",
-        "1",
-        "--per-class",
-        "27",
+    let cycle = [
         "--pose-step-deg",
         "10",
         "--pose-cycle",
@@ -121,9 +124,8 @@ fn a_cycled_pose_database_covers_every_cell_in_every_class() {
         "0",
         "--depth-jitter-um",
         "0",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    ];
+    let o = sim_dataset(out.to_str().unwrap(), "robot-b", "0", "27", &cycle);
     assert!(o.status.success(), "{}", stderr(&o));
     let rows = rows(&out);
     assert_eq!(rows.len(), 54);
@@ -143,24 +145,13 @@ fn a_cycled_pose_database_covers_every_cell_in_every_class() {
 fn a_narrow_jitter_keeps_depths_near_the_centres() {
     let dir = Scratch::new("jitter");
     let out = dir.0.join("data");
-    let o = zfocus(&[
-        "sim",
-        "dataset",
-        "--scene",
-        "robot-a",
-        "--from-um",
-        "-1",
-        "--to-um",
-        "1",
-        "--spacing-um",
-        "1",
-        "--per-class",
-        "4",
-        "--depth-jitter-um",
-        "0.2",
-        "--out",
+    let o = sim_dataset(
         out.to_str().unwrap(),
-    ]);
+        "robot-a",
+        "1",
+        "4",
+        &["--depth-jitter-um", "0.2"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     for r in rows(&out) {
         let centre: f64 = r[2].parse().unwrap();
