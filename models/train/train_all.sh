@@ -48,8 +48,10 @@ data_robot() {
   dataset robot-a-test     --scene robot-a $ROBOT $DB --yaw-deg 0 --per-class 50  --seed 921
   dataset robot-a-test-u   --scene robot-a $ROBOT --pose-step-deg 10 --yaw-deg 0 --per-class 30 --seed 922
   dataset robot-a-test-yaw --scene robot-a $ROBOT $DB --per-class 8 --seed 923
-  # Robot B: 20% of robot A's training set (440 of 2200 images).
-  dataset robot-b-train    --scene robot-b $ROBOT $DB --yaw-deg 0 --per-class 40  --seed 31
+  # Robot B: 20% of robot A's training set (440 of 2200 images), collected cell by cell
+  # (--pose-cycle): every pitch-roll cell at every depth level, 15 of the 25 twice. With
+  # poses drawn at random, 55 of the 275 cells had no image and every test error fell in one.
+  dataset robot-b-train-cycle --scene robot-b $ROBOT $DB --pose-cycle --yaw-deg 0 --per-class 40 --seed 31
   dataset robot-b-test     --scene robot-b $ROBOT $DB --yaw-deg 0 --per-class 50  --seed 931
   dataset robot-b-test-u   --scene robot-b $ROBOT --pose-step-deg 10 --yaw-deg 0 --per-class 30 --seed 932
   dataset robot-b-test-yaw --scene robot-b $ROBOT $DB --per-class 8 --seed 933
@@ -92,7 +94,7 @@ robot_b() {
   nice -n 10 "$PY" "$TRAIN/robot.py" b --arch fast-yaw25 --base "$DATA/weights-fast/robot-a.pt" --name robot-b --out "$OUT" \
     --weights-dir "$DATA/weights" --zfocus "$ZFOCUS" --seed 1 --epochs 400 --unfreeze 2 --unfreeze-stem \
     --conv-lr-scale 0.3 --augment-shift-px 3 --augment-rotate-deg 15 --yaw-epochs 40 --yaw-copies 24 \
-    --train "$DATA/robot-b-train" \
+    --train "$DATA/robot-b-train-cycle" \
     --test "$DATA/robot-b-test" --test-uniform "$DATA/robot-b-test-u" --test-yaw "$DATA/robot-b-test-yaw"
 }
 
