@@ -75,7 +75,7 @@ validation images but lost 6 of 720 test images (WLoss; cross-entropy lost 9).""
 # The transfer variants tried for robot B (train_all.sh runs the one shipped), torch seed 1
 # unless said; figures on robot-b-test.
 ROBOT_B_RUNS = """Transfer variants tried (440 images, torch seed 1 unless said; figures on `robot-b-test`).
-All but the last two rows used `robot-b-train`, the same recipe without `--pose-cycle`
+All but the last four rows used `robot-b-train`, the same recipe without `--pose-cycle`
 (poses drawn at random from the grid, seed 31):
 
 | variant | pose | pitch | roll | depth level | rotation |
@@ -92,6 +92,8 @@ All but the last two rows used `robot-b-train`, the same recipe without `--pose-
 | as that, rotations within +-30 degrees | 95.09% | 95.09% | 100.00% | 100.00% | 99.64% (uniform-in-class set: pose 90.91%) |
 | the +-15 degree recipe on `robot-b-train-cycle` (every pitch-roll cell at every depth level) (**shipped**) | 100.00% | 100.00% | 100.00% | 100.00% | 99.82% (uniform-in-class set: pose 98.48%, depth 93.94%) |
 | the same, torch seed 2 | 100.00% | 100.00% | 100.00% | 100.00% | 99.64% (uniform-in-class set: pose 98.48%, depth 95.45%) |
+| on `robot-b-train-cycle`, convolutions frozen (`--unfreeze 0`, paper 1's recipe), shifts and +-15 degree rotations, 400 epochs | 46.00% | 52.18% | 89.09% | 99.82% | 99.82% |
+| on `robot-b-train-cycle`, the last block fine-tuned (`--unfreeze 1`, lr x0.3), shifts and +-15 degree rotations, 400 epochs | 95.64% | 95.64% | 100.00% | 100.00% | 99.82% |
 
 What was missing was data coverage, not capacity. Drawn at random, the 440 poses left 55
 of the 275 pitch-roll-depth cells of the grid without an image, and every one of the
@@ -107,6 +109,8 @@ speed are those of `robot-a.onnx` (the same layers). Pitch (the tilt about the r
 long axis, a subtle change for a two-arm robot) is the head that needs robot B's own
 features: with frozen convolutions it stays near 66%; fine-tuning every convolution
 with shift and rotation augmentation took it to 96%, and the cell coverage to 100%.
+On the covered data, too, the frozen recipe of paper 1 (46.00%) and the last block alone (95.64%) fall short: every convolution has to
+adapt to robot B.
 The test set was used to choose among these variants and to find the uncovered cells,
 so their figures are slightly optimistic; torch seed 2 gives the same pose accuracy."""
 
