@@ -109,10 +109,10 @@ speed are those of `robot-a.onnx` (the same layers). Pitch (the tilt about the r
 long axis, a subtle change for a two-arm robot) is the head that needs robot B's own
 features: with frozen convolutions it stays near 66%; fine-tuning every convolution
 with shift and rotation augmentation took it to 96%, and the cell coverage to 100%.
-On the covered data, too, the frozen recipe of paper 1 (46.00%) and the last block alone (95.64%) fall short: every convolution has to
-adapt to robot B.
-The test set was used to choose among these variants and to find the uncovered cells,
-so their figures are slightly optimistic; torch seed 2 gives the same pose accuracy."""
+On the covered data, too, the frozen recipe of paper 1 (46.00%) and the last block
+alone (95.64%) fall short: every convolution has to adapt to robot B. The test set was
+used to choose among these variants and to find the uncovered cells, so their figures
+are slightly optimistic; torch seed 2 gives the same pose accuracy."""
 
 
 # The robot A networks trained (train_all.sh runs the one shipped); figures on robot-a-test,
@@ -541,7 +541,7 @@ Starts from {"the `--arch fast` robot A network (see [`robot-a`](robot-a.md), Ru
 (`pool1`{' and `pool1s`' if x.get('arch', 'full') != 'full' else ''}: 1x1 convolutions, BN{', global average pooling' if x.get('arch', 'full') == 'full' else ''}) and the pitch / roll / depth
 heads, which start from robot A's ({x.get('trainable_params_h1', '?')}
 trainable parameters), on **20% of the data**: {x['train_images']} images of robot B,
-against robot A's 2200{", every pitch-roll cell of the pose grid at every depth level (`sim dataset --pose-cycle`)" if 'cycle' in Path(x['train_folder']).name else ""}. Hierarchy 1 was fine-tuned for {x['epochs']} epochs. Hierarchy 2
+against robot A's 2200{", every pitch-roll cell of the pose grid at every depth level (`sim dataset --pose-cycle`)" if "--pose-cycle" in rec[data_names[0]] else ""}. Hierarchy 1 was fine-tuned for {x['epochs']} epochs. Hierarchy 2
 (`pool2` and `yaw`, 72 classes over 360 degrees, as robot B's pointer makes
 every yaw distinguishable) is then trained anew on the (now fixed) convolutions from
 software rotations of those {x['train_images']} images.
