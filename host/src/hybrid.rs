@@ -41,7 +41,7 @@ use zfocus_protocol::{FilterTuning, MeasurementKind};
 
 use crate::calibrate::{measure_names, CalibrateError, FeatureExtractor, Region};
 use crate::cnn::{Classifier, CnnError, Quantity};
-use crate::depth::{DepthModel, GprError, ModelSet, Prediction};
+use crate::depth::{CalibrationRange, DepthModel, GprError, ModelSet, Prediction, RangeOptions};
 use crate::frames::Frame;
 use crate::fusion::RecordedStage;
 
@@ -252,6 +252,9 @@ pub struct FrameEstimate {
     pub cnn: Option<CnnEstimate>,
     /// The fixed pose's GPR depth (mean, sigma x scale), um.
     pub gpr: Option<Prediction>,
+    /// Whether that depth lies within its model's calibration (issue 16): one that does
+    /// not is reported but never sent to the controller.
+    pub gpr_in_range: Option<bool>,
     /// The pose-selected GPR's increment (none on the first frame, or when the set has no
     /// model for the CNN's pose and none can be calibrated).
     pub increment: Option<IncrementEstimate>,
@@ -289,7 +292,11 @@ impl FrameEstimate {
         };
         let mut out = Vec::with_capacity(2);
         match e {
-            Estimator::Gpr => out.extend(self.gpr.map(|p| abs(p.mean, p.sigma))),
+            Estimator::Gpr => out.extend(
+                self.gpr
+                    .filter(|_| self.gpr_in_range != Some(false))
+                    .map(|p| abs(p.mean, p.sigma)),
+            ),
             Estimator::Cnn => out.extend(self.cnn.map(|c| abs(c.depth_um, c.sigma_um))),
             Estimator::Hybrid => {
                 out.extend(self.cnn.map(|c| abs(c.depth_um, c.sigma_um)));
@@ -351,6 +358,10 @@ pub struct DepthEstimator {
     calibrated: Vec<PoseKey>,
     missing: usize,
     gated: usize,
+    /// Each pose model's calibration extent, measured when the model is first used.
+    ranges: std::collections::BTreeMap<String, CalibrationRange>,
+    /// Frames whose GPR depth was outside its model's calibration.
+    out_of_range: usize,
 }
 
 impl fmt::Debug for DepthEstimator {
@@ -428,6 +439,8 @@ impl DepthEstimator {
             calibrated: Vec::new(),
             missing: 0,
             gated: 0,
+            ranges: std::collections::BTreeMap::new(),
+            out_of_range: 0,
         })
     }
 
@@ -444,6 +457,11 @@ impl DepthEstimator {
     /// Frames whose CNN pose had no GPR (no increment for them).
     pub fn frames_without_gpr(&self) -> usize {
         self.missing
+    }
+
+    /// Frames whose `gpr` depth lay outside its model's calibration (not sent).
+    pub fn frames_out_of_range(&self) -> usize {
+        self.out_of_range
     }
 
     /// Increments dropped by the gate (`EstimatorConfig::increment_gate`).
@@ -488,19 +506,39 @@ impl DepthEstimator {
     }
 
     fn predict(&mut self, label: &str, x: &[f64]) -> Result<Option<Prediction>, HybridError> {
+        Ok(self.predict_checked(label, x)?.map(|(p, _)| p))
+    }
+
+    /// The pose model's depth, sigma scaled, and whether it lies within the model's
+    /// calibration ([`CalibrationRange`], checked on the unscaled prediction).
+    fn predict_checked(
+        &mut self,
+        label: &str,
+        x: &[f64],
+    ) -> Result<Option<(Prediction, bool)>, HybridError> {
         let scale = self.config.sigma_scale;
         let names = self.names.clone();
-        let Some(m) = self.model(label)? else {
+        if self.model(label)?.is_none() {
             return Ok(None);
-        };
+        }
+        let m = self.set.get(label)?;
+        if !self.ranges.contains_key(label) {
+            let r = CalibrationRange::new(m.gp(), RangeOptions::default())?;
+            self.ranges.insert(label.to_owned(), r);
+        }
         let idx = m.feature_indices(&names)?;
         let p = m.predict_indexed(&idx, x)?;
+        let picked: Vec<f64> = idx.iter().map(|&i| x[i]).collect();
+        let in_range = self.ranges[label].check(m.gp(), &picked, p).in_range();
         let k = scale.for_model(m);
-        Ok(Some(Prediction {
-            mean: p.mean,
-            sigma: p.sigma * k,
-            sigma_f: p.sigma_f * k,
-        }))
+        Ok(Some((
+            Prediction {
+                mean: p.mean,
+                sigma: p.sigma * k,
+                sigma_f: p.sigma_f * k,
+            },
+            in_range,
+        )))
     }
 
     /// The pose model's depth change from `before` to `now` (joint posterior, eq. 9), sigma
@@ -574,9 +612,12 @@ impl DepthEstimator {
             _ => None,
         };
         let gpr = match self.gpr_pose.clone() {
-            Some(label) if want_gpr => self.predict(&label, &features)?,
+            Some(label) if want_gpr => self.predict_checked(&label, &features)?,
             _ => None,
         };
+        if gpr.is_some_and(|(_, ok)| !ok) {
+            self.out_of_range += 1;
+        }
         // The gate: does this frame's pose model agree with the CNN on the absolute depth?
         let agrees = match (cnn, self.config.increment_gate) {
             (Some(c), Some(k)) if want_hybrid => match self.predict(&c.pose.label(), &features)? {
@@ -613,7 +654,8 @@ impl DepthEstimator {
         self.prev_agrees = agrees;
         Ok(FrameEstimate {
             cnn,
-            gpr,
+            gpr: gpr.map(|(p, _)| p),
+            gpr_in_range: gpr.map(|(_, ok)| ok),
             increment,
         })
     }
@@ -819,6 +861,7 @@ mod tests {
                 sigma: 0.05,
                 sigma_f: 0.05,
             }),
+            gpr_in_range: Some(true),
             increment: inc.map(|v| IncrementEstimate {
                 value_um: v,
                 sigma_um: 0.01,
@@ -841,6 +884,13 @@ mod tests {
         );
         assert_eq!(f.measurements(Estimator::Cnn)[0].sigma_um, 0.3);
         assert_eq!(f.raw_um(Estimator::Hybrid), Some(1.0));
+        // Issue 16: a GPR depth outside its model's calibration is never sent.
+        let blind = FrameEstimate {
+            gpr_in_range: Some(false),
+            ..frame_est(1.0, 0.01, None)
+        };
+        assert!(blind.measurements(Estimator::Gpr).is_empty());
+        assert_eq!(blind.raw_um(Estimator::Gpr), Some(0.01));
     }
 
     /// A ramp seen by a quantised "CNN" (levels 1 um apart) and exact increments: the

@@ -25,8 +25,17 @@ pub struct StrategySummary {
     pub successes: usize,
     /// `successes / runs`.
     pub success_rate: f64,
-    /// Runs that met the strategy's own stopping rule.
+    /// Runs that reported success ([`Outcome::converged`]).
     pub converged: usize,
+    /// Runs that reported success but ended beyond [`SUCCESS_UM`] (must be 0: a claim of
+    /// focus the rig did not have).
+    pub false_successes: usize,
+    /// Runs that said they could not see focus ([`Outcome::blind`]).
+    pub blind: usize,
+    /// The capture range: the widest interval of starts around 0 um from which every run
+    /// succeeded, `[lo, hi]` um (bounded by the starts tried; `None` if the start
+    /// nearest 0 failed).
+    pub capture_range_um: Option<[f64; 2]>,
     /// Median frames per run.
     pub frames_median: f64,
     /// Mean frames per run.
@@ -75,6 +84,35 @@ pub fn quantile(v: &[f64], q: f64) -> f64 {
 }
 
 /// Summarises the runs of one strategy.
+/// The widest interval around 0 of `starts` whose runs all succeeded (`ok`), as
+/// `[lo, hi]`; `None` if the start nearest 0 failed.
+pub fn capture_range(starts_um: &[f64], ok: &[bool]) -> Option<[f64; 2]> {
+    let side = |sign: f64| {
+        let mut v: Vec<(f64, bool)> = starts_um
+            .iter()
+            .zip(ok)
+            .filter(|(&d, _)| d * sign >= 0.0)
+            .map(|(&d, &k)| (d.abs(), k))
+            .collect();
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut reach = None;
+        for (d, k) in v {
+            if !k {
+                break;
+            }
+            reach = Some(d);
+        }
+        reach
+    };
+    let nearest_ok = starts_um
+        .iter()
+        .zip(ok)
+        .min_by(|a, b| a.0.abs().total_cmp(&b.0.abs()))
+        .is_some_and(|(_, &k)| k);
+    nearest_ok.then(|| [-side(-1.0).unwrap_or(0.0), side(1.0).unwrap_or(0.0)])
+}
+
+/// Summarises the runs of one strategy.
 pub fn summarise(strategy: &'static str, runs: &[Outcome]) -> StrategySummary {
     let n = runs.len().max(1) as f64;
     let errors: Vec<f64> = runs
@@ -83,12 +121,24 @@ pub fn summarise(strategy: &'static str, runs: &[Outcome]) -> StrategySummary {
         .collect();
     let frames: Vec<f64> = runs.iter().map(|o| o.frames as f64).collect();
     let successes = errors.iter().filter(|&&e| e <= SUCCESS_UM).count();
+    let starts: Vec<f64> = runs
+        .iter()
+        .map(|o| o.start_defocus_um.unwrap_or(f64::NAN))
+        .collect();
+    let ok: Vec<bool> = errors.iter().map(|&e| e <= SUCCESS_UM).collect();
     StrategySummary {
         strategy,
         runs: runs.len(),
         successes,
         success_rate: successes as f64 / n,
         converged: runs.iter().filter(|o| o.converged).count(),
+        false_successes: runs
+            .iter()
+            .zip(&errors)
+            .filter(|(o, &e)| o.converged && e > SUCCESS_UM)
+            .count(),
+        blind: runs.iter().filter(|o| o.blind.is_some()).count(),
+        capture_range_um: capture_range(&starts, &ok),
         frames_median: quantile(&frames, 0.5),
         frames_mean: frames.iter().sum::<f64>() / n,
         frames_max: runs.iter().map(|o| o.frames).max().unwrap_or(0),
@@ -125,7 +175,8 @@ where
         for (i, &d0) in starts_um.iter().enumerate() {
             stage.move_to(config.axis, focus_um + d0)?;
             stage.wait_settled(AxisSelect::One(config.axis), 5.0)?;
-            let o = run(stage, camera, estimator, config, strategy)?;
+            let mut o = run(stage, camera, estimator, config, strategy)?;
+            o.start_defocus_um = Some(d0);
             progress(strategy, i, &o);
             outcomes.push(o);
         }
@@ -158,5 +209,15 @@ mod tests {
         assert_eq!(quantile(&v, 1.0), 4.0);
         assert!((quantile(&v, 0.9) - 3.7).abs() < 1e-12);
         assert!(quantile(&[], 0.5).is_nan());
+    }
+
+    #[test]
+    fn the_capture_range_stops_at_the_first_failure_on_each_side() {
+        let starts = [0.5, -1.0, 2.0, -3.0, 4.0, 6.0, -0.2];
+        let ok = [true, true, true, false, false, true, true];
+        assert_eq!(capture_range(&starts, &ok), Some([-1.0, 2.0]));
+        // A failure nearest focus: no capture range at all.
+        assert_eq!(capture_range(&[0.1, 1.0], &[false, true]), None);
+        assert_eq!(capture_range(&[0.1, 1.0], &[true, true]), Some([0.0, 1.0]));
     }
 }

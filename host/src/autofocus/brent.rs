@@ -2,6 +2,10 @@
 //! the focus score over `[z0 - range/2, z0 + range/2]`, starting at `z0`, until the
 //! bracket is within the tolerance; then a move to the best position seen (after
 //! Micro-Manager's OughtaFocus: range 10 um, tolerance 1 um).
+//!
+//! Its own rule (`converged`): the bracket shrank to the tolerance away from the interval's
+//! ends (a best position within the tolerance of an end may be a peak beyond it). With a
+//! depth model the run is verified and, where the model cannot see, widened as `zstack`'s.
 
 use serde_json::json;
 
@@ -158,18 +162,36 @@ pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
             need: "at least 2",
         });
     }
+    let (mut converged, mut details) = pass(&mut f, range, tol, o.max_frames)?;
+    let mut passes = 1;
+    if f.recentre_if_blind()? {
+        (converged, details) = pass(&mut f, range, tol, o.max_frames)?;
+        passes += 1;
+    }
+    details["passes"] = passes.into();
+    f.finish(NAME, converged, details)
+}
+
+/// One Brent search around the present position and the move to its best.
+fn pass<S: Stage + ?Sized, C: Camera + ?Sized>(
+    f: &mut Focuser<'_, S, C>,
+    range: f64,
+    tol: f64,
+    max_frames: usize,
+) -> Result<(bool, serde_json::Value), AutofocusError> {
     let z0 = f.position_um();
     let (lo, hi) = (z0 - range / 2.0, z0 + range / 2.0);
     f.check_span(&format!("brent over {range} um"), lo, hi)?;
     // OughtaFocus's relative tolerance is negligible next to its absolute one.
-    let m = maximise(|z| f.score_at(z), lo, hi, z0, 1e-9, tol, o.max_frames)?;
+    let m = maximise(|z| f.score_at(z), lo, hi, z0, 1e-9, tol, max_frames)?;
     f.move_to(m.x)?;
-    f.finish(
-        NAME,
-        m.converged,
+    let interior = m.x - lo > tol && hi - m.x > tol;
+    Ok((
+        m.converged && interior,
         json!({"evaluations": m.evaluations, "best_um": m.x, "best_score": m.value,
+               "bracket_converged": m.converged, "interior": interior,
                "range_um": range, "tolerance_um": tol}),
-    )
+    ))
 }
 
 #[cfg(test)]

@@ -2,6 +2,14 @@
 //! focus: a sweep of the axis through the [`Stage`] trait around the position where
 //! the object is in focus, one [`Camera`] frame per step, labelled with the commanded
 //! offset from that position (paper 1's calibration sweep).
+//!
+//! The model uses all nine focus measures (issue 16): on the platforms they halve to
+//! quarter the cross-validated error of paper 1's four (platform-a 0.0095 against
+//! 0.025 um, platform-b 0.0019 against 0.079 um over +-3 um, with the noise floor chosen
+//! by the data) and, more to the point for a loop, they know their limits: on a sweep of
+//! -15..15 um every frame beyond the calibrated +-3 um falls outside the model's
+//! calibration ([`crate::depth::CalibrationRange`]), where the four-feature model passes
+//! some frames just beyond the edge with estimates up to 1 um short.
 
 use crate::calibrate::{calibrate, measure_names, CalibrateOptions, FeatureExtractor, Region};
 use crate::depth::{DepthModel, FeatureChoice, FitOptions};
@@ -9,14 +17,6 @@ use crate::stage::Stage;
 use zfocus_protocol::{Axis, AxisSelect};
 
 use super::{AutofocusError, Camera};
-
-/// The four features of paper 1 (M1-M4), the model `track` calibrates too.
-pub const FEATURES: [&str; 4] = [
-    "entropy",
-    "laplacian_variance",
-    "modified_laplacian",
-    "tenengrad",
-];
 
 /// How to sweep.
 #[derive(Debug, Clone, PartialEq)]
@@ -31,8 +31,8 @@ pub struct SweepOptions {
     pub scene: Option<String>,
 }
 
-/// Sweeps `axis` over `focus_um +- half_range_um` and fits a 4-feature GPR model of
-/// defocus; leaves the axis back at `focus_um`.
+/// Sweeps `axis` over `focus_um +- half_range_um` and fits a GPR model of defocus on all
+/// nine focus measures; leaves the axis back at `focus_um`.
 pub fn calibrate_sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
     stage: &mut S,
     camera: &mut C,
@@ -42,7 +42,7 @@ pub fn calibrate_sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
     let half = super::positive("sweep half_range_um", o.half_range_um)?;
     let step = super::positive("sweep step_um", o.step_um)?;
     let n = (2.0 * half / step).round() as usize + 1;
-    let mut ex = FeatureExtractor::new(Region::Whole, false);
+    let mut ex = FeatureExtractor::new(Region::Whole, true);
     let mut rows = Vec::with_capacity(n);
     let mut z_um = Vec::with_capacity(n);
     let mut size = [0, 0];
@@ -58,7 +58,7 @@ pub fn calibrate_sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
     stage.move_to(axis, o.focus_um)?;
     stage.wait_settled(AxisSelect::One(axis), 5.0)?;
     let opts = CalibrateOptions {
-        features: FeatureChoice::Named(FEATURES.map(String::from).to_vec()),
+        features: FeatureChoice::All,
         folds: 0,
         fit: FitOptions::default(),
         scene: o.scene.clone(),

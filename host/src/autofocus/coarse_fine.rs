@@ -4,6 +4,10 @@
 //! Each pass scores its centre, then steps up (+z) while the score rises, at most
 //! `steps` steps; if the first step up did not rise it steps down the same way. It stops
 //! a direction at the first fall (the early stop), and ends at the best position seen.
+//!
+//! Its own rule (`converged`): the fine pass's best was bracketed, a lower score seen on
+//! both sides of it (a best at the end of a pass's steps may be a slope, not a peak). With a
+//! depth model the run is verified and, where the model cannot see, widened as `zstack`'s.
 
 use serde_json::json;
 
@@ -39,24 +43,26 @@ impl Default for CoarseFineOptions {
 }
 
 /// One pass: the best (position, score) found climbing from `centre`, whose score is
-/// `centre_score` if already known.
+/// `centre_score` if already known, and whether a lower score was seen on both sides of it.
 fn climb<S: Stage + ?Sized, C: Camera + ?Sized>(
     f: &mut Focuser<'_, S, C>,
     centre: f64,
     centre_score: Option<f64>,
     step: f64,
     steps: usize,
-) -> Result<(f64, f64), AutofocusError> {
+) -> Result<((f64, f64), bool), AutofocusError> {
     let s0 = match centre_score {
         Some(s) => s,
         None => f.score_at(centre)?,
     };
     let mut best = (centre, s0);
+    let mut seen = vec![(centre, s0)];
     for dir in [1.0, -1.0] {
         let mut last = s0;
         for k in 1..=steps {
             let z = centre + dir * step * k as f64;
             let s = f.score_at(z)?;
+            seen.push((z, s));
             if s > best.1 {
                 best = (z, s);
             }
@@ -70,7 +76,11 @@ fn climb<S: Stage + ?Sized, C: Camera + ?Sized>(
             break;
         }
     }
-    Ok(best)
+    let lower = |side: f64| {
+        seen.iter()
+            .any(|&(z, s)| (z - best.0) * side > 0.0 && s < best.1)
+    };
+    Ok((best, lower(1.0) && lower(-1.0)))
 }
 
 /// Runs `coarse-fine` from the present position.
@@ -80,6 +90,23 @@ pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
 ) -> Result<Outcome, AutofocusError> {
     let coarse = positive("coarse-fine coarse_step_um", o.coarse_step_um)?;
     let fine = positive("coarse-fine fine_step_um", o.fine_step_um)?;
+    let (mut bracketed, mut details) = pass(&mut f, coarse, fine, o)?;
+    let mut passes = 1;
+    if f.recentre_if_blind()? {
+        (bracketed, details) = pass(&mut f, coarse, fine, o)?;
+        passes += 1;
+    }
+    details["passes"] = passes.into();
+    f.finish(NAME, bracketed, details)
+}
+
+/// One coarse and one fine climb from the present position, and the move to the best.
+fn pass<S: Stage + ?Sized, C: Camera + ?Sized>(
+    f: &mut Focuser<'_, S, C>,
+    coarse: f64,
+    fine: f64,
+    o: &CoarseFineOptions,
+) -> Result<(bool, serde_json::Value), AutofocusError> {
     let z0 = f.position_um();
     let reach = coarse * o.coarse_steps as f64 + fine * o.fine_steps as f64;
     f.check_span(
@@ -87,13 +114,14 @@ pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
         z0 - reach,
         z0 + reach,
     )?;
-    let (zc, sc) = climb(&mut f, z0, None, coarse, o.coarse_steps)?;
-    let coarse_frames = f.frames();
-    let (zf, sf) = climb(&mut f, zc, Some(sc), fine, o.fine_steps)?;
+    let frames0 = f.frames();
+    let ((zc, sc), _) = climb(f, z0, None, coarse, o.coarse_steps)?;
+    let coarse_frames = f.frames() - frames0;
+    let ((zf, sf), bracketed) = climb(f, zc, Some(sc), fine, o.fine_steps)?;
     f.move_to(zf)?;
-    f.finish(
-        NAME,
-        true,
-        json!({"coarse_best_um": zc, "coarse_frames": coarse_frames, "best_um": zf, "best_score": sf}),
-    )
+    Ok((
+        bracketed,
+        json!({"coarse_best_um": zc, "coarse_frames": coarse_frames, "best_um": zf,
+               "best_score": sf, "bracketed": bracketed}),
+    ))
 }

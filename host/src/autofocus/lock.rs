@@ -2,6 +2,16 @@
 //! goes to the controller as a measurement stamped with its exposure time; the
 //! controller's filter fuses it and its lock moves the piezo. The run ends when the
 //! lock reports `Locked`, and releases the lock (the piezo holds where it is).
+//!
+//! The lock only ever hears estimates the depth model can vouch for (issue 16): a start
+//! outside the model's calibration first runs the widening search
+//! ([`Focuser::search_for_range`]) and engages the lock only once a frame is in range; an
+//! in-range frame farther than half the model's reach from the target is first cancelled
+//! by one move (the model is least sure near the edge of its calibration); an
+//! out-of-range frame during the run is not sent, and [`LockOptions::max_blind_frames`]
+//! of them in a row stop the run (the lock released, the piezo holding) and report that it
+//! lost sight. A lock the controller declares lost (too much travel, silence, outliers)
+//! ends the run at once with the controller's reason.
 
 use serde::Serialize;
 use serde_json::json;
@@ -22,15 +32,18 @@ pub struct LockOptions {
     pub max_frames: usize,
     /// Keep the lock engaged at the end (a host that goes on feeding it frames).
     pub keep_engaged: bool,
+    /// Consecutive frames outside the model's calibration after which the run stops.
+    pub max_blind_frames: usize,
 }
 
 impl Default for LockOptions {
-    /// In focus, at most 100 frames, released at the end.
+    /// In focus, at most 100 frames, released at the end, 5 blind frames.
     fn default() -> Self {
         LockOptions {
             target_um: 0.0,
             max_frames: 100,
             keep_engaged: false,
+            max_blind_frames: 5,
         }
     }
 }
@@ -58,29 +71,88 @@ pub fn run<S: Stage + FocusLockStage + ?Sized, C: Camera + ?Sized>(
             need: "a finite defocus",
         });
     }
+    f.set_goal_um(o.target_um);
+    // Engage only once the model can see: a first frame out of range searches first.
+    let first = f.observe()?;
+    let first = if first.step.in_range == Some(true) {
+        Some(first)
+    } else {
+        f.search_for_range(f.position_um())?
+    };
+    let Some(mut first) = first else {
+        return f.finish(
+            NAME,
+            false,
+            json!({"phase": "idle", "rejected": 0, "target_um": o.target_um}),
+        );
+    };
+    // Near the edge of its calibration the model is least sure and most biased (from a
+    // start just beyond it, it reads the edge): engage from the well-calibrated half,
+    // with one move by the estimate when the first in-range frame is farther out.
+    let mut centring_moves = 0;
+    let half_reach = 0.5 * f.estimator(NAME)?.reach_um();
+    while centring_moves < 3 {
+        let d = first.step.estimate_um.ok_or(AutofocusError::NoModel(NAME))? - o.target_um;
+        if d.abs() <= half_reach {
+            break;
+        }
+        f.move_to(f.position_um() - d)?;
+        centring_moves += 1;
+        first = f.observe()?;
+        if first.step.in_range != Some(true) {
+            f.set_blind(super::Blind::LostSight { frames: 1 });
+            return f.finish(
+                NAME,
+                false,
+                json!({"phase": "idle", "rejected": 0, "centring_moves": centring_moves,
+                       "target_um": o.target_um}),
+            );
+        }
+    }
     f.stage_mut().focus_lock(true, o.target_um)?;
     let mut phase = LockPhase::Acquiring;
+    let mut lost_reason = None;
     let mut rejected = 0usize;
+    let mut withheld = 0usize;
+    let mut blind_in_row = 0usize;
+    let mut pending = Some(first);
     let result = (|| {
-        while f.frames() < o.max_frames {
-            let obs = f.observe()?;
+        while f.frames() < o.max_frames || pending.is_some() {
+            let obs = match pending.take() {
+                Some(obs) => obs,
+                None => f.observe()?,
+            };
             let t_us = obs.controller_time_us.ok_or(AutofocusError::NoFrameTime)?;
             let (d, sigma) = (
                 obs.step.estimate_um.ok_or(AutofocusError::NoModel(NAME))?,
                 obs.step.sigma_um.unwrap_or(0.0),
             );
-            if f.stage_mut().send_depth(t_us, d, sigma)?.is_err() {
-                rejected += 1;
+            if obs.step.in_range == Some(true) {
+                blind_in_row = 0;
+                if f.stage_mut().send_depth(t_us, d, sigma)?.is_err() {
+                    rejected += 1;
+                }
+            } else {
+                withheld += 1;
+                blind_in_row += 1;
+                if blind_in_row >= o.max_blind_frames {
+                    f.set_blind(super::Blind::LostSight {
+                        frames: blind_in_row,
+                    });
+                    break;
+                }
             }
-            phase = f.stage_mut().focus_state()?.lock;
+            let state = f.stage_mut().focus_state()?;
+            phase = state.lock;
+            lost_reason = state.lost_reason;
             f.sync_target()?;
-            if phase == LockPhase::Locked {
+            if phase == LockPhase::Locked || phase == LockPhase::Lost {
                 break;
             }
         }
         Ok::<(), AutofocusError>(())
     })();
-    if !o.keep_engaged {
+    if !o.keep_engaged || phase == LockPhase::Lost {
         // Release even after an error, so the lock does not outlive the run.
         let released = f.stage_mut().focus_lock(false, 0.0);
         result?;
@@ -91,7 +163,10 @@ pub fn run<S: Stage + FocusLockStage + ?Sized, C: Camera + ?Sized>(
     f.finish(
         NAME,
         phase == LockPhase::Locked,
-        json!({"phase": phase_name(phase), "rejected": rejected, "target_um": o.target_um}),
+        json!({"phase": phase_name(phase), "lost_reason": lost_reason.map(|r| r.name()),
+               "rejected": rejected, "withheld_out_of_range": withheld,
+               "centring_moves": centring_moves,
+               "target_um": o.target_um}),
     )
 }
 
@@ -134,8 +209,11 @@ pub fn hold<S: Stage + FocusLockStage + ?Sized, C: Camera + ?Sized>(
                 obs.step.sigma_um.unwrap_or(0.0),
             );
             // A rejected measurement (the filter's gate) is part of the record: its
-            // phase shows it; the run goes on.
-            let _ = f.stage_mut().send_depth(t_us, d, sigma)?;
+            // phase shows it; the run goes on. An estimate outside the model's
+            // calibration is not sent at all (issue 16).
+            if obs.step.in_range == Some(true) {
+                let _ = f.stage_mut().send_depth(t_us, d, sigma)?;
+            }
             let phase = f.stage_mut().focus_state()?.lock;
             f.sync_target()?;
             let t0 = *t0_us.get_or_insert(t_us);

@@ -26,7 +26,7 @@ use serde::Serialize;
 use zfocus_protocol::{Axis, AxisSelect, FocusState, MeasurementKind, Rejection};
 
 use crate::calibrate::{CalibrateError, FeatureExtractor, Region};
-use crate::depth::{DepthModel, GprError, Prediction};
+use crate::depth::{CalibrationRange, CheckedPrediction, DepthModel, GprError, RangeOptions};
 use crate::frames::{Frame, FrameError};
 use crate::stage::{SerialStage, Stage, StageError};
 use crate::vision::FocusMeasure;
@@ -173,23 +173,37 @@ pub enum AutofocusError {
     NoFrameTime,
 }
 
-/// A GPR depth model with its features picked out of the nine measures.
+/// A GPR depth model with its features picked out of the nine measures, and the extent of
+/// its calibration: every estimate says whether it may be trusted (issue 16).
 #[derive(Debug, Clone)]
 pub struct DepthEstimator {
     model: DepthModel,
     idx: Vec<usize>,
+    range: CalibrationRange,
 }
 
 impl DepthEstimator {
     /// Wraps `model`; fails if it uses a feature that is not one of the nine measures.
     pub fn new(model: DepthModel) -> Result<DepthEstimator, AutofocusError> {
         let idx = model.feature_indices(&crate::calibrate::measure_names())?;
-        Ok(DepthEstimator { model, idx })
+        let range = CalibrationRange::new(model.gp(), RangeOptions::default())?;
+        Ok(DepthEstimator { model, idx, range })
     }
 
     /// The model.
     pub fn model(&self) -> &DepthModel {
         &self.model
+    }
+
+    /// The extent of the model's calibration.
+    pub fn range(&self) -> &CalibrationRange {
+        &self.range
+    }
+
+    /// Half the calibrated span of defocus, um: how far from focus the model can see.
+    pub fn reach_um(&self) -> f64 {
+        let (lo, hi) = self.range.target_span();
+        0.5 * (hi - lo)
     }
 
     /// Whether the model uses the `spectral` measure (an FFT per frame).
@@ -199,9 +213,11 @@ impl DepthEstimator {
             .any(|&i| FocusMeasure::ALL[i] == FocusMeasure::Spectral)
     }
 
-    /// Defocus and its sigma from the nine measures of a frame, um.
-    pub fn estimate(&self, values: &[f64; 9]) -> Result<Prediction, AutofocusError> {
-        Ok(self.model.predict_indexed(&self.idx, values)?)
+    /// Defocus and its sigma from the nine measures of a frame, um, with whether the frame
+    /// lies within the model's calibration.
+    pub fn estimate(&self, values: &[f64; 9]) -> Result<CheckedPrediction, AutofocusError> {
+        let x: Vec<f64> = self.idx.iter().map(|&i| values[i]).collect();
+        Ok(self.range.predict(self.model.gp(), &x)?)
     }
 }
 
@@ -216,6 +232,9 @@ pub struct Step {
     pub estimate_um: Option<f64>,
     /// Its standard deviation, um.
     pub sigma_um: Option<f64>,
+    /// Whether the frame lies within the model's calibration (strategies that use it);
+    /// an estimate outside it is never acted on.
+    pub in_range: Option<bool>,
     /// The true defocus at exposure, um, where the camera knows it.
     pub true_defocus_um: Option<f64>,
 }
@@ -238,8 +257,18 @@ pub struct Outcome {
     pub strategy: &'static str,
     /// The focus measure scored.
     pub measure: &'static str,
-    /// Whether the strategy met its own stopping rule (see each strategy).
+    /// Whether the run succeeded: the strategy met its own stopping rule and, with a
+    /// depth model, the final frame verified it (see [`Focuser::finish`]).
     pub converged: bool,
+    /// With a depth model: whether the final frame lay within the calibration with an
+    /// estimate within the tolerance of the goal.
+    pub verified: Option<bool>,
+    /// Why the run could not see focus, if it could not.
+    pub blind: Option<String>,
+    /// The depth model's defocus at the final position, um.
+    pub final_estimate_um: Option<f64>,
+    /// Whether the final frame lay within the model's calibration.
+    pub final_in_range: Option<bool>,
     /// Frames the strategy took (the closing frame excluded).
     pub frames: usize,
     /// Whether one more frame was taken after the last move, only to report the final
@@ -253,6 +282,9 @@ pub struct Outcome {
     pub wall_s: f64,
     /// Axis position at the start, um.
     pub start_um: f64,
+    /// The defocus the run started from, um, where the caller knows it (the benchmark and
+    /// the simulated rig's one-run command set it).
+    pub start_defocus_um: Option<f64>,
     /// Axis position at the end, um.
     pub final_um: f64,
     /// True defocus at the end, um, where the camera knows it.
@@ -273,13 +305,54 @@ pub struct FocuserConfig {
     pub axis: Axis,
     /// The score of the search strategies.
     pub measure: FocusMeasure,
+    /// A run reports success only if its last in-range depth estimate is within this of
+    /// the goal, um (when there is a depth model).
+    pub tolerance_um: f64,
+    /// How far the widening search may look each way from where it starts, um: a
+    /// strategy that cannot see focus steps outward this far (within the soft limits)
+    /// before it gives up.
+    pub search_um: f64,
 }
 
 impl Default for FocuserConfig {
+    /// The piezo, the Laplacian variance, 0.05 um, a search of +-25 um.
     fn default() -> Self {
         FocuserConfig {
             axis: Axis::Piezo,
             measure: FocusMeasure::LaplacianVariance,
+            tolerance_um: 0.05,
+            search_um: 25.0,
+        }
+    }
+}
+
+/// Why a run could not see where focus is.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Blind {
+    /// The widening search found no frame within the model's calibration.
+    NotFound {
+        /// How far it looked each way, um.
+        searched_um: f64,
+    },
+    /// The object left the model's calibration during the run and did not come back.
+    LostSight {
+        /// Consecutive frames out of range when the run stopped.
+        frames: usize,
+    },
+}
+
+impl std::fmt::Display for Blind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Blind::NotFound { searched_um } => write!(
+                f,
+                "no frame within the depth model's calibration in a search of +-{searched_um:.1} um"
+            ),
+            Blind::LostSight { frames } => write!(
+                f,
+                "the object left the depth model's calibration for {frames} frames"
+            ),
         }
     }
 }
@@ -301,6 +374,10 @@ pub struct Focuser<'a, S: ?Sized, C: ?Sized> {
     trace: Vec<Step>,
     /// Whether the last frame was taken at the present target (no move since).
     frame_at_target: bool,
+    /// The defocus the run aims for, um (the lock's target; 0 for the others).
+    goal_um: f64,
+    /// Set when the run could not see focus (the outcome reports it).
+    blind: Option<Blind>,
     started: Instant,
     start_time_s: f64,
 }
@@ -339,6 +416,8 @@ impl<'a, S: Stage + ?Sized, C: Camera + ?Sized> Focuser<'a, S, C> {
             frames: 0,
             trace: Vec::new(),
             frame_at_target: false,
+            goal_um: 0.0,
+            blind: None,
             started,
             start_time_s: status.controller_time_s,
         })
@@ -442,13 +521,88 @@ impl<'a, S: Stage + ?Sized, C: Camera + ?Sized> Focuser<'a, S, C> {
             step: Step {
                 z_um: self.target_um,
                 score,
-                estimate_um: prediction.map(|p| p.mean),
-                sigma_um: prediction.map(|p| p.sigma),
+                estimate_um: prediction.as_ref().map(|p| p.prediction.mean),
+                sigma_um: prediction.as_ref().map(|p| p.prediction.sigma),
+                in_range: prediction.as_ref().map(CheckedPrediction::in_range),
                 true_defocus_um: frame.truth.map(|t| t.defocus_um),
             },
             values,
             controller_time_us: self.camera.controller_time_us(frame),
         })
+    }
+
+    /// Sets the defocus the run aims for, um (default 0: in focus).
+    pub fn set_goal_um(&mut self, goal_um: f64) {
+        self.goal_um = goal_um;
+    }
+
+    /// Records that the run could not see focus; [`Focuser::finish`] then reports no
+    /// success and says why.
+    pub fn set_blind(&mut self, why: Blind) {
+        self.blind = Some(why);
+    }
+
+    /// The widening search (issue 16): from `centre_um`, frames at `centre +- k step`
+    /// alternately above and below (`k = 1, 2, ..`), `step` 0.8 times the model's reach so
+    /// that no stretch the model can see is stepped over, as far as
+    /// [`FocuserConfig::search_um`] each way and within the soft limits, until a frame
+    /// lies within the model's calibration. That frame, or `None` (and the run is
+    /// marked [`Blind::NotFound`]).
+    pub fn search_for_range(
+        &mut self,
+        centre_um: f64,
+    ) -> Result<Option<Observation>, AutofocusError> {
+        let estimator = self.estimator("the widening search")?;
+        let step = 0.8 * estimator.reach_um();
+        let reach = self.config.search_um;
+        if !(step.is_finite() && step > 0.0) {
+            self.set_blind(Blind::NotFound { searched_um: 0.0 });
+            return Ok(None);
+        }
+        let mut k = 1.0;
+        while k * step <= reach + 1e-9 {
+            let mut any = false;
+            for dir in [1.0, -1.0] {
+                let z = centre_um + dir * k * step;
+                if z < self.min_um || z > self.max_um {
+                    continue;
+                }
+                any = true;
+                self.move_to(z)?;
+                let obs = self.observe()?;
+                if obs.step.in_range == Some(true) {
+                    return Ok(Some(obs));
+                }
+            }
+            if !any {
+                break;
+            }
+            k += 1.0;
+        }
+        self.set_blind(Blind::NotFound {
+            searched_um: reach,
+        });
+        Ok(None)
+    }
+
+    /// For the score searches (zstack, brent, coarse-fine), after a pass: with a depth
+    /// model, looks at where the pass ended (one frame, the run's verifying frame) and, if
+    /// that frame is outside the model's calibration, runs the widening search. `true`
+    /// when the search brought the object back into range, so the pass should run again
+    /// from here; `false` when the model could see (or there is no model, or the search
+    /// found nothing: then the run is marked blind).
+    pub fn recentre_if_blind(&mut self) -> Result<bool, AutofocusError> {
+        if self.estimator.is_none() {
+            return Ok(false);
+        }
+        let in_range = match (self.frame_at_target, self.trace.last()) {
+            (true, Some(last)) => last.in_range,
+            _ => self.observe()?.step.in_range,
+        };
+        if in_range == Some(true) {
+            return Ok(false);
+        }
+        Ok(self.search_for_range(self.target_um)?.is_some())
     }
 
     /// Moves to `z_um`, takes a frame and returns its score.
@@ -458,7 +612,11 @@ impl<'a, S: Stage + ?Sized, C: Camera + ?Sized> Focuser<'a, S, C> {
     }
 
     /// Ends the run: the final score (from the last frame if it was taken here, else from
-    /// one closing frame), the true defocus, the counters.
+    /// one closing frame), the true defocus, the counters. With a depth model the run is
+    /// verified: it reports `converged` only if the strategy met its own rule *and* the
+    /// final frame lies within the model's calibration with an estimate within
+    /// [`FocuserConfig::tolerance_um`] of the goal (a search that cannot see is never a
+    /// success).
     pub fn finish(
         mut self,
         strategy: &'static str,
@@ -466,27 +624,35 @@ impl<'a, S: Stage + ?Sized, C: Camera + ?Sized> Focuser<'a, S, C> {
         details: serde_json::Value,
     ) -> Result<Outcome, AutofocusError> {
         let closing = !self.frame_at_target || self.trace.is_empty();
-        let final_score = if closing {
+        let last = if closing {
             let frame = self.camera.capture()?;
-            self.measure(&frame)?.step.score
+            self.measure(&frame)?.step
         } else {
-            self.trace.last().map_or(f64::NAN, |s| s.score)
+            *self.trace.last().expect("a frame at the target")
         };
+        let verified = last.estimate_um.map(|d| {
+            last.in_range == Some(true) && (d - self.goal_um).abs() <= self.config.tolerance_um
+        });
         let final_defocus_um = self.camera.true_defocus_um()?;
         let end_time_s = self.stage.status()?.controller_time_s;
         Ok(Outcome {
             strategy,
             measure: self.config.measure.name(),
-            converged,
+            converged: converged && self.blind.is_none() && verified != Some(false),
+            verified,
+            blind: self.blind.map(|b| b.to_string()),
+            final_estimate_um: last.estimate_um,
+            final_in_range: last.in_range,
             frames: self.frames,
             closing_frame: closing,
             travel_um: self.travel_um,
             elapsed_s: end_time_s - self.start_time_s,
             wall_s: self.started.elapsed().as_secs_f64(),
             start_um: self.start_um,
+            start_defocus_um: None,
             final_um: self.target_um,
             final_defocus_um,
-            final_score,
+            final_score: last.score,
             details,
             trace: self.trace,
         })

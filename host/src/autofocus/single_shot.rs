@@ -2,6 +2,10 @@
 //! `z_object - z_focal_plane` and moving the piezo by `+x` moves the object by `+x`, so
 //! `-d` cancels it), then one verifying frame. Only when the verifying frame's defocus
 //! is still beyond the tolerance is there another move, at most `max_moves` in all.
+//!
+//! Out of the model's calibration (issue 16) the estimate is not acted on: the run widens
+//! its search ([`Focuser::search_for_range`]) until a frame is back in range, and goes on
+//! from there; if none is, it stops where it is and reports that it cannot see focus.
 
 use serde_json::json;
 
@@ -21,7 +25,7 @@ pub struct SingleShotOptions {
 }
 
 impl Default for SingleShotOptions {
-    /// 0.05 um (three times the 4-feature model's cross-validated RMSE on platform-a),
+    /// 0.05 um (five times the nine-feature model's cross-validated RMSE on platform-a),
     /// at most 3 moves.
     fn default() -> Self {
         SingleShotOptions {
@@ -44,12 +48,26 @@ pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
     let tol = positive("single-shot tolerance_um", o.tolerance_um)?;
     f.estimator(NAME)?;
     let mut moves = 0;
+    let mut searches = 0;
     let mut converged = false;
-    let mut last_estimate;
+    let mut last_estimate = None;
+    let mut obs = f.observe()?;
     loop {
-        let obs = f.observe()?;
+        if obs.step.in_range != Some(true) {
+            // Never act on an estimate the model cannot vouch for. Two searches at most:
+            // a second one means the first move left the calibration again.
+            if searches == 2 {
+                f.set_blind(super::Blind::LostSight { frames: 1 });
+                break;
+            }
+            searches += 1;
+            match f.search_for_range(f.position_um())? {
+                Some(found) => obs = found,
+                None => break,
+            }
+        }
         let d = obs.step.estimate_um.ok_or(AutofocusError::NoModel(NAME))?;
-        last_estimate = d;
+        last_estimate = Some(d);
         if d.abs() <= tol {
             converged = true;
             break;
@@ -59,11 +77,13 @@ pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
         }
         f.move_to(corrected_position_um(f.position_um(), d))?;
         moves += 1;
+        obs = f.observe()?;
     }
     f.finish(
         NAME,
         converged,
-        json!({"moves": moves, "last_estimate_um": last_estimate, "tolerance_um": tol}),
+        json!({"moves": moves, "searches": searches, "last_estimate_um": last_estimate,
+               "tolerance_um": tol}),
     )
 }
 

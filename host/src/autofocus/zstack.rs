@@ -2,6 +2,12 @@
 //! Gaussian (with an offset) fitted to their scores by least squares, and a move to its
 //! peak (after Micro-Manager's Z-stack optimiser). Falls back to the best frame when the
 //! fit has no peak inside the range.
+//!
+//! Its own rule (`converged`): the peak was bracketed, i.e. the fit's peak lies inside the
+//! range and the best frame is not at either end. With a depth model the run is also
+//! verified at the end ([`Focuser::finish`]); if the model cannot see where the pass ended,
+//! the widening search brings the object back into its calibration and a second pass runs
+//! there ([`Focuser::recentre_if_blind`]).
 
 use serde_json::json;
 
@@ -130,7 +136,44 @@ pub fn fit_gaussian(z: &[f64], y: &[f64]) -> Option<GaussianFit> {
     best
 }
 
-/// Runs `zstack` from the present position.
+/// One pass: the stack around the present position, the fit, the move. Whether the peak
+/// was bracketed (the fit's peak inside the range and the best frame not at its ends: a
+/// peak at an end may lie beyond it), and the pass's figures.
+fn pass<S: Stage + ?Sized, C: Camera + ?Sized>(
+    f: &mut Focuser<'_, S, C>,
+    range: f64,
+    step: f64,
+    n: usize,
+) -> Result<(bool, serde_json::Value), AutofocusError> {
+    let z0 = f.position_um();
+    let lo = z0 - range / 2.0;
+    let hi = z0 + range / 2.0;
+    f.check_span(&format!("zstack over {range} um"), lo, hi)?;
+    let mut zs = Vec::with_capacity(n);
+    let mut ys = Vec::with_capacity(n);
+    for i in 0..n {
+        let z = lo + (hi - lo) * i as f64 / (n - 1) as f64;
+        ys.push(f.score_at(z)?);
+        zs.push(z);
+    }
+    let fit = fit_gaussian(&zs, &ys);
+    let best = ys
+        .iter()
+        .enumerate()
+        .fold(0, |bi, (i, &y)| if y > ys[bi] { i } else { bi });
+    let best_frame = zs[best];
+    let peak = fit.map(|g| g.centre_um).filter(|c| (lo..=hi).contains(c));
+    f.move_to(peak.unwrap_or(best_frame))?;
+    let bracketed = peak.is_some() && best > 0 && best + 1 < n;
+    Ok((
+        bracketed,
+        json!({"fit": fit, "best_frame_um": best_frame, "bracketed": bracketed,
+               "range_um": range, "step_um": step}),
+    ))
+}
+
+/// Runs `zstack` from the present position: one pass; if the depth model cannot see where
+/// it ended, the widening search and a second pass from where the model sees again.
 pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
     mut f: Focuser<'_, S, C>,
     o: &ZStackOptions,
@@ -145,29 +188,14 @@ pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
             need: "between 1 and 10000 (frames - 1)",
         });
     }
-    let z0 = f.position_um();
-    let lo = z0 - range / 2.0;
-    let hi = z0 + range / 2.0;
-    f.check_span(&format!("zstack over {range} um"), lo, hi)?;
-    let mut zs = Vec::with_capacity(n);
-    let mut ys = Vec::with_capacity(n);
-    for i in 0..n {
-        let z = lo + (hi - lo) * i as f64 / (n - 1) as f64;
-        ys.push(f.score_at(z)?);
-        zs.push(z);
+    let (mut bracketed, mut details) = pass(&mut f, range, step, n)?;
+    let mut passes = 1;
+    if f.recentre_if_blind()? {
+        (bracketed, details) = pass(&mut f, range, step, n)?;
+        passes += 1;
     }
-    let fit = fit_gaussian(&zs, &ys);
-    let best_frame = zs[ys
-        .iter()
-        .enumerate()
-        .fold(0, |bi, (i, &y)| if y > ys[bi] { i } else { bi })];
-    let peak = fit.map(|g| g.centre_um).filter(|c| (lo..=hi).contains(c));
-    f.move_to(peak.unwrap_or(best_frame))?;
-    f.finish(
-        NAME,
-        peak.is_some(),
-        json!({"fit": fit, "best_frame_um": best_frame, "range_um": range, "step_um": step}),
-    )
+    details["passes"] = passes.into();
+    f.finish(NAME, bracketed, details)
 }
 
 #[cfg(test)]

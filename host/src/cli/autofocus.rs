@@ -44,23 +44,47 @@ Strategies:
   lock         the controller's focus lock, fed one GPR depth a frame, until Locked
 
 The searches score frames with --measure (default laplacian_variance, the most nearly
-unimodal of the nine on the platforms). single-shot and lock need a GPR model:
---model FILE (from `zfocus calibrate`, same scene and frame size) or, without it, a
-calibration sweep of the piezo over +-3 um in 0.02 um steps done first, on the same
+unimodal of the nine on the platforms). Every strategy gets a GPR model: --model FILE
+(from `zfocus calibrate`, same scene and frame size) or, without it, a calibration sweep
+of the piezo over +-3 um in 0.02 um steps on all nine measures, done first on the same
 rig, not counted in the run.
 
-A plan that needs the piezo outside its soft limits (0..100 um) is refused before
-anything moves, with the range in the message.
+Knowing its limits: every depth estimate says whether its frame lies within the model's
+calibration (features inside the calibration's span, the model's uncertainty no more
+than 3x its largest in-range value). An estimate outside it is never acted on:
+  single-shot, lock  widen the search: frames 0.8 x the model's reach apart (2.4 um),
+               alternately above and below the start, up to --search-um each way
+               (default 25 um), until one is back in range; then carry on from there
+               (the lock engages only then, after one move by the estimate if that
+               frame is farther than half the model's reach from focus, and stops
+               after 5 frames in a row out of range during the run)
+  zstack, brent, coarse-fine  one pass; if the model cannot see where it ended, the
+               same widening search and one more pass from there
+A run reports success ("converged") only if the strategy met its own rule (a
+bracketed peak for the searches, Locked for the lock) and its last frame lies within
+the calibration with an estimate within 0.05 um of focus (--tolerance-um for
+single-shot). A run that finds no frame in range stops where it is and says so.
 
---bench runs every strategy --runs times from the same seeded starts (|d0| <= 
---max-start-um) and prints per strategy the success rate (|d| <= 0.1 um), the median
-and largest frame count, the median and 90th-percentile final |error|, and each
-strategy's frames per single-shot frame.
+A plan that needs the piezo outside its soft limits (0..100 um) is refused before
+anything moves, with the range in the message; so is a --start-um beyond the capture
+range (--search-um plus the model's 3 um).
+
+--bench runs every strategy --runs times from the same seeded starts (|d0| <=
+--max-start-um) and prints per strategy the success rate (|d| <= 0.1 um), the false
+successes (success claimed beyond 0.1 um: must be 0), the runs that could not see, the
+capture range (the widest interval of starts around 0 from which every run
+succeeded), the median and largest frame count, the median and 90th-percentile final
+|error|, and each strategy's frames per single-shot frame.
 
 Examples:
   zfocus autofocus --sim --scene platform-a --start-um 2 --strategy single-shot
   zfocus autofocus --sim --start-um -1.5 --strategy brent --measure tenengrad --json
-  zfocus autofocus --sim --bench --runs 20 --seed 7";
+  zfocus autofocus --sim --scene platform-b --start-um 12 --strategy lock
+  zfocus autofocus --sim --bench --runs 20 --seed 7
+  zfocus autofocus --sim --bench --runs 40 --max-start-um 20 --scene platform-b";
+
+/// The calibration sweep's half range, um, when no --model is given.
+const CALIBRATION_HALF_RANGE_UM: f64 = 3.0;
 
 /// A strategy on the command line.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -130,6 +154,10 @@ pub struct AutofocusArgs {
     /// Benchmark: largest |starting defocus|, um.
     #[arg(long, value_name = "UM", default_value_t = 3.0)]
     pub max_start_um: f64,
+    /// How far the widening search looks each way when the depth model cannot see
+    /// focus, um (0: no search; a run that cannot see then stops and says so).
+    #[arg(long, value_name = "UM", default_value_t = 25.0, allow_negative_numbers = true)]
+    pub search_um: f64,
     /// Print exactly one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -145,6 +173,8 @@ struct Config {
     focus_at_um: f64,
     fps: f64,
     seed: u64,
+    search_um: f64,
+    tolerance_um: f64,
     json: bool,
 }
 
@@ -218,6 +248,9 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
             a.fps
         );
     }
+    if !(a.search_um.is_finite() && (0.0..=100.0).contains(&a.search_um)) {
+        bail!("--search-um {} must be in 0..=100 um", a.search_um);
+    }
     if !a.focus_at_um.is_finite() {
         bail!("--focus-at-um {} must be a finite position", a.focus_at_um);
     }
@@ -228,8 +261,8 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
         if !(1..=1000).contains(&a.runs) {
             bail!("--runs {} must be 1..=1000", a.runs);
         }
-        if !(a.max_start_um.is_finite() && a.max_start_um > 0.0 && a.max_start_um <= 20.0) {
-            bail!("--max-start-um {} must be in (0, 20] um", a.max_start_um);
+        if !(a.max_start_um.is_finite() && a.max_start_um > 0.0 && a.max_start_um <= 40.0) {
+            bail!("--max-start-um {} must be in (0, 40] um", a.max_start_um);
         }
         Mode::Bench {
             starts_um: seeded_starts(a.seed, a.runs, a.max_start_um),
@@ -253,6 +286,17 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
         if !(start_um.is_finite() && start_um.abs() <= 40.0) {
             bail!("--start-um {start_um} must be a defocus within +-40 um");
         }
+        // The capture range: the widening search looks --search-um each way and the model
+        // sees about 3 um beyond that; from farther, no strategy could see focus.
+        let capture = a.search_um + CALIBRATION_HALF_RANGE_UM;
+        if start_um.abs() > capture {
+            bail!(
+                "--start-um {start_um}: outside the capture range +-{capture} um (the widening \
+                 search's --search-um {} plus the model's +-{CALIBRATION_HALF_RANGE_UM} um); \
+                 start nearer focus or widen --search-um",
+                a.search_um
+            );
+        }
         Mode::One {
             start_um,
             strategy: strategy(a, s),
@@ -266,6 +310,13 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
         focus_at_um: a.focus_at_um,
         fps: a.fps,
         seed: a.seed,
+        search_um: a.search_um,
+        tolerance_um: match a.strategy {
+            Some(StrategyArg::SingleShot) => a
+                .tolerance_um
+                .unwrap_or(SingleShotOptions::default().tolerance_um),
+            _ => FocuserConfig::default().tolerance_um,
+        },
         json: a.json,
     })
 }
@@ -283,10 +334,6 @@ pub fn main(args: AutofocusArgs, usage: u8) -> ExitCode {
 fn execute(c: &Config) -> anyhow::Result<()> {
     use zfocus_hil_sim::{SimConfig, SimRig};
 
-    let needs_model = match &c.mode {
-        Mode::One { strategy, .. } => strategy.needs_model(),
-        Mode::Bench { .. } => true,
-    };
     let rig = SimRig::spawn(SimConfig {
         seed: c.seed,
         ..SimConfig::stepped()
@@ -302,7 +349,9 @@ fn execute(c: &Config) -> anyhow::Result<()> {
             seed: c.seed,
         },
     )?;
-    let estimator = if needs_model {
+    // Every strategy gets the model: single-shot and lock estimate with it, and every
+    // run is verified by it (no success claimed that the model does not see).
+    let estimator = {
         let model = match &c.model {
             Some(p) => {
                 let text = std::fs::read_to_string(p)
@@ -316,7 +365,7 @@ fn execute(c: &Config) -> anyhow::Result<()> {
                 Axis::Piezo,
                 &SweepOptions {
                     focus_um: c.focus_at_um,
-                    half_range_um: 3.0,
+                    half_range_um: CALIBRATION_HALF_RANGE_UM,
                     step_um: 0.02,
                     scene: Some(c.scene.name().to_owned()),
                 },
@@ -324,12 +373,12 @@ fn execute(c: &Config) -> anyhow::Result<()> {
             .context("calibrating the GPR model on the rig")?,
         };
         Some(DepthEstimator::new(model)?)
-    } else {
-        None
     };
     let fc = FocuserConfig {
         axis: Axis::Piezo,
         measure: c.measure,
+        tolerance_um: c.tolerance_um,
+        search_um: c.search_um,
     };
     match &c.mode {
         Mode::One { start_um, strategy } => {
@@ -338,7 +387,8 @@ fn execute(c: &Config) -> anyhow::Result<()> {
                 .move_to(Axis::Piezo, start)
                 .with_context(|| format!("placing the object {start_um} um off focus"))?;
             stage.wait_settled(AxisSelect::One(Axis::Piezo), 5.0)?;
-            let o = run(&mut stage, &mut camera, estimator.as_ref(), fc, strategy)?;
+            let mut o = run(&mut stage, &mut camera, estimator.as_ref(), fc, strategy)?;
+            o.start_defocus_um = Some(*start_um);
             print_outcome(c, *start_um, &o);
         }
         Mode::Bench {
@@ -384,6 +434,19 @@ fn print_outcome(c: &Config, start_um: f64, o: &Outcome) {
         o.wall_s,
         if o.converged { "" } else { "; did not converge" }
     );
+    if let Some(why) = &o.blind {
+        println!("  cannot see focus: {why}; stopped where it was");
+    }
+    if let Some(d) = o.final_estimate_um {
+        println!(
+            "  depth model at the end: {d:+.4} um, {}",
+            if o.final_in_range == Some(true) {
+                "within its calibration"
+            } else {
+                "outside its calibration (not trusted)"
+            }
+        );
+    }
     println!(
         "  final: piezo {:.4} um, true defocus {}, {} {:.4}",
         o.final_um,
@@ -409,9 +472,12 @@ fn print_bench(c: &Config, r: &BenchReport) {
         r.starts_um.iter().fold(0.0f64, |m, v| m.max(v.abs())),
     );
     println!(
-        "{:<12} {:>8} {:>14} {:>16} {:>16} {:>10} {:>12}",
+        "{:<12} {:>8} {:>7} {:>6} {:>17} {:>14} {:>16} {:>16} {:>10} {:>13}",
         "strategy",
         "success",
+        "false",
+        "blind",
+        "capture range um",
         "frames med/max",
         "|error| med um",
         "|error| p90 um",
@@ -420,9 +486,13 @@ fn print_bench(c: &Config, r: &BenchReport) {
     );
     for s in &r.strategies {
         println!(
-            "{:<12} {:>7.0}% {:>9}/{:<4} {:>16.4} {:>16.4} {:>10.2} {:>12}",
+            "{:<12} {:>7.0}% {:>7} {:>6} {:>17} {:>9}/{:<4} {:>16.4} {:>16.4} {:>10.2} {:>13}",
             s.strategy,
             100.0 * s.success_rate,
+            s.false_successes,
+            s.blind,
+            s.capture_range_um
+                .map_or("none".into(), |[lo, hi]| format!("{lo:+.2}..{hi:+.2}")),
             s.frames_median,
             s.frames_max,
             s.error_median_um,

@@ -141,7 +141,15 @@ pub struct FitReport {
     pub evaluations: usize,
     /// Gradient evaluations over all starts (inverses).
     pub gradient_evaluations: usize,
+    /// The lower bound on the noise level the fit ended with, where the data pushed it
+    /// below the configured one (see [`NOISE_FLOOR_LIMIT`]); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub noise_floor: Option<f64>,
 }
+
+/// The lowest noise level (standardised units) a fit may lower its floor to: below it the
+/// training covariance is too near singular for f64 (a jitter, not a model of the data).
+pub const NOISE_FLOOR_LIMIT: f64 = 1e-10;
 
 /// One prediction (eq. 9), in target units.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -574,8 +582,35 @@ impl GpModel {
                 (best_of(&results), start_lml)
             }
         };
-        let best = best.ok_or(GprError::NotPositiveDefinite)?;
+        let mut best = best.ok_or(GprError::NotPositiveDefinite)?;
+        // The noise floor is the data's to choose (issue 16): while the optimum sits on the
+        // configured lower bound of the noise level, the bound is what sets the noise, not
+        // the data. Lower it a hundredfold and optimise again from there, on the whole set,
+        // keeping the new optimum only if the marginal likelihood rose.
+        let mut lo = lo;
+        let mut noise_floor = None;
+        let last = lo.len() - 1;
+        while best.x[last] <= lo[last] + 1e-3 && lo[last] > NOISE_FLOOR_LIMIT.ln() + 1e-9 {
+            lo[last] = (lo[last] - 100f64.ln()).max(NOISE_FLOOR_LIMIT.ln());
+            let again = optimise::multi_start(
+                || Workspace::new(&xs, &ys),
+                std::slice::from_ref(&best.x),
+                &lo,
+                &hi,
+                &opts.lbfgs,
+                1,
+            );
+            tally(&again);
+            match best_of(&again) {
+                Some(m) if m.f < best.f => {
+                    best = m;
+                    noise_floor = Some(lo[last].exp());
+                }
+                _ => break,
+            }
+        }
         let report = FitReport {
+            noise_floor,
             starts: starts.len(),
             seed: opts.seed,
             screen_points: screen,
@@ -1142,6 +1177,31 @@ mod tests {
         let p = m.predict(&x[10]).unwrap();
         assert!((p.sigma - noise).abs() < 0.04, "{p:?}");
         assert!(p.sigma_f < p.sigma);
+    }
+
+    /// Issue 16: the noise floor is the data's to choose. Nearly noiseless data (noise
+    /// 1e-4 of a unit sine, far below the configured floor's sigma of 0.003 in
+    /// standardised units) drives the optimum onto the configured floor; the fit then
+    /// lowers it and ends at a noise level the data set, with a higher likelihood than
+    /// the same hyperparameters held at the floor.
+    #[test]
+    fn a_binding_noise_floor_is_lowered_to_what_the_data_say() {
+        let (x, y) = noisy_sine(120, 1e-4, 5);
+        let free = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        let floor = HyperBounds::default().noise_level.0;
+        let lowered = free.fit_report().noise_floor.expect("the floor was lowered");
+        assert!(lowered < floor, "{lowered}");
+        assert!(free.hyperparameters().noise_level < floor);
+        assert!(free.hyperparameters().noise_level >= NOISE_FLOOR_LIMIT);
+        // The same hyperparameters held at the configured floor: a lower likelihood.
+        let mut h = free.hyperparameters().clone();
+        h.noise_level = floor;
+        let held = free.log_marginal_likelihood_at(&h).unwrap().unwrap();
+        assert!(free.log_marginal_likelihood() > held + 1.0);
+        // Moderate noise leaves the floor alone.
+        let (x, y) = noisy_sine(120, 0.1, 5);
+        let noisy = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        assert_eq!(noisy.fit_report().noise_floor, None);
     }
 
     #[test]

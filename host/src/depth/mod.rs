@@ -20,6 +20,7 @@
 //! - [`features`]: which focus measures become inputs (all, a named list, or
 //!   paper 1's two-highest-variance rule).
 //! - [`cv`]: k-fold cross-validated RMSE with deterministic folds.
+//! - [`range`]: whether a query lies within the calibration ([`CalibrationRange`]).
 //! - [`model`]: the JSON model file ([`DepthModel`]) and the pose-keyed
 //!   [`ModelSet`].
 //!
@@ -35,6 +36,7 @@ pub mod gp;
 pub mod kernel;
 pub mod model;
 pub mod optimise;
+pub mod range;
 mod rng;
 pub mod scaling;
 #[cfg(test)]
@@ -46,6 +48,7 @@ pub use features::{select_columns, FeatureChoice};
 pub use gp::{FitOptions, FitReport, GpModel, Prediction};
 pub use kernel::{HyperBounds, Hyperparameters};
 pub use model::{DepthModel, ModelSet};
+pub use range::{CalibrationRange, CheckedPrediction, OutOfRange, RangeOptions};
 pub use scaling::{MinMaxScaler, Standardiser};
 
 /// Everything that can go wrong fitting, loading or applying a depth model.

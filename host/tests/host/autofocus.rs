@@ -1,14 +1,16 @@
 //! `zfocus autofocus` (issue 7): the strategies on the simulated rig through the
 //! `Stage` trait and the `Camera`, with the rig's truth as the referee, and the
-//! command line. One GPR calibration (a 301-frame sweep) is shared by the binary.
+//! command line. One GPR calibration per scene (a 301-frame sweep) is shared by the
+//! binary. Issue 16: from starts beyond the model's calibration no strategy claims
+//! focus it does not have, and the model-driven ones find focus by the widening search.
 
 use std::sync::OnceLock;
 
 use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
 use zfocus::autofocus::rig::{RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::autofocus::{
-    run, AutofocusError, BrentOptions, DepthEstimator, FocuserConfig, LockOptions, Outcome,
-    SingleShotOptions, Strategy, ZStackOptions,
+    run, AutofocusError, BrentOptions, CoarseFineOptions, DepthEstimator, FocuserConfig,
+    LockOptions, Outcome, SingleShotOptions, Strategy, ZStackOptions,
 };
 use zfocus::depth::DepthModel;
 use zfocus::{Axis, AxisSelect, Stage as _};
@@ -22,33 +24,45 @@ const FOCUS_UM: f64 = 50.0;
 /// The platform-a model, calibrated once on a rig of its own.
 fn model() -> &'static DepthModel {
     static MODEL: OnceLock<DepthModel> = OnceLock::new();
-    MODEL.get_or_init(|| {
-        let rig = SimRig::spawn(SimConfig {
-            seed: 1000,
-            ..SimConfig::stepped()
-        })
-        .expect("rig");
-        let mut stage = SteppedStage::open(&rig).expect("stage");
-        let mut camera = camera(&rig, FOCUS_UM, 1000);
-        calibrate_sweep(
-            &mut stage,
-            &mut camera,
-            Axis::Piezo,
-            &SweepOptions {
-                focus_um: FOCUS_UM,
-                half_range_um: 3.0,
-                step_um: 0.02,
-                scene: Some("platform-a".into()),
-            },
-        )
-        .expect("calibration")
+    MODEL.get_or_init(|| calibrated("platform-a"))
+}
+
+/// The platform-b model, calibrated once on a rig of its own.
+fn model_b() -> &'static DepthModel {
+    static MODEL: OnceLock<DepthModel> = OnceLock::new();
+    MODEL.get_or_init(|| calibrated("platform-b"))
+}
+
+fn calibrated(scene: &str) -> DepthModel {
+    let rig = SimRig::spawn(SimConfig {
+        seed: 1000,
+        ..SimConfig::stepped()
     })
+    .expect("rig");
+    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let mut camera = camera_of(&rig, scene, FOCUS_UM, 1000);
+    calibrate_sweep(
+        &mut stage,
+        &mut camera,
+        Axis::Piezo,
+        &SweepOptions {
+            focus_um: FOCUS_UM,
+            half_range_um: 3.0,
+            step_um: 0.02,
+            scene: Some(scene.into()),
+        },
+    )
+    .expect("calibration")
 }
 
 fn camera(rig: &SimRig, focus_um: f64, seed: u64) -> RigCamera<'_> {
+    camera_of(rig, "platform-a", focus_um, seed)
+}
+
+fn camera_of<'r>(rig: &'r SimRig, scene: &str, focus_um: f64, seed: u64) -> RigCamera<'r> {
     RigCamera::new(
         rig,
-        Scene::by_name("platform-a").expect("scene"),
+        Scene::by_name(scene).expect("scene"),
         RigCameraConfig {
             focus_um,
             fps: 50.0,
@@ -69,22 +83,29 @@ fn run_from(
     strategy: &Strategy,
     with_model: bool,
 ) -> (Result<Outcome, AutofocusError>, f64, f64) {
+    let model = with_model.then(model);
+    run_on("platform-a", model, FocuserConfig::default(), start_um, focus_um, strategy)
+}
+
+/// One run on `scene` with `model` (if any) and `config`.
+fn run_on(
+    scene: &str,
+    model: Option<&DepthModel>,
+    config: FocuserConfig,
+    start_um: f64,
+    focus_um: f64,
+    strategy: &Strategy,
+) -> (Result<Outcome, AutofocusError>, f64, f64) {
     let rig = SimRig::spawn(SimConfig::stepped()).expect("rig");
     let mut stage = SteppedStage::open(&rig).expect("stage");
-    let mut cam = camera(&rig, focus_um, 7);
+    let mut cam = camera_of(&rig, scene, focus_um, 7);
     stage.move_to(Axis::Piezo, focus_um + start_um).unwrap();
     stage
         .wait_settled(AxisSelect::One(Axis::Piezo), 5.0)
         .unwrap();
-    let estimator = with_model.then(|| DepthEstimator::new(model().clone()).expect("estimator"));
+    let estimator = model.map(|m| DepthEstimator::new(m.clone()).expect("estimator"));
     let before = piezo_um(&rig);
-    let r = run(
-        &mut stage,
-        &mut cam,
-        estimator.as_ref(),
-        FocuserConfig::default(),
-        strategy,
-    );
+    let r = run(&mut stage, &mut cam, estimator.as_ref(), config, strategy);
     let after = piezo_um(&rig);
     (r, before, after)
 }
@@ -184,6 +205,102 @@ fn the_lock_brings_the_object_into_focus_and_says_when() {
     assert!(o.frames <= 15, "{} frames", o.frames);
     let d = o.final_defocus_um.expect("truth");
     assert!(d.abs() <= 0.1, "ended {d} um off");
+}
+
+/// Issue 16, the table's rows: platform-a from +4, +8, -8 and platform-b from +4, +5 (the
+/// starts that used to end in a false "converged" or a 45 um runaway), every strategy.
+/// None claims success it does not have; single-shot and lock find focus by the widening
+/// search; nothing travels far beyond what the search needs.
+#[test]
+fn issue_16_no_strategy_claims_focus_it_does_not_have() {
+    let strategies = [
+        Strategy::SingleShot(SingleShotOptions::default()),
+        Strategy::Lock(LockOptions::default()),
+        Strategy::ZStack(ZStackOptions::default()),
+        Strategy::Brent(BrentOptions::default()),
+        Strategy::CoarseFine(CoarseFineOptions::default()),
+    ];
+    for (scene, model, start) in [
+        ("platform-a", model(), 4.0),
+        ("platform-a", model(), 8.0),
+        ("platform-a", model(), -8.0),
+        ("platform-b", model_b(), 4.0),
+        ("platform-b", model_b(), 5.0),
+    ] {
+        for s in &strategies {
+            let cfg = FocuserConfig::default();
+            let (r, _, after) = run_on(scene, Some(model), cfg, start, FOCUS_UM, s);
+            let o = r.unwrap_or_else(|e| panic!("{scene} {start} {}: {e}", s.name()));
+            let d = o.final_defocus_um.expect("truth");
+            let what = format!("{scene} from {start:+} um, {}: ended {d:+.4} um", s.name());
+            if o.converged {
+                assert!(d.abs() <= 0.1, "false success: {what}: {:?}", o.details);
+                assert_eq!(o.verified, Some(true), "{what}");
+            }
+            if matches!(s, Strategy::SingleShot(_) | Strategy::Lock(_)) {
+                assert!(o.converged, "{what}: {:?} {:?}", o.blind, o.details);
+                assert!(d.abs() <= 0.05, "{what}");
+            }
+            // The search steps 2.4 um out and back, never past |start| + 2.4 um.
+            assert!(
+                (after - FOCUS_UM).abs() <= start.abs() + 2.5,
+                "{what}: piezo at {after}"
+            );
+            assert!(o.travel_um < 150.0, "{what}: travel {}", o.travel_um);
+        }
+    }
+}
+
+/// Issue 16: without the widening search (`search_um` 0) a start beyond the model's
+/// calibration is an honest failure: no success, the reason, and no move made on an
+/// estimate the model could not vouch for.
+#[test]
+fn issue_16_a_model_that_cannot_see_stops_and_says_so() {
+    let cfg = FocuserConfig {
+        search_um: 0.0,
+        ..FocuserConfig::default()
+    };
+    for s in [
+        Strategy::SingleShot(SingleShotOptions::default()),
+        Strategy::Lock(LockOptions::default()),
+    ] {
+        let (r, before, after) = run_on("platform-a", Some(model()), cfg, 8.0, FOCUS_UM, &s);
+        let o = r.expect("a run");
+        assert!(!o.converged, "{}: {o:?}", s.name());
+        let why = o.blind.as_deref().expect("the reason");
+        assert!(why.contains("no frame within the depth model's calibration"), "{why}");
+        assert_eq!(o.final_in_range, Some(false));
+        assert!((after - before).abs() < 1e-6, "{}: moved {before} -> {after}", s.name());
+        assert_eq!(o.travel_um, 0.0);
+    }
+}
+
+/// Issue 16, target: single-shot from +-3 um, the edge of the calibration, in at most
+/// two frames (one to estimate, one to verify), from 20 starts.
+#[test]
+fn issue_16_single_shot_from_the_edge_of_its_calibration_takes_two_frames() {
+    let rig = SimRig::spawn(SimConfig::stepped()).expect("rig");
+    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let mut cam = camera(&rig, FOCUS_UM, 17);
+    let estimator = DepthEstimator::new(model().clone()).expect("estimator");
+    for i in 0..20 {
+        let start = if i % 2 == 0 { 3.0 } else { -3.0 } * (1.0 - 0.005 * f64::from(i / 2));
+        stage.move_to(Axis::Piezo, FOCUS_UM + start).unwrap();
+        stage
+            .wait_settled(AxisSelect::One(Axis::Piezo), 5.0)
+            .unwrap();
+        let o = run(
+            &mut stage,
+            &mut cam,
+            Some(&estimator),
+            FocuserConfig::default(),
+            &Strategy::SingleShot(SingleShotOptions::default()),
+        )
+        .expect("single-shot");
+        let d = o.final_defocus_um.expect("truth");
+        assert!(o.converged && d.abs() <= 0.1, "from {start}: {d} {:?}", o.details);
+        assert!(o.frames <= 2, "from {start}: {} frames {:?}", o.frames, o.trace);
+    }
 }
 
 #[test]
