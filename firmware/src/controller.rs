@@ -221,6 +221,7 @@ where
             accepted: stats.accepted,
             outliers: stats.outliers,
             invalid: stats.invalid,
+            reacquisitions: stats.reacquisitions,
             lock,
             lost_reason,
             target_defocus_nm: self.lock.target_defocus_nm(),
@@ -1372,6 +1373,7 @@ mod tests {
                     process_noise_nm2_per_s3: q,
                     gate_sigma: g,
                     initial_rate_variance_nm2_per_s2: v,
+                    ..default_filter_tuning()
                 })
             }),
             1 => (0.0..2.0f32, any::<u8>(), any::<u32>()).prop_map(|(kp, n, us)| {
@@ -1603,6 +1605,17 @@ mod tests {
         let mut p = Plant::new(drifting_sine);
         let t0 = 1_000_000u64;
         assert!((p.true_defocus_nm(t0) - 2_000.0).abs() < 1.0);
+        // Issue 5's filter (q = 1e6, no manoeuvre compensation), as this test was tuned: the
+        // issue-16 default follows turns faster, and its rate estimate is noisier at 50 nm.
+        assert_eq!(
+            p.send(Command::SetFilterTuning(FilterTuning {
+                process_noise_nm2_per_s3: 1.0e6,
+                manoeuvre_noise_factor: 1.0,
+                reacquire_after: 0,
+                ..default_filter_tuning()
+            })),
+            Ok(Answer::Ack)
+        );
         assert_eq!(
             p.send(Command::FocusLock {
                 enable: true,
@@ -1812,8 +1825,10 @@ mod tests {
         for k in 20..30u64 {
             let t = t0 + 10_000 * k;
             p.r.run_to(t + 3_000);
+            // Scattered on both sides: a run of one sign would be a re-acquisition (issue 16).
+            let value_nm = if k % 2 == 0 { 30_000 } else { -30_000 };
             assert_eq!(
-                p.send(absolute(t, 30_000)),
+                p.send(absolute(t, value_nm)),
                 Err(ErrorCode::MeasurementRejected(Rejection::Outlier))
             );
         }

@@ -4,7 +4,19 @@
 //! `Idle -> Acquiring -> Locked`, and `Lost` when fused measurements stop for
 //! `lost_timeout_us` or `max_outliers` in a row fail the filter's gate; a lost lock holds
 //! (the controller stops the piezo where it is) until a measurement is fused again, which
-//! re-acquires. Each fused measurement yields one correction:
+//! re-acquires.
+//!
+//! An acquisition that does not converge is stopped too (issue 16): if it moves the piezo
+//! farther than `max_travel_nm` from where it started without locking
+//! ([`LostReason::Travel`]), or its estimated error grows for `lock_frames` corrections in a
+//! row ([`LostReason::Diverging`]). Either means the estimate does not follow the piezo
+//! (an estimator outside its calibration keeps reporting the same defocus wherever the
+//! piezo goes, and the lock would drive the piezo to its soft limit), so more measurements
+//! cannot help: such a loss holds until the host engages the lock again. Once locked, the
+//! piezo follows the object as far as it moves (a drifting sample legitimately carries it
+//! many um); a fall back to acquiring starts a new travel budget from there.
+//!
+//! Each fused measurement yields one correction:
 //!
 //! ```text
 //! e  = defocus(now) + rate * lookahead + (piezo target - piezo setpoint) - target defocus
@@ -32,6 +44,10 @@ pub const fn default_lock_tuning() -> LockTuning {
         lost_timeout_us: 250_000,
         max_outliers: 10,
         max_step_nm: 5_000,
+        // Acquiring from +-3 um (the calibrated range) with the object moving a few um
+        // meanwhile stays well inside; a runaway to the soft limit (45 um, issue 16) stops
+        // after 10.
+        max_travel_nm: 10_000,
     }
 }
 
@@ -55,6 +71,10 @@ pub fn validate_lock_tuning(t: &LockTuning) -> Result<(), TuningField> {
     if t.max_step_nm == 0 {
         return Err(TuningField::MaxStep);
     }
+    // One full step must not end an acquisition by itself.
+    if t.max_travel_nm < t.max_step_nm {
+        return Err(TuningField::MaxTravel);
+    }
     Ok(())
 }
 
@@ -69,6 +89,11 @@ pub enum LockState {
         since: Instant,
         /// Consecutive frames within tolerance.
         good_frames: u8,
+        /// Piezo target when the acquisition made its first correction, nm (`None` before).
+        origin_nm: Option<i32>,
+        /// Consecutive corrections whose error was larger than the one before (and outside
+        /// tolerance).
+        growing_frames: u8,
     },
     /// Within tolerance since `since`; `bad_frames` consecutive frames were outside it
     /// (`lock_frames` of them fall back to acquiring).
@@ -209,6 +234,8 @@ impl FocusLock {
         self.state = LockState::Acquiring {
             since: now,
             good_frames: 0,
+            origin_nm: None,
+            growing_frames: 0,
         };
         self.integral_nm_s = 0.0;
         self.last_fused = now;
@@ -224,6 +251,11 @@ impl FocusLock {
     ) -> (Option<i32>, Option<LockChange>) {
         match self.state {
             LockState::Idle => return (None, None),
+            // The estimate did not follow the piezo: more of the same cannot help.
+            LockState::Lost {
+                reason: LostReason::Travel | LostReason::Diverging,
+                ..
+            } => return (None, None),
             LockState::Lost { .. } => self.acquire(now),
             LockState::Acquiring { .. } | LockState::Locked { .. } => {}
         }
@@ -242,6 +274,7 @@ impl FocusLock {
         if !e.is_finite() {
             return (None, None);
         }
+        let previous_error_nm = self.last_error_nm;
         self.last_error_nm = e;
         let max_step = t.max_step_nm as f32;
         self.integral_nm_s += e * dt_s;
@@ -260,6 +293,34 @@ impl FocusLock {
         // Clamped in f32 first, so the conversion cannot saturate wrongly.
         let target = (wanted.clamp(lo as f32, hi as f32) as i32).clamp(lo, hi);
         let within = e.abs() <= t.lock_tolerance_nm as f32;
+        if let LockState::Acquiring {
+            since,
+            good_frames,
+            origin_nm,
+            growing_frames,
+        } = self.state
+        {
+            // The first correction of an acquisition knows where the piezo started.
+            let origin = origin_nm.unwrap_or(input.piezo_target_nm);
+            let travel = (i64::from(target) - i64::from(origin)).unsigned_abs();
+            if travel > u64::from(t.max_travel_nm) {
+                return (None, self.lose(now, LostReason::Travel));
+            }
+            let growing = if origin_nm.is_some() && !within && e.abs() > previous_error_nm.abs() {
+                growing_frames.saturating_add(1)
+            } else {
+                0
+            };
+            if growing >= t.lock_frames {
+                return (None, self.lose(now, LostReason::Diverging));
+            }
+            self.state = LockState::Acquiring {
+                since,
+                good_frames,
+                origin_nm: Some(origin),
+                growing_frames: growing,
+            };
+        }
         let change = self.advance(now, within);
         (Some(target), change)
     }
@@ -267,7 +328,12 @@ impl FocusLock {
     fn advance(&mut self, now: Instant, within: bool) -> Option<LockChange> {
         let frames = self.tuning.lock_frames;
         match self.state {
-            LockState::Acquiring { since, good_frames } => {
+            LockState::Acquiring {
+                since,
+                good_frames,
+                origin_nm,
+                growing_frames,
+            } => {
                 let good = if within {
                     good_frames.saturating_add(1)
                 } else {
@@ -283,6 +349,8 @@ impl FocusLock {
                 self.state = LockState::Acquiring {
                     since,
                     good_frames: good,
+                    origin_nm,
+                    growing_frames,
                 };
             }
             LockState::Locked { since, bad_frames } => {
@@ -295,6 +363,8 @@ impl FocusLock {
                     LockState::Acquiring {
                         since: now,
                         good_frames: 0,
+                        origin_nm: None,
+                        growing_frames: 0,
                     }
                 } else {
                     LockState::Locked {
@@ -409,7 +479,11 @@ mod tests {
 
     #[test]
     fn corrections_respect_max_step_and_soft_limits() {
-        let mut l = FocusLock::new(tuning());
+        // The piezo jumps between calls here; the travel bound is tested on its own below.
+        let mut l = FocusLock::new(LockTuning {
+            max_travel_nm: u32::MAX,
+            ..tuning()
+        });
         l.engage(0, at(0));
         assert_eq!(l.on_fused(at(1), input(9_000.0, 50_000)).0, Some(45_000));
         assert_eq!(l.on_fused(at(2), input(-4_000.0, 98_000)).0, Some(100_000));
@@ -483,6 +557,109 @@ mod tests {
         );
         assert_eq!(bad(|t| t.max_outliers = 0), Err(TuningField::MaxOutliers));
         assert_eq!(bad(|t| t.max_step_nm = 0), Err(TuningField::MaxStep));
+        assert_eq!(
+            bad(|t| t.max_travel_nm = 4_999),
+            Err(TuningField::MaxTravel)
+        );
         assert_eq!(bad(|_| {}), Ok(()));
+    }
+
+    /// Runs the default lock on a plant at 50 frames/s whose estimated defocus is
+    /// `estimate(piezo_nm)`; returns the piezo targets and the first loss (frame, reason).
+    fn run_plant(
+        estimate: impl Fn(i32) -> f32,
+        frames: u64,
+    ) -> (FocusLock, Vec<i32>, Option<(u64, LostReason)>) {
+        let mut l = FocusLock::new(default_lock_tuning());
+        l.engage(0, at(0));
+        let mut piezo = 50_000;
+        let mut targets = Vec::new();
+        let mut lost = None;
+        for k in 1..=frames {
+            let (target, change) = l.on_fused(at(k * 20_000), input(estimate(piezo), piezo));
+            if let Some(t) = target {
+                piezo = t;
+                targets.push(t);
+            }
+            if let (Some(LockChange::Lost(why)), None) = (change, lost) {
+                lost = Some((k, why));
+            }
+        }
+        (l, targets, lost)
+    }
+
+    #[test]
+    fn issue16_acquisition_from_three_um_either_side_locks_within_the_travel_budget() {
+        for start_nm in [3_000.0f32, -3_000.0] {
+            // A true plant: moving the piezo by +d moves the defocus by +d.
+            let (l, targets, lost) = run_plant(|piezo| start_nm + (piezo - 50_000) as f32, 20);
+            assert_eq!(lost, None, "start {start_nm}");
+            assert_eq!(l.phase(), (LockPhase::Locked, None), "start {start_nm}");
+            let last = *targets.last().unwrap();
+            // Locked: within the 100 nm tolerance of the piezo that cancels the defocus.
+            assert!(
+                (last - (50_000 - start_nm as i32)).abs() <= 100,
+                "piezo {last}"
+            );
+        }
+    }
+
+    #[test]
+    fn issue16_a_stuck_estimate_stops_the_runaway_at_the_travel_bound_and_holds() {
+        // The estimator says +500 nm wherever the piezo goes (outside its calibration): the
+        // lock keeps stepping the piezo down. Without the bound it reaches the soft limit.
+        let (mut l, targets, lost) = run_plant(|_| 500.0, 200);
+        let (frame, why) = lost.expect("the runaway was not stopped");
+        assert_eq!(why, LostReason::Travel);
+        assert_eq!(l.phase(), (LockPhase::Lost, Some(LostReason::Travel)));
+        // Every target it sent is within the budget; the one that would exceed it is not sent.
+        let worst = targets.iter().map(|t| (t - 50_000).abs()).max().unwrap();
+        assert!(worst <= 10_000, "travelled {worst} nm");
+        assert!(worst > 9_000, "stopped early, after {worst} nm");
+        assert_eq!(frame, targets.len() as u64 + 1);
+        // More measurements do not restart it: the host has to engage again.
+        assert_eq!(
+            l.on_fused(at(10_000_000), input(500.0, 40_000)),
+            (None, None)
+        );
+        assert_eq!(l.poll_at(), None);
+        l.engage(0, at(10_000_001));
+        assert_eq!(l.phase().0, LockPhase::Acquiring);
+        assert_eq!(
+            l.on_fused(at(10_020_000), input(500.0, 40_000)).0,
+            Some(39_580)
+        );
+    }
+
+    #[test]
+    fn issue16_an_error_that_grows_under_correction_is_diverging() {
+        // The plant's sign is wrong: +d of piezo moves the defocus by -d, so every correction
+        // makes the error larger (0.2 um off: 0.36, 0.65, 1.17 um...).
+        let (l, targets, lost) = run_plant(|piezo| 200.0 - (piezo - 50_000) as f32, 50);
+        assert_eq!(lost, Some((4, LostReason::Diverging)));
+        assert_eq!(targets.len(), 3);
+        assert_eq!(l.phase(), (LockPhase::Lost, Some(LostReason::Diverging)));
+        // A converging acquisition from the same error never counts as growing.
+        let (_, _, lost) = run_plant(|piezo| 200.0 + (piezo - 50_000) as f32, 50);
+        assert_eq!(lost, None);
+    }
+
+    #[test]
+    fn issue16_after_locking_the_piezo_follows_a_long_drift() {
+        // 2 um/s for 10 s: 20 um of travel, twice the acquisition budget, and no loss.
+        let mut l = FocusLock::new(default_lock_tuning());
+        l.engage(0, at(0));
+        let mut piezo = 50_000;
+        for k in 1..=500u64 {
+            let object_nm = 40.0 * k as f32;
+            let defocus = object_nm + (piezo - 50_000) as f32;
+            let mut i = input(defocus, piezo);
+            i.rate_nm_per_s = 2_000.0;
+            let (target, change) = l.on_fused(at(k * 20_000), i);
+            assert!(!matches!(change, Some(LockChange::Lost(_))), "frame {k}");
+            piezo = target.unwrap();
+        }
+        assert_eq!(l.phase().0, LockPhase::Locked);
+        assert!((piezo - 30_000).abs() < 100, "piezo {piezo}");
     }
 }

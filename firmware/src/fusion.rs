@@ -203,6 +203,10 @@ mod tests {
             process_noise_nm2_per_s3: 1.0e3,
             gate_sigma: 5.0,
             initial_rate_variance_nm2_per_s2: 1.0e6,
+            // The plain filter of paper 1: these tests check the time bookkeeping.
+            manoeuvre_nis: 4.0,
+            manoeuvre_noise_factor: 1.0,
+            reacquire_after: 0,
         }
     }
 

@@ -18,11 +18,42 @@
 //! updates with independent noise equal the joint update with `H = I` and diagonal `R`
 //! (checked against a joint-update reference in `tests/kalman_reference.rs`).
 //!
+//! Two additions keep the gate from locking the filter out (issue 16). A constant-velocity
+//! prediction overshoots a turning point; the Mahalanobis gate then rejects the correct
+//! measurements and, with nothing fused, the prediction runs on. So:
+//!
+//! - **Manoeuvre compensation** (Bar-Shalom, Li and Kirubarajan, *Estimation with
+//!   Applications to Tracking and Navigation*, 2001, ch. 11.2, adjustable-level process
+//!   noise, here with a one-step window): a measurement whose normalised innovation squared
+//!   `residual^2 / S` exceeds `manoeuvre_nis` is fused with the step's process noise `Q`
+//!   multiplied by `manoeuvre_noise_factor` (the prediction's `P` plus `(factor - 1) Q`),
+//!   if the gate passes it then; the rate follows the turn within a frame or two.
+//! - **Re-acquisition** after `reacquire_after` consecutive absolute measurements beyond the
+//!   gate whose residuals agree in sign (a manoeuvre the noise boost could not follow,
+//!   not scattered outliers): the filter restarts from the last two of them by two-point
+//!   differencing (ibid., ch. 5.5.3): `x = [z2, (z2 - z1) / dt]`,
+//!   `P = [[r2, r2 / dt], [r2 / dt, (r1 + r2) / dt^2]]`, and counts a re-acquisition.
+//!   An isolated outlier is still rejected and leaves the state as the prediction.
+//!
 //! This module owns the numbers only: no time stamps, no stage, no link (see `fusion.rs`).
 
 use zfocus_protocol::{FilterTuning, Rejection, TuningField};
 
 /// The filter tuning the controller boots with.
+///
+/// Issue 16 re-chose `q` with manoeuvre compensation and re-acquisition on, by replaying the
+/// rig's GPR depths (platform-a, 4-feature GPR, 30 s at 50 frames/s; sines 2 um / 3 s and
+/// 5 s, 1 um / 2 s, 2.5 um / 10 s, triangles 2 um / 3 s and 5 s, 2.5 um / 3 s and 5 s,
+/// 1 um / 2 s, random walks of 0.02 and 0.05 um per frame) through this filter's equations.
+/// Worst fused / raw RMSE over the family, and over the sines and triangles of period at
+/// least 3 s: `q = 1e6` alone 3.46 / 1.75 (lock-outs of 91 frames without re-acquisition);
+/// `1e7` alone 2.21 / 1.44; `3e7` alone 1.68 / 1.00; `1e6` with compensation (NIS > 9,
+/// x1000) 1.93 / 1.14; `3e6` (NIS > 9, x1000) 1.78 / 0.77; `1e7` (NIS > 4, x100) 1.36 /
+/// 0.79, chosen: the lowest worst case of all, within 0.02 of the best on the long periods.
+/// The random walks stay above 1: a frame's motion there is larger than its noise, and a
+/// constant-velocity model extrapolates a rate that does not exist.
+///
+/// The issue-5 figures below are for `q` alone.
 ///
 /// `q = 1e6 nm^2/s^3`, a compromise between the two motions of issue 5. For the lock's
 /// 1 um/s drift plus a 0.5 um, 0.2 Hz sine at 100 frames/s with 50 nm noise, a numpy sweep
@@ -33,10 +64,14 @@ use zfocus_protocol::{FilterTuning, Rejection, TuningField};
 /// larger `q` (`SetFilterTuning`, `zfocus fuse --process-noise`).
 pub const fn default_filter_tuning() -> FilterTuning {
     FilterTuning {
-        process_noise_nm2_per_s3: 1.0e6,
+        process_noise_nm2_per_s3: 1.0e7,
         gate_sigma: 5.0,
         // (20 um/s)^2: no rate is known when the filter starts.
         initial_rate_variance_nm2_per_s2: 4.0e8,
+        manoeuvre_nis: 4.0,
+        manoeuvre_noise_factor: 100.0,
+        // The shortest run that is not a single outlier: lock-outs of 2 frames at most.
+        reacquire_after: 2,
     }
 }
 
@@ -52,6 +87,15 @@ pub fn validate_filter_tuning(t: &FilterTuning) -> Result<(), TuningField> {
     if !positive(t.initial_rate_variance_nm2_per_s2) {
         return Err(TuningField::InitialRateVariance);
     }
+    if !positive(t.manoeuvre_nis) {
+        return Err(TuningField::ManoeuvreNis);
+    }
+    if !(t.manoeuvre_noise_factor.is_finite() && t.manoeuvre_noise_factor >= 1.0) {
+        return Err(TuningField::ManoeuvreNoiseFactor);
+    }
+    if t.reacquire_after == 1 {
+        return Err(TuningField::ReacquireAfter);
+    }
     Ok(())
 }
 
@@ -64,6 +108,25 @@ pub struct FilterStats {
     pub outliers: u32,
     /// Measurements rejected for any other reason.
     pub invalid: u32,
+    /// Restarts from the measurements after a run of gate rejections (the measurement that
+    /// restarted the filter is counted here and as accepted, not as an outlier).
+    pub reacquisitions: u32,
+    /// Measurements fused with manoeuvre compensation (boosted process noise).
+    pub manoeuvres: u32,
+}
+
+/// The run of consecutive absolute measurements beyond the gate.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct RejectedRun {
+    /// Rejections in a row.
+    count: u8,
+    /// The last rejected value and its variance, nm and nm^2.
+    z_nm: f32,
+    r_nm2: f32,
+    /// Sign of the residuals of the run (+1 or -1).
+    sign: f32,
+    /// Seconds predicted since the last rejected measurement.
+    since_s: f32,
 }
 
 /// The result of fusing one measurement.
@@ -87,6 +150,11 @@ pub struct KalmanFilter {
     p: [f32; 3],
     started: bool,
     stats: FilterStats,
+    /// The process noise `Q` the last prediction added, `[Q00, Q01, Q11]` (manoeuvre
+    /// compensation adds a multiple of it); zero once a measurement has used it.
+    q_step: [f32; 3],
+    /// The present run of gate rejections, if any.
+    rejected: Option<RejectedRun>,
 }
 
 impl KalmanFilter {
@@ -102,6 +170,8 @@ impl KalmanFilter {
             p: [0.0; 3],
             started: false,
             stats: FilterStats::default(),
+            q_step: [0.0; 3],
+            rejected: None,
         }
     }
 
@@ -115,6 +185,8 @@ impl KalmanFilter {
         self.started = false;
         self.x = [0.0; 2];
         self.p = [0.0; 3];
+        self.q_step = [0.0; 3];
+        self.rejected = None;
     }
 
     /// Whether an absolute measurement has started the filter.
@@ -158,6 +230,8 @@ impl KalmanFilter {
         self.x = [z_nm, 0.0];
         self.p = [r_nm2, 0.0, self.tuning.initial_rate_variance_nm2_per_s2];
         self.started = true;
+        self.q_step = [0.0; 3];
+        self.rejected = None;
         self.stats.accepted = self.stats.accepted.saturating_add(1);
         Ok(())
     }
@@ -181,11 +255,15 @@ impl KalmanFilter {
         self.x = [self.x[0] + dt * self.x[1] + u, self.x[1]];
         // F P F^T + Q, written out for the 2x2 case.
         let dt2 = dt * dt;
+        self.q_step = [q * dt2 * dt / 3.0, q * dt2 / 2.0, q * dt];
         self.p = [
-            a + 2.0 * dt * b + dt2 * c + q * dt2 * dt / 3.0,
-            b + dt * c + q * dt2 / 2.0,
-            c + q * dt,
+            a + 2.0 * dt * b + dt2 * c + self.q_step[0],
+            b + dt * c + self.q_step[1],
+            c + self.q_step[2],
         ];
+        if let Some(run) = self.rejected.as_mut() {
+            run.since_s += dt;
+        }
         if !(self.x.iter().chain(&self.p).all(|v| v.is_finite())) {
             self.reset();
             return;
@@ -195,9 +273,70 @@ impl KalmanFilter {
         self.p = keep_positive_definite(self.p);
     }
 
-    /// Eq. 11, first row: fuses an absolute defocus `z_nm` of variance `r_nm2`.
+    /// Eq. 11, first row: fuses an absolute defocus `z_nm` of variance `r_nm2`. The
+    /// `reacquire_after`-th gate rejection in a row (residuals of one sign) restarts the
+    /// filter from the last two rejected values instead (see the module docs).
     pub fn update_absolute(&mut self, z_nm: f32, r_nm2: f32) -> Result<Innovation, Rejection> {
-        self.update([1.0, 0.0], z_nm, r_nm2)
+        let predicted = self.x[0];
+        let result = self.update([1.0, 0.0], z_nm, r_nm2);
+        if result != Err(Rejection::Outlier) {
+            self.rejected = None;
+            return result;
+        }
+        let sign = if z_nm >= predicted { 1.0 } else { -1.0 };
+        let run = match self.rejected {
+            Some(run) if run.sign == sign => RejectedRun {
+                count: run.count.saturating_add(1),
+                ..run
+            },
+            _ => RejectedRun {
+                count: 1,
+                z_nm,
+                r_nm2,
+                sign,
+                since_s: 0.0,
+            },
+        };
+        let n = self.tuning.reacquire_after;
+        if n == 0 || run.count < n {
+            self.rejected = Some(RejectedRun {
+                z_nm,
+                r_nm2,
+                since_s: 0.0,
+                ..run
+            });
+            return result;
+        }
+        // Re-acquire by two-point differencing of the last two rejected measurements.
+        let dt = run.since_s;
+        let (x, p) = if run.count >= 2 && dt > 0.0 {
+            (
+                [z_nm, (z_nm - run.z_nm) / dt],
+                [r_nm2, r_nm2 / dt, (run.r_nm2 + r_nm2) / (dt * dt)],
+            )
+        } else {
+            (
+                [z_nm, 0.0],
+                [r_nm2, 0.0, self.tuning.initial_rate_variance_nm2_per_s2],
+            )
+        };
+        if !(x.iter().chain(&p).all(|v| v.is_finite())) {
+            self.rejected = None;
+            return result;
+        }
+        self.x = x;
+        self.p = keep_positive_definite(p);
+        self.q_step = [0.0; 3];
+        self.rejected = None;
+        // The rejection just counted is a re-acquisition, not an outlier.
+        self.stats.outliers = self.stats.outliers.saturating_sub(1);
+        self.stats.accepted = self.stats.accepted.saturating_add(1);
+        self.stats.reacquisitions = self.stats.reacquisitions.saturating_add(1);
+        Ok(Innovation {
+            residual: 0.0,
+            variance: r_nm2,
+            distance2: 0.0,
+        })
     }
 
     /// Eq. 11, second row: fuses the object's own defocus change `dz_nm` (stage motion already
@@ -226,20 +365,42 @@ impl KalmanFilter {
         if !self.started {
             return Err(self.count_rejection(Rejection::NotStarted));
         }
-        let [a, b, c] = self.p;
-        let ph = [a * h[0] + b * h[1], b * h[0] + c * h[1]];
-        let s = h[0] * ph[0] + h[1] * ph[1] + r;
         let residual = z - (h[0] * self.x[0] + h[1] * self.x[1]);
-        let distance2 = residual * residual / s;
+        let innovation_of = |p: [f32; 3]| {
+            let [a, b, c] = p;
+            let ph = [a * h[0] + b * h[1], b * h[0] + c * h[1]];
+            let s = h[0] * ph[0] + h[1] * ph[1] + r;
+            (ph, s, residual * residual / s)
+        };
+        let (mut ph, mut s, mut distance2) = innovation_of(self.p);
+        if !(s.is_finite() && s > 0.0 && distance2.is_finite()) {
+            return Err(self.count_rejection(Rejection::NotFinite));
+        }
+        let gate = self.tuning.gate_sigma;
+        let factor = self.tuning.manoeuvre_noise_factor;
+        let mut manoeuvre = false;
+        if distance2 > self.tuning.manoeuvre_nis && factor > 1.0 {
+            // Manoeuvre compensation: this step's process noise times `factor`.
+            let extra = factor - 1.0;
+            let q = self.q_step;
+            let boosted = keep_positive_definite([
+                self.p[0] + extra * q[0],
+                self.p[1] + extra * q[1],
+                self.p[2] + extra * q[2],
+            ]);
+            let (ph_b, s_b, d2_b) = innovation_of(boosted);
+            if s_b.is_finite() && s_b > 0.0 && d2_b.is_finite() && d2_b <= gate * gate {
+                self.p = boosted;
+                (ph, s, distance2) = (ph_b, s_b, d2_b);
+                manoeuvre = true;
+            }
+        }
+        let [a, b, c] = self.p;
         let innovation = Innovation {
             residual,
             variance: s,
             distance2,
         };
-        if !(s.is_finite() && s > 0.0 && distance2.is_finite()) {
-            return Err(self.count_rejection(Rejection::NotFinite));
-        }
-        let gate = self.tuning.gate_sigma;
         if distance2 > gate * gate {
             return Err(self.count_rejection(Rejection::Outlier));
         }
@@ -266,7 +427,12 @@ impl KalmanFilter {
         }
         self.x = x;
         self.p = keep_positive_definite(p);
+        // One boost per prediction: a second measurement of the same frame gets none.
+        self.q_step = [0.0; 3];
         self.stats.accepted = self.stats.accepted.saturating_add(1);
+        if manoeuvre {
+            self.stats.manoeuvres = self.stats.manoeuvres.saturating_add(1);
+        }
         Ok(innovation)
     }
 }
@@ -302,6 +468,10 @@ mod tests {
             process_noise_nm2_per_s3: q,
             gate_sigma: gate,
             initial_rate_variance_nm2_per_s2: 1.0e6,
+            // Paper 1's plain filter; the issue-16 tests below turn these on.
+            manoeuvre_nis: 4.0,
+            manoeuvre_noise_factor: 1.0,
+            reacquire_after: 0,
         }
     }
 
@@ -416,7 +586,9 @@ mod tests {
             FilterStats {
                 accepted: 22,
                 outliers: 1,
-                invalid: 0
+                invalid: 0,
+                reacquisitions: 0,
+                manoeuvres: 0,
             }
         );
     }
@@ -474,6 +646,123 @@ mod tests {
         let _ = f.update_increment(0.0, 26_957_708.0, 0.370_699_55);
         f.predict(0.325_601_9, 0.0);
         assert!(is_spd(f.covariance()), "{:?}", f.covariance());
+    }
+
+    /// Feeds `truth(t)` plus seeded N(0, 12 nm) noise at 50 frames/s for `frames` frames,
+    /// variance (20 nm)^2 as the rig's GPR sends it, through the default filter; returns the
+    /// filter, the fused errors and the longest run of gate rejections.
+    fn run_default(truth: impl Fn(f32) -> f32, frames: u32) -> (KalmanFilter, Vec<f32>, u32) {
+        let mut f = KalmanFilter::new(default_filter_tuning());
+        let mut g = Gauss(0x0016_1616);
+        let mut errors = Vec::new();
+        let (mut run, mut longest) = (0, 0);
+        f.start(truth(0.0), 400.0).unwrap();
+        for k in 1..frames {
+            let t = k as f32 * 0.02;
+            f.predict(0.02, 0.0);
+            let z = truth(t) + 12.0 * g.next() as f32;
+            if f.update_absolute(z, 400.0).is_err() {
+                run += 1;
+                longest = longest.max(run);
+            } else {
+                run = 0;
+            }
+            errors.push(f.state()[0] - truth(t));
+        }
+        (f, errors, longest)
+    }
+
+    /// Triangle wave of amplitude `a` nm and period `p` s, as the rig's.
+    fn triangle(a: f32, p: f32) -> impl Fn(f32) -> f32 {
+        move |t| {
+            let u = (t / p).rem_euclid(1.0);
+            a * if u < 0.25 {
+                4.0 * u
+            } else if u < 0.75 {
+                2.0 - 4.0 * u
+            } else {
+                4.0 * u - 4.0
+            }
+        }
+    }
+
+    #[test]
+    fn issue16_turning_points_of_a_triangle_do_not_lock_the_filter_out() {
+        // Issue 16's rows: 2.5 um / 5 s, 2 um / 3 s, 1 um / 2 s (4 s each, 200 frames). On
+        // the rig the filter of issue 5 (q = 1e6, nothing else) stayed blind for about 1.5 s
+        // after each turning point, with the estimate several um away.
+        for (a, p) in [(2_500.0, 5.0), (2_000.0, 3.0), (1_000.0, 2.0)] {
+            let (f, errors, longest) = run_default(triangle(a, p), 200);
+            let worst = errors.iter().fold(0.0f32, |m, e| m.max(e.abs()));
+            let rms = (errors.iter().map(|e| e * e).sum::<f32>() / errors.len() as f32).sqrt();
+            println!("triangle {a} nm / {p} s: RMS {rms:.1} nm, worst {worst:.1} nm, longest lock-out {longest}, {:?}", f.stats());
+            assert!(longest <= 5, "{a} / {p}: locked out for {longest} frames");
+            assert!(worst < 150.0, "{a} / {p}: fused error reached {worst} nm");
+            assert!(rms < 12.0, "{a} / {p}: RMS {rms} nm against the noise's 12");
+        }
+    }
+
+    #[test]
+    fn issue16_a_half_um_step_is_reacquired_within_two_frames() {
+        let step = |t: f32| if t >= 1.0 { 500.0 } else { 0.0 };
+        let (f, errors, longest) = run_default(step, 100);
+        assert!(longest <= 2, "locked out for {longest} frames");
+        assert_eq!(f.stats().reacquisitions, 1, "{:?}", f.stats());
+        // Frame 50 is the step; two frames later the estimate is back on the measurements.
+        for (k, e) in errors.iter().enumerate().skip(51) {
+            assert!(e.abs() < 60.0, "frame {}: error {e} nm", k + 1);
+        }
+    }
+
+    #[test]
+    fn issue16_an_isolated_five_um_outlier_is_still_rejected() {
+        let mut f = KalmanFilter::new(default_filter_tuning());
+        f.start(0.0, 400.0).unwrap();
+        for _ in 0..50 {
+            f.predict(0.02, 0.0);
+            f.update_absolute(0.0, 400.0).unwrap();
+        }
+        f.predict(0.02, 0.0);
+        let before = (f.state(), f.covariance());
+        assert_eq!(f.update_absolute(5_000.0, 400.0), Err(Rejection::Outlier));
+        assert_eq!((f.state(), f.covariance()), before);
+        // The next good measurement ends the run: no re-acquisition on the outlier.
+        f.predict(0.02, 0.0);
+        f.update_absolute(3.0, 400.0).unwrap();
+        assert!(f.state()[0].abs() < 10.0, "{:?}", f.state());
+        // Outliers on alternate sides never make a run either: the state is the prediction.
+        let mut predicted = f;
+        for k in 0..10 {
+            f.predict(0.02, 0.0);
+            predicted.predict(0.02, 0.0);
+            let z = if k % 2 == 0 { 5_000.0 } else { -5_000.0 };
+            assert_eq!(f.update_absolute(z, 400.0), Err(Rejection::Outlier));
+        }
+        let s = f.stats();
+        assert_eq!((s.outliers, s.reacquisitions), (11, 0), "{s:?}");
+        assert_eq!(f.state(), predicted.state());
+    }
+
+    #[test]
+    fn issue16_manoeuvre_tuning_is_validated() {
+        let with = |f: fn(&mut FilterTuning)| {
+            let mut t = default_filter_tuning();
+            f(&mut t);
+            validate_filter_tuning(&t)
+        };
+        assert_eq!(
+            with(|t| t.manoeuvre_nis = 0.0),
+            Err(TuningField::ManoeuvreNis)
+        );
+        assert_eq!(
+            with(|t| t.manoeuvre_noise_factor = 0.5),
+            Err(TuningField::ManoeuvreNoiseFactor)
+        );
+        assert_eq!(
+            with(|t| t.reacquire_after = 1),
+            Err(TuningField::ReacquireAfter)
+        );
+        assert_eq!(with(|t| t.reacquire_after = 0), Ok(()));
     }
 
     /// One thing done to the filter.

@@ -67,6 +67,10 @@ fn parse(line: &str) -> Row {
             process_noise_nm2_per_s3: f(1),
             gate_sigma: f(2),
             initial_rate_variance_nm2_per_s2: f(3),
+            // The reference is paper 1's plain filter.
+            manoeuvre_nis: 4.0,
+            manoeuvre_noise_factor: 1.0,
+            reacquire_after: 0,
         },
         frame_time_us: c[4].parse().unwrap(),
         kind,

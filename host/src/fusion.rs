@@ -199,6 +199,10 @@ pub struct FuseSummary {
     pub outliers: u32,
     /// Measurements rejected for other reasons.
     pub invalid: u32,
+    /// Times the filter re-acquired after a run of gate rejections.
+    pub reacquisitions: u32,
+    /// The longest run of consecutive measurements beyond the gate.
+    pub longest_rejection_run: usize,
     /// RMSE of the raw measurements against truth, um.
     pub raw_rmse_um: Option<f64>,
     /// RMSE of the fused estimate against truth, um (frames where it exists).
@@ -246,6 +250,11 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
         });
     }
     let stats = fusion.filter().stats();
+    let (mut run, mut longest_rejection_run) = (0usize, 0usize);
+    for f in &out {
+        run = if f.status == "outlier" { run + 1 } else { 0 };
+        longest_rejection_run = longest_rejection_run.max(run);
+    }
     let rmse = |f: &dyn Fn(&Fused) -> Option<(f64, f64)>| {
         let e: Vec<f64> = out.iter().filter_map(f).map(|(a, b)| a - b).collect();
         (!e.is_empty()).then(|| (e.iter().map(|x| x * x).sum::<f64>() / e.len() as f64).sqrt())
@@ -255,6 +264,8 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
         accepted: stats.accepted,
         outliers: stats.outliers,
         invalid: stats.invalid,
+        reacquisitions: stats.reacquisitions,
+        longest_rejection_run,
         raw_rmse_um: rmse(&|f| Some((f.raw_um, f.truth_um?))),
         fused_rmse_um: rmse(&|f| Some((f.fused_um?, f.truth_um?))),
     };

@@ -68,6 +68,14 @@ pub enum TuningField {
     MaxOutliers,
     /// `LockTuning::max_step_nm`.
     MaxStep,
+    /// `LockTuning::max_travel_nm`.
+    MaxTravel,
+    /// `FilterTuning::manoeuvre_nis`.
+    ManoeuvreNis,
+    /// `FilterTuning::manoeuvre_noise_factor`.
+    ManoeuvreNoiseFactor,
+    /// `FilterTuning::reacquire_after`.
+    ReacquireAfter,
 }
 
 impl TuningField {
@@ -83,6 +91,10 @@ impl TuningField {
             TuningField::LostTimeout => "lost_timeout_us",
             TuningField::MaxOutliers => "max_outliers",
             TuningField::MaxStep => "max_step_nm",
+            TuningField::MaxTravel => "max_travel_nm",
+            TuningField::ManoeuvreNis => "manoeuvre_nis",
+            TuningField::ManoeuvreNoiseFactor => "manoeuvre_noise_factor",
+            TuningField::ReacquireAfter => "reacquire_after",
         }
     }
 }

@@ -211,6 +211,17 @@ pub struct FilterTuning {
     pub gate_sigma: f32,
     /// Variance of the defocus rate when the filter starts, (nm/s)^2; finite, > 0.
     pub initial_rate_variance_nm2_per_s2: f32,
+    /// Manoeuvre detection: a measurement whose squared normalised innovation exceeds this
+    /// is fused with the step's process noise multiplied by `manoeuvre_noise_factor`;
+    /// finite, > 0.
+    pub manoeuvre_nis: f32,
+    /// Factor on the step's process noise for a manoeuvring measurement; finite, >= 1
+    /// (1 turns the detection off).
+    pub manoeuvre_noise_factor: f32,
+    /// This many absolute measurements in a row beyond the gate, agreeing with each other,
+    /// restart the filter from the last two of them (a re-acquisition); 0 never restarts,
+    /// otherwise at least 2 (one rejection alone is an outlier).
+    pub reacquire_after: u8,
 }
 
 /// Tuning of the focus lock controller.
@@ -232,6 +243,10 @@ pub struct LockTuning {
     pub max_outliers: u8,
     /// Largest piezo correction per frame, nm; at least 1.
     pub max_step_nm: u32,
+    /// Farthest the piezo may travel from where an acquisition started before it has
+    /// locked, nm: beyond it the lock is lost ([`LostReason::Travel`]) and holds; at least
+    /// [`LockTuning::max_step_nm`].
+    pub max_travel_nm: u32,
 }
 
 /// The focus lock's phase.
@@ -258,6 +273,12 @@ pub enum LostReason {
     PiezoFault,
     /// The link watchdog stopped every axis.
     Watchdog,
+    /// Acquiring moved the piezo farther than [`LockTuning::max_travel_nm`] from where the
+    /// acquisition started without locking (a runaway: the estimate does not follow the piezo).
+    Travel,
+    /// Acquiring made the estimated error grow instead of shrink for
+    /// [`LockTuning::lock_frames`] corrections in a row while the piezo moved.
+    Diverging,
 }
 
 impl LostReason {
@@ -268,6 +289,8 @@ impl LostReason {
             LostReason::Outliers => "outliers",
             LostReason::PiezoFault => "piezo_fault",
             LostReason::Watchdog => "watchdog",
+            LostReason::Travel => "travel",
+            LostReason::Diverging => "diverging",
         }
     }
 }
@@ -299,6 +322,9 @@ pub struct FocusState {
     pub outliers: u32,
     /// Measurements rejected for any other reason since boot.
     pub invalid: u32,
+    /// Times since boot the filter re-acquired: restarted from the measurements after a run
+    /// of consecutive gate rejections that agreed with each other (a manoeuvre, not outliers).
+    pub reacquisitions: u32,
     /// The lock's phase.
     pub lock: LockPhase,
     /// Why it was lost, in [`LockPhase::Lost`].

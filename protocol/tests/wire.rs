@@ -74,6 +74,7 @@ fn worst_focus_state() -> FocusState {
         accepted: u32::MAX,
         outliers: u32::MAX,
         invalid: u32::MAX,
+        reacquisitions: u32::MAX,
         lock: LockPhase::Lost,
         lost_reason: Some(LostReason::Watchdog),
         target_defocus_nm: i32::MIN,
@@ -134,6 +135,9 @@ fn requests() -> Vec<Request> {
             process_noise_nm2_per_s3: f32::MAX,
             gate_sigma: f32::MAX,
             initial_rate_variance_nm2_per_s2: f32::MAX,
+            manoeuvre_nis: f32::MAX,
+            manoeuvre_noise_factor: f32::MAX,
+            reacquire_after: u8::MAX,
         }),
         Command::SetLockTuning(LockTuning {
             kp: f32::MAX,
@@ -144,6 +148,7 @@ fn requests() -> Vec<Request> {
             lost_timeout_us: u32::MAX,
             max_outliers: u8::MAX,
             max_step_nm: u32::MAX,
+            max_travel_nm: u32::MAX,
         }),
         Command::GetFocusState,
     ];
@@ -290,7 +295,7 @@ fn frame_sizes_are_the_wire_budget() {
     // values (5-byte times) is about 22 B + a 12 B Ack: 3.4 kB/s of the link's 11.5 kB/s.
     assert_eq!(
         req_sizes,
-        vec![13, 10, 10, 16, 16, 16, 12, 11, 11, 10, 10, 30, 40, 16, 22, 40, 10]
+        vec![13, 10, 10, 16, 16, 16, 12, 11, 11, 10, 10, 30, 40, 16, 31, 45, 10]
     );
     let host_sizes: Vec<usize> = to_host()
         .iter()
@@ -301,7 +306,7 @@ fn frame_sizes_are_the_wire_budget() {
     assert_eq!(
         host_sizes,
         vec![
-            18, 71, 88, 12, 80, 22, 12, 12, 12, 13, 12, 15, 17, 12, 13, 13, 13, 14, 18, 10, 9, 23,
+            18, 71, 88, 12, 85, 22, 12, 12, 12, 13, 12, 15, 17, 12, 13, 13, 13, 14, 18, 10, 9, 23,
             24
         ]
     );

@@ -47,6 +47,16 @@ pub enum Trajectory {
     },
     /// A seeded random walk; see [`RandomWalk::new`].
     RandomWalk(RandomWalk),
+    /// A square wave: `low` for the first half of each period, `low + step` for the second
+    /// (a step every half period, for the filter's step response).
+    Steps {
+        /// z of the lower level.
+        low_um: f64,
+        /// Height of each step (negative: downwards first).
+        step_um: f64,
+        /// Period, > 0.
+        period_s: f64,
+    },
     /// Another trajectory plus a steady drift: `base(t) + rate * t` (a slowly sinking
     /// sample, thermal drift of the stage).
     Drift {
@@ -98,6 +108,15 @@ impl Trajectory {
                 finite("trajectory.amplitude_um", amplitude_um)?;
                 positive("trajectory.period_s", period_s, "a finite time > 0 s")
             }
+            Self::Steps {
+                low_um,
+                step_um,
+                period_s,
+            } => {
+                finite("trajectory.low_um", low_um)?;
+                finite("trajectory.step_um", step_um)?;
+                positive("trajectory.period_s", period_s, "a finite time > 0 s")
+            }
             Self::RandomWalk(_) => Ok(()), // validated when built
             Self::Drift {
                 ref base,
@@ -142,6 +161,20 @@ impl Trajectory {
                     4.0 * u - 4.0
                 };
                 center_um + amplitude_um * tri
+            }
+            Self::Steps {
+                low_um,
+                step_um,
+                period_s,
+            } => {
+                if !(t_s.is_finite() && *period_s > 0.0) {
+                    return *low_um;
+                }
+                if (t_s / period_s).rem_euclid(1.0) < 0.5 {
+                    *low_um
+                } else {
+                    low_um + step_um
+                }
             }
             Self::RandomWalk(w) => w.z_um(t_s),
             Self::Drift {
@@ -282,6 +315,21 @@ mod tests {
             period_s: -1.0,
         };
         assert_eq!(bad.z_um(0.3), 1.0);
+    }
+
+    #[test]
+    fn steps_switch_every_half_period() {
+        let s = Trajectory::Steps {
+            low_um: 1.0,
+            step_um: 0.5,
+            period_s: 2.0,
+        };
+        assert_eq!(s.validate().map_err(|_| ()), Ok(()));
+        assert_eq!(s.z_um(0.0), 1.0);
+        assert_eq!(s.z_um(0.999), 1.0);
+        assert_eq!(s.z_um(1.0), 1.5);
+        assert_eq!(s.z_um(2.0), 1.0);
+        assert_eq!(s.z_um(f64::NAN), 1.0);
     }
 
     #[test]

@@ -22,6 +22,7 @@ use zfocus::report::{Band, Chart, Mark, Series};
 use super::output::{print_error, write_file};
 
 pub mod estimator;
+mod family;
 
 /// `long_about` of `zfocus fuse`.
 pub const FUSE_ABOUT: &str = "\
@@ -184,8 +185,8 @@ fn run_fuse(a: &FuseArgs, t: zfocus_protocol::FilterTuning) -> anyhow::Result<()
 
 fn print_summary(s: &FuseSummary) {
     println!(
-        "fused {} frames: {} accepted, {} outliers, {} invalid",
-        s.frames, s.accepted, s.outliers, s.invalid
+        "fused {} frames: {} accepted, {} outliers, {} invalid, {} re-acquisitions, longest run of rejections {}",
+        s.frames, s.accepted, s.outliers, s.invalid, s.reacquisitions, s.longest_rejection_run
     );
     if let (Some(r), Some(f)) = (s.raw_rmse_um, s.fused_rmse_um) {
         println!(
@@ -419,6 +420,15 @@ pub struct TrackArgs {
     /// Plots (PNG and SVG) into this folder.
     #[arg(long, value_name = "DIR")]
     pub report: Option<PathBuf>,
+    /// Steps instead of --trajectory: a square wave between --start-um and --start-um + UM
+    /// that switches every half --period-s (the family's steps are 0.5 um).
+    #[arg(long, value_name = "UM", allow_negative_numbers = true)]
+    pub steps_um: Option<f64>,
+    /// The tracking benchmark: a family of trajectories (sines, triangles and random walks
+    /// at several amplitudes and periods, 0.5 um steps; with --lock the lock's rows), one
+    /// calibration for all, one table (or --json). --duration-s and --seed apply to each.
+    #[arg(long)]
+    pub family: bool,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -441,12 +451,18 @@ pub struct TrackSummary {
     pub outliers: u32,
     /// Other rejections.
     pub invalid: u32,
+    /// Times the controller's filter re-acquired after a run of gate rejections.
+    pub reacquisitions: u32,
+    /// The longest run of consecutive frames whose measurement failed the gate.
+    pub longest_rejection_run: usize,
     /// Lock only: RMS true defocus minus target after the lock first engaged, um.
     pub lock_rms_residual_um: Option<f64>,
     /// Lock only: frames until the controller first reported Locked.
     pub frames_to_lock: Option<usize>,
     /// Lock only: times the lock was lost.
     pub lock_losses: Option<usize>,
+    /// Lock only: why, one reason per loss (`timeout`, `outliers`, `travel`, ...).
+    pub lost_reasons: Vec<&'static str>,
     /// Requests the host had to send again (lost or corrupted frames).
     pub retries: u64,
     /// The factor applied to the GPR's sigma (`--sigma-scale`; robots: the gpr pose's model).
@@ -623,6 +639,19 @@ fn prepare(set: zfocus::depth::ModelSet, fast: bool) -> anyhow::Result<zfocus::d
 }
 
 fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
+    if a.family {
+        return family::run(a);
+    }
+    track_once(a, None, false).map(|_| ())
+}
+
+/// One tracking run as `track` does it; `model` replaces the platform calibration, `quiet`
+/// prints nothing (the family prints its own table).
+pub(crate) fn track_once(
+    a: &TrackArgs,
+    model: Option<&zfocus::depth::DepthModel>,
+    quiet: bool,
+) -> anyhow::Result<TrackSummary> {
     use zfocus::calibrate::Region;
     use zfocus::depth::ModelSet;
     use zfocus::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
@@ -681,7 +710,10 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         let pose = a.gpr_pose.clone().unwrap_or_else(|| nominal.label());
         (set, pose, Some(cal))
     } else {
-        let model = platform_model(a)?;
+        let model = match model {
+            Some(m) => m.clone(),
+            None => platform_model(a)?,
+        };
         let mut set = ModelSet::new();
         set.insert("platform", model)?;
         (set, "platform".to_owned(), None)
@@ -751,6 +783,11 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
     let n = (a.duration_s * a.fps).round() as usize;
     let centre = a.start_um;
     let base = match a.trajectory {
+        _ if a.steps_um.is_some() => Trajectory::Steps {
+            low_um: centre,
+            step_um: a.steps_um.unwrap_or(0.5),
+            period_s: a.period_s,
+        },
         super::sim::args::TrajectoryArg::Static => Trajectory::Static { z_um: centre },
         super::sim::args::TrajectoryArg::Sine => Trajectory::Sine {
             center_um: centre,
@@ -806,6 +843,8 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
     let mut run = Vec::with_capacity(if a.cnn.compare { n } else { 0 });
     let mut frames_to_lock = None;
     let mut losses = 0usize;
+    let mut lost_reasons: Vec<&'static str> = Vec::new();
+    let (mut rejected_run, mut longest_run) = (0usize, 0usize);
     let mut last_phase = LockPhase::Idle;
     let mut prev_time_us = None;
     while let Some(frame) = camera.next_frame()? {
@@ -846,6 +885,13 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         }
         if fs.lock == LockPhase::Lost && last_phase != LockPhase::Lost {
             losses += 1;
+            lost_reasons.push(fs.lost_reason.map_or("unknown", |r| r.name()));
+        }
+        if status == "outlier" {
+            rejected_run += 1;
+            longest_run = longest_run.max(rejected_run);
+        } else {
+            rejected_run = 0;
         }
         last_phase = fs.lock;
         rows.push(TrackRow {
@@ -925,9 +971,12 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         accepted: fs.accepted,
         outliers: fs.outliers,
         invalid: fs.invalid,
+        reacquisitions: fs.reacquisitions,
+        longest_rejection_run: longest_run,
         lock_rms_residual_um: lock_rms.filter(|v| v.is_finite()),
         frames_to_lock: if a.lock { frames_to_lock } else { None },
         lock_losses: a.lock.then_some(losses),
+        lost_reasons,
         retries,
         sigma_scale,
         estimator: kind,
@@ -941,6 +990,9 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             &rows.iter().map(|r| r.truth_um).collect::<Vec<_>>(),
         ),
     };
+    if quiet {
+        return Ok(summary);
+    }
     let mut written = Vec::new();
     if let Some(out) = &a.out {
         use std::fmt::Write as _;
@@ -1018,7 +1070,7 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             if a.lock { ", focus lock on" } else { "" }
         );
         println!(
-            "  RMSE against truth: raw {:.4} um, fused {} ({} accepted, {} outliers, {} invalid)",
+            "  RMSE against truth: raw {:.4} um, fused {} ({} accepted, {} outliers, {} invalid, {} re-acquisitions, longest run of rejections {})",
             summary.raw_rmse_um,
             summary.fused_rmse_um.map_or("-".into(), |f| format!(
                 "{f:.4} um, {:.2} x raw",
@@ -1026,7 +1078,9 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
             )),
             summary.accepted,
             summary.outliers,
-            summary.invalid
+            summary.invalid,
+            summary.reacquisitions,
+            summary.longest_rejection_run
         );
         println!(
             "  estimator {}; measurement sigma: GPR sigma x {:.3} (--sigma-scale {})",
@@ -1041,19 +1095,24 @@ fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
         }
         if a.lock {
             println!(
-                "  lock: {} frames to lock, residual defocus RMS {} after, {} losses",
+                "  lock: {} frames to lock, residual defocus RMS {} after, {} losses{}",
                 summary
                     .frames_to_lock
                     .map_or("never".into(), |f| f.to_string()),
                 summary
                     .lock_rms_residual_um
                     .map_or("-".into(), |v| format!("{v:.4} um")),
-                losses
+                losses,
+                if summary.lost_reasons.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({})", summary.lost_reasons.join(", "))
+                }
             );
         }
         for w in &written {
             println!("wrote {w}");
         }
     }
-    Ok(())
+    Ok(summary)
 }
