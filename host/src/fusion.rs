@@ -319,7 +319,17 @@ mod tests {
         let (raw, f) = (s.raw_rmse_um.unwrap(), s.fused_rmse_um.unwrap());
         assert!((raw - 0.1).abs() < 0.01, "raw RMSE {raw}");
         assert!(f < 0.7 * raw, "fused RMSE {f} vs raw {raw}");
-        // The rate follows the sine's derivative, 2 um * 2 pi / 5 s = 2.5 um/s peak.
+        // The rate follows the sine's derivative, 2 um * 2 pi / 5 s = 2.5 um/s peak. Checked
+        // with issue 5's filter (q = 1e6, no manoeuvre compensation): issue 16's default
+        // follows turns within a frame, and at this 0.1 um noise (8x the rig's) its rate
+        // estimate swings to 7.5 um/s at times.
+        let issue5 = FilterTuning {
+            process_noise_nm2_per_s3: 1.0e6,
+            manoeuvre_noise_factor: 1.0,
+            reacquire_after: 0,
+            ..zfocus_firmware::default_filter_tuning()
+        };
+        let (fused, _) = fuse(&rows, issue5);
         let peak = fused
             .iter()
             .filter_map(|r| r.rate_um_per_s)
@@ -359,6 +369,32 @@ mod tests {
         assert_eq!(fused[700].status, "outlier");
         let e = (fused[700].fused_um.unwrap() - fused[700].truth_um.unwrap()).abs();
         assert!(e < 0.2, "the outlier moved the estimate by {e} um");
+    }
+
+    #[test]
+    fn issue16_a_half_um_step_through_fuse_is_reacquired_within_five_frames() {
+        // Issue 16: the filter of issue 5 stayed blind for 11 frames after this step.
+        let mut rng = Rng(16);
+        let rows: Vec<Recorded> = (0..200)
+            .map(|i| {
+                let truth = if i >= 100 { 0.5 } else { 0.0 };
+                Recorded {
+                    frame: i,
+                    time_s: i as f64 / 50.0,
+                    depth_um: truth + 0.012 * rng.normal(),
+                    sigma_um: 0.02,
+                    stage_um: 0.0,
+                    truth_um: Some(truth),
+                }
+            })
+            .collect();
+        let (fused, s) = fuse(&rows, zfocus_firmware::default_filter_tuning());
+        assert!(s.longest_rejection_run <= 5, "{s:?}");
+        assert_eq!(s.reacquisitions, 1, "{s:?}");
+        for f in &fused[105..] {
+            let e = (f.fused_um.unwrap() - f.truth_um.unwrap()).abs();
+            assert!(e < 0.05, "frame {}: error {e} um", f.frame);
+        }
     }
 
     #[test]
