@@ -91,7 +91,7 @@ pub enum LockState {
         good_frames: u8,
         /// Piezo target when the acquisition made its first correction, nm (`None` before).
         origin_nm: Option<i32>,
-        /// Consecutive corrections whose error was larger than the one before (and outside
+        /// Consecutive corrections whose error was 1.5 x the one before or more (and outside
         /// tolerance).
         growing_frames: u8,
     },
@@ -306,11 +306,15 @@ impl FocusLock {
             if travel > u64::from(t.max_travel_nm) {
                 return (None, self.lose(now, LostReason::Travel));
             }
-            let growing = if origin_nm.is_some() && !within && e.abs() > previous_error_nm.abs() {
-                growing_frames.saturating_add(1)
-            } else {
-                0
-            };
+            // Geometric growth (a correction of the wrong sign multiplies the error by
+            // 1 + kp): a lagging lock on a fast object grows its error additively, and a
+            // sine of 4 um / 3 s tripped a bare "larger than before" on the rig.
+            let growing =
+                if origin_nm.is_some() && !within && e.abs() > 1.5 * previous_error_nm.abs() {
+                    growing_frames.saturating_add(1)
+                } else {
+                    0
+                };
             if growing >= t.lock_frames {
                 return (None, self.lose(now, LostReason::Diverging));
             }

@@ -276,8 +276,8 @@ pub enum LostReason {
     /// Acquiring moved the piezo farther than [`LockTuning::max_travel_nm`] from where the
     /// acquisition started without locking (a runaway: the estimate does not follow the piezo).
     Travel,
-    /// Acquiring made the estimated error grow instead of shrink for
-    /// [`LockTuning::lock_frames`] corrections in a row while the piezo moved.
+    /// Acquiring made the estimated error grow geometrically (1.5 x per correction or more)
+    /// for [`LockTuning::lock_frames`] corrections in a row while the piezo moved.
     Diverging,
 }
 
