@@ -253,7 +253,7 @@ pub struct FrameEstimate {
     /// The fixed pose's GPR depth (mean, sigma x scale), um.
     pub gpr: Option<Prediction>,
     /// Whether that depth lies within its model's calibration (issue 16): one that does
-    /// not is reported but never sent to the controller.
+    /// not goes to the controller with its sigma times [`OUT_OF_RANGE_SIGMA_FACTOR`].
     pub gpr_in_range: Option<bool>,
     /// The pose-selected GPR's increment (none on the first frame, or when the set has no
     /// model for the CNN's pose and none can be calibrated).
@@ -281,6 +281,12 @@ pub struct Measurement {
     pub sigma_um: f64,
 }
 
+/// The factor on the sigma of a GPR depth outside its model's calibration. Withholding such
+/// depths altogether leaves the filter coasting on its rate for as long as the object stays
+/// out (a GPR calibrated a few degrees from the robot's pose flags most frames and coasted
+/// to 1.6 um of error on robot-a); ten times the sigma lets it follow without trusting it.
+pub const OUT_OF_RANGE_SIGMA_FACTOR: f64 = 10.0;
+
 impl FrameEstimate {
     /// The measurements estimator `e` sends for this frame, in the order to send them
     /// (absolute first, so that the first frame starts the filter).
@@ -292,11 +298,16 @@ impl FrameEstimate {
         };
         let mut out = Vec::with_capacity(2);
         match e {
-            Estimator::Gpr => out.extend(
-                self.gpr
-                    .filter(|_| self.gpr_in_range != Some(false))
-                    .map(|p| abs(p.mean, p.sigma)),
-            ),
+            Estimator::Gpr => out.extend(self.gpr.map(|p| {
+                // Outside its calibration the GPR's own sigma is no measure of its error:
+                // send it, but never as a confident measurement (issue 16).
+                let k = if self.gpr_in_range == Some(false) {
+                    OUT_OF_RANGE_SIGMA_FACTOR
+                } else {
+                    1.0
+                };
+                abs(p.mean, p.sigma * k)
+            })),
             Estimator::Cnn => out.extend(self.cnn.map(|c| abs(c.depth_um, c.sigma_um))),
             Estimator::Hybrid => {
                 out.extend(self.cnn.map(|c| abs(c.depth_um, c.sigma_um)));
@@ -884,12 +895,14 @@ mod tests {
         );
         assert_eq!(f.measurements(Estimator::Cnn)[0].sigma_um, 0.3);
         assert_eq!(f.raw_um(Estimator::Hybrid), Some(1.0));
-        // Issue 16: a GPR depth outside its model's calibration is never sent.
+        // Issue 16: a GPR depth outside its model's calibration is never confident.
         let blind = FrameEstimate {
             gpr_in_range: Some(false),
             ..frame_est(1.0, 0.01, None)
         };
-        assert!(blind.measurements(Estimator::Gpr).is_empty());
+        let m = blind.measurements(Estimator::Gpr);
+        assert_eq!((m.len(), m[0].value_um), (1, 0.01));
+        assert!((m[0].sigma_um - 0.05 * OUT_OF_RANGE_SIGMA_FACTOR).abs() < 1e-12);
         assert_eq!(blind.raw_um(Estimator::Gpr), Some(0.01));
     }
 

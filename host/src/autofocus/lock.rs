@@ -92,7 +92,11 @@ pub fn run<S: Stage + FocusLockStage + ?Sized, C: Camera + ?Sized>(
     let mut centring_moves = 0;
     let half_reach = 0.5 * f.estimator(NAME)?.reach_um();
     while centring_moves < 3 {
-        let d = first.step.estimate_um.ok_or(AutofocusError::NoModel(NAME))? - o.target_um;
+        let d = first
+            .step
+            .estimate_um
+            .ok_or(AutofocusError::NoModel(NAME))?
+            - o.target_um;
         if d.abs() <= half_reach {
             break;
         }

@@ -511,6 +511,12 @@ impl<'a, S: Stage + ?Sized, C: Camera + ?Sized> Focuser<'a, S, C> {
     }
 
     fn measure(&mut self, frame: &Frame) -> Result<Observation, AutofocusError> {
+        if let Some(e) = self.estimator {
+            // A model calibrated on frames of another size sees other features: refuse it
+            // at the first frame, before anything has moved (as `analyze` does).
+            e.model()
+                .check_frame_size(frame.width_px, frame.height_px)?;
+        }
         let values = self.extractor.measure(frame)?.values;
         let score = values[measure_index(self.config.measure)];
         let prediction = match self.estimator {
@@ -579,9 +585,7 @@ impl<'a, S: Stage + ?Sized, C: Camera + ?Sized> Focuser<'a, S, C> {
             }
             k += 1.0;
         }
-        self.set_blind(Blind::NotFound {
-            searched_um: reach,
-        });
+        self.set_blind(Blind::NotFound { searched_um: reach });
         Ok(None)
     }
 

@@ -60,7 +60,7 @@ than 3x its largest in-range value). An estimate outside it is never acted on:
                after 5 frames in a row out of range during the run)
   zstack, brent, coarse-fine  one pass; if the model cannot see where it ended, the
                same widening search and one more pass from there
-A run reports success ("converged") only if the strategy met its own rule (a
+A run reports success (`converged`) only if the strategy met its own rule (a
 bracketed peak for the searches, Locked for the lock) and its last frame lies within
 the calibration with an estimate within 0.05 um of focus (--tolerance-um for
 single-shot). A run that finds no frame in range stops where it is and says so.
@@ -156,7 +156,12 @@ pub struct AutofocusArgs {
     pub max_start_um: f64,
     /// How far the widening search looks each way when the depth model cannot see
     /// focus, um (0: no search; a run that cannot see then stops and says so).
-    #[arg(long, value_name = "UM", default_value_t = 25.0, allow_negative_numbers = true)]
+    #[arg(
+        long,
+        value_name = "UM",
+        default_value_t = 25.0,
+        allow_negative_numbers = true
+    )]
     pub search_um: f64,
     /// Print exactly one JSON object.
     #[arg(long)]

@@ -1189,7 +1189,10 @@ mod tests {
         let (x, y) = noisy_sine(120, 1e-4, 5);
         let free = GpModel::fit(&x, &y, &single_thread()).unwrap();
         let floor = HyperBounds::default().noise_level.0;
-        let lowered = free.fit_report().noise_floor.expect("the floor was lowered");
+        let lowered = free
+            .fit_report()
+            .noise_floor
+            .expect("the floor was lowered");
         assert!(lowered < floor, "{lowered}");
         assert!(free.hyperparameters().noise_level < floor);
         assert!(free.hyperparameters().noise_level >= NOISE_FLOOR_LIMIT);

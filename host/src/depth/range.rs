@@ -83,7 +83,10 @@ impl std::fmt::Display for OutOfRange {
                 "latent sigma {sigma_f:.4} above the in-range bound {bound:.4}"
             ),
             OutOfRange::Target { mean, lo, hi } => {
-                write!(f, "estimate {mean:.3} outside the calibrated {lo:.3}..{hi:.3}")
+                write!(
+                    f,
+                    "estimate {mean:.3} outside the calibrated {lo:.3}..{hi:.3}"
+                )
             }
         }
     }

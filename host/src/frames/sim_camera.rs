@@ -142,7 +142,10 @@ pub struct SimCameraConfig {
     pub mount: Mount,
     /// The object's pose (scenes with a pose only).
     pub pose: Option<Pose>,
-    /// Frame rate, frames per second: frame `i` is exposed at `i / fps`.
+    /// Frame rate, frames per second: frame `i` is exposed at `i / fps`, and never sooner
+    /// than `1 / fps` after the previous frame's actual exposure (a camera cannot deliver
+    /// frames faster than its rate, even when the rig's clock ran ahead of the schedule
+    /// while the host waited for a move).
     pub fps: f64,
     /// Frames to deliver (`None`: never ends).
     pub frames: Option<usize>,
@@ -156,6 +159,8 @@ pub struct SimCamera<T: StageTruth> {
     stage: T,
     config: SimCameraConfig,
     next: usize,
+    /// The previous frame's actual exposure time, s.
+    last_t_s: Option<f64>,
 }
 
 /// Builds the renderer for `scene` with its own camera preset (100x for paper 1's
@@ -207,6 +212,7 @@ impl<T: StageTruth> SimCamera<T> {
             stage,
             config,
             next: 0,
+            last_t_s: None,
         }
     }
 
@@ -227,7 +233,14 @@ impl<T: StageTruth> FrameSource for SimCamera<T> {
         if self.config.frames.is_some_and(|n| index >= n) {
             return Ok(None);
         }
-        let t_s = index as f64 / self.config.fps;
+        let period_s = 1.0 / self.config.fps;
+        let scheduled_s = index as f64 * period_s;
+        // Only a clock that ran ahead moves the exposure off the schedule (the tolerance
+        // keeps on-schedule frames bit-identical to `i / fps`).
+        let t_s = match self.last_t_s {
+            Some(last) if last + period_s > scheduled_s + 1e-9 => last + period_s,
+            _ => scheduled_s,
+        };
         let s = self
             .stage
             .sample(t_s)
@@ -235,6 +248,7 @@ impl<T: StageTruth> FrameSource for SimCamera<T> {
                 frame: index,
                 detail,
             })?;
+        self.last_t_s = Some(s.t_s);
         let mount_um = match self.config.mount {
             Mount::Piezo => s.piezo_um,
             Mount::Manipulator => s.manipulator_um,

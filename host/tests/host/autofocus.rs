@@ -84,7 +84,14 @@ fn run_from(
     with_model: bool,
 ) -> (Result<Outcome, AutofocusError>, f64, f64) {
     let model = with_model.then(model);
-    run_on("platform-a", model, FocuserConfig::default(), start_um, focus_um, strategy)
+    run_on(
+        "platform-a",
+        model,
+        FocuserConfig::default(),
+        start_um,
+        focus_um,
+        strategy,
+    )
 }
 
 /// One run on `scene` with `model` (if any) and `config`.
@@ -241,9 +248,16 @@ fn issue_16_no_strategy_claims_focus_it_does_not_have() {
                 assert!(o.converged, "{what}: {:?} {:?}", o.blind, o.details);
                 assert!(d.abs() <= 0.05, "{what}");
             }
-            // The search steps 2.4 um out and back, never past |start| + 2.4 um.
+            // No runaway: the search steps 2.4 um at a time and stops at the first frame
+            // in range, and a pass then reaches no farther than its own span (coarse-fine's
+            // climbs 8.2 um, the stacks 5 um).
+            let span = match s {
+                Strategy::CoarseFine(_) => 8.2,
+                Strategy::ZStack(_) | Strategy::Brent(_) => 5.0,
+                _ => 0.0,
+            };
             assert!(
-                (after - FOCUS_UM).abs() <= start.abs() + 2.5,
+                (after - FOCUS_UM).abs() <= start.abs() + 2.5 + span,
                 "{what}: piezo at {after}"
             );
             assert!(o.travel_um < 150.0, "{what}: travel {}", o.travel_um);
@@ -268,9 +282,16 @@ fn issue_16_a_model_that_cannot_see_stops_and_says_so() {
         let o = r.expect("a run");
         assert!(!o.converged, "{}: {o:?}", s.name());
         let why = o.blind.as_deref().expect("the reason");
-        assert!(why.contains("no frame within the depth model's calibration"), "{why}");
+        assert!(
+            why.contains("no frame within the depth model's calibration"),
+            "{why}"
+        );
         assert_eq!(o.final_in_range, Some(false));
-        assert!((after - before).abs() < 1e-6, "{}: moved {before} -> {after}", s.name());
+        assert!(
+            (after - before).abs() < 1e-6,
+            "{}: moved {before} -> {after}",
+            s.name()
+        );
         assert_eq!(o.travel_um, 0.0);
     }
 }
@@ -298,9 +319,36 @@ fn issue_16_single_shot_from_the_edge_of_its_calibration_takes_two_frames() {
         )
         .expect("single-shot");
         let d = o.final_defocus_um.expect("truth");
-        assert!(o.converged && d.abs() <= 0.1, "from {start}: {d} {:?}", o.details);
-        assert!(o.frames <= 2, "from {start}: {} frames {:?}", o.frames, o.trace);
+        assert!(
+            o.converged && d.abs() <= 0.1,
+            "from {start}: {d} {:?}",
+            o.details
+        );
+        assert!(
+            o.frames <= 2,
+            "from {start}: {} frames {:?}",
+            o.frames,
+            o.trace
+        );
     }
+}
+
+/// A model calibrated on 128 x 128 frames is refused on the 256 x 256 rig at the first
+/// frame, before anything moves (it used to report success 2 um off).
+#[test]
+fn a_model_of_another_frame_size_is_refused_before_any_motion() {
+    let small = model().clone().with_frame_size(128, 128);
+    let (r, before, after) = run_on(
+        "platform-a",
+        Some(&small),
+        FocuserConfig::default(),
+        2.0,
+        FOCUS_UM,
+        &Strategy::SingleShot(SingleShotOptions::default()),
+    );
+    let e = r.expect_err("frame size");
+    assert!(e.to_string().contains("128"), "{e}");
+    assert!((after - before).abs() < 1e-6, "moved {before} -> {after}");
 }
 
 #[test]

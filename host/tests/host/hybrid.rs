@@ -130,8 +130,10 @@ fn issue_6_hybrid_beats_cnn_and_gpr_on_robot_a() {
 /// The hybrid on robot-a at (-13, 6) degrees, between the grid's poses and far from the
 /// gpr estimator's (-10, 10): its selected pose models fold near focus. With the default
 /// gate (1.5 sigma) the increments whose model disagrees with the CNN are dropped; without
-/// it (`--increment-gate none`) they pull the hybrid above the CNN. Measured when written:
-/// cnn 0.203; hybrid 0.202 with the gate (65 increments dropped), 0.251 without.
+/// it (`--increment-gate none`) they take away the hybrid's gain over the CNN. Measured
+/// when written: cnn 0.203; hybrid 0.202 with the gate (65 increments dropped), 0.251
+/// without; since issue 16's filter (manoeuvre compensation and re-acquisition absorb
+/// part of a fold): cnn 0.2025, hybrid 0.187 with the gate (59 dropped), 0.202 without.
 #[test]
 fn the_gate_drops_increments_of_a_folding_pose_model() {
     let run = |gate: &str| hybrid_run("-13", "6", "2", &["--increment-gate", gate]);
@@ -143,14 +145,16 @@ fn the_gate_drops_increments_of_a_folding_pose_model() {
     assert_eq!(on["accepted"].as_u64().unwrap(), 999 - gated, "{on}");
     let [_, (_, cnn), (_, hybrid_on)] = figures(&on["compare"]);
     let [_, (_, cnn_off), (_, hybrid_off)] = figures(&off["compare"]);
-    // The CNN is the same either way; the gate decides whether the hybrid beats it.
+    // The CNN is the same either way.
     assert!((cnn - cnn_off).abs() < 1e-9, "{cnn} {cnn_off}");
+    // Without the gate the folded increments take the hybrid's whole gain over the CNN;
+    // with it the hybrid beats both.
     assert!(
-        hybrid_off > 1.1 * cnn,
+        hybrid_off > 0.98 * cnn,
         "hybrid without the gate {hybrid_off}, cnn {cnn}"
     );
     assert!(
-        hybrid_on < 1.02 * cnn && hybrid_on < 0.9 * hybrid_off,
+        hybrid_on < 0.97 * cnn && hybrid_on < 0.95 * hybrid_off,
         "hybrid with the gate {hybrid_on}, without {hybrid_off}, cnn {cnn}"
     );
 }
