@@ -235,11 +235,19 @@ impl<T: StageTruth> FrameSource for SimCamera<T> {
         }
         let period_s = 1.0 / self.config.fps;
         let scheduled_s = index as f64 * period_s;
-        // Only a clock that ran ahead moves the exposure off the schedule (the tolerance
-        // keeps on-schedule frames bit-identical to `i / fps`).
+        // The next slot of the camera's frame clock after the previous exposure: a frame
+        // is never exposed sooner than one period after the last one, and never off the
+        // clock's grid (a late read delays one frame, not every frame after it).
         let t_s = match self.last_t_s {
-            Some(last) if last + period_s > scheduled_s + 1e-9 => last + period_s,
-            _ => scheduled_s,
+            Some(last) => {
+                let slot = (last * self.config.fps + 1e-6).floor() + 1.0;
+                if slot > index as f64 {
+                    slot * period_s
+                } else {
+                    scheduled_s
+                }
+            }
+            None => scheduled_s,
         };
         let s = self
             .stage
