@@ -150,7 +150,7 @@ pub fn maximise<E>(
 
 /// Runs `brent` from the present position.
 pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
-    mut f: Focuser<'_, S, C>,
+    f: Focuser<'_, S, C>,
     o: &BrentOptions,
 ) -> Result<Outcome, AutofocusError> {
     let range = positive("brent range_um", o.range_um)?;
@@ -162,14 +162,7 @@ pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
             need: "at least 2",
         });
     }
-    let (mut converged, mut details) = pass(&mut f, range, tol, o.max_frames)?;
-    let mut passes = 1;
-    if f.recentre_if_blind()? {
-        (converged, details) = pass(&mut f, range, tol, o.max_frames)?;
-        passes += 1;
-    }
-    details["passes"] = passes.into();
-    f.finish(NAME, converged, details)
+    f.run_passes(NAME, |f| pass(f, range, tol, o.max_frames))
 }
 
 /// One Brent search around the present position and the move to its best.

@@ -85,19 +85,12 @@ fn climb<S: Stage + ?Sized, C: Camera + ?Sized>(
 
 /// Runs `coarse-fine` from the present position.
 pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
-    mut f: Focuser<'_, S, C>,
+    f: Focuser<'_, S, C>,
     o: &CoarseFineOptions,
 ) -> Result<Outcome, AutofocusError> {
     let coarse = positive("coarse-fine coarse_step_um", o.coarse_step_um)?;
     let fine = positive("coarse-fine fine_step_um", o.fine_step_um)?;
-    let (mut bracketed, mut details) = pass(&mut f, coarse, fine, o)?;
-    let mut passes = 1;
-    if f.recentre_if_blind()? {
-        (bracketed, details) = pass(&mut f, coarse, fine, o)?;
-        passes += 1;
-    }
-    details["passes"] = passes.into();
-    f.finish(NAME, bracketed, details)
+    f.run_passes(NAME, |f| pass(f, coarse, fine, o))
 }
 
 /// One coarse and one fine climb from the present position, and the move to the best.

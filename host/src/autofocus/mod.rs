@@ -609,6 +609,24 @@ impl<'a, S: Stage + ?Sized, C: Camera + ?Sized> Focuser<'a, S, C> {
         Ok(self.search_for_range(self.target_um)?.is_some())
     }
 
+    /// Runs a score search's `pass` and, where the model could not see where it ended, the
+    /// widening search and the pass once more ([`Focuser::recentre_if_blind`]); ends the
+    /// run with the last pass's rule and figures (and how many passes ran).
+    pub fn run_passes(
+        mut self,
+        strategy: &'static str,
+        mut pass: impl FnMut(&mut Self) -> Result<(bool, serde_json::Value), AutofocusError>,
+    ) -> Result<Outcome, AutofocusError> {
+        let (mut ok, mut details) = pass(&mut self)?;
+        let mut passes = 1;
+        if self.recentre_if_blind()? {
+            (ok, details) = pass(&mut self)?;
+            passes += 1;
+        }
+        details["passes"] = passes.into();
+        self.finish(strategy, ok, details)
+    }
+
     /// Moves to `z_um`, takes a frame and returns its score.
     pub fn score_at(&mut self, z_um: f64) -> Result<f64, AutofocusError> {
         self.move_to(z_um)?;

@@ -175,7 +175,7 @@ fn pass<S: Stage + ?Sized, C: Camera + ?Sized>(
 /// Runs `zstack` from the present position: one pass; if the depth model cannot see where
 /// it ended, the widening search and a second pass from where the model sees again.
 pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
-    mut f: Focuser<'_, S, C>,
+    f: Focuser<'_, S, C>,
     o: &ZStackOptions,
 ) -> Result<Outcome, AutofocusError> {
     let range = positive("zstack range_um", o.range_um)?;
@@ -188,14 +188,7 @@ pub fn run<S: Stage + ?Sized, C: Camera + ?Sized>(
             need: "between 1 and 10000 (frames - 1)",
         });
     }
-    let (mut bracketed, mut details) = pass(&mut f, range, step, n)?;
-    let mut passes = 1;
-    if f.recentre_if_blind()? {
-        (bracketed, details) = pass(&mut f, range, step, n)?;
-        passes += 1;
-    }
-    details["passes"] = passes.into();
-    f.finish(NAME, bracketed, details)
+    f.run_passes(NAME, |f| pass(f, range, step, n))
 }
 
 #[cfg(test)]

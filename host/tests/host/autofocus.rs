@@ -452,6 +452,36 @@ fn the_command_line_refuses_bad_input_with_a_reason() {
             ][..],
             "--range-um -2 must be a positive",
         ),
+        // Issue 16: a start the widening search cannot reach is refused up front, with
+        // the capture range in the message.
+        (
+            &[
+                "autofocus",
+                "--sim",
+                "--start-um",
+                "12",
+                "--strategy",
+                "lock",
+                "--search-um",
+                "5",
+                "--json",
+            ][..],
+            "outside the capture range +-8 um",
+        ),
+        (
+            &[
+                "autofocus",
+                "--sim",
+                "--start-um",
+                "1",
+                "--strategy",
+                "lock",
+                "--search-um",
+                "-1",
+                "--json",
+            ][..],
+            "--search-um -1 must be in 0..=100 um",
+        ),
     ] {
         let o = zfocus(args);
         assert_eq!(o.status.code(), Some(2), "{args:?}");
@@ -464,4 +494,5 @@ fn the_command_line_refuses_bad_input_with_a_reason() {
     let help = String::from_utf8_lossy(&o.stdout);
     assert!(help
         .contains("zfocus autofocus --sim --scene platform-a --start-um 2 --strategy single-shot"));
+    assert!(help.contains("Knowing its limits"), "{help}");
 }
