@@ -1796,8 +1796,8 @@ mod tests {
             "{events:?}"
         );
         let held = r.axis(Axis::Piezo).target_nm;
-        // kp 0.8 of the 400 nm error, and 8 nm of integral: 50 um - 328 nm.
-        assert_eq!(held, 49_672);
+        // kp 1.2 of the 400 nm error, and 8 nm of integral: 50 um - 488 nm.
+        assert_eq!(held, 49_512);
         assert!(events.contains(&Event::FocusLost {
             at_us: 1_110_001,
             reason: LostReason::Watchdog,

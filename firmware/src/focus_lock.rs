@@ -33,10 +33,15 @@ use zfocus_protocol::{LockPhase, LockTuning, LostReason, TuningField};
 
 use crate::time::{Duration, Instant};
 
-/// The lock tuning the controller boots with (tuned on the 100 frames/s plant of the tests).
+/// The lock tuning the controller boots with (tuned on the 100 frames/s plant of the tests;
+/// `kp` raised for issue 16 on the rig at 50 frames/s: with the filter's rate, a gain
+/// above 1 takes out the error a frame of latency leaves on a fast ramp. Residual defocus
+/// RMS on a 4 um / 3 s triangle, `track --family --lock`: 0.076 um at 0.8, 0.061 at 1.0,
+/// 0.050 at 1.2 (seeds 2 and 3: 0.049), 0 losses of lock throughout; the lookahead at 0,
+/// 10 and 20 ms instead gave 0.087, 0.073 and 0.095 um).
 pub const fn default_lock_tuning() -> LockTuning {
     LockTuning {
-        kp: 0.8,
+        kp: 1.2,
         ki_per_s: 2.0,
         lookahead_us: 5_000,
         lock_tolerance_nm: 100,
@@ -631,7 +636,8 @@ mod tests {
         assert_eq!(l.phase().0, LockPhase::Acquiring);
         assert_eq!(
             l.on_fused(at(10_020_000), input(500.0, 40_000)).0,
-            Some(39_580)
+            // kp 1.2 of the 500 nm error and 20 nm of integral (ki 2/s over 20 ms).
+            Some(39_380)
         );
     }
 
