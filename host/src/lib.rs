@@ -15,6 +15,7 @@ pub mod depth;
 pub mod frames;
 pub mod fusion;
 pub mod hybrid;
+pub mod interrupt;
 pub mod link;
 pub mod report;
 pub mod servo;

@@ -36,6 +36,11 @@ const USAGE: u8 = 2;
 pub fn main(argv: Vec<OsString>) -> ExitCode {
     // Known before parsing, so that even a parse error is one JSON object.
     let json = argv.iter().skip(1).any(|a| a == "--json");
+    // Ctrl-C and SIGTERM: temporary outputs removed, motion stopped (see zfocus::interrupt).
+    if let Err(e) = zfocus::interrupt::install() {
+        output::print_error(&format!("cannot install the signal handlers: {e}"), json);
+        return ExitCode::FAILURE;
+    }
     let cli = match Cli::try_parse_from(&argv) {
         Ok(cli) => cli,
         Err(e) => return parse_error(e, json),
