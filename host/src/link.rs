@@ -40,13 +40,36 @@ pub struct LinkConfig {
     pub timeout: Duration,
     /// How many times a request is sent (the first send included) before giving up; at least 1.
     pub tries: u32,
+    /// After `tries` went unanswered, how long a command that changes the controller's
+    /// state is still retransmitted before its outcome is declared unknown. The frame is
+    /// identical, so a controller that executed it answers from its reply cache and never
+    /// executes it twice. Longer than the controller's watchdog (1 s), so that when it
+    /// runs out the link is dead and the watchdog has stopped every axis.
+    pub resolve_for: Duration,
 }
+
+/// Default [`LinkConfig::resolve_for`].
+pub const RESOLVE_FOR: Duration = Duration::from_millis(2_500);
+/// Longest wait of one retransmission while resolving.
+const RESOLVE_TRY_MAX: Duration = Duration::from_millis(400);
 
 impl Default for LinkConfig {
     fn default() -> Self {
         LinkConfig {
             timeout: Duration::from_millis(100),
             tries: 5,
+            resolve_for: RESOLVE_FOR,
+        }
+    }
+}
+
+impl LinkConfig {
+    /// `timeout` and `tries` with the default [`RESOLVE_FOR`].
+    pub fn with(timeout: Duration, tries: u32) -> LinkConfig {
+        LinkConfig {
+            timeout,
+            tries,
+            resolve_for: RESOLVE_FOR,
         }
     }
 }
@@ -66,6 +89,10 @@ pub struct LinkCounters {
     pub events: u32,
     /// Events dropped because the queue was full.
     pub events_dropped: u32,
+    /// Commands answered only while resolving, after their `tries` had gone unanswered.
+    pub resolved_late: u32,
+    /// Commands whose outcome stayed unknown ([`LinkError::OutcomeUnknown`]).
+    pub unknown_outcomes: u32,
 }
 
 /// What went wrong on the link. Every message names the port and the fix.
@@ -109,7 +136,7 @@ pub enum LinkError {
     },
     /// Every try of a request timed out.
     #[error(
-        "no answer from the controller on {path} after {after_tries} tries (timeout {timeout_ms} ms each): \
+        "no answer from the controller on {path} after {after_tries} tries over {waited_ms} ms: \
          check that it is powered, that the cable is in and that {path} is its port"
     )]
     NoAnswer {
@@ -117,8 +144,27 @@ pub enum LinkError {
         path: String,
         /// How many times the request was sent.
         after_tries: u32,
-        /// Timeout of each try, ms.
-        timeout_ms: u64,
+        /// From the first send to giving up, ms.
+        waited_ms: u64,
+    },
+    /// A command that changes the controller's state was sent, and no answer came
+    /// even after retransmitting it for [`LinkConfig::resolve_for`]: the controller may
+    /// or may not have executed it (once at most: retransmissions hit its reply cache).
+    #[error(
+        "outcome unknown: {command} was sent to the controller on {path} and no answer came \
+         for {silent_ms} ms ({why}); if the controller received it, it executed it once. \
+         Its watchdog stops every axis 1 s after the last frame it received; check with \
+         `zfocus stage --port {path} status` before sending it again"
+    )]
+    OutcomeUnknown {
+        /// The port.
+        path: String,
+        /// The command, e.g. "MoveBy".
+        command: &'static str,
+        /// How long the link was silent after the first send, ms.
+        silent_ms: u64,
+        /// What the link saw (every retransmission unanswered, the port hung up, ...).
+        why: String,
     },
     /// The controller speaks another protocol version.
     #[error(
@@ -268,21 +314,97 @@ impl Link {
             reason: io::Error::new(io::ErrorKind::InvalidInput, "request does not fit a frame"),
         })?;
         let tries = self.config.tries.max(1);
+        let first_send = Instant::now();
         for attempt in 0..tries {
             if attempt > 0 {
                 self.counters.retransmissions = self.counters.retransmissions.saturating_add(1);
             }
-            self.send(&frame)?;
-            if let Some(reply) = self.await_reply(seq)? {
-                self.counters.replies = self.counters.replies.saturating_add(1);
-                return reply.result.map_err(LinkError::Controller);
+            let answered = match self.send(&frame) {
+                // Nothing went out yet (a partial frame fails its CRC): not executed.
+                Err(e) if attempt == 0 => return Err(e),
+                Err(e) => Err(e),
+                Ok(()) => self.await_reply(seq),
+            };
+            match answered {
+                Ok(Some(reply)) => {
+                    self.counters.replies = self.counters.replies.saturating_add(1);
+                    return reply.result.map_err(LinkError::Controller);
+                }
+                Ok(None) => {}
+                Err(e) if changes_state(&body) => {
+                    return Err(self.unknown(&body, first_send, Silence::Error(e)))
+                }
+                Err(e) => return Err(e),
             }
         }
-        Err(LinkError::NoAnswer {
+        if changes_state(&body) {
+            return match self.resolve(&frame, seq) {
+                Ok(answer) => answer,
+                Err(why) => Err(self.unknown(&body, first_send, why)),
+            };
+        }
+        if is_query(&body) {
+            // Harmless to repeat: a lossy link gets the same window, then "no answer".
+            return match self.resolve(&frame, seq) {
+                Ok(answer) => answer,
+                Err(Silence::Error(e)) => Err(e),
+                Err(Silence::Unanswered(sent)) => Err(self.no_answer(sent, first_send)),
+            };
+        }
+        Err(self.no_answer(tries, first_send))
+    }
+
+    fn no_answer(&self, sent: u32, first_send: Instant) -> LinkError {
+        LinkError::NoAnswer {
             path: self.path.clone(),
-            after_tries: tries,
-            timeout_ms: u64::try_from(self.config.timeout.as_millis()).unwrap_or(u64::MAX),
-        })
+            after_tries: sent,
+            waited_ms: u64::try_from(first_send.elapsed().as_millis()).unwrap_or(u64::MAX),
+        }
+    }
+
+    /// Keeps retransmitting the identical frame of a state-changing command whose tries
+    /// went unanswered, with growing waits, for [`LinkConfig::resolve_for`]: a controller
+    /// that executed it answers from its reply cache; one that never received it executes
+    /// it now, once. Only when the link stays silent is the outcome unknown.
+    fn resolve(&mut self, frame: &Frame, seq: u16) -> Result<Result<Answer, LinkError>, Silence> {
+        let deadline = Instant::now() + self.config.resolve_for;
+        let mut wait = self.config.timeout;
+        let mut sent = self.config.tries.max(1);
+        loop {
+            let now = Instant::now();
+            if now >= deadline {
+                return Err(Silence::Unanswered(sent));
+            }
+            wait = (wait * 2).min(RESOLVE_TRY_MAX).min(deadline - now);
+            self.counters.retransmissions = self.counters.retransmissions.saturating_add(1);
+            sent = sent.saturating_add(1);
+            let answered = self
+                .send(frame)
+                .and_then(|()| self.read_until(Instant::now() + wait, Some(seq)));
+            match answered {
+                Ok(Some(reply)) => {
+                    self.counters.replies = self.counters.replies.saturating_add(1);
+                    self.counters.resolved_late = self.counters.resolved_late.saturating_add(1);
+                    return Ok(reply.result.map_err(LinkError::Controller));
+                }
+                Ok(None) => {}
+                Err(e) => return Err(Silence::Error(e)),
+            }
+        }
+    }
+
+    fn unknown(&mut self, body: &Command, first_send: Instant, why: Silence) -> LinkError {
+        let why = match why {
+            Silence::Unanswered(sent) => format!("sent {sent} times, never answered"),
+            Silence::Error(e) => e.to_string(),
+        };
+        self.counters.unknown_outcomes = self.counters.unknown_outcomes.saturating_add(1);
+        LinkError::OutcomeUnknown {
+            path: self.path.clone(),
+            command: command_kind(body),
+            silent_ms: u64::try_from(first_send.elapsed().as_millis()).unwrap_or(u64::MAX),
+            why,
+        }
     }
 
     /// Reads for up to `wait`, queueing events and discarding replies nobody waits for.
@@ -436,6 +558,67 @@ impl Drop for Link {
     }
 }
 
+/// Whether `body` changes the controller's state (motion, tuning, faults, the lock), so
+/// that an unanswered request leaves its outcome unknown. Queries, heartbeats and depth
+/// measurements (a stream: the next frame supersedes a lost one) do not.
+pub fn changes_state(body: &Command) -> bool {
+    match body {
+        Command::MoveTo { .. }
+        | Command::MoveBy { .. }
+        | Command::SetSpeed { .. }
+        | Command::Stop { .. }
+        | Command::Home { .. }
+        | Command::ClearFaults
+        | Command::FocusLock { .. }
+        | Command::SetFilterTuning(_)
+        | Command::SetLockTuning(_) => true,
+        Command::Hello { .. }
+        | Command::GetInfo
+        | Command::GetStatus
+        | Command::Heartbeat
+        | Command::Measurement { .. }
+        | Command::GetFocusState => false,
+    }
+}
+
+/// Why [`Link::resolve`] gave up.
+enum Silence {
+    /// Sent this many times in all, never answered.
+    Unanswered(u32),
+    /// The port failed after the frame went out.
+    Error(LinkError),
+}
+
+/// Whether `body` only reads the controller's state (status, info, the filter), so that
+/// repeating it is harmless and a lossy link gets the resolve window for it too.
+fn is_query(body: &Command) -> bool {
+    matches!(
+        body,
+        Command::GetInfo | Command::GetStatus | Command::GetFocusState
+    )
+}
+
+/// Name of a command variant, for messages.
+pub fn command_kind(body: &Command) -> &'static str {
+    match body {
+        Command::Hello { .. } => "Hello",
+        Command::GetInfo => "GetInfo",
+        Command::GetStatus => "GetStatus",
+        Command::MoveTo { .. } => "MoveTo",
+        Command::MoveBy { .. } => "MoveBy",
+        Command::SetSpeed { .. } => "SetSpeed",
+        Command::Stop { .. } => "Stop",
+        Command::Home { .. } => "Home",
+        Command::ClearFaults => "ClearFaults",
+        Command::Heartbeat => "Heartbeat",
+        Command::Measurement { .. } => "Measurement",
+        Command::FocusLock { .. } => "FocusLock",
+        Command::SetFilterTuning(_) => "SetFilterTuning",
+        Command::SetLockTuning(_) => "SetLockTuning",
+        Command::GetFocusState => "GetFocusState",
+    }
+}
+
 /// Name of an answer variant, for error messages.
 pub fn answer_kind(answer: &Answer) -> &'static str {
     match answer {
@@ -569,6 +752,7 @@ mod tests {
         LinkConfig {
             timeout: Duration::from_millis(100),
             tries: 3,
+            resolve_for: Duration::from_millis(600),
         }
     }
 
@@ -608,6 +792,102 @@ mod tests {
         assert_eq!(got[2].seq, got[0].seq.wrapping_add(2));
         assert_eq!(link.counters().replies, 3);
         assert_eq!(link.counters().retransmissions, 0);
+    }
+
+    /// A fake that swallows the first `silent` tries of every MoveBy (it never sees
+    /// them, as on a link that drops them) and executes the rest, counting executions
+    /// the way the firmware's reply cache does: a repeat of the last seq is not executed.
+    fn swallowing_moves(silent: usize) -> (FakeController, Arc<AtomicUsize>) {
+        let seen = Arc::new(AtomicUsize::new(0));
+        let executed = Arc::new(AtomicUsize::new(0));
+        let last_seq = Arc::new(std::sync::Mutex::new(None::<u16>));
+        let fake = {
+            let (seen, executed) = (Arc::clone(&seen), Arc::clone(&executed));
+            FakeController::spawn(move |req| {
+                if let Command::MoveBy { .. } = req.body {
+                    if seen.fetch_add(1, Ordering::Relaxed) < silent {
+                        return vec![];
+                    }
+                    let mut last = last_seq.lock().unwrap();
+                    if *last != Some(req.seq) {
+                        executed.fetch_add(1, Ordering::Relaxed);
+                        *last = Some(req.seq);
+                    }
+                }
+                vec![Outgoing::Msg(healthy_answer(req))]
+            })
+        };
+        (fake, executed)
+    }
+
+    #[test]
+    fn a_command_whose_tries_ran_out_is_resolved_by_the_same_frame() {
+        // 3 tries lost, the 5th send (2nd while resolving) answered: applied once, Ok.
+        let (fake, executed) = swallowing_moves(4);
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        let move_by = Command::MoveBy {
+            axis: Axis::Piezo,
+            delta_nm: 1000,
+        };
+        assert_eq!(link.request(move_by).expect("resolved"), Answer::Ack);
+        let sent: Vec<Request> = fake
+            .received()
+            .into_iter()
+            .filter(|r| r.body == move_by)
+            .collect();
+        assert_eq!(sent.len(), 5);
+        assert!(sent.iter().all(|r| *r == sent[0]), "one frame, resent");
+        assert_eq!(executed.load(Ordering::Relaxed), 1);
+        assert_eq!(link.counters().resolved_late, 1);
+        assert_eq!(link.counters().unknown_outcomes, 0);
+    }
+
+    #[test]
+    fn a_command_never_answered_has_an_unknown_outcome_not_a_failure() {
+        let (fake, executed) = swallowing_moves(usize::MAX);
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        let started = Instant::now();
+        let err = link
+            .request(Command::MoveBy {
+                axis: Axis::Piezo,
+                delta_nm: 1000,
+            })
+            .expect_err("silent");
+        // The tries (3 x 100 ms) and then the resolve window (600 ms).
+        let elapsed = started.elapsed();
+        assert!(elapsed >= Duration::from_millis(900), "{elapsed:?}");
+        assert!(elapsed < Duration::from_millis(2000), "{elapsed:?}");
+        let LinkError::OutcomeUnknown {
+            command, silent_ms, ..
+        } = &err
+        else {
+            panic!("{err:?}");
+        };
+        assert_eq!(*command, "MoveBy");
+        assert!(*silent_ms >= 900, "{silent_ms}");
+        let text = err.to_string();
+        assert!(
+            text.starts_with("outcome unknown: MoveBy was sent"),
+            "{text}"
+        );
+        assert!(text.contains("executed it once"), "{text}");
+        assert!(!text.contains("failed"), "{text}");
+        assert_eq!(executed.load(Ordering::Relaxed), 0);
+        assert_eq!(link.counters().unknown_outcomes, 1);
+    }
+
+    #[test]
+    fn a_query_never_answered_is_no_answer() {
+        let (fake, _) = swallowing_moves(0);
+        drop(fake);
+        let fake = FakeController::spawn(|req| match req.body {
+            Command::Hello { .. } => vec![Outgoing::Msg(healthy_answer(req))],
+            _ => vec![],
+        });
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        let err = link.request(Command::GetStatus).expect_err("silent");
+        assert!(matches!(err, LinkError::NoAnswer { .. }), "{err:?}");
+        assert_eq!(link.counters().unknown_outcomes, 0);
     }
 
     #[test]
@@ -749,32 +1029,32 @@ mod tests {
         let started = Instant::now();
         let err = link.request(Command::GetInfo).expect_err("silent");
         let elapsed = started.elapsed();
-        assert!(
-            matches!(
-                err,
-                LinkError::NoAnswer {
-                    after_tries: 3,
-                    timeout_ms: 100,
-                    ..
-                }
-            ),
-            "{err:?}"
-        );
-        assert!(elapsed >= Duration::from_millis(300), "{elapsed:?}");
-        assert_eq!(
-            err.to_string(),
-            format!(
-                "no answer from the controller on {p} after 3 tries (timeout 100 ms each): \
-                 check that it is powered, that the cable is in and that {p} is its port",
-                p = fake.path()
-            )
-        );
+        // 3 tries of 100 ms, then the 600 ms resolve window: waits of 200, 400, 0..
+        let LinkError::NoAnswer {
+            after_tries,
+            waited_ms,
+            ..
+        } = err
+        else {
+            panic!("{err:?}");
+        };
+        assert!(elapsed >= Duration::from_millis(900), "{elapsed:?}");
+        assert!((900..2000).contains(&waited_ms), "{waited_ms}");
         let infos = fake
             .received()
             .into_iter()
             .filter(|r| r.body == Command::GetInfo)
             .count();
-        assert_eq!(infos, 3);
+        assert_eq!(infos as u32, after_tries);
+        assert!((5..=6).contains(&after_tries), "{after_tries}");
+        assert_eq!(
+            err.to_string(),
+            format!(
+                "no answer from the controller on {p} after {after_tries} tries over {waited_ms} ms: \
+                 check that it is powered, that the cable is in and that {p} is its port",
+                p = fake.path()
+            )
+        );
     }
 
     #[test]
@@ -783,12 +1063,10 @@ mod tests {
             Command::Hello { .. } => vec![Outgoing::Msg(healthy_answer(req))],
             _ => vec![],
         });
-        let config = LinkConfig {
-            timeout: Duration::from_millis(20),
-            tries: 0,
-        };
+        let config = LinkConfig::with(Duration::from_millis(20), 0);
         let mut link = Link::open_with(fake.path(), config).expect("open");
-        let err = link.request(Command::GetInfo).expect_err("silent");
+        // A heartbeat is neither a query nor a command: no resolve window.
+        let err = link.request(Command::Heartbeat).expect_err("silent");
         assert!(matches!(err, LinkError::NoAnswer { after_tries: 1, .. }));
     }
 

@@ -20,6 +20,10 @@ use crate::units::{self, UnitError};
 /// controller's watchdog, which stops moving axes when the host falls silent.
 pub const SETTLE_POLL_PERIOD: Duration = Duration::from_millis(10);
 
+/// How long [`SerialStage::stop_started`] waits for stopped axes to come to rest (the
+/// manipulator decelerates: 100 ms from its default 2 mm/s) before it reports.
+pub const STOP_REST_WAIT: Duration = Duration::from_secs(2);
+
 /// Static description of one axis, host units.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AxisDescription {
@@ -123,8 +127,27 @@ pub enum StageError {
         /// The axis asked for.
         axis: Axis,
     },
+    /// A command that changes state went unanswered: it may or may not have been
+    /// executed (once at most). Never reported as a failure, never retried blindly.
+    #[error("{action}: {link}; last known: {last_known}")]
+    OutcomeUnknown {
+        /// What was asked, e.g. "move piezo by 1 um".
+        action: String,
+        /// The link's account ([`LinkError::OutcomeUnknown`]).
+        link: LinkError,
+        /// The last status this session read, e.g. "piezo at 12.000 um (target 12.000 um)".
+        last_known: String,
+    },
+    /// A signal asked the process to stop; the command was not sent.
+    #[error("interrupted by {signal} before {action}")]
+    Interrupted {
+        /// The signal's name.
+        signal: &'static str,
+        /// What was about to be sent.
+        action: String,
+    },
     /// Still moving when the wait ran out.
-    #[error("still moving after {timeout_s} s: {where_}; wait longer or stop it")]
+    #[error("still moving after {timeout_s} s: {where_}")]
     NotSettled {
         /// The timeout, s.
         timeout_s: f64,
@@ -204,9 +227,94 @@ pub trait Stage {
 }
 
 /// A [`Stage`] over a serial [`Link`].
+///
+/// It remembers what motion this session started (which axes it moved or homed, and
+/// whether it engaged the focus lock), so that [`SerialStage::stop_started`] stops
+/// exactly that when the caller is interrupted, gives up or fails. Once a signal was
+/// received ([`crate::interrupt::requested`]), every command except a stop or a lock
+/// release is refused with [`StageError::Interrupted`], so that any loop running on
+/// the stage ends at its next step.
 #[derive(Debug)]
 pub struct SerialStage {
     link: Link,
+    started: Started,
+    last_status: Option<StageStatus>,
+}
+
+/// Motion a session started and has not stopped.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Started {
+    piezo: bool,
+    manipulator: bool,
+    lock: bool,
+}
+
+/// What [`SerialStage::stop_started`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum StopReport {
+    /// This session started no motion: nothing was sent.
+    NothingStarted,
+    /// The controller acknowledged the stop of every axis in `axes` (and the lock's
+    /// release, if it was engaged); `status` is read after it, if the link allowed.
+    Stopped {
+        /// The axes stopped.
+        axes: Vec<Axis>,
+        /// Whether the focus lock was released first.
+        lock_released: bool,
+        /// Status after the stop.
+        status: Option<StageStatus>,
+    },
+    /// The stop was retransmitted until the link was declared dead, unacknowledged.
+    NotAcknowledged {
+        /// The axes it was for.
+        axes: Vec<Axis>,
+        /// The link's account.
+        why: String,
+    },
+}
+
+impl std::fmt::Display for StopReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let names = |axes: &[Axis]| {
+            axes.iter()
+                .map(|a| a.name())
+                .collect::<Vec<_>>()
+                .join(" and ")
+        };
+        match self {
+            StopReport::NothingStarted => write!(f, "nothing was moving on this command's behalf"),
+            StopReport::Stopped {
+                axes,
+                lock_released,
+                status,
+            } => {
+                if *lock_released {
+                    write!(f, "focus lock released, ")?;
+                }
+                write!(f, "stop of {} acknowledged by the controller", names(axes))?;
+                if let Some(status) = status {
+                    let at = axes
+                        .iter()
+                        .filter_map(|a| status.axis(*a))
+                        .map(|a| {
+                            let state = if a.moving { "still moving" } else { "at rest" };
+                            format!("{} {state} at {:.3} um", a.axis, a.position_um)
+                        })
+                        .collect::<Vec<_>>()
+                        .join(", ");
+                    write!(f, " ({at})")?;
+                }
+                Ok(())
+            }
+            StopReport::NotAcknowledged { axes, why } => write!(
+                f,
+                "STOP NOT ACKNOWLEDGED for {}: the link is dead ({why}); the controller's \
+                 watchdog stops every axis 1 s after the last frame it received, unless \
+                 another program keeps the link alive",
+                names(axes)
+            ),
+        }
+    }
 }
 
 impl SerialStage {
@@ -217,7 +325,164 @@ impl SerialStage {
 
     /// Wraps an open link.
     pub fn new(link: Link) -> SerialStage {
-        SerialStage { link }
+        SerialStage {
+            link,
+            started: Started::default(),
+            last_status: None,
+        }
+    }
+
+    /// The last status this session read, if any.
+    pub fn last_status(&self) -> Option<&StageStatus> {
+        self.last_status.as_ref()
+    }
+
+    /// Whether this session started motion (a move, homing, the lock) not yet stopped.
+    pub fn motion_started(&self) -> bool {
+        self.started != Started::default()
+    }
+
+    /// Stops the motion this session started: releases the focus lock if it engaged it,
+    /// then stops the axes it moved or homed. Each request is retransmitted (identically,
+    /// so never executed twice) until acknowledged or until the link is declared dead
+    /// ([`crate::LinkConfig::resolve_for`]). Works after a signal.
+    pub fn stop_started(&mut self) -> StopReport {
+        let started = self.started;
+        let axes: Vec<Axis> = [
+            (Axis::Piezo, started.piezo || started.lock),
+            (Axis::Manipulator, started.manipulator),
+        ]
+        .into_iter()
+        .filter_map(|(a, on)| on.then_some(a))
+        .collect();
+        if axes.is_empty() {
+            return StopReport::NothingStarted;
+        }
+        let mut lock_released = false;
+        if started.lock {
+            let release = Command::FocusLock {
+                enable: false,
+                target_defocus_nm: 0,
+            };
+            match self.link.request(release) {
+                // A refusal still means the controller is there; the stop below decides.
+                Ok(_) | Err(LinkError::Controller(_)) => {
+                    lock_released = true;
+                    self.started.lock = false;
+                }
+                Err(e) => {
+                    return StopReport::NotAcknowledged {
+                        axes,
+                        why: e.to_string(),
+                    }
+                }
+            }
+        }
+        let select = if axes.len() == 2 {
+            AxisSelect::All
+        } else {
+            AxisSelect::One(axes[0])
+        };
+        match self.link.request(Command::Stop { axis: select }) {
+            Ok(_) | Err(LinkError::Controller(_)) => {
+                self.started = Started::default();
+                let status = self.await_rest(&axes);
+                StopReport::Stopped {
+                    axes,
+                    lock_released,
+                    status,
+                }
+            }
+            Err(e) => StopReport::NotAcknowledged {
+                axes,
+                why: e.to_string(),
+            },
+        }
+    }
+
+    /// Polls (also after a signal) until none of `axes` moves, for at most
+    /// [`STOP_REST_WAIT`]; the last status read, if any.
+    fn await_rest(&mut self, axes: &[Axis]) -> Option<StageStatus> {
+        let deadline = Instant::now() + STOP_REST_WAIT;
+        let mut last = None;
+        loop {
+            let Ok(raw) = self.read_status() else {
+                return last;
+            };
+            let status = stage_status(&raw);
+            let moving = status
+                .axes
+                .iter()
+                .any(|a| a.moving && axes.contains(&a.axis));
+            self.last_status = Some(status.clone());
+            last = Some(status);
+            if !moving || Instant::now() >= deadline {
+                return last;
+            }
+            std::thread::sleep(SETTLE_POLL_PERIOD);
+        }
+    }
+
+    /// Refuses to go on once a signal asked the process to stop.
+    fn check_interrupt(&self, action: impl FnOnce() -> String) -> Result<(), StageError> {
+        match crate::interrupt::requested() {
+            None => Ok(()),
+            Some(signal) => Err(StageError::Interrupted {
+                signal: crate::interrupt::signal_name(signal),
+                action: action(),
+            }),
+        }
+    }
+
+    /// Notes the motion `body` starts, once the controller accepted it (or may have).
+    fn note_started(&mut self, body: &Command) {
+        match *body {
+            Command::MoveTo { axis, .. }
+            | Command::MoveBy { axis, .. }
+            | Command::Home { axis } => match axis {
+                Axis::Piezo => self.started.piezo = true,
+                Axis::Manipulator => self.started.manipulator = true,
+            },
+            Command::FocusLock { enable: true, .. } => self.started.lock = true,
+            Command::FocusLock { enable: false, .. } => self.started.lock = false,
+            Command::Stop { axis } => {
+                if selected(axis, Axis::Piezo) {
+                    self.started.piezo = false;
+                }
+                if selected(axis, Axis::Manipulator) {
+                    self.started.manipulator = false;
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// What the last status said about `axis` (or every axis), for unknown outcomes.
+    fn last_known(&self, axis: Option<Axis>) -> String {
+        let Some(status) = &self.last_status else {
+            return "no status read in this session".to_owned();
+        };
+        let text = status
+            .axes
+            .iter()
+            .filter(|a| axis.is_none_or(|x| x == a.axis))
+            .map(|a| {
+                format!(
+                    "{} at {:.3} um (target {:.3} um{}) at controller time {:.3} s",
+                    a.axis,
+                    a.position_um,
+                    a.target_um,
+                    if a.moving { ", moving" } else { "" },
+                    status.controller_time_s
+                )
+            })
+            .collect::<Vec<_>>()
+            .join("; ");
+        if text.is_empty() {
+            "no status of that axis".to_owned()
+        } else {
+            text
+        }
     }
 
     /// The link, e.g. to reconnect or read its counters.
@@ -237,10 +502,31 @@ impl SerialStage {
         action: String,
         axis: Option<Axis>,
     ) -> Result<(), StageError> {
+        let winds_down = matches!(
+            body,
+            Command::Stop { .. } | Command::FocusLock { enable: false, .. }
+        );
+        if !winds_down {
+            self.check_interrupt(|| action.clone())?;
+        }
         match self.link.request(body) {
-            Ok(Answer::Ack) => Ok(()),
+            Ok(Answer::Ack) => {
+                self.note_started(&body);
+                Ok(())
+            }
             Ok(other) => Err(self.unexpected(command_name(&body), &other)),
             Err(LinkError::Controller(code)) => Err(StageError::Refused { action, axis, code }),
+            Err(link @ LinkError::OutcomeUnknown { .. }) => {
+                // It may have been executed: a later stop must cover it.
+                if !winds_down {
+                    self.note_started(&body);
+                }
+                Err(StageError::OutcomeUnknown {
+                    action,
+                    link,
+                    last_known: self.last_known(axis),
+                })
+            }
             Err(e) => Err(e.into()),
         }
     }
@@ -255,6 +541,7 @@ impl SerialStage {
         value_um: f64,
         sigma_um: f64,
     ) -> Result<Result<(), Rejection>, StageError> {
+        self.check_interrupt(|| "a depth measurement".to_owned())?;
         let value_nm = units::um_to_nm("measured defocus", value_um)?;
         let sigma_nm = sigma_um * 1000.0;
         let body = Command::Measurement {
@@ -310,6 +597,7 @@ impl SerialStage {
 
     /// The filter's estimate and the lock's phase.
     pub fn focus_state(&mut self) -> Result<FocusState, StageError> {
+        self.check_interrupt(|| "a focus-state query".to_owned())?;
         match self.link.request(Command::GetFocusState) {
             Ok(Answer::FocusState(f)) => Ok(f),
             Ok(other) => Err(self.unexpected("GetFocusState", &other)),
@@ -331,6 +619,14 @@ impl SerialStage {
     }
 
     fn raw_status(&mut self) -> Result<Status, StageError> {
+        self.check_interrupt(|| "a status query".to_owned())?;
+        let status = self.read_status()?;
+        self.last_status = Some(stage_status(&status));
+        Ok(status)
+    }
+
+    /// `GetStatus`, also after a signal (for the report of a stop).
+    fn read_status(&mut self) -> Result<Status, StageError> {
         match self.link.request(Command::GetStatus) {
             Ok(Answer::Status(s)) => Ok(s),
             Ok(other) => Err(self.unexpected("GetStatus", &other)),
@@ -346,6 +642,7 @@ impl SerialStage {
 
 impl Stage for SerialStage {
     fn info(&mut self) -> Result<StageInfo, StageError> {
+        self.check_interrupt(|| "an info query".to_owned())?;
         match self.link.request(Command::GetInfo) {
             Ok(Answer::Info(info)) => Ok(stage_info(&info)),
             Ok(other) => Err(self.unexpected("GetInfo", &other)),
@@ -486,23 +783,7 @@ fn speed_what(axis: Axis) -> &'static str {
 }
 
 fn command_name(body: &Command) -> &'static str {
-    match body {
-        Command::Hello { .. } => "Hello",
-        Command::GetInfo => "GetInfo",
-        Command::GetStatus => "GetStatus",
-        Command::MoveTo { .. } => "MoveTo",
-        Command::MoveBy { .. } => "MoveBy",
-        Command::SetSpeed { .. } => "SetSpeed",
-        Command::Stop { .. } => "Stop",
-        Command::Home { .. } => "Home",
-        Command::ClearFaults => "ClearFaults",
-        Command::Heartbeat => "Heartbeat",
-        Command::Measurement { .. } => "Measurement",
-        Command::FocusLock { .. } => "FocusLock",
-        Command::SetFilterTuning(_) => "SetFilterTuning",
-        Command::SetLockTuning(_) => "SetLockTuning",
-        Command::GetFocusState => "GetFocusState",
-    }
+    crate::link::command_kind(body)
 }
 
 /// Converts the wire's rig description to host units.
@@ -570,6 +851,7 @@ mod tests {
             // Generous: a retry would make the fakes count an extra poll.
             timeout: Duration::from_millis(200),
             tries: 3,
+            resolve_for: Duration::from_millis(600),
         };
         SerialStage::new(Link::open_with(fake.path(), config).expect("open"))
     }
@@ -580,6 +862,129 @@ mod tests {
             .skip(1)
             .map(|r| r.body)
             .collect()
+    }
+
+    #[test]
+    fn stop_started_stops_only_what_this_session_started() {
+        let fake = FakeController::healthy();
+        let mut stage = stage_on(&fake);
+        assert_eq!(stage.stop_started(), StopReport::NothingStarted);
+        assert!(sent_after_hello(&fake).is_empty(), "nothing sent");
+        stage.move_by(Axis::Manipulator, 100.0).expect("move");
+        assert!(stage.motion_started());
+        let report = stage.stop_started();
+        let StopReport::Stopped {
+            axes,
+            lock_released: false,
+            status: Some(_),
+        } = &report
+        else {
+            panic!("{report:?}");
+        };
+        assert_eq!(axes, &vec![Axis::Manipulator]);
+        let sent = sent_after_hello(&fake);
+        assert_eq!(
+            sent[1],
+            Command::Stop {
+                axis: AxisSelect::One(Axis::Manipulator)
+            }
+        );
+        assert_eq!(
+            report.to_string(),
+            "stop of manipulator acknowledged by the controller (manipulator at rest at 12500.000 um)"
+        );
+        assert!(!stage.motion_started());
+        // The lock and a piezo move: release first, then stop both axes it started.
+        stage.focus_lock(true, 0.0).expect("lock");
+        stage.move_to(Axis::Manipulator, 10.0).expect("move");
+        let before = fake.received().len();
+        let report = stage.stop_started();
+        assert!(
+            matches!(
+                report,
+                StopReport::Stopped {
+                    lock_released: true,
+                    ..
+                }
+            ),
+            "{report:?}"
+        );
+        let sent: Vec<Command> = fake
+            .received()
+            .into_iter()
+            .skip(before)
+            .map(|r| r.body)
+            .collect();
+        assert_eq!(
+            sent[..2],
+            [
+                Command::FocusLock {
+                    enable: false,
+                    target_defocus_nm: 0
+                },
+                Command::Stop {
+                    axis: AxisSelect::All
+                }
+            ]
+        );
+    }
+
+    #[test]
+    fn an_unanswered_move_is_an_unknown_outcome_with_the_last_known_position() {
+        let fake = FakeController::spawn(|req| match req.body {
+            Command::MoveBy { .. } => vec![],
+            Command::GetStatus => vec![Outgoing::Msg(reply(
+                req,
+                Ok(Answer::Status(sample_status(false))),
+            ))],
+            _ => vec![Outgoing::Msg(healthy_answer(req))],
+        });
+        let mut stage = stage_on(&fake);
+        stage.status().expect("status");
+        let e = stage.move_by(Axis::Piezo, 1.0).expect_err("silent");
+        let StageError::OutcomeUnknown { last_known, .. } = &e else {
+            panic!("{e:?}");
+        };
+        assert_eq!(
+            last_known,
+            "piezo at 50.001 um (target 50.000 um) at controller time 2.500 s"
+        );
+        let text = e.to_string();
+        assert!(
+            text.starts_with("move piezo by 1 um: outcome unknown: MoveBy was sent"),
+            "{text}"
+        );
+        // It may have run: a stop covers it.
+        assert!(stage.motion_started());
+        assert!(matches!(stage.stop_started(), StopReport::Stopped { .. }));
+    }
+
+    #[test]
+    fn a_stop_that_is_never_answered_is_reported_as_not_acknowledged() {
+        let fake = FakeController::spawn(|req| match req.body {
+            Command::Stop { .. } => vec![],
+            _ => vec![Outgoing::Msg(healthy_answer(req))],
+        });
+        let mut stage = stage_on(&fake);
+        stage.move_by(Axis::Piezo, 1.0).expect("move");
+        let report = stage.stop_started();
+        assert!(
+            matches!(report, StopReport::NotAcknowledged { .. }),
+            "{report:?}"
+        );
+        let text = report.to_string();
+        assert!(
+            text.starts_with("STOP NOT ACKNOWLEDGED for piezo: the link is dead"),
+            "{text}"
+        );
+        // Retransmitted (identically) through the tries and the resolve window.
+        let stops = fake
+            .received()
+            .into_iter()
+            .filter(|r| matches!(r.body, Command::Stop { .. }))
+            .count();
+        assert!(stops >= 5, "{stops}");
+        assert!(stage.motion_started(), "still owed a stop");
     }
 
     #[test]
@@ -755,7 +1160,7 @@ mod tests {
             .expect_err("never settles");
         assert_eq!(
             e.to_string(),
-            "still moving after 0.05 s: piezo at 12.345 um moving to 50.000 um; wait longer or stop it"
+            "still moving after 0.05 s: piezo at 12.345 um moving to 50.000 um"
         );
         // The manipulator alone is at rest.
         stage

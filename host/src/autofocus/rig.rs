@@ -42,10 +42,7 @@ impl<'r> SteppedStage<'r> {
     pub fn open(rig: &'r SimRig) -> Result<SteppedStage<'r>, StageError> {
         let link = Link::open_with(
             rig.port_path(),
-            LinkConfig {
-                timeout: std::time::Duration::from_millis(100),
-                tries: 10,
-            },
+            LinkConfig::with(std::time::Duration::from_millis(100), 10),
         )?;
         Ok(SteppedStage {
             stage: SerialStage::new(link),

@@ -83,7 +83,7 @@ fn stage(args: args::StageArgs) -> ExitCode {
         Err(e) => {
             // `{:#}` joins the context chain: "what we tried: why it failed".
             output::print_error(&format!("{e:#}"), config.json);
-            ExitCode::FAILURE
+            output::failure_code()
         }
     }
 }

@@ -129,8 +129,17 @@ pub fn run_command<C>(
         Ok(false) => ExitCode::FAILURE,
         Err(e) => {
             print_error(&format!("{e:#}"), json);
-            ExitCode::FAILURE
+            failure_code()
         }
+    }
+}
+
+/// Exit code of a command that failed: 128 + the signal's number when a signal ended
+/// it (130 for Ctrl-C, 143 for SIGTERM, as the shell reports), else 1.
+pub fn failure_code() -> std::process::ExitCode {
+    match zfocus::interrupt::requested() {
+        Some(signal) => std::process::ExitCode::from(zfocus::interrupt::exit_code(signal)),
+        None => std::process::ExitCode::FAILURE,
     }
 }
 

@@ -4,6 +4,7 @@
 use std::time::Instant;
 
 use anyhow::{bail, Context as _};
+use zfocus::interrupt;
 use zfocus::{Axis, AxisSelect, AxisState, Stage, StageError, StageStatus};
 
 use super::config::{Action, Motion, StageConfig, Wait};
@@ -18,8 +19,26 @@ const MOVE_FACTOR: f64 = 1.5;
 const STOP_WAIT_S: f64 = 10.0;
 
 /// Runs `config` and returns what to print.
+///
+/// A move or homing runs in a [`interrupt::Critical`] section: Ctrl-C or SIGTERM, a
+/// wait that runs out and any failure after the motion started all end in a stop of
+/// what this command started, and the message says whether the controller
+/// acknowledged it.
 pub fn run(config: &StageConfig) -> anyhow::Result<Report> {
     let mut conn = Connection::open(&config.target)?;
+    let moves = matches!(config.action, Action::Move { .. } | Action::Home { .. });
+    let _critical = moves.then(interrupt::Critical::enter);
+    match run_on(&mut conn, config) {
+        Ok(report) => Ok(report),
+        Err(e) if conn.stage.motion_started() => {
+            let stop = conn.stage.stop_started();
+            Err(anyhow::anyhow!("{e:#}; {stop}"))
+        }
+        Err(e) => Err(e),
+    }
+}
+
+fn run_on(conn: &mut Connection, config: &StageConfig) -> anyhow::Result<Report> {
     let source = Source {
         port: conn.port.clone(),
         sim: conn.sim,
@@ -120,9 +139,13 @@ fn settle(
     let Some(timeout_s) = timeout_s else {
         return Ok((axis_state(&stage.status()?, axis)?, false));
     };
-    let status = stage
-        .wait_settled(AxisSelect::One(axis), timeout_s)
-        .with_context(|| format!("{axis} did not settle"))?;
+    let status = match stage.wait_settled(AxisSelect::One(axis), timeout_s) {
+        Ok(status) => status,
+        Err(StageError::Interrupted { signal, .. }) => {
+            bail!("interrupted by {signal} while waiting for {axis} to settle")
+        }
+        Err(e) => return Err(anyhow::Error::new(e).context(format!("{axis} did not settle"))),
+    };
     let state = axis_state(&status, axis)?;
     if let Some(fault) = state.fault {
         bail!(

@@ -767,10 +767,7 @@ pub(crate) fn track_once(
     // request in 400 (0.55^10), 40 tries one in 10^10.
     let link = zfocus::Link::open_with(
         rig.port_path(),
-        zfocus::LinkConfig {
-            timeout: std::time::Duration::from_millis(20),
-            tries: 40,
-        },
+        zfocus::LinkConfig::with(std::time::Duration::from_millis(20), 40),
     )
     .context("cannot open the rig's port")?;
     let mut stage = SerialStage::new(link);

@@ -97,10 +97,7 @@ fn a_lossy_link_never_executes_a_move_twice() {
         ..SimConfig::stepped()
     };
     let rig = SimRig::spawn(config).expect("rig");
-    let link_config = LinkConfig {
-        timeout: Duration::from_millis(50),
-        tries: 12,
-    };
+    let link_config = LinkConfig::with(Duration::from_millis(50), 12);
     let mut stage = SerialStage::new(open_retrying(rig.port_path(), link_config));
     let start_um = target(&mut stage);
     for _ in 0..20 {

@@ -47,7 +47,7 @@ fn issue2_one_percent_corruption_each_way_never_duplicates_or_invents_a_move() {
         ] {
             match bench.link.request(Command::MoveBy { axis, delta_nm }) {
                 Ok(Answer::Ack) => tally.acked += 1,
-                Err(LinkError::NoAnswer { .. }) => tally.unknown += 1,
+                Err(LinkError::OutcomeUnknown { .. }) => tally.unknown += 1,
                 other => panic!("move {i} of {axis}: untyped or unexpected outcome {other:?}"),
             }
             // Let it finish; status requests may be lost too, which only costs a retry.

@@ -58,8 +58,5 @@ impl Bench {
 /// Link settings for the tests: the stepped clock answers at once, so a long timeout
 /// costs nothing unless a frame was really lost.
 pub fn link_config() -> LinkConfig {
-    LinkConfig {
-        timeout: WallDuration::from_millis(50),
-        tries: 5,
-    }
+    LinkConfig::with(WallDuration::from_millis(50), 5)
 }
