@@ -643,24 +643,31 @@ fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::
             seed,
         },
     );
-    let bar = progress(positions.len(), "sweep");
-    let mut frames = Vec::with_capacity(positions.len());
-    let mut z_um = Vec::with_capacity(positions.len());
-    for (i, &z) in positions.iter().enumerate() {
-        let stage = &mut camera.stage_mut().0;
-        stage
-            .move_to(Axis::Piezo, centre_um + z)
-            .with_context(|| format!("sweep step {i}: moving the piezo to {} um", centre_um + z))?;
-        stage
-            .wait_settled(AxisSelect::One(Axis::Piezo), 30.0)
-            .with_context(|| format!("sweep step {i}: waiting for the piezo"))?;
-        let frame = camera.next_frame()?.context("the camera stopped")?;
-        let z_read = frame.truth.map(|t| t.defocus_um).filter(|z| z.is_finite());
-        z_um.push(z_read.context("the controller reports no piezo position")?);
-        frames.push(frame);
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
+    // Ctrl-C, SIGTERM or a failed step stop the piezo this sweep moved (run::stopping).
+    let _critical = zfocus::interrupt::Critical::enter();
+    let mut steps = || -> anyhow::Result<(Vec<zfocus::frames::Frame>, Vec<f64>)> {
+        let bar = progress(positions.len(), "sweep");
+        let mut frames = Vec::with_capacity(positions.len());
+        let mut z_um = Vec::with_capacity(positions.len());
+        for (i, &z) in positions.iter().enumerate() {
+            let stage = &mut camera.stage_mut().0;
+            stage.move_to(Axis::Piezo, centre_um + z).with_context(|| {
+                format!("sweep step {i}: moving the piezo to {} um", centre_um + z)
+            })?;
+            stage
+                .wait_settled(AxisSelect::One(Axis::Piezo), 30.0)
+                .with_context(|| format!("sweep step {i}: waiting for the piezo"))?;
+            let frame = camera.next_frame()?.context("the camera stopped")?;
+            let z_read = frame.truth.map(|t| t.defocus_um).filter(|z| z.is_finite());
+            z_um.push(z_read.context("the controller reports no piezo position")?);
+            frames.push(frame);
+            bar.inc(1);
+        }
+        bar.finish_and_clear();
+        Ok((frames, z_um))
+    };
+    let swept = steps();
+    let (frames, z_um) = super::run::stopping(&mut camera.stage_mut().0, swept)?;
     Ok(Sweep {
         frames,
         z_um,

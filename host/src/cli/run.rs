@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context as _};
 use zfocus::interrupt;
-use zfocus::{Axis, AxisSelect, AxisState, Stage, StageError, StageStatus};
+use zfocus::{Axis, AxisSelect, AxisState, SerialStage, Stage, StageError, StageStatus};
 
 use super::config::{Action, Motion, StageConfig, Wait};
 use super::connect::Connection;
@@ -28,13 +28,19 @@ pub fn run(config: &StageConfig) -> anyhow::Result<Report> {
     let mut conn = Connection::open(&config.target)?;
     let moves = matches!(config.action, Action::Move { .. } | Action::Home { .. });
     let _critical = moves.then(interrupt::Critical::enter);
-    match run_on(&mut conn, config) {
-        Ok(report) => Ok(report),
-        Err(e) if conn.stage.motion_started() => {
-            let stop = conn.stage.stop_started();
+    let result = run_on(&mut conn, config);
+    stopping(&mut conn.stage, result)
+}
+
+/// `result`, after stopping the motion `stage` started if it is an error (a signal, a
+/// wait that ran out, a failed step): the error then also says how the stop went.
+pub fn stopping<T>(stage: &mut SerialStage, result: anyhow::Result<T>) -> anyhow::Result<T> {
+    match result {
+        Err(e) if stage.motion_started() => {
+            let stop = stage.stop_started();
             Err(anyhow::anyhow!("{e:#}; {stop}"))
         }
-        Err(e) => Err(e),
+        other => other,
     }
 }
 
