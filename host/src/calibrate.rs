@@ -230,7 +230,7 @@ impl ZTable {
             path: path.to_owned(),
             detail,
         };
-        let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+        let text = crate::infile::read_text(path).map_err(|e| err(format!("cannot read: {e}")))?;
         let mut lines = text
             .lines()
             .enumerate()

@@ -55,7 +55,7 @@ pub fn read_measurements(path: &Path) -> Result<Vec<Recorded>, FuseError> {
         path: path.to_owned(),
         detail,
     };
-    let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+    let text = crate::infile::read_text(path).map_err(|e| err(format!("cannot read: {e}")))?;
     let mut lines = text
         .lines()
         .enumerate()

@@ -112,7 +112,8 @@ impl Drop for Critical {
 pub struct TempFiles;
 
 impl TempFiles {
-    /// Registers `path`: it is removed if a signal ends the process.
+    /// Registers `path` (a file, or a folder with its files): it is removed if a signal
+    /// ends the process.
     pub fn register(path: &Path) {
         if let Ok(mut set) = TEMP_FILES.lock() {
             set.insert(path.to_path_buf());
@@ -134,7 +135,10 @@ fn remove_temp_files() {
         Err(poisoned) => poisoned.into_inner(),
     };
     for path in set.iter() {
-        let _ = std::fs::remove_file(path);
+        // A temporary output folder (`zfocus::outfile::AtomicFolder`) goes with its files.
+        if std::fs::remove_file(path).is_err() {
+            let _ = std::fs::remove_dir_all(path);
+        }
     }
 }
 

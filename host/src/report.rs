@@ -111,7 +111,8 @@ impl Chart {
 const SIZE: (u32, u32) = (900, 560);
 
 impl Chart {
-    /// Writes `DIR/STEM.png` and `DIR/STEM.svg`; returns both paths.
+    /// Writes `DIR/STEM.png` and `DIR/STEM.svg`, each drawn in memory and renamed into
+    /// place when complete ([`crate::outfile::write_atomic`]); returns both paths.
     pub fn write(&self, dir: &Path, stem: &str) -> Result<Vec<PathBuf>, ReportError> {
         std::fs::create_dir_all(dir).map_err(|e| ReportError {
             path: dir.to_owned(),
@@ -119,28 +120,30 @@ impl Chart {
         })?;
         let png = dir.join(format!("{stem}.png"));
         let svg = dir.join(format!("{stem}.svg"));
+        let fail = |path: &Path| {
+            let path = path.to_owned();
+            move |detail: String| ReportError { path, detail }
+        };
+        let mut rgb = vec![0u8; SIZE.0 as usize * SIZE.1 as usize * 3];
         {
-            let root = BitMapBackend::new(&png, SIZE).into_drawing_area();
-            self.draw(&root).map_err(|detail| ReportError {
-                path: png.clone(),
-                detail,
-            })?;
-            root.present().map_err(|e| ReportError {
-                path: png.clone(),
-                detail: e.to_string(),
-            })?;
+            let root = BitMapBackend::with_buffer(&mut rgb, SIZE).into_drawing_area();
+            self.draw(&root).map_err(fail(&png))?;
+            root.present().map_err(|e| fail(&png)(e.to_string()))?;
         }
+        let image = image::RgbImage::from_raw(SIZE.0, SIZE.1, rgb)
+            .ok_or_else(|| fail(&png)("the drawing has the wrong size".into()))?;
+        let mut bytes = std::io::Cursor::new(Vec::new());
+        image
+            .write_to(&mut bytes, image::ImageFormat::Png)
+            .map_err(|e| fail(&png)(e.to_string()))?;
+        crate::outfile::write_atomic(&png, bytes.get_ref()).map_err(|e| fail(&png)(e.to_string()))?;
+        let mut text = String::new();
         {
-            let root = SVGBackend::new(&svg, SIZE).into_drawing_area();
-            self.draw(&root).map_err(|detail| ReportError {
-                path: svg.clone(),
-                detail,
-            })?;
-            root.present().map_err(|e| ReportError {
-                path: svg.clone(),
-                detail: e.to_string(),
-            })?;
+            let root = SVGBackend::with_string(&mut text, SIZE).into_drawing_area();
+            self.draw(&root).map_err(fail(&svg))?;
+            root.present().map_err(|e| fail(&svg)(e.to_string()))?;
         }
+        crate::outfile::write_atomic(&svg, text.as_bytes()).map_err(|e| fail(&svg)(e.to_string()))?;
         Ok(vec![png, svg])
     }
 

@@ -359,7 +359,7 @@ fn execute(c: &Config) -> anyhow::Result<()> {
     let estimator = {
         let model = match &c.model {
             Some(p) => {
-                let text = std::fs::read_to_string(p)
+                let text = zfocus::infile::read_text(p)
                     .with_context(|| format!("cannot read the model {}", p.display()))?;
                 DepthModel::from_json(&text)
                     .with_context(|| format!("{} is not a zfocus depth model", p.display()))?

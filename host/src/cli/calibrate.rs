@@ -26,7 +26,8 @@ use zfocus::report::{normalise, Band, Chart, Mark, Series};
 use zfocus::vision::{Roi, TrackerConfig};
 
 use super::measure::open_source;
-use super::output::{print_error, write_file};
+use super::output::{json_path, note_non_utf8, print_error, report_files, write_file};
+use zfocus::outfile::Outputs;
 
 /// `long_about` of `zfocus calibrate`.
 pub const CALIBRATE_ABOUT: &str = "\
@@ -163,12 +164,16 @@ pub struct CalibrateArgs {
     /// Where in each frame.
     #[command(flatten)]
     pub region: RegionArgs,
-    /// The model file to write (JSON).
+    /// The model file to write (JSON); refused if it exists, unless --force.
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
     /// Also write plots (PNG and SVG) into this folder.
     #[arg(long, value_name = "DIR")]
     pub report: Option<PathBuf>,
+    /// Replace outputs that exist (--out, the plots of --report). An input is never
+    /// replaced, with or without --force.
+    #[arg(long)]
+    pub force: bool,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -213,12 +218,16 @@ pub struct AnalyzeArgs {
     /// Worker threads (default: all cores; a tracked region uses one).
     #[arg(long)]
     pub threads: Option<usize>,
-    /// The per-frame CSV to write.
+    /// The per-frame CSV to write; refused if it exists, unless --force.
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
     /// Also write plots (PNG and SVG) into this folder.
     #[arg(long, value_name = "DIR")]
     pub report: Option<PathBuf>,
+    /// Replace outputs that exist (--out, the plots of --report). An input is never
+    /// replaced, with or without --force.
+    #[arg(long)]
+    pub force: bool,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -298,6 +307,11 @@ enum Source {
         seed: u64,
     },
 }
+
+/// The plots `calibrate --report` writes.
+const CALIBRATE_REPORT: &[&str] = &["focus_measures", "gpr_fit", "residuals"];
+/// The plots `analyze --report` writes.
+const ANALYZE_REPORT: &[&str] = &["depth_vs_time", "residual_vs_time"];
 
 /// Most frames a calibration takes (the fit is O(n^3)).
 const MAX_FRAMES: usize = zfocus::depth::gp::MAX_TRAINING_SAMPLES;
@@ -379,6 +393,20 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
     } else {
         bail!("nothing to calibrate on: give --stack FILE (a recorded z-stack) or --sim (sweep the simulated rig)");
     };
+    {
+        let mut outputs = Outputs::new(a.force);
+        if let Source::Stack { path, z } = &source {
+            outputs = outputs.input(path).input(z);
+        }
+        if let Some(set) = &a.add_to {
+            // The set is read and written back; it must not be an input or the model.
+            outputs = outputs.input(set);
+        }
+        outputs.check_file(&a.out)?;
+        if let Some(dir) = &a.report {
+            outputs.check_files_in(dir, report_files(CALIBRATE_REPORT).iter().map(String::as_str))?;
+        }
+    }
     let scene = match &source {
         Source::Sim { scene, .. } => Some(scene.clone()),
         Source::Port { scene, .. } => Some(scene.clone()),
@@ -483,6 +511,12 @@ pub(super) fn fit_sweep(
         &opts,
     )?
     .model)
+}
+
+/// A sweep's depths and description, after its frames were measured.
+struct SweepFigures {
+    z_um: Vec<f64>,
+    what: String,
 }
 
 /// Frames and their depths.
@@ -708,6 +742,10 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
+    // Only the measures are fitted: the frames' memory goes back before the fit's.
+    let Sweep { frames, z_um, what } = sweep;
+    drop(frames);
+    let sweep = SweepFigures { z_um, what };
     let names = measure_names();
     let cal = calibrate(&names, &rows, &sweep.z_um, size, &c.options)
         .with_context(|| format!("calibrating on {}", sweep.what))?;
@@ -724,10 +762,9 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
     }
     let s = cal.summary();
     if c.json {
-        println!(
-            "{}",
-            json!({ "source": sweep.what, "model": c.out, "fit": s, "written": written })
-        );
+        let mut v = json!({ "source": sweep.what, "model": json_path(&c.out), "fit": s, "written": written });
+        note_non_utf8(&mut v, &[&c.out]);
+        println!("{v}");
     } else {
         println!("calibrated on {}", sweep.what);
         if let Some(p) = &c.options.pose {
@@ -764,7 +801,7 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
 /// file), replacing an earlier model for that pose.
 fn add_to_set(path: &Path, pose: &str, model: &DepthModel) -> anyhow::Result<()> {
     let mut set = if path.exists() {
-        let text = std::fs::read_to_string(path)
+        let text = zfocus::infile::read_text(path)
             .with_context(|| format!("cannot read the model set {}", path.display()))?;
         ModelSet::from_json(&text)
             .with_context(|| format!("{} is not a zfocus model set", path.display()))?
@@ -772,7 +809,7 @@ fn add_to_set(path: &Path, pose: &str, model: &DepthModel) -> anyhow::Result<()>
         ModelSet::new()
     };
     set.insert(pose, model.clone())?;
-    std::fs::write(path, set.to_json()?)
+    write_file(path, &set.to_json()?)
         .with_context(|| format!("cannot write the model set {}", path.display()))
 }
 
@@ -878,6 +915,10 @@ pub fn main_analyze(args: AnalyzeArgs, usage: u8) -> ExitCode {
         print_error(&format!("{e:#}"), json);
         return ExitCode::from(usage);
     }
+    if let Err(e) = check_analyze_outputs(&args) {
+        print_error(&format!("{e:#}"), json);
+        return ExitCode::from(usage);
+    }
     match run_analyze(&args, reg) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -887,9 +928,25 @@ pub fn main_analyze(args: AnalyzeArgs, usage: u8) -> ExitCode {
     }
 }
 
+/// `analyze`'s outputs against its inputs (the frames, the sidecar beside them, the
+/// models, the truth), before anything is read.
+fn check_analyze_outputs(a: &AnalyzeArgs) -> anyhow::Result<()> {
+    let mut outputs = Outputs::new(a.force).input(&a.input);
+    if let Some(s) = zfocus::frames::Sidecar::beside(&a.input) {
+        outputs = outputs.input(&s);
+    }
+    let others = [a.model.as_deref(), a.truth.as_deref(), a.cnn.cnn_model.as_deref()];
+    outputs = outputs.inputs(others.into_iter().flatten());
+    outputs.check_file(&a.out)?;
+    if let Some(dir) = &a.report {
+        outputs.check_files_in(dir, report_files(ANALYZE_REPORT).iter().map(String::as_str))?;
+    }
+    Ok(())
+}
+
 fn load_model(path: &Path, pose: Option<&str>) -> anyhow::Result<DepthModel> {
-    let bytes =
-        std::fs::read(path).with_context(|| format!("cannot read the model {}", path.display()))?;
+    let bytes = zfocus::infile::read_bounded(path)
+        .with_context(|| format!("cannot read the model {}", path.display()))?;
     let text = String::from_utf8(bytes).map_err(|_| {
         anyhow::anyhow!(
             "{} is not a zfocus depth model (not a JSON text file)",
@@ -954,15 +1011,14 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     let n = rows.len();
     let fps = n as f64 / analyse_s.max(1e-9);
     if a.json {
-        println!(
-            "{}",
-            json!({
-                "input": a.input, "model": path, "frames": n,
-                "read_s": read_s, "prepare_s": prepare_s, "analyse_s": analyse_s,
-                "frames_per_s": fps,
-                "accuracy": acc, "written": written,
-            })
-        );
+        let mut v = json!({
+            "input": json_path(&a.input), "model": json_path(path), "frames": n,
+            "read_s": read_s, "prepare_s": prepare_s, "analyse_s": analyse_s,
+            "frames_per_s": fps,
+            "accuracy": acc, "written": written,
+        });
+        note_non_utf8(&mut v, &[&a.input, path, &a.out]);
+        println!("{v}");
     } else {
         println!(
             "analysed {n} frames of {} with {}",
@@ -1248,16 +1304,17 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
         .as_ref()
         .map(|t| zfocus::hybrid::compare(&estimators, &run, t, tuning));
     if a.json {
-        println!(
-            "{}",
-            json!({
-                "input": a.input, "model": a.model, "estimator": kind, "frames": run.len(),
+        let mut v = json!({
+                "input": json_path(&a.input), "model": a.model.as_deref().map(json_path), "estimator": kind, "frames": run.len(),
                 "accepted": fused.accepted, "outliers": fused.outliers, "invalid": fused.invalid,
                 "gpr_pose": est.gpr_pose(), "frames_without_gpr": est.frames_without_gpr(),
                 "increments_gated": est.increments_gated(),
                 "compare": figures, "written": [a.out.display().to_string()],
-            })
-        );
+        });
+        let mut paths = vec![a.input.as_path(), a.out.as_path()];
+        paths.extend(a.model.as_deref());
+        note_non_utf8(&mut v, &paths);
+        println!("{v}");
     } else {
         println!(
             "analysed {} frames of {} with --estimator {kind} ({} accepted, {} outliers, {} invalid)",

@@ -85,7 +85,8 @@ pub fn main_classify(args: ClassifyArgs, usage: u8) -> ExitCode {
 /// A FILE as frames, each with the name to print.
 fn frames_of(path: &Path) -> anyhow::Result<Vec<(String, Frame)>> {
     let mut out = Vec::new();
-    if path.is_dir() {
+    // A fifo or a device is refused before it is opened.
+    if zfocus::infile::file_or_folder(path)? {
         let mut source = ImageFolder::open(path)?;
         let files: Vec<String> = source
             .files()
@@ -93,10 +94,8 @@ fn frames_of(path: &Path) -> anyhow::Result<Vec<(String, Frame)>> {
             .map(|f| f.display().to_string())
             .collect();
         let single_pages = files.len();
-        let mut frames = Vec::new();
-        while let Some(f) = source.next_frame()? {
-            frames.push(f);
-        }
+        // Within the memory budget, or refused before it is exceeded.
+        let frames = source.read_all()?;
         let by_file = frames.len() == single_pages;
         for f in frames {
             let name = if by_file {
@@ -108,7 +107,7 @@ fn frames_of(path: &Path) -> anyhow::Result<Vec<(String, Frame)>> {
         }
     } else {
         let mut source = ImageFolder::from_files(vec![path.to_owned()])?;
-        while let Some(f) = source.next_frame()? {
+        for f in source.read_all()? {
             out.push((path.display().to_string(), f));
         }
     }
@@ -142,7 +141,7 @@ fn run(a: &ClassifyArgs) -> anyhow::Result<()> {
         println!(
             "{}",
             serde_json::json!({
-                "model": a.model.display().to_string(),
+                "model": super::output::json_path(&a.model),
                 "name": classifier.card().name,
                 "backend": classifier.backend().name(),
                 "backend_detail": backend,

@@ -53,9 +53,13 @@ pub struct DemoArgs {
     /// Run on the simulated rig (the default, and so far the only rig with a camera).
     #[arg(long)]
     pub sim: bool,
-    /// The report folder (created; files in it are replaced).
+    /// The report folder (created if missing); report files already in it are refused
+    /// unless --force.
     #[arg(long, value_name = "DIR", default_value = "demo-report")]
     pub out: PathBuf,
+    /// Replace the report files of an earlier demo in --out (other files are left alone).
+    #[arg(long)]
+    pub force: bool,
     /// The pipette depth classifier.
     #[arg(long, value_name = "FILE", default_value = "models/pipette-depth.onnx")]
     pub model: PathBuf,
@@ -95,6 +99,12 @@ pub fn main(args: DemoArgs, usage: u8) -> ExitCode {
                     args.model.display()
                 );
             }
+            let mut names = vec!["summary.json".to_owned()];
+            names.extend(["autofocus.csv", "lock.csv", "servo.csv"].map(String::from));
+            names.extend(super::output::report_files(&["autofocus", "lock", "servo"]));
+            zfocus::outfile::Outputs::new(args.force)
+                .input(&args.model)
+                .check_files_in(&args.out, names.iter().map(String::as_str))?;
             Ok(())
         },
         |()| execute(&args).map(|()| true),
@@ -315,8 +325,7 @@ fn execute(a: &DemoArgs) -> anyhow::Result<()> {
         "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
     });
     let path = a.out.join("summary.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
-        .with_context(|| format!("cannot write {}", path.display()))?;
+    super::output::write_file(&path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
     if a.json {
         println!("{summary}");
     } else {
@@ -428,6 +437,6 @@ fn write_report(
 
 fn write(dir: &Path, name: &str, text: &str) -> anyhow::Result<PathBuf> {
     let path = dir.join(name);
-    std::fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))?;
+    super::output::write_file(&path, text)?;
     Ok(path)
 }

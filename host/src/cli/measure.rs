@@ -14,8 +14,8 @@
 //!   and `sim` (usage errors: 2 via `usage`; failures: 1; `--json` errors as one
 //!   `{"error": ...}` object through `output::print_error`).
 //! - Frame sources: [`open_source`] turns a FILE into a
-//!   `Box<dyn FrameSource>`: a folder is an [`ImageFolder`], anything else a
-//!   [`TiffStack`]. [`frame_view`] borrows a [`Frame`]'s pixels as the
+//!   `Box<dyn FrameSource>` ([`zfocus::frames::open`]): a folder, a single PNG or
+//!   TIFF image, or a TIFF stack; a fifo or a device is refused. [`frame_view`] borrows a [`Frame`]'s pixels as the
 //!   [`GrayImage`] the vision code takes (no copy). To measure frames from another
 //!   source (the simulated camera, a live camera), call
 //!   [`MeasureWriter::write_frame`] with a name, the frame index and the view,
@@ -36,7 +36,7 @@ use std::process::ExitCode;
 
 use clap::Args;
 use serde::Serialize;
-use zfocus::frames::{Frame, FrameError, FrameSource, ImageFolder, Pixels, TiffStack};
+use zfocus::frames::{Frame, FrameError, FrameSource, Pixels};
 use zfocus::vision::{
     FocusMeasure, FocusMeasures, FocusMeter, GrayImage, Roi, RoiParseError, VisionError,
 };
@@ -84,11 +84,15 @@ pub struct MeasureArgs {
     #[arg(long, value_name = "DIR")]
     pub entropy_map: Option<PathBuf>,
 
+    /// Replace entropy maps that exist. An input is never replaced, with or without it.
+    #[arg(long, requires = "entropy_map")]
+    pub force: bool,
+
     /// Side of the entropy map's window, pixels (odd).
     #[arg(long, value_name = "PX", default_value_t = 9)]
     pub window: usize,
 
-    /// TIFF stacks or folders of images.
+    /// TIFF stacks, single PNG or TIFF images, or folders of them.
     #[arg(value_name = "FILE", required = true)]
     pub files: Vec<PathBuf>,
 }
@@ -115,6 +119,8 @@ pub struct MeasureConfig {
     pub files: Vec<PathBuf>,
     /// Where to write entropy maps, and their window (odd, pixels).
     pub entropy_map: Option<(PathBuf, usize)>,
+    /// Whether entropy maps that exist may be replaced.
+    pub force: bool,
 }
 
 impl MeasureConfig {
@@ -181,6 +187,9 @@ pub enum MeasureError {
         /// Why.
         detail: String,
     },
+    /// An entropy map that must not be written (it exists, or it is an input).
+    #[error(transparent)]
+    Refused(#[from] zfocus::outfile::OutputError),
     /// Writing the output failed (e.g. a closed pipe).
     #[error("cannot write the output: {0}")]
     Output(#[from] io::Error),
@@ -211,6 +220,7 @@ pub fn validate(args: MeasureArgs) -> Result<MeasureConfig, MeasureError> {
         format,
         files: args.files,
         entropy_map: args.entropy_map.map(|d| (d, args.window)),
+        force: args.force,
     })
 }
 
@@ -239,6 +249,9 @@ pub fn main(args: MeasureArgs, usage: u8) -> ExitCode {
 /// number of frames.
 pub fn run(config: &MeasureConfig, out: &mut dyn Write) -> Result<usize, MeasureError> {
     let mut writer = MeasureWriter::new(out, config.format, config.roi);
+    // The maps' names depend on the frames, so each is checked as it comes.
+    let mut outputs = zfocus::outfile::Outputs::new(config.force)
+        .inputs(config.files.iter().map(PathBuf::as_path));
     for path in &config.files {
         let mut source = open_source(path)?;
         let name = path.display().to_string();
@@ -250,7 +263,7 @@ pub fn run(config: &MeasureConfig, out: &mut dyn Write) -> Result<usize, Measure
             })?;
             writer.write_frame(&name, frame.index, &view)?;
             if let Some((dir, window)) = &config.entropy_map {
-                write_entropy_map(dir, *window, path, &frame, config.roi, &view)?;
+                write_entropy_map(dir, *window, path, &frame, config.roi, &view, &mut outputs)?;
             }
         }
     }
@@ -265,6 +278,7 @@ fn write_entropy_map(
     frame: &Frame,
     roi: Option<Roi>,
     view: &GrayImage,
+    outputs: &mut zfocus::outfile::Outputs,
 ) -> Result<(), MeasureError> {
     let name = input.display().to_string();
     let frame_err = |source| MeasureError::Frame {
@@ -281,6 +295,7 @@ fn write_entropy_map(
         .file_stem()
         .map_or_else(|| "frame".into(), |s| s.to_string_lossy().into_owned());
     let path = dir.join(format!("{stem}-{:04}.png", frame.index));
+    outputs.check_file(&path)?;
     let fail = |detail: String| MeasureError::EntropyMap {
         path: path.display().to_string(),
         detail,
@@ -299,14 +314,10 @@ fn write_entropy_map(
     zfocus::frames::write::write_png(&path, &image).map_err(|e| fail(e.to_string()))
 }
 
-/// A FILE as a frame source: a folder is an [`ImageFolder`], anything else a
-/// [`TiffStack`] (whose error names the file if it is not a TIFF).
+/// A FILE as a frame source: a folder, a single PNG or TIFF image, or a TIFF stack
+/// ([`zfocus::frames::open`]).
 pub fn open_source(path: &Path) -> Result<Box<dyn FrameSource>, FrameError> {
-    if path.is_dir() {
-        Ok(Box::new(ImageFolder::open(path)?))
-    } else {
-        Ok(Box::new(TiffStack::open(path)?))
-    }
+    zfocus::frames::open(path)
 }
 
 /// A frame's pixels as a borrowed [`GrayImage`] (no copy).
@@ -508,6 +519,7 @@ mod tests {
             json,
             csv,
             entropy_map: None,
+            force: false,
             window: 9,
             files: vec![PathBuf::from("a.tif")],
         }
@@ -711,6 +723,7 @@ mod tests {
             format: Format::Json,
             files: vec![path.clone()],
             entropy_map: Some((maps.clone(), 5)),
+            force: false,
         };
         let mut out = Vec::new();
         assert_eq!(run(&config, &mut out).unwrap(), 3);

@@ -510,13 +510,48 @@ pub fn human(report: &Report) -> String {
     }
 }
 
-/// Writes `text` to `path`, creating its folder first; errors name the file.
+/// Writes `text` to `path`, creating its folder first, under a temporary name renamed
+/// into place when complete ([`zfocus::outfile::write_atomic`]); errors name the file.
+/// The caller checked `path` with [`zfocus::outfile::Outputs`].
 pub fn write_file(path: &std::path::Path, text: &str) -> anyhow::Result<()> {
-    use anyhow::Context as _;
-    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    Ok(zfocus::outfile::write_atomic(path, text.as_bytes())?)
+}
+
+/// The files a `--report DIR` of plots named `stems` holds (`STEM.png`, `STEM.svg`).
+pub fn report_files(stems: &[&str]) -> Vec<String> {
+    stems
+        .iter()
+        .flat_map(|s| [format!("{s}.png"), format!("{s}.svg")])
+        .collect()
+}
+
+/// A path for JSON output: its text, with any bytes that are not UTF-8 replaced by
+/// U+FFFD (see [`note_non_utf8`]).
+pub fn json_path(path: &std::path::Path) -> serde_json::Value {
+    serde_json::Value::String(path.to_string_lossy().into_owned())
+}
+
+/// Adds `"note"` to the JSON object `value` when any of `paths` is not UTF-8, saying
+/// that they are shown lossily (so that a reader does not open a path that is not there).
+pub fn note_non_utf8(value: &mut serde_json::Value, paths: &[&std::path::Path]) {
+    let lossy: Vec<String> = paths
+        .iter()
+        .filter(|p| p.to_str().is_none())
+        .map(|p| p.to_string_lossy().into_owned())
+        .collect();
+    if lossy.is_empty() {
+        return;
     }
-    std::fs::write(path, text).with_context(|| format!("cannot write {}", path.display()))
+    if let Some(obj) = value.as_object_mut() {
+        obj.insert(
+            "note".into(),
+            serde_json::Value::String(format!(
+                "not UTF-8, shown with U+FFFD for the bytes that are not: {}",
+                lossy.join(", ")
+            )),
+        );
+        obj.insert("paths_not_utf8".into(), serde_json::json!(lossy));
+    }
 }
 
 #[cfg(test)]

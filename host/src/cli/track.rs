@@ -19,7 +19,8 @@ use serde_json::json;
 use zfocus::fusion::{fuse, read_measurements, FuseSummary, Fused};
 use zfocus::report::{Band, Chart, Mark, Series};
 
-use super::output::{print_error, write_file};
+use super::output::{json_path, note_non_utf8, print_error, report_files, write_file};
+use zfocus::outfile::Outputs;
 
 pub mod estimator;
 mod family;
@@ -113,12 +114,16 @@ pub struct FuseArgs {
     /// Outlier gate, standard deviations of the innovation.
     #[arg(long, value_name = "SIGMAS")]
     pub gate_sigma: Option<f32>,
-    /// The fused CSV to write.
+    /// The fused CSV to write; refused if it exists, unless --force.
     #[arg(long, value_name = "CSV")]
     pub out: PathBuf,
     /// Also write plots (PNG and SVG) into this folder.
     #[arg(long, value_name = "DIR")]
     pub report: Option<PathBuf>,
+    /// Replace outputs that exist (--out, the plots of --report). The input is never
+    /// replaced, with or without --force.
+    #[arg(long)]
+    pub force: bool,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -149,6 +154,18 @@ pub fn main_fuse(args: FuseArgs, usage: u8) -> ExitCode {
             return ExitCode::from(usage);
         }
     };
+    let checked = (|| -> anyhow::Result<()> {
+        let mut outputs = Outputs::new(args.force).input(&args.input);
+        outputs.check_file(&args.out)?;
+        if let Some(dir) = &args.report {
+            outputs.check_files_in(dir, report_files(&TRACK_REPORT[..2]).iter().map(String::as_str))?;
+        }
+        Ok(())
+    })();
+    if let Err(e) = checked {
+        print_error(&format!("{e:#}"), args.json);
+        return ExitCode::from(usage);
+    }
     match run_fuse(&args, t) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -170,10 +187,9 @@ fn run_fuse(a: &FuseArgs, t: zfocus_protocol::FilterTuning) -> anyhow::Result<()
         }
     }
     if a.json {
-        println!(
-            "{}",
-            json!({"input": a.input, "tuning": t, "summary": summary, "written": written})
-        );
+        let mut v = json!({"input": json_path(&a.input), "tuning": t, "summary": summary, "written": written});
+        note_non_utf8(&mut v, &[&a.input, &a.out]);
+        println!("{v}");
     } else {
         print_summary(&summary);
         for w in &written {
@@ -414,12 +430,16 @@ pub struct TrackArgs {
     /// Seed of the camera noise (and the random walk).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Per-frame trace CSV.
+    /// Per-frame trace CSV; refused if it exists, unless --force.
     #[arg(long, value_name = "CSV")]
     pub out: Option<PathBuf>,
     /// Plots (PNG and SVG) into this folder.
     #[arg(long, value_name = "DIR")]
     pub report: Option<PathBuf>,
+    /// Replace outputs that exist (--out, the plots of --report). An input (--model,
+    /// --gpr-set) is never replaced, with or without --force.
+    #[arg(long)]
+    pub force: bool,
     /// Steps instead of --trajectory: a square wave between --start-um and --start-um + UM
     /// that switches every half --period-s (the family's steps are 0.5 um).
     #[arg(long, value_name = "UM", allow_negative_numbers = true)]
@@ -586,8 +606,19 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
     if a.lock && reach > 45.0 {
         bail!("the object would travel {reach:.2} um; the piezo's range is 100 um around its 50 um centre");
     }
+    let inputs = [a.model.as_deref(), a.gpr_set.as_deref(), a.cnn.cnn_model.as_deref()];
+    let mut outputs = Outputs::new(a.force).inputs(inputs.into_iter().flatten());
+    if let Some(out) = &a.out {
+        outputs.check_file(out)?;
+    }
+    if let Some(dir) = &a.report {
+        outputs.check_files_in(dir, report_files(TRACK_REPORT).iter().map(String::as_str))?;
+    }
     Ok(())
 }
+
+/// The plots `track --report` writes (`fuse --report`: the first two).
+const TRACK_REPORT: &[&str] = &["depth_vs_time", "residual_histogram", "piezo_vs_time"];
 
 #[derive(Debug, Clone, Copy, Serialize)]
 struct TrackRow {
@@ -608,7 +639,7 @@ struct TrackRow {
 fn platform_model(a: &TrackArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
     use zfocus::depth::{DepthModel, FeatureChoice};
     if let Some(p) = &a.model {
-        let text = std::fs::read_to_string(p)
+        let text = zfocus::infile::read_text(p)
             .with_context(|| format!("cannot read the model {}", p.display()))?;
         return DepthModel::from_json(&text)
             .with_context(|| format!("{} is not a zfocus depth model", p.display()));

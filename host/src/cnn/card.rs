@@ -91,7 +91,7 @@ impl ModelCard {
             path: path.to_owned(),
             reason,
         };
-        let text = std::fs::read_to_string(path)
+        let text = crate::infile::read_text(path)
             .map_err(|e| bad(format!("cannot read it ({e}); every model needs its card beside it, with the same name and .json")))?;
         let card: ModelCard = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
         card.check().map_err(bad)?;

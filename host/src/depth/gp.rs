@@ -32,9 +32,17 @@ use super::scaling::{MinMaxScaler, Standardiser};
 use super::vector::{dot, dot_simd, project_rows, simd_fn, LowerRows};
 use super::{check_rows, check_targets, GprError};
 
-/// Most training samples a fit accepts: its workspace holds four `n x n`
-/// matrices per thread (8000 samples: 2 GB each), and the fit is `O(n^3)`.
-pub const MAX_TRAINING_SAMPLES: usize = 8000;
+/// Most training samples a fit accepts, and a model file may hold: a workspace of
+/// [`workspace_bytes`] (5000 samples: 763 MiB) must fit in
+/// [`crate::infile::MEMORY_BUDGET_BYTES`], and the fit is `O(n^3)`.
+pub const MAX_TRAINING_SAMPLES: usize = 5000;
+
+/// Bytes one fit or load workspace of `n` training samples holds: three `n x n`
+/// matrices of `f64` and the lower-triangular rows kept for the variances, rounded up
+/// to `32 n^2`.
+pub fn workspace_bytes(n: usize) -> u64 {
+    32 * (n as u64) * (n as u64)
+}
 
 /// How to fit: starts, bounds, optimiser and the screening of starts.
 #[derive(Debug, Clone, PartialEq)]
@@ -465,6 +473,16 @@ impl TryFrom<GpModelFile> for GpModel {
         let y = f.training.targets;
         let (n, d) = check_rows(&x, "training inputs")?;
         check_targets(&y, n)?;
+        // Before the n x n matrices are allocated: a file's n is not trusted.
+        if n > MAX_TRAINING_SAMPLES {
+            return Err(GprError::InvalidModel(format!(
+                "{n} training samples; at most {MAX_TRAINING_SAMPLES} are loaded (they need \
+                 {} MiB, the budget is {} MiB: zfocus::infile::MEMORY_BUDGET_BYTES); \
+                 calibrate on fewer frames",
+                workspace_bytes(n) >> 20,
+                crate::infile::MEMORY_BUDGET_BYTES >> 20
+            )));
+        }
         if scaler.dim() != d {
             return Err(GprError::InvalidModel(format!(
                 "scaling has {} features, the training inputs {d}",
@@ -531,6 +549,9 @@ impl GpModel {
                 .map(|p| p.get())
                 .unwrap_or(1)
         });
+        // One workspace per thread, all within the memory budget.
+        let fit_in_budget = crate::infile::MEMORY_BUDGET_BYTES / workspace_bytes(n).max(1);
+        let threads = threads.min(usize::try_from(fit_in_budget).unwrap_or(usize::MAX).max(1));
 
         let mut evaluations = 0;
         let mut gradient_evaluations = 0;

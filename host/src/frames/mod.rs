@@ -182,14 +182,84 @@ pub trait FrameSource {
     /// A name for messages: the file or folder, or the camera's scene.
     fn describe(&self) -> String;
 
-    /// Reads every remaining frame.
+    /// Reads every remaining frame, refusing ([`FrameError::OverBudget`]) a source whose
+    /// frames would hold more than [`crate::infile::MEMORY_BUDGET_BYTES`]: after the first
+    /// frame when the source knows its length, else as soon as the frames read exceed it.
     fn read_all(&mut self) -> Result<Vec<Frame>, FrameError> {
-        let mut frames = Vec::with_capacity(self.remaining().unwrap_or(0));
+        let budget = crate::infile::MEMORY_BUDGET_BYTES;
+        // A file's claimed length is not trusted with an allocation.
+        let mut frames = Vec::with_capacity(self.remaining().unwrap_or(0).min(1024));
+        let mut held: u64 = 0;
         while let Some(f) = self.next_frame()? {
+            let bytes = frame_bytes(&f);
+            let left = self.remaining().unwrap_or(0) as u64;
+            held = held.saturating_add(bytes);
+            let needed = held.saturating_add(bytes.saturating_mul(left));
+            if needed > budget {
+                return Err(FrameError::OverBudget {
+                    what: self.describe(),
+                    frames: frames.len() + 1 + left as usize,
+                    bytes: needed,
+                    budget,
+                });
+            }
             frames.push(f);
         }
         Ok(frames)
     }
+}
+
+/// Bytes a frame's pixels hold.
+pub fn frame_bytes(f: &Frame) -> u64 {
+    f.pixels.len() as u64 * u64::from(f.pixels.container_bits() / 8)
+}
+
+/// Opens a FILE of frames as the README promises them: a folder of images
+/// ([`ImageFolder`]), a single PNG, or a TIFF (one page or a stack, [`TiffStack`]),
+/// told apart by the file's first bytes. Anything but a regular file or a folder (a
+/// fifo, a device) is refused before it is opened, so nothing blocks.
+pub fn open(path: &Path) -> Result<Box<dyn FrameSource>, FrameError> {
+    if crate::infile::file_or_folder(path)? {
+        return Ok(Box::new(ImageFolder::open(path)?));
+    }
+    let mut magic = [0u8; 8];
+    let n = {
+        use std::io::Read as _;
+        let mut f = std::fs::File::open(path).map_err(|source| FrameError::Unreadable {
+            path: path.to_owned(),
+            source,
+        })?;
+        let mut n = 0;
+        while n < magic.len() {
+            match f.read(&mut magic[n..]) {
+                Ok(0) => break,
+                Ok(k) => n += k,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(source) => {
+                    return Err(FrameError::Unreadable {
+                        path: path.to_owned(),
+                        source,
+                    })
+                }
+            }
+        }
+        n
+    };
+    let head = &magic[..n];
+    if head.starts_with(b"\x89PNG\r\n\x1a\n") {
+        return Ok(Box::new(ImageFolder::from_files(vec![path.to_owned()])?));
+    }
+    let tiff = [b"II*\0", b"MM\0*", b"II+\0", b"MM\0+"];
+    if tiff.iter().any(|m| head.starts_with(*m)) {
+        return Ok(Box::new(TiffStack::open(path)?));
+    }
+    Err(FrameError::Undecodable {
+        path: path.to_owned(),
+        frame: None,
+        detail: "neither a TIFF nor a PNG image (by its first bytes); zfocus reads TIFF \
+                 stacks, single PNG or TIFF images, and folders of them"
+            .into(),
+    })
 }
 
 /// Why a frame could not be had. Every variant names the file and, where there is
@@ -248,6 +318,26 @@ pub enum FrameError {
         got_width: u32,
         /// The odd frame's height, px.
         got_height: u32,
+    },
+    /// The path is not a file or folder that can be read safely (a fifo, a device).
+    #[error(transparent)]
+    Input(#[from] crate::infile::InputError),
+    /// The frames would take more memory than zfocus allows itself.
+    #[error(
+        "{what}: {frames} frames of this size need {} MiB, more than the {} MiB zfocus \
+         holds at once (zfocus::infile::MEMORY_BUDGET_BYTES): split the stack or crop it",
+        bytes.div_ceil(1 << 20),
+        budget >> 20
+    )]
+    OverBudget {
+        /// The source (file or folder).
+        what: String,
+        /// Frames it holds.
+        frames: usize,
+        /// Bytes they would need.
+        bytes: u64,
+        /// The budget, bytes.
+        budget: u64,
     },
     /// A folder with no PNG or TIFF in it.
     #[error("{} holds no .png, .tif or .tiff images", path.display())]

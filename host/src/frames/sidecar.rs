@@ -34,10 +34,7 @@ impl Sidecar {
     /// Reads `path`. Every error names the file and the line.
     pub fn read(path: impl AsRef<Path>) -> Result<Sidecar, FrameError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| FrameError::Unreadable {
-            path: path.to_owned(),
-            source,
-        })?;
+        let text = crate::infile::read_text(path)?;
         Sidecar::parse(path, &text)
     }
 

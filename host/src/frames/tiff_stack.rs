@@ -134,6 +134,8 @@ impl TiffStack {
         interval_s: f64,
     ) -> Result<TiffStack, FrameError> {
         let undecodable = |frame: Option<usize>, e: TiffError| decode_error(path, frame, e);
+        // A fifo or a device would block the read for ever.
+        crate::infile::regular_file(path)?;
         let file = File::open(path).map_err(|source| FrameError::Unreadable {
             path: path.to_owned(),
             source,

@@ -6,9 +6,13 @@
 //! series with the right spacing. 12-bit frames are stored unscaled in 16-bit pages
 //! (as Micro-Manager does) with ImageJ's display range set to 0..4095. Nothing here
 //! reads files; see [`super::tiff_stack`] and [`super::folder`].
+//!
+//! Every file is written under a temporary name beside its final one and renamed into
+//! place when complete ([`crate::outfile::AtomicFile`]): a failed or interrupted write
+//! leaves the final name as it was. Whether an existing file may be replaced is the
+//! caller's decision, checked before it starts ([`crate::outfile::Outputs`]).
 
 use std::fmt::Write as _;
-use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -17,6 +21,7 @@ use tiff::encoder::{colortype, Rational, TiffEncoder};
 use tiff::tags::{ResolutionUnit, Tag};
 
 use super::{Frame, Pixels};
+use crate::outfile::{AtomicFile, OutputError};
 
 /// Why frames or a sidecar could not be written. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
@@ -55,6 +60,9 @@ pub enum WriteError {
         /// The odd frame's.
         got: String,
     },
+    /// The output path cannot be used (see [`crate::outfile`]).
+    #[error(transparent)]
+    Output(#[from] OutputError),
     /// A row with a different number of fields than the header.
     #[error("{}: row {row} has {got} fields, the header {expected}", path.display())]
     CsvRow {
@@ -130,10 +138,10 @@ impl ImageJMeta {
 /// no way to give it back) and [`TiffStackWriter::finish`], which must flush it to
 /// report a failed write instead of losing it in a drop.
 #[derive(Clone)]
-struct SharedFile(Arc<Mutex<BufWriter<File>>>);
+struct SharedFile(Arc<Mutex<BufWriter<AtomicFile>>>);
 
 impl SharedFile {
-    fn lock(&self) -> std::sync::MutexGuard<'_, BufWriter<File>> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, BufWriter<AtomicFile>> {
         // Only this thread ever holds the lock; a poisoned one still has a valid file.
         self.0.lock().unwrap_or_else(PoisonError::into_inner)
     }
@@ -167,14 +175,15 @@ pub struct TiffStackWriter {
 }
 
 impl TiffStackWriter {
-    /// Creates (or truncates) `path`. With `imagej`, the first page carries ImageJ's
-    /// description (and every page the pixel size, where given).
+    /// Starts writing `path` (under a temporary name until [`finish`](Self::finish)).
+    /// With `imagej`, the first page carries ImageJ's description (and every page the
+    /// pixel size, where given).
     pub fn create(
         path: impl AsRef<Path>,
         imagej: Option<ImageJMeta>,
     ) -> Result<TiffStackWriter, WriteError> {
         let path = path.as_ref();
-        let file = File::create(path).map_err(io_error(path))?;
+        let file = AtomicFile::create(path)?;
         let file = SharedFile(Arc::new(Mutex::new(BufWriter::new(file))));
         let encoder = TiffEncoder::new(file.clone()).map_err(|e| WriteError::Encode {
             path: path.to_owned(),
@@ -236,10 +245,33 @@ impl TiffStackWriter {
         Ok(())
     }
 
-    /// Flushes the file; returns the number of pages written.
-    pub fn finish(mut self) -> Result<usize, WriteError> {
-        self.file.flush().map_err(io_error(&self.path))?;
-        Ok(self.written)
+    /// Flushes the file and renames it to its final name; returns the number of pages
+    /// written.
+    pub fn finish(self) -> Result<usize, WriteError> {
+        let TiffStackWriter {
+            path,
+            file,
+            encoder,
+            written,
+            ..
+        } = self;
+        // The encoder holds the other handle on the file.
+        drop(encoder);
+        let shared = Arc::try_unwrap(file.0).map_err(|_| WriteError::Encode {
+            path: path.clone(),
+            frame: None,
+            detail: "the TIFF encoder still holds the file".into(),
+        })?;
+        let out = shared
+            .into_inner()
+            .unwrap_or_else(PoisonError::into_inner)
+            .into_inner()
+            .map_err(|e| WriteError::Io {
+                path: path.clone(),
+                source: e.into_error(),
+            })?;
+        out.commit()?;
+        Ok(written)
     }
 
     fn encode_error(&self, detail: String) -> WriteError {
@@ -297,12 +329,13 @@ pub fn write_png(path: impl AsRef<Path>, frame: &Frame) -> Result<(), WriteError
         detail,
     };
     let (w, h) = (frame.width_px, frame.height_px);
+    let mut bytes = std::io::Cursor::new(Vec::new());
     let result = match &frame.pixels {
         Pixels::Gray8(v) => image::GrayImage::from_raw(w, h, v.clone())
-            .map(|b| b.save_with_format(path, image::ImageFormat::Png)),
+            .map(|b| b.write_to(&mut bytes, image::ImageFormat::Png)),
         Pixels::Gray16(v) => {
             image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w, h, v.clone())
-                .map(|b| b.save_with_format(path, image::ImageFormat::Png))
+                .map(|b| b.write_to(&mut bytes, image::ImageFormat::Png))
         }
     };
     match result {
@@ -310,11 +343,7 @@ pub fn write_png(path: impl AsRef<Path>, frame: &Frame) -> Result<(), WriteError
             "{} pixels for {w}x{h} px",
             frame.pixels.len()
         ))),
-        Some(Ok(())) => Ok(()),
-        Some(Err(image::ImageError::IoError(source))) => Err(WriteError::Io {
-            path: path.to_owned(),
-            source,
-        }),
+        Some(Ok(())) => Ok(crate::outfile::write_atomic(path, bytes.get_ref())?),
         Some(Err(e)) => Err(encode(e.to_string())),
     }
 }
@@ -353,16 +382,17 @@ impl PngWriter {
 /// A CSV file with a header row, written row by row (RFC 4180 quoting).
 pub struct CsvWriter {
     path: PathBuf,
-    out: BufWriter<File>,
+    out: BufWriter<AtomicFile>,
     columns: usize,
     rows: usize,
 }
 
 impl CsvWriter {
-    /// Creates `path` and writes the header.
+    /// Starts writing `path` (under a temporary name until [`finish`](Self::finish))
+    /// and writes the header.
     pub fn create(path: impl AsRef<Path>, header: &[&str]) -> Result<CsvWriter, WriteError> {
         let path = path.as_ref();
-        let file = File::create(path).map_err(io_error(path))?;
+        let file = AtomicFile::create(path)?;
         let mut w = CsvWriter {
             path: path.to_owned(),
             out: BufWriter::new(file),
@@ -388,9 +418,14 @@ impl CsvWriter {
         Ok(())
     }
 
-    /// Flushes the file; returns the number of rows after the header.
-    pub fn finish(mut self) -> Result<usize, WriteError> {
-        self.out.flush().map_err(io_error(&self.path))?;
+    /// Flushes the file and renames it to its final name; returns the number of rows
+    /// after the header.
+    pub fn finish(self) -> Result<usize, WriteError> {
+        let file = self.out.into_inner().map_err(|e| WriteError::Io {
+            path: self.path.clone(),
+            source: e.into_error(),
+        })?;
+        file.commit()?;
         Ok(self.rows)
     }
 

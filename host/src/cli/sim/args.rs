@@ -32,6 +32,12 @@ pub struct SimArgs {
     #[arg(long, global = true)]
     pub json: bool,
 
+    /// Replace outputs that exist: the TIFF and the CSV beside it, the frame, the
+    /// sheets; a data-set folder is replaced whole, and only if it holds nothing but
+    /// a data set's files (c*.png, labels.csv).
+    #[arg(long, global = true)]
+    pub force: bool,
+
     /// The sim subcommand.
     #[command(subcommand)]
     pub action: SimAction,

@@ -143,6 +143,8 @@ pub enum SimCommand {
 pub struct SimConfig {
     /// One JSON object on stdout instead of text.
     pub json: bool,
+    /// Outputs that exist may be replaced.
+    pub force: bool,
     /// What to do.
     pub command: SimCommand,
 }
@@ -247,6 +249,7 @@ pub fn validate(args: SimArgs) -> Result<SimConfig, SimConfigError> {
     };
     Ok(SimConfig {
         json: args.json,
+        force: args.force,
         command,
     })
 }

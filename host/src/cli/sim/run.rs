@@ -14,6 +14,7 @@ use zfocus::frames::write::{write_png, ImageJMeta, StackAxis};
 use zfocus::frames::{
     ContactSheet, CsvWriter, Frame, FrameSource, GroundTruth, Pose, SheetTile, TiffStackWriter,
 };
+use zfocus::outfile::{AtomicFolder, Outputs};
 use zfocus::{Axis, SerialStage, Stage as _};
 use zfocus_hil_sim::camera::{frame_seed, Camera, RandomWalk, Scene, SceneRenderer, Trajectory};
 use zfocus_hil_sim::{SimConfig as RigConfig, SimRig};
@@ -48,15 +49,48 @@ pub struct SimReport {
 /// Runs `config`.
 pub fn run(config: &SimConfig) -> anyhow::Result<SimReport> {
     let started = Instant::now();
+    check_outputs(config)?;
     let mut report = match &config.command {
         SimCommand::Stack { .. } => stack(&config.command)?,
         SimCommand::Video { .. } => video(&config.command)?,
         SimCommand::Dataset { .. } => dataset(&config.command)?,
         SimCommand::Frame { .. } => frame(&config.command)?,
-        SimCommand::Sheet { .. } => sheet(&config.command)?,
+        SimCommand::Sheet { .. } => sheet(&config.command, config.force)?,
     };
     report.elapsed_s = started.elapsed().as_secs_f64();
     Ok(report)
+}
+
+/// Refuses, before anything is rendered, outputs that exist (without --force); the
+/// sheets' names are checked as they are written.
+fn check_outputs(config: &SimConfig) -> anyhow::Result<()> {
+    let mut outputs = Outputs::new(config.force);
+    match &config.command {
+        SimCommand::Stack { out, csv, .. } | SimCommand::Video { out, csv, .. } => {
+            outputs.check_file(out)?;
+            outputs.check_file(csv)?;
+        }
+        SimCommand::Frame { out, .. } => outputs.check_file(out)?,
+        SimCommand::Dataset { out, .. } => outputs.check_folder(out, is_dataset_file)?,
+        SimCommand::Sheet { .. } => {}
+    }
+    Ok(())
+}
+
+/// Whether `name` is a file `sim dataset` writes: `labels.csv` or `cNN_NNNN.png`.
+fn is_dataset_file(name: &std::ffi::OsStr) -> bool {
+    let Some(name) = name.to_str() else {
+        return false;
+    };
+    if name == "labels.csv" {
+        return true;
+    }
+    let Some(stem) = name.strip_prefix('c').and_then(|n| n.strip_suffix(".png")) else {
+        return false;
+    };
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    stem.split_once('_')
+        .is_some_and(|(class, j)| digits(class) && digits(j))
 }
 
 /// The scene's renderer with its own camera preset at `bit_depth`.
@@ -484,16 +518,18 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
         _ => None,
     };
     let takes_pose = scene.takes_pose();
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("cannot create the folder {}", out.display()))?;
+    // Filled under a temporary name and put in place whole: no stale image of an
+    // earlier data set can mix in, and an interrupted run leaves nothing.
+    let folder = AtomicFolder::create(out)?;
+    let final_out = out;
+    let out = &folder.temp_path().to_owned();
     let digits = per_class.saturating_sub(1).to_string().len().max(4);
     let mut header = vec!["file", "class", "class_center_um", "defocus_um"];
     header.extend_from_slice(pose_header(takes_pose));
     if pipette.is_some() {
         header.extend_from_slice(&["yaw_deg", "tip_x_um", "tip_y_um"]);
     }
-    let labels = out.join("labels.csv");
-    let mut table = CsvWriter::create(&labels, &header)?;
+    let mut table = CsvWriter::create(out.join("labels.csv"), &header)?;
     let total = centers_um.len() * per_class;
 
     // Every image's draw first; pipette images are then rendered angle by angle (one
@@ -621,6 +657,9 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
         table.write_row(row)?;
     }
     table.finish()?;
+    folder.commit()?;
+    let out = final_out;
+    let labels = out.join("labels.csv");
     Ok(SimReport {
         command: "dataset",
         scenes: vec![camera.scene],
@@ -719,7 +758,7 @@ fn label_um(d: f64) -> String {
     }
 }
 
-fn sheet(command: &SimCommand) -> anyhow::Result<SimReport> {
+fn sheet(command: &SimCommand, force: bool) -> anyhow::Result<SimReport> {
     let SimCommand::Sheet {
         scenes,
         frames,
@@ -730,6 +769,11 @@ fn sheet(command: &SimCommand) -> anyhow::Result<SimReport> {
     else {
         unreachable!("sheet() is called for sheets only")
     };
+    // Every scene's sheet before anything is drawn; a tip sheet (some scenes) when due.
+    let mut outputs = Outputs::new(force);
+    for name in scenes {
+        outputs.check_file(&sheet_path(out, name))?;
+    }
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create the folder {}", out.display()))?;
     let bar = progress(scenes.len() * frames, "sheet");
@@ -804,6 +848,7 @@ fn sheet(command: &SimCommand) -> anyhow::Result<SimReport> {
             }
             .render(&crops)?;
             let path = out.join(format!("through-focus-{name}-tip.png"));
+            outputs.check_file(&path)?;
             write_png(&path, &sheet)?;
             files.push(path);
         }

@@ -147,7 +147,7 @@ pub fn load_cnn(path: &Path, backend: BackendChoice) -> anyhow::Result<Classifie
 /// Reads a GPR file that is either a model set or a single model (a set of one, filed
 /// under its pose or `fallback_label`).
 pub fn read_gpr_set(path: &Path, fallback_label: &str) -> anyhow::Result<ModelSet> {
-    let text = std::fs::read_to_string(path)
+    let text = zfocus::infile::read_text(path)
         .with_context(|| format!("cannot read the GPR models {}", path.display()))?;
     if let Ok(set) = ModelSet::from_json(&text) {
         return Ok(set);
