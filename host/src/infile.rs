@@ -137,7 +137,10 @@ mod tests {
         assert_eq!(read_text(&f).unwrap(), "{}");
         assert!(file_or_folder(d.path()).unwrap());
         let e = regular_file(d.path()).unwrap_err();
-        assert!(e.to_string().contains("is a folder, not a regular file"), "{e}");
+        assert!(
+            e.to_string().contains("is a folder, not a regular file"),
+            "{e}"
+        );
         #[cfg(unix)]
         {
             let e = regular_file(Path::new("/dev/null")).unwrap_err();

@@ -102,10 +102,7 @@ fn io(path: &Path) -> impl Fn(std::io::Error) -> OutputError + '_ {
 /// The identity of an existing file: device and inode on Unix (the same file through
 /// any link), the canonical path elsewhere.
 #[derive(Debug, Clone, PartialEq, Eq)]
-struct FileId(
-    #[cfg(unix)] (u64, u64),
-    #[cfg(not(unix))] PathBuf,
-);
+struct FileId(#[cfg(unix)] (u64, u64), #[cfg(not(unix))] PathBuf);
 
 impl FileId {
     fn of(path: &Path) -> Option<FileId> {
@@ -190,6 +187,19 @@ impl Outputs {
         }
     }
 
+    /// Claims `path` as an output that is updated in place (read, then written whole,
+    /// e.g. a model set): it may exist, but no other output may name it.
+    pub fn claim(&mut self, path: &Path) -> Result<(), OutputError> {
+        let n = normal(path);
+        if self.claimed.contains(&n) {
+            return Err(OutputError::Twice {
+                path: path.to_owned(),
+            });
+        }
+        self.claimed.push(n);
+        Ok(())
+    }
+
     /// Checks the output file `path`: not an input, not a folder, not named by another
     /// output, and new unless `--force` was given.
     pub fn check_file(&mut self, path: &Path) -> Result<(), OutputError> {
@@ -271,7 +281,12 @@ impl Outputs {
                     what: "a file, not a folder",
                 })
             }
-            Err(source) => return Err(OutputError::Io { path: dir.to_owned(), source }),
+            Err(source) => {
+                return Err(OutputError::Io {
+                    path: dir.to_owned(),
+                    source,
+                })
+            }
         };
         let mut any = false;
         for entry in entries {
@@ -369,10 +384,14 @@ impl AtomicFile {
             .as_file()
             .sync_all()
             .map_err(io(&self.path))
-            .and_then(|()| temp.persist(&self.path).map(drop).map_err(|e| OutputError::Io {
-                path: self.path.clone(),
-                source: e.error,
-            }));
+            .and_then(|()| {
+                temp.persist(&self.path)
+                    .map(drop)
+                    .map_err(|e| OutputError::Io {
+                        path: self.path.clone(),
+                        source: e.error,
+                    })
+            });
         // Renamed, or removed by the drop of the failed persist's file.
         TempFiles::unregister(&temp_path);
         result
@@ -528,7 +547,10 @@ mod tests {
         let e = plain().check_file(&out).unwrap_err();
         assert_eq!(
             e.to_string(),
-            format!("{} already exists: pass --force to replace it, or choose another name", out.display())
+            format!(
+                "{} already exists: pass --force to replace it, or choose another name",
+                out.display()
+            )
         );
         assert!(Outputs::new(true).input(&input).check_file(&out).is_ok());
         let mut two = plain();
@@ -540,12 +562,18 @@ mod tests {
         // The input, by another name too.
         let forced = || Outputs::new(true).input(&input);
         let via = d.path().join(".").join("in.tif");
-        assert!(matches!(forced().check_file(&via), Err(OutputError::IsInput { .. })));
+        assert!(matches!(
+            forced().check_file(&via),
+            Err(OutputError::IsInput { .. })
+        ));
         #[cfg(unix)]
         {
             let link = d.path().join("link.tif");
             std::os::unix::fs::symlink(&input, &link).unwrap();
-            assert!(matches!(forced().check_file(&link), Err(OutputError::IsInput { .. })));
+            assert!(matches!(
+                forced().check_file(&link),
+                Err(OutputError::IsInput { .. })
+            ));
         }
         assert_eq!(std::fs::read(&input).unwrap(), b"stack");
     }

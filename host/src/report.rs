@@ -136,14 +136,16 @@ impl Chart {
         image
             .write_to(&mut bytes, image::ImageFormat::Png)
             .map_err(|e| fail(&png)(e.to_string()))?;
-        crate::outfile::write_atomic(&png, bytes.get_ref()).map_err(|e| fail(&png)(e.to_string()))?;
+        crate::outfile::write_atomic(&png, bytes.get_ref())
+            .map_err(|e| fail(&png)(e.to_string()))?;
         let mut text = String::new();
         {
             let root = SVGBackend::with_string(&mut text, SIZE).into_drawing_area();
             self.draw(&root).map_err(fail(&svg))?;
             root.present().map_err(|e| fail(&svg)(e.to_string()))?;
         }
-        crate::outfile::write_atomic(&svg, text.as_bytes()).map_err(|e| fail(&svg)(e.to_string()))?;
+        crate::outfile::write_atomic(&svg, text.as_bytes())
+            .map_err(|e| fail(&svg)(e.to_string()))?;
         Ok(vec![png, svg])
     }
 

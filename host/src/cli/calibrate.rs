@@ -398,13 +398,20 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
         if let Source::Stack { path, z } = &source {
             outputs = outputs.input(path).input(z);
         }
-        if let Some(set) = &a.add_to {
-            // The set is read and written back; it must not be an input or the model.
-            outputs = outputs.input(set);
-        }
         outputs.check_file(&a.out)?;
+        if let Some(set) = &a.add_to {
+            // Read and written back whole: it may exist, but it is not the model or an input.
+            outputs.claim(set)?;
+            if let Source::Stack { path, z } = &source {
+                let mut set_check = Outputs::new(true).input(path).input(z);
+                set_check.check_file(set)?;
+            }
+        }
         if let Some(dir) = &a.report {
-            outputs.check_files_in(dir, report_files(CALIBRATE_REPORT).iter().map(String::as_str))?;
+            outputs.check_files_in(
+                dir,
+                report_files(CALIBRATE_REPORT).iter().map(String::as_str),
+            )?;
         }
     }
     let scene = match &source {
@@ -935,7 +942,11 @@ fn check_analyze_outputs(a: &AnalyzeArgs) -> anyhow::Result<()> {
     if let Some(s) = zfocus::frames::Sidecar::beside(&a.input) {
         outputs = outputs.input(&s);
     }
-    let others = [a.model.as_deref(), a.truth.as_deref(), a.cnn.cnn_model.as_deref()];
+    let others = [
+        a.model.as_deref(),
+        a.truth.as_deref(),
+        a.cnn.cnn_model.as_deref(),
+    ];
     outputs = outputs.inputs(others.into_iter().flatten());
     outputs.check_file(&a.out)?;
     if let Some(dir) = &a.report {

@@ -158,7 +158,10 @@ pub fn main_fuse(args: FuseArgs, usage: u8) -> ExitCode {
         let mut outputs = Outputs::new(args.force).input(&args.input);
         outputs.check_file(&args.out)?;
         if let Some(dir) = &args.report {
-            outputs.check_files_in(dir, report_files(&TRACK_REPORT[..2]).iter().map(String::as_str))?;
+            outputs.check_files_in(
+                dir,
+                report_files(&TRACK_REPORT[..2]).iter().map(String::as_str),
+            )?;
         }
         Ok(())
     })();
@@ -606,7 +609,11 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
     if a.lock && reach > 45.0 {
         bail!("the object would travel {reach:.2} um; the piezo's range is 100 um around its 50 um centre");
     }
-    let inputs = [a.model.as_deref(), a.gpr_set.as_deref(), a.cnn.cnn_model.as_deref()];
+    let inputs = [
+        a.model.as_deref(),
+        a.gpr_set.as_deref(),
+        a.cnn.cnn_model.as_deref(),
+    ];
     let mut outputs = Outputs::new(a.force).inputs(inputs.into_iter().flatten());
     if let Some(out) = &a.out {
         outputs.check_file(out)?;
