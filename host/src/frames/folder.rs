@@ -27,6 +27,8 @@ pub struct ImageFolder {
     interval_s: f64,
     /// Rows by file name: capture times and ground truth.
     sidecar: Option<Sidecar>,
+    /// Whether the files were given by name ([`ImageFolder::from_files`]).
+    named_files: bool,
 }
 
 /// Whether `path` names an image this source reads, by its extension.
@@ -90,6 +92,7 @@ impl ImageFolder {
             size: None,
             interval_s: DEFAULT_FRAME_INTERVAL_S,
             sidecar: None,
+            named_files: false,
         }
     }
 
@@ -118,7 +121,10 @@ impl ImageFolder {
             }
         }
         let folder = first.parent().map(Path::to_owned).unwrap_or_default();
-        Ok(ImageFolder::of(folder, files))
+        Ok(ImageFolder {
+            named_files: true,
+            ..ImageFolder::of(folder, files)
+        })
     }
 
     /// Sets the interval between frames, seconds, for files that record no capture
@@ -264,15 +270,20 @@ impl FrameSource for ImageFolder {
         let tiffs_left = self.files[self.next_file..]
             .iter()
             .any(|p| kind(p) == Some(Kind::Tiff));
-        if tiffs_left || self.open_tiff.is_some() {
-            None
-        } else {
-            Some(self.files.len() - self.next_file)
+        let later = self.files.len() - self.next_file;
+        match (&self.open_tiff, tiffs_left) {
+            (_, true) => None,
+            (Some(tiff), false) => tiff.remaining().map(|n| n + later),
+            (None, false) => Some(later),
         }
     }
 
     fn describe(&self) -> String {
-        self.folder.display().to_string()
+        match self.files.as_slice() {
+            // A single file given by name (`from_files`) is named, not its folder.
+            [one] if self.named_files => one.display().to_string(),
+            _ => self.folder.display().to_string(),
+        }
     }
 }
 
