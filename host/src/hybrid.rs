@@ -42,6 +42,7 @@ use zfocus_protocol::{FilterTuning, MeasurementKind};
 use crate::calibrate::{measure_names, CalibrateError, FeatureExtractor, Region};
 use crate::cnn::{Classifier, CnnError, Quantity};
 use crate::depth::{CalibrationRange, DepthModel, GprError, ModelSet, Prediction, RangeOptions};
+use crate::fit::{FrameSpec, Misfit, ModelKind};
 use crate::frames::Frame;
 use crate::fusion::RecordedStage;
 
@@ -200,6 +201,9 @@ pub enum HybridError {
     /// No fixed pose was chosen for the `gpr` estimator and the set has several.
     #[error("the GPR model set has {} poses ({}); say which one the gpr estimator uses (track --gpr-pose, analyze --pose)", .0.len(), .0.join(", "))]
     GprPoseNeeded(Vec<String>),
+    /// A model does not suit the frames (size, scene, kind).
+    #[error(transparent)]
+    Misfit(#[from] Misfit),
     /// The classifier failed.
     #[error(transparent)]
     Cnn(#[from] CnnError),
@@ -453,6 +457,34 @@ impl DepthEstimator {
             ranges: std::collections::BTreeMap::new(),
             out_of_range: 0,
         })
+    }
+
+    /// Checks the classifier (a pose model) and every GPR of the set against `frames`
+    /// (frame size, as measured on the configured region, and scene; [`crate::fit`]):
+    /// before the first frame, and before anything moves. The frame size `frames` gives
+    /// is the whole frame's.
+    pub fn check_fits(&self, frames: &FrameSpec<'_>) -> Result<(), HybridError> {
+        if let Some(c) = &self.classifier {
+            crate::fit::check(
+                &c.card().spec(c.path().display().to_string()),
+                frames,
+                Some(ModelKind::PoseModel),
+            )?;
+        }
+        let [w, h] = frames.size_px;
+        let measured = FrameSpec {
+            size_px: self.extractor.measured_size(w, h),
+            scene: frames.scene,
+        };
+        for pose in self.set.poses() {
+            let model = self.set.get(pose)?;
+            crate::fit::check(
+                &model.spec(format!("the GPR of pose {pose}")),
+                &measured,
+                None,
+            )?;
+        }
+        Ok(())
     }
 
     /// The GPR models (including any calibrated on the way).

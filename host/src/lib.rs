@@ -12,6 +12,7 @@ pub mod autofocus;
 pub mod calibrate;
 pub mod cnn;
 pub mod depth;
+pub mod fit;
 pub mod frames;
 pub mod fusion;
 pub mod hybrid;

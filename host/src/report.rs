@@ -26,6 +26,22 @@ pub struct ReportError {
     pub detail: String,
 }
 
+/// DejaVu Sans (host/assets/fonts, its licence beside it): the text of every plot, drawn
+/// with plotters' `ab_glyph`, so no system font library is needed.
+static SANS: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+
+/// Registers [`SANS`] as plotters' `sans-serif` (captions and axis labels), once.
+fn register_font() -> Result<(), String> {
+    static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let ok = *REGISTERED
+        .get_or_init(|| plotters::style::register_font("sans-serif", FontStyle::Normal, SANS).is_ok());
+    if ok {
+        Ok(())
+    } else {
+        Err("the shipped font DejaVuSans.ttf does not parse".into())
+    }
+}
+
 /// How a series is drawn.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Mark {
@@ -176,6 +192,7 @@ impl Chart {
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
+        register_font()?;
         let e = |e: DrawingAreaErrorKind<DB::ErrorType>| e.to_string();
         root.fill(&WHITE).map_err(e)?;
         let (xr, yr) = self.ranges();
@@ -277,6 +294,39 @@ mod tests {
         let svg = std::fs::read_to_string(&paths[1]).unwrap();
         assert!(svg.contains("<svg") && svg.contains("z (um)"));
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Issue 17: the text comes from the shipped font (no fontconfig): a caption puts
+    /// dark pixels in the title band, which stays white without one.
+    #[test]
+    fn captions_are_drawn_with_the_shipped_font() {
+        let render = |title: &str| {
+            let mut buf = vec![255u8; (SIZE.0 * SIZE.1 * 3) as usize];
+            {
+                let root = BitMapBackend::with_buffer(&mut buf, SIZE).into_drawing_area();
+                let chart = Chart {
+                    title: title.into(),
+                    x_label: "z (um)".into(),
+                    y_label: "value".into(),
+                    series: vec![],
+                    band: None,
+                };
+                chart.draw(&root).unwrap();
+                root.present().unwrap();
+            }
+            buf
+        };
+        // The caption's band: the top 36 rows (22 px text under a 12 px margin).
+        let dark = |b: &[u8]| {
+            b[..(SIZE.0 * 36 * 3) as usize]
+                .chunks_exact(3)
+                .filter(|p| p.iter().all(|&v| v < 128))
+                .count()
+        };
+        let with = dark(&render("Depth from focus"));
+        let without = dark(&render(""));
+        assert_eq!(without, 0);
+        assert!(with > 150, "{with} dark pixels in the caption band");
     }
 
     #[test]

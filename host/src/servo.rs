@@ -42,6 +42,7 @@ use zfocus_protocol::{Axis, AxisSelect};
 use crate::autofocus::{AutofocusError, Camera};
 use crate::calibrate::frame_view;
 use crate::cnn::{Classifier, CnnError, Quantity};
+use crate::fit::{FrameSpec, Misfit, ModelKind};
 use crate::frames::Frame;
 use crate::stage::{Stage, StageError};
 use crate::vision::{locate_tip, measure_all, FocusMeasure, Tip, TipConfig};
@@ -50,6 +51,26 @@ use crate::vision::{locate_tip, measure_all, FocusMeasure, Tip, TipConfig};
 pub trait DepthClassifier {
     /// The depth estimate of the tip in `frame`.
     fn depth(&mut self, frame: &Frame) -> Result<DepthClass, ServoError>;
+
+    /// Checks that the classifier suits `frames` (a depth classifier of their scene and
+    /// size, [`crate::fit`]); classifiers that cannot say pass.
+    fn check_fits(&self, _frames: &FrameSpec<'_>) -> Result<(), ServoError> {
+        Ok(())
+    }
+}
+
+/// Checks `classifier` against the frames `camera` will deliver, before anything moves:
+/// [`servo`] and [`bench`] call it first, and a caller that moves before them (the
+/// region-offset sweep) calls it itself. Passes a camera that cannot say.
+pub fn check_classifier<C, K>(camera: &C, classifier: &K) -> Result<(), ServoError>
+where
+    C: Camera + ?Sized,
+    K: DepthClassifier + ?Sized,
+{
+    match camera.frame_spec() {
+        Some(frames) => classifier.check_fits(&frames),
+        None => Ok(()),
+    }
 }
 
 /// A depth class read from one frame.
@@ -68,6 +89,15 @@ pub struct DepthClass {
 }
 
 impl DepthClassifier for Classifier {
+    fn check_fits(&self, frames: &FrameSpec<'_>) -> Result<(), ServoError> {
+        let spec = self.card().spec(self.path().display().to_string());
+        Ok(crate::fit::check(
+            &spec,
+            frames,
+            Some(ModelKind::DepthClassifier),
+        )?)
+    }
+
     fn depth(&mut self, frame: &Frame) -> Result<DepthClass, ServoError> {
         let c = self.classify(frame)?;
         let head = c
@@ -230,6 +260,9 @@ pub enum ServoError {
     /// The classifier failed.
     #[error("depth classifier: {0}")]
     Cnn(#[from] CnnError),
+    /// The classifier does not suit the camera's frames (size, scene, kind).
+    #[error(transparent)]
+    Misfit(#[from] Misfit),
     /// The model has no depth head.
     #[error(
         "{0} has no depth_um head: the servo needs a depth classifier (models/pipette-depth.onnx)"
@@ -685,6 +718,7 @@ where
     C: Camera + ?Sized,
     K: DepthClassifier + ?Sized,
 {
+    check_classifier(camera, classifier)?;
     let started = Instant::now();
     let start_time_s = stage.status()?.controller_time_s;
     let start_defocus_um = camera.true_defocus_um()?;
@@ -841,6 +875,7 @@ where
     C: Camera + ?Sized,
     K: DepthClassifier + ?Sized,
 {
+    check_classifier(camera, classifier)?;
     let mut outcomes = Vec::with_capacity(starts_um.len());
     for (i, &d0) in starts_um.iter().enumerate() {
         place(stage, focus_um + d0, options)?;

@@ -369,8 +369,9 @@ def write_golden(path_onnx, pngs, crop, block, out_json, model_name):
     Path(out_json).write_text(json.dumps(doc, indent=2) + "\n")
 
 
-def write_metadata(path_json, name, scene, hw, crop, block, heads):
-    """The `<model>.json` the Rust side reads (models/README.md)."""
+def write_metadata(path_json, name, scene, frame, hw, crop, block, heads):
+    """The `<model>.json` the Rust side reads (models/README.md). `frame`: the
+    [height, width] of the training frames, which the Rust side requires of its input."""
     doc = {
         "name": name,
         "scene": scene,
@@ -379,6 +380,7 @@ def write_metadata(path_json, name, scene, hw, crop, block, heads):
             "channels": 1,
             "height": hw[0],
             "width": hw[1],
+            "frame": [int(frame[0]), int(frame[1])],
             "crop": list(crop),
             "block": block,
             "normalise": "eq12",

@@ -234,6 +234,7 @@ def main():
         out / f"{a.name}.json",
         a.name,
         "pipette",
+        trains[0].frames[0].shape,
         (100, 100),
         crop,
         block,

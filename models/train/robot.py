@@ -518,7 +518,7 @@ def main():
         {"output": "yaw", "quantity": "yaw_deg", "centres": [YAW_WIDTH_DEG * i for i in range(n_yaw)],
          "width": YAW_WIDTH_DEG, "circular": period},
     ]
-    common.write_metadata(out / f"{a.name}.json", a.name, scene, (50, 50), crop, block, heads)
+    common.write_metadata(out / f"{a.name}.json", a.name, scene, train.frames[0].shape, (50, 50), crop, block, heads)
     (out / "train-results" / f"{a.name}.json").write_text(json.dumps(results, indent=1) + "\n")
     print(json.dumps({k: v for k, v in results.items() if k != "tests"}, indent=1))
 

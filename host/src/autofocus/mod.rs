@@ -27,6 +27,7 @@ use zfocus_protocol::{Axis, AxisSelect, FocusState, MeasurementKind, Rejection};
 
 use crate::calibrate::{CalibrateError, FeatureExtractor, Region};
 use crate::depth::{CalibrationRange, CheckedPrediction, DepthModel, GprError, RangeOptions};
+use crate::fit::FrameSpec;
 use crate::frames::{Frame, FrameError};
 use crate::stage::{SerialStage, Stage, StageError};
 use crate::vision::FocusMeasure;
@@ -62,6 +63,27 @@ pub trait Camera {
     /// reports; no strategy reads it). `None` on hardware.
     fn true_defocus_um(&mut self) -> Result<Option<f64>, AutofocusError> {
         Ok(None)
+    }
+
+    /// The frames it will deliver (size, and scene where known), for checking a model
+    /// before anything moves ([`crate::fit`]); `None` if the camera cannot say.
+    fn frame_spec(&self) -> Option<FrameSpec<'_>> {
+        None
+    }
+}
+
+/// Checks the GPR `model` (called `name` in messages) against the frames `camera` will
+/// deliver, frame size and scene ([`crate::fit::check`]): the command line calls it
+/// before the first move. Passes a camera that cannot say what it delivers.
+pub fn check_model<C: Camera + ?Sized>(
+    camera: &C,
+    model: &DepthModel,
+    name: &str,
+) -> Result<(), AutofocusError> {
+    match camera.frame_spec() {
+        Some(frames) => Ok(crate::fit::check(&model.spec(name), &frames, None)
+            .map_err(GprError::from)?),
+        None => Ok(()),
     }
 }
 
@@ -513,9 +535,14 @@ impl<'a, S: Stage + ?Sized, C: Camera + ?Sized> Focuser<'a, S, C> {
     fn measure(&mut self, frame: &Frame) -> Result<Observation, AutofocusError> {
         if let Some(e) = self.estimator {
             // A model calibrated on frames of another size sees other features: refuse it
-            // at the first frame, before anything has moved (as `analyze` does).
-            e.model()
-                .check_frame_size(frame.width_px, frame.height_px)?;
+            // at the first frame (the command line checks the camera's spec before the
+            // first move; this catches a camera that cannot say), as `analyze` does.
+            let frames = FrameSpec {
+                size_px: [frame.width_px, frame.height_px],
+                scene: None,
+            };
+            crate::fit::check(&e.model().spec("the depth model"), &frames, None)
+                .map_err(GprError::from)?;
         }
         let values = self.extractor.measure(frame)?.values;
         let score = values[measure_index(self.config.measure)];

@@ -14,6 +14,7 @@ use zfocus_protocol::{Axis, AxisSelect, FocusState, Rejection};
 
 use super::{AutofocusError, Camera, FocusLockStage};
 use crate::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+use crate::fit::FrameSpec;
 use crate::frames::{Frame, FrameError, FrameSource as _};
 use crate::link::{Link, LinkConfig};
 use crate::stage::{SerialStage, Stage, StageError, StageInfo, StageStatus};
@@ -254,6 +255,18 @@ impl Camera for RigCamera<'_> {
 
     fn controller_time_us(&self, frame: &Frame) -> Option<u64> {
         Some(self.start_us + (frame.timestamp_s * 1e6).round() as u64)
+    }
+
+    fn frame_spec(&self) -> Option<FrameSpec<'_>> {
+        let r = self.camera.renderer();
+        let c = r.camera().config();
+        Some(FrameSpec {
+            size_px: [
+                u32::try_from(c.width_px).ok()?,
+                u32::try_from(c.height_px).ok()?,
+            ],
+            scene: Some(r.scene().name()),
+        })
     }
 
     fn true_defocus_um(&mut self) -> Result<Option<f64>, AutofocusError> {

@@ -13,7 +13,7 @@ use zfocus::autofocus::bench::{bench, BenchReport, SUCCESS_UM};
 use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
 use zfocus::autofocus::rig::{seeded_starts, RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::autofocus::{
-    run, BrentOptions, CoarseFineOptions, DepthEstimator, FocuserConfig, LockOptions, Outcome,
+    check_model, run, BrentOptions, CoarseFineOptions, DepthEstimator, FocuserConfig, LockOptions, Outcome,
     SingleShotOptions, Strategy, ZStackOptions,
 };
 use zfocus::depth::DepthModel;
@@ -361,8 +361,14 @@ fn execute(c: &Config) -> anyhow::Result<()> {
             Some(p) => {
                 let text = std::fs::read_to_string(p)
                     .with_context(|| format!("cannot read the model {}", p.display()))?;
-                DepthModel::from_json(&text)
-                    .with_context(|| format!("{} is not a zfocus depth model", p.display()))?
+                let model = DepthModel::from_json(&text)
+                    .with_context(|| format!("{} is not a zfocus depth model", p.display()))?;
+                // Before the first move: the model must have been calibrated on this
+                // camera's frame size and scene (a 128x128 model once "succeeded" 2 um
+                // off on the 256x256 rig).
+                check_model(&camera, &model, &p.display().to_string())
+                    .with_context(|| format!("--model {}", p.display()))?;
+                model
             }
             None => calibrate_sweep(
                 &mut stage,

@@ -1187,6 +1187,13 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     if frames.is_empty() {
         bail!("{} has no frames", a.input.display());
     }
+    // The models against the frames (size; a file says nothing of its scene) before any
+    // frame is estimated, with the message the plain GPR path gives.
+    est.check_fits(&zfocus::fit::FrameSpec {
+        size_px: [frames[0].width_px, frames[0].height_px],
+        scene: None,
+    })
+    .with_context(|| format!("analysing {}", a.input.display()))?;
     let times: Vec<f64> = match a.fps {
         Some(f) => (0..frames.len()).map(|i| i as f64 / f).collect(),
         None => frames.iter().map(|f| f.timestamp_s).collect(),

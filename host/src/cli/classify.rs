@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use anyhow::Context as _;
 use clap::Args;
 use serde::Serialize;
+use zfocus::fit::FrameSpec;
 use zfocus::cnn::{BackendChoice, Classification, Classifier};
 use zfocus::frames::{Frame, FrameSource as _, ImageFolder};
 
@@ -121,9 +122,21 @@ fn run(a: &ClassifyArgs) -> anyhow::Result<()> {
     if !a.json {
         eprintln!("backend: {backend}");
     }
+    let spec = classifier.card().spec(a.model.display().to_string());
     let mut rows = Vec::new();
     for path in &a.files {
         let frames = frames_of(path).with_context(|| format!("cannot read {}", path.display()))?;
+        // Every frame against the card before any is classified: a network run on frames
+        // it was not trained for prints confident nonsense (robot-a on a pipette frame).
+        for (name, f) in &frames {
+            let size = FrameSpec {
+                size_px: [f.width_px, f.height_px],
+                scene: None,
+            };
+            zfocus::fit::check(&spec, &size, None).with_context(|| {
+                format!("--model {} on {name}, frame {}", a.model.display(), f.index)
+            })?;
+        }
         for chunk in frames.chunks(a.batch) {
             let batch: Vec<Frame> = chunk.iter().map(|(_, f)| f.clone()).collect();
             let results = classifier

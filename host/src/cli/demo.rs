@@ -56,9 +56,10 @@ pub struct DemoArgs {
     /// The report folder (created; files in it are replaced).
     #[arg(long, value_name = "DIR", default_value = "demo-report")]
     pub out: PathBuf,
-    /// The pipette depth classifier.
-    #[arg(long, value_name = "FILE", default_value = "models/pipette-depth.onnx")]
-    pub model: PathBuf,
+    /// The pipette depth classifier; default: the shipped models/pipette-depth.onnx,
+    /// built into the binary.
+    #[arg(long, value_name = "FILE")]
+    pub model: Option<PathBuf>,
     /// Inference engine for the classifier.
     #[arg(long, value_enum, default_value = "auto")]
     pub backend: BackendChoice,
@@ -89,15 +90,11 @@ pub fn main(args: DemoArgs, usage: u8) -> ExitCode {
             if args.out.as_os_str().is_empty() {
                 bail!("--out must name a folder");
             }
-            if !args.model.is_file() {
-                bail!(
-                    "--model {}: no such file (run from the repository root, or point --model at models/pipette-depth.onnx)",
-                    args.model.display()
-                );
-            }
-            Ok(())
+            // The servo's checks, the model's fit to the pipette camera included, before
+            // the first part moves anything.
+            super::servo::validate(&servo_args(&args))
         },
-        |()| execute(&args).map(|()| true),
+        |servo| execute(&args, servo).map(|()| true),
     )
 }
 
@@ -106,7 +103,30 @@ macro_rules! say {
     ($a:expr, $($t:tt)*) => { if !$a.json { println!($($t)*); } };
 }
 
-fn execute(a: &DemoArgs) -> anyhow::Result<()> {
+/// The servo part's command line.
+fn servo_args(a: &DemoArgs) -> super::servo::ServoArgs {
+    super::servo::ServoArgs {
+        sim: true,
+        start_um: Some(SERVO_START_UM),
+        model: a.model.clone(),
+        backend: a.backend,
+        focus_at_um: 12_500.0,
+        floor_um: None,
+        approach_margin_um: 12.0,
+        slow_zone_um: 50.0,
+        slow_speed_um_s: 50.0,
+        speed_um_s: 1000.0,
+        min_confidence: 0.25,
+        roi_px: 32,
+        roi_offset_um: "auto".into(),
+        seed: a.seed,
+        bench: false,
+        runs: 1,
+        json: a.json,
+    }
+}
+
+fn execute(a: &DemoArgs, servo_config: &super::servo::Config) -> anyhow::Result<()> {
     use zfocus_hil_sim::camera::{Scene, Trajectory};
     use zfocus_hil_sim::{SimConfig, SimRig};
 
@@ -229,27 +249,7 @@ fn execute(a: &DemoArgs) -> anyhow::Result<()> {
 
     // 4. The pipette.
     let t = Instant::now();
-    let servo_args = super::servo::ServoArgs {
-        sim: true,
-        start_um: Some(SERVO_START_UM),
-        model: a.model.clone(),
-        backend: a.backend,
-        focus_at_um: 12_500.0,
-        floor_um: None,
-        approach_margin_um: 12.0,
-        slow_zone_um: 50.0,
-        slow_speed_um_s: 50.0,
-        speed_um_s: 1000.0,
-        min_confidence: 0.25,
-        roi_px: 32,
-        roi_offset_um: "auto".into(),
-        seed: a.seed,
-        bench: false,
-        runs: 1,
-        json: a.json,
-    };
-    let servo_config = super::servo::validate(&servo_args)?;
-    let servo = super::servo::run_on_rig(&servo_config)?;
+    let servo = super::servo::run_on_rig(servo_config)?;
     let Some(so) = servo.bench.outcomes.first() else {
         bail!("the servo made no run");
     };

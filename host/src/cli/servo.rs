@@ -10,9 +10,11 @@ use clap::Args;
 use serde_json::json;
 
 use zfocus::autofocus::rig::{seeded_starts, RigCamera, RigCameraConfig, SteppedStage};
-use zfocus::cnn::{BackendChoice, Classifier};
+use zfocus::cnn::{shipped, BackendChoice, Classifier, ModelSource};
+use zfocus::fit::ModelKind;
+use zfocus::frames::sim_camera::frame_spec_of;
 use zfocus::servo::{
-    bench, calibrate_roi_offset, ServoBench, ServoOptions, ServoOutcome, SUCCESS_UM,
+    bench, calibrate_roi_offset, check_classifier, ServoBench, ServoOptions, ServoOutcome, SUCCESS_UM,
 };
 
 use super::output::run_command;
@@ -63,9 +65,10 @@ pub struct ServoArgs {
     /// Tip defocus at the start, um (not with --bench).
     #[arg(long, value_name = "UM", allow_negative_numbers = true)]
     pub start_um: Option<f64>,
-    /// The depth classifier (ONNX, with its .json card beside it).
-    #[arg(long, value_name = "FILE", default_value = "models/pipette-depth.onnx")]
-    pub model: PathBuf,
+    /// The depth classifier (ONNX, with its .json card beside it); default: the shipped
+    /// models/pipette-depth.onnx, built into the binary.
+    #[arg(long, value_name = "FILE")]
+    pub model: Option<PathBuf>,
     /// Inference engine.
     #[arg(long, value_enum, default_value = "auto")]
     pub backend: BackendChoice,
@@ -119,7 +122,7 @@ pub struct ServoArgs {
 pub struct Config {
     starts_um: Vec<f64>,
     bench: bool,
-    model: PathBuf,
+    model: ModelSource,
     backend: BackendChoice,
     focus_at_um: f64,
     /// `None`: measure it.
@@ -191,10 +194,29 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
             );
         }
     }
+    // The model before anything starts: a depth classifier of the pipette camera's
+    // scene and frame size (`servo --model models/robot-a.onnx` once moved 60 um wrong).
+    let model = ModelSource::file_or(a.model.clone(), &shipped::PIPETTE_DEPTH);
+    if let ModelSource::File(p) = &model {
+        if !p.is_file() {
+            bail!(
+                "--model {}: no such file (leave --model out for the built-in models/pipette-depth.onnx)",
+                p.display()
+            );
+        }
+    }
+    let card = model.card().with_context(|| format!("--model {model}"))?;
+    let pipette = zfocus_hil_sim::camera::Scene::by_name("pipette")?;
+    zfocus::fit::check(
+        &card.spec(model.to_string()),
+        &frame_spec_of(&pipette),
+        Some(ModelKind::DepthClassifier),
+    )
+    .with_context(|| format!("--model {model}"))?;
     Ok(Config {
         starts_um,
         bench: a.bench,
-        model: a.model.clone(),
+        model,
         backend: a.backend,
         focus_at_um: a.focus_at_um,
         roi_offset_um,
@@ -226,8 +248,8 @@ pub fn run_on_rig(c: &Config) -> anyhow::Result<RigServo> {
     use zfocus_hil_sim::camera::Scene;
     use zfocus_hil_sim::{SimConfig, SimRig};
 
-    let mut classifier = Classifier::load(&c.model, c.backend)
-        .with_context(|| format!("cannot load the depth classifier {}", c.model.display()))?;
+    let mut classifier = Classifier::load_from(&c.model, c.backend)
+        .with_context(|| format!("cannot load the depth classifier {}", c.model))?;
     let rig = SimRig::spawn(SimConfig {
         seed: c.seed,
         ..SimConfig::stepped()
@@ -243,6 +265,10 @@ pub fn run_on_rig(c: &Config) -> anyhow::Result<RigServo> {
             seed: c.seed,
         },
     )?;
+    // Before the first move (the region-offset sweep moves): the classifier must be a
+    // depth classifier of this camera's scene and frame size.
+    check_classifier(&camera, &classifier)
+        .with_context(|| format!("the depth classifier {}", c.model))?;
     let mut options = c.options;
     let measured = c.roi_offset_um.is_none();
     if measured {
@@ -302,7 +328,7 @@ fn print_outcome(c: &Config, r: &RigServo, o: &ServoOutcome) {
         );
         return;
     }
-    println!("classifier: {} on {}", c.model.display(), r.backend);
+    println!("classifier: {} on {}", c.model, r.backend);
     println!(
         "{:>5} {:<7} {:>11} {:>10} {:>8} {:>6} {:>12} {:>12}",
         "frame", "phase", "z um", "class um", "mean um", "conf", "roi score", "true d um"

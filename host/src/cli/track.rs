@@ -733,6 +733,10 @@ pub(crate) fn track_once(
         prepare(set, fast)?,
         calibrator,
     )?;
+    // Before the rig starts and anything moves: the CNN and the GPRs must suit this
+    // camera's frames (size, scene) and the CNN be a pose model.
+    est.check_fits(&zfocus::frames::sim_camera::frame_spec_of(&scene))
+        .context("the models do not suit the simulated camera")?;
     let sigma_scale = est
         .models()
         .get(&gpr_pose)

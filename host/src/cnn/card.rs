@@ -7,6 +7,7 @@ use std::path::Path;
 use serde::Deserialize;
 
 use super::CnnError;
+use crate::fit::{ModelKind, ModelSpec};
 
 /// What one classifier head estimates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -47,6 +48,11 @@ pub struct InputSpec {
     pub height: usize,
     /// Input width, pixels (= crop width / block).
     pub width: usize,
+    /// The size of the frames the network was trained on, [height, width] pixels; a
+    /// frame of another size is refused ([`crate::fit`]). Cards from before issue 17
+    /// lack it, and then only the crop must fit.
+    #[serde(default)]
+    pub frame: Option<[usize; 2]>,
     /// The central crop of the frame, [height, width] pixels.
     pub crop: [usize; 2],
     /// Side of the non-overlapping blocks averaged into one input pixel.
@@ -93,8 +99,13 @@ impl ModelCard {
         };
         let text = std::fs::read_to_string(path)
             .map_err(|e| bad(format!("cannot read it ({e}); every model needs its card beside it, with the same name and .json")))?;
-        let card: ModelCard = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
-        card.check().map_err(bad)?;
+        ModelCard::parse(&text).map_err(bad)
+    }
+
+    /// Parses and checks a card's text; the reason if it does not parse or fit.
+    pub fn parse(text: &str) -> Result<ModelCard, String> {
+        let card: ModelCard = serde_json::from_str(text).map_err(|e| e.to_string())?;
+        card.check()?;
         Ok(card)
     }
 
@@ -122,6 +133,14 @@ impl ModelCard {
                 i.height * i.block,
                 i.width * i.block
             ));
+        }
+        if let Some(frame) = i.frame {
+            if frame[0] < i.crop[0] || frame[1] < i.crop[1] {
+                return Err(format!(
+                    "input.frame {frame:?} is smaller than input.crop {:?}",
+                    i.crop
+                ));
+            }
         }
         if i.normalise != "eq12" {
             return Err(format!(
@@ -158,6 +177,32 @@ impl ModelCard {
         Ok(())
     }
 
+    /// A depth classifier (one depth head and nothing else) or a pose model (pose
+    /// heads beside or without a depth level).
+    pub fn kind(&self) -> ModelKind {
+        if self.heads.iter().all(|h| h.quantity == Quantity::DepthUm) {
+            ModelKind::DepthClassifier
+        } else {
+            ModelKind::PoseModel
+        }
+    }
+
+    /// What the network was made for, named `name` in messages ([`crate::fit`]).
+    pub fn spec(&self, name: impl Into<String>) -> ModelSpec {
+        ModelSpec {
+            name: name.into(),
+            kind: self.kind(),
+            scene: Some(self.scene.clone()),
+            // Cards keep [height, width] like the crop; fit keeps [width, height].
+            frame_px: self.input.frame.map(|[h, w]| {
+                [
+                    u32::try_from(w).unwrap_or(u32::MAX),
+                    u32::try_from(h).unwrap_or(u32::MAX),
+                ]
+            }),
+        }
+    }
+
     /// The head estimating `q`, if any.
     pub fn head(&self, q: Quantity) -> Option<(usize, &HeadSpec)> {
         self.heads.iter().enumerate().find(|(_, h)| h.quantity == q)
@@ -171,7 +216,7 @@ mod tests {
     const PIPETTE: &str = r#"{
       "name": "pipette-depth", "scene": "pipette",
       "input": {"name": "input", "channels": 1, "height": 100, "width": 100,
-                "crop": [800, 800], "block": 8, "normalise": "eq12"},
+                "frame": [800, 800], "crop": [800, 800], "block": 8, "normalise": "eq12"},
       "heads": [{"output": "depth", "quantity": "depth_um",
                  "centres": [-120, -90, -60, -30, 0, 30, 60, 90, 120], "width": 30.0, "circular": null}]
     }"#;
@@ -183,6 +228,25 @@ mod tests {
         assert_eq!(c.heads[0].centres.len(), 9);
         assert_eq!(c.head(Quantity::DepthUm).unwrap().0, 0);
         assert!(c.head(Quantity::YawDeg).is_none());
+        assert_eq!(c.kind(), ModelKind::DepthClassifier);
+        let spec = c.spec("p");
+        assert_eq!(spec.frame_px, Some([800, 800]));
+        assert_eq!(spec.scene.as_deref(), Some("pipette"));
+    }
+
+    #[test]
+    fn a_card_with_pose_heads_is_a_pose_model_and_old_cards_have_no_frame() {
+        let pose = PIPETTE.replace(
+            r#"{"output": "depth""#,
+            r#"{"output": "yaw", "quantity": "yaw_deg", "centres": [0, 45], "width": 45.0, "circular": 90},
+               {"output": "depth""#,
+        );
+        let c = ModelCard::parse(&pose).unwrap();
+        assert_eq!(c.kind(), ModelKind::PoseModel);
+        let old = ModelCard::parse(&PIPETTE.replace(r#""frame": [800, 800], "#, "")).unwrap();
+        assert_eq!(old.spec("p").frame_px, None);
+        let small = PIPETTE.replace("[800, 800], \"crop", "[640, 800], \"crop");
+        assert!(ModelCard::parse(&small).unwrap_err().contains("smaller than input.crop"));
     }
 
     #[test]

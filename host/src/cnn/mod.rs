@@ -11,6 +11,7 @@
 pub mod backend;
 pub mod card;
 pub mod preprocess;
+pub mod shipped;
 
 use std::f64::consts::TAU;
 use std::path::{Path, PathBuf};
@@ -23,6 +24,7 @@ use serde::Serialize;
 use crate::frames::Frame;
 pub use backend::{Backend, BackendChoice};
 pub use card::{HeadSpec, InputSpec, ModelCard, Quantity};
+pub use shipped::{ModelSource, Shipped};
 
 /// Why a classifier cannot load or run.
 #[derive(Debug, thiserror::Error)]
@@ -126,26 +128,61 @@ impl Classifier {
     /// one intra-op thread: batch-1 latency on this class of machine is best that way,
     /// and callers parallelise across frames if they want to.
     pub fn load(model: &Path, choice: BackendChoice) -> Result<Classifier, CnnError> {
-        let card = ModelCard::beside(model)?;
+        // The model first: a missing model is named as such, not as its missing card.
         if !model.is_file() {
             return Err(CnnError::NotOnnx {
                 path: model.to_owned(),
                 reason: "no such file".into(),
             });
         }
+        let card = ModelCard::beside(model)?;
+        Classifier::build(model, card, choice, |b| b.commit_from_file(model))
+    }
+
+    /// Loads a model compiled into the binary ([`shipped`]).
+    pub fn load_shipped(
+        model: &'static shipped::Shipped,
+        choice: BackendChoice,
+    ) -> Result<Classifier, CnnError> {
+        let path = Path::new(model.path);
+        let card = ModelCard::parse(model.card).map_err(|reason| CnnError::Card {
+            path: path.with_extension("json"),
+            reason,
+        })?;
+        Classifier::build(path, card, choice, |b| b.commit_from_memory(model.onnx))
+    }
+
+    /// Loads the model `source` names.
+    pub fn load_from(
+        source: &shipped::ModelSource,
+        choice: BackendChoice,
+    ) -> Result<Classifier, CnnError> {
+        match source {
+            shipped::ModelSource::Shipped(m) => Classifier::load_shipped(m, choice),
+            shipped::ModelSource::File(p) => Classifier::load(p, choice),
+        }
+    }
+
+    fn build(
+        model: &Path,
+        card: ModelCard,
+        choice: BackendChoice,
+        commit: impl FnOnce(
+            &mut ort::session::builder::SessionBuilder,
+        ) -> ort::Result<Session>,
+    ) -> Result<Classifier, CnnError> {
         let (backend, env) = backend::init(choice)?;
         let not_onnx = |e: String| CnnError::NotOnnx {
             path: model.to_owned(),
             reason: e,
         };
-        let session = Session::builder(env)
+        let mut builder = Session::builder(env)
             .map_err(|e| not_onnx(e.to_string()))?
             .with_optimization_level(GraphOptimizationLevel::Level3)
             .map_err(|e| not_onnx(e.to_string()))?
             .with_intra_threads(1)
-            .map_err(|e| not_onnx(e.to_string()))?
-            .commit_from_file(model)
             .map_err(|e| not_onnx(e.to_string()))?;
+        let session = commit(&mut builder).map_err(|e| not_onnx(e.to_string()))?;
         check_graph(&session, &card).map_err(|reason| CnnError::Mismatch {
             path: model.to_owned(),
             reason,

@@ -113,15 +113,10 @@ pub enum GprError {
         /// The features offered.
         found: Vec<String>,
     },
-    /// A model applied to frames (or crops) of another size than it was
-    /// calibrated on.
-    #[error("the model was calibrated on {}x{} px frames but these are {}x{} px; crop to the calibrated size or recalibrate", expected[0], expected[1], found[0], found[1])]
-    FrameSizeMismatch {
-        /// Calibrated `[width, height]`.
-        expected: [u32; 2],
-        /// Offered `[width, height]`.
-        found: [u32; 2],
-    },
+    /// A model applied to frames (or crops) of another size or scene than it was
+    /// calibrated on ([`crate::fit`]).
+    #[error(transparent)]
+    Misfit(#[from] crate::fit::Misfit),
     /// A named feature that the data does not have.
     #[error("unknown feature {name:?}; available: [{}]", available.join(", "))]
     UnknownFeature {

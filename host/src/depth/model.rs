@@ -213,14 +213,19 @@ impl DepthModel {
     /// measures depend on the crop size, so a model calibrated on one size
     /// does not apply to another. Passes when no size was recorded.
     pub fn check_frame_size(&self, width_px: u32, height_px: u32) -> Result<(), GprError> {
-        match self.frame_size_px {
-            Some(expected) if expected != [width_px, height_px] => {
-                Err(GprError::FrameSizeMismatch {
-                    expected,
-                    found: [width_px, height_px],
-                })
-            }
-            _ => Ok(()),
+        Ok(crate::fit::check_frame_size(
+            self.frame_size_px,
+            [width_px, height_px],
+        )?)
+    }
+
+    /// What the model was made for, named `name` in messages ([`crate::fit`]).
+    pub fn spec(&self, name: impl Into<String>) -> crate::fit::ModelSpec {
+        crate::fit::ModelSpec {
+            name: name.into(),
+            kind: crate::fit::ModelKind::GprDepth,
+            scene: self.scene.clone(),
+            frame_px: self.frame_size_px,
         }
     }
 
@@ -515,7 +520,7 @@ mod tests {
         assert!(back.check_frame_size(256, 256).is_ok());
         assert!(matches!(
             back.check_frame_size(128, 256),
-            Err(GprError::FrameSizeMismatch { .. })
+            Err(GprError::Misfit(crate::fit::Misfit::FrameSize { .. }))
         ));
         assert_eq!(back.features(), &n[..]);
         let v: serde_json::Value = serde_json::from_str(&json).unwrap();

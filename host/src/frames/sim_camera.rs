@@ -13,6 +13,7 @@
 //! manipulator's for the pipette; `defocus = z_object - focal_plane_z_um`. The truth is
 //! the position at the start of the exposure (the renderer has no motion blur).
 
+use crate::fit::FrameSpec;
 use zfocus_hil_sim::camera::{
     frame_seed, Camera, CameraError, Pose as CameraPose, Scene, SceneRenderer, Trajectory,
 };
@@ -168,6 +169,19 @@ pub struct SimCamera<T: StageTruth> {
 pub fn renderer_for(scene: Scene) -> Result<SceneRenderer, CameraError> {
     let camera = Camera::new(scene.camera_config())?;
     SceneRenderer::new(scene, &camera)
+}
+
+/// The frames the simulated camera delivers for `scene` (its preset's size, and the
+/// scene), for checking a model before a rig is started ([`crate::fit`]).
+pub fn frame_spec_of(scene: &Scene) -> FrameSpec<'static> {
+    let c = scene.camera_config();
+    FrameSpec {
+        size_px: [
+            u32::try_from(c.width_px).unwrap_or(u32::MAX),
+            u32::try_from(c.height_px).unwrap_or(u32::MAX),
+        ],
+        scene: Some(scene.name()),
+    }
 }
 
 /// The host's pose as the camera's.

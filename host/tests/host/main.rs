@@ -14,6 +14,8 @@ mod frames;
 #[cfg(feature = "sim")]
 mod hybrid;
 #[cfg(feature = "sim")]
+mod safety_models;
+#[cfg(feature = "sim")]
 mod servo;
 #[cfg(feature = "sim")]
 mod sim_dataset;

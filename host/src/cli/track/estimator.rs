@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context as _};
 use clap::{Args, ValueEnum};
 
-use zfocus::cnn::{BackendChoice, Classifier};
+use zfocus::cnn::{BackendChoice, Classifier, ModelSource};
 use zfocus::depth::{DepthModel, ModelSet};
 use zfocus::hybrid::{CnnDepth, Estimator, EstimatorFigures};
 
@@ -55,7 +55,7 @@ impl From<CnnDepthArg> for CnnDepth {
 #[derive(Debug, Clone, Args)]
 pub struct CnnArgs {
     /// The CNN (ONNX, its .json card beside it) for --estimator cnn|hybrid and --compare
-    /// (default: models/SCENE.onnx, e.g. models/robot-a.onnx).
+    /// (default: the shipped models/SCENE.onnx, e.g. models/robot-a.onnx, built in).
     #[arg(long, value_name = "ONNX")]
     pub cnn_model: Option<PathBuf>,
     /// Inference engine of the CNN.
@@ -113,35 +113,30 @@ fn parse_scale(s: &str) -> Result<f64, String> {
     }
 }
 
-/// The CNN model file: `--cnn-model`, or `models/<scene>.onnx` when `scene` is given and
-/// the file is there.
-pub fn cnn_path(a: &CnnArgs, scene: Option<&str>) -> anyhow::Result<PathBuf> {
+/// The CNN: `--cnn-model`, or the shipped `models/<scene>.onnx` (compiled into the
+/// binary) when `scene` is given and has one.
+pub fn cnn_path(a: &CnnArgs, scene: Option<&str>) -> anyhow::Result<ModelSource> {
     if let Some(p) = &a.cnn_model {
         if !p.is_file() {
             bail!(
-                "--cnn-model {}: no such file (the robots' CNNs are models/robot-a.onnx and models/robot-b.onnx)",
+                "--cnn-model {}: no such file (the robots' CNNs are models/robot-a.onnx and models/robot-b.onnx, built in: leave --cnn-model out to use them)",
                 p.display()
             );
         }
-        return Ok(p.clone());
+        return Ok(ModelSource::File(p.clone()));
     }
     let Some(scene) = scene else {
         bail!("no --cnn-model given: pass the CNN, e.g. --cnn-model models/robot-a.onnx");
     };
-    let p = Path::new("models").join(format!("{scene}.onnx"));
-    if !p.is_file() {
-        bail!(
-            "no --cnn-model given and {} is not here (run from the repository's root, or pass --cnn-model)",
-            p.display()
-        );
+    match zfocus::cnn::shipped::by_name(scene) {
+        Some(m) => Ok(ModelSource::Shipped(m)),
+        None => bail!("no --cnn-model given and zfocus ships no CNN for {scene}: pass --cnn-model"),
     }
-    Ok(p)
 }
 
-/// Loads the CNN at `path` (its heads are checked by `DepthEstimator::new`).
-pub fn load_cnn(path: &Path, backend: BackendChoice) -> anyhow::Result<Classifier> {
-    Classifier::load(path, backend)
-        .with_context(|| format!("cannot load the CNN {}", path.display()))
+/// Loads the CNN `source` names (its heads are checked by `DepthEstimator::new`).
+pub fn load_cnn(source: &ModelSource, backend: BackendChoice) -> anyhow::Result<Classifier> {
+    Classifier::load_from(source, backend).with_context(|| format!("cannot load the CNN {source}"))
 }
 
 /// Reads a GPR file that is either a model set or a single model (a set of one, filed
