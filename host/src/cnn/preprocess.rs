@@ -80,6 +80,7 @@ mod tests {
             channels: 1,
             height: crop[0] / block,
             width: crop[1] / block,
+            frame: None,
             crop,
             block,
             normalise: "eq12".into(),

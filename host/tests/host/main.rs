@@ -16,6 +16,8 @@ mod hybrid;
 #[cfg(feature = "sim")]
 mod safety_files;
 #[cfg(feature = "sim")]
+mod safety_models;
+#[cfg(feature = "sim")]
 mod servo;
 #[cfg(feature = "sim")]
 mod sim_dataset;
