@@ -145,7 +145,10 @@ mod tests {
             size_px: [256, 256],
             scene: Some("robot-a"),
         };
-        assert_eq!(check(&pose_model(), &frames, Some(ModelKind::PoseModel)), Ok(()));
+        assert_eq!(
+            check(&pose_model(), &frames, Some(ModelKind::PoseModel)),
+            Ok(())
+        );
         assert_eq!(check(&pose_model(), &frames, None), Ok(()));
         // Unknown scene (a file) and no recorded size pass the checks they cannot make.
         let mut m = pose_model();

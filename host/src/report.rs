@@ -33,8 +33,9 @@ static SANS: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
 /// Registers [`SANS`] as plotters' `sans-serif` (captions and axis labels), once.
 fn register_font() -> Result<(), String> {
     static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    let ok = *REGISTERED
-        .get_or_init(|| plotters::style::register_font("sans-serif", FontStyle::Normal, SANS).is_ok());
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, SANS).is_ok()
+    });
     if ok {
         Ok(())
     } else {
@@ -302,7 +303,7 @@ mod tests {
     }
 
     /// Issue 17: the text comes from the shipped font (no fontconfig): a caption puts
-    /// dark pixels in the title band, which stays white without one.
+    /// dark pixels in the title band, which holds only the plot's top border without one.
     #[test]
     fn captions_are_drawn_with_the_shipped_font() {
         let render = |title: &str| {
@@ -330,8 +331,11 @@ mod tests {
         };
         let with = dark(&render("Depth from focus"));
         let without = dark(&render(""));
-        assert_eq!(without, 0);
-        assert!(with > 150, "{with} dark pixels in the caption band");
+        assert!(without < 40, "{without} dark pixels without a caption");
+        assert!(
+            with > without + 150,
+            "{with} dark pixels in the caption band against {without} without"
+        );
     }
 
     #[test]

@@ -81,8 +81,9 @@ pub fn check_model<C: Camera + ?Sized>(
     name: &str,
 ) -> Result<(), AutofocusError> {
     match camera.frame_spec() {
-        Some(frames) => Ok(crate::fit::check(&model.spec(name), &frames, None)
-            .map_err(GprError::from)?),
+        Some(frames) => {
+            Ok(crate::fit::check(&model.spec(name), &frames, None).map_err(GprError::from)?)
+        }
         None => Ok(()),
     }
 }

@@ -13,8 +13,8 @@ use zfocus_hil_sim::{SimError, SimRig};
 use zfocus_protocol::{Axis, AxisSelect, FocusState, Rejection};
 
 use super::{AutofocusError, Camera, FocusLockStage};
-use crate::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
 use crate::fit::FrameSpec;
+use crate::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
 use crate::frames::{Frame, FrameError, FrameSource as _};
 use crate::link::{Link, LinkConfig};
 use crate::stage::{SerialStage, Stage, StageError, StageInfo, StageStatus};

@@ -13,8 +13,8 @@ use zfocus::autofocus::bench::{bench, BenchReport, SUCCESS_UM};
 use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
 use zfocus::autofocus::rig::{seeded_starts, RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::autofocus::{
-    check_model, run, BrentOptions, CoarseFineOptions, DepthEstimator, FocuserConfig, LockOptions, Outcome,
-    SingleShotOptions, Strategy, ZStackOptions,
+    check_model, run, BrentOptions, CoarseFineOptions, DepthEstimator, FocuserConfig, LockOptions,
+    Outcome, SingleShotOptions, Strategy, ZStackOptions,
 };
 use zfocus::depth::DepthModel;
 use zfocus::vision::FocusMeasure;

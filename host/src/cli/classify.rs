@@ -6,8 +6,8 @@ use std::process::ExitCode;
 use anyhow::Context as _;
 use clap::Args;
 use serde::Serialize;
-use zfocus::fit::FrameSpec;
 use zfocus::cnn::{BackendChoice, Classification, Classifier};
+use zfocus::fit::FrameSpec;
 use zfocus::frames::{Frame, FrameSource as _, ImageFolder};
 
 use super::output::print_error;

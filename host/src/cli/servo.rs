@@ -14,7 +14,8 @@ use zfocus::cnn::{shipped, BackendChoice, Classifier, ModelSource};
 use zfocus::fit::ModelKind;
 use zfocus::frames::sim_camera::frame_spec_of;
 use zfocus::servo::{
-    bench, calibrate_roi_offset, check_classifier, ServoBench, ServoOptions, ServoOutcome, SUCCESS_UM,
+    bench, calibrate_roi_offset, check_classifier, ServoBench, ServoOptions, ServoOutcome,
+    SUCCESS_UM,
 };
 
 use super::output::run_command;

@@ -246,7 +246,9 @@ mod tests {
         let old = ModelCard::parse(&PIPETTE.replace(r#""frame": [800, 800], "#, "")).unwrap();
         assert_eq!(old.spec("p").frame_px, None);
         let small = PIPETTE.replace("[800, 800], \"crop", "[640, 800], \"crop");
-        assert!(ModelCard::parse(&small).unwrap_err().contains("smaller than input.crop"));
+        assert!(ModelCard::parse(&small)
+            .unwrap_err()
+            .contains("smaller than input.crop"));
     }
 
     #[test]

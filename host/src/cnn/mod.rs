@@ -167,9 +167,7 @@ impl Classifier {
         model: &Path,
         card: ModelCard,
         choice: BackendChoice,
-        commit: impl FnOnce(
-            &mut ort::session::builder::SessionBuilder,
-        ) -> ort::Result<Session>,
+        commit: impl FnOnce(&mut ort::session::builder::SessionBuilder) -> ort::Result<Session>,
     ) -> Result<Classifier, CnnError> {
         let (backend, env) = backend::init(choice)?;
         let not_onnx = |e: String| CnnError::NotOnnx {

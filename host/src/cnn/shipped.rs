@@ -81,12 +81,10 @@ impl ModelSource {
     /// not as its missing card), or compiled in.
     pub fn card(&self) -> Result<ModelCard, CnnError> {
         match self {
-            ModelSource::Shipped(m) => {
-                ModelCard::parse(m.card).map_err(|reason| CnnError::Card {
-                    path: Path::new(m.path).with_extension("json"),
-                    reason,
-                })
-            }
+            ModelSource::Shipped(m) => ModelCard::parse(m.card).map_err(|reason| CnnError::Card {
+                path: Path::new(m.path).with_extension("json"),
+                reason,
+            }),
             ModelSource::File(p) if !p.is_file() => Err(CnnError::NotOnnx {
                 path: p.clone(),
                 reason: "no such file".into(),
@@ -127,7 +125,10 @@ mod tests {
             ModelCard::parse(ROBOT_A.card).unwrap().kind(),
             ModelKind::PoseModel
         );
-        assert_eq!(by_name("robot-b").map(|m| m.path), Some("models/robot-b.onnx"));
+        assert_eq!(
+            by_name("robot-b").map(|m| m.path),
+            Some("models/robot-b.onnx")
+        );
         assert!(by_name("robot-c").is_none());
     }
 
@@ -143,7 +144,10 @@ mod tests {
         let e = ModelSource::File("/nonexistent/m.onnx".into())
             .card()
             .unwrap_err();
-        assert_eq!(e.to_string(), "/nonexistent/m.onnx: not a loadable ONNX model: no such file");
+        assert_eq!(
+            e.to_string(),
+            "/nonexistent/m.onnx: not a loadable ONNX model: no such file"
+        );
         let card = ModelSource::file_or(None, &ROBOT_B).card().unwrap();
         assert_eq!(card.scene, "robot-b");
     }

@@ -242,7 +242,8 @@ fn classify_prints_the_backend_and_every_head() {
     ]);
     assert_eq!(o.status.code(), Some(1));
     let v = one_json_object(&o);
-    assert!(v["error"].as_str().unwrap().contains("m.json"), "{v}");
+    let e = v["error"].as_str().unwrap();
+    assert!(e.contains("m.onnx") && e.contains("no such file"), "{v}");
 }
 
 #[cfg(not(feature = "onnxruntime"))]

@@ -319,7 +319,13 @@ fn errors_name_the_file_and_the_frame() {
     // A file that is not there.
     let missing = dir.join("missing.tif");
     let e = TiffStack::open(&missing).expect_err("missing");
-    assert!(matches!(e, FrameError::Unreadable { .. }), "{e:?}");
+    assert!(
+        matches!(
+            e,
+            FrameError::Input(zfocus::infile::InputError::Unreadable { .. })
+        ),
+        "{e:?}"
+    );
     assert!(
         e.to_string()
             .starts_with(&format!("cannot read {}: ", missing.display())),
@@ -445,7 +451,10 @@ fn a_stack_writer_refuses_odd_frames() {
             path.display()
         )
     );
-    let e = TiffStackWriter::create(dir.join("no/such/dir/w.tif"), None)
+    // Missing folders are created; a folder that cannot be (a file is in the way) is named.
+    let blocker = dir.join("a-file");
+    std::fs::write(&blocker, b"x").unwrap();
+    let e = TiffStackWriter::create(blocker.join("w.tif"), None)
         .err()
         .unwrap();
     assert!(e.to_string().starts_with("cannot write "), "{e}");

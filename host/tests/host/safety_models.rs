@@ -131,7 +131,10 @@ fn classify_refuses_a_robot_model_on_a_pipette_frame() {
     let own = repo("models/testdata/robot-a-c05_0000.png");
     let o = zfocus(&["classify", "--model", arg(&robot), arg(&own), "--json"]);
     assert!(o.status.success(), "{}", stdout(&o));
-    assert_eq!(one_json_object(&o)["frames"].as_array().map(Vec::len), Some(1));
+    assert_eq!(
+        one_json_object(&o)["frames"].as_array().map(Vec::len),
+        Some(1)
+    );
 }
 
 /// A GPR model file recorded as calibrated on `w x h` frames of `scene` (a small fit on
@@ -153,10 +156,7 @@ fn gpr_file(dir: &Path, w: u32, h: u32, scene: &str) -> PathBuf {
         &names,
         &rows,
         &z,
-        &FeatureChoice::Named(vec![
-            "laplacian_variance".into(),
-            "tenengrad".into(),
-        ]),
+        &FeatureChoice::Named(vec!["laplacian_variance".into(), "tenengrad".into()]),
         &FitOptions::default(),
     )
     .expect("fit")
@@ -255,14 +255,7 @@ fn demo_refuses_a_pose_model_before_any_part_runs() {
     let dir = fresh_dir("demo");
     let out = dir.join("report");
     let robot = repo("models/robot-a.onnx");
-    let o = zfocus(&[
-        "demo",
-        "--model",
-        arg(&robot),
-        "--out",
-        arg(&out),
-        "--json",
-    ]);
+    let o = zfocus(&["demo", "--model", arg(&robot), "--out", arg(&out), "--json"]);
     assert_eq!(o.status.code(), Some(2), "{}", stdout(&o));
     assert_eq!(
         error_of(&o),
@@ -293,7 +286,9 @@ fn servo_runs_from_an_empty_folder_on_the_built_in_classifier() {
     );
     assert!(o.status.success(), "{} {}", stdout(&o), stderr(&o));
     let v = one_json_object(&o);
-    let d = v["outcome"]["final_defocus_um"].as_f64().expect("final defocus");
+    let d = v["outcome"]["final_defocus_um"]
+        .as_f64()
+        .expect("final defocus");
     assert!(d.abs() <= 5.0, "tip defocus {d} um: {v}");
     assert_eq!(v["outcome"]["converged"], true, "{v}");
 

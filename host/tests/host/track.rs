@@ -150,6 +150,7 @@ fn fuse_runs_the_controller_filter_over_a_csv() {
         input.to_str().unwrap(),
         "--out",
         out.to_str().unwrap(),
+        "--force",
         "--json",
     ]);
     assert_eq!(o.status.code(), Some(1));
