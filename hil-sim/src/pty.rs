@@ -10,7 +10,7 @@ use std::io;
 use std::os::fd::{AsRawFd, RawFd};
 
 use nix::errno::Errno;
-use nix::fcntl::{fcntl, FcntlArg, OFlag};
+use nix::fcntl::{fcntl, FcntlArg, FdFlag, OFlag};
 use serialport::{SerialPort, TTYPort};
 
 use crate::error::SimError;
@@ -42,6 +42,15 @@ impl Pty {
             doing: "making the pty master non-blocking",
             source: e.into(),
         })?;
+        // Neither end is inherited by the processes a test or the rig's owner spawns
+        // (a `zfocus` child, a `cat` on the port): a child holding the master would keep
+        // the pty alive after the rig ends and would pass for the device behind it.
+        for end in [master.as_raw_fd(), slave.as_raw_fd()] {
+            fcntl(end, FcntlArg::F_SETFD(FdFlag::FD_CLOEXEC)).map_err(|e| SimError::Io {
+                doing: "marking the pty's descriptors close-on-exec",
+                source: e.into(),
+            })?;
+        }
         Ok(Pty {
             master,
             _slave: slave,

@@ -137,11 +137,17 @@ pub enum LinkError {
     /// Every try of a request timed out.
     #[error(
         "no answer from the controller on {path} after {after_tries} tries over {waited_ms} ms: \
-         check that it is powered, that the cable is in and that {path} is its port"
+         {}", others.as_deref().map_or_else(
+            || format!("check that it is powered, that the cable is in and that {path} is its port"),
+            |o| format!("{o} {path} open and takes the controller's replies; close it, \
+                         or use one zfocus process per port"))
     )]
     NoAnswer {
         /// The port.
         path: String,
+        /// Other processes that have the port open ("cat (pid 123)"), where any could
+        /// be seen (Linux's /proc).
+        others: Option<String>,
         /// How many times the request was sent.
         after_tries: u32,
         /// From the first send to giving up, ms.
@@ -357,6 +363,7 @@ impl Link {
     fn no_answer(&self, sent: u32, first_send: Instant) -> LinkError {
         LinkError::NoAnswer {
             path: self.path.clone(),
+            others: other_openers(&self.path),
             after_tries: sent,
             waited_ms: u64::try_from(first_send.elapsed().as_millis()).unwrap_or(u64::MAX),
         }
@@ -395,7 +402,13 @@ impl Link {
 
     fn unknown(&mut self, body: &Command, first_send: Instant, why: Silence) -> LinkError {
         let why = match why {
-            Silence::Unanswered(sent) => format!("sent {sent} times, never answered"),
+            Silence::Unanswered(sent) => match other_openers(&self.path) {
+                Some(o) => format!(
+                    "sent {sent} times, never answered; {o} the port open and may have \
+                     taken the replies"
+                ),
+                None => format!("sent {sent} times, never answered"),
+            },
             Silence::Error(e) => e.to_string(),
         };
         self.counters.unknown_outcomes = self.counters.unknown_outcomes.saturating_add(1);
@@ -473,13 +486,32 @@ impl Link {
 
     fn send(&mut self, frame: &Frame) -> Result<(), LinkError> {
         let path = self.path.clone();
+        let deadline = Instant::now() + self.config.timeout;
         let port = self.port()?;
         // A leading 0x00 ends whatever partial frame the controller may hold (from
         // line noise or a host that died mid-frame); its decoder skips empty frames.
         let mut bytes = [0u8; MAX_FRAME_LEN + 1];
         let n = frame.len() + 1;
         bytes[1..n].copy_from_slice(frame);
-        port.write_all(&bytes[..n]).map_err(|e| io_error(&path, e))
+        // The fd is non-blocking ([`open_port`]): a full output buffer is waited out
+        // (serialport polls for room before each write) until this try's timeout.
+        let mut rest = &bytes[..n];
+        while !rest.is_empty() {
+            match port.write(rest) {
+                Ok(0) => return Err(LinkError::Disconnected { path }),
+                Ok(k) => rest = &rest[k..],
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        io::ErrorKind::WouldBlock | io::ErrorKind::Interrupted
+                    ) && Instant::now() < deadline =>
+                {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(e) => return Err(io_error(&path, e)),
+            }
+        }
+        Ok(())
     }
 
     /// Waits for the reply to `seq` until this try's timeout; `None` if it did not come.
@@ -513,6 +545,10 @@ impl Link {
                 Ok(n) => n,
                 Err(e) if e.kind() == io::ErrorKind::TimedOut => return Ok(None),
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                // The port said it had bytes, then had none: another process reading
+                // the same port took them (the fd is non-blocking, so this returns
+                // instead of waiting for ever). Wait on until the deadline.
+                Err(e) if e.kind() == io::ErrorKind::WouldBlock => continue,
                 Err(e) => return Err(io_error(&path, e)),
             };
             if let Some(reply) = self.absorb(&buf[..n], want) {
@@ -637,10 +673,69 @@ fn open_port(path: &str, timeout: Duration) -> Result<Port, LinkError> {
     #[cfg(not(unix))]
     let opened = builder.open();
     let port = opened.map_err(|e| open_error(path, e))?;
+    // Non-blocking, so that a read never waits for ever: when another process reads
+    // the same port (a terminal left open on it, a second zfocus), the poll that
+    // serialport does before each read can report bytes that the other reader then
+    // takes, and a blocking read would hang there (issue 17).
+    #[cfg(unix)]
+    {
+        use nix::fcntl::{fcntl, FcntlArg, OFlag};
+        use std::os::fd::AsRawFd as _;
+        let fd = port.as_raw_fd();
+        let flags = fcntl(fd, FcntlArg::F_GETFL).map_err(|e| io_error(path, io::Error::from(e)))?;
+        fcntl(
+            fd,
+            FcntlArg::F_SETFL(OFlag::from_bits_truncate(flags) | OFlag::O_NONBLOCK),
+        )
+        .map_err(|e| io_error(path, io::Error::from(e)))?;
+    }
     // Bytes left in the OS buffer by an earlier session are answers to nobody.
     port.clear(serialport::ClearBuffer::Input)
         .map_err(|e| open_error(path, e))?;
     Ok(port)
+}
+
+/// The other processes that have `path` open, as "cat (pid 123) also has" or
+/// "cat (pid 123), minicom (pid 456) also have",
+/// read from Linux's /proc (processes of other users are not visible); `None` if none
+/// is seen or /proc cannot be read.
+fn other_openers(path: &str) -> Option<String> {
+    let target = std::fs::canonicalize(path).ok()?;
+    let me = std::process::id();
+    let mut found = Vec::new();
+    for proc_entry in std::fs::read_dir("/proc").ok()?.flatten() {
+        let Some(pid) = proc_entry
+            .file_name()
+            .to_str()
+            .and_then(|n| n.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid == me {
+            continue;
+        }
+        let Ok(fds) = std::fs::read_dir(proc_entry.path().join("fd")) else {
+            continue;
+        };
+        let targets: Vec<std::path::PathBuf> = fds
+            .flatten()
+            .filter_map(|fd| std::fs::read_link(fd.path()).ok())
+            .collect();
+        // A process that holds a pty's master (/dev/ptmx) is the device behind the
+        // port (the simulated rig holds its own slave end open too), not a reader.
+        let device = targets.iter().any(|t| t.as_os_str() == "/dev/ptmx");
+        if targets.contains(&target) && !device {
+            let comm = std::fs::read_to_string(proc_entry.path().join("comm"))
+                .map(|c| c.trim().to_owned())
+                .unwrap_or_else(|_| "a process".to_owned());
+            found.push(format!("{comm} (pid {pid})"));
+        }
+    }
+    match found.len() {
+        0 => None,
+        1 => Some(format!("{} also has", found[0])),
+        _ => Some(format!("{} also have", found.join(", "))),
+    }
 }
 
 /// Releases the exclusive lock so the next open (a reconnect, the next CLI run) works.

@@ -17,6 +17,8 @@ mod hybrid;
 mod safety_files;
 #[cfg(feature = "sim")]
 mod safety_models;
+#[cfg(all(feature = "sim", unix))]
+mod safety_motion;
 #[cfg(feature = "sim")]
 mod servo;
 #[cfg(feature = "sim")]

@@ -10,7 +10,7 @@
 //!   process, SIGINT or SIGTERM at a random time into the move; on the controller's
 //!   clock: how long until the controller executed the stop (its target changed), and
 //!   until the axis was at rest; the child's exit code.
-//! - **Giving up**: a move whose wait runs out (`--wait-s`) on a slow, lossy link must
+//! - **Giving up**: a move whose wait runs out (`--timeout-s`) on a slow, lossy link must
 //!   leave the axis at rest.
 //! - **Bad input**: every file command on hostile files (see `bad_inputs`): exit code
 //!   (101 is a panic), time (killed after 30 s is a hang), peak memory of the child.
