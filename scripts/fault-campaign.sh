@@ -5,10 +5,11 @@
 # controller's clock), waits that give up on a slow link, and every file command on
 # hostile inputs (exit code, hang, peak memory). Prints markdown tables.
 #
-#   scripts/fault-campaign.sh [--moves N] [--interrupts N] [--give-ups N]
+#   scripts/fault-campaign.sh [--moves N] [--neighbour-moves N] [--interrupts N] [--give-ups N]
 #
 # PROFILE=release (the default) or PROFILE=dev picks the build; the counts default to
-# the issue's targets (1000 moves, 50 interrupts, 10 give-ups).
+# the issue's targets (1000 moves on the README's lossy link, 200 on a harsher
+# neighbour, 50 interrupts, 10 give-ups).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PROFILE=${PROFILE:-release}

@@ -232,6 +232,8 @@ pub struct Link {
     events: VecDeque<Event>,
     firmware: FirmwareVersion,
     counters: LinkCounters,
+    /// Whether queries keep retrying after SIGINT/SIGTERM ([`Link::set_patient`]).
+    patient: bool,
 }
 
 impl std::fmt::Debug for Link {
@@ -269,6 +271,7 @@ impl Link {
                 patch: 0,
             },
             counters: LinkCounters::default(),
+            patient: false,
         };
         link.hello()?;
         Ok(link)
@@ -304,6 +307,20 @@ impl Link {
         self.counters
     }
 
+    /// Whether queries (status, info, focus state) keep retrying after SIGINT or
+    /// SIGTERM. By default they do not: a status poll that a lossy link makes wait
+    /// would delay the stop the signal asks for, so after a signal a query gives up
+    /// at its next retransmission ([`LinkError::NoAnswer`]). The wait for rest after
+    /// a stop sets it, to read where the axis came to rest.
+    pub fn set_patient(&mut self, patient: bool) {
+        self.patient = patient;
+    }
+
+    /// Whether a query should be abandoned now (see [`Link::set_patient`]).
+    fn abandon(&self, body: &Command) -> bool {
+        !self.patient && is_query(body) && crate::interrupt::requested().is_some()
+    }
+
     /// The seq the next request will carry.
     pub fn next_seq(&self) -> u16 {
         self.next_seq
@@ -321,11 +338,22 @@ impl Link {
         })?;
         let tries = self.config.tries.max(1);
         let first_send = Instant::now();
+        // A stop goes out twice back to back on each try: one corrupted copy then
+        // costs no time-out (the controller's reply cache answers the second copy of
+        // the same seq without executing it again).
+        let copies = if matches!(body, Command::Stop { .. }) {
+            2
+        } else {
+            1
+        };
         for attempt in 0..tries {
             if attempt > 0 {
+                if self.abandon(&body) {
+                    return Err(self.no_answer(attempt, first_send));
+                }
                 self.counters.retransmissions = self.counters.retransmissions.saturating_add(1);
             }
-            let answered = match self.send(&frame) {
+            let answered = match self.send_copies(&frame, copies) {
                 // Nothing went out yet (a partial frame fails its CRC): not executed.
                 Err(e) if attempt == 0 => return Err(e),
                 Err(e) => Err(e),
@@ -344,14 +372,15 @@ impl Link {
             }
         }
         if changes_state(&body) {
-            return match self.resolve(&frame, seq) {
+            return match self.resolve(&frame, seq, copies, false) {
                 Ok(answer) => answer,
                 Err(why) => Err(self.unknown(&body, first_send, why)),
             };
         }
         if is_query(&body) {
             // Harmless to repeat: a lossy link gets the same window, then "no answer".
-            return match self.resolve(&frame, seq) {
+            let abandon = !self.patient;
+            return match self.resolve(&frame, seq, 1, abandon) {
                 Ok(answer) => answer,
                 Err(Silence::Error(e)) => Err(e),
                 Err(Silence::Unanswered(sent)) => Err(self.no_answer(sent, first_send)),
@@ -373,20 +402,26 @@ impl Link {
     /// went unanswered, with growing waits, for [`LinkConfig::resolve_for`]: a controller
     /// that executed it answers from its reply cache; one that never received it executes
     /// it now, once. Only when the link stays silent is the outcome unknown.
-    fn resolve(&mut self, frame: &Frame, seq: u16) -> Result<Result<Answer, LinkError>, Silence> {
+    fn resolve(
+        &mut self,
+        frame: &Frame,
+        seq: u16,
+        copies: u32,
+        abandon_on_signal: bool,
+    ) -> Result<Result<Answer, LinkError>, Silence> {
         let deadline = Instant::now() + self.config.resolve_for;
         let mut wait = self.config.timeout;
         let mut sent = self.config.tries.max(1);
         loop {
             let now = Instant::now();
-            if now >= deadline {
+            if now >= deadline || (abandon_on_signal && crate::interrupt::requested().is_some()) {
                 return Err(Silence::Unanswered(sent));
             }
             wait = (wait * 2).min(RESOLVE_TRY_MAX).min(deadline - now);
             self.counters.retransmissions = self.counters.retransmissions.saturating_add(1);
             sent = sent.saturating_add(1);
             let answered = self
-                .send(frame)
+                .send_copies(frame, copies)
                 .and_then(|()| self.read_until(Instant::now() + wait, Some(seq)));
             match answered {
                 Ok(Some(reply)) => {
@@ -482,6 +517,13 @@ impl Link {
                 path: self.path.clone(),
             }),
         }
+    }
+
+    fn send_copies(&mut self, frame: &Frame, copies: u32) -> Result<(), LinkError> {
+        for _ in 0..copies {
+            self.send(frame)?;
+        }
+        Ok(())
     }
 
     fn send(&mut self, frame: &Frame) -> Result<(), LinkError> {

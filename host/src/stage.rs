@@ -403,6 +403,13 @@ impl SerialStage {
     /// Polls (also after a signal) until none of `axes` moves, for at most
     /// [`STOP_REST_WAIT`]; the last status read, if any.
     fn await_rest(&mut self, axes: &[Axis]) -> Option<StageStatus> {
+        self.link.set_patient(true);
+        let last = self.poll_rest(axes);
+        self.link.set_patient(false);
+        last
+    }
+
+    fn poll_rest(&mut self, axes: &[Axis]) -> Option<StageStatus> {
         let deadline = Instant::now() + STOP_REST_WAIT;
         let mut last = None;
         loop {
@@ -620,7 +627,15 @@ impl SerialStage {
 
     fn raw_status(&mut self) -> Result<Status, StageError> {
         self.check_interrupt(|| "a status query".to_owned())?;
-        let status = self.read_status()?;
+        let status = match self.read_status() {
+            Ok(s) => s,
+            // A query the link abandoned because a signal came while it retried
+            // ([`Link::set_patient`]): the signal is the reason, not the link.
+            Err(e) => {
+                self.check_interrupt(|| "a status query".to_owned())?;
+                return Err(e);
+            }
+        };
         self.last_status = Some(stage_status(&status));
         Ok(status)
     }

@@ -85,6 +85,11 @@ pub struct TiffStack {
     contiguous: Option<Contiguous>,
     /// Rows by frame index: capture times and ground truth.
     sidecar: Option<Sidecar>,
+    /// Where each page read so far keeps its first strip, with the page: no two pages
+    /// of a real stack share pixel data, and a crafted file whose thousands of pages
+    /// all point at one strip is refused at its second page instead of being decoded
+    /// (and measured) for minutes.
+    strips: std::collections::HashMap<u64, usize>,
 }
 
 impl TiffStack {
@@ -190,6 +195,7 @@ impl TiffStack {
             interval_known,
             contiguous,
             sidecar: None,
+            strips: std::collections::HashMap::new(),
         })
     }
 
@@ -218,6 +224,27 @@ impl TiffStack {
         let pixels = match self.contiguous {
             Some(c) => read_contiguous(&self.path, c, page, dims, index)?,
             None => {
+                let strip = self
+                    .decoder
+                    .find_tag_unsigned_vec::<u64>(Tag::StripOffsets)
+                    .ok()
+                    .flatten()
+                    .and_then(|v| v.first().copied());
+                if let Some(offset) = strip {
+                    if let Some(&earlier) = self.strips.get(&offset) {
+                        return Err(FrameError::Undecodable {
+                            path: self.path.clone(),
+                            frame: Some(index),
+                            detail: format!(
+                                "its pixel data is page {}'s (the strip at byte {offset}): \
+                                 the pages of a stack never share pixels, so the file is \
+                                 damaged or crafted",
+                                self.first_index + earlier
+                            ),
+                        });
+                    }
+                    self.strips.insert(offset, page);
+                }
                 let color = self
                     .decoder
                     .colortype()

@@ -556,12 +556,18 @@ fn issue_17_a_tiff_of_60000_pages_sharing_one_strip_is_refused() {
         )
     );
     assert!(!dir.0.join("d.csv").exists());
-    // The same file streams through `measure` frame by frame: its first frames are read.
-    let small = dir.path("few.tif");
-    std::fs::write(&small, shared_strip_tiff(3)).unwrap();
-    let o = zfocus(&["measure", "--json", &small]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    assert_eq!(one_json_object(&o)["frames"].as_array().unwrap().len(), 3);
+    // `measure` streams frame by frame, so memory is no limit there; the file is refused
+    // at its second page, whose pixels are the first's, instead of measuring 60 000
+    // copies of one strip for a minute (the fault campaign's "hang").
+    let o = zfocus(&["measure", "--json", &tif]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = json_error(&o);
+    assert!(
+        e.contains("frame 1")
+            && e.contains("is page 0's")
+            && e.contains("the pages of a stack never share pixels"),
+        "{e}"
+    );
 }
 
 #[test]

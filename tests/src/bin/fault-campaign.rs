@@ -40,6 +40,8 @@ fn main() {
             .unwrap_or(default)
     };
     let moves = flag("--moves", 1000);
+    // The harsher neighbour link is slow (most frames need several tries).
+    let neighbour_moves = flag("--neighbour-moves", 200);
     let interrupts = flag("--interrupts", 50);
     let give_ups = flag("--give-ups", 10);
     let zfocus = args
@@ -57,8 +59,11 @@ fn main() {
     println!();
     println!("| link (per byte, each way) | moves | reported applied | applied, not reported applied | applied twice | unknown outcomes (applied / not) | status checks unanswered |");
     println!("| --- | --- | --- | --- | --- | --- | --- |");
-    for (corrupt, drop) in [(0.02, 0.005), (0.05, 0.02)] {
-        let r = lossy_moves(moves, corrupt, drop, 17);
+    for (corrupt, drop, n) in [(0.02, 0.005, moves), (0.05, 0.02, neighbour_moves)] {
+        if n == 0 {
+            continue;
+        }
+        let r = lossy_moves(n, corrupt, drop, 17);
         println!(
             "| --corrupt {corrupt} --drop {drop} | {} | {} | {} | {} | {} ({} / {}) | {} |",
             r.moves,
