@@ -33,6 +33,9 @@ type Port = serialport::TTYPort;
 #[cfg(not(unix))]
 type Port = Box<dyn serialport::SerialPort>;
 
+/// How often a query that a signal may cut short looks for the signal while it waits.
+const ABANDON_CHECK: Duration = Duration::from_millis(5);
+
 /// Timeout and retry policy of a [`Link`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LinkConfig {
@@ -234,6 +237,8 @@ pub struct Link {
     counters: LinkCounters,
     /// Whether queries keep retrying after SIGINT/SIGTERM ([`Link::set_patient`]).
     patient: bool,
+    /// Whether the request in flight is a query that a signal may cut short.
+    abandonable: bool,
 }
 
 impl std::fmt::Debug for Link {
@@ -272,6 +277,7 @@ impl Link {
             },
             counters: LinkCounters::default(),
             patient: false,
+            abandonable: false,
         };
         link.hello()?;
         Ok(link)
@@ -328,6 +334,13 @@ impl Link {
 
     /// Sends one command and returns its answer; a refusal is [`LinkError::Controller`].
     pub fn request(&mut self, body: Command) -> Result<Answer, LinkError> {
+        self.abandonable = !self.patient && is_query(&body);
+        let answer = self.request_inner(body);
+        self.abandonable = false;
+        answer
+    }
+
+    fn request_inner(&mut self, body: Command) -> Result<Answer, LinkError> {
         let seq = self.next_seq;
         self.next_seq = self.next_seq.wrapping_add(1);
         // A Request is at most MAX_PAYLOAD_LEN bytes (asserted by the protocol crate's
@@ -575,16 +588,29 @@ impl Link {
                 return Ok(None);
             }
             let path = self.path.clone();
+            // A query a signal may cut short looks for the signal every few ms instead
+            // of waiting out its whole time-out ([`Link::set_patient`]).
+            let until = if self.abandonable {
+                deadline.min(now + ABANDON_CHECK)
+            } else {
+                deadline
+            };
             let port = self.port()?;
             // A chunk may end mid-frame; the decoder keeps the partial frame for the
             // next read (or the next request).
-            port.set_timeout(deadline - now)
+            port.set_timeout(until - now)
                 .map_err(|e| io_error(&path, e.into()))?;
             let n = match port.read(&mut buf) {
                 Ok(0) => {
                     return Err(LinkError::Disconnected { path });
                 }
                 Ok(n) => n,
+                Err(e) if e.kind() == io::ErrorKind::TimedOut && until < deadline => {
+                    if crate::interrupt::requested().is_some() {
+                        return Ok(None);
+                    }
+                    continue;
+                }
                 Err(e) if e.kind() == io::ErrorKind::TimedOut => return Ok(None),
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
                 // The port said it had bytes, then had none: another process reading
