@@ -239,6 +239,9 @@ pub struct Link {
     patient: bool,
     /// Whether the request in flight is a query that a signal may cut short.
     abandonable: bool,
+    /// Where the link learns of SIGINT/SIGTERM: [`crate::interrupt::requested`], or a
+    /// test's own (the real flag is process-wide, and tests run in parallel).
+    signal: fn() -> Option<i32>,
 }
 
 impl std::fmt::Debug for Link {
@@ -278,6 +281,7 @@ impl Link {
             counters: LinkCounters::default(),
             patient: false,
             abandonable: false,
+            signal: crate::interrupt::requested,
         };
         link.hello()?;
         Ok(link)
@@ -324,7 +328,7 @@ impl Link {
 
     /// Whether a query should be abandoned now (see [`Link::set_patient`]).
     fn abandon(&self, body: &Command) -> bool {
-        !self.patient && is_query(body) && crate::interrupt::requested().is_some()
+        !self.patient && is_query(body) && (self.signal)().is_some()
     }
 
     /// The seq the next request will carry.
@@ -427,7 +431,7 @@ impl Link {
         let mut sent = self.config.tries.max(1);
         loop {
             let now = Instant::now();
-            if now >= deadline || (abandon_on_signal && crate::interrupt::requested().is_some()) {
+            if now >= deadline || (abandon_on_signal && (self.signal)().is_some()) {
                 return Err(Silence::Unanswered(sent));
             }
             wait = (wait * 2).min(RESOLVE_TRY_MAX).min(deadline - now);
@@ -606,7 +610,7 @@ impl Link {
                 }
                 Ok(n) => n,
                 Err(e) if e.kind() == io::ErrorKind::TimedOut && until < deadline => {
-                    if crate::interrupt::requested().is_some() {
+                    if (self.signal)().is_some() {
                         return Ok(None);
                     }
                     continue;
@@ -1180,6 +1184,45 @@ mod tests {
             ),
             "{err:?}"
         );
+    }
+
+    /// After a signal a query gives up at once (one try, not the 5-6 of
+    /// `no_answer_after_bounded_tries`), so the stop the signal asks for is not held
+    /// up by a status poll; with the link made patient (the wait for rest after a
+    /// stop) it keeps trying as before.
+    #[test]
+    fn after_a_signal_a_query_gives_up_unless_the_link_is_patient() {
+        let fake = FakeController::spawn(|req| match req.body {
+            Command::Hello { .. } => vec![Outgoing::Msg(healthy_answer(req))],
+            _ => vec![],
+        });
+        let mut link = Link::open_with(fake.path(), fast()).expect("open");
+        link.signal = || Some(2);
+        let err = link.request(Command::GetStatus).expect_err("silent");
+        assert!(
+            matches!(err, LinkError::NoAnswer { after_tries: 1, .. }),
+            "{err:?}"
+        );
+        // A command that changes state is never abandoned: its outcome must be found.
+        let err = link
+            .request(Command::MoveBy {
+                axis: Axis::Piezo,
+                delta_nm: 1000,
+            })
+            .expect_err("silent");
+        assert!(matches!(err, LinkError::OutcomeUnknown { .. }), "{err:?}");
+        link.set_patient(true);
+        let err = link.request(Command::GetStatus).expect_err("silent");
+        let LinkError::NoAnswer { after_tries, .. } = err else {
+            panic!("{err:?}");
+        };
+        assert!(after_tries >= 5, "{after_tries}");
+        let statuses = fake
+            .received()
+            .into_iter()
+            .filter(|r| r.body == Command::GetStatus)
+            .count();
+        assert_eq!(statuses as u32, 1 + after_tries);
     }
 
     #[test]
