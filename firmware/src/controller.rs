@@ -1207,8 +1207,8 @@ mod tests {
         );
         let at_stop = r.steps();
         r.run_to(1_000_000);
-        // 2 mm/s decelerating at 20 mm/s^2: 100 um = 2500 more steps.
-        assert_eq!(r.steps() - at_stop, 2_500);
+        // 2 mm/s decelerating at the stop's 100 mm/s^2: 20 um = 500 more steps.
+        assert_eq!(r.steps() - at_stop, 500);
         let m = r.axis(Axis::Manipulator);
         assert!(!m.moving);
         assert_eq!(m.target_nm, m.position_nm);

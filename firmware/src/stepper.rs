@@ -47,8 +47,12 @@ pub struct StepperConfig {
     pub default_speed_nm_per_s: u32,
     /// Highest cruise speed `SetSpeed` accepts, nm/s.
     pub max_speed_nm_per_s: u32,
-    /// Acceleration and deceleration, nm/s^2.
+    /// Acceleration and deceleration of a move, nm/s^2.
     pub accel_nm_per_s2: u32,
+    /// Deceleration after a `Stop` (the quick stop of CiA 402's drive profile: harder than the
+    /// move ramp, so that an interrupted or refused move comes to rest within tens of ms),
+    /// nm/s^2; at least `accel_nm_per_s2`.
+    pub stop_decel_nm_per_s2: u32,
     /// Constant speed while homing, nm/s.
     pub homing_speed_nm_per_s: u32,
     /// Distance moved off the low switch after finding it, nm; the homed position.
@@ -58,7 +62,8 @@ pub struct StepperConfig {
 }
 
 impl StepperConfig {
-    /// The rig's manipulator: 40 nm/step, 25 mm, 2 mm/s default, 2.9 mm/s max, 20 mm/s^2, homing at 1 mm/s.
+    /// The rig's manipulator: 40 nm/step, 25 mm, 2 mm/s default, 2.9 mm/s max, 20 mm/s^2 (a stop
+    /// at 100 mm/s^2: 20 ms from 2 mm/s), homing at 1 mm/s.
     pub const fn default_rig() -> Self {
         StepperConfig {
             nm_per_step: 40,
@@ -67,6 +72,7 @@ impl StepperConfig {
             default_speed_nm_per_s: 2_000_000,
             max_speed_nm_per_s: 2_900_000,
             accel_nm_per_s2: 20_000_000,
+            stop_decel_nm_per_s2: 100_000_000,
             homing_speed_nm_per_s: 1_000_000,
             homing_backoff_nm: 100_000,
             needs_homing: true,
@@ -74,14 +80,17 @@ impl StepperConfig {
     }
 
     /// The same configuration with unworkable values replaced by the nearest workable ones
-    /// (step size, acceleration and max speed at least 1, speeds within `1..=max`, backoff >= 0).
+    /// (step size, acceleration and max speed at least 1, the stop's deceleration at least the
+    /// acceleration, speeds within `1..=max`, backoff >= 0).
     pub(crate) fn sanitized(self) -> Self {
         let max_speed = self.max_speed_nm_per_s.max(1);
+        let accel = self.accel_nm_per_s2.max(1);
         StepperConfig {
             nm_per_step: self.nm_per_step.max(1),
             max_speed_nm_per_s: max_speed,
             default_speed_nm_per_s: self.default_speed_nm_per_s.clamp(1, max_speed),
-            accel_nm_per_s2: self.accel_nm_per_s2.max(1),
+            accel_nm_per_s2: accel,
+            stop_decel_nm_per_s2: self.stop_decel_nm_per_s2.max(accel),
             homing_speed_nm_per_s: self.homing_speed_nm_per_s.clamp(1, max_speed),
             homing_backoff_nm: self.homing_backoff_nm.max(0),
             ..self
@@ -381,7 +390,7 @@ where
         Ok(())
     }
 
-    /// Decelerates to rest at the configured acceleration (at once if already slow, or homing).
+    /// Decelerates to rest at the stop's deceleration (at once if already slow, or homing).
     pub(crate) fn stop(&mut self) {
         match self.motion {
             Motion::Idle => {}
@@ -394,7 +403,7 @@ where
                 if run.stopping {
                     return;
                 }
-                let a = self.per_step(self.cfg.accel_nm_per_s2);
+                let a = self.per_step(self.cfg.stop_decel_nm_per_s2);
                 let v = run.plan.velocity_at_step(run.done);
                 let remaining = run.plan.steps().saturating_sub(run.done);
                 // Steps needed to stop from v: v^2 / (2a), rounded up.
@@ -1098,18 +1107,18 @@ mod tests {
     }
 
     #[test]
-    fn stop_decelerates_at_accel() {
+    fn stop_decelerates_at_the_stop_deceleration() {
         let (mut s, b) = stepper(homed_cfg());
         s.move_to(10_000_000, Instant::from_micros(0)).unwrap();
         run(&mut s, &b, 1_000_000); // cruising at 2 mm/s by now
         let before = b.borrow().steps;
         s.stop();
         let events = run(&mut s, &b, 3_000_000);
-        // v^2 / 2a = (2 mm/s)^2 / (40 mm/s^2) = 100 um = 2500 steps, in v / a = 100 ms.
+        // v^2 / 2a = (2 mm/s)^2 / (200 mm/s^2) = 20 um = 500 steps, in v / a = 20 ms.
         let after = b.borrow().steps;
-        assert_eq!(after - before, 2_500);
+        assert_eq!(after - before, 500);
         let last = b.borrow().step_log.last().unwrap().0;
-        assert!(last.abs_diff(1_000_000 + 100_000) <= 40, "{last}");
+        assert!(last.abs_diff(1_000_000 + 20_000) <= 40, "{last}");
         let pos = s.status().position_nm;
         assert_eq!(pos, i32::try_from(after).unwrap() * 40);
         assert_eq!(s.status().target_nm, pos);
@@ -1159,6 +1168,7 @@ mod tests {
             default_speed_nm_per_s: 0,
             max_speed_nm_per_s: 0,
             accel_nm_per_s2: 0,
+            stop_decel_nm_per_s2: 0,
             homing_speed_nm_per_s: 0,
             homing_backoff_nm: -5,
             needs_homing: false,

@@ -21,7 +21,8 @@ use crate::units::{self, UnitError};
 pub const SETTLE_POLL_PERIOD: Duration = Duration::from_millis(10);
 
 /// How long [`SerialStage::stop_started`] waits for stopped axes to come to rest (the
-/// manipulator decelerates: 100 ms from its default 2 mm/s) before it reports.
+/// manipulator decelerates at its quick-stop rate: 20 ms from its default 2 mm/s) before it
+/// reports.
 pub const STOP_REST_WAIT: Duration = Duration::from_secs(2);
 
 /// Static description of one axis, host units.
