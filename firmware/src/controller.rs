@@ -1506,22 +1506,7 @@ mod tests {
     use crate::dac::DAC_MAX_CODE;
     use zfocus_protocol::{LockPhase, MeasurementKind};
 
-    /// A deterministic N(0, 1) sequence (xorshift + Box-Muller): the same numbers every run.
-    struct Gauss(u64);
-
-    impl Gauss {
-        fn uniform(&mut self) -> f64 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 7;
-            self.0 ^= self.0 << 17;
-            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-
-        fn next(&mut self) -> f64 {
-            let (u1, u2) = (self.uniform(), self.uniform());
-            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-        }
-    }
+    use crate::test_support::Gauss;
 
     fn absolute(frame_time_us: u64, value_nm: i32) -> Command {
         Command::Measurement {

@@ -475,22 +475,7 @@ mod tests {
         }
     }
 
-    /// A deterministic N(0, 1) sequence (xorshift + Box-Muller), so the tests need no RNG crate.
-    struct Gauss(u64);
-
-    impl Gauss {
-        fn uniform(&mut self) -> f64 {
-            self.0 ^= self.0 << 13;
-            self.0 ^= self.0 >> 7;
-            self.0 ^= self.0 << 17;
-            ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-
-        fn next(&mut self) -> f64 {
-            let (u1, u2) = (self.uniform(), self.uniform());
-            (-2.0 * u1.ln()).sqrt() * (2.0 * core::f64::consts::PI * u2).cos()
-        }
-    }
+    use crate::test_support::Gauss;
 
     fn is_spd(p: [[f32; 2]; 2]) -> bool {
         p[0][1] == p[1][0]

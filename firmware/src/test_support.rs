@@ -1,4 +1,5 @@
-//! Test doubles for the unit tests: a bench of simulated hardware behind the real traits.
+//! Test doubles for the unit tests: a bench of simulated hardware behind the real traits,
+//! and the one seeded Gaussian sequence the filter and lock tests draw from ([`Gauss`]).
 //!
 //! One [`Bench`] (shared through `Rc<RefCell<_>>`) holds the DAC codes written,
 //! an ideal sensor that reads the DAC's position back, and a stepper plant
@@ -245,4 +246,24 @@ pub(crate) fn cobs_encode(data: &[u8]) -> Vec<u8> {
     out[code_idx] = code;
     out.push(0);
     out
+}
+
+/// A deterministic N(0, 1) sequence (xorshift64 + Box-Muller), so the tests need no RNG
+/// crate and give the same numbers every run.
+pub(crate) struct Gauss(pub(crate) u64);
+
+impl Gauss {
+    /// Uniform in (0, 1).
+    pub(crate) fn uniform(&mut self) -> f64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        ((self.0 >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    }
+
+    /// The next N(0, 1) sample.
+    pub(crate) fn next(&mut self) -> f64 {
+        let (u1, u2) = (self.uniform(), self.uniform());
+        (-2.0 * u1.ln()).sqrt() * (2.0 * core::f64::consts::PI * u2).cos()
+    }
 }

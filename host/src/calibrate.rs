@@ -230,20 +230,13 @@ impl ZTable {
             path: path.to_owned(),
             detail,
         };
-        let text = crate::infile::read_text(path).map_err(|e| err(format!("cannot read: {e}")))?;
-        let mut lines = text
-            .lines()
-            .enumerate()
-            .filter(|(_, l)| !l.trim().is_empty());
-        let (_, header) = lines
-            .next()
-            .ok_or_else(|| err("the file is empty".into()))?;
-        let names: Vec<&str> = header.split(',').map(str::trim).collect();
+        let table = crate::table::Table::read(path).map_err(|e| err(e.to_string()))?;
+        let header = table.header_line_text();
         let col_name = match column {
             Some(c) => c.to_string(),
             None => Z_COLUMNS
                 .iter()
-                .find(|c| names.contains(c))
+                .find(|c| table.column(c).is_some())
                 .ok_or_else(|| {
                     err(format!(
                         "no depth column: expected one of {} (or name one with --z-column); the header is {header:?}",
@@ -252,43 +245,21 @@ impl ZTable {
                 })?
                 .to_string(),
         };
-        let zi = names
-            .iter()
-            .position(|n| *n == col_name)
+        let zi = table
+            .column(&col_name)
             .ok_or_else(|| err(format!("no column {col_name:?}; the header is {header:?}")))?;
-        let fi = names.iter().position(|n| *n == "frame");
+        let fi = table.column("frame");
         let mut rows: Vec<(usize, f64)> = Vec::new();
-        for (lineno, line) in lines {
-            let cells: Vec<&str> = line.split(',').map(str::trim).collect();
-            let at = |i: usize| {
-                cells.get(i).copied().ok_or_else(|| {
-                    err(format!(
-                        "line {}: {} columns, the header has {}",
-                        lineno + 1,
-                        cells.len(),
-                        names.len()
-                    ))
-                })
-            };
-            let z: f64 = at(zi)?.parse().map_err(|_| {
-                err(format!(
-                    "line {}: {col_name} = {:?} is not a number",
-                    lineno + 1,
-                    cells[zi]
-                ))
-            })?;
-            if !z.is_finite() {
-                return Err(err(format!(
-                    "line {}: {col_name} = {z} is not finite",
-                    lineno + 1
-                )));
-            }
+        for row in table.rows() {
+            let line = row.line();
+            let z = row
+                .number(zi, &col_name)
+                .map_err(|d| err(format!("line {line}: {d}")))?;
             let frame = match fi {
-                Some(fi) => at(fi)?.parse::<usize>().map_err(|_| {
+                Some(fi) => row.cell(fi).parse::<usize>().map_err(|_| {
                     err(format!(
-                        "line {}: frame = {:?} is not a frame index",
-                        lineno + 1,
-                        cells[fi]
+                        "line {line}: frame = {:?} is not a frame index",
+                        row.cell(fi)
                     ))
                 })?,
                 None => rows.len(),
@@ -643,7 +614,11 @@ mod tests {
             ),
             ("m.csv", "frame,z_um\n0,1\n2,3\n", "index 1 is missing"),
             ("r.csv", "frame,z_um\n0,1\n0,3\n", "index 1 is repeated"),
-            ("s.csv", "frame,z_um\n0\n", "line 2: 1 columns"),
+            (
+                "s.csv",
+                "frame,z_um\n0\n",
+                "line 2: 1 fields, the header has 2",
+            ),
         ];
         for (name, text, want) in bad {
             let e = ZTable::read(&write(name, text), None)

@@ -55,45 +55,24 @@ pub fn read_measurements(path: &Path) -> Result<Vec<Recorded>, FuseError> {
         path: path.to_owned(),
         detail,
     };
-    let text = crate::infile::read_text(path).map_err(|e| err(format!("cannot read: {e}")))?;
-    let mut lines = text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty());
-    let (_, header) = lines
-        .next()
-        .ok_or_else(|| err("the file is empty".into()))?;
-    let names: Vec<&str> = header.split(',').map(str::trim).collect();
-    let col = |n: &str| names.iter().position(|c| *c == n);
+    let table = crate::table::Table::read(path).map_err(|e| err(e.to_string()))?;
+    let col = |n: &str| table.column(n);
     let need = |n: &str| {
         col(n).ok_or_else(|| {
             err(format!(
-                "no column {n:?}; needed: time_s, depth_um, sigma_um (optional: stage_um, truth_um, frame); the header is {header:?}"
+                "no column {n:?}; needed: time_s, depth_um, sigma_um (optional: stage_um, truth_um, frame); the header is {:?}",
+                table.header_line_text()
             ))
         })
     };
     let (ti, di, si) = (need("time_s")?, need("depth_um")?, need("sigma_um")?);
     let (stage_i, truth_i, frame_i) = (col("stage_um"), col("truth_um"), col("frame"));
     let mut out: Vec<Recorded> = Vec::new();
-    for (lineno, line) in lines {
-        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
-        let line_no = lineno + 1;
-        let num = |i: usize, name: &str| -> Result<f64, FuseError> {
-            let c = cells.get(i).ok_or_else(|| {
-                err(format!(
-                    "line {line_no}: {} columns, the header has {}",
-                    cells.len(),
-                    names.len()
-                ))
-            })?;
-            let v: f64 = c
-                .parse()
-                .map_err(|_| err(format!("line {line_no}: {name} = {c:?} is not a number")))?;
-            if v.is_finite() {
-                Ok(v)
-            } else {
-                Err(err(format!("line {line_no}: {name} = {v} is not finite")))
-            }
+    for row in table.rows() {
+        let line_no = row.line();
+        let num = |i: usize, name: &str| {
+            row.number(i, name)
+                .map_err(|d| err(format!("line {line_no}: {d}")))
         };
         let time_s = num(ti, "time_s")?;
         let sigma_um = num(si, "sigma_um")?;
@@ -112,11 +91,16 @@ pub fn read_measurements(path: &Path) -> Result<Vec<Recorded>, FuseError> {
         }
         let truth_um = match truth_i {
             // An empty cell: no truth for this frame.
-            Some(i) if cells.get(i).is_some_and(|c| !c.is_empty()) => Some(num(i, "truth_um")?),
+            Some(i) if !row.cell(i).is_empty() => Some(num(i, "truth_um")?),
             _ => None,
         };
         let frame = match frame_i {
-            Some(i) => num(i, "frame")? as usize,
+            Some(i) => row.cell(i).parse::<usize>().map_err(|_| {
+                err(format!(
+                    "line {line_no}: frame = {:?} is not a frame index",
+                    row.cell(i)
+                ))
+            })?,
             None => out.len(),
         };
         out.push(Recorded {
@@ -420,6 +404,16 @@ mod tests {
             ),
             ("e.csv", "time_s,depth_um,sigma_um\n0,inf,1\n", "not finite"),
             ("f.csv", "time_s,depth_um,sigma_um\n", "no rows"),
+            (
+                "g.csv",
+                "frame,time_s,depth_um,sigma_um\n-1,0,1,1\n",
+                "line 2: frame = \"-1\" is not a frame index",
+            ),
+            (
+                "h.csv",
+                "time_s,depth_um,sigma_um\n0,1\n",
+                "line 2: 2 fields",
+            ),
         ];
         for (name, text, want) in cases {
             let p = dir.join(name);

@@ -6,7 +6,7 @@
 //! The host may use `zfocus-protocol` everywhere, and `zfocus-hil-sim` /
 //! `zfocus-firmware` only for the simulated rig behind the `sim` feature.
 //! [`frames`] owns pixels and image files; [`link`] owns bytes and the port;
-//! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions. The command line lives in the binary.
+//! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions; [`table`] owns the CSV syntax of every input table. The command line lives in the binary.
 
 pub mod autofocus;
 pub mod calibrate;
@@ -23,6 +23,7 @@ pub mod outfile;
 pub mod report;
 pub mod servo;
 pub mod stage;
+pub mod table;
 pub mod units;
 pub mod vision;
 

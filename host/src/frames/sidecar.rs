@@ -12,6 +12,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use super::{FrameError, GroundTruth, Pose};
+use crate::table::{Table, TableError};
 
 /// What one CSV row says about one frame.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -81,19 +82,25 @@ impl Sidecar {
             line,
             detail,
         };
-        let mut lines = text
-            .lines()
-            .enumerate()
-            .filter(|(_, l)| !l.trim().is_empty());
-        let (_, header) = lines
-            .next()
-            .ok_or_else(|| bad(1, "empty file: expected a header row".to_owned()))?;
-        let header = split(header).map_err(|d| bad(1, d))?;
-        let col = |name: &str| header.iter().position(|h| h.trim() == name);
+        let table = Table::parse(text).map_err(|e| match e {
+            TableError::Width {
+                line,
+                fields,
+                header,
+            } => bad(
+                line as usize,
+                format!("{fields} fields, the header has {header}"),
+            ),
+            TableError::Syntax { line, detail } => bad(line as usize, detail),
+            TableError::Empty => bad(1, "empty file: expected a header row".to_owned()),
+            // `parse` reads no file.
+            TableError::Read(detail) => bad(1, detail),
+        })?;
+        let col = |name: &str| table.column(name);
         let (frame_col, file_col) = (col("frame"), col("file"));
         if frame_col.is_none() && file_col.is_none() {
             return Err(bad(
-                1,
+                table.header_line() as usize,
                 "the header has neither a `frame` nor a `file` column".to_owned(),
             ));
         }
@@ -103,17 +110,10 @@ impl Sidecar {
             path: path.to_owned(),
             ..Sidecar::default()
         };
-        for (i, line) in lines {
-            let n = i + 1;
-            let fields = split(line).map_err(|d| bad(n, d))?;
-            if fields.len() != header.len() {
-                return Err(bad(
-                    n,
-                    format!("{} fields, the header has {}", fields.len(), header.len()),
-                ));
-            }
+        for row in table.rows() {
+            let n = row.line() as usize;
             let number = |c: Option<usize>, name: &str| -> Result<Option<f64>, FrameError> {
-                match c.map(|c| fields[c].trim()) {
+                match c.map(|c| row.cell(c)) {
                     None | Some("") => Ok(None),
                     Some(v) => v
                         .parse::<f64>()
@@ -136,7 +136,7 @@ impl Sidecar {
                 _ => None,
             };
             let stage_z_um = number(stage, "stage_z_um")?;
-            let row = SidecarRow {
+            let entry = SidecarRow {
                 time_s: number(time, "time_s")?,
                 truth: number(defocus, "defocus_um")?.map(|defocus_um| GroundTruth {
                     defocus_um,
@@ -145,43 +145,18 @@ impl Sidecar {
                 }),
             };
             if let Some(c) = frame_col {
-                let v = fields[c].trim();
+                let v = row.cell(c);
                 let index = v
                     .parse::<usize>()
                     .map_err(|_| bad(n, format!("frame is `{v}`, not a frame index")))?;
-                sidecar.by_frame.insert(index, row);
+                sidecar.by_frame.insert(index, entry);
             }
             if let Some(c) = file_col {
-                sidecar.by_file.insert(fields[c].clone(), row);
+                sidecar.by_file.insert(row.cell(c).to_owned(), entry);
             }
         }
         Ok(sidecar)
     }
-}
-
-/// The fields of one CSV line (RFC 4180 quotes; no line breaks inside fields).
-fn split(line: &str) -> Result<Vec<String>, String> {
-    let mut fields = Vec::new();
-    let mut field = String::new();
-    let mut chars = line.chars().peekable();
-    let mut quoted = false;
-    while let Some(c) = chars.next() {
-        match (quoted, c) {
-            (false, ',') => fields.push(std::mem::take(&mut field)),
-            (false, '"') if field.is_empty() => quoted = true,
-            (true, '"') if chars.peek() == Some(&'"') => {
-                chars.next();
-                field.push('"');
-            }
-            (true, '"') => quoted = false,
-            (_, c) => field.push(c),
-        }
-    }
-    if quoted {
-        return Err("a quoted field is not closed".to_owned());
-    }
-    fields.push(field);
-    Ok(fields)
 }
 
 #[cfg(test)]
