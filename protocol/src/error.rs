@@ -1,8 +1,7 @@
-//! Error codes a command can be refused with, and the faults the controller latches.
+//! Error codes a command can be refused with, the faults the controller latches, and why a
+//! depth measurement was not fused.
 
 use serde::{Deserialize, Serialize};
-
-use crate::messages::Rejection;
 
 /// Why the controller refused a command. Closed: every refusal is one of these.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -234,6 +233,40 @@ impl FaultSet {
     /// The faults in the set, in [`Fault::ALL`] order.
     pub fn iter(self) -> impl Iterator<Item = Fault> {
         Fault::ALL.into_iter().filter(move |f| self.contains(*f))
+    }
+}
+
+/// Why a [`Command::Measurement`](crate::Command::Measurement) was not fused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum Rejection {
+    /// The value or variance is NaN or infinite.
+    NotFinite,
+    /// The variance is zero or negative.
+    BadVariance,
+    /// Beyond the Mahalanobis gate of the filter's prediction (counted as an outlier).
+    Outlier,
+    /// The frame is older than the last fused frame (or an increment spans no time).
+    OutOfOrder,
+    /// The frame time is later than the controller's clock.
+    InFuture,
+    /// The frame is older than the controller's stage-position history.
+    BeyondHistory,
+    /// An increment arrived before any absolute measurement started the filter.
+    NotStarted,
+}
+
+impl Rejection {
+    /// Lower-case name used in JSON.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Rejection::NotFinite => "not_finite",
+            Rejection::BadVariance => "bad_variance",
+            Rejection::Outlier => "outlier",
+            Rejection::OutOfOrder => "out_of_order",
+            Rejection::InFuture => "in_future",
+            Rejection::BeyondHistory => "beyond_history",
+            Rejection::NotStarted => "not_started",
+        }
     }
 }
 

@@ -11,14 +11,14 @@ mod error;
 mod frame;
 mod messages;
 
-pub use error::{ErrorCode, Fault, FaultSet, TuningField};
+pub use error::{ErrorCode, Fault, FaultSet, Rejection, TuningField};
 pub use frame::{
     encode, DecodeStats, EncodeError, Feed, Frame, FrameDecoder, FrameError, MAX_FRAME_LEN,
 };
 pub use messages::{
     Answer, Axis, AxisInfo, AxisKind, AxisSelect, AxisStatus, Command, Event, FilterTuning,
     FirmwareVersion, FocusState, LinkStats, LockPhase, LockTuning, LostReason, MeasurementKind,
-    Rejection, Reply, Request, RigInfo, Status, ToHost, MAX_PAYLOAD_LEN,
+    Reply, Request, RigInfo, Status, ToHost, MAX_PAYLOAD_LEN,
 };
 
 /// Version of the wire protocol described by this crate.

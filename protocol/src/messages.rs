@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ErrorCode, Fault, FaultSet};
+use crate::error::{ErrorCode, Fault, FaultSet, Rejection};
 
 /// Largest postcard payload of any message, before CRC and COBS (asserted in tests).
 pub const MAX_PAYLOAD_LEN: usize = 96;
@@ -160,40 +160,6 @@ pub enum MeasurementKind {
         /// Exposure time of the earlier frame, controller clock, us (earlier than `frame_time_us`).
         from_frame_time_us: u64,
     },
-}
-
-/// Why a [`Command::Measurement`] was not fused.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-pub enum Rejection {
-    /// The value or variance is NaN or infinite.
-    NotFinite,
-    /// The variance is zero or negative.
-    BadVariance,
-    /// Beyond the Mahalanobis gate of the filter's prediction (counted as an outlier).
-    Outlier,
-    /// The frame is older than the last fused frame (or an increment spans no time).
-    OutOfOrder,
-    /// The frame time is later than the controller's clock.
-    InFuture,
-    /// The frame is older than the controller's stage-position history.
-    BeyondHistory,
-    /// An increment arrived before any absolute measurement started the filter.
-    NotStarted,
-}
-
-impl Rejection {
-    /// Lower-case name used in JSON.
-    pub const fn name(self) -> &'static str {
-        match self {
-            Rejection::NotFinite => "not_finite",
-            Rejection::BadVariance => "bad_variance",
-            Rejection::Outlier => "outlier",
-            Rejection::OutOfOrder => "out_of_order",
-            Rejection::InFuture => "in_future",
-            Rejection::BeyondHistory => "beyond_history",
-            Rejection::NotStarted => "not_started",
-        }
-    }
 }
 
 impl core::fmt::Display for Rejection {
