@@ -643,7 +643,7 @@ pub(super) fn sim_sweep(
 #[cfg(feature = "sim")]
 fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep> {
     use zfocus::frames::sim_camera::{
-        renderer_for, Mount, SimCamera, SimCameraConfig, StageSample, StageTruth,
+        renderer_for, Mount, SimCamera, SimCameraConfig, StageSample, StageTruth, StageTruthError,
     };
     use zfocus::{Axis, AxisSelect, SerialStage, Stage};
     use zfocus_hil_sim::camera::{Scene, Trajectory};
@@ -651,8 +651,8 @@ fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::
     /// Where the controller reports the axes, as the camera's stage truth.
     struct Readback(SerialStage);
     impl StageTruth for Readback {
-        fn sample(&mut self, t_s: f64) -> Result<StageSample, String> {
-            let s = self.0.status().map_err(|e| e.to_string())?;
+        fn sample(&mut self, t_s: f64) -> Result<StageSample, StageTruthError> {
+            let s = self.0.status()?;
             let at = |axis| s.axis(axis).map_or(f64::NAN, |a| a.position_um);
             Ok(StageSample {
                 t_s,

@@ -90,6 +90,17 @@ pub struct ModelCard {
     pub heads: Vec<HeadSpec>,
 }
 
+/// Why a model card was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CardError {
+    /// Not a card: the JSON does not parse into one (serde's message).
+    #[error("{0}")]
+    Json(String),
+    /// A card whose parts disagree (e.g. a crop larger than the frame).
+    #[error("{0}")]
+    Invalid(String),
+}
+
 impl ModelCard {
     /// Reads and checks the card `path` (the model's `.json`).
     pub fn read(path: &Path) -> Result<ModelCard, CnnError> {
@@ -99,12 +110,13 @@ impl ModelCard {
         };
         let text = crate::infile::read_text(path)
             .map_err(|e| bad(format!("cannot read it ({e}); every model needs its card beside it, with the same name and .json")))?;
-        ModelCard::parse(&text).map_err(bad)
+        ModelCard::parse(&text).map_err(|e| bad(e.to_string()))
     }
 
     /// Parses and checks a card's text; the reason if it does not parse or fit.
-    pub fn parse(text: &str) -> Result<ModelCard, String> {
-        let card: ModelCard = serde_json::from_str(text).map_err(|e| e.to_string())?;
+    pub fn parse(text: &str) -> Result<ModelCard, CardError> {
+        let card: ModelCard =
+            serde_json::from_str(text).map_err(|e| CardError::Json(e.to_string()))?;
         card.check()?;
         Ok(card)
     }
@@ -115,7 +127,12 @@ impl ModelCard {
     }
 
     /// Consistency of the numbers; the reason if they do not fit.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), CardError> {
+        self.inconsistency().map_err(CardError::Invalid)
+    }
+
+    /// What [`ModelCard::check`] refuses, in words.
+    fn inconsistency(&self) -> Result<(), String> {
         let i = &self.input;
         if i.channels != 1 {
             return Err(format!(
@@ -248,6 +265,7 @@ mod tests {
         let small = PIPETTE.replace("[800, 800], \"crop", "[640, 800], \"crop");
         assert!(ModelCard::parse(&small)
             .unwrap_err()
+            .to_string()
             .contains("smaller than input.crop"));
     }
 
@@ -255,13 +273,13 @@ mod tests {
     fn inconsistent_cards_are_refused_with_the_reason() {
         let bad_crop = PIPETTE.replace("[800, 800]", "[800, 640]");
         let c: ModelCard = serde_json::from_str(&bad_crop).unwrap();
-        assert!(c.check().unwrap_err().contains("crop"));
+        assert!(c.check().unwrap_err().to_string().contains("crop"));
         let bad_norm = PIPETTE.replace("eq12", "zscore");
         let c: ModelCard = serde_json::from_str(&bad_norm).unwrap();
-        assert!(c.check().unwrap_err().contains("normalise"));
+        assert!(c.check().unwrap_err().to_string().contains("normalise"));
         let one_class = PIPETTE.replace("[-120, -90, -60, -30, 0, 30, 60, 90, 120]", "[0]");
         let c: ModelCard = serde_json::from_str(&one_class).unwrap();
-        assert!(c.check().unwrap_err().contains("at least 2"));
+        assert!(c.check().unwrap_err().to_string().contains("at least 2"));
         assert!(serde_json::from_str::<ModelCard>(&PIPETTE.replace("depth_um", "speed")).is_err());
     }
 }

@@ -23,7 +23,7 @@ use serde::Serialize;
 
 use crate::frames::Frame;
 pub use backend::{Backend, BackendChoice};
-pub use card::{HeadSpec, InputSpec, ModelCard, Quantity};
+pub use card::{CardError, HeadSpec, InputSpec, ModelCard, Quantity};
 pub use shipped::{ModelSource, Shipped};
 
 /// Why a classifier cannot load or run.
@@ -145,9 +145,9 @@ impl Classifier {
         choice: BackendChoice,
     ) -> Result<Classifier, CnnError> {
         let path = Path::new(model.path);
-        let card = ModelCard::parse(model.card).map_err(|reason| CnnError::Card {
+        let card = ModelCard::parse(model.card).map_err(|e| CnnError::Card {
             path: path.with_extension("json"),
-            reason,
+            reason: e.to_string(),
         })?;
         Classifier::build(path, card, choice, |b| b.commit_from_memory(model.onnx))
     }

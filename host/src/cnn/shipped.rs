@@ -81,9 +81,9 @@ impl ModelSource {
     /// not as its missing card), or compiled in.
     pub fn card(&self) -> Result<ModelCard, CnnError> {
         match self {
-            ModelSource::Shipped(m) => ModelCard::parse(m.card).map_err(|reason| CnnError::Card {
+            ModelSource::Shipped(m) => ModelCard::parse(m.card).map_err(|e| CnnError::Card {
                 path: Path::new(m.path).with_extension("json"),
-                reason,
+                reason: e.to_string(),
             }),
             ModelSource::File(p) if !p.is_file() => Err(CnnError::NotOnnx {
                 path: p.clone(),

@@ -32,11 +32,22 @@ pub struct StageSample {
     pub manipulator_um: f64,
 }
 
+/// Why a [`StageTruth`] could not say where the stage is.
+#[derive(Debug, thiserror::Error)]
+pub enum StageTruthError {
+    /// The simulated rig has stopped, or could not be advanced to the exposure time.
+    #[error(transparent)]
+    Rig(#[from] zfocus_hil_sim::SimError),
+    /// The controller did not report its axes.
+    #[error(transparent)]
+    Stage(#[from] crate::StageError),
+}
+
 /// Where the stage truly is at a given time.
 pub trait StageTruth {
     /// The stage at `t_s` seconds since the camera started (or as soon after as the
     /// source can tell).
-    fn sample(&mut self, t_s: f64) -> Result<StageSample, String>;
+    fn sample(&mut self, t_s: f64) -> Result<StageSample, StageTruthError>;
 }
 
 /// A stage that never moves.
@@ -49,7 +60,7 @@ pub struct FixedStage {
 }
 
 impl StageTruth for FixedStage {
-    fn sample(&mut self, t_s: f64) -> Result<StageSample, String> {
+    fn sample(&mut self, t_s: f64) -> Result<StageSample, StageTruthError> {
         Ok(StageSample {
             t_s,
             piezo_um: self.piezo_um,
@@ -62,7 +73,7 @@ impl StageTruth for FixedStage {
 pub struct StageFn<F>(pub F);
 
 impl<F: FnMut(f64) -> (f64, f64)> StageTruth for StageFn<F> {
-    fn sample(&mut self, t_s: f64) -> Result<StageSample, String> {
+    fn sample(&mut self, t_s: f64) -> Result<StageSample, StageTruthError> {
         let (piezo_um, manipulator_um) = (self.0)(t_s);
         Ok(StageSample {
             t_s,
@@ -92,18 +103,17 @@ impl<'a> RigStage<'a> {
 }
 
 impl StageTruth for RigStage<'_> {
-    fn sample(&mut self, t_s: f64) -> Result<StageSample, String> {
+    fn sample(&mut self, t_s: f64) -> Result<StageSample, StageTruthError> {
         use zfocus_hil_sim::ClockMode;
         if self.rig.clock_mode() == ClockMode::Stepped && t_s.is_finite() && t_s > 0.0 {
             let target_us = self.start_us.saturating_add((t_s * 1e6).round() as u64);
             let now_us = self.rig.now().as_micros();
             if target_us > now_us {
                 self.rig
-                    .try_advance(zfocus_firmware::Duration::from_micros(target_us - now_us))
-                    .map_err(|e| e.to_string())?;
+                    .try_advance(zfocus_firmware::Duration::from_micros(target_us - now_us))?;
             }
         }
-        let truth = self.rig.try_truth().map_err(|e| e.to_string())?;
+        let truth = self.rig.try_truth()?;
         Ok(StageSample {
             t_s: truth.now.as_micros().saturating_sub(self.start_us) as f64 / 1e6,
             piezo_um: truth.piezo_nm / 1000.0,
@@ -263,13 +273,10 @@ impl<T: StageTruth> FrameSource for SimCamera<T> {
             }
             None => scheduled_s,
         };
-        let s = self
-            .stage
-            .sample(t_s)
-            .map_err(|detail| FrameError::StageTruth {
-                frame: index,
-                detail,
-            })?;
+        let s = self.stage.sample(t_s).map_err(|e| FrameError::StageTruth {
+            frame: index,
+            detail: e.to_string(),
+        })?;
         self.last_t_s = Some(s.t_s);
         let mount_um = match self.config.mount {
             Mount::Piezo => s.piezo_um,
