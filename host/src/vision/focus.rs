@@ -8,8 +8,8 @@
 //! is computed only where its stencil fits, so a view smaller than 3x3 is
 //! [`VisionError::TooSmall`], never a NaN.
 //!
-//! How: the eight spatial measures come from one sweep down the rows with a
-//! three-row window (`sweep.rs`) that collects exact integer sums; each
+//! How: the eight spatial measures come from one pass down the rows with a
+//! three-row window (`row_pass.rs`) that collects exact integer sums; each
 //! measure is then one division of exact integers, so the `f64` result is the
 //! definition rounded, to within a few ulp. Variances use
 //! `(n * sum(v^2) - sum(v)^2) / n^2` in integers, which has no cancellation.
@@ -19,8 +19,8 @@ use std::fmt;
 use std::str::FromStr;
 
 use super::image::{GrayImage, RowsView};
+use super::row_pass::{histogram_u16, histogram_u8, row_pass_u16, row_pass_u8, Sums};
 use super::spectral::Spectrum;
-use super::sweep::{histogram_u16, histogram_u8, sweep_u16, sweep_u8, Sums};
 use super::VisionError;
 
 /// One of the nine focus measures; [`FocusMeasure::name`] is its JSON key.
@@ -199,8 +199,8 @@ pub fn measure_all(img: &GrayImage) -> Result<FocusMeasures, VisionError> {
 pub fn measure_spatial(img: &GrayImage) -> Result<SpatialMeasures, VisionError> {
     check_size(img)?;
     let sums = match img.rows() {
-        RowsView::U8(rows) => sweep_u8(&rows),
-        RowsView::U16(rows) => sweep_u16(&rows),
+        RowsView::U8(rows) => row_pass_u8(&rows),
+        RowsView::U16(rows) => row_pass_u16(&rows),
     };
     Ok(finish(&sums))
 }

@@ -4,7 +4,7 @@
 //!   8- or 16-bit, with a row stride so that a crop is a view), and [`Roi`].
 //! - [`focus`]: the nine focus measures of `../shared/spec/focus-measures.md`
 //!   ([`measure_all`], [`FocusMeasures`]); the eight spatial ones in one pass
-//!   (`sweep.rs`: the exact integer sums), `spectral` by FFT (`spectral.rs`).
+//!   (`row_pass.rs`: the exact integer sums), `spectral` by FFT (`spectral.rs`).
 //! - [`entropy_map`](mod@entropy_map): entropy in a sliding window, as an image (paper 1, Fig. 11c).
 //! - [`filter`]: the separable Gaussian filter.
 //! - [`threshold`]: Otsu's threshold and the fixed level.
@@ -20,8 +20,8 @@ pub mod entropy_map;
 pub mod filter;
 pub mod focus;
 pub mod image;
+mod row_pass;
 mod spectral;
-mod sweep;
 pub mod threshold;
 pub mod tip;
 

@@ -1,6 +1,6 @@
-//! The 8-bit sweep written for AVX2 with explicit intrinsics (`pulp`'s safe
+//! The 8-bit row pass written for AVX2 with explicit intrinsics (`pulp`'s safe
 //! wrappers; the crate stays `forbid(unsafe_code)`): the same sums as
-//! [`super::sweep_u8_inline`], bit for bit, in about half the instructions.
+//! [`super::row_pass_u8_inline`], bit for bit, in about half the instructions.
 //!
 //! The row is taken in blocks of [`BLOCK`] centres. Two unaligned 32-byte
 //! loads per row and block, at `x0 - 1` and `x0 + 1`, read as 16-bit words,
@@ -35,8 +35,8 @@ const SPILL: u32 = 256;
 /// at most `2 * (510 + 510)`, so 16 blocks stay below `2^15`.
 const WIDEN: u32 = 16;
 
-/// The AVX2 sweep; `W >= BLOCK + 2`, `H >= 3`.
-pub(super) fn sweep_u8(simd: V3, rows: &Rows<u8>) -> Sums {
+/// The AVX2 row pass; `W >= BLOCK + 2`, `H >= 3`.
+pub(super) fn row_pass_u8(simd: V3, rows: &Rows<u8>) -> Sums {
     pulp::Simd::vectorize(simd, Op { simd, rows })
 }
 
@@ -50,11 +50,11 @@ impl pulp::WithSimd for Op<'_, '_> {
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) -> Sums {
-        sweep(K(self.simd), self.rows)
+        pass(K(self.simd), self.rows)
     }
 }
 
-/// The handful of AVX2 operations the sweep uses, on `__m256i`.
+/// The handful of AVX2 operations the pass uses, on `__m256i`.
 #[derive(Clone, Copy)]
 struct K(V3);
 
@@ -183,7 +183,7 @@ impl Acc {
 }
 
 #[inline(always)]
-fn sweep(k: K, rows: &Rows<u8>) -> Sums {
+fn pass(k: K, rows: &Rows<u8>) -> Sums {
     let (w, h) = (rows.width, rows.height);
     let n = w - 2;
     let full = n / BLOCK;

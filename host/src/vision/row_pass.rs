@@ -1,7 +1,7 @@
-//! The one pass behind the eight spatial focus measures: a sweep down the rows
-//! with a three-row window (row above, row, row below) that collects every sum
-//! the definitions in `../shared/spec/focus-measures.md` need, exactly, as
-//! integers ([`Sums`]). [`super::focus`] turns them into the measures.
+//! The row pass behind the eight spatial focus measures (a "sweep" in zfocus is a
+//! calibration's z-sweep, not this): one pass down the rows with a three-row window (row
+//! above, row, row below) that collects every sum the definitions in
+//! `../shared/spec/focus-measures.md` need, exactly, as integers ([`Sums`]). [`super::focus`] turns them into the measures.
 //!
 //! Per row `y`, the row goes into the histogram, and one loop over its centres
 //! `x = 1..=W-2` computes the horizontal halves of the separable Sobel kernels,
@@ -14,22 +14,22 @@
 //! Sums that need no stencil come cheaper: `sum I` and `sum I^2` of an 8-bit
 //! view from its histogram, and `sum L` by telescoping (a sum of second
 //! differences is a difference of first differences at the ends: `O(W + H)`
-//! work, see [`laplacian_sum`]). The 16-bit sweep does the same in one loop per
+//! work, see [`laplacian_sum`]). The 16-bit pass does the same in one loop per
 //! centre row, from the nine neighbours.
 //!
 //! Speed: where the CPU has AVX2 (and the view is at least 34 pixels wide),
-//! the 8-bit sweep is [`avx2`], written with explicit intrinsics through
+//! the 8-bit pass is [`avx2`], written with explicit intrinsics through
 //! `pulp`'s safe wrappers: 32 centres per step in `i16` lanes, squares summed by
 //! `pmaddwd` into `i32` lanes that spill into `i64` before they could overflow,
 //! and the histogram counted in the same loop (about 40 us for 256 x 256 on the
 //! development machine, against 70-110 us before; the issue-4 target is 50 us).
-//! Elsewhere the portable sweep below runs: its centre loop does all its
+//! Elsewhere the portable pass below runs: its centre loop does all its
 //! arithmetic in `i16` (every value fits: `|h|, |v| <= 510`,
 //! `|L|, |Gx|, |Gy| <= 1020`) and accumulates products into `i32`, each sum
 //! staying in `i32` for [`CHUNK`] pixels, then moving to `i64`/`i128`. It is
 //! compiled twice, for baseline x86-64 (SSE2) and for AVX2, and
 //! `pulp::Arch::dispatch` does the feature check and the `#[target_feature]`
-//! call, so this crate keeps `forbid(unsafe_code)`; the 16-bit sweep runs the
+//! call, so this crate keeps `forbid(unsafe_code)`; the 16-bit pass runs the
 //! same way. All paths give identical integer sums (the tests compare each with
 //! the pixel-by-pixel definition).
 //!
@@ -88,42 +88,42 @@ impl Sums {
 }
 
 /// All sums of an 8-bit view (`W, H >= 3`).
-pub(crate) fn sweep_u8(rows: &Rows<u8>) -> Sums {
+pub(crate) fn row_pass_u8(rows: &Rows<u8>) -> Sums {
     #[cfg(target_arch = "x86_64")]
     if rows.width >= avx2::BLOCK + 2 {
         if let Some(simd) = pulp::x86::V3::try_new() {
-            return avx2::sweep_u8(simd, rows);
+            return avx2::row_pass_u8(simd, rows);
         }
     }
-    pulp::Arch::new().dispatch(Sweep(rows))
+    pulp::Arch::new().dispatch(RowPass(rows))
 }
 
 /// All sums of a 16-bit view (`W, H >= 3`).
-pub(crate) fn sweep_u16(rows: &Rows<u16>) -> Sums {
-    pulp::Arch::new().dispatch(Sweep(rows))
+pub(crate) fn row_pass_u16(rows: &Rows<u16>) -> Sums {
+    pulp::Arch::new().dispatch(RowPass(rows))
 }
 
-/// A sweep as a `pulp` operation: `with_simd` runs inside the function compiled
+/// A row pass as a `pulp` operation: `with_simd` runs inside the function compiled
 /// for the detected instruction set, and everything it calls is
 /// `#[inline(always)]` so that it is compiled there too (a named type rather
 /// than a closure, whose inlining across codegen units is not guaranteed).
-struct Sweep<'r, 'a, T>(&'r Rows<'a, T>);
+struct RowPass<'r, 'a, T>(&'r Rows<'a, T>);
 
-impl pulp::WithSimd for Sweep<'_, '_, u8> {
+impl pulp::WithSimd for RowPass<'_, '_, u8> {
     type Output = Sums;
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) -> Sums {
-        sweep_u8_inline(self.0)
+        row_pass_u8_inline(self.0)
     }
 }
 
-impl pulp::WithSimd for Sweep<'_, '_, u16> {
+impl pulp::WithSimd for RowPass<'_, '_, u16> {
     type Output = Sums;
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) -> Sums {
-        sweep_u16_inline(self.0)
+        row_pass_u16_inline(self.0)
     }
 }
 
@@ -142,7 +142,7 @@ pub(crate) fn histogram_u16(rows: &Rows<u16>) -> [u64; 256] {
 }
 
 #[inline(always)]
-fn sweep_u8_inline(rows: &Rows<u8>) -> Sums {
+fn row_pass_u8_inline(rows: &Rows<u8>) -> Sums {
     let (w, h) = (rows.width, rows.height);
     let mut s = Sums::new(w, h);
     let mut hist = Histogram::new();
@@ -189,7 +189,7 @@ fn moments_from_histogram(s: &mut Sums) {
 }
 
 #[inline(always)]
-fn sweep_u16_inline(rows: &Rows<u16>) -> Sums {
+fn row_pass_u16_inline(rows: &Rows<u16>) -> Sums {
     let (w, h) = (rows.width, rows.height);
     let mut s = Sums::new(w, h);
     let mut hist = Histogram::new();
@@ -302,7 +302,7 @@ impl Histogram {
     }
 }
 
-/// The 8-bit sweep with explicit AVX2 intrinsics (its own file: the blocks, the lanes and
+/// The 8-bit pass with explicit AVX2 intrinsics (its own file: the blocks, the lanes and
 /// the spills).
 #[cfg(target_arch = "x86_64")]
 mod avx2;
@@ -480,7 +480,7 @@ fn centre_row_u16(u: &[u16], m: &[u16], d: &[u16], s: &mut Sums) {
 }
 
 /// The sums straight from the definitions, pixel by pixel in `i64`: the oracle
-/// the fast sweeps are tested against.
+/// the fast passes are tested against.
 #[cfg(test)]
 pub(crate) fn reference_sums<T: Copy + Into<i64>>(
     rows: &Rows<T>,
@@ -531,17 +531,17 @@ mod tests {
     use crate::vision::test_images::{random_u16, random_u8};
     use proptest::prelude::*;
 
-    /// The dispatched sweep (AVX2 where the CPU has it) and the reference; also
+    /// The dispatched pass (AVX2 where the CPU has it) and the reference; also
     /// checks the copy compiled for baseline x86-64, called directly.
     fn sums_u8(w: usize, h: usize, px: &[u8]) -> (Sums, Sums) {
         let img = GrayImage::new_u8(w, h, px).unwrap();
         let RowsView::U8(rows) = img.rows() else {
             unreachable!()
         };
-        let fast = sweep_u8(&rows);
+        let fast = row_pass_u8(&rows);
         assert_eq!(
             fast,
-            sweep_u8_inline(&rows),
+            row_pass_u8_inline(&rows),
             "dispatched and baseline copies"
         );
         (fast, reference_sums(&rows, usize::from))
@@ -552,10 +552,10 @@ mod tests {
         let RowsView::U16(rows) = img.rows() else {
             unreachable!()
         };
-        let fast = sweep_u16(&rows);
+        let fast = row_pass_u16(&rows);
         assert_eq!(
             fast,
-            sweep_u16_inline(&rows),
+            row_pass_u16_inline(&rows),
             "dispatched and baseline copies"
         );
         (fast, reference_sums(&rows, |v| usize::from(v >> 8)))
@@ -584,7 +584,7 @@ mod tests {
 
     #[test]
     fn extreme_8_bit_images_over_many_blocks() {
-        // Enough 32-centre blocks for the AVX2 sweep to spill its `i32` lanes more
+        // Enough 32-centre blocks for the AVX2 pass to spill its `i32` lanes more
         // than once with every term at its bound, with and without a last partial
         // block, and a width of exactly one block.
         let patterns: [fn(usize, usize) -> bool; 4] = [
@@ -623,24 +623,24 @@ mod tests {
     }
 
     #[test]
-    fn a_histogram_alone_is_the_sweep_s() {
+    fn a_histogram_alone_is_the_pass_s() {
         let px = random_u8(37, 11, 3);
         let img = GrayImage::new_u8(37, 11, &px).unwrap();
         let RowsView::U8(rows) = img.rows() else {
             unreachable!()
         };
-        assert_eq!(histogram_u8(&rows), sweep_u8(&rows).hist);
+        assert_eq!(histogram_u8(&rows), row_pass_u8(&rows).hist);
         let px = random_u16(37, 11, 3);
         let img = GrayImage::new_u16(37, 11, &px).unwrap();
         let RowsView::U16(rows) = img.rows() else {
             unreachable!()
         };
-        assert_eq!(histogram_u16(&rows), sweep_u16(&rows).hist);
+        assert_eq!(histogram_u16(&rows), row_pass_u16(&rows).hist);
     }
 
     proptest! {
         #[test]
-        fn the_8_bit_sweep_is_the_definition(
+        fn the_8_bit_pass_is_the_definition(
             (w, h, px) in (3usize..90, 3usize..9).prop_flat_map(|(w, h)| {
                 (Just(w), Just(h), proptest::collection::vec(any::<u8>(), w * h))
             })
@@ -650,7 +650,7 @@ mod tests {
         }
 
         #[test]
-        fn the_8_bit_sweep_is_the_definition_on_wide_rows(
+        fn the_8_bit_pass_is_the_definition_on_wide_rows(
             (w, h, px) in (30usize..300, 3usize..7).prop_flat_map(|(w, h)| {
                 (Just(w), Just(h), proptest::collection::vec(any::<u8>(), w * h))
             })
@@ -660,7 +660,7 @@ mod tests {
         }
 
         #[test]
-        fn the_16_bit_sweep_is_the_definition(
+        fn the_16_bit_pass_is_the_definition(
             (w, h, px) in (3usize..60, 3usize..9).prop_flat_map(|(w, h)| {
                 (Just(w), Just(h), proptest::collection::vec(any::<u16>(), w * h))
             })
