@@ -10,6 +10,7 @@
 
 pub mod autofocus;
 pub mod calibrate;
+pub mod camera;
 pub mod cnn;
 pub mod depth;
 pub mod fit;

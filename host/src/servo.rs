@@ -39,8 +39,8 @@ use std::time::Instant;
 use serde::Serialize;
 use zfocus_protocol::{Axis, AxisSelect};
 
-use crate::autofocus::{AutofocusError, Camera};
 use crate::calibrate::frame_view;
+use crate::camera::{Camera, CaptureError};
 use crate::cnn::{Classifier, CnnError, Quantity};
 use crate::fit::{FrameSpec, Misfit, ModelKind};
 use crate::frames::Frame;
@@ -256,7 +256,7 @@ pub enum ServoError {
     Stage(#[from] StageError),
     /// The camera failed.
     #[error(transparent)]
-    Camera(#[from] AutofocusError),
+    Camera(#[from] CaptureError),
     /// The classifier failed.
     #[error("depth classifier: {0}")]
     Cnn(#[from] CnnError),

@@ -7,8 +7,9 @@
 use serde::Serialize;
 use zfocus_protocol::AxisSelect;
 
-use super::{run, AutofocusError, Camera, DepthEstimator, FocusLockStage, FocuserConfig};
+use super::{run, AutofocusError, DepthEstimator, FocusLockStage, FocuserConfig};
 use super::{Outcome, Strategy};
+use crate::camera::Camera;
 use crate::stage::Stage;
 
 /// A run succeeds when it ends within this true |defocus|, um (issue 7).

@@ -16,7 +16,8 @@ use crate::depth::{DepthModel, FeatureChoice, FitOptions};
 use crate::stage::Stage;
 use zfocus_protocol::{Axis, AxisSelect};
 
-use super::{AutofocusError, Camera};
+use super::AutofocusError;
+use crate::camera::Camera;
 
 /// How to sweep.
 #[derive(Debug, Clone, PartialEq)]

@@ -17,7 +17,8 @@ use serde::Serialize;
 use serde_json::json;
 use zfocus_protocol::LockPhase;
 
-use super::{AutofocusError, Camera, FocusLockStage, Focuser, Outcome};
+use super::{AutofocusError, FocusLockStage, Focuser, Outcome};
+use crate::camera::Camera;
 use crate::stage::Stage;
 
 /// The strategy's name.

@@ -26,9 +26,10 @@ use serde::Serialize;
 use zfocus_protocol::{Axis, AxisSelect, FocusState, MeasurementKind, Rejection};
 
 use crate::calibrate::{CalibrateError, FeatureExtractor, Region};
+use crate::camera::{Camera, CaptureError};
 use crate::depth::{CalibrationRange, CheckedPrediction, DepthModel, GprError, RangeOptions};
 use crate::fit::FrameSpec;
-use crate::frames::{Frame, FrameError};
+use crate::frames::Frame;
 use crate::stage::{SerialStage, Stage, StageError};
 use crate::vision::FocusMeasure;
 
@@ -47,30 +48,6 @@ pub use coarse_fine::CoarseFineOptions;
 pub use lock::LockOptions;
 pub use single_shot::SingleShotOptions;
 pub use zstack::ZStackOptions;
-
-/// A camera the autofocus can trigger: one frame per call, exposed after the call.
-pub trait Camera {
-    /// Exposes and reads one frame at the stage's present position.
-    fn capture(&mut self) -> Result<Frame, AutofocusError>;
-
-    /// The exposure time of `frame` on the controller's clock, us, for a camera whose
-    /// clock is synchronised with the controller's (the lock needs it); `None` if not.
-    fn controller_time_us(&self, _frame: &Frame) -> Option<u64> {
-        None
-    }
-
-    /// The true defocus now, um, for a simulated camera that knows it (a referee for
-    /// reports; no strategy reads it). `None` on hardware.
-    fn true_defocus_um(&mut self) -> Result<Option<f64>, AutofocusError> {
-        Ok(None)
-    }
-
-    /// The frames it will deliver (size, and scene where known), for checking a model
-    /// before anything moves ([`crate::fit`]); `None` if the camera cannot say.
-    fn frame_spec(&self) -> Option<FrameSpec<'_>> {
-        None
-    }
-}
 
 /// Checks the GPR `model` (called `name` in messages) against the frames `camera` will
 /// deliver, frame size and scene ([`crate::fit::check`]): the command line calls it
@@ -131,12 +108,9 @@ pub enum AutofocusError {
     /// The stage failed or refused.
     #[error(transparent)]
     Stage(#[from] StageError),
-    /// The camera failed.
-    #[error("camera: {0}")]
-    Frame(#[from] FrameError),
-    /// The camera delivered no frame.
-    #[error("the camera stopped delivering frames")]
-    CameraStopped,
+    /// The camera failed or stopped.
+    #[error(transparent)]
+    Camera(#[from] CaptureError),
     /// A frame could not be measured.
     #[error(transparent)]
     Measure(#[from] CalibrateError),

@@ -12,7 +12,8 @@ use zfocus_hil_sim::camera::{Scene, Trajectory};
 use zfocus_hil_sim::{SimError, SimRig};
 use zfocus_protocol::{Axis, AxisSelect, FocusState, Rejection};
 
-use super::{AutofocusError, Camera, FocusLockStage};
+use super::{AutofocusError, FocusLockStage};
+use crate::camera::{Camera, CaptureError};
 use crate::fit::FrameSpec;
 use crate::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
 use crate::frames::{Frame, FrameError, FrameSource as _};
@@ -209,14 +210,14 @@ impl<'r> RigCamera<'r> {
         mount: Mount,
         object: Trajectory,
     ) -> Result<RigCamera<'r>, AutofocusError> {
-        object.validate().map_err(|e| FrameError::Render {
-            frame: 0,
-            detail: e.to_string(),
-        })?;
-        let renderer = renderer_for(scene).map_err(|e| FrameError::Render {
-            frame: 0,
-            detail: e.to_string(),
-        })?;
+        let unrenderable = |e: zfocus_hil_sim::camera::CameraError| {
+            CaptureError::Frame(FrameError::Render {
+                frame: 0,
+                detail: e.to_string(),
+            })
+        };
+        object.validate().map_err(unrenderable)?;
+        let renderer = renderer_for(scene).map_err(unrenderable)?;
         let stage = RigStage::new(rig);
         let start_us = rig.now().as_micros();
         let camera = SimCamera::new(
@@ -244,10 +245,8 @@ impl<'r> RigCamera<'r> {
 }
 
 impl Camera for RigCamera<'_> {
-    fn capture(&mut self) -> Result<Frame, AutofocusError> {
-        self.camera
-            .next_frame()?
-            .ok_or(AutofocusError::CameraStopped)
+    fn capture(&mut self) -> Result<Frame, CaptureError> {
+        self.camera.next_frame()?.ok_or(CaptureError::Stopped)
     }
 
     fn controller_time_us(&self, frame: &Frame) -> Option<u64> {
@@ -266,7 +265,7 @@ impl Camera for RigCamera<'_> {
         })
     }
 
-    fn true_defocus_um(&mut self) -> Result<Option<f64>, AutofocusError> {
+    fn true_defocus_um(&mut self) -> Result<Option<f64>, CaptureError> {
         let t = self.rig.try_truth().map_err(|e| FrameError::StageTruth {
             frame: 0,
             detail: e.to_string(),

@@ -11,7 +11,8 @@
 
 use serde_json::json;
 
-use super::{positive, AutofocusError, Camera, Focuser, Outcome};
+use super::{positive, AutofocusError, Focuser, Outcome};
+use crate::camera::Camera;
 use crate::stage::Stage;
 
 /// The strategy's name.
