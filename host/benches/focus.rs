@@ -13,6 +13,7 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, Criterion};
+use zfocus::rng::Lcg;
 use zfocus::vision::{
     entropy, entropy_map, measure_spatial, FocusMeter, GrayImage, LocateConfig, Roi, RoiTracker,
     TrackerConfig,
@@ -21,22 +22,9 @@ use zfocus::vision::{
 const W: usize = 256;
 const H: usize = 256;
 
-/// Knuth's MMIX LCG; the top 32 bits of the state.
-struct Lcg(u64);
-
-impl Lcg {
-    fn next_u32(&mut self) -> u32 {
-        self.0 = self
-            .0
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        (self.0 >> 32) as u32
-    }
-}
-
 /// A 256 x 256 frame: a ramp, a darker disc of radius 60 and +-8 of noise.
 fn frame_u8() -> Vec<u8> {
-    let mut rng = Lcg(42);
+    let mut rng = Lcg::new(42);
     (0..W * H)
         .map(|i| {
             let (x, y) = ((i % W) as f64, (i / W) as f64);

@@ -13,31 +13,14 @@ use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use zfocus::depth::{FitOptions, GpModel};
-
-/// SplitMix64, for a reproducible data set.
-struct Rng(u64);
-
-impl Rng {
-    fn next_f64(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    fn normal(&mut self) -> f64 {
-        let (u1, u2) = (self.next_f64().max(1e-300), self.next_f64());
-        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-    }
-}
+use zfocus::rng::SplitMix64;
 
 /// Four focus-measure-like features of the defocus `z` (um), with 1 %
 /// measurement noise: two peaked (Laplacian-variance-like, Tenengrad-like)
 /// and two asymmetric (entropy-like, modified-Laplacian-like) so the sign of
 /// the defocus is recoverable. The same function as in
 /// `host/tests/data/gpr_reference.py`.
-fn focus_features(z: f64, rng: &mut Rng) -> [f64; 4] {
+fn focus_features(z: f64, rng: &mut SplitMix64) -> [f64; 4] {
     let f = [
         (-z * z / 2.0).exp(),
         1.0 / (1.0 + (z / 1.5).powi(2)),
@@ -48,7 +31,7 @@ fn focus_features(z: f64, rng: &mut Rng) -> [f64; 4] {
 }
 
 fn sweep(n: usize, seed: u64) -> (Vec<[f64; 4]>, Vec<f64>) {
-    let mut rng = Rng(seed);
+    let mut rng = SplitMix64::new(seed);
     let z: Vec<f64> = (0..n).map(|_| -3.0 + 6.0 * rng.next_f64()).collect();
     let x = z.iter().map(|&z| focus_features(z, &mut rng)).collect();
     (x, z)

@@ -260,24 +260,10 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
 mod tests {
     use super::*;
 
-    /// A seeded normal deviate (Box-Muller on SplitMix64).
-    struct Rng(u64);
-    impl Rng {
-        fn uniform(&mut self) -> f64 {
-            self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn normal(&mut self) -> f64 {
-            let (a, b) = (self.uniform().max(1e-300), self.uniform());
-            (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
-        }
-    }
+    use crate::rng::SplitMix64;
 
     fn sine_rows(sigma: f64, stage: impl Fn(f64) -> f64) -> Vec<Recorded> {
-        let mut rng = Rng(7);
+        let mut rng = SplitMix64::new(7);
         (0..1500)
             .map(|i| {
                 let t = i as f64 / 50.0;
@@ -358,7 +344,7 @@ mod tests {
     #[test]
     fn issue16_a_half_um_step_through_fuse_is_reacquired_within_five_frames() {
         // Issue 16: the filter of issue 5 stayed blind for 11 frames after this step.
-        let mut rng = Rng(16);
+        let mut rng = SplitMix64::new(16);
         let rows: Vec<Recorded> = (0..200)
             .map(|i| {
                 let truth = if i >= 100 { 0.5 } else { 0.0 };

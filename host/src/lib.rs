@@ -6,7 +6,7 @@
 //! The host may use `zfocus-protocol` everywhere, and `zfocus-hil-sim` /
 //! `zfocus-firmware` only for the simulated rig behind the `sim` feature.
 //! [`frames`] owns pixels and image files; [`link`] owns bytes and the port;
-//! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions; [`table`] owns the CSV syntax of every input table. The command line lives in the binary.
+//! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions; [`table`] owns the CSV syntax of every input table; [`camera`] is the seam between the loops and a camera they trigger; [`rng`] holds the seeded generators. The command line lives in the binary.
 
 pub mod autofocus;
 pub mod calibrate;
@@ -22,6 +22,7 @@ pub mod interrupt;
 pub mod link;
 pub mod outfile;
 pub mod report;
+pub mod rng;
 pub mod servo;
 pub mod stage;
 pub mod table;

@@ -10,8 +10,8 @@
 use serde::{Deserialize, Serialize};
 
 use super::gp::{FitOptions, GpModel, Prediction};
-use super::rng::SplitMix64;
 use super::{check_rows, check_targets, GprError};
+use crate::rng::SplitMix64;
 
 /// Held-out errors of a k-fold cross-validation, in target units.
 #[derive(Debug, Clone, PartialEq)]

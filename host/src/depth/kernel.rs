@@ -363,7 +363,7 @@ fn contract_gradient_inline(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::depth::rng::SplitMix64;
+    use crate::rng::SplitMix64;
 
     fn random_columns(n: usize, d: usize, seed: u64) -> Vec<Vec<f64>> {
         let mut r = SplitMix64::new(seed);

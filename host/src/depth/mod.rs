@@ -37,7 +37,6 @@ pub mod kernel;
 pub mod model;
 pub mod optimise;
 pub mod range;
-mod rng;
 pub mod scaling;
 #[cfg(test)]
 mod sklearn_check;

@@ -17,7 +17,7 @@
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 
-use super::rng::SplitMix64;
+use crate::rng::SplitMix64;
 
 /// A function to minimise.
 pub trait Objective {

@@ -282,7 +282,7 @@ mod tests {
 
     /// A `w x h` 8-bit frame of `spot` with seeded noise of +-`noise` gray values.
     fn blob(w: usize, h: usize, spot: Spot, noise: f64, seed: u64) -> Vec<u8> {
-        let mut rng = crate::vision::test_images::Lcg::new(seed);
+        let mut rng = crate::rng::Lcg::new(seed);
         let (cx, cy) = spot.centre;
         let mut px = Vec::with_capacity(w * h);
         for y in 0..h {

@@ -3,37 +3,9 @@
 //! values that script printed (embedded in [`super::focus`]'s tests) are for the
 //! same pixels.
 //!
-//! The generator is a 64-bit linear congruential generator (Knuth's MMIX
-//! constants): `state = 6364136223846793005 * state + 1442695040888963407 mod 2^64`,
-//! and each draw is the top 32 bits of the new state. The state starts at the
-//! seed.
+//! The generator is [`crate::rng::Lcg`] (Knuth's MMIX constants), as in the script.
 
-/// The LCG described in the module doc.
-#[derive(Debug, Clone)]
-pub(crate) struct Lcg {
-    state: u64,
-}
-
-impl Lcg {
-    /// A generator whose state is `seed`.
-    pub(crate) fn new(seed: u64) -> Self {
-        Lcg { state: seed }
-    }
-
-    /// The next 32-bit draw: the top half of the advanced state.
-    pub(crate) fn next_u32(&mut self) -> u32 {
-        self.state = self
-            .state
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        (self.state >> 32) as u32
-    }
-
-    /// A draw in `[0, 1)`: `next_u32 / 2^32`.
-    pub(crate) fn next_f64(&mut self) -> f64 {
-        f64::from(self.next_u32()) / 4_294_967_296.0
-    }
-}
+use crate::rng::Lcg;
 
 /// `random_u8(w, h, seed)`: every pixel `next_u32 >> 24`, row-major.
 pub(crate) fn random_u8(w: usize, h: usize, seed: u64) -> Vec<u8> {
@@ -81,21 +53,4 @@ pub(crate) fn disc_u8(w: usize, h: usize, seed: u64) -> Vec<u8> {
         }
     }
     px
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn lcg_is_the_documented_one() {
-        // First draws from seed 1, computed by hand from the recurrence.
-        let mut rng = Lcg::new(1);
-        let s1 = 6_364_136_223_846_793_005u64.wrapping_add(1_442_695_040_888_963_407);
-        assert_eq!(rng.next_u32(), (s1 >> 32) as u32);
-        let s2 = s1
-            .wrapping_mul(6_364_136_223_846_793_005)
-            .wrapping_add(1_442_695_040_888_963_407);
-        assert_eq!(rng.next_u32(), (s2 >> 32) as u32);
-    }
 }

@@ -451,7 +451,7 @@ mod tests {
     use super::fit::stratified_subset;
     use super::*;
     use crate::depth::kernel::HyperBounds;
-    use crate::depth::rng::SplitMix64;
+    use crate::rng::SplitMix64;
 
     fn noisy_sine(n: usize, noise: f64, seed: u64) -> (Vec<Vec<f64>>, Vec<f64>) {
         let mut r = SplitMix64::new(seed);
