@@ -17,7 +17,7 @@ use zfocus::{Axis, AxisSelect, Stage as _};
 use zfocus_hil_sim::camera::Scene;
 use zfocus_hil_sim::{SimConfig, SimRig};
 
-use crate::support::{one_json_object, zfocus};
+use crate::support::{one_json_object, zfocus, Scratch};
 
 const FOCUS_UM: f64 = 50.0;
 
@@ -366,8 +366,7 @@ fn strategies_that_need_a_model_say_so() {
 
 #[test]
 fn the_command_line_runs_single_shot_and_prints_one_json_object() {
-    let dir = std::env::temp_dir().join(format!("zfocus-af-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = Scratch::new("af");
     let path = dir.join("model.json");
     std::fs::write(&path, model().to_json().unwrap()).unwrap();
     let o = zfocus(&[
@@ -395,7 +394,6 @@ fn the_command_line_runs_single_shot_and_prints_one_json_object() {
     for key in ["travel_um", "elapsed_s", "wall_s", "final_score"] {
         assert!(out[key].is_number(), "{key}: {v}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]

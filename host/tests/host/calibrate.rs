@@ -2,32 +2,11 @@
 //! the fit is accurate on held-out frames, the files and plots are written,
 //! and bad input is a clear error with nothing half written.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde_json::Value;
 
-use crate::support::{one_json_object as json_of, zfocus};
-
-/// A scratch folder removed when dropped.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(name: &str) -> Scratch {
-        let p = std::env::temp_dir().join(format!("zfocus-cal-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&p);
-        std::fs::create_dir_all(&p).unwrap();
-        Scratch(p)
-    }
-    fn path(&self, f: &str) -> String {
-        self.0.join(f).display().to_string()
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
+use crate::support::{one_json_object as json_of, zfocus, Scratch};
 
 fn sim_stack(out: &str, from: &str, to: &str, step: &str, seed: &str) {
     let o = zfocus(&[
@@ -62,7 +41,7 @@ fn png_is_a_plot(path: &Path) {
 
 #[test]
 fn calibrated_on_one_stack_it_measures_another() {
-    let dir = Scratch::new("fit");
+    let dir = Scratch::new("cal-fit");
     let train = dir.path("train.tif");
     let test = dir.path("test.tif");
     // 121 training frames over +-3 um; the test frames sit between them, with other noise.
@@ -148,7 +127,7 @@ fn calibrated_on_one_stack_it_measures_another() {
 
 #[test]
 fn calibrate_sweeps_the_simulated_rig() {
-    let dir = Scratch::new("sweep");
+    let dir = Scratch::new("cal-sweep");
     let model = dir.path("m.json");
     let o = zfocus(&[
         "calibrate",
@@ -185,7 +164,7 @@ fn calibrate_sweeps_the_simulated_rig() {
 
 #[test]
 fn bad_input_is_a_clear_error_and_writes_nothing() {
-    let dir = Scratch::new("bad");
+    let dir = Scratch::new("cal-bad");
     let stack = dir.path("s.tif");
     sim_stack(&stack, "-1", "1", "0.25", "3");
     let model = dir.path("model.json");
@@ -315,7 +294,7 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
 
 #[test]
 fn pose_keyed_models_go_into_one_set() {
-    let dir = Scratch::new("set");
+    let dir = Scratch::new("cal-set");
     let set = dir.path("robot-a.json");
     for (pitch, label) in [("0", "pitch0"), ("10", "pitch10")] {
         let o = zfocus(&[
@@ -375,7 +354,7 @@ fn calibrate_sweeps_a_controller_on_a_serial_port() {
     // A controller on a pty, as `zfocus-sim serve` gives one: the sweep goes through the
     // Stage trait over the serial link, and the camera renders where the sensor says.
     let rig = zfocus_hil_sim::SimRig::spawn(zfocus_hil_sim::SimConfig::default()).unwrap();
-    let dir = Scratch::new("port");
+    let dir = Scratch::new("cal-port");
     let model = dir.path("m.json");
     let port = rig.port_path().to_owned();
     let o = zfocus(&[

@@ -12,7 +12,7 @@ use serde_json::Value;
 use zfocus::cnn::{BackendChoice, Classifier, CnnError};
 use zfocus::frames::{Frame, FrameSource as _, ImageFolder};
 
-use super::support::{one_json_object, stderr, zfocus};
+use super::support::{one_json_object, stderr, zfocus, Scratch};
 
 fn models() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../models")
@@ -137,10 +137,8 @@ fn a_batch_equals_single_frames() {
     }
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("zfocus-cnn-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn scratch(name: &str) -> Scratch {
+    Scratch::new(&format!("cnn-{name}"))
 }
 
 #[test]
@@ -175,7 +173,6 @@ fn wrong_files_fail_at_load_with_the_reason() {
     std::fs::write(d.join("classes.json"), v2.to_string()).unwrap();
     let e = Classifier::load(&d.join("classes.onnx"), backend()).unwrap_err();
     assert!(e.to_string().contains("5 classes"), "{e}");
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 #[test]

@@ -1,12 +1,13 @@
 //! `zfocus demo` (issue 7) end to end on the simulated rig: the summary's figures and
 //! the report folder.
 
-use crate::support::{one_json_object, stderr, zfocus};
+use crate::support::{one_json_object, stderr, zfocus, Scratch};
 
 #[test]
 fn demo_tells_the_whole_story_and_writes_its_report() {
-    let dir = std::env::temp_dir().join(format!("zfocus-demo-test-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+    // The demo makes its --out folder itself.
+    let scratch = Scratch::new("demo-test");
+    let dir = scratch.join("report");
     let model =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/pipette-depth.onnx");
     let out = zfocus(&[
@@ -69,7 +70,6 @@ fn demo_tells_the_whole_story_and_writes_its_report() {
     }
     let lock_csv = std::fs::read_to_string(dir.join("lock.csv")).expect("lock.csv");
     assert_eq!(lock_csv.lines().count(), 401);
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]

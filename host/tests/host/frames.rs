@@ -4,8 +4,9 @@
 
 use std::fs::File;
 use std::io::BufWriter;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
+use crate::support::Scratch;
 use tiff::encoder::{colortype, TiffEncoder};
 use tiff::tags::Tag;
 use zfocus::frames::write::{write_png, ImageJMeta, StackAxis};
@@ -14,35 +15,9 @@ use zfocus::frames::{
     WriteError,
 };
 
-/// A fresh, empty folder for one test, removed with everything in it when the test
-/// ends (also when it fails: the guard is dropped while the panic unwinds).
+/// A scratch folder for one test (see [`Scratch`]).
 fn scratch(name: &str) -> Scratch {
-    let dir = std::env::temp_dir().join(format!("zfocus-frames-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("scratch folder");
-    Scratch(dir)
-}
-
-/// See [`scratch`].
-struct Scratch(PathBuf);
-
-impl std::ops::Deref for Scratch {
-    type Target = Path;
-    fn deref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl AsRef<Path> for Scratch {
-    fn as_ref(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
+    Scratch::new(&format!("frames-{name}"))
 }
 
 #[test]

@@ -3,11 +3,11 @@
 //! estimators on a recorded video (`analyze --estimator`), and the combinations that
 //! are refused. Deterministic: fixed seeds, the rig's virtual clock.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use serde_json::Value;
 
-use super::support::{one_json_object, stderr, zfocus};
+use super::support::{one_json_object, stderr, zfocus, Scratch};
 
 fn robot_a() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -16,11 +16,8 @@ fn robot_a() -> String {
         .to_string()
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("zfocus-hybrid-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tmp(name: &str) -> Scratch {
+    Scratch::new(&format!("hybrid-{name}"))
 }
 
 fn figures(compare: &Value) -> [(f64, f64); 3] {
@@ -248,7 +245,6 @@ fn analyze_runs_the_estimators_on_a_recorded_video() {
     let csv = std::fs::read_to_string(&out).unwrap();
     assert!(csv.starts_with("frame,time_s,raw_um,fused_um,fused_sigma_um,cnn_pose,truth_um\n"));
     assert_eq!(csv.lines().count(), 101);
-    std::fs::remove_dir_all(&d).unwrap();
 }
 
 #[test]
@@ -345,5 +341,4 @@ fn bad_estimator_combinations_are_refused() {
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let e = one_json_object(&o)["error"].as_str().unwrap().to_owned();
     assert!(e.contains("nope.onnx") && e.contains("no such file"), "{e}");
-    std::fs::remove_dir_all(&d).unwrap();
 }

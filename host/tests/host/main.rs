@@ -1,6 +1,14 @@
 //! Integration tests of the `zfocus` host crate, one binary with topical modules:
 //! the command line end to end, the library against the simulated rig, and frame
 //! sources and writers.
+//!
+//! Which test lives where: a unit of one module (a parser, a numeric kernel, an error
+//! message) is a `#[cfg(test)]` test beside it in `host/src`; anything that runs the
+//! `zfocus` binary, or a library loop against the simulated rig (autofocus, the lock,
+//! calibration, the servo), is here; the link protocol and the controller's behaviour over
+//! a real pty (moves, soft limits, the watchdog, a faulty link) are the workspace's
+//! end-to-end tests in `tests/tests/e2e`. What the modules here share (the binary, JSON
+//! output, [`support::Scratch`] folders that clean up after a failure too) is in `support`.
 
 #[cfg(feature = "sim")]
 mod autofocus;

@@ -13,29 +13,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-use crate::support::{one_json_object, stderr, zfocus};
-
-/// A scratch folder for one test, removed when the test ends.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(name: &str) -> Scratch {
-        let dir = std::env::temp_dir().join(format!("zfocus-safety-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).expect("scratch folder");
-        Scratch(dir)
-    }
-
-    fn path(&self, name: &str) -> String {
-        self.0.join(name).display().to_string()
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
+use crate::support::{one_json_object, stderr, zfocus, Scratch};
 
 /// The names in `dir`, sorted.
 fn names(dir: &Path) -> Vec<String> {
@@ -102,7 +80,7 @@ fn copy_fixture(dir: &Scratch, files: &[&str]) -> Vec<String> {
     files
         .iter()
         .map(|f| {
-            std::fs::copy(fixture().join(f), dir.0.join(f)).expect("copy fixture");
+            std::fs::copy(fixture().join(f), dir.join(f)).expect("copy fixture");
             dir.path(f)
         })
         .collect()
@@ -118,7 +96,7 @@ fn json_error(o: &Output) -> String {
 
 #[test]
 fn issue_17_analyze_never_writes_over_its_own_input_even_with_force() {
-    let dir = Scratch::new("analyze-input");
+    let dir = Scratch::new("safety-analyze-input");
     let f = copy_fixture(&dir, &["stack.tif", "stack.csv", "model.json"]);
     let before = std::fs::read(&f[0]).unwrap();
     for force in [false, true] {
@@ -153,12 +131,12 @@ fn issue_17_analyze_never_writes_over_its_own_input_even_with_force() {
         std::fs::read(&f[1]).unwrap(),
         std::fs::read(fixture().join("stack.csv")).unwrap()
     );
-    assert!(leftovers(&dir.0).is_empty(), "{:?}", names(&dir.0));
+    assert!(leftovers(&dir).is_empty(), "{:?}", names(&dir));
 }
 
 #[test]
 fn issue_17_an_existing_output_is_replaced_only_with_force() {
-    let dir = Scratch::new("analyze-exists");
+    let dir = Scratch::new("safety-analyze-exists");
     let f = copy_fixture(&dir, &["stack.tif", "stack.csv", "model.json"]);
     let out = dir.path("depth.csv");
     std::fs::write(&out, b"my notes\n").unwrap();
@@ -170,7 +148,7 @@ fn issue_17_an_existing_output_is_replaced_only_with_force() {
     );
     assert_eq!(std::fs::read(&out).unwrap(), b"my notes\n");
     // The report's plots too, before anything is written.
-    let report = dir.0.join("report");
+    let report = dir.join("report");
     std::fs::create_dir(&report).unwrap();
     std::fs::write(report.join("depth_vs_time.svg"), b"<svg/>").unwrap();
     let new_out = dir.path("new.csv");
@@ -200,12 +178,12 @@ fn issue_17_an_existing_output_is_replaced_only_with_force() {
     let text = std::fs::read_to_string(&out).unwrap();
     assert!(text.starts_with("frame,time_s,depth_um,sigma_um"), "{text}");
     assert_eq!(text.lines().count(), 1 + 9);
-    assert!(leftovers(&dir.0).is_empty(), "{:?}", names(&dir.0));
+    assert!(leftovers(&dir).is_empty(), "{:?}", names(&dir));
 }
 
 #[test]
 fn issue_17_calibrate_fuse_and_sim_stack_refuse_their_inputs_and_siblings() {
-    let dir = Scratch::new("siblings");
+    let dir = Scratch::new("safety-siblings");
     let f = copy_fixture(&dir, &["stack.tif", "stack.csv"]);
     let csv_before = std::fs::read(&f[1]).unwrap();
     // calibrate --stack s.tif --out s.csv: the depths it reads.
@@ -231,7 +209,7 @@ fn issue_17_calibrate_fuse_and_sim_stack_refuse_their_inputs_and_siblings() {
     assert_eq!(std::fs::read(&f[1]).unwrap(), csv_before);
     // sim stack --out X.tif would also write X.csv beside it.
     let x = dir.path("x.tif");
-    std::fs::write(dir.0.join("x.csv"), b"keep me").unwrap();
+    std::fs::write(dir.join("x.csv"), b"keep me").unwrap();
     let o = zfocus(&[
         "sim",
         "stack",
@@ -255,7 +233,7 @@ fn issue_17_calibrate_fuse_and_sim_stack_refuse_their_inputs_and_siblings() {
         )
     );
     assert!(!Path::new(&x).exists());
-    assert_eq!(std::fs::read(dir.0.join("x.csv")).unwrap(), b"keep me");
+    assert_eq!(std::fs::read(dir.join("x.csv")).unwrap(), b"keep me");
     // A model may not be written over the model set it is filed in.
     let set = dir.path("set.json");
     let o = zfocus(&[
@@ -271,7 +249,7 @@ fn issue_17_calibrate_fuse_and_sim_stack_refuse_their_inputs_and_siblings() {
     ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(!Path::new(&set).exists());
-    assert!(leftovers(&dir.0).is_empty(), "{:?}", names(&dir.0));
+    assert!(leftovers(&dir).is_empty(), "{:?}", names(&dir));
 }
 
 fn dataset(out: &str, per_class: &str, force: bool) -> Output {
@@ -299,12 +277,12 @@ fn dataset(out: &str, per_class: &str, force: bool) -> Output {
 
 #[test]
 fn issue_17_sim_dataset_never_mixes_two_data_sets() {
-    let dir = Scratch::new("dataset");
+    let dir = Scratch::new("safety-dataset");
     let out = dir.path("data");
     let o = dataset(&out, "2", false);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert_eq!(names(&dir.0.join("data")).len(), 3 * 2 + 1);
-    let first = std::fs::read(dir.0.join("data/labels.csv")).unwrap();
+    assert_eq!(names(&dir.join("data")).len(), 3 * 2 + 1);
+    let first = std::fs::read(dir.join("data/labels.csv")).unwrap();
     // Again, without --force: refused, nothing touched.
     let o = dataset(&out, "1", false);
     assert_eq!(o.status.code(), Some(1));
@@ -313,19 +291,19 @@ fn issue_17_sim_dataset_never_mixes_two_data_sets() {
         "{}",
         stderr(&o)
     );
-    assert_eq!(std::fs::read(dir.0.join("data/labels.csv")).unwrap(), first);
+    assert_eq!(std::fs::read(dir.join("data/labels.csv")).unwrap(), first);
     // With --force: the old set is replaced whole (3 labels, 3 images, no stale c*_1.png).
     let o = dataset(&out, "1", true);
     assert!(o.status.success(), "{}", stderr(&o));
-    let now = names(&dir.0.join("data"));
+    let now = names(&dir.join("data"));
     assert_eq!(
         now,
         vec!["c00_0000.png", "c01_0000.png", "c02_0000.png", "labels.csv"]
     );
-    let labels = std::fs::read_to_string(dir.0.join("data/labels.csv")).unwrap();
+    let labels = std::fs::read_to_string(dir.join("data/labels.csv")).unwrap();
     assert_eq!(labels.lines().count(), 1 + 3);
     // A folder holding anything else is not replaced, even with --force.
-    std::fs::write(dir.0.join("data/notes.txt"), b"mine").unwrap();
+    std::fs::write(dir.join("data/notes.txt"), b"mine").unwrap();
     let o = dataset(&out, "1", true);
     assert_eq!(o.status.code(), Some(1));
     let e = stderr(&o);
@@ -333,17 +311,14 @@ fn issue_17_sim_dataset_never_mixes_two_data_sets() {
         e.contains("notes.txt, which this command does not write") && e.contains("choose another"),
         "{e}"
     );
-    assert_eq!(
-        std::fs::read(dir.0.join("data/notes.txt")).unwrap(),
-        b"mine"
-    );
-    assert_eq!(names(&dir.0), vec!["data"], "a temporary folder was left");
+    assert_eq!(std::fs::read(dir.join("data/notes.txt")).unwrap(), b"mine");
+    assert_eq!(names(&dir), vec!["data"], "a temporary folder was left");
 }
 
 #[test]
 fn issue_17_demo_refuses_an_earlier_report_before_starting() {
-    let dir = Scratch::new("demo");
-    std::fs::write(dir.0.join("summary.json"), b"{}").unwrap();
+    let dir = Scratch::new("safety-demo");
+    std::fs::write(dir.join("summary.json"), b"{}").unwrap();
     let started = Instant::now();
     let o = zfocus(&[
         "demo",
@@ -359,12 +334,12 @@ fn issue_17_demo_refuses_an_earlier_report_before_starting() {
         started.elapsed() < Duration::from_secs(10),
         "it ran before refusing"
     );
-    assert_eq!(std::fs::read(dir.0.join("summary.json")).unwrap(), b"{}");
+    assert_eq!(std::fs::read(dir.join("summary.json")).unwrap(), b"{}");
 }
 
 #[test]
 fn issue_17_an_interrupted_sim_stack_leaves_nothing_behind() {
-    let dir = Scratch::new("interrupt");
+    let dir = Scratch::new("safety-interrupt");
     let out = dir.path("long.tif");
     let mut child = Command::new(env!("CARGO_BIN_EXE_zfocus"))
         .args([
@@ -387,11 +362,11 @@ fn issue_17_an_interrupted_sim_stack_leaves_nothing_behind() {
         .expect("start zfocus");
     // Wait until the temporary files exist, then interrupt.
     let deadline = Instant::now() + Duration::from_secs(60);
-    while leftovers(&dir.0).len() < 2 {
+    while leftovers(&dir).len() < 2 {
         assert!(
             Instant::now() < deadline,
             "no temporary output appeared: {:?}",
-            names(&dir.0)
+            names(&dir)
         );
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -404,7 +379,7 @@ fn issue_17_an_interrupted_sim_stack_leaves_nothing_behind() {
     let status = child.wait().expect("wait");
     assert_eq!(status.code(), Some(143));
     assert_eq!(
-        names(&dir.0),
+        names(&dir),
         Vec::<String>::new(),
         "an interrupted run left files"
     );
@@ -412,7 +387,7 @@ fn issue_17_an_interrupted_sim_stack_leaves_nothing_behind() {
 
 #[test]
 fn issue_17_a_fifo_is_refused_without_blocking() {
-    let dir = Scratch::new("fifo");
+    let dir = Scratch::new("safety-fifo");
     let fifo = dir.path("frames.tif");
     let made = Command::new("mkfifo").arg(&fifo).status().expect("mkfifo");
     assert!(made.success());
@@ -454,12 +429,12 @@ fn issue_17_a_fifo_is_refused_without_blocking() {
         started.elapsed() < Duration::from_secs(20),
         "a read blocked"
     );
-    assert!(!dir.0.join("d.csv").exists());
+    assert!(!dir.join("d.csv").exists());
 }
 
 #[test]
 fn issue_17_a_model_claiming_30000_training_points_is_refused_before_allocating() {
-    let dir = Scratch::new("big-model");
+    let dir = Scratch::new("safety-big-model");
     let f = copy_fixture(&dir, &["model.json", "stack.tif", "stack.csv"]);
     let mut v: Value = serde_json::from_str(&std::fs::read_to_string(&f[0]).unwrap()).unwrap();
     let training = &mut v["gp"]["training"];
@@ -532,7 +507,7 @@ fn shared_strip_tiff(pages: usize) -> Vec<u8> {
 
 #[test]
 fn issue_17_a_tiff_of_60000_pages_sharing_one_strip_is_refused() {
-    let dir = Scratch::new("big-tiff");
+    let dir = Scratch::new("safety-big-tiff");
     let f = copy_fixture(&dir, &["model.json"]);
     let tif = dir.path("pages.tif");
     std::fs::write(&tif, shared_strip_tiff(60_000)).unwrap();
@@ -555,7 +530,7 @@ fn issue_17_a_tiff_of_60000_pages_sharing_one_strip_is_refused() {
              at once (zfocus::infile::MEMORY_BUDGET_BYTES): split the stack or crop it"
         )
     );
-    assert!(!dir.0.join("d.csv").exists());
+    assert!(!dir.join("d.csv").exists());
     // `measure` streams frame by frame, so memory is no limit there; the file is refused
     // at its second page, whose pixels are the first's, instead of measuring 60 000
     // copies of one strip for a minute (the fault campaign's "hang").
@@ -573,9 +548,9 @@ fn issue_17_a_tiff_of_60000_pages_sharing_one_strip_is_refused() {
 #[test]
 fn issue_17_non_utf8_paths_with_json_do_not_panic() {
     use std::os::unix::ffi::OsStrExt as _;
-    let dir = Scratch::new("utf8");
+    let dir = Scratch::new("safety-utf8");
     let f = copy_fixture(&dir, &["stack.tif", "stack.csv"]);
-    let model = dir.0.join(OsStr::from_bytes(b"model-\xff.json"));
+    let model = dir.join(OsStr::from_bytes(b"model-\xff.json"));
     let o = Command::new(env!("CARGO_BIN_EXE_zfocus"))
         .args([
             OsStr::new("calibrate"),
@@ -593,7 +568,7 @@ fn issue_17_non_utf8_paths_with_json_do_not_panic() {
     assert!(v["note"].as_str().unwrap().starts_with("not UTF-8"), "{v}");
     assert!(model.exists());
     // analyze and fuse, reading and writing such paths.
-    let out = dir.0.join(OsStr::from_bytes(b"depth-\xfe.csv"));
+    let out = dir.join(OsStr::from_bytes(b"depth-\xfe.csv"));
     let o = Command::new(env!("CARGO_BIN_EXE_zfocus"))
         .arg("analyze")
         .arg("--model")
@@ -612,7 +587,7 @@ fn issue_17_non_utf8_paths_with_json_do_not_panic() {
 
 #[test]
 fn issue_17_the_readme_measure_example_reads_a_single_png_and_a_single_tiff() {
-    let dir = Scratch::new("single");
+    let dir = Scratch::new("safety-single");
     for name in ["frame.png", "frame.tif"] {
         let path = dir.path(name);
         let o = zfocus(&[
@@ -663,7 +638,7 @@ fn issue_17_the_readme_measure_example_reads_a_single_png_and_a_single_tiff() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(
-        std::fs::read_to_string(dir.0.join("d.csv"))
+        std::fs::read_to_string(dir.join("d.csv"))
             .unwrap()
             .lines()
             .count(),
@@ -673,7 +648,7 @@ fn issue_17_the_readme_measure_example_reads_a_single_png_and_a_single_tiff() {
 
 #[test]
 fn issue_17_measure_entropy_maps_need_force_to_replace() {
-    let dir = Scratch::new("maps");
+    let dir = Scratch::new("safety-maps");
     let f = copy_fixture(&dir, &["stack.tif"]);
     let maps = dir.path("maps");
     let o = zfocus(&[
@@ -685,7 +660,7 @@ fn issue_17_measure_entropy_maps_need_force_to_replace() {
         &f[0],
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let first = std::fs::read(dir.0.join("maps/stack-0000.png")).unwrap();
+    let first = std::fs::read(dir.join("maps/stack-0000.png")).unwrap();
     let o = zfocus(&[
         "measure",
         "--entropy-map",
@@ -701,7 +676,7 @@ fn issue_17_measure_entropy_maps_need_force_to_replace() {
         stderr(&o)
     );
     assert_eq!(
-        std::fs::read(dir.0.join("maps/stack-0000.png")).unwrap(),
+        std::fs::read(dir.join("maps/stack-0000.png")).unwrap(),
         first
     );
     let o = zfocus(&[
@@ -714,6 +689,6 @@ fn issue_17_measure_entropy_maps_need_force_to_replace() {
         &f[0],
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let img = image::open(dir.0.join("maps/stack-0000.png")).unwrap();
+    let img = image::open(dir.join("maps/stack-0000.png")).unwrap();
     assert_eq!((img.width(), img.height()), (16, 16));
 }

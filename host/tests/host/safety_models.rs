@@ -13,7 +13,7 @@ use zfocus::servo::{bench, ServoError, ServoOptions};
 use zfocus_hil_sim::camera::Scene;
 use zfocus_hil_sim::{SimConfig, SimRig};
 
-use crate::support::{one_json_object, stderr, stdout, zfocus};
+use crate::support::{one_json_object, stderr, stdout, zfocus, Scratch};
 
 /// `analyze`'s words for a frame-size mismatch, which every command now gives.
 const SIZE_MISMATCH: &str = "the model was calibrated on 256x256 px frames but these are 800x800 px; crop to the calibrated size or recalibrate";
@@ -27,11 +27,8 @@ fn arg(p: &Path) -> &str {
 }
 
 /// A fresh, empty folder of this test's own.
-fn fresh_dir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("zfocus-safety-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("temp dir");
-    dir
+fn fresh_dir(name: &str) -> Scratch {
+    Scratch::new(&format!("safety-{name}"))
 }
 
 /// Runs the binary in `dir` (no models/ there).
@@ -216,7 +213,6 @@ fn autofocus_refuses_a_model_of_another_size_or_scene_before_placing() {
         e.ends_with("was calibrated on the platform-b scene but these frames are of platform-a; use a model of platform-a or recalibrate"),
         "{e}"
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// `track --scene robot-a --cnn-model models/robot-b.onnx`: same frame size, another
@@ -262,7 +258,6 @@ fn demo_refuses_a_pose_model_before_any_part_runs() {
         format!("--model {}: {SIZE_MISMATCH}", robot.display())
     );
     assert!(!out.exists(), "the report folder was made");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// Issue 17: from a directory without models/, the installed binary's `servo` failed,
@@ -309,5 +304,4 @@ fn servo_runs_from_an_empty_folder_on_the_built_in_classifier() {
         error_of(&o),
         "--model models/pipette-depth.onnx: no such file (leave --model out for the built-in models/pipette-depth.onnx)"
     );
-    std::fs::remove_dir_all(&dir).ok();
 }

@@ -2,28 +2,7 @@
 //! `--yaw-deg`, `--depth-jitter-um`), end to end through the binary: the labels they promise and
 //! the errors a user gets for values that make no sense.
 
-use std::path::PathBuf;
-
-use crate::support::{one_json_object, stderr, zfocus};
-
-/// A scratch folder for one test, removed when the test ends.
-struct Scratch(PathBuf);
-
-impl Scratch {
-    fn new(name: &str) -> Scratch {
-        let dir =
-            std::env::temp_dir().join(format!("zfocus-sim-dataset-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).expect("scratch folder");
-        Scratch(dir)
-    }
-}
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
+use crate::support::{one_json_object, stderr, zfocus, Scratch};
 
 /// labels.csv's data rows, split at commas.
 fn rows(dir: &std::path::Path) -> Vec<Vec<String>> {
@@ -81,8 +60,8 @@ fn robot_grid(out: &str, seed: &str) -> std::process::Output {
 
 #[test]
 fn a_pose_database_has_grid_poses_fixed_yaw_and_depths_at_the_centres() {
-    let dir = Scratch::new("grid");
-    let out = dir.0.join("data");
+    let dir = Scratch::new("sim-dataset-grid");
+    let out = dir.join("data");
     let o = robot_grid(out.to_str().unwrap(), "11");
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(one_json_object(&o)["frames"], 24);
@@ -104,18 +83,18 @@ fn a_pose_database_has_grid_poses_fixed_yaw_and_depths_at_the_centres() {
     assert!(tilts.len() >= 3, "{tilts:?}");
 
     // The same seed gives the same labels; another seed other poses.
-    let again = dir.0.join("again");
+    let again = dir.join("again");
     assert!(robot_grid(again.to_str().unwrap(), "11").status.success());
     assert_eq!(rows, self::rows(&again));
-    let other = dir.0.join("other");
+    let other = dir.join("other");
     assert!(robot_grid(other.to_str().unwrap(), "12").status.success());
     assert_ne!(rows, self::rows(&other));
 }
 
 #[test]
 fn a_cycled_pose_database_covers_every_cell_in_every_class() {
-    let dir = Scratch::new("cycle");
-    let out = dir.0.join("data");
+    let dir = Scratch::new("sim-dataset-cycle");
+    let out = dir.join("data");
     let cycle = [
         "--pose-step-deg",
         "10",
@@ -143,8 +122,8 @@ fn a_cycled_pose_database_covers_every_cell_in_every_class() {
 
 #[test]
 fn a_narrow_jitter_keeps_depths_near_the_centres() {
-    let dir = Scratch::new("jitter");
-    let out = dir.0.join("data");
+    let dir = Scratch::new("sim-dataset-jitter");
+    let out = dir.join("data");
     let o = sim_dataset(
         out.to_str().unwrap(),
         "robot-a",
@@ -165,8 +144,8 @@ fn a_narrow_jitter_keeps_depths_near_the_centres() {
 
 #[test]
 fn bad_pose_database_options_name_the_flag() {
-    let dir = Scratch::new("errors");
-    let out = dir.0.join("data");
+    let dir = Scratch::new("sim-dataset-errors");
+    let out = dir.join("data");
     let out = out.to_str().unwrap();
     let base = [
         "sim",

@@ -2,11 +2,11 @@
 //! GPR -> Measurement -> the controller's filter (and lock) on the simulated rig,
 //! and the same filter offline over a CSV.
 
-use crate::support::{one_json_object as json_of, zfocus};
+use crate::support::{one_json_object as json_of, zfocus, Scratch};
 
 #[test]
 fn tracking_a_sine_the_fused_estimate_beats_the_raw_gpr() {
-    let dir = std::env::temp_dir().join(format!("zfocus-track-{}", std::process::id()));
+    let dir = Scratch::new("track");
     let trace = dir.join("trace.csv");
     let o = zfocus(&[
         "track",
@@ -43,7 +43,6 @@ fn tracking_a_sine_the_fused_estimate_beats_the_raw_gpr() {
         let piezo: f64 = line.split(',').nth(7).unwrap().parse().unwrap();
         assert!((piezo - 50.0).abs() < 0.001, "{line}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -98,8 +97,7 @@ fn the_lock_holds_a_drifting_object_in_focus_over_a_noisy_link() {
 
 #[test]
 fn fuse_runs_the_controller_filter_over_a_csv() {
-    let dir = std::env::temp_dir().join(format!("zfocus-fuse-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = Scratch::new("fuse-cli");
     let input = dir.join("m.csv");
     // A 2 um, 5 s sine at 50 frames/s with +-0.1 um of deterministic "noise".
     let mut text = String::from("frame,time_s,depth_um,sigma_um,truth_um\n");
@@ -156,7 +154,6 @@ fn fuse_runs_the_controller_filter_over_a_csv() {
     assert_eq!(o.status.code(), Some(1));
     let e = json_of(&o)["error"].as_str().unwrap().to_owned();
     assert!(e.contains("line 3") && e.contains("oops"), "{e}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]

@@ -1,6 +1,7 @@
 //! End-to-end tests: the host's link client against the simulated rig over a real pty,
 //! on the stepped clock so that every run simulates the same microseconds.
-//! A test named `issueN_*` covers issue N.
+//! A test named `issueN_*` covers issue N. Tests of the host's commands and loops live in
+//! `host/tests/host`, unit tests beside their code.
 
 mod faulty_link;
 mod focus_lock;
