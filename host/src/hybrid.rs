@@ -334,7 +334,7 @@ impl FrameEstimate {
     }
 }
 
-/// How [`DepthEstimator`] is set up.
+/// How [`HybridEstimator`] is set up.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EstimatorConfig {
     /// The estimators whose inputs to compute each frame (the one sent, plus any compared).
@@ -359,7 +359,7 @@ pub struct EstimatorConfig {
 }
 
 /// The per-frame estimator: focus measures, the CNN and the pose-keyed GPRs.
-pub struct DepthEstimator {
+pub struct HybridEstimator {
     config: EstimatorConfig,
     classifier: Option<Classifier>,
     set: ModelSet,
@@ -379,9 +379,9 @@ pub struct DepthEstimator {
     out_of_range: usize,
 }
 
-impl fmt::Debug for DepthEstimator {
+impl fmt::Debug for HybridEstimator {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("DepthEstimator")
+        f.debug_struct("HybridEstimator")
             .field("config", &self.config)
             .field("classifier", &self.classifier)
             .field("poses", &self.set.poses().collect::<Vec<_>>())
@@ -389,7 +389,7 @@ impl fmt::Debug for DepthEstimator {
     }
 }
 
-impl DepthEstimator {
+impl HybridEstimator {
     /// An estimator over `classifier` and the GPRs of `set`; `calibrator`, when given,
     /// supplies the model of a pose the set lacks (it is then added to the set). Checks up
     /// front that each estimator asked for has what it needs.
@@ -398,7 +398,7 @@ impl DepthEstimator {
         classifier: Option<Classifier>,
         set: ModelSet,
         calibrator: Option<Calibrator>,
-    ) -> Result<DepthEstimator, HybridError> {
+    ) -> Result<HybridEstimator, HybridError> {
         for &e in &config.estimators {
             if e.needs_cnn() && classifier.is_none() {
                 return Err(HybridError::NoClassifier(e));
@@ -441,7 +441,7 @@ impl DepthEstimator {
                 .poses()
                 .filter_map(|p| set.get(p).ok())
                 .any(|m| m.features().iter().any(|f| f == "spectral"));
-        Ok(DepthEstimator {
+        Ok(HybridEstimator {
             extractor: FeatureExtractor::new(config.region, spectral),
             config,
             classifier,

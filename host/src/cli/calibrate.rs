@@ -1217,11 +1217,11 @@ fn validate_analyze_estimator(a: &AnalyzeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `analyze --estimator`: each frame through [`zfocus::hybrid::DepthEstimator`], the
+/// `analyze --estimator`: each frame through [`zfocus::hybrid::HybridEstimator`], the
 /// measurements through the controller's filter (the stage taken as still).
 fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     use super::track::estimator;
-    use zfocus::hybrid::{DepthEstimator, Estimator, EstimatorConfig, RunFrame, SigmaScale};
+    use zfocus::hybrid::{Estimator, EstimatorConfig, HybridEstimator, RunFrame, SigmaScale};
     let kind = a.estimator.map_or(Estimator::Gpr, Estimator::from);
     let estimators = if a.cnn.compare {
         Estimator::ALL.to_vec()
@@ -1242,7 +1242,7 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     } else {
         None
     };
-    let mut est = DepthEstimator::new(
+    let mut est = HybridEstimator::new(
         EstimatorConfig {
             estimators: estimators.clone(),
             cnn_depth: a.cnn.cnn_depth.into(),

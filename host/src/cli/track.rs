@@ -695,7 +695,8 @@ pub(crate) fn track_once(
     use zfocus::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
     use zfocus::frames::{FrameSource as _, Pose};
     use zfocus::hybrid::{
-        Calibrator, DepthEstimator, Estimator, EstimatorConfig, Kind, PoseKey, RunFrame, SigmaScale,
+        Calibrator, Estimator, EstimatorConfig, HybridEstimator, Kind, PoseKey, RunFrame,
+        SigmaScale,
     };
     use zfocus::{Axis, SerialStage, Stage as _};
     use zfocus_firmware::Duration;
@@ -757,7 +758,7 @@ pub(crate) fn track_once(
         (set, "platform".to_owned(), None)
     };
     let fast = a.duration_s * a.fps >= 1000.0;
-    let mut est = DepthEstimator::new(
+    let mut est = HybridEstimator::new(
         EstimatorConfig {
             estimators: estimators.clone(),
             cnn_depth: a.cnn.cnn_depth.into(),

@@ -1,4 +1,4 @@
-//! Validation of `zfocus sim` arguments into a [`SimConfig`], before any frame is
+//! Validation of `zfocus sim` arguments into a [`SimJob`], before any frame is
 //! rendered or any file is created. Every error names the flag and the fix.
 
 use std::path::{Path, PathBuf};
@@ -140,7 +140,7 @@ pub enum SimCommand {
 
 /// Everything `zfocus sim` needs to run.
 #[derive(Debug, Clone, PartialEq)]
-pub struct SimConfig {
+pub struct SimJob {
     /// One JSON object on stdout instead of text.
     pub json: bool,
     /// Outputs that exist may be replaced.
@@ -151,7 +151,7 @@ pub struct SimConfig {
 
 /// A `zfocus sim` command line that parses but does not make sense.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum SimConfigError {
+pub enum SimJobError {
     /// NaN or infinite.
     #[error("{flag} must be a finite number, got {value}")]
     NotFinite {
@@ -238,8 +238,8 @@ pub enum SimConfigError {
     },
 }
 
-/// Checks parsed arguments and turns them into a [`SimConfig`].
-pub fn validate(args: SimArgs) -> Result<SimConfig, SimConfigError> {
+/// Checks parsed arguments and turns them into a [`SimJob`].
+pub fn validate(args: SimArgs) -> Result<SimJob, SimJobError> {
     let command = match args.action {
         SimAction::Stack(a) => stack(a)?,
         SimAction::Video(a) => video(a)?,
@@ -247,14 +247,14 @@ pub fn validate(args: SimArgs) -> Result<SimConfig, SimConfigError> {
         SimAction::Frame(a) => frame(a)?,
         SimAction::Sheet(a) => sheet(a)?,
     };
-    Ok(SimConfig {
+    Ok(SimJob {
         json: args.json,
         force: args.force,
         command,
     })
 }
 
-fn stack(a: StackArgs) -> Result<SimCommand, SimConfigError> {
+fn stack(a: StackArgs) -> Result<SimCommand, SimJobError> {
     let camera = camera(&a.camera)?;
     let pose = pose(&a.pose, camera.scene)?;
     finite("--z-from-um", a.z_from_um)?;
@@ -268,7 +268,7 @@ fn stack(a: StackArgs) -> Result<SimCommand, SimConfigError> {
     // Both ends included; a hair of tolerance so that -3..3 by 0.01 is 601 frames.
     let steps = ((a.z_to_um - a.z_from_um) / a.step_um + 1e-9).floor();
     if steps + 1.0 > MAX_FRAMES as f64 {
-        return Err(SimConfigError::TooManyFrames {
+        return Err(SimJobError::TooManyFrames {
             count: steps + 1.0,
             fix: "use a larger --step-um or a shorter range",
         });
@@ -291,7 +291,7 @@ fn stack(a: StackArgs) -> Result<SimCommand, SimConfigError> {
     })
 }
 
-fn video(a: VideoArgs) -> Result<SimCommand, SimConfigError> {
+fn video(a: VideoArgs) -> Result<SimCommand, SimJobError> {
     let camera = camera(&a.camera)?;
     let pose = pose(&a.pose, camera.scene)?;
     finite("--center-um", a.center_um)?;
@@ -301,7 +301,7 @@ fn video(a: VideoArgs) -> Result<SimCommand, SimConfigError> {
     positive("--fps", a.fps)?;
     positive("--duration-s", a.duration_s)?;
     if a.amplitude_um < 0.0 {
-        return Err(SimConfigError::OutOfRange {
+        return Err(SimJobError::OutOfRange {
             flag: "--amplitude-um",
             value: a.amplitude_um,
             expected: ">= 0 um",
@@ -314,14 +314,14 @@ fn video(a: VideoArgs) -> Result<SimCommand, SimConfigError> {
         TrajectoryArg::RandomWalk => {
             finite("--rms-step-um", a.rms_step_um)?;
             if a.rms_step_um < 0.0 {
-                return Err(SimConfigError::OutOfRange {
+                return Err(SimJobError::OutOfRange {
                     flag: "--rms-step-um",
                     value: a.rms_step_um,
                     expected: ">= 0 um",
                 });
             }
             if a.amplitude_um <= 0.0 {
-                return Err(SimConfigError::NotPositive {
+                return Err(SimJobError::NotPositive {
                     flag: "--amplitude-um",
                     value: a.amplitude_um,
                 });
@@ -333,7 +333,7 @@ fn video(a: VideoArgs) -> Result<SimCommand, SimConfigError> {
     };
     let reach = a.center_um.abs() + a.amplitude_um + a.stage_z_um.abs();
     if reach > MAX_DEFOCUS_UM {
-        return Err(SimConfigError::OutOfRange {
+        return Err(SimJobError::OutOfRange {
             flag: "--amplitude-um",
             value: a.amplitude_um,
             expected: "such that |center| + amplitude + |stage z| <= 10000 um",
@@ -341,7 +341,7 @@ fn video(a: VideoArgs) -> Result<SimCommand, SimConfigError> {
     }
     let count = (a.duration_s * a.fps).round();
     if count > MAX_FRAMES as f64 {
-        return Err(SimConfigError::TooManyFrames {
+        return Err(SimJobError::TooManyFrames {
             count,
             fix: "use a shorter --duration-s or a lower --fps",
         });
@@ -364,7 +364,7 @@ fn video(a: VideoArgs) -> Result<SimCommand, SimConfigError> {
     })
 }
 
-fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
+fn dataset(a: DatasetArgs) -> Result<SimCommand, SimJobError> {
     let camera = camera(&a.camera)?;
     finite("--from-um", a.from_um)?;
     finite("--to-um", a.to_um)?;
@@ -373,7 +373,7 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
     let span = a.to_um - a.from_um;
     let intervals = (span / a.spacing_um).round();
     if (intervals * a.spacing_um - span).abs() > 1e-6 * a.spacing_um.max(span) {
-        return Err(SimConfigError::NotAGrid {
+        return Err(SimJobError::NotAGrid {
             span,
             spacing: a.spacing_um,
         });
@@ -381,7 +381,7 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
     for (flag, c) in [("--from-um", a.from_um), ("--to-um", a.to_um)] {
         let edge = c.abs() + a.spacing_um / 2.0;
         if edge > MAX_DEFOCUS_UM {
-            return Err(SimConfigError::OutOfRange {
+            return Err(SimJobError::OutOfRange {
                 flag,
                 value: c,
                 expected: "such that |centre| + spacing / 2 <= 10000 um",
@@ -389,21 +389,21 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
         }
     }
     if a.per_class == 0 {
-        return Err(SimConfigError::NotPositive {
+        return Err(SimJobError::NotPositive {
             flag: "--per-class",
             value: 0.0,
         });
     }
     let classes = intervals + 1.0;
     if classes * a.per_class as f64 > MAX_FRAMES as f64 {
-        return Err(SimConfigError::TooManyFrames {
+        return Err(SimJobError::TooManyFrames {
             count: classes * a.per_class as f64,
             fix: "use fewer --per-class or fewer classes",
         });
     }
     let takes_pose = scene_takes_pose(camera.scene);
     if takes_pose && !(a.max_tilt_deg.is_finite() && (0.0..=90.0).contains(&a.max_tilt_deg)) {
-        return Err(SimConfigError::OutOfRange {
+        return Err(SimJobError::OutOfRange {
             flag: "--max-tilt-deg",
             value: a.max_tilt_deg,
             expected: "in [0, 90] degrees",
@@ -411,7 +411,7 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
     }
     let depth_jitter_um = a.depth_jitter_um.unwrap_or(a.spacing_um);
     if !(depth_jitter_um.is_finite() && (0.0..=a.spacing_um).contains(&depth_jitter_um)) {
-        return Err(SimConfigError::OutOfRange {
+        return Err(SimJobError::OutOfRange {
             flag: "--depth-jitter-um",
             value: depth_jitter_um,
             expected: "in [0, --spacing-um] um",
@@ -422,7 +422,7 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
         ("--yaw-deg", a.yaw_deg),
     ] {
         if v.is_some() && !takes_pose {
-            return Err(SimConfigError::NoPose {
+            return Err(SimJobError::NoPose {
                 flag,
                 scene: camera.scene,
             });
@@ -434,7 +434,7 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
     if let Some(step) = a.pose_step_deg {
         let steps = a.max_tilt_deg / step;
         if !(step > 0.0 && (steps - steps.round()).abs() < 1e-9) {
-            return Err(SimConfigError::OutOfRange {
+            return Err(SimJobError::OutOfRange {
                 flag: "--pose-step-deg",
                 value: step,
                 expected: "above 0 and dividing --max-tilt-deg into whole steps",
@@ -459,7 +459,7 @@ fn dataset(a: DatasetArgs) -> Result<SimCommand, SimConfigError> {
     })
 }
 
-fn frame(a: FrameArgs) -> Result<SimCommand, SimConfigError> {
+fn frame(a: FrameArgs) -> Result<SimCommand, SimJobError> {
     let camera = camera(&a.camera)?;
     let pose = pose(&a.pose, camera.scene)?;
     finite("--defocus-um", a.defocus_um)?;
@@ -468,7 +468,7 @@ fn frame(a: FrameArgs) -> Result<SimCommand, SimConfigError> {
         Some("png") => false,
         Some("tif" | "tiff") => true,
         _ => {
-            return Err(SimConfigError::OutExtension {
+            return Err(SimJobError::OutExtension {
                 path: a.out,
                 expected: "the image must end in .png, .tif or .tiff",
             })
@@ -484,21 +484,21 @@ fn frame(a: FrameArgs) -> Result<SimCommand, SimConfigError> {
     })
 }
 
-fn sheet(a: SheetArgs) -> Result<SimCommand, SimConfigError> {
+fn sheet(a: SheetArgs) -> Result<SimCommand, SimJobError> {
     let scenes = if a.scenes.is_empty() {
         Scene::NAMES.to_vec()
     } else {
         a.scenes.iter().map(|s| scene_name(s)).collect()
     };
     if a.frames < 2 || a.frames > 64 {
-        return Err(SimConfigError::OutOfRange {
+        return Err(SimJobError::OutOfRange {
             flag: "--frames",
             value: a.frames as f64,
             expected: "2 to 64 frames per strip",
         });
     }
     if !(16..=1024).contains(&a.tile_px) {
-        return Err(SimConfigError::OutOfRange {
+        return Err(SimJobError::OutOfRange {
             flag: "--tile-px",
             value: f64::from(a.tile_px),
             expected: "16 to 1024 px",
@@ -528,9 +528,9 @@ fn scene_takes_pose(name: &str) -> bool {
     Scene::by_name(name).is_ok_and(|s| s.takes_pose())
 }
 
-fn camera(a: &CameraArgs) -> Result<CameraSetup, SimConfigError> {
+fn camera(a: &CameraArgs) -> Result<CameraSetup, SimJobError> {
     let bit_depth =
-        BitDepth::from_bits(a.bit_depth).map_err(|_| SimConfigError::BitDepth(a.bit_depth))?;
+        BitDepth::from_bits(a.bit_depth).map_err(|_| SimJobError::BitDepth(a.bit_depth))?;
     Ok(CameraSetup {
         scene: scene_name(&a.scene),
         seed: a.seed,
@@ -538,7 +538,7 @@ fn camera(a: &CameraArgs) -> Result<CameraSetup, SimConfigError> {
     })
 }
 
-fn pose(a: &PoseArgs, scene: &'static str) -> Result<Option<Pose>, SimConfigError> {
+fn pose(a: &PoseArgs, scene: &'static str) -> Result<Option<Pose>, SimJobError> {
     let given = [
         ("--pitch-deg", a.pitch_deg),
         ("--roll-deg", a.roll_deg),
@@ -546,7 +546,7 @@ fn pose(a: &PoseArgs, scene: &'static str) -> Result<Option<Pose>, SimConfigErro
     ];
     if !scene_takes_pose(scene) {
         if let Some((flag, _)) = given.iter().find(|(_, v)| v.is_some()) {
-            return Err(SimConfigError::NoPose { flag, scene });
+            return Err(SimJobError::NoPose { flag, scene });
         }
         return Ok(None);
     }
@@ -554,7 +554,7 @@ fn pose(a: &PoseArgs, scene: &'static str) -> Result<Option<Pose>, SimConfigErro
         let Some(v) = v else { continue };
         finite(flag, v)?;
         if flag != "--yaw-deg" && v.abs() > 90.0 {
-            return Err(SimConfigError::OutOfRange {
+            return Err(SimJobError::OutOfRange {
                 flag,
                 value: v,
                 expected: "in [-90, 90] degrees",
@@ -568,20 +568,20 @@ fn pose(a: &PoseArgs, scene: &'static str) -> Result<Option<Pose>, SimConfigErro
     }))
 }
 
-fn finite(flag: &'static str, value: f64) -> Result<(), SimConfigError> {
+fn finite(flag: &'static str, value: f64) -> Result<(), SimJobError> {
     if value.is_finite() {
         Ok(())
     } else {
-        Err(SimConfigError::NotFinite { flag, value })
+        Err(SimJobError::NotFinite { flag, value })
     }
 }
 
-fn positive(flag: &'static str, value: f64) -> Result<(), SimConfigError> {
+fn positive(flag: &'static str, value: f64) -> Result<(), SimJobError> {
     finite(flag, value)?;
     if value > 0.0 {
         Ok(())
     } else {
-        Err(SimConfigError::NotPositive { flag, value })
+        Err(SimJobError::NotPositive { flag, value })
     }
 }
 
@@ -590,11 +590,11 @@ fn range(
     from: f64,
     to_flag: &'static str,
     to: f64,
-) -> Result<(), SimConfigError> {
+) -> Result<(), SimJobError> {
     if from < to {
         Ok(())
     } else {
-        Err(SimConfigError::EmptyRange {
+        Err(SimJobError::EmptyRange {
             from_flag,
             from,
             to_flag,
@@ -603,11 +603,11 @@ fn range(
     }
 }
 
-fn defocus_in_range(flag: &'static str, value: f64) -> Result<(), SimConfigError> {
+fn defocus_in_range(flag: &'static str, value: f64) -> Result<(), SimJobError> {
     if value.abs() <= MAX_DEFOCUS_UM {
         Ok(())
     } else {
-        Err(SimConfigError::OutOfRange {
+        Err(SimJobError::OutOfRange {
             flag,
             value,
             expected: "within +-10000 um",
@@ -621,10 +621,10 @@ fn extension(path: &Path) -> Option<String> {
         .map(str::to_ascii_lowercase)
 }
 
-fn tiff_out(path: &Path) -> Result<PathBuf, SimConfigError> {
+fn tiff_out(path: &Path) -> Result<PathBuf, SimJobError> {
     match extension(path).as_deref() {
         Some("tif" | "tiff") => file_out(path),
-        _ => Err(SimConfigError::OutExtension {
+        _ => Err(SimJobError::OutExtension {
             path: path.to_owned(),
             expected: "a stack is a multi-page TIFF: the name must end in .tif or .tiff",
         }),
@@ -632,9 +632,9 @@ fn tiff_out(path: &Path) -> Result<PathBuf, SimConfigError> {
 }
 
 /// A file we may create: not a folder, and in a folder that exists or can be made.
-fn file_out(path: &Path) -> Result<PathBuf, SimConfigError> {
+fn file_out(path: &Path) -> Result<PathBuf, SimJobError> {
     if path.is_dir() {
-        return Err(SimConfigError::OutPath {
+        return Err(SimJobError::OutPath {
             path: path.to_owned(),
             problem: "is a folder; give a file name".to_owned(),
         });
@@ -646,13 +646,13 @@ fn file_out(path: &Path) -> Result<PathBuf, SimConfigError> {
 }
 
 /// A folder that exists or can be made.
-fn dir_out(path: &Path) -> Result<PathBuf, SimConfigError> {
+fn dir_out(path: &Path) -> Result<PathBuf, SimJobError> {
     creatable_dir(path, path)?;
     Ok(path.to_owned())
 }
 
 /// `dir` is a folder, or its nearest existing ancestor is (so it can be created).
-fn creatable_dir(flag_path: &Path, dir: &Path) -> Result<(), SimConfigError> {
+fn creatable_dir(flag_path: &Path, dir: &Path) -> Result<(), SimJobError> {
     let mut p = Some(dir);
     while let Some(d) = p {
         if d.as_os_str().is_empty() {
@@ -662,7 +662,7 @@ fn creatable_dir(flag_path: &Path, dir: &Path) -> Result<(), SimConfigError> {
             return if d.is_dir() {
                 Ok(())
             } else {
-                Err(SimConfigError::OutPath {
+                Err(SimJobError::OutPath {
                     path: flag_path.to_owned(),
                     problem: format!(
                         "{} exists and is not a folder, so no folder can be made there",
@@ -683,7 +683,7 @@ mod tests {
     use super::super::super::args::{Cli, TopCommand};
     use super::*;
 
-    fn parse(line: &str) -> Result<SimConfig, SimConfigError> {
+    fn parse(line: &str) -> Result<SimJob, SimJobError> {
         let argv = std::iter::once("zfocus").chain(line.split_whitespace());
         let cli = Cli::try_parse_from(argv).expect("parses");
         match cli.command {
@@ -764,21 +764,21 @@ mod tests {
             "sim stack --scene platform-a --z-from-um -3 --z-to-um 3 --step-um 0.00001 --out s.tif",
         )
         .unwrap_err();
-        assert!(matches!(e, SimConfigError::TooManyFrames { .. }), "{e}");
+        assert!(matches!(e, SimJobError::TooManyFrames { .. }), "{e}");
         let e = parse("sim video --scene robot-a --fps -1 --out v.tif").unwrap_err();
         assert_eq!(
             e,
-            SimConfigError::NotPositive {
+            SimJobError::NotPositive {
                 flag: "--fps",
                 value: -1.0
             }
         );
         let e = parse("sim dataset --scene pipette --from-um -120 --to-um 100 --spacing-um 30 --per-class 2 --out d").unwrap_err();
-        assert!(matches!(e, SimConfigError::NotAGrid { .. }), "{e}");
+        assert!(matches!(e, SimJobError::NotAGrid { .. }), "{e}");
         let e = parse("sim dataset --scene pipette --from-um -120 --to-um 120 --spacing-um 30 --per-class 0 --out d").unwrap_err();
         assert!(matches!(
             e,
-            SimConfigError::NotPositive {
+            SimJobError::NotPositive {
                 flag: "--per-class",
                 ..
             }
@@ -786,7 +786,7 @@ mod tests {
         let e = parse("sim frame --scene pipette --defocus-um 2e4 --out f.png").unwrap_err();
         assert!(matches!(
             e,
-            SimConfigError::OutOfRange {
+            SimJobError::OutOfRange {
                 flag: "--defocus-um",
                 ..
             }
@@ -826,7 +826,7 @@ mod tests {
             .unwrap_err();
         assert!(matches!(
             e,
-            SimConfigError::OutOfRange {
+            SimJobError::OutOfRange {
                 flag: "--roll-deg",
                 ..
             }
@@ -839,7 +839,7 @@ mod tests {
             "sim stack --scene platform-a --z-from-um -1 --z-to-um 1 --step-um 1 --out s.png",
         )
         .unwrap_err();
-        assert!(matches!(e, SimConfigError::OutExtension { .. }), "{e}");
+        assert!(matches!(e, SimJobError::OutExtension { .. }), "{e}");
         let e = parse("sim frame --scene platform-a --defocus-um 0 --out f.jpg").unwrap_err();
         assert_eq!(
             e.to_string(),

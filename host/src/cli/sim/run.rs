@@ -17,9 +17,9 @@ use zfocus::frames::{
 use zfocus::outfile::{AtomicFolder, Outputs};
 use zfocus::{Axis, SerialStage, Stage as _};
 use zfocus_hil_sim::camera::{frame_seed, Camera, RandomWalk, Scene, SceneRenderer, Trajectory};
-use zfocus_hil_sim::{SimConfig as RigConfig, SimRig};
+use zfocus_hil_sim::{SimConfig, SimRig};
 
-use super::config::{CameraSetup, Motion, SimCommand, SimConfig};
+use super::config::{CameraSetup, Motion, SimCommand, SimJob};
 
 /// What a command wrote.
 #[derive(Debug, Clone, PartialEq)]
@@ -47,7 +47,7 @@ pub struct SimReport {
 }
 
 /// Runs `config`.
-pub fn run(config: &SimConfig) -> anyhow::Result<SimReport> {
+pub fn run(config: &SimJob) -> anyhow::Result<SimReport> {
     let started = Instant::now();
     check_outputs(config)?;
     let mut report = match &config.command {
@@ -63,7 +63,7 @@ pub fn run(config: &SimConfig) -> anyhow::Result<SimReport> {
 
 /// Refuses, before anything is rendered, outputs that exist (without --force); the
 /// sheets' names are checked as they are written.
-fn check_outputs(config: &SimConfig) -> anyhow::Result<()> {
+fn check_outputs(config: &SimJob) -> anyhow::Result<()> {
     let mut outputs = Outputs::new(config.force);
     match &config.command {
         SimCommand::Stack { out, csv, .. } | SimCommand::Video { out, csv, .. } => {
@@ -310,7 +310,7 @@ struct BoundRig {
 
 impl BoundRig {
     fn start(mount: Mount) -> anyhow::Result<BoundRig> {
-        let rig = SimRig::spawn(RigConfig::stepped()).context("cannot start the simulated rig")?;
+        let rig = SimRig::spawn(SimConfig::stepped()).context("cannot start the simulated rig")?;
         let mut stage =
             SerialStage::open(rig.port_path()).context("cannot open the simulated rig's port")?;
         let axis = match mount {

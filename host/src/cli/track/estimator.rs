@@ -134,7 +134,7 @@ pub fn cnn_path(a: &CnnArgs, scene: Option<&str>) -> anyhow::Result<ModelSource>
     }
 }
 
-/// Loads the CNN `source` names (its heads are checked by `DepthEstimator::new`).
+/// Loads the CNN `source` names (its heads are checked by `HybridEstimator::new`).
 pub fn load_cnn(source: &ModelSource, backend: BackendChoice) -> anyhow::Result<Classifier> {
     Classifier::load_from(source, backend).with_context(|| format!("cannot load the CNN {source}"))
 }
