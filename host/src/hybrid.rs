@@ -44,7 +44,7 @@ use crate::cnn::{Classifier, CnnError, Quantity};
 use crate::depth::{CalibrationRange, DepthModel, GprError, ModelSet, Prediction, RangeOptions};
 use crate::fit::{FrameSpec, Misfit, ModelKind};
 use crate::frames::Frame;
-use crate::fusion::RecordedStage;
+use crate::replay::RecordedStage;
 
 /// What turns a frame into the controller's depth measurements.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]

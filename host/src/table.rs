@@ -1,6 +1,6 @@
 //! The one reader of the CSV tables zfocus takes as input: calibration z tables
 //! ([`crate::calibrate::ZTable`]), `fuse`'s recorded measurements
-//! ([`crate::fusion::read_measurements`]) and the ground-truth sidecars beside frames
+//! ([`crate::replay::read_measurements`]) and the ground-truth sidecars beside frames
 //! ([`crate::frames::Sidecar`]).
 //!
 //! A table is a header row and then rows of the same width (RFC 4180 quoting, through the

@@ -16,7 +16,7 @@ use clap::Args;
 use serde::Serialize;
 use serde_json::json;
 
-use zfocus::fusion::{fuse, read_measurements, FuseSummary, Fused};
+use zfocus::replay::{fuse, read_measurements, FuseSummary, Fused};
 use zfocus::report::{Band, Chart, Mark, Series};
 
 use super::output::{json_path, note_non_utf8, print_error, report_files, write_file};

@@ -1,6 +1,6 @@
-//! Offline depth fusion: the controller's own Kalman filter
-//! (`zfocus_firmware::DepthFusion`, paper 1, eqs. 10-11) run over a recorded
-//! CSV of per-frame depth measurements, so a filter can be tuned on the desk
+//! Offline depth fusion replayed: the controller's own Kalman filter
+//! (`zfocus_firmware::DepthFusion`, paper 1, eqs. 10-11; the firmware's `fusion` module)
+//! run over a recorded CSV of per-frame depth measurements, so a filter can be tuned on the desk
 //! and the numbers are the ones the controller would compute.
 //!
 //! Input columns (a header, one row per frame; others ignored):
