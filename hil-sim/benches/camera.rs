@@ -8,11 +8,11 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use zfocus_hil_sim::camera::{Camera, Frame, Pose, Scene, SceneRenderer};
+use zfocus_hil_sim::camera::{Microscope, Pose, RawImage, Scene, SceneRenderer};
 
 fn renderer(name: &str) -> SceneRenderer {
     let scene = Scene::by_name(name).expect("known scene");
-    let camera = Camera::new(scene.camera_config()).expect("valid preset");
+    let camera = Microscope::new(scene.camera_config()).expect("valid preset");
     SceneRenderer::new(scene, &camera).expect("scene renders")
 }
 
@@ -52,8 +52,8 @@ fn per_frame(r: &mut SceneRenderer, frames: usize, step_um: f64) -> (Option<f64>
     (cpu, wall)
 }
 
-fn empty_frame() -> Frame {
-    Frame {
+fn empty_frame() -> RawImage {
+    RawImage {
         width: 0,
         height: 0,
         bit_depth: 0,

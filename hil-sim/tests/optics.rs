@@ -4,12 +4,12 @@
 //! to a fraction of a second of rendering; the numbers each asserts are in its comment.
 
 use zfocus_hil_sim::camera::{
-    BitDepth, Body, Camera, CameraConfig, CustomScene, Material, Part, PipetteParams, Pose, Scene,
-    SceneRenderer, Shape, Slicing,
+    BitDepth, Body, CameraConfig, CustomScene, Material, Microscope, Part, PipetteParams, Pose,
+    Scene, SceneRenderer, Shape, Slicing,
 };
 
 /// A 128 x 128 camera at 0.1 um per pixel (12.8 um field) in water.
-fn small_camera(na: f64, condenser_na: f64, points: usize) -> Camera {
+fn small_camera(na: f64, condenser_na: f64, points: usize) -> Microscope {
     let mut c = CameraConfig::oil_100x();
     c.width_px = 128;
     c.height_px = 128;
@@ -17,7 +17,7 @@ fn small_camera(na: f64, condenser_na: f64, points: usize) -> Camera {
     c.na = na;
     c.condenser_na = condenser_na;
     c.source_points = points;
-    Camera::new(c).expect("valid test camera")
+    Microscope::new(c).expect("valid test camera")
 }
 
 fn thin_slicing() -> Slicing {
@@ -230,7 +230,7 @@ fn frames_are_deterministic_and_honour_the_bit_depth() {
         c.height_px = 64;
         c.bit_depth = bits;
         c.exposure = 1.0; // the bright rim of a phase object clips
-        let cam = Camera::new(c).unwrap();
+        let cam = Microscope::new(c).unwrap();
         let scene = Scene::by_name("robot-b").unwrap();
         let pose = Some(Pose {
             pitch_deg: 20.0,
@@ -261,11 +261,11 @@ fn one_and_two_threads_give_the_same_bytes() {
     let mut one = c.clone();
     one.threads = 1;
     let scene = Scene::by_name("platform-b").unwrap();
-    let f2 = SceneRenderer::new(scene.clone(), &Camera::new(c).unwrap())
+    let f2 = SceneRenderer::new(scene.clone(), &Microscope::new(c).unwrap())
         .unwrap()
         .render(-1.0, None, 5)
         .unwrap();
-    let f1 = SceneRenderer::new(scene, &Camera::new(one).unwrap())
+    let f1 = SceneRenderer::new(scene, &Microscope::new(one).unwrap())
         .unwrap()
         .render(-1.0, None, 5)
         .unwrap();
@@ -281,7 +281,7 @@ fn pipette_sweep() -> (Vec<f64>, Vec<[f64; 3]>) {
     let mut c = CameraConfig::air_4x();
     c.width_px = 256;
     c.height_px = 256;
-    let cam = Camera::new(c).unwrap();
+    let cam = Microscope::new(c).unwrap();
     let params = PipetteParams {
         tip_um: [-120.0, 0.0],
         ..PipetteParams::default()
@@ -381,7 +381,7 @@ fn the_pipette_does_not_wrap_around_to_the_far_edge() {
         c.width_px = w;
         c.height_px = w;
         c.guard_px = guard_px;
-        let cam = Camera::new(c).unwrap();
+        let cam = Microscope::new(c).unwrap();
         let mut r = SceneRenderer::new(Scene::Pipette(params.clone()), &cam).unwrap();
         [-120.0, 0.0, 120.0]
             .iter()

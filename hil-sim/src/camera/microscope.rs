@@ -92,14 +92,14 @@ fn wrap(i: i64, n: usize) -> usize {
 
 /// A validated camera, cheap to clone.
 #[derive(Clone)]
-pub struct Camera {
+pub struct Microscope {
     pub(crate) config: CameraConfig,
     pub(crate) optics: Arc<Optics>,
 }
 
-impl std::fmt::Debug for Camera {
+impl std::fmt::Debug for Microscope {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Camera")
+        f.debug_struct("Microscope")
             .field("config", &self.config)
             .field("sources", &self.optics.sources.len())
             .field("pupil_support", &self.optics.support.len())
@@ -137,7 +137,7 @@ pub(crate) struct FrameWindow {
     pub(crate) y0: usize,
 }
 
-impl Camera {
+impl Microscope {
     /// Validates `config` and builds the tables.
     pub fn new(config: CameraConfig) -> Result<Self, CameraError> {
         config.validate()?;
@@ -329,7 +329,7 @@ mod tests {
 
     #[test]
     fn the_pupil_support_is_a_disc_of_the_cutoff_radius() {
-        let cam = Camera::new(CameraConfig::oil_100x()).unwrap();
+        let cam = Microscope::new(CameraConfig::oil_100x()).unwrap();
         let o = &cam.optics;
         // pi (NA / lambda / df)^2 = pi * 39.3^2 = 4856 bins.
         let n = o.support.len() as f64;
@@ -346,7 +346,7 @@ mod tests {
             (40, 39)
         );
         assert!(o.field.upsample.is_some());
-        let pip = Camera::new(CameraConfig::air_4x()).unwrap();
+        let pip = Microscope::new(CameraConfig::air_4x()).unwrap();
         // 800 + 2 x 80 guard pixels = 960 = 2^6 3 5.
         assert_eq!((pip.optics.grid.width, pip.optics.field.width), (960, 960));
         assert_eq!(
@@ -377,7 +377,7 @@ mod tests {
         c.na = 0.3; // 0.545 cycles/um > Nyquist 0.308
         c.immersion_index = 1.0;
         assert!(matches!(
-            Camera::new(c),
+            Microscope::new(c),
             Err(CameraError::PupilUndersampled { .. })
         ));
     }

@@ -18,20 +18,20 @@
 //! CameraConfig::validate(&self) -> Result<(), CameraError>
 //! CameraConfig::depth_of_field_um(&self) -> f64
 //! BitDepth::{Eight, Twelve, Sixteen}; BitDepth::from_bits(u32) -> Result<BitDepth, CameraError>
-//! Camera::new(CameraConfig) -> Result<Camera, CameraError>
+//! Microscope::new(CameraConfig) -> Result<Microscope, CameraError>
 //! Scene::by_name(&str) -> Result<Scene, CameraError>        // Scene::NAMES
 //! Scene::{PlatformA, PlatformB}(PlatformParams), Scene::{RobotA, RobotB}(RobotParams),
 //! Scene::Pipette(PipetteParams), Scene::Custom(CustomScene { body: Body, takes_pose })
 //! Scene::name(&self) -> &'static str; Scene::camera_config(&self) -> CameraConfig
 //! Scene::takes_pose(&self) -> bool; Scene::body(&self, Option<Pose>) -> Result<Body, CameraError>
 //! Pose { pitch_deg, roll_deg, yaw_deg }                     // Pose::FLAT
-//! SceneRenderer::new(Scene, &Camera) -> Result<SceneRenderer, CameraError>
+//! SceneRenderer::new(Scene, &Microscope) -> Result<SceneRenderer, CameraError>
 //! SceneRenderer::render(&mut self, defocus_um: f64, pose: Option<Pose>, seed: u64)
-//!     -> Result<Frame, CameraError>
-//! SceneRenderer::render_into(&mut self, f64, Option<Pose>, u64, &mut Frame) -> Result<(), CameraError>
+//!     -> Result<RawImage, CameraError>
+//! SceneRenderer::render_into(&mut self, f64, Option<Pose>, u64, &mut RawImage) -> Result<(), CameraError>
 //! SceneRenderer::intensity(&mut self, f64, Option<Pose>) -> Result<&[f32], CameraError>
 //! SceneRenderer::precompute_time(&self) -> Duration
-//! Frame { width: u32, height: u32, bit_depth: u8, pixels: Vec<u16> }
+//! RawImage { width: u32, height: u32, bit_depth: u8, pixels: Vec<u16> }
 //! Trajectory::{Static, Sine, Triangle, RandomWalk(RandomWalk)}; Trajectory::z_um(&self, t_s) -> f64
 //! RandomWalk::new(start_um, rms_step_um, dt_s, (min_um, max_um), duration_s, seed)
 //! defocus_um(object_z_um, stage_z_um, focal_plane_z_um) -> f64
@@ -48,9 +48,9 @@
 //!
 //! # Example
 //! ```no_run
-//! use zfocus_hil_sim::camera::{Camera, Scene, SceneRenderer};
+//! use zfocus_hil_sim::camera::{Microscope, Scene, SceneRenderer};
 //! let scene = Scene::by_name("platform-a")?;
-//! let camera = Camera::new(scene.camera_config())?;
+//! let camera = Microscope::new(scene.camera_config())?;
 //! let mut renderer = SceneRenderer::new(scene, &camera)?;
 //! let frame = renderer.render(0.5, None, 1)?;
 //! assert_eq!(frame.pixels.len(), 256 * 256);
@@ -75,10 +75,10 @@ pub use error::CameraError;
 pub use geometry::{
     mul, rot_x, rot_y, rot_z, Body, Material, Part, Rotation, Shape, Slicing, IDENTITY,
 };
-pub use microscope::Camera;
+pub use microscope::Microscope;
 pub use render::{SceneRenderer, MAX_DEFOCUS_UM};
 pub use scene::{CustomScene, PipetteParams, PlatformParams, Pose, RobotParams, Scene};
-pub use sensor::Frame;
+pub use sensor::RawImage;
 pub use trajectory::{defocus_um, RandomWalk, Trajectory};
 
 /// A per-frame noise seed from a run's seed and the frame's index (SplitMix64 finaliser

@@ -33,10 +33,10 @@ use rustfft::num_complex::Complex32;
 
 use super::error::CameraError;
 use super::fft2::transpose;
-use super::microscope::{Camera, Optics};
+use super::microscope::{Microscope, Optics};
 use super::propagation::{propagate, PropagationScratch};
 use super::scene::{Pose, Scene};
-use super::sensor::{Frame, Sensor};
+use super::sensor::{RawImage, Sensor};
 use super::slicing::{Screen, Slicer};
 
 /// Largest |defocus| the renderer accepts, um.
@@ -45,7 +45,7 @@ pub const MAX_DEFOCUS_UM: f64 = 10_000.0;
 /// Renders frames of one scene through one camera.
 pub struct SceneRenderer {
     scene: Scene,
-    camera: Camera,
+    camera: Microscope,
     sensor: Sensor,
     /// The pose the spectra are for (`None` for scenes without a pose).
     pose: Option<Pose>,
@@ -91,7 +91,7 @@ impl std::fmt::Debug for SceneRenderer {
 impl SceneRenderer {
     /// Builds the renderer and precomputes the scene at its default pose ([`Pose::FLAT`]
     /// for scenes with a pose).
-    pub fn new(scene: Scene, camera: &Camera) -> Result<Self, CameraError> {
+    pub fn new(scene: Scene, camera: &Microscope) -> Result<Self, CameraError> {
         let o = &camera.optics;
         let n = o.grid.width * o.grid.height;
         let nf = o.field.width * o.field.height;
@@ -143,7 +143,7 @@ impl SceneRenderer {
     }
 
     /// The camera.
-    pub fn camera(&self) -> &Camera {
+    pub fn camera(&self) -> &Microscope {
         &self.camera
     }
 
@@ -206,8 +206,8 @@ impl SceneRenderer {
         defocus_um: f64,
         pose: Option<Pose>,
         seed: u64,
-    ) -> Result<Frame, CameraError> {
-        let mut frame = Frame {
+    ) -> Result<RawImage, CameraError> {
+        let mut frame = RawImage {
             width: 0,
             height: 0,
             bit_depth: 0,
@@ -223,7 +223,7 @@ impl SceneRenderer {
         defocus_um: f64,
         pose: Option<Pose>,
         seed: u64,
-        frame: &mut Frame,
+        frame: &mut RawImage,
     ) -> Result<(), CameraError> {
         self.intensity(defocus_um, pose)?;
         let fw = &self.camera.optics.frame;

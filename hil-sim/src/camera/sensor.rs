@@ -1,8 +1,9 @@
 //! The image sensor: illumination non-uniformity, photon shot noise, read noise, gain
 //! and quantisation, from a seeded RNG.
 //!
-//! Owns turning a noise-free intensity (1 = unobstructed background) into a [`Frame`];
-//! knows nothing about optics. Model (the linear camera model of the EMVA 1288
+//! Owns turning a noise-free intensity (1 = unobstructed background) into a [`RawImage`]
+//! (the sensor's gray values; the host's `Frame` adds time, truth and notes); knows
+//! nothing about optics. Model (the linear camera model of the EMVA 1288
 //! standard): the mean signal at a pixel is `mu_e = I * vignette * exposure * full_well`
 //! electrons; the photon count is Poisson with that mean, and Gaussian read noise of
 //! `read_noise_e` is added; the ADC has gain `full_well / (2^bits - 1)` electrons per
@@ -18,7 +19,7 @@ use super::config::{BitDepth, CameraConfig};
 
 /// One rendered camera frame, row-major gray values.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Frame {
+pub struct RawImage {
     /// Columns.
     pub width: u32,
     /// Rows.
@@ -59,7 +60,7 @@ impl Sensor {
         width: usize,
         height: usize,
         seed: u64,
-        frame: &mut Frame,
+        frame: &mut RawImage,
     ) {
         let mut rng = SmallRng::seed_from_u64(seed);
         let max = f32::from(self.bit_depth.max_value());
@@ -95,8 +96,8 @@ impl Sensor {
 mod tests {
     use super::*;
 
-    fn frame() -> Frame {
-        Frame {
+    fn frame() -> RawImage {
+        RawImage {
             width: 0,
             height: 0,
             bit_depth: 0,

@@ -15,7 +15,7 @@
 
 use crate::fit::FrameSpec;
 use zfocus_hil_sim::camera::{
-    frame_seed, Camera, CameraError, Pose as CameraPose, Scene, SceneRenderer, Trajectory,
+    frame_seed, CameraError, Microscope, Pose as CameraPose, Scene, SceneRenderer, Trajectory,
 };
 
 use super::{Frame, FrameError, FrameSource, GroundTruth, Pixels, Pose};
@@ -177,7 +177,7 @@ pub struct SimCamera<T: StageTruth> {
 /// Builds the renderer for `scene` with its own camera preset (100x for paper 1's
 /// objects, 4x for the pipette).
 pub fn renderer_for(scene: Scene) -> Result<SceneRenderer, CameraError> {
-    let camera = Camera::new(scene.camera_config())?;
+    let camera = Microscope::new(scene.camera_config())?;
     SceneRenderer::new(scene, &camera)
 }
 
@@ -205,7 +205,7 @@ pub fn camera_pose(p: Pose) -> CameraPose {
 
 /// A rendered camera frame as a host [`Frame`].
 pub fn to_frame(
-    f: zfocus_hil_sim::camera::Frame,
+    f: zfocus_hil_sim::camera::RawImage,
     index: usize,
     timestamp_s: f64,
     truth: Option<GroundTruth>,

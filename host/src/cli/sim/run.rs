@@ -16,7 +16,9 @@ use zfocus::frames::{
 };
 use zfocus::outfile::{AtomicFolder, Outputs};
 use zfocus::{Axis, SerialStage, Stage as _};
-use zfocus_hil_sim::camera::{frame_seed, Camera, RandomWalk, Scene, SceneRenderer, Trajectory};
+use zfocus_hil_sim::camera::{
+    frame_seed, Microscope, RandomWalk, Scene, SceneRenderer, Trajectory,
+};
 use zfocus_hil_sim::{SimConfig, SimRig};
 
 use super::config::{CameraSetup, Motion, SimCommand, SimJob};
@@ -102,7 +104,7 @@ fn renderer(setup: &CameraSetup) -> anyhow::Result<SceneRenderer> {
 fn renderer_for_scene(scene: Scene, setup: &CameraSetup) -> anyhow::Result<SceneRenderer> {
     let mut camera = scene.camera_config();
     camera.bit_depth = setup.bit_depth;
-    let camera = Camera::new(camera)
+    let camera = Microscope::new(camera)
         .with_context(|| format!("cannot set up the camera for scene {}", setup.scene))?;
     SceneRenderer::new(scene, &camera)
         .with_context(|| format!("cannot prepare scene {}", setup.scene))
