@@ -8,10 +8,9 @@ use embedded_hal::digital::{InputPin, OutputPin};
 use embedded_hal::spi::SpiDevice;
 use heapless::Deque;
 use zfocus_protocol::{
-    encode, Answer, Axis, AxisSelect, Command, ErrorCode, Event, Fault, FilterTuning,
-    FirmwareVersion, FocusState, Frame, FrameDecoder, FrameError, LinkStats, LockTuning,
-    LostReason, Rejection, Reply, Request, RigInfo, Status, ToHost, MAX_FRAME_LEN,
-    PROTOCOL_VERSION,
+    encode, Answer, Axis, AxisSelect, Command, DecodeError, ErrorCode, Event, Fault, FilterTuning,
+    FirmwareVersion, FocusState, FrameDecoder, LinkStats, LockTuning, LostReason, Rejection, Reply,
+    Request, RigInfo, Status, ToHost, WireFrame, MAX_FRAME_LEN, PROTOCOL_VERSION,
 };
 
 use crate::focus_lock::{
@@ -238,8 +237,8 @@ where
         &self.lock
     }
 
-    /// Next encoded frame (zfocus_protocol::Frame: a ToHost message, COBS + 0x00 included) to send to the host.
-    pub fn pop_outbound(&mut self) -> Option<Frame> {
+    /// Next encoded frame (zfocus_protocol::WireFrame: a ToHost message, COBS + 0x00 included) to send to the host.
+    pub fn pop_outbound(&mut self) -> Option<WireFrame> {
         self.outbound.pop()
     }
 
@@ -292,7 +291,7 @@ where
         }
     }
 
-    fn on_frame(&mut self, outcome: Result<Request, FrameError>, now: Instant) {
+    fn on_frame(&mut self, outcome: Result<Request, DecodeError>, now: Instant) {
         match outcome {
             Ok(request) => {
                 self.watchdog.feed(now);
@@ -301,7 +300,7 @@ where
                 self.observe_piezo(now);
                 self.on_request(request, now);
             }
-            Err(FrameError::Undecodable { leading_u16 }) => {
+            Err(DecodeError::Undecodable { leading_u16 }) => {
                 // The CRC was good, so the host sent it: it feeds the watchdog.
                 self.watchdog.feed(now);
                 if let Some(seq) = leading_u16 {
@@ -311,7 +310,7 @@ where
                 }
             }
             // Counted by the decoder; nobody to answer.
-            Err(FrameError::Crc | FrameError::Oversize | FrameError::Malformed) => {}
+            Err(DecodeError::Crc | DecodeError::Oversize | DecodeError::Malformed) => {}
         }
     }
 
@@ -568,7 +567,7 @@ where
 }
 
 /// Encodes a reply frame; `None` only if it would not fit a frame (never for our messages).
-fn encode_reply(seq: u16, result: Result<Answer, ErrorCode>) -> Option<Frame> {
+fn encode_reply(seq: u16, result: Result<Answer, ErrorCode>) -> Option<WireFrame> {
     encode(&ToHost::Reply(Reply { seq, result })).ok()
 }
 

@@ -6,7 +6,7 @@
 //! waits for each answer never causes. Every drop is counted.
 
 use heapless::Deque;
-use zfocus_protocol::Frame;
+use zfocus_protocol::WireFrame;
 
 /// Frames the controller can hold for the host.
 pub(crate) const OUTBOUND_CAPACITY: usize = 8;
@@ -21,13 +21,13 @@ enum Kind {
 /// A FIFO of encoded frames with the drop policy above.
 #[derive(Debug, Default)]
 pub(crate) struct Outbound {
-    queue: Deque<(Kind, Frame), OUTBOUND_CAPACITY>,
+    queue: Deque<(Kind, WireFrame), OUTBOUND_CAPACITY>,
     dropped: u32,
 }
 
 impl Outbound {
     /// Queues a reply, dropping the oldest event (else the oldest reply) if full.
-    pub(crate) fn push_reply(&mut self, frame: Frame) {
+    pub(crate) fn push_reply(&mut self, frame: WireFrame) {
         self.make_room(true);
         // make_room guarantees a free slot; if it did not, the frame is counted as dropped.
         if self.queue.push_back((Kind::Reply, frame)).is_err() {
@@ -36,7 +36,7 @@ impl Outbound {
     }
 
     /// Queues an event, dropping the oldest event if full (or this one if only replies are queued).
-    pub(crate) fn push_event(&mut self, frame: Frame) {
+    pub(crate) fn push_event(&mut self, frame: WireFrame) {
         if !self.make_room(false) {
             self.count_drop();
             return;
@@ -47,7 +47,7 @@ impl Outbound {
     }
 
     /// Takes the oldest frame.
-    pub(crate) fn pop(&mut self) -> Option<Frame> {
+    pub(crate) fn pop(&mut self) -> Option<WireFrame> {
         self.queue.pop_front().map(|(_, f)| f)
     }
 
@@ -97,8 +97,8 @@ impl Outbound {
 mod tests {
     use super::*;
 
-    fn f(b: u8) -> Frame {
-        Frame::from_slice(&[b, 0]).unwrap()
+    fn f(b: u8) -> WireFrame {
+        WireFrame::from_slice(&[b, 0]).unwrap()
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //! not execute anything.
 
 use crc::{Crc, CRC_32_ISO_HDLC};
-use zfocus_protocol::{Frame, Request, MAX_PAYLOAD_LEN};
+use zfocus_protocol::{Request, WireFrame, MAX_PAYLOAD_LEN};
 
 static CRC32: Crc<u32> = Crc::<u32>::new(&CRC_32_ISO_HDLC);
 
@@ -36,12 +36,12 @@ impl RequestKey {
 /// The last executed request and the frame that answered it.
 #[derive(Clone, Debug, Default)]
 pub(crate) struct ReplyCache {
-    last: Option<(RequestKey, Frame)>,
+    last: Option<(RequestKey, WireFrame)>,
 }
 
 impl ReplyCache {
     /// The cached reply if `key` is the last executed request.
-    pub(crate) fn lookup(&self, key: RequestKey) -> Option<&Frame> {
+    pub(crate) fn lookup(&self, key: RequestKey) -> Option<&WireFrame> {
         match &self.last {
             Some((k, frame)) if *k == key => Some(frame),
             _ => None,
@@ -49,7 +49,7 @@ impl ReplyCache {
     }
 
     /// Remembers `reply` as the answer to `key`, replacing the previous one.
-    pub(crate) fn store(&mut self, key: RequestKey, reply: Frame) {
+    pub(crate) fn store(&mut self, key: RequestKey, reply: WireFrame) {
         self.last = Some((key, reply));
     }
 
@@ -78,7 +78,7 @@ mod tests {
     fn same_seq_and_payload_hits_other_misses() {
         let mut cache = ReplyCache::default();
         let k1 = RequestKey::of(&req(7, 100)).unwrap();
-        let frame = Frame::from_slice(&[1, 2, 3, 0]).unwrap();
+        let frame = WireFrame::from_slice(&[1, 2, 3, 0]).unwrap();
         cache.store(k1, frame.clone());
         assert_eq!(
             cache.lookup(RequestKey::of(&req(7, 100)).unwrap()),

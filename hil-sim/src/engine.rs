@@ -9,7 +9,7 @@
 //! per simulated second run much faster than real time.
 
 use zfocus_firmware::{Controller, Duration, Instant, PiezoHw, StepperHw};
-use zfocus_protocol::{Frame, Status};
+use zfocus_protocol::{Status, WireFrame};
 
 use crate::config::{SeedSource, SimConfig};
 use crate::faults::{FaultInjector, FaultStats};
@@ -51,7 +51,7 @@ pub(crate) struct Engine {
     /// Bytes released toward the host, not yet written to the pty.
     outbox: Vec<u8>,
     /// While set (during boot), controller frames go here instead of to the host.
-    capture: Option<Vec<Frame>>,
+    capture: Option<Vec<WireFrame>>,
     stats: SimLinkStats,
     /// Instant polled last, and how often.
     last_poll: Option<(Instant, u32)>,
@@ -123,7 +123,7 @@ impl Engine {
     }
 
     /// Frames captured since the last call.
-    pub(crate) fn take_captured(&mut self) -> Vec<Frame> {
+    pub(crate) fn take_captured(&mut self) -> Vec<WireFrame> {
         self.capture
             .as_mut()
             .map(std::mem::take)

@@ -15,8 +15,8 @@ use serialport::SerialPort as _;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use zfocus_protocol::{
-    encode, Answer, Command, ErrorCode, Event, FirmwareVersion, Frame, FrameDecoder, Reply,
-    Request, ToHost, MAX_FRAME_LEN, PROTOCOL_VERSION,
+    encode, Answer, Command, ErrorCode, Event, FirmwareVersion, FrameDecoder, Reply, Request,
+    ToHost, WireFrame, MAX_FRAME_LEN, PROTOCOL_VERSION,
 };
 
 /// Baud rate the port is opened at (pseudo-terminals ignore it).
@@ -421,7 +421,7 @@ impl Link {
     /// it now, once. Only when the link stays silent is the outcome unknown.
     fn resolve(
         &mut self,
-        frame: &Frame,
+        frame: &WireFrame,
         seq: u16,
         copies: u32,
         abandon_on_signal: bool,
@@ -536,14 +536,14 @@ impl Link {
         }
     }
 
-    fn send_copies(&mut self, frame: &Frame, copies: u32) -> Result<(), LinkError> {
+    fn send_copies(&mut self, frame: &WireFrame, copies: u32) -> Result<(), LinkError> {
         for _ in 0..copies {
             self.send(frame)?;
         }
         Ok(())
     }
 
-    fn send(&mut self, frame: &Frame) -> Result<(), LinkError> {
+    fn send(&mut self, frame: &WireFrame) -> Result<(), LinkError> {
         let path = self.path.clone();
         let deadline = Instant::now() + self.config.timeout;
         let port = self.port()?;

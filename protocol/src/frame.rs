@@ -13,7 +13,7 @@ use serde::{de::DeserializeOwned, Serialize};
 pub const MAX_FRAME_LEN: usize = 128;
 
 /// One encoded frame, terminator included.
-pub type Frame = heapless::Vec<u8, MAX_FRAME_LEN>;
+pub type WireFrame = heapless::Vec<u8, MAX_FRAME_LEN>;
 
 static CRC32: Crc<u32> = Crc::<u32>::new(&CRC_32_ISO_HDLC);
 
@@ -36,7 +36,7 @@ impl core::fmt::Display for EncodeError {
 impl core::error::Error for EncodeError {}
 
 /// Encodes `msg` as one frame: postcard, CRC-32 (LE) appended, COBS, `0x00` terminated.
-pub fn encode<T: Serialize>(msg: &T) -> Result<Frame, EncodeError> {
+pub fn encode<T: Serialize>(msg: &T) -> Result<WireFrame, EncodeError> {
     let storage = postcard::ser_flavors::Cobs::try_new(postcard::heapless_v0_9::ser::HVec::<
         MAX_FRAME_LEN,
     >::default())
@@ -47,7 +47,7 @@ pub fn encode<T: Serialize>(msg: &T) -> Result<Frame, EncodeError> {
 
 /// Why one received frame produced no message. Each kind is also counted in [`DecodeStats`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum FrameError {
+pub enum DecodeError {
     /// The CRC did not match: the frame was corrupted on the way.
     Crc,
     /// The frame was longer than the decoder's buffer; it was dropped up to its terminator.
@@ -62,18 +62,18 @@ pub enum FrameError {
     },
 }
 
-impl core::fmt::Display for FrameError {
+impl core::fmt::Display for DecodeError {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         match self {
-            FrameError::Crc => f.write_str("frame CRC mismatch"),
-            FrameError::Oversize => f.write_str("frame longer than the receive buffer"),
-            FrameError::Malformed => f.write_str("malformed COBS frame"),
-            FrameError::Undecodable { .. } => f.write_str("frame payload did not decode"),
+            DecodeError::Crc => f.write_str("frame CRC mismatch"),
+            DecodeError::Oversize => f.write_str("frame longer than the receive buffer"),
+            DecodeError::Malformed => f.write_str("malformed COBS frame"),
+            DecodeError::Undecodable { .. } => f.write_str("frame payload did not decode"),
         }
     }
 }
 
-impl core::error::Error for FrameError {}
+impl core::error::Error for DecodeError {}
 
 /// Counters of a [`FrameDecoder`], since it was created.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -138,7 +138,7 @@ impl<const N: usize> FrameDecoder<N> {
     }
 
     /// Takes one byte; returns the outcome when the byte ends a non-empty frame.
-    pub fn push<T: DeserializeOwned>(&mut self, byte: u8) -> Option<Result<T, FrameError>> {
+    pub fn push<T: DeserializeOwned>(&mut self, byte: u8) -> Option<Result<T, DecodeError>> {
         if byte != 0 {
             if self.len < N {
                 self.buf[self.len] = byte;
@@ -151,7 +151,7 @@ impl<const N: usize> FrameDecoder<N> {
         let len = core::mem::replace(&mut self.len, 0);
         if core::mem::replace(&mut self.overflowed, false) {
             self.stats.oversize = self.stats.oversize.saturating_add(1);
-            return Some(Err(FrameError::Oversize));
+            return Some(Err(DecodeError::Oversize));
         }
         if len == 0 {
             return None;
@@ -159,31 +159,31 @@ impl<const N: usize> FrameDecoder<N> {
         let outcome = self.decode_frame(len);
         let counter = match outcome {
             Ok(_) => &mut self.stats.frames,
-            Err(FrameError::Crc) => &mut self.stats.crc_errors,
-            Err(FrameError::Oversize) => &mut self.stats.oversize,
-            Err(FrameError::Malformed) => &mut self.stats.malformed,
-            Err(FrameError::Undecodable { .. }) => &mut self.stats.undecodable,
+            Err(DecodeError::Crc) => &mut self.stats.crc_errors,
+            Err(DecodeError::Oversize) => &mut self.stats.oversize,
+            Err(DecodeError::Malformed) => &mut self.stats.malformed,
+            Err(DecodeError::Undecodable { .. }) => &mut self.stats.undecodable,
         };
         *counter = counter.saturating_add(1);
         Some(outcome)
     }
 
-    fn decode_frame<T: DeserializeOwned>(&mut self, len: usize) -> Result<T, FrameError> {
+    fn decode_frame<T: DeserializeOwned>(&mut self, len: usize) -> Result<T, DecodeError> {
         let frame = &mut self.buf[..len];
-        let n = cobs::decode_in_place(frame).map_err(|_| FrameError::Malformed)?;
+        let n = cobs::decode_in_place(frame).map_err(|_| DecodeError::Malformed)?;
         // A payload is at least one byte (every message starts with a field or a tag).
         if n <= CRC_LEN {
-            return Err(FrameError::Malformed);
+            return Err(DecodeError::Malformed);
         }
         let decoded = &frame[..n];
         let (payload, crc) = decoded.split_at(n - CRC_LEN);
         let expected = CRC32.checksum(payload).to_le_bytes();
         if crc != expected {
-            return Err(FrameError::Crc);
+            return Err(DecodeError::Crc);
         }
         match postcard::from_bytes::<T>(payload) {
             Ok(msg) => Ok(msg),
-            Err(_) => Err(FrameError::Undecodable {
+            Err(_) => Err(DecodeError::Undecodable {
                 leading_u16: postcard::take_from_bytes::<u16>(payload)
                     .ok()
                     .map(|(v, _)| v),
@@ -212,7 +212,7 @@ pub struct Feed<'d, 'i, const N: usize, T> {
 }
 
 impl<const N: usize, T: DeserializeOwned> Iterator for Feed<'_, '_, N, T> {
-    type Item = Result<T, FrameError>;
+    type Item = Result<T, DecodeError>;
 
     fn next(&mut self) -> Option<Self::Item> {
         while let Some((&byte, rest)) = self.input.split_first() {

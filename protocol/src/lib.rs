@@ -13,7 +13,7 @@ mod messages;
 
 pub use error::{ErrorCode, Fault, FaultSet, Rejection, TuningField};
 pub use frame::{
-    encode, DecodeStats, EncodeError, Feed, Frame, FrameDecoder, FrameError, MAX_FRAME_LEN,
+    encode, DecodeError, DecodeStats, EncodeError, Feed, FrameDecoder, WireFrame, MAX_FRAME_LEN,
 };
 pub use messages::{
     Answer, Axis, AxisInfo, AxisKind, AxisSelect, AxisStatus, Command, Event, FilterTuning,

@@ -235,7 +235,7 @@ fn to_host() -> Vec<ToHost> {
     out
 }
 
-fn decode_all<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Vec<Result<T, FrameError>> {
+fn decode_all<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Vec<Result<T, DecodeError>> {
     let mut dec = FrameDecoder::<MAX_FRAME_LEN>::new();
     dec.feed::<T>(bytes).collect()
 }
@@ -384,7 +384,7 @@ fn oversize_frame_is_counted_and_decoder_resynchronises() {
     stream.extend_from_slice(&encode(&req).expect("fits"));
     let mut dec = FrameDecoder::<MAX_FRAME_LEN>::new();
     let outcomes: Vec<_> = dec.feed::<Request>(&stream).collect();
-    assert_eq!(outcomes, vec![Err(FrameError::Oversize), Ok(req)]);
+    assert_eq!(outcomes, vec![Err(DecodeError::Oversize), Ok(req)]);
     assert_eq!(dec.stats().oversize, 1);
 }
 
@@ -401,7 +401,7 @@ fn undecodable_payload_with_good_crc_reports_its_seq() {
     let outcomes: Vec<_> = dec.feed::<Request>(&frame).collect();
     assert_eq!(
         outcomes,
-        vec![Err(FrameError::Undecodable {
+        vec![Err(DecodeError::Undecodable {
             leading_u16: Some(513)
         })]
     );

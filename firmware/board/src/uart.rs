@@ -13,13 +13,13 @@ use stm32f4xx_hal::{
     prelude::*,
     serial::{Rx, Serial, Tx},
 };
-use zfocus_protocol::Frame;
+use zfocus_protocol::WireFrame;
 
 /// USART2's receive and transmit halves, plus the frame being sent.
 pub struct HostLink {
     rx: Rx<USART2>,
     tx: Tx<USART2>,
-    sending: Frame,
+    sending: WireFrame,
     sent: usize,
 }
 
@@ -30,7 +30,7 @@ impl HostLink {
         HostLink {
             rx,
             tx,
-            sending: Frame::new(),
+            sending: WireFrame::new(),
             sent: 0,
         }
     }
@@ -58,7 +58,7 @@ impl HostLink {
 
     /// Writes queued frame bytes while the transmitter takes them without waiting; asks
     /// `next_frame` for another frame when the one in flight is done.
-    pub fn transmit(&mut self, mut next_frame: impl FnMut() -> Option<Frame>) {
+    pub fn transmit(&mut self, mut next_frame: impl FnMut() -> Option<WireFrame>) {
         loop {
             let Some(&byte) = self.sending.get(self.sent) else {
                 match next_frame() {
