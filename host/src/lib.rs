@@ -3,10 +3,34 @@
 #![warn(missing_docs)]
 
 //! ## Layering
-//! The host may use `zfocus-protocol` everywhere, and `zfocus-hil-sim` /
-//! `zfocus-firmware` only for the simulated rig behind the `sim` feature.
-//! [`frames`] owns pixels and image files; [`link`] owns bytes and the port;
-//! [`stage`] owns host units and the meaning of answers; [`units`] owns conversions; [`table`] owns the CSV syntax of every input table; [`camera`] is the seam between the loops and a camera they trigger; [`rng`] holds the seeded generators. The command line lives in the binary.
+//! Each module, what it owns, and the modules it may use (lower ones only; no module
+//! imports one that imports it). `zfocus-protocol` may be used everywhere; the firmware
+//! crate is used in-process for its filter (`replay`, `hybrid`: the numbers are the
+//! controller's own); `zfocus-hil-sim` only behind the `sim` feature, for the simulated
+//! rig and camera. The command line lives in the binary (`src/cli`).
+//!
+//! | module | owns | may use |
+//! | --- | --- | --- |
+//! | [`units`] | host units (um, s) to and from the wire's integers | - |
+//! | [`rng`] | the seeded generators | - |
+//! | [`interrupt`] | Ctrl-C and SIGTERM | - |
+//! | [`infile`] | taking input files safely (no fifo, a size budget) | - |
+//! | [`outfile`] | writing outputs without losing a file | `interrupt` |
+//! | [`table`] | the CSV syntax of every input table | `infile` |
+//! | [`fit`] | whether a model suits the frames it will read | - |
+//! | [`link`] | bytes, frames and retries on the port | `interrupt` |
+//! | [`stage`] | the `Stage` trait in host units; what answers mean | `link`, `units`, `interrupt` |
+//! | [`frames`] | pixels, image files, frame sources (and the simulated camera) | `fit`, `infile`, `outfile`, `table` |
+//! | [`camera`] | the seam between the loops and a camera they trigger | `frames`, `fit` |
+//! | [`vision`] | focus measures, the tracked region, the pipette tip | `rng` |
+//! | [`depth`] | the GPR: fit, predict, model files, calibration extent | `fit`, `infile`, `rng` |
+//! | [`calibrate`] | focus measures of a stack into a depth model; analysis | `depth`, `frames`, `table`, `vision` |
+//! | [`cnn`] | CNN classifiers through `ort`, their model cards | `fit`, `frames`, `infile` |
+//! | [`replay`] | the controller's filter over a recorded CSV (`zfocus fuse`) | `rng`, `table` |
+//! | [`hybrid`] | paper 1's hybrid GPR-CNN estimate | `calibrate`, `cnn`, `depth`, `fit`, `frames`, `replay` |
+//! | [`autofocus`] | the autofocus strategies and the focus lock over a `Stage` and a `Camera` | `calibrate`, `camera`, `depth`, `fit`, `frames`, `link`, `stage`, `units`, `vision` |
+//! | [`servo`] | the pipette servo | `autofocus`, `calibrate`, `camera`, `cnn`, `fit`, `frames`, `stage`, `vision` |
+//! | [`report`] | report plots | `outfile` |
 
 pub mod autofocus;
 pub mod calibrate;
