@@ -231,7 +231,7 @@ impl ZTable {
             detail,
         };
         let table = crate::table::Table::read(path).map_err(|e| err(e.to_string()))?;
-        let header = table.header_line_text();
+        let header = table.header_text();
         let col_name = match column {
             Some(c) => c.to_string(),
             None => Z_COLUMNS

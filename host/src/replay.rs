@@ -61,7 +61,7 @@ pub fn read_measurements(path: &Path) -> Result<Vec<Recorded>, FuseError> {
         col(n).ok_or_else(|| {
             err(format!(
                 "no column {n:?}; needed: time_s, depth_um, sigma_um (optional: stage_um, truth_um, frame); the header is {:?}",
-                table.header_line_text()
+                table.header_text()
             ))
         })
     };

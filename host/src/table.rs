@@ -41,16 +41,6 @@ pub enum TableError {
     },
 }
 
-impl TableError {
-    /// The line the error is about, if it is about one.
-    pub fn line(&self) -> Option<u64> {
-        match self {
-            TableError::Syntax { line, .. } | TableError::Width { line, .. } => Some(*line),
-            TableError::Read(_) | TableError::Empty => None,
-        }
-    }
-}
-
 /// One row after the header: its cells (trimmed) and its line in the file.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Row {
@@ -161,7 +151,7 @@ impl Table {
     }
 
     /// The header as it would be written, for messages: `"a,b,c"`.
-    pub fn header_line_text(&self) -> String {
+    pub fn header_text(&self) -> String {
         self.header.join(",")
     }
 
@@ -220,9 +210,7 @@ mod tests {
         assert_eq!(Table::parse(" \n\n"), Err(TableError::Empty));
         let e = Table::parse("a,b\n1,2\n\n\n3\n").unwrap_err();
         assert_eq!(e.to_string(), "line 5: 1 fields, the header has 2");
-        assert_eq!(e.line(), Some(5));
         let e = Table::read(Path::new("/nonexistent/zfocus.csv")).unwrap_err();
         assert!(matches!(e, TableError::Read(_)), "{e:?}");
-        assert_eq!(e.line(), None);
     }
 }
