@@ -31,4 +31,4 @@ pub use peripherals::{
     DriverLine, LimitSwitch, SimPin, SimSensor, SimSensorError, SimSpi, SimSpiError, SimSwitch,
 };
 pub use plant::{BusFaults, PlantConfig, PlantTruth};
-pub use rig::SimRig;
+pub use rig::{RigClock, SimRig};

@@ -10,7 +10,7 @@
 use std::io::{Read, Write};
 use std::os::fd::AsRawFd;
 use std::os::unix::net::UnixStream;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration as WallDuration;
@@ -75,16 +75,79 @@ enum Control {
 #[derive(Debug)]
 pub struct SimRig {
     path: String,
+    /// The rig's clock, also handed out by [`SimRig::clock`].
+    time: RigClock,
+    thread: Option<JoinHandle<()>>,
+    /// Last snapshot seen, answered when the thread is gone.
+    last: Mutex<Option<Snapshot>>,
+}
+
+/// A handle on a rig's clock that borrows nothing from the [`SimRig`], so that a stage
+/// driver can own it ([`SimRig::clock`]): it reads controller time and lets time pass
+/// exactly as [`SimRig::now`] and [`SimRig::try_advance`] do. Once the rig thread has
+/// stopped, [`RigClock::try_advance`] errs with [`SimError::RigStopped`].
+#[derive(Debug, Clone)]
+pub struct RigClock {
     mode: ClockMode,
     control: mpsc::Sender<Control>,
-    wake: UnixStream,
+    wake: Arc<UnixStream>,
     /// Controller time the thread has simulated up to (stepped clock).
     now_us: Arc<AtomicU64>,
     /// The thread's clock, read directly on the real-time clock.
     clock: Clock,
-    thread: Option<JoinHandle<()>>,
-    /// Last snapshot seen, answered when the thread is gone.
-    last: Mutex<Option<Snapshot>>,
+    /// Cleared when the rig thread ends.
+    running: Arc<AtomicBool>,
+}
+
+/// Clears the rig's `running` flag when the rig thread ends, however it ends.
+struct Running(Arc<AtomicBool>);
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        self.0.store(false, Ordering::Release);
+    }
+}
+
+impl RigClock {
+    /// The clock the rig runs on.
+    pub fn mode(&self) -> ClockMode {
+        self.mode
+    }
+
+    /// Controller time: on the stepped clock, the time simulated up to; on the real-time
+    /// clock, the time at which a request sent now is handled.
+    pub fn now(&self) -> Instant {
+        match self.clock {
+            Clock::RealTime { .. } => self.clock.now(),
+            Clock::Stepped { .. } => Instant::from_micros(self.now_us.load(Ordering::Acquire)),
+        }
+    }
+
+    /// Lets `d` of controller time pass, blocking until it has (see [`SimRig::advance`]).
+    pub fn try_advance(&self, d: Duration) -> Result<(), SimError> {
+        if self.mode == ClockMode::RealTime {
+            std::thread::sleep(WallDuration::from_micros(d.as_micros()));
+            return self.alive();
+        }
+        let (done, wait) = mpsc::channel();
+        self.send(Control::Advance { by: d, done })?;
+        wait.recv().map_err(|_| SimError::RigStopped)
+    }
+
+    fn send(&self, msg: Control) -> Result<(), SimError> {
+        self.control.send(msg).map_err(|_| SimError::RigStopped)?;
+        // A full socket already holds a wake-up: the error can be ignored.
+        let _ = (&*self.wake).write(&[1]);
+        Ok(())
+    }
+
+    fn alive(&self) -> Result<(), SimError> {
+        if self.running.load(Ordering::Acquire) {
+            Ok(())
+        } else {
+            Err(SimError::RigStopped)
+        }
+    }
 }
 
 impl SimRig {
@@ -108,10 +171,13 @@ impl SimRig {
         let (ready_tx, ready_rx) = mpsc::channel();
         let now_us = Arc::new(AtomicU64::new(0));
         let thread_now = now_us.clone();
+        let running = Arc::new(AtomicBool::new(true));
+        let thread_running = Running(running.clone());
         let mode = config.clock;
         let thread = std::thread::Builder::new()
             .name("zfocus-sim-rig".into())
             .spawn(move || {
+                let _running = thread_running;
                 let mut engine = Engine::new(&config);
                 if let Err(e) = boot(&mut engine, &config) {
                     let _ = ready_tx.send(Err(e));
@@ -139,11 +205,14 @@ impl SimRig {
             Ok(Ok(clock)) => {
                 let rig = SimRig {
                     path,
-                    mode,
-                    control,
-                    wake,
-                    now_us,
-                    clock,
+                    time: RigClock {
+                        mode,
+                        control,
+                        wake: Arc::new(wake),
+                        now_us,
+                        clock,
+                        running,
+                    },
                     thread: Some(thread),
                     last: Mutex::new(None),
                 };
@@ -169,16 +238,19 @@ impl SimRig {
 
     /// The clock the rig runs on.
     pub fn clock_mode(&self) -> ClockMode {
-        self.mode
+        self.time.mode
+    }
+
+    /// A handle on the rig's clock that can be kept apart from the rig (a stage driver
+    /// that waits in the rig's time owns one).
+    pub fn clock(&self) -> RigClock {
+        self.time.clone()
     }
 
     /// Controller time: on the stepped clock, the time simulated up to; on the real-time
     /// clock, the time at which a request sent now is handled.
     pub fn now(&self) -> Instant {
-        match self.clock {
-            Clock::RealTime { .. } => self.clock.now(),
-            Clock::Stepped { .. } => Instant::from_micros(self.now_us.load(Ordering::Acquire)),
-        }
+        self.time.now()
     }
 
     /// Lets `d` of controller time pass, blocking until it has.
@@ -194,13 +266,7 @@ impl SimRig {
 
     /// [`SimRig::advance`], reporting a stopped rig thread.
     pub fn try_advance(&self, d: Duration) -> Result<(), SimError> {
-        if self.mode == ClockMode::RealTime {
-            std::thread::sleep(WallDuration::from_micros(d.as_micros()));
-            return self.alive();
-        }
-        let (done, wait) = mpsc::channel();
-        self.send(Control::Advance { by: d, done })?;
-        wait.recv().map_err(|_| SimError::RigStopped)
+        self.time.try_advance(d)
     }
 
     /// The plant's true state now (the last one seen if the rig thread has stopped).
@@ -254,17 +320,7 @@ impl SimRig {
     }
 
     fn send(&self, msg: Control) -> Result<(), SimError> {
-        self.control.send(msg).map_err(|_| SimError::RigStopped)?;
-        // A full socket already holds a wake-up: the error can be ignored.
-        let _ = (&self.wake).write(&[1]);
-        Ok(())
-    }
-
-    fn alive(&self) -> Result<(), SimError> {
-        match &self.thread {
-            Some(t) if !t.is_finished() => Ok(()),
-            _ => Err(SimError::RigStopped),
-        }
+        self.time.send(msg)
     }
 
     fn stop(&mut self) {

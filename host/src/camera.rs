@@ -1,6 +1,7 @@
 //! The camera seam: what the closed loops (autofocus, the focus lock, the pipette servo,
-//! calibration sweeps) need of a camera they trigger, and how it fails. The simulated
-//! camera on the rig implements it ([`crate::autofocus::rig::RigCamera`]); recorded data
+//! calibration sweeps, tracking) need of a camera they trigger, and how it fails. The
+//! simulated cameras implement it (`sim::rig::RigCamera`, `sim::camera::SimCamera`, with
+//! the `sim` feature); recorded data
 //! stays behind [`crate::frames::FrameSource`]. A hardware camera is one more implementor.
 
 use crate::fit::FrameSpec;

@@ -18,23 +18,27 @@
 //! | [`outfile`] | writing outputs without losing a file | `interrupt` |
 //! | [`table`] | the CSV syntax of every input table | `infile` |
 //! | [`fit`] | whether a model suits the frames it will read | - |
+//! | [`clock`] | the time a stage driver waits in (wall clock; the rig's in `sim`) | - |
 //! | [`link`] | bytes, frames and retries on the port | `interrupt` |
-//! | [`stage`] | the `Stage` trait in host units; what answers mean | `link`, `units`, `interrupt` |
-//! | [`frames`] | pixels, image files, frame sources (and the simulated camera) | `fit`, `infile`, `outfile`, `table` |
+//! | [`stage`] | the `Stage` trait in host units; what answers mean; one driver over the link, its waits on a `Clock` | `clock`, `link`, `units`, `interrupt` |
+//! | [`frames`] | pixels, image files, frame sources | `fit`, `infile`, `outfile`, `table` |
 //! | [`camera`] | the seam between the loops and a camera they trigger | `frames`, `fit` |
 //! | [`vision`] | focus measures, the tracked region, the pipette tip | `rng` |
 //! | [`depth`] | the GPR: fit, predict, model files, calibration extent | `fit`, `infile`, `rng` |
-//! | [`calibrate`] | focus measures of a stack into a depth model; analysis | `depth`, `frames`, `table`, `vision` |
+//! | [`calibrate`] | the one calibration sweep over a `Stage` and a `Camera`; focus measures of a stack into a depth model; analysis | `camera`, `depth`, `frames`, `stage`, `table`, `vision` |
 //! | [`cnn`] | CNN classifiers through `ort`, their model cards | `fit`, `frames`, `infile` |
 //! | [`replay`] | the controller's filter over a recorded CSV (`zfocus fuse`) | `rng`, `table` |
 //! | [`hybrid`] | paper 1's hybrid GPR-CNN estimate | `calibrate`, `cnn`, `depth`, `fit`, `frames`, `replay` |
 //! | [`autofocus`] | the autofocus strategies and the focus lock over a `Stage` and a `Camera` | `calibrate`, `camera`, `depth`, `fit`, `frames`, `link`, `stage`, `units`, `vision` |
+//! | [`track`] | the z-tracking loop: frames -> estimates -> the controller's filter (and lock) | `camera`, `hybrid`, `stage` |
 //! | [`servo`] | the pipette servo | `autofocus`, `calibrate`, `camera`, `cnn`, `fit`, `frames`, `stage`, `vision` |
 //! | [`report`] | report plots | `outfile` |
+//! | `sim` (feature `sim`) | the simulated-rig session: the only place a rig is spawned, its stage (on the rig's clock) and cameras; re-exports what callers need of `zfocus-hil-sim` | `autofocus`, `camera`, `clock`, `fit`, `frames`, `link`, `stage` |
 
 pub mod autofocus;
 pub mod calibrate;
 pub mod camera;
+pub mod clock;
 pub mod cnn;
 pub mod depth;
 pub mod fit;
@@ -48,8 +52,11 @@ pub mod replay;
 pub mod report;
 pub mod rng;
 pub mod servo;
+#[cfg(feature = "sim")]
+pub mod sim;
 pub mod stage;
 pub mod table;
+pub mod track;
 pub mod units;
 pub mod vision;
 

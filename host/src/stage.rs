@@ -5,7 +5,7 @@
 //! touch bytes or the port (that is [`crate::link`]) nor enforce soft limits: the
 //! controller does, and refuses a move outside them without moving.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use zfocus_protocol::{
     Answer, Axis, AxisKind, AxisSelect, Command, ErrorCode, Event, Fault, FilterTuning,
@@ -13,6 +13,7 @@ use zfocus_protocol::{
     Status,
 };
 
+use crate::clock::{Clock, ClockError, WallClock};
 use crate::link::{answer_kind, Link, LinkError};
 use crate::units::{self, UnitError};
 
@@ -147,6 +148,9 @@ pub enum StageError {
         /// What was about to be sent.
         action: String,
     },
+    /// The clock a wait runs on could not let time pass (a simulated rig that stopped).
+    #[error(transparent)]
+    Clock(#[from] ClockError),
     /// Still moving when the wait ran out.
     #[error("still moving after {timeout_s} s: {where_}")]
     NotSettled {
@@ -235,9 +239,15 @@ pub trait Stage {
 /// received ([`crate::interrupt::requested`]), every command except a stop or a lock
 /// release is refused with [`StageError::Interrupted`], so that any loop running on
 /// the stage ends at its next step.
+///
+/// Its waits (for a move to settle, for stopped axes to come to rest) run on the
+/// [`Clock`] it was given: the wall clock on hardware, the rig's clock on a stepped
+/// simulated rig (`zfocus::sim`), so there is one driver whichever clock the controller
+/// runs on.
 #[derive(Debug)]
 pub struct SerialStage {
     link: Link,
+    clock: Box<dyn Clock>,
     started: Started,
     last_status: Option<StageStatus>,
 }
@@ -324,13 +334,24 @@ impl SerialStage {
         Ok(SerialStage::new(Link::open(path)?))
     }
 
-    /// Wraps an open link.
+    /// Wraps an open link; waits run on the wall clock.
     pub fn new(link: Link) -> SerialStage {
+        SerialStage::with_clock(link, Box::new(WallClock::default()))
+    }
+
+    /// Wraps an open link whose waits run on `clock`.
+    pub fn with_clock(link: Link, clock: Box<dyn Clock>) -> SerialStage {
         SerialStage {
             link,
+            clock,
             started: Started::default(),
             last_status: None,
         }
+    }
+
+    /// Lets `d` pass on this stage's clock (simulated time on a stepped rig).
+    pub fn pause(&mut self, d: Duration) -> Result<(), StageError> {
+        Ok(self.clock.sleep(d)?)
     }
 
     /// The last status this session read, if any.
@@ -411,7 +432,7 @@ impl SerialStage {
     }
 
     fn poll_rest(&mut self, axes: &[Axis]) -> Option<StageStatus> {
-        let deadline = Instant::now() + STOP_REST_WAIT;
+        let start = self.clock.elapsed();
         let mut last = None;
         loop {
             let Ok(raw) = self.read_status() else {
@@ -424,10 +445,13 @@ impl SerialStage {
                 .any(|a| a.moving && axes.contains(&a.axis));
             self.last_status = Some(status.clone());
             last = Some(status);
-            if !moving || Instant::now() >= deadline {
+            if !moving || self.clock.elapsed() - start >= STOP_REST_WAIT {
                 return last;
             }
-            std::thread::sleep(SETTLE_POLL_PERIOD);
+            let poll = self.clock.poll_period();
+            if self.clock.sleep(poll).is_err() {
+                return last;
+            }
         }
     }
 
@@ -724,7 +748,7 @@ impl Stage for SerialStage {
         timeout_s: f64,
     ) -> Result<StageStatus, StageError> {
         let timeout = units::seconds("settle timeout", timeout_s)?;
-        let deadline = Instant::now() + timeout;
+        let start = self.clock.elapsed();
         loop {
             let status = self.status()?;
             if let AxisSelect::One(axis) = axes {
@@ -732,19 +756,24 @@ impl Stage for SerialStage {
                     return Err(StageError::NoSuchAxis { axis });
                 }
             }
-            let moving: Vec<&AxisState> = status
+            let moving = status
                 .axes
                 .iter()
-                .filter(|a| a.moving && selected(axes, a.axis))
-                .collect();
-            if moving.is_empty() {
-                return Ok(status);
+                .any(|a| a.moving && selected(axes, a.axis));
+            if !moving {
+                let margin = self.clock.settle_margin();
+                if margin.is_zero() {
+                    return Ok(status);
+                }
+                self.clock.sleep(margin)?;
+                return self.status();
             }
-            let now = Instant::now();
-            if now >= deadline {
+            let waited = self.clock.elapsed() - start;
+            if waited >= timeout {
                 return Err(StageError::not_settled(&status, axes, timeout_s));
             }
-            std::thread::sleep(SETTLE_POLL_PERIOD.min(deadline - now));
+            let poll = self.clock.poll_period();
+            self.clock.sleep(poll.min(timeout - waited))?;
         }
     }
 }
@@ -1146,7 +1175,7 @@ mod tests {
             })
         };
         let mut stage = stage_on(&fake);
-        let started = Instant::now();
+        let started = std::time::Instant::now();
         let status = stage
             .wait_settled(AxisSelect::One(Axis::Piezo), 2.0)
             .expect("settles");

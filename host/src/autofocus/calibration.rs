@@ -11,10 +11,12 @@
 //! calibration ([`crate::depth::CalibrationRange`]), where the four-feature model passes
 //! some frames just beyond the edge with estimates up to 1 um short.
 
-use crate::calibrate::{calibrate, measure_names, CalibrateOptions, FeatureExtractor, Region};
+use crate::calibrate::{
+    calibrate, measure_names, sweep, CalibrateOptions, FeatureExtractor, Region, SweepPlan,
+};
 use crate::depth::{DepthModel, FeatureChoice, FitOptions};
 use crate::stage::Stage;
-use zfocus_protocol::{Axis, AxisSelect};
+use zfocus_protocol::Axis;
 
 use super::AutofocusError;
 use crate::camera::Camera;
@@ -32,8 +34,9 @@ pub struct SweepOptions {
     pub scene: Option<String>,
 }
 
-/// Sweeps `axis` over `focus_um +- half_range_um` and fits a GPR model of defocus on all
-/// nine focus measures; leaves the axis back at `focus_um`.
+/// Sweeps `axis` over `focus_um +- half_range_um` ([`crate::calibrate::sweep`], each
+/// frame labelled with its commanded offset) and fits a GPR model of defocus on all nine
+/// focus measures, without cross-validation; leaves the axis back at `focus_um`.
 pub fn calibrate_sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
     stage: &mut S,
     camera: &mut C,
@@ -42,22 +45,15 @@ pub fn calibrate_sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
 ) -> Result<DepthModel, AutofocusError> {
     let half = super::positive("sweep half_range_um", o.half_range_um)?;
     let step = super::positive("sweep step_um", o.step_um)?;
-    let n = (2.0 * half / step).round() as usize + 1;
+    let plan = SweepPlan::symmetric(axis, o.focus_um, half, step)?;
+    let swept = sweep(stage, camera, &plan, |_| ())?;
     let mut ex = FeatureExtractor::new(Region::Whole, true);
-    let mut rows = Vec::with_capacity(n);
-    let mut z_um = Vec::with_capacity(n);
+    let mut rows = Vec::with_capacity(swept.frames.len());
     let mut size = [0, 0];
-    for i in 0..n {
-        let offset = -half + 2.0 * half * i as f64 / (n - 1).max(1) as f64;
-        stage.move_to(axis, o.focus_um + offset)?;
-        stage.wait_settled(AxisSelect::One(axis), 5.0)?;
-        let frame = camera.capture()?;
+    for frame in &swept.frames {
         size = ex.measured_size(frame.width_px, frame.height_px);
-        rows.push(ex.measure(&frame)?.values);
-        z_um.push(offset);
+        rows.push(ex.measure(frame)?.values);
     }
-    stage.move_to(axis, o.focus_um)?;
-    stage.wait_settled(AxisSelect::One(axis), 5.0)?;
     let opts = CalibrateOptions {
         features: FeatureChoice::All,
         folds: 0,
@@ -65,5 +61,5 @@ pub fn calibrate_sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
         scene: o.scene.clone(),
         ..CalibrateOptions::default()
     };
-    Ok(calibrate(&measure_names(), &rows, &z_um, size, &opts)?.model)
+    Ok(calibrate(&measure_names(), &rows, &swept.z_um, size, &opts)?.model)
 }

@@ -38,8 +38,6 @@ pub mod brent;
 pub mod calibration;
 pub mod coarse_fine;
 pub mod lock;
-#[cfg(feature = "sim")]
-pub mod rig;
 pub mod single_shot;
 pub mod zstack;
 
@@ -111,6 +109,9 @@ pub enum AutofocusError {
     /// The camera failed or stopped.
     #[error(transparent)]
     Camera(#[from] CaptureError),
+    /// The calibration sweep failed.
+    #[error(transparent)]
+    Sweep(#[from] crate::calibrate::SweepError),
     /// A frame could not be measured.
     #[error(transparent)]
     Measure(#[from] CalibrateError),

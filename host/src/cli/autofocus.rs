@@ -11,12 +11,12 @@ use serde_json::json;
 
 use zfocus::autofocus::bench::{bench, BenchReport, SUCCESS_UM};
 use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
-use zfocus::autofocus::rig::{seeded_starts, RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::autofocus::{
     check_model, run, BrentOptions, CoarseFineOptions, DepthEstimator, FocuserConfig, LockOptions,
     Outcome, SingleShotOptions, Strategy, ZStackOptions,
 };
 use zfocus::depth::DepthModel;
+use zfocus::sim::rig::{seeded_starts, RigCamera, RigCameraConfig};
 use zfocus::vision::FocusMeasure;
 use zfocus::{Axis, AxisSelect, Stage as _};
 
@@ -170,7 +170,7 @@ pub struct AutofocusArgs {
 
 /// What to do, validated.
 struct Config {
-    scene: zfocus_hil_sim::camera::Scene,
+    scene: zfocus::sim::Scene,
     measure: FocusMeasure,
     /// One run from this start, or the benchmark.
     mode: Mode,
@@ -227,9 +227,9 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
     if !a.sim {
         bail!("autofocus runs on the simulated rig only so far: add --sim (zfocus has no hardware camera driver yet)");
     }
-    let scene = zfocus_hil_sim::camera::Scene::by_name(&a.scene)
+    let scene = zfocus::sim::Scene::by_name(&a.scene)
         .map_err(|e| anyhow::anyhow!("--scene {}: {e}", a.scene))?;
-    if matches!(scene, zfocus_hil_sim::camera::Scene::Pipette(_)) {
+    if matches!(scene, zfocus::sim::Scene::Pipette(_)) {
         bail!("--scene pipette: the pipette rides the manipulator; autofocus moves the piezo under a sample (platform-a, platform-b, robot-a, robot-b)");
     }
     let measure: FocusMeasure = a
@@ -337,14 +337,15 @@ pub fn main(args: AutofocusArgs, usage: u8) -> ExitCode {
 }
 
 fn execute(c: &Config) -> anyhow::Result<()> {
-    use zfocus_hil_sim::{SimConfig, SimRig};
+    use zfocus::sim::{SimConfig, SimSession};
 
-    let rig = SimRig::spawn(SimConfig {
+    let sim = SimSession::spawn(SimConfig {
         seed: c.seed,
         ..SimConfig::stepped()
     })
     .context("cannot start the simulated rig")?;
-    let mut stage = SteppedStage::open(&rig).context("cannot open the rig's port")?;
+    let rig = sim.rig();
+    let mut stage = sim.stage().context("cannot open the rig's port")?;
     let mut camera = RigCamera::new(
         &rig,
         c.scene.clone(),

@@ -17,11 +17,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use zfocus::calibrate::{
-    accuracy, analyze_frames, calibrate, measure_names, Accuracy, CalibrateOptions, Calibration,
-    DepthRow, FeatureExtractor, Region, ZTable,
+    accuracy, analyze_frames, calibrate, measure_names, sweep, Accuracy, CalibrateOptions,
+    Calibration, DepthRow, FeatureExtractor, Label, Region, SweepPlan, ZTable,
 };
 use zfocus::depth::{DepthModel, FeatureChoice, FitOptions, ModelSet};
-use zfocus::frames::{Frame, FrameSource};
+use zfocus::frames::Frame;
 use zfocus::report::{normalise, Band, Chart, Mark, Series};
 use zfocus::vision::{Roi, TrackerConfig};
 
@@ -365,7 +365,7 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
             ),
         };
         #[cfg(feature = "sim")]
-        zfocus_hil_sim::camera::Scene::by_name(&scene)
+        zfocus::sim::Scene::by_name(&scene)
             .map_err(|e| anyhow::anyhow!("--camera sim:{scene}: {e}"))?;
         Source::Port {
             port: port.clone(),
@@ -375,8 +375,7 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
         }
     } else if a.sim {
         #[cfg(feature = "sim")]
-        zfocus_hil_sim::camera::Scene::by_name(&a.scene)
-            .map_err(|e| anyhow::anyhow!("--scene: {e}"))?;
+        zfocus::sim::Scene::by_name(&a.scene).map_err(|e| anyhow::anyhow!("--scene: {e}"))?;
         let positions = sweep_positions(a.z_from_um, a.z_to_um, a.step_um)?;
         for (flag, v) in [("--pitch-deg", a.pitch_deg), ("--roll-deg", a.roll_deg)] {
             if !v.is_finite() || v.abs() > 90.0 {
@@ -565,7 +564,9 @@ fn load_stack(path: &Path, z: &Path, column: Option<&str>) -> anyhow::Result<Swe
 }
 
 /// Sweeps the simulated rig's piezo (the manipulator for the pipette) over `positions`
-/// (defocus, um) and renders a frame at each.
+/// (defocus, um) and renders a frame at each, labelled with its true defocus: the
+/// library's sweep ([`zfocus::calibrate::sweep`]) on a stepped-clock rig, so the waits
+/// run in simulated time and the same seed gives the same frames.
 #[cfg(feature = "sim")]
 pub(super) fn sim_sweep(
     scene: &str,
@@ -573,25 +574,25 @@ pub(super) fn sim_sweep(
     seed: u64,
     (pitch_deg, roll_deg): (f64, f64),
 ) -> anyhow::Result<Sweep> {
-    use zfocus::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
     use zfocus::frames::Pose;
-    use zfocus::{Axis, AxisSelect, SerialStage, Stage as _};
-    use zfocus_hil_sim::camera::{Scene, Trajectory};
-    use zfocus_hil_sim::{SimConfig, SimRig};
+    use zfocus::sim::camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+    use zfocus::sim::{Scene, SimSession, Trajectory};
+    use zfocus::Axis;
 
     let scene_v = Scene::by_name(scene)?;
     let mount = Mount::for_scene(&scene_v);
     let renderer = renderer_for(scene_v).context("cannot set up the simulated camera")?;
-    let rig = SimRig::spawn(SimConfig::default()).context("cannot start the simulated rig")?;
-    let mut stage =
-        SerialStage::open(rig.port_path()).context("cannot open the simulated rig's port")?;
+    let sim = SimSession::stepped().context("cannot start the simulated rig")?;
+    let mut stage = sim
+        .stage()
+        .context("cannot open the simulated rig's port")?;
     let (axis, centre_um) = match mount {
         Mount::Piezo => (Axis::Piezo, 50.0),
         Mount::Manipulator => (Axis::Manipulator, 12_500.0),
     };
     let mut camera = SimCamera::new(
         renderer,
-        RigStage::new(&rig),
+        RigStage::new(sim.rig()),
         SimCameraConfig {
             object: Trajectory::Static { z_um: 0.0 },
             focal_plane_z_um: centre_um,
@@ -606,59 +607,84 @@ pub(super) fn sim_sweep(
             seed,
         },
     );
+    let plan = SweepPlan {
+        axis,
+        centre_um,
+        offsets_um: positions.to_vec(),
+        settle_timeout_s: 30.0,
+        label: Label::Truth,
+        return_to_centre: false,
+    };
     let bar = progress(positions.len(), "sweep");
-    let mut frames = Vec::with_capacity(positions.len());
-    let mut z_um = Vec::with_capacity(positions.len());
-    for (i, &z) in positions.iter().enumerate() {
-        stage
-            .move_to(axis, centre_um + z)
-            .with_context(|| format!("sweep step {i}: moving to defocus {z} um"))?;
-        stage
-            .wait_settled(AxisSelect::One(axis), 30.0)
-            .with_context(|| format!("sweep step {i}: waiting for the stage"))?;
-        let frame = camera
-            .next_frame()?
-            .context("the simulated camera stopped")?;
-        let truth = frame
-            .truth
-            .map(|t| t.defocus_um)
-            .context("a simulated frame without truth")?;
-        z_um.push(truth);
-        frames.push(frame);
-        bar.inc(1);
-    }
+    let swept = sweep(&mut stage, &mut camera, &plan, |_| bar.inc(1))?;
     bar.finish_and_clear();
-    drop(camera);
-    drop(stage);
     Ok(Sweep {
-        frames,
-        z_um,
+        frames: swept.frames,
+        z_um: swept.z_um,
         what: format!("simulated sweep of {scene}, {} frames", positions.len()),
     })
 }
 
-/// Sweeps the piezo of the controller on `port` through the [`zfocus::Stage`] trait,
-/// with the simulated camera rendering each frame where the controller's sensor says
-/// the piezo is (the object in focus at the sweep's centre, 50 um).
+/// Sweeps the piezo of the controller on `port` through the [`zfocus::Stage`] trait
+/// (the library's sweep, each frame labelled where the controller's sensor says the
+/// piezo is), with the simulated camera rendering each frame there (the object in focus
+/// at the sweep's centre, 50 um).
 #[cfg(feature = "sim")]
 fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep> {
-    use zfocus::frames::sim_camera::{
+    use std::cell::RefCell;
+    use std::rc::Rc;
+    use zfocus::sim::camera::{
         renderer_for, Mount, SimCamera, SimCameraConfig, StageSample, StageTruth, StageTruthError,
     };
-    use zfocus::{Axis, AxisSelect, SerialStage, Stage};
-    use zfocus_hil_sim::camera::{Scene, Trajectory};
+    use zfocus::sim::{Scene, Trajectory};
+    use zfocus::{Axis, AxisSelect, SerialStage, Stage, StageInfo, StageStatus};
 
-    /// Where the controller reports the axes, as the camera's stage truth.
-    struct Readback(SerialStage);
-    impl StageTruth for Readback {
+    /// The one stage, shared by the sweep (which moves it) and the camera (which renders
+    /// where the controller reports the axes).
+    #[derive(Clone)]
+    struct Shared(Rc<RefCell<SerialStage>>);
+    impl StageTruth for Shared {
         fn sample(&mut self, t_s: f64) -> Result<StageSample, StageTruthError> {
-            let s = self.0.status()?;
+            let s = self.0.borrow_mut().status()?;
             let at = |axis| s.axis(axis).map_or(f64::NAN, |a| a.position_um);
             Ok(StageSample {
                 t_s,
                 piezo_um: at(Axis::Piezo),
                 manipulator_um: at(Axis::Manipulator),
             })
+        }
+    }
+    impl Stage for Shared {
+        fn info(&mut self) -> Result<StageInfo, zfocus::StageError> {
+            self.0.borrow_mut().info()
+        }
+        fn status(&mut self) -> Result<StageStatus, zfocus::StageError> {
+            self.0.borrow_mut().status()
+        }
+        fn move_to(&mut self, axis: Axis, um: f64) -> Result<(), zfocus::StageError> {
+            self.0.borrow_mut().move_to(axis, um)
+        }
+        fn move_by(&mut self, axis: Axis, um: f64) -> Result<(), zfocus::StageError> {
+            self.0.borrow_mut().move_by(axis, um)
+        }
+        fn set_speed(&mut self, axis: Axis, v: f64) -> Result<(), zfocus::StageError> {
+            self.0.borrow_mut().set_speed(axis, v)
+        }
+        fn stop(&mut self, axes: AxisSelect) -> Result<(), zfocus::StageError> {
+            self.0.borrow_mut().stop(axes)
+        }
+        fn home(&mut self, axis: Axis) -> Result<(), zfocus::StageError> {
+            self.0.borrow_mut().home(axis)
+        }
+        fn clear_faults(&mut self) -> Result<(), zfocus::StageError> {
+            self.0.borrow_mut().clear_faults()
+        }
+        fn wait_settled(
+            &mut self,
+            axes: AxisSelect,
+            timeout_s: f64,
+        ) -> Result<StageStatus, zfocus::StageError> {
+            self.0.borrow_mut().wait_settled(axes, timeout_s)
         }
     }
 
@@ -669,11 +695,13 @@ fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::
         );
     }
     let renderer = renderer_for(scene_v).context("cannot set up the simulated camera")?;
-    let stage = SerialStage::open(port).with_context(|| format!("cannot open {port}"))?;
+    let stage = Shared(Rc::new(RefCell::new(
+        SerialStage::open(port).with_context(|| format!("cannot open {port}"))?,
+    )));
     let centre_um = 50.0;
     let mut camera = SimCamera::new(
         renderer,
-        Readback(stage),
+        stage.clone(),
         SimCameraConfig {
             object: Trajectory::Static { z_um: 0.0 },
             focal_plane_z_um: centre_um,
@@ -684,34 +712,24 @@ fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::
             seed,
         },
     );
+    let plan = SweepPlan {
+        axis: Axis::Piezo,
+        centre_um,
+        offsets_um: positions.to_vec(),
+        settle_timeout_s: 30.0,
+        label: Label::Truth,
+        return_to_centre: false,
+    };
     // Ctrl-C, SIGTERM or a failed step stop the piezo this sweep moved (run::stopping).
     let _critical = zfocus::interrupt::Critical::enter();
-    let mut steps = || -> anyhow::Result<(Vec<zfocus::frames::Frame>, Vec<f64>)> {
-        let bar = progress(positions.len(), "sweep");
-        let mut frames = Vec::with_capacity(positions.len());
-        let mut z_um = Vec::with_capacity(positions.len());
-        for (i, &z) in positions.iter().enumerate() {
-            let stage = &mut camera.stage_mut().0;
-            stage.move_to(Axis::Piezo, centre_um + z).with_context(|| {
-                format!("sweep step {i}: moving the piezo to {} um", centre_um + z)
-            })?;
-            stage
-                .wait_settled(AxisSelect::One(Axis::Piezo), 30.0)
-                .with_context(|| format!("sweep step {i}: waiting for the piezo"))?;
-            let frame = camera.next_frame()?.context("the camera stopped")?;
-            let z_read = frame.truth.map(|t| t.defocus_um).filter(|z| z.is_finite());
-            z_um.push(z_read.context("the controller reports no piezo position")?);
-            frames.push(frame);
-            bar.inc(1);
-        }
-        bar.finish_and_clear();
-        Ok((frames, z_um))
-    };
-    let swept = steps();
-    let (frames, z_um) = super::run::stopping(&mut camera.stage_mut().0, swept)?;
+    let bar = progress(positions.len(), "sweep");
+    let swept =
+        sweep(&mut stage.clone(), &mut camera, &plan, |_| bar.inc(1)).map_err(anyhow::Error::from);
+    bar.finish_and_clear();
+    let swept = super::run::stopping(&mut stage.0.borrow_mut(), swept)?;
     Ok(Sweep {
-        frames,
-        z_um,
+        frames: swept.frames,
+        z_um: swept.z_um,
         what: format!(
             "piezo sweep of the controller on {port} with the simulated {scene} camera, {} frames",
             positions.len()

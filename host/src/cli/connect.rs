@@ -14,7 +14,7 @@ pub struct Connection {
     /// Whether `port` is the in-process simulated rig's.
     pub sim: bool,
     #[cfg(feature = "sim")]
-    _rig: Option<zfocus_hil_sim::SimRig>,
+    _rig: Option<zfocus::sim::SimSession>,
 }
 
 impl Connection {
@@ -36,17 +36,17 @@ impl Connection {
 #[cfg(feature = "sim")]
 fn open_sim() -> anyhow::Result<Connection> {
     use anyhow::Context as _;
-    use zfocus_hil_sim::{SimConfig, SimRig};
+    use zfocus::sim::{SimConfig, SimSession};
     // Real time, no link faults, the default rig, manipulator homed and parked mid-travel.
-    let rig = SimRig::spawn(SimConfig::default()).context("cannot start the simulated rig")?;
-    let port = rig.port_path().to_owned();
+    let sim = SimSession::spawn(SimConfig::default()).context("cannot start the simulated rig")?;
+    let port = sim.port_path().to_owned();
     let stage = SerialStage::open(&port)
         .with_context(|| format!("cannot open the simulated rig's port {port}"))?;
     Ok(Connection {
         stage,
         port,
         sim: true,
-        _rig: Some(rig),
+        _rig: Some(sim),
     })
 }
 

@@ -15,7 +15,6 @@ use serde_json::json;
 
 use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
 use zfocus::autofocus::lock::{hold, HoldRow};
-use zfocus::autofocus::rig::{RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::autofocus::{
     run, BrentOptions, DepthEstimator, Focuser, FocuserConfig, Outcome, SingleShotOptions,
     Strategy, ZStackOptions,
@@ -23,6 +22,7 @@ use zfocus::autofocus::{
 use zfocus::cnn::BackendChoice;
 use zfocus::report::{Chart, Series};
 use zfocus::servo::ServoOutcome;
+use zfocus::sim::rig::{RigCamera, RigCameraConfig};
 use zfocus::{Axis, AxisSelect, Stage as _};
 
 use super::output::run_command;
@@ -139,19 +139,20 @@ fn servo_args(a: &DemoArgs) -> super::servo::ServoArgs {
 }
 
 fn execute(a: &DemoArgs, servo_config: &super::servo::Config) -> anyhow::Result<()> {
-    use zfocus_hil_sim::camera::{Scene, Trajectory};
-    use zfocus_hil_sim::{SimConfig, SimRig};
+    use zfocus::sim::{Scene, Trajectory};
+    use zfocus::sim::{SimConfig, SimSession};
 
     let started = Instant::now();
     std::fs::create_dir_all(&a.out)
         .with_context(|| format!("cannot create the report folder {}", a.out.display()))?;
     let platform = Scene::by_name("platform-a")?;
-    let rig = SimRig::spawn(SimConfig {
+    let sim = SimSession::spawn(SimConfig {
         seed: a.seed,
         ..SimConfig::stepped()
     })
     .context("cannot start the simulated rig")?;
-    let mut stage = SteppedStage::open(&rig).context("cannot open the rig's port")?;
+    let rig = sim.rig();
+    let mut stage = sim.stage().context("cannot open the rig's port")?;
     let cam_config = RigCameraConfig {
         focus_um: FOCUS_UM,
         fps: 50.0,
@@ -257,7 +258,7 @@ fn execute(a: &DemoArgs, servo_config: &super::servo::Config) -> anyhow::Result<
         t.elapsed().as_secs_f64()
     );
     drop(stage);
-    drop(rig);
+    sim.shutdown();
 
     // 4. The pipette.
     let t = Instant::now();
@@ -345,7 +346,7 @@ fn write_report(
     dir: &Path,
     outcomes: &[Outcome],
     lock: &[HoldRow],
-    drift: &zfocus_hil_sim::camera::Trajectory,
+    drift: &zfocus::sim::Trajectory,
     servo: &ServoOutcome,
 ) -> anyhow::Result<Vec<PathBuf>> {
     let mut files = Vec::new();

@@ -9,14 +9,14 @@ use anyhow::{bail, Context as _};
 use clap::Args;
 use serde_json::json;
 
-use zfocus::autofocus::rig::{seeded_starts, RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::cnn::{shipped, BackendChoice, Classifier, ModelSource};
 use zfocus::fit::ModelKind;
-use zfocus::frames::sim_camera::frame_spec_of;
 use zfocus::servo::{
     bench, calibrate_roi_offset, check_classifier, ServoBench, ServoOptions, ServoOutcome,
     SUCCESS_UM,
 };
+use zfocus::sim::camera::frame_spec_of;
+use zfocus::sim::rig::{seeded_starts, RigCamera, RigCameraConfig};
 
 use super::output::run_command;
 
@@ -207,7 +207,7 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
         }
     }
     let card = model.card().with_context(|| format!("--model {model}"))?;
-    let pipette = zfocus_hil_sim::camera::Scene::by_name("pipette")?;
+    let pipette = zfocus::sim::Scene::by_name("pipette")?;
     zfocus::fit::check(
         &card.spec(model.to_string()),
         &frame_spec_of(&pipette),
@@ -246,17 +246,18 @@ pub struct RigServo {
 
 /// Spawns a rig, loads the classifier and runs the servo from each start.
 pub fn run_on_rig(c: &Config) -> anyhow::Result<RigServo> {
-    use zfocus_hil_sim::camera::Scene;
-    use zfocus_hil_sim::{SimConfig, SimRig};
+    use zfocus::sim::Scene;
+    use zfocus::sim::{SimConfig, SimSession};
 
     let mut classifier = Classifier::load_from(&c.model, c.backend)
         .with_context(|| format!("cannot load the depth classifier {}", c.model))?;
-    let rig = SimRig::spawn(SimConfig {
+    let sim = SimSession::spawn(SimConfig {
         seed: c.seed,
         ..SimConfig::stepped()
     })
     .context("cannot start the simulated rig")?;
-    let mut stage = SteppedStage::open(&rig).context("cannot open the rig's port")?;
+    let rig = sim.rig();
+    let mut stage = sim.stage().context("cannot open the rig's port")?;
     let mut camera = RigCamera::pipette(
         &rig,
         Scene::by_name("pipette")?,

@@ -627,20 +627,6 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
 /// The plots `track --report` writes (`fuse --report`: the first two).
 const TRACK_REPORT: &[&str] = &["depth_vs_time", "residual_histogram", "piezo_vs_time"];
 
-#[derive(Debug, Clone, Copy, Serialize)]
-struct TrackRow {
-    frame: usize,
-    time_s: f64,
-    truth_um: f64,
-    raw_um: f64,
-    raw_sigma_um: f64,
-    fused_um: Option<f64>,
-    fused_sigma_um: Option<f64>,
-    piezo_um: f64,
-    status: &'static str,
-    lock: &'static str,
-}
-
 /// The platforms' GPR: `--model FILE`, or a calibration sweep of the rig's piezo over +-3
 /// um in 0.01 um steps with four features and 5-fold cross-validation.
 fn platform_model(a: &TrackArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
@@ -692,17 +678,15 @@ pub(crate) fn track_once(
 ) -> anyhow::Result<TrackSummary> {
     use zfocus::calibrate::Region;
     use zfocus::depth::ModelSet;
-    use zfocus::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
-    use zfocus::frames::{FrameSource as _, Pose};
+    use zfocus::frames::Pose;
     use zfocus::hybrid::{
-        Calibrator, Estimator, EstimatorConfig, HybridEstimator, Kind, PoseKey, RunFrame,
-        SigmaScale,
+        Calibrator, Estimator, EstimatorConfig, HybridEstimator, PoseKey, SigmaScale,
     };
-    use zfocus::{Axis, SerialStage, Stage as _};
-    use zfocus_firmware::Duration;
-    use zfocus_hil_sim::camera::{RandomWalk, Scene, Trajectory};
-    use zfocus_hil_sim::{SimConfig, SimRig};
-    use zfocus_protocol::{LockPhase, MeasurementKind};
+    use zfocus::sim::camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+    use zfocus::sim::{RandomWalk, Scene, Trajectory};
+    use zfocus::sim::{SimConfig, SimSession};
+    use zfocus::track::TrackOptions;
+    use zfocus::{Axis, Stage as _};
 
     let scene = Scene::by_name(&a.scene)?;
     let robot = scene.takes_pose();
@@ -774,7 +758,7 @@ pub(crate) fn track_once(
     )?;
     // Before the rig starts and anything moves: the CNN and the GPRs must suit this
     // camera's frames (size, scene) and the CNN be a pose model.
-    est.check_fits(&zfocus::frames::sim_camera::frame_spec_of(&scene))
+    est.check_fits(&zfocus::sim::camera::frame_spec_of(&scene))
         .context("the models do not suit the simulated camera")?;
     let sigma_scale = est
         .models()
@@ -797,29 +781,30 @@ pub(crate) fn track_once(
     let renderer = renderer_for(scene).context("cannot set up the simulated camera")?;
     let config = SimConfig {
         seed: a.seed,
-        link_faults: zfocus_hil_sim::LinkFaults::both(zfocus_hil_sim::FaultRates {
+        link_faults: zfocus::sim::LinkFaults::both(zfocus::sim::FaultRates {
             corrupt: a.corrupt,
-            ..zfocus_hil_sim::FaultRates::NONE
+            ..zfocus::sim::FaultRates::NONE
         }),
         ..SimConfig::stepped()
     };
-    let rig = SimRig::spawn(config).context("cannot start the simulated rig")?;
+    let sim = SimSession::spawn(config).context("cannot start the simulated rig")?;
+    let rig = sim.rig();
     // The simulated controller answers in microseconds of wall time (its clock stands
     // still meanwhile), so a lost frame is retried quickly. With 1 % of bytes corrupted an
     // 80 B focus-state reply arrives damaged 55 % of the time: 10 tries would fail one
     // request in 400 (0.55^10), 40 tries one in 10^10.
-    let link = zfocus::Link::open_with(
-        rig.port_path(),
-        zfocus::LinkConfig::with(std::time::Duration::from_millis(20), 40),
-    )
-    .context("cannot open the rig's port")?;
-    let mut stage = SerialStage::new(link);
+    let mut stage = sim
+        .stage_with(zfocus::LinkConfig::with(
+            std::time::Duration::from_millis(20),
+            40,
+        ))
+        .context("cannot open the rig's port")?;
     if let Some(q) = a.process_noise {
         stage.set_filter_tuning(tuning(Some(q), None)?)?;
     }
     const CENTRE_UM: f64 = 50.0;
     stage.move_to(Axis::Piezo, CENTRE_UM)?;
-    rig.try_advance(Duration::from_micros(200_000))?;
+    stage.pause(std::time::Duration::from_millis(200))?;
     let n = (a.duration_s * a.fps).round() as usize;
     let centre = a.start_um;
     let base = match a.trajectory {
@@ -856,11 +841,9 @@ pub(crate) fn track_once(
     } else {
         base
     };
-    let rig_stage = RigStage::new(&rig);
-    let start_us = rig.now().as_micros();
     let mut camera = SimCamera::new(
         renderer,
-        rig_stage,
+        RigStage::new(rig),
         SimCameraConfig {
             object,
             focal_plane_z_um: CENTRE_UM,
@@ -875,134 +858,37 @@ pub(crate) fn track_once(
             seed: a.seed,
         },
     );
-    if a.lock {
-        stage.focus_lock(true, a.target_um)?;
-    }
-    let latency = Duration::from_micros((a.latency_ms * 1000.0).round() as u64);
-    let mut rows = Vec::with_capacity(n);
-    let mut run = Vec::with_capacity(if a.cnn.compare { n } else { 0 });
-    let mut frames_to_lock = None;
-    let mut losses = 0usize;
-    let mut lost_reasons: Vec<&'static str> = Vec::new();
-    let (mut rejected_run, mut longest_run) = (0usize, 0usize);
-    let mut last_phase = LockPhase::Idle;
-    let mut prev_time_us = None;
-    while let Some(frame) = camera.next_frame()? {
-        let truth = frame.truth.context("a simulated frame without truth")?;
-        let e = est.estimate(&frame)?;
-        rig.try_advance(latency)?;
-        let frame_time_us = start_us + (frame.timestamp_s * 1e6).round() as u64;
-        let mut status = "none";
-        let mut raw_sigma = f64::NAN;
-        for m in e.measurements(kind) {
-            let wire = match (m.kind, prev_time_us) {
-                (Kind::Absolute, _) => {
-                    raw_sigma = m.sigma_um;
-                    MeasurementKind::Absolute
-                }
-                (Kind::Increment, Some(from)) => MeasurementKind::Increment {
-                    from_frame_time_us: from,
-                },
-                (Kind::Increment, None) => continue,
-            };
-            let s = match stage.send_measurement(frame_time_us, wire, m.value_um, m.sigma_um)? {
-                Ok(()) => "fused",
-                Err(why) => why.name(),
-            };
-            // One status per frame: the first rejection, else fused.
-            if status == "none" || status == "fused" {
-                status = s;
-            }
-        }
-        prev_time_us = Some(frame_time_us);
-        let fs = stage.focus_state()?;
-        let fused = fs.filter_time_us.map(|_| f64::from(fs.defocus_nm) / 1000.0);
-        let fused_sigma = fs
-            .filter_time_us
-            .map(|_| f64::from(fs.covariance[0].max(0.0)).sqrt() / 1000.0);
-        if fs.lock == LockPhase::Locked && frames_to_lock.is_none() {
-            frames_to_lock = Some(rows.len() + 1);
-        }
-        if fs.lock == LockPhase::Lost && last_phase != LockPhase::Lost {
-            losses += 1;
-            lost_reasons.push(fs.lost_reason.map_or("unknown", |r| r.name()));
-        }
-        if status == "outlier" {
-            rejected_run += 1;
-            longest_run = longest_run.max(rejected_run);
-        } else {
-            rejected_run = 0;
-        }
-        last_phase = fs.lock;
-        rows.push(TrackRow {
-            frame: frame.index,
-            time_s: frame.timestamp_s,
-            truth_um: truth.defocus_um,
-            raw_um: e.raw_um(kind).unwrap_or(f64::NAN),
-            raw_sigma_um: raw_sigma,
-            fused_um: fused,
-            fused_sigma_um: fused_sigma,
-            piezo_um: truth.stage_z_um.unwrap_or(f64::NAN),
-            status,
-            lock: match fs.lock {
-                LockPhase::Idle => "idle",
-                LockPhase::Acquiring => "acquiring",
-                LockPhase::Locked => "locked",
-                LockPhase::Lost => "lost",
-            },
-        });
-        if a.cnn.compare {
-            run.push(RunFrame {
-                time_s: frame.timestamp_s,
-                stage_um: truth.stage_z_um.unwrap_or(CENTRE_UM),
-                estimate: e,
-            });
-        }
-    }
-    let fs = stage.focus_state()?;
-    if a.lock {
-        stage.focus_lock(false, 0.0)?;
-    }
-    let retries = u64::from(stage.link().counters().retransmissions);
+    let tracked = zfocus::track::track(
+        &mut stage,
+        &mut camera,
+        &mut est,
+        &TrackOptions {
+            estimator: kind,
+            frames: n,
+            lock_target_um: a.lock.then_some(a.target_um),
+            latency: std::time::Duration::from_micros((a.latency_ms * 1000.0).round() as u64),
+            keep_estimates: a.cnn.compare,
+        },
+    )?;
     drop(camera);
     drop(stage);
     if let (Some(p), false) = (&a.gpr_set, est.calibrated().is_empty()) {
         write_file(p, &est.models().to_json()?)?;
     }
+    let rows = &tracked.rows;
+    let truth: Vec<f64> = rows.iter().map(|r| r.truth_um).collect();
     let compared = a.cnn.compare.then(|| {
-        let truth: Vec<f64> = rows.iter().map(|r| r.truth_um).collect();
         let t = a
             .process_noise
             .map_or(Ok(zfocus_firmware::default_filter_tuning()), |q| {
                 tuning(Some(q), None)
             });
-        t.map(|t| zfocus::hybrid::compare(&Estimator::ALL, &run, &truth, t))
+        t.map(|t| zfocus::hybrid::compare(&Estimator::ALL, &tracked.run, &truth, t))
     });
     let compared = compared.transpose()?;
-    let rmse = |e: &[f64]| (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt();
-    let raw_e: Vec<f64> = rows
-        .iter()
-        .map(|r| r.raw_um - r.truth_um)
-        .filter(|e| e.is_finite())
-        .collect();
-    let fused_e: Vec<f64> = rows
-        .iter()
-        .filter_map(|r| Some(r.fused_um? - r.truth_um))
-        .collect();
-    let raw_rmse = rmse(&raw_e);
-    let fused_rmse = (!fused_e.is_empty()).then(|| rmse(&fused_e));
-    let lock_rms = a.lock.then(|| {
-        let after: Vec<f64> = rows
-            .iter()
-            .skip(frames_to_lock.unwrap_or(rows.len()))
-            .map(|r| r.truth_um - a.target_um)
-            .collect();
-        if after.is_empty() {
-            f64::NAN
-        } else {
-            rmse(&after)
-        }
-    });
+    let raw_rmse = tracked.raw_rmse_um();
+    let fused_rmse = tracked.fused_rmse_um();
+    let fs = &tracked.final_state;
     let summary = TrackSummary {
         frames: rows.len(),
         raw_rmse_um: raw_rmse,
@@ -1012,12 +898,15 @@ pub(crate) fn track_once(
         outliers: fs.outliers,
         invalid: fs.invalid,
         reacquisitions: fs.reacquisitions,
-        longest_rejection_run: longest_run,
-        lock_rms_residual_um: lock_rms.filter(|v| v.is_finite()),
-        frames_to_lock: if a.lock { frames_to_lock } else { None },
-        lock_losses: a.lock.then_some(losses),
-        lost_reasons,
-        retries,
+        longest_rejection_run: tracked.longest_rejection_run,
+        lock_rms_residual_um: a
+            .lock
+            .then(|| tracked.lock_residual_um(a.target_um))
+            .filter(|v| v.is_finite()),
+        frames_to_lock: if a.lock { tracked.frames_to_lock } else { None },
+        lock_losses: a.lock.then_some(tracked.lock_losses),
+        lost_reasons: tracked.lost_reasons.clone(),
+        retries: tracked.retries,
         sigma_scale,
         estimator: kind,
         gpr_pose: robot.then(|| gpr_pose.clone()),
@@ -1025,10 +914,7 @@ pub(crate) fn track_once(
         frames_without_gpr: est.frames_without_gpr(),
         increments_gated: est.increments_gated(),
         compare: compared.clone(),
-        increment_z_rms: zfocus::hybrid::increment_z_rms(
-            &run,
-            &rows.iter().map(|r| r.truth_um).collect::<Vec<_>>(),
-        ),
+        increment_z_rms: zfocus::hybrid::increment_z_rms(&tracked.run, &truth),
     };
     if quiet {
         return Ok(summary);
@@ -1039,7 +925,7 @@ pub(crate) fn track_once(
         let mut s = String::from(
             "frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,piezo_um,status,lock\n",
         );
-        for r in &rows {
+        for r in rows {
             let _ = writeln!(
                 s,
                 "{},{},{},{},{},{},{},{},{},{}",
@@ -1142,7 +1028,7 @@ pub(crate) fn track_once(
                 summary
                     .lock_rms_residual_um
                     .map_or("-".into(), |v| format!("{v:.4} um")),
-                losses,
+                tracked.lock_losses,
                 if summary.lost_reasons.is_empty() {
                     String::new()
                 } else {

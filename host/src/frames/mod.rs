@@ -1,6 +1,6 @@
 //! Frames and where they come from: the [`FrameSource`] trait, the [`Frame`] it
 //! yields, and its implementations ([`TiffStack`], [`ImageFolder`] and, with the
-//! `sim` feature, the simulated camera in `sim_camera`); ground truth from CSV
+//! `sim` feature, the simulated camera in `crate::sim::camera`); ground truth from CSV
 //! sidecars ([`sidecar`]); the writers that put
 //! frames back on disk ([`write`]) and the contact sheets that show them
 //! ([`contact_sheet`]).
@@ -13,8 +13,6 @@ use std::path::{Path, PathBuf};
 pub mod contact_sheet;
 pub mod folder;
 pub mod sidecar;
-#[cfg(feature = "sim")]
-pub mod sim_camera;
 pub mod tiff_stack;
 pub mod write;
 

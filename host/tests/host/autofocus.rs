@@ -7,12 +7,12 @@
 use std::sync::OnceLock;
 
 use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
-use zfocus::autofocus::rig::{RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::autofocus::{
     run, AutofocusError, BrentOptions, CoarseFineOptions, DepthEstimator, FocuserConfig,
     LockOptions, Outcome, SingleShotOptions, Strategy, ZStackOptions,
 };
 use zfocus::depth::DepthModel;
+use zfocus::sim::rig::{RigCamera, RigCameraConfig};
 use zfocus::{Axis, AxisSelect, Stage as _};
 use zfocus_hil_sim::camera::Scene;
 use zfocus_hil_sim::{SimConfig, SimRig};
@@ -34,12 +34,13 @@ fn model_b() -> &'static DepthModel {
 }
 
 fn calibrated(scene: &str) -> DepthModel {
-    let rig = SimRig::spawn(SimConfig {
+    let sim = zfocus::sim::SimSession::spawn(SimConfig {
         seed: 1000,
         ..SimConfig::stepped()
     })
     .expect("rig");
-    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let rig = sim.rig();
+    let mut stage = sim.stage().expect("stage");
     let mut camera = camera_of(&rig, scene, FOCUS_UM, 1000);
     calibrate_sweep(
         &mut stage,
@@ -103,8 +104,9 @@ fn run_on(
     focus_um: f64,
     strategy: &Strategy,
 ) -> (Result<Outcome, AutofocusError>, f64, f64) {
-    let rig = SimRig::spawn(SimConfig::stepped()).expect("rig");
-    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let sim = zfocus::sim::SimSession::spawn(SimConfig::stepped()).expect("rig");
+    let rig = sim.rig();
+    let mut stage = sim.stage().expect("stage");
     let mut cam = camera_of(&rig, scene, focus_um, 7);
     stage.move_to(Axis::Piezo, focus_um + start_um).unwrap();
     stage
@@ -300,8 +302,9 @@ fn issue_16_a_model_that_cannot_see_stops_and_says_so() {
 /// two frames (one to estimate, one to verify), from 20 starts.
 #[test]
 fn issue_16_single_shot_from_the_edge_of_its_calibration_takes_two_frames() {
-    let rig = SimRig::spawn(SimConfig::stepped()).expect("rig");
-    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let sim = zfocus::sim::SimSession::spawn(SimConfig::stepped()).expect("rig");
+    let rig = sim.rig();
+    let mut stage = sim.stage().expect("stage");
     let mut cam = camera(&rig, FOCUS_UM, 17);
     let estimator = DepthEstimator::new(model().clone()).expect("estimator");
     for i in 0..20 {

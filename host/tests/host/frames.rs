@@ -437,13 +437,13 @@ fn a_stack_writer_refuses_odd_frames() {
 
 #[cfg(feature = "sim")]
 mod sim {
-    use zfocus::frames::sim_camera::{
+    use zfocus::frames::{FrameSource, ImageFolder, Sidecar, TiffStack};
+    use zfocus::sim::camera::{
         renderer_for, FixedStage, Mount, RigStage, SimCamera, SimCameraConfig, StageFn,
     };
-    use zfocus::frames::{FrameSource, ImageFolder, Sidecar, TiffStack};
     use zfocus::{Axis, AxisSelect, SerialStage, Stage};
     use zfocus_hil_sim::camera::{Scene, Trajectory};
-    use zfocus_hil_sim::{SimConfig, SimRig};
+    use zfocus_hil_sim::SimConfig;
 
     use super::scratch;
 
@@ -484,7 +484,8 @@ mod sim {
 
     #[test]
     fn the_camera_follows_the_simulated_rigs_true_piezo() {
-        let rig = SimRig::spawn(SimConfig::default()).expect("rig");
+        let sim = zfocus::sim::SimSession::spawn(SimConfig::default()).expect("rig");
+        let rig = sim.rig();
         let mut stage = SerialStage::open(rig.port_path()).expect("open");
         stage.move_to(Axis::Piezo, 42.0).expect("move");
         stage
@@ -505,7 +506,8 @@ mod sim {
 
     #[test]
     fn on_the_stepped_clock_the_rig_is_advanced_to_each_exposure() {
-        let rig = SimRig::spawn(SimConfig::stepped()).expect("rig");
+        let sim = zfocus::sim::SimSession::spawn(SimConfig::stepped()).expect("rig");
+        let rig = sim.rig();
         let start = rig.now().as_micros();
         let renderer = renderer_for(Scene::by_name("platform-a").unwrap()).unwrap();
         let mut cam = SimCamera::new(renderer, RigStage::new(&rig), config(4, 0.0));

@@ -6,12 +6,12 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use zfocus::autofocus::rig::{RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::cnn::{BackendChoice, Classifier};
 use zfocus::depth::{DepthModel, FeatureChoice, FitOptions};
 use zfocus::servo::{bench, ServoError, ServoOptions};
+use zfocus::sim::rig::{RigCamera, RigCameraConfig};
 use zfocus_hil_sim::camera::Scene;
-use zfocus_hil_sim::{SimConfig, SimRig};
+use zfocus_hil_sim::SimConfig;
 
 use crate::support::{one_json_object, stderr, stdout, zfocus, Scratch};
 
@@ -71,12 +71,13 @@ fn servo_refuses_a_pose_model_before_the_rig_starts() {
 /// camera returns the mismatch and the manipulator has not moved by a nanometre.
 #[test]
 fn the_servo_library_refuses_a_pose_model_and_the_manipulator_stays() {
-    let rig = SimRig::spawn(SimConfig {
+    let sim = zfocus::sim::SimSession::spawn(SimConfig {
         seed: 5,
         ..SimConfig::stepped()
     })
     .expect("rig");
-    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let rig = sim.rig();
+    let mut stage = sim.stage().expect("stage");
     let mut camera = RigCamera::pipette(
         &rig,
         Scene::by_name("pipette").expect("scene"),

@@ -53,7 +53,8 @@ fn stderr(o: &Output) -> String {
 /// target, the moment the process has exited (the watchdog would need 1 s more).
 #[test]
 fn a_signal_on_a_waiting_move_stops_the_axis_before_exit() {
-    let rig = SimRig::spawn(SimConfig::default()).expect("rig");
+    let sim = zfocus::sim::SimSession::spawn(SimConfig::default()).expect("rig");
+    let rig = sim.rig();
     for (signal, code, name) in [
         (Signal::SIGINT, 130, "SIGINT (Ctrl-C)"),
         (Signal::SIGTERM, 143, "SIGTERM"),
@@ -98,14 +99,15 @@ fn a_signal_on_a_waiting_move_stops_the_axis_before_exit() {
             "{name}: moved {moved_um:.0} of {asked_um:.0} um"
         );
     }
-    rig.shutdown();
+    sim.shutdown();
 }
 
 /// A wait that runs out (`--timeout-s 0.4` on a 3.75 s move) fails with exit 1 and
 /// stops what it started, and says both.
 #[test]
 fn a_wait_that_runs_out_stops_the_axis() {
-    let rig = SimRig::spawn(SimConfig::default()).expect("rig");
+    let sim = zfocus::sim::SimSession::spawn(SimConfig::default()).expect("rig");
+    let rig = sim.rig();
     let child = spawn(&[
         "stage",
         "--port",
@@ -129,7 +131,7 @@ fn a_wait_that_runs_out_stops_the_axis() {
     );
     assert!(!m.moving, "the manipulator still moves: {m:?}");
     assert!(m.position_nm < 18_000_000, "{m:?}");
-    rig.shutdown();
+    sim.shutdown();
 }
 
 /// Another process reading the same port takes the controller's replies: `stage
@@ -144,7 +146,8 @@ fn a_port_someone_else_reads_times_out_with_the_reason() {
             let _ = self.0.wait();
         }
     }
-    let rig = SimRig::spawn(SimConfig::default()).expect("rig");
+    let sim = zfocus::sim::SimSession::spawn(SimConfig::default()).expect("rig");
+    let rig = sim.rig();
     let reader = Reader(
         Command::new("cat")
             .arg(rig.port_path())
@@ -188,5 +191,5 @@ fn a_port_someone_else_reads_times_out_with_the_reason() {
         "stage status alone",
     );
     assert!(out.status.success(), "{}", stderr(&out));
-    rig.shutdown();
+    sim.shutdown();
 }

@@ -5,13 +5,13 @@
 
 use std::path::{Path, PathBuf};
 
-use zfocus::autofocus::rig::{RigCamera, RigCameraConfig, SteppedStage};
 use zfocus::cnn::{BackendChoice, Classifier};
 use zfocus::frames::Frame;
 use zfocus::servo::{
     bench, calibrate_roi_offset, place, servo, DepthClass, DepthClassifier, ServoError,
     ServoOptions, StopReason, SIM_ROI_PEAK_OFFSET_UM,
 };
+use zfocus::sim::rig::{RigCamera, RigCameraConfig};
 use zfocus::Stage as _;
 use zfocus_hil_sim::camera::{PipetteParams, Scene};
 use zfocus_hil_sim::{SimConfig, SimRig};
@@ -29,8 +29,8 @@ fn classifier() -> Classifier {
     Classifier::load(&model(), BackendChoice::Tract).expect("the pipette model loads")
 }
 
-fn rig(seed: u64) -> SimRig {
-    SimRig::spawn(SimConfig {
+fn rig(seed: u64) -> zfocus::sim::SimSession {
+    zfocus::sim::SimSession::spawn(SimConfig {
         seed,
         ..SimConfig::stepped()
     })
@@ -59,8 +59,9 @@ fn pipette() -> Scene {
 /// the range, the ends included, plus the demo's +110 um.
 #[test]
 fn the_tip_reaches_focus_within_5_um_in_5_frames_from_across_the_range() {
-    let rig = rig(11);
-    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let sim = rig(11);
+    let rig = sim.rig();
+    let mut stage = sim.stage().expect("stage");
     let mut cam = camera(&rig, pipette(), 11);
     let mut clf = classifier();
     let options = ServoOptions::with_floor(FOCUS_UM - 150.0);
@@ -103,8 +104,9 @@ fn the_tip_reaches_focus_within_5_um_in_5_frames_from_across_the_range() {
 /// pipette's offset near the constant the library ships.
 #[test]
 fn the_roi_offset_calibration_agrees_with_the_shipped_constant() {
-    let rig = rig(5);
-    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let sim = rig(5);
+    let rig = sim.rig();
+    let mut stage = sim.stage().expect("stage");
     let mut cam = camera(&rig, pipette(), 5);
     let options = ServoOptions::with_floor(FOCUS_UM - 150.0);
     let offset = calibrate_roi_offset(&mut stage, &mut cam, FOCUS_UM, &options).expect("offset");
@@ -119,8 +121,9 @@ fn the_roi_offset_calibration_agrees_with_the_shipped_constant() {
 /// before that move, and nothing went below the floor.
 #[test]
 fn a_move_below_the_floor_is_refused_before_it_is_made() {
-    let rig = rig(12);
-    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let sim = rig(12);
+    let rig = sim.rig();
+    let mut stage = sim.stage().expect("stage");
     let mut cam = camera(&rig, pipette(), 12);
     let mut clf = classifier();
     let options = ServoOptions::with_floor(FOCUS_UM - 10.0);
@@ -151,8 +154,9 @@ fn a_move_below_the_floor_is_refused_before_it_is_made() {
 /// manipulator has not moved.
 #[test]
 fn a_tip_outside_the_frame_stops_the_run_before_any_move() {
-    let rig = rig(13);
-    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let sim = rig(13);
+    let rig = sim.rig();
+    let mut stage = sim.stage().expect("stage");
     let scene = Scene::Pipette(PipetteParams {
         tip_um: [-900.0, 0.0],
         ..PipetteParams::default()
@@ -194,8 +198,9 @@ impl DepthClassifier for Collapsing {
 /// stops there, reports the figure, and the manipulator is left where it was.
 #[test]
 fn a_collapsed_confidence_stops_the_run() {
-    let rig = rig(14);
-    let mut stage = SteppedStage::open(&rig).expect("stage");
+    let sim = rig(14);
+    let rig = sim.rig();
+    let mut stage = sim.stage().expect("stage");
     let mut cam = camera(&rig, pipette(), 14);
     let mut clf = Collapsing {
         inner: classifier(),

@@ -4,12 +4,13 @@
 use std::time::Duration;
 
 use zfocus::{Axis, AxisSelect, Event, Link, LinkConfig, SerialStage, Stage, StageError};
-use zfocus_hil_sim::{FaultRates, LinkFaults, SimConfig, SimRig};
+use zfocus_hil_sim::{FaultRates, LinkFaults, SimConfig};
 use zfocus_protocol::ErrorCode;
 
 #[test]
 fn piezo_settles_at_50_um_and_reports_move_done() {
-    let rig = SimRig::spawn(SimConfig::default()).expect("rig");
+    let sim = zfocus::sim::SimSession::spawn(SimConfig::default()).expect("rig");
+    let rig = sim.rig();
     let mut stage = SerialStage::open(rig.port_path()).expect("open");
     stage.move_to(Axis::Piezo, 50.0).expect("move");
     let status = stage
@@ -43,12 +44,13 @@ fn piezo_settles_at_50_um_and_reports_move_done() {
         "{events:?}"
     );
     drop(stage);
-    rig.shutdown();
+    sim.shutdown();
 }
 
 #[test]
 fn soft_limit_refusal_moves_nothing() {
-    let rig = SimRig::spawn(SimConfig::stepped()).expect("rig");
+    let sim = zfocus::sim::SimSession::spawn(SimConfig::stepped()).expect("rig");
+    let rig = sim.rig();
     let mut stage = SerialStage::open(rig.port_path()).expect("open");
     let before = stage.status().expect("status");
     let err = stage
@@ -78,7 +80,7 @@ fn soft_limit_refusal_moves_nothing() {
             .map(|a| (a.position_um, a.target_um))
     );
     drop(stage);
-    rig.shutdown();
+    sim.shutdown();
 }
 
 #[test]
@@ -96,7 +98,8 @@ fn a_lossy_link_never_executes_a_move_twice() {
         link_faults: LinkFaults::both(rates),
         ..SimConfig::stepped()
     };
-    let rig = SimRig::spawn(config).expect("rig");
+    let sim = zfocus::sim::SimSession::spawn(config).expect("rig");
+    let rig = sim.rig();
     let link_config = LinkConfig::with(Duration::from_millis(50), 12);
     let mut stage = SerialStage::new(open_retrying(rig.port_path(), link_config));
     let start_um = target(&mut stage);
@@ -111,7 +114,7 @@ fn a_lossy_link_never_executes_a_move_twice() {
         "the faults should have forced retries: {counters:?}"
     );
     drop(stage);
-    rig.shutdown();
+    sim.shutdown();
 }
 
 fn open_retrying(path: &str, config: LinkConfig) -> Link {

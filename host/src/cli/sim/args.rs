@@ -2,7 +2,7 @@
 //! the values mean and whether they make sense.
 
 use clap::{Args, Subcommand, ValueEnum};
-use zfocus_hil_sim::camera::Scene;
+use zfocus::sim::Scene;
 
 pub(crate) const SIM_ABOUT: &str = "\
 Render frames with the simulated microscope camera: through-focus stacks, videos of a

@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use zfocus::frames::Pose;
-use zfocus_hil_sim::camera::{BitDepth, Scene, MAX_DEFOCUS_UM};
+use zfocus::sim::{BitDepth, Scene, MAX_DEFOCUS_UM};
 
 use super::args::{
     CameraArgs, DatasetArgs, FrameArgs, PoseArgs, SheetArgs, SimAction, SimArgs, StackArgs,

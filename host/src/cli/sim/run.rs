@@ -7,19 +7,15 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 use indicatif::{ProgressBar, ProgressStyle};
-use zfocus::frames::sim_camera::{
-    camera_pose, to_frame, Mount, RigStage, SimCamera, SimCameraConfig,
-};
 use zfocus::frames::write::{write_png, ImageJMeta, StackAxis};
 use zfocus::frames::{
     ContactSheet, CsvWriter, Frame, FrameSource, GroundTruth, Pose, SheetTile, TiffStackWriter,
 };
 use zfocus::outfile::{AtomicFolder, Outputs};
+use zfocus::sim::camera::{camera_pose, to_frame, Mount, RigStage, SimCamera, SimCameraConfig};
+use zfocus::sim::SimSession;
+use zfocus::sim::{frame_seed, Microscope, RandomWalk, Scene, SceneRenderer, Trajectory};
 use zfocus::{Axis, SerialStage, Stage as _};
-use zfocus_hil_sim::camera::{
-    frame_seed, Microscope, RandomWalk, Scene, SceneRenderer, Trajectory,
-};
-use zfocus_hil_sim::{SimConfig, SimRig};
 
 use super::config::{CameraSetup, Motion, SimCommand, SimJob};
 
@@ -166,7 +162,7 @@ impl Range {
 
 /// Renders every frame of `camera` into a TIFF stack and a CSV row each.
 #[allow(clippy::too_many_arguments)]
-fn record<T: zfocus::frames::sim_camera::StageTruth>(
+fn record<T: zfocus::sim::camera::StageTruth>(
     command: &'static str,
     scene: &'static str,
     mut camera: SimCamera<T>,
@@ -244,7 +240,7 @@ fn stack(command: &SimCommand) -> anyhow::Result<SimReport> {
     let focal = rig.focal_plane_um;
     // Settle at the first position before the first exposure (camera time 0).
     rig.move_and_settle(focal + z_um[0])?;
-    let (sim, stage, axis) = (&rig.rig, &mut rig.stage, rig.axis);
+    let (sim, stage, axis) = (rig.sim.rig(), &mut rig.stage, rig.axis);
     let cam = SimCamera::new(
         renderer,
         RigStage::new(sim),
@@ -301,7 +297,7 @@ fn stack(command: &SimCommand) -> anyhow::Result<SimReport> {
 /// for `stack` and `video`: the object rides the axis that carries it, and the frames
 /// render the axis's true position at each exposure.
 struct BoundRig {
-    rig: SimRig,
+    sim: SimSession,
     stage: SerialStage,
     axis: Axis,
     /// The focal plane, in the axis's coordinates: the middle of its soft limits (the
@@ -312,9 +308,10 @@ struct BoundRig {
 
 impl BoundRig {
     fn start(mount: Mount) -> anyhow::Result<BoundRig> {
-        let rig = SimRig::spawn(SimConfig::stepped()).context("cannot start the simulated rig")?;
-        let mut stage =
-            SerialStage::open(rig.port_path()).context("cannot open the simulated rig's port")?;
+        let sim = SimSession::stepped().context("cannot start the simulated rig")?;
+        let mut stage = sim
+            .stage()
+            .context("cannot open the simulated rig's port")?;
         let axis = match mount {
             Mount::Piezo => Axis::Piezo,
             Mount::Manipulator => Axis::Manipulator,
@@ -327,7 +324,7 @@ impl BoundRig {
             .with_context(|| format!("the simulated rig has no {axis:?} axis"))?;
         let focal_plane_um = 0.5 * (d.min_um + d.max_um);
         Ok(BoundRig {
-            rig,
+            sim,
             stage,
             axis,
             focal_plane_um,
@@ -341,7 +338,9 @@ impl BoundRig {
             .move_to(axis, position_um)
             .with_context(|| format!("cannot move the simulated {axis:?} to {position_um} um"))?;
         for _ in 0..200 {
-            self.rig.advance(zfocus_firmware::Duration::from_millis(10));
+            self.sim
+                .rig()
+                .advance(zfocus_firmware::Duration::from_millis(10));
             let status = self
                 .stage
                 .status()
@@ -355,7 +354,7 @@ impl BoundRig {
 
     fn shutdown(self) {
         drop(self.stage);
-        self.rig.shutdown();
+        self.sim.shutdown();
     }
 }
 
@@ -397,7 +396,7 @@ fn video(command: &SimCommand) -> anyhow::Result<SimReport> {
     rig.move_and_settle(focal + stage_z_um)?;
     let cam = SimCamera::new(
         renderer,
-        RigStage::new(&rig.rig),
+        RigStage::new(rig.sim.rig()),
         SimCameraConfig {
             object,
             focal_plane_z_um: focal,
@@ -608,7 +607,7 @@ fn dataset(command: &SimCommand) -> anyhow::Result<SimReport> {
         let yaw = item.pipette.map(|p| p.yaw);
         if current.as_ref().map(|c| c.0) != Some(yaw) {
             let scene = match (&pipette, yaw) {
-                (Some(p), Some(k)) => Scene::Pipette(zfocus_hil_sim::camera::PipetteParams {
+                (Some(p), Some(k)) => Scene::Pipette(zfocus::sim::PipetteParams {
                     yaw_deg: p.yaw_deg + PIPETTE_YAWS_DEG[k],
                     ..p.clone()
                 }),
@@ -786,7 +785,7 @@ fn sheet(command: &SimCommand, force: bool) -> anyhow::Result<SimReport> {
         let mut renderer = renderer(&CameraSetup {
             scene: name,
             seed: *seed,
-            bit_depth: zfocus_hil_sim::camera::BitDepth::Eight,
+            bit_depth: zfocus::sim::BitDepth::Eight,
         })?;
         let half = strip_half_range_um(renderer.scene());
         let mut tiles = Vec::with_capacity(*frames);
@@ -899,7 +898,7 @@ mod tests {
             assert!(s.contains(&-m) && s.contains(&m), "axis {axis}");
         }
         // The preset's guard band holds the largest shift.
-        let guard = zfocus_hil_sim::camera::CameraConfig::air_4x().guard_px as i64;
+        let guard = zfocus::sim::CameraConfig::air_4x().guard_px as i64;
         assert!(m <= guard / 2, "{m} vs {guard}");
         assert_eq!(PipetteDraw::new(7, 11), draws[11]);
         assert_ne!(PipetteDraw::new(8, 11), draws[11]);

@@ -18,7 +18,7 @@ use zfocus_hil_sim::camera::{
     frame_seed, CameraError, Microscope, Pose as CameraPose, Scene, SceneRenderer, Trajectory,
 };
 
-use super::{Frame, FrameError, FrameSource, GroundTruth, Pixels, Pose};
+use crate::frames::{Frame, FrameError, FrameSource, GroundTruth, Pixels, Pose};
 
 /// The true stage axes at one instant, micrometres.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -48,6 +48,12 @@ pub trait StageTruth {
     /// The stage at `t_s` seconds since the camera started (or as soon after as the
     /// source can tell).
     fn sample(&mut self, t_s: f64) -> Result<StageSample, StageTruthError>;
+
+    /// The controller time of camera time 0, us, for a stage whose clock is the
+    /// controller's (the simulated rig's); `None` otherwise.
+    fn controller_origin_us(&self) -> Option<u64> {
+        None
+    }
 }
 
 /// A stage that never moves.
@@ -103,6 +109,10 @@ impl<'a> RigStage<'a> {
 }
 
 impl StageTruth for RigStage<'_> {
+    fn controller_origin_us(&self) -> Option<u64> {
+        Some(self.start_us)
+    }
+
     fn sample(&mut self, t_s: f64) -> Result<StageSample, StageTruthError> {
         use zfocus_hil_sim::ClockMode;
         if self.rig.clock_mode() == ClockMode::Stepped && t_s.is_finite() && t_s > 0.0 {
@@ -314,5 +324,30 @@ impl<T: StageTruth> FrameSource for SimCamera<T> {
 
     fn describe(&self) -> String {
         format!("simulated camera ({})", self.renderer.scene().name())
+    }
+}
+
+/// The simulated camera as a camera a loop triggers: each capture is the next frame,
+/// exposed at the camera's next frame slot where its [`StageTruth`] says the stage is.
+impl<T: StageTruth> crate::camera::Camera for SimCamera<T> {
+    fn capture(&mut self) -> Result<Frame, crate::camera::CaptureError> {
+        self.next_frame()?
+            .ok_or(crate::camera::CaptureError::Stopped)
+    }
+
+    fn controller_time_us(&self, frame: &Frame) -> Option<u64> {
+        let origin = self.stage.controller_origin_us()?;
+        Some(origin + (frame.timestamp_s * 1e6).round() as u64)
+    }
+
+    fn frame_spec(&self) -> Option<FrameSpec<'_>> {
+        let c = self.renderer.camera().config();
+        Some(FrameSpec {
+            size_px: [
+                u32::try_from(c.width_px).ok()?,
+                u32::try_from(c.height_px).ok()?,
+            ],
+            scene: Some(self.renderer.scene().name()),
+        })
     }
 }

@@ -7,12 +7,17 @@
 //!   Estimation") and the nine focus measures there.
 //! - [`ZTable`]: the depth of every calibration frame, read from a CSV (the
 //!   `stack.csv` of `zfocus sim stack`, or a real piezo sweep's log).
+//! - [`sweep()`]: the calibration sweep over any [`crate::Stage`] and [`crate::camera::Camera`].
 //! - [`calibrate`]: features + depths -> a fitted, cross-validated model.
 //! - [`analyze_frames`]: a model over frames, in parallel, with accuracy
 //!   figures against ground truth where it is known.
 //!
 //! This module owns the glue between frames, vision and depth; it does not
 //! parse command lines or draw (see `crate::report`).
+
+mod sweep;
+
+pub use sweep::{sweep, Label, SweepError, SweepPlan, Swept};
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;

@@ -1,137 +1,14 @@
-//! The simulated rig as an autofocus target (`sim` feature): [`SteppedStage`], the
-//! controller over its pty with waits that run the rig's virtual clock, and
-//! [`RigCamera`], the simulated camera rendering at the plant's true position.
-//!
-//! On the stepped clock nothing moves unless the host lets simulated time pass, so a
-//! [`Stage::wait_settled`] that only polled (as [`SerialStage`]'s does in wall time)
-//! would never see a move end; [`SteppedStage`] advances the clock between polls
-//! instead, and adds the plant's settling time (the piezo lags its drive by 1 ms).
+//! [`RigCamera`]: the simulated camera on a [`SimRig`], rendering each frame where the
+//! plant truly is at the frame's exposure, as a [`Camera`] for the library's loops.
 
-use zfocus_firmware::Duration;
 use zfocus_hil_sim::camera::{Scene, Trajectory};
-use zfocus_hil_sim::{SimError, SimRig};
-use zfocus_protocol::{Axis, AxisSelect, FocusState, Rejection};
+use zfocus_hil_sim::SimRig;
 
-use super::{AutofocusError, FocusLockStage};
+use super::camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+use crate::autofocus::AutofocusError;
 use crate::camera::{Camera, CaptureError};
 use crate::fit::FrameSpec;
-use crate::frames::sim_camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
 use crate::frames::{Frame, FrameError, FrameSource as _};
-use crate::link::{Link, LinkConfig};
-use crate::stage::{SerialStage, Stage, StageError, StageInfo, StageStatus};
-
-/// Simulated time between status polls while waiting for a move, us.
-const POLL_US: u64 = 1_000;
-/// Simulated time allowed after the controller's profile ends: ten of the piezo's 1 ms
-/// time constants (a hardware stage's settle delay).
-const PLANT_SETTLE_US: u64 = 10_000;
-
-/// A [`SerialStage`] on a stepped-clock [`SimRig`] whose waits run the rig's clock.
-pub struct SteppedStage<'r> {
-    stage: SerialStage,
-    rig: &'r SimRig,
-}
-
-fn sim_error(e: SimError) -> StageError {
-    StageError::Link(crate::link::LinkError::Io {
-        path: "the simulated rig".to_owned(),
-        reason: std::io::Error::other(format!("advancing its virtual clock: {e}")),
-    })
-}
-
-impl<'r> SteppedStage<'r> {
-    /// Opens the rig's port (short timeouts: the simulated controller answers at once).
-    pub fn open(rig: &'r SimRig) -> Result<SteppedStage<'r>, StageError> {
-        let link = Link::open_with(
-            rig.port_path(),
-            LinkConfig::with(std::time::Duration::from_millis(100), 10),
-        )?;
-        Ok(SteppedStage {
-            stage: SerialStage::new(link),
-            rig,
-        })
-    }
-
-    /// The stage underneath.
-    pub fn inner(&mut self) -> &mut SerialStage {
-        &mut self.stage
-    }
-
-    fn advance_us(&self, us: u64) -> Result<(), StageError> {
-        self.rig
-            .try_advance(Duration::from_micros(us))
-            .map_err(sim_error)
-    }
-}
-
-impl Stage for SteppedStage<'_> {
-    fn info(&mut self) -> Result<StageInfo, StageError> {
-        self.stage.info()
-    }
-    fn status(&mut self) -> Result<StageStatus, StageError> {
-        self.stage.status()
-    }
-    fn move_to(&mut self, axis: Axis, position_um: f64) -> Result<(), StageError> {
-        self.stage.move_to(axis, position_um)
-    }
-    fn move_by(&mut self, axis: Axis, delta_um: f64) -> Result<(), StageError> {
-        self.stage.move_by(axis, delta_um)
-    }
-    fn set_speed(&mut self, axis: Axis, speed_um_per_s: f64) -> Result<(), StageError> {
-        self.stage.set_speed(axis, speed_um_per_s)
-    }
-    fn stop(&mut self, axes: AxisSelect) -> Result<(), StageError> {
-        self.stage.stop(axes)
-    }
-    fn home(&mut self, axis: Axis) -> Result<(), StageError> {
-        self.stage.home(axis)
-    }
-    fn clear_faults(&mut self) -> Result<(), StageError> {
-        self.stage.clear_faults()
-    }
-
-    /// Polls every millisecond of simulated time, then lets the plant settle; the
-    /// timeout is simulated time too.
-    fn wait_settled(
-        &mut self,
-        axes: AxisSelect,
-        timeout_s: f64,
-    ) -> Result<StageStatus, StageError> {
-        crate::units::seconds("settle timeout", timeout_s)?;
-        let polls = (timeout_s * 1e6 / POLL_US as f64).ceil() as u64;
-        for _ in 0..polls {
-            let status = self.stage.status()?;
-            if !status
-                .axes
-                .iter()
-                .any(|a| a.moving && crate::stage::selected(axes, a.axis))
-            {
-                self.advance_us(PLANT_SETTLE_US)?;
-                return self.stage.status();
-            }
-            self.advance_us(POLL_US)?;
-        }
-        let status = self.stage.status()?;
-        Err(StageError::not_settled(&status, axes, timeout_s))
-    }
-}
-
-impl FocusLockStage for SteppedStage<'_> {
-    fn focus_lock(&mut self, enable: bool, target_um: f64) -> Result<(), StageError> {
-        self.stage.focus_lock(enable, target_um)
-    }
-    fn send_depth(
-        &mut self,
-        frame_time_us: u64,
-        defocus_um: f64,
-        sigma_um: f64,
-    ) -> Result<Result<(), Rejection>, StageError> {
-        FocusLockStage::send_depth(&mut self.stage, frame_time_us, defocus_um, sigma_um)
-    }
-    fn focus_state(&mut self) -> Result<FocusState, StageError> {
-        self.stage.focus_state()
-    }
-}
 
 /// The simulated camera on a rig: a static object on the piezo, in focus when the
 /// piezo is at `focus_um`; frames at the camera's frame slots, rendered where the

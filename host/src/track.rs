@@ -1,0 +1,271 @@
+//! The z-tracking loop (paper 1, Fig. 4 and "Depth Estimation and Tracking"): each frame
+//! -> a depth estimate (GPR, CNN or the hybrid, [`crate::hybrid`]) -> measurements sent to
+//! the controller's Kalman filter (eqs. 10-11), stamped with the frame's exposure time on
+//! the controller's clock -> the fused estimate read back, and with the focus lock on, the
+//! piezo following the object.
+//!
+//! This module owns the loop and its figures (RMSE against truth where the camera knows
+//! it, lock losses, rejection runs). It runs over any [`Camera`] whose frames carry the
+//! controller's time and any [`SerialStage`] (the filter runs in the controller); it does
+//! not build models, rigs or cameras (the caller does: `zfocus track`, the demo, tests).
+
+use std::time::Duration;
+
+use zfocus_protocol::{FocusState, LockPhase, MeasurementKind};
+
+use crate::camera::{Camera, CaptureError};
+use crate::hybrid::{Estimator, HybridError, HybridEstimator, Kind, RunFrame};
+use crate::stage::{SerialStage, StageError};
+
+/// What a tracking run does.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackOptions {
+    /// The estimator whose measurements go to the controller.
+    pub estimator: Estimator,
+    /// Frames to track.
+    pub frames: usize,
+    /// Engage the focus lock on this defocus, um (released at the end).
+    pub lock_target_um: Option<f64>,
+    /// Processing latency let pass on the stage's clock between a frame's estimate and
+    /// its measurement (a stepped rig's stand-in for the host's compute time; zero on
+    /// hardware, where the time is really spent).
+    pub latency: Duration,
+    /// Keep every frame's estimates ([`TrackRun::run`]) for [`crate::hybrid::compare`].
+    pub keep_estimates: bool,
+}
+
+/// One tracked frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackRow {
+    /// The frame's index.
+    pub frame: usize,
+    /// Its exposure time, s since the camera started.
+    pub time_s: f64,
+    /// True defocus, um (NaN when the camera does not know it).
+    pub truth_um: f64,
+    /// The estimator's own depth, um (NaN if it gave none).
+    pub raw_um: f64,
+    /// The sigma sent with the absolute measurement, um (NaN if none was sent).
+    pub raw_sigma_um: f64,
+    /// The controller's fused defocus after the frame, um (None before the filter starts).
+    pub fused_um: Option<f64>,
+    /// Its standard deviation, um.
+    pub fused_sigma_um: Option<f64>,
+    /// The stage (mount) position at exposure, um (NaN when unknown).
+    pub piezo_um: f64,
+    /// "fused", "none" (nothing sent) or the filter's first rejection's name.
+    pub status: &'static str,
+    /// The lock's phase after the frame: idle, acquiring, locked or lost.
+    pub lock: &'static str,
+}
+
+/// A finished run: every frame, and what the controller said.
+#[derive(Debug, Clone)]
+pub struct TrackRun {
+    /// One row per frame.
+    pub rows: Vec<TrackRow>,
+    /// Each frame's estimates, when [`TrackOptions::keep_estimates`].
+    pub run: Vec<RunFrame>,
+    /// Frames until the lock first reported Locked (1-based), if it did.
+    pub frames_to_lock: Option<usize>,
+    /// Times the lock went to Lost.
+    pub lock_losses: usize,
+    /// Why, each time.
+    pub lost_reasons: Vec<&'static str>,
+    /// The longest run of consecutive frames the filter's gate rejected.
+    pub longest_rejection_run: usize,
+    /// The filter's state after the last frame.
+    pub final_state: FocusState,
+    /// Retransmissions on the link over the run.
+    pub retries: u64,
+}
+
+/// Why a run stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum TrackError {
+    /// The stage failed (the link, a refusal).
+    #[error(transparent)]
+    Stage(#[from] StageError),
+    /// The camera gave no frame.
+    #[error(transparent)]
+    Capture(#[from] CaptureError),
+    /// The estimator failed.
+    #[error(transparent)]
+    Estimate(#[from] HybridError),
+    /// The camera's frames carry no time on the controller's clock, which the filter
+    /// needs to order and predict them.
+    #[error("the camera's frames carry no controller time; the filter cannot use them")]
+    NoControllerTime,
+}
+
+fn rms(e: &[f64]) -> f64 {
+    (e.iter().map(|x| x * x).sum::<f64>() / e.len().max(1) as f64).sqrt()
+}
+
+impl TrackRun {
+    /// RMSE of the estimator's own depths against truth, um (over frames with both).
+    pub fn raw_rmse_um(&self) -> f64 {
+        let e: Vec<f64> = self
+            .rows
+            .iter()
+            .map(|r| r.raw_um - r.truth_um)
+            .filter(|e| e.is_finite())
+            .collect();
+        rms(&e)
+    }
+
+    /// RMSE of the controller's fused defocus against truth, um; None if it never ran.
+    pub fn fused_rmse_um(&self) -> Option<f64> {
+        let e: Vec<f64> = self
+            .rows
+            .iter()
+            .filter_map(|r| Some(r.fused_um? - r.truth_um))
+            .collect();
+        (!e.is_empty()).then(|| rms(&e))
+    }
+
+    /// RMS of the true defocus about `target_um` after the lock first locked, um (NaN
+    /// if it never locked).
+    pub fn lock_residual_um(&self, target_um: f64) -> f64 {
+        let after: Vec<f64> = self
+            .rows
+            .iter()
+            .skip(self.frames_to_lock.unwrap_or(self.rows.len()))
+            .map(|r| r.truth_um - target_um)
+            .collect();
+        if after.is_empty() {
+            f64::NAN
+        } else {
+            rms(&after)
+        }
+    }
+}
+
+/// Tracks `o.frames` frames of `camera` through `est` into the controller behind
+/// `stage`. With a lock target, engages the lock first and releases it at the end; on
+/// an error, whatever motion this session started is stopped
+/// ([`SerialStage::stop_started`]) before the error is returned.
+pub fn track<C: Camera + ?Sized>(
+    stage: &mut SerialStage,
+    camera: &mut C,
+    est: &mut HybridEstimator,
+    o: &TrackOptions,
+) -> Result<TrackRun, TrackError> {
+    let outcome = run(stage, camera, est, o);
+    if outcome.is_err() {
+        let _ = stage.stop_started();
+    }
+    outcome
+}
+
+fn run<C: Camera + ?Sized>(
+    stage: &mut SerialStage,
+    camera: &mut C,
+    est: &mut HybridEstimator,
+    o: &TrackOptions,
+) -> Result<TrackRun, TrackError> {
+    let kind = o.estimator;
+    let retries_before = u64::from(stage.link().counters().retransmissions);
+    if let Some(target) = o.lock_target_um {
+        stage.focus_lock(true, target)?;
+    }
+    let mut rows = Vec::with_capacity(o.frames);
+    let mut run = Vec::with_capacity(if o.keep_estimates { o.frames } else { 0 });
+    let mut frames_to_lock = None;
+    let mut lock_losses = 0usize;
+    let mut lost_reasons: Vec<&'static str> = Vec::new();
+    let (mut rejected_run, mut longest_run) = (0usize, 0usize);
+    let mut last_phase = LockPhase::Idle;
+    let mut prev_time_us = None;
+    for _ in 0..o.frames {
+        let frame = camera.capture()?;
+        let truth = frame.truth;
+        let e = est.estimate(&frame)?;
+        stage.pause(o.latency)?;
+        let frame_time_us = camera
+            .controller_time_us(&frame)
+            .ok_or(TrackError::NoControllerTime)?;
+        let mut status = "none";
+        let mut raw_sigma = f64::NAN;
+        for m in e.measurements(kind) {
+            let wire = match (m.kind, prev_time_us) {
+                (Kind::Absolute, _) => {
+                    raw_sigma = m.sigma_um;
+                    MeasurementKind::Absolute
+                }
+                (Kind::Increment, Some(from)) => MeasurementKind::Increment {
+                    from_frame_time_us: from,
+                },
+                (Kind::Increment, None) => continue,
+            };
+            let s = match stage.send_measurement(frame_time_us, wire, m.value_um, m.sigma_um)? {
+                Ok(()) => "fused",
+                Err(why) => why.name(),
+            };
+            // One status per frame: the first rejection, else fused.
+            if status == "none" || status == "fused" {
+                status = s;
+            }
+        }
+        prev_time_us = Some(frame_time_us);
+        let fs = stage.focus_state()?;
+        let fused = fs.filter_time_us.map(|_| f64::from(fs.defocus_nm) / 1000.0);
+        let fused_sigma = fs
+            .filter_time_us
+            .map(|_| f64::from(fs.covariance[0].max(0.0)).sqrt() / 1000.0);
+        if fs.lock == LockPhase::Locked && frames_to_lock.is_none() {
+            frames_to_lock = Some(rows.len() + 1);
+        }
+        if fs.lock == LockPhase::Lost && last_phase != LockPhase::Lost {
+            lock_losses += 1;
+            lost_reasons.push(fs.lost_reason.map_or("unknown", |r| r.name()));
+        }
+        if status == "outlier" {
+            rejected_run += 1;
+            longest_run = longest_run.max(rejected_run);
+        } else {
+            rejected_run = 0;
+        }
+        last_phase = fs.lock;
+        let stage_um = truth.and_then(|t| t.stage_z_um);
+        rows.push(TrackRow {
+            frame: frame.index,
+            time_s: frame.timestamp_s,
+            truth_um: truth.map_or(f64::NAN, |t| t.defocus_um),
+            raw_um: e.raw_um(kind).unwrap_or(f64::NAN),
+            raw_sigma_um: raw_sigma,
+            fused_um: fused,
+            fused_sigma_um: fused_sigma,
+            piezo_um: stage_um.unwrap_or(f64::NAN),
+            status,
+            lock: match fs.lock {
+                LockPhase::Idle => "idle",
+                LockPhase::Acquiring => "acquiring",
+                LockPhase::Locked => "locked",
+                LockPhase::Lost => "lost",
+            },
+        });
+        if o.keep_estimates {
+            run.push(RunFrame {
+                time_s: frame.timestamp_s,
+                stage_um: stage_um.unwrap_or(f64::NAN),
+                estimate: e,
+            });
+        }
+    }
+    let final_state = stage.focus_state()?;
+    if o.lock_target_um.is_some() {
+        stage.focus_lock(false, 0.0)?;
+    }
+    let retries = u64::from(stage.link().counters().retransmissions) - retries_before;
+    Ok(TrackRun {
+        rows,
+        run,
+        frames_to_lock,
+        lock_losses,
+        lost_reasons,
+        longest_rejection_run: longest_run,
+        final_state,
+        retries,
+    })
+}
