@@ -212,3 +212,176 @@ pub fn sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frames::{GroundTruth, Pixels};
+    use crate::stage::{StageInfo, StageStatus};
+    use zfocus_protocol::LinkStats;
+
+    /// A piezo that settles `lag_um` short of where it was sent, and records its moves.
+    struct Piezo {
+        at_um: f64,
+        lag_um: f64,
+        moves: Vec<f64>,
+        refuse_at: Option<usize>,
+    }
+
+    impl Piezo {
+        fn new(lag_um: f64) -> Piezo {
+            Piezo {
+                at_um: 50.0,
+                lag_um,
+                moves: Vec::new(),
+                refuse_at: None,
+            }
+        }
+        fn status(&self) -> StageStatus {
+            StageStatus {
+                controller_time_s: 0.0,
+                axes: vec![crate::stage::AxisState {
+                    axis: Axis::Piezo,
+                    position_um: self.at_um,
+                    target_um: self.at_um,
+                    speed_um_per_s: 1000.0,
+                    moving: false,
+                    homed: true,
+                    fault: None,
+                }],
+                faults: Vec::new(),
+                link: LinkStats::default(),
+            }
+        }
+    }
+
+    impl Stage for Piezo {
+        fn info(&mut self) -> Result<StageInfo, StageError> {
+            unimplemented!("the sweep does not ask")
+        }
+        fn status(&mut self) -> Result<StageStatus, StageError> {
+            Ok(Piezo::status(self))
+        }
+        fn move_to(&mut self, axis: Axis, position_um: f64) -> Result<(), StageError> {
+            if self.refuse_at == Some(self.moves.len()) {
+                return Err(StageError::NoSuchAxis { axis });
+            }
+            self.moves.push(position_um);
+            self.at_um = position_um - self.lag_um;
+            Ok(())
+        }
+        fn move_by(&mut self, _: Axis, _: f64) -> Result<(), StageError> {
+            unimplemented!()
+        }
+        fn set_speed(&mut self, _: Axis, _: f64) -> Result<(), StageError> {
+            unimplemented!()
+        }
+        fn stop(&mut self, _: AxisSelect) -> Result<(), StageError> {
+            Ok(())
+        }
+        fn home(&mut self, _: Axis) -> Result<(), StageError> {
+            unimplemented!()
+        }
+        fn clear_faults(&mut self) -> Result<(), StageError> {
+            Ok(())
+        }
+        fn wait_settled(&mut self, _: AxisSelect, _: f64) -> Result<StageStatus, StageError> {
+            Ok(Piezo::status(self))
+        }
+    }
+
+    /// A camera whose frames know the defocus `truth` says (or nothing), and count.
+    struct Cam {
+        n: usize,
+        truth: Option<f64>,
+    }
+
+    impl Camera for Cam {
+        fn capture(&mut self) -> Result<Frame, CaptureError> {
+            self.n += 1;
+            Ok(Frame {
+                index: self.n - 1,
+                timestamp_s: 0.0,
+                width_px: 2,
+                height_px: 2,
+                bit_depth: 8,
+                pixels: Pixels::Gray8(vec![0; 4]),
+                truth: self.truth.map(|d| GroundTruth {
+                    defocus_um: d,
+                    stage_z_um: None,
+                    pose: None,
+                }),
+                notes: Vec::new(),
+            })
+        }
+    }
+
+    #[test]
+    fn a_symmetric_plan_spans_the_range_and_the_labels_follow_the_choice() {
+        let mut plan = SweepPlan::symmetric(Axis::Piezo, 50.0, 1.0, 0.5).unwrap();
+        assert_eq!(plan.offsets_um, vec![-1.0, -0.5, 0.0, 0.5, 1.0]);
+        let mut stage = Piezo::new(0.004);
+        let mut cam = Cam {
+            n: 0,
+            truth: Some(0.25),
+        };
+        let mut steps = Vec::new();
+        let s = sweep(&mut stage, &mut cam, &plan, |i| steps.push(i)).unwrap();
+        assert_eq!(s.z_um, plan.offsets_um);
+        assert_eq!(s.frames.len(), 5);
+        assert_eq!(steps, vec![0, 1, 2, 3, 4]);
+        // Five steps, then back to the centre.
+        assert_eq!(stage.moves, vec![49.0, 49.5, 50.0, 50.5, 51.0, 50.0]);
+
+        plan.label = Label::Settled;
+        plan.return_to_centre = false;
+        let s = sweep(&mut Piezo::new(0.004), &mut cam, &plan, |_| ()).unwrap();
+        for (z, o) in s.z_um.iter().zip(&plan.offsets_um) {
+            assert!((z - (o - 0.004)).abs() < 1e-12, "{z} for offset {o}");
+        }
+        plan.label = Label::Truth;
+        let s = sweep(&mut Piezo::new(0.0), &mut cam, &plan, |_| ()).unwrap();
+        assert_eq!(s.z_um, vec![0.25; 5]);
+    }
+
+    #[test]
+    fn a_truth_label_from_a_camera_without_truth_is_an_error_naming_the_step() {
+        let mut plan = SweepPlan::symmetric(Axis::Piezo, 50.0, 1.0, 1.0).unwrap();
+        plan.label = Label::Truth;
+        let mut cam = Cam { n: 0, truth: None };
+        let err = sweep(&mut Piezo::new(0.0), &mut cam, &plan, |_| ()).unwrap_err();
+        assert!(matches!(err, SweepError::NoLabel { step: 0, .. }), "{err}");
+        assert!(err.to_string().contains("offset -1 um"), "{err}");
+    }
+
+    #[test]
+    fn a_failed_move_stops_the_sweep_at_that_step() {
+        let plan = SweepPlan::symmetric(Axis::Piezo, 50.0, 1.0, 0.5).unwrap();
+        let mut stage = Piezo::new(0.0);
+        stage.refuse_at = Some(2);
+        let mut cam = Cam { n: 0, truth: None };
+        let err = sweep(&mut stage, &mut cam, &plan, |_| ()).unwrap_err();
+        assert!(matches!(err, SweepError::Stage { step: 2, .. }), "{err}");
+        assert_eq!(cam.n, 2, "no frame after the failed move");
+    }
+
+    #[test]
+    fn plans_that_make_no_sense_are_refused_before_anything_moves() {
+        for (half, step) in [
+            (0.0, 0.1),
+            (1.0, -0.1),
+            (f64::NAN, 0.1),
+            (1.0, f64::INFINITY),
+        ] {
+            assert!(SweepPlan::symmetric(Axis::Piezo, 50.0, half, step).is_err());
+        }
+        let mut plan = SweepPlan::symmetric(Axis::Piezo, 50.0, 1.0, 0.5).unwrap();
+        plan.offsets_um[1] = f64::NAN;
+        let mut stage = Piezo::new(0.0);
+        let err = sweep(&mut stage, &mut Cam { n: 0, truth: None }, &plan, |_| ()).unwrap_err();
+        assert!(matches!(err, SweepError::Plan(_)), "{err}");
+        plan.offsets_um.clear();
+        assert!(sweep(&mut stage, &mut Cam { n: 0, truth: None }, &plan, |_| ()).is_err());
+        assert!(stage.moves.is_empty());
+    }
+}

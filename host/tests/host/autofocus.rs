@@ -4,9 +4,6 @@
 //! binary. Issue 16: from starts beyond the model's calibration no strategy claims
 //! focus it does not have, and the model-driven ones find focus by the widening search.
 
-use std::sync::OnceLock;
-
-use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
 use zfocus::autofocus::{
     run, AutofocusError, BrentOptions, CoarseFineOptions, DepthEstimator, FocuserConfig,
     LockOptions, Outcome, SingleShotOptions, Strategy, ZStackOptions,
@@ -21,39 +18,14 @@ use crate::support::{one_json_object, zfocus, Scratch};
 
 const FOCUS_UM: f64 = 50.0;
 
-/// The platform-a model, calibrated once on a rig of its own.
+/// The platform-a model, calibrated once for the whole test binary.
 fn model() -> &'static DepthModel {
-    static MODEL: OnceLock<DepthModel> = OnceLock::new();
-    MODEL.get_or_init(|| calibrated("platform-a"))
+    crate::support::platform_model("platform-a")
 }
 
-/// The platform-b model, calibrated once on a rig of its own.
+/// The platform-b model, calibrated once for the whole test binary.
 fn model_b() -> &'static DepthModel {
-    static MODEL: OnceLock<DepthModel> = OnceLock::new();
-    MODEL.get_or_init(|| calibrated("platform-b"))
-}
-
-fn calibrated(scene: &str) -> DepthModel {
-    let sim = zfocus::sim::SimSession::spawn(SimConfig {
-        seed: 1000,
-        ..SimConfig::stepped()
-    })
-    .expect("rig");
-    let rig = sim.rig();
-    let mut stage = sim.stage().expect("stage");
-    let mut camera = camera_of(&rig, scene, FOCUS_UM, 1000);
-    calibrate_sweep(
-        &mut stage,
-        &mut camera,
-        Axis::Piezo,
-        &SweepOptions {
-            focus_um: FOCUS_UM,
-            half_range_um: 3.0,
-            step_um: 0.02,
-            scene: Some(scene.into()),
-        },
-    )
-    .expect("calibration")
+    crate::support::platform_model("platform-b")
 }
 
 fn camera(rig: &SimRig, focus_um: f64, seed: u64) -> RigCamera<'_> {

@@ -1,5 +1,6 @@
 //! What the host's tests share: running the `zfocus` binary, reading the one JSON object
-//! `--json` prints, and scratch folders that clean up after themselves.
+//! `--json` prints, scratch folders that clean up after themselves, and the platforms'
+//! GPR models, each calibrated once for the whole test binary.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -71,4 +72,53 @@ impl Drop for Scratch {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
     }
+}
+
+/// The GPR model of `scene` (platform-a or platform-b) that autofocus calibrates on the
+/// rig (a 301-frame sweep of +-3 um around focus at 50 um, seed 1000, nine features),
+/// made once per scene for the whole test binary.
+pub fn platform_model(scene: &str) -> &'static zfocus::depth::DepthModel {
+    use std::sync::OnceLock;
+    use zfocus::autofocus::calibration::{calibrate_sweep, SweepOptions};
+    use zfocus::depth::DepthModel;
+    use zfocus::sim::rig::{RigCamera, RigCameraConfig};
+    use zfocus::sim::{Scene, SimConfig, SimSession};
+
+    static A: OnceLock<DepthModel> = OnceLock::new();
+    static B: OnceLock<DepthModel> = OnceLock::new();
+    let cell = match scene {
+        "platform-a" => &A,
+        "platform-b" => &B,
+        other => panic!("no shared model for {other}"),
+    };
+    cell.get_or_init(|| {
+        let sim = SimSession::spawn(SimConfig {
+            seed: 1000,
+            ..SimConfig::stepped()
+        })
+        .expect("rig");
+        let mut stage = sim.stage().expect("stage");
+        let mut camera = RigCamera::new(
+            sim.rig(),
+            Scene::by_name(scene).expect("scene"),
+            RigCameraConfig {
+                focus_um: 50.0,
+                fps: 50.0,
+                seed: 1000,
+            },
+        )
+        .expect("camera");
+        calibrate_sweep(
+            &mut stage,
+            &mut camera,
+            zfocus::Axis::Piezo,
+            &SweepOptions {
+                focus_um: 50.0,
+                half_range_um: 3.0,
+                step_um: 0.02,
+                scene: Some(scene.into()),
+            },
+        )
+        .expect("calibration")
+    })
 }

@@ -180,3 +180,143 @@ fn track_refuses_what_it_cannot_do() {
         assert!(e.contains(want), "{args:?}: {e}");
     }
 }
+
+/// The library's loop (`zfocus::track::track`), as the service and other programs call
+/// it: the simulated camera on a stepped rig, the shared platform-a model, the lock on.
+mod library {
+    use std::time::Duration;
+
+    use zfocus::calibrate::Region;
+    use zfocus::depth::ModelSet;
+    use zfocus::hybrid::{CnnDepth, Estimator, EstimatorConfig, HybridEstimator, SigmaScale};
+    use zfocus::sim::camera::{
+        renderer_for, FixedStage, Mount, RigStage, SimCamera, SimCameraConfig,
+    };
+    use zfocus::sim::{Scene, SimSession, Trajectory};
+    use zfocus::track::{track, TrackError, TrackOptions};
+    use zfocus::{Axis, Stage as _};
+
+    fn estimator() -> HybridEstimator {
+        let mut set = ModelSet::new();
+        set.insert(
+            "platform",
+            crate::support::platform_model("platform-a").clone(),
+        )
+        .unwrap();
+        HybridEstimator::new(
+            EstimatorConfig {
+                estimators: vec![Estimator::Gpr],
+                cnn_depth: CnnDepth::Level,
+                sigma_scale: SigmaScale::Fixed(1.0),
+                increment_sigma_scale: 1.0,
+                increment_gate: None,
+                gpr_pose: Some("platform".into()),
+                region: Region::Whole,
+            },
+            None,
+            set,
+            None,
+        )
+        .unwrap()
+    }
+
+    fn config(object: Trajectory, frames: usize) -> SimCameraConfig {
+        SimCameraConfig {
+            object,
+            focal_plane_z_um: 50.0,
+            mount: Mount::Piezo,
+            pose: None,
+            fps: 50.0,
+            frames: Some(frames),
+            seed: 5,
+        }
+    }
+
+    #[test]
+    fn the_lock_brings_an_object_1_um_off_into_focus_and_is_released_at_the_end() {
+        let sim = SimSession::stepped().unwrap();
+        let mut stage = sim.stage().unwrap();
+        stage.move_to(Axis::Piezo, 50.0).unwrap();
+        stage.pause(Duration::from_millis(200)).unwrap();
+        let scene = Scene::by_name("platform-a").unwrap();
+        let mut camera = SimCamera::new(
+            renderer_for(scene).unwrap(),
+            RigStage::new(sim.rig()),
+            config(Trajectory::Static { z_um: 1.0 }, 100),
+        );
+        let run = track(
+            &mut stage,
+            &mut camera,
+            &mut estimator(),
+            &TrackOptions {
+                estimator: Estimator::Gpr,
+                frames: 100,
+                lock_target_um: Some(0.0),
+                latency: Duration::from_millis(2),
+                keep_estimates: true,
+            },
+        )
+        .unwrap();
+        assert_eq!(run.rows.len(), 100);
+        assert_eq!(run.run.len(), 100);
+        assert_eq!(run.lock_losses, 0);
+        let to_lock = run.frames_to_lock.expect("the lock locked");
+        assert!(to_lock <= 20, "{to_lock} frames to lock");
+        let last = run.rows.last().unwrap();
+        assert!(
+            last.truth_um.abs() < 0.05,
+            "final defocus {} um",
+            last.truth_um
+        );
+        // The piezo took the object's 1 um: it sits about 1 um below the focal plane.
+        assert!(
+            (last.piezo_um - 49.0).abs() < 0.05,
+            "piezo at {} um",
+            last.piezo_um
+        );
+        assert!(
+            run.lock_residual_um(0.0) < 0.05,
+            "{}",
+            run.lock_residual_um(0.0)
+        );
+        assert!(run.raw_rmse_um() < 0.05 && run.fused_rmse_um().unwrap() < 0.05);
+        // Released at the end.
+        let state = stage.focus_state().unwrap();
+        assert_eq!(state.lock, zfocus_protocol::LockPhase::Idle);
+    }
+
+    #[test]
+    fn frames_without_controller_time_are_refused_and_the_lock_is_released() {
+        let sim = SimSession::stepped().unwrap();
+        let mut stage = sim.stage().unwrap();
+        let scene = Scene::by_name("platform-a").unwrap();
+        // A camera whose stage is not the controller's: its frames have no controller time.
+        let mut camera = SimCamera::new(
+            renderer_for(scene).unwrap(),
+            FixedStage {
+                piezo_um: 50.0,
+                manipulator_um: 12_500.0,
+            },
+            config(Trajectory::Static { z_um: 0.0 }, 10),
+        );
+        let err = track(
+            &mut stage,
+            &mut camera,
+            &mut estimator(),
+            &TrackOptions {
+                estimator: Estimator::Gpr,
+                frames: 10,
+                lock_target_um: Some(0.0),
+                latency: Duration::ZERO,
+                keep_estimates: false,
+            },
+        )
+        .unwrap_err();
+        assert!(matches!(err, TrackError::NoControllerTime), "{err}");
+        assert!(!stage.motion_started(), "the lock was left engaged");
+        assert_eq!(
+            stage.focus_state().unwrap().lock,
+            zfocus_protocol::LockPhase::Idle
+        );
+    }
+}
