@@ -322,6 +322,31 @@ impl Default for CalibrateOptions {
     }
 }
 
+/// Measures every frame of a sweep (the nine focus measures in `region`, the spectral
+/// one when `spectral`) and calibrates on its labels ([`calibrate`]); `on_frame` is told
+/// each frame measured.
+pub fn fit_swept(
+    swept: &Swept,
+    region: Region,
+    spectral: bool,
+    opts: &CalibrateOptions,
+    mut on_frame: impl FnMut(usize),
+) -> Result<Calibration, CalibrateError> {
+    let first = swept.frames.first().ok_or(GprError::LengthMismatch {
+        what: "calibration frames",
+        expected: 1,
+        found: 0,
+    })?;
+    let mut ex = FeatureExtractor::new(region, spectral);
+    let size = ex.measured_size(first.width_px, first.height_px);
+    let mut rows = Vec::with_capacity(swept.frames.len());
+    for (i, f) in swept.frames.iter().enumerate() {
+        rows.push(ex.measure(f)?.values);
+        on_frame(i);
+    }
+    calibrate(&measure_names(), &rows, &swept.z_um, size, opts)
+}
+
 /// A calibration's model and what it measured about itself.
 pub struct Calibration {
     /// The model, ready to write (`to_json`).

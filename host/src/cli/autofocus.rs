@@ -20,7 +20,7 @@ use zfocus::sim::rig::{seeded_starts, RigCamera, RigCameraConfig};
 use zfocus::vision::FocusMeasure;
 use zfocus::{Axis, AxisSelect, Stage as _};
 
-use super::output::run_command;
+use crate::cli::common::run_command;
 
 /// `long_about` of `zfocus autofocus`.
 pub const AUTOFOCUS_ABOUT: &str = "\

@@ -6,14 +6,12 @@
 //! Parse (clap), validate (before anything is opened), run, print (a table, or
 //! one JSON object with `--json`). Exit codes like the rest of the CLI.
 
-use std::io::IsTerminal as _;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{bail, Context as _};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use zfocus::calibrate::{
@@ -25,8 +23,9 @@ use zfocus::frames::Frame;
 use zfocus::report::{normalise, Band, Chart, Mark, Series};
 use zfocus::vision::{Roi, TrackerConfig};
 
-use super::measure::open_source;
-use super::output::{json_path, note_non_utf8, print_error, report_files, write_file};
+use crate::cli::common::{
+    json_path, note_non_utf8, print_error, progress, report_files, write_file,
+};
 use zfocus::outfile::Outputs;
 
 /// `long_about` of `zfocus calibrate`.
@@ -193,10 +192,10 @@ pub struct AnalyzeArgs {
     /// over the measurements: gpr, cnn (needs --cnn-model) or hybrid (--cnn-model, and a
     /// pose-keyed set as --model). Without it: the GPR's per-frame depth, as before.
     #[arg(long, value_enum)]
-    pub estimator: Option<super::track::estimator::EstimatorArg>,
+    pub estimator: Option<crate::cli::common::estimator::EstimatorArg>,
     /// The CNN and the comparison (with --estimator).
     #[command(flatten)]
-    pub cnn: super::track::estimator::CnnArgs,
+    pub cnn: crate::cli::common::estimator::CnnArgs,
     /// With --estimator: process noise of the filter, nm^2/s^3 (default: the controller's).
     #[arg(long, value_name = "Q")]
     pub process_noise: Option<f32>,
@@ -260,20 +259,6 @@ fn region(args: &RegionArgs) -> anyhow::Result<Region> {
         }));
     }
     Ok(Region::Whole)
-}
-
-fn progress(len: usize, what: &str) -> ProgressBar {
-    if !std::io::stderr().is_terminal() {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(len as u64);
-    if let Ok(s) =
-        ProgressStyle::with_template("{msg:>10} [{bar:40}] {pos}/{len} frames, {eta} left")
-    {
-        bar.set_style(s.progress_chars("=> "));
-    }
-    bar.set_message(what.to_owned());
-    bar
 }
 
 /// Validated `zfocus calibrate`.
@@ -483,42 +468,6 @@ pub fn main_calibrate(args: CalibrateArgs, usage: u8) -> ExitCode {
     }
 }
 
-/// Fits a GPR to a sweep for the built-in calibrations of `track`: the chosen `features`
-/// of each frame's focus measures (the spectral measure taken when `spectral`), 5-fold
-/// cross-validation (for `--sigma-scale auto`), labelled with `scene` and `pose`.
-#[cfg(feature = "sim")]
-pub(super) fn fit_sweep(
-    sweep: &Sweep,
-    features: FeatureChoice,
-    spectral: bool,
-    scene: &str,
-    pose: Option<String>,
-) -> anyhow::Result<DepthModel> {
-    let mut ex = FeatureExtractor::new(Region::Whole, spectral);
-    let rows = sweep
-        .frames
-        .iter()
-        .map(|f| Ok(ex.measure(f)?.values))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let first = sweep.frames.first().context("the sweep has no frames")?;
-    let opts = CalibrateOptions {
-        features,
-        folds: 5,
-        fit: FitOptions::default(),
-        scene: Some(scene.to_owned()),
-        pose,
-        ..CalibrateOptions::default()
-    };
-    Ok(calibrate(
-        &measure_names(),
-        &rows,
-        &sweep.z_um,
-        [first.width_px, first.height_px],
-        &opts,
-    )?
-    .model)
-}
-
 /// A sweep's depths and description, after its frames were measured.
 struct SweepFigures {
     z_um: Vec<f64>,
@@ -534,7 +483,7 @@ pub(super) struct Sweep {
 
 fn load_stack(path: &Path, z: &Path, column: Option<&str>) -> anyhow::Result<Sweep> {
     let table = ZTable::read(z, column)?;
-    let mut source = open_source(path)?;
+    let mut source = zfocus::frames::open(path)?;
     let frames = source.read_all()?;
     if frames.len() != table.z_um.len() {
         return Err(zfocus::calibrate::CalibrateError::ZCount {
@@ -564,59 +513,16 @@ fn load_stack(path: &Path, z: &Path, column: Option<&str>) -> anyhow::Result<Swe
 }
 
 /// Sweeps the simulated rig's piezo (the manipulator for the pipette) over `positions`
-/// (defocus, um) and renders a frame at each, labelled with its true defocus: the
-/// library's sweep ([`zfocus::calibrate::sweep`]) on a stepped-clock rig, so the waits
-/// run in simulated time and the same seed gives the same frames.
+/// (defocus, um): [`zfocus::sim::calibration_sweep`], with a progress bar.
 #[cfg(feature = "sim")]
-pub(super) fn sim_sweep(
+fn sim_sweep(
     scene: &str,
     positions: &[f64],
     seed: u64,
-    (pitch_deg, roll_deg): (f64, f64),
+    pose_deg: (f64, f64),
 ) -> anyhow::Result<Sweep> {
-    use zfocus::frames::Pose;
-    use zfocus::sim::camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
-    use zfocus::sim::{Scene, SimSession, Trajectory};
-    use zfocus::Axis;
-
-    let scene_v = Scene::by_name(scene)?;
-    let mount = Mount::for_scene(&scene_v);
-    let renderer = renderer_for(scene_v).context("cannot set up the simulated camera")?;
-    let sim = SimSession::stepped().context("cannot start the simulated rig")?;
-    let mut stage = sim
-        .stage()
-        .context("cannot open the simulated rig's port")?;
-    let (axis, centre_um) = match mount {
-        Mount::Piezo => (Axis::Piezo, 50.0),
-        Mount::Manipulator => (Axis::Manipulator, 12_500.0),
-    };
-    let mut camera = SimCamera::new(
-        renderer,
-        RigStage::new(sim.rig()),
-        SimCameraConfig {
-            object: Trajectory::Static { z_um: 0.0 },
-            focal_plane_z_um: centre_um,
-            mount,
-            pose: Some(Pose {
-                pitch_deg,
-                roll_deg,
-                yaw_deg: 0.0,
-            }),
-            fps: 1000.0,
-            frames: None,
-            seed,
-        },
-    );
-    let plan = SweepPlan {
-        axis,
-        centre_um,
-        offsets_um: positions.to_vec(),
-        settle_timeout_s: 30.0,
-        label: Label::Truth,
-        return_to_centre: false,
-    };
     let bar = progress(positions.len(), "sweep");
-    let swept = sweep(&mut stage, &mut camera, &plan, |_| bar.inc(1))?;
+    let swept = zfocus::sim::calibration_sweep(scene, positions, seed, pose_deg, |_| bar.inc(1))?;
     bar.finish_and_clear();
     Ok(Sweep {
         frames: swept.frames,
@@ -720,13 +626,13 @@ fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::
         label: Label::Truth,
         return_to_centre: false,
     };
-    // Ctrl-C, SIGTERM or a failed step stop the piezo this sweep moved (run::stopping).
+    // Ctrl-C, SIGTERM or a failed step stop the piezo this sweep moved (common::stopping).
     let _critical = zfocus::interrupt::Critical::enter();
     let bar = progress(positions.len(), "sweep");
     let swept =
         sweep(&mut stage.clone(), &mut camera, &plan, |_| bar.inc(1)).map_err(anyhow::Error::from);
     bar.finish_and_clear();
-    let swept = super::run::stopping(&mut stage.0.borrow_mut(), swept)?;
+    let swept = crate::cli::common::stopping(&mut stage.0.borrow_mut(), swept)?;
     Ok(Sweep {
         frames: swept.frames,
         z_um: swept.z_um,
@@ -1017,7 +923,7 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     )?;
     let mut model = load_model(path, a.pose.as_deref())?;
     let t0 = Instant::now();
-    let mut source = open_source(&a.input)?;
+    let mut source = zfocus::frames::open(&a.input)?;
     let frames = source.read_all()?;
     let read_s = t0.elapsed().as_secs_f64();
     if frames.is_empty() {
@@ -1238,7 +1144,7 @@ fn validate_analyze_estimator(a: &AnalyzeArgs) -> anyhow::Result<()> {
 /// `analyze --estimator`: each frame through [`zfocus::hybrid::HybridEstimator`], the
 /// measurements through the controller's filter (the stage taken as still).
 fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
-    use super::track::estimator;
+    use crate::cli::common::estimator;
     use zfocus::hybrid::{Estimator, EstimatorConfig, HybridEstimator, RunFrame, SigmaScale};
     let kind = a.estimator.map_or(Estimator::Gpr, Estimator::from);
     let estimators = if a.cnn.compare {
@@ -1274,7 +1180,7 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
         set,
         None,
     )?;
-    let mut source = open_source(&a.input)?;
+    let mut source = zfocus::frames::open(&a.input)?;
     let frames = source.read_all()?;
     if frames.is_empty() {
         bail!("{} has no frames", a.input.display());

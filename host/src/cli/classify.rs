@@ -10,7 +10,7 @@ use zfocus::cnn::{BackendChoice, Classification, Classifier};
 use zfocus::fit::FrameSpec;
 use zfocus::frames::{Frame, FrameSource as _, ImageFolder};
 
-use super::output::print_error;
+use crate::cli::common::print_error;
 
 /// `long_about` of `zfocus classify`.
 pub const CLASSIFY_ABOUT: &str = "\
@@ -154,7 +154,7 @@ fn run(a: &ClassifyArgs) -> anyhow::Result<()> {
         println!(
             "{}",
             serde_json::json!({
-                "model": super::output::json_path(&a.model),
+                "model": crate::cli::common::json_path(&a.model),
                 "name": classifier.card().name,
                 "backend": classifier.backend().name(),
                 "backend_detail": backend,

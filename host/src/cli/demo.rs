@@ -20,12 +20,14 @@ use zfocus::autofocus::{
     Strategy, ZStackOptions,
 };
 use zfocus::cnn::BackendChoice;
+use zfocus::cnn::{Classifier, ModelSource};
 use zfocus::report::{Chart, Series};
-use zfocus::servo::ServoOutcome;
+use zfocus::servo::{ServoOptions, ServoOutcome};
 use zfocus::sim::rig::{RigCamera, RigCameraConfig};
+use zfocus::sim::servo::RigServoPlan;
 use zfocus::{Axis, AxisSelect, Stage as _};
 
-use super::output::run_command;
+use crate::cli::common::run_command;
 
 /// `long_about` of `zfocus demo`.
 pub const DEMO_ABOUT: &str = "\
@@ -96,15 +98,19 @@ pub fn main(args: DemoArgs, usage: u8) -> ExitCode {
             }
             let mut names = vec!["summary.json".to_owned()];
             names.extend(["autofocus.csv", "lock.csv", "servo.csv"].map(String::from));
-            names.extend(super::output::report_files(&["autofocus", "lock", "servo"]));
+            names.extend(crate::cli::common::report_files(&[
+                "autofocus",
+                "lock",
+                "servo",
+            ]));
             let mut outputs = zfocus::outfile::Outputs::new(args.force);
             if let Some(model) = &args.model {
                 outputs = outputs.input(model);
             }
             outputs.check_files_in(&args.out, names.iter().map(String::as_str))?;
-            // The servo's checks, the model's fit to the pipette camera included, before
-            // the first part moves anything.
-            super::servo::validate(&servo_args(&args))
+            // The servo's model, its fit to the pipette camera included, before the first
+            // part moves anything.
+            crate::cli::common::pipette_model(args.model.clone())
         },
         |servo| execute(&args, servo).map(|()| true),
     )
@@ -115,30 +121,21 @@ macro_rules! say {
     ($a:expr, $($t:tt)*) => { if !$a.json { println!($($t)*); } };
 }
 
-/// The servo part's command line.
-fn servo_args(a: &DemoArgs) -> super::servo::ServoArgs {
-    super::servo::ServoArgs {
-        sim: true,
-        start_um: Some(SERVO_START_UM),
-        model: a.model.clone(),
-        backend: a.backend,
-        focus_at_um: 12_500.0,
-        floor_um: None,
-        approach_margin_um: 12.0,
-        slow_zone_um: 50.0,
-        slow_speed_um_s: 50.0,
-        speed_um_s: 1000.0,
-        min_confidence: 0.25,
-        roi_px: 32,
-        roi_offset_um: "auto".into(),
+/// The pipette's focus position on the manipulator, um, and the servo's plan: the
+/// library's default options, the floor 150 um below focus, the region offset measured.
+const SERVO_FOCUS_UM: f64 = 12_500.0;
+
+fn servo_plan(a: &DemoArgs) -> RigServoPlan {
+    RigServoPlan {
+        starts_um: vec![SERVO_START_UM],
+        focus_at_um: SERVO_FOCUS_UM,
+        roi_offset_um: None,
+        options: ServoOptions::with_floor(SERVO_FOCUS_UM - 150.0),
         seed: a.seed,
-        bench: false,
-        runs: 1,
-        json: a.json,
     }
 }
 
-fn execute(a: &DemoArgs, servo_config: &super::servo::Config) -> anyhow::Result<()> {
+fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
     use zfocus::sim::{Scene, Trajectory};
     use zfocus::sim::{SimConfig, SimSession};
 
@@ -262,14 +259,18 @@ fn execute(a: &DemoArgs, servo_config: &super::servo::Config) -> anyhow::Result<
 
     // 4. The pipette.
     let t = Instant::now();
-    let servo = super::servo::run_on_rig(servo_config)?;
+    let mut classifier = Classifier::load_from(servo_model, a.backend)
+        .with_context(|| format!("cannot load the depth classifier {servo_model}"))?;
+    let backend = classifier.backend().describe();
+    let servo = zfocus::sim::servo::run_on_rig(&servo_plan(a), &mut classifier, |_, _| ())
+        .with_context(|| format!("the depth classifier {servo_model}"))?;
     let Some(so) = servo.bench.outcomes.first() else {
         bail!("the servo made no run");
     };
     say!(
         a,
         "\n4. pipette servo from {SERVO_START_UM:+} um ({}; region offset {:.1} um, measured):",
-        servo.backend,
+        backend,
         servo.roi_offset_um
     );
     say!(
@@ -322,13 +323,13 @@ fn execute(a: &DemoArgs, servo_config: &super::servo::Config) -> anyhow::Result<
                  "locked_share": locked_share, "after_s": settle_s},
         "servo": {"start_um": SERVO_START_UM, "converged": so.converged, "frames": so.frames,
                   "final_defocus_um": so.final_defocus_um, "lowest_above_floor_um": so.lowest_um - so.floor_um,
-                  "roi_offset_um": servo.roi_offset_um, "backend": servo.backend,
+                  "roi_offset_um": servo.roi_offset_um, "backend": backend,
                   "stopped": so.stopped.as_ref().map(ToString::to_string)},
         "wall_s": started.elapsed().as_secs_f64(),
         "files": files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
     });
     let path = a.out.join("summary.json");
-    super::output::write_file(&path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
+    crate::cli::common::write_file(&path, &(serde_json::to_string_pretty(&summary)? + "\n"))?;
     if a.json {
         println!("{summary}");
     } else {
@@ -440,6 +441,6 @@ fn write_report(
 
 fn write(dir: &Path, name: &str, text: &str) -> anyhow::Result<PathBuf> {
     let path = dir.join(name);
-    super::output::write_file(&path, text)?;
+    crate::cli::common::write_file(&path, text)?;
     Ok(path)
 }

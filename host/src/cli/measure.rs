@@ -231,7 +231,7 @@ pub fn main(args: MeasureArgs, usage: u8) -> ExitCode {
     let config = match validate(args) {
         Ok(c) => c,
         Err(e) => {
-            super::output::print_error(&e.to_string(), json);
+            crate::cli::common::print_error(&e.to_string(), json);
             return ExitCode::from(usage);
         }
     };
@@ -239,7 +239,7 @@ pub fn main(args: MeasureArgs, usage: u8) -> ExitCode {
     match run(&config, &mut stdout.lock()) {
         Ok(_) => ExitCode::SUCCESS,
         Err(e) => {
-            super::output::print_error(&e.to_string(), config.json());
+            crate::cli::common::print_error(&e.to_string(), config.json());
             ExitCode::FAILURE
         }
     }

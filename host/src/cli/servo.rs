@@ -9,16 +9,12 @@ use anyhow::{bail, Context as _};
 use clap::Args;
 use serde_json::json;
 
-use zfocus::cnn::{shipped, BackendChoice, Classifier, ModelSource};
-use zfocus::fit::ModelKind;
-use zfocus::servo::{
-    bench, calibrate_roi_offset, check_classifier, ServoBench, ServoOptions, ServoOutcome,
-    SUCCESS_UM,
-};
-use zfocus::sim::camera::frame_spec_of;
-use zfocus::sim::rig::{seeded_starts, RigCamera, RigCameraConfig};
+use zfocus::cnn::{BackendChoice, Classifier, ModelSource};
+use zfocus::servo::{ServoBench, ServoOptions, ServoOutcome, SUCCESS_UM};
+use zfocus::sim::rig::seeded_starts;
+use zfocus::sim::servo::RigServoPlan;
 
-use super::output::run_command;
+use crate::cli::common::run_command;
 
 /// `long_about` of `zfocus servo`.
 pub const SERVO_ABOUT: &str = "\
@@ -121,14 +117,10 @@ pub struct ServoArgs {
 
 /// What to do, validated.
 pub struct Config {
-    starts_um: Vec<f64>,
+    plan: RigServoPlan,
     bench: bool,
     model: ModelSource,
     backend: BackendChoice,
-    focus_at_um: f64,
-    /// `None`: measure it.
-    roi_offset_um: Option<f64>,
-    options: ServoOptions,
     seed: u64,
     json: bool,
 }
@@ -195,33 +187,18 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
             );
         }
     }
-    // The model before anything starts: a depth classifier of the pipette camera's
-    // scene and frame size (`servo --model models/robot-a.onnx` once moved 60 um wrong).
-    let model = ModelSource::file_or(a.model.clone(), &shipped::PIPETTE_DEPTH);
-    if let ModelSource::File(p) = &model {
-        if !p.is_file() {
-            bail!(
-                "--model {}: no such file (leave --model out for the built-in models/pipette-depth.onnx)",
-                p.display()
-            );
-        }
-    }
-    let card = model.card().with_context(|| format!("--model {model}"))?;
-    let pipette = zfocus::sim::Scene::by_name("pipette")?;
-    zfocus::fit::check(
-        &card.spec(model.to_string()),
-        &frame_spec_of(&pipette),
-        Some(ModelKind::DepthClassifier),
-    )
-    .with_context(|| format!("--model {model}"))?;
+    let model = crate::cli::common::pipette_model(a.model.clone())?;
     Ok(Config {
-        starts_um,
+        plan: RigServoPlan {
+            starts_um,
+            focus_at_um: a.focus_at_um,
+            roi_offset_um,
+            options,
+            seed: a.seed,
+        },
         bench: a.bench,
         model,
         backend: a.backend,
-        focus_at_um: a.focus_at_um,
-        roi_offset_um,
-        options,
         seed: a.seed,
         json: a.json,
     })
@@ -232,11 +209,11 @@ pub fn main(args: ServoArgs, usage: u8) -> ExitCode {
     run_command(args.json, usage, || validate(&args), execute)
 }
 
-/// The result of [`run_on_rig`].
+/// The result of [`run`].
 pub struct RigServo {
     /// The backend's description.
     pub backend: String,
-    /// The region offset used, um, and whether it was measured.
+    /// The region offset used, um.
     pub roi_offset_um: f64,
     /// Whether [`Self::roi_offset_um`] was measured by a sweep.
     pub roi_offset_measured: bool,
@@ -244,69 +221,33 @@ pub struct RigServo {
     pub bench: ServoBench,
 }
 
-/// Spawns a rig, loads the classifier and runs the servo from each start.
-pub fn run_on_rig(c: &Config) -> anyhow::Result<RigServo> {
-    use zfocus::sim::Scene;
-    use zfocus::sim::{SimConfig, SimSession};
-
+/// Loads the classifier and runs the servo from each start on the simulated rig
+/// ([`zfocus::sim::servo::run_on_rig`]).
+fn run(c: &Config) -> anyhow::Result<RigServo> {
     let mut classifier = Classifier::load_from(&c.model, c.backend)
         .with_context(|| format!("cannot load the depth classifier {}", c.model))?;
-    let sim = SimSession::spawn(SimConfig {
-        seed: c.seed,
-        ..SimConfig::stepped()
+    let r = zfocus::sim::servo::run_on_rig(&c.plan, &mut classifier, |i, o| {
+        if c.bench && !c.json {
+            eprintln!(
+                "run {:>3}: {:+7.1} um -> {} in {} frames",
+                i + 1,
+                c.plan.starts_um[i],
+                opt_um(o.final_defocus_um),
+                o.frames
+            );
+        }
     })
-    .context("cannot start the simulated rig")?;
-    let rig = sim.rig();
-    let mut stage = sim.stage().context("cannot open the rig's port")?;
-    let mut camera = RigCamera::pipette(
-        &rig,
-        Scene::by_name("pipette")?,
-        RigCameraConfig {
-            focus_um: c.focus_at_um,
-            fps: 10.0,
-            seed: c.seed,
-        },
-    )?;
-    // Before the first move (the region-offset sweep moves): the classifier must be a
-    // depth classifier of this camera's scene and frame size.
-    check_classifier(&camera, &classifier)
-        .with_context(|| format!("the depth classifier {}", c.model))?;
-    let mut options = c.options;
-    let measured = c.roi_offset_um.is_none();
-    if measured {
-        options.roi_peak_offset_um =
-            calibrate_roi_offset(&mut stage, &mut camera, c.focus_at_um, &options)
-                .context("measuring the tip region's focus offset")?;
-    }
-    let report = bench(
-        &mut stage,
-        &mut camera,
-        &mut classifier,
-        c.focus_at_um,
-        &c.starts_um,
-        &options,
-        |i, o| {
-            if c.bench && !c.json {
-                eprintln!(
-                    "run {:>3}: {:+7.1} um -> {} in {} frames",
-                    i + 1,
-                    c.starts_um[i],
-                    opt_um(o.final_defocus_um),
-                    o.frames
-                );
-            }
-        },
-    )?;
+    .with_context(|| format!("the depth classifier {}", c.model))?;
     Ok(RigServo {
         backend: classifier.backend().describe(),
-        roi_offset_um: options.roi_peak_offset_um,
-        roi_offset_measured: measured,
-        bench: report,
+        roi_offset_um: r.roi_offset_um,
+        roi_offset_measured: r.roi_offset_measured,
+        bench: r.bench,
     })
 }
 
 fn execute(c: &Config) -> anyhow::Result<bool> {
-    let r = run_on_rig(c)?;
+    let r = run(c)?;
     if c.bench {
         print_bench(c, &r);
         Ok(true)

@@ -14,7 +14,7 @@ pub fn main(args: args::SimArgs, usage: u8) -> ExitCode {
     let config = match config::validate(args) {
         Ok(c) => c,
         Err(e) => {
-            super::output::print_error(&e.to_string(), json);
+            crate::cli::common::print_error(&e.to_string(), json);
             return ExitCode::from(usage);
         }
     };
@@ -24,7 +24,7 @@ pub fn main(args: args::SimArgs, usage: u8) -> ExitCode {
             ExitCode::SUCCESS
         }
         Err(e) => {
-            super::output::print_error(&format!("{e:#}"), config.json);
+            crate::cli::common::print_error(&format!("{e:#}"), config.json);
             ExitCode::FAILURE
         }
     }

@@ -19,10 +19,9 @@ use serde_json::json;
 use zfocus::replay::{fuse, read_measurements, FuseSummary, Fused};
 use zfocus::report::{Band, Chart, Mark, Series};
 
-use super::output::{json_path, note_non_utf8, print_error, report_files, write_file};
+use crate::cli::common::{json_path, note_non_utf8, print_error, report_files, write_file};
 use zfocus::outfile::Outputs;
 
-pub mod estimator;
 mod family;
 
 /// `long_about` of `zfocus fuse`.
@@ -362,10 +361,10 @@ pub struct TrackArgs {
     pub scene: String,
     /// What turns a frame into the controller's measurements (robots: any; platforms: gpr).
     #[arg(long, value_enum, default_value = "gpr")]
-    pub estimator: estimator::EstimatorArg,
+    pub estimator: crate::cli::common::estimator::EstimatorArg,
     /// The CNN and the comparison.
     #[command(flatten)]
-    pub cnn: estimator::CnnArgs,
+    pub cnn: crate::cli::common::estimator::CnnArgs,
     /// Robots: a pose-keyed GPR model set (`zfocus calibrate --pose pitchP_rollR --add-to
     /// SET`). Poses it lacks are calibrated on the simulated rig when first needed and
     /// written back to it. Default: calibrate in memory.
@@ -384,7 +383,7 @@ pub struct TrackArgs {
     pub roll_deg: f64,
     /// The object's motion in z.
     #[arg(long, value_enum, default_value = "sine")]
-    pub trajectory: super::sim::args::TrajectoryArg,
+    pub trajectory: crate::cli::common::TrajectoryArg,
     /// Amplitude of the motion, um.
     #[arg(long, default_value_t = 2.0)]
     pub amplitude_um: f64,
@@ -638,10 +637,19 @@ fn platform_model(a: &TrackArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
             .with_context(|| format!("{} is not a zfocus depth model", p.display()));
     }
     let positions: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
-    let sweep = super::calibrate::sim_sweep(&a.scene, &positions, a.seed + 1000, (0.0, 0.0))?;
-    super::calibrate::fit_sweep(
-        &sweep,
-        FeatureChoice::Named(estimator::TRACK_FEATURES.map(String::from).to_vec()),
+    let bar = crate::cli::common::progress(positions.len(), "sweep");
+    let swept =
+        zfocus::sim::calibration_sweep(&a.scene, &positions, a.seed + 1000, (0.0, 0.0), |_| {
+            bar.inc(1)
+        })?;
+    bar.finish_and_clear();
+    crate::cli::common::estimator::fit(
+        &swept,
+        FeatureChoice::Named(
+            crate::cli::common::estimator::TRACK_FEATURES
+                .map(String::from)
+                .to_vec(),
+        ),
         false,
         &a.scene,
         None,
@@ -700,8 +708,8 @@ pub(crate) fn track_once(
         estimators = Estimator::ALL.to_vec();
     }
     let classifier = if estimators.iter().any(|e| e.needs_cnn()) {
-        let path = estimator::cnn_path(&a.cnn, Some(&a.scene))?;
-        let c = estimator::load_cnn(&path, a.cnn.backend)?;
+        let path = crate::cli::common::estimator::cnn_path(&a.cnn, Some(&a.scene))?;
+        let c = crate::cli::common::estimator::load_cnn(&path, a.cnn.backend)?;
         if !a.json {
             eprintln!("backend: {}", c.backend().describe());
         }
@@ -712,7 +720,9 @@ pub(crate) fn track_once(
     let nominal = PoseKey::nearest(a.pitch_deg, a.roll_deg, 10.0);
     let (set, gpr_pose, calibrator): (ModelSet, String, Option<Calibrator>) = if robot {
         let set = match &a.gpr_set {
-            Some(p) if p.exists() => estimator::read_gpr_set(p, &nominal.label())?,
+            Some(p) if p.exists() => {
+                crate::cli::common::estimator::read_gpr_set(p, &nominal.label())?
+            }
             _ => ModelSet::new(),
         };
         let scene_name = a.scene.clone();
@@ -728,7 +738,8 @@ pub(crate) fn track_once(
             let seed = 1000
                 + 1000 * u64::from((key.pitch_deg + 90).unsigned_abs())
                 + u64::from((key.roll_deg + 90).unsigned_abs());
-            estimator::calibrate_robot_pose(&scene_name, key, seed).map_err(|e| e.into())
+            crate::cli::common::estimator::calibrate_robot_pose(&scene_name, key, seed)
+                .map_err(|e| e.into())
         });
         let pose = a.gpr_pose.clone().unwrap_or_else(|| nominal.label());
         (set, pose, Some(cal))
@@ -813,18 +824,18 @@ pub(crate) fn track_once(
             step_um: a.steps_um.unwrap_or(0.5),
             period_s: a.period_s,
         },
-        super::sim::args::TrajectoryArg::Static => Trajectory::Static { z_um: centre },
-        super::sim::args::TrajectoryArg::Sine => Trajectory::Sine {
+        crate::cli::common::TrajectoryArg::Static => Trajectory::Static { z_um: centre },
+        crate::cli::common::TrajectoryArg::Sine => Trajectory::Sine {
             center_um: centre,
             amplitude_um: a.amplitude_um,
             period_s: a.period_s,
         },
-        super::sim::args::TrajectoryArg::Triangle => Trajectory::Triangle {
+        crate::cli::common::TrajectoryArg::Triangle => Trajectory::Triangle {
             center_um: centre,
             amplitude_um: a.amplitude_um,
             period_s: a.period_s,
         },
-        super::sim::args::TrajectoryArg::RandomWalk => Trajectory::RandomWalk(RandomWalk::new(
+        crate::cli::common::TrajectoryArg::RandomWalk => Trajectory::RandomWalk(RandomWalk::new(
             centre,
             a.rms_step_um,
             1.0 / a.fps,
@@ -1014,7 +1025,7 @@ pub(crate) fn track_once(
         );
         if let Some(figs) = &summary.compare {
             println!("  the three estimators on these frames, through the controller's filter:");
-            estimator::print_compare(figs);
+            crate::cli::common::estimator::print_compare(figs);
             if let Some(z) = summary.increment_z_rms {
                 println!("  GPR increments: RMS of (error / sigma) {z:.2} (1 = sigma right)");
             }

@@ -16,6 +16,7 @@
 
 pub mod camera;
 pub mod rig;
+pub mod servo;
 
 use std::time::Duration as WallDuration;
 
@@ -29,6 +30,7 @@ pub use zfocus_hil_sim::{
     ClockMode, FaultRates, LinkFaults, RigClock, SimConfig, SimError, SimRig,
 };
 
+use crate::calibrate::{sweep, Label, SweepError, SweepPlan, Swept};
 use crate::clock::{Clock, ClockError};
 use crate::link::{Link, LinkConfig};
 use crate::stage::{SerialStage, StageError};
@@ -150,6 +152,76 @@ impl SimSession {
     pub fn shutdown(self) {
         self.rig.shutdown();
     }
+}
+
+/// Why [`calibration_sweep`] stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrationSweepError {
+    /// No such scene, or its camera cannot be set up.
+    #[error("the simulated camera: {0}")]
+    Camera(#[from] CameraError),
+    /// The rig did not start.
+    #[error("cannot start the simulated rig: {0}")]
+    Rig(#[from] SimError),
+    /// The rig's port did not open.
+    #[error("cannot open the simulated rig's port: {0}")]
+    Stage(#[from] StageError),
+    /// A step of the sweep failed.
+    #[error(transparent)]
+    Sweep(#[from] SweepError),
+}
+
+/// The simulated rig's calibration sweep of `scene`: a stepped-clock rig of its own, the
+/// axis that carries the object (the piezo, centred at 50 um; the manipulator for the
+/// pipette, at 12500 um) moved to each offset of `offsets_um` with the library's
+/// [`sweep()`], and a frame rendered at each (noise from `seed`, the robots at
+/// `pose_deg` = (pitch, roll)), labelled with its true defocus. `on_step` is told each
+/// step done.
+pub fn calibration_sweep(
+    scene: &str,
+    offsets_um: &[f64],
+    seed: u64,
+    pose_deg: (f64, f64),
+    on_step: impl FnMut(usize),
+) -> Result<Swept, CalibrationSweepError> {
+    use camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+    use zfocus_protocol::Axis;
+
+    let scene = Scene::by_name(scene)?;
+    let mount = Mount::for_scene(&scene);
+    let renderer = renderer_for(scene)?;
+    let sim = SimSession::stepped()?;
+    let mut stage = sim.stage()?;
+    let (axis, centre_um) = match mount {
+        Mount::Piezo => (Axis::Piezo, 50.0),
+        Mount::Manipulator => (Axis::Manipulator, 12_500.0),
+    };
+    let mut camera = SimCamera::new(
+        renderer,
+        RigStage::new(sim.rig()),
+        SimCameraConfig {
+            object: Trajectory::Static { z_um: 0.0 },
+            focal_plane_z_um: centre_um,
+            mount,
+            pose: Some(crate::frames::Pose {
+                pitch_deg: pose_deg.0,
+                roll_deg: pose_deg.1,
+                yaw_deg: 0.0,
+            }),
+            fps: 1000.0,
+            frames: None,
+            seed,
+        },
+    );
+    let plan = SweepPlan {
+        axis,
+        centre_um,
+        offsets_um: offsets_um.to_vec(),
+        settle_timeout_s: 30.0,
+        label: Label::Truth,
+        return_to_centre: false,
+    };
+    Ok(sweep(&mut stage, &mut camera, &plan, on_step)?)
 }
 
 #[cfg(test)]

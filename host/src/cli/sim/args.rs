@@ -1,7 +1,8 @@
 //! `zfocus sim` syntax (clap derive). Parsing only; [`super::config`] decides what
 //! the values mean and whether they make sense.
 
-use clap::{Args, Subcommand, ValueEnum};
+pub use crate::cli::common::TrajectoryArg;
+use clap::{Args, Subcommand};
 use zfocus::sim::Scene;
 
 pub(crate) const SIM_ABOUT: &str = "\
@@ -169,19 +170,6 @@ for robots).
 
 Example: zfocus sim video --scene robot-a --trajectory sine --amplitude-um 2 --period-s 5 \\
              --fps 50 --duration-s 20 --out video.tif   (1000 frames)";
-
-/// Object trajectories.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum TrajectoryArg {
-    /// Not moving, at --center-um.
-    Static,
-    /// center + amplitude * sin(2 pi t / period).
-    Sine,
-    /// A triangle wave between center - amplitude and center + amplitude.
-    Triangle,
-    /// A seeded Gaussian random walk within center +- amplitude.
-    RandomWalk,
-}
 
 /// `zfocus sim video`.
 #[derive(Debug, Args)]

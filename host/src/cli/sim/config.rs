@@ -680,8 +680,8 @@ fn creatable_dir(flag_path: &Path, dir: &Path) -> Result<(), SimJobError> {
 mod tests {
     use clap::Parser;
 
-    use super::super::super::args::{Cli, TopCommand};
     use super::*;
+    use crate::cli::{Cli, TopCommand};
 
     fn parse(line: &str) -> Result<SimJob, SimJobError> {
         let argv = std::iter::once("zfocus").chain(line.split_whitespace());

@@ -12,8 +12,8 @@
 use serde::Serialize;
 use serde_json::json;
 
-use super::super::sim::args::TrajectoryArg;
 use super::{platform_model, track_once, TrackArgs, TrackSummary};
+use crate::cli::common::TrajectoryArg;
 
 /// One trajectory of the family.
 #[derive(Debug, Clone, Copy)]

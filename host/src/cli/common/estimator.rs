@@ -190,22 +190,52 @@ pub fn calibrate_robot_pose(
     let positions: Vec<f64> = (0..=n)
         .map(|i| -ROBOT_SWEEP_UM + ROBOT_STEP_UM * i as f64)
         .collect();
-    let sweep = super::super::calibrate::sim_sweep(
+    let swept = zfocus::sim::calibration_sweep(
         scene,
         &positions,
         seed,
         (f64::from(pose.pitch_deg), f64::from(pose.roll_deg)),
+        |_| (),
     )?;
     // All nine measures, spectral included: paper 1 takes more measures for accuracy, and
     // the increments need a GPR whose frame-to-frame noise is small (4 measures: CV RMSE
     // about 0.1 um on robot-a, all nine: about 0.01 um).
-    super::super::calibrate::fit_sweep(
-        &sweep,
+    fit(
+        &swept,
         zfocus::depth::FeatureChoice::All,
         true,
         scene,
         Some(pose.label()),
     )
+}
+
+/// A sweep's GPR: the nine focus measures of each frame (the spectral one when
+/// `spectral`), `features` of them fitted, 5-fold cross-validation (for
+/// `--sigma-scale auto`), labelled with `scene` and `pose`.
+#[cfg(feature = "sim")]
+pub fn fit(
+    swept: &zfocus::calibrate::Swept,
+    features: zfocus::depth::FeatureChoice,
+    spectral: bool,
+    scene: &str,
+    pose: Option<String>,
+) -> anyhow::Result<DepthModel> {
+    let opts = zfocus::calibrate::CalibrateOptions {
+        features,
+        folds: 5,
+        fit: zfocus::depth::FitOptions::default(),
+        scene: Some(scene.to_owned()),
+        pose,
+        ..zfocus::calibrate::CalibrateOptions::default()
+    };
+    Ok(zfocus::calibrate::fit_swept(
+        swept,
+        zfocus::calibrate::Region::Whole,
+        spectral,
+        &opts,
+        |_| (),
+    )?
+    .model)
 }
 
 /// The focus measures of track's built-in calibrations.

@@ -1,24 +1,10 @@
-//! Command-line syntax (clap derive). Parsing only: what the values mean and whether
+//! `zfocus stage` syntax (clap derive). Parsing only: what the values mean and whether
 //! they make sense is decided in [`super::config`], before any work starts.
 
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, Subcommand, ValueEnum};
 use zfocus_protocol::Axis;
 
-const ABOUT: &str = "Keep a microscopic object in focus and drive the z-stage of a zfocus rig.";
-
-const LONG_ABOUT: &str = "\
-Keep a microscopic object in focus and drive the z-stage of a zfocus rig.
-
-Positions are micrometres (um), speeds um/s, times seconds; the soft limits are the
-controller's (`zfocus stage info`). Every command that talks to a rig takes --port PATH
-(a serial port), or runs the simulated rig inside the process (--sim, the default
-without --port): the real controller firmware on simulated hardware, over a real
-pseudo-terminal. See `zfocus stage --help`.
-
-`zfocus sim` renders frames with the simulated microscope camera (through-focus stacks,
-videos, labelled data sets, contact sheets); see `zfocus sim --help`.";
-
-const STAGE_ABOUT: &str = "\
+pub(crate) const STAGE_ABOUT: &str = "\
 Drive the z-stage of a zfocus rig directly.
 
 Axes:
@@ -41,59 +27,6 @@ only as long as the command.
 
 --json prints exactly one JSON object on stdout, errors included ({\"error\": \"...\"}
 with a non-zero exit code).";
-
-/// `zfocus`: the command line.
-#[derive(Debug, Parser)]
-#[command(name = "zfocus", version, about = ABOUT, long_about = LONG_ABOUT)]
-pub struct Cli {
-    /// What to do.
-    #[command(subcommand)]
-    pub command: TopCommand,
-}
-
-/// Top-level commands.
-#[derive(Debug, Subcommand)]
-pub enum TopCommand {
-    /// Drive the z-stage: piezo and manipulator (positions in um; --sim or --port PATH).
-    #[command(long_about = STAGE_ABOUT)]
-    Stage(StageArgs),
-    /// Print every focus measure of every frame of image files (TIFF stacks, PNG/TIFF folders).
-    #[command(long_about = super::measure::MEASURE_ABOUT)]
-    Measure(super::measure::MeasureArgs),
-    /// Calibrate a GPR depth-from-focus model from a z-stack or a simulated piezo sweep.
-    #[command(long_about = super::calibrate::CALIBRATE_ABOUT)]
-    Calibrate(super::calibrate::CalibrateArgs),
-    /// Estimate depth in every frame of a stack or video with a calibrated model.
-    #[command(long_about = super::calibrate::ANALYZE_ABOUT)]
-    Analyze(super::calibrate::AnalyzeArgs),
-    /// Classify frames with a CNN (ONNX, via ort on tract or ONNX Runtime): depth class, pose.
-    #[command(long_about = super::classify::CLASSIFY_ABOUT)]
-    Classify(super::classify::ClassifyArgs),
-    /// Run the controller's depth filter over recorded per-frame measurements (CSV).
-    #[cfg(feature = "sim")]
-    #[command(long_about = super::track::FUSE_ABOUT)]
-    Fuse(super::track::FuseArgs),
-    /// Track a moving object's depth on the simulated rig, optionally with the focus lock.
-    #[cfg(feature = "sim")]
-    #[command(long_about = super::track::TRACK_ABOUT)]
-    Track(super::track::TrackArgs),
-    /// Render frames with the simulated camera: stacks, videos, data sets, frames, contact sheets (um, s).
-    #[cfg(feature = "sim")]
-    #[command(long_about = super::sim::args::SIM_ABOUT)]
-    Sim(super::sim::args::SimArgs),
-    /// Bring an object into focus with the piezo (zstack, brent, coarse-fine, single-shot, lock), or benchmark them.
-    #[cfg(feature = "sim")]
-    #[command(long_about = super::autofocus::AUTOFOCUS_ABOUT)]
-    Autofocus(super::autofocus::AutofocusArgs),
-    /// Bring a micropipette's tip into focus with the manipulator (classifier, then a fine search), or benchmark it.
-    #[cfg(feature = "sim")]
-    #[command(long_about = super::servo::SERVO_ABOUT)]
-    Servo(super::servo::ServoArgs),
-    /// The whole story on the simulated rig: calibrate, autofocus vs brent and zstack, focus lock on a drift, pipette servo; a report folder.
-    #[cfg(feature = "sim")]
-    #[command(long_about = super::demo::DEMO_ABOUT)]
-    Demo(super::demo::DemoArgs),
-}
 
 /// `zfocus stage`: options shared by every stage subcommand, then the subcommand.
 #[derive(Debug, Args)]

@@ -219,8 +219,8 @@ fn check_seconds(s: f64) -> Result<(), ConfigError> {
 mod tests {
     use clap::Parser;
 
-    use super::super::args::{Cli, TopCommand};
     use super::*;
+    use crate::cli::{Cli, TopCommand};
 
     fn parse(line: &str) -> Result<StageConfig, ConfigError> {
         let argv = std::iter::once("zfocus").chain(line.split_whitespace());

@@ -1,4 +1,4 @@
-//! What the stage commands print: human text, or exactly one JSON object on stdout.
+//! What `zfocus stage` prints: human text, or exactly one JSON object on stdout.
 //!
 //! The JSON shapes are defined by the `*Json` structs here, in host units, so the
 //! library's types stay free of presentation concerns.
@@ -12,6 +12,7 @@ use zfocus::{
 use zfocus_protocol::LinkStats;
 
 use super::config::Motion;
+use crate::cli::common::emit_json;
 
 /// Where the answers came from.
 #[derive(Debug, Clone)]
@@ -104,57 +105,6 @@ pub fn print_report(report: &Report, json: bool) {
         // A closed stdout (e.g. `| head`) is not worth a panic.
         let _ = out.write_all(text.as_bytes());
     }
-}
-
-/// The shape of a command: `validate` the command line (an error is a usage error,
-/// exit code `usage`), then `execute` (exit 0 when it returns `true`; 1 when it
-/// returns `false`, a run that finished but did not succeed, or fails). Errors print
-/// with their context chain, as one JSON object under `--json`.
-pub fn run_command<C>(
-    json: bool,
-    usage: u8,
-    validate: impl FnOnce() -> anyhow::Result<C>,
-    execute: impl FnOnce(&C) -> anyhow::Result<bool>,
-) -> std::process::ExitCode {
-    use std::process::ExitCode;
-    let config = match validate() {
-        Ok(c) => c,
-        Err(e) => {
-            print_error(&format!("{e:#}"), json);
-            return ExitCode::from(usage);
-        }
-    };
-    match execute(&config) {
-        Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::FAILURE,
-        Err(e) => {
-            print_error(&format!("{e:#}"), json);
-            failure_code()
-        }
-    }
-}
-
-/// Exit code of a command that failed: 128 + the signal's number when a signal ended
-/// it (130 for Ctrl-C, 143 for SIGTERM, as the shell reports), else 1.
-pub fn failure_code() -> std::process::ExitCode {
-    match zfocus::interrupt::requested() {
-        Some(signal) => std::process::ExitCode::from(zfocus::interrupt::exit_code(signal)),
-        None => std::process::ExitCode::FAILURE,
-    }
-}
-
-/// Prints an error: `{"error": ...}` on stdout with `--json`, else `error: ...` on stderr.
-pub fn print_error(message: &str, json: bool) {
-    if json {
-        emit_json(&serde_json::json!({ "error": message }));
-    } else {
-        let _ = writeln!(std::io::stderr().lock(), "error: {message}");
-    }
-}
-
-fn emit_json(value: &serde_json::Value) {
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{value}");
 }
 
 // ---- JSON -------------------------------------------------------------------
@@ -516,50 +466,6 @@ pub fn human(report: &Report) -> String {
             "faults cleared; latched now: {}\n",
             faults_text(&status.faults)
         ),
-    }
-}
-
-/// Writes `text` to `path`, creating its folder first, under a temporary name renamed
-/// into place when complete ([`zfocus::outfile::write_atomic`]); errors name the file.
-/// The caller checked `path` with [`zfocus::outfile::Outputs`].
-pub fn write_file(path: &std::path::Path, text: &str) -> anyhow::Result<()> {
-    Ok(zfocus::outfile::write_atomic(path, text.as_bytes())?)
-}
-
-/// The files a `--report DIR` of plots named `stems` holds (`STEM.png`, `STEM.svg`).
-pub fn report_files(stems: &[&str]) -> Vec<String> {
-    stems
-        .iter()
-        .flat_map(|s| [format!("{s}.png"), format!("{s}.svg")])
-        .collect()
-}
-
-/// A path for JSON output: its text, with any bytes that are not UTF-8 replaced by
-/// U+FFFD (see [`note_non_utf8`]).
-pub fn json_path(path: &std::path::Path) -> serde_json::Value {
-    serde_json::Value::String(path.to_string_lossy().into_owned())
-}
-
-/// Adds `"note"` to the JSON object `value` when any of `paths` is not UTF-8, saying
-/// that they are shown lossily (so that a reader does not open a path that is not there).
-pub fn note_non_utf8(value: &mut serde_json::Value, paths: &[&std::path::Path]) {
-    let lossy: Vec<String> = paths
-        .iter()
-        .filter(|p| p.to_str().is_none())
-        .map(|p| p.to_string_lossy().into_owned())
-        .collect();
-    if lossy.is_empty() {
-        return;
-    }
-    if let Some(obj) = value.as_object_mut() {
-        obj.insert(
-            "note".into(),
-            serde_json::Value::String(format!(
-                "not UTF-8, shown with U+FFFD for the bytes that are not: {}",
-                lossy.join(", ")
-            )),
-        );
-        obj.insert("paths_not_utf8".into(), serde_json::json!(lossy));
     }
 }
 

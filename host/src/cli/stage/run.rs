@@ -5,11 +5,12 @@ use std::time::Instant;
 
 use anyhow::{bail, Context as _};
 use zfocus::interrupt;
-use zfocus::{Axis, AxisSelect, AxisState, SerialStage, Stage, StageError, StageStatus};
+use zfocus::{Axis, AxisSelect, AxisState, Stage, StageError, StageStatus};
 
 use super::config::{Action, Motion, StageConfig, Wait};
 use super::connect::Connection;
 use super::output::{Report, Source};
+use crate::cli::common::stopping;
 
 /// Wait allowed on top of a move's predicted duration, s.
 const MOVE_MARGIN_S: f64 = 2.0;
@@ -30,18 +31,6 @@ pub fn run(config: &StageConfig) -> anyhow::Result<Report> {
     let _critical = moves.then(interrupt::Critical::enter);
     let result = run_on(&mut conn, config);
     stopping(&mut conn.stage, result)
-}
-
-/// `result`, after stopping the motion `stage` started if it is an error (a signal, a
-/// wait that ran out, a failed step): the error then also says how the stop went.
-pub fn stopping<T>(stage: &mut SerialStage, result: anyhow::Result<T>) -> anyhow::Result<T> {
-    match result {
-        Err(e) if stage.motion_started() => {
-            let stop = stage.stop_started();
-            Err(anyhow::anyhow!("{e:#}; {stop}"))
-        }
-        other => other,
-    }
 }
 
 fn run_on(conn: &mut Connection, config: &StageConfig) -> anyhow::Result<Report> {
