@@ -7,6 +7,7 @@
 use std::ffi::OsString;
 use std::process::ExitCode;
 
+pub mod analyze;
 #[cfg(feature = "sim")]
 pub mod autofocus;
 pub mod calibrate;
@@ -14,6 +15,8 @@ pub mod classify;
 pub mod common;
 #[cfg(feature = "sim")]
 pub mod demo;
+#[cfg(feature = "sim")]
+pub mod fuse;
 pub mod measure;
 #[cfg(feature = "sim")]
 pub mod servo;
@@ -62,15 +65,15 @@ pub enum TopCommand {
     #[command(long_about = calibrate::CALIBRATE_ABOUT)]
     Calibrate(calibrate::CalibrateArgs),
     /// Estimate depth in every frame of a stack or video with a calibrated model.
-    #[command(long_about = calibrate::ANALYZE_ABOUT)]
-    Analyze(calibrate::AnalyzeArgs),
+    #[command(long_about = analyze::ANALYZE_ABOUT)]
+    Analyze(analyze::AnalyzeArgs),
     /// Classify frames with a CNN (ONNX, via ort on tract or ONNX Runtime): depth class, pose.
     #[command(long_about = classify::CLASSIFY_ABOUT)]
     Classify(classify::ClassifyArgs),
     /// Run the controller's depth filter over recorded per-frame measurements (CSV).
     #[cfg(feature = "sim")]
-    #[command(long_about = track::FUSE_ABOUT)]
-    Fuse(track::FuseArgs),
+    #[command(long_about = fuse::FUSE_ABOUT)]
+    Fuse(fuse::FuseArgs),
     /// Track a moving object's depth on the simulated rig, optionally with the focus lock.
     #[cfg(feature = "sim")]
     #[command(long_about = track::TRACK_ABOUT)]
@@ -113,10 +116,10 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
         TopCommand::Stage(args) => stage::main(args, USAGE),
         TopCommand::Measure(args) => measure::main(args, USAGE),
         TopCommand::Calibrate(args) => calibrate::main_calibrate(args, USAGE),
-        TopCommand::Analyze(args) => calibrate::main_analyze(args, USAGE),
+        TopCommand::Analyze(args) => analyze::main_analyze(args, USAGE),
         TopCommand::Classify(args) => classify::main_classify(args, USAGE),
         #[cfg(feature = "sim")]
-        TopCommand::Fuse(args) => track::main_fuse(args, USAGE),
+        TopCommand::Fuse(args) => fuse::main_fuse(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Track(args) => track::main_track(args, USAGE),
         #[cfg(feature = "sim")]

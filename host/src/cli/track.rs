@@ -8,7 +8,7 @@
 //! them; with `--lock` the controller's focus lock drives the piezo to hold the
 //! object in focus.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{bail, Context as _};
@@ -16,34 +16,13 @@ use clap::Args;
 use serde::Serialize;
 use serde_json::json;
 
-use zfocus::replay::{fuse, read_measurements, FuseSummary, Fused};
-use zfocus::report::{Band, Chart, Mark, Series};
+use zfocus::report::{Chart, Series};
 
-use crate::cli::common::{json_path, note_non_utf8, print_error, report_files, write_file};
+use crate::cli::common::trace::{opt, trace_plots, tuning, TraceRow, TRACE_REPORT};
+use crate::cli::common::{print_error, report_files, write_file};
 use zfocus::outfile::Outputs;
 
 mod family;
-
-/// `long_about` of `zfocus fuse`.
-pub const FUSE_ABOUT: &str = "\
-Run the controller's depth filter (the firmware's own Kalman filter, paper 1 eqs.
-10-11: state [defocus, rate], white-acceleration process noise, Mahalanobis gate)
-over a recorded CSV of per-frame measurements, to tune it offline.
-
-Input columns (a header, one row per frame, in time order; others are ignored):
-  time_s     exposure time of the frame, s
-  depth_um   the measured defocus, um (e.g. `zfocus analyze --out`'s depth_um)
-  sigma_um   its standard deviation, um (> 0)
-  stage_um   optional: stage position at exposure, um (a known input to the filter)
-  truth_um   optional: the true defocus, for the RMSE figures
-  frame      optional: the frame index
-
-Output (--out): frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um
-(status: fused, or why the measurement was rejected: outlier, not_finite, ...).
-
-Example:
-  zfocus analyze --model model.json video.tif --truth video.csv --out depth.csv
-  zfocus fuse --input depth.csv --process-noise 1e6 --out fused.csv --json";
 
 /// `long_about` of `zfocus track`.
 pub const TRACK_ABOUT: &str = "\
@@ -100,254 +79,6 @@ Example:
   zfocus track --sim --scene platform-a --trajectory sine --amplitude-um 2 --period-s 5 --duration-s 30 --json
   zfocus track --sim --trajectory sine --amplitude-um 0.5 --period-s 5 --drift-um-per-s 1 --fps 100 --start-um 2 --lock --out trace.csv --report report/
   zfocus track --sim --scene robot-a --estimator hybrid --compare --pitch-deg 7 --roll-deg -4 --amplitude-um 3 --period-s 10 --duration-s 10 --process-noise 1e9 --gpr-set robot-a-gprs.json";
-
-/// `zfocus fuse`: the command line.
-#[derive(Debug, Clone, Args)]
-pub struct FuseArgs {
-    /// The measurements CSV.
-    #[arg(long, value_name = "CSV")]
-    pub input: PathBuf,
-    /// Process noise q of the white-acceleration model, nm^2/s^3.
-    #[arg(long, value_name = "Q")]
-    pub process_noise: Option<f32>,
-    /// Outlier gate, standard deviations of the innovation.
-    #[arg(long, value_name = "SIGMAS")]
-    pub gate_sigma: Option<f32>,
-    /// The fused CSV to write; refused if it exists, unless --force.
-    #[arg(long, value_name = "CSV")]
-    pub out: PathBuf,
-    /// Also write plots (PNG and SVG) into this folder.
-    #[arg(long, value_name = "DIR")]
-    pub report: Option<PathBuf>,
-    /// Replace outputs that exist (--out, the plots of --report). The input is never
-    /// replaced, with or without --force.
-    #[arg(long)]
-    pub force: bool,
-    /// Print one JSON object.
-    #[arg(long)]
-    pub json: bool,
-}
-
-fn tuning(q: Option<f32>, gate: Option<f32>) -> anyhow::Result<zfocus_protocol::FilterTuning> {
-    let mut t = zfocus_firmware::default_filter_tuning();
-    if let Some(q) = q {
-        t.process_noise_nm2_per_s3 = q;
-    }
-    if let Some(g) = gate {
-        t.gate_sigma = g;
-    }
-    zfocus_firmware::validate_filter_tuning(&t).map_err(|field| {
-        anyhow::anyhow!(
-            "filter tuning: {field:?} is out of range (--process-noise and --gate-sigma must be finite and > 0)"
-        )
-    })?;
-    Ok(t)
-}
-
-/// Runs `zfocus fuse`; returns the exit code.
-pub fn main_fuse(args: FuseArgs, usage: u8) -> ExitCode {
-    let t = match tuning(args.process_noise, args.gate_sigma) {
-        Ok(t) => t,
-        Err(e) => {
-            print_error(&format!("{e:#}"), args.json);
-            return ExitCode::from(usage);
-        }
-    };
-    let checked = (|| -> anyhow::Result<()> {
-        let mut outputs = Outputs::new(args.force).input(&args.input);
-        outputs.check_file(&args.out)?;
-        if let Some(dir) = &args.report {
-            outputs.check_files_in(
-                dir,
-                report_files(&TRACK_REPORT[..2]).iter().map(String::as_str),
-            )?;
-        }
-        Ok(())
-    })();
-    if let Err(e) = checked {
-        print_error(&format!("{e:#}"), args.json);
-        return ExitCode::from(usage);
-    }
-    match run_fuse(&args, t) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            print_error(&format!("{e:#}"), args.json);
-            ExitCode::FAILURE
-        }
-    }
-}
-
-fn run_fuse(a: &FuseArgs, t: zfocus_protocol::FilterTuning) -> anyhow::Result<()> {
-    let rows = read_measurements(&a.input)?;
-    let (fused, summary) = fuse(&rows, t);
-    write_fused(&a.out, &fused)?;
-    let mut written = vec![a.out.display().to_string()];
-    if let Some(dir) = &a.report {
-        let trace: Vec<TraceRow> = fused.iter().map(TraceRow::from_fused).collect();
-        for p in trace_plots(dir, &trace)? {
-            written.push(p.display().to_string());
-        }
-    }
-    if a.json {
-        let mut v = json!({"input": json_path(&a.input), "tuning": t, "summary": summary, "written": written});
-        note_non_utf8(&mut v, &[&a.input, &a.out]);
-        println!("{v}");
-    } else {
-        print_summary(&summary);
-        for w in &written {
-            println!("wrote {w}");
-        }
-    }
-    Ok(())
-}
-
-fn print_summary(s: &FuseSummary) {
-    println!(
-        "fused {} frames: {} accepted, {} outliers, {} invalid, {} re-acquisitions, longest run of rejections {}",
-        s.frames, s.accepted, s.outliers, s.invalid, s.reacquisitions, s.longest_rejection_run
-    );
-    if let (Some(r), Some(f)) = (s.raw_rmse_um, s.fused_rmse_um) {
-        println!(
-            "  RMSE against truth: raw {r:.4} um, fused {f:.4} um ({:.2} x raw)",
-            f / r
-        );
-    }
-}
-
-fn opt(v: Option<f64>) -> String {
-    v.map_or_else(String::new, |v| v.to_string())
-}
-
-fn write_fused(path: &Path, rows: &[Fused]) -> anyhow::Result<()> {
-    use std::fmt::Write as _;
-    let mut s =
-        String::from("frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um\n");
-    for r in rows {
-        let _ = writeln!(
-            s,
-            "{},{},{},{},{},{},{},{}",
-            r.frame,
-            r.time_s,
-            r.raw_um,
-            opt(r.fused_um),
-            opt(r.fused_sigma_um),
-            opt(r.rate_um_per_s),
-            r.status,
-            opt(r.truth_um)
-        );
-    }
-    write_file(path, &s)
-}
-
-/// One frame of a trace, for the plots.
-#[derive(Debug, Clone, Copy, Serialize)]
-struct TraceRow {
-    time_s: f64,
-    truth_um: Option<f64>,
-    raw_um: f64,
-    fused_um: Option<f64>,
-    fused_sigma_um: Option<f64>,
-}
-
-impl TraceRow {
-    fn from_fused(f: &Fused) -> TraceRow {
-        TraceRow {
-            time_s: f.time_s,
-            truth_um: f.truth_um,
-            raw_um: f.raw_um,
-            fused_um: f.fused_um,
-            fused_sigma_um: f.fused_sigma_um,
-        }
-    }
-}
-
-/// Depth against time (truth, raw, fused with +-2 sigma) and residual histograms.
-fn trace_plots(dir: &Path, rows: &[TraceRow]) -> anyhow::Result<Vec<PathBuf>> {
-    let mut series = Vec::new();
-    if rows.iter().any(|r| r.truth_um.is_some()) {
-        series.push(Series {
-            name: "truth".into(),
-            points: rows
-                .iter()
-                .filter_map(|r| Some((r.time_s, r.truth_um?)))
-                .collect(),
-            mark: Mark::Line,
-        });
-    }
-    series.push(Series::dots(
-        "raw",
-        rows.iter().map(|r| (r.time_s, r.raw_um)).collect(),
-    ));
-    series.push(Series {
-        name: "fused".into(),
-        points: rows
-            .iter()
-            .filter_map(|r| Some((r.time_s, r.fused_um?)))
-            .collect(),
-        mark: Mark::Line,
-    });
-    let band = Band {
-        name: "fused +-2 sigma".into(),
-        points: rows
-            .iter()
-            .filter_map(|r| {
-                let (f, s) = (r.fused_um?, r.fused_sigma_um?);
-                Some((r.time_s, f - 2.0 * s, f + 2.0 * s))
-            })
-            .collect(),
-    };
-    let mut out = Chart {
-        title: "Depth against time".into(),
-        x_label: "time (s)".into(),
-        y_label: "defocus (um)".into(),
-        series,
-        band: Some(band),
-    }
-    .write(dir, "depth_vs_time")?;
-    let raw: Vec<f64> = rows
-        .iter()
-        .filter_map(|r| Some(r.raw_um - r.truth_um?))
-        .collect();
-    let fused: Vec<f64> = rows
-        .iter()
-        .filter_map(|r| Some(r.fused_um? - r.truth_um?))
-        .collect();
-    if !raw.is_empty() {
-        let lim = raw
-            .iter()
-            .chain(&fused)
-            .fold(0.0f64, |a, v| a.max(v.abs()))
-            .max(1e-6);
-        out.extend(
-            Chart::new(
-                "Residuals (estimate - truth)",
-                "residual (um)",
-                "frames per bin",
-                vec![
-                    Series::line("raw", histogram(&raw, lim, 41)),
-                    Series::line("fused", histogram(&fused, lim, 41)),
-                ],
-            )
-            .write(dir, "residual_histogram")?,
-        );
-    }
-    Ok(out)
-}
-
-/// Counts of `v` in `bins` equal bins over `-lim..lim`, as (bin centre, count).
-fn histogram(v: &[f64], lim: f64, bins: usize) -> Vec<(f64, f64)> {
-    let mut counts = vec![0usize; bins];
-    let w = 2.0 * lim / bins as f64;
-    for x in v {
-        let i = (((x + lim) / w).floor().max(0.0) as usize).min(bins - 1);
-        counts[i] += 1;
-    }
-    counts
-        .iter()
-        .enumerate()
-        .map(|(i, &c)| (-lim + (i as f64 + 0.5) * w, c as f64))
-        .collect()
-}
 
 /// `zfocus track`: the command line.
 #[derive(Debug, Clone, Args)]
@@ -618,13 +349,10 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
         outputs.check_file(out)?;
     }
     if let Some(dir) = &a.report {
-        outputs.check_files_in(dir, report_files(TRACK_REPORT).iter().map(String::as_str))?;
+        outputs.check_files_in(dir, report_files(TRACE_REPORT).iter().map(String::as_str))?;
     }
     Ok(())
 }
-
-/// The plots `track --report` writes (`fuse --report`: the first two).
-const TRACK_REPORT: &[&str] = &["depth_vs_time", "residual_histogram", "piezo_vs_time"];
 
 /// The platforms' GPR: `--model FILE`, or a calibration sweep of the rig's piezo over +-3
 /// um in 0.01 um steps with four features and 5-fold cross-validation.

@@ -9,6 +9,8 @@ use std::io::Write as _;
 use zfocus::SerialStage;
 
 pub mod estimator;
+#[cfg(feature = "sim")]
+pub mod trace;
 
 use std::io::IsTerminal as _;
 
@@ -178,4 +180,55 @@ pub fn pipette_model(
     )
     .with_context(|| format!("--model {model}"))?;
     Ok(model)
+}
+
+/// Where calibration frames come from and where they are measured.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RegionArgs {
+    /// Measure only this rectangle of every frame: x,y,width,height in pixels.
+    #[arg(long, value_name = "x,y,w,h", conflicts_with = "track")]
+    pub roi: Option<String>,
+    /// Follow the object: measure a crop centred on its intensity-weighted centroid.
+    #[arg(long)]
+    pub track: bool,
+    /// Size of the tracking crop, WxH pixels.
+    #[arg(
+        long,
+        value_name = "WxH",
+        default_value = "256x256",
+        requires = "track"
+    )]
+    pub crop: String,
+}
+
+/// The region `args` name (whole frame, a fixed ROI, or a tracked crop).
+pub fn region(args: &RegionArgs) -> anyhow::Result<zfocus::calibrate::Region> {
+    if let Some(s) = &args.roi {
+        let roi: zfocus::vision::Roi = s.parse().map_err(|e| anyhow::anyhow!("--roi: {e}"))?;
+        if roi.width < 3 || roi.height < 3 {
+            anyhow::bail!("--roi {roi} is smaller than the 3x3 px the focus measures need");
+        }
+        return Ok(zfocus::calibrate::Region::Fixed(roi));
+    }
+    if args.track {
+        let (w, h) = args
+            .crop
+            .split_once('x')
+            .and_then(|(w, h)| Some((w.trim().parse().ok()?, h.trim().parse().ok()?)))
+            .filter(|&(w, h): &(usize, usize)| w >= 3 && h >= 3)
+            .ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--crop {:?}: expected WxH in pixels, at least 3x3, e.g. 256x256",
+                    args.crop
+                )
+            })?;
+        return Ok(zfocus::calibrate::Region::Track(
+            zfocus::vision::TrackerConfig {
+                crop_width: w,
+                crop_height: h,
+                ..zfocus::vision::TrackerConfig::default()
+            },
+        ));
+    }
+    Ok(zfocus::calibrate::Region::Whole)
 }

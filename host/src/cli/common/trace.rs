@@ -1,0 +1,149 @@
+//! What `track` and `fuse` share: the filter tuning from the command line, and the
+//! report plots of a depth trace (depth against time, the residuals' histogram).
+
+use std::path::{Path, PathBuf};
+
+use zfocus::replay::Fused;
+use zfocus::report::{Band, Chart, Mark, Series};
+
+/// The plots `track --report` writes (`fuse --report`: the first two).
+pub const TRACE_REPORT: &[&str] = &["depth_vs_time", "residual_histogram", "piezo_vs_time"];
+
+/// The controller's default filter tuning with `--process-noise` and `--gate-sigma`
+/// applied, checked as the firmware checks it.
+pub fn tuning(q: Option<f32>, gate: Option<f32>) -> anyhow::Result<zfocus_protocol::FilterTuning> {
+    let mut t = zfocus_firmware::default_filter_tuning();
+    if let Some(q) = q {
+        t.process_noise_nm2_per_s3 = q;
+    }
+    if let Some(g) = gate {
+        t.gate_sigma = g;
+    }
+    zfocus_firmware::validate_filter_tuning(&t).map_err(|field| {
+        anyhow::anyhow!(
+            "filter tuning: {field:?} is out of range (--process-noise and --gate-sigma must be finite and > 0)"
+        )
+    })?;
+    Ok(t)
+}
+
+/// An optional number as a CSV cell (empty when absent).
+pub fn opt(v: Option<f64>) -> String {
+    v.map_or_else(String::new, |v| v.to_string())
+}
+
+/// One frame of a depth trace, um.
+#[derive(Debug, Clone, Copy)]
+pub struct TraceRow {
+    /// Exposure time, s.
+    pub time_s: f64,
+    /// True defocus, where known.
+    pub truth_um: Option<f64>,
+    /// The estimator's depth.
+    pub raw_um: f64,
+    /// The filter's depth.
+    pub fused_um: Option<f64>,
+    /// Its standard deviation.
+    pub fused_sigma_um: Option<f64>,
+}
+
+impl TraceRow {
+    /// A row of `fuse`'s output.
+    pub fn from_fused(f: &Fused) -> TraceRow {
+        TraceRow {
+            time_s: f.time_s,
+            truth_um: f.truth_um,
+            raw_um: f.raw_um,
+            fused_um: f.fused_um,
+            fused_sigma_um: f.fused_sigma_um,
+        }
+    }
+}
+
+/// Depth against time (truth, raw, fused with +-2 sigma) and residual histograms.
+pub fn trace_plots(dir: &Path, rows: &[TraceRow]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut series = Vec::new();
+    if rows.iter().any(|r| r.truth_um.is_some()) {
+        series.push(Series {
+            name: "truth".into(),
+            points: rows
+                .iter()
+                .filter_map(|r| Some((r.time_s, r.truth_um?)))
+                .collect(),
+            mark: Mark::Line,
+        });
+    }
+    series.push(Series::dots(
+        "raw",
+        rows.iter().map(|r| (r.time_s, r.raw_um)).collect(),
+    ));
+    series.push(Series {
+        name: "fused".into(),
+        points: rows
+            .iter()
+            .filter_map(|r| Some((r.time_s, r.fused_um?)))
+            .collect(),
+        mark: Mark::Line,
+    });
+    let band = Band {
+        name: "fused +-2 sigma".into(),
+        points: rows
+            .iter()
+            .filter_map(|r| {
+                let (f, s) = (r.fused_um?, r.fused_sigma_um?);
+                Some((r.time_s, f - 2.0 * s, f + 2.0 * s))
+            })
+            .collect(),
+    };
+    let mut out = Chart {
+        title: "Depth against time".into(),
+        x_label: "time (s)".into(),
+        y_label: "defocus (um)".into(),
+        series,
+        band: Some(band),
+    }
+    .write(dir, "depth_vs_time")?;
+    let raw: Vec<f64> = rows
+        .iter()
+        .filter_map(|r| Some(r.raw_um - r.truth_um?))
+        .collect();
+    let fused: Vec<f64> = rows
+        .iter()
+        .filter_map(|r| Some(r.fused_um? - r.truth_um?))
+        .collect();
+    if !raw.is_empty() {
+        let lim = raw
+            .iter()
+            .chain(&fused)
+            .fold(0.0f64, |a, v| a.max(v.abs()))
+            .max(1e-6);
+        out.extend(
+            Chart::new(
+                "Residuals (estimate - truth)",
+                "residual (um)",
+                "frames per bin",
+                vec![
+                    Series::line("raw", histogram(&raw, lim, 41)),
+                    Series::line("fused", histogram(&fused, lim, 41)),
+                ],
+            )
+            .write(dir, "residual_histogram")?,
+        );
+    }
+    Ok(out)
+}
+
+/// Counts of `v` in `bins` equal bins over `-lim..lim`, as (bin centre, count).
+fn histogram(v: &[f64], lim: f64, bins: usize) -> Vec<(f64, f64)> {
+    let mut counts = vec![0usize; bins];
+    let w = 2.0 * lim / bins as f64;
+    for x in v {
+        let i = (((x + lim) / w).floor().max(0.0) as usize).min(bins - 1);
+        counts[i] += 1;
+    }
+    counts
+        .iter()
+        .enumerate()
+        .map(|(i, &c)| (-lim + (i as f64 + 0.5) * w, c as f64))
+        .collect()
+}
