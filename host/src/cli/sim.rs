@@ -5,8 +5,10 @@ use std::process::ExitCode;
 
 pub mod args;
 pub mod config;
+pub mod dataset;
 pub mod output;
 pub mod run;
+pub mod shared;
 
 /// Validates and runs `zfocus sim`, printing the outcome; returns the exit code.
 pub fn main(args: args::SimArgs, usage: u8) -> ExitCode {

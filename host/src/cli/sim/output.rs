@@ -2,7 +2,7 @@
 
 use std::io::Write as _;
 
-use super::run::SimReport;
+use super::shared::SimReport;
 
 /// The JSON object for `report`.
 pub fn report_json(r: &SimReport) -> serde_json::Value {
