@@ -349,6 +349,11 @@ impl SerialStage {
         }
     }
 
+    /// Time on this stage's clock since it started (controller time on a simulated rig).
+    pub fn elapsed(&self) -> Duration {
+        self.clock.elapsed()
+    }
+
     /// Lets `d` pass on this stage's clock (simulated time on a stepped rig).
     pub fn pause(&mut self, d: Duration) -> Result<(), StageError> {
         Ok(self.clock.sleep(d)?)

@@ -441,7 +441,7 @@ mod sim {
     use zfocus::sim::camera::{
         renderer_for, FixedStage, Mount, RigStage, SimCamera, SimCameraConfig, StageFn,
     };
-    use zfocus::{Axis, AxisSelect, SerialStage, Stage};
+    use zfocus::{Axis, AxisSelect, Stage};
     use zfocus_hil_sim::camera::{Scene, Trajectory};
     use zfocus_hil_sim::SimConfig;
 
@@ -484,9 +484,9 @@ mod sim {
 
     #[test]
     fn the_camera_follows_the_simulated_rigs_true_piezo() {
-        let sim = zfocus::sim::SimSession::spawn(SimConfig::default()).expect("rig");
+        let sim = zfocus::sim::SimSession::stepped().expect("rig");
         let rig = sim.rig();
-        let mut stage = SerialStage::open(rig.port_path()).expect("open");
+        let mut stage = sim.stage().expect("open");
         stage.move_to(Axis::Piezo, 42.0).expect("move");
         stage
             .wait_settled(AxisSelect::One(Axis::Piezo), 2.0)

@@ -9,9 +9,9 @@ use zfocus_protocol::ErrorCode;
 
 #[test]
 fn piezo_settles_at_50_um_and_reports_move_done() {
-    let sim = zfocus::sim::SimSession::spawn(SimConfig::default()).expect("rig");
+    let sim = zfocus::sim::SimSession::stepped().expect("rig");
     let rig = sim.rig();
-    let mut stage = SerialStage::open(rig.port_path()).expect("open");
+    let mut stage = sim.stage().expect("open");
     stage.move_to(Axis::Piezo, 50.0).expect("move");
     let status = stage
         .wait_settled(AxisSelect::One(Axis::Piezo), 2.0)

@@ -23,7 +23,9 @@ Where: --port PATH talks to a controller on a serial port (a USB serial device s
 the simulated rig runs inside this process: the real controller firmware on simulated
 piezo, sensor, stepper and limit switches, reached through a real pseudo-terminal
 exactly as hardware is, with the manipulator homed and parked at 12500 um. It lives
-only as long as the command.
+only as long as the command, and runs on its stepped clock: controller time passes
+while the command waits (a 12.6 s homing takes about a second), so the times printed
+are the controller's and the same command gives the same numbers.
 
 --json prints exactly one JSON object on stdout, errors included ({\"error\": \"...\"}
 with a non-zero exit code).";

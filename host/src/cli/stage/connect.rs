@@ -36,11 +36,13 @@ impl Connection {
 #[cfg(feature = "sim")]
 fn open_sim() -> anyhow::Result<Connection> {
     use anyhow::Context as _;
-    use zfocus::sim::{SimConfig, SimSession};
-    // Real time, no link faults, the default rig, manipulator homed and parked mid-travel.
-    let sim = SimSession::spawn(SimConfig::default()).context("cannot start the simulated rig")?;
+    use zfocus::sim::SimSession;
+    // The stepped clock (a wait runs the simulation, so a command takes no longer than
+    // its work), no link faults, the default rig, manipulator homed and parked mid-travel.
+    let sim = SimSession::stepped().context("cannot start the simulated rig")?;
     let port = sim.port_path().to_owned();
-    let stage = SerialStage::open(&port)
+    let stage = sim
+        .stage()
         .with_context(|| format!("cannot open the simulated rig's port {port}"))?;
     Ok(Connection {
         stage,

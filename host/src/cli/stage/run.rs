@@ -1,7 +1,6 @@
 //! Carrying out one validated stage command. The only place `anyhow` is used:
 //! library errors are typed and gain context here.
 
-use std::time::Instant;
 
 use anyhow::{bail, Context as _};
 use zfocus::interrupt;
@@ -54,7 +53,7 @@ fn run_on(conn: &mut Connection, config: &StageConfig) -> anyhow::Result<Report>
                 Motion::To(um) => stage.move_to(axis, um)?,
                 Motion::By(um) => stage.move_by(axis, um)?,
             }
-            let started = Instant::now();
+            let started = stage.elapsed();
             let timeout_s = match wait {
                 Wait::No => None,
                 Wait::Seconds(s) => Some(s),
@@ -72,13 +71,13 @@ fn run_on(conn: &mut Connection, config: &StageConfig) -> anyhow::Result<Report>
                 axis,
                 motion,
                 waited,
-                elapsed_s: started.elapsed().as_secs_f64(),
+                elapsed_s: (stage.elapsed() - started).as_secs_f64(),
                 state: after,
             }
         }
         Action::Home { axis, wait } => {
             stage.home(axis)?;
-            let started = Instant::now();
+            let started = stage.elapsed();
             let timeout_s = match wait {
                 Wait::No => None,
                 Wait::Seconds(s) => Some(s),
@@ -90,7 +89,7 @@ fn run_on(conn: &mut Connection, config: &StageConfig) -> anyhow::Result<Report>
                 source,
                 axis,
                 waited,
-                elapsed_s: started.elapsed().as_secs_f64(),
+                elapsed_s: (stage.elapsed() - started).as_secs_f64(),
                 state: after,
             }
         }
