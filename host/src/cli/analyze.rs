@@ -17,7 +17,7 @@ use zfocus::depth::{DepthModel, ModelSet};
 use zfocus::report::{Band, Chart, Mark, Series};
 
 use crate::cli::common::{
-    json_path, note_non_utf8, print_error, region, report_files, write_file, RegionArgs,
+    json_path, note_non_utf8, print_error, region, report_files, write_file, RegionArgs, ReportArgs,
 };
 use zfocus::outfile::Outputs;
 
@@ -88,23 +88,16 @@ pub struct AnalyzeArgs {
     /// The per-frame CSV to write; refused if it exists, unless --force.
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
-    /// Also write plots (PNG and SVG) into this folder.
-    #[arg(long, value_name = "DIR")]
-    pub report: Option<PathBuf>,
-    /// Replace outputs that exist (--out, the plots of --report). An input is never
-    /// replaced, with or without --force.
-    #[arg(long)]
-    pub force: bool,
-    /// Print one JSON object.
-    #[arg(long)]
-    pub json: bool,
+    /// Plots, --force, JSON.
+    #[command(flatten)]
+    pub output: ReportArgs,
 }
 
 const ANALYZE_REPORT: &[&str] = &["depth_vs_time", "residual_vs_time"];
 
 /// Runs `zfocus analyze`; returns the exit code.
 pub fn main_analyze(args: AnalyzeArgs, usage: u8) -> ExitCode {
-    let json = args.json;
+    let json = args.output.json;
     let reg = match region(&args.region) {
         Ok(r) => r,
         Err(e) => {
@@ -136,7 +129,7 @@ pub fn main_analyze(args: AnalyzeArgs, usage: u8) -> ExitCode {
 /// `analyze`'s outputs against its inputs (the frames, the sidecar beside them, the
 /// models, the truth), before anything is read.
 fn check_analyze_outputs(a: &AnalyzeArgs) -> anyhow::Result<()> {
-    let mut outputs = Outputs::new(a.force).input(&a.input);
+    let mut outputs = Outputs::new(a.output.force).input(&a.input);
     if let Some(s) = zfocus::frames::Sidecar::beside(&a.input) {
         outputs = outputs.input(&s);
     }
@@ -147,7 +140,7 @@ fn check_analyze_outputs(a: &AnalyzeArgs) -> anyhow::Result<()> {
     ];
     outputs = outputs.inputs(others.into_iter().flatten());
     outputs.check_file(&a.out)?;
-    if let Some(dir) = &a.report {
+    if let Some(dir) = &a.output.report {
         outputs.check_files_in(dir, report_files(ANALYZE_REPORT).iter().map(String::as_str))?;
     }
     Ok(())
@@ -212,14 +205,14 @@ fn run_analyze(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     write_depth_csv(&a.out, &rows)?;
     let acc = accuracy(&rows);
     let mut written = vec![a.out.display().to_string()];
-    if let Some(dir) = &a.report {
+    if let Some(dir) = &a.output.report {
         for p in analysis_plots(dir, &rows, acc.as_ref())? {
             written.push(p.display().to_string());
         }
     }
     let n = rows.len();
     let fps = n as f64 / analyse_s.max(1e-9);
-    if a.json {
+    if a.output.json {
         let mut v = json!({
             "input": json_path(&a.input), "model": json_path(path), "frames": n,
             "read_s": read_s, "prepare_s": prepare_s, "analyse_s": analyse_s,
@@ -426,7 +419,7 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     let classifier = if estimators.iter().any(|e| e.needs_cnn()) {
         let path = estimator::cnn_path(&a.cnn, None)?;
         let c = estimator::load_cnn(&path, a.cnn.backend)?;
-        if !a.json {
+        if !a.output.json {
             eprintln!("backend: {}", c.backend().describe());
         }
         Some(c)
@@ -519,7 +512,7 @@ fn run_analyze_estimator(a: &AnalyzeArgs, reg: Region) -> anyhow::Result<()> {
     let figures = truth
         .as_ref()
         .map(|t| zfocus::hybrid::compare(&estimators, &run, t, tuning));
-    if a.json {
+    if a.output.json {
         let mut v = json!({
                 "input": json_path(&a.input), "model": a.model.as_deref().map(json_path), "estimator": kind, "frames": run.len(),
                 "accepted": fused.accepted, "outliers": fused.outliers, "invalid": fused.invalid,

@@ -20,7 +20,7 @@ use zfocus::sim::rig::{seeded_starts, RigCamera, RigCameraConfig};
 use zfocus::vision::FocusMeasure;
 use zfocus::{Axis, AxisSelect, Stage as _};
 
-use crate::cli::common::run_command;
+use crate::cli::common::{run_command, BenchArgs};
 
 /// `long_about` of `zfocus autofocus`.
 pub const AUTOFOCUS_ABOUT: &str = "\
@@ -142,15 +142,9 @@ pub struct AutofocusArgs {
     /// Camera frame rate, frames/s.
     #[arg(long, default_value_t = 50.0)]
     pub fps: f64,
-    /// Seed of the camera noise (and of the benchmark's starts).
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Benchmark every strategy from seeded random starts.
-    #[arg(long)]
-    pub bench: bool,
-    /// Benchmark: runs per strategy.
-    #[arg(long, default_value_t = 20)]
-    pub runs: usize,
+    /// Seed, benchmark, runs per strategy, JSON.
+    #[command(flatten)]
+    pub run: BenchArgs,
     /// Benchmark: largest |starting defocus|, um.
     #[arg(long, value_name = "UM", default_value_t = 3.0)]
     pub max_start_um: f64,
@@ -163,9 +157,6 @@ pub struct AutofocusArgs {
         allow_negative_numbers = true
     )]
     pub search_um: f64,
-    /// Print exactly one JSON object.
-    #[arg(long)]
-    pub json: bool,
 }
 
 /// What to do, validated.
@@ -259,18 +250,18 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
     if !a.focus_at_um.is_finite() {
         bail!("--focus-at-um {} must be a finite position", a.focus_at_um);
     }
-    let mode = if a.bench {
+    let mode = if a.run.bench {
         if a.start_um.is_some() || a.strategy.is_some() {
             bail!("--bench runs every strategy from seeded starts: drop --start-um and --strategy (or drop --bench for one run)");
         }
-        if !(1..=1000).contains(&a.runs) {
-            bail!("--runs {} must be 1..=1000", a.runs);
+        if !(1..=1000).contains(&a.run.runs) {
+            bail!("--runs {} must be 1..=1000", a.run.runs);
         }
         if !(a.max_start_um.is_finite() && a.max_start_um > 0.0 && a.max_start_um <= 40.0) {
             bail!("--max-start-um {} must be in (0, 40] um", a.max_start_um);
         }
         Mode::Bench {
-            starts_um: seeded_starts(a.seed, a.runs, a.max_start_um),
+            starts_um: seeded_starts(a.run.seed, a.run.runs, a.max_start_um),
             strategies: [
                 StrategyArg::SingleShot,
                 StrategyArg::Lock,
@@ -314,7 +305,7 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
         model: a.model.clone(),
         focus_at_um: a.focus_at_um,
         fps: a.fps,
-        seed: a.seed,
+        seed: a.run.seed,
         search_um: a.search_um,
         tolerance_um: match a.strategy {
             Some(StrategyArg::SingleShot) => a
@@ -322,14 +313,14 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
                 .unwrap_or(SingleShotOptions::default().tolerance_um),
             _ => FocuserConfig::default().tolerance_um,
         },
-        json: a.json,
+        json: a.run.json,
     })
 }
 
 /// Runs `zfocus autofocus`; returns the exit code.
 pub fn main(args: AutofocusArgs, usage: u8) -> ExitCode {
     run_command(
-        args.json,
+        args.run.json,
         usage,
         || validate(&args),
         |c| execute(c).map(|()| true),

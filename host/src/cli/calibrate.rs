@@ -22,6 +22,7 @@ use zfocus::report::{normalise, Band, Chart, Mark, Series};
 
 use crate::cli::common::{
     json_path, note_non_utf8, print_error, progress, region, report_files, write_file, RegionArgs,
+    ReportArgs,
 };
 use zfocus::outfile::Outputs;
 
@@ -119,16 +120,9 @@ pub struct CalibrateArgs {
     /// The model file to write (JSON); refused if it exists, unless --force.
     #[arg(long, value_name = "FILE")]
     pub out: PathBuf,
-    /// Also write plots (PNG and SVG) into this folder.
-    #[arg(long, value_name = "DIR")]
-    pub report: Option<PathBuf>,
-    /// Replace outputs that exist (--out, the plots of --report). An input is never
-    /// replaced, with or without --force.
-    #[arg(long)]
-    pub force: bool,
-    /// Print one JSON object.
-    #[arg(long)]
-    pub json: bool,
+    /// Plots, --force, JSON.
+    #[command(flatten)]
+    pub output: ReportArgs,
 }
 
 /// Validated `zfocus calibrate`.
@@ -247,7 +241,7 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
         bail!("nothing to calibrate on: give --stack FILE (a recorded z-stack) or --sim (sweep the simulated rig)");
     };
     {
-        let mut outputs = Outputs::new(a.force);
+        let mut outputs = Outputs::new(a.output.force);
         if let Source::Stack { path, z } = &source {
             outputs = outputs.input(path).input(z);
         }
@@ -260,7 +254,7 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
                 set_check.check_file(set)?;
             }
         }
-        if let Some(dir) = &a.report {
+        if let Some(dir) = &a.output.report {
             outputs.check_files_in(
                 dir,
                 report_files(CALIBRATE_REPORT).iter().map(String::as_str),
@@ -289,8 +283,8 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
         },
         out: a.out,
         add_to: a.add_to,
-        report: a.report,
-        json: a.json,
+        report: a.output.report,
+        json: a.output.json,
     })
 }
 
@@ -320,7 +314,7 @@ fn sweep_positions(from: f64, to: f64, step: f64) -> anyhow::Result<Vec<f64>> {
 
 /// Runs `zfocus calibrate`; returns the exit code.
 pub fn main_calibrate(args: CalibrateArgs, usage: u8) -> ExitCode {
-    let json = args.json;
+    let json = args.output.json;
     let config = match validate_calibrate(args) {
         Ok(c) => c,
         Err(e) => {

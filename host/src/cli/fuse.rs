@@ -11,7 +11,9 @@ use zfocus::outfile::Outputs;
 use zfocus::replay::{fuse, read_measurements, FuseSummary, Fused};
 
 use crate::cli::common::trace::{opt, trace_plots, tuning, TraceRow, TRACE_REPORT};
-use crate::cli::common::{json_path, note_non_utf8, print_error, report_files, write_file};
+use crate::cli::common::{
+    json_path, note_non_utf8, print_error, report_files, write_file, ReportArgs,
+};
 
 /// `long_about` of `zfocus fuse`.
 pub const FUSE_ABOUT: &str = "\
@@ -49,16 +51,9 @@ pub struct FuseArgs {
     /// The fused CSV to write; refused if it exists, unless --force.
     #[arg(long, value_name = "CSV")]
     pub out: PathBuf,
-    /// Also write plots (PNG and SVG) into this folder.
-    #[arg(long, value_name = "DIR")]
-    pub report: Option<PathBuf>,
-    /// Replace outputs that exist (--out, the plots of --report). The input is never
-    /// replaced, with or without --force.
-    #[arg(long)]
-    pub force: bool,
-    /// Print one JSON object.
-    #[arg(long)]
-    pub json: bool,
+    /// Plots, --force, JSON.
+    #[command(flatten)]
+    pub output: ReportArgs,
 }
 
 /// Runs `zfocus fuse`; returns the exit code.
@@ -66,14 +61,14 @@ pub fn main_fuse(args: FuseArgs, usage: u8) -> ExitCode {
     let t = match tuning(args.process_noise, args.gate_sigma) {
         Ok(t) => t,
         Err(e) => {
-            print_error(&format!("{e:#}"), args.json);
+            print_error(&format!("{e:#}"), args.output.json);
             return ExitCode::from(usage);
         }
     };
     let checked = (|| -> anyhow::Result<()> {
-        let mut outputs = Outputs::new(args.force).input(&args.input);
+        let mut outputs = Outputs::new(args.output.force).input(&args.input);
         outputs.check_file(&args.out)?;
-        if let Some(dir) = &args.report {
+        if let Some(dir) = &args.output.report {
             outputs.check_files_in(
                 dir,
                 report_files(&TRACE_REPORT[..2]).iter().map(String::as_str),
@@ -82,13 +77,13 @@ pub fn main_fuse(args: FuseArgs, usage: u8) -> ExitCode {
         Ok(())
     })();
     if let Err(e) = checked {
-        print_error(&format!("{e:#}"), args.json);
+        print_error(&format!("{e:#}"), args.output.json);
         return ExitCode::from(usage);
     }
     match run_fuse(&args, t) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            print_error(&format!("{e:#}"), args.json);
+            print_error(&format!("{e:#}"), args.output.json);
             ExitCode::FAILURE
         }
     }
@@ -99,13 +94,13 @@ fn run_fuse(a: &FuseArgs, t: zfocus_protocol::FilterTuning) -> anyhow::Result<()
     let (fused, summary) = fuse(&rows, t);
     write_fused(&a.out, &fused)?;
     let mut written = vec![a.out.display().to_string()];
-    if let Some(dir) = &a.report {
+    if let Some(dir) = &a.output.report {
         let trace: Vec<TraceRow> = fused.iter().map(TraceRow::from_fused).collect();
         for p in trace_plots(dir, &trace)? {
             written.push(p.display().to_string());
         }
     }
-    if a.json {
+    if a.output.json {
         let mut v = json!({"input": json_path(&a.input), "tuning": t, "summary": summary, "written": written});
         note_non_utf8(&mut v, &[&a.input, &a.out]);
         println!("{v}");

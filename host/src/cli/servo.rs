@@ -14,7 +14,7 @@ use zfocus::servo::{ServoBench, ServoOptions, ServoOutcome, SUCCESS_UM};
 use zfocus::sim::rig::seeded_starts;
 use zfocus::sim::servo::RigServoPlan;
 
-use crate::cli::common::run_command;
+use crate::cli::common::{run_command, BenchArgs};
 
 /// `long_about` of `zfocus servo`.
 pub const SERVO_ABOUT: &str = "\
@@ -101,18 +101,9 @@ pub struct ServoArgs {
         allow_hyphen_values = true
     )]
     pub roi_offset_um: String,
-    /// Seed of the camera noise (and of the benchmark's starts).
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Benchmark from seeded random starts in +-120 um.
-    #[arg(long)]
-    pub bench: bool,
-    /// Benchmark: runs.
-    #[arg(long, default_value_t = 20)]
-    pub runs: usize,
-    /// Print exactly one JSON object.
-    #[arg(long)]
-    pub json: bool,
+    /// Seed, benchmark (seeded starts in +-120 um), runs, JSON.
+    #[command(flatten)]
+    pub run: BenchArgs,
 }
 
 /// What to do, validated.
@@ -163,14 +154,14 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
     // The library checks the rest of the options; check them here too, so that a bad
     // value is a usage error before the rig starts.
     options.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
-    let starts_um = if a.bench {
+    let starts_um = if a.run.bench {
         if a.start_um.is_some() {
             bail!("--bench runs from seeded starts: drop --start-um (or drop --bench for one run)");
         }
-        if !(1..=1000).contains(&a.runs) {
-            bail!("--runs {} must be 1..=1000", a.runs);
+        if !(1..=1000).contains(&a.run.runs) {
+            bail!("--runs {} must be 1..=1000", a.run.runs);
         }
-        seeded_starts(a.seed, a.runs, MAX_START_UM)
+        seeded_starts(a.run.seed, a.run.runs, MAX_START_UM)
     } else {
         let Some(s) = a.start_um else {
             bail!("--start-um is missing: the tip's defocus to start from, um (e.g. --start-um 110), or --bench");
@@ -194,19 +185,19 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
             focus_at_um: a.focus_at_um,
             roi_offset_um,
             options,
-            seed: a.seed,
+            seed: a.run.seed,
         },
-        bench: a.bench,
+        bench: a.run.bench,
         model,
         backend: a.backend,
-        seed: a.seed,
-        json: a.json,
+        seed: a.run.seed,
+        json: a.run.json,
     })
 }
 
 /// Runs `zfocus servo`; returns the exit code (1 when the run stopped short of focus).
 pub fn main(args: ServoArgs, usage: u8) -> ExitCode {
-    run_command(args.json, usage, || validate(&args), execute)
+    run_command(args.run.json, usage, || validate(&args), execute)
 }
 
 /// The result of [`run`].

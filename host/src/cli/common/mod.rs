@@ -232,3 +232,36 @@ pub fn region(args: &RegionArgs) -> anyhow::Result<zfocus::calibrate::Region> {
     }
     Ok(zfocus::calibrate::Region::Whole)
 }
+
+/// `--seed --bench --runs --json`, shared by the commands that run on the simulated rig
+/// once or as a benchmark.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BenchArgs {
+    /// Seed of the camera noise (and of the benchmark's starts).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Benchmark from seeded random starts instead of one run.
+    #[arg(long)]
+    pub bench: bool,
+    /// Benchmark: runs (per strategy where there are several).
+    #[arg(long, default_value_t = 20)]
+    pub runs: usize,
+    /// Print exactly one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `--report --force --json`, shared by the commands that write an output and plots.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReportArgs {
+    /// Also write plots (PNG and SVG) into this folder.
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<std::path::PathBuf>,
+    /// Replace outputs that exist (--out, the plots of --report). An input is never
+    /// replaced, with or without --force.
+    #[arg(long)]
+    pub force: bool,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}

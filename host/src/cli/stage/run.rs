@@ -1,7 +1,6 @@
 //! Carrying out one validated stage command. The only place `anyhow` is used:
 //! library errors are typed and gain context here.
 
-
 use anyhow::{bail, Context as _};
 use zfocus::interrupt;
 use zfocus::{Axis, AxisSelect, AxisState, Stage, StageError, StageStatus};
