@@ -23,8 +23,10 @@ mod reply_cache;
 mod sensor;
 mod stage_history;
 mod stepper;
-#[cfg(test)]
-mod test_support;
+#[cfg(any(test, feature = "test-support"))]
+#[doc(hidden)]
+#[allow(missing_docs)]
+pub mod test_support;
 mod time;
 mod watchdog;
 

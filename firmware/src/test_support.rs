@@ -1,5 +1,8 @@
-//! Test doubles for the unit tests: a bench of simulated hardware behind the real traits,
-//! and the one seeded Gaussian sequence the filter and lock tests draw from ([`Gauss`]).
+//! Test doubles for the controller's tests (the unit tests, and with the `test-support`
+//! feature the closed-loop tests in `tests/`): a bench of simulated hardware behind the
+//! real traits, a [`Rig`] that runs the controller on it on a clock of its own, and the
+//! one seeded Gaussian sequence the filter and lock tests draw from ([`Gauss`]).
+//! Not part of the firmware's API: test code, where a panic is a test failure.
 //!
 //! One [`Bench`] (shared through `Rc<RefCell<_>>`) holds the DAC codes written,
 //! an ideal sensor that reads the DAC's position back, and a stepper plant
@@ -18,46 +21,50 @@ use crate::dac::{DAC_BITS, DAC_MAX_CODE};
 use crate::piezo::PiezoHw;
 use crate::sensor::PositionSensor;
 use crate::stepper::StepperHw;
+use crate::{Controller, ControllerConfig, Instant};
+use zfocus_protocol::{
+    encode, Answer, Axis, AxisStatus, Command, ErrorCode, Event, Reply, Request,
+};
 
 /// The simulated hardware.
 #[derive(Debug, Default)]
-pub(crate) struct Bench {
+pub struct Bench {
     /// Every DAC code written, in order.
-    pub(crate) codes: Vec<u32>,
+    pub codes: Vec<u32>,
     /// Make SPI transactions fail.
-    pub(crate) spi_fail: bool,
+    pub spi_fail: bool,
     /// Make sensor reads fail.
-    pub(crate) sensor_fail: bool,
+    pub sensor_fail: bool,
     /// Added to the ideal readback, nm.
-    pub(crate) sensor_offset_nm: i32,
+    pub sensor_offset_nm: i32,
     /// Piezo range for the ideal readback, nm.
-    pub(crate) range_nm: i32,
+    pub range_nm: i32,
     /// Physical stepper position, steps.
-    pub(crate) pos_steps: i64,
+    pub pos_steps: i64,
     /// Steps pulsed.
-    pub(crate) steps: u64,
+    pub steps: u64,
     /// `(time, dir_high)` of every step.
-    pub(crate) step_log: Vec<(u64, bool)>,
+    pub step_log: Vec<(u64, bool)>,
     /// Test clock, us, stamped on steps.
-    pub(crate) now_us: u64,
-    pub(crate) dir_high: bool,
-    pub(crate) step_high: bool,
-    pub(crate) enable_high: bool,
+    pub now_us: u64,
+    pub dir_high: bool,
+    pub step_high: bool,
+    pub enable_high: bool,
     /// Low switch closed at `pos_steps <= low_switch`.
-    pub(crate) low_switch: i64,
+    pub low_switch: i64,
     /// High switch closed at `pos_steps >= high_switch`.
-    pub(crate) high_switch: i64,
+    pub high_switch: i64,
     /// DIR changes while STEP was high (must never happen).
-    pub(crate) dir_glitches: u32,
+    pub dir_glitches: u32,
     /// Lowest and highest physical position ever reached, steps.
-    pub(crate) pos_min: i64,
-    pub(crate) pos_max: i64,
+    pub pos_min: i64,
+    pub pos_max: i64,
 }
 
-pub(crate) type Shared = Rc<RefCell<Bench>>;
+pub type Shared = Rc<RefCell<Bench>>;
 
 /// A bench with the default rig's piezo range and switches beyond 25 mm of travel.
-pub(crate) fn bench() -> Shared {
+pub fn bench() -> Shared {
     Rc::new(RefCell::new(Bench {
         range_nm: 100_000,
         low_switch: -1,
@@ -66,22 +73,22 @@ pub(crate) fn bench() -> Shared {
     }))
 }
 
-pub(crate) struct TestSpi(pub(crate) Shared);
-pub(crate) struct TestSensor(pub(crate) Shared);
-pub(crate) struct StepPin(pub(crate) Shared);
-pub(crate) struct DirPin(pub(crate) Shared);
-pub(crate) struct EnPin(pub(crate) Shared);
-pub(crate) struct LowPin(pub(crate) Shared);
-pub(crate) struct HighPin(pub(crate) Shared);
+pub struct TestSpi(pub Shared);
+pub struct TestSensor(pub Shared);
+pub struct StepPin(pub Shared);
+pub struct DirPin(pub Shared);
+pub struct EnPin(pub Shared);
+pub struct LowPin(pub Shared);
+pub struct HighPin(pub Shared);
 
-pub(crate) fn piezo_hw(b: &Shared) -> PiezoHw<TestSpi, TestSensor> {
+pub fn piezo_hw(b: &Shared) -> PiezoHw<TestSpi, TestSensor> {
     PiezoHw {
         spi: TestSpi(b.clone()),
         sensor: TestSensor(b.clone()),
     }
 }
 
-pub(crate) fn stepper_hw(b: &Shared) -> StepperHw<StepPin, DirPin, EnPin, LowPin, HighPin> {
+pub fn stepper_hw(b: &Shared) -> StepperHw<StepPin, DirPin, EnPin, LowPin, HighPin> {
     StepperHw {
         step: StepPin(b.clone()),
         dir: DirPin(b.clone()),
@@ -214,7 +221,7 @@ impl InputPin for HighPin {
 }
 
 /// Decodes every frame in `bytes` as a [`ToHost`]; panics on a bad one (tests only).
-pub(crate) fn decode_all(bytes: &[u8]) -> Vec<ToHost> {
+pub fn decode_all(bytes: &[u8]) -> Vec<ToHost> {
     let mut d = FrameDecoder::<128>::new();
     d.feed::<ToHost>(bytes)
         .map(|r| r.expect("controller frames decode"))
@@ -222,7 +229,7 @@ pub(crate) fn decode_all(bytes: &[u8]) -> Vec<ToHost> {
 }
 
 /// Minimal COBS encoder (test only) for hand-made frames.
-pub(crate) fn cobs_encode(data: &[u8]) -> Vec<u8> {
+pub fn cobs_encode(data: &[u8]) -> Vec<u8> {
     let mut out = vec![0u8];
     let mut code_idx = 0;
     let mut code = 1u8;
@@ -250,11 +257,11 @@ pub(crate) fn cobs_encode(data: &[u8]) -> Vec<u8> {
 
 /// A deterministic N(0, 1) sequence (xorshift64 + Box-Muller), so the tests need no RNG
 /// crate and give the same numbers every run.
-pub(crate) struct Gauss(pub(crate) u64);
+pub struct Gauss(pub u64);
 
 impl Gauss {
     /// Uniform in (0, 1).
-    pub(crate) fn uniform(&mut self) -> f64 {
+    pub fn uniform(&mut self) -> f64 {
         self.0 ^= self.0 << 13;
         self.0 ^= self.0 >> 7;
         self.0 ^= self.0 << 17;
@@ -262,8 +269,133 @@ impl Gauss {
     }
 
     /// The next N(0, 1) sample.
-    pub(crate) fn next(&mut self) -> f64 {
+    #[allow(clippy::should_implement_trait)] // a draw, not an iterator; test code
+    pub fn next(&mut self) -> f64 {
         let (u1, u2) = (self.uniform(), self.uniform());
         (-2.0 * u1.ln()).sqrt() * (2.0 * core::f64::consts::PI * u2).cos()
     }
+}
+
+/// The controller on the bench's hardware.
+pub type TestController = Controller<TestSpi, TestSensor, StepPin, DirPin, EnPin, LowPin, HighPin>;
+
+/// A controller on the bench, a clock, and everything it sent.
+pub struct Rig {
+    pub c: TestController,
+    pub b: Shared,
+    pub now_us: u64,
+    /// Every message sent, with the time it was taken from the queue.
+    pub log: Vec<(u64, ToHost)>,
+}
+
+impl Rig {
+    pub fn new(config: ControllerConfig) -> Self {
+        let b = bench();
+        let c = Controller::new(
+            config,
+            piezo_hw(&b),
+            Some(stepper_hw(&b)),
+            Instant::from_micros(0),
+        );
+        Rig {
+            c,
+            b,
+            now_us: 0,
+            log: Vec::new(),
+        }
+    }
+
+    pub fn homed() -> Self {
+        let mut cfg = ControllerConfig::default_rig();
+        cfg.stepper.needs_homing = false;
+        Rig::new(cfg)
+    }
+
+    pub fn now(&self) -> Instant {
+        Instant::from_micros(self.now_us)
+    }
+
+    /// Takes every queued frame; returns them and logs them.
+    pub fn drain(&mut self) -> Vec<ToHost> {
+        let mut out = Vec::new();
+        while let Some(frame) = self.c.pop_outbound() {
+            let msgs = decode_all(&frame);
+            assert_eq!(msgs.len(), 1, "one message per frame");
+            out.extend(msgs);
+        }
+        for m in &out {
+            self.log.push((self.now_us, *m));
+        }
+        out
+    }
+
+    /// Feeds raw bytes now; returns what was sent back.
+    pub fn feed(&mut self, bytes: &[u8]) -> Vec<ToHost> {
+        self.c.handle_bytes(bytes, self.now());
+        self.drain()
+    }
+
+    /// Sends one request now; returns its reply's result (exactly one reply, same seq).
+    pub fn send(&mut self, seq: u16, body: Command) -> Result<Answer, ErrorCode> {
+        let frame = encode(&Request { seq, body }).unwrap();
+        let out = self.feed(&frame);
+        let replies: Vec<Reply> = out
+            .iter()
+            .filter_map(|m| match m {
+                ToHost::Reply(r) => Some(*r),
+                ToHost::Event(_) => None,
+            })
+            .collect();
+        assert_eq!(replies.len(), 1, "exactly one reply: {out:?}");
+        assert_eq!(replies[0].seq, seq);
+        replies[0].result
+    }
+
+    /// Polls at every deadline up to `end_us`, stamping the bench clock.
+    pub fn run_to(&mut self, end_us: u64) {
+        for _ in 0..10_000_000 {
+            match self.c.poll_at() {
+                Some(t) if t.as_micros() <= end_us => {
+                    self.now_us = t.as_micros().max(self.now_us);
+                    self.b.borrow_mut().now_us = self.now_us;
+                    self.c.poll(self.now());
+                    self.drain();
+                }
+                _ => {
+                    self.now_us = end_us.max(self.now_us);
+                    self.c.poll(self.now());
+                    self.drain();
+                    return;
+                }
+            }
+        }
+        panic!("poll_at did not advance");
+    }
+
+    pub fn events(&self) -> Vec<Event> {
+        self.log
+            .iter()
+            .filter_map(|(_, m)| match m {
+                ToHost::Event(e) => Some(*e),
+                ToHost::Reply(_) => None,
+            })
+            .collect()
+    }
+
+    pub fn steps(&self) -> u64 {
+        self.b.borrow().steps
+    }
+
+    pub fn dac_writes(&self) -> usize {
+        self.b.borrow().codes.len()
+    }
+
+    pub fn axis(&self, axis: Axis) -> AxisStatus {
+        self.c.status(self.now()).axes[axis.index()].unwrap()
+    }
+}
+
+/// A `MoveTo` request.
+pub fn move_to(axis: Axis, position_nm: i32) -> Command {
+    Command::MoveTo { axis, position_nm }
 }

@@ -109,9 +109,9 @@ pub enum AutofocusError {
     /// The camera failed or stopped.
     #[error(transparent)]
     Camera(#[from] CaptureError),
-    /// The calibration sweep failed.
+    /// The calibration sweep failed (boxed: it carries a step's stage or camera error).
     #[error(transparent)]
-    Sweep(#[from] crate::calibrate::SweepError),
+    Sweep(Box<crate::calibrate::SweepError>),
     /// A frame could not be measured.
     #[error(transparent)]
     Measure(#[from] CalibrateError),
@@ -169,6 +169,12 @@ pub enum AutofocusError {
     /// The lock strategy needs exposure times on the controller's clock.
     #[error("the camera's frames carry no controller time; the focus lock needs exposure times on the controller's clock")]
     NoFrameTime,
+}
+
+impl From<crate::calibrate::SweepError> for AutofocusError {
+    fn from(e: crate::calibrate::SweepError) -> AutofocusError {
+        AutofocusError::Sweep(Box::new(e))
+    }
 }
 
 /// A GPR depth model with its features picked out of the nine measures, and the extent of

@@ -98,9 +98,9 @@ pub enum SweepError {
         step: usize,
         /// Its offset, um.
         offset_um: f64,
-        /// Why.
+        /// Why (boxed: a stage error is large).
         #[source]
-        source: StageError,
+        source: Box<StageError>,
     },
     /// The camera gave no frame.
     #[error("sweep step {step} (offset {offset_um} um): {source}")]
@@ -128,9 +128,9 @@ pub enum SweepError {
     Return {
         /// The centre, um.
         centre_um: f64,
-        /// Why.
+        /// Why (boxed: a stage error is large).
         #[source]
-        source: StageError,
+        source: Box<StageError>,
     },
 }
 
@@ -165,7 +165,7 @@ pub fn sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
         let stage_err = |source| SweepError::Stage {
             step,
             offset_um,
-            source,
+            source: Box::new(source),
         };
         stage
             .move_to(axis, plan.centre_um + offset_um)
@@ -203,7 +203,7 @@ pub fn sweep<S: Stage + ?Sized, C: Camera + ?Sized>(
     if plan.return_to_centre {
         let back = |source| SweepError::Return {
             centre_um: plan.centre_um,
-            source,
+            source: Box::new(source),
         };
         stage.move_to(axis, plan.centre_um).map_err(back)?;
         stage

@@ -93,6 +93,7 @@ pub struct AnalyzeArgs {
     pub output: ReportArgs,
 }
 
+/// The plots `analyze --report` writes.
 const ANALYZE_REPORT: &[&str] = &["depth_vs_time", "residual_vs_time"];
 
 /// Runs `zfocus analyze`; returns the exit code.

@@ -338,7 +338,7 @@ fn execute(c: &Config) -> anyhow::Result<()> {
     let rig = sim.rig();
     let mut stage = sim.stage().context("cannot open the rig's port")?;
     let mut camera = RigCamera::new(
-        &rig,
+        rig,
         c.scene.clone(),
         RigCameraConfig {
             focus_um: c.focus_at_um,

@@ -159,8 +159,6 @@ enum Source {
 
 /// The plots `calibrate --report` writes.
 const CALIBRATE_REPORT: &[&str] = &["focus_measures", "gpr_fit", "residuals"];
-/// The plots `analyze --report` writes.
-
 /// Most frames a calibration takes (the fit is O(n^3)).
 const MAX_FRAMES: usize = zfocus::depth::gp::MAX_TRAINING_SAMPLES;
 

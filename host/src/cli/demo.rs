@@ -164,7 +164,7 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
 
     // 1. Calibration.
     let t = Instant::now();
-    let mut camera = RigCamera::new(&rig, platform.clone(), cam_config)?;
+    let mut camera = RigCamera::new(rig, platform.clone(), cam_config)?;
     let sweep = SweepOptions {
         focus_um: FOCUS_UM,
         half_range_um: 3.0,
@@ -224,7 +224,7 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
     stage.wait_settled(AxisSelect::One(Axis::Piezo), 5.0)?;
     let drift = Trajectory::triangle(0.0, 1.0, LOCK_S)?;
     let mut camera = RigCamera::moving(
-        &rig,
+        rig,
         platform,
         RigCameraConfig {
             fps: LOCK_FPS,

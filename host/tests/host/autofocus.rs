@@ -79,15 +79,15 @@ fn run_on(
     let sim = zfocus::sim::SimSession::spawn(SimConfig::stepped()).expect("rig");
     let rig = sim.rig();
     let mut stage = sim.stage().expect("stage");
-    let mut cam = camera_of(&rig, scene, focus_um, 7);
+    let mut cam = camera_of(rig, scene, focus_um, 7);
     stage.move_to(Axis::Piezo, focus_um + start_um).unwrap();
     stage
         .wait_settled(AxisSelect::One(Axis::Piezo), 5.0)
         .unwrap();
     let estimator = model.map(|m| DepthEstimator::new(m.clone()).expect("estimator"));
-    let before = piezo_um(&rig);
+    let before = piezo_um(rig);
     let r = run(&mut stage, &mut cam, estimator.as_ref(), config, strategy);
-    let after = piezo_um(&rig);
+    let after = piezo_um(rig);
     (r, before, after)
 }
 
@@ -277,7 +277,7 @@ fn issue_16_single_shot_from_the_edge_of_its_calibration_takes_two_frames() {
     let sim = zfocus::sim::SimSession::spawn(SimConfig::stepped()).expect("rig");
     let rig = sim.rig();
     let mut stage = sim.stage().expect("stage");
-    let mut cam = camera(&rig, FOCUS_UM, 17);
+    let mut cam = camera(rig, FOCUS_UM, 17);
     let estimator = DepthEstimator::new(model().clone()).expect("estimator");
     for i in 0..20 {
         let start = if i % 2 == 0 { 3.0 } else { -3.0 } * (1.0 - 0.005 * f64::from(i / 2));

@@ -493,7 +493,7 @@ mod sim {
             .expect("settles");
         let renderer = renderer_for(Scene::by_name("platform-b").unwrap()).unwrap();
         // Focal plane at 42 um: the platform should be within nanometres of focus.
-        let mut cam = SimCamera::new(renderer, RigStage::new(&rig), config(2, 42.0));
+        let mut cam = SimCamera::new(renderer, RigStage::new(rig), config(2, 42.0));
         let frames = cam.read_all().unwrap();
         for f in &frames {
             let t = f.truth.unwrap();
@@ -510,7 +510,7 @@ mod sim {
         let rig = sim.rig();
         let start = rig.now().as_micros();
         let renderer = renderer_for(Scene::by_name("platform-a").unwrap()).unwrap();
-        let mut cam = SimCamera::new(renderer, RigStage::new(&rig), config(4, 0.0));
+        let mut cam = SimCamera::new(renderer, RigStage::new(rig), config(4, 0.0));
         let frames = cam.read_all().unwrap();
         let times: Vec<f64> = frames.iter().map(|f| f.timestamp_s).collect();
         assert_eq!(times, [0.0, 0.01, 0.02, 0.03]);

@@ -79,7 +79,7 @@ fn the_servo_library_refuses_a_pose_model_and_the_manipulator_stays() {
     let rig = sim.rig();
     let mut stage = sim.stage().expect("stage");
     let mut camera = RigCamera::pipette(
-        &rig,
+        rig,
         Scene::by_name("pipette").expect("scene"),
         RigCameraConfig {
             focus_um: 12_500.0,

@@ -59,7 +59,7 @@ fn a_signal_on_a_waiting_move_stops_the_axis_before_exit() {
         (Signal::SIGINT, 130, "SIGINT (Ctrl-C)"),
         (Signal::SIGTERM, 143, "SIGTERM"),
     ] {
-        let start_um = f64::from(manipulator(&rig).position_nm) / 1000.0;
+        let start_um = f64::from(manipulator(rig).position_nm) / 1000.0;
         let to_um = if start_um < 12_500.0 { 20_000 } else { 5_000 };
         let child = spawn(&[
             "stage",
@@ -72,7 +72,7 @@ fn a_signal_on_a_waiting_move_stops_the_axis_before_exit() {
             &to_um.to_string(),
         ]);
         let waited = Instant::now();
-        while !manipulator(&rig).moving {
+        while !manipulator(rig).moving {
             assert!(
                 waited.elapsed() < Duration::from_secs(10),
                 "the move never started"
@@ -83,7 +83,7 @@ fn a_signal_on_a_waiting_move_stops_the_axis_before_exit() {
         kill(Pid::from_raw(child.id() as i32), signal).expect("signal");
         let out = finish_within(child, Duration::from_secs(10), name);
         // Read the controller the moment the process is gone.
-        let m = manipulator(&rig);
+        let m = manipulator(rig);
         assert_eq!(out.status.code(), Some(code), "{}", stderr(&out));
         let e = stderr(&out);
         assert!(e.contains(&format!("interrupted by {name}")), "{name}: {e}");
@@ -121,7 +121,7 @@ fn a_wait_that_runs_out_stops_the_axis() {
         "0.4",
     ]);
     let out = finish_within(child, Duration::from_secs(15), "stage move --timeout-s 0.4");
-    let m = manipulator(&rig);
+    let m = manipulator(rig);
     let e = stderr(&out);
     assert_eq!(out.status.code(), Some(1), "{e}");
     assert!(e.contains("still moving after 0.4 s"), "{e}");
