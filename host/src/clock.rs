@@ -9,6 +9,11 @@
 
 use std::time::{Duration, Instant};
 
+/// How often a wall-clock wait polls the controller's status by default. Each
+/// `GetStatus` also feeds the controller's watchdog, which stops moving axes when the
+/// host falls silent.
+pub const DEFAULT_POLL_PERIOD: Duration = Duration::from_millis(10);
+
 /// A clock failed to let time pass (the simulated rig behind it has stopped).
 #[derive(Debug, thiserror::Error)]
 #[error("{clock}: {why}")]
@@ -53,9 +58,9 @@ impl WallClock {
 }
 
 impl Default for WallClock {
-    /// Polls every [`crate::stage::SETTLE_POLL_PERIOD`].
+    /// Polls every [`DEFAULT_POLL_PERIOD`].
     fn default() -> WallClock {
-        WallClock::new(crate::stage::SETTLE_POLL_PERIOD)
+        WallClock::new(DEFAULT_POLL_PERIOD)
     }
 }
 

@@ -33,7 +33,7 @@
 //! | [`track`] | the z-tracking loop: frames -> estimates -> the controller's filter (and lock) | `camera`, `hybrid`, `stage` |
 //! | [`servo`] | the pipette servo | `autofocus`, `calibrate`, `camera`, `cnn`, `fit`, `frames`, `stage`, `vision` |
 //! | [`report`] | report plots | `outfile` |
-//! | `sim` (feature `sim`) | the simulated-rig session: the only place a rig is spawned, its stage (on the rig's clock) and cameras; re-exports what callers need of `zfocus-hil-sim` | `autofocus`, `camera`, `clock`, `fit`, `frames`, `link`, `stage` |
+//! | `sim` (feature `sim`) | the simulated-rig session: the only place a rig is spawned, its stage (on the rig's clock) and cameras, the rig's calibration sweep and servo recipe; re-exports what callers need of `zfocus-hil-sim` | `autofocus`, `calibrate`, `camera`, `clock`, `cnn`, `fit`, `frames`, `link`, `servo`, `stage` |
 
 pub mod autofocus;
 pub mod calibrate;

@@ -17,9 +17,9 @@ use crate::clock::{Clock, ClockError, WallClock};
 use crate::link::{answer_kind, Link, LinkError};
 use crate::units::{self, UnitError};
 
-/// How often [`Stage::wait_settled`] asks for status. Each `GetStatus` also feeds the
-/// controller's watchdog, which stops moving axes when the host falls silent.
-pub const SETTLE_POLL_PERIOD: Duration = Duration::from_millis(10);
+/// How often [`Stage::wait_settled`] asks for status on the wall clock. Each `GetStatus`
+/// also feeds the controller's watchdog, which stops moving axes when the host falls silent.
+pub const SETTLE_POLL_PERIOD: Duration = crate::clock::DEFAULT_POLL_PERIOD;
 
 /// How long [`SerialStage::stop_started`] waits for stopped axes to come to rest (the
 /// manipulator decelerates at its quick-stop rate: 20 ms from its default 2 mm/s) before it
