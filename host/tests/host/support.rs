@@ -122,3 +122,49 @@ pub fn platform_model(scene: &str) -> &'static zfocus::depth::DepthModel {
         .expect("calibration")
     })
 }
+
+/// The platform-a model `zfocus track --sim` calibrates by itself at the default seed
+/// (the same sweep: -3..3 um in 0.01 um steps, noise seed 1001, its four features, 5-fold
+/// cross-validation), written once for the whole test binary to a file under cargo's
+/// target tmp folder, for `track --model`: the tracking tests then run on the model they
+/// would have calibrated, without calibrating it again each time.
+pub fn track_model_file() -> &'static Path {
+    use std::sync::OnceLock;
+    use zfocus::calibrate::{fit_swept, CalibrateOptions, Region};
+    use zfocus::depth::FeatureChoice;
+
+    static FILE: OnceLock<PathBuf> = OnceLock::new();
+    FILE.get_or_init(|| {
+        let offsets: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
+        let swept =
+            zfocus::sim::calibration_sweep("platform-a", &offsets, 1001, (0.0, 0.0), |_| ())
+                .expect("sweep");
+        let features = [
+            "entropy",
+            "laplacian_variance",
+            "modified_laplacian",
+            "tenengrad",
+        ];
+        let cal = fit_swept(
+            &swept,
+            Region::Whole,
+            false,
+            &CalibrateOptions {
+                features: FeatureChoice::Named(features.map(String::from).to_vec()),
+                folds: 5,
+                scene: Some("platform-a".into()),
+                ..CalibrateOptions::default()
+            },
+            |_| (),
+        )
+        .expect("fit");
+        // One fixed name, written whole and renamed into place (a concurrent run of the
+        // tests writes the same bytes).
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR"));
+        let path = dir.join("track-platform-a.json");
+        let part = dir.join(format!("track-platform-a.{}.part", std::process::id()));
+        std::fs::write(&part, cal.model.to_json().expect("model json")).expect("write the model");
+        std::fs::rename(&part, &path).expect("rename the model into place");
+        path
+    })
+}

@@ -1,6 +1,7 @@
 //! `zfocus track` and `zfocus fuse` end to end: the loop frame -> focus measures ->
 //! GPR -> Measurement -> the controller's filter (and lock) on the simulated rig,
-//! and the same filter offline over a CSV.
+//! and the same filter offline over a CSV. The runs share the model `track` would
+//! calibrate by itself (`support::track_model_file`), made once for the binary.
 
 use crate::support::{one_json_object as json_of, zfocus, Scratch};
 
@@ -8,9 +9,12 @@ use crate::support::{one_json_object as json_of, zfocus, Scratch};
 fn tracking_a_sine_the_fused_estimate_beats_the_raw_gpr() {
     let dir = Scratch::new("track");
     let trace = dir.join("trace.csv");
+    let model = crate::support::track_model_file().to_str().unwrap();
     let o = zfocus(&[
         "track",
         "--sim",
+        "--model",
+        model,
         "--trajectory",
         "sine",
         "--amplitude-um",
@@ -47,10 +51,13 @@ fn tracking_a_sine_the_fused_estimate_beats_the_raw_gpr() {
 
 #[test]
 fn the_lock_holds_a_drifting_object_in_focus_over_a_noisy_link() {
+    let model = crate::support::track_model_file().to_str().unwrap();
     let run = |corrupt: &str| {
         let o = zfocus(&[
             "track",
             "--sim",
+            "--model",
+            model,
             "--trajectory",
             "sine",
             "--amplitude-um",
