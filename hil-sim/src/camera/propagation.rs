@@ -97,6 +97,7 @@ impl Grid {
 }
 
 /// Buffers one propagation needs besides the field.
+#[derive(Clone)]
 pub(crate) struct PropagationScratch {
     pub(crate) tmp: Vec<Complex32>,
     pub(crate) fft: Vec<Complex32>,

@@ -43,6 +43,11 @@ use super::slicing::{Screen, Slicer};
 pub const MAX_DEFOCUS_UM: f64 = 10_000.0;
 
 /// Renders frames of one scene through one camera.
+///
+/// Building one precomputes the scene's spectra (seconds for the 800 x 800 pipette
+/// field); a clone copies them, so a test suite that needs many cameras on one scene
+/// builds it once and clones it.
+#[derive(Clone)]
 pub struct SceneRenderer {
     scene: Scene,
     camera: Microscope,
@@ -70,6 +75,7 @@ pub struct SceneRenderer {
 
 /// One thread's buffers; worker `g` renders the source points with index `i % 2 == g`,
 /// whatever the number of threads, so the sums (and frames) never depend on it.
+#[derive(Clone)]
 struct Worker {
     spectrum: Vec<Complex32>,
     block: Vec<Complex32>,

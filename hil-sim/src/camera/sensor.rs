@@ -33,6 +33,7 @@ pub struct RawImage {
 /// Mean electron count from which the Poisson draw uses its Gaussian approximation.
 const GAUSSIAN_FROM_E: f32 = 50.0;
 
+#[derive(Clone)]
 pub(crate) struct Sensor {
     /// Electrons of the unobstructed background at the centre.
     background_e: f32,

@@ -1,7 +1,7 @@
 //! [`RigCamera`]: the simulated camera on a [`SimRig`], rendering each frame where the
 //! plant truly is at the frame's exposure, as a [`Camera`] for the library's loops.
 
-use zfocus_hil_sim::camera::{Scene, Trajectory};
+use zfocus_hil_sim::camera::{Scene, SceneRenderer, Trajectory};
 use zfocus_hil_sim::SimRig;
 
 use super::camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
@@ -80,6 +80,31 @@ impl<'r> RigCamera<'r> {
         )
     }
 
+    /// [`RigCamera::pipette`] with a renderer built before (a clone of one shared by many
+    /// runs: building the pipette's 800 x 800 renderer takes seconds, a clone
+    /// milliseconds). The frames are the same as with a renderer built here.
+    pub fn pipette_rendered_by(
+        rig: &'r SimRig,
+        renderer: SceneRenderer,
+        c: RigCameraConfig,
+    ) -> Result<RigCamera<'r>, AutofocusError> {
+        let scene = renderer.scene().clone();
+        if Mount::for_scene(&scene) != Mount::Manipulator {
+            return Err(AutofocusError::NotOnManipulator {
+                scene: scene.name().to_owned(),
+            });
+        }
+        let object = Trajectory::Static { z_um: 0.0 };
+        object.validate().map_err(unrenderable)?;
+        Ok(RigCamera::with_renderer(
+            rig,
+            renderer,
+            c,
+            Mount::Manipulator,
+            object,
+        ))
+    }
+
     fn build(
         rig: &'r SimRig,
         scene: Scene,
@@ -87,14 +112,18 @@ impl<'r> RigCamera<'r> {
         mount: Mount,
         object: Trajectory,
     ) -> Result<RigCamera<'r>, AutofocusError> {
-        let unrenderable = |e: zfocus_hil_sim::camera::CameraError| {
-            CaptureError::Frame(FrameError::Render {
-                frame: 0,
-                detail: e.to_string(),
-            })
-        };
         object.validate().map_err(unrenderable)?;
         let renderer = renderer_for(scene).map_err(unrenderable)?;
+        Ok(RigCamera::with_renderer(rig, renderer, c, mount, object))
+    }
+
+    fn with_renderer(
+        rig: &'r SimRig,
+        renderer: SceneRenderer,
+        c: RigCameraConfig,
+        mount: Mount,
+        object: Trajectory,
+    ) -> RigCamera<'r> {
         let stage = RigStage::new(rig);
         let start_us = rig.now().as_micros();
         let camera = SimCamera::new(
@@ -110,15 +139,23 @@ impl<'r> RigCamera<'r> {
                 seed: c.seed,
             },
         );
-        Ok(RigCamera {
+        RigCamera {
             camera,
             rig,
             start_us,
             focus_um: c.focus_um,
             mount,
             object,
-        })
+        }
     }
+}
+
+/// A scene the renderer cannot draw, as the capture error a camera reports.
+fn unrenderable(e: zfocus_hil_sim::camera::CameraError) -> CaptureError {
+    CaptureError::Frame(FrameError::Render {
+        frame: 0,
+        detail: e.to_string(),
+    })
 }
 
 impl Camera for RigCamera<'_> {

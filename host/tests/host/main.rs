@@ -8,7 +8,15 @@
 //! calibration, the servo), is here; the link protocol and the controller's behaviour over
 //! a real pty (moves, soft limits, the watchdog, a faulty link) are the workspace's
 //! end-to-end tests in `tests/tests/e2e`. What the modules here share (the binary, JSON
-//! output, [`support::Scratch`] folders that clean up after a failure too) is in `support`.
+//! output, [`support::Scratch`] folders that clean up after a failure too, the shared
+//! platform models and pipette renderer built once per binary) is in `support`.
+//!
+//! Clocks: every test that runs a loop in this process uses a stepped-clock rig
+//! (`zfocus::sim::SimSession`), deterministic and faster than real time. The exceptions
+//! are the five tests of the wall-clock path itself, where `zfocus` runs as another
+//! process on `--port` and so waits on the wall clock as it does on hardware (a signal
+//! during a move, a `--timeout-s` that runs out, a second reader of the port, a port
+//! rig started elsewhere, `calibrate --port`): their rig runs in real time, 2 s in all.
 
 #[cfg(feature = "sim")]
 mod autofocus;

@@ -10,7 +10,6 @@ use zfocus::cnn::{BackendChoice, Classifier};
 use zfocus::depth::{DepthModel, FeatureChoice, FitOptions};
 use zfocus::servo::{bench, ServoError, ServoOptions};
 use zfocus::sim::rig::{RigCamera, RigCameraConfig};
-use zfocus_hil_sim::camera::Scene;
 use zfocus_hil_sim::SimConfig;
 
 use crate::support::{one_json_object, stderr, stdout, zfocus, Scratch};
@@ -78,9 +77,9 @@ fn the_servo_library_refuses_a_pose_model_and_the_manipulator_stays() {
     .expect("rig");
     let rig = sim.rig();
     let mut stage = sim.stage().expect("stage");
-    let mut camera = RigCamera::pipette(
+    let mut camera = RigCamera::pipette_rendered_by(
         rig,
-        Scene::by_name("pipette").expect("scene"),
+        crate::support::pipette_renderer(),
         RigCameraConfig {
             focus_um: 12_500.0,
             fps: 10.0,

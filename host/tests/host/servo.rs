@@ -16,7 +16,7 @@ use zfocus::Stage as _;
 use zfocus_hil_sim::camera::{PipetteParams, Scene};
 use zfocus_hil_sim::{SimConfig, SimRig};
 
-use crate::support::{one_json_object, stderr, zfocus};
+use crate::support::{one_json_object, pipette_renderer, stderr, zfocus};
 
 /// Where the simulated rig parks the manipulator: the tip is in focus there.
 const FOCUS_UM: f64 = 12_500.0;
@@ -37,21 +37,17 @@ fn rig(seed: u64) -> zfocus::sim::SimSession {
     .expect("rig")
 }
 
-fn camera(rig: &SimRig, scene: Scene, seed: u64) -> RigCamera<'_> {
-    RigCamera::pipette(
-        rig,
-        scene,
-        RigCameraConfig {
-            focus_um: FOCUS_UM,
-            fps: 10.0,
-            seed,
-        },
-    )
-    .expect("camera")
+fn config(seed: u64) -> RigCameraConfig {
+    RigCameraConfig {
+        focus_um: FOCUS_UM,
+        fps: 10.0,
+        seed,
+    }
 }
 
-fn pipette() -> Scene {
-    Scene::by_name("pipette").expect("scene")
+/// The camera on the default pipette scene, its renderer shared by the test binary.
+fn camera(rig: &SimRig, seed: u64) -> RigCamera<'_> {
+    RigCamera::pipette_rendered_by(rig, pipette_renderer(), config(seed)).expect("camera")
 }
 
 /// The target: from any start in -120..+120 um, |tip defocus| <= 5 um in <= 5
@@ -62,7 +58,7 @@ fn the_tip_reaches_focus_within_5_um_in_5_frames_from_across_the_range() {
     let sim = rig(11);
     let rig = sim.rig();
     let mut stage = sim.stage().expect("stage");
-    let mut cam = camera(rig, pipette(), 11);
+    let mut cam = camera(rig, 11);
     let mut clf = classifier();
     let options = ServoOptions::with_floor(FOCUS_UM - 150.0);
     let piezo_before = rig.truth().piezo_nm;
@@ -107,7 +103,7 @@ fn the_roi_offset_calibration_agrees_with_the_shipped_constant() {
     let sim = rig(5);
     let rig = sim.rig();
     let mut stage = sim.stage().expect("stage");
-    let mut cam = camera(rig, pipette(), 5);
+    let mut cam = camera(rig, 5);
     let options = ServoOptions::with_floor(FOCUS_UM - 150.0);
     let offset = calibrate_roi_offset(&mut stage, &mut cam, FOCUS_UM, &options).expect("offset");
     assert!(
@@ -124,7 +120,7 @@ fn a_move_below_the_floor_is_refused_before_it_is_made() {
     let sim = rig(12);
     let rig = sim.rig();
     let mut stage = sim.stage().expect("stage");
-    let mut cam = camera(rig, pipette(), 12);
+    let mut cam = camera(rig, 12);
     let mut clf = classifier();
     let options = ServoOptions::with_floor(FOCUS_UM - 10.0);
     place(&mut stage, FOCUS_UM + 5.0, &options).expect("place");
@@ -161,7 +157,7 @@ fn a_tip_outside_the_frame_stops_the_run_before_any_move() {
         tip_um: [-900.0, 0.0],
         ..PipetteParams::default()
     });
-    let mut cam = camera(rig, scene, 13);
+    let mut cam = RigCamera::pipette(rig, scene, config(13)).expect("camera");
     let mut clf = classifier();
     let options = ServoOptions::with_floor(FOCUS_UM - 150.0);
     place(&mut stage, FOCUS_UM + 30.0, &options).expect("place");
@@ -201,7 +197,7 @@ fn a_collapsed_confidence_stops_the_run() {
     let sim = rig(14);
     let rig = sim.rig();
     let mut stage = sim.stage().expect("stage");
-    let mut cam = camera(rig, pipette(), 14);
+    let mut cam = camera(rig, 14);
     let mut clf = Collapsing {
         inner: classifier(),
         frames: 0,

@@ -74,6 +74,20 @@ impl Drop for Scratch {
     }
 }
 
+/// A renderer of the default pipette scene (the 800 x 800 field the classifier was
+/// trained on), built once for the whole test binary; each caller gets a clone (30 ms
+/// instead of the 5-6 s a build takes).
+pub fn pipette_renderer() -> zfocus::sim::SceneRenderer {
+    use std::sync::OnceLock;
+    static RENDERER: OnceLock<zfocus::sim::SceneRenderer> = OnceLock::new();
+    RENDERER
+        .get_or_init(|| {
+            let scene = zfocus::sim::Scene::by_name("pipette").expect("scene");
+            zfocus::sim::camera::renderer_for(scene).expect("pipette renderer")
+        })
+        .clone()
+}
+
 /// The GPR model of `scene` (platform-a or platform-b) that autofocus calibrates on the
 /// rig (a 301-frame sweep of +-3 um around focus at 50 um, seed 1000, nine features),
 /// made once per scene for the whole test binary.

@@ -239,7 +239,12 @@ impl BoundRig {
         })
     }
 
-    /// Moves to `position_um` and runs the rig until the axis has settled.
+    /// Moves to `position_um` and runs the rig in 10 ms steps until the axis has settled.
+    ///
+    /// Not the stage's own wait ([`zfocus::Stage::wait_settled`]: 1 ms polls, then a
+    /// 10 ms settle margin) on purpose: that ends at another instant, which moves the
+    /// first frame of every stack and video by 6-20 nm, and the same seed must keep
+    /// giving the same files.
     fn move_and_settle(&mut self, position_um: f64) -> anyhow::Result<()> {
         let axis = self.axis;
         self.stage
