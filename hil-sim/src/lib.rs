@@ -1,5 +1,5 @@
 #![doc = include_str!("../README.md")]
-#![forbid(unsafe_code)]
+#![deny(unsafe_code)] // the one exception: the GigE Vision camera's C fill hook (gige.rs)
 #![warn(missing_docs)]
 
 //! ## Layering
@@ -17,6 +17,8 @@ mod config;
 mod engine;
 mod error;
 mod faults;
+#[cfg(feature = "genicam")]
+pub mod gige;
 mod peripherals;
 pub mod plant;
 mod pty;

@@ -134,6 +134,16 @@ impl RigClock {
         wait.recv().map_err(|_| SimError::RigStopped)
     }
 
+    /// The plant's true state now, from any thread (e.g. a camera's): the same reading
+    /// as [`SimRig::try_truth`].
+    pub fn truth(&self) -> Result<PlantTruth, SimError> {
+        let (reply, wait) = mpsc::channel();
+        self.send(Control::Snapshot { reply })?;
+        wait.recv()
+            .map(|s| s.truth)
+            .map_err(|_| SimError::RigStopped)
+    }
+
     fn send(&self, msg: Control) -> Result<(), SimError> {
         self.control.send(msg).map_err(|_| SimError::RigStopped)?;
         // A full socket already holds a wake-up: the error can be ignored.

@@ -57,6 +57,9 @@ pub struct TrackRow {
     pub status: &'static str,
     /// The lock's phase after the frame: idle, acquiring, locked or lost.
     pub lock: &'static str,
+    /// From the frame's exposure to its last measurement leaving the host, s, on the
+    /// host's clock (NaN for a camera that cannot say: the simulated ones).
+    pub latency_s: f64,
 }
 
 /// A finished run: every frame, and what the controller said.
@@ -141,6 +144,26 @@ impl TrackRun {
     }
 }
 
+impl TrackRun {
+    /// RMS of the estimator's own depth about `target_um` after the lock first locked,
+    /// um: what the camera saw of the residual (for a camera that knows no truth; it
+    /// includes the estimator's own noise). NaN if it never locked.
+    pub fn estimated_lock_residual_um(&self, target_um: f64) -> f64 {
+        let after: Vec<f64> = self
+            .rows
+            .iter()
+            .skip(self.frames_to_lock.unwrap_or(self.rows.len()))
+            .map(|r| r.raw_um - target_um)
+            .filter(|e| e.is_finite())
+            .collect();
+        if after.is_empty() {
+            f64::NAN
+        } else {
+            rms(&after)
+        }
+    }
+}
+
 /// Tracks `o.frames` frames of `camera` through `est` into the controller behind
 /// `stage`. With a lock target, engages the lock first and releases it at the end; on
 /// an error, whatever motion this session started is stopped
@@ -207,6 +230,9 @@ fn run<C: Camera + ?Sized>(
                 status = s;
             }
         }
+        let latency_s = camera
+            .since_exposure(&frame)
+            .map_or(f64::NAN, |d| d.as_secs_f64());
         prev_time_us = Some(frame_time_us);
         let fs = stage.focus_state()?;
         let fused = fs.filter_time_us.map(|_| f64::from(fs.defocus_nm) / 1000.0);
@@ -244,6 +270,7 @@ fn run<C: Camera + ?Sized>(
                 LockPhase::Locked => "locked",
                 LockPhase::Lost => "lost",
             },
+            latency_s,
         });
         if o.keep_estimates {
             run.push(RunFrame {

@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use nix::sys::signal::{SigSet, Signal};
+use zfocus_hil_sim::camera::Trajectory;
 use zfocus_hil_sim::{BootState, ClockMode, FaultRates, LinkFaults, SimConfig, SimError, SimRig};
 
 /// The zfocus simulated rig: the real controller firmware on a simulated piezo and
@@ -51,6 +52,32 @@ struct ServeArgs {
     /// rig would stop at once.
     #[arg(long)]
     exit_on_eof: bool,
+    /// Also serve the rig's camera: `gige` puts it on the network as a GigE Vision
+    /// camera (aravis's fake GigE Vision device; needs the `genicam` build). Each frame
+    /// is rendered at the true position, at that moment, of the axis that carries the
+    /// object, with the exposure, gain and pixel format (Mono8, Mono16) the client set.
+    /// Prints `camera: gige:ID` after the port.
+    #[arg(long, value_name = "KIND")]
+    camera: Option<String>,
+    /// The served camera's scene: platform-a, platform-b (on the piezo, in focus at
+    /// 50 um) or pipette (on the manipulator, in focus at 12500 um).
+    #[arg(long, default_value = "platform-a", value_name = "SCENE")]
+    scene: String,
+    /// The object's own motion relative to the stage: static, sine or triangle.
+    #[arg(long, default_value = "static", value_name = "KIND")]
+    trajectory: String,
+    /// The motion's peak excursion, um.
+    #[arg(long, default_value_t = 0.5, value_name = "UM")]
+    amplitude_um: f64,
+    /// The motion's period, s.
+    #[arg(long, default_value_t = 5.0, value_name = "S")]
+    period_s: f64,
+    /// The address the camera serves on (one of this machine's).
+    #[arg(long, default_value = "127.0.0.1", value_name = "ADDR")]
+    camera_interface: String,
+    /// The camera's serial number (it is found as Aravis-Fake-SERIAL).
+    #[arg(long, default_value = "ZF01", value_name = "SERIAL")]
+    camera_serial: String,
 }
 
 /// Why `zfocus-sim` stopped with an error.
@@ -73,6 +100,9 @@ enum ServeError {
     /// The rig failed.
     #[error(transparent)]
     Sim(#[from] SimError),
+    /// A camera argument is wrong, or the camera could not be served.
+    #[error("{0}")]
+    Camera(String),
 }
 
 impl ServeArgs {
@@ -147,6 +177,8 @@ fn serve(args: &ServeArgs) -> Result<(), ServeError> {
         source,
     })?;
 
+    let camera = serve_camera(args, &rig)?;
+
     if args.exit_on_eof {
         std::thread::spawn(|| {
             let _ = std::io::copy(&mut std::io::stdin().lock(), &mut std::io::sink());
@@ -171,8 +203,102 @@ fn serve(args: &ServeArgs) -> Result<(), ServeError> {
             link.to_host.corrupted,
         );
     }
+    #[cfg(feature = "genicam")]
+    if let Some(c) = &camera {
+        let n = c.counters();
+        eprintln!(
+            "zfocus-sim: camera {}: {} frames served ({} not rendered), {:.1} ms to render one",
+            c.id(),
+            n.frames(),
+            n.failed(),
+            n.mean_render_s() * 1e3
+        );
+    }
+    // The camera stops before the rig it reads.
+    #[cfg(feature = "genicam")]
+    drop(camera);
+    #[cfg(not(feature = "genicam"))]
+    let _ = camera;
     rig.shutdown();
     Ok(())
+}
+
+/// The object's motion `--trajectory` asks for.
+fn object_motion(args: &ServeArgs) -> Result<Trajectory, ServeError> {
+    let bad = |e: zfocus_hil_sim::camera::CameraError| ServeError::Camera(e.to_string());
+    match args.trajectory.as_str() {
+        "static" => Ok(Trajectory::Static { z_um: 0.0 }),
+        "sine" => Trajectory::sine(0.0, args.amplitude_um, args.period_s).map_err(bad),
+        "triangle" => {
+            let t = Trajectory::Triangle {
+                center_um: 0.0,
+                amplitude_um: args.amplitude_um,
+                period_s: args.period_s,
+            };
+            t.validate().map_err(bad)?;
+            Ok(t)
+        }
+        other => Err(ServeError::Camera(format!(
+            "--trajectory {other:?}: expected static, sine or triangle"
+        ))),
+    }
+}
+
+#[cfg(feature = "genicam")]
+type ServedCamera = zfocus_hil_sim::gige::GigeServer;
+#[cfg(not(feature = "genicam"))]
+type ServedCamera = ();
+
+/// Starts the camera `--camera` asks for, and prints its id.
+fn serve_camera(args: &ServeArgs, rig: &SimRig) -> Result<Option<ServedCamera>, ServeError> {
+    let Some(kind) = args.camera.as_deref() else {
+        return Ok(None);
+    };
+    if kind != "gige" {
+        return Err(ServeError::Camera(format!(
+            "--camera {kind:?}: the only camera kind is gige (a GigE Vision camera)"
+        )));
+    }
+    let scene = zfocus_hil_sim::camera::Scene::by_name(&args.scene)
+        .map_err(|e| ServeError::Camera(format!("--scene: {e}")))?;
+    if scene.takes_pose() {
+        return Err(ServeError::Camera(format!(
+            "--scene {}: the served camera shows the platforms and the pipette (a robot's pose is not served)",
+            args.scene
+        )));
+    }
+    let object = object_motion(args)?;
+    #[cfg(feature = "genicam")]
+    {
+        let server = zfocus_hil_sim::gige::GigeServer::start(
+            rig.clock(),
+            zfocus_hil_sim::gige::GigeConfig {
+                scene,
+                object,
+                seed: args.seed,
+                interface: args.camera_interface.clone(),
+                serial: args.camera_serial.clone(),
+            },
+        )
+        .map_err(|e| ServeError::Camera(e.to_string()))?;
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "camera: gige:{}", server.id())
+            .and_then(|()| out.flush())
+            .map_err(|source| SimError::Io {
+                doing: "printing the camera id",
+                source,
+            })?;
+        Ok(Some(server))
+    }
+    #[cfg(not(feature = "genicam"))]
+    {
+        let _ = (rig, scene, object);
+        Err(ServeError::Camera(
+            "--camera gige: this zfocus-sim was built without GenICam support; build it with \
+             `cargo build -p zfocus-hil-sim --features genicam` (needs libaravis-dev, see the README)"
+                .into(),
+        ))
+    }
 }
 
 #[cfg(test)]

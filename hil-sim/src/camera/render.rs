@@ -31,6 +31,7 @@ use std::time::{Duration, Instant};
 
 use rustfft::num_complex::Complex32;
 
+use super::config::BitDepth;
 use super::error::CameraError;
 use super::fft2::transpose;
 use super::microscope::{Microscope, Optics};
@@ -141,6 +142,29 @@ impl SceneRenderer {
         };
         r.precompute(pose)?;
         Ok(r)
+    }
+
+    /// Sets the sensor as a live camera's client left it: the exposure scaled by
+    /// `exposure_scale` from the preset's, the gain by `gain` (a factor, 1 = the
+    /// preset's), read out at `bit_depth`. The optics are unchanged; frames rendered
+    /// after it use the new sensor. Both factors must be finite and above 0.
+    pub fn set_sensor(
+        &mut self,
+        exposure_scale: f64,
+        gain: f64,
+        bit_depth: BitDepth,
+    ) -> Result<(), CameraError> {
+        for (name, value) in [("exposure_scale", exposure_scale), ("gain", gain)] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(CameraError::InvalidParameter {
+                    name,
+                    value,
+                    expected: "finite and above 0",
+                });
+            }
+        }
+        self.sensor = Sensor::adjusted(&self.camera.config, exposure_scale, gain, bit_depth);
+        Ok(())
     }
 
     /// The scene.

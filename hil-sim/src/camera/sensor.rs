@@ -52,6 +52,24 @@ impl Sensor {
         }
     }
 
+    /// This sensor with its exposure scaled by `exposure_scale` (more electrons from the
+    /// same light), its conversion gain by `gain` (fewer electrons per count) and read
+    /// out at `bit_depth` (the full well then spans that ADC's range): a camera whose
+    /// exposure time, gain or pixel format was changed.
+    pub(crate) fn adjusted(
+        c: &CameraConfig,
+        exposure_scale: f64,
+        gain: f64,
+        bit_depth: BitDepth,
+    ) -> Self {
+        Self {
+            background_e: (c.exposure * exposure_scale * c.full_well_e) as f32,
+            e_per_adu: (c.full_well_e / f64::from(bit_depth.max_value()) / gain) as f32,
+            read_noise_e: c.read_noise_e as f32,
+            bit_depth,
+        }
+    }
+
     /// Exposes `intensity` (row-major, relative to the background) through `vignette`
     /// into `frame`, drawing noise from `seed`.
     pub(crate) fn expose(

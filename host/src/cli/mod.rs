@@ -11,6 +11,7 @@ pub mod analyze;
 #[cfg(feature = "sim")]
 pub mod autofocus;
 pub mod calibrate;
+pub mod camera;
 pub mod classify;
 pub mod common;
 #[cfg(feature = "sim")]
@@ -64,6 +65,9 @@ pub enum TopCommand {
     /// Calibrate a GPR depth-from-focus model from a z-stack or a simulated piezo sweep.
     #[command(long_about = calibrate::CALIBRATE_ABOUT)]
     Calibrate(calibrate::CalibrateArgs),
+    /// Live GenICam cameras (GigE Vision, USB3 Vision): list, describe, grab frames.
+    #[command(long_about = camera::CAMERA_ABOUT)]
+    Camera(camera::CameraArgs),
     /// Estimate depth in every frame of a stack or video with a calibrated model.
     #[command(long_about = analyze::ANALYZE_ABOUT)]
     Analyze(analyze::AnalyzeArgs),
@@ -116,6 +120,7 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
         TopCommand::Stage(args) => stage::main(args, USAGE),
         TopCommand::Measure(args) => measure::main(args, USAGE),
         TopCommand::Calibrate(args) => calibrate::main_calibrate(args, USAGE),
+        TopCommand::Camera(args) => camera::main(args, USAGE),
         TopCommand::Analyze(args) => analyze::main_analyze(args, USAGE),
         TopCommand::Classify(args) => classify::main_classify(args, USAGE),
         #[cfg(feature = "sim")]

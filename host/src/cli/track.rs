@@ -23,6 +23,7 @@ use crate::cli::common::{print_error, report_files, write_file};
 use zfocus::outfile::Outputs;
 
 mod family;
+mod live;
 
 /// `long_about` of `zfocus track`.
 pub const TRACK_ABOUT: &str = "\
@@ -75,17 +76,39 @@ Output (--out): frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_u
 piezo_um,status,lock (raw_sigma_um is the scaled sigma that was sent; for cnn and hybrid
 raw_um is the CNN's depth).
 
+On a real rig (--port PATH --camera gige[:ID], the `genicam` build): the controller on
+the port, the live camera's frames, and --model FILE (a GPR calibrated on this camera
+with the object still: `zfocus calibrate --port PATH --camera gige`). The object moves
+as it does (the motion flags describe the simulated one and are not used); each frame's
+measurement is stamped with its exposure on the controller's clock (the camera's
+timestamps mapped through the host's clock). The figures are what the camera saw: the
+estimated residual under the lock, and the latency from exposure to the measurement
+leaving the host; plus the stream's lost, incomplete and skipped frames. A camera that
+stalls or goes away ends the run with the lock released and the piezo stopped.
+
 Example:
   zfocus track --sim --scene platform-a --trajectory sine --amplitude-um 2 --period-s 5 --duration-s 30 --json
   zfocus track --sim --trajectory sine --amplitude-um 0.5 --period-s 5 --drift-um-per-s 1 --fps 100 --start-um 2 --lock --out trace.csv --report report/
-  zfocus track --sim --scene robot-a --estimator hybrid --compare --pitch-deg 7 --roll-deg -4 --amplitude-um 3 --period-s 10 --duration-s 10 --process-noise 1e9 --gpr-set robot-a-gprs.json";
+  zfocus track --sim --scene robot-a --estimator hybrid --compare --pitch-deg 7 --roll-deg -4 --amplitude-um 3 --period-s 10 --duration-s 10 --process-noise 1e9 --gpr-set robot-a-gprs.json
+  zfocus track --port /dev/ttyACM0 --camera gige --model model.json --fps 100 --duration-s 60 --lock --json";
 
 /// `zfocus track`: the command line.
 #[derive(Debug, Clone, Args)]
 pub struct TrackArgs {
-    /// Run on the simulated rig (the only rig `track` drives so far).
-    #[arg(long)]
+    /// Run on the simulated rig.
+    #[arg(long, conflicts_with = "port")]
     pub sim: bool,
+    /// Run on the controller on this serial port, with a live camera (--camera
+    /// gige[:ID], the `genicam` build) and a --model calibrated on it.
+    #[arg(long, value_name = "PATH")]
+    pub port: Option<String>,
+    /// With --port: the live camera, gige (the only GenICam camera found) or gige:ID.
+    /// --fps sets its frame rate.
+    #[arg(long, value_name = "gige[:ID]", requires = "port")]
+    pub camera: Option<String>,
+    /// With --camera: its settings.
+    #[command(flatten)]
+    pub genicam: crate::cli::common::genicam::GenicamArgs,
     /// Scene: a static platform of paper 1 (platform-a, platform-b) or a microrobot
     /// (robot-a, robot-b).
     #[arg(long, default_value = "platform-a")]
@@ -252,8 +275,21 @@ pub fn main_track(args: TrackArgs, usage: u8) -> ExitCode {
 }
 
 fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
+    if a.port.is_some() {
+        return live::validate(a);
+    }
     if !a.sim {
-        bail!("track runs on the simulated rig only so far: add --sim (a hardware camera driver does not exist yet)");
+        bail!("track needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID] (a controller and a live camera)");
+    }
+    if a.camera.is_some()
+        || a.genicam.camera_roi.is_some()
+        || a.genicam.binning.is_some()
+        || a.genicam.pixel_format.is_some()
+        || a.genicam.exposure_us.is_some()
+        || a.genicam.gain.is_some()
+        || a.genicam.trigger.is_some()
+    {
+        bail!("the camera settings (--camera-roi, --binning, --pixel-format, --exposure-us, --gain, --trigger) are for a live camera on --port");
     }
     let robot = a.scene.starts_with("robot");
     if !(robot || a.scene.starts_with("platform")) {
@@ -399,6 +435,9 @@ fn prepare(set: zfocus::depth::ModelSet, fast: bool) -> anyhow::Result<zfocus::d
 }
 
 fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
+    if a.port.is_some() {
+        return live::run(a);
+    }
     if a.family {
         return family::run(a);
     }

@@ -9,6 +9,7 @@ use std::io::Write as _;
 use zfocus::SerialStage;
 
 pub mod estimator;
+pub mod genicam;
 #[cfg(feature = "sim")]
 pub mod trace;
 

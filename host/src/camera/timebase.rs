@@ -1,0 +1,203 @@
+//! Putting a hardware camera's frames on the controller's clock, so that the measurement
+//! sent to the controller carries the exposure's time (the controller's latency
+//! correction, paper 1's delay-compensated update, depends on it).
+//!
+//! Two offsets, each estimated from pairs of readings of two clocks:
+//! - camera -> host: every frame carries the camera's timestamp and the host's time of
+//!   its arrival. The arrival is later than the timestamp by the transfer time, which is
+//!   never negative and often near its floor, so the offset is the *smallest*
+//!   `arrival - timestamp` over a window of recent frames (the minimum-delay estimate
+//!   of network clock synchronisation; the window follows the clocks' drift).
+//! - host -> controller: a status request answered with the controller's clock; the
+//!   reading lies between sending and receiving, so it is placed at the midpoint, and the
+//!   exchange with the shortest round trip in a window is kept (its error is at most
+//!   half that round trip).
+
+use std::collections::VecDeque;
+
+/// Frames over which the camera -> host offset is the minimum.
+pub const CAMERA_WINDOW: usize = 256;
+/// Status exchanges over which the host -> controller offset is kept.
+pub const CONTROLLER_WINDOW: usize = 32;
+
+/// Of the last `window` `(value, key)` pairs, the value of the least key.
+#[derive(Debug, Clone)]
+struct WindowMin {
+    window: usize,
+    values: VecDeque<(i128, i128)>,
+}
+
+impl WindowMin {
+    fn new(window: usize) -> WindowMin {
+        WindowMin {
+            window: window.max(1),
+            values: VecDeque::new(),
+        }
+    }
+
+    /// Adds `(value, key)` and returns the value of the least key in the window.
+    fn push(&mut self, value: i128, key: i128) -> i128 {
+        if self.values.len() == self.window {
+            self.values.pop_front();
+        }
+        self.values.push_back((value, key));
+        self.values
+            .iter()
+            .min_by_key(|(_, k)| *k)
+            .map_or(value, |(v, _)| *v)
+    }
+
+    /// The least key in the window.
+    fn least_key(&self) -> Option<i128> {
+        self.values.iter().map(|(_, k)| *k).min()
+    }
+}
+
+/// The camera's clock on the host's, from frame timestamps and arrival times.
+#[derive(Debug, Clone)]
+pub struct CameraToHost {
+    delays: WindowMin,
+    offset_ns: Option<i128>,
+}
+
+impl Default for CameraToHost {
+    fn default() -> Self {
+        CameraToHost::new(CAMERA_WINDOW)
+    }
+}
+
+impl CameraToHost {
+    /// An estimate over the last `window` frames.
+    pub fn new(window: usize) -> CameraToHost {
+        CameraToHost {
+            delays: WindowMin::new(window),
+            offset_ns: None,
+        }
+    }
+
+    /// Takes a frame stamped `camera_ns` by the camera that arrived at `host_ns`, and
+    /// returns its exposure time on the host's clock, ns.
+    pub fn observe(&mut self, camera_ns: u64, host_ns: u64) -> u64 {
+        // The least delay is the least `arrival - stamp`.
+        let d = i128::from(host_ns) - i128::from(camera_ns);
+        self.offset_ns = Some(self.delays.push(d, d));
+        self.to_host_ns(camera_ns).unwrap_or(host_ns)
+    }
+
+    /// `camera_ns` on the host's clock, once a frame was observed.
+    pub fn to_host_ns(&self, camera_ns: u64) -> Option<u64> {
+        let t = i128::from(camera_ns) + self.offset_ns?;
+        u64::try_from(t).ok()
+    }
+}
+
+/// The controller's clock on the host's, from status exchanges.
+#[derive(Debug, Clone)]
+pub struct HostToController {
+    exchanges: WindowMin,
+    offset_ns: Option<i128>,
+}
+
+impl Default for HostToController {
+    fn default() -> Self {
+        HostToController::new(CONTROLLER_WINDOW)
+    }
+}
+
+impl HostToController {
+    /// An estimate over the last `window` exchanges.
+    pub fn new(window: usize) -> HostToController {
+        HostToController {
+            exchanges: WindowMin::new(window),
+            offset_ns: None,
+        }
+    }
+
+    /// Takes one exchange: a request sent at `sent_ns` (host), answered with the
+    /// controller's `controller_us`, received at `received_ns` (host).
+    pub fn observe(&mut self, sent_ns: u64, controller_us: u64, received_ns: u64) {
+        let round_trip = received_ns.saturating_sub(sent_ns);
+        let mid = i128::from(sent_ns) + i128::from(round_trip / 2);
+        let offset = i128::from(controller_us) * 1000 - mid;
+        self.offset_ns = Some(self.exchanges.push(offset, i128::from(round_trip)));
+    }
+
+    /// `host_ns` on the controller's clock, us, once an exchange was observed.
+    pub fn to_controller_us(&self, host_ns: u64) -> Option<u64> {
+        let t = i128::from(host_ns) + self.offset_ns?;
+        u64::try_from(t.div_euclid(1000)).ok()
+    }
+
+    /// The round trip of the exchange the offset comes from, ns: twice the largest error.
+    pub fn uncertainty_ns(&self) -> Option<u64> {
+        self.exchanges
+            .least_key()
+            .and_then(|k| u64::try_from(k).ok())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64 as Rng;
+
+    /// A camera clock 3.2 s behind the host's, transfer delays of 2 ms plus up to 6 ms
+    /// of jitter: after a few frames the mapped time is within the floor's jitter of the
+    /// true exposure, never later than it by the full delay.
+    #[test]
+    fn camera_offsets_follow_the_least_delay() {
+        let mut rng = Rng::new(7);
+        let mut map = CameraToHost::new(64);
+        let skew_ns = 3_200_000_000i64;
+        let mut worst_after_warmup = 0i64;
+        for i in 0..1000u64 {
+            let exposure_host = 10_000_000_000 + i * 10_000_000;
+            let camera_ns = (exposure_host as i64 - skew_ns) as u64;
+            let delay = 2_000_000 + (rng.next_f64() * 6_000_000.0) as u64;
+            let mapped = map.observe(camera_ns, exposure_host + delay);
+            let err = mapped as i64 - exposure_host as i64;
+            assert!(err >= 0, "mapped before the exposure by {err} ns");
+            if i >= 64 {
+                worst_after_warmup = worst_after_warmup.max(err);
+            }
+        }
+        // The floor is 2 ms; the least of 64 uniform jitters is ~0.1 ms above it.
+        assert!(
+            (2_000_000..2_600_000).contains(&worst_after_warmup),
+            "{worst_after_warmup} ns"
+        );
+    }
+
+    /// A camera whose clock runs ahead of the host's (a negative offset) maps as well.
+    #[test]
+    fn a_camera_clock_ahead_of_the_host_maps_back() {
+        let mut map = CameraToHost::new(8);
+        for i in 0..8u64 {
+            let host = 1_000_000 + i * 1000;
+            let got = map.observe(host + 5_000_000_000, host + 100);
+            assert!(got <= host + 100);
+        }
+        assert_eq!(map.to_host_ns(5_001_000_000), Some(1_000_100));
+    }
+
+    /// The exchange with the shortest round trip sets the offset: its midpoint error is
+    /// at most half of it, whatever the others were.
+    #[test]
+    fn the_controller_offset_comes_from_the_shortest_exchange() {
+        let mut map = HostToController::new(8);
+        assert_eq!(map.to_controller_us(1), None);
+        // Controller clock = host clock - 1 s, in us. Exchanges with asymmetric delays.
+        let truth = |host_ns: u64| (host_ns - 1_000_000_000) / 1000;
+        let exchanges = [(40_000u64, 5_000u64), (30_000, 29_000), (3_000, 1_000)];
+        let mut t = 2_000_000_000u64;
+        for (up, down) in exchanges {
+            let controller_us = truth(t + up);
+            map.observe(t, controller_us, t + up + down);
+            t += 10_000_000;
+        }
+        assert_eq!(map.uncertainty_ns(), Some(4_000));
+        let got = map.to_controller_us(5_000_000_000).unwrap();
+        let want = truth(5_000_000_000);
+        assert!(got.abs_diff(want) <= 2, "{got} vs {want}");
+    }
+}

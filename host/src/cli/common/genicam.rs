@@ -1,0 +1,135 @@
+//! What the commands that take `--camera gige[:ID]` share: the camera's settings as
+//! flags ([`GenicamArgs`]), the id, and (with the `genicam` feature) their validation
+//! into the library's [`zfocus::camera::genicam::GenicamSettings`].
+
+use clap::Args;
+
+/// The camera settings every command with `--camera gige[:ID]` takes.
+#[derive(Debug, Clone, Args, Default)]
+pub struct GenicamArgs {
+    /// The camera's region of interest: x,y,width,height in (binned) sensor pixels.
+    #[arg(long, value_name = "x,y,w,h")]
+    pub camera_roi: Option<String>,
+    /// Binning, horizontal x vertical, e.g. 2x2.
+    #[arg(long, value_name = "BxB")]
+    pub binning: Option<String>,
+    /// Pixel format: Mono8, Mono10, Mono12, Mono12Packed, Mono12p or Mono16 (default: the
+    /// camera's, if the host reads it, else its deepest monochrome one).
+    #[arg(long, value_name = "FORMAT")]
+    pub pixel_format: Option<String>,
+    /// Exposure time, us.
+    #[arg(long, value_name = "US")]
+    pub exposure_us: Option<f64>,
+    /// Gain, in the camera's unit (dB on most).
+    #[arg(long, value_name = "G")]
+    pub gain: Option<f64>,
+    /// Hardware trigger source (e.g. Line1): the camera exposes on each edge.
+    #[arg(long, value_name = "SOURCE")]
+    pub trigger: Option<String>,
+}
+
+/// `gige` or `gige:ID` as the camera id to open (`None`: the only one).
+pub fn gige_id(arg: &str) -> anyhow::Result<Option<String>> {
+    match arg.split_once(':') {
+        None if arg == "gige" => Ok(None),
+        Some(("gige", id)) if !id.is_empty() => Ok(Some(id.to_owned())),
+        _ => anyhow::bail!(
+            "--camera {arg:?}: expected gige (the only GenICam camera found) or gige:ID \
+             (see `zfocus camera list`)"
+        ),
+    }
+}
+
+/// What a command says when a live camera is asked of a build without one.
+#[cfg(not(feature = "genicam"))]
+pub const NOT_BUILT: &str = "this zfocus was built without live-camera support: rebuild with \
+     `cargo build --release --features genicam` (needs libaravis 0.8: apt-get install \
+     libaravis-dev libusb-1.0-0-dev; see README \"Live cameras\")";
+
+#[cfg(feature = "genicam")]
+mod validate {
+    use anyhow::Context as _;
+    use zfocus::camera::genicam::{GenicamSettings, Region};
+    use zfocus::camera::pixels::PixelFormat;
+
+    use super::GenicamArgs;
+
+    fn parse_list<const N: usize>(flag: &str, s: &str, sep: char) -> anyhow::Result<[u32; N]> {
+        let parts: Vec<&str> = s.split(sep).map(str::trim).collect();
+        let values: Result<Vec<u32>, _> = parts.iter().map(|p| p.parse::<u32>()).collect();
+        match values {
+            Ok(v) if v.len() == N => {
+                let mut out = [0; N];
+                out.copy_from_slice(&v);
+                Ok(out)
+            }
+            _ => anyhow::bail!("{flag} {s:?}: expected {N} whole numbers separated by {sep:?}"),
+        }
+    }
+
+    /// The settings `a` and `fps` ask for, validated (before the camera is opened).
+    pub fn settings(a: &GenicamArgs, fps: Option<f64>) -> anyhow::Result<GenicamSettings> {
+        let region = match &a.camera_roi {
+            Some(s) => {
+                let [x, y, width, height] = parse_list::<4>("--camera-roi", s, ',')?;
+                if width == 0 || height == 0 {
+                    anyhow::bail!("--camera-roi {s}: width and height must be above 0");
+                }
+                Some(Region {
+                    x,
+                    y,
+                    width,
+                    height,
+                })
+            }
+            None => None,
+        };
+        let binning = match &a.binning {
+            Some(s) => {
+                let [bx, by] = parse_list::<2>("--binning", &s.to_lowercase(), 'x')?;
+                if bx == 0 || by == 0 {
+                    anyhow::bail!("--binning {s}: each factor must be at least 1");
+                }
+                Some((bx, by))
+            }
+            None => None,
+        };
+        let pixel_format = match &a.pixel_format {
+            Some(s) => Some(PixelFormat::from_name(s).with_context(|| {
+                format!(
+                    "--pixel-format {s:?}: expected one of {}",
+                    zfocus::camera::pixels::ALL.map(|f| f.name()).join(", ")
+                )
+            })?),
+            None => None,
+        };
+        for (flag, v) in [("--exposure-us", a.exposure_us), ("--fps", fps)] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v > 0.0) {
+                    anyhow::bail!("{flag} {v}: expected a number above 0");
+                }
+            }
+        }
+        if let Some(g) = a.gain {
+            if !g.is_finite() {
+                anyhow::bail!("--gain {g}: expected a finite number");
+            }
+        }
+        if a.trigger.is_some() && fps.is_some() {
+            anyhow::bail!("--trigger and --fps: a triggered camera exposes on the trigger's edges; drop --fps");
+        }
+        Ok(GenicamSettings {
+            region,
+            binning,
+            pixel_format,
+            exposure_us: a.exposure_us,
+            gain: a.gain,
+            frame_rate: fps,
+            trigger: a.trigger.clone(),
+            buffers: 0,
+        })
+    }
+}
+
+#[cfg(feature = "genicam")]
+pub use validate::settings;
