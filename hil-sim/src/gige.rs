@@ -247,6 +247,7 @@ pub struct GigeServer {
     counters: Arc<GigeCounters>,
     id: String,
     size: (u32, u32),
+    started: WallInstant,
 }
 
 impl std::fmt::Debug for GigeServer {
@@ -301,6 +302,7 @@ impl GigeServer {
         camera.write_register(GAIN as u32, 0);
         let exposure = camera.read_register(EXPOSURE as u32).unwrap_or(1000);
         let counters = Arc::new(GigeCounters::default());
+        let started = WallInstant::now();
         let fill = Box::into_raw(Box::new(Mutex::new(Fill {
             renderer,
             nominal: (exposure, 0),
@@ -309,7 +311,7 @@ impl GigeServer {
             carrier,
             object: config.object,
             seed: config.seed,
-            start: WallInstant::now(),
+            start: started,
             frame: RawImage {
                 width: 0,
                 height: 0,
@@ -333,6 +335,7 @@ impl GigeServer {
             counters,
             id: format!("Aravis-Fake-{}", config.serial),
             size: (w, h),
+            started,
         })
     }
 
@@ -349,6 +352,18 @@ impl GigeServer {
     /// What it served so far.
     pub fn counters(&self) -> &GigeCounters {
         &self.counters
+    }
+
+    /// The wall-clock instant the object's motion started from (its time 0).
+    pub fn started(&self) -> WallInstant {
+        self.started
+    }
+
+    /// Makes the stream lose this fraction of its packets, in 0..=1 (a congested or
+    /// faulty network; the fake camera does not answer resend requests, so a frame
+    /// that lost a packet arrives incomplete).
+    pub fn set_packet_loss(&self, ratio: f64) {
+        self.fake.set_gvsp_lost_ratio(ratio.clamp(0.0, 1.0));
     }
 }
 

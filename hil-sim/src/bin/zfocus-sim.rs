@@ -157,6 +157,15 @@ fn main() -> ExitCode {
 
 fn serve(args: &ServeArgs) -> Result<(), ServeError> {
     let config = args.to_config()?;
+    let plan = camera_plan(args)?;
+    #[cfg(not(feature = "genicam"))]
+    if plan.is_some() {
+        return Err(ServeError::Camera(
+            "--camera gige: this zfocus-sim was built without GenICam support; build it with \
+             `cargo build -p zfocus-hil-sim --features genicam` (needs libaravis-dev, see the README)"
+                .into(),
+        ));
+    }
     // Block the stop signals in this thread before any other starts, so every thread
     // inherits the mask and the signals wait for `sigwait` below (no handler, no unsafe).
     let mut stop = SigSet::empty();
@@ -177,7 +186,7 @@ fn serve(args: &ServeArgs) -> Result<(), ServeError> {
         source,
     })?;
 
-    let camera = serve_camera(args, &rig)?;
+    let camera = serve_camera(args, plan, &rig)?;
 
     if args.exit_on_eof {
         std::thread::spawn(|| {
@@ -249,8 +258,10 @@ type ServedCamera = zfocus_hil_sim::gige::GigeServer;
 #[cfg(not(feature = "genicam"))]
 type ServedCamera = ();
 
-/// Starts the camera `--camera` asks for, and prints its id.
-fn serve_camera(args: &ServeArgs, rig: &SimRig) -> Result<Option<ServedCamera>, ServeError> {
+/// The scene and motion `--camera` asks for, checked before anything starts.
+fn camera_plan(
+    args: &ServeArgs,
+) -> Result<Option<(zfocus_hil_sim::camera::Scene, Trajectory)>, ServeError> {
     let Some(kind) = args.camera.as_deref() else {
         return Ok(None);
     };
@@ -267,7 +278,18 @@ fn serve_camera(args: &ServeArgs, rig: &SimRig) -> Result<Option<ServedCamera>, 
             args.scene
         )));
     }
-    let object = object_motion(args)?;
+    Ok(Some((scene, object_motion(args)?)))
+}
+
+/// Starts the camera of `plan`, and prints its id.
+fn serve_camera(
+    args: &ServeArgs,
+    plan: Option<(zfocus_hil_sim::camera::Scene, Trajectory)>,
+    rig: &SimRig,
+) -> Result<Option<ServedCamera>, ServeError> {
+    let Some((scene, object)) = plan else {
+        return Ok(None);
+    };
     #[cfg(feature = "genicam")]
     {
         let server = zfocus_hil_sim::gige::GigeServer::start(
@@ -292,12 +314,8 @@ fn serve_camera(args: &ServeArgs, rig: &SimRig) -> Result<Option<ServedCamera>, 
     }
     #[cfg(not(feature = "genicam"))]
     {
-        let _ = (rig, scene, object);
-        Err(ServeError::Camera(
-            "--camera gige: this zfocus-sim was built without GenICam support; build it with \
-             `cargo build -p zfocus-hil-sim --features genicam` (needs libaravis-dev, see the README)"
-                .into(),
-        ))
+        let _ = (args, rig, scene, object);
+        Ok(None)
     }
 }
 

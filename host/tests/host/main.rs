@@ -27,6 +27,8 @@ mod cnn;
 #[cfg(feature = "sim")]
 mod demo;
 mod frames;
+#[cfg(all(feature = "sim", feature = "genicam"))]
+mod genicam;
 #[cfg(feature = "sim")]
 mod hybrid;
 #[cfg(feature = "sim")]

@@ -1,0 +1,68 @@
+//! `zfocus-sim serve --camera gige` (issue 19, the `genicam` build): the binary prints
+//! its pty and its camera's id, and the camera it serves is a GigE Vision camera a
+//! GenICam client finds and opens, its sensor the scene's frame.
+#![cfg(feature = "genicam")]
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+
+use aravis::prelude::*;
+
+#[test]
+fn serve_prints_the_camera_and_a_client_opens_it() {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_zfocus-sim"))
+        .args([
+            "serve",
+            "--camera",
+            "gige",
+            "--scene",
+            "platform-b",
+            "--camera-serial",
+            "BIN1",
+            "--exit-on-eof",
+        ])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("zfocus-sim");
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let port = lines.next().unwrap().unwrap();
+    assert!(port.starts_with("port: /dev/pts/"), "{port}");
+    let camera = lines.next().unwrap().unwrap();
+    assert_eq!(camera, "camera: gige:Aravis-Fake-BIN1");
+    let cam = aravis::Camera::new(Some("Aravis-Fake-BIN1")).expect("the camera opens");
+    assert_eq!(cam.sensor_size().unwrap(), (256, 256));
+    assert_eq!(cam.model_name().unwrap().as_str(), "Fake");
+    drop(cam);
+    drop(child.stdin.take()); // --exit-on-eof: the rig and the camera stop
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("camera Aravis-Fake-BIN1:"), "{err}");
+}
+
+#[test]
+fn a_camera_kind_or_scene_it_cannot_serve_is_refused() {
+    for (args, want) in [
+        (vec!["--camera", "usb"], "the only camera kind is gige"),
+        (
+            vec!["--camera", "gige", "--scene", "robot-a"],
+            "a robot's pose is not served",
+        ),
+        (
+            vec!["--camera", "gige", "--trajectory", "zigzag"],
+            "expected static, sine or triangle",
+        ),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_zfocus-sim"))
+            .arg("serve")
+            .args(&args)
+            .stdin(Stdio::null())
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(1), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want), "{args:?}: {err}");
+    }
+}

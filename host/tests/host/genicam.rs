@@ -1,0 +1,354 @@
+//! Live GenICam cameras (issue 19), with the `genicam` build: the simulated rig's camera
+//! served as a GigE Vision camera on loopback (`zfocus_hil_sim::gige`, aravis's fake
+//! GigE Vision device drawing the rig's optics), and `zfocus` reaching it as it would a
+//! real camera: discovery, description, grabbing, the settings it refuses, the faults of
+//! a real camera (a camera that goes away, lost packets), and the two-process rig (a
+//! pty and a GigE Vision stream, nothing else) tracking with the lock.
+//!
+//! These are the project's other wall-clock tests besides `safety_motion`: a GigE Vision
+//! stream runs in real time. Their assertions are outcomes with margins (frames
+//! delivered, errors named, the lock's true residual from the rig's own truth), not
+//! timings. One camera serves at a time (it holds UDP port 3956), so they take a lock.
+
+use std::process::{Command, Stdio};
+use std::sync::{Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use zfocus::camera::genicam::{GenicamCamera, GenicamSettings};
+use zfocus::camera::pixels::PixelFormat;
+use zfocus::camera::CaptureError;
+use zfocus::sim::{SimConfig, SimSession, Trajectory};
+use zfocus_hil_sim::gige::{GigeConfig, GigeServer};
+
+use crate::support::{one_json_object, stderr, track_model_file, zfocus, Scratch};
+
+/// One served camera at a time.
+fn one_at_a_time() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// A real-time rig with its piezo at the focus (50 um), and its camera served on
+/// loopback as `Aravis-Fake-<serial>`, the object moving along `object`.
+fn served(serial: &str, object: Trajectory) -> (SimSession, GigeServer) {
+    let sim = SimSession::spawn(SimConfig::default()).expect("rig");
+    {
+        use zfocus::Stage as _;
+        let mut stage = sim.stage().expect("stage");
+        stage.move_to(zfocus::Axis::Piezo, 50.0).expect("move");
+        stage
+            .wait_settled(zfocus::AxisSelect::One(zfocus::Axis::Piezo), 5.0)
+            .expect("settle");
+    }
+    let server = GigeServer::start(
+        sim.rig().clock(),
+        GigeConfig {
+            scene: zfocus::sim::Scene::by_name("platform-a").expect("scene"),
+            object,
+            seed: 3,
+            interface: "127.0.0.1".into(),
+            serial: serial.into(),
+        },
+    )
+    .expect("the camera serves on loopback");
+    (sim, server)
+}
+
+fn still() -> Trajectory {
+    Trajectory::Static { z_um: 0.0 }
+}
+
+#[test]
+fn a_served_camera_is_listed_described_and_grabbed() {
+    let _one = one_at_a_time();
+    let (sim, server) = served("LIST1", still());
+    let id = server.id().to_owned();
+    assert_eq!(id, "Aravis-Fake-LIST1");
+
+    let o = zfocus(&["camera", "list", "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = one_json_object(&o);
+    let cams = v["cameras"].as_array().expect("cameras");
+    assert!(
+        cams.iter()
+            .any(|c| c["id"] == id.as_str() && c["protocol"] == "GigEVision"),
+        "{v}"
+    );
+
+    let camera = format!("gige:{id}");
+    let o = zfocus(&["camera", "info", "--camera", &camera, "--json"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let d = one_json_object(&o);
+    assert_eq!(d["sensor_px"], serde_json::json!([256, 256]));
+    assert_eq!(d["region"]["width"], 256);
+    let formats: Vec<&str> = d["pixel_formats"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert!(
+        formats.contains(&"Mono8") && formats.contains(&"Mono16"),
+        "{formats:?}"
+    );
+
+    let dir = Scratch::new("gige-grab");
+    let out = dir.path("g.tif");
+    let o = zfocus(&[
+        "camera",
+        "grab",
+        "--camera",
+        &camera,
+        "--count",
+        "20",
+        "--fps",
+        "50",
+        "--pixel-format",
+        "Mono16",
+        "--out",
+        &out,
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let g = one_json_object(&o);
+    assert_eq!(g["frames"], 20);
+    assert_eq!(g["pixel_format"], "Mono16");
+    assert_eq!(g["stream"]["incomplete"], 0, "{g}");
+    // The stack reads back as 20 16-bit frames of the sensor's size, and the CSV has
+    // one row each, in time order, 20 ms apart (the median: one frame may be late on a
+    // busy machine).
+    let mut src = zfocus::frames::open(std::path::Path::new(&out)).expect("stack");
+    let mut n = 0;
+    while let Some(f) = zfocus::frames::FrameSource::next_frame(&mut *src).expect("frame") {
+        assert_eq!((f.width_px, f.height_px, f.bit_depth), (256, 256, 16));
+        n += 1;
+    }
+    assert_eq!(n, 20);
+    let csv = std::fs::read_to_string(dir.path("g.csv")).expect("csv");
+    let column = |i: usize| -> Vec<f64> {
+        csv.lines()
+            .skip(1)
+            .map(|l| l.split(',').nth(i).unwrap().parse().unwrap())
+            .collect()
+    };
+    let (times, stamps) = (column(2), column(3));
+    assert_eq!(times.len(), 20);
+    assert!(times.windows(2).all(|w| w[1] > w[0]), "{times:?}");
+    let mut dt: Vec<f64> = stamps.windows(2).map(|w| (w[1] - w[0]) * 1e-9).collect();
+    dt.sort_by(f64::total_cmp);
+    assert!((0.018..0.022).contains(&dt[dt.len() / 2]), "{dt:?}");
+    assert!(server.counters().frames() >= 20);
+    assert_eq!(server.counters().failed(), 0);
+    drop(server);
+    sim.shutdown();
+}
+
+#[test]
+fn settings_the_camera_cannot_take_are_refused_before_acquisition() {
+    let _one = one_at_a_time();
+    let (sim, server) = served("REFUSE1", still());
+    let camera = format!("gige:{}", server.id());
+    let dir = Scratch::new("gige-refuse");
+    let out = dir.path("r.tif");
+    for (extra, want) in [
+        (
+            vec!["--pixel-format", "Mono12p"],
+            "the camera does not offer pixel format Mono12p; it offers",
+        ),
+        (
+            vec!["--fps", "5000"],
+            "--fps 5000: the camera takes 0.1..=1000",
+        ),
+        (
+            vec!["--exposure-us", "5"],
+            "--exposure-us 5: the camera takes 10..=10000000",
+        ),
+        (
+            vec!["--camera-roi", "100,100,200,200"],
+            "does not fit the 256x256 sensor",
+        ),
+        (vec!["--trigger", "Line7"], "no trigger source \"Line7\""),
+    ] {
+        let mut args = vec![
+            "camera", "grab", "--camera", &camera, "--count", "2", "--out", &out,
+        ];
+        args.extend(extra.iter().copied());
+        let o = zfocus(&args);
+        assert_eq!(o.status.code(), Some(1), "{extra:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(want), "{extra:?}: {}", stderr(&o));
+        assert!(
+            !std::path::Path::new(&out).exists(),
+            "{extra:?} left a file"
+        );
+    }
+    let o = zfocus(&["camera", "info", "--camera", "gige:NOPE"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("no camera \"NOPE\"; found"),
+        "{}",
+        stderr(&o)
+    );
+    let o = zfocus(&["camera", "info", "--camera", "usb"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    drop(server);
+    sim.shutdown();
+}
+
+#[test]
+fn a_camera_that_goes_away_ends_the_capture_with_a_typed_error() {
+    let _one = one_at_a_time();
+    let (sim, server) = served("GONE1", still());
+    let mut cam = GenicamCamera::open(
+        Some(server.id()),
+        &GenicamSettings {
+            frame_rate: Some(50.0),
+            pixel_format: Some(PixelFormat::Mono8),
+            ..GenicamSettings::default()
+        },
+    )
+    .expect("open");
+    for _ in 0..5 {
+        cam.grab().expect("a frame while the camera is there");
+    }
+    drop(server);
+    let t = Instant::now();
+    let e = loop {
+        match cam.grab() {
+            // Frames already on their way may still arrive.
+            Ok(_) if t.elapsed() < Duration::from_secs(1) => continue,
+            Ok(_) => panic!("frames keep coming from a camera that is gone"),
+            Err(e) => break e,
+        }
+    };
+    assert!(
+        matches!(e, CaptureError::Stalled { .. } | CaptureError::Lost { .. }),
+        "{e:?}"
+    );
+    let msg = e.to_string();
+    assert!(msg.contains("Aravis-Fake-GONE1"), "{msg}");
+    assert!(
+        t.elapsed() < Duration::from_secs(6),
+        "took {:?}",
+        t.elapsed()
+    );
+    sim.shutdown();
+}
+
+#[test]
+fn lost_packets_give_incomplete_frames_and_then_a_named_error() {
+    let _one = one_at_a_time();
+    let (sim, server) = served("LOSS1", still());
+    let mut cam = GenicamCamera::open(
+        Some(server.id()),
+        &GenicamSettings {
+            frame_rate: Some(50.0),
+            pixel_format: Some(PixelFormat::Mono8),
+            ..GenicamSettings::default()
+        },
+    )
+    .expect("open");
+    cam.grab().expect("a frame before the losses");
+    // Half the packets lost: a 64 kB frame in ~45 packets never arrives whole.
+    server.set_packet_loss(0.5);
+    let e = loop {
+        match cam.grab() {
+            Ok(_) => continue, // frames sent before the change
+            Err(e) => break e,
+        }
+    };
+    match &e {
+        CaptureError::Incomplete { frames, .. } => assert_eq!(*frames, 4),
+        other => panic!("expected incomplete frames, got {other:?}"),
+    }
+    assert!(e.to_string().contains("packets are being lost"), "{e}");
+    assert!(cam.counters().incomplete >= 4, "{:?}", cam.counters());
+    server.set_packet_loss(0.0);
+    drop(cam);
+    drop(server);
+    sim.shutdown();
+}
+
+/// The two-process rig: `zfocus track --port PTY --camera gige --lock` in another
+/// process, joined to the rig only by the pty and the GigE Vision stream; the object
+/// moves 0.5 um / 5 s (as the issue's target). The lock's true residual, from the rig's
+/// own truth sampled beside the run, is within the target (0.05 um); no frame is lost
+/// or incomplete; the lock never lets go.
+#[test]
+fn track_locks_on_the_two_process_rig() {
+    let _one = one_at_a_time();
+    let object = Trajectory::sine(0.0, 0.5, 5.0).expect("sine");
+    let (sim, server) = served("TRACK1", object.clone());
+    let rig = sim.rig();
+    let model = track_model_file().to_str().unwrap().to_owned();
+    let camera = format!("gige:{}", server.id());
+    let child = Command::new(env!("CARGO_BIN_EXE_zfocus"))
+        .args([
+            "track",
+            "--port",
+            rig.port_path(),
+            "--camera",
+            &camera,
+            "--model",
+            &model,
+            "--fps",
+            "50",
+            "--duration-s",
+            "8",
+            "--lock",
+            "--json",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("zfocus track");
+    // The referee: the object's true defocus, sampled while the run goes on.
+    let mut samples = Vec::new();
+    let t0 = Instant::now();
+    let mut child = child;
+    while child.try_wait().expect("try_wait").is_none() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "track still running after 60 s"
+        );
+        if let Ok(truth) = rig.try_truth() {
+            let t_s = server.started().elapsed().as_secs_f64();
+            samples.push((
+                t0.elapsed().as_secs_f64(),
+                truth.piezo_nm / 1000.0 + object.z_um(t_s) - 50.0,
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let o = child.wait_with_output().expect("output");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = one_json_object(&o);
+    assert_eq!(v["frames"], 400, "{v}");
+    assert_eq!(v["lock_losses"], 0, "{v}");
+    assert_eq!(v["stream"]["incomplete"], 0, "{v}");
+    assert_eq!(v["stream"]["missed"], 0, "{v}");
+    let estimated = v["lock_estimated_rms_residual_um"]
+        .as_f64()
+        .expect("locked");
+    assert!(estimated < 0.05, "{v}");
+    // The true residual after the first second (acquisition), while the run went on
+    // (the last samples, after it released the lock, are left out).
+    // The loop ran for the last `wall_s` before the process ended; the lock locks in a
+    // few frames: 0.5 s in, to the end less 0.3 s of wind-down.
+    let run_s = v["wall_s"].as_f64().unwrap();
+    let end_s = samples.last().map_or(0.0, |s| s.0);
+    let during: Vec<f64> = samples
+        .iter()
+        .filter(|(t, _)| *t > end_s - run_s + 0.5 && *t < end_s - 0.3)
+        .map(|(_, d)| *d)
+        .collect();
+    assert!(during.len() > 200, "{} samples", during.len());
+    let rms = (during.iter().map(|d| d * d).sum::<f64>() / during.len() as f64).sqrt();
+    assert!(
+        rms <= 0.05,
+        "true RMS residual {rms:.4} um over {} samples",
+        during.len()
+    );
+    drop(server);
+    sim.shutdown();
+}
