@@ -22,7 +22,7 @@
 //! | [`link`] | bytes, frames and retries on the port | `interrupt` |
 //! | [`stage`] | the `Stage` trait in host units; what answers mean; one driver over the link, its waits on a `Clock` | `clock`, `link`, `units`, `interrupt` |
 //! | [`frames`] | pixels, image files, frame sources | `fit`, `infile`, `outfile`, `table` |
-//! | [`camera`] | the seam between the loops and a camera they trigger | `frames`, `fit` |
+//! | [`camera`] | the seam between the loops and a camera they trigger; live GenICam cameras (`camera::genicam`, feature `genicam`, over aravis), their pixel formats and their clocks on the controller's | `frames`, `fit`, `rng` (tests), `stage` |
 //! | [`vision`] | focus measures, the tracked region, the pipette tip | `rng` |
 //! | [`depth`] | the GPR: fit, predict, model files, calibration extent | `fit`, `infile`, `rng` |
 //! | [`calibrate`] | the one calibration sweep over a `Stage` and a `Camera`; focus measures of a stack into a depth model; analysis | `camera`, `depth`, `frames`, `stage`, `table`, `vision` |

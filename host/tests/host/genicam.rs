@@ -352,3 +352,70 @@ fn track_locks_on_the_two_process_rig() {
     drop(server);
     sim.shutdown();
 }
+
+/// `calibrate --port PTY --camera gige`: a sweep about the piezo's present position with
+/// the live camera, labelled with the controller's settled positions, fits a model that
+/// sees the served optics, and leaves the piezo where it found it.
+#[test]
+fn calibrate_sweeps_the_piezo_through_the_live_camera() {
+    let _one = one_at_a_time();
+    let (sim, server) = served("CAL1", still());
+    let rig = sim.rig();
+    let dir = Scratch::new("gige-cal");
+    let model = dir.path("m.json");
+    let camera = format!("gige:{}", server.id());
+    let o = zfocus(&[
+        "calibrate",
+        "--port",
+        rig.port_path(),
+        "--camera",
+        &camera,
+        "--fps",
+        "100",
+        "--z-from-um",
+        "-1",
+        "--z-to-um",
+        "1",
+        "--step-um",
+        "0.05",
+        "--out",
+        &model,
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = one_json_object(&o);
+    assert_eq!(v["fit"]["samples"], 41, "{v}");
+    let cv = v["fit"]["cv_rmse_um"].as_f64().unwrap();
+    assert!(cv < 0.1, "cross-validated RMSE {cv} um");
+    let file: Value = serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
+    let z = file["gp"]["training"]["targets"].as_array().unwrap();
+    for (i, t) in z.iter().enumerate() {
+        let want = -1.0 + 0.05 * i as f64;
+        assert!((t.as_f64().unwrap() - want).abs() < 0.005, "step {i}: {t}");
+    }
+    let piezo_um = rig.truth().piezo_nm / 1000.0;
+    assert!(
+        (piezo_um - 50.0).abs() < 0.01,
+        "the piezo was left at {piezo_um} um"
+    );
+    // Settings the camera cannot take stop the command before anything moves.
+    let o = zfocus(&[
+        "calibrate",
+        "--port",
+        rig.port_path(),
+        "--camera",
+        &camera,
+        "--pixel-format",
+        "Mono12",
+        "--out",
+        &dir.path("n.json"),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("does not offer pixel format Mono12"),
+        "{}",
+        stderr(&o)
+    );
+    drop(server);
+    sim.shutdown();
+}

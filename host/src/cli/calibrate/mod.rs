@@ -5,6 +5,8 @@
 //! Parse (clap), validate (before anything is opened), run, print (a table, or
 //! one JSON object with `--json`). Exit codes like the rest of the CLI.
 
+mod live;
+
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -74,10 +76,18 @@ pub struct CalibrateArgs {
     /// A controller's serial port: sweep its piezo through the Stage trait.
     #[arg(long, value_name = "PATH")]
     pub port: Option<String>,
-    /// The camera of a --port sweep: sim:SCENE (the simulated camera, rendering at the
-    /// position the controller reports); there is no hardware camera driver yet.
+    /// The camera of a --port sweep: gige or gige:ID (a live GenICam camera, the
+    /// `genicam` build; the sweep is about the piezo's present position, each frame
+    /// labelled with the controller's settled position), or sim:SCENE (the simulated
+    /// camera, rendering at the position the controller reports).
     #[arg(long, value_name = "CAMERA", requires = "port")]
     pub camera: Option<String>,
+    /// With --camera gige: its settings.
+    #[command(flatten)]
+    pub genicam: crate::cli::common::genicam::GenicamArgs,
+    /// With --camera gige: its frame rate, frames/s (default: the camera's).
+    #[arg(long, value_name = "FPS", requires = "camera")]
+    pub fps: Option<f64>,
     /// Scene of the simulated sweep (platform-a, platform-b, robot-a, robot-b, pipette).
     #[arg(long, default_value = "platform-a")]
     pub scene: String,
@@ -155,6 +165,13 @@ enum Source {
         positions: Vec<f64>,
         seed: u64,
     },
+    Live {
+        port: String,
+        camera: Option<String>,
+        genicam: crate::cli::common::genicam::GenicamArgs,
+        fps: Option<f64>,
+        positions: Vec<f64>,
+    },
 }
 
 /// The plots `calibrate --report` writes.
@@ -195,29 +212,41 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
         };
         Source::Stack { path, z }
     } else if let Some(port) = &a.port {
-        let scene = match a.camera.as_deref() {
-            Some(c) if c.starts_with("sim:") => c["sim:".len()..].to_string(),
-            Some(c) => bail!(
-                "--camera {c:?}: the only camera so far is sim:SCENE (the simulated camera, \
-                 rendering at the position the controller reports); zfocus has no driver for \
-                 a hardware camera yet: record the stack with your acquisition software and \
-                 run `zfocus calibrate --stack stack.tif --z z.csv`"
-            ),
-            None => bail!(
-                "calibrate --port needs --camera: zfocus has no driver for a hardware camera \
-                 yet, so use --camera sim:SCENE (the simulated camera on this stage), or \
-                 record the stack with your acquisition software and run \
-                 `zfocus calibrate --stack stack.tif --z z.csv`"
-            ),
-        };
-        #[cfg(feature = "sim")]
-        zfocus::sim::Scene::by_name(&scene)
-            .map_err(|e| anyhow::anyhow!("--camera sim:{scene}: {e}"))?;
-        Source::Port {
-            port: port.clone(),
-            scene,
-            positions: sweep_positions(a.z_from_um, a.z_to_um, a.step_um)?,
-            seed: a.seed,
+        match a.camera.as_deref() {
+            Some(c) if c == "gige" || c.starts_with("gige:") => {
+                let camera = crate::cli::common::genicam::gige_id(c)?;
+                live::validate(&a.genicam, a.fps)?;
+                Source::Live {
+                    port: port.clone(),
+                    camera,
+                    genicam: a.genicam.clone(),
+                    fps: a.fps,
+                    positions: sweep_positions(a.z_from_um, a.z_to_um, a.step_um)?,
+                }
+            }
+            _ => {
+                let scene = match a.camera.as_deref() {
+                    Some(c) if c.starts_with("sim:") => c["sim:".len()..].to_string(),
+                    Some(c) => bail!(
+                        "--camera {c:?}: expected gige, gige:ID (a live GenICam camera; see `zfocus \
+                         camera list`) or sim:SCENE (the simulated camera on this stage)"
+                    ),
+                    None => bail!(
+                        "calibrate --port needs --camera: gige[:ID] (a live GenICam camera) or \
+                         sim:SCENE (the simulated camera on this stage); or record the stack with \
+                         your acquisition software and run `zfocus calibrate --stack stack.tif --z z.csv`"
+                    ),
+                };
+                #[cfg(feature = "sim")]
+                zfocus::sim::Scene::by_name(&scene)
+                    .map_err(|e| anyhow::anyhow!("--camera sim:{scene}: {e}"))?;
+                Source::Port {
+                    port: port.clone(),
+                    scene,
+                    positions: sweep_positions(a.z_from_um, a.z_to_um, a.step_um)?,
+                    seed: a.seed,
+                }
+            }
         }
     } else if a.sim {
         #[cfg(feature = "sim")]
@@ -262,7 +291,7 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
     let scene = match &source {
         Source::Sim { scene, .. } => Some(scene.clone()),
         Source::Port { scene, .. } => Some(scene.clone()),
-        Source::Stack { .. } => None,
+        Source::Stack { .. } | Source::Live { .. } => None,
     };
     Ok(CalibrateConfig {
         source,
@@ -339,7 +368,7 @@ struct SweepFigures {
 pub(super) struct Sweep {
     pub(super) frames: Vec<Frame>,
     pub(super) z_um: Vec<f64>,
-    what: String,
+    pub(super) what: String,
 }
 
 fn load_stack(path: &Path, z: &Path, column: Option<&str>) -> anyhow::Result<Sweep> {
@@ -530,6 +559,13 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
             positions,
             seed,
         } => port_sweep(port, scene, positions, *seed)?,
+        Source::Live {
+            port,
+            camera,
+            genicam,
+            fps,
+            positions,
+        } => live::sweep(port, camera.as_deref(), genicam, *fps, positions)?,
     };
     let first = sweep.frames.first().context("the stack has no frames")?;
     let mut ex = FeatureExtractor::new(c.region, true);
