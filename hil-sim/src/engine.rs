@@ -254,6 +254,12 @@ impl Engine {
         self.controller.status(self.now)
     }
 
+    /// What the controller would answer to `GetFocusState` now.
+    pub(crate) fn focus_state(&self) -> zfocus_protocol::FocusState {
+        self.sync_plant(self.now);
+        self.controller.focus_state(self.now)
+    }
+
     /// Link counters.
     pub(crate) fn link_stats(&self) -> SimLinkStats {
         SimLinkStats {

@@ -52,6 +52,7 @@ const OUTBOX_LIMIT: usize = 64 * 1024;
 struct Snapshot {
     truth: PlantTruth,
     status: Status,
+    focus: zfocus_protocol::FocusState,
     link: SimLinkStats,
 }
 
@@ -300,6 +301,12 @@ impl SimRig {
         self.snapshot().map(|s| s.status)
     }
 
+    /// What the controller would answer to `GetFocusState` now (its filter and lock,
+    /// read directly, not over the link: a referee beside a host that holds the port).
+    pub fn focus_state(&self) -> Result<zfocus_protocol::FocusState, SimError> {
+        self.snapshot().map(|s| s.focus)
+    }
+
     /// Counters of the simulated link.
     pub fn link_stats(&self) -> Result<SimLinkStats, SimError> {
         self.snapshot().map(|s| s.link)
@@ -373,6 +380,7 @@ impl RigLoop {
                         let _ = reply.send(Snapshot {
                             truth: self.engine.truth(),
                             status: self.engine.status(),
+                            focus: self.engine.focus_state(),
                             link: self.engine.link_stats(),
                         });
                     }

@@ -307,6 +307,9 @@ pub struct CalibrateOptions {
     pub scene: Option<String>,
     /// The pose it was calibrated at, for a pose-keyed set.
     pub pose: Option<String>,
+    /// Significant bits of the frames, for the model file (the frames' own when the
+    /// calibration is fitted from frames, [`fit_swept`]).
+    pub frame_bit_depth: Option<u8>,
 }
 
 impl Default for CalibrateOptions {
@@ -318,6 +321,7 @@ impl Default for CalibrateOptions {
             fit: FitOptions::default(),
             scene: None,
             pose: None,
+            frame_bit_depth: None,
         }
     }
 }
@@ -344,7 +348,11 @@ pub fn fit_swept(
         rows.push(ex.measure(f)?.values);
         on_frame(i);
     }
-    calibrate(&measure_names(), &rows, &swept.z_um, size, opts)
+    let opts = CalibrateOptions {
+        frame_bit_depth: opts.frame_bit_depth.or(Some(first.bit_depth)),
+        ..opts.clone()
+    };
+    calibrate(&measure_names(), &rows, &swept.z_um, size, &opts)
 }
 
 /// A calibration's model and what it measured about itself.
@@ -442,6 +450,9 @@ pub fn calibrate(
     }
     if let Some(p) = &opts.pose {
         model = model.with_pose(p.clone());
+    }
+    if let Some(b) = opts.frame_bit_depth {
+        model = model.with_frame_bit_depth(b);
     }
     let fit_time_s = t0.elapsed().as_secs_f64();
     let t1 = Instant::now();

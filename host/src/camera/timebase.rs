@@ -8,6 +8,11 @@
 //!   never negative and often near its floor, so the offset is the *smallest*
 //!   `arrival - timestamp` over a window of recent frames (the minimum-delay estimate
 //!   of network clock synchronisation; the window follows the clocks' drift).
+//!   A camera whose clock already is the host's (synchronised by PTP, IEEE 1588, as
+//!   GigE Vision 2 cameras can be, or a camera on this machine) is recognised by its
+//!   first frame: stamped within [`SYNCHRONISED_WITHIN_NS`] of its arrival on the host's
+//!   epoch clock. Its stamps are then taken as they are: the estimate above would put
+//!   every exposure late by the least transfer time, which it cannot tell from an offset.
 //! - host -> controller: a status request answered with the controller's clock; the
 //!   reading lies between sending and receiving, so it is placed at the midpoint, and the
 //!   exchange with the shortest round trip in a window is kept (its error is at most
@@ -15,6 +20,10 @@
 
 use std::collections::VecDeque;
 
+/// A first frame stamped within this of its arrival (ns, on the Unix epoch) marks a
+/// camera synchronised with the host's clock; a free-running camera counts from its
+/// power-up, decades from the epoch.
+pub const SYNCHRONISED_WITHIN_NS: u64 = 1_000_000_000;
 /// Frames over which the camera -> host offset is the minimum.
 pub const CAMERA_WINDOW: usize = 256;
 /// Status exchanges over which the host -> controller offset is kept.
@@ -58,6 +67,7 @@ impl WindowMin {
 pub struct CameraToHost {
     delays: WindowMin,
     offset_ns: Option<i128>,
+    synchronised: Option<bool>,
 }
 
 impl Default for CameraToHost {
@@ -72,6 +82,7 @@ impl CameraToHost {
         CameraToHost {
             delays: WindowMin::new(window),
             offset_ns: None,
+            synchronised: None,
         }
     }
 
@@ -80,8 +91,20 @@ impl CameraToHost {
     pub fn observe(&mut self, camera_ns: u64, host_ns: u64) -> u64 {
         // The least delay is the least `arrival - stamp`.
         let d = i128::from(host_ns) - i128::from(camera_ns);
+        let synchronised = *self
+            .synchronised
+            .get_or_insert(d.unsigned_abs() < u128::from(SYNCHRONISED_WITHIN_NS));
+        if synchronised {
+            self.offset_ns = Some(0);
+            return camera_ns;
+        }
         self.offset_ns = Some(self.delays.push(d, d));
         self.to_host_ns(camera_ns).unwrap_or(host_ns)
+    }
+
+    /// Whether the camera's clock was found to be the host's (`None` before a frame).
+    pub fn synchronised(&self) -> Option<bool> {
+        self.synchronised
     }
 
     /// `camera_ns` on the host's clock, once a frame was observed.
@@ -166,6 +189,24 @@ mod tests {
             (2_000_000..2_600_000).contains(&worst_after_warmup),
             "{worst_after_warmup} ns"
         );
+    }
+
+    /// A camera stamping on the host's own clock (PTP, or this machine) is taken as it
+    /// is: no least-delay shift, which would put each exposure late by the transfer.
+    #[test]
+    fn a_synchronised_camera_keeps_its_stamps() {
+        let mut map = CameraToHost::new(8);
+        let epoch_ns = 1_798_000_000_000_000_000u64;
+        assert_eq!(map.observe(epoch_ns, epoch_ns + 4_000_000), epoch_ns);
+        assert_eq!(map.synchronised(), Some(true));
+        assert_eq!(
+            map.observe(epoch_ns + 10_000_000, epoch_ns + 13_000_000),
+            epoch_ns + 10_000_000
+        );
+        // A free-running counter (seconds since power-up) is estimated instead.
+        let mut free = CameraToHost::new(8);
+        free.observe(5_000_000_000, epoch_ns);
+        assert_eq!(free.synchronised(), Some(false));
     }
 
     /// A camera whose clock runs ahead of the host's (a negative offset) maps as well.

@@ -53,6 +53,7 @@ pub struct DepthModel {
     scene: Option<String>,
     pose: Option<String>,
     frame_size_px: Option<[u32; 2]>,
+    frame_bit_depth: Option<u8>,
     target: String,
     features: Vec<String>,
     cross_validation: Option<CvSummary>,
@@ -67,6 +68,10 @@ struct DepthModelFile {
     pose: Option<String>,
     #[serde(default)]
     frame_size_px: Option<[u32; 2]>,
+    /// Significant bits of the calibration frames (absent in files from before it was
+    /// recorded, and then not checked).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    frame_bit_depth: Option<u8>,
     target: String,
     features: Vec<String>,
     cross_validation: Option<CvSummary>,
@@ -81,6 +86,7 @@ impl From<DepthModel> for DepthModelFile {
             scene: m.scene,
             pose: m.pose,
             frame_size_px: m.frame_size_px,
+            frame_bit_depth: m.frame_bit_depth,
             target: m.target,
             features: m.features,
             cross_validation: m.cross_validation,
@@ -98,6 +104,7 @@ impl TryFrom<DepthModelFile> for DepthModel {
         m.scene = f.scene;
         m.pose = f.pose;
         m.frame_size_px = f.frame_size_px;
+        m.frame_bit_depth = f.frame_bit_depth;
         m.target = f.target;
         m.cross_validation = f.cross_validation;
         Ok(m)
@@ -140,6 +147,7 @@ impl DepthModel {
             scene: None,
             pose: None,
             frame_size_px: None,
+            frame_bit_depth: None,
             target: "z_um".into(),
             features,
             cross_validation: None,
@@ -180,6 +188,19 @@ impl DepthModel {
     pub fn with_frame_size(mut self, width_px: u32, height_px: u32) -> Self {
         self.frame_size_px = Some([width_px, height_px]);
         self
+    }
+
+    /// Records the significant bits of the frames the model was calibrated on: focus
+    /// measures scale with the pixel values, so 16-bit frames are far outside what an
+    /// 8-bit calibration saw.
+    pub fn with_frame_bit_depth(mut self, bits: u8) -> Self {
+        self.frame_bit_depth = Some(bits);
+        self
+    }
+
+    /// Significant bits of the calibration frames, if recorded.
+    pub fn frame_bit_depth(&self) -> Option<u8> {
+        self.frame_bit_depth
     }
 
     /// Names the target and its unit (default `z_um`).
@@ -512,9 +533,15 @@ mod tests {
             .with_scene("platform-a")
             .with_frame_size(256, 256)
             .with_cross_validation(CvSummary::from(&cv));
+        // A file from before the bit depth was recorded reads back without one.
+        let old = DepthModel::from_json(&m.to_json().unwrap()).unwrap();
+        assert_eq!(old.frame_bit_depth(), None);
+        assert!(!m.to_json().unwrap().contains("frame_bit_depth"));
+        let m = m.with_frame_bit_depth(12);
         let json = m.to_json().unwrap();
         let back = DepthModel::from_json(&json).unwrap();
         assert_eq!(back, m);
+        assert_eq!(back.frame_bit_depth(), Some(12));
         assert_eq!(back.scene(), Some("platform-a"));
         assert_eq!(back.frame_size_px(), Some([256, 256]));
         assert!(back.check_frame_size(256, 256).is_ok());

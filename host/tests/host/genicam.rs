@@ -419,3 +419,118 @@ fn calibrate_sweeps_the_piezo_through_the_live_camera() {
     drop(server);
     sim.shutdown();
 }
+
+/// The camera goes away in the middle of `track --port --lock`: the run ends with the
+/// cause named and exit 1, the lock released and the piezo at rest (nothing keeps
+/// moving on measurements that no longer come).
+#[test]
+fn a_camera_lost_mid_track_ends_the_run_and_releases_the_lock() {
+    let _one = one_at_a_time();
+    let object = Trajectory::sine(0.0, 0.5, 5.0).expect("sine");
+    let (sim, server) = served("LOST1", object);
+    let rig = sim.rig();
+    let model = track_model_file().to_str().unwrap().to_owned();
+    let camera = format!("gige:{}", server.id());
+    let mut child = Command::new(env!("CARGO_BIN_EXE_zfocus"))
+        .args([
+            "track",
+            "--port",
+            rig.port_path(),
+            "--camera",
+            &camera,
+            "--model",
+            &model,
+            "--fps",
+            "50",
+            "--duration-s",
+            "30",
+            "--lock",
+            "--json",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("zfocus track");
+    // Wait until the lock holds, then pull the camera.
+    let t0 = Instant::now();
+    loop {
+        let phase = rig.focus_state().expect("focus state").lock;
+        if phase == zfocus_protocol::LockPhase::Locked {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the lock never locked"
+        );
+        assert!(
+            child.try_wait().expect("try_wait").is_none(),
+            "track ended early"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    drop(server);
+    let t_lost = Instant::now();
+    while child.try_wait().expect("try_wait").is_none() {
+        assert!(
+            t_lost.elapsed() < Duration::from_secs(15),
+            "track still running 15 s after the camera went away"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = child.wait_with_output().expect("output");
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = one_json_object(&o)["error"].as_str().unwrap().to_owned();
+    assert!(e.contains("Aravis-Fake-LOST1"), "{e}");
+    assert!(
+        e.contains("no frame within") || e.contains("went away"),
+        "{e}"
+    );
+    let phase = rig.focus_state().expect("focus state").lock;
+    assert_eq!(phase, zfocus_protocol::LockPhase::Idle, "{e}");
+    let piezo =
+        rig.controller_status().expect("status").axes[zfocus::Axis::Piezo.index()].expect("piezo");
+    assert!(!piezo.moving, "{piezo:?}");
+    sim.shutdown();
+}
+
+/// A model calibrated on 8-bit frames is refused for a camera set to Mono16 (its focus
+/// measures would be 65 000 times what the model saw, and the GPR would answer its
+/// prior mean with confidence), before anything moves.
+#[test]
+fn track_refuses_a_model_of_another_bit_depth() {
+    let _one = one_at_a_time();
+    let (sim, server) = served("BITS1", still());
+    let rig = sim.rig();
+    let model = track_model_file().to_str().unwrap().to_owned();
+    let camera = format!("gige:{}", server.id());
+    let before = rig.truth().piezo_nm;
+    let o = zfocus(&[
+        "track",
+        "--port",
+        rig.port_path(),
+        "--camera",
+        &camera,
+        "--model",
+        &model,
+        "--pixel-format",
+        "Mono16",
+        "--duration-s",
+        "2",
+        "--lock",
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = one_json_object(&o)["error"].as_str().unwrap().to_owned();
+    assert!(
+        e.contains("calibrated on 8-bit frames and the camera delivers 16-bit ones (Mono16)"),
+        "{e}"
+    );
+    assert_eq!(
+        rig.focus_state().unwrap().lock,
+        zfocus_protocol::LockPhase::Idle
+    );
+    assert!((rig.truth().piezo_nm - before).abs() < 5.0);
+    drop(server);
+    sim.shutdown();
+}

@@ -570,6 +570,15 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
     let first = sweep.frames.first().context("the stack has no frames")?;
     let mut ex = FeatureExtractor::new(c.region, true);
     let size = ex.measured_size(first.width_px, first.height_px);
+    let bits = first.bit_depth;
+    if let Some(f) = sweep.frames.iter().find(|f| f.bit_depth != bits) {
+        bail!(
+            "frame {} has {}-bit pixels, the first {}-bit: a calibration needs one bit depth",
+            f.index,
+            f.bit_depth,
+            bits
+        );
+    }
     let bar = progress(sweep.frames.len(), "measure");
     let mut rows = Vec::with_capacity(sweep.frames.len());
     for f in &sweep.frames {
@@ -582,7 +591,11 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
     drop(frames);
     let sweep = SweepFigures { z_um, what };
     let names = measure_names();
-    let cal = calibrate(&names, &rows, &sweep.z_um, size, &c.options)
+    let options = zfocus::calibrate::CalibrateOptions {
+        frame_bit_depth: Some(bits),
+        ..c.options.clone()
+    };
+    let cal = calibrate(&names, &rows, &sweep.z_um, size, &options)
         .with_context(|| format!("calibrating on {}", sweep.what))?;
     write_model(&c.out, &cal.model)?;
     let mut written = vec![c.out.display().to_string()];
