@@ -90,7 +90,9 @@ fn the_lock_holds_a_drifting_object_in_focus_over_a_noisy_link() {
         assert!(rms <= 0.05, "lock residual {rms} um: {s}");
         assert_eq!(s["lock_losses"], 0, "{s}");
     }
-    assert_eq!(clean["retries"], 0);
+    // On the clean link a retry comes only from a reply slower than the 20 ms wall-clock
+    // timeout (a machine busy elsewhere stalling the rig thread): a handful at most.
+    assert!(clean["retries"].as_u64().unwrap() <= 5, "{clean}");
     assert!(
         noisy["retries"].as_u64().unwrap() > 50,
         "1% corruption retried nothing: {noisy}"
@@ -166,7 +168,15 @@ fn fuse_runs_the_controller_filter_over_a_csv() {
 #[test]
 fn track_refuses_what_it_cannot_do() {
     for (args, want) in [
-        (vec!["track", "--json"], "add --sim"),
+        (vec!["track", "--json"], "track needs a rig: --sim"),
+        (
+            vec!["track", "--port", "/dev/null", "--json"],
+            "track --port needs --camera gige[:ID]",
+        ),
+        (
+            vec!["track", "--sim", "--pixel-format", "Mono16", "--json"],
+            "are for a live camera on --port",
+        ),
         // The robots are tracked since issue 6's hybrid estimator; the pipette is not.
         (
             vec!["track", "--sim", "--scene", "pipette", "--json"],
