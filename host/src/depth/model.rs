@@ -560,6 +560,7 @@ mod tests {
                 "scene",
                 "pose",
                 "frame_size_px",
+                "frame_bit_depth",
                 "target",
                 "features",
                 "cross_validation",
