@@ -252,10 +252,9 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
         &model,
         "--json",
     ]);
-    assert!(json_of(&o)["error"]
-        .as_str()
-        .unwrap()
-        .contains("no driver for a hardware camera"));
+    assert!(json_of(&o)["error"].as_str().unwrap().contains(
+        "calibrate --port needs --camera: gige[:ID] (a live GenICam camera) or sim:SCENE"
+    ));
 
     // A model from the whole 256x256 frame refuses a 128x128 ROI; a file that is no model.
     let o = zfocus(&[
