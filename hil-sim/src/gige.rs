@@ -68,6 +68,9 @@ pub enum GigeError {
     },
 }
 
+/// The GigE Vision control protocol's UDP port (GVCP), which the device holds.
+pub const GVCP_PORT: u16 = 3956;
+
 /// What the served camera did so far.
 #[derive(Debug, Default)]
 pub struct GigeCounters {
@@ -258,8 +261,27 @@ impl std::fmt::Debug for GigeServer {
 
 impl GigeServer {
     /// Starts serving the camera of `config` on the rig whose clock is `clock`.
+    ///
+    /// Refused when another GigE Vision device already holds the control port (3956) on
+    /// that address: aravis would start a second one beside it, and a client's requests
+    /// would reach either (a client once focused on the other rig's frames).
     pub fn start(clock: RigClock, config: GigeConfig) -> Result<GigeServer, GigeError> {
         config.object.validate()?;
+        if let Ok(ip) = config.interface.parse::<std::net::IpAddr>() {
+            if let Err(e) = std::net::UdpSocket::bind((ip, GVCP_PORT)) {
+                return Err(GigeError::Serve {
+                    interface: config.interface.clone(),
+                    why: if e.kind() == std::io::ErrorKind::AddrInUse {
+                        format!(
+                            "another GigE Vision device already serves on {ip}:{GVCP_PORT} \
+                             (another zfocus-sim serve --camera gige?); stop it first"
+                        )
+                    } else {
+                        format!("cannot bind {ip}:{GVCP_PORT}: {e}")
+                    },
+                });
+            }
+        }
         let carrier = match config.scene {
             Scene::Pipette(_) => Carrier::Manipulator,
             _ => Carrier::Piezo,

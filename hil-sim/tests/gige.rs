@@ -35,6 +35,19 @@ fn serve_prints_the_camera_and_a_client_opens_it() {
     assert_eq!(cam.sensor_size().unwrap(), (256, 256));
     assert_eq!(cam.model_name().unwrap().as_str(), "Fake");
     drop(cam);
+    // A second camera on the same address is refused: a client's requests would reach
+    // either device.
+    let second = Command::new(env!("CARGO_BIN_EXE_zfocus-sim"))
+        .args(["serve", "--camera", "gige", "--camera-serial", "BIN2"])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    assert_eq!(second.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        err.contains("another GigE Vision device already serves on 127.0.0.1:3956"),
+        "{err}"
+    );
     drop(child.stdin.take()); // --exit-on-eof: the rig and the camera stop
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success());

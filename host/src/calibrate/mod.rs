@@ -365,6 +365,9 @@ pub struct Calibration {
     pub fit_time_s: f64,
     /// Wall time of the cross-validation, seconds.
     pub cv_time_s: f64,
+    /// The feature sets cross-validated against each other where paper 1's rule was a
+    /// near tie (empty where it was not, or the features were named).
+    pub considered: Vec<ConsideredFeatures>,
 }
 
 /// The summary `calibrate --json` prints.
@@ -396,6 +399,10 @@ pub struct CalibrationSummary {
     pub fit_time_s: f64,
     /// Cross-validation time, seconds.
     pub cv_time_s: f64,
+    /// Where paper 1's rule was a near tie: the feature sets cross-validated against
+    /// each other, the kept one being `features`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub features_considered: Vec<ConsideredFeatures>,
 }
 
 impl Calibration {
@@ -417,6 +424,7 @@ impl Calibration {
             folds: self.cv.as_ref().map_or(0, |c| c.folds),
             fit_time_s: self.fit_time_s,
             cv_time_s: self.cv_time_s,
+            features_considered: self.considered.clone(),
         }
     }
 }
@@ -426,7 +434,68 @@ impl Calibration {
 ///
 /// `frame_size` is the measured rectangle's size, recorded so the model
 /// refuses frames of another size.
+///
+/// With paper 1's rule (`FeatureChoice::HighestVariance`) and folds, a near tie in the
+/// ranking ([`FeatureChoice::candidates`]) is settled by the cross-validation: each
+/// candidate set is fitted and cross-validated, and the one with the lowest held-out
+/// RMSE is kept (ties to the rule's own choice). [`Calibration::considered`] lists them.
 pub fn calibrate(
+    names: &[String],
+    rows: &[[f64; 9]],
+    z_um: &[f64],
+    frame_size: [u32; 2],
+    opts: &CalibrateOptions,
+) -> Result<Calibration, CalibrateError> {
+    let candidates = if opts.folds > 0 && rows.len() == z_um.len() {
+        opts.features.candidates(names, rows)?
+    } else {
+        Vec::new()
+    };
+    if candidates.len() <= 1 {
+        return calibrate_with(names, rows, z_um, frame_size, opts);
+    }
+    let mut best: Option<Calibration> = None;
+    let mut considered = Vec::with_capacity(candidates.len());
+    let (mut fit_time_s, mut cv_time_s) = (0.0, 0.0);
+    for idx in candidates {
+        let features: Vec<String> = idx.iter().map(|&i| names[i].clone()).collect();
+        let one = CalibrateOptions {
+            features: FeatureChoice::Named(features.clone()),
+            ..opts.clone()
+        };
+        let cal = calibrate_with(names, rows, z_um, frame_size, &one)?;
+        fit_time_s += cal.fit_time_s;
+        cv_time_s += cal.cv_time_s;
+        let rmse = cal.cv.as_ref().map_or(f64::INFINITY, |c| c.rmse);
+        considered.push(ConsideredFeatures {
+            features,
+            cv_rmse_um: rmse,
+        });
+        let better = best
+            .as_ref()
+            .is_none_or(|b| rmse < b.cv.as_ref().map_or(f64::INFINITY, |c| c.rmse));
+        if better {
+            best = Some(cal);
+        }
+    }
+    let mut best = best.expect("at least two candidates");
+    best.considered = considered;
+    best.fit_time_s = fit_time_s;
+    best.cv_time_s = cv_time_s;
+    Ok(best)
+}
+
+/// One feature set to choose among: the features and their cross-validated RMSE.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ConsideredFeatures {
+    /// The features, in order.
+    pub features: Vec<String>,
+    /// Their k-fold cross-validated RMSE, um.
+    pub cv_rmse_um: f64,
+}
+
+/// [`calibrate`] with the features as `opts` chooses them, no near-tie settling.
+fn calibrate_with(
     names: &[String],
     rows: &[[f64; 9]],
     z_um: &[f64],
@@ -479,6 +548,7 @@ pub fn calibrate(
         cv,
         fit_time_s,
         cv_time_s: t1.elapsed().as_secs_f64(),
+        considered: Vec::new(),
     })
 }
 
@@ -623,6 +693,53 @@ mod tests {
         let p = dir.join(name);
         std::fs::write(&p, text).unwrap();
         p
+    }
+
+    /// Paper 1's rule on a tie it cannot see through: columns 1 and 2 hold the same
+    /// values (the same scaled variance), column 1 in z's order (it measures depth),
+    /// column 2 shuffled (it does not). The rule alone keeps the earlier, useless
+    /// column; the calibration cross-validates both sets and keeps the useful one.
+    #[test]
+    fn a_near_tie_in_the_feature_ranking_is_settled_by_cross_validation() {
+        let n = 41;
+        let z: Vec<f64> = (0..n).map(|i| -1.0 + 0.05 * i as f64).collect();
+        let shuffled = |i: usize| (i * 17) % n;
+        let rows: Vec<[f64; 9]> = (0..n)
+            .map(|i| {
+                let mut r = [0.0; 9];
+                r[0] = if i < n / 2 { 0.0 } else { 1.0 };
+                r[2] = z[i];
+                r[1] = z[shuffled(i)];
+                r[3 + i % 6] = if i == n - 1 { 1.0 } else { 0.0 };
+                r
+            })
+            .collect();
+        let names = measure_names();
+        let opts = CalibrateOptions::default();
+        let rule = opts.features.choose(&names, &rows).unwrap();
+        assert_eq!(rule, vec![0, 1], "the rule keeps the shuffled column");
+        let cal = calibrate(&names, &rows, &z, [8, 8], &opts).unwrap();
+        assert_eq!(cal.model.features(), [names[0].clone(), names[2].clone()]);
+        assert_eq!(cal.considered.len(), 2, "{:?}", cal.considered);
+        let (kept, dropped) = (&cal.considered[1], &cal.considered[0]);
+        assert_eq!(dropped.features, [names[0].clone(), names[1].clone()]);
+        let rmse = cal.cv.as_ref().unwrap().rmse;
+        assert_eq!(kept.cv_rmse_um, rmse);
+        assert!(rmse < 0.05, "kept {rmse} um");
+        assert!(
+            dropped.cv_rmse_um > 0.3,
+            "dropped {} um",
+            dropped.cv_rmse_um
+        );
+        assert_eq!(cal.summary().features_considered, cal.considered);
+        // Named features are taken as named: nothing else is fitted.
+        let named = CalibrateOptions {
+            features: FeatureChoice::Named(vec![names[0].clone(), names[1].clone()]),
+            ..CalibrateOptions::default()
+        };
+        let cal = calibrate(&names, &rows, &z, [8, 8], &named).unwrap();
+        assert!(cal.considered.is_empty());
+        assert!(cal.cv.unwrap().rmse > 0.3);
     }
 
     #[test]

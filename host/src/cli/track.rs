@@ -281,15 +281,8 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
     if !a.sim {
         bail!("track needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID] (a controller and a live camera)");
     }
-    if a.camera.is_some()
-        || a.genicam.camera_roi.is_some()
-        || a.genicam.binning.is_some()
-        || a.genicam.pixel_format.is_some()
-        || a.genicam.exposure_us.is_some()
-        || a.genicam.gain.is_some()
-        || a.genicam.trigger.is_some()
-    {
-        bail!("the camera settings (--camera-roi, --binning, --pixel-format, --exposure-us, --gain, --trigger) are for a live camera on --port");
+    if a.camera.is_some() || a.genicam.any() {
+        bail!(crate::cli::common::genicam::SETTINGS_ARE_LIVE);
     }
     let robot = a.scene.starts_with("robot");
     if !(robot || a.scene.starts_with("platform")) {

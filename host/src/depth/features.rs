@@ -116,6 +116,51 @@ impl FeatureChoice {
     }
 }
 
+/// Where paper 1's rule cannot tell: a runner-up whose scaled variance is at least this
+/// fraction of the last chosen feature's is in a near tie with it, and frame noise
+/// decides the ranking from one calibration to the next. Measured: on 41-frame sweeps of
+/// platform-a over +-1 um, `normalized_variance` and `spectral` (0.1% apart) swapped
+/// places in 5 of 12 sweeps and the cross-validated RMSE went from 0.047 to 0.27 um with
+/// them; on platform-b over +-3 um, `brenner`, `gray_variance`, `normalized_variance`,
+/// `tenengrad` and `vollath_f4` lie within 1.4% of each other. On platform-a over +-3 um
+/// the runner-up is 7% behind, not a tie.
+pub const NEAR_TIE_VARIANCE_RATIO: f64 = 0.95;
+
+impl FeatureChoice {
+    /// The column sets worth cross-validating against each other: the one [`choose`]
+    /// picks first, then, for paper 1's rule only, the same set with its last-ranked
+    /// feature swapped for each runner-up in a near tie with it
+    /// ([`NEAR_TIE_VARIANCE_RATIO`]), each in column order. A named list and `All` have
+    /// one candidate.
+    ///
+    /// [`choose`]: FeatureChoice::choose
+    pub fn candidates<R: AsRef<[f64]>>(
+        &self,
+        names: &[String],
+        rows: &[R],
+    ) -> Result<Vec<Vec<usize>>, GprError> {
+        let first = self.choose(names, rows)?;
+        let FeatureChoice::HighestVariance(k) = self else {
+            return Ok(vec![first]);
+        };
+        let d = names.len();
+        let var = scaled_variances(rows, d);
+        let mut order: Vec<usize> = (0..d).collect();
+        order.sort_by(|&a, &b| var[b].total_cmp(&var[a]).then(a.cmp(&b)));
+        let last = order[k - 1];
+        let mut out = vec![first];
+        for &r in &order[*k..] {
+            if var[r] > 0.0 && var[r] >= NEAR_TIE_VARIANCE_RATIO * var[last] {
+                let mut c: Vec<usize> = order[..k - 1].to_vec();
+                c.push(r);
+                c.sort_unstable();
+                out.push(c);
+            }
+        }
+        Ok(out)
+    }
+}
+
 /// Population variance of each column after min-max scaling to `[0, 1]`
 /// (zero for a constant column).
 pub fn scaled_variances<R: AsRef<[f64]>>(rows: &[R], d: usize) -> Vec<f64> {
@@ -191,6 +236,35 @@ mod tests {
             FeatureChoice::HighestVariance(4).choose(&n, &rows),
             Err(GprError::ConstantFeature { feature }) if feature == "constant"
         ));
+    }
+
+    #[test]
+    fn a_near_tie_in_the_ranking_gives_each_tied_set_as_a_candidate() {
+        // Scaled variances: column 0 1/4 (first), column 1 5/36 = 0.1389 (second),
+        // column 2 0.1376 (1% behind it: a near tie), column 3 1/8 (10% behind: not).
+        let rows = vec![
+            vec![0.0, 0.0, 0.0, 0.0],
+            vec![0.0, 1.0, 1.05, 1.0],
+            vec![1.0, 2.0, 2.0, 1.0],
+            vec![1.0, 3.0, 3.0, 2.0],
+        ];
+        let var = scaled_variances(&rows, 4);
+        assert!((var[2] / var[1] - 0.990).abs() < 0.001, "{var:?}");
+        assert!(var[3] / var[1] < NEAR_TIE_VARIANCE_RATIO, "{var:?}");
+        let n = names(&["a", "b", "c", "d"]);
+        let rule = FeatureChoice::HighestVariance(2);
+        assert_eq!(rule.choose(&n, &rows).unwrap(), vec![0, 1]);
+        assert_eq!(
+            rule.candidates(&n, &rows).unwrap(),
+            vec![vec![0, 1], vec![0, 2]]
+        );
+        // A named list and All are what they say.
+        let named = FeatureChoice::Named(vec!["d".into(), "a".into()]);
+        assert_eq!(named.candidates(&n, &rows).unwrap(), vec![vec![3, 0]]);
+        assert_eq!(
+            FeatureChoice::All.candidates(&n, &rows).unwrap(),
+            vec![vec![0, 1, 2, 3]]
+        );
     }
 
     #[test]

@@ -391,7 +391,7 @@ fn the_command_line_refuses_bad_input_with_a_reason() {
                 "brent",
                 "--json",
             ][..],
-            "add --sim",
+            "autofocus needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID]",
         ),
         (
             &[

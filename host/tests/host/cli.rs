@@ -320,3 +320,66 @@ mod sim {
         rig.shutdown();
     }
 }
+
+/// A build without the `genicam` feature (the default) says how to get live cameras
+/// wherever one is asked for, as a usage error before anything is opened.
+#[cfg(not(feature = "genicam"))]
+#[test]
+fn live_cameras_in_a_build_without_them_say_how_to_rebuild() {
+    for args in [
+        &[
+            "track",
+            "--port",
+            "/dev/null",
+            "--camera",
+            "gige",
+            "--model",
+            "m.json",
+        ][..],
+        &[
+            "autofocus",
+            "--port",
+            "/dev/null",
+            "--camera",
+            "gige",
+            "--model",
+            "m.json",
+            "--strategy",
+            "lock",
+        ],
+        &[
+            "servo",
+            "--port",
+            "/dev/null",
+            "--camera",
+            "gige",
+            "--floor-um",
+            "12000",
+            "--roi-offset-um",
+            "-14.7",
+        ],
+        &[
+            "calibrate",
+            "--port",
+            "/dev/null",
+            "--camera",
+            "gige",
+            "--out",
+            "m.json",
+        ],
+        &["camera", "list"],
+    ] {
+        let o = zfocus(args);
+        assert!(
+            matches!(o.status.code(), Some(1 | 2)),
+            "{args:?}: {:?}",
+            o.status
+        );
+        assert!(
+            stderr(&o).contains("built without live-camera support: rebuild with `cargo build --release --features genicam`"),
+            "{args:?}: {}",
+            stderr(&o)
+        );
+        assert!(!std::path::Path::new("m.json").exists());
+    }
+}

@@ -534,3 +534,177 @@ fn track_refuses_a_model_of_another_bit_depth() {
     drop(server);
     sim.shutdown();
 }
+
+/// `autofocus --port PTY --camera gige --model M`: single-shot and the lock bring a
+/// still object 1.5-2 um off focus into focus through the live camera, starting where
+/// the piezo is; the true defocus is not the host's to know (reported as unknown), and
+/// the rig's own truth says where it ended. Runs the simulated rig cannot express
+/// (--start-um, --bench) are refused before anything moves.
+#[test]
+fn autofocus_focuses_through_the_live_camera_from_where_the_piezo_is() {
+    let _one = one_at_a_time();
+    let (sim, server) = served("AF1", still());
+    let rig = sim.rig();
+    let model = track_model_file().to_str().unwrap().to_owned();
+    let camera = format!("gige:{}", server.id());
+    for (strategy, start_um) in [("single-shot", 51.5), ("lock", 48.0)] {
+        {
+            use zfocus::Stage as _;
+            let mut stage = sim.stage().expect("stage");
+            stage.move_to(zfocus::Axis::Piezo, start_um).expect("move");
+            stage
+                .wait_settled(zfocus::AxisSelect::One(zfocus::Axis::Piezo), 5.0)
+                .expect("settle");
+        }
+        let o = zfocus(&[
+            "autofocus",
+            "--port",
+            rig.port_path(),
+            "--camera",
+            &camera,
+            "--model",
+            &model,
+            "--strategy",
+            strategy,
+            "--json",
+        ]);
+        assert!(o.status.success(), "{strategy}: {}", stderr(&o));
+        let v = one_json_object(&o);
+        let out = &v["outcome"];
+        assert_eq!(out["converged"], true, "{strategy}: {v}");
+        assert!(out["final_defocus_um"].is_null(), "{strategy}: {v}");
+        assert!(v["rig"].as_str().unwrap().contains(&camera), "{v}");
+        assert!(
+            (out["start_um"].as_f64().unwrap() - start_um).abs() < 1e-3,
+            "{v}"
+        );
+        let est = out["final_estimate_um"].as_f64().unwrap();
+        assert!(est.abs() <= 0.05, "{strategy}: estimate {est}");
+        let piezo_um = rig.truth().piezo_nm / 1000.0;
+        assert!(
+            (piezo_um - 50.0).abs() <= 0.1,
+            "{strategy} from {start_um} um ended with the piezo at {piezo_um} um (focus 50): {v}"
+        );
+        assert_eq!(
+            rig.focus_state().unwrap().lock,
+            zfocus_protocol::LockPhase::Idle,
+            "{strategy} left the lock engaged"
+        );
+    }
+    let before = rig.truth().piezo_nm;
+    for (extra, says) in [
+        (
+            &["--start-um", "2"][..],
+            "--start-um places the simulated object",
+        ),
+        (&["--bench"][..], "--bench scores every strategy"),
+    ] {
+        let mut args = vec![
+            "autofocus",
+            "--port",
+            rig.port_path(),
+            "--camera",
+            &camera,
+            "--model",
+            &model,
+            "--strategy",
+            "brent",
+        ];
+        args.extend_from_slice(extra);
+        let o = zfocus(&args);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(says), "{extra:?}: {}", stderr(&o));
+    }
+    let o = zfocus(&[
+        "autofocus",
+        "--port",
+        rig.port_path(),
+        "--camera",
+        &camera,
+        "--strategy",
+        "lock",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("needs --model FILE"), "{}", stderr(&o));
+    assert_eq!(
+        rig.truth().piezo_nm,
+        before,
+        "a refused run moved the piezo"
+    );
+    drop(server);
+    sim.shutdown();
+}
+
+/// `servo --port PTY --camera gige`: the pipette served on the manipulator, the tip
+/// 80 um above focus; the servo brings it within 5 um of focus through the live camera,
+/// starting where the manipulator is, and reports the true defocus as unknown. Without
+/// --floor-um or with `--roi-offset-um auto` it is refused before anything moves.
+#[test]
+fn servo_brings_the_served_pipette_into_focus_from_where_the_manipulator_is() {
+    let _one = one_at_a_time();
+    let sim = SimSession::spawn(SimConfig::default()).expect("rig");
+    let rig = sim.rig();
+    {
+        use zfocus::Stage as _;
+        let mut stage = sim.stage().expect("stage");
+        stage
+            .move_to(zfocus::Axis::Manipulator, 12_580.0)
+            .expect("move");
+        stage
+            .wait_settled(zfocus::AxisSelect::One(zfocus::Axis::Manipulator), 5.0)
+            .expect("settle");
+    }
+    let server = GigeServer::start(
+        rig.clock(),
+        GigeConfig {
+            scene: zfocus::sim::Scene::by_name("pipette").expect("scene"),
+            object: still(),
+            seed: 5,
+            interface: "127.0.0.1".into(),
+            serial: "SERVO1".into(),
+        },
+    )
+    .expect("the camera serves on loopback");
+    let camera = format!("gige:{}", server.id());
+    let before = rig.truth().manipulator_nm;
+    for (extra, says) in [
+        (&["--roi-offset-um", "-14.7"][..], "needs --floor-um Z"),
+        (&["--floor-um", "12350"][..], "needs --roi-offset-um UM"),
+    ] {
+        let mut args = vec!["servo", "--port", rig.port_path(), "--camera", &camera];
+        args.extend_from_slice(extra);
+        let o = zfocus(&args);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(says), "{extra:?}: {}", stderr(&o));
+    }
+    assert_eq!(rig.truth().manipulator_nm, before, "a refused run moved");
+    let o = zfocus(&[
+        "servo",
+        "--port",
+        rig.port_path(),
+        "--camera",
+        &camera,
+        "--floor-um",
+        "12350",
+        "--roi-offset-um",
+        "-14.7",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = one_json_object(&o);
+    let out = &v["outcome"];
+    assert_eq!(out["converged"], true, "{v}");
+    assert!(out["final_defocus_um"].is_null(), "{v}");
+    assert!(
+        (out["start_um"].as_f64().unwrap() - 12_580.0).abs() < 0.1,
+        "{v}"
+    );
+    let tip_um = rig.truth().manipulator_nm / 1000.0 - 12_500.0;
+    assert!(
+        tip_um.abs() <= 5.0,
+        "the tip ended {tip_um:+.2} um from focus: {v}"
+    );
+    assert!(out["lowest_um"].as_f64().unwrap() >= 12_350.0, "{v}");
+    drop(server);
+    sim.shutdown();
+}

@@ -47,8 +47,9 @@ Where the stack comes from:
         controller over its pseudo-terminal) and renders a frame at each step.
 
 Features: --features auto (paper 1's rule: the two measures with the highest
-variance after min-max scaling), all, or a list: entropy,tenengrad,... (the keys
-of `zfocus measure`).
+variance after min-max scaling; where a runner-up is within 5 % of the second, a
+near tie, each tied pair is cross-validated and the best kept), all, or a list:
+entropy,tenengrad,... (the keys of `zfocus measure`), taken as named.
 
 Where in each frame: the whole frame (default), --roi x,y,w,h, or --track
 (--crop 256x256): a crop that follows the object's intensity-weighted centroid.
@@ -619,6 +620,17 @@ fn run_calibrate(c: &CalibrateConfig) -> anyhow::Result<()> {
             println!("  pose              {p}");
         }
         println!("  features          {}", s.features.join(", "));
+        if !s.features_considered.is_empty() {
+            let c: Vec<String> = s
+                .features_considered
+                .iter()
+                .map(|c| format!("{} (CV {:.4} um)", c.features.join("+"), c.cv_rmse_um))
+                .collect();
+            println!(
+                "  near tie          paper 1's rule could not tell: kept the best of {}",
+                c.join(", ")
+            );
+        }
         println!("  constant          {:.6}", s.constant);
         let ls: Vec<String> = s.length_scales.iter().map(|l| format!("{l:.4}")).collect();
         println!("  length scales     {}", ls.join(", "));

@@ -28,6 +28,22 @@ pub struct GenicamArgs {
     pub trigger: Option<String>,
 }
 
+impl GenicamArgs {
+    /// Whether any camera setting was given (they are for a live camera only).
+    pub fn any(&self) -> bool {
+        self.camera_roi.is_some()
+            || self.binning.is_some()
+            || self.pixel_format.is_some()
+            || self.exposure_us.is_some()
+            || self.gain.is_some()
+            || self.trigger.is_some()
+    }
+}
+
+/// What a command on the simulated rig says to camera settings.
+pub const SETTINGS_ARE_LIVE: &str = "the camera settings (--camera-roi, --binning, \
+     --pixel-format, --exposure-us, --gain, --trigger) are for a live camera on --port";
+
 /// `gige` or `gige:ID` as the camera id to open (`None`: the only one).
 pub fn gige_id(arg: &str) -> anyhow::Result<Option<String>> {
     match arg.split_once(':') {
@@ -133,3 +149,28 @@ mod validate {
 
 #[cfg(feature = "genicam")]
 pub use validate::settings;
+
+/// Refuses a depth model calibrated on frames of another bit depth than `camera`
+/// delivers (focus measures scale with the pixel values: an 8-bit model on Mono16
+/// frames answered its prior mean with confidence). A model that does not record its
+/// bit depth (an older zfocus) passes, with a note unless `quiet`.
+#[cfg(feature = "genicam")]
+pub fn check_bit_depth(
+    camera: &zfocus::camera::genicam::GenicamCamera,
+    model_bits: Option<u8>,
+    quiet: bool,
+) -> anyhow::Result<()> {
+    let camera_bits = camera.pixel_format().bit_depth().max(8);
+    match model_bits {
+        Some(bits) if bits != camera_bits => anyhow::bail!(
+            "the model was calibrated on {bits}-bit frames and the camera delivers {camera_bits}-bit ones ({}): focus measures scale with the pixel values, so calibrate with this pixel format, or set --pixel-format to the model's",
+            camera.pixel_format()
+        ),
+        None if !quiet => eprintln!(
+            "note: the model does not record the bit depth it was calibrated on (an older zfocus); the camera delivers {camera_bits}-bit frames ({}): they must match",
+            camera.pixel_format()
+        ),
+        _ => {}
+    }
+    Ok(())
+}

@@ -120,19 +120,11 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
     // Ctrl-C and SIGTERM: the loop ends at its next step and stops what it started.
     let _critical = zfocus::interrupt::Critical::enter();
     let mut camera = GenicamCamera::open(id.as_deref(), &settings)?;
-    let camera_bits = camera.pixel_format().bit_depth().max(8);
-    match est.models().get("platform")?.frame_bit_depth() {
-        Some(bits) if bits != camera_bits => bail!(
-            "the model was calibrated on {bits}-bit frames and the camera delivers {camera_bits}-bit ones ({}): focus measures scale with the pixel values, so calibrate with this pixel format, or set --pixel-format to the model's",
-            camera.pixel_format()
-        ),
-        Some(_) => {}
-        None if !a.json => eprintln!(
-            "note: the model does not record the bit depth it was calibrated on (an older zfocus); the camera delivers {camera_bits}-bit frames ({}): they must match",
-            camera.pixel_format()
-        ),
-        None => {}
-    }
+    crate::cli::common::genicam::check_bit_depth(
+        &camera,
+        est.models().get("platform")?.frame_bit_depth(),
+        a.json,
+    )?;
     let spec = camera
         .frame_spec()
         .context("the camera gave no frame size")?;

@@ -1,6 +1,9 @@
 //! `zfocus autofocus`: one autofocus run, or the benchmark of every strategy, on the
-//! simulated rig (issue 7). The strategies live in [`zfocus::autofocus`]; this file
-//! parses, validates, sets the rig up and prints.
+//! simulated rig (issue 7), or one run on a controller with a live camera (`live`,
+//! issue 19). The strategies live in [`zfocus::autofocus`]; this file parses,
+//! validates, sets the rig up and prints.
+
+mod live;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -27,6 +30,15 @@ pub const AUTOFOCUS_ABOUT: &str = "\
 Bring a static object into focus with the piezo, on the simulated rig, by one of five
 strategies, and report frames used, stage travel, time (on the controller's clock and
 this host's), the final true defocus and the final focus score.
+
+On a real rig (--port PATH --camera gige[:ID] --model FILE, the `genicam` build): the
+controller on the serial port moves the piezo and the live GenICam camera sees the
+object; the run starts where the piezo is (focus roughly by eye first), --model is a
+GPR calibrated on that camera (`zfocus calibrate --port PATH --camera gige`), and the
+true defocus is unknown, so it is reported as unknown (`null` in --json) and success
+is the strategy's own rule with the model's in-range estimate at the end. --bench and
+--start-um are for the simulated rig. Ctrl-C or SIGTERM stops the piezo (and releases
+the lock) and exits 130.
 
 The object starts --start-um of defocus away (defocus = z_object - z_focal_plane;
 positive: beyond the focal plane); the piezo is at --focus-at-um + --start-um and the
@@ -81,7 +93,8 @@ Examples:
   zfocus autofocus --sim --start-um -1.5 --strategy brent --measure tenengrad --json
   zfocus autofocus --sim --scene platform-b --start-um 12 --strategy lock
   zfocus autofocus --sim --bench --runs 20 --seed 7
-  zfocus autofocus --sim --bench --runs 40 --max-start-um 20 --scene platform-b";
+  zfocus autofocus --sim --bench --runs 40 --max-start-um 20 --scene platform-b
+  zfocus autofocus --port /dev/ttyACM0 --camera gige --model model.json --strategy single-shot";
 
 /// The calibration sweep's half range, um, when no --model is given.
 const CALIBRATION_HALF_RANGE_UM: f64 = 3.0;
@@ -104,9 +117,20 @@ pub enum StrategyArg {
 /// `zfocus autofocus`: the command line.
 #[derive(Debug, Clone, Args)]
 pub struct AutofocusArgs {
-    /// Run on the simulated rig (the only rig with a camera so far).
-    #[arg(long)]
+    /// Run on the simulated rig.
+    #[arg(long, conflicts_with = "port")]
     pub sim: bool,
+    /// Run on the controller on this serial port, with a live camera (--camera
+    /// gige[:ID], the `genicam` build) and a --model calibrated on it.
+    #[arg(long, value_name = "PATH")]
+    pub port: Option<String>,
+    /// With --port: the live camera, gige (the only GenICam camera found) or gige:ID.
+    /// --fps sets its frame rate.
+    #[arg(long, value_name = "gige[:ID]", requires = "port")]
+    pub camera: Option<String>,
+    /// With --camera: its settings.
+    #[command(flatten)]
+    pub genicam: crate::cli::common::genicam::GenicamArgs,
     /// Scene: a static object on the piezo (platform-a, platform-b, robot-a, robot-b).
     #[arg(long, default_value = "platform-a")]
     pub scene: String,
@@ -172,6 +196,8 @@ struct Config {
     search_um: f64,
     tolerance_um: f64,
     json: bool,
+    /// A controller and a live camera instead of the simulated rig.
+    live: Option<live::Live>,
 }
 
 enum Mode {
@@ -215,9 +241,16 @@ fn strategy(a: &AutofocusArgs, s: StrategyArg) -> Strategy {
 }
 
 fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
-    if !a.sim {
-        bail!("autofocus runs on the simulated rig only so far: add --sim (zfocus has no hardware camera driver yet)");
-    }
+    let live = match &a.port {
+        Some(_) => Some(live::validate(a)?),
+        None if !a.sim => bail!("autofocus needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID] --model FILE (a controller and a live camera)"),
+        None => {
+            if a.genicam.any() {
+                bail!(crate::cli::common::genicam::SETTINGS_ARE_LIVE);
+            }
+            None
+        }
+    };
     let scene = zfocus::sim::Scene::by_name(&a.scene)
         .map_err(|e| anyhow::anyhow!("--scene {}: {e}", a.scene))?;
     if matches!(scene, zfocus::sim::Scene::Pipette(_)) {
@@ -276,8 +309,13 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
         let Some(s) = a.strategy else {
             bail!("--strategy is missing: zstack, brent, coarse-fine, single-shot or lock (or --bench for all)");
         };
-        let Some(start_um) = a.start_um else {
-            bail!("--start-um is missing: the defocus to start from, um (e.g. --start-um 2)");
+        let start_um = match (a.start_um, &live) {
+            (Some(s), _) => s,
+            // On --port the run starts where the piezo is.
+            (None, Some(_)) => 0.0,
+            (None, None) => {
+                bail!("--start-um is missing: the defocus to start from, um (e.g. --start-um 2)")
+            }
         };
         if !(start_um.is_finite() && start_um.abs() <= 40.0) {
             bail!("--start-um {start_um} must be a defocus within +-40 um");
@@ -314,6 +352,7 @@ fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
             _ => FocuserConfig::default().tolerance_um,
         },
         json: a.run.json,
+        live,
     })
 }
 
@@ -323,8 +362,29 @@ pub fn main(args: AutofocusArgs, usage: u8) -> ExitCode {
         args.run.json,
         usage,
         || validate(&args),
-        |c| execute(c).map(|()| true),
+        |c| match &c.live {
+            Some(l) => live::execute(c, l),
+            None => execute(c).map(|()| true),
+        },
     )
+}
+
+/// Reads the `--model` file.
+fn read_model(p: &std::path::Path) -> anyhow::Result<DepthModel> {
+    let text = zfocus::infile::read_text(p)
+        .with_context(|| format!("cannot read the model {}", p.display()))?;
+    DepthModel::from_json(&text)
+        .with_context(|| format!("{} is not a zfocus depth model", p.display()))
+}
+
+/// The focuser's settings from the command line.
+fn focuser(c: &Config) -> FocuserConfig {
+    FocuserConfig {
+        axis: Axis::Piezo,
+        measure: c.measure,
+        tolerance_um: c.tolerance_um,
+        search_um: c.search_um,
+    }
 }
 
 fn execute(c: &Config) -> anyhow::Result<()> {
@@ -351,10 +411,7 @@ fn execute(c: &Config) -> anyhow::Result<()> {
     let estimator = {
         let model = match &c.model {
             Some(p) => {
-                let text = zfocus::infile::read_text(p)
-                    .with_context(|| format!("cannot read the model {}", p.display()))?;
-                let model = DepthModel::from_json(&text)
-                    .with_context(|| format!("{} is not a zfocus depth model", p.display()))?;
+                let model = read_model(p)?;
                 // Before the first move: the model must have been calibrated on this
                 // camera's frame size and scene (a 128x128 model once "succeeded" 2 um
                 // off on the 256x256 rig).
@@ -377,12 +434,7 @@ fn execute(c: &Config) -> anyhow::Result<()> {
         };
         Some(DepthEstimator::new(model)?)
     };
-    let fc = FocuserConfig {
-        axis: Axis::Piezo,
-        measure: c.measure,
-        tolerance_um: c.tolerance_um,
-        search_um: c.search_um,
-    };
+    let fc = focuser(c);
     match &c.mode {
         Mode::One { start_um, strategy } => {
             let start = c.focus_at_um + start_um;
@@ -392,7 +444,7 @@ fn execute(c: &Config) -> anyhow::Result<()> {
             stage.wait_settled(AxisSelect::One(Axis::Piezo), 5.0)?;
             let mut o = run(&mut stage, &mut camera, estimator.as_ref(), fc, strategy)?;
             o.start_defocus_um = Some(*start_um);
-            print_outcome(c, *start_um, &o);
+            print_outcome(c, c.scene.name(), Some(*start_um), &o);
         }
         Mode::Bench {
             starts_um,
@@ -414,28 +466,35 @@ fn execute(c: &Config) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn opt_um(v: Option<f64>) -> String {
-    v.map_or("-".into(), |v| format!("{v:+.4} um"))
-}
-
-fn print_outcome(c: &Config, start_um: f64, o: &Outcome) {
+/// Prints one run on `on` (the scene, or the live rig), from `start_um` of defocus
+/// where it is known.
+fn print_outcome(c: &Config, on: &str, start_um: Option<f64>, o: &Outcome) {
     if c.json {
-        println!(
-            "{}",
-            json!({"scene": c.scene.name(), "start_um": start_um, "outcome": o})
-        );
+        let v = match start_um {
+            Some(s) => json!({"scene": on, "start_um": s, "outcome": o}),
+            None => json!({"rig": on, "outcome": o}),
+        };
+        println!("{v}");
         return;
     }
     println!(
-        "{} on {} from {start_um:+} um: {} frames{}, travel {:.3} um, {:.3} s on the rig ({:.2} s here){}",
+        "{} on {on}{}: {} frames{}, travel {:.3} um, {:.3} s on the rig ({:.2} s here){}",
         o.strategy,
-        c.scene.name(),
+        start_um.map_or_else(String::new, |s| format!(" from {s:+} um")),
         o.frames,
-        if o.closing_frame { " (+1 closing frame for the score)" } else { "" },
+        if o.closing_frame {
+            " (+1 closing frame for the score)"
+        } else {
+            ""
+        },
         o.travel_um,
         o.elapsed_s,
         o.wall_s,
-        if o.converged { "" } else { "; did not converge" }
+        if o.converged {
+            ""
+        } else {
+            "; did not converge"
+        }
     );
     if let Some(why) = &o.blind {
         println!("  cannot see focus: {why}; stopped where it was");
@@ -453,7 +512,8 @@ fn print_outcome(c: &Config, start_um: f64, o: &Outcome) {
     println!(
         "  final: piezo {:.4} um, true defocus {}, {} {:.4}",
         o.final_um,
-        opt_um(o.final_defocus_um),
+        o.final_defocus_um
+            .map_or_else(|| "unknown".to_owned(), |v| format!("{v:+.4} um")),
         o.measure,
         o.final_score
     );

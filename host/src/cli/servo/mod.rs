@@ -1,6 +1,9 @@
 //! `zfocus servo`: bring the simulated pipette's tip into focus with the manipulator,
-//! once or as a benchmark from seeded starts (issue 7). The servo lives in
-//! [`zfocus::servo`]; this file parses, validates, sets the rig up and prints.
+//! once or as a benchmark from seeded starts (issue 7), or once on a controller with a
+//! live camera (`live`, issue 19). The servo lives in [`zfocus::servo`]; this file
+//! parses, validates, sets the rig up and prints.
+
+mod live;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -29,6 +32,13 @@ simulated rig (paper 2's pipette under a 4x / NA 0.13 objective, 55 um depth of 
    tip moves to the Gaussian peak of the scores, corrected by --roi-offset-um;
 3. verify: one more frame, which must show the tip in the central class.
 
+On a real rig (--port PATH --camera gige[:ID], the `genicam` build): the controller on
+the serial port moves the manipulator (homed first) and the live camera sees the
+pipette; the servo starts where the manipulator is, --floor-um and --roi-offset-um
+must be given (their defaults come from the simulated rig's known focus), and the
+tip's true defocus is unknown, so it is reported as unknown (`null` in --json).
+Ctrl-C or SIGTERM stops the manipulator and exits 130.
+
 Safety: the tip is never sent below --floor-um (the dish bottom; default 150 um below
 the focal plane): such a move is refused before anything moves and the run stops.
 Within --slow-zone-um of the floor the manipulator moves at --slow-speed-um-s. The run
@@ -51,14 +61,28 @@ position reached relative to the floor.
 Examples:
   zfocus servo --sim --start-um 110
   zfocus servo --sim --start-um -80 --json
-  zfocus servo --sim --bench --runs 20 --seed 3";
+  zfocus servo --sim --bench --runs 20 --seed 3
+  zfocus servo --port /dev/ttyACM0 --camera gige --floor-um 12350 --roi-offset-um -14.7";
 
 /// `zfocus servo`: the command line.
 #[derive(Debug, Clone, Args)]
 pub struct ServoArgs {
-    /// Run on the simulated rig (the only rig with a camera so far).
-    #[arg(long)]
+    /// Run on the simulated rig.
+    #[arg(long, conflicts_with = "port")]
     pub sim: bool,
+    /// Run on the controller on this serial port, with a live camera (--camera
+    /// gige[:ID], the `genicam` build).
+    #[arg(long, value_name = "PATH")]
+    pub port: Option<String>,
+    /// With --port: the live camera, gige (the only GenICam camera found) or gige:ID.
+    #[arg(long, value_name = "gige[:ID]", requires = "port")]
+    pub camera: Option<String>,
+    /// With --camera: its settings.
+    #[command(flatten)]
+    pub genicam: crate::cli::common::genicam::GenicamArgs,
+    /// With --camera: its frame rate, frames/s (default: the camera's).
+    #[arg(long, value_name = "FPS", requires = "camera")]
+    pub fps: Option<f64>,
     /// Tip defocus at the start, um (not with --bench).
     #[arg(long, value_name = "UM", allow_negative_numbers = true)]
     pub start_um: Option<f64>,
@@ -114,6 +138,8 @@ pub struct Config {
     backend: BackendChoice,
     seed: u64,
     json: bool,
+    /// A controller and a live camera instead of the simulated rig.
+    live: Option<live::Live>,
 }
 
 /// The classifier's trained range, um: starts beyond it are outside what it knows.
@@ -121,9 +147,16 @@ const MAX_START_UM: f64 = 120.0;
 
 /// Checks the command line into a [`Config`].
 pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
-    if !a.sim {
-        bail!("servo runs on the simulated rig only so far: add --sim (zfocus has no hardware camera driver yet)");
-    }
+    let live = match &a.port {
+        Some(_) => Some(live::validate(a)?),
+        None if !a.sim => bail!("servo needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID] (a controller and a live camera)"),
+        None => {
+            if a.genicam.any() {
+                bail!(crate::cli::common::genicam::SETTINGS_ARE_LIVE);
+            }
+            None
+        }
+    };
     if !(a.focus_at_um.is_finite() && (200.0..=24_800.0).contains(&a.focus_at_um)) {
         bail!(
             "--focus-at-um {} must lie in 200..=24800 um (the manipulator's 25 mm travel, with room for the floor and the starts)",
@@ -154,7 +187,9 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
     // The library checks the rest of the options; check them here too, so that a bad
     // value is a usage error before the rig starts.
     options.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
-    let starts_um = if a.run.bench {
+    let starts_um = if live.is_some() {
+        Vec::new()
+    } else if a.run.bench {
         if a.start_um.is_some() {
             bail!("--bench runs from seeded starts: drop --start-um (or drop --bench for one run)");
         }
@@ -192,12 +227,21 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
         backend: a.backend,
         seed: a.run.seed,
         json: a.run.json,
+        live,
     })
 }
 
 /// Runs `zfocus servo`; returns the exit code (1 when the run stopped short of focus).
 pub fn main(args: ServoArgs, usage: u8) -> ExitCode {
-    run_command(args.run.json, usage, || validate(&args), execute)
+    run_command(
+        args.run.json,
+        usage,
+        || validate(&args),
+        |c| match &c.live {
+            Some(l) => live::execute(c, l),
+            None => execute(c),
+        },
+    )
 }
 
 /// The result of [`run`].
@@ -244,7 +288,7 @@ fn execute(c: &Config) -> anyhow::Result<bool> {
         Ok(true)
     } else {
         let o = &r.bench.outcomes[0];
-        print_outcome(c, &r, o);
+        print_outcome(c, &r.backend, r.roi_offset_um, r.roi_offset_measured, o);
         Ok(o.converged)
     }
 }
@@ -253,16 +297,24 @@ fn opt_um(v: Option<f64>) -> String {
     v.map_or("-".into(), |v| format!("{v:+.2} um"))
 }
 
-fn print_outcome(c: &Config, r: &RigServo, o: &ServoOutcome) {
+/// Prints one run (the classifier's `backend`, the region offset used and whether it
+/// was measured).
+fn print_outcome(
+    c: &Config,
+    backend: &str,
+    roi_offset_um: f64,
+    roi_offset_measured: bool,
+    o: &ServoOutcome,
+) {
     if c.json {
         println!(
             "{}",
-            json!({"backend": r.backend, "roi_offset_um": r.roi_offset_um,
-                   "roi_offset_measured": r.roi_offset_measured, "outcome": o})
+            json!({"backend": backend, "roi_offset_um": roi_offset_um,
+                   "roi_offset_measured": roi_offset_measured, "outcome": o})
         );
         return;
     }
-    println!("classifier: {} on {}", c.model, r.backend);
+    println!("classifier: {} on {backend}", c.model);
     println!(
         "{:>5} {:<7} {:>11} {:>10} {:>8} {:>6} {:>12} {:>12}",
         "frame", "phase", "z um", "class um", "mean um", "conf", "roi score", "true d um"
@@ -294,10 +346,12 @@ fn print_outcome(c: &Config, r: &RigServo, o: &ServoOutcome) {
         o.elapsed_s,
         o.wall_s
     );
+    let unknown =
+        |v: Option<f64>| v.map_or_else(|| "unknown".to_owned(), |v| format!("{v:+.2} um"));
     println!(
         "  tip defocus {} -> {}; lowest position {:.2} um, floor {:.2} um",
-        opt_um(o.start_defocus_um),
-        opt_um(o.final_defocus_um),
+        unknown(o.start_defocus_um),
+        unknown(o.final_defocus_um),
         o.lowest_um,
         o.floor_um
     );
