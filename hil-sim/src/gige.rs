@@ -322,6 +322,9 @@ impl GigeServer {
             camera.write_register(reg as u32, v);
         }
         camera.write_register(GAIN as u32, 0);
+        // Software triggers (`--trigger Software`) are looked for once per 1/this s: 1 ms
+        // (aravis's default, 25 Hz, would add up to 40 ms to each triggered frame).
+        camera.set_trigger_frequency(1000.0);
         let exposure = camera.read_register(EXPOSURE as u32).unwrap_or(1000);
         let counters = Arc::new(GigeCounters::default());
         let started = WallInstant::now();

@@ -36,6 +36,9 @@ pub const MAX_INCOMPLETE_IN_ROW: u32 = 3;
 const STALL_PERIODS: f64 = 5.0;
 /// ...or within this long, whichever is longer.
 const MIN_STALL: Duration = Duration::from_millis(500);
+/// The trigger source by which the host triggers each frame itself (GenICam's name).
+pub const SOFTWARE_TRIGGER: &str = "Software";
+
 /// Without a frame rate (a triggered camera), how long a capture waits for a frame.
 const TRIGGERED_WAIT: Duration = Duration::from_secs(5);
 /// A frame rate read back this far from the one asked for was not reached.
@@ -317,6 +320,9 @@ pub struct GenicamCamera {
     last_frame_id: Option<u64>,
     counters: StreamCounters,
     acquiring: bool,
+    /// Triggered by the host (`--trigger Software`): each grab sends the trigger, so
+    /// each frame is exposed after the call that asks for it.
+    software_trigger: bool,
 }
 
 impl std::fmt::Debug for GenicamCamera {
@@ -405,6 +411,7 @@ impl GenicamCamera {
             last_frame_id: None,
             counters: StreamCounters::default(),
             acquiring: true,
+            software_trigger: settings.trigger.as_deref() == Some(SOFTWARE_TRIGGER),
         })
     }
 
@@ -455,6 +462,14 @@ impl GenicamCamera {
                 return Err(CaptureError::Lost {
                     camera: self.id.clone(),
                 });
+            }
+            if self.software_trigger {
+                self.camera
+                    .software_trigger()
+                    .map_err(|e| CaptureError::Trigger {
+                        camera: self.id.clone(),
+                        detail: e.message().to_owned(),
+                    })?;
             }
             let wait_us = u64::try_from(self.wait.as_micros()).unwrap_or(u64::MAX);
             let Some(buffer) = self.stream.timeout_pop_buffer(wait_us) else {

@@ -47,6 +47,14 @@ pub enum CaptureError {
         /// The camera's id.
         camera: String,
     },
+    /// A software-triggered live camera refused the trigger.
+    #[error("camera {camera}: the software trigger was refused: {detail}")]
+    Trigger {
+        /// The camera's id.
+        camera: String,
+        /// What the camera said.
+        detail: String,
+    },
     /// A live camera delivered a frame the host cannot read.
     #[error("camera {camera}: {detail}")]
     Format {

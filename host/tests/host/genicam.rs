@@ -547,7 +547,12 @@ fn autofocus_focuses_through_the_live_camera_from_where_the_piezo_is() {
     let rig = sim.rig();
     let model = track_model_file().to_str().unwrap().to_owned();
     let camera = format!("gige:{}", server.id());
-    for (strategy, start_um) in [("single-shot", 51.5), ("lock", 48.0)] {
+    for (strategy, start_um, trigger) in [
+        ("single-shot", 51.5, None),
+        ("lock", 48.0, None),
+        // The host triggers each frame after the piezo settled.
+        ("single-shot", 48.8, Some("Software")),
+    ] {
         {
             use zfocus::Stage as _;
             let mut stage = sim.stage().expect("stage");
@@ -556,7 +561,7 @@ fn autofocus_focuses_through_the_live_camera_from_where_the_piezo_is() {
                 .wait_settled(zfocus::AxisSelect::One(zfocus::Axis::Piezo), 5.0)
                 .expect("settle");
         }
-        let o = zfocus(&[
+        let mut args = vec![
             "autofocus",
             "--port",
             rig.port_path(),
@@ -567,7 +572,11 @@ fn autofocus_focuses_through_the_live_camera_from_where_the_piezo_is() {
             "--strategy",
             strategy,
             "--json",
-        ]);
+        ];
+        if let Some(t) = trigger {
+            args.extend(["--trigger", t]);
+        }
+        let o = zfocus(&args);
         assert!(o.status.success(), "{strategy}: {}", stderr(&o));
         let v = one_json_object(&o);
         let out = &v["outcome"];
@@ -705,6 +714,66 @@ fn servo_brings_the_served_pipette_into_focus_from_where_the_manipulator_is() {
         "the tip ended {tip_um:+.2} um from focus: {v}"
     );
     assert!(out["lowest_um"].as_f64().unwrap() >= 12_350.0, "{v}");
+    drop(server);
+    sim.shutdown();
+}
+
+/// `--trigger Software`: the host triggers each frame itself. Frames come only when
+/// asked for, each exposed after the call that asked (none skipped as stale, however
+/// long the host waited between calls), and the focus measured is the piezo's present
+/// position, with the camera's own free-running stream switched off.
+#[test]
+fn a_software_triggered_camera_exposes_each_frame_after_it_is_asked() {
+    use zfocus::camera::genicam::host_now_ns;
+    use zfocus::camera::Camera as _;
+    let _one = one_at_a_time();
+    let (sim, server) = served("TRIG1", still());
+    let mut cam = GenicamCamera::open(
+        Some(server.id()),
+        &GenicamSettings {
+            trigger: Some("Software".into()),
+            pixel_format: Some(PixelFormat::Mono8),
+            ..GenicamSettings::default()
+        },
+    )
+    .expect("open");
+    let served_before = server.counters().frames();
+    let mut exposed = Vec::new();
+    for i in 0..8 {
+        // Long pauses between frames: a free-running camera would have sent 5-10 frames
+        // in each at its 25 frames/s.
+        std::thread::sleep(Duration::from_millis(if i % 2 == 0 { 300 } else { 20 }));
+        let asked = host_now_ns();
+        let g = cam.grab().expect("a triggered frame");
+        assert!(
+            g.exposure_ns >= asked,
+            "frame {i} exposed {} ns before it was asked for",
+            asked - g.exposure_ns
+        );
+        exposed.push(g.exposure_ns);
+        let f = cam.capture().expect("capture");
+        assert_eq!(f.width_px, 256);
+    }
+    let c = cam.counters();
+    assert_eq!(c.complete, 16, "{c:?}");
+    assert_eq!(c.skipped, 0, "{c:?}");
+    // The camera rendered only what was asked (a frame in flight at most).
+    let served = server.counters().frames() - served_before;
+    assert!(
+        (16..=17).contains(&served),
+        "{served} frames served for 16 triggers"
+    );
+    // A source the camera lacks is named with the ones it has.
+    let e = GenicamCamera::open(
+        Some(server.id()),
+        &GenicamSettings {
+            trigger: Some("Line3".into()),
+            ..GenicamSettings::default()
+        },
+    )
+    .expect_err("no Line3");
+    assert!(e.to_string().contains("it offers Line0, Software"), "{e}");
+    drop(cam);
     drop(server);
     sim.shutdown();
 }

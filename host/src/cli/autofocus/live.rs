@@ -56,7 +56,7 @@ pub(super) fn validate(a: &AutofocusArgs) -> anyhow::Result<Live> {
     }
     #[cfg(feature = "genicam")]
     {
-        crate::cli::common::genicam::settings(&a.genicam, Some(a.fps))?;
+        crate::cli::common::genicam::settings(&a.genicam, a.genicam.frame_rate(a.fps))?;
         Ok(live)
     }
 }
@@ -78,7 +78,8 @@ pub(super) fn execute(c: &Config, live: &Live) -> anyhow::Result<bool> {
         bail!("--bench needs the simulated rig");
     };
     let model = super::read_model(c.model.as_deref().context("--model")?)?;
-    let settings = crate::cli::common::genicam::settings(&live.genicam, Some(c.fps))?;
+    let settings =
+        crate::cli::common::genicam::settings(&live.genicam, live.genicam.frame_rate(c.fps))?;
     let port = &live.port;
     let mut stage =
         zfocus::SerialStage::open(port).with_context(|| format!("cannot open {port}"))?;

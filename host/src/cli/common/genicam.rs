@@ -38,6 +38,13 @@ impl GenicamArgs {
             || self.gain.is_some()
             || self.trigger.is_some()
     }
+
+    /// The frame rate to set on the camera for a command whose `--fps` has a default:
+    /// none with `--trigger` (the trigger paces the frames; `--fps` then only describes
+    /// their rate to the loop).
+    pub fn frame_rate(&self, fps: f64) -> Option<f64> {
+        self.trigger.is_none().then_some(fps)
+    }
 }
 
 /// What a command on the simulated rig says to camera settings.

@@ -56,7 +56,7 @@ pub(super) fn validate(a: &TrackArgs) -> anyhow::Result<()> {
     bail!(crate::cli::common::genicam::NOT_BUILT);
     #[cfg(feature = "genicam")]
     {
-        crate::cli::common::genicam::settings(&a.genicam, Some(a.fps))?;
+        crate::cli::common::genicam::settings(&a.genicam, a.genicam.frame_rate(a.fps))?;
         Ok(())
     }
 }
@@ -91,7 +91,7 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
 
     let port = a.port.as_deref().unwrap_or_default();
     let id = gige_id(a.camera.as_deref().unwrap_or("gige"))?;
-    let settings = crate::cli::common::genicam::settings(&a.genicam, Some(a.fps))?;
+    let settings = crate::cli::common::genicam::settings(&a.genicam, a.genicam.frame_rate(a.fps))?;
     let model = super::platform_model(a)?;
     let sigma_cfg = match a.sigma_scale.as_str() {
         "auto" => SigmaScale::Auto,
