@@ -79,6 +79,9 @@ pub struct TrackRun {
     pub longest_rejection_run: usize,
     /// The filter's state after the last frame.
     pub final_state: FocusState,
+    /// Status exchanges that renewed the camera's mapping onto the controller's clock
+    /// during the run ([`Camera::keep_in_sync`]; 0 for a simulated camera).
+    pub clock_exchanges: usize,
     /// Retransmissions on the link over the run.
     pub retries: u64,
 }
@@ -200,6 +203,7 @@ fn run<C: Camera + ?Sized>(
     let (mut rejected_run, mut longest_run) = (0usize, 0usize);
     let mut last_phase = LockPhase::Idle;
     let mut prev_time_us = None;
+    let mut clock_exchanges = 0usize;
     for _ in 0..o.frames {
         let frame = camera.capture()?;
         let truth = frame.truth;
@@ -253,6 +257,8 @@ fn run<C: Camera + ?Sized>(
             rejected_run = 0;
         }
         last_phase = fs.lock;
+        // After the frame's measurement went out, so it adds nothing to its latency.
+        clock_exchanges += camera.keep_in_sync(stage)?;
         let stage_um = truth.and_then(|t| t.stage_z_um);
         rows.push(TrackRow {
             frame: frame.index,
@@ -293,6 +299,7 @@ fn run<C: Camera + ?Sized>(
         lost_reasons,
         longest_rejection_run: longest_run,
         final_state,
+        clock_exchanges,
         retries,
     })
 }

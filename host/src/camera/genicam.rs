@@ -22,7 +22,7 @@ use aravis::glib::prelude::Cast as _;
 use aravis::prelude::*;
 
 use super::pixels::PixelFormat;
-use super::timebase::{CameraToHost, HostToController};
+use super::timebase::{CameraToHost, HostToController, RESYNC_EXCHANGES};
 use super::{Camera, CaptureError};
 use crate::fit::FrameSpec;
 use crate::frames::Frame;
@@ -595,6 +595,16 @@ impl Camera for GenicamCamera {
     fn since_exposure(&self, frame: &Frame) -> Option<Duration> {
         let exposed = self.start_ns + (frame.timestamp_s * 1e9).round() as u64;
         Some(Duration::from_nanos(host_now_ns().saturating_sub(exposed)))
+    }
+
+    fn keep_in_sync(&mut self, stage: &mut dyn Stage) -> Result<usize, StageError> {
+        match &self.to_controller {
+            Some(map) if map.due(host_now_ns()) => {
+                self.sync_controller(stage, RESYNC_EXCHANGES)?;
+                Ok(RESYNC_EXCHANGES)
+            }
+            _ => Ok(0),
+        }
     }
 
     fn controller_time_us(&self, frame: &Frame) -> Option<u64> {

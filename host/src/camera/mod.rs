@@ -76,6 +76,14 @@ pub trait Camera {
         None
     }
 
+    /// For a camera on the controller's clock by measurement (a live camera after
+    /// `sync_controller`): renews that measurement when it is due, with a few status
+    /// exchanges through `stage`, so that a long run follows the clocks' drift. Returns
+    /// the exchanges made (0: not due, or a camera that needs none).
+    fn keep_in_sync(&mut self, _stage: &mut dyn crate::Stage) -> Result<usize, crate::StageError> {
+        Ok(0)
+    }
+
     /// How long ago `frame` was exposed, on the host's clock, for a live camera that
     /// knows (the loop's latency); `None` if not.
     fn since_exposure(&self, _frame: &Frame) -> Option<std::time::Duration> {

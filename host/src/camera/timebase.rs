@@ -28,6 +28,13 @@ pub const SYNCHRONISED_WITHIN_NS: u64 = 1_000_000_000;
 pub const CAMERA_WINDOW: usize = 256;
 /// Status exchanges over which the host -> controller offset is kept.
 pub const CONTROLLER_WINDOW: usize = 32;
+/// How often a long run renews the host -> controller offset, ns: two crystals drift
+/// apart by up to ~100 ppm (0.1 ms a second, 6 ms a minute), so an offset measured once
+/// at the start is stale within seconds. Each renewal is [`RESYNC_EXCHANGES`] exchanges,
+/// so the window spans the last 8 s.
+pub const RESYNC_EVERY_NS: u64 = 1_000_000_000;
+/// Status exchanges per renewal.
+pub const RESYNC_EXCHANGES: usize = 4;
 
 /// Of the last `window` `(value, key)` pairs, the value of the least key.
 #[derive(Debug, Clone)]
@@ -119,6 +126,7 @@ impl CameraToHost {
 pub struct HostToController {
     exchanges: WindowMin,
     offset_ns: Option<i128>,
+    last_ns: Option<u64>,
 }
 
 impl Default for HostToController {
@@ -133,6 +141,7 @@ impl HostToController {
         HostToController {
             exchanges: WindowMin::new(window),
             offset_ns: None,
+            last_ns: None,
         }
     }
 
@@ -143,6 +152,14 @@ impl HostToController {
         let mid = i128::from(sent_ns) + i128::from(round_trip / 2);
         let offset = i128::from(controller_us) * 1000 - mid;
         self.offset_ns = Some(self.exchanges.push(offset, i128::from(round_trip)));
+        self.last_ns = Some(received_ns);
+    }
+
+    /// Whether the offset is due for renewal at host time `now_ns`
+    /// ([`RESYNC_EVERY_NS`] after the last exchange, or never measured).
+    pub fn due(&self, now_ns: u64) -> bool {
+        self.last_ns
+            .is_none_or(|t| now_ns.saturating_sub(t) >= RESYNC_EVERY_NS)
     }
 
     /// `host_ns` on the controller's clock, us, once an exchange was observed.
@@ -163,6 +180,51 @@ impl HostToController {
 mod tests {
     use super::*;
     use crate::rng::SplitMix64 as Rng;
+
+    /// A controller whose crystal runs 100 ppm fast, exchanges of 60-160 us round trip:
+    /// an offset measured once at the start is 60 ms off ten minutes later; renewed every
+    /// second ([`RESYNC_EVERY_NS`], [`RESYNC_EXCHANGES`] at a time) it stays within the
+    /// round trip plus the window's 8 s of drift (0.8 ms).
+    #[test]
+    fn renewing_the_controller_offset_follows_a_drifting_crystal() {
+        let controller_us =
+            |host_ns: u64| (host_ns as f64 * (1.0 + 100e-6) / 1000.0) as u64 + 5_000_000;
+        let mut rng = Rng::new(11);
+        let mut exchange = |map: &mut HostToController, at_ns: u64| {
+            let rt = 60_000 + (rng.next_f64() * 100_000.0) as u64;
+            let read_at = at_ns + (rng.next_f64() * rt as f64) as u64;
+            map.observe(at_ns, controller_us(read_at), at_ns + rt);
+        };
+        let start_ns = 1_000_000_000;
+        let (mut once, mut renewed) = (HostToController::default(), HostToController::default());
+        for k in 0..32u64 {
+            exchange(&mut once, start_ns + k * 200_000);
+            exchange(&mut renewed, start_ns + k * 200_000);
+        }
+        let mut worst_us = 0.0f64;
+        let mut renewals = 0;
+        for ms in (0..600_000u64).step_by(10) {
+            let now = start_ns + 10_000_000 + ms * 1_000_000;
+            if renewed.due(now) {
+                renewals += 1;
+                for j in 0..RESYNC_EXCHANGES as u64 {
+                    exchange(&mut renewed, now + j * 200_000);
+                }
+            }
+            let truth = controller_us(now) as f64;
+            let err = renewed.to_controller_us(now).unwrap() as f64 - truth;
+            worst_us = worst_us.max(err.abs());
+        }
+        let end = start_ns + 610_000_000_000;
+        let stale_us = once.to_controller_us(end).unwrap() as f64 - controller_us(end) as f64;
+        assert!(stale_us.abs() > 55_000.0, "once: {stale_us} us");
+        assert!(worst_us < 1_000.0, "renewed: worst {worst_us} us");
+        // Once a second, give or take the 10 ms steps of this check and the burst itself.
+        assert!(
+            (590..=600).contains(&renewals),
+            "{renewals} renewals in 600 s"
+        );
+    }
 
     /// A camera clock 3.2 s behind the host's, transfer delays of 2 ms plus up to 6 ms
     /// of jitter: after a few frames the mapped time is within the floor's jitter of the

@@ -324,6 +324,12 @@ fn track_locks_on_the_two_process_rig() {
     assert!(o.status.success(), "{}", stderr(&o));
     let v = one_json_object(&o);
     assert_eq!(v["frames"], 400, "{v}");
+    // The clock mapping was renewed about once a second, 4 exchanges each.
+    let renewed = v["clock_exchanges_during_run"].as_u64().unwrap();
+    assert!(
+        (24..=40).contains(&renewed),
+        "{renewed} exchanges in 8 s: {v}"
+    );
     assert_eq!(v["lock_losses"], 0, "{v}");
     assert_eq!(v["stream"]["incomplete"], 0, "{v}");
     assert_eq!(v["stream"]["missed"], 0, "{v}");

@@ -217,6 +217,7 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
                 "sigma_scale": sigma_scale,
                 "latency_ms": {"median": lat_median, "p99": lat_p99, "max": lat_max},
                 "clock_sync_round_trip_ms": sync_s * 1e3,
+                "clock_exchanges_during_run": tracked.clock_exchanges,
                 "stream": counters,
                 "out": a.out,
             })
