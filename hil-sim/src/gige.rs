@@ -50,6 +50,10 @@ pub struct GigeConfig {
     pub interface: String,
     /// The camera's serial number (its GigE Vision id is "Aravis-Fake-" + it).
     pub serial: String,
+    /// A sensor larger than the scene's frame, width x height px (`None`: the scene's
+    /// frame): the rendered frame is repeated across it, for throughput measurements at
+    /// a real camera's sizes (the optics is still rendered once per frame).
+    pub sensor_px: Option<(u32, u32)>,
 }
 
 /// Why the served camera could not start.
@@ -67,6 +71,9 @@ pub enum GigeError {
         why: String,
     },
 }
+
+/// The largest sensor side served, px.
+pub const MAX_SENSOR_PX: u32 = 8192;
 
 /// The GigE Vision control protocol's UDP port (GVCP), which the device holds.
 pub const GVCP_PORT: u16 = 3956;
@@ -168,15 +175,15 @@ impl Fill {
         let [x0, y0, w, h] = region;
         let fw = self.frame.width as usize;
         let fh = self.frame.height as usize;
+        if fw == 0 || fh == 0 || self.frame.pixels.len() < fw * fh {
+            return Err("the renderer gave an empty frame".into());
+        }
         let bpp = if bits == BitDepth::Sixteen { 2 } else { 1 };
         for y in 0..h as usize {
             for x in 0..w as usize {
                 let (sx, sy) = (x + x0 as usize, y + y0 as usize);
-                let v = if sx < fw && sy < fh {
-                    self.frame.pixels[sy * fw + sx]
-                } else {
-                    0
-                };
+                // A sensor larger than the scene's frame repeats it.
+                let v = self.frame.pixels[(sy % fh) * fw + sx % fw];
                 let i = (y * w as usize + x) * bpp;
                 if bpp == 2 {
                     if let Some(d) = out.get_mut(i..i + 2) {
@@ -267,6 +274,22 @@ impl GigeServer {
     /// would reach either (a client once focused on the other rig's frames).
     pub fn start(clock: RigClock, config: GigeConfig) -> Result<GigeServer, GigeError> {
         config.object.validate()?;
+        let c = config.scene.camera_config();
+        let (fw, fh) = (c.width_px as u32, c.height_px as u32);
+        let (w, h) = match config.sensor_px {
+            Some((w, h)) if w >= fw && h >= fh && w <= MAX_SENSOR_PX && h <= MAX_SENSOR_PX => {
+                (w, h)
+            }
+            Some((w, h)) => {
+                return Err(GigeError::Serve {
+                    interface: config.interface.clone(),
+                    why: format!(
+                        "a {w}x{h} sensor: it must be at least the scene's {fw}x{fh} frame and at most {MAX_SENSOR_PX} px a side"
+                    ),
+                })
+            }
+            None => (fw, fh),
+        };
         if let Ok(ip) = config.interface.parse::<std::net::IpAddr>() {
             if let Err(e) = std::net::UdpSocket::bind((ip, GVCP_PORT)) {
                 return Err(GigeError::Serve {
@@ -288,8 +311,6 @@ impl GigeServer {
         };
         let microscope = Microscope::new(config.scene.camera_config())?;
         let renderer = SceneRenderer::new(config.scene.clone(), &microscope)?;
-        let c = config.scene.camera_config();
-        let (w, h) = (c.width_px as u32, c.height_px as u32);
         let fake = aravis::GvFakeCamera::new(Some(&config.interface), Some(&config.serial));
         if !fake.is_running() {
             return Err(GigeError::Serve {

@@ -19,6 +19,8 @@ fn serve_prints_the_camera_and_a_client_opens_it() {
             "platform-b",
             "--camera-serial",
             "BIN1",
+            "--camera-sensor",
+            "640x480",
             "--exit-on-eof",
         ])
         .stdin(Stdio::piped())
@@ -32,7 +34,8 @@ fn serve_prints_the_camera_and_a_client_opens_it() {
     let camera = lines.next().unwrap().unwrap();
     assert_eq!(camera, "camera: gige:Aravis-Fake-BIN1");
     let cam = aravis::Camera::new(Some("Aravis-Fake-BIN1")).expect("the camera opens");
-    assert_eq!(cam.sensor_size().unwrap(), (256, 256));
+    // A sensor larger than the scene's frame (which it repeats).
+    assert_eq!(cam.sensor_size().unwrap(), (640, 480));
     assert_eq!(cam.model_name().unwrap().as_str(), "Fake");
     drop(cam);
     // A second camera on the same address is refused: a client's requests would reach
@@ -66,6 +69,14 @@ fn a_camera_kind_or_scene_it_cannot_serve_is_refused() {
         (
             vec!["--camera", "gige", "--trajectory", "zigzag"],
             "expected static, sine or triangle",
+        ),
+        (
+            vec!["--camera", "gige", "--camera-sensor", "100x100"],
+            "it must be at least the scene's 256x256 frame",
+        ),
+        (
+            vec!["--camera", "gige", "--camera-sensor", "big"],
+            "expected WIDTHxHEIGHT in pixels",
         ),
     ] {
         let out = Command::new(env!("CARGO_BIN_EXE_zfocus-sim"))

@@ -62,6 +62,7 @@ fn main() -> anyhow::Result<()> {
             seed,
             interface: "127.0.0.1".into(),
             serial: "BENCH".into(),
+            sensor_px: None,
         },
     )?;
     let camera = format!("gige:{}", server.id());

@@ -78,6 +78,11 @@ struct ServeArgs {
     /// The camera's serial number (it is found as Aravis-Fake-SERIAL).
     #[arg(long, default_value = "ZF01", value_name = "SERIAL")]
     camera_serial: String,
+    /// The served camera's sensor, WxH px, at least the scene's frame (256x256 for the
+    /// platforms, 800x800 for the pipette; the default): the rendered frame is repeated
+    /// across a larger sensor, to measure a stream at a real camera's size.
+    #[arg(long, value_name = "WxH")]
+    camera_sensor: Option<String>,
 }
 
 /// Why `zfocus-sim` stopped with an error.
@@ -281,6 +286,22 @@ fn camera_plan(
     Ok(Some((scene, object_motion(args)?)))
 }
 
+/// `--camera-sensor WxH`.
+#[cfg(feature = "genicam")]
+fn sensor_px(arg: Option<&str>) -> Result<Option<(u32, u32)>, ServeError> {
+    let Some(a) = arg else { return Ok(None) };
+    let parsed = a
+        .to_lowercase()
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.trim().parse::<u32>().ok()?, h.trim().parse::<u32>().ok()?)));
+    match parsed {
+        Some(wh) => Ok(Some(wh)),
+        None => Err(ServeError::Camera(format!(
+            "--camera-sensor {a:?}: expected WIDTHxHEIGHT in pixels, e.g. 2048x2048"
+        ))),
+    }
+}
+
 /// Starts the camera of `plan`, and prints its id.
 fn serve_camera(
     args: &ServeArgs,
@@ -300,6 +321,7 @@ fn serve_camera(
                 seed: args.seed,
                 interface: args.camera_interface.clone(),
                 serial: args.camera_serial.clone(),
+                sensor_px: sensor_px(args.camera_sensor.as_deref())?,
             },
         )
         .map_err(|e| ServeError::Camera(e.to_string()))?;

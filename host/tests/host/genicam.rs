@@ -49,6 +49,7 @@ fn served(serial: &str, object: Trajectory) -> (SimSession, GigeServer) {
             seed: 3,
             interface: "127.0.0.1".into(),
             serial: serial.into(),
+            sensor_px: None,
         },
     )
     .expect("the camera serves on loopback");
@@ -677,6 +678,7 @@ fn servo_brings_the_served_pipette_into_focus_from_where_the_manipulator_is() {
             seed: 5,
             interface: "127.0.0.1".into(),
             serial: "SERVO1".into(),
+            sensor_px: None,
         },
     )
     .expect("the camera serves on loopback");
