@@ -98,17 +98,9 @@ pub struct TrackArgs {
     /// Run on the simulated rig.
     #[arg(long, conflicts_with = "port")]
     pub sim: bool,
-    /// Run on the controller on this serial port, with a live camera (--camera
-    /// gige[:ID], the `genicam` build) and a --model calibrated on it.
-    #[arg(long, value_name = "PATH")]
-    pub port: Option<String>,
-    /// With --port: the live camera, gige (the only GenICam camera found) or gige:ID.
-    /// --fps sets its frame rate.
-    #[arg(long, value_name = "gige[:ID]", requires = "port")]
-    pub camera: Option<String>,
-    /// With --camera: its settings.
+    /// A real rig: --port PATH --camera gige[:ID] and the camera's settings.
     #[command(flatten)]
-    pub genicam: crate::cli::common::genicam::GenicamArgs,
+    pub rig: crate::cli::common::genicam::LiveRigArgs,
     /// Scene: a static platform of paper 1 (platform-a, platform-b) or a microrobot
     /// (robot-a, robot-b).
     #[arg(long, default_value = "platform-a")]
@@ -275,13 +267,13 @@ pub fn main_track(args: TrackArgs, usage: u8) -> ExitCode {
 }
 
 fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
-    if a.port.is_some() {
+    if a.rig.port.is_some() {
         return live::validate(a);
     }
     if !a.sim {
         bail!("track needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID] (a controller and a live camera)");
     }
-    if a.camera.is_some() || a.genicam.any() {
+    if a.rig.camera.is_some() || a.rig.genicam.any() {
         bail!(crate::cli::common::genicam::SETTINGS_ARE_LIVE);
     }
     let robot = a.scene.starts_with("robot");
@@ -428,7 +420,7 @@ fn prepare(set: zfocus::depth::ModelSet, fast: bool) -> anyhow::Result<zfocus::d
 }
 
 fn run_track(a: &TrackArgs) -> anyhow::Result<()> {
-    if a.port.is_some() {
+    if a.rig.port.is_some() {
         return live::run(a);
     }
     if a.family {

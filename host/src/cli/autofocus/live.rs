@@ -21,8 +21,8 @@ pub(super) struct Live {
 
 /// Checks a `--port` run's arguments before anything is opened.
 pub(super) fn validate(a: &AutofocusArgs) -> anyhow::Result<Live> {
-    let port = a.port.clone().unwrap_or_default();
-    let Some(camera) = a.camera.as_deref() else {
+    let port = a.rig.port.clone().unwrap_or_default();
+    let Some(camera) = a.rig.camera.as_deref() else {
         bail!("autofocus --port needs --camera gige[:ID]: the live camera that sees the object (see `zfocus camera list`)");
     };
     let camera = gige_id(camera)?;
@@ -47,7 +47,7 @@ pub(super) fn validate(a: &AutofocusArgs) -> anyhow::Result<Live> {
     let live = Live {
         port,
         camera,
-        genicam: a.genicam.clone(),
+        genicam: a.rig.genicam.clone(),
     };
     #[cfg(not(feature = "genicam"))]
     {
@@ -56,7 +56,7 @@ pub(super) fn validate(a: &AutofocusArgs) -> anyhow::Result<Live> {
     }
     #[cfg(feature = "genicam")]
     {
-        crate::cli::common::genicam::settings(&a.genicam, a.genicam.frame_rate(a.fps))?;
+        crate::cli::common::genicam::settings(&a.rig.genicam, a.rig.genicam.frame_rate(a.fps))?;
         Ok(live)
     }
 }

@@ -120,17 +120,9 @@ pub struct AutofocusArgs {
     /// Run on the simulated rig.
     #[arg(long, conflicts_with = "port")]
     pub sim: bool,
-    /// Run on the controller on this serial port, with a live camera (--camera
-    /// gige[:ID], the `genicam` build) and a --model calibrated on it.
-    #[arg(long, value_name = "PATH")]
-    pub port: Option<String>,
-    /// With --port: the live camera, gige (the only GenICam camera found) or gige:ID.
-    /// --fps sets its frame rate.
-    #[arg(long, value_name = "gige[:ID]", requires = "port")]
-    pub camera: Option<String>,
-    /// With --camera: its settings.
+    /// A real rig: --port PATH --camera gige[:ID] and the camera's settings.
     #[command(flatten)]
-    pub genicam: crate::cli::common::genicam::GenicamArgs,
+    pub rig: crate::cli::common::genicam::LiveRigArgs,
     /// Scene: a static object on the piezo (platform-a, platform-b, robot-a, robot-b).
     #[arg(long, default_value = "platform-a")]
     pub scene: String,
@@ -241,11 +233,11 @@ fn strategy(a: &AutofocusArgs, s: StrategyArg) -> Strategy {
 }
 
 fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
-    let live = match &a.port {
+    let live = match &a.rig.port {
         Some(_) => Some(live::validate(a)?),
         None if !a.sim => bail!("autofocus needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID] --model FILE (a controller and a live camera)"),
         None => {
-            if a.genicam.any() {
+            if a.rig.genicam.any() {
                 bail!(crate::cli::common::genicam::SETTINGS_ARE_LIVE);
             }
             None

@@ -28,6 +28,23 @@ pub struct GenicamArgs {
     pub trigger: Option<String>,
 }
 
+/// Where a loop runs on a real rig (`track`, `autofocus`, `servo`): the controller's
+/// serial port and the live camera, with its settings.
+#[derive(Debug, Clone, Args, Default)]
+pub struct LiveRigArgs {
+    /// Run on the controller on this serial port, with a live camera (--camera
+    /// gige[:ID], the `genicam` build).
+    #[arg(long, value_name = "PATH")]
+    pub port: Option<String>,
+    /// With --port: the live camera, gige (the only GenICam camera found) or gige:ID
+    /// (see `zfocus camera list`).
+    #[arg(long, value_name = "gige[:ID]", requires = "port")]
+    pub camera: Option<String>,
+    /// With --camera: its settings.
+    #[command(flatten)]
+    pub genicam: GenicamArgs,
+}
+
 impl GenicamArgs {
     /// Whether any camera setting was given (they are for a live camera only).
     pub fn any(&self) -> bool {
@@ -42,6 +59,7 @@ impl GenicamArgs {
     /// The frame rate to set on the camera for a command whose `--fps` has a default:
     /// none with `--trigger` (the trigger paces the frames; `--fps` then only describes
     /// their rate to the loop).
+    #[cfg(feature = "genicam")]
     pub fn frame_rate(&self, fps: f64) -> Option<f64> {
         self.trigger.is_none().then_some(fps)
     }

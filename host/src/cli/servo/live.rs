@@ -22,8 +22,8 @@ pub struct Live {
 /// Checks a `--port` run's arguments before anything is opened: the floor and the
 /// region offset must be given (the simulated rig's defaults come from its known focus).
 pub fn validate(a: &ServoArgs) -> anyhow::Result<Live> {
-    let port = a.port.clone().unwrap_or_default();
-    let Some(camera) = a.camera.as_deref() else {
+    let port = a.rig.port.clone().unwrap_or_default();
+    let Some(camera) = a.rig.camera.as_deref() else {
         bail!("servo --port needs --camera gige[:ID]: the live camera that sees the pipette (see `zfocus camera list`)");
     };
     let camera = gige_id(camera)?;
@@ -46,7 +46,7 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Live> {
     let live = Live {
         port,
         camera,
-        settings: a.genicam.clone(),
+        settings: a.rig.genicam.clone(),
         fps: a.fps,
     };
     #[cfg(not(feature = "genicam"))]
@@ -56,7 +56,7 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Live> {
     }
     #[cfg(feature = "genicam")]
     {
-        crate::cli::common::genicam::settings(&a.genicam, a.fps)?;
+        crate::cli::common::genicam::settings(&a.rig.genicam, a.fps)?;
         Ok(live)
     }
 }

@@ -70,16 +70,9 @@ pub struct ServoArgs {
     /// Run on the simulated rig.
     #[arg(long, conflicts_with = "port")]
     pub sim: bool,
-    /// Run on the controller on this serial port, with a live camera (--camera
-    /// gige[:ID], the `genicam` build).
-    #[arg(long, value_name = "PATH")]
-    pub port: Option<String>,
-    /// With --port: the live camera, gige (the only GenICam camera found) or gige:ID.
-    #[arg(long, value_name = "gige[:ID]", requires = "port")]
-    pub camera: Option<String>,
-    /// With --camera: its settings.
+    /// A real rig: --port PATH --camera gige[:ID] and the camera's settings.
     #[command(flatten)]
-    pub genicam: crate::cli::common::genicam::GenicamArgs,
+    pub rig: crate::cli::common::genicam::LiveRigArgs,
     /// With --camera: its frame rate, frames/s (default: the camera's).
     #[arg(long, value_name = "FPS", requires = "camera")]
     pub fps: Option<f64>,
@@ -147,11 +140,11 @@ const MAX_START_UM: f64 = 120.0;
 
 /// Checks the command line into a [`Config`].
 pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
-    let live = match &a.port {
+    let live = match &a.rig.port {
         Some(_) => Some(live::validate(a)?),
         None if !a.sim => bail!("servo needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID] (a controller and a live camera)"),
         None => {
-            if a.genicam.any() {
+            if a.rig.genicam.any() {
                 bail!(crate::cli::common::genicam::SETTINGS_ARE_LIVE);
             }
             None

@@ -12,7 +12,7 @@ use crate::cli::common::genicam::gige_id;
 
 /// Checks a `--port` run's arguments before anything is opened.
 pub(super) fn validate(a: &TrackArgs) -> anyhow::Result<()> {
-    let Some(camera) = a.camera.as_deref() else {
+    let Some(camera) = a.rig.camera.as_deref() else {
         bail!("track --port needs --camera gige[:ID]: the live camera that sees the object (see `zfocus camera list`)");
     };
     gige_id(camera)?;
@@ -27,7 +27,7 @@ pub(super) fn validate(a: &TrackArgs) -> anyhow::Result<()> {
             "track --port needs --model FILE: a GPR calibrated on this camera with the object \
              still, e.g. `zfocus calibrate --port {} --camera {camera} --out model.json` \
              (or, for the simulated rig's served camera, `zfocus calibrate --sim --scene {}`)",
-            a.port.as_deref().unwrap_or("PATH"),
+            a.rig.port.as_deref().unwrap_or("PATH"),
             a.scene
         );
     }
@@ -56,7 +56,7 @@ pub(super) fn validate(a: &TrackArgs) -> anyhow::Result<()> {
     bail!(crate::cli::common::genicam::NOT_BUILT);
     #[cfg(feature = "genicam")]
     {
-        crate::cli::common::genicam::settings(&a.genicam, a.genicam.frame_rate(a.fps))?;
+        crate::cli::common::genicam::settings(&a.rig.genicam, a.rig.genicam.frame_rate(a.fps))?;
         Ok(())
     }
 }
@@ -89,9 +89,10 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
     use zfocus::hybrid::{Estimator, EstimatorConfig, HybridEstimator, SigmaScale};
     use zfocus::track::TrackOptions;
 
-    let port = a.port.as_deref().unwrap_or_default();
-    let id = gige_id(a.camera.as_deref().unwrap_or("gige"))?;
-    let settings = crate::cli::common::genicam::settings(&a.genicam, a.genicam.frame_rate(a.fps))?;
+    let port = a.rig.port.as_deref().unwrap_or_default();
+    let id = gige_id(a.rig.camera.as_deref().unwrap_or("gige"))?;
+    let settings =
+        crate::cli::common::genicam::settings(&a.rig.genicam, a.rig.genicam.frame_rate(a.fps))?;
     let model = super::platform_model(a)?;
     let sigma_cfg = match a.sigma_scale.as_str() {
         "auto" => SigmaScale::Auto,
@@ -200,7 +201,7 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
             "{}",
             json!({
                 "port": port,
-                "camera": a.camera,
+                "camera": a.rig.camera,
                 "scene": a.scene,
                 "lock": a.lock,
                 "frames": tracked.rows.len(),
@@ -226,7 +227,7 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
         println!(
             "{} frames in {wall_s:.1} s ({rate:.1} frames/s) from {} on {port}",
             tracked.rows.len(),
-            a.camera.as_deref().unwrap_or("gige")
+            a.rig.camera.as_deref().unwrap_or("gige")
         );
         if a.lock {
             match residual {
