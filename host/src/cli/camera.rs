@@ -201,6 +201,7 @@ mod live {
             ],
         )?;
         let started = std::time::Instant::now();
+        let (mut first_ns, mut last_ns) = (None, 0u64);
         for i in 0..a.count {
             if zfocus::interrupt::requested().is_some() {
                 anyhow::bail!(
@@ -211,6 +212,8 @@ mod live {
             let g = camera
                 .grab()
                 .with_context(|| format!("frame {i} of {}", a.count))?;
+            first_ns.get_or_insert(g.exposure_ns);
+            last_ns = g.exposure_ns;
             tiff.write(&g.frame)?;
             csv.write_row(&[
                 i.to_string(),
@@ -228,6 +231,15 @@ mod live {
         tiff.finish()?;
         csv.finish()?;
         let rate = a.count as f64 / wall.max(1e-9);
+        // The camera's own rate, from its exposures: below the one asked for, the camera
+        // (or its link) cannot keep up, whatever it accepted as a setting.
+        let camera_rate = first_ns
+            .filter(|_| a.count > 1)
+            .map(|f| (a.count - 1) as f64 / (last_ns.saturating_sub(f) as f64 * 1e-9).max(1e-9));
+        let short = match (settings.frame_rate, camera_rate) {
+            (Some(asked), Some(got)) if got < RATE_REACHED * asked => Some((asked, got)),
+            _ => None,
+        };
         if a.json {
             println!(
                 "{}",
@@ -239,6 +251,8 @@ mod live {
                     "csv": csv_path,
                     "wall_s": wall,
                     "frames_per_s": rate,
+                    "camera_frames_per_s": camera_rate,
+                    "rate_not_reached": short.is_some(),
                     "stream": counters,
                 })
             );
@@ -252,8 +266,16 @@ mod live {
                 csv_path.display()
             );
         }
+        if let (Some((asked, got)), false) = (short, a.json) {
+            eprintln!(
+                "note: asked for {asked} frames/s and the camera exposed {got:.1} frames/s: it (or its link) cannot keep up at this size and format; lower --fps, the region or the bit depth"
+            );
+        }
         Ok(true)
     }
+
+    /// Below this fraction of the asked frame rate, `grab` says the rate was not reached.
+    const RATE_REACHED: f64 = 0.9;
 
     /// Checks the outputs of `grab` before the camera is opened.
     pub fn check_grab(a: &GrabArgs) -> anyhow::Result<()> {

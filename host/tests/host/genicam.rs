@@ -145,6 +145,60 @@ fn a_served_camera_is_listed_described_and_grabbed() {
     sim.shutdown();
 }
 
+/// A frame rate the camera accepts as a setting but cannot keep: 40 frames/s asked of
+/// a 2048 x 2048 Mono16 sensor, which the served camera exposes at most about 10 times
+/// a second (it renders, then sends 5600 packets). `grab` measures the camera's own
+/// rate from its exposures and says so, beside the frames it did get.
+#[test]
+fn grab_says_when_the_camera_cannot_keep_the_asked_rate() {
+    let _one = one_at_a_time();
+    let sim = SimSession::spawn(SimConfig::default()).expect("rig");
+    let server = GigeServer::start(
+        sim.rig().clock(),
+        GigeConfig {
+            scene: zfocus::sim::Scene::by_name("platform-a").expect("scene"),
+            object: still(),
+            seed: 3,
+            interface: "127.0.0.1".into(),
+            serial: "BIG1".into(),
+            sensor_px: Some((2048, 2048)),
+        },
+    )
+    .expect("the camera serves on loopback");
+    let dir = Scratch::new("gige-big");
+    let camera = format!("gige:{}", server.id());
+    let out = dir.path("b.tif");
+    let args = [
+        "camera",
+        "grab",
+        "--camera",
+        &camera,
+        "--count",
+        "6",
+        "--fps",
+        "40",
+        "--pixel-format",
+        "Mono16",
+        "--out",
+        &out,
+    ];
+    let o = zfocus(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("asked for 40 frames/s and the camera exposed"),
+        "{}",
+        stderr(&o)
+    );
+    let o = zfocus(&[&args[..], &["--json", "--force"]].concat());
+    let g = one_json_object(&o);
+    assert_eq!(g["rate_not_reached"], true, "{g}");
+    let got = g["camera_frames_per_s"].as_f64().unwrap();
+    assert!(got < 20.0, "{g}");
+    assert_eq!(g["frames"], 6, "{g}");
+    drop(server);
+    sim.shutdown();
+}
+
 #[test]
 fn settings_the_camera_cannot_take_are_refused_before_acquisition() {
     let _one = one_at_a_time();
