@@ -233,16 +233,9 @@ fn strategy(a: &AutofocusArgs, s: StrategyArg) -> Strategy {
 }
 
 fn validate(a: &AutofocusArgs) -> anyhow::Result<Config> {
-    let live = match &a.rig.port {
-        Some(_) => Some(live::validate(a)?),
-        None if !a.sim => bail!("autofocus needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID] --model FILE (a controller and a live camera)"),
-        None => {
-            if a.rig.genicam.any() {
-                bail!(crate::cli::common::genicam::SETTINGS_ARE_LIVE);
-            }
-            None
-        }
-    };
+    let live = a
+        .rig
+        .select(a.sim, "autofocus", " --model FILE", || live::validate(a))?;
     let scene = zfocus::sim::Scene::by_name(&a.scene)
         .map_err(|e| anyhow::anyhow!("--scene {}: {e}", a.scene))?;
     if matches!(scene, zfocus::sim::Scene::Pipette(_)) {

@@ -45,6 +45,28 @@ pub struct LiveRigArgs {
     pub genicam: GenicamArgs,
 }
 
+impl LiveRigArgs {
+    /// The rig `command` runs on: `Some(live())` with --port, `None` with --sim (where
+    /// camera settings are refused); without either, an error naming both (`needs`:
+    /// what a live run needs besides, e.g. " --model FILE").
+    pub fn select<T>(
+        &self,
+        sim: bool,
+        command: &str,
+        needs: &str,
+        live: impl FnOnce() -> anyhow::Result<T>,
+    ) -> anyhow::Result<Option<T>> {
+        match &self.port {
+            Some(_) => live().map(Some),
+            None if !sim => anyhow::bail!(
+                "{command} needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID]{needs} (a controller and a live camera)"
+            ),
+            None if self.genicam.any() => anyhow::bail!(SETTINGS_ARE_LIVE),
+            None => Ok(None),
+        }
+    }
+}
+
 impl GenicamArgs {
     /// Whether any camera setting was given (they are for a live camera only).
     pub fn any(&self) -> bool {

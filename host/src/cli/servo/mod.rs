@@ -140,16 +140,7 @@ const MAX_START_UM: f64 = 120.0;
 
 /// Checks the command line into a [`Config`].
 pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
-    let live = match &a.rig.port {
-        Some(_) => Some(live::validate(a)?),
-        None if !a.sim => bail!("servo needs a rig: --sim (the simulated one) or --port PATH --camera gige[:ID] (a controller and a live camera)"),
-        None => {
-            if a.rig.genicam.any() {
-                bail!(crate::cli::common::genicam::SETTINGS_ARE_LIVE);
-            }
-            None
-        }
-    };
+    let live = a.rig.select(a.sim, "servo", "", || live::validate(a))?;
     if !(a.focus_at_um.is_finite() && (200.0..=24_800.0).contains(&a.focus_at_um)) {
         bail!(
             "--focus-at-um {} must lie in 200..=24800 um (the manipulator's 25 mm travel, with room for the floor and the starts)",
