@@ -56,6 +56,31 @@ fn served(serial: &str, object: Trajectory) -> (SimSession, GigeServer) {
     (sim, server)
 }
 
+/// `zfocus track --port PORT --camera CAMERA --model MODEL --fps 50 --lock --json` for
+/// `duration_s`, in another process, its output piped.
+fn track_with_lock(port: &str, camera: &str, model: &str, duration_s: &str) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_zfocus"))
+        .args([
+            "track",
+            "--port",
+            port,
+            "--camera",
+            camera,
+            "--model",
+            model,
+            "--fps",
+            "50",
+            "--duration-s",
+            duration_s,
+            "--lock",
+            "--json",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("zfocus track")
+}
+
 fn still() -> Trajectory {
     Trajectory::Static { z_um: 0.0 }
 }
@@ -337,26 +362,7 @@ fn track_locks_on_the_two_process_rig() {
     let rig = sim.rig();
     let model = track_model_file().to_str().unwrap().to_owned();
     let camera = format!("gige:{}", server.id());
-    let child = Command::new(env!("CARGO_BIN_EXE_zfocus"))
-        .args([
-            "track",
-            "--port",
-            rig.port_path(),
-            "--camera",
-            &camera,
-            "--model",
-            &model,
-            "--fps",
-            "50",
-            "--duration-s",
-            "8",
-            "--lock",
-            "--json",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("zfocus track");
+    let child = track_with_lock(rig.port_path(), &camera, &model, "8");
     // The referee: the object's true defocus, sampled while the run goes on.
     let mut samples = Vec::new();
     let t0 = Instant::now();
@@ -492,26 +498,7 @@ fn a_camera_lost_mid_track_ends_the_run_and_releases_the_lock() {
     let rig = sim.rig();
     let model = track_model_file().to_str().unwrap().to_owned();
     let camera = format!("gige:{}", server.id());
-    let mut child = Command::new(env!("CARGO_BIN_EXE_zfocus"))
-        .args([
-            "track",
-            "--port",
-            rig.port_path(),
-            "--camera",
-            &camera,
-            "--model",
-            &model,
-            "--fps",
-            "50",
-            "--duration-s",
-            "30",
-            "--lock",
-            "--json",
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("zfocus track");
+    let mut child = track_with_lock(rig.port_path(), &camera, &model, "30");
     // Wait until the lock holds, then pull the camera.
     let t0 = Instant::now();
     loop {
