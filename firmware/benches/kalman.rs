@@ -1,7 +1,12 @@
 //! Cost of the depth filter per frame: one predict + one update, and one whole
 //! `DepthFusion::fuse` (time checks, stage-history lookups, predict, update).
 //!
-//! Run: `cargo bench -p zfocus-firmware --bench kalman`. Issue 5's target: <= 1 us.
+//! Run: `cargo bench -p zfocus-firmware --bench kalman`. Issue 5's target: <= 1 us; issue
+//! 20's: the nalgebra filter within 1.5x of the hand-written one it replaced, timed here
+//! beside it (`tests/reference/kalman_v1.rs`).
+
+#[path = "../tests/reference/kalman_v1.rs"]
+mod v1;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use std::hint::black_box;
@@ -15,7 +20,7 @@ fn bench(c: &mut Criterion) {
     let mut f = KalmanFilter::new(default_filter_tuning());
     f.start(1_000.0, 2_500.0).expect("valid");
     let mut k = 0u32;
-    c.bench_function("kalman predict + update", |b| {
+    c.bench_function("kalman predict + update (nalgebra)", |b| {
         b.iter(|| {
             k = k.wrapping_add(1);
             // A small deterministic wobble so the update is never trivially zero.
@@ -24,6 +29,21 @@ fn bench(c: &mut Criterion) {
             black_box(f.update_absolute(black_box(z), black_box(2_500.0)))
         })
     });
+
+    let mut f = v1::KalmanFilter::new(default_filter_tuning());
+    f.start(1_000.0, 2_500.0).expect("valid");
+    let mut k = 0u32;
+    c.bench_function(
+        "kalman predict + update (hand-written 2x2, before issue 20)",
+        |b| {
+            b.iter(|| {
+                k = k.wrapping_add(1);
+                let z = 1_000.0 + (k % 7) as f32;
+                f.predict(black_box(0.01), black_box(0.0));
+                black_box(f.update_absolute(black_box(z), black_box(2_500.0)))
+            })
+        },
+    );
 
     // A full history (a slew every 5 ms), and a measurement 3 ms old, every time in order.
     let mut history = StageHistory::<STAGE_HISTORY_KNOTS>::new();

@@ -1,4 +1,5 @@
 //! The depth Kalman filter: state `[defocus, rate]`, scalar measurements, Joseph-form update.
+//! (One filter over nalgebra matrices for any state model; see the end of these docs.)
 //!
 //! This is paper 1's filter (eqs. 10-11), generalised to irregular frame times and to a
 //! moving stage. The state is `x = [d, v]`: `d` the defocus (nm, object minus focal plane,
@@ -35,8 +36,19 @@
 //!   `P = [[r2, r2 / dt], [r2 / dt, (r1 + r2) / dt^2]]`, and counts a re-acquisition.
 //!   An isolated outlier is still rejected and leaves the state as the prediction.
 //!
+//! The equations are written once, for any number of states, on nalgebra's fixed-size
+//! matrices (`SMatrix`, `SVector`; no heap, no std): [`Kalman`] is the filter over a
+//! [`StateModel`], which says `F`, `Q`, `B`, the measurement rows and how to start, and
+//! [`KalmanFilter`] is the instance the controller runs, [`Kalman`] over
+//! [`ConstantVelocity`] (the model above). Issue 20 moved the filter onto nalgebra; the
+//! hand-written 2x2 filter it replaced is kept as `tests/reference/kalman_v1.rs`, which
+//! `tests/kalman_replay.rs` replays against it.
+//!
 //! This module owns the numbers only: no time stamps, no stage, no link (see `fusion.rs`).
 
+use core::marker::PhantomData;
+
+use nalgebra::{SMatrix, SVector};
 use zfocus_protocol::{FilterTuning, Rejection, TuningField};
 
 /// The filter tuning the controller boots with.
@@ -115,6 +127,91 @@ pub struct FilterStats {
     pub manoeuvres: u32,
 }
 
+/// A linear state model of the depth filter: what the `N` states are, how they move over
+/// `dt` seconds (eq. 10: `x(t) = F x(t - dt) + B u + w`, `w ~ N(0, Q)`), which state rows
+/// the two kinds of measurement see (eq. 11), and how the filter starts from measurements.
+///
+/// The filter ([`Kalman`]) owns the gate, the Joseph-form update, manoeuvre compensation and
+/// re-acquisition; a model owns only these matrices, so a third state (an acceleration) or
+/// another measurement row is a new model, not a new filter.
+pub trait StateModel<const N: usize> {
+    /// `F(dt)`, the state transition over `dt_s` seconds (`dt_s >= 0`, finite).
+    fn transition(dt_s: f32) -> SMatrix<f32, N, N>;
+    /// `Q(dt)`, the process noise over `dt_s` seconds for the tuning's spectral density `q`.
+    fn process_noise(q: f32, dt_s: f32) -> SMatrix<f32, N, N>;
+    /// `B`, the state's response to a known stage displacement of 1 nm.
+    fn control() -> SVector<f32, N>;
+    /// `h` of an absolute defocus measurement (eq. 11, first row).
+    fn absolute_row() -> SVector<f32, N>;
+    /// `h` of a defocus increment over `span_s` seconds (eq. 11, second row).
+    fn increment_row(span_s: f32) -> SVector<f32, N>;
+    /// The state and covariance after one absolute measurement `z` of variance `r`.
+    fn start(z: f32, r: f32, tuning: &FilterTuning) -> (SVector<f32, N>, SMatrix<f32, N, N>);
+    /// The state and covariance from two absolute measurements `dt_s` apart (re-acquisition):
+    /// `(z1, r1)` the earlier, `(z2, r2)` the later.
+    fn restart(
+        earlier: (f32, f32),
+        later: (f32, f32),
+        dt_s: f32,
+        tuning: &FilterTuning,
+    ) -> (SVector<f32, N>, SMatrix<f32, N, N>);
+}
+
+/// Paper 1's model, `x = [defocus nm, rate nm/s]`: constant velocity driven by white
+/// acceleration (see the module docs for `F`, `Q`, `B` and the measurement rows).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ConstantVelocity;
+
+impl StateModel<2> for ConstantVelocity {
+    fn transition(dt_s: f32) -> SMatrix<f32, 2, 2> {
+        SMatrix::<f32, 2, 2>::new(1.0, dt_s, 0.0, 1.0)
+    }
+
+    fn process_noise(q: f32, dt_s: f32) -> SMatrix<f32, 2, 2> {
+        let dt2 = dt_s * dt_s;
+        let (q00, q01, q11) = (q * dt2 * dt_s / 3.0, q * dt2 / 2.0, q * dt_s);
+        SMatrix::<f32, 2, 2>::new(q00, q01, q01, q11)
+    }
+
+    fn control() -> SVector<f32, 2> {
+        SVector::<f32, 2>::new(1.0, 0.0)
+    }
+
+    fn absolute_row() -> SVector<f32, 2> {
+        SVector::<f32, 2>::new(1.0, 0.0)
+    }
+
+    fn increment_row(span_s: f32) -> SVector<f32, 2> {
+        SVector::<f32, 2>::new(0.0, span_s)
+    }
+
+    fn start(z: f32, r: f32, tuning: &FilterTuning) -> (SVector<f32, 2>, SMatrix<f32, 2, 2>) {
+        (
+            SVector::<f32, 2>::new(z, 0.0),
+            SMatrix::<f32, 2, 2>::new(r, 0.0, 0.0, tuning.initial_rate_variance_nm2_per_s2),
+        )
+    }
+
+    /// Two-point differencing (Bar-Shalom et al., ch. 5.5.3): `x = [z2, (z2 - z1) / dt]`,
+    /// `P = [[r2, r2 / dt], [r2 / dt, (r1 + r2) / dt^2]]`; with no time between them, the
+    /// later measurement alone as [`StateModel::start`] takes it.
+    fn restart(
+        (z1, r1): (f32, f32),
+        (z2, r2): (f32, f32),
+        dt_s: f32,
+        tuning: &FilterTuning,
+    ) -> (SVector<f32, 2>, SMatrix<f32, 2, 2>) {
+        if dt_s.is_nan() || dt_s <= 0.0 {
+            return Self::start(z2, r2, tuning);
+        }
+        let p01 = r2 / dt_s;
+        (
+            SVector::<f32, 2>::new(z2, (z2 - z1) / dt_s),
+            SMatrix::<f32, 2, 2>::new(r2, p01, p01, (r1 + r2) / (dt_s * dt_s)),
+        )
+    }
+}
+
 /// The run of consecutive absolute measurements beyond the gate.
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct RejectedRun {
@@ -140,38 +237,44 @@ pub struct Innovation {
     pub distance2: f32,
 }
 
-/// The `[defocus, rate]` Kalman filter (f32, no heap).
+/// The depth Kalman filter over a [`StateModel`] of `N` states (f32, fixed-size nalgebra
+/// matrices, no heap).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct KalmanFilter {
+pub struct Kalman<const N: usize, M> {
     tuning: FilterTuning,
-    /// `[defocus nm, rate nm/s]`.
-    x: [f32; 2],
-    /// Covariance `[P00, P01, P11]` (symmetric, so `P10 = P01`).
-    p: [f32; 3],
+    /// The state, in the model's units.
+    x: SVector<f32, N>,
+    /// Its covariance, kept exactly symmetric.
+    p: SMatrix<f32, N, N>,
     started: bool,
     stats: FilterStats,
-    /// The process noise `Q` the last prediction added, `[Q00, Q01, Q11]` (manoeuvre
-    /// compensation adds a multiple of it); zero once a measurement has used it.
-    q_step: [f32; 3],
+    /// The process noise `Q` the last prediction added (manoeuvre compensation adds a
+    /// multiple of it); zero once a measurement has used it.
+    q_step: SMatrix<f32, N, N>,
     /// The present run of gate rejections, if any.
     rejected: Option<RejectedRun>,
+    model: PhantomData<M>,
 }
 
-impl KalmanFilter {
+/// The filter the controller runs: paper 1's `[defocus nm, rate nm/s]` model.
+pub type KalmanFilter = Kalman<2, ConstantVelocity>;
+
+impl<const N: usize, M: StateModel<N>> Kalman<N, M> {
     /// A filter that has not started; invalid tuning falls back to [`default_filter_tuning`].
     pub fn new(tuning: FilterTuning) -> Self {
         let tuning = match validate_filter_tuning(&tuning) {
             Ok(()) => tuning,
             Err(_) => default_filter_tuning(),
         };
-        KalmanFilter {
+        Kalman {
             tuning,
-            x: [0.0; 2],
-            p: [0.0; 3],
+            x: SVector::zeros(),
+            p: SMatrix::zeros(),
             started: false,
             stats: FilterStats::default(),
-            q_step: [0.0; 3],
+            q_step: SMatrix::zeros(),
             rejected: None,
+            model: PhantomData,
         }
     }
 
@@ -180,12 +283,12 @@ impl KalmanFilter {
         self.tuning
     }
 
-    /// Forgets the estimate (the next [`KalmanFilter::start`] begins afresh); keeps the counters.
+    /// Forgets the estimate (the next [`Kalman::start`] begins afresh); keeps the counters.
     pub fn reset(&mut self) {
         self.started = false;
-        self.x = [0.0; 2];
-        self.p = [0.0; 3];
-        self.q_step = [0.0; 3];
+        self.x = SVector::zeros();
+        self.p = SMatrix::zeros();
+        self.q_step = SMatrix::zeros();
         self.rejected = None;
     }
 
@@ -194,14 +297,15 @@ impl KalmanFilter {
         self.started
     }
 
-    /// `[defocus nm, rate nm/s]`.
-    pub fn state(&self) -> [f32; 2] {
-        self.x
+    /// The state; for [`KalmanFilter`], `[defocus nm, rate nm/s]`.
+    pub fn state(&self) -> [f32; N] {
+        self.x.into()
     }
 
-    /// Covariance `[[P00, P01], [P01, P11]]` (nm^2, nm^2/s, nm^2/s^2).
-    pub fn covariance(&self) -> [[f32; 2]; 2] {
-        [[self.p[0], self.p[1]], [self.p[1], self.p[2]]]
+    /// The covariance as rows (it is symmetric); for [`KalmanFilter`],
+    /// `[[P00, P01], [P01, P11]]` in nm^2, nm^2/s, nm^2/s^2.
+    pub fn covariance(&self) -> [[f32; N]; N] {
+        self.p.transpose().into()
     }
 
     /// The counters.
@@ -223,22 +327,23 @@ impl KalmanFilter {
         why
     }
 
-    /// Starts the filter from an absolute defocus `z_nm` of variance `r_nm2`:
-    /// `x = [z, 0]`, `P = diag(r, initial rate variance)`. Not gated.
+    /// Starts the filter from an absolute defocus `z_nm` of variance `r_nm2`, as the model
+    /// says ([`ConstantVelocity`]: `x = [z, 0]`, `P = diag(r, initial rate variance)`).
+    /// Not gated.
     pub fn start(&mut self, z_nm: f32, r_nm2: f32) -> Result<(), Rejection> {
         check_measurement(z_nm, r_nm2).map_err(|why| self.count_rejection(why))?;
-        self.x = [z_nm, 0.0];
-        self.p = [r_nm2, 0.0, self.tuning.initial_rate_variance_nm2_per_s2];
+        (self.x, self.p) = M::start(z_nm, r_nm2, &self.tuning);
         self.started = true;
-        self.q_step = [0.0; 3];
+        self.q_step = SMatrix::zeros();
         self.rejected = None;
         self.stats.accepted = self.stats.accepted.saturating_add(1);
         Ok(())
     }
 
-    /// Eq. 10: advances the state by `dt_s` seconds and applies the stage displacement
-    /// `stage_delta_nm` (control input `B u`). A negative or non-finite `dt_s` counts as 0;
-    /// a non-finite displacement as none. If the covariance overflows, the filter resets.
+    /// Eq. 10: `x = F x + B u`, `P = F P F^T + Q` over `dt_s` seconds with the stage
+    /// displacement `stage_delta_nm` as the known input `u`. A negative or non-finite `dt_s`
+    /// counts as 0; a non-finite displacement as none. If the covariance overflows, the
+    /// filter resets.
     pub fn predict(&mut self, dt_s: f32, stage_delta_nm: f32) {
         let dt = if dt_s.is_finite() && dt_s > 0.0 {
             dt_s
@@ -250,21 +355,14 @@ impl KalmanFilter {
         } else {
             0.0
         };
-        let q = self.tuning.process_noise_nm2_per_s3;
-        let [a, b, c] = self.p;
-        self.x = [self.x[0] + dt * self.x[1] + u, self.x[1]];
-        // F P F^T + Q, written out for the 2x2 case.
-        let dt2 = dt * dt;
-        self.q_step = [q * dt2 * dt / 3.0, q * dt2 / 2.0, q * dt];
-        self.p = [
-            a + 2.0 * dt * b + dt2 * c + self.q_step[0],
-            b + dt * c + self.q_step[1],
-            c + self.q_step[2],
-        ];
+        let f = M::transition(dt);
+        self.x = f * self.x + M::control() * u;
+        self.q_step = M::process_noise(self.tuning.process_noise_nm2_per_s3, dt);
+        self.p = symmetric(f * self.p * f.transpose() + self.q_step);
         if let Some(run) = self.rejected.as_mut() {
             run.since_s += dt;
         }
-        if !(self.x.iter().chain(&self.p).all(|v| v.is_finite())) {
+        if !(self.x.iter().chain(self.p.iter()).all(|v| v.is_finite())) {
             self.reset();
             return;
         }
@@ -277,8 +375,9 @@ impl KalmanFilter {
     /// `reacquire_after`-th gate rejection in a row (residuals of one sign) restarts the
     /// filter from the last two rejected values instead (see the module docs).
     pub fn update_absolute(&mut self, z_nm: f32, r_nm2: f32) -> Result<Innovation, Rejection> {
-        let predicted = self.x[0];
-        let result = self.update([1.0, 0.0], z_nm, r_nm2);
+        let h = M::absolute_row();
+        let predicted = h.dot(&self.x);
+        let result = self.update(h, z_nm, r_nm2);
         if result != Err(Rejection::Outlier) {
             self.rejected = None;
             return result;
@@ -307,26 +406,17 @@ impl KalmanFilter {
             });
             return result;
         }
-        // Re-acquire by two-point differencing of the last two rejected measurements.
-        let dt = run.since_s;
-        let (x, p) = if run.count >= 2 && dt > 0.0 {
-            (
-                [z_nm, (z_nm - run.z_nm) / dt],
-                [r_nm2, r_nm2 / dt, (run.r_nm2 + r_nm2) / (dt * dt)],
-            )
-        } else {
-            (
-                [z_nm, 0.0],
-                [r_nm2, 0.0, self.tuning.initial_rate_variance_nm2_per_s2],
-            )
-        };
-        if !(x.iter().chain(&p).all(|v| v.is_finite())) {
+        // Re-acquire from the last two rejected measurements (one if the run is a single
+        // measurement or no time passed between them).
+        let dt = if run.count >= 2 { run.since_s } else { 0.0 };
+        let (x, p) = M::restart((run.z_nm, run.r_nm2), (z_nm, r_nm2), dt, &self.tuning);
+        if !(x.iter().chain(p.iter()).all(|v| v.is_finite())) {
             self.rejected = None;
             return result;
         }
         self.x = x;
         self.p = keep_positive_definite(p);
-        self.q_step = [0.0; 3];
+        self.q_step = SMatrix::zeros();
         self.rejected = None;
         // The rejection just counted is a re-acquisition, not an outlier.
         self.stats.outliers = self.stats.outliers.saturating_sub(1);
@@ -340,7 +430,7 @@ impl KalmanFilter {
     }
 
     /// Eq. 11, second row: fuses the object's own defocus change `dz_nm` (stage motion already
-    /// removed) over the last `span_s` seconds, variance `r_nm2`: `h = [0, span]`.
+    /// removed) over the last `span_s` seconds, variance `r_nm2`.
     pub fn update_increment(
         &mut self,
         dz_nm: f32,
@@ -350,14 +440,14 @@ impl KalmanFilter {
         if !(span_s.is_finite() && span_s > 0.0) {
             return Err(self.count_rejection(Rejection::OutOfOrder));
         }
-        self.update([0.0, span_s], dz_nm, r_nm2)
+        self.update(M::increment_row(span_s), dz_nm, r_nm2)
     }
 
     /// Fuses the scalar measurement `z = h x + e`, `var(e) = r`, with the Mahalanobis gate
     /// `(z - h x)^2 / S <= gate_sigma^2` and the Joseph-form covariance update
     /// `P = (I - K h) P (I - K h)^T + K r K^T`, which keeps `P` symmetric positive definite
     /// for any gain (unlike `(I - K h) P`).
-    pub fn update(&mut self, h: [f32; 2], z: f32, r: f32) -> Result<Innovation, Rejection> {
+    pub fn update(&mut self, h: SVector<f32, N>, z: f32, r: f32) -> Result<Innovation, Rejection> {
         check_measurement(z, r).map_err(|why| self.count_rejection(why))?;
         if !h.iter().all(|v| v.is_finite()) {
             return Err(self.count_rejection(Rejection::NotFinite));
@@ -365,14 +455,13 @@ impl KalmanFilter {
         if !self.started {
             return Err(self.count_rejection(Rejection::NotStarted));
         }
-        let residual = z - (h[0] * self.x[0] + h[1] * self.x[1]);
-        let innovation_of = |p: [f32; 3]| {
-            let [a, b, c] = p;
-            let ph = [a * h[0] + b * h[1], b * h[0] + c * h[1]];
-            let s = h[0] * ph[0] + h[1] * ph[1] + r;
+        let residual = z - h.dot(&self.x);
+        let innovation_of = |p: &SMatrix<f32, N, N>| {
+            let ph = p * h;
+            let s = h.dot(&ph) + r;
             (ph, s, residual * residual / s)
         };
-        let (mut ph, mut s, mut distance2) = innovation_of(self.p);
+        let (mut ph, mut s, mut distance2) = innovation_of(&self.p);
         if !(s.is_finite() && s > 0.0 && distance2.is_finite()) {
             return Err(self.count_rejection(Rejection::NotFinite));
         }
@@ -381,21 +470,14 @@ impl KalmanFilter {
         let mut manoeuvre = false;
         if distance2 > self.tuning.manoeuvre_nis && factor > 1.0 {
             // Manoeuvre compensation: this step's process noise times `factor`.
-            let extra = factor - 1.0;
-            let q = self.q_step;
-            let boosted = keep_positive_definite([
-                self.p[0] + extra * q[0],
-                self.p[1] + extra * q[1],
-                self.p[2] + extra * q[2],
-            ]);
-            let (ph_b, s_b, d2_b) = innovation_of(boosted);
+            let boosted = keep_positive_definite(self.p + self.q_step * (factor - 1.0));
+            let (ph_b, s_b, d2_b) = innovation_of(&boosted);
             if s_b.is_finite() && s_b > 0.0 && d2_b.is_finite() && d2_b <= gate * gate {
                 self.p = boosted;
                 (ph, s, distance2) = (ph_b, s_b, d2_b);
                 manoeuvre = true;
             }
         }
-        let [a, b, c] = self.p;
         let innovation = Innovation {
             residual,
             variance: s,
@@ -404,31 +486,18 @@ impl KalmanFilter {
         if distance2 > gate * gate {
             return Err(self.count_rejection(Rejection::Outlier));
         }
-        let k = [ph[0] / s, ph[1] / s];
-        let x = [self.x[0] + k[0] * residual, self.x[1] + k[1] * residual];
-        // A = I - K h.
-        let a00 = 1.0 - k[0] * h[0];
-        let a01 = -k[0] * h[1];
-        let a10 = -k[1] * h[0];
-        let a11 = 1.0 - k[1] * h[1];
-        // M = A P.
-        let m00 = a00 * a + a01 * b;
-        let m01 = a00 * b + a01 * c;
-        let m10 = a10 * a + a11 * b;
-        let m11 = a10 * b + a11 * c;
-        // A P A^T + K r K^T; only one off-diagonal is computed, so P stays exactly symmetric.
-        let p = [
-            m00 * a00 + m01 * a01 + r * k[0] * k[0],
-            m00 * a10 + m01 * a11 + r * k[0] * k[1],
-            m10 * a10 + m11 * a11 + r * k[1] * k[1],
-        ];
-        if !(x.iter().chain(&p).all(|v| v.is_finite())) {
+        let k = ph / s;
+        let x = self.x + k * residual;
+        // Joseph form with A = I - K h^T.
+        let a = SMatrix::<f32, N, N>::identity() - k * h.transpose();
+        let p = symmetric(a * self.p * a.transpose() + k * r * k.transpose());
+        if !(x.iter().chain(p.iter()).all(|v| v.is_finite())) {
             return Err(self.count_rejection(Rejection::NotFinite));
         }
         self.x = x;
         self.p = keep_positive_definite(p);
         // One boost per prediction: a second measurement of the same frame gets none.
-        self.q_step = [0.0; 3];
+        self.q_step = SMatrix::zeros();
         self.stats.accepted = self.stats.accepted.saturating_add(1);
         if manoeuvre {
             self.stats.manoeuvres = self.stats.manoeuvres.saturating_add(1);
@@ -448,14 +517,34 @@ fn check_measurement(z: f32, r: f32) -> Result<(), Rejection> {
     Ok(())
 }
 
+/// The upper triangle mirrored into the lower: rounding in `A P A^T` can leave the two
+/// off-diagonals a bit apart, and the filter keeps one value for both.
+fn symmetric<const N: usize>(mut p: SMatrix<f32, N, N>) -> SMatrix<f32, N, N> {
+    for i in 0..N {
+        for j in 0..i {
+            p[(i, j)] = p[(j, i)];
+        }
+    }
+    p
+}
+
 /// Rounding can leave a Joseph-form result a hair off positive definite when one direction is
-/// nearly certain; pull it back (diagonals above 0, correlation below 1). A no-op for every
-/// well-conditioned covariance, so it never changes results that the reference check sees.
-fn keep_positive_definite(p: [f32; 3]) -> [f32; 3] {
-    let a = p[0].max(f32::MIN_POSITIVE);
-    let c = p[2].max(f32::MIN_POSITIVE);
-    let bound = libm::sqrtf(a) * libm::sqrtf(c) * (1.0 - 1e-6);
-    [a, p[1].clamp(-bound, bound), c]
+/// nearly certain; pull it back (diagonals above 0, each correlation below 1). A no-op for
+/// every well-conditioned covariance, so it never changes results that the reference check
+/// sees. For `N = 2` this bounds the determinant above 0; for larger `N` it bounds each pair.
+fn keep_positive_definite<const N: usize>(mut p: SMatrix<f32, N, N>) -> SMatrix<f32, N, N> {
+    for i in 0..N {
+        p[(i, i)] = p[(i, i)].max(f32::MIN_POSITIVE);
+    }
+    for i in 0..N {
+        for j in (i + 1)..N {
+            let bound = libm::sqrtf(p[(i, i)]) * libm::sqrtf(p[(j, j)]) * (1.0 - 1e-6);
+            let v = p[(i, j)].clamp(-bound, bound);
+            p[(i, j)] = v;
+            p[(j, i)] = v;
+        }
+    }
+    p
 }
 
 #[cfg(test)]

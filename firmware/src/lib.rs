@@ -4,7 +4,7 @@
 #![doc = include_str!("../README.md")]
 
 //! ## Layering
-//! This crate may use `core`, `zfocus-protocol`, `embedded-hal` 1.0 traits,
+//! This crate may use `core`, `zfocus-protocol`, `embedded-hal` 1.0 traits, `nalgebra`,
 //! `heapless`, `libm`, `postcard` and `crc`. It never names a chip, a register
 //! or a clock: hardware comes in as generic parameters bounded by embedded-hal
 //! traits (and [`PositionSensor`]), time as `now: Instant` arguments.
@@ -37,7 +37,8 @@ pub use focus_lock::{
 };
 pub use fusion::{DepthFusion, FrameMeasurement, MAX_GAP};
 pub use kalman::{
-    default_filter_tuning, validate_filter_tuning, FilterStats, Innovation, KalmanFilter,
+    default_filter_tuning, validate_filter_tuning, ConstantVelocity, FilterStats, Innovation,
+    Kalman, KalmanFilter, StateModel,
 };
 pub use no_pin::NoPin;
 pub use piezo::{PiezoConfig, PiezoHw};
