@@ -10,7 +10,7 @@ use heapless::Deque;
 use zfocus_protocol::{
     encode, Answer, Axis, AxisSelect, Command, DecodeError, ErrorCode, Event, Fault, FilterTuning,
     FirmwareVersion, FocusState, FrameDecoder, LinkStats, LockTuning, LostReason, Rejection, Reply,
-    Request, RigInfo, Status, ToHost, WireFrame, MAX_FRAME_LEN, PROTOCOL_VERSION,
+    Request, RigInfo, Status, ToHost, TuningField, WireFrame, MAX_FRAME_LEN, PROTOCOL_VERSION,
 };
 
 use crate::focus_lock::{
@@ -114,6 +114,11 @@ pub struct Controller<SPI, SENS, STEP, DIR, EN, LO, HI> {
     lock: FocusLock,
     /// Focus-lock events, sent after the reply of the command that caused them.
     lock_events: Deque<Event, 2>,
+    /// The focus-drive target the lock last set while offloading (piezo plus manipulator,
+    /// nm); the piezo walks back against the manipulator's steps to keep it.
+    drive_target_nm: Option<i64>,
+    /// Offload moves the lock started since boot.
+    handovers: u32,
 }
 
 impl<SPI, SENS, STEP, DIR, EN, LO, HI> Controller<SPI, SENS, STEP, DIR, EN, LO, HI>
@@ -150,7 +155,17 @@ where
             history: StageHistory::new(),
             lock: FocusLock::new(config.lock),
             lock_events: Deque::new(),
+            drive_target_nm: None,
+            handovers: 0,
         };
+        // An offload this rig cannot do (a band over half the piezo's travel, a speed
+        // beyond the manipulator's) is turned off rather than half obeyed.
+        if c.check_offload(&config.lock).is_err() {
+            c.lock.retune(LockTuning {
+                offload_band_nm: 0,
+                ..c.lock.tuning()
+            });
+        }
         c.observe_piezo(now);
         c.drain_axis_events();
         c
@@ -174,10 +189,11 @@ where
             self.on_lock_change(change, now);
         }
         self.piezo.poll(now);
-        self.observe_piezo(now);
         if let Some(s) = self.stepper.as_mut() {
             s.poll(now);
         }
+        self.walk_back(now);
+        self.observe_piezo(now);
         self.drain_axis_events();
     }
 
@@ -224,6 +240,7 @@ where
             lock,
             lost_reason,
             target_defocus_nm: self.lock.target_defocus_nm(),
+            handovers: self.handovers,
         }
     }
 
@@ -358,12 +375,12 @@ where
             }
             Command::MoveTo { axis, position_nm } => match axis {
                 Axis::Piezo => self.piezo_free()?.move_to(position_nm, now),
-                Axis::Manipulator => self.stepper_mut()?.move_to(position_nm, now),
+                Axis::Manipulator => self.stepper_free()?.move_to(position_nm, now),
             }
             .map(|()| Answer::Ack),
             Command::MoveBy { axis, delta_nm } => match axis {
                 Axis::Piezo => self.piezo_free()?.move_by(delta_nm, now),
-                Axis::Manipulator => self.stepper_mut()?.move_by(delta_nm, now),
+                Axis::Manipulator => self.stepper_free()?.move_by(delta_nm, now),
             }
             .map(|()| Answer::Ack),
             Command::SetSpeed { axis, nm_per_s } => match axis {
@@ -374,13 +391,19 @@ where
             Command::Stop { axis } => {
                 match axis {
                     AxisSelect::One(Axis::Piezo) => {
-                        // Stopping the piezo releases the focus lock too.
-                        self.lock.release();
+                        // Stopping the piezo releases the focus lock too (and stops its
+                        // offload).
+                        self.release_lock(now);
                         self.piezo.stop(now);
                     }
-                    AxisSelect::One(Axis::Manipulator) => self.stepper_mut()?.stop(),
+                    AxisSelect::One(Axis::Manipulator) => {
+                        // The lock's offload move included: the lock then saturates or
+                        // offloads again.
+                        self.stepper_mut()?.stop();
+                        self.drive_target_nm = None;
+                    }
                     AxisSelect::All => {
-                        self.lock.release();
+                        self.release_lock(now);
                         self.piezo.stop(now);
                         if let Some(s) = self.stepper.as_mut() {
                             s.stop();
@@ -391,7 +414,7 @@ where
             }
             Command::Home { axis } => match axis {
                 Axis::Piezo => self.piezo_free()?.move_to(0, now),
-                Axis::Manipulator => self.stepper_mut()?.home(now),
+                Axis::Manipulator => self.stepper_free()?.home(now),
             }
             .map(|()| Answer::Ack),
             Command::ClearFaults => {
@@ -427,9 +450,10 @@ where
                     if let Some(f) = self.piezo.faults().iter().next() {
                         return Err(ErrorCode::FaultLatched(f));
                     }
+                    self.drive_target_nm = None;
                     self.lock.engage(target_defocus_nm, now);
                 } else if self.lock.is_engaged() {
-                    self.lock.release();
+                    self.release_lock(now);
                     self.piezo.stop(now);
                 }
                 Ok(Answer::Ack)
@@ -441,6 +465,8 @@ where
             }
             Command::SetLockTuning(t) => {
                 validate_lock_tuning(&t).map_err(|field| ErrorCode::InvalidTuning { field })?;
+                self.check_offload(&t)
+                    .map_err(|field| ErrorCode::InvalidTuning { field })?;
                 self.lock.retune(t);
                 Ok(Answer::Ack)
             }
@@ -456,9 +482,142 @@ where
         Ok(&mut self.piezo)
     }
 
-    /// Records the piezo setpoint in the history (after anything that may have moved it).
+    /// The manipulator, if the host may move it: not while an engaged lock offloads to it.
+    fn stepper_free(&mut self) -> Result<&mut Stepper<STEP, DIR, EN, LO, HI>, ErrorCode> {
+        if self.lock.is_engaged() && self.offloads() {
+            return Err(ErrorCode::Busy);
+        }
+        self.stepper_mut()
+    }
+
+    /// The offload fields of `t` against this rig: the band below half the piezo's travel,
+    /// the speed within the manipulator's.
+    fn check_offload(&self, t: &LockTuning) -> Result<(), TuningField> {
+        if t.offload_band_nm == 0 {
+            return Ok(());
+        }
+        let (lo, hi) = self.piezo.limits_nm();
+        let travel = (i64::from(hi) - i64::from(lo)).unsigned_abs();
+        if 2 * u64::from(t.offload_band_nm) >= travel {
+            return Err(TuningField::OffloadBand);
+        }
+        if let Some(s) = self.stepper.as_ref() {
+            if t.offload_speed_nm_per_s > s.info().max_speed_nm_per_s {
+                return Err(TuningField::OffloadSpeed);
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether the manipulator carries the piezo as the lock's coarse drive: offload on and
+    /// a manipulator present. The filter then takes both axes' motion as its known input.
+    fn offloads(&self) -> bool {
+        self.stepper.is_some() && self.lock.tuning().offload_band_nm > 0
+    }
+
+    /// The manipulator's position as part of the focus drive, nm (0 when it is not part).
+    fn manipulator_part_nm(&self) -> i64 {
+        match self.stepper.as_ref() {
+            Some(s) if self.offloads() => i64::from(s.position_nm()),
+            _ => 0,
+        }
+    }
+
+    /// Records the focus drive's setpoint in the history (after anything that may have
+    /// moved it): the piezo's, plus the manipulator's position when it carries the piezo.
     fn observe_piezo(&mut self, now: Instant) {
-        self.history.observe(now, self.piezo.setpoint_nm());
+        let drive = i64::from(self.piezo.setpoint_nm()) + self.manipulator_part_nm();
+        let drive = i32::try_from(drive.clamp(i64::from(i32::MIN), i64::from(i32::MAX)))
+            .unwrap_or(i32::MAX);
+        self.history.observe(now, drive);
+    }
+
+    /// Releases the lock and stops an offload move it started.
+    fn release_lock(&mut self, now: Instant) {
+        self.lock.release();
+        self.stop_offload(now);
+    }
+
+    /// Stops the manipulator if the lock's offload moves it, and forgets the drive target.
+    fn stop_offload(&mut self, _now: Instant) {
+        if self.drive_target_nm.take().is_some() {
+            if let Some(s) = self.stepper.as_mut() {
+                s.stop();
+            }
+        }
+    }
+
+    /// While the lock offloads, keeps the focus drive on its target as the manipulator
+    /// steps: the piezo moves back by each step in the same poll.
+    fn walk_back(&mut self, now: Instant) {
+        let Some(drive) = self.drive_target_nm else {
+            return;
+        };
+        if !self.lock.is_active() || !self.piezo.faults().is_empty() {
+            return;
+        }
+        let (lo, hi) = self.piezo.limits_nm();
+        let want = (drive - self.manipulator_part_nm()).clamp(i64::from(lo), i64::from(hi));
+        let delta = want - i64::from(self.piezo.target_nm());
+        if delta != 0 {
+            let delta = i32::try_from(delta).unwrap_or(0);
+            if self.piezo.shift_quietly(delta, now).is_err() {
+                if let Some(change) = self.lock.lose(now, LostReason::PiezoFault) {
+                    self.on_lock_change(change, now);
+                }
+            }
+        }
+    }
+
+    /// The focus drive's reach, nm: the piezo's limits, plus the manipulator's when it can
+    /// take over (offload on, homed, no fault), else plus where it stands.
+    fn drive_reach(&self) -> (i64, i64) {
+        let (lo, hi) = self.piezo.limits_nm();
+        let (lo, hi) = (i64::from(lo.min(hi)), i64::from(hi.max(lo)));
+        match self.stepper.as_ref() {
+            Some(s) if self.offloads() && s.usable() => {
+                let (m_lo, m_hi) = s.limits_nm();
+                (lo + i64::from(m_lo), hi + i64::from(m_hi))
+            }
+            _ => {
+                let m = self.manipulator_part_nm();
+                (lo + m, hi + m)
+            }
+        }
+    }
+
+    /// Applies a drive target from the lock: the piezo takes `drive - manipulator`; when that
+    /// falls within the offload band of either end of the piezo's travel and the manipulator
+    /// is free to move, the manipulator starts a move that brings the piezo back to the
+    /// middle of its travel (the walk-back then follows it step by step).
+    fn apply_drive_target(&mut self, drive: i64, now: Instant) -> Result<(), ErrorCode> {
+        let (lo, hi) = self.piezo.limits_nm();
+        let (lo, hi) = (i64::from(lo.min(hi)), i64::from(hi.max(lo)));
+        let m = self.manipulator_part_nm();
+        let want = drive - m;
+        if self.offloads() {
+            self.drive_target_nm = Some(drive);
+            let band = i64::from(self.lock.tuning().offload_band_nm);
+            let speed = self.lock.tuning().offload_speed_nm_per_s;
+            if let Some(s) = self.stepper.as_mut() {
+                if (want < lo + band || want > hi - band) && s.can_move() {
+                    let (m_lo, m_hi) = s.limits_nm();
+                    let centre = (lo + hi) / 2;
+                    let m_target = (m + want - centre).clamp(i64::from(m_lo), i64::from(m_hi));
+                    if m_target != m {
+                        let m_target = i32::try_from(m_target).unwrap_or(s.position_nm());
+                        if s.move_quietly_at(m_target, speed, now).is_ok() {
+                            self.handovers = self.handovers.saturating_add(1);
+                        }
+                    }
+                }
+            }
+        }
+        let target = i32::try_from(want.clamp(lo, hi)).unwrap_or(0);
+        if target != self.piezo.target_nm() {
+            self.piezo.move_quietly(target, now)?;
+        }
+        Ok(())
     }
 
     /// Fuses a measurement; an engaged lock then corrects the piezo (or counts the outlier).
@@ -481,12 +640,13 @@ where
         let Some(defocus_now_nm) = self.fusion.defocus_at(now, &self.history) else {
             return Ok(());
         };
-        let (min_nm, max_nm) = self.piezo.limits_nm();
+        let (min_nm, max_nm) = self.drive_reach();
+        let m = self.manipulator_part_nm();
         let input = LockInput {
             defocus_now_nm,
             rate_nm_per_s: self.fusion.filter().state()[1],
-            piezo_setpoint_nm: self.piezo.setpoint_nm(),
-            piezo_target_nm: self.piezo.target_nm(),
+            drive_setpoint_nm: i64::from(self.piezo.setpoint_nm()) + m,
+            drive_target_nm: i64::from(self.piezo.target_nm()) + m,
             min_nm,
             max_nm,
         };
@@ -495,7 +655,7 @@ where
             self.on_lock_change(change, now);
         }
         if let Some(target) = target {
-            if target != self.piezo.target_nm() && self.piezo.move_quietly(target, now).is_err() {
+            if self.apply_drive_target(target, now).is_err() {
                 if let Some(change) = self.lock.lose(now, LostReason::PiezoFault) {
                     self.on_lock_change(change, now);
                 }
@@ -513,8 +673,13 @@ where
                 at_us: now.as_micros(),
                 piezo_nm: self.piezo.target_nm(),
             },
+            LockChange::Saturated => Event::FocusSaturated {
+                at_us: now.as_micros(),
+                piezo_nm: self.piezo.target_nm(),
+            },
             LockChange::Lost(reason) => {
                 self.piezo.stop(now);
+                self.stop_offload(now);
                 self.fusion.reset();
                 Event::FocusLost {
                     at_us: now.as_micros(),

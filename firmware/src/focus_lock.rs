@@ -16,12 +16,23 @@
 //! piezo follows the object as far as it moves (a drifting sample legitimately carries it
 //! many um); a fall back to acquiring starts a new travel budget from there.
 //!
+//! **Saturation** (issue 20): when the correction the lock wants lies beyond the focus
+//! drive's reach (clipped at a limit) and the error is outside tolerance, the lock enters
+//! [`LockState::Saturated`] and says so ([`LockChange::Saturated`]) instead of claiming a
+//! lock it cannot hold: the drive holds at its limit, and the lock resumes acquiring as soon
+//! as a correction fits again (the object came back within reach).
+//!
+//! The lock works on the **focus drive**: the piezo, plus the manipulator that carries it
+//! when the controller offloads large motion to it (the controller splits each drive target
+//! between the two axes and tells the lock the drive's reach). Positions are `i64` nm so
+//! that the sum of a 25 mm manipulator and the piezo is exact.
+//!
 //! Each fused measurement yields one correction:
 //!
 //! ```text
-//! e  = defocus(now) + rate * lookahead + (piezo target - piezo setpoint) - target defocus
+//! e  = defocus(now) + rate * lookahead + (drive target - drive setpoint) - target defocus
 //! I += e * dt                          (|ki I| <= max_step: no wind-up)
-//! piezo target += clamp(-(kp e + ki I), +-max_step), clamped into the soft limits
+//! drive target += clamp(-(kp e + ki I), +-max_step), clamped into the drive's reach
 //! ```
 //!
 //! `e` is the error expected once the piezo has reached its present target, so a slew still
@@ -53,6 +64,10 @@ pub const fn default_lock_tuning() -> LockTuning {
         // meanwhile stays well inside; a runaway to the soft limit (45 um, issue 16) stops
         // after 10.
         max_travel_nm: 10_000,
+        // Issue 20: hand over to the manipulator within 10 um of either end of the piezo's
+        // 100 um; at 50 um/s an offload move outruns a climbing object tenfold (5 um/s).
+        offload_band_nm: 10_000,
+        offload_speed_nm_per_s: 50_000,
     }
 }
 
@@ -80,6 +95,9 @@ pub fn validate_lock_tuning(t: &LockTuning) -> Result<(), TuningField> {
     if t.max_travel_nm < t.max_step_nm {
         return Err(TuningField::MaxTravel);
     }
+    if t.offload_band_nm > 0 && t.offload_speed_nm_per_s == 0 {
+        return Err(TuningField::OffloadSpeed);
+    }
     Ok(())
 }
 
@@ -94,8 +112,8 @@ pub enum LockState {
         since: Instant,
         /// Consecutive frames within tolerance.
         good_frames: u8,
-        /// Piezo target when the acquisition made its first correction, nm (`None` before).
-        origin_nm: Option<i32>,
+        /// Drive target when the acquisition made its first correction, nm (`None` before).
+        origin_nm: Option<i64>,
         /// Consecutive corrections whose error was 1.5 x the one before or more (and outside
         /// tolerance).
         growing_frames: u8,
@@ -107,6 +125,11 @@ pub enum LockState {
         since: Instant,
         /// Consecutive frames outside tolerance.
         bad_frames: u8,
+    },
+    /// The object is beyond the drive's reach since `since`: holding at the limit.
+    Saturated {
+        /// When it saturated.
+        since: Instant,
     },
     /// Lost at `since`, for `reason`; holding position.
     Lost {
@@ -124,6 +147,8 @@ pub enum LockChange {
     Locked,
     /// Entered [`LockState::Lost`].
     Lost(LostReason),
+    /// Entered [`LockState::Saturated`].
+    Saturated,
 }
 
 /// What the controller knows when a measurement has been fused.
@@ -133,14 +158,15 @@ pub struct LockInput {
     pub defocus_now_nm: f32,
     /// Filtered rate of the object's own defocus change, nm/s.
     pub rate_nm_per_s: f32,
-    /// The piezo's present setpoint, nm.
-    pub piezo_setpoint_nm: i32,
-    /// Where the piezo is slewing to (or holds), nm.
-    pub piezo_target_nm: i32,
-    /// Piezo soft limits, nm.
-    pub min_nm: i32,
-    /// Piezo soft limits, nm.
-    pub max_nm: i32,
+    /// The focus drive's present setpoint, nm (the piezo's, plus the manipulator's position
+    /// when the manipulator carries the piezo).
+    pub drive_setpoint_nm: i64,
+    /// Where the drive is going (or holds), nm.
+    pub drive_target_nm: i64,
+    /// The drive's reach, nm: the lowest target it can take now.
+    pub min_nm: i64,
+    /// The drive's reach, nm: the highest target it can take now.
+    pub max_nm: i64,
 }
 
 /// The focus lock.
@@ -185,6 +211,7 @@ impl FocusLock {
             LockState::Idle => (LockPhase::Idle, None),
             LockState::Acquiring { .. } => (LockPhase::Acquiring, None),
             LockState::Locked { .. } => (LockPhase::Locked, None),
+            LockState::Saturated { .. } => (LockPhase::Saturated, None),
             LockState::Lost { reason, .. } => (LockPhase::Lost, Some(reason)),
         }
     }
@@ -209,11 +236,11 @@ impl FocusLock {
         self.state != LockState::Idle
     }
 
-    /// Acquiring or locked: driving the piezo, and watching for silence.
+    /// Acquiring, locked or saturated: driving the piezo, and watching for silence.
     pub fn is_active(&self) -> bool {
         matches!(
             self.state,
-            LockState::Acquiring { .. } | LockState::Locked { .. }
+            LockState::Acquiring { .. } | LockState::Locked { .. } | LockState::Saturated { .. }
         )
     }
 
@@ -247,13 +274,14 @@ impl FocusLock {
         self.outliers_in_row = 0;
     }
 
-    /// A measurement was fused at `now`: the new piezo target (if engaged) and any transition.
-    /// A lost lock re-acquires here.
+    /// A measurement was fused at `now`: the new drive target (if engaged) and any
+    /// transition. A lost lock re-acquires here; a saturated one resumes acquiring once the
+    /// correction it wants fits the drive's reach.
     pub fn on_fused(
         &mut self,
         now: Instant,
         input: LockInput,
-    ) -> (Option<i32>, Option<LockChange>) {
+    ) -> (Option<i64>, Option<LockChange>) {
         match self.state {
             LockState::Idle => return (None, None),
             // The estimate did not follow the piezo: more of the same cannot help.
@@ -262,7 +290,9 @@ impl FocusLock {
                 ..
             } => return (None, None),
             LockState::Lost { .. } => self.acquire(now),
-            LockState::Acquiring { .. } | LockState::Locked { .. } => {}
+            LockState::Acquiring { .. }
+            | LockState::Locked { .. }
+            | LockState::Saturated { .. } => {}
         }
         let t = self.tuning;
         let dt_s = ((now - self.last_fused)
@@ -271,8 +301,7 @@ impl FocusLock {
             * 1e-6;
         self.last_fused = now;
         self.outliers_in_row = 0;
-        let pending =
-            (i64::from(input.piezo_target_nm) - i64::from(input.piezo_setpoint_nm)) as f32;
+        let pending = (input.drive_target_nm - input.drive_setpoint_nm) as f32;
         let lookahead_s = t.lookahead_us as f32 * 1e-6;
         let e = input.defocus_now_nm + input.rate_nm_per_s * lookahead_s + pending
             - self.target_defocus_nm as f32;
@@ -294,10 +323,24 @@ impl FocusLock {
             input.min_nm.min(input.max_nm),
             input.max_nm.max(input.min_nm),
         );
-        let wanted = libm::roundf(input.piezo_target_nm as f32 + correction);
-        // Clamped in f32 first, so the conversion cannot saturate wrongly.
-        let target = (wanted.clamp(lo as f32, hi as f32) as i32).clamp(lo, hi);
+        // |correction| <= max_step (a u32), so the conversion is exact.
+        let wanted = input.drive_target_nm + libm::roundf(correction) as i64;
+        let target = wanted.clamp(lo, hi);
         let within = e.abs() <= t.lock_tolerance_nm as f32;
+        let out_of_reach = wanted != target && !within;
+        if let LockState::Saturated { .. } = self.state {
+            if out_of_reach {
+                return (Some(target), None);
+            }
+            // Back within reach: acquire afresh from here.
+            self.state = LockState::Acquiring {
+                since: now,
+                good_frames: 0,
+                origin_nm: None,
+                growing_frames: 0,
+            };
+            self.integral_nm_s = 0.0;
+        }
         if let LockState::Acquiring {
             since,
             good_frames,
@@ -306,10 +349,13 @@ impl FocusLock {
         } = self.state
         {
             // The first correction of an acquisition knows where the piezo started.
-            let origin = origin_nm.unwrap_or(input.piezo_target_nm);
-            let travel = (i64::from(target) - i64::from(origin)).unsigned_abs();
+            let origin = origin_nm.unwrap_or(input.drive_target_nm);
+            let travel = (target - origin).unsigned_abs();
             if travel > u64::from(t.max_travel_nm) {
                 return (None, self.lose(now, LostReason::Travel));
+            }
+            if out_of_reach {
+                return (Some(target), self.saturate(now));
             }
             // Geometric growth (a correction of the wrong sign multiplies the error by
             // 1 + kp): a lagging lock on a fast object grows its error additively, and a
@@ -330,8 +376,19 @@ impl FocusLock {
                 growing_frames: growing,
             };
         }
+        if out_of_reach {
+            return (Some(target), self.saturate(now));
+        }
         let change = self.advance(now, within);
         (Some(target), change)
+    }
+
+    /// Enters [`LockState::Saturated`] (the integral is dropped: it would only wind up
+    /// against the limit).
+    fn saturate(&mut self, now: Instant) -> Option<LockChange> {
+        self.state = LockState::Saturated { since: now };
+        self.integral_nm_s = 0.0;
+        Some(LockChange::Saturated)
     }
 
     fn advance(&mut self, now: Instant, within: bool) -> Option<LockChange> {
@@ -382,7 +439,7 @@ impl FocusLock {
                     }
                 };
             }
-            LockState::Idle | LockState::Lost { .. } => {}
+            LockState::Idle | LockState::Lost { .. } | LockState::Saturated { .. } => {}
         }
         None
     }
@@ -434,12 +491,12 @@ mod tests {
         Instant::from_micros(us)
     }
 
-    fn input(defocus_now_nm: f32, piezo_nm: i32) -> LockInput {
+    fn input(defocus_now_nm: f32, piezo_nm: i64) -> LockInput {
         LockInput {
             defocus_now_nm,
             rate_nm_per_s: 0.0,
-            piezo_setpoint_nm: piezo_nm,
-            piezo_target_nm: piezo_nm,
+            drive_setpoint_nm: piezo_nm,
+            drive_target_nm: piezo_nm,
             min_nm: 0,
             max_nm: 100_000,
         }
@@ -482,7 +539,7 @@ mod tests {
         assert_eq!(l.phase(), (LockPhase::Locked, None));
         // A slew in progress counts: 500 nm still to go makes the error 0.
         let mut pending = input(-500.0, 47_000);
-        pending.piezo_target_nm = 47_500;
+        pending.drive_target_nm = 47_500;
         assert_eq!(l.on_fused(at(50_000), pending), (Some(47_500), None));
     }
 
@@ -576,9 +633,9 @@ mod tests {
     /// Runs the default lock on a plant at 50 frames/s whose estimated defocus is
     /// `estimate(piezo_nm)`; returns the piezo targets and the first loss (frame, reason).
     fn run_plant(
-        estimate: impl Fn(i32) -> f32,
+        estimate: impl Fn(i64) -> f32,
         frames: u64,
-    ) -> (FocusLock, Vec<i32>, Option<(u64, LostReason)>) {
+    ) -> (FocusLock, Vec<i64>, Option<(u64, LostReason)>) {
         let mut l = FocusLock::new(default_lock_tuning());
         l.engage(0, at(0));
         let mut piezo = 50_000;
@@ -607,7 +664,7 @@ mod tests {
             let last = *targets.last().unwrap();
             // Locked: within the 100 nm tolerance of the piezo that cancels the defocus.
             assert!(
-                (last - (50_000 - start_nm as i32)).abs() <= 100,
+                (last - (50_000 - start_nm as i64)).abs() <= 100,
                 "piezo {last}"
             );
         }

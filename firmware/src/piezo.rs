@@ -209,6 +209,26 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
         Ok(())
     }
 
+    /// Moves the setpoint and the target by `delta_nm` at once (clamped into the soft
+    /// limits), writing the DAC now; a slew in progress goes on from the new setpoint. The
+    /// focus lock's walk-back while the manipulator takes over: each manipulator step is
+    /// matched in the same poll, so the focus drive (piezo plus manipulator) stays put.
+    pub(crate) fn shift_quietly(&mut self, delta_nm: i32, now: Instant) -> Result<(), ErrorCode> {
+        if let Some(f) = self.faults.iter().next() {
+            return Err(ErrorCode::FaultLatched(f));
+        }
+        let (lo, hi) = (
+            self.cfg.min_nm.min(self.cfg.max_nm),
+            self.cfg.max_nm.max(self.cfg.min_nm),
+        );
+        let setpoint = self.setpoint_nm.saturating_add(delta_nm).clamp(lo, hi);
+        let target = self.target_nm.saturating_add(delta_nm).clamp(lo, hi);
+        if self.write_setpoint(setpoint).is_err() {
+            return Err(ErrorCode::Hardware);
+        }
+        self.move_quietly(target, now)
+    }
+
     /// Next event, if any.
     pub(crate) fn take_event(&mut self) -> Option<Event> {
         self.events.pop_front()

@@ -242,6 +242,8 @@ pub(crate) struct Stepper<STEP, DIR, EN, LO, HI> {
     low_was_closed: bool,
     high_was_closed: bool,
     events: Deque<Event, 4>,
+    /// The present move ends without `MoveDone` (a focus-lock offload, not a host move).
+    quiet: bool,
 }
 
 impl<STEP, DIR, EN, LO, HI> Stepper<STEP, DIR, EN, LO, HI>
@@ -267,6 +269,7 @@ where
             low_was_closed: false,
             high_was_closed: false,
             events: Deque::new(),
+            quiet: false,
         };
         let ok = s.hw.step.set_low().is_ok() && s.hw.enable.set_high().is_ok();
         if !ok || s.read_switches_raw().is_none() {
@@ -373,7 +376,54 @@ where
         );
         self.target_steps = target;
         self.motion = Motion::Moving(Run::new(plan, now, dir, false));
+        self.quiet = false;
         Ok(())
+    }
+
+    /// Starts a move to `target_nm` at `speed_nm_per_s` (this move only; clamped to the
+    /// axis's maximum) that ends without `MoveDone`: the focus lock's offload. Refused as
+    /// [`Stepper::move_to`] refuses (faults, busy, not homed, out of range).
+    pub(crate) fn move_quietly_at(
+        &mut self,
+        target_nm: i32,
+        speed_nm_per_s: u32,
+        now: Instant,
+    ) -> Result<(), ErrorCode> {
+        let speed = self.speed_nm_per_s;
+        self.speed_nm_per_s = speed_nm_per_s.clamp(1, self.cfg.max_speed_nm_per_s);
+        let started = self.move_to(target_nm, now);
+        self.speed_nm_per_s = speed;
+        started?;
+        // A move of no steps reported MoveDone already; drop it, it was not the host's.
+        if self.motion == Motion::Idle {
+            if let Some(Event::MoveDone { .. }) = self.events.back() {
+                let _ = self.events.pop_back();
+            }
+        } else {
+            self.quiet = true;
+        }
+        Ok(())
+    }
+
+    /// Position, nm.
+    pub(crate) fn position_nm(&self) -> i32 {
+        self.steps_to_nm(self.position_steps)
+    }
+
+    /// Whether the axis can take a move now: homed (or needing none), no latched fault,
+    /// not moving.
+    pub(crate) fn can_move(&self) -> bool {
+        self.ready_to_move().is_ok()
+    }
+
+    /// Whether the axis is homed (or needs no homing) with no latched fault.
+    pub(crate) fn usable(&self) -> bool {
+        self.faults.is_empty() && (self.homed || !self.cfg.needs_homing)
+    }
+
+    /// Soft limits `(min, max)`, nm.
+    pub(crate) fn limits_nm(&self) -> (i32, i32) {
+        (self.cfg.min_nm, self.cfg.max_nm)
     }
 
     /// Starts a profiled move by `delta_nm` from the present target.
@@ -437,6 +487,7 @@ where
     /// (the caller reports why: watchdog).
     pub(crate) fn halt_with(&mut self, fault: Fault) {
         self.motion = Motion::Idle;
+        self.quiet = false;
         self.target_steps = self.position_steps;
         self.faults.insert(fault);
     }
@@ -599,6 +650,9 @@ where
     fn finish_move(&mut self) {
         self.motion = Motion::Idle;
         self.target_steps = self.position_steps;
+        if core::mem::take(&mut self.quiet) {
+            return;
+        }
         self.push_event(Event::MoveDone {
             axis: Axis::Manipulator,
             position_nm: self.steps_to_nm(self.position_steps),

@@ -1154,7 +1154,7 @@ mod tests {
         assert_eq!(
             err.to_string(),
             format!(
-                "the controller on {} speaks protocol version 7, this host speaks 1: \
+                "the controller on {} speaks protocol version 7, this host speaks 2: \
                  flash matching firmware or use a matching zfocus",
                 fake.path()
             )
@@ -1167,7 +1167,7 @@ mod tests {
             vec![Outgoing::Msg(reply(
                 req,
                 Ok(Answer::Hello {
-                    protocol_version: 2,
+                    protocol_version: 1,
                     firmware: FAKE_FIRMWARE,
                 }),
             ))]
@@ -1177,8 +1177,8 @@ mod tests {
             matches!(
                 err,
                 LinkError::VersionMismatch {
-                    host: 1,
-                    controller: 2,
+                    host: 2,
+                    controller: 1,
                     ..
                 }
             ),

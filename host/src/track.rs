@@ -51,11 +51,16 @@ pub struct TrackRow {
     pub fused_um: Option<f64>,
     /// Its standard deviation, um.
     pub fused_sigma_um: Option<f64>,
-    /// The stage (mount) position at exposure, um (NaN when unknown).
+    /// The stage (mount) position at exposure, um (NaN when unknown): with the piezo on
+    /// the manipulator, both axes' motion.
     pub piezo_um: f64,
+    /// The manipulator's position at exposure, um (NaN when unknown).
+    pub manipulator_um: f64,
+    /// Offload moves the controller's lock had started by this frame, since the run began.
+    pub handovers: u32,
     /// "fused", "none" (nothing sent) or the filter's first rejection's name.
     pub status: &'static str,
-    /// The lock's phase after the frame: idle, acquiring, locked or lost.
+    /// The lock's phase after the frame: idle, acquiring, locked, saturated or lost.
     pub lock: &'static str,
     /// From the frame's exposure to its last measurement leaving the host, s, on the
     /// host's clock (NaN for a camera that cannot say: the simulated ones).
@@ -84,6 +89,12 @@ pub struct TrackRun {
     pub clock_exchanges: usize,
     /// Retransmissions on the link over the run.
     pub retries: u64,
+    /// Frames after which the lock was Saturated (the object beyond the drive's reach).
+    pub saturated_frames: usize,
+    /// Times the lock entered Saturated.
+    pub saturations: usize,
+    /// Frames after the lock first locked whose phase was not Locked.
+    pub frames_out_of_lock: usize,
 }
 
 /// Why a run stopped.
@@ -147,6 +158,59 @@ impl TrackRun {
     }
 }
 
+/// The residual defocus around one handover to the manipulator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Handover {
+    /// Exposure time of the first frame after the controller started the offload move, s.
+    pub time_s: f64,
+    /// RMS of the true defocus about the lock's target within the window, um.
+    pub residual_rms_um: f64,
+    /// Largest |true defocus - target| within the window, um.
+    pub residual_peak_um: f64,
+}
+
+impl TrackRun {
+    /// Handovers to the manipulator, each with the true residual about `target_um` from
+    /// `window_s` before to `window_s` after it (NaN where the camera knows no truth).
+    pub fn handovers(&self, target_um: f64, window_s: f64) -> Vec<Handover> {
+        let mut out = Vec::new();
+        let mut before = self.rows.first().map_or(0, |r| r.handovers);
+        for r in &self.rows {
+            if r.handovers == before {
+                continue;
+            }
+            before = r.handovers;
+            let near: Vec<f64> = self
+                .rows
+                .iter()
+                .filter(|q| (q.time_s - r.time_s).abs() <= window_s)
+                .map(|q| q.truth_um - target_um)
+                .filter(|e| e.is_finite())
+                .collect();
+            let (rms_um, peak_um) = if near.is_empty() {
+                (f64::NAN, f64::NAN)
+            } else {
+                (rms(&near), near.iter().fold(0.0f64, |m, e| m.max(e.abs())))
+            };
+            out.push(Handover {
+                time_s: r.time_s,
+                residual_rms_um: rms_um,
+                residual_peak_um: peak_um,
+            });
+        }
+        out
+    }
+
+    /// The manipulator's total travel over the run, um (0 when unknown).
+    pub fn manipulator_travel_um(&self) -> f64 {
+        self.rows
+            .windows(2)
+            .map(|w| (w[1].manipulator_um - w[0].manipulator_um).abs())
+            .filter(|d| d.is_finite())
+            .sum()
+    }
+}
+
 impl TrackRun {
     /// RMS of the estimator's own depth about `target_um` after the lock first locked,
     /// um: what the camera saw of the residual (for a camera that knows no truth; it
@@ -204,6 +268,9 @@ fn run<C: Camera + ?Sized>(
     let mut last_phase = LockPhase::Idle;
     let mut prev_time_us = None;
     let mut clock_exchanges = 0usize;
+    let (mut saturated_frames, mut saturations) = (0usize, 0usize);
+    let mut frames_out_of_lock = 0usize;
+    let mut handovers_before = None;
     for _ in 0..o.frames {
         let frame = camera.capture()?;
         let truth = frame.truth;
@@ -250,6 +317,18 @@ fn run<C: Camera + ?Sized>(
             lock_losses += 1;
             lost_reasons.push(fs.lost_reason.map_or("unknown", |r| r.name()));
         }
+        if frames_to_lock.is_some() && fs.lock != LockPhase::Locked {
+            frames_out_of_lock += 1;
+        }
+        if fs.lock == LockPhase::Saturated {
+            saturated_frames += 1;
+            if last_phase != LockPhase::Saturated {
+                saturations += 1;
+            }
+        }
+        let handovers = fs
+            .handovers
+            .saturating_sub(*handovers_before.get_or_insert(fs.handovers));
         if status == "outlier" {
             rejected_run += 1;
             longest_run = longest_run.max(rejected_run);
@@ -269,13 +348,10 @@ fn run<C: Camera + ?Sized>(
             fused_um: fused,
             fused_sigma_um: fused_sigma,
             piezo_um: stage_um.unwrap_or(f64::NAN),
+            manipulator_um: truth.and_then(|t| t.manipulator_um).unwrap_or(f64::NAN),
+            handovers,
             status,
-            lock: match fs.lock {
-                LockPhase::Idle => "idle",
-                LockPhase::Acquiring => "acquiring",
-                LockPhase::Locked => "locked",
-                LockPhase::Lost => "lost",
-            },
+            lock: crate::autofocus::lock::phase_name(fs.lock),
             latency_s,
         });
         if o.keep_estimates {
@@ -301,5 +377,8 @@ fn run<C: Camera + ?Sized>(
         final_state,
         clock_exchanges,
         retries,
+        saturated_frames,
+        saturations,
+        frames_out_of_lock,
     })
 }

@@ -75,6 +75,10 @@ pub enum TuningField {
     ManoeuvreNoiseFactor,
     /// `FilterTuning::reacquire_after`.
     ReacquireAfter,
+    /// `LockTuning::offload_band_nm`.
+    OffloadBand,
+    /// `LockTuning::offload_speed_nm_per_s`.
+    OffloadSpeed,
 }
 
 impl TuningField {
@@ -94,6 +98,8 @@ impl TuningField {
             TuningField::ManoeuvreNis => "manoeuvre_nis",
             TuningField::ManoeuvreNoiseFactor => "manoeuvre_noise_factor",
             TuningField::ReacquireAfter => "reacquire_after",
+            TuningField::OffloadBand => "offload_band_nm",
+            TuningField::OffloadSpeed => "offload_speed_nm_per_s",
         }
     }
 }

@@ -25,4 +25,4 @@ pub use messages::{
 ///
 /// The controller refuses a [`Command::Hello`] that names another version with
 /// [`ErrorCode::UnsupportedVersion`].
-pub const PROTOCOL_VERSION: u16 = 1;
+pub const PROTOCOL_VERSION: u16 = 2;

@@ -213,6 +213,14 @@ pub struct LockTuning {
     /// locked, nm: beyond it the lock is lost ([`LostReason::Travel`]) and holds; at least
     /// [`LockTuning::max_step_nm`].
     pub max_travel_nm: u32,
+    /// Offload band, nm: when the lock wants the piezo within this distance of either end of
+    /// its travel, the controller moves the manipulator by the excess and walks the piezo
+    /// back by the same amount (the manipulator carries the piezo: a coarse/fine focus
+    /// drive). 0 turns offload off; otherwise below half the piezo's travel.
+    pub offload_band_nm: u32,
+    /// Manipulator speed of an offload move, nm/s; at least 1 when offload is on. It must
+    /// outrun the object for the lock to keep up.
+    pub offload_speed_nm_per_s: u32,
 }
 
 /// The focus lock's phase.
@@ -226,6 +234,10 @@ pub enum LockPhase {
     Locked,
     /// Engaged, but measurements stopped or kept failing the gate: holding position.
     Lost,
+    /// Engaged, but the object is beyond the piezo's reach and the manipulator cannot take
+    /// over (offload off, no manipulator, not homed, faulted, or at its own limit): the piezo
+    /// holds at its limit, and the lock resumes when the object comes back within reach.
+    Saturated,
 }
 
 /// Why the focus lock was lost.
@@ -297,6 +309,8 @@ pub struct FocusState {
     pub lost_reason: Option<LostReason>,
     /// The defocus the lock holds, nm.
     pub target_defocus_nm: i32,
+    /// Offload moves of the manipulator the lock started since boot (handovers).
+    pub handovers: u32,
 }
 
 /// Controller -> host: the answer to one [`Request`].
@@ -379,6 +393,14 @@ pub enum Event {
         at_us: u64,
         /// Why.
         reason: LostReason,
+        /// Where the piezo holds, nm.
+        piezo_nm: i32,
+    },
+    /// The focus lock saturated ([`LockPhase::Saturated`]): the object is beyond the piezo's
+    /// reach and the manipulator cannot take over; the piezo holds `piezo_nm`.
+    FocusSaturated {
+        /// Controller time, us.
+        at_us: u64,
         /// Where the piezo holds, nm.
         piezo_nm: i32,
     },

@@ -78,6 +78,7 @@ fn worst_focus_state() -> FocusState {
         lock: LockPhase::Lost,
         lost_reason: Some(LostReason::Watchdog),
         target_defocus_nm: i32::MIN,
+        handovers: u32::MAX,
     }
 }
 
@@ -149,6 +150,8 @@ fn requests() -> Vec<Request> {
             max_outliers: u8::MAX,
             max_step_nm: u32::MAX,
             max_travel_nm: u32::MAX,
+            offload_band_nm: u32::MAX,
+            offload_speed_nm_per_s: u32::MAX,
         }),
         Command::GetFocusState,
     ];
@@ -218,6 +221,10 @@ fn to_host() -> Vec<ToHost> {
         Event::FocusLost {
             at_us: u64::MAX,
             reason: LostReason::Watchdog,
+            piezo_nm: i32::MIN,
+        },
+        Event::FocusSaturated {
+            at_us: u64::MAX,
             piezo_nm: i32::MIN,
         },
     ];
@@ -295,19 +302,19 @@ fn frame_sizes_are_the_wire_budget() {
     // values (5-byte times) is about 22 B + a 12 B Ack: 3.4 kB/s of the link's 11.5 kB/s.
     assert_eq!(
         req_sizes,
-        vec![13, 10, 10, 16, 16, 16, 12, 11, 11, 10, 10, 30, 40, 16, 31, 45, 10]
+        vec![13, 10, 10, 16, 16, 16, 12, 11, 11, 10, 10, 30, 40, 16, 31, 55, 10]
     );
     let host_sizes: Vec<usize> = to_host()
         .iter()
         .map(|m| encode(m).expect("fits").len())
         .collect();
-    // Hello, Info, Status, Ack, FocusState | 12 errors | 6 events. The focus state has its own
+    // Hello, Info, Status, Ack, FocusState | 12 errors | 7 events. The focus state has its own
     // command: inside Status it would make a 168 B frame, over the 128 B budget.
     assert_eq!(
         host_sizes,
         vec![
-            18, 71, 88, 12, 85, 22, 12, 12, 12, 13, 12, 15, 17, 12, 13, 13, 13, 14, 18, 10, 9, 23,
-            24
+            18, 71, 88, 12, 90, 22, 12, 12, 12, 13, 12, 15, 17, 12, 13, 13, 13, 14, 18, 10, 9, 23,
+            24, 23
         ]
     );
     let largest = *host_sizes

@@ -57,6 +57,20 @@ pub enum Trajectory {
         /// Period, > 0.
         period_s: f64,
     },
+    /// A climb and a return (issue 20): from `start`, up by `amplitude` at `rate` (down for
+    /// a negative amplitude), back the same way at the same rate, then at rest at `start`.
+    /// With `return_after_s` set, the object rests at the top for that long before coming
+    /// back (`f64::INFINITY`: it climbs and stops).
+    Ramp {
+        /// Where it starts and ends.
+        start_um: f64,
+        /// The climb, um (negative: it sinks).
+        amplitude_um: f64,
+        /// Speed of the climb and the return, um/s, > 0.
+        rate_um_per_s: f64,
+        /// Rest at the top before the return, s (>= 0; infinite: no return).
+        hold_s: f64,
+    },
     /// Another trajectory plus a steady drift: `base(t) + rate * t` (a slowly sinking
     /// sample, thermal drift of the stage).
     Drift {
@@ -117,6 +131,28 @@ impl Trajectory {
                 finite("trajectory.step_um", step_um)?;
                 positive("trajectory.period_s", period_s, "a finite time > 0 s")
             }
+            Self::Ramp {
+                start_um,
+                amplitude_um,
+                rate_um_per_s,
+                hold_s,
+            } => {
+                finite("trajectory.start_um", start_um)?;
+                finite("trajectory.amplitude_um", amplitude_um)?;
+                positive(
+                    "trajectory.rate_um_per_s",
+                    rate_um_per_s,
+                    "a finite speed > 0 um/s",
+                )?;
+                if hold_s.is_nan() || hold_s < 0.0 {
+                    return Err(CameraError::InvalidParameter {
+                        name: "trajectory.hold_s",
+                        value: hold_s,
+                        expected: "a time >= 0 s (infinite: no return)",
+                    });
+                }
+                Ok(())
+            }
             Self::RandomWalk(_) => Ok(()), // validated when built
             Self::Drift {
                 ref base,
@@ -175,6 +211,26 @@ impl Trajectory {
                 } else {
                     low_um + step_um
                 }
+            }
+            Self::Ramp {
+                start_um,
+                amplitude_um,
+                rate_um_per_s,
+                hold_s,
+            } => {
+                if !(t_s.is_finite() && t_s > 0.0 && *rate_um_per_s > 0.0) {
+                    return *start_um;
+                }
+                let climb_s = amplitude_um.abs() / rate_um_per_s;
+                let sign = amplitude_um.signum();
+                let travelled = if t_s <= climb_s {
+                    rate_um_per_s * t_s
+                } else if t_s <= climb_s + hold_s {
+                    amplitude_um.abs()
+                } else {
+                    (amplitude_um.abs() - rate_um_per_s * (t_s - climb_s - hold_s)).max(0.0)
+                };
+                start_um + sign * travelled
             }
             Self::RandomWalk(w) => w.z_um(t_s),
             Self::Drift {
@@ -296,6 +352,47 @@ fn finite(name: &'static str, v: f64) -> Result<(), CameraError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_ramp_climbs_returns_and_rests() {
+        let r = Trajectory::Ramp {
+            start_um: 1.0,
+            amplitude_um: 300.0,
+            rate_um_per_s: 5.0,
+            hold_s: 0.0,
+        };
+        r.validate().unwrap();
+        for (t, z) in [
+            (0.0, 1.0),
+            (30.0, 151.0),
+            (60.0, 301.0),
+            (90.0, 151.0),
+            (120.0, 1.0),
+            (500.0, 1.0),
+        ] {
+            assert!(
+                (r.z_um(t) - z).abs() < 1e-9,
+                "t {t}: {} against {z}",
+                r.z_um(t)
+            );
+        }
+        let climb_and_stop = Trajectory::Ramp {
+            start_um: 0.0,
+            amplitude_um: -20.0,
+            rate_um_per_s: 2.0,
+            hold_s: f64::INFINITY,
+        };
+        climb_and_stop.validate().unwrap();
+        assert!((climb_and_stop.z_um(5.0) + 10.0).abs() < 1e-12);
+        assert!((climb_and_stop.z_um(1e6) + 20.0).abs() < 1e-12);
+        let bad = Trajectory::Ramp {
+            start_um: 0.0,
+            amplitude_um: 1.0,
+            rate_um_per_s: 0.0,
+            hold_s: 0.0,
+        };
+        assert!(bad.validate().is_err());
+    }
 
     #[test]
     fn periodic_trajectories_hit_their_extremes() {

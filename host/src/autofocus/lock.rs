@@ -56,6 +56,7 @@ pub fn phase_name(p: LockPhase) -> &'static str {
         LockPhase::Acquiring => "acquiring",
         LockPhase::Locked => "locked",
         LockPhase::Lost => "lost",
+        LockPhase::Saturated => "saturated",
     }
 }
 

@@ -309,6 +309,7 @@ mod tests {
                 truth: self.truth.map(|d| GroundTruth {
                     defocus_um: d,
                     stage_z_um: None,
+                    manipulator_um: None,
                     pose: None,
                 }),
                 notes: Vec::new(),

@@ -72,9 +72,20 @@ measures) and written back to SET. --compare replays all three estimators throug
 controller's filter (the firmware's own code) on the same frames and prints their RMSEs
 side by side. Platforms take --estimator gpr only (there is no platform CNN).
 
+The piezo rides on the manipulator's z (a coarse/fine focus drive). When the lock
+wants the piezo within the offload band of either end of its 100 um (10 um by default),
+the controller moves the manipulator to bring the piezo back to mid-travel and walks the
+piezo back against each of its steps, so the object stays in focus while it climbs far
+beyond the piezo's reach (--trajectory ramp: up by --amplitude-um at --rate-um-per-s,
+--hold-s at the top, and back). The output adds the handovers (each with the true
+residual within 1 s), the manipulator's travel, and the time the lock spent Saturated:
+the object beyond reach while the manipulator cannot help (not homed, faulted, at its
+limit), the piezo holding at its limit until the object comes back.
+
 Output (--out): frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,
-piezo_um,status,lock (raw_sigma_um is the scaled sigma that was sent; for cnn and hybrid
-raw_um is the CNN's depth).
+piezo_um,status,lock,manipulator_um (raw_sigma_um is the scaled sigma that was sent; for
+cnn and hybrid raw_um is the CNN's depth; piezo_um is the focus drive: the piezo plus the
+manipulator's travel since the start).
 
 On a real rig (--port PATH --camera gige[:ID], the `genicam` build): the controller on
 the port, the live camera's frames, and --model FILE (a GPR calibrated on this camera
@@ -89,6 +100,7 @@ stalls or goes away ends the run with the lock released and the piezo stopped.
 Example:
   zfocus track --sim --scene platform-a --trajectory sine --amplitude-um 2 --period-s 5 --duration-s 30 --json
   zfocus track --sim --trajectory sine --amplitude-um 0.5 --period-s 5 --drift-um-per-s 1 --fps 100 --start-um 2 --lock --out trace.csv --report report/
+  zfocus track --sim --scene platform-a --trajectory ramp --amplitude-um 300 --rate-um-per-s 5 --fps 100 --lock --json
   zfocus track --sim --scene robot-a --estimator hybrid --compare --pitch-deg 7 --roll-deg -4 --amplitude-um 3 --period-s 10 --duration-s 10 --process-noise 1e9 --gpr-set robot-a-gprs.json
   zfocus track --port /dev/ttyACM0 --camera gige --model model.json --fps 100 --duration-s 60 --lock --json";
 
@@ -145,9 +157,19 @@ pub struct TrackArgs {
     /// Defocus of the motion's centre at the start, um.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub start_um: f64,
-    /// Length of the run, s.
-    #[arg(long, default_value_t = 30.0)]
+    /// Length of the run, s [default: 30; for --trajectory ramp, the climb, the hold and
+    /// the return plus 2 s].
+    #[arg(long = "duration-s", value_name = "S")]
+    pub duration: Option<f64>,
+    /// The run's length, s: --duration-s, or its default (set by [`TrackArgs::resolved`]).
+    #[arg(skip)]
     pub duration_s: f64,
+    /// Ramp: the speed of the climb and the return, um/s.
+    #[arg(long, default_value_t = 5.0)]
+    pub rate_um_per_s: f64,
+    /// Ramp: the rest at the top before the return, s (`inf`: it climbs and stops).
+    #[arg(long, default_value_t = 0.0)]
+    pub hold_s: f64,
     /// Camera frame rate, frames/s.
     #[arg(long, default_value_t = 50.0)]
     pub fps: f64,
@@ -202,6 +224,33 @@ pub struct TrackArgs {
     pub json: bool,
 }
 
+/// The handovers of a run and the true residual around them (+-1 s).
+#[derive(Debug, Clone, Serialize)]
+pub struct HandoverFigures {
+    /// How many.
+    pub count: usize,
+    /// The largest RMS residual within 1 s of a handover, um (None without any).
+    pub worst_residual_rms_um: Option<f64>,
+    /// The largest |residual| within 1 s of a handover, um.
+    pub worst_residual_peak_um: Option<f64>,
+    /// Each handover: time, RMS and peak residual within 1 s.
+    pub each: Vec<HandoverRow>,
+}
+
+/// One handover.
+#[derive(Debug, Clone, Serialize)]
+pub struct HandoverRow {
+    /// Exposure time of the first frame after it started, s.
+    pub time_s: f64,
+    /// RMS true residual within 1 s, um.
+    pub residual_rms_um: f64,
+    /// Largest |true residual| within 1 s, um.
+    pub residual_peak_um: f64,
+}
+
+/// Window either side of a handover for its residual, s.
+const HANDOVER_WINDOW_S: f64 = 1.0;
+
 /// Figures of a tracking run.
 #[derive(Debug, Clone, Serialize)]
 pub struct TrackSummary {
@@ -233,6 +282,16 @@ pub struct TrackSummary {
     pub lost_reasons: Vec<&'static str>,
     /// Requests the host had to send again (lost or corrupted frames).
     pub retries: u64,
+    /// Lock only: the handovers to the manipulator (offload moves the lock started).
+    pub handovers: Option<HandoverFigures>,
+    /// Lock only: how far the manipulator travelled, um.
+    pub manipulator_travel_um: Option<f64>,
+    /// Lock only: time the lock spent Saturated (the object beyond reach), s.
+    pub saturated_s: Option<f64>,
+    /// Lock only: times the lock entered Saturated.
+    pub saturations: Option<usize>,
+    /// Lock only: frames after the first lock whose phase was not Locked.
+    pub frames_out_of_lock: Option<usize>,
     /// The factor applied to the GPR's sigma (`--sigma-scale`; robots: the gpr pose's model).
     pub sigma_scale: f64,
     /// What fed the controller (`--estimator`).
@@ -251,8 +310,34 @@ pub struct TrackSummary {
     pub increment_z_rms: Option<f64>,
 }
 
+impl TrackArgs {
+    /// The arguments with the run's length filled in: --duration-s, else 30 s, or for a
+    /// ramp the whole climb and return (with the hold, when finite) plus 2 s.
+    pub fn resolved(mut self) -> TrackArgs {
+        self.duration_s = self.duration.unwrap_or_else(|| {
+            let ramp = 2.0 * self.amplitude_um.abs() / self.rate_um_per_s;
+            let ramp = ramp
+                + if self.hold_s.is_finite() {
+                    self.hold_s
+                } else {
+                    0.0
+                };
+            match self.trajectory {
+                crate::cli::common::TrajectoryArg::Ramp if ramp.is_finite() => ramp + 2.0,
+                _ => 30.0,
+            }
+        });
+        self
+    }
+}
+
+/// Farthest an object may travel under `track --sim --lock`, um: half the manipulator's
+/// 25 mm, less a margin for the piezo's share.
+const MAX_LOCK_TRAVEL_UM: f64 = 12_000.0;
+
 /// Runs `zfocus track`; returns the exit code.
 pub fn main_track(args: TrackArgs, usage: u8) -> ExitCode {
+    let args = args.resolved();
     if let Err(e) = validate_track(&args) {
         print_error(&format!("{e:#}"), args.json);
         return ExitCode::from(usage);
@@ -352,13 +437,33 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
     if frames > 100_000.0 {
         bail!("{frames} frames is too many: shorten --duration-s or lower --fps");
     }
+    let ramp = a.trajectory == crate::cli::common::TrajectoryArg::Ramp;
+    if ramp {
+        if !(a.rate_um_per_s.is_finite() && a.rate_um_per_s > 0.0) {
+            bail!(
+                "--rate-um-per-s {} must be a positive number",
+                a.rate_um_per_s
+            );
+        }
+        if a.hold_s.is_nan() || a.hold_s < 0.0 {
+            bail!(
+                "--hold-s {} must be >= 0 s (inf: the object climbs and stops)",
+                a.hold_s
+            );
+        }
+        if a.steps_um.is_some() {
+            bail!("--steps-um replaces --trajectory; give one of them");
+        }
+    }
     let reach = a.start_um.abs() + a.amplitude_um + a.drift_um_per_s.abs() * a.duration_s;
     let limit = if robot { 4.5 } else { 3.0 };
     if !a.lock && reach > limit {
         bail!("the object would reach {reach:.2} um of defocus; the calibration covers +-{} um, so keep |--start-um| + amplitude + |drift| x duration <= {limit} (or use --lock)", if robot { 5 } else { 3 });
     }
-    if a.lock && reach > 45.0 {
-        bail!("the object would travel {reach:.2} um; the piezo's range is 100 um around its 50 um centre");
+    // The lock follows with the piezo (100 um) and hands large motion over to the
+    // manipulator (25 mm, parked at mid-travel by the rig's boot).
+    if a.lock && reach > MAX_LOCK_TRAVEL_UM {
+        bail!("the object would travel {reach:.0} um; the lock follows it with the piezo and the manipulator it rides on (25 mm, parked at mid-travel), so keep |--start-um| + amplitude + |drift| x duration <= {MAX_LOCK_TRAVEL_UM:.0} um");
     }
     let inputs = [
         a.model.as_deref(),
@@ -577,6 +682,12 @@ pub(crate) fn track_once(
             period_s: a.period_s,
         },
         crate::cli::common::TrajectoryArg::Static => Trajectory::Static { z_um: centre },
+        crate::cli::common::TrajectoryArg::Ramp => Trajectory::Ramp {
+            start_um: centre,
+            amplitude_um: a.amplitude_um,
+            rate_um_per_s: a.rate_um_per_s,
+            hold_s: a.hold_s,
+        },
         crate::cli::common::TrajectoryArg::Sine => Trajectory::Sine {
             center_um: centre,
             amplitude_um: a.amplitude_um,
@@ -604,13 +715,20 @@ pub(crate) fn track_once(
     } else {
         base
     };
+    // The platform rides on the piezo, and the piezo on the manipulator's z (the lock hands
+    // large motion over to it); the manipulator counts from where the rig parked it.
+    let manipulator_ref_um = rig
+        .try_truth()
+        .context("cannot read the rig's manipulator")?
+        .manipulator_nm
+        / 1000.0;
     let mut camera = SimCamera::new(
         renderer,
         RigStage::new(rig),
         SimCameraConfig {
             object,
             focal_plane_z_um: CENTRE_UM,
-            mount: Mount::Piezo,
+            mount: Mount::Stacked { manipulator_ref_um },
             pose: robot.then_some(Pose {
                 pitch_deg: a.pitch_deg,
                 roll_deg: a.roll_deg,
@@ -670,6 +788,32 @@ pub(crate) fn track_once(
         lock_losses: a.lock.then_some(tracked.lock_losses),
         lost_reasons: tracked.lost_reasons.clone(),
         retries: tracked.retries,
+        handovers: a.lock.then(|| {
+            let each = tracked.handovers(a.target_um, HANDOVER_WINDOW_S);
+            let worst = |f: fn(&zfocus::track::Handover) -> f64| {
+                each.iter()
+                    .map(f)
+                    .filter(|v| v.is_finite())
+                    .reduce(f64::max)
+            };
+            HandoverFigures {
+                count: each.len(),
+                worst_residual_rms_um: worst(|h| h.residual_rms_um),
+                worst_residual_peak_um: worst(|h| h.residual_peak_um),
+                each: each
+                    .iter()
+                    .map(|h| HandoverRow {
+                        time_s: h.time_s,
+                        residual_rms_um: h.residual_rms_um,
+                        residual_peak_um: h.residual_peak_um,
+                    })
+                    .collect(),
+            }
+        }),
+        manipulator_travel_um: a.lock.then(|| tracked.manipulator_travel_um()),
+        saturated_s: a.lock.then(|| tracked.saturated_frames as f64 / a.fps),
+        saturations: a.lock.then_some(tracked.saturations),
+        frames_out_of_lock: a.lock.then_some(tracked.frames_out_of_lock),
         sigma_scale,
         estimator: kind,
         gpr_pose: robot.then(|| gpr_pose.clone()),
@@ -686,12 +830,12 @@ pub(crate) fn track_once(
     if let Some(out) = &a.out {
         use std::fmt::Write as _;
         let mut s = String::from(
-            "frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,piezo_um,status,lock\n",
+            "frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,piezo_um,status,lock,manipulator_um\n",
         );
         for r in rows {
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{}",
                 r.frame,
                 r.time_s,
                 r.truth_um,
@@ -701,7 +845,8 @@ pub(crate) fn track_once(
                 opt(r.fused_sigma_um),
                 r.piezo_um,
                 r.status,
-                r.lock
+                r.lock,
+                r.manipulator_um
             );
         }
         write_file(out, &s)?;
@@ -722,15 +867,44 @@ pub(crate) fn track_once(
             written.push(p.display().to_string());
         }
         if a.lock {
-            let chart = Chart::new(
-                "Piezo under the focus lock",
-                "time (s)",
-                "piezo position (um)",
-                vec![Series::line(
-                    "piezo (true, at exposure)",
-                    rows.iter().map(|r| (r.time_s, r.piezo_um)).collect(),
-                )],
-            );
+            let m0 = rows.first().map_or(f64::NAN, |r| r.manipulator_um);
+            let moved = rows.iter().any(|r| (r.manipulator_um - m0).abs() > 1e-6);
+            let chart = if moved {
+                // The drive is piezo + manipulator travel: show each axis.
+                Chart::new(
+                    "Piezo and manipulator under the focus lock",
+                    "time (s)",
+                    "position (um)",
+                    vec![
+                        Series::line(
+                            "piezo (true, at exposure)",
+                            rows.iter()
+                                .map(|r| (r.time_s, r.piezo_um - (r.manipulator_um - m0)))
+                                .collect(),
+                        ),
+                        Series::line(
+                            "manipulator travel since the start",
+                            rows.iter()
+                                .map(|r| (r.time_s, r.manipulator_um - m0))
+                                .collect(),
+                        ),
+                        Series::line(
+                            "both (the focus drive)",
+                            rows.iter().map(|r| (r.time_s, r.piezo_um)).collect(),
+                        ),
+                    ],
+                )
+            } else {
+                Chart::new(
+                    "Piezo under the focus lock",
+                    "time (s)",
+                    "piezo position (um)",
+                    vec![Series::line(
+                        "piezo (true, at exposure)",
+                        rows.iter().map(|r| (r.time_s, r.piezo_um)).collect(),
+                    )],
+                )
+            };
             for p in chart.write(dir, "piezo_vs_time")? {
                 written.push(p.display().to_string());
             }
@@ -784,7 +958,7 @@ pub(crate) fn track_once(
         }
         if a.lock {
             println!(
-                "  lock: {} frames to lock, residual defocus RMS {} after, {} losses{}",
+                "  lock: {} frames to lock, residual defocus RMS {} after, {} losses{}, {} frames out of Locked after the first lock",
                 summary
                     .frames_to_lock
                     .map_or("never".into(), |f| f.to_string()),
@@ -796,8 +970,24 @@ pub(crate) fn track_once(
                     String::new()
                 } else {
                     format!(" ({})", summary.lost_reasons.join(", "))
-                }
+                },
+                tracked.frames_out_of_lock
             );
+            if let Some(h) = summary.handovers.as_ref().filter(|h| h.count > 0) {
+                println!(
+                    "  handovers to the manipulator: {} (worst within 1 s: RMS {} , peak {}), manipulator travel {:.1} um",
+                    h.count,
+                    h.worst_residual_rms_um.map_or("-".into(), |v| format!("{v:.4} um")),
+                    h.worst_residual_peak_um.map_or("-".into(), |v| format!("{v:.4} um")),
+                    summary.manipulator_travel_um.unwrap_or(0.0)
+                );
+            }
+            if let Some(n) = summary.saturations.filter(|n| *n > 0) {
+                println!(
+                    "  saturated {n} times, {:.2} s in all: the object was beyond the piezo's reach and the manipulator could not take over",
+                    summary.saturated_s.unwrap_or(0.0)
+                );
+            }
         }
         for w in &written {
             println!("wrote {w}");

@@ -71,6 +71,9 @@ pub struct GroundTruth {
     /// True position at exposure of the axis that carries the object, um, where known:
     /// the piezo for objects on the sample stage, the manipulator for a held tool.
     pub stage_z_um: Option<f64>,
+    /// True position of the manipulator at exposure, um, where known (the simulated
+    /// cameras); with the piezo on the manipulator's z it is part of `stage_z_um`.
+    pub manipulator_um: Option<f64>,
     /// The object's pose, for scenes whose object has one (the mobile microrobots).
     pub pose: Option<Pose>,
 }

@@ -141,6 +141,7 @@ impl Sidecar {
                 truth: number(defocus, "defocus_um")?.map(|defocus_um| GroundTruth {
                     defocus_um,
                     stage_z_um,
+                    manipulator_um: None,
                     pose,
                 }),
             };
@@ -178,6 +179,7 @@ mod tests {
             Some(GroundTruth {
                 defocus_um: -1.5,
                 stage_z_um: Some(-1.0),
+                manipulator_um: None,
                 pose: None
             })
         );

@@ -139,6 +139,13 @@ pub enum Mount {
     Piezo,
     /// The object is held by the micromanipulator (the pipette).
     Manipulator,
+    /// The object lies on the piezo, which rides on the manipulator's z (a coarse/fine
+    /// focus drive, issue 20): both axes move it; the manipulator counts from
+    /// `manipulator_ref_um` (where it stood when the camera started).
+    Stacked {
+        /// The manipulator position at which the object is where [`Mount::Piezo`] puts it, um.
+        manipulator_ref_um: f64,
+    },
 }
 
 impl Mount {
@@ -291,6 +298,9 @@ impl<T: StageTruth> FrameSource for SimCamera<T> {
         let mount_um = match self.config.mount {
             Mount::Piezo => s.piezo_um,
             Mount::Manipulator => s.manipulator_um,
+            Mount::Stacked { manipulator_ref_um } => {
+                s.piezo_um + (s.manipulator_um - manipulator_ref_um)
+            }
         };
         let defocus_um = self.config.object.z_um(s.t_s) + mount_um - self.config.focal_plane_z_um;
         let pose = if self.renderer.scene().takes_pose() {
@@ -313,6 +323,7 @@ impl<T: StageTruth> FrameSource for SimCamera<T> {
         let truth = GroundTruth {
             defocus_um,
             stage_z_um: Some(mount_um),
+            manipulator_um: Some(s.manipulator_um),
             pose,
         };
         Ok(Some(to_frame(rendered, index, s.t_s, Some(truth))))

@@ -27,7 +27,7 @@ pub use zfocus_hil_sim::camera::{
     SceneRenderer, Trajectory, MAX_DEFOCUS_UM,
 };
 pub use zfocus_hil_sim::{
-    ClockMode, FaultRates, LinkFaults, RigClock, SimConfig, SimError, SimRig,
+    BootState, ClockMode, FaultRates, LinkFaults, RigClock, SimConfig, SimError, SimRig,
 };
 
 use crate::calibrate::{sweep, Label, SweepError, SweepPlan, Swept};
@@ -193,7 +193,7 @@ pub fn calibration_sweep(
     let sim = SimSession::stepped()?;
     let mut stage = sim.stage()?;
     let (axis, centre_um) = match mount {
-        Mount::Piezo => (Axis::Piezo, 50.0),
+        Mount::Piezo | Mount::Stacked { .. } => (Axis::Piezo, 50.0),
         Mount::Manipulator => (Axis::Manipulator, 12_500.0),
     };
     let mut camera = SimCamera::new(

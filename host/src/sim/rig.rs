@@ -185,9 +185,12 @@ impl Camera for RigCamera<'_> {
             detail: e.to_string(),
         })?;
         let mount_um = match self.mount {
-            Mount::Piezo => t.piezo_nm,
-            Mount::Manipulator => t.manipulator_nm,
-        } / 1000.0;
+            Mount::Piezo => t.piezo_nm / 1000.0,
+            Mount::Manipulator => t.manipulator_nm / 1000.0,
+            Mount::Stacked { manipulator_ref_um } => {
+                t.piezo_nm / 1000.0 + (t.manipulator_nm / 1000.0 - manipulator_ref_um)
+            }
+        };
         let t_s = t.now.as_micros().saturating_sub(self.start_us) as f64 / 1e6;
         Ok(Some(self.object.z_um(t_s) + mount_um - self.focus_um))
     }

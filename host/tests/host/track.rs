@@ -302,6 +302,125 @@ mod library {
         assert_eq!(state.lock, zfocus_protocol::LockPhase::Idle);
     }
 
+    /// A platform on the piezo, which rides on the manipulator's z: `amplitude_um` up at
+    /// 5 um/s, `hold_s` at the top, and back, tracked with the lock at 50 frames/s.
+    fn climb(
+        sim: &SimSession,
+        amplitude_um: f64,
+        hold_s: f64,
+        frames: usize,
+    ) -> zfocus::track::TrackRun {
+        let mut stage = sim.stage().unwrap();
+        stage.move_to(Axis::Piezo, 50.0).unwrap();
+        stage.pause(Duration::from_millis(200)).unwrap();
+        let scene = Scene::by_name("platform-a").unwrap();
+        let manipulator_ref_um = sim.rig().truth().manipulator_nm / 1000.0;
+        let mut camera = SimCamera::new(
+            renderer_for(scene).unwrap(),
+            RigStage::new(sim.rig()),
+            SimCameraConfig {
+                mount: Mount::Stacked { manipulator_ref_um },
+                ..config(
+                    Trajectory::Ramp {
+                        start_um: 0.0,
+                        amplitude_um,
+                        rate_um_per_s: 5.0,
+                        hold_s,
+                    },
+                    frames,
+                )
+            },
+        );
+        track(
+            &mut stage,
+            &mut camera,
+            &mut estimator(),
+            &TrackOptions {
+                estimator: Estimator::Gpr,
+                frames,
+                lock_target_um: Some(0.0),
+                latency: Duration::from_millis(2),
+                keep_estimates: false,
+            },
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn issue20_the_lock_hands_a_60_um_climb_over_to_the_manipulator_and_back() {
+        let sim = SimSession::stepped().unwrap();
+        let run = climb(&sim, 60.0, 0.0, 1_250);
+        let handovers = run.handovers(0.0, 1.0);
+        let residual = run.lock_residual_um(0.0);
+        println!(
+            "60 um up and back at 5 um/s: residual RMS {residual:.4} um, {} handovers {:?}, \
+             manipulator travel {:.1} um, {} frames out of Locked",
+            handovers.len(),
+            handovers,
+            run.manipulator_travel_um(),
+            run.frames_out_of_lock
+        );
+        // The piezo's 40 um from mid-travel to the band: one handover up, one or two down.
+        assert!((2..=4).contains(&handovers.len()), "{handovers:?}");
+        assert_eq!((run.lock_losses, run.saturations), (0, 0));
+        assert!(residual < 0.1, "residual {residual} um");
+        for h in &handovers {
+            assert!(h.residual_peak_um < 0.3, "{h:?}");
+        }
+        // The manipulator carried the climb both ways, and the piezo stayed in its travel.
+        let travel = run.manipulator_travel_um();
+        assert!((60.0..=130.0).contains(&travel), "travel {travel} um");
+        let piezo_alone = |r: &zfocus::track::TrackRow| {
+            r.piezo_um - (r.manipulator_um - run.rows[0].manipulator_um)
+        };
+        assert!(run
+            .rows
+            .iter()
+            .all(|r| (0.0..=100.0).contains(&piezo_alone(r))));
+        let worst = run
+            .rows
+            .iter()
+            .skip(run.frames_to_lock.unwrap_or(0))
+            .fold(0.0f64, |m, r| m.max(r.truth_um.abs()));
+        assert!(worst < 0.3, "worst defocus after lock {worst} um");
+    }
+
+    #[test]
+    fn issue20_an_unhomed_manipulator_leaves_the_lock_saturated_until_the_object_comes_back() {
+        let sim = SimSession::spawn(zfocus::sim::SimConfig {
+            boot: zfocus::sim::BootState::Fresh,
+            ..zfocus::sim::SimConfig::stepped()
+        })
+        .unwrap();
+        // Up 52 um at 5 um/s, 1 s at the top, and back: 2 um beyond the piezo's 50 um of
+        // headroom (within the model's +-3 um, so the camera still sees) for 1.8 s.
+        let run = climb(&sim, 52.0, 1.0, 1_150);
+        println!(
+            "52 um climb, manipulator not homed: {} saturations, {} frames saturated, \
+             {} handovers, final {:?}, losses {:?}",
+            run.saturations,
+            run.saturated_frames,
+            run.handovers(0.0, 1.0).len(),
+            run.final_state.lock,
+            run.lost_reasons
+        );
+        assert_eq!(run.saturations, 1);
+        assert!(run.saturated_frames > 50, "{}", run.saturated_frames);
+        assert_eq!(run.lock_losses, 0, "{:?}", run.lost_reasons);
+        assert_eq!(run.final_state.handovers, 0);
+        assert_eq!(run.manipulator_travel_um(), 0.0);
+        // Saturated while out of reach, with the piezo at its lower limit; locked again
+        // once the object came back.
+        let saturated: Vec<&zfocus::track::TrackRow> =
+            run.rows.iter().filter(|r| r.lock == "saturated").collect();
+        assert!(
+            saturated.iter().all(|r| r.piezo_um < 0.5),
+            "piezo above its limit while saturated"
+        );
+        assert_eq!(run.final_state.lock, zfocus_protocol::LockPhase::Locked);
+        assert!(run.rows.last().unwrap().truth_um.abs() < 0.1);
+    }
+
     #[test]
     fn frames_without_controller_time_are_refused_and_the_lock_is_released() {
         let sim = SimSession::stepped().unwrap();

@@ -135,6 +135,9 @@ pub enum TrajectoryArg {
     Triangle,
     /// A seeded Gaussian random walk within center +- amplitude.
     RandomWalk,
+    /// `track` only: a climb by --amplitude-um at --rate-um-per-s and back the same way
+    /// (with --hold-s at the top; `inf`: it climbs and stops).
+    Ramp,
 }
 
 /// A progress bar of `len` frames on stderr, labelled `what`; hidden unless stderr is a

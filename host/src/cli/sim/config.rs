@@ -152,6 +152,9 @@ pub struct SimJob {
 /// A `zfocus sim` command line that parses but does not make sense.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SimJobError {
+    /// A climb of hundreds of um is for the focus lock to follow, not a stack to render.
+    #[error("--trajectory ramp is for `zfocus track --lock` (a climb the lock follows with the manipulator's help); `zfocus sim` renders static, sine, triangle and random-walk motion")]
+    RampIsForTrack,
     /// NaN or infinite.
     #[error("{flag} must be a finite number, got {value}")]
     NotFinite {
@@ -308,6 +311,7 @@ fn video(a: VideoArgs) -> Result<SimCommand, SimJobError> {
         });
     }
     let motion = match a.trajectory {
+        TrajectoryArg::Ramp => return Err(SimJobError::RampIsForTrack),
         TrajectoryArg::Static => Motion::Static,
         TrajectoryArg::Sine => Motion::Sine,
         TrajectoryArg::Triangle => Motion::Triangle,

@@ -221,7 +221,7 @@ impl BoundRig {
             .stage()
             .context("cannot open the simulated rig's port")?;
         let axis = match mount {
-            Mount::Piezo => Axis::Piezo,
+            Mount::Piezo | Mount::Stacked { .. } => Axis::Piezo,
             Mount::Manipulator => Axis::Manipulator,
         };
         let info = stage

@@ -104,6 +104,7 @@ fn name(m: &Member) -> String {
             format!("triangle {} um / {} s", m.amplitude_um, m.period_s)
         }
         (TrajectoryArg::Static, None) => "static".into(),
+        (TrajectoryArg::Ramp, None) => format!("ramp {} um", m.amplitude_um),
     }
 }
 
