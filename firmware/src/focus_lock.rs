@@ -64,12 +64,18 @@ pub const fn default_lock_tuning() -> LockTuning {
         // meanwhile stays well inside; a runaway to the soft limit (45 um, issue 16) stops
         // after 10.
         max_travel_nm: 10_000,
-        // Issue 20: hand over to the manipulator within 10 um of either end of the piezo's
-        // 100 um; at 50 um/s an offload move outruns a climbing object tenfold (5 um/s).
-        offload_band_nm: 10_000,
+        // Issue 20: off unless the rig says its manipulator carries the piezo (on a rig
+        // where it holds a pipette, an offload would move the pipette). At 50 um/s an
+        // offload move outruns a climbing object tenfold (5 um/s).
+        offload_band_nm: 0,
         offload_speed_nm_per_s: 50_000,
     }
 }
+
+/// The offload band of a rig whose manipulator carries the piezo (a coarse/fine focus
+/// drive), nm: hand over within 10 um of either end of a 100 um piezo's travel. The
+/// simulated rig boots with it; [`default_lock_tuning`] has offload off.
+pub const COARSE_FINE_OFFLOAD_BAND_NM: u32 = 10_000;
 
 /// Checks the documented ranges of `t`; names the first field out of range.
 pub fn validate_lock_tuning(t: &LockTuning) -> Result<(), TuningField> {

@@ -34,6 +34,7 @@ pub use controller::{Controller, ControllerConfig, FIRMWARE_VERSION, STAGE_HISTO
 pub use dac::{Dac20, DacError, DAC_BITS, DAC_MAX_CODE, DAC_REG_DAC};
 pub use focus_lock::{
     default_lock_tuning, validate_lock_tuning, FocusLock, LockChange, LockInput, LockState,
+    COARSE_FINE_OFFLOAD_BAND_NM,
 };
 pub use fusion::{DepthFusion, FrameMeasurement, MAX_GAP};
 pub use kalman::{

@@ -64,6 +64,7 @@ impl Plant {
         cfg.stepper.min_nm = -12_500_000;
         cfg.stepper.max_nm = 12_500_000;
         cfg.stepper.needs_homing = !homed;
+        cfg.lock.offload_band_nm = zfocus_firmware::COARSE_FINE_OFFLOAD_BAND_NM;
         let mut r = Rig::new(cfg);
         {
             // The switches lie beyond both soft limits.
@@ -748,6 +749,7 @@ fn issue20_offload_tuning_is_validated_against_the_rig() {
     let mut r = Rig::homed();
     let with = |f: fn(&mut zfocus_protocol::LockTuning)| {
         let mut t = default_lock_tuning();
+        t.offload_band_nm = zfocus_firmware::COARSE_FINE_OFFLOAD_BAND_NM;
         f(&mut t);
         Command::SetLockTuning(t)
     };

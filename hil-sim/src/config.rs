@@ -38,13 +38,18 @@ pub struct SimConfig {
 }
 
 impl Default for SimConfig {
-    /// Seed 1, real time, a perfect link, the default rig, homed at mid-travel.
+    /// Seed 1, real time, a perfect link, the default rig, homed at mid-travel. The
+    /// simulated rig's piezo rides on the manipulator's z (a coarse/fine focus drive), so
+    /// its controller boots with the focus lock's offload on
+    /// ([`zfocus_firmware::COARSE_FINE_OFFLOAD_BAND_NM`]).
     fn default() -> Self {
+        let mut controller = ControllerConfig::default_rig();
+        controller.lock.offload_band_nm = zfocus_firmware::COARSE_FINE_OFFLOAD_BAND_NM;
         SimConfig {
             seed: 1,
             clock: ClockMode::RealTime,
             link_faults: LinkFaults::NONE,
-            controller: ControllerConfig::default_rig(),
+            controller,
             plant: PlantConfig::default_rig(),
             boot: BootState::HomedAtMid,
         }

@@ -164,6 +164,15 @@ pub struct TrackArgs {
     /// The run's length, s: --duration-s, or its default (set by [`TrackArgs::resolved`]).
     #[arg(skip)]
     pub duration_s: f64,
+    /// The lock's offload band, um: within this distance of either end of the piezo's
+    /// travel the controller hands the motion over to the manipulator the piezo rides on;
+    /// 0 turns offload off. Default: the controller's (on for the simulated rig, whose
+    /// piezo rides on the manipulator: 10 um; off in the board's firmware).
+    #[arg(long, value_name = "UM")]
+    pub offload_band_um: Option<f64>,
+    /// Speed of an offload move of the manipulator, um/s (with --offload-band-um).
+    #[arg(long, value_name = "UM_PER_S")]
+    pub offload_speed_um_per_s: Option<f64>,
     /// Ramp: the speed of the climb and the return, um/s.
     #[arg(long, default_value_t = 5.0)]
     pub rate_um_per_s: f64,
@@ -331,6 +340,29 @@ impl TrackArgs {
     }
 }
 
+/// The lock tuning `--offload-band-um` / `--offload-speed-um-per-s` ask for (the other
+/// fields the controller's defaults), or None to leave the controller's.
+pub(crate) fn offload_tuning(a: &TrackArgs) -> anyhow::Result<Option<zfocus_protocol::LockTuning>> {
+    let Some(band) = a.offload_band_um else {
+        if a.offload_speed_um_per_s.is_some() {
+            bail!("--offload-speed-um-per-s needs --offload-band-um (0 turns offload off)");
+        }
+        return Ok(None);
+    };
+    if !(band.is_finite() && (0.0..50.0).contains(&band)) {
+        bail!("--offload-band-um {band} must lie in 0..50 um (below half the piezo's 100 um; 0 turns offload off)");
+    }
+    let speed = a.offload_speed_um_per_s.unwrap_or(50.0);
+    if !(speed.is_finite() && speed > 0.0 && speed <= 2_900.0) {
+        bail!("--offload-speed-um-per-s {speed} must be above 0 and at most the manipulator's 2900 um/s");
+    }
+    Ok(Some(zfocus_protocol::LockTuning {
+        offload_band_nm: (band * 1000.0).round() as u32,
+        offload_speed_nm_per_s: ((speed * 1000.0).round() as u32).max(1),
+        ..zfocus_firmware::default_lock_tuning()
+    }))
+}
+
 /// Farthest an object may travel under `track --sim --lock`, um: half the manipulator's
 /// 25 mm, less a margin for the piezo's share.
 const MAX_LOCK_TRAVEL_UM: f64 = 12_000.0;
@@ -437,6 +469,7 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
     if frames > 100_000.0 {
         bail!("{frames} frames is too many: shorten --duration-s or lower --fps");
     }
+    offload_tuning(a)?;
     let ramp = a.trajectory == crate::cli::common::TrajectoryArg::Ramp;
     if ramp {
         if !(a.rate_um_per_s.is_finite() && a.rate_um_per_s > 0.0) {
@@ -669,6 +702,9 @@ pub(crate) fn track_once(
         .context("cannot open the rig's port")?;
     if let Some(q) = a.process_noise {
         stage.set_filter_tuning(tuning(Some(q), None)?)?;
+    }
+    if let Some(t) = offload_tuning(a)? {
+        stage.set_lock_tuning(t)?;
     }
     const CENTRE_UM: f64 = 50.0;
     stage.move_to(Axis::Piezo, CENTRE_UM)?;

@@ -190,6 +190,71 @@ fn track_refuses_what_it_cannot_do() {
             vec!["track", "--sim", "--corrupt", "0.5", "--json"],
             "--corrupt",
         ),
+        // Issue 20: the offload flags.
+        (
+            vec![
+                "track",
+                "--sim",
+                "--lock",
+                "--offload-speed-um-per-s",
+                "10",
+                "--json",
+            ],
+            "needs --offload-band-um",
+        ),
+        (
+            vec![
+                "track",
+                "--sim",
+                "--lock",
+                "--offload-band-um",
+                "50",
+                "--json",
+            ],
+            "0..50 um",
+        ),
+        (
+            vec![
+                "track",
+                "--sim",
+                "--lock",
+                "--trajectory",
+                "ramp",
+                "--rate-um-per-s",
+                "0",
+                "--json",
+            ],
+            "--rate-um-per-s 0",
+        ),
+        (
+            vec![
+                "track",
+                "--sim",
+                "--lock",
+                "--trajectory",
+                "ramp",
+                "--amplitude-um",
+                "20000",
+                "--duration-s",
+                "10",
+                "--json",
+            ],
+            "12000 um",
+        ),
+        (
+            vec![
+                "sim",
+                "video",
+                "--scene",
+                "platform-a",
+                "--trajectory",
+                "ramp",
+                "--out",
+                "/nonexistent-zfocus-dir/x.tif",
+                "--json",
+            ],
+            "for `zfocus track --lock`",
+        ),
     ] {
         let o = zfocus(&args);
         assert_eq!(o.status.code(), Some(2), "{args:?}");
@@ -455,4 +520,70 @@ mod library {
             zfocus_protocol::LockPhase::Idle
         );
     }
+}
+
+/// Issue 20 on the simulated rig, end to end: a robot climbs 60 um at 5 um/s and stops;
+/// the lock hands the climb over to the manipulator the piezo rides on and holds it in
+/// focus. With offload off (`--offload-band-um 0`) the same climb saturates the lock,
+/// which says so and never moves the manipulator.
+#[test]
+fn issue20_a_robot_climbing_then_stopping_is_followed_through_the_manipulator() {
+    let run = |offload: &[&str]| {
+        let mut args = vec![
+            "track",
+            "--sim",
+            "--scene",
+            "robot-a",
+            "--estimator",
+            "gpr",
+            "--trajectory",
+            "ramp",
+            "--amplitude-um",
+            "60",
+            "--rate-um-per-s",
+            "5",
+            "--hold-s",
+            "inf",
+            "--duration-s",
+            "16",
+            "--fps",
+            "50",
+            "--lock",
+            "--json",
+        ];
+        args.extend_from_slice(offload);
+        let o = zfocus(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+        json_of(&o)["summary"].clone()
+    };
+    let on = run(&[]);
+    let num = |s: &serde_json::Value, k: &str| s[k].as_f64().unwrap_or(f64::NAN);
+    println!("offload on: {on}");
+    assert_eq!(on["lock_losses"], 0);
+    assert_eq!(on["frames_out_of_lock"], 0);
+    assert_eq!(on["saturations"], 0);
+    assert!(
+        on["handovers"]["count"].as_u64().unwrap() >= 1,
+        "{}",
+        on["handovers"]
+    );
+    assert!(
+        num(&on["handovers"], "worst_residual_peak_um") < 0.2,
+        "{}",
+        on["handovers"]
+    );
+    assert!(
+        num(&on, "lock_rms_residual_um") < 0.06,
+        "{}",
+        on["lock_rms_residual_um"]
+    );
+    // 60 um up, of which the piezo keeps what lies within its band.
+    let travel = num(&on, "manipulator_travel_um");
+    assert!((20.0..=80.0).contains(&travel), "travel {travel} um");
+    let off = run(&["--offload-band-um", "0"]);
+    println!("offload off: {off}");
+    assert_eq!(off["manipulator_travel_um"].as_f64(), Some(0.0));
+    assert_eq!(off["handovers"]["count"], 0);
+    assert!(off["saturations"].as_u64().unwrap() >= 1, "{off}");
+    assert!(num(&off, "saturated_s") > 1.0, "{off}");
 }

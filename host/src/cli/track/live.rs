@@ -34,6 +34,7 @@ pub(super) fn validate(a: &TrackArgs) -> anyhow::Result<()> {
     if a.corrupt != 0.0 {
         bail!("--corrupt injects faults into the simulated rig's link; on --port the link is real");
     }
+    super::offload_tuning(a)?;
     for (flag, v) in [("--duration-s", a.duration_s), ("--fps", a.fps)] {
         if !(v.is_finite() && v > 0.0) {
             bail!("{flag} {v} must be a positive number");
@@ -136,6 +137,9 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
         .context("cannot put the controller's clock on the host's")?;
     if let Some(q) = a.process_noise {
         stage.set_filter_tuning(crate::cli::common::trace::tuning(Some(q), None)?)?;
+    }
+    if let Some(t) = super::offload_tuning(a)? {
+        stage.set_lock_tuning(t)?;
     }
     if !a.json {
         eprintln!(
