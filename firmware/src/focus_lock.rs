@@ -339,13 +339,7 @@ impl FocusLock {
                 return (Some(target), None);
             }
             // Back within reach: acquire afresh from here.
-            self.state = LockState::Acquiring {
-                since: now,
-                good_frames: 0,
-                origin_nm: None,
-                growing_frames: 0,
-            };
-            self.integral_nm_s = 0.0;
+            self.acquire(now);
         }
         if let LockState::Acquiring {
             since,
@@ -514,6 +508,30 @@ mod tests {
             ki_per_s: 0.0,
             ..default_lock_tuning()
         }
+    }
+
+    #[test]
+    fn issue20_a_correction_beyond_the_reach_saturates_and_one_within_it_resumes() {
+        let mut l = FocusLock::new(tuning());
+        l.engage(0, at(0));
+        // Locked at 1 um from the lower limit.
+        for k in 1..=3 {
+            let _ = l.on_fused(at(k * 10_000), input(0.0, 1_000));
+        }
+        assert_eq!(l.phase().0, LockPhase::Locked);
+        // The object 3 um beyond focus: the piezo would have to go to -2 um.
+        assert_eq!(
+            l.on_fused(at(40_000), input(3_000.0, 1_000)),
+            (Some(0), Some(LockChange::Saturated))
+        );
+        assert_eq!(l.phase(), (LockPhase::Saturated, None));
+        assert!(l.is_active() && l.poll_at().is_some());
+        // Still beyond: hold at the limit, no news.
+        assert_eq!(l.on_fused(at(50_000), input(2_000.0, 0)), (Some(0), None));
+        // Back within reach (0.5 um: the piezo goes to 0.5 um): acquiring again.
+        let (target, change) = l.on_fused(at(60_000), input(-500.0, 0));
+        assert_eq!((target, change), (Some(500), None));
+        assert_eq!(l.phase().0, LockPhase::Acquiring);
     }
 
     #[test]

@@ -141,6 +141,18 @@ pub trait StateModel<const N: usize> {
     fn process_noise(q: f32, dt_s: f32) -> SMatrix<f32, N, N>;
     /// `B`, the state's response to a known stage displacement of 1 nm.
     fn control() -> SVector<f32, N>;
+    /// The predicted covariance `F P F^T + Q` over `dt_s` seconds, `F = transition(dt_s)`.
+    /// Provided as nalgebra multiplies it; a model may evaluate its own closed form
+    /// (`tests/kalman_replay.rs` does, to show the rest of the filter's arithmetic is the
+    /// hand-written filter's, bit for bit).
+    fn predict_covariance(
+        p: &SMatrix<f32, N, N>,
+        q: &SMatrix<f32, N, N>,
+        dt_s: f32,
+    ) -> SMatrix<f32, N, N> {
+        let f = Self::transition(dt_s);
+        f * p * f.transpose() + q
+    }
     /// `h` of an absolute defocus measurement (eq. 11, first row).
     fn absolute_row() -> SVector<f32, N>;
     /// `h` of a defocus increment over `span_s` seconds (eq. 11, second row).
@@ -355,10 +367,9 @@ impl<const N: usize, M: StateModel<N>> Kalman<N, M> {
         } else {
             0.0
         };
-        let f = M::transition(dt);
-        self.x = f * self.x + M::control() * u;
+        self.x = M::transition(dt) * self.x + M::control() * u;
         self.q_step = M::process_noise(self.tuning.process_noise_nm2_per_s3, dt);
-        self.p = symmetric(f * self.p * f.transpose() + self.q_step);
+        self.p = symmetric(M::predict_covariance(&self.p, &self.q_step, dt));
         if let Some(run) = self.rejected.as_mut() {
             run.since_s += dt;
         }

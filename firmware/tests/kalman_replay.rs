@@ -13,20 +13,73 @@
 //! Issue 20 asks for 1e-6; f32 allows it on about 97 % of the steps, not all. The one
 //! difference between the two is the order of one sum: the predicted `P00` is
 //! `(a + dt b) + (b + dt c) dt` as nalgebra multiplies `F P F^T`, and `a + 2 dt b + dt^2 c` as
-//! the old code wrote it out. With that sum in the old order the replay was checked to be
-//! bit-identical on all 60 000 steps. In nalgebra's order the two differ in the last bit
-//! of `P00`, and the Joseph update amplifies that wherever a measurement shrinks a large
-//! variance (the first update after a start takes the rate variance from 4e8 to about 1e7
-//! nm^2/s^2: a 6e-8 difference becomes 4e-6); both filters are then equally close to the
-//! exact value, which `kalman_reference.rs` checks against float64 numpy at 1e-4. Measured
-//! over the six runs: worst 4.7e-5 in the state and 1.9e-4 in `P`, about 300 steps of
-//! 10 000 above 1e-6 in the state. The test bounds them at 1e-4 and 1e-3 and prints them.
+//! the old code wrote it out. `with_the_old_order_of_one_sum_the_replay_is_bit_identical`
+//! runs the same filter over a model that writes that sum out the old way
+//! ([`StateModel::predict_covariance`]), and all 60 000 steps are bit-identical. In
+//! nalgebra's order the two differ in the last bit of `P00`, and the Joseph update
+//! amplifies that wherever a measurement shrinks a large variance (the first update after a
+//! start takes the rate variance from 4e8 to about 1e7 nm^2/s^2: a 6e-8 difference becomes
+//! 4e-6); both filters are then equally close to the exact value, which
+//! `kalman_reference.rs` checks against float64 numpy at 1e-4. Measured over the six runs:
+//! worst 4.7e-5 in the state and 1.9e-4 in `P`, about 300 steps of 10 000 above 1e-6 in
+//! the state. The test bounds them at 1e-4 and 1e-3 and prints them.
 
 #[path = "reference/kalman_v1.rs"]
 mod v1;
 
-use zfocus_firmware::{default_filter_tuning, KalmanFilter};
+use nalgebra::{SMatrix, SVector};
+use zfocus_firmware::{default_filter_tuning, ConstantVelocity, Kalman, StateModel};
 use zfocus_protocol::FilterTuning;
+
+/// The controller's model with one change: the predicted covariance written out as the
+/// hand-written filter wrote it (`a + 2 dt b + dt^2 c` for `P00`) instead of nalgebra's
+/// `F P F^T`. Everything else is [`ConstantVelocity`], so a bit-identical replay shows
+/// that the rest of the nalgebra filter does the old filter's arithmetic exactly.
+struct HandExpanded;
+
+impl StateModel<2> for HandExpanded {
+    fn transition(dt_s: f32) -> SMatrix<f32, 2, 2> {
+        ConstantVelocity::transition(dt_s)
+    }
+    fn process_noise(q: f32, dt_s: f32) -> SMatrix<f32, 2, 2> {
+        ConstantVelocity::process_noise(q, dt_s)
+    }
+    fn control() -> SVector<f32, 2> {
+        ConstantVelocity::control()
+    }
+    fn absolute_row() -> SVector<f32, 2> {
+        ConstantVelocity::absolute_row()
+    }
+    fn increment_row(span_s: f32) -> SVector<f32, 2> {
+        ConstantVelocity::increment_row(span_s)
+    }
+    fn start(z: f32, r: f32, t: &FilterTuning) -> (SVector<f32, 2>, SMatrix<f32, 2, 2>) {
+        ConstantVelocity::start(z, r, t)
+    }
+    fn restart(
+        earlier: (f32, f32),
+        later: (f32, f32),
+        dt_s: f32,
+        t: &FilterTuning,
+    ) -> (SVector<f32, 2>, SMatrix<f32, 2, 2>) {
+        ConstantVelocity::restart(earlier, later, dt_s, t)
+    }
+    fn predict_covariance(
+        p: &SMatrix<f32, 2, 2>,
+        q: &SMatrix<f32, 2, 2>,
+        dt: f32,
+    ) -> SMatrix<f32, 2, 2> {
+        let (a, b, c) = (p[(0, 0)], p[(0, 1)], p[(1, 1)]);
+        let dt2 = dt * dt;
+        let p01 = b + dt * c + q[(0, 1)];
+        SMatrix::<f32, 2, 2>::new(
+            a + 2.0 * dt * b + dt2 * c + q[(0, 0)],
+            p01,
+            p01,
+            c + q[(1, 1)],
+        )
+    }
+}
 
 /// SplitMix64: a seeded stream of uniforms.
 struct Rng(u64);
@@ -125,13 +178,17 @@ fn relative(new: f32, old: f32, scale: f32) -> f64 {
 /// Replays `steps` random steps through both filters; returns the largest relative
 /// differences seen (state, covariance), the steps whose state differs by more than 1e-6,
 /// and how many measurements were accepted, rejected and re-acquired.
-fn replay(tuning: FilterTuning, seed: u64, steps: usize) -> (f64, f64, u32, u32, u32, u32) {
+fn replay<M: StateModel<2>>(
+    tuning: FilterTuning,
+    seed: u64,
+    steps: usize,
+) -> (f64, f64, u32, u32, u32, u32) {
     let mut rng = Rng(seed);
     let mut truth = Truth {
         defocus_nm: 0.0,
         rate_nm_per_s: 0.0,
     };
-    let mut new = KalmanFilter::new(tuning);
+    let mut new = Kalman::<2, M>::new(tuning);
     let mut old = v1::KalmanFilter::new(tuning);
     let mut worst = 0.0f64;
     let mut worst_p = 0.0f64;
@@ -251,7 +308,7 @@ fn ten_thousand_random_steps_match_the_hand_written_filter() {
     for (name, tuning) in [("default", default_filter_tuning()), ("plain", plain)] {
         for seed in [1u64, 2, 3] {
             let (worst, of_result, over, accepted, outliers, reacquired) =
-                replay(tuning, seed, 10_000);
+                replay::<ConstantVelocity>(tuning, seed, 10_000);
             println!(
                 "{name} tuning, seed {seed}: worst relative difference {worst:.2e} in the state, {of_result:.2e} in the covariance; \
                  {over} steps above 1e-6 in the state; \
@@ -269,6 +326,23 @@ fn ten_thousand_random_steps_match_the_hand_written_filter() {
                     "{name} {seed}: {reacquired} re-acquisitions"
                 );
             }
+        }
+    }
+}
+
+#[test]
+fn with_the_old_order_of_one_sum_the_replay_is_bit_identical() {
+    let plain = FilterTuning {
+        manoeuvre_noise_factor: 1.0,
+        reacquire_after: 0,
+        ..default_filter_tuning()
+    };
+    for tuning in [default_filter_tuning(), plain] {
+        for seed in [1u64, 2, 3] {
+            let (state, covariance, over, accepted, _, _) =
+                replay::<HandExpanded>(tuning, seed, 10_000);
+            assert_eq!((state, covariance, over), (0.0, 0.0, 0), "seed {seed}");
+            assert!(accepted > 3_000);
         }
     }
 }
