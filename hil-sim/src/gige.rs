@@ -108,7 +108,12 @@ impl GigeCounters {
 /// Which axis carries the object, and where it is in focus.
 #[derive(Debug, Clone, Copy)]
 enum Carrier {
-    Piezo,
+    /// On the piezo, which rides on the manipulator's z (the simulated rig's coarse/fine
+    /// focus drive, issue 20): the manipulator's travel since `manipulator_ref_nm` moves
+    /// the object too.
+    Piezo {
+        manipulator_ref_nm: f64,
+    },
     Manipulator,
 }
 
@@ -159,7 +164,10 @@ impl Fill {
         let truth = self.clock.truth().map_err(|e| e.to_string())?;
         let t_s = self.start.elapsed().as_secs_f64();
         let (axis_um, focus_um) = match self.carrier {
-            Carrier::Piezo => (truth.piezo_nm / 1000.0, PIEZO_FOCUS_UM),
+            Carrier::Piezo { manipulator_ref_nm } => (
+                (truth.piezo_nm + (truth.manipulator_nm - manipulator_ref_nm)) / 1000.0,
+                PIEZO_FOCUS_UM,
+            ),
             Carrier::Manipulator => (truth.manipulator_nm / 1000.0, MANIPULATOR_FOCUS_UM),
         };
         let defocus_um = axis_um + self.object.z_um(t_s) - focus_um;
@@ -307,7 +315,15 @@ impl GigeServer {
         }
         let carrier = match config.scene {
             Scene::Pipette(_) => Carrier::Manipulator,
-            _ => Carrier::Piezo,
+            _ => Carrier::Piezo {
+                manipulator_ref_nm: clock
+                    .truth()
+                    .map_err(|e| GigeError::Serve {
+                        interface: config.interface.clone(),
+                        why: format!("cannot read the rig: {e}"),
+                    })?
+                    .manipulator_nm,
+            },
         };
         let microscope = Microscope::new(config.scene.camera_config())?;
         let renderer = SceneRenderer::new(config.scene.clone(), &microscope)?;
