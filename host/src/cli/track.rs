@@ -72,8 +72,9 @@ measures) and written back to SET. --compare replays all three estimators throug
 controller's filter (the firmware's own code) on the same frames and prints their RMSEs
 side by side. Platforms take --estimator gpr only (there is no platform CNN).
 
-The piezo rides on the manipulator's z (a coarse/fine focus drive). When the lock
-wants the piezo within the offload band of either end of its 100 um (10 um by default),
+The simulated rig's piezo rides on the manipulator's z (a coarse/fine focus drive). When
+the lock wants the piezo within the offload band of either end of its 100 um (10 um on
+the simulated rig, off in the board's firmware; --offload-band-um sets it),
 the controller moves the manipulator to bring the piezo back to mid-travel and walks the
 piezo back against each of its steps, so the object stays in focus while it climbs far
 beyond the piezo's reach (--trajectory ramp: up by --amplitude-um at --rate-um-per-s,
