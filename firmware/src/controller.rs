@@ -393,7 +393,7 @@ where
                     AxisSelect::One(Axis::Piezo) => {
                         // Stopping the piezo releases the focus lock too (and stops its
                         // offload).
-                        self.release_lock(now);
+                        self.release_lock();
                         self.piezo.stop(now);
                     }
                     AxisSelect::One(Axis::Manipulator) => {
@@ -403,7 +403,7 @@ where
                         self.drive_target_nm = None;
                     }
                     AxisSelect::All => {
-                        self.release_lock(now);
+                        self.release_lock();
                         self.piezo.stop(now);
                         if let Some(s) = self.stepper.as_mut() {
                             s.stop();
@@ -453,7 +453,7 @@ where
                     self.drive_target_nm = None;
                     self.lock.engage(target_defocus_nm, now);
                 } else if self.lock.is_engaged() {
-                    self.release_lock(now);
+                    self.release_lock();
                     self.piezo.stop(now);
                 }
                 Ok(Answer::Ack)
@@ -533,13 +533,13 @@ where
     }
 
     /// Releases the lock and stops an offload move it started.
-    fn release_lock(&mut self, now: Instant) {
+    fn release_lock(&mut self) {
         self.lock.release();
-        self.stop_offload(now);
+        self.stop_offload();
     }
 
     /// Stops the manipulator if the lock's offload moves it, and forgets the drive target.
-    fn stop_offload(&mut self, _now: Instant) {
+    fn stop_offload(&mut self) {
         if self.drive_target_nm.take().is_some() {
             if let Some(s) = self.stepper.as_mut() {
                 s.stop();
@@ -556,8 +556,8 @@ where
         if !self.lock.is_active() || !self.piezo.faults().is_empty() {
             return;
         }
-        let (lo, hi) = self.piezo.limits_nm();
-        let want = (drive - self.manipulator_part_nm()).clamp(i64::from(lo), i64::from(hi));
+        let (lo, hi) = self.piezo_reach();
+        let want = (drive - self.manipulator_part_nm()).clamp(lo, hi);
         let delta = want - i64::from(self.piezo.target_nm());
         if delta != 0 {
             let delta = i32::try_from(delta).unwrap_or(0);
@@ -569,11 +569,16 @@ where
         }
     }
 
+    /// The piezo's soft limits as `(low, high)` nm, in order.
+    fn piezo_reach(&self) -> (i64, i64) {
+        let (lo, hi) = self.piezo.limits_nm();
+        (i64::from(lo.min(hi)), i64::from(hi.max(lo)))
+    }
+
     /// The focus drive's reach, nm: the piezo's limits, plus the manipulator's when it can
     /// take over (offload on, homed, no fault), else plus where it stands.
     fn drive_reach(&self) -> (i64, i64) {
-        let (lo, hi) = self.piezo.limits_nm();
-        let (lo, hi) = (i64::from(lo.min(hi)), i64::from(hi.max(lo)));
+        let (lo, hi) = self.piezo_reach();
         match self.stepper.as_ref() {
             Some(s) if self.offloads() && s.usable() => {
                 let (m_lo, m_hi) = s.limits_nm();
@@ -591,8 +596,7 @@ where
     /// is free to move, the manipulator starts a move that brings the piezo back to the
     /// middle of its travel (the walk-back then follows it step by step).
     fn apply_drive_target(&mut self, drive: i64, now: Instant) -> Result<(), ErrorCode> {
-        let (lo, hi) = self.piezo.limits_nm();
-        let (lo, hi) = (i64::from(lo.min(hi)), i64::from(hi.max(lo)));
+        let (lo, hi) = self.piezo_reach();
         let m = self.manipulator_part_nm();
         let want = drive - m;
         if self.offloads() {
@@ -679,7 +683,7 @@ where
             },
             LockChange::Lost(reason) => {
                 self.piezo.stop(now);
-                self.stop_offload(now);
+                self.stop_offload();
                 self.fusion.reset();
                 Event::FocusLost {
                     at_us: now.as_micros(),

@@ -421,9 +421,10 @@ where
         self.faults.is_empty() && (self.homed || !self.cfg.needs_homing)
     }
 
-    /// Soft limits `(min, max)`, nm.
+    /// Soft limits `(low, high)`, nm, in order whatever the configuration says.
     pub(crate) fn limits_nm(&self) -> (i32, i32) {
-        (self.cfg.min_nm, self.cfg.max_nm)
+        let (a, b) = (self.cfg.min_nm, self.cfg.max_nm);
+        (a.min(b), a.max(b))
     }
 
     /// Starts a profiled move by `delta_nm` from the present target.
