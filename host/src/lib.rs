@@ -21,6 +21,7 @@
 //! | [`clock`] | the time a stage driver waits in (wall clock; the rig's in `sim`) | - |
 //! | [`link`] | bytes, frames and retries on the port | `interrupt` |
 //! | [`stage`] | the `Stage` trait in host units; what answers mean; one driver over the link, its waits on a `Clock` | `clock`, `link`, `units`, `interrupt` |
+//! | [`stage_json`] | the JSON shapes of the stage's answers (`stage --json`, the service) | `stage` |
 //! | [`frames`] | pixels, image files, frame sources | `fit`, `infile`, `outfile`, `table` |
 //! | [`camera`] | the seam between the loops and a camera they trigger; live GenICam cameras (`camera::genicam`, feature `genicam`, over aravis), their pixel formats and their clocks on the controller's | `frames`, `fit`, `rng` (tests), `stage` |
 //! | [`vision`] | focus measures, the tracked region, the pipette tip | `rng` |
@@ -32,6 +33,7 @@
 //! | [`autofocus`] | the autofocus strategies and the focus lock over a `Stage` and a `Camera` | `calibrate`, `camera`, `depth`, `fit`, `frames`, `link`, `stage`, `units`, `vision` |
 //! | [`track`] | the z-tracking loop: frames -> estimates -> the controller's filter (and lock) | `camera`, `hybrid`, `stage` |
 //! | [`servo`] | the pipette servo | `autofocus`, `calibrate`, `camera`, `cnn`, `fit`, `frames`, `stage`, `vision` |
+//! | [`serve`] | the rig as a service: the frame loop, jobs between frames, control, the HTTP API and telemetry WebSocket (axum), the live view | `autofocus`, `camera`, `depth`, `hybrid`, `stage`, `stage_json`, `track`, `outfile`, `infile` |
 //! | [`report`] | report plots | `outfile` |
 //! | `sim` (feature `sim`) | the simulated-rig session: the only place a rig is spawned, its stage (on the rig's clock) and cameras, the rig's calibration sweep and servo recipe; re-exports what callers need of `zfocus-hil-sim` | `autofocus`, `calibrate`, `camera`, `clock`, `cnn`, `fit`, `frames`, `link`, `servo`, `stage` |
 
@@ -51,10 +53,12 @@ pub mod outfile;
 pub mod replay;
 pub mod report;
 pub mod rng;
+pub mod serve;
 pub mod servo;
 #[cfg(feature = "sim")]
 pub mod sim;
 pub mod stage;
+pub mod stage_json;
 pub mod table;
 pub mod track;
 pub mod units;

@@ -250,6 +250,7 @@ pub struct SerialStage {
     clock: Box<dyn Clock>,
     started: Started,
     last_status: Option<StageStatus>,
+    cancel: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 /// Motion a session started and has not stopped.
@@ -346,6 +347,7 @@ impl SerialStage {
             clock,
             started: Started::default(),
             last_status: None,
+            cancel: None,
         }
     }
 
@@ -460,8 +462,26 @@ impl SerialStage {
         }
     }
 
-    /// Refuses to go on once a signal asked the process to stop.
+    /// Makes `flag` a stop request of this session's own: while it is set, every
+    /// command except a stop or a lock release is refused with
+    /// [`StageError::Interrupted`], as after a signal, so that a loop running on the
+    /// stage ends at its next step (the service's `POST /api/stop` during a run).
+    pub fn set_cancel(&mut self, flag: std::sync::Arc<std::sync::atomic::AtomicBool>) {
+        self.cancel = Some(flag);
+    }
+
+    /// Refuses to go on once a signal (or the session's stop request) asked to stop.
     fn check_interrupt(&self, action: impl FnOnce() -> String) -> Result<(), StageError> {
+        if self
+            .cancel
+            .as_ref()
+            .is_some_and(|c| c.load(std::sync::atomic::Ordering::SeqCst))
+        {
+            return Err(StageError::Interrupted {
+                signal: "a stop request",
+                action: action(),
+            });
+        }
         match crate::interrupt::requested() {
             None => Ok(()),
             Some(signal) => Err(StageError::Interrupted {

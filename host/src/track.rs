@@ -14,7 +14,8 @@ use std::time::Duration;
 use zfocus_protocol::{FocusState, LockPhase, MeasurementKind};
 
 use crate::camera::{Camera, CaptureError};
-use crate::hybrid::{Estimator, HybridError, HybridEstimator, Kind, RunFrame};
+use crate::frames::Frame;
+use crate::hybrid::{Estimator, FrameEstimate, HybridError, HybridEstimator, Kind, RunFrame};
 use crate::stage::{SerialStage, StageError};
 
 /// What a tracking run does.
@@ -248,41 +249,106 @@ pub fn track<C: Camera + ?Sized>(
     outcome
 }
 
-fn run<C: Camera + ?Sized>(
-    stage: &mut SerialStage,
-    camera: &mut C,
-    est: &mut HybridEstimator,
-    o: &TrackOptions,
-) -> Result<TrackRun, TrackError> {
-    let kind = o.estimator;
-    let retries_before = u64::from(stage.link().counters().retransmissions);
-    if let Some(target) = o.lock_target_um {
-        stage.focus_lock(true, target)?;
+/// The tracking loop one frame at a time: what [`track`] carries from frame to frame,
+/// for a caller that runs its own loop (the service, `zfocus serve`) and interleaves
+/// other work between frames.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    kind: Estimator,
+    latency: Duration,
+    prev_time_us: Option<u64>,
+    last_phase: LockPhase,
+    handovers_before: Option<u32>,
+    rejected_run: usize,
+    /// Frames stepped.
+    pub frames: usize,
+    /// Frames until the lock first reported Locked (1-based), if it did.
+    pub frames_to_lock: Option<usize>,
+    /// Times the lock went to Lost.
+    pub lock_losses: usize,
+    /// Why, each time.
+    pub lost_reasons: Vec<&'static str>,
+    /// The longest run of consecutive frames the filter's gate rejected.
+    pub longest_rejection_run: usize,
+    /// Status exchanges that renewed the camera's clock mapping.
+    pub clock_exchanges: usize,
+    /// Frames after which the lock was Saturated.
+    pub saturated_frames: usize,
+    /// Times the lock entered Saturated.
+    pub saturations: usize,
+    /// Frames after the lock first locked whose phase was not Locked.
+    pub frames_out_of_lock: usize,
+}
+
+/// One frame of a [`Tracker`].
+#[derive(Debug, Clone)]
+pub struct TrackStep {
+    /// The frame (pixels and, on a simulated camera, its truth).
+    pub frame: Frame,
+    /// Its estimates.
+    pub estimate: FrameEstimate,
+    /// Its row of the run.
+    pub row: TrackRow,
+    /// The controller's focus state after the frame's measurements.
+    pub focus: FocusState,
+}
+
+impl Tracker {
+    /// A tracker sending `kind`'s measurements, letting `latency` pass on the stage's
+    /// clock between each estimate and its measurement ([`TrackOptions::latency`]).
+    pub fn new(kind: Estimator, latency: Duration) -> Tracker {
+        Tracker {
+            kind,
+            latency,
+            prev_time_us: None,
+            last_phase: LockPhase::Idle,
+            handovers_before: None,
+            rejected_run: 0,
+            frames: 0,
+            frames_to_lock: None,
+            lock_losses: 0,
+            lost_reasons: Vec::new(),
+            longest_rejection_run: 0,
+            clock_exchanges: 0,
+            saturated_frames: 0,
+            saturations: 0,
+            frames_out_of_lock: 0,
+        }
     }
-    let mut rows = Vec::with_capacity(o.frames);
-    let mut run = Vec::with_capacity(if o.keep_estimates { o.frames } else { 0 });
-    let mut frames_to_lock = None;
-    let mut lock_losses = 0usize;
-    let mut lost_reasons: Vec<&'static str> = Vec::new();
-    let (mut rejected_run, mut longest_run) = (0usize, 0usize);
-    let mut last_phase = LockPhase::Idle;
-    let mut prev_time_us = None;
-    let mut clock_exchanges = 0usize;
-    let (mut saturated_frames, mut saturations) = (0usize, 0usize);
-    let mut frames_out_of_lock = 0usize;
-    let mut handovers_before = None;
-    for _ in 0..o.frames {
+
+    /// The estimator whose measurements go out.
+    pub fn estimator(&self) -> Estimator {
+        self.kind
+    }
+
+    /// Forgets the lock's history (the next Locked counts as the first), e.g. when the
+    /// lock is engaged anew.
+    pub fn lock_engaged(&mut self) {
+        self.frames_to_lock = None;
+        self.last_phase = LockPhase::Idle;
+    }
+
+    /// Captures one frame of `camera`, estimates its depth with `est`, sends the
+    /// measurements to the controller behind `stage` stamped with the frame's exposure
+    /// time, and reads the controller's focus state back.
+    pub fn step<C: Camera + ?Sized>(
+        &mut self,
+        stage: &mut SerialStage,
+        camera: &mut C,
+        est: &mut HybridEstimator,
+    ) -> Result<TrackStep, TrackError> {
+        let kind = self.kind;
         let frame = camera.capture()?;
         let truth = frame.truth;
         let e = est.estimate(&frame)?;
-        stage.pause(o.latency)?;
+        stage.pause(self.latency)?;
         let frame_time_us = camera
             .controller_time_us(&frame)
             .ok_or(TrackError::NoControllerTime)?;
         let mut status = "none";
         let mut raw_sigma = f64::NAN;
         for m in e.measurements(kind) {
-            let wire = match (m.kind, prev_time_us) {
+            let wire = match (m.kind, self.prev_time_us) {
                 (Kind::Absolute, _) => {
                     raw_sigma = m.sigma_um;
                     MeasurementKind::Absolute
@@ -304,42 +370,44 @@ fn run<C: Camera + ?Sized>(
         let latency_s = camera
             .since_exposure(&frame)
             .map_or(f64::NAN, |d| d.as_secs_f64());
-        prev_time_us = Some(frame_time_us);
+        self.prev_time_us = Some(frame_time_us);
         let fs = stage.focus_state()?;
         let fused = fs.filter_time_us.map(|_| f64::from(fs.defocus_nm) / 1000.0);
         let fused_sigma = fs
             .filter_time_us
             .map(|_| f64::from(fs.covariance[0].max(0.0)).sqrt() / 1000.0);
-        if fs.lock == LockPhase::Locked && frames_to_lock.is_none() {
-            frames_to_lock = Some(rows.len() + 1);
+        self.frames += 1;
+        if fs.lock == LockPhase::Locked && self.frames_to_lock.is_none() {
+            self.frames_to_lock = Some(self.frames);
         }
-        if fs.lock == LockPhase::Lost && last_phase != LockPhase::Lost {
-            lock_losses += 1;
-            lost_reasons.push(fs.lost_reason.map_or("unknown", |r| r.name()));
+        if fs.lock == LockPhase::Lost && self.last_phase != LockPhase::Lost {
+            self.lock_losses += 1;
+            self.lost_reasons
+                .push(fs.lost_reason.map_or("unknown", |r| r.name()));
         }
-        if frames_to_lock.is_some() && fs.lock != LockPhase::Locked {
-            frames_out_of_lock += 1;
+        if self.frames_to_lock.is_some() && fs.lock != LockPhase::Locked {
+            self.frames_out_of_lock += 1;
         }
         if fs.lock == LockPhase::Saturated {
-            saturated_frames += 1;
-            if last_phase != LockPhase::Saturated {
-                saturations += 1;
+            self.saturated_frames += 1;
+            if self.last_phase != LockPhase::Saturated {
+                self.saturations += 1;
             }
         }
         let handovers = fs
             .handovers
-            .saturating_sub(*handovers_before.get_or_insert(fs.handovers));
+            .saturating_sub(*self.handovers_before.get_or_insert(fs.handovers));
         if status == "outlier" {
-            rejected_run += 1;
-            longest_run = longest_run.max(rejected_run);
+            self.rejected_run += 1;
+            self.longest_rejection_run = self.longest_rejection_run.max(self.rejected_run);
         } else {
-            rejected_run = 0;
+            self.rejected_run = 0;
         }
-        last_phase = fs.lock;
+        self.last_phase = fs.lock;
         // After the frame's measurement went out, so it adds nothing to its latency.
-        clock_exchanges += camera.keep_in_sync(stage)?;
+        self.clock_exchanges += camera.keep_in_sync(stage)?;
         let stage_um = truth.and_then(|t| t.stage_z_um);
-        rows.push(TrackRow {
+        let row = TrackRow {
             frame: frame.index,
             time_s: frame.timestamp_s,
             truth_um: truth.map_or(f64::NAN, |t| t.defocus_um),
@@ -353,14 +421,39 @@ fn run<C: Camera + ?Sized>(
             status,
             lock: crate::autofocus::lock::phase_name(fs.lock),
             latency_s,
-        });
+        };
+        Ok(TrackStep {
+            frame,
+            estimate: e,
+            row,
+            focus: fs,
+        })
+    }
+}
+
+fn run<C: Camera + ?Sized>(
+    stage: &mut SerialStage,
+    camera: &mut C,
+    est: &mut HybridEstimator,
+    o: &TrackOptions,
+) -> Result<TrackRun, TrackError> {
+    let retries_before = u64::from(stage.link().counters().retransmissions);
+    if let Some(target) = o.lock_target_um {
+        stage.focus_lock(true, target)?;
+    }
+    let mut tracker = Tracker::new(o.estimator, o.latency);
+    let mut rows = Vec::with_capacity(o.frames);
+    let mut run = Vec::with_capacity(if o.keep_estimates { o.frames } else { 0 });
+    for _ in 0..o.frames {
+        let step = tracker.step(stage, camera, est)?;
         if o.keep_estimates {
             run.push(RunFrame {
-                time_s: frame.timestamp_s,
-                stage_um: stage_um.unwrap_or(f64::NAN),
-                estimate: e,
+                time_s: step.row.time_s,
+                stage_um: step.row.piezo_um,
+                estimate: step.estimate,
             });
         }
+        rows.push(step.row);
     }
     let final_state = stage.focus_state()?;
     if o.lock_target_um.is_some() {
@@ -370,15 +463,15 @@ fn run<C: Camera + ?Sized>(
     Ok(TrackRun {
         rows,
         run,
-        frames_to_lock,
-        lock_losses,
-        lost_reasons,
-        longest_rejection_run: longest_run,
+        frames_to_lock: tracker.frames_to_lock,
+        lock_losses: tracker.lock_losses,
+        lost_reasons: tracker.lost_reasons,
+        longest_rejection_run: tracker.longest_rejection_run,
         final_state,
-        clock_exchanges,
+        clock_exchanges: tracker.clock_exchanges,
         retries,
-        saturated_frames,
-        saturations,
-        frames_out_of_lock,
+        saturated_frames: tracker.saturated_frames,
+        saturations: tracker.saturations,
+        frames_out_of_lock: tracker.frames_out_of_lock,
     })
 }

@@ -735,6 +735,27 @@ impl Strategy {
         }
     }
 
+    /// The strategy called `name` (its command-line name) with its default options.
+    pub fn by_name(name: &str) -> Option<Strategy> {
+        Some(match name {
+            zstack::NAME => Strategy::ZStack(ZStackOptions::default()),
+            brent::NAME => Strategy::Brent(BrentOptions::default()),
+            coarse_fine::NAME => Strategy::CoarseFine(CoarseFineOptions::default()),
+            single_shot::NAME => Strategy::SingleShot(SingleShotOptions::default()),
+            lock::NAME => Strategy::Lock(LockOptions::default()),
+            _ => return None,
+        })
+    }
+
+    /// Every strategy's command-line name.
+    pub const NAMES: [&'static str; 5] = [
+        zstack::NAME,
+        brent::NAME,
+        coarse_fine::NAME,
+        single_shot::NAME,
+        lock::NAME,
+    ];
+
     /// Whether it needs a depth model.
     pub fn needs_model(&self) -> bool {
         matches!(self, Strategy::SingleShot(_) | Strategy::Lock(_))

@@ -20,6 +20,8 @@ pub mod demo;
 pub mod fuse;
 pub mod measure;
 #[cfg(feature = "sim")]
+pub mod serve;
+#[cfg(feature = "sim")]
 pub mod servo;
 #[cfg(feature = "sim")]
 pub mod sim;
@@ -94,6 +96,10 @@ pub enum TopCommand {
     #[cfg(feature = "sim")]
     #[command(long_about = servo::SERVO_ABOUT)]
     Servo(servo::ServoArgs),
+    /// Run the rig as a service: an HTTP + WebSocket API on loopback and a live view in the browser.
+    #[cfg(feature = "sim")]
+    #[command(long_about = serve::SERVE_ABOUT)]
+    Serve(serve::ServeArgs),
     /// The whole story on the simulated rig: calibrate, autofocus vs brent and zstack, focus lock on a drift, pipette servo; a report folder.
     #[cfg(feature = "sim")]
     #[command(long_about = demo::DEMO_ABOUT)]
@@ -133,6 +139,8 @@ pub fn main(argv: Vec<OsString>) -> ExitCode {
         TopCommand::Autofocus(args) => autofocus::main(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Servo(args) => servo::main(args, USAGE),
+        #[cfg(feature = "sim")]
+        TopCommand::Serve(args) => serve::main(args, USAGE),
         #[cfg(feature = "sim")]
         TopCommand::Demo(args) => demo::main(args, USAGE),
     }

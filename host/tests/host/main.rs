@@ -37,6 +37,8 @@ mod safety_files;
 mod safety_models;
 #[cfg(all(feature = "sim", unix))]
 mod safety_motion;
+#[cfg(all(feature = "sim", unix))]
+mod serve;
 #[cfg(feature = "sim")]
 mod servo;
 #[cfg(feature = "sim")]

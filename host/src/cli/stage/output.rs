@@ -6,10 +6,8 @@
 use std::io::Write as _;
 
 use serde::Serialize;
-use zfocus::{
-    Axis, AxisDescription, AxisKind, AxisSelect, AxisState, Fault, StageInfo, StageStatus,
-};
-use zfocus_protocol::LinkStats;
+use zfocus::stage_json::{axis_description_json, axis_state_json, kind_name, status_json};
+use zfocus::{Axis, AxisSelect, AxisState, Fault, StageInfo, StageStatus};
 
 use super::config::Motion;
 use crate::cli::common::emit_json;
@@ -108,95 +106,6 @@ pub fn print_report(report: &Report, json: bool) {
 }
 
 // ---- JSON -------------------------------------------------------------------
-
-#[derive(Serialize)]
-struct AxisDescriptionJson {
-    axis: &'static str,
-    kind: &'static str,
-    min_um: f64,
-    max_um: f64,
-    resolution_um: f64,
-    max_speed_um_per_s: f64,
-    needs_homing: bool,
-}
-
-#[derive(Serialize)]
-struct AxisStateJson {
-    axis: &'static str,
-    position_um: f64,
-    target_um: f64,
-    speed_um_per_s: f64,
-    moving: bool,
-    homed: bool,
-    fault: Option<&'static str>,
-}
-
-#[derive(Serialize)]
-struct LinkStatsJson {
-    frames_ok: u32,
-    crc_errors: u32,
-    bad_frames: u32,
-    undecodable: u32,
-    retransmissions: u32,
-}
-
-#[derive(Serialize)]
-struct StatusJson {
-    controller_time_s: f64,
-    axes: Vec<AxisStateJson>,
-    faults: Vec<&'static str>,
-    link: LinkStatsJson,
-}
-
-fn kind_name(kind: AxisKind) -> &'static str {
-    match kind {
-        AxisKind::Piezo => "piezo",
-        AxisKind::Stepper => "stepper",
-    }
-}
-
-fn axis_description_json(a: &AxisDescription) -> AxisDescriptionJson {
-    AxisDescriptionJson {
-        axis: a.axis.name(),
-        kind: kind_name(a.kind),
-        min_um: a.min_um,
-        max_um: a.max_um,
-        resolution_um: a.resolution_um,
-        max_speed_um_per_s: a.max_speed_um_per_s,
-        needs_homing: a.needs_homing,
-    }
-}
-
-fn axis_state_json(a: &AxisState) -> AxisStateJson {
-    AxisStateJson {
-        axis: a.axis.name(),
-        position_um: a.position_um,
-        target_um: a.target_um,
-        speed_um_per_s: a.speed_um_per_s,
-        moving: a.moving,
-        homed: a.homed,
-        fault: a.fault.map(Fault::name),
-    }
-}
-
-fn link_json(l: &LinkStats) -> LinkStatsJson {
-    LinkStatsJson {
-        frames_ok: l.frames_ok,
-        crc_errors: l.crc_errors,
-        bad_frames: l.bad_frames,
-        undecodable: l.undecodable,
-        retransmissions: l.retransmissions,
-    }
-}
-
-fn status_json(s: &StageStatus) -> StatusJson {
-    StatusJson {
-        controller_time_s: s.controller_time_s,
-        axes: s.axes.iter().map(axis_state_json).collect(),
-        faults: s.faults.iter().map(|f| f.name()).collect(),
-        link: link_json(&s.link),
-    }
-}
 
 fn select_name(axes: AxisSelect) -> &'static str {
     match axes {

@@ -1,0 +1,345 @@
+//! `zfocus serve`: the simulated rig as a long-running service with an HTTP API, a
+//! telemetry WebSocket and a live view ([`zfocus::serve`]).
+
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context as _};
+use clap::Args;
+use serde_json::json;
+
+use zfocus::serve::{FrameLoop, LoopConfig, Shared};
+
+/// `long_about` of `zfocus serve`.
+pub const SERVE_ABOUT: &str = "\
+Run the rig as a service: one process owns the link and the camera and runs one
+frame loop (capture -> focus measures -> GPR depth -> the measurement to the
+controller's Kalman filter -> the focus state back) at --fps frames/s, and an HTTP
+API with a live view in the browser. It prints http://ADDRESS:PORT/ once it listens;
+open it for the live view (the frame, depth against time, the object against the
+focal plane, the lock's state, residual and piezo headroom, events, controls).
+
+The API (JSON; see the README for curl examples):
+  GET  /api/info                 the rig and the service
+  GET  /api/status               as `stage status --json`, plus the lock by name
+  POST /api/control              take control: {\"name\": \"...\"} -> {\"control\": KEY}
+  DELETE /api/control            release it (header X-Zfocus-Control: KEY)
+  POST /api/move                 {\"axis\": \"piezo\", \"to_um\": 52.0} or {\"by_um\": ...}
+  POST /api/lock                 {\"on\": true, \"target_um\": 0.0}, {\"on\": false}
+  POST /api/autofocus            {\"strategy\": \"single-shot\"} (zstack, brent, coarse-fine, lock)
+  POST /api/model/save|load      {\"path\": \"FILE\"} (save never replaces a file)
+  POST /api/stop                 stop every axis and release the lock (anyone may)
+  GET  /api/telemetry            WebSocket: each frame's telemetry and each event as
+                                 JSON text; ?frames=HZ adds the live frame (binary)
+Every request that acts on the rig needs the control key; the first client to take
+control holds it until it releases it, its WebSocket (opened with ?control=KEY)
+closes, or it is silent for 30 s. Viewers need nothing. Bad JSON, unknown fields or
+numbers that are not finite are refused with 400 and nothing moves; a target beyond
+the soft limits is refused by the controller (422, its reason).
+
+It binds 127.0.0.1 only. --listen with another address also needs --token: every
+request must then carry `Authorization: Bearer TOKEN` (the page: open it as
+http://ADDRESS:PORT/?token=TOKEN).
+
+The rig is simulated (--sim, the only rig `serve` drives for now): the platform
+(--scene) sits on the piezo, which rides on the manipulator; the rig runs on its
+stepped clock, paced by this host's wall clock one frame at a time, so a move or an
+autofocus run completes in simulated time between two frames. The GPR model is
+--model FILE, or a calibration sweep of +-3 um done first (as `track` does).
+
+Ctrl-C or SIGTERM releases the lock, stops what the service started and exits
+(130 / 143).";
+
+/// `zfocus serve`.
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// Serve the simulated rig (the default: `serve` drives no other rig yet).
+    #[arg(long)]
+    pub sim: bool,
+    /// The simulated scene: platform-a or platform-b.
+    #[arg(long, default_value = "platform-a")]
+    pub scene: String,
+    /// The GPR depth model (from `zfocus calibrate`); without it, a calibration sweep.
+    #[arg(long, value_name = "FILE")]
+    pub model: Option<PathBuf>,
+    /// Frames per second of the frame loop.
+    #[arg(long, default_value_t = 50.0)]
+    pub fps: f64,
+    /// Address to listen on. Beyond loopback it needs --token.
+    #[arg(long, default_value = "127.0.0.1:8470", value_name = "ADDR:PORT")]
+    pub listen: SocketAddr,
+    /// The token every request must carry when --listen is not a loopback address (at
+    /// least 16 characters).
+    #[arg(long, value_name = "TOKEN")]
+    pub token: Option<String>,
+    /// Where the object starts, um of defocus.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub start_um: f64,
+    /// A slow drift of the object in z, um/s (a sample that creeps; the lock follows it).
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub drift_um_per_s: f64,
+    /// Fraction of the link's bytes the simulated rig corrupts (each way), 0..0.05.
+    #[arg(long, default_value_t = 0.0)]
+    pub corrupt: f64,
+    /// Seed of the simulated rig and camera.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Runs `zfocus serve`.
+pub fn main(a: ServeArgs, usage: u8) -> ExitCode {
+    crate::cli::common::run_command(false, usage, || validate(&a), |_| run(&a))
+}
+
+fn validate(a: &ServeArgs) -> anyhow::Result<()> {
+    if !matches!(a.scene.as_str(), "platform-a" | "platform-b") {
+        bail!(
+            "--scene {}: serve tracks the platforms (platform-a, platform-b)",
+            a.scene
+        );
+    }
+    if !(a.fps.is_finite() && zfocus::serve::FPS_RANGE.contains(&a.fps)) {
+        bail!(
+            "--fps {}: the frame loop runs at {}..={} frames/s",
+            a.fps,
+            zfocus::serve::FPS_RANGE.start(),
+            zfocus::serve::FPS_RANGE.end()
+        );
+    }
+    if !a.start_um.is_finite() || a.start_um.abs() > 3.0 {
+        bail!(
+            "--start-um {}: the object starts within the model's +-3 um",
+            a.start_um
+        );
+    }
+    if !a.drift_um_per_s.is_finite() || a.drift_um_per_s.abs() > 5.0 {
+        bail!("--drift-um-per-s {}: at most 5 um/s", a.drift_um_per_s);
+    }
+    if !(a.corrupt.is_finite() && (0.0..0.05).contains(&a.corrupt)) {
+        bail!("--corrupt {}: a fraction in 0..0.05", a.corrupt);
+    }
+    match (&a.token, loopback(a.listen.ip())) {
+        (None, false) => bail!(
+            "--listen {}: beyond loopback the service needs --token (every request must carry it)",
+            a.listen
+        ),
+        (Some(t), _) if t.len() < 16 || t.chars().any(|c| !c.is_ascii_graphic()) => {
+            bail!("--token: at least 16 printable characters, no spaces")
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
+fn loopback(ip: IpAddr) -> bool {
+    ip.is_loopback()
+}
+
+/// The GPR model: the file, or the calibration sweep `track` does.
+fn model(a: &ServeArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
+    use zfocus::depth::{DepthModel, FeatureChoice};
+    if let Some(p) = &a.model {
+        let text = zfocus::infile::read_text(p)
+            .with_context(|| format!("cannot read the model {}", p.display()))?;
+        return DepthModel::from_json(&text)
+            .with_context(|| format!("{} is not a zfocus depth model", p.display()));
+    }
+    eprintln!(
+        "calibrating a depth model on the simulated rig (+-3 um sweep; --model FILE skips this)"
+    );
+    let positions: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
+    let swept =
+        zfocus::sim::calibration_sweep(&a.scene, &positions, a.seed + 1000, (0.0, 0.0), |_| {})?;
+    crate::cli::common::estimator::fit(
+        &swept,
+        FeatureChoice::Named(
+            crate::cli::common::estimator::TRACK_FEATURES
+                .map(String::from)
+                .to_vec(),
+        ),
+        false,
+        &a.scene,
+        None,
+    )
+}
+
+fn run(a: &ServeArgs) -> anyhow::Result<bool> {
+    // A signal is then only recorded: the frame loop stops the rig and ends, then the server.
+    let _critical = zfocus::interrupt::Critical::enter();
+    let listener = std::net::TcpListener::bind(a.listen)
+        .with_context(|| format!("cannot listen on {}", a.listen))?;
+    let address = listener.local_addr()?;
+    let model = model(a)?;
+
+    let (jobs_tx, jobs_rx) = std::sync::mpsc::channel();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+    let (shared_tx, shared_rx) = std::sync::mpsc::channel::<Arc<Shared>>();
+    let args = a.clone();
+    let frame_loop = std::thread::Builder::new()
+        .name("frame loop".into())
+        .spawn(move || rig_thread(&args, model, jobs_rx, ready_tx, shared_rx))?;
+    match ready_rx.recv() {
+        Ok(Ok(())) => {}
+        Ok(Err(why)) => bail!("{why}"),
+        Err(_) => bail!("the frame loop ended while starting"),
+    }
+    let (telemetry, _) = tokio::sync::broadcast::channel(4096);
+    let (live, _) = tokio::sync::watch::channel(None);
+    let shared = Arc::new(Shared {
+        jobs: jobs_tx,
+        telemetry,
+        live,
+        cancel: Arc::new(AtomicBool::new(false)),
+        ending: Arc::new(AtomicBool::new(false)),
+        control: zfocus::serve::Control::default(),
+        info: json!({
+            "service": "zfocus serve",
+            "version": env!("CARGO_PKG_VERSION"),
+            "rig": null,
+            "sim": true,
+            "scene": a.scene,
+            "fps": a.fps,
+            "estimator": "gpr",
+            "strategies": zfocus::autofocus::Strategy::NAMES,
+            "telemetry": "/api/telemetry",
+            "live_frame_max_px": zfocus::serve::LIVE_FRAME_MAX_PX,
+        }),
+        token: a.token.clone(),
+    });
+    if shared_tx.send(shared.clone()).is_err() {
+        bail!("the frame loop ended while starting");
+    }
+    println!("http://{address}/");
+    use std::io::Write as _;
+    let _ = std::io::stdout().flush();
+    let served = zfocus::serve::http::serve(
+        listener,
+        shared.clone(),
+        zfocus::serve::http::ending(shared.clone()),
+    );
+    shared.ending.store(true, Ordering::SeqCst);
+    let line = frame_loop
+        .join()
+        .unwrap_or_else(|_| "the frame loop panicked".to_owned());
+    eprintln!("{line}");
+    served.context("the HTTP server failed")?;
+    if let Some(signal) = zfocus::interrupt::requested() {
+        bail!("stopped by {}", zfocus::interrupt::signal_name(signal));
+    }
+    Ok(true)
+}
+
+/// The frame loop's thread: builds the simulated rig, its stage and camera, reports
+/// ready (or why not), then runs until the service ends; its last line for the log.
+fn rig_thread(
+    a: &ServeArgs,
+    model: zfocus::depth::DepthModel,
+    jobs: std::sync::mpsc::Receiver<(
+        zfocus::serve::Job,
+        tokio::sync::oneshot::Sender<zfocus::serve::JobResult>,
+    )>,
+    ready: std::sync::mpsc::Sender<Result<(), String>>,
+    shared: std::sync::mpsc::Receiver<Arc<Shared>>,
+) -> String {
+    use zfocus::sim::camera::{renderer_for, Mount, RigStage, SimCamera, SimCameraConfig};
+    use zfocus::sim::{SimConfig, SimSession, Trajectory};
+    const CENTRE_UM: f64 = 50.0;
+    let built = (|| -> anyhow::Result<_> {
+        let scene = zfocus::sim::Scene::by_name(&a.scene)?;
+        let renderer = renderer_for(scene).context("cannot set up the simulated camera")?;
+        let sim = SimSession::spawn(SimConfig {
+            seed: a.seed,
+            link_faults: zfocus::sim::LinkFaults::both(zfocus::sim::FaultRates {
+                corrupt: a.corrupt,
+                ..zfocus::sim::FaultRates::NONE
+            }),
+            ..SimConfig::stepped()
+        })
+        .context("cannot start the simulated rig")?;
+        Ok((sim, renderer))
+    })();
+    let (sim, renderer) = match built {
+        Ok(b) => b,
+        Err(e) => {
+            let _ = ready.send(Err(format!("{e:#}")));
+            return "the rig did not start".into();
+        }
+    };
+    let rig = sim.rig();
+    let frame_loop = (|| -> anyhow::Result<_> {
+        let mut stage = sim
+            .stage_with(zfocus::LinkConfig::with(
+                std::time::Duration::from_millis(20),
+                40,
+            ))
+            .context("cannot open the rig's port")?;
+        use zfocus::Stage as _;
+        stage.move_to(zfocus::Axis::Piezo, CENTRE_UM)?;
+        stage.pause(std::time::Duration::from_millis(200))?;
+        let manipulator_ref_um = rig
+            .try_truth()
+            .context("cannot read the rig's manipulator")?
+            .manipulator_nm
+            / 1000.0;
+        let base = Trajectory::Static { z_um: a.start_um };
+        let object = if a.drift_um_per_s != 0.0 {
+            Trajectory::Drift {
+                base: Box::new(base),
+                rate_um_per_s: a.drift_um_per_s,
+            }
+        } else {
+            base
+        };
+        let camera = SimCamera::new(
+            renderer,
+            RigStage::new(rig),
+            SimCameraConfig {
+                object,
+                focal_plane_z_um: CENTRE_UM,
+                mount: Mount::Stacked { manipulator_ref_um },
+                pose: None,
+                fps: a.fps,
+                frames: None,
+                seed: a.seed,
+            },
+        );
+        let est_config = zfocus::hybrid::EstimatorConfig {
+            estimators: vec![zfocus::hybrid::Estimator::Gpr],
+            cnn_depth: zfocus::hybrid::CnnDepth::Mean,
+            sigma_scale: zfocus::hybrid::SigmaScale::Auto,
+            increment_sigma_scale: 1.0,
+            increment_gate: None,
+            gpr_pose: Some("platform".into()),
+            region: zfocus::calibrate::Region::Whole,
+        };
+        FrameLoop::new(
+            stage,
+            camera,
+            est_config,
+            model,
+            LoopConfig {
+                fps: a.fps,
+                estimator: zfocus::hybrid::Estimator::Gpr,
+                focuser: zfocus::autofocus::FocuserConfig::default(),
+            },
+        )
+        .map_err(|e| anyhow::anyhow!("{}", e.error))
+    })();
+    let frame_loop = match frame_loop {
+        Ok(f) => f,
+        Err(e) => {
+            let _ = ready.send(Err(format!("{e:#}")));
+            return "the frame loop did not start".into();
+        }
+    };
+    let _ = ready.send(Ok(()));
+    let Ok(shared) = shared.recv() else {
+        return "the server did not start".into();
+    };
+    let line = frame_loop.run(&shared, jobs);
+    shared.ending.store(true, Ordering::SeqCst);
+    line
+}

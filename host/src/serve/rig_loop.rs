@@ -1,0 +1,407 @@
+//! The service's frame loop: one thread that owns the stage, the camera and the
+//! estimator, tracks every frame into the controller, and runs the API's jobs between
+//! frames with the library's own loops.
+
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime};
+
+use serde_json::json;
+use zfocus_protocol::{AxisSelect, Event, FocusState, LockPhase};
+
+use super::{ApiError, EventMessage, Job, JobResult, LiveFrame, Shared, Telemetry};
+use crate::autofocus::{DepthEstimator, FocuserConfig};
+use crate::camera::Camera;
+use crate::depth::{DepthModel, ModelSet};
+use crate::hybrid::{Estimator, EstimatorConfig, HybridEstimator};
+use crate::stage::{SerialStage, Stage as _};
+use crate::stage_json::{info_json, status_json};
+use crate::track::{TrackStep, Tracker};
+
+/// How the frame loop runs.
+#[derive(Debug, Clone, Copy)]
+pub struct LoopConfig {
+    /// Frames per second (host wall clock).
+    pub fps: f64,
+    /// The estimator whose measurements go to the controller.
+    pub estimator: Estimator,
+    /// The autofocus runs' set-up (axis, score, tolerance, search).
+    pub focuser: FocuserConfig,
+}
+
+/// The frame loop (see the [module](super) doc).
+pub struct FrameLoop<C> {
+    stage: SerialStage,
+    camera: C,
+    est_config: EstimatorConfig,
+    est: HybridEstimator,
+    depth: DepthEstimator,
+    tracker: Tracker,
+    config: LoopConfig,
+    lock_target_um: Option<f64>,
+    failures: usize,
+}
+
+/// Consecutive failed frames after which the loop reports the camera lost and ends.
+const MAX_FAILED_FRAMES: usize = 200;
+
+impl<C: Camera> FrameLoop<C> {
+    /// A loop over `stage` and `camera`, estimating depth with the GPR `model` (sent
+    /// as `est_config` says; also the autofocus strategies' model). Fails if the model
+    /// does not suit the camera's frames.
+    pub fn new(
+        stage: SerialStage,
+        camera: C,
+        est_config: EstimatorConfig,
+        model: DepthModel,
+        config: LoopConfig,
+    ) -> Result<FrameLoop<C>, ApiError> {
+        let (est, depth) = estimators(&est_config, model, camera.frame_spec())?;
+        Ok(FrameLoop {
+            stage,
+            camera,
+            est_config,
+            est,
+            depth,
+            tracker: Tracker::new(config.estimator, Duration::ZERO),
+            config,
+            lock_target_um: None,
+            failures: 0,
+        })
+    }
+
+    /// Runs until the service ends (a signal, [`Shared::ending`], or the server gone):
+    /// frames at the configured rate, jobs between them. On the way out it releases the
+    /// lock and stops whatever this session started, and says so in the log.
+    pub fn run(
+        mut self,
+        shared: &Shared,
+        jobs: Receiver<(Job, tokio::sync::oneshot::Sender<JobResult>)>,
+    ) -> String {
+        self.stage.set_cancel(shared.cancel.clone());
+        let period = Duration::from_secs_f64(1.0 / self.config.fps);
+        let mut next = Instant::now();
+        let why = 'outer: loop {
+            if let Some(signal) = crate::interrupt::requested() {
+                break format!("{} received", crate::interrupt::signal_name(signal));
+            }
+            if shared.is_ending() {
+                break "the service was asked to end".to_owned();
+            }
+            // Jobs until the next frame is due (at least one look, even when late).
+            loop {
+                let wait = next.saturating_duration_since(Instant::now());
+                match jobs.recv_timeout(wait) {
+                    Ok((job, reply)) => {
+                        let answer = self.execute(job, shared);
+                        let _ = reply.send(answer);
+                    }
+                    Err(RecvTimeoutError::Timeout) => break,
+                    Err(RecvTimeoutError::Disconnected) => break 'outer "the server closed".into(),
+                }
+                if wait.is_zero() {
+                    break;
+                }
+            }
+            next += period;
+            let now = Instant::now();
+            if next + period < now {
+                // Behind (a long job): start the frame clock again rather than burst.
+                next = now;
+            }
+            if let Err(why) = self.frame(shared) {
+                break why;
+            }
+        };
+        self.wind_down(shared, &why)
+    }
+
+    /// Releases the lock and stops what this session started; a line for the log.
+    fn wind_down(&mut self, shared: &Shared, why: &str) -> String {
+        shared.cancel.store(false, Ordering::SeqCst);
+        let report = self.stage.stop_started();
+        let line = format!("frame loop ended ({why}): {report}");
+        publish_event(
+            shared,
+            EventMessage::new(None, "ServiceEnding", line.clone()),
+        );
+        line
+    }
+
+    /// One frame: track it into the controller and publish its telemetry.
+    fn frame(&mut self, shared: &Shared) -> Result<(), String> {
+        let started = Instant::now();
+        let exposed_unix_ms = unix_ms();
+        match self
+            .tracker
+            .step(&mut self.stage, &mut self.camera, &mut self.est)
+        {
+            Ok(step) => {
+                self.failures = 0;
+                let t = self.telemetry(&step, exposed_unix_ms, started);
+                if let Ok(text) = serde_json::to_string(&t) {
+                    let _ = shared.telemetry.send(text.into());
+                }
+                shared.live.send_replace(Some(Arc::new(LiveFrame::of(
+                    &step.frame,
+                    super::LIVE_FRAME_MAX_PX,
+                ))));
+                self.publish_events(shared, Some(t.t_s));
+                Ok(())
+            }
+            Err(e) => {
+                self.failures += 1;
+                if self.failures == 1 || self.failures % 50 == 0 {
+                    publish_event(
+                        shared,
+                        EventMessage::new(
+                            None,
+                            "FrameFailed",
+                            format!("{e} ({} in a row)", self.failures),
+                        ),
+                    );
+                }
+                self.publish_events(shared, None);
+                if self.failures >= MAX_FAILED_FRAMES {
+                    Err(format!(
+                        "{MAX_FAILED_FRAMES} frames failed in a row; the last: {e}"
+                    ))
+                } else {
+                    Ok(())
+                }
+            }
+        }
+    }
+
+    fn telemetry(&self, step: &TrackStep, exposed_unix_ms: f64, started: Instant) -> Telemetry {
+        let r = &step.row;
+        let fs: &FocusState = &step.focus;
+        let engaged = !matches!(fs.lock, LockPhase::Idle);
+        let target = self.lock_target_um.filter(|_| engaged);
+        let finite = |v: f64| v.is_finite().then_some(v);
+        let score = crate::calibrate::frame_view(&step.frame)
+            .ok()
+            .and_then(|v| crate::vision::measure_spatial(&v).ok())
+            .map_or(f64::NAN, |m| m.laplacian_variance);
+        Telemetry {
+            kind: "frame",
+            frame: self.tracker.frames,
+            t_s: self
+                .camera
+                .controller_time_us(&step.frame)
+                .map_or(r.time_s, |us| us as f64 / 1e6),
+            exposed_unix_ms,
+            raw_um: finite(r.raw_um),
+            raw_sigma_um: finite(r.raw_sigma_um),
+            in_range: step.estimate.gpr_in_range,
+            fused_um: r.fused_um,
+            fused_sigma_um: r.fused_sigma_um,
+            truth_um: finite(r.truth_um),
+            status: r.status,
+            lock: lock_name(fs.lock),
+            target_um: target,
+            residual_um: target.and_then(|t| Some(r.fused_um? - t)),
+            lost_reason: (fs.lock == LockPhase::Lost)
+                .then(|| fs.lost_reason.map_or("unknown", |x| x.name())),
+            piezo_um: finite(r.piezo_um).or_else(|| self.position(zfocus_protocol::Axis::Piezo)),
+            manipulator_um: finite(r.manipulator_um)
+                .or_else(|| self.position(zfocus_protocol::Axis::Manipulator)),
+            score,
+            loop_ms: started.elapsed().as_secs_f64() * 1e3,
+        }
+    }
+
+    fn position(&self, axis: zfocus_protocol::Axis) -> Option<f64> {
+        self.stage
+            .last_status()
+            .and_then(|s| s.axis(axis))
+            .map(|a| a.position_um)
+    }
+
+    fn publish_events(&mut self, shared: &Shared, t_s: Option<f64>) {
+        for e in self.stage.take_events() {
+            publish_event(
+                shared,
+                EventMessage::new(t_s, event_name(&e), format!("{e:?}")),
+            );
+        }
+    }
+
+    /// Runs one job with the library's code; its answer.
+    fn execute(&mut self, job: Job, shared: &Shared) -> JobResult {
+        let name = job.name();
+        let answer = match job {
+            Job::Status => self.status(),
+            Job::Info => {
+                let info = self.stage.info()?;
+                Ok(info_json(&info))
+            }
+            Job::Move { axis, to_um, by_um } => {
+                match (to_um, by_um) {
+                    (Some(to), None) => self.stage.move_to(axis, to)?,
+                    (None, Some(by)) => self.stage.move_by(axis, by)?,
+                    _ => return Err(ApiError::bad_request("give exactly one of to_um and by_um")),
+                }
+                self.status()
+            }
+            Job::Stop => {
+                // Whatever was running has ended by now; the stop itself must go out.
+                shared.cancel.store(false, Ordering::SeqCst);
+                let released = self.stage.focus_lock(false, 0.0);
+                self.lock_target_um = None;
+                self.stage.stop(AxisSelect::All)?;
+                released?;
+                let status = self
+                    .stage
+                    .wait_settled(AxisSelect::All, 5.0)
+                    .map_err(ApiError::from)?;
+                Ok(json!({"stopped": true, "status": status_json(&status)}))
+            }
+            Job::Lock { on, target_um } => {
+                self.stage.focus_lock(on, target_um)?;
+                if on {
+                    self.lock_target_um = Some(target_um);
+                    self.tracker.lock_engaged();
+                } else {
+                    self.lock_target_um = None;
+                }
+                self.status()
+            }
+            Job::Autofocus { strategy } => {
+                let outcome = crate::autofocus::run(
+                    &mut self.stage,
+                    &mut self.camera,
+                    Some(&self.depth),
+                    self.config.focuser,
+                    &strategy,
+                );
+                // A run that ends on an error leaves nothing moving on its behalf.
+                if outcome.is_err() {
+                    let _ = self.stage.stop_started();
+                }
+                let outcome = outcome.map_err(|e| ApiError::refused(e.to_string()))?;
+                serde_json::to_value(&outcome).map_err(|e| ApiError::unavailable(e.to_string()))
+            }
+            Job::SaveModel { path } => {
+                let text = self
+                    .depth
+                    .model()
+                    .to_json()
+                    .map_err(|e| ApiError::unavailable(e.to_string()))?;
+                save_new(&path, &text)?;
+                Ok(json!({"saved": path.display().to_string()}))
+            }
+            Job::LoadModel { path } => self.load_model(&path),
+        };
+        let event = match &answer {
+            Ok(_) => EventMessage::new(None, "JobDone", name),
+            Err(e) => EventMessage::new(None, "JobFailed", format!("{name}: {}", e.error)),
+        };
+        publish_event(shared, event);
+        answer
+    }
+
+    fn load_model(&mut self, path: &std::path::Path) -> JobResult {
+        let text = crate::infile::read_text(path)
+            .map_err(|e| ApiError::refused(format!("cannot read {}: {e}", path.display())))?;
+        let model = DepthModel::from_json(&text).map_err(|e| {
+            ApiError::refused(format!(
+                "{} is not a zfocus depth model: {e}",
+                path.display()
+            ))
+        })?;
+        let (est, depth) = estimators(&self.est_config, model, self.camera.frame_spec())?;
+        self.est = est;
+        self.depth = depth;
+        Ok(json!({"loaded": path.display().to_string()}))
+    }
+
+    fn status(&mut self) -> JobResult {
+        let status = self.stage.status()?;
+        let fs = self.stage.focus_state()?;
+        let mut v = serde_json::to_value(status_json(&status))
+            .map_err(|e| ApiError::unavailable(e.to_string()))?;
+        if let serde_json::Value::Object(m) = &mut v {
+            m.insert("lock".into(), json!(lock_name(fs.lock)));
+            m.insert(
+                "lock_target_um".into(),
+                json!(self.lock_target_um.filter(|_| fs.lock != LockPhase::Idle)),
+            );
+            m.insert(
+                "fused_um".into(),
+                json!(fs.filter_time_us.map(|_| f64::from(fs.defocus_nm) / 1000.0)),
+            );
+            m.insert(
+                "lost_reason".into(),
+                json!(fs.lost_reason.map(|r| r.name())),
+            );
+            m.insert("frames".into(), json!(self.tracker.frames));
+        }
+        Ok(v)
+    }
+}
+
+/// The per-frame estimator and the autofocus strategies' estimator over `model`,
+/// checked against the camera's frames.
+fn estimators(
+    config: &EstimatorConfig,
+    model: DepthModel,
+    spec: Option<crate::fit::FrameSpec<'_>>,
+) -> Result<(HybridEstimator, DepthEstimator), ApiError> {
+    let refused = |e: &dyn std::fmt::Display| ApiError::refused(e.to_string());
+    let depth = DepthEstimator::new(model.clone()).map_err(|e| refused(&e))?;
+    let mut set = ModelSet::new();
+    let pose = config.gpr_pose.clone().unwrap_or_else(|| "platform".into());
+    set.insert(&pose, model).map_err(|e| refused(&e))?;
+    let est = HybridEstimator::new(config.clone(), None, set, None).map_err(|e| refused(&e))?;
+    if let Some(spec) = spec {
+        est.check_fits(&spec)
+            .map_err(|e| ApiError::refused(format!("the model does not suit the camera: {e}")))?;
+    }
+    Ok((est, depth))
+}
+
+/// The lock phase's name as the API gives it ("Locked").
+pub fn lock_name(p: LockPhase) -> &'static str {
+    match p {
+        LockPhase::Idle => "Idle",
+        LockPhase::Acquiring => "Acquiring",
+        LockPhase::Locked => "Locked",
+        LockPhase::Lost => "Lost",
+        LockPhase::Saturated => "Saturated",
+    }
+}
+
+/// An event's variant name ("FocusLost").
+fn event_name(e: &Event) -> String {
+    let debug = format!("{e:?}");
+    debug
+        .split(|c: char| !c.is_ascii_alphanumeric())
+        .next()
+        .unwrap_or("Event")
+        .to_owned()
+}
+
+/// Writes `text` to `path`, which must not exist (the service never replaces a file).
+fn save_new(path: &std::path::Path, text: &str) -> Result<(), ApiError> {
+    use std::io::Write as _;
+    let refused = |e: &dyn std::fmt::Display| ApiError::refused(format!("{}: {e}", path.display()));
+    let mut outputs = crate::outfile::Outputs::new(false);
+    outputs.check_file(path).map_err(|e| refused(&e))?;
+    let mut file = crate::outfile::AtomicFile::create(path).map_err(|e| refused(&e))?;
+    file.write_all(text.as_bytes()).map_err(|e| refused(&e))?;
+    file.commit().map_err(|e| refused(&e))
+}
+
+fn publish_event(shared: &Shared, e: EventMessage) {
+    if let Ok(text) = serde_json::to_string(&e) {
+        let _ = shared.telemetry.send(text.into());
+    }
+}
+
+fn unix_ms() -> f64 {
+    SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64() * 1e3)
+}

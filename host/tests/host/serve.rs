@@ -1,0 +1,485 @@
+//! `zfocus serve --sim` (issue 21) as another process, driven over its HTTP API and its
+//! telemetry WebSocket as a script or the live view would: every endpoint, the control
+//! rules, refusals that move nothing, files never replaced, and a clean end on SIGTERM.
+//!
+//! The service paces its stepped rig by the wall clock (50 frames/s); the assertions are
+//! on the rig's state and on counts, never on wall-clock durations.
+
+use std::io::{BufRead as _, BufReader, Read as _, Write as _};
+use std::net::TcpStream;
+use std::process::{Child, ChildStdout, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::{json, Value};
+
+use crate::support::{track_model_file, Scratch};
+
+/// A running `zfocus serve`, ended (SIGKILL) if a test fails before it stops it.
+struct Service {
+    child: Child,
+    address: String,
+    _stdout: BufReader<ChildStdout>,
+}
+
+impl Service {
+    fn start(extra: &[&str]) -> Service {
+        let model = track_model_file().display().to_string();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_zfocus"))
+            .args([
+                "serve",
+                "--sim",
+                "--listen",
+                "127.0.0.1:0",
+                "--model",
+                &model,
+            ])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start zfocus serve");
+        let mut stdout = BufReader::new(child.stdout.take().expect("stdout"));
+        let mut line = String::new();
+        stdout
+            .read_line(&mut line)
+            .expect("the service's first line");
+        let address = line
+            .trim()
+            .strip_prefix("http://")
+            .and_then(|s| s.strip_suffix('/'))
+            .unwrap_or_else(|| panic!("not an address: {line:?}"))
+            .to_owned();
+        Service {
+            child,
+            address,
+            _stdout: stdout,
+        }
+    }
+
+    /// One request; the status and the JSON answer.
+    fn call(&self, method: &str, path: &str, headers: &[(&str, &str)], body: &str) -> (u16, Value) {
+        let (status, text) = http(&self.address, method, path, headers, body);
+        let v = serde_json::from_str(&text).unwrap_or(Value::String(text));
+        (status, v)
+    }
+
+    fn get(&self, path: &str) -> (u16, Value) {
+        self.call("GET", path, &[], "")
+    }
+
+    fn post(&self, path: &str, key: Option<&str>, body: Value) -> (u16, Value) {
+        let headers: Vec<(&str, &str)> = key.map(|k| ("x-zfocus-control", k)).into_iter().collect();
+        self.call("POST", path, &headers, &body.to_string())
+    }
+
+    fn piezo(&self) -> (f64, f64) {
+        let (code, s) = self.get("/api/status");
+        assert_eq!(code, 200, "{s}");
+        let p = s["axes"]
+            .as_array()
+            .expect("axes")
+            .iter()
+            .find(|a| a["axis"] == "piezo")
+            .expect("piezo")
+            .clone();
+        (
+            p["position_um"].as_f64().expect("position"),
+            p["target_um"].as_f64().expect("target"),
+        )
+    }
+
+    fn telemetry(&self, query: &str) -> tungstenite::WebSocket<TcpStream> {
+        let stream = TcpStream::connect(&self.address).expect("connect");
+        stream
+            .set_read_timeout(Some(Duration::from_secs(10)))
+            .expect("timeout");
+        let url = format!("ws://{}/api/telemetry{query}", self.address);
+        let (ws, _) = tungstenite::client(url, stream).expect("the telemetry WebSocket");
+        ws
+    }
+
+    /// Sends SIGTERM and waits for the exit; the exit code and stderr.
+    fn terminate(mut self) -> (Option<i32>, String) {
+        let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
+        nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).expect("SIGTERM");
+        let deadline = Instant::now() + Duration::from_secs(20);
+        let status = loop {
+            if let Some(s) = self.child.try_wait().expect("wait") {
+                break s;
+            }
+            assert!(Instant::now() < deadline, "serve did not end on SIGTERM");
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let mut err = String::new();
+        if let Some(mut e) = self.child.stderr.take() {
+            let _ = e.read_to_string(&mut err);
+        }
+        (status.code(), err)
+    }
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A minimal HTTP/1.1 exchange (one request per connection).
+fn http(
+    address: &str,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: &str,
+) -> (u16, String) {
+    let mut s = TcpStream::connect(address).expect("connect");
+    s.set_read_timeout(Some(Duration::from_secs(60)))
+        .expect("timeout");
+    let mut request = format!(
+        "{method} {path} HTTP/1.1\r\nHost: {address}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n",
+        body.len()
+    );
+    for (k, v) in headers {
+        request.push_str(&format!("{k}: {v}\r\n"));
+    }
+    request.push_str("\r\n");
+    request.push_str(body);
+    s.write_all(request.as_bytes()).expect("send");
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).expect("read");
+    let text = String::from_utf8_lossy(&raw).into_owned();
+    let (head, rest) = text.split_once("\r\n\r\n").expect("a response");
+    let status: u16 = head
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .expect("a status code");
+    let chunked = head
+        .to_ascii_lowercase()
+        .contains("transfer-encoding: chunked");
+    let body = if chunked {
+        dechunk(rest)
+    } else {
+        rest.to_owned()
+    };
+    (status, body)
+}
+
+fn dechunk(mut s: &str) -> String {
+    let mut out = String::new();
+    while let Some((size, rest)) = s.split_once("\r\n") {
+        let n = usize::from_str_radix(size.trim(), 16).unwrap_or(0);
+        if n == 0 || rest.len() < n {
+            break;
+        }
+        out.push_str(&rest[..n]);
+        s = rest[n..].trim_start_matches("\r\n");
+    }
+    out
+}
+
+/// Reads telemetry until `until` holds for a frame message or `max` frames passed; the
+/// frames read.
+fn frames_until(
+    ws: &mut tungstenite::WebSocket<TcpStream>,
+    max: usize,
+    mut until: impl FnMut(&Value) -> bool,
+) -> Vec<Value> {
+    let mut out = Vec::new();
+    while out.len() < max {
+        match ws.read().expect("telemetry") {
+            tungstenite::Message::Text(t) => {
+                let v: Value = serde_json::from_str(t.as_str()).expect("telemetry JSON");
+                if v["type"] == "frame" {
+                    let done = until(&v);
+                    out.push(v);
+                    if done {
+                        break;
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+/// The whole API against one service: reads, control, refusals that move nothing, a
+/// move, the lock to Locked through the telemetry, an autofocus run, stop, the model's
+/// files, and SIGTERM.
+#[test]
+fn serve_answers_every_endpoint_and_refuses_without_effect() {
+    let scratch = Scratch::new("serve");
+    let svc = Service::start(&["--seed", "3"]);
+
+    // Reads need no control.
+    let (code, info) = svc.get("/api/info");
+    assert_eq!(code, 200, "{info}");
+    assert_eq!(info["sim"], true);
+    assert!(
+        info["rig"]["axes"].as_array().is_some_and(|a| a.len() == 2),
+        "{info}"
+    );
+    let (code, status) = svc.get("/api/status");
+    assert_eq!(code, 200, "{status}");
+    assert_eq!(status["lock"], "Idle", "{status}");
+    let (p0, _) = svc.piezo();
+    assert!((p0 - 50.0).abs() < 0.01, "piezo at {p0}");
+
+    // Acting needs control; the page and unknown paths are served.
+    let (code, page) = svc.call("GET", "/", &[], "");
+    assert_eq!(code, 200);
+    assert!(page
+        .as_str()
+        .is_some_and(|p| p.contains("zfocus") && p.contains("/api/telemetry")));
+    let (code, e) = svc.get("/api/nothing");
+    assert_eq!(code, 404, "{e}");
+    let (code, e) = svc.post("/api/move", None, json!({"axis": "piezo", "to_um": 52.0}));
+    assert_eq!(code, 409, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("take control"), "{e}");
+    let (code, c) = svc.post("/api/control", None, json!({"name": "test script"}));
+    assert_eq!(code, 200, "{c}");
+    let key = c["control"].as_str().expect("a key").to_owned();
+    let (code, e) = svc.post("/api/control", None, json!({"name": "another"}));
+    assert_eq!(code, 409, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("test script"), "{e}");
+    let (code, e) = svc.post(
+        "/api/move",
+        Some("not-the-key"),
+        json!({"axis": "piezo", "to_um": 52.0}),
+    );
+    assert_eq!(code, 409, "{e}");
+
+    // Bad requests: 400 with the reason; beyond the soft limits: the controller's 422.
+    let k = Some(key.as_str());
+    for (body, why) in [
+        (
+            json!({"axis": "piezo", "to_um": 52.0, "speed": 3}),
+            "unknown field",
+        ),
+        (json!({"axis": "z", "to_um": 52.0}), "piezo or manipulator"),
+        (json!({"axis": "piezo"}), "exactly one"),
+        (
+            json!({"axis": "piezo", "to_um": 52.0, "by_um": 1.0}),
+            "exactly one",
+        ),
+        (json!({"axis": "piezo", "to_um": "52"}), "invalid type"),
+    ] {
+        let (code, e) = svc.post("/api/move", k, body.clone());
+        assert_eq!(code, 400, "{body}: {e}");
+        assert!(e["error"].as_str().unwrap().contains(why), "{body}: {e}");
+    }
+    let (code, e) = svc.call(
+        "POST",
+        "/api/move",
+        &[("x-zfocus-control", &key)],
+        "{\"axis\": \"piezo\", \"to_um\": ",
+    );
+    assert_eq!(code, 400, "{e}");
+    let (code, e) = svc.post("/api/move", k, json!({"axis": "piezo", "to_um": 500.0}));
+    assert_eq!(code, 422, "{e}");
+    let (code, e) = svc.post("/api/autofocus", k, json!({"strategy": "fastest"}));
+    assert_eq!(code, 400, "{e}");
+    assert!(e["error"].as_str().unwrap().contains("single-shot"), "{e}");
+    let (p, t) = svc.piezo();
+    assert!(
+        (p - 50.0).abs() < 0.01 && (t - 50.0).abs() < 0.01,
+        "moved: {p} -> {t}"
+    );
+
+    // A move, then back.
+    let (code, s) = svc.post("/api/move", k, json!({"axis": "piezo", "to_um": 51.0}));
+    assert_eq!(code, 200, "{s}");
+    let (_, t) = svc.piezo();
+    assert!((t - 51.0).abs() < 0.001, "target {t}");
+    let (code, _) = svc.post("/api/move", k, json!({"axis": "piezo", "to_um": 50.0}));
+    assert_eq!(code, 200);
+
+    // Telemetry: frame messages with the fields the view plots, live frames as binary.
+    let mut ws = svc.telemetry("?frames=10");
+    let mut binary = 0;
+    let mut frames = Vec::new();
+    while frames.len() < 60 {
+        match ws.read().expect("telemetry") {
+            tungstenite::Message::Text(t) => {
+                let v: Value = serde_json::from_str(t.as_str()).expect("JSON");
+                if v["type"] == "frame" {
+                    frames.push(v);
+                }
+            }
+            tungstenite::Message::Binary(b) => {
+                assert_eq!(&b[..2], b"ZF");
+                let (w, h) = (
+                    u16::from_le_bytes([b[2], b[3]]),
+                    u16::from_le_bytes([b[4], b[5]]),
+                );
+                assert_eq!(b.len(), 10 + usize::from(w) * usize::from(h));
+                assert!(w > 0 && w <= 256 && h > 0 && h <= 256, "{w} x {h}");
+                binary += 1;
+            }
+            _ => {}
+        }
+    }
+    assert!(
+        binary >= 3,
+        "{binary} live frames in 60 telemetry frames at 10 Hz of 50"
+    );
+    let indices: Vec<u64> = frames
+        .iter()
+        .map(|f| f["frame"].as_u64().unwrap())
+        .collect();
+    assert!(
+        indices.windows(2).all(|w| w[1] == w[0] + 1),
+        "a frame was skipped: {indices:?}"
+    );
+    for f in &frames {
+        assert!(f["raw_um"].as_f64().is_some_and(|r| r.abs() < 0.3), "{f}");
+        assert!(f["truth_um"].as_f64().is_some_and(|r| r.abs() < 0.3), "{f}");
+        assert_eq!(f["lock"], "Idle");
+    }
+
+    // The lock: Locked within 100 frames, the true residual small after it.
+    let (code, s) = svc.post("/api/lock", k, json!({"on": true, "target_um": 0.0}));
+    assert_eq!(code, 200, "{s}");
+    let seen = frames_until(&mut ws, 100, |f| f["lock"] == "Locked");
+    assert_eq!(
+        seen.last().unwrap()["lock"],
+        "Locked",
+        "not locked after {} frames",
+        seen.len()
+    );
+    let after = frames_until(&mut ws, 50, |_| false);
+    for f in &after {
+        assert_eq!(f["lock"], "Locked", "{f}");
+        assert!(f["truth_um"].as_f64().unwrap().abs() < 0.1, "{f}");
+        assert!(f["residual_um"].as_f64().is_some(), "{f}");
+    }
+    let (_, status) = svc.get("/api/status");
+    assert_eq!(status["lock"], "Locked", "{status}");
+    let (code, _) = svc.post("/api/lock", k, json!({"on": false}));
+    assert_eq!(code, 200);
+
+    // Autofocus from 2 um off: converged, and the truth agrees.
+    let (code, _) = svc.post("/api/move", k, json!({"axis": "piezo", "to_um": 52.0}));
+    assert_eq!(code, 200);
+    let (code, out) = svc.post("/api/autofocus", k, json!({"strategy": "single-shot"}));
+    assert_eq!(code, 200, "{out}");
+    assert_eq!(out["converged"], true, "{out}");
+    // The truth of the frames after it (this camera reports truth per frame).
+    let mut fresh = svc.telemetry("");
+    for f in frames_until(&mut fresh, 5, |_| false) {
+        assert!(
+            f["truth_um"].as_f64().unwrap().abs() < 0.1,
+            "after autofocus: {f}"
+        );
+    }
+
+    // Stop: anyone may; the lock is released and the axes at rest.
+    let (code, _) = svc.post("/api/lock", k, json!({"on": true, "target_um": 0.0}));
+    assert_eq!(code, 200);
+    let (code, s) = svc.post("/api/stop", None, json!({}));
+    assert_eq!(code, 200, "{s}");
+    let (_, status) = svc.get("/api/status");
+    assert_eq!(status["lock"], "Idle", "{status}");
+    assert!(
+        status["axes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|a| a["moving"] == false),
+        "{status}"
+    );
+
+    // The model: saved to a new file; never over an existing one.
+    let saved = scratch.path("model.json");
+    let (code, s) = svc.post("/api/model/save", k, json!({"path": saved}));
+    assert_eq!(code, 200, "{s}");
+    let first = std::fs::read(&saved).expect("saved");
+    assert!(first.len() > 100);
+    std::fs::write(&saved, b"mine").unwrap();
+    let (code, e) = svc.post("/api/model/save", k, json!({"path": saved}));
+    assert_eq!(code, 422, "{e}");
+    assert_eq!(
+        std::fs::read(&saved).unwrap(),
+        b"mine",
+        "an existing file was replaced"
+    );
+    let (code, e) = svc.post("/api/model/load", k, json!({"path": saved}));
+    assert_eq!(code, 422, "{e}");
+    let good = scratch.path("good.json");
+    std::fs::write(&good, &first).unwrap();
+    let (code, s) = svc.post("/api/model/load", k, json!({"path": good}));
+    assert_eq!(code, 200, "{s}");
+
+    // Release, and another client may take control.
+    let (code, _) = svc.call("DELETE", "/api/control", &[("x-zfocus-control", &key)], "");
+    assert_eq!(code, 200);
+    let (code, _) = svc.post("/api/control", None, json!({"name": "another"}));
+    assert_eq!(code, 200);
+
+    drop(ws);
+    let (exit, log) = svc.terminate();
+    assert_eq!(exit, Some(143), "{log}");
+    assert!(log.contains("frame loop ended (SIGTERM received)"), "{log}");
+}
+
+/// Control bound to a WebSocket ends when it closes; a viewer's closing changes nothing.
+#[test]
+fn control_held_by_a_websocket_ends_when_it_closes() {
+    let svc = Service::start(&["--seed", "4"]);
+    let (_, c) = svc.post("/api/control", None, json!({"name": "page"}));
+    let key = c["control"].as_str().unwrap().to_owned();
+    let viewer = svc.telemetry("");
+    let mut holder = svc.telemetry(&format!("?control={key}"));
+    frames_until(&mut holder, 2, |_| false);
+    drop(viewer);
+    let (code, e) = svc.post("/api/control", None, json!({"name": "other"}));
+    assert_eq!(code, 409, "{e}");
+    holder.close(None).expect("close");
+    while holder.read().is_ok() {}
+    drop(holder);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let (code, _) = svc.post("/api/control", None, json!({"name": "other"}));
+        if code == 200 {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "control was not released when its socket closed"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// A token: required on every request; beyond loopback without one, serve refuses to start.
+#[test]
+fn a_token_is_required_when_given_and_beyond_loopback() {
+    let out = crate::support::zfocus(&["serve", "--sim", "--listen", "0.0.0.0:0"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        crate::support::stderr(&out).contains("--token"),
+        "{}",
+        crate::support::stderr(&out)
+    );
+    let out = crate::support::zfocus(&["serve", "--sim", "--listen", "127.0.0.1:0", "--fps", "0"]);
+    assert_eq!(out.status.code(), Some(2));
+
+    let token = "0123456789abcdef-token";
+    let svc = Service::start(&["--token", token]);
+    let (code, e) = svc.get("/api/status");
+    assert_eq!(code, 401, "{e}");
+    let (code, e) = svc.call(
+        "GET",
+        "/api/status",
+        &[("authorization", "Bearer wrong-token-000000")],
+        "",
+    );
+    assert_eq!(code, 401, "{e}");
+    let bearer = format!("Bearer {token}");
+    let (code, s) = svc.call("GET", "/api/status", &[("authorization", &bearer)], "");
+    assert_eq!(code, 200, "{s}");
+    let (code, _) = svc.call("POST", "/api/stop", &[], "{}");
+    assert_eq!(code, 401, "a stop without the token was taken");
+}
