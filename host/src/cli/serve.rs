@@ -35,10 +35,11 @@ The API (JSON; see the README for curl examples):
   GET  /api/telemetry            WebSocket: each frame's telemetry and each event as
                                  JSON text; ?frames=HZ adds the live frame (binary)
 Every request that acts on the rig needs the control key; the first client to take
-control holds it until it releases it, its WebSocket (opened with ?control=KEY)
-closes, or it is silent for 30 s. Viewers need nothing. Bad JSON, unknown fields or
-numbers that are not finite are refused with 400 and nothing moves; a target beyond
-the soft limits is refused by the controller (422, its reason).
+control holds it until it releases it, its WebSocket (opened with ?control=KEY, or
+sent {\"control\": KEY}) closes, or it is silent for 30 s. Viewers need nothing.
+Bad JSON, unknown fields or numbers that are not finite are refused with 400 and
+nothing moves; a target beyond the soft limits is refused by the controller (422,
+its reason).
 
 It binds 127.0.0.1 only. --listen with another address also needs --token: every
 request must then carry `Authorization: Bearer TOKEN` (the page: open it as
@@ -89,9 +90,24 @@ pub struct ServeArgs {
     pub seed: u64,
 }
 
-/// Runs `zfocus serve`.
+/// Runs `zfocus serve`: 0 when it ended on request, 130 / 143 on SIGINT / SIGTERM (the
+/// rig stopped first), 1 on a failure, `usage` on a bad command line.
 pub fn main(a: ServeArgs, usage: u8) -> ExitCode {
-    crate::cli::common::run_command(false, usage, || validate(&a), |_| run(&a))
+    use crate::cli::common::print_error;
+    if let Err(e) = validate(&a) {
+        print_error(&format!("{e:#}"), false);
+        return ExitCode::from(usage);
+    }
+    match run(&a) {
+        Ok(()) => match zfocus::interrupt::requested() {
+            Some(signal) => ExitCode::from(zfocus::interrupt::exit_code(signal)),
+            None => ExitCode::SUCCESS,
+        },
+        Err(e) => {
+            print_error(&format!("{e:#}"), false);
+            crate::cli::common::failure_code()
+        }
+    }
 }
 
 fn validate(a: &ServeArgs) -> anyhow::Result<()> {
@@ -166,7 +182,7 @@ fn model(a: &ServeArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
     )
 }
 
-fn run(a: &ServeArgs) -> anyhow::Result<bool> {
+fn run(a: &ServeArgs) -> anyhow::Result<()> {
     // A signal is then only recorded: the frame loop stops the rig and ends, then the server.
     let _critical = zfocus::interrupt::Critical::enter();
     let listener = std::net::TcpListener::bind(a.listen)
@@ -226,10 +242,7 @@ fn run(a: &ServeArgs) -> anyhow::Result<bool> {
         .unwrap_or_else(|_| "the frame loop panicked".to_owned());
     eprintln!("{line}");
     served.context("the HTTP server failed")?;
-    if let Some(signal) = zfocus::interrupt::requested() {
-        bail!("stopped by {}", zfocus::interrupt::signal_name(signal));
-    }
-    Ok(true)
+    Ok(())
 }
 
 /// The frame loop's thread: builds the simulated rig, its stage and camera, reports

@@ -403,8 +403,9 @@ async fn telemetry(
 
 async fn stream(mut socket: WebSocket, s: Arc<Shared>, hz: f64, control: Option<String>) {
     let mut telemetry = s.telemetry.subscribe();
-    let mut live = s.live.subscribe();
-    let key = control.filter(|k| s.control.socket_opened(k));
+    // Subscribed only when frames are wanted: the loop renders none for nobody.
+    let mut live = (hz > 0.0).then(|| s.live.subscribe());
+    let mut key = control.filter(|k| s.control.socket_opened(k));
     let mut frames = tokio::time::interval(Duration::from_secs_f64(1.0 / hz.max(0.1)));
     frames.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut check = tokio::time::interval(Duration::from_millis(100));
@@ -425,7 +426,8 @@ async fn stream(mut socket: WebSocket, s: Arc<Shared>, hz: f64, control: Option<
                 }
                 Err(tokio::sync::broadcast::error::RecvError::Closed) => break,
             },
-            _ = frames.tick(), if hz > 0.0 => {
+            _ = frames.tick(), if live.is_some() => {
+                let Some(live) = live.as_mut() else { continue };
                 if live.has_changed().unwrap_or(false) {
                     let frame = live.borrow_and_update().clone();
                     if let Some(f) = frame {
@@ -437,6 +439,18 @@ async fn stream(mut socket: WebSocket, s: Arc<Shared>, hz: f64, control: Option<
             },
             incoming = socket.recv() => match incoming {
                 None | Some(Err(_)) | Some(Ok(Message::Close(_))) => break,
+                // {"control": KEY}: this socket now holds the control taken with KEY
+                // (released when it closes), without reconnecting.
+                Some(Ok(Message::Text(t))) => {
+                    let asked = serde_json::from_str::<serde_json::Value>(t.as_str())
+                        .ok()
+                        .and_then(|v| v.get("control").and_then(|k| k.as_str()).map(str::to_owned));
+                    if let Some(k) = asked {
+                        if key.is_none() && s.control.socket_opened(&k) {
+                            key = Some(k);
+                        }
+                    }
+                }
                 Some(Ok(_)) => {}
             },
             _ = check.tick() => {

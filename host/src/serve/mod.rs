@@ -141,30 +141,46 @@ impl LiveFrame {
         out
     }
 
-    /// Block-averages `frame` to at most `max_px` a side, scaled to 8 bits.
+    /// Block-averages `frame` to at most `max_px` a side, scaled to 8 bits (one pass
+    /// over the rows of the pixel buffer).
     pub fn of(frame: &crate::frames::Frame, max_px: u32) -> LiveFrame {
-        let (w, h) = (frame.width_px.max(1), frame.height_px.max(1));
-        let block = w.max(h).div_ceil(max_px.max(1)).max(1);
+        use crate::frames::Pixels;
+        let (w, h) = (frame.width_px as usize, frame.height_px as usize);
+        let block = w.max(h).div_ceil(max_px.max(1) as usize).max(1);
         let (ow, oh) = (w / block, h / block);
         let shift = u32::from(frame.bit_depth.clamp(8, 16)) - 8;
-        let mut pixels = Vec::with_capacity((ow * oh) as usize);
-        let n = block * block;
-        for by in 0..oh {
-            for bx in 0..ow {
-                let mut sum = 0u32;
-                for y in by * block..(by + 1) * block {
-                    for x in bx * block..(bx + 1) * block {
-                        sum += u32::from(frame.pixel(x, y).unwrap_or(0));
+        let mut sums = vec![0u32; ow * oh];
+        match &frame.pixels {
+            Pixels::Gray8(p) if block == 1 && p.len() == w * h => {
+                return LiveFrame {
+                    frame: frame.index,
+                    width: ow as u16,
+                    height: oh as u16,
+                    pixels: p.clone(),
+                };
+            }
+            pixels => {
+                for y in 0..oh * block {
+                    let row = &mut sums[(y / block) * ow..(y / block + 1) * ow];
+                    for x in 0..ow * block {
+                        let v = match pixels {
+                            Pixels::Gray8(p) => p.get(y * w + x).map_or(0, |&v| u32::from(v)),
+                            Pixels::Gray16(p) => p.get(y * w + x).map_or(0, |&v| u32::from(v)),
+                        };
+                        row[x / block] += v;
                     }
                 }
-                pixels.push(((sum / n) >> shift).min(255) as u8);
             }
         }
+        let n = (block * block) as u32;
         LiveFrame {
             frame: frame.index,
             width: ow as u16,
             height: oh as u16,
-            pixels,
+            pixels: sums
+                .into_iter()
+                .map(|s| ((s / n) >> shift).min(255) as u8)
+                .collect(),
         }
     }
 }
@@ -438,5 +454,67 @@ impl Shared {
     /// Whether the service is ending.
     pub fn is_ending(&self) -> bool {
         self.ending.load(Ordering::SeqCst)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::frames::{Frame, Pixels};
+
+    fn frame(w: u32, h: u32, bits: u8, pixels: Pixels) -> Frame {
+        Frame {
+            index: 7,
+            timestamp_s: 0.0,
+            width_px: w,
+            height_px: h,
+            bit_depth: bits,
+            pixels,
+            truth: None,
+            notes: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn the_live_frame_is_block_averaged_to_the_largest_side_asked_for() {
+        // 6 x 4, 8-bit, values = x + 10 y; at most 3 px a side: 2 x 2 blocks.
+        let p: Vec<u8> = (0..4)
+            .flat_map(|y| (0..6).map(move |x| x + 10 * y))
+            .collect();
+        let f = LiveFrame::of(&frame(6, 4, 8, Pixels::Gray8(p.clone())), 3);
+        assert_eq!((f.width, f.height, f.frame), (3, 2, 7));
+        // Block (0,0): 0, 1, 10, 11 -> 5 (integer mean of 22 / 4).
+        assert_eq!(f.pixels, vec![5, 7, 9, 25, 27, 29]);
+        // Small enough already: the pixels as they are.
+        let same = LiveFrame::of(&frame(6, 4, 8, Pixels::Gray8(p.clone())), 256);
+        assert_eq!((same.width, same.height), (6, 4));
+        assert_eq!(same.pixels, p);
+        // 12-bit: scaled to 8 bits.
+        let deep = LiveFrame::of(&frame(2, 1, 12, Pixels::Gray16(vec![4095, 16])), 256);
+        assert_eq!(deep.pixels, vec![255, 1]);
+        let msg = deep.to_message();
+        assert_eq!(&msg[..10], &[b'Z', b'F', 2, 0, 1, 0, 7, 0, 0, 0]);
+        assert_eq!(&msg[10..], &[255, 1]);
+    }
+
+    #[test]
+    fn control_is_held_by_one_key_and_released_by_it_or_its_last_socket() {
+        let c = Control::default();
+        assert!(c.check(None).is_err());
+        let key = c.take("script").unwrap();
+        assert_eq!(c.holder().as_deref(), Some("script"));
+        let refused = c.take("other").unwrap_err();
+        assert_eq!(refused.status, 409);
+        assert!(refused.error.contains("script"), "{}", refused.error);
+        assert!(c.check(Some(&key)).is_ok());
+        assert!(c.check(Some("guess")).is_err());
+        assert!(c.release(Some("guess")).is_err());
+        assert!(c.socket_opened(&key));
+        assert!(!c.socket_opened("guess"));
+        c.socket_closed(&key);
+        assert_eq!(c.holder(), None, "the last socket closed");
+        let again = c.take("other").unwrap();
+        c.release(Some(&again)).unwrap();
+        assert_eq!(c.holder(), None);
     }
 }

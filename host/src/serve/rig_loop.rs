@@ -143,10 +143,13 @@ impl<C: Camera> FrameLoop<C> {
                 if let Ok(text) = serde_json::to_string(&t) {
                     let _ = shared.telemetry.send(text.into());
                 }
-                shared.live.send_replace(Some(Arc::new(LiveFrame::of(
-                    &step.frame,
-                    super::LIVE_FRAME_MAX_PX,
-                ))));
+                // Only for a viewer that asked for live frames.
+                if shared.live.receiver_count() > 0 {
+                    shared.live.send_replace(Some(Arc::new(LiveFrame::of(
+                        &step.frame,
+                        super::LIVE_FRAME_MAX_PX,
+                    ))));
+                }
                 self.publish_events(shared, Some(t.t_s));
                 Ok(())
             }
@@ -351,6 +354,9 @@ fn estimators(
 ) -> Result<(HybridEstimator, DepthEstimator), ApiError> {
     let refused = |e: &dyn std::fmt::Display| ApiError::refused(e.to_string());
     let depth = DepthEstimator::new(model.clone()).map_err(|e| refused(&e))?;
+    // A long-running loop: the fast variance, as `track` uses for long runs.
+    let mut model = model;
+    model.prepare_fast_variance().map_err(|e| refused(&e))?;
     let mut set = ModelSet::new();
     let pose = config.gpr_pose.clone().unwrap_or_else(|| "platform".into());
     set.insert(&pose, model).map_err(|e| refused(&e))?;
@@ -394,7 +400,11 @@ fn save_new(path: &std::path::Path, text: &str) -> Result<(), ApiError> {
     file.commit().map_err(|e| refused(&e))
 }
 
+/// Sends `e` to every viewer, and logs it on stderr (all but a job's plain success).
 fn publish_event(shared: &Shared, e: EventMessage) {
+    if e.event != "JobDone" {
+        eprintln!("event {}: {}", e.event, e.detail);
+    }
     if let Ok(text) = serde_json::to_string(&e) {
         let _ = shared.telemetry.send(text.into());
     }

@@ -146,22 +146,42 @@ fn http(
     request.push_str("\r\n");
     request.push_str(body);
     s.write_all(request.as_bytes()).expect("send");
+    // Up to the end of the head, then the body by its length (a server may keep the
+    // connection open), or to the end of the stream.
     let mut raw = Vec::new();
-    s.read_to_end(&mut raw).expect("read");
-    let text = String::from_utf8_lossy(&raw).into_owned();
-    let (head, rest) = text.split_once("\r\n\r\n").expect("a response");
+    let mut byte = [0u8; 1];
+    while !raw.ends_with(b"\r\n\r\n") {
+        if s.read(&mut byte).expect("read") == 0 {
+            break;
+        }
+        raw.push(byte[0]);
+    }
+    let head = String::from_utf8_lossy(&raw).into_owned();
     let status: u16 = head
         .split_whitespace()
         .nth(1)
         .and_then(|c| c.parse().ok())
-        .expect("a status code");
-    let chunked = head
-        .to_ascii_lowercase()
-        .contains("transfer-encoding: chunked");
-    let body = if chunked {
-        dechunk(rest)
+        .unwrap_or_else(|| panic!("no status line in {head:?}"));
+    let lower = head.to_ascii_lowercase();
+    let length = lower
+        .lines()
+        .find_map(|l| l.strip_prefix("content-length:"))
+        .and_then(|n| n.trim().parse::<usize>().ok());
+    let mut body = Vec::new();
+    match length {
+        Some(n) => {
+            body.resize(n, 0);
+            s.read_exact(&mut body).expect("the body");
+        }
+        None => {
+            s.read_to_end(&mut body).expect("the body");
+        }
+    }
+    let body = String::from_utf8_lossy(&body).into_owned();
+    let body = if lower.contains("transfer-encoding: chunked") {
+        dechunk(&body)
     } else {
-        rest.to_owned()
+        body
     };
     (status, body)
 }
@@ -188,18 +208,15 @@ fn frames_until(
 ) -> Vec<Value> {
     let mut out = Vec::new();
     while out.len() < max {
-        match ws.read().expect("telemetry") {
-            tungstenite::Message::Text(t) => {
-                let v: Value = serde_json::from_str(t.as_str()).expect("telemetry JSON");
-                if v["type"] == "frame" {
-                    let done = until(&v);
-                    out.push(v);
-                    if done {
-                        break;
-                    }
+        if let tungstenite::Message::Text(t) = ws.read().expect("telemetry") {
+            let v: Value = serde_json::from_str(t.as_str()).expect("telemetry JSON");
+            if v["type"] == "frame" {
+                let done = until(&v);
+                out.push(v);
+                if done {
+                    break;
                 }
             }
-            _ => {}
         }
     }
     out
@@ -482,4 +499,199 @@ fn a_token_is_required_when_given_and_beyond_loopback() {
     assert_eq!(code, 200, "{s}");
     let (code, _) = svc.call("POST", "/api/stop", &[], "{}");
     assert_eq!(code, 401, "a stop without the token was taken");
+}
+
+/// Headless Chromium, driven over the DevTools protocol (a WebSocket), killed on drop.
+struct Browser {
+    child: Child,
+    page: tungstenite::WebSocket<TcpStream>,
+    next_id: u64,
+    _profile: Scratch,
+}
+
+impl Browser {
+    /// Opens `url` in a fresh headless Chromium (`ZFOCUS_CHROMIUM`, the binary).
+    fn open(chromium: &str, url: &str) -> Browser {
+        let profile = Scratch::new("serve-browser-profile");
+        let mut child = Command::new(chromium)
+            .args([
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--no-first-run",
+                "--window-size=1400,860",
+                "--remote-debugging-port=0",
+            ])
+            .arg(format!("--user-data-dir={}", profile.display()))
+            .arg(url)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {chromium}: {e}"));
+        let mut err = BufReader::new(child.stderr.take().expect("stderr"));
+        let mut line = String::new();
+        let port = loop {
+            line.clear();
+            assert!(
+                err.read_line(&mut line).expect("chromium's stderr") > 0,
+                "chromium ended"
+            );
+            if let Some(rest) = line
+                .trim()
+                .strip_prefix("DevTools listening on ws://127.0.0.1:")
+            {
+                break rest.split('/').next().expect("a port").to_owned();
+            }
+        };
+        // Keep draining stderr so that Chromium never blocks on a full pipe.
+        std::thread::spawn(move || for _ in err.lines() {});
+        let devtools = format!("127.0.0.1:{port}");
+        let deadline = Instant::now() + Duration::from_secs(30);
+        let ws_url = loop {
+            let (_, list) = http(&devtools, "GET", "/json/list", &[], "");
+            let list: Value = serde_json::from_str(&list).unwrap_or(Value::Null);
+            let page = list.as_array().and_then(|l| {
+                l.iter()
+                    .find(|t| {
+                        t["type"] == "page"
+                            && t["url"].as_str().is_some_and(|u| u.starts_with("http"))
+                    })
+                    .and_then(|t| t["webSocketDebuggerUrl"].as_str().map(str::to_owned))
+            });
+            if let Some(u) = page {
+                break u;
+            }
+            assert!(Instant::now() < deadline, "no page target: {list}");
+            std::thread::sleep(Duration::from_millis(100));
+        };
+        let stream = TcpStream::connect(&devtools).expect("devtools");
+        let (page, _) = tungstenite::client(ws_url, stream).expect("the page's DevTools socket");
+        Browser {
+            child,
+            page,
+            next_id: 1,
+            _profile: profile,
+        }
+    }
+
+    /// Sends one DevTools command; its result.
+    fn command(&mut self, method: &str, params: Value) -> Value {
+        let id = self.next_id;
+        self.next_id += 1;
+        let m = json!({"id": id, "method": method, "params": params});
+        self.page
+            .send(tungstenite::Message::Text(m.to_string().into()))
+            .expect("send");
+        loop {
+            if let tungstenite::Message::Text(t) = self.page.read().expect("devtools") {
+                let v: Value = serde_json::from_str(t.as_str()).expect("JSON");
+                if v["id"] == id {
+                    assert!(v.get("error").is_none(), "{method}: {v}");
+                    return v["result"].clone();
+                }
+            }
+        }
+    }
+
+    /// Evaluates `js` in the page; its value.
+    fn eval(&mut self, js: &str) -> Value {
+        let r = self.command(
+            "Runtime.evaluate",
+            json!({"expression": js, "returnByValue": true}),
+        );
+        assert!(r.get("exceptionDetails").is_none(), "{js}: {r}");
+        r["result"]["value"].clone()
+    }
+
+    /// Polls `js` until it is true (at most 30 s); an exception (the page still
+    /// loading) counts as not yet.
+    fn wait_for(&mut self, js: &str) {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            let r = self.command(
+                "Runtime.evaluate",
+                json!({"expression": js, "returnByValue": true}),
+            );
+            if r.get("exceptionDetails").is_none() && r["result"]["value"] == Value::Bool(true) {
+                break;
+            }
+            assert!(
+                Instant::now() < deadline,
+                "never true in the page: {js}: {r}"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+}
+
+impl Drop for Browser {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The live view in headless Chromium: telemetry arrives and the plots draw it, "take
+/// control" then "lock" brings the rig to Locked (seen on the page and through the API),
+/// and a screenshot is saved (the README's). Needs Chromium: `.ci/run` installs it and
+/// runs this with `ZFOCUS_CHROMIUM=$(command -v chromium) ... -- --ignored`.
+#[test]
+#[ignore = "needs headless Chromium (ZFOCUS_CHROMIUM); .ci/run runs it"]
+fn browser() {
+    let chromium = std::env::var("ZFOCUS_CHROMIUM")
+        .expect("ZFOCUS_CHROMIUM: the chromium binary this test drives");
+    let svc = Service::start(&["--seed", "5"]);
+    let mut b = Browser::open(&chromium, &format!("http://{}/", svc.address));
+
+    // Telemetry reaches the page; the plots and the lock state follow it.
+    b.wait_for("series.t.length > 50 && info !== null");
+    assert_eq!(
+        b.eval("document.getElementById('lock').textContent"),
+        "Idle"
+    );
+    assert_eq!(
+        b.eval("document.getElementById('conn').textContent"),
+        "live"
+    );
+    let drawn = "(() => { const c = document.getElementById('depth'); \
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; \
+        let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; })()";
+    let before = b.eval(drawn).as_u64().expect("pixels");
+    assert!(before > 500, "the depth plot drew {before} pixels");
+    let first = b
+        .eval("series.t[series.t.length - 1]")
+        .as_f64()
+        .expect("time");
+    b.wait_for(&format!("series.t[series.t.length - 1] > {first} + 0.5"));
+    b.wait_for("document.getElementById('frame').width > 0 && document.getElementById('frame').width <= 256");
+
+    // Take control, lock: Locked on the page and on the rig.
+    b.eval("document.getElementById('take').click(); true");
+    b.wait_for("control !== null");
+    b.eval("document.getElementById('lockon').click(); true");
+    b.wait_for("document.getElementById('lock').textContent === 'Locked'");
+    let (_, status) = svc.get("/api/status");
+    assert_eq!(status["lock"], "Locked", "{status}");
+    assert_eq!(status["control"], "browser", "{status}");
+    // A second of plotting while locked, then the screenshot.
+    let t = b
+        .eval("series.t[series.t.length - 1]")
+        .as_f64()
+        .expect("time");
+    b.wait_for(&format!("series.t[series.t.length - 1] > {t} + 1.0"));
+    let shot = b.command("Page.captureScreenshot", json!({"format": "png"}));
+    use base64::Engine as _;
+    let png = base64::engine::general_purpose::STANDARD
+        .decode(shot["data"].as_str().expect("data"))
+        .expect("base64");
+    assert_eq!(&png[1..4], b"PNG");
+    let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("serve-live-view.png");
+    std::fs::write(&out, &png).expect("write the screenshot");
+    eprintln!("screenshot: {}", out.display());
+
+    // Closing the page changes nothing on the rig: the lock holds.
+    drop(b);
+    std::thread::sleep(Duration::from_millis(300));
+    let (_, status) = svc.get("/api/status");
+    assert_eq!(status["lock"], "Locked", "{status}");
 }

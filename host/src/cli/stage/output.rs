@@ -380,7 +380,8 @@ pub fn human(report: &Report) -> String {
 
 #[cfg(test)]
 mod tests {
-    use zfocus_protocol::FirmwareVersion;
+    use zfocus::{AxisDescription, AxisKind};
+    use zfocus_protocol::{FirmwareVersion, LinkStats};
 
     use super::*;
 
