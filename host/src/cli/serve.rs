@@ -156,30 +156,12 @@ fn loopback(ip: IpAddr) -> bool {
 
 /// The GPR model: the file, or the calibration sweep `track` does.
 fn model(a: &ServeArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
-    use zfocus::depth::{DepthModel, FeatureChoice};
-    if let Some(p) = &a.model {
-        let text = zfocus::infile::read_text(p)
-            .with_context(|| format!("cannot read the model {}", p.display()))?;
-        return DepthModel::from_json(&text)
-            .with_context(|| format!("{} is not a zfocus depth model", p.display()));
+    if a.model.is_none() {
+        eprintln!(
+            "calibrating a depth model on the simulated rig (+-3 um sweep; --model FILE skips this)"
+        );
     }
-    eprintln!(
-        "calibrating a depth model on the simulated rig (+-3 um sweep; --model FILE skips this)"
-    );
-    let positions: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
-    let swept =
-        zfocus::sim::calibration_sweep(&a.scene, &positions, a.seed + 1000, (0.0, 0.0), |_| {})?;
-    crate::cli::common::estimator::fit(
-        &swept,
-        FeatureChoice::Named(
-            crate::cli::common::estimator::TRACK_FEATURES
-                .map(String::from)
-                .to_vec(),
-        ),
-        false,
-        &a.scene,
-        None,
-    )
+    crate::cli::common::estimator::platform_model(a.model.as_deref(), &a.scene, a.seed, |_| {})
 }
 
 fn run(a: &ServeArgs) -> anyhow::Result<()> {

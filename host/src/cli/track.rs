@@ -517,31 +517,13 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
 /// The platforms' GPR: `--model FILE`, or a calibration sweep of the rig's piezo over +-3
 /// um in 0.01 um steps with four features and 5-fold cross-validation.
 fn platform_model(a: &TrackArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
-    use zfocus::depth::{DepthModel, FeatureChoice};
-    if let Some(p) = &a.model {
-        let text = zfocus::infile::read_text(p)
-            .with_context(|| format!("cannot read the model {}", p.display()))?;
-        return DepthModel::from_json(&text)
-            .with_context(|| format!("{} is not a zfocus depth model", p.display()));
-    }
-    let positions: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
-    let bar = crate::cli::common::progress(positions.len(), "sweep");
-    let swept =
-        zfocus::sim::calibration_sweep(&a.scene, &positions, a.seed + 1000, (0.0, 0.0), |_| {
+    let bar = crate::cli::common::progress(601, "sweep");
+    let model =
+        crate::cli::common::estimator::platform_model(a.model.as_deref(), &a.scene, a.seed, |_| {
             bar.inc(1)
-        })?;
+        });
     bar.finish_and_clear();
-    crate::cli::common::estimator::fit(
-        &swept,
-        FeatureChoice::Named(
-            crate::cli::common::estimator::TRACK_FEATURES
-                .map(String::from)
-                .to_vec(),
-        ),
-        false,
-        &a.scene,
-        None,
-    )
+    model
 }
 
 /// `set` with every model's fast variances prepared when `fast` (long runs).

@@ -251,3 +251,31 @@ pub const ROBOT_SWEEP_UM: f64 = 5.0;
 
 /// Step of a robot pose's calibration sweep, um.
 pub const ROBOT_STEP_UM: f64 = 0.05;
+
+/// The platforms' GPR: the model in `file`, or the calibration sweep `track` and `serve`
+/// do without one (the rig's piezo over +-3 um in 0.01 um steps, noise seed `seed + 1000`,
+/// the four [`TRACK_FEATURES`], 5-fold cross-validation); `on_step` is told each step.
+#[cfg(feature = "sim")]
+pub fn platform_model(
+    file: Option<&Path>,
+    scene: &str,
+    seed: u64,
+    on_step: impl FnMut(usize),
+) -> anyhow::Result<DepthModel> {
+    if let Some(p) = file {
+        let text = zfocus::infile::read_text(p)
+            .with_context(|| format!("cannot read the model {}", p.display()))?;
+        return DepthModel::from_json(&text)
+            .with_context(|| format!("{} is not a zfocus depth model", p.display()));
+    }
+    let positions: Vec<f64> = (0..=600).map(|i| -3.0 + 0.01 * f64::from(i)).collect();
+    let swept =
+        zfocus::sim::calibration_sweep(scene, &positions, seed + 1000, (0.0, 0.0), on_step)?;
+    fit(
+        &swept,
+        zfocus::depth::FeatureChoice::Named(TRACK_FEATURES.map(String::from).to_vec()),
+        false,
+        scene,
+        None,
+    )
+}
