@@ -121,6 +121,15 @@ pub struct Measured {
 }
 
 /// The names of the nine measures, in the order of [`FocusMeasure::ALL`].
+/// The focus measures of the tracking loop's built-in calibrations (`track`, `serve`).
+pub const TRACK_FEATURES: [&str; 4] = [
+    "entropy",
+    "laplacian_variance",
+    "modified_laplacian",
+    "tenengrad",
+];
+
+/// The names of the nine focus measures, in the order of [`FocusMeasure::ALL`].
 pub fn measure_names() -> Vec<String> {
     FocusMeasure::ALL
         .iter()

@@ -30,6 +30,8 @@ The API (JSON; see the README for curl examples):
   POST /api/move                 {\"axis\": \"piezo\", \"to_um\": 52.0} or {\"by_um\": ...}
   POST /api/lock                 {\"on\": true, \"target_um\": 0.0}, {\"on\": false}
   POST /api/autofocus            {\"strategy\": \"single-shot\"} (zstack, brent, coarse-fine, lock)
+  POST /api/calibrate            {\"half_range_um\": 3.0, \"step_um\": 0.02}: a piezo sweep about
+                                 where it is (the object in focus there), a new model, in use
   POST /api/model/save|load      {\"path\": \"FILE\"} (save never replaces a file)
   POST /api/stop                 stop every axis and release the lock (anyone may)
   GET  /api/telemetry            WebSocket: each frame's telemetry and each event as

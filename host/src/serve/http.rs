@@ -54,6 +54,7 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .route("/api/stop", post(stop))
         .route("/api/lock", post(lock))
         .route("/api/autofocus", post(autofocus))
+        .route("/api/calibrate", post(calibrate))
         .route("/api/model/save", post(model_save))
         .route("/api/model/load", post(model_load))
         .route("/api/telemetry", get(telemetry))
@@ -327,6 +328,56 @@ async fn autofocus(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Bytes
         })?;
         s.control.check(control_key(&headers))?;
         Ok(Job::Autofocus { strategy })
+    })();
+    match job {
+        Ok(job) => answer(run_job(&s, job).await),
+        Err(e) => e.into_response(),
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CalibrateRequest {
+    #[serde(default = "default_half_range")]
+    half_range_um: f64,
+    #[serde(default = "default_step")]
+    step_um: f64,
+}
+
+fn default_half_range() -> f64 {
+    3.0
+}
+
+fn default_step() -> f64 {
+    0.02
+}
+
+/// The largest calibration sweep, frames.
+const MAX_SWEEP_FRAMES: f64 = 2001.0;
+
+async fn calibrate(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -> Response {
+    let job = (|| -> Result<Job, ApiError> {
+        let req: CalibrateRequest = parse(&body)?;
+        let half = finite("half_range_um", req.half_range_um)?;
+        let step = finite("step_um", req.step_um)?;
+        if !(half > 0.0 && half <= 10.0) {
+            return Err(ApiError::bad_request("half_range_um: in (0, 10] um"));
+        }
+        if !(step >= 0.001 && step <= half) {
+            return Err(ApiError::bad_request(
+                "step_um: from 0.001 um to half_range_um",
+            ));
+        }
+        if 2.0 * (half / step).round() + 1.0 > MAX_SWEEP_FRAMES {
+            return Err(ApiError::bad_request(format!(
+                "a sweep of at most {MAX_SWEEP_FRAMES} frames: make step_um larger"
+            )));
+        }
+        s.control.check(control_key(&headers))?;
+        Ok(Job::Calibrate {
+            half_range_um: half,
+            step_um: step,
+        })
     })();
     match job {
         Ok(job) => answer(run_job(&s, job).await),

@@ -398,6 +398,14 @@ pub enum Job {
         /// The strategy.
         strategy: crate::autofocus::Strategy,
     },
+    /// Calibrate a new depth model by a sweep of the piezo about where it is (the object
+    /// must be in focus there), and use it.
+    Calibrate {
+        /// The sweep's half range, um.
+        half_range_um: f64,
+        /// Its step, um.
+        step_um: f64,
+    },
     /// Write the depth model in use to a new file.
     SaveModel {
         /// Where (must not exist).
@@ -420,6 +428,7 @@ impl Job {
             Job::Stop => "stop",
             Job::Lock { .. } => "lock",
             Job::Autofocus { .. } => "autofocus",
+            Job::Calibrate { .. } => "calibrate",
             Job::SaveModel { .. } => "model save",
             Job::LoadModel { .. } => "model load",
         }

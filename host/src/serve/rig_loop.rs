@@ -296,6 +296,10 @@ impl<C: Camera> FrameLoop<C> {
                 Ok(json!({"saved": path.display().to_string()}))
             }
             Job::LoadModel { path } => self.load_model(&path),
+            Job::Calibrate {
+                half_range_um,
+                step_um,
+            } => self.calibrate(half_range_um, step_um),
         };
         let event = match &answer {
             Ok(_) => EventMessage::new(None, "JobDone", name),
@@ -318,6 +322,70 @@ impl<C: Camera> FrameLoop<C> {
         self.est = est;
         self.depth = depth;
         Ok(json!({"loaded": path.display().to_string()}))
+    }
+
+    /// A sweep of the piezo over +-`half_range_um` about where it is, labelled with the
+    /// settled positions, fitted with the tracking features and 5-fold cross-validation
+    /// (the library's [`crate::calibrate::sweep`] and [`crate::calibrate::fit_swept`]),
+    /// then used. Refused while the lock is engaged.
+    fn calibrate(&mut self, half_range_um: f64, step_um: f64) -> JobResult {
+        use crate::calibrate::{fit_swept, sweep, CalibrateOptions, Label, Region, SweepPlan};
+        let fs = self.stage.focus_state()?;
+        if fs.lock != LockPhase::Idle {
+            return Err(ApiError::conflict(
+                "release the lock before a calibration sweep (it moves the piezo)",
+            ));
+        }
+        let axis = self.config.focuser.axis;
+        let status = self.stage.status()?;
+        let centre_um = status
+            .axis(axis)
+            .map(|a| a.position_um)
+            .ok_or_else(|| ApiError::refused(format!("the rig has no {axis}")))?;
+        let n = (half_range_um / step_um).round() as i64;
+        let plan = SweepPlan {
+            axis,
+            centre_um,
+            offsets_um: (-n..=n).map(|i| i as f64 * step_um).collect(),
+            settle_timeout_s: 30.0,
+            label: Label::Settled,
+            return_to_centre: true,
+        };
+        let swept = sweep(&mut self.stage, &mut self.camera, &plan, |_| {});
+        if swept.is_err() {
+            let _ = self.stage.stop_started();
+        }
+        let swept = swept.map_err(|e| ApiError::refused(e.to_string()))?;
+        let scene = self
+            .camera
+            .frame_spec()
+            .and_then(|s| s.scene.map(str::to_owned));
+        let cal = fit_swept(
+            &swept,
+            Region::Whole,
+            false,
+            &CalibrateOptions {
+                features: crate::depth::FeatureChoice::Named(
+                    crate::calibrate::TRACK_FEATURES.map(String::from).to_vec(),
+                ),
+                folds: 5,
+                scene,
+                ..CalibrateOptions::default()
+            },
+            |_| (),
+        )
+        .map_err(|e| ApiError::refused(e.to_string()))?;
+        let (est, depth) = estimators(&self.est_config, cal.model, self.camera.frame_spec())?;
+        self.est = est;
+        self.depth = depth;
+        Ok(json!({
+            "calibrated": true,
+            "frames": swept.frames.len(),
+            "centre_um": centre_um,
+            "features": crate::calibrate::TRACK_FEATURES,
+            "cv_rmse_um": cal.cv.as_ref().map(|c| c.rmse),
+            "fit_time_s": cal.fit_time_s,
+        }))
     }
 
     fn status(&mut self) -> JobResult {

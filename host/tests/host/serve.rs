@@ -429,6 +429,52 @@ fn serve_answers_every_endpoint_and_refuses_without_effect() {
     let (code, s) = svc.post("/api/model/load", k, json!({"path": good}));
     assert_eq!(code, 200, "{s}");
 
+    // A calibration sweep about focus (the piezo back at 50 um, the object in focus):
+    // refused while the lock is engaged or with a bad range; then a new model, in use.
+    let (code, _) = svc.post("/api/lock", k, json!({"on": true, "target_um": 0.0}));
+    assert_eq!(code, 200);
+    let (code, e) = svc.post("/api/calibrate", k, json!({}));
+    assert_eq!(code, 409, "{e}");
+    let (code, _) = svc.post("/api/lock", k, json!({"on": false}));
+    assert_eq!(code, 200);
+    let (code, _) = svc.post("/api/move", k, json!({"axis": "piezo", "to_um": 50.0}));
+    assert_eq!(code, 200);
+    for bad in [
+        json!({"half_range_um": 0.0}),
+        json!({"step_um": 0.0001}),
+        json!({"half_range_um": 10.0, "step_um": 0.001}),
+    ] {
+        let (code, e) = svc.post("/api/calibrate", k, bad.clone());
+        assert_eq!(code, 400, "{bad}: {e}");
+    }
+    let (code, cal) = svc.post(
+        "/api/calibrate",
+        k,
+        json!({"half_range_um": 2.0, "step_um": 0.04}),
+    );
+    assert_eq!(code, 200, "{cal}");
+    assert_eq!(cal["frames"], 101, "{cal}");
+    assert!(
+        cal["cv_rmse_um"].as_f64().is_some_and(|r| r < 0.05),
+        "{cal}"
+    );
+    let (p, t) = svc.piezo();
+    assert!(
+        (p - 50.0).abs() < 0.01 && (t - 50.0).abs() < 0.001,
+        "not back at the centre: {p} -> {t}"
+    );
+    let mut after = svc.telemetry("");
+    for f in frames_until(&mut after, 10, |_| false) {
+        let (raw, truth) = (
+            f["raw_um"].as_f64().unwrap(),
+            f["truth_um"].as_f64().unwrap(),
+        );
+        assert!(
+            (raw - truth).abs() < 0.05,
+            "the new model's depth {raw} against truth {truth}"
+        );
+    }
+
     // Release, and another client may take control.
     let (code, _) = svc.call("DELETE", "/api/control", &[("x-zfocus-control", &key)], "");
     assert_eq!(code, 200);

@@ -239,12 +239,7 @@ pub fn fit(
 }
 
 /// The focus measures of track's built-in calibrations.
-pub const TRACK_FEATURES: [&str; 4] = [
-    "entropy",
-    "laplacian_variance",
-    "modified_laplacian",
-    "tenengrad",
-];
+pub use zfocus::calibrate::TRACK_FEATURES;
 
 /// Half range of a robot pose's calibration sweep, um (the CNN's depth levels span +-5).
 pub const ROBOT_SWEEP_UM: f64 = 5.0;
