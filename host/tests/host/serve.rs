@@ -547,9 +547,19 @@ fn a_token_is_required_when_given_and_beyond_loopback() {
     assert_eq!(code, 401, "a stop without the token was taken");
 }
 
+/// A child process killed (and reaped) on drop, also when a test fails half-way.
+struct Reaped(Child);
+
+impl Drop for Reaped {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// Headless Chromium, driven over the DevTools protocol (a WebSocket), killed on drop.
 struct Browser {
-    child: Child,
+    _child: Reaped,
     page: tungstenite::WebSocket<TcpStream>,
     next_id: u64,
     _profile: Scratch,
@@ -574,7 +584,10 @@ impl Browser {
             .stderr(Stdio::piped())
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {chromium}: {e}"));
-        let mut err = BufReader::new(child.stderr.take().expect("stderr"));
+        // Killed if anything below fails.
+        let stderr = child.stderr.take().expect("stderr");
+        let child = Reaped(child);
+        let mut err = BufReader::new(stderr);
         let mut line = String::new();
         let port = loop {
             line.clear();
@@ -613,7 +626,7 @@ impl Browser {
         let stream = TcpStream::connect(&devtools).expect("devtools");
         let (page, _) = tungstenite::client(ws_url, stream).expect("the page's DevTools socket");
         Browser {
-            child,
+            _child: child,
             page,
             next_id: 1,
             _profile: profile,
@@ -667,13 +680,6 @@ impl Browser {
             );
             std::thread::sleep(Duration::from_millis(100));
         }
-    }
-}
-
-impl Drop for Browser {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
     }
 }
 
