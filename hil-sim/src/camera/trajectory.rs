@@ -82,6 +82,19 @@ pub enum Trajectory {
 }
 
 impl Trajectory {
+    /// This trajectory with a constant drift of `rate_um_per_s` added (itself when the
+    /// rate is 0).
+    pub fn with_drift(self, rate_um_per_s: f64) -> Trajectory {
+        if rate_um_per_s == 0.0 {
+            self
+        } else {
+            Trajectory::Drift {
+                base: Box::new(self),
+                rate_um_per_s,
+            }
+        }
+    }
+
     /// A validated sine.
     pub fn sine(center_um: f64, amplitude_um: f64, period_s: f64) -> Result<Self, CameraError> {
         let t = Self::Sine {

@@ -1,7 +1,7 @@
 //! `zfocus serve`: the simulated rig as a long-running service with an HTTP API, a
 //! telemetry WebSocket and a live view ([`zfocus::serve`]).
 
-use std::net::{IpAddr, SocketAddr};
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -139,7 +139,7 @@ fn validate(a: &ServeArgs) -> anyhow::Result<()> {
     if !(a.corrupt.is_finite() && (0.0..0.05).contains(&a.corrupt)) {
         bail!("--corrupt {}: a fraction in 0..0.05", a.corrupt);
     }
-    match (&a.token, loopback(a.listen.ip())) {
+    match (&a.token, a.listen.ip().is_loopback()) {
         (None, false) => bail!(
             "--listen {}: beyond loopback the service needs --token (every request must carry it)",
             a.listen
@@ -150,10 +150,6 @@ fn validate(a: &ServeArgs) -> anyhow::Result<()> {
         _ => {}
     }
     Ok(())
-}
-
-fn loopback(ip: IpAddr) -> bool {
-    ip.is_loopback()
 }
 
 /// The GPR model: the file, or the calibration sweep `track` does.
@@ -281,15 +277,7 @@ fn rig_thread(
             .context("cannot read the rig's manipulator")?
             .manipulator_nm
             / 1000.0;
-        let base = Trajectory::Static { z_um: a.start_um };
-        let object = if a.drift_um_per_s != 0.0 {
-            Trajectory::Drift {
-                base: Box::new(base),
-                rate_um_per_s: a.drift_um_per_s,
-            }
-        } else {
-            base
-        };
+        let object = Trajectory::Static { z_um: a.start_um }.with_drift(a.drift_um_per_s);
         let camera = SimCamera::new(
             renderer,
             RigStage::new(rig),

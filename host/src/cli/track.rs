@@ -726,14 +726,7 @@ pub(crate) fn track_once(
             a.seed,
         )?),
     };
-    let object = if a.drift_um_per_s != 0.0 {
-        Trajectory::Drift {
-            base: Box::new(base),
-            rate_um_per_s: a.drift_um_per_s,
-        }
-    } else {
-        base
-    };
+    let object = base.with_drift(a.drift_um_per_s);
     // The platform rides on the piezo, and the piezo on the manipulator's z (the lock hands
     // large motion over to it); the manipulator counts from where the rig parked it.
     let manipulator_ref_um = rig
