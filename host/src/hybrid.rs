@@ -262,6 +262,10 @@ pub struct FrameEstimate {
     /// The pose-selected GPR's increment (none on the first frame, or when the set has no
     /// model for the CNN's pose and none can be calibrated).
     pub increment: Option<IncrementEstimate>,
+    /// The frame's nine focus measures on the configured region, in the order of
+    /// [`measure_names`] (NaN where one is not taken). Not in the JSON outputs.
+    #[serde(skip)]
+    pub measures: [f64; 9],
 }
 
 /// What one measurement measures.
@@ -700,6 +704,7 @@ impl HybridEstimator {
             gpr: gpr.map(|(p, _)| p),
             gpr_in_range: gpr.map(|(_, ok)| ok),
             increment,
+            measures: features,
         })
     }
 }
@@ -910,6 +915,7 @@ mod tests {
                 sigma_um: 0.01,
                 pose: "pitch0_roll0".into(),
             }),
+            measures: [f64::NAN; 9],
         }
     }
 

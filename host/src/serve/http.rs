@@ -57,6 +57,7 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .route("/api/calibrate", post(calibrate))
         .route("/api/model/save", post(model_save))
         .route("/api/model/load", post(model_load))
+        .route("/api/model/curve", get(model_curve))
         .route("/api/telemetry", get(telemetry))
         .fallback(not_found)
         .layer(middleware::from_fn_with_state(shared.clone(), check_token))
@@ -106,10 +107,11 @@ async fn check_token(State(s): State<Arc<Shared>>, request: Request, next: Next)
             .get(header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "));
+        // Percent-decoded, as a browser encodes a token with reserved characters.
         let query = request.uri().query().and_then(|q| {
-            q.split('&')
-                .find_map(|kv| kv.strip_prefix("token="))
-                .map(str::to_owned)
+            form_urlencoded::parse(q.as_bytes())
+                .find(|(k, _)| k == "token")
+                .map(|(_, v)| v.into_owned())
         });
         let ok = bearer == Some(token.as_str()) || query.as_deref() == Some(token.as_str());
         if !ok {
@@ -397,6 +399,14 @@ async fn model_save(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Byte
 
 async fn model_load(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -> Response {
     model_job(&s, &headers, &body, |path| Job::LoadModel { path }).await
+}
+
+/// The model's calibration curve (read-only: no control needed).
+async fn model_curve(State(s): State<Arc<Shared>>) -> Response {
+    match run_job(&s, Job::Curve).await {
+        Ok(v) => Json(v).into_response(),
+        Err(e) => e.into_response(),
+    }
 }
 
 async fn model_job(

@@ -85,8 +85,13 @@ pub struct Telemetry {
     pub manipulator_um: Option<f64>,
     /// The Laplacian-variance focus score of the frame (the autofocus searches' score).
     pub score: f64,
+    /// The frame's values of the depth model's focus measures, by name (the curve of
+    /// `GET /api/model/curve` is over the same measures).
+    pub measures: std::collections::BTreeMap<&'static str, f64>,
     /// The frame loop's own time for this frame, ms (capture to telemetry).
     pub loop_ms: f64,
+    /// The frame rate the loop achieves, frames/s (over about the last 20 frames).
+    pub fps: Option<f64>,
 }
 
 /// Something that happened on the rig, as the WebSocket sends it (`"type": "event"`).
@@ -350,22 +355,24 @@ impl Holder {
     }
 }
 
-/// A key nobody can guess: 128 bits from the OS's hasher seeds and the time.
+/// A key nobody can guess: 128 bits from the operating system's random source.
 fn new_key() -> String {
-    use std::collections::hash_map::RandomState;
-    use std::hash::{BuildHasher, Hasher};
-    let mut out = String::new();
-    for i in 0..2u64 {
-        let mut h = RandomState::new().build_hasher();
-        h.write_u64(i);
-        h.write_u128(
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0, |d| d.as_nanos()),
-        );
-        out.push_str(&format!("{:016x}", h.finish()));
+    let mut bytes = [0u8; 16];
+    if getrandom::fill(&mut bytes).is_err() {
+        // No OS randomness (not seen on Linux): the std hasher's random seeds and the time.
+        use std::hash::{BuildHasher, Hasher};
+        for (i, chunk) in bytes.chunks_mut(8).enumerate() {
+            let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+            h.write_usize(i);
+            h.write_u128(
+                std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_nanos()),
+            );
+            chunk.copy_from_slice(&h.finish().to_le_bytes());
+        }
     }
-    out
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// A request for the frame loop: one at a time, between frames.
@@ -416,6 +423,8 @@ pub enum Job {
         /// The file.
         path: std::path::PathBuf,
     },
+    /// The depth model's calibration curve: its training depths and focus measures.
+    Curve,
 }
 
 impl Job {
@@ -431,6 +440,7 @@ impl Job {
             Job::Calibrate { .. } => "calibrate",
             Job::SaveModel { .. } => "model save",
             Job::LoadModel { .. } => "model load",
+            Job::Curve => "model curve",
         }
     }
 }

@@ -41,6 +41,11 @@ pub struct FrameLoop<C> {
     config: LoopConfig,
     lock_target_um: Option<f64>,
     failures: usize,
+    /// The model's focus measures: each name and its index in the frame's nine.
+    curve_measures: Vec<(&'static str, usize)>,
+    /// When the previous frame started, and the mean frame interval (s) since.
+    last_frame: Option<Instant>,
+    mean_interval_s: Option<f64>,
 }
 
 /// Consecutive failed frames after which the loop reports the camera lost and ends.
@@ -57,6 +62,7 @@ impl<C: Camera> FrameLoop<C> {
         model: DepthModel,
         config: LoopConfig,
     ) -> Result<FrameLoop<C>, ApiError> {
+        let curve_measures = curve_measures(&model);
         let (est, depth) = estimators(&est_config, model, camera.frame_spec())?;
         Ok(FrameLoop {
             stage,
@@ -68,7 +74,21 @@ impl<C: Camera> FrameLoop<C> {
             config,
             lock_target_um: None,
             failures: 0,
+            curve_measures,
+            last_frame: None,
+            mean_interval_s: None,
         })
+    }
+
+    /// Puts `model` in use (the per-frame estimator and the searches'), checked against
+    /// the camera's frames first: a model that does not suit them changes nothing.
+    fn use_model(&mut self, model: DepthModel) -> Result<(), ApiError> {
+        let measures = curve_measures(&model);
+        let (est, depth) = estimators(&self.est_config, model, self.camera.frame_spec())?;
+        self.est = est;
+        self.depth = depth;
+        self.curve_measures = measures;
+        Ok(())
     }
 
     /// Runs until the service ends (a signal, [`Shared::ending`], or the server gone):
@@ -132,6 +152,14 @@ impl<C: Camera> FrameLoop<C> {
     /// One frame: track it into the controller and publish its telemetry.
     fn frame(&mut self, shared: &Shared) -> Result<(), String> {
         let started = Instant::now();
+        if let Some(last) = self.last_frame.replace(started) {
+            // An exponential mean over about 20 frames.
+            let dt = started.duration_since(last).as_secs_f64();
+            self.mean_interval_s = Some(match self.mean_interval_s {
+                Some(m) => m + (dt - m) / 20.0,
+                None => dt,
+            });
+        }
         let exposed_unix_ms = unix_ms();
         match self
             .tracker
@@ -183,10 +211,7 @@ impl<C: Camera> FrameLoop<C> {
         let engaged = !matches!(fs.lock, LockPhase::Idle);
         let target = self.lock_target_um.filter(|_| engaged);
         let finite = |v: f64| v.is_finite().then_some(v);
-        let score = crate::calibrate::frame_view(&step.frame)
-            .ok()
-            .and_then(|v| crate::vision::measure_spatial(&v).ok())
-            .map_or(f64::NAN, |m| m.laplacian_variance);
+        let m = &step.estimate.measures;
         Telemetry {
             kind: "frame",
             frame: self.tracker.frames,
@@ -210,8 +235,17 @@ impl<C: Camera> FrameLoop<C> {
             piezo_um: finite(r.piezo_um).or_else(|| self.position(zfocus_protocol::Axis::Piezo)),
             manipulator_um: finite(r.manipulator_um)
                 .or_else(|| self.position(zfocus_protocol::Axis::Manipulator)),
-            score,
+            score: m[LAPLACIAN_VARIANCE],
+            measures: self
+                .curve_measures
+                .iter()
+                .map(|&(name, i)| (name, m[i]))
+                .collect(),
             loop_ms: started.elapsed().as_secs_f64() * 1e3,
+            fps: self
+                .mean_interval_s
+                .filter(|&dt| dt > 0.0)
+                .map(|dt| 1.0 / dt),
         }
     }
 
@@ -296,6 +330,7 @@ impl<C: Camera> FrameLoop<C> {
                 Ok(json!({"saved": path.display().to_string()}))
             }
             Job::LoadModel { path } => self.load_model(&path),
+            Job::Curve => Ok(curve_json(self.depth.model())),
             Job::Calibrate {
                 half_range_um,
                 step_um,
@@ -318,9 +353,7 @@ impl<C: Camera> FrameLoop<C> {
                 path.display()
             ))
         })?;
-        let (est, depth) = estimators(&self.est_config, model, self.camera.frame_spec())?;
-        self.est = est;
-        self.depth = depth;
+        self.use_model(model)?;
         Ok(json!({"loaded": path.display().to_string()}))
     }
 
@@ -337,7 +370,11 @@ impl<C: Camera> FrameLoop<C> {
             ));
         }
         let axis = self.config.focuser.axis;
-        let status = self.stage.status()?;
+        // About where the axis stands, not where a move in progress passes.
+        let status = self
+            .stage
+            .wait_settled(AxisSelect::All, 30.0)
+            .map_err(ApiError::from)?;
         let centre_um = status
             .axis(axis)
             .map(|a| a.position_um)
@@ -375,9 +412,7 @@ impl<C: Camera> FrameLoop<C> {
             |_| (),
         )
         .map_err(|e| ApiError::refused(e.to_string()))?;
-        let (est, depth) = estimators(&self.est_config, cal.model, self.camera.frame_spec())?;
-        self.est = est;
-        self.depth = depth;
+        self.use_model(cal.model)?;
         Ok(json!({
             "calibrated": true,
             "frames": swept.frames.len(),
@@ -411,6 +446,56 @@ impl<C: Camera> FrameLoop<C> {
         }
         Ok(v)
     }
+}
+
+/// Where the Laplacian variance (the telemetry's `score`) sits among the nine measures.
+const LAPLACIAN_VARIANCE: usize = measure_index(crate::vision::FocusMeasure::LaplacianVariance);
+
+const fn measure_index(m: crate::vision::FocusMeasure) -> usize {
+    let mut i = 0;
+    while i < crate::vision::FocusMeasure::ALL.len() {
+        if crate::vision::FocusMeasure::ALL[i] as u8 == m as u8 {
+            return i;
+        }
+        i += 1;
+    }
+    panic!("every measure is in FocusMeasure::ALL")
+}
+
+/// The model's focus measures that the frame's nine include: each name and its index.
+fn curve_measures(model: &DepthModel) -> Vec<(&'static str, usize)> {
+    crate::vision::FocusMeasure::ALL
+        .iter()
+        .enumerate()
+        .filter(|(_, m)| model.features().iter().any(|f| f == m.name()))
+        .map(|(i, m)| (m.name(), i))
+        .collect()
+}
+
+/// The calibration curve of `model`: its training depths in increasing order and, for
+/// each of its focus measures, the training frames' values (the live view draws one
+/// against depth, with the current frame on it).
+pub fn curve_json(model: &DepthModel) -> serde_json::Value {
+    let (x, y) = model.gp().training_set();
+    let mut order: Vec<usize> = (0..y.len()).collect();
+    order.sort_by(|&a, &b| y[a].total_cmp(&y[b]));
+    let finite = |v: f64| v.is_finite().then_some(v);
+    let values: serde_json::Map<String, serde_json::Value> = model
+        .features()
+        .iter()
+        .enumerate()
+        .map(|(k, name)| {
+            let column: Vec<Option<f64>> = order.iter().map(|&i| finite(x[i][k])).collect();
+            (name.clone(), json!(column))
+        })
+        .collect();
+    json!({
+        "scene": model.scene(),
+        "target": model.target(),
+        "features": model.features(),
+        "depth_um": order.iter().map(|&i| finite(y[i])).collect::<Vec<_>>(),
+        "values": values,
+    })
 }
 
 /// The per-frame estimator and the autofocus strategies' estimator over `model`,

@@ -12,8 +12,8 @@ use zfocus::servo::{
     ServoOptions, StopReason, SIM_ROI_PEAK_OFFSET_UM,
 };
 use zfocus::sim::rig::{RigCamera, RigCameraConfig};
+use zfocus::sim::{CameraConfig, Microscope, PipetteParams, Scene, SceneRenderer};
 use zfocus::Stage as _;
-use zfocus_hil_sim::camera::{PipetteParams, Scene};
 use zfocus_hil_sim::{SimConfig, SimRig};
 
 use crate::support::{one_json_object, pipette_renderer, stderr, zfocus};
@@ -147,7 +147,11 @@ fn a_move_below_the_floor_is_refused_before_it_is_made() {
 }
 
 /// A pipette whose tip lies outside the field: the first frame stops the run, and the
-/// manipulator has not moved.
+/// manipulator has not moved. What the classifier says of that frame does not matter, so
+/// the field need not be the classifier's: a 160 x 160 crop of the 4x camera (the same
+/// optics and guard band, a 320 x 320 field instead of 960 x 960, 9 x fewer samples)
+/// and a classifier that answers "30 um above focus, certain" for any frame (the real
+/// one refuses a frame of another size than its training frames before anything moves).
 #[test]
 fn a_tip_outside_the_frame_stops_the_run_before_any_move() {
     let sim = rig(13);
@@ -157,8 +161,15 @@ fn a_tip_outside_the_frame_stops_the_run_before_any_move() {
         tip_um: [-900.0, 0.0],
         ..PipetteParams::default()
     });
-    let mut cam = RigCamera::pipette(rig, scene, config(13)).expect("camera");
-    let mut clf = classifier();
+    let optics = CameraConfig {
+        width_px: 160,
+        height_px: 160,
+        ..scene.camera_config()
+    };
+    let renderer =
+        SceneRenderer::new(scene, &Microscope::new(optics).expect("optics")).expect("renderer");
+    let mut cam = RigCamera::pipette_rendered_by(rig, renderer, config(13)).expect("camera");
+    let mut clf = Certain { frames: 0 };
     let options = ServoOptions::with_floor(FOCUS_UM - 150.0);
     place(&mut stage, FOCUS_UM + 30.0, &options).expect("place");
     let o = servo(&mut stage, &mut cam, &mut clf, &options).expect("servo");
@@ -168,8 +179,27 @@ fn a_tip_outside_the_frame_stops_the_run_before_any_move() {
         o.stopped
     );
     assert_eq!(o.frames, 1);
+    assert!(clf.frames <= 1, "{} frames classified", clf.frames);
     assert_eq!(o.travel_um, 0.0);
     assert_eq!(o.final_um, FOCUS_UM + 30.0);
+}
+
+/// A classifier that says the tip is 30 um above focus, with certainty, of any frame.
+struct Certain {
+    frames: usize,
+}
+
+impl DepthClassifier for Certain {
+    fn depth(&mut self, _frame: &Frame) -> Result<DepthClass, ServoError> {
+        self.frames += 1;
+        Ok(DepthClass {
+            centre_um: 30.0,
+            mean_um: 30.0,
+            confidence: 1.0,
+            central: false,
+            width_um: 10.0,
+        })
+    }
 }
 
 /// The real classifier, with its confidence overridden from frame `collapse_at` on.
