@@ -110,7 +110,7 @@ pub fn main(args: DemoArgs, usage: u8) -> ExitCode {
             outputs.check_files_in(&args.out, names.iter().map(String::as_str))?;
             // The servo's model, its fit to the pipette camera included, before the first
             // part moves anything.
-            crate::cli::common::pipette_model(args.model.clone())
+            crate::cli::common::pipette_model(args.model.clone(), "--model")
         },
         |servo| execute(&args, servo).map(|()| true),
     )

@@ -33,6 +33,10 @@ The API (JSON; see the README for curl examples):
   POST /api/calibrate            {\"half_range_um\": 3.0, \"step_um\": 0.02}: a piezo sweep about
                                  where it is (the object in focus there), a new model, in use
   POST /api/model/save|load      {\"path\": \"FILE\"} (save never replaces a file)
+  GET  /api/model/curve          the model's calibration: depths and each focus measure
+  POST /api/servo                --scene pipette: the tip into focus with the manipulator,
+                                 from where it is; {\"floor_um\": F, \"roi_offset_um\": R,
+                                 \"min_confidence\": C} override the service's options
   POST /api/stop                 stop every axis and release the lock (anyone may)
   GET  /api/telemetry            WebSocket: each frame's telemetry and each event as
                                  JSON text; ?frames=HZ adds the live frame (binary)
@@ -53,6 +57,13 @@ stepped clock, paced by this host's wall clock one frame at a time, so a move or
 autofocus run completes in simulated time between two frames. The GPR model is
 --model FILE, or a calibration sweep of +-3 um done first (as `track` does).
 
+--scene pipette: the pipette held by the manipulator (tip in focus at 12500 um), at
+10 frames/s by default. Each frame is read by paper 2's depth classifier
+(--cnn-model, default the shipped models/pipette-depth.onnx) and its tip located, for
+the view; POST /api/servo runs the pipette servo (as `zfocus servo`), never below
+--floor-um. The lock, autofocus and calibration need a platform's depth model and
+are refused (409).
+
 Ctrl-C or SIGTERM releases the lock, stops what the service started and exits
 (130 / 143).";
 
@@ -62,15 +73,26 @@ pub struct ServeArgs {
     /// Serve the simulated rig (the default: `serve` drives no other rig yet).
     #[arg(long)]
     pub sim: bool,
-    /// The simulated scene: platform-a or platform-b.
+    /// The simulated scene: platform-a, platform-b, or pipette.
     #[arg(long, default_value = "platform-a")]
     pub scene: String,
     /// The GPR depth model (from `zfocus calibrate`); without it, a calibration sweep.
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
-    /// Frames per second of the frame loop.
-    #[arg(long, default_value_t = 50.0)]
-    pub fps: f64,
+    /// Frames per second of the frame loop (default 50; the pipette's 800 x 800 frames 10).
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// --scene pipette: the depth classifier (ONNX, its .json card beside it); default
+    /// the shipped models/pipette-depth.onnx.
+    #[arg(long, value_name = "FILE")]
+    pub cnn_model: Option<PathBuf>,
+    /// --scene pipette: the classifier's inference engine.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: zfocus::cnn::BackendChoice,
+    /// --scene pipette: the lowest position the servo may send the tip to, um
+    /// (default: 150 um below focus, 12350).
+    #[arg(long, value_name = "UM", allow_negative_numbers = true)]
+    pub floor_um: Option<f64>,
     /// Address to listen on. Beyond loopback it needs --token.
     #[arg(long, default_value = "127.0.0.1:8470", value_name = "ADDR:PORT")]
     pub listen: SocketAddr,
@@ -78,7 +100,7 @@ pub struct ServeArgs {
     /// least 16 characters).
     #[arg(long, value_name = "TOKEN")]
     pub token: Option<String>,
-    /// Where the object starts, um of defocus.
+    /// Where the object starts, um of defocus (the pipette: within +-120 um).
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub start_um: f64,
     /// A slow drift of the object in z, um/s (a sample that creeps; the lock follows it).
@@ -112,26 +134,73 @@ pub fn main(a: ServeArgs, usage: u8) -> ExitCode {
     }
 }
 
+/// Where the simulated manipulator holds the pipette's tip in focus, um.
+const PIPETTE_FOCUS_UM: f64 = 12_500.0;
+
+impl ServeArgs {
+    fn pipette(&self) -> bool {
+        self.scene == "pipette"
+    }
+
+    fn fps(&self) -> f64 {
+        self.fps.unwrap_or(if self.pipette() { 10.0 } else { 50.0 })
+    }
+
+    fn servo_options(&self) -> zfocus::servo::ServoOptions {
+        zfocus::servo::ServoOptions::with_floor(self.floor_um.unwrap_or(PIPETTE_FOCUS_UM - 150.0))
+    }
+}
+
 fn validate(a: &ServeArgs) -> anyhow::Result<()> {
-    if !matches!(a.scene.as_str(), "platform-a" | "platform-b") {
+    if !matches!(a.scene.as_str(), "platform-a" | "platform-b" | "pipette") {
         bail!(
-            "--scene {}: serve tracks the platforms (platform-a, platform-b)",
+            "--scene {}: serve runs platform-a, platform-b (tracked by their GPR) or pipette (the servo)",
             a.scene
         );
     }
-    if !(a.fps.is_finite() && zfocus::serve::FPS_RANGE.contains(&a.fps)) {
+    let fps = a.fps();
+    if !(fps.is_finite() && zfocus::serve::FPS_RANGE.contains(&fps)) {
         bail!(
-            "--fps {}: the frame loop runs at {}..={} frames/s",
-            a.fps,
+            "--fps {fps}: the frame loop runs at {}..={} frames/s",
             zfocus::serve::FPS_RANGE.start(),
             zfocus::serve::FPS_RANGE.end()
         );
     }
-    if !a.start_um.is_finite() || a.start_um.abs() > 3.0 {
-        bail!(
-            "--start-um {}: the object starts within the model's +-3 um",
-            a.start_um
-        );
+    if a.pipette() {
+        if a.model.is_some() {
+            bail!(
+                "--model is a platform's GPR depth model; the pipette's classifier is --cnn-model"
+            );
+        }
+        if a.drift_um_per_s != 0.0 {
+            bail!("--drift-um-per-s: the pipette is held still by the manipulator");
+        }
+        if !a.start_um.is_finite() || a.start_um.abs() > 120.0 {
+            bail!(
+                "--start-um {}: the tip starts within +-120 um of focus (the classifier's range)",
+                a.start_um
+            );
+        }
+        a.servo_options()
+            .validate()
+            .map_err(|e| anyhow::anyhow!("--floor-um: {e}"))?;
+        if PIPETTE_FOCUS_UM + a.start_um < a.servo_options().floor_um {
+            bail!(
+                "--start-um {}: the tip would start below the floor ({} um)",
+                a.start_um,
+                a.servo_options().floor_um
+            );
+        }
+    } else {
+        if a.cnn_model.is_some() || a.floor_um.is_some() {
+            bail!("--cnn-model and --floor-um are for --scene pipette (the servo)");
+        }
+        if !a.start_um.is_finite() || a.start_um.abs() > 3.0 {
+            bail!(
+                "--start-um {}: the object starts within the model's +-3 um",
+                a.start_um
+            );
+        }
     }
     if !a.drift_um_per_s.is_finite() || a.drift_um_per_s.abs() > 5.0 {
         bail!("--drift-um-per-s {}: at most 5 um/s", a.drift_um_per_s);
@@ -152,6 +221,25 @@ fn validate(a: &ServeArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// What the frame loop sees with.
+enum Sight {
+    /// A platform's GPR depth model.
+    Platform(zfocus::depth::DepthModel),
+    /// The pipette's depth classifier.
+    Pipette(zfocus::cnn::Classifier),
+}
+
+fn sight(a: &ServeArgs) -> anyhow::Result<Sight> {
+    if a.pipette() {
+        let source = crate::cli::common::pipette_model(a.cnn_model.clone(), "--cnn-model")?;
+        let classifier = zfocus::cnn::Classifier::load_from(&source, a.backend)
+            .with_context(|| format!("cannot load the depth classifier {source}"))?;
+        Ok(Sight::Pipette(classifier))
+    } else {
+        Ok(Sight::Platform(model(a)?))
+    }
+}
+
 /// The GPR model: the file, or the calibration sweep `track` does.
 fn model(a: &ServeArgs) -> anyhow::Result<zfocus::depth::DepthModel> {
     if a.model.is_none() {
@@ -168,7 +256,7 @@ fn run(a: &ServeArgs) -> anyhow::Result<()> {
     let listener = std::net::TcpListener::bind(a.listen)
         .with_context(|| format!("cannot listen on {}", a.listen))?;
     let address = listener.local_addr()?;
-    let model = model(a)?;
+    let sight = sight(a)?;
 
     let (jobs_tx, jobs_rx) = std::sync::mpsc::channel();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
@@ -176,7 +264,7 @@ fn run(a: &ServeArgs) -> anyhow::Result<()> {
     let args = a.clone();
     let frame_loop = std::thread::Builder::new()
         .name("frame loop".into())
-        .spawn(move || rig_thread(&args, model, jobs_rx, ready_tx, shared_rx))?;
+        .spawn(move || rig_thread(&args, sight, jobs_rx, ready_tx, shared_rx))?;
     match ready_rx.recv() {
         Ok(Ok(())) => {}
         Ok(Err(why)) => bail!("{why}"),
@@ -197,8 +285,13 @@ fn run(a: &ServeArgs) -> anyhow::Result<()> {
             "rig": null,
             "sim": true,
             "scene": a.scene,
-            "fps": a.fps,
-            "estimator": "gpr",
+            "fps": a.fps(),
+            "estimator": if a.pipette() { "cnn" } else { "gpr" },
+            "jobs": if a.pipette() {
+                json!(["move", "stop", "servo"])
+            } else {
+                json!(["move", "stop", "lock", "autofocus", "calibrate", "model"])
+            },
             "strategies": zfocus::autofocus::Strategy::NAMES,
             "telemetry": "/api/telemetry",
             "live_frame_max_px": zfocus::serve::LIVE_FRAME_MAX_PX,
@@ -229,7 +322,7 @@ fn run(a: &ServeArgs) -> anyhow::Result<()> {
 /// ready (or why not), then runs until the service ends; its last line for the log.
 fn rig_thread(
     a: &ServeArgs,
-    model: zfocus::depth::DepthModel,
+    sight: Sight,
     jobs: std::sync::mpsc::Receiver<(
         zfocus::serve::Job,
         tokio::sync::oneshot::Sender<zfocus::serve::JobResult>,
@@ -272,6 +365,28 @@ fn rig_thread(
         use zfocus::Stage as _;
         stage.move_to(zfocus::Axis::Piezo, CENTRE_UM)?;
         stage.pause(std::time::Duration::from_millis(200))?;
+        let model = match sight {
+            Sight::Platform(model) => model,
+            Sight::Pipette(classifier) => {
+                use zfocus::sim::rig::{RigCamera, RigCameraConfig};
+                let options = a.servo_options();
+                zfocus::servo::place(&mut stage, PIPETTE_FOCUS_UM + a.start_um, &options)?;
+                let camera = RigCamera::pipette_rendered_by(
+                    rig,
+                    renderer,
+                    RigCameraConfig {
+                        focus_um: PIPETTE_FOCUS_UM,
+                        fps: a.fps(),
+                        seed: a.seed,
+                    },
+                )?;
+                let l =
+                    zfocus::serve::PipetteLoop::new(stage, camera, classifier, options, a.fps())
+                        .map_err(|e| anyhow::anyhow!("{}", e.error))?;
+                return Ok(Box::new(move |shared: &Shared, jobs| l.run(shared, jobs))
+                    as Box<dyn FnOnce(&Shared, _) -> String + '_>);
+            }
+        };
         let manipulator_ref_um = rig
             .try_truth()
             .context("cannot read the rig's manipulator")?
@@ -286,7 +401,7 @@ fn rig_thread(
                 focal_plane_z_um: CENTRE_UM,
                 mount: Mount::Stacked { manipulator_ref_um },
                 pose: None,
-                fps: a.fps,
+                fps: a.fps(),
                 frames: None,
                 seed: a.seed,
             },
@@ -300,18 +415,20 @@ fn rig_thread(
             gpr_pose: Some("platform".into()),
             region: zfocus::calibrate::Region::Whole,
         };
-        FrameLoop::new(
+        let l = FrameLoop::new(
             stage,
             camera,
             est_config,
             model,
             LoopConfig {
-                fps: a.fps,
+                fps: a.fps(),
                 estimator: zfocus::hybrid::Estimator::Gpr,
                 focuser: zfocus::autofocus::FocuserConfig::default(),
             },
         )
-        .map_err(|e| anyhow::anyhow!("{}", e.error))
+        .map_err(|e| anyhow::anyhow!("{}", e.error))?;
+        Ok(Box::new(move |shared: &Shared, jobs| l.run(shared, jobs))
+            as Box<dyn FnOnce(&Shared, _) -> String + '_>)
     })();
     let frame_loop = match frame_loop {
         Ok(f) => f,
@@ -324,7 +441,7 @@ fn rig_thread(
     let Ok(shared) = shared.recv() else {
         return "the server did not start".into();
     };
-    let line = frame_loop.run(&shared, jobs);
+    let line = frame_loop(&shared, jobs);
     shared.ending.store(true, Ordering::SeqCst);
     line
 }

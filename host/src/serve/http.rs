@@ -58,6 +58,7 @@ pub fn router(shared: Arc<Shared>) -> Router {
         .route("/api/model/save", post(model_save))
         .route("/api/model/load", post(model_load))
         .route("/api/model/curve", get(model_curve))
+        .route("/api/servo", post(servo))
         .route("/api/telemetry", get(telemetry))
         .fallback(not_found)
         .layer(middleware::from_fn_with_state(shared.clone(), check_token))
@@ -330,6 +331,32 @@ async fn autofocus(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Bytes
         })?;
         s.control.check(control_key(&headers))?;
         Ok(Job::Autofocus { strategy })
+    })();
+    match job {
+        Ok(job) => answer(run_job(&s, job).await),
+        Err(e) => e.into_response(),
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ServoRequest {
+    floor_um: Option<f64>,
+    roi_offset_um: Option<f64>,
+    min_confidence: Option<f64>,
+}
+
+/// The pipette servo from where the tip is (its options are checked by the servo's own
+/// validation, as `zfocus servo` checks them).
+async fn servo(State(s): State<Arc<Shared>>, headers: HeaderMap, body: Bytes) -> Response {
+    let job = (|| -> Result<Job, ApiError> {
+        let req: ServoRequest = parse(&body)?;
+        s.control.check(control_key(&headers))?;
+        Ok(Job::Servo {
+            floor_um: req.floor_um,
+            roi_offset_um: req.roi_offset_um,
+            min_confidence: req.min_confidence,
+        })
     })();
     match job {
         Ok(job) => answer(run_job(&s, job).await),

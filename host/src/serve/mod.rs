@@ -22,7 +22,9 @@
 //! started and ends; the server then closes. If the process dies instead, the
 //! controller's watchdog stops the axes once the link falls silent.
 
+pub mod drive;
 pub mod http;
+mod pipette;
 mod rig_loop;
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -31,6 +33,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
+pub use pipette::{PipetteLoop, PipetteTelemetry};
 pub use rig_loop::{FrameLoop, LoopConfig};
 
 /// How long a controlling client may stay silent (no request, no open WebSocket) before
@@ -92,6 +95,9 @@ pub struct Telemetry {
     pub loop_ms: f64,
     /// The frame rate the loop achieves, frames/s (over about the last 20 frames).
     pub fps: Option<f64>,
+    /// On a pipette: the classifier's confidence and the tip (`raw_um` is then the
+    /// classifier's depth).
+    pub pipette: Option<PipetteTelemetry>,
 }
 
 /// Something that happened on the rig, as the WebSocket sends it (`"type": "event"`).
@@ -425,6 +431,16 @@ pub enum Job {
     },
     /// The depth model's calibration curve: its training depths and focus measures.
     Curve,
+    /// Bring the pipette's tip into focus with the manipulator (the pipette servo), from
+    /// where it is; each field overrides the service's option of that name.
+    Servo {
+        /// The lowest position the tip may be sent to, um.
+        floor_um: Option<f64>,
+        /// The tip region's focus offset, um.
+        roi_offset_um: Option<f64>,
+        /// Stop below this classifier confidence.
+        min_confidence: Option<f64>,
+    },
 }
 
 impl Job {
@@ -441,6 +457,7 @@ impl Job {
             Job::SaveModel { .. } => "model save",
             Job::LoadModel { .. } => "model load",
             Job::Curve => "model curve",
+            Job::Servo { .. } => "servo",
         }
     }
 }

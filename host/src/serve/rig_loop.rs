@@ -1,22 +1,23 @@
-//! The service's frame loop: one thread that owns the stage, the camera and the
-//! estimator, tracks every frame into the controller, and runs the API's jobs between
-//! frames with the library's own loops.
+//! The service's frame loop on a platform: one thread that owns the stage, the camera and
+//! the estimator, tracks every frame into the controller, and runs the API's jobs between
+//! frames with the library's own loops (paced by [`super::drive`]).
 
-use std::sync::atomic::Ordering;
-use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::Arc;
-use std::time::{Duration, Instant, SystemTime};
+use std::time::{Duration, Instant};
 
 use serde_json::json;
-use zfocus_protocol::{AxisSelect, Event, FocusState, LockPhase};
+use zfocus_protocol::{AxisSelect, FocusState, LockPhase};
 
+use super::drive::{
+    common_job, lock_name, publish_event, publish_frame, publish_stage_events, unix_ms, FrameRate,
+    Jobs, Work,
+};
 use super::{ApiError, EventMessage, Job, JobResult, LiveFrame, Shared, Telemetry};
 use crate::autofocus::{DepthEstimator, FocuserConfig};
 use crate::camera::Camera;
 use crate::depth::{DepthModel, ModelSet};
 use crate::hybrid::{Estimator, EstimatorConfig, HybridEstimator};
 use crate::stage::{SerialStage, Stage as _};
-use crate::stage_json::{info_json, status_json};
 use crate::track::{TrackStep, Tracker};
 
 /// How the frame loop runs.
@@ -43,9 +44,7 @@ pub struct FrameLoop<C> {
     failures: usize,
     /// The model's focus measures: each name and its index in the frame's nine.
     curve_measures: Vec<(&'static str, usize)>,
-    /// When the previous frame started, and the mean frame interval (s) since.
-    last_frame: Option<Instant>,
-    mean_interval_s: Option<f64>,
+    rate: FrameRate,
 }
 
 /// Consecutive failed frames after which the loop reports the camera lost and ends.
@@ -75,8 +74,7 @@ impl<C: Camera> FrameLoop<C> {
             lock_target_um: None,
             failures: 0,
             curve_measures,
-            last_frame: None,
-            mean_interval_s: None,
+            rate: FrameRate::default(),
         })
     }
 
@@ -91,75 +89,16 @@ impl<C: Camera> FrameLoop<C> {
         Ok(())
     }
 
-    /// Runs until the service ends (a signal, [`Shared::ending`], or the server gone):
-    /// frames at the configured rate, jobs between them. On the way out it releases the
-    /// lock and stops whatever this session started, and says so in the log.
-    pub fn run(
-        mut self,
-        shared: &Shared,
-        jobs: Receiver<(Job, tokio::sync::oneshot::Sender<JobResult>)>,
-    ) -> String {
-        self.stage.set_cancel(shared.cancel.clone());
-        let period = Duration::from_secs_f64(1.0 / self.config.fps);
-        let mut next = Instant::now();
-        let why = 'outer: loop {
-            if let Some(signal) = crate::interrupt::requested() {
-                break format!("{} received", crate::interrupt::signal_name(signal));
-            }
-            if shared.is_ending() {
-                break "the service was asked to end".to_owned();
-            }
-            // Jobs until the next frame is due (at least one look, even when late).
-            loop {
-                let wait = next.saturating_duration_since(Instant::now());
-                match jobs.recv_timeout(wait) {
-                    Ok((job, reply)) => {
-                        let answer = self.execute(job, shared);
-                        let _ = reply.send(answer);
-                    }
-                    Err(RecvTimeoutError::Timeout) => break,
-                    Err(RecvTimeoutError::Disconnected) => break 'outer "the server closed".into(),
-                }
-                if wait.is_zero() {
-                    break;
-                }
-            }
-            next += period;
-            let now = Instant::now();
-            if next + period < now {
-                // Behind (a long job): start the frame clock again rather than burst.
-                next = now;
-            }
-            if let Err(why) = self.frame(shared) {
-                break why;
-            }
-        };
-        self.wind_down(shared, &why)
-    }
-
-    /// Releases the lock and stops what this session started; a line for the log.
-    fn wind_down(&mut self, shared: &Shared, why: &str) -> String {
-        shared.cancel.store(false, Ordering::SeqCst);
-        let report = self.stage.stop_started();
-        let line = format!("frame loop ended ({why}): {report}");
-        publish_event(
-            shared,
-            EventMessage::new(None, "ServiceEnding", line.clone()),
-        );
-        line
+    /// Runs until the service ends ([`super::drive::drive`]); the log's last line.
+    pub fn run(mut self, shared: &Shared, jobs: Jobs) -> String {
+        let fps = self.config.fps;
+        super::drive::drive(&mut self, fps, shared, jobs)
     }
 
     /// One frame: track it into the controller and publish its telemetry.
     fn frame(&mut self, shared: &Shared) -> Result<(), String> {
         let started = Instant::now();
-        if let Some(last) = self.last_frame.replace(started) {
-            // An exponential mean over about 20 frames.
-            let dt = started.duration_since(last).as_secs_f64();
-            self.mean_interval_s = Some(match self.mean_interval_s {
-                Some(m) => m + (dt - m) / 20.0,
-                None => dt,
-            });
-        }
+        self.rate.tick(started);
         let exposed_unix_ms = unix_ms();
         match self
             .tracker
@@ -168,9 +107,7 @@ impl<C: Camera> FrameLoop<C> {
             Ok(step) => {
                 self.failures = 0;
                 let t = self.telemetry(&step, exposed_unix_ms, started);
-                if let Ok(text) = serde_json::to_string(&t) {
-                    let _ = shared.telemetry.send(text.into());
-                }
+                publish_frame(shared, &t);
                 // Only for a viewer that asked for live frames.
                 if shared.live.receiver_count() > 0 {
                     shared.live.send_replace(Some(Arc::new(LiveFrame::of(
@@ -178,7 +115,7 @@ impl<C: Camera> FrameLoop<C> {
                         super::LIVE_FRAME_MAX_PX,
                     ))));
                 }
-                self.publish_events(shared, Some(t.t_s));
+                publish_stage_events(&mut self.stage, shared, Some(t.t_s));
                 Ok(())
             }
             Err(e) => {
@@ -193,7 +130,7 @@ impl<C: Camera> FrameLoop<C> {
                         ),
                     );
                 }
-                self.publish_events(shared, None);
+                publish_stage_events(&mut self.stage, shared, None);
                 if self.failures >= MAX_FAILED_FRAMES {
                     Err(format!(
                         "{MAX_FAILED_FRAMES} frames failed in a row; the last: {e}"
@@ -242,10 +179,8 @@ impl<C: Camera> FrameLoop<C> {
                 .map(|&(name, i)| (name, m[i]))
                 .collect(),
             loop_ms: started.elapsed().as_secs_f64() * 1e3,
-            fps: self
-                .mean_interval_s
-                .filter(|&dt| dt > 0.0)
-                .map(|dt| 1.0 / dt),
+            fps: self.rate.fps(),
+            pipette: None,
         }
     }
 
@@ -256,45 +191,9 @@ impl<C: Camera> FrameLoop<C> {
             .map(|a| a.position_um)
     }
 
-    fn publish_events(&mut self, shared: &Shared, t_s: Option<f64>) {
-        for e in self.stage.take_events() {
-            publish_event(
-                shared,
-                EventMessage::new(t_s, event_name(&e), format!("{e:?}")),
-            );
-        }
-    }
-
     /// Runs one job with the library's code; its answer.
-    fn execute(&mut self, job: Job, shared: &Shared) -> JobResult {
-        let name = job.name();
-        let answer = match job {
-            Job::Status => self.status(),
-            Job::Info => {
-                let info = self.stage.info()?;
-                Ok(info_json(&info))
-            }
-            Job::Move { axis, to_um, by_um } => {
-                match (to_um, by_um) {
-                    (Some(to), None) => self.stage.move_to(axis, to)?,
-                    (None, Some(by)) => self.stage.move_by(axis, by)?,
-                    _ => return Err(ApiError::bad_request("give exactly one of to_um and by_um")),
-                }
-                self.status()
-            }
-            Job::Stop => {
-                // Whatever was running has ended by now; the stop itself must go out.
-                shared.cancel.store(false, Ordering::SeqCst);
-                let released = self.stage.focus_lock(false, 0.0);
-                self.lock_target_um = None;
-                self.stage.stop(AxisSelect::All)?;
-                released?;
-                let status = self
-                    .stage
-                    .wait_settled(AxisSelect::All, 5.0)
-                    .map_err(ApiError::from)?;
-                Ok(json!({"stopped": true, "status": status_json(&status)}))
-            }
+    fn execute(&mut self, job: Job) -> JobResult {
+        match job {
             Job::Lock { on, target_um } => {
                 self.stage.focus_lock(on, target_um)?;
                 if on {
@@ -335,13 +234,14 @@ impl<C: Camera> FrameLoop<C> {
                 half_range_um,
                 step_um,
             } => self.calibrate(half_range_um, step_um),
-        };
-        let event = match &answer {
-            Ok(_) => EventMessage::new(None, "JobDone", name),
-            Err(e) => EventMessage::new(None, "JobFailed", format!("{name}: {}", e.error)),
-        };
-        publish_event(shared, event);
-        answer
+            Job::Servo { .. } => Err(ApiError::conflict(
+                "the servo brings a pipette's tip into focus with the manipulator: \
+                 serve --sim --scene pipette",
+            )),
+            Job::Status | Job::Info | Job::Move { .. } | Job::Stop => {
+                unreachable!("the common jobs are answered by common_job")
+            }
+        }
     }
 
     fn load_model(&mut self, path: &std::path::Path) -> JobResult {
@@ -424,27 +324,28 @@ impl<C: Camera> FrameLoop<C> {
     }
 
     fn status(&mut self) -> JobResult {
-        let status = self.stage.status()?;
-        let fs = self.stage.focus_state()?;
-        let mut v = serde_json::to_value(status_json(&status))
-            .map_err(|e| ApiError::unavailable(e.to_string()))?;
-        if let serde_json::Value::Object(m) = &mut v {
-            m.insert("lock".into(), json!(lock_name(fs.lock)));
-            m.insert(
-                "lock_target_um".into(),
-                json!(self.lock_target_um.filter(|_| fs.lock != LockPhase::Idle)),
-            );
-            m.insert(
-                "fused_um".into(),
-                json!(fs.filter_time_us.map(|_| f64::from(fs.defocus_nm) / 1000.0)),
-            );
-            m.insert(
-                "lost_reason".into(),
-                json!(fs.lost_reason.map(|r| r.name())),
-            );
-            m.insert("frames".into(), json!(self.tracker.frames));
+        super::drive::status(&mut self.stage, self.lock_target_um, self.tracker.frames)
+    }
+}
+
+impl<C: Camera> Work for FrameLoop<C> {
+    fn stage(&mut self) -> &mut SerialStage {
+        &mut self.stage
+    }
+
+    fn frame(&mut self, shared: &Shared) -> Result<(), String> {
+        FrameLoop::frame(self, shared)
+    }
+
+    fn job(&mut self, job: Job, shared: &Shared) -> JobResult {
+        if job == Job::Stop {
+            self.lock_target_um = None;
         }
-        Ok(v)
+        let frames = self.tracker.frames;
+        match common_job(&mut self.stage, &job, shared, self.lock_target_um, frames) {
+            Some(answer) => answer,
+            None => self.execute(job),
+        }
     }
 }
 
@@ -521,27 +422,6 @@ fn estimators(
     Ok((est, depth))
 }
 
-/// The lock phase's name as the API gives it ("Locked").
-pub fn lock_name(p: LockPhase) -> &'static str {
-    match p {
-        LockPhase::Idle => "Idle",
-        LockPhase::Acquiring => "Acquiring",
-        LockPhase::Locked => "Locked",
-        LockPhase::Lost => "Lost",
-        LockPhase::Saturated => "Saturated",
-    }
-}
-
-/// An event's variant name ("FocusLost").
-fn event_name(e: &Event) -> String {
-    let debug = format!("{e:?}");
-    debug
-        .split(|c: char| !c.is_ascii_alphanumeric())
-        .next()
-        .unwrap_or("Event")
-        .to_owned()
-}
-
 /// Writes `text` to `path`, which must not exist (the service never replaces a file).
 fn save_new(path: &std::path::Path, text: &str) -> Result<(), ApiError> {
     use std::io::Write as _;
@@ -551,20 +431,4 @@ fn save_new(path: &std::path::Path, text: &str) -> Result<(), ApiError> {
     let mut file = crate::outfile::AtomicFile::create(path).map_err(|e| refused(&e))?;
     file.write_all(text.as_bytes()).map_err(|e| refused(&e))?;
     file.commit().map_err(|e| refused(&e))
-}
-
-/// Sends `e` to every viewer, and logs it on stderr (all but a job's plain success).
-fn publish_event(shared: &Shared, e: EventMessage) {
-    if e.event != "JobDone" {
-        eprintln!("event {}: {}", e.event, e.detail);
-    }
-    if let Ok(text) = serde_json::to_string(&e) {
-        let _ = shared.telemetry.send(text.into());
-    }
-}
-
-fn unix_ms() -> f64 {
-    SystemTime::now()
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64() * 1e3)
 }

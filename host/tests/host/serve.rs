@@ -22,18 +22,17 @@ struct Service {
 }
 
 impl Service {
+    /// `serve --sim` on a platform with the shared tracking model, and `extra`.
     fn start(extra: &[&str]) -> Service {
         let model = track_model_file().display().to_string();
+        Service::launch(&[&["--model", &model], extra].concat())
+    }
+
+    /// `serve --sim --listen 127.0.0.1:0` and `args`.
+    fn launch(args: &[&str]) -> Service {
         let mut child = Command::new(env!("CARGO_BIN_EXE_zfocus"))
-            .args([
-                "serve",
-                "--sim",
-                "--listen",
-                "127.0.0.1:0",
-                "--model",
-                &model,
-            ])
-            .args(extra)
+            .args(["serve", "--sim", "--listen", "127.0.0.1:0"])
+            .args(args)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
@@ -630,6 +629,153 @@ fn control_held_by_a_websocket_ends_when_it_closes() {
         );
         std::thread::sleep(Duration::from_millis(50));
     }
+}
+
+/// The pipette (`--scene pipette`): each frame classified and its tip located for the
+/// view; the servo brings the tip from 60 um above focus to within 5 um, never below the
+/// floor, with the servo's own validation of the request; the platforms' jobs refused.
+#[test]
+fn serve_runs_the_pipette_servo() {
+    for (args, why) in [
+        (
+            vec!["--scene", "pipette", "--model", "m.json"],
+            "--cnn-model",
+        ),
+        (vec!["--scene", "pipette", "--start-um", "130"], "+-120"),
+        (
+            vec!["--scene", "pipette", "--drift-um-per-s", "1"],
+            "held still",
+        ),
+        (vec!["--floor-um", "12350"], "--scene pipette"),
+        (
+            vec![
+                "--scene",
+                "pipette",
+                "--floor-um",
+                "12600",
+                "--start-um",
+                "60",
+            ],
+            "below the floor",
+        ),
+    ] {
+        let out = crate::support::zfocus(&[&["serve", "--sim"], &args[..]].concat());
+        assert_eq!(out.status.code(), Some(2), "{args:?}");
+        let err = crate::support::stderr(&out);
+        assert!(err.contains(why), "{args:?}: {err}");
+    }
+
+    let svc = Service::launch(&["--scene", "pipette", "--start-um", "60", "--seed", "7"]);
+    let (_, info) = svc.get("/api/info");
+    assert_eq!(info["scene"], "pipette", "{info}");
+    assert_eq!(info["estimator"], "cnn", "{info}");
+    let mut ws = svc.telemetry("?frames=5");
+    let mut frames = Vec::new();
+    let mut binary = 0;
+    while frames.len() < 8 {
+        match ws.read().expect("telemetry") {
+            tungstenite::Message::Text(t) => {
+                let v: Value = serde_json::from_str(t.as_str()).expect("JSON");
+                if v["type"] == "frame" {
+                    frames.push(v);
+                }
+            }
+            tungstenite::Message::Binary(b) => {
+                assert_eq!(&b[..2], b"ZF");
+                binary += 1;
+            }
+            _ => {}
+        }
+    }
+    assert!(binary >= 1, "no live frame");
+    for f in &frames {
+        assert!((f["truth_um"].as_f64().unwrap() - 60.0).abs() < 0.1, "{f}");
+        // The classifier reads it within a class or two of 60 um.
+        let cnn = f["raw_um"].as_f64().expect("the classifier's depth");
+        assert!((cnn - 60.0).abs() <= 30.0, "{f}");
+        let p = &f["pipette"];
+        assert!(p["confidence"].as_f64().is_some_and(|c| c > 0.25), "{f}");
+        let tip = p["tip"].as_array().expect("the tip is in the frame");
+        assert!(
+            tip.iter()
+                .all(|v| v.as_f64().is_some_and(|x| (0.0..=1.0).contains(&x))),
+            "{f}"
+        );
+        assert!(
+            (f["manipulator_um"].as_f64().unwrap() - 12_560.0).abs() < 0.1,
+            "{f}"
+        );
+    }
+
+    let (code, e) = svc.post("/api/servo", None, json!({}));
+    assert_eq!(code, 409, "a servo without control: {e}");
+    let (_, c) = svc.post("/api/control", None, json!({"name": "pipette test"}));
+    let key = c["control"].as_str().unwrap().to_owned();
+    let k = Some(key.as_str());
+    for (path, body) in [
+        ("/api/lock", json!({"on": true, "target_um": 0.0})),
+        ("/api/autofocus", json!({"strategy": "single-shot"})),
+        ("/api/calibrate", json!({})),
+    ] {
+        let (code, e) = svc.post(path, k, body);
+        assert_eq!(code, 409, "{path}: {e}");
+        assert!(
+            e["error"].as_str().unwrap().contains("platform"),
+            "{path}: {e}"
+        );
+    }
+    let (code, e) = svc.get("/api/model/curve");
+    assert_eq!(code, 409, "{e}");
+    for (body, why) in [
+        (json!({"min_confidence": 1.5}), "min_confidence"),
+        (json!({"floor": 12_400.0}), "unknown field"),
+        (json!({"floor_um": "low"}), "invalid type"),
+    ] {
+        let (code, e) = svc.post("/api/servo", k, body.clone());
+        assert_eq!(code, 400, "{body}: {e}");
+        assert!(e["error"].as_str().unwrap().contains(why), "{body}: {e}");
+    }
+    let (_, status) = svc.get("/api/status");
+    let at = |s: &Value, axis: &str| {
+        s["axes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|a| a["axis"] == axis)
+            .map(|a| a["position_um"].as_f64().unwrap())
+            .unwrap()
+    };
+    assert!(
+        (at(&status, "manipulator") - 12_560.0).abs() < 0.05,
+        "a refused request moved the manipulator: {status}"
+    );
+    let piezo = at(&status, "piezo");
+
+    let (code, o) = svc.post("/api/servo", k, json!({"floor_um": 12_400.0}));
+    assert_eq!(code, 200, "{o}");
+    assert_eq!(o["converged"], true, "{o}");
+    assert!(o["frames"].as_u64().unwrap() <= 5, "{o}");
+    assert!(o["lowest_um"].as_f64().unwrap() >= 12_400.0, "{o}");
+    assert_eq!(o["floor_um"], 12_400.0, "{o}");
+    let d = o["final_defocus_um"].as_f64().unwrap();
+    assert!(d.abs() <= 5.0, "ended {d:+.2} um from focus: {o}");
+    // The frames after it agree, and the piezo never moved.
+    let mut after = svc.telemetry("");
+    for f in frames_until(&mut after, 3, |_| false) {
+        assert!(
+            (f["truth_um"].as_f64().unwrap() - d).abs() < 0.1,
+            "{f} after a servo that ended at {d}"
+        );
+    }
+    let (_, status) = svc.get("/api/status");
+    // (The position read back wanders by its sensor's noise, a few nm.)
+    assert!(
+        (at(&status, "piezo") - piezo).abs() < 0.005,
+        "the piezo moved: {status}"
+    );
+    drop(ws);
+    let (exit, log) = svc.terminate();
+    assert_eq!(exit, Some(143), "{log}");
 }
 
 /// A token: required on every request; beyond loopback without one, serve refuses to start.

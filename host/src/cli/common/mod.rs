@@ -156,13 +156,14 @@ pub fn progress(len: usize, what: &str) -> ProgressBar {
     bar
 }
 
-/// The pipette's depth classifier named by `--model` (default: the shipped
+/// The pipette's depth classifier named by `flag` (`--model`; default: the shipped
 /// models/pipette-depth.onnx), checked before anything starts: a depth classifier of the
 /// pipette camera's scene and frame size (`servo --model models/robot-a.onnx` once moved
 /// 60 um wrong).
 #[cfg(feature = "sim")]
 pub fn pipette_model(
     model: Option<std::path::PathBuf>,
+    flag: &str,
 ) -> anyhow::Result<zfocus::cnn::ModelSource> {
     use anyhow::Context as _;
     use zfocus::cnn::{shipped, ModelSource};
@@ -170,19 +171,19 @@ pub fn pipette_model(
     if let ModelSource::File(p) = &model {
         if !p.is_file() {
             anyhow::bail!(
-                "--model {}: no such file (leave --model out for the built-in models/pipette-depth.onnx)",
+                "{flag} {}: no such file (leave {flag} out for the built-in models/pipette-depth.onnx)",
                 p.display()
             );
         }
     }
-    let card = model.card().with_context(|| format!("--model {model}"))?;
+    let card = model.card().with_context(|| format!("{flag} {model}"))?;
     let pipette = zfocus::sim::Scene::by_name("pipette")?;
     zfocus::fit::check(
         &card.spec(model.to_string()),
         &zfocus::sim::camera::frame_spec_of(&pipette),
         Some(zfocus::fit::ModelKind::DepthClassifier),
     )
-    .with_context(|| format!("--model {model}"))?;
+    .with_context(|| format!("{flag} {model}"))?;
     Ok(model)
 }
 

@@ -197,7 +197,7 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
             );
         }
     }
-    let model = crate::cli::common::pipette_model(a.model.clone())?;
+    let model = crate::cli::common::pipette_model(a.model.clone(), "--model")?;
     Ok(Config {
         plan: RigServoPlan {
             starts_um,
