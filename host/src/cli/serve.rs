@@ -224,9 +224,9 @@ fn validate(a: &ServeArgs) -> anyhow::Result<()> {
 /// What the frame loop sees with.
 enum Sight {
     /// A platform's GPR depth model.
-    Platform(zfocus::depth::DepthModel),
+    Platform(Box<zfocus::depth::DepthModel>),
     /// The pipette's depth classifier.
-    Pipette(zfocus::cnn::Classifier),
+    Pipette(Box<zfocus::cnn::Classifier>),
 }
 
 fn sight(a: &ServeArgs) -> anyhow::Result<Sight> {
@@ -234,9 +234,9 @@ fn sight(a: &ServeArgs) -> anyhow::Result<Sight> {
         let source = crate::cli::common::pipette_model(a.cnn_model.clone(), "--cnn-model")?;
         let classifier = zfocus::cnn::Classifier::load_from(&source, a.backend)
             .with_context(|| format!("cannot load the depth classifier {source}"))?;
-        Ok(Sight::Pipette(classifier))
+        Ok(Sight::Pipette(Box::new(classifier)))
     } else {
-        Ok(Sight::Platform(model(a)?))
+        Ok(Sight::Platform(Box::new(model(a)?)))
     }
 }
 
@@ -366,7 +366,7 @@ fn rig_thread(
         stage.move_to(zfocus::Axis::Piezo, CENTRE_UM)?;
         stage.pause(std::time::Duration::from_millis(200))?;
         let model = match sight {
-            Sight::Platform(model) => model,
+            Sight::Platform(model) => *model,
             Sight::Pipette(classifier) => {
                 use zfocus::sim::rig::{RigCamera, RigCameraConfig};
                 let options = a.servo_options();
@@ -381,7 +381,7 @@ fn rig_thread(
                     },
                 )?;
                 let l =
-                    zfocus::serve::PipetteLoop::new(stage, camera, classifier, options, a.fps())
+                    zfocus::serve::PipetteLoop::new(stage, camera, *classifier, options, a.fps())
                         .map_err(|e| anyhow::anyhow!("{}", e.error))?;
                 return Ok(Box::new(move |shared: &Shared, jobs| l.run(shared, jobs))
                     as Box<dyn FnOnce(&Shared, _) -> String + '_>);
