@@ -232,3 +232,70 @@ pub fn unix_ms() -> f64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0.0, |d| d.as_secs_f64() * 1e3)
 }
+
+/// Publishes `frame` as the newest live frame, if a viewer asked for live frames.
+pub fn publish_live(shared: &Shared, frame: &crate::frames::Frame) {
+    if shared.live.receiver_count() > 0 {
+        shared
+            .live
+            .send_replace(Some(std::sync::Arc::new(super::LiveFrame::of(
+                frame,
+                super::LIVE_FRAME_MAX_PX,
+            ))));
+    }
+}
+
+/// Failed frames in a row: reported as `FrameFailed` events (the first, then every
+/// `every`-th), and the loop's end after `max`.
+#[derive(Debug, Clone, Copy)]
+pub struct Failures {
+    count: usize,
+    max: usize,
+    every: usize,
+}
+
+impl Failures {
+    /// At most `max` failed frames in a row, an event every `every`.
+    pub fn new(max: usize, every: usize) -> Failures {
+        Failures {
+            count: 0,
+            max,
+            every: every.max(1),
+        }
+    }
+
+    /// A frame went through.
+    pub fn ok(&mut self) {
+        self.count = 0;
+    }
+
+    /// A frame failed with `e`: the event when due, the stage's events, and `Err` (the
+    /// loop's end) once `max` failed in a row.
+    pub fn failed(
+        &mut self,
+        e: &str,
+        stage: &mut SerialStage,
+        shared: &Shared,
+    ) -> Result<(), String> {
+        self.count += 1;
+        if self.count == 1 || self.count % self.every == 0 {
+            publish_event(
+                shared,
+                EventMessage::new(
+                    None,
+                    "FrameFailed",
+                    format!("{e} ({} in a row)", self.count),
+                ),
+            );
+        }
+        publish_stage_events(stage, shared, None);
+        if self.count >= self.max {
+            Err(format!(
+                "{} frames failed in a row; the last: {e}",
+                self.max
+            ))
+        } else {
+            Ok(())
+        }
+    }
+}

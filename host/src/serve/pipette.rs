@@ -4,13 +4,13 @@
 //! the common jobs. The pipette has no GPR depth model, so the lock, autofocus and
 //! calibration are refused here (they run on the platforms).
 
-use std::sync::Arc;
 use std::time::Instant;
 
 use super::drive::{
-    common_job, publish_event, publish_frame, publish_stage_events, unix_ms, FrameRate, Jobs, Work,
+    common_job, publish_frame, publish_live, publish_stage_events, unix_ms, Failures, FrameRate,
+    Jobs, Work,
 };
-use super::{ApiError, EventMessage, Job, JobResult, LiveFrame, Shared, Telemetry};
+use super::{ApiError, Job, JobResult, Shared, Telemetry};
 use crate::calibrate::frame_view;
 use crate::camera::Camera;
 use crate::servo::{check_classifier, DepthClass, DepthClassifier, ServoOptions};
@@ -28,7 +28,7 @@ pub struct PipetteLoop<C, K> {
     options: ServoOptions,
     fps: f64,
     frames: usize,
-    failures: usize,
+    failures: Failures,
     rate: FrameRate,
 }
 
@@ -67,7 +67,7 @@ impl<C: Camera, K: DepthClassifier> PipetteLoop<C, K> {
             options,
             fps,
             frames: 0,
-            failures: 0,
+            failures: Failures::new(MAX_FAILED_FRAMES, 10),
             rate: FrameRate::default(),
         })
     }
@@ -95,12 +95,7 @@ impl<C: Camera, K: DepthClassifier> PipetteLoop<C, K> {
             });
         let t = self.telemetry(&frame, &class, tip, exposed_unix_ms, started);
         publish_frame(shared, &t);
-        if shared.live.receiver_count() > 0 {
-            shared.live.send_replace(Some(Arc::new(LiveFrame::of(
-                &frame,
-                super::LIVE_FRAME_MAX_PX,
-            ))));
-        }
+        publish_live(shared, &frame);
         self.frames += 1;
         publish_stage_events(&mut self.stage, shared, Some(t.t_s));
         Ok(())
@@ -200,30 +195,10 @@ impl<C: Camera, K: DepthClassifier> Work for PipetteLoop<C, K> {
     fn frame(&mut self, shared: &Shared) -> Result<(), String> {
         match self.observe(shared) {
             Ok(()) => {
-                self.failures = 0;
+                self.failures.ok();
                 Ok(())
             }
-            Err(e) => {
-                self.failures += 1;
-                if self.failures == 1 || self.failures % 10 == 0 {
-                    publish_event(
-                        shared,
-                        EventMessage::new(
-                            None,
-                            "FrameFailed",
-                            format!("{e} ({} in a row)", self.failures),
-                        ),
-                    );
-                }
-                publish_stage_events(&mut self.stage, shared, None);
-                if self.failures >= MAX_FAILED_FRAMES {
-                    Err(format!(
-                        "{MAX_FAILED_FRAMES} frames failed in a row; the last: {e}"
-                    ))
-                } else {
-                    Ok(())
-                }
-            }
+            Err(e) => self.failures.failed(&e, &mut self.stage, shared),
         }
     }
 

@@ -2,17 +2,16 @@
 //! the estimator, tracks every frame into the controller, and runs the API's jobs between
 //! frames with the library's own loops (paced by [`super::drive`]).
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use serde_json::json;
 use zfocus_protocol::{AxisSelect, FocusState, LockPhase};
 
 use super::drive::{
-    common_job, lock_name, publish_event, publish_frame, publish_stage_events, unix_ms, FrameRate,
-    Jobs, Work,
+    common_job, lock_name, publish_frame, publish_live, publish_stage_events, unix_ms, Failures,
+    FrameRate, Jobs, Work,
 };
-use super::{ApiError, EventMessage, Job, JobResult, LiveFrame, Shared, Telemetry};
+use super::{ApiError, Job, JobResult, Shared, Telemetry};
 use crate::autofocus::{DepthEstimator, FocuserConfig};
 use crate::camera::Camera;
 use crate::depth::{DepthModel, ModelSet};
@@ -41,7 +40,7 @@ pub struct FrameLoop<C> {
     tracker: Tracker,
     config: LoopConfig,
     lock_target_um: Option<f64>,
-    failures: usize,
+    failures: Failures,
     /// The model's focus measures: each name and its index in the frame's nine.
     curve_measures: Vec<(&'static str, usize)>,
     rate: FrameRate,
@@ -72,7 +71,7 @@ impl<C: Camera> FrameLoop<C> {
             tracker: Tracker::new(config.estimator, Duration::ZERO),
             config,
             lock_target_um: None,
-            failures: 0,
+            failures: Failures::new(MAX_FAILED_FRAMES, 50),
             curve_measures,
             rate: FrameRate::default(),
         })
@@ -105,40 +104,16 @@ impl<C: Camera> FrameLoop<C> {
             .step(&mut self.stage, &mut self.camera, &mut self.est)
         {
             Ok(step) => {
-                self.failures = 0;
+                self.failures.ok();
                 let t = self.telemetry(&step, exposed_unix_ms, started);
                 publish_frame(shared, &t);
-                // Only for a viewer that asked for live frames.
-                if shared.live.receiver_count() > 0 {
-                    shared.live.send_replace(Some(Arc::new(LiveFrame::of(
-                        &step.frame,
-                        super::LIVE_FRAME_MAX_PX,
-                    ))));
-                }
+                publish_live(shared, &step.frame);
                 publish_stage_events(&mut self.stage, shared, Some(t.t_s));
                 Ok(())
             }
-            Err(e) => {
-                self.failures += 1;
-                if self.failures == 1 || self.failures % 50 == 0 {
-                    publish_event(
-                        shared,
-                        EventMessage::new(
-                            None,
-                            "FrameFailed",
-                            format!("{e} ({} in a row)", self.failures),
-                        ),
-                    );
-                }
-                publish_stage_events(&mut self.stage, shared, None);
-                if self.failures >= MAX_FAILED_FRAMES {
-                    Err(format!(
-                        "{MAX_FAILED_FRAMES} frames failed in a row; the last: {e}"
-                    ))
-                } else {
-                    Ok(())
-                }
-            }
+            Err(e) => self
+                .failures
+                .failed(&e.to_string(), &mut self.stage, shared),
         }
     }
 

@@ -221,6 +221,35 @@ fn frames_until(
     out
 }
 
+/// The next `n` frames' telemetry, and how many live frames came with them (each checked:
+/// "ZF", at most 256 px a side, as many pixels as it says).
+fn frames_and_live(ws: &mut tungstenite::WebSocket<TcpStream>, n: usize) -> (Vec<Value>, usize) {
+    let mut binary = 0;
+    let mut frames = Vec::new();
+    while frames.len() < n {
+        match ws.read().expect("telemetry") {
+            tungstenite::Message::Text(t) => {
+                let v: Value = serde_json::from_str(t.as_str()).expect("JSON");
+                if v["type"] == "frame" {
+                    frames.push(v);
+                }
+            }
+            tungstenite::Message::Binary(b) => {
+                assert_eq!(&b[..2], b"ZF");
+                let (w, h) = (
+                    u16::from_le_bytes([b[2], b[3]]),
+                    u16::from_le_bytes([b[4], b[5]]),
+                );
+                assert_eq!(b.len(), 10 + usize::from(w) * usize::from(h));
+                assert!(w > 0 && w <= 256 && h > 0 && h <= 256, "{w} x {h}");
+                binary += 1;
+            }
+            _ => {}
+        }
+    }
+    (frames, binary)
+}
+
 /// The whole API against one service: reads, control, refusals that move nothing, a
 /// move, the lock to Locked through the telemetry, an autofocus run, stop, the model's
 /// files, and SIGTERM.
@@ -314,29 +343,7 @@ fn serve_answers_every_endpoint_and_refuses_without_effect() {
 
     // Telemetry: frame messages with the fields the view plots, live frames as binary.
     let mut ws = svc.telemetry("?frames=10");
-    let mut binary = 0;
-    let mut frames = Vec::new();
-    while frames.len() < 60 {
-        match ws.read().expect("telemetry") {
-            tungstenite::Message::Text(t) => {
-                let v: Value = serde_json::from_str(t.as_str()).expect("JSON");
-                if v["type"] == "frame" {
-                    frames.push(v);
-                }
-            }
-            tungstenite::Message::Binary(b) => {
-                assert_eq!(&b[..2], b"ZF");
-                let (w, h) = (
-                    u16::from_le_bytes([b[2], b[3]]),
-                    u16::from_le_bytes([b[4], b[5]]),
-                );
-                assert_eq!(b.len(), 10 + usize::from(w) * usize::from(h));
-                assert!(w > 0 && w <= 256 && h > 0 && h <= 256, "{w} x {h}");
-                binary += 1;
-            }
-            _ => {}
-        }
-    }
+    let (frames, binary) = frames_and_live(&mut ws, 60);
     assert!(
         binary >= 3,
         "{binary} live frames in 60 telemetry frames at 10 Hz of 50"
@@ -670,23 +677,7 @@ fn serve_runs_the_pipette_servo() {
     assert_eq!(info["scene"], "pipette", "{info}");
     assert_eq!(info["estimator"], "cnn", "{info}");
     let mut ws = svc.telemetry("?frames=5");
-    let mut frames = Vec::new();
-    let mut binary = 0;
-    while frames.len() < 8 {
-        match ws.read().expect("telemetry") {
-            tungstenite::Message::Text(t) => {
-                let v: Value = serde_json::from_str(t.as_str()).expect("JSON");
-                if v["type"] == "frame" {
-                    frames.push(v);
-                }
-            }
-            tungstenite::Message::Binary(b) => {
-                assert_eq!(&b[..2], b"ZF");
-                binary += 1;
-            }
-            _ => {}
-        }
-    }
+    let (frames, binary) = frames_and_live(&mut ws, 8);
     assert!(binary >= 1, "no live frame");
     for f in &frames {
         assert!((f["truth_um"].as_f64().unwrap() - 60.0).abs() < 0.1, "{f}");
