@@ -13,6 +13,28 @@ use serde_json::json;
 
 use zfocus::serve::{FrameLoop, LoopConfig, Shared};
 
+mod live;
+
+/// The channel the frame loop takes its jobs from.
+type Jobs = std::sync::mpsc::Receiver<(
+    zfocus::serve::Job,
+    tokio::sync::oneshot::Sender<zfocus::serve::JobResult>,
+)>;
+
+/// What the frame loop sends the controller: the GPR's depth, its sigma scaled by the
+/// model's cross-validated ratio, from the whole frame (as `track` does).
+fn estimator_config() -> zfocus::hybrid::EstimatorConfig {
+    zfocus::hybrid::EstimatorConfig {
+        estimators: vec![zfocus::hybrid::Estimator::Gpr],
+        cnn_depth: zfocus::hybrid::CnnDepth::Mean,
+        sigma_scale: zfocus::hybrid::SigmaScale::Auto,
+        increment_sigma_scale: 1.0,
+        increment_gate: None,
+        gpr_pose: Some("platform".into()),
+        region: zfocus::calibrate::Region::Whole,
+    }
+}
+
 /// `long_about` of `zfocus serve`.
 pub const SERVE_ABOUT: &str = "\
 Run the rig as a service: one process owns the link and the camera and runs one
@@ -51,8 +73,14 @@ It binds 127.0.0.1 only. --listen with another address also needs --token: every
 request must then carry `Authorization: Bearer TOKEN` (the page: open it as
 http://ADDRESS:PORT/?token=TOKEN).
 
-The rig is simulated (--sim, the only rig `serve` drives for now): the platform
-(--scene) sits on the piezo, which rides on the manipulator; the rig runs on its
+On a real rig (--port PATH --camera gige[:ID] --model FILE, the `genicam` build): the
+controller on the port, the live camera's frames (its settings as for `track`), and a
+GPR calibrated on this camera with the object still (`zfocus calibrate --port PATH
+--camera gige --out model.json`). The camera's clock is put on the controller's
+before the first frame and kept there. Nothing is simulated: no truth in the
+telemetry, and a vendor stage is not served yet.
+
+On the simulated rig (--sim) the platform (--scene) sits on the piezo, which rides on the manipulator; the rig runs on its
 stepped clock, paced by this host's wall clock one frame at a time, so a move or an
 autofocus run completes in simulated time between two frames. The GPR model is
 --model FILE, or a calibration sweep of +-3 um done first (as `track` does).
@@ -65,14 +93,23 @@ the view; POST /api/servo runs the pipette servo (as `zfocus servo`), never belo
 are refused (409).
 
 Ctrl-C or SIGTERM releases the lock, stops what the service started and exits
-(130 / 143).";
+(130 / 143).
+
+Examples:
+  zfocus serve --sim
+  zfocus serve --sim --scene pipette --start-um 60
+  zfocus serve --port /dev/ttyACM0 --camera gige --model model.json --fps 100";
 
 /// `zfocus serve`.
 #[derive(Debug, Clone, Args)]
 pub struct ServeArgs {
-    /// Serve the simulated rig (the default: `serve` drives no other rig yet).
-    #[arg(long)]
+    /// Serve the simulated rig.
+    #[arg(long, conflicts_with = "port")]
     pub sim: bool,
+    /// A real rig: --port PATH --camera gige[:ID] and the camera's settings (the
+    /// `genicam` build), with --model FILE.
+    #[command(flatten)]
+    pub rig: crate::cli::common::genicam::LiveRigArgs,
     /// The simulated scene: platform-a, platform-b, or pipette.
     #[arg(long, default_value = "platform-a")]
     pub scene: String,
@@ -152,6 +189,10 @@ impl ServeArgs {
 }
 
 fn validate(a: &ServeArgs) -> anyhow::Result<()> {
+    let live = a.rig.select(a.sim, "serve", " --model FILE", || Ok(()))?;
+    if live.is_some() {
+        return validate_live(a);
+    }
     if !matches!(a.scene.as_str(), "platform-a" | "platform-b" | "pipette") {
         bail!(
             "--scene {}: serve runs platform-a, platform-b (tracked by their GPR) or pipette (the servo)",
@@ -208,6 +249,54 @@ fn validate(a: &ServeArgs) -> anyhow::Result<()> {
     if !(a.corrupt.is_finite() && (0.0..0.05).contains(&a.corrupt)) {
         bail!("--corrupt {}: a fraction in 0..0.05", a.corrupt);
     }
+    check_token(a)
+}
+
+/// Checks a `--port` service's arguments before anything is opened.
+fn validate_live(a: &ServeArgs) -> anyhow::Result<()> {
+    let Some(camera) = a.rig.camera.as_deref() else {
+        bail!("serve --port needs --camera gige[:ID]: the live camera that sees the object (see `zfocus camera list`)");
+    };
+    crate::cli::common::genicam::gige_id(camera)?;
+    if !a.scene.starts_with("platform") {
+        bail!("--scene {}: serve --port runs a platform's loop (its GPR model); the pipette servo on a real rig is `zfocus servo --port`", a.scene);
+    }
+    if a.model.is_none() {
+        bail!(
+            "serve --port needs --model FILE: a GPR calibrated on this camera with the object \
+             still (`zfocus calibrate --port {} --camera {camera} --out model.json`)",
+            a.rig.port.as_deref().unwrap_or("PATH")
+        );
+    }
+    for (flag, given) in [
+        ("--start-um", a.start_um != 0.0),
+        ("--drift-um-per-s", a.drift_um_per_s != 0.0),
+        ("--corrupt", a.corrupt != 0.0),
+    ] {
+        if given {
+            bail!("{flag} describes the simulated rig; on --port the object and the link are real");
+        }
+    }
+    let fps = a.fps();
+    if !(fps.is_finite() && zfocus::serve::FPS_RANGE.contains(&fps)) {
+        bail!(
+            "--fps {fps}: the frame loop runs at {}..={} frames/s",
+            zfocus::serve::FPS_RANGE.start(),
+            zfocus::serve::FPS_RANGE.end()
+        );
+    }
+    check_token(a)?;
+    #[cfg(not(feature = "genicam"))]
+    bail!(crate::cli::common::genicam::NOT_BUILT);
+    #[cfg(feature = "genicam")]
+    {
+        crate::cli::common::genicam::settings(&a.rig.genicam, a.rig.genicam.frame_rate(fps))?;
+        Ok(())
+    }
+}
+
+/// A token beyond loopback, and a token worth the name.
+fn check_token(a: &ServeArgs) -> anyhow::Result<()> {
     match (&a.token, a.listen.ip().is_loopback()) {
         (None, false) => bail!(
             "--listen {}: beyond loopback the service needs --token (every request must carry it)",
@@ -216,9 +305,8 @@ fn validate(a: &ServeArgs) -> anyhow::Result<()> {
         (Some(t), _) if t.len() < 16 || t.chars().any(|c| !c.is_ascii_graphic()) => {
             bail!("--token: at least 16 printable characters, no spaces")
         }
-        _ => {}
+        _ => Ok(()),
     }
-    Ok(())
 }
 
 /// What the frame loop sees with.
@@ -227,10 +315,14 @@ enum Sight {
     Platform(Box<zfocus::depth::DepthModel>),
     /// The pipette's depth classifier.
     Pipette(Box<zfocus::cnn::Classifier>),
+    /// A platform's GPR depth model, on a controller and a live camera (--port).
+    Live(Box<zfocus::depth::DepthModel>),
 }
 
 fn sight(a: &ServeArgs) -> anyhow::Result<Sight> {
-    if a.pipette() {
+    if a.rig.port.is_some() {
+        Ok(Sight::Live(Box::new(model(a)?)))
+    } else if a.pipette() {
         let source = crate::cli::common::pipette_model(a.cnn_model.clone(), "--cnn-model")?;
         let classifier = zfocus::cnn::Classifier::load_from(&source, a.backend)
             .with_context(|| format!("cannot load the depth classifier {source}"))?;
@@ -264,7 +356,10 @@ fn run(a: &ServeArgs) -> anyhow::Result<()> {
     let args = a.clone();
     let frame_loop = std::thread::Builder::new()
         .name("frame loop".into())
-        .spawn(move || rig_thread(&args, sight, jobs_rx, ready_tx, shared_rx))?;
+        .spawn(move || match sight {
+            Sight::Live(model) => live::rig_thread(&args, *model, jobs_rx, ready_tx, shared_rx),
+            sight => rig_thread(&args, sight, jobs_rx, ready_tx, shared_rx),
+        })?;
     match ready_rx.recv() {
         Ok(Ok(())) => {}
         Ok(Err(why)) => bail!("{why}"),
@@ -283,7 +378,9 @@ fn run(a: &ServeArgs) -> anyhow::Result<()> {
             "service": "zfocus serve",
             "version": env!("CARGO_PKG_VERSION"),
             "rig": null,
-            "sim": true,
+            "sim": a.rig.port.is_none(),
+            "port": a.rig.port,
+            "camera": a.rig.camera,
             "scene": a.scene,
             "fps": a.fps(),
             "estimator": if a.pipette() { "cnn" } else { "gpr" },
@@ -323,10 +420,7 @@ fn run(a: &ServeArgs) -> anyhow::Result<()> {
 fn rig_thread(
     a: &ServeArgs,
     sight: Sight,
-    jobs: std::sync::mpsc::Receiver<(
-        zfocus::serve::Job,
-        tokio::sync::oneshot::Sender<zfocus::serve::JobResult>,
-    )>,
+    jobs: Jobs,
     ready: std::sync::mpsc::Sender<Result<(), String>>,
     shared: std::sync::mpsc::Receiver<Arc<Shared>>,
 ) -> String {
@@ -366,7 +460,7 @@ fn rig_thread(
         stage.move_to(zfocus::Axis::Piezo, CENTRE_UM)?;
         stage.pause(std::time::Duration::from_millis(200))?;
         let model = match sight {
-            Sight::Platform(model) => *model,
+            Sight::Platform(model) | Sight::Live(model) => *model,
             Sight::Pipette(classifier) => {
                 use zfocus::sim::rig::{RigCamera, RigCameraConfig};
                 let options = a.servo_options();
@@ -406,15 +500,7 @@ fn rig_thread(
                 seed: a.seed,
             },
         );
-        let est_config = zfocus::hybrid::EstimatorConfig {
-            estimators: vec![zfocus::hybrid::Estimator::Gpr],
-            cnn_depth: zfocus::hybrid::CnnDepth::Mean,
-            sigma_scale: zfocus::hybrid::SigmaScale::Auto,
-            increment_sigma_scale: 1.0,
-            increment_gate: None,
-            gpr_pose: Some("platform".into()),
-            region: zfocus::calibrate::Region::Whole,
-        };
+        let est_config = estimator_config();
         let l = FrameLoop::new(
             stage,
             camera,

@@ -420,6 +420,95 @@ fn track_locks_on_the_two_process_rig() {
     sim.shutdown();
 }
 
+/// `serve --port PTY --camera gige:ID --model M`: the service on the two-process rig. The
+/// telemetry has every frame with no truth (nothing is simulated on this side), the
+/// lock engaged through the API locks, and the rig's own truth agrees while it holds;
+/// refusals move nothing; SIGTERM releases the lock and stops.
+#[test]
+fn serve_locks_the_two_process_rig_through_the_api() {
+    use serde_json::json;
+    let _one = one_at_a_time();
+    let (sim, server) = served("SERVE1", still());
+    let rig = sim.rig();
+    let model = track_model_file().to_str().unwrap().to_owned();
+    let camera = format!("gige:{}", server.id());
+    for (extra, why) in [
+        (vec!["--start-um", "1"], "simulated rig"),
+        (vec!["--scene", "pipette"], "zfocus servo --port"),
+    ] {
+        let mut args = vec!["serve", "--port", rig.port_path(), "--camera", &camera];
+        args.extend(["--model", &model]);
+        args.extend(extra.iter().copied());
+        let o = zfocus(&args);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}");
+        assert!(stderr(&o).contains(why), "{extra:?}: {}", stderr(&o));
+    }
+    let o = zfocus(&["serve", "--port", rig.port_path(), "--camera", &camera]);
+    assert!(stderr(&o).contains("--model FILE"), "{}", stderr(&o));
+
+    let svc = crate::serve::Service::spawn(&[
+        "--port",
+        rig.port_path(),
+        "--camera",
+        &camera,
+        "--model",
+        &model,
+        "--listen",
+        "127.0.0.1:0",
+    ]);
+    let (_, info) = svc.get("/api/info");
+    assert_eq!(info["sim"], false, "{info}");
+    assert_eq!(info["camera"], camera.as_str(), "{info}");
+    let mut ws = svc.telemetry("");
+    let frames = crate::serve::frames_until(&mut ws, 20, |_| false);
+    let indices: Vec<u64> = frames
+        .iter()
+        .map(|f| f["frame"].as_u64().unwrap())
+        .collect();
+    assert!(
+        indices.windows(2).all(|w| w[1] == w[0] + 1),
+        "a frame was skipped: {indices:?}"
+    );
+    for f in &frames {
+        assert!(f["truth_um"].is_null(), "truth on a live rig: {f}");
+        assert!(f["raw_um"].as_f64().is_some_and(|r| r.abs() < 0.3), "{f}");
+    }
+    let (_, c) = svc.post("/api/control", None, json!({"name": "live test"}));
+    let key = c["control"].as_str().expect("a key").to_owned();
+    let k = Some(key.as_str());
+    let (code, e) = svc.post("/api/move", k, json!({"axis": "piezo", "to_um": 500.0}));
+    assert_eq!(code, 422, "{e}");
+    let (code, s) = svc.post("/api/lock", k, json!({"on": true, "target_um": 0.0}));
+    assert_eq!(code, 200, "{s}");
+    let seen = crate::serve::frames_until(&mut ws, 150, |f| f["lock"] == "Locked");
+    assert_eq!(
+        seen.last().unwrap()["lock"],
+        "Locked",
+        "not locked in {} frames",
+        seen.len()
+    );
+    // While it holds: the fused residual from the telemetry, the true one from the rig.
+    let mut truths = Vec::new();
+    for f in crate::serve::frames_until(&mut ws, 50, |_| false) {
+        assert_eq!(f["lock"], "Locked", "{f}");
+        assert!(f["residual_um"].as_f64().unwrap().abs() < 0.05, "{f}");
+        if let Ok(t) = rig.try_truth() {
+            truths.push(t.piezo_nm / 1000.0 - 50.0);
+        }
+    }
+    assert!(truths.len() >= 40, "{} truth samples", truths.len());
+    let rms = (truths.iter().map(|d| d * d).sum::<f64>() / truths.len() as f64).sqrt();
+    assert!(rms <= 0.05, "true RMS defocus {rms:.4} um under the lock");
+    let (_, status) = svc.get("/api/status");
+    assert_eq!(status["lock"], "Locked", "{status}");
+    drop(ws);
+    let (exit, log) = svc.terminate();
+    assert_eq!(exit, Some(143), "{log}");
+    assert!(log.contains("focus lock released"), "{log}");
+    drop(server);
+    sim.shutdown();
+}
+
 /// `calibrate --port PTY --camera gige`: a sweep about the piezo's present position with
 /// the live camera, labelled with the controller's settled positions, fits a model that
 /// sees the served optics, and leaves the piezo where it found it.

@@ -15,7 +15,7 @@ use serde_json::{json, Value};
 use crate::support::{track_model_file, Scratch};
 
 /// A running `zfocus serve`, ended (SIGKILL) if a test fails before it stops it.
-struct Service {
+pub(crate) struct Service {
     child: Child,
     address: String,
     _stdout: BufReader<ChildStdout>,
@@ -30,8 +30,13 @@ impl Service {
 
     /// `serve --sim --listen 127.0.0.1:0` and `args`.
     fn launch(args: &[&str]) -> Service {
+        Service::spawn(&[&["--sim", "--listen", "127.0.0.1:0"], args].concat())
+    }
+
+    /// `serve` and `args`, once it prints its address.
+    pub(crate) fn spawn(args: &[&str]) -> Service {
         let mut child = Command::new(env!("CARGO_BIN_EXE_zfocus"))
-            .args(["serve", "--sim", "--listen", "127.0.0.1:0"])
+            .arg("serve")
             .args(args)
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -56,22 +61,28 @@ impl Service {
     }
 
     /// One request; the status and the JSON answer.
-    fn call(&self, method: &str, path: &str, headers: &[(&str, &str)], body: &str) -> (u16, Value) {
+    pub(crate) fn call(
+        &self,
+        method: &str,
+        path: &str,
+        headers: &[(&str, &str)],
+        body: &str,
+    ) -> (u16, Value) {
         let (status, text) = http(&self.address, method, path, headers, body);
         let v = serde_json::from_str(&text).unwrap_or(Value::String(text));
         (status, v)
     }
 
-    fn get(&self, path: &str) -> (u16, Value) {
+    pub(crate) fn get(&self, path: &str) -> (u16, Value) {
         self.call("GET", path, &[], "")
     }
 
-    fn post(&self, path: &str, key: Option<&str>, body: Value) -> (u16, Value) {
+    pub(crate) fn post(&self, path: &str, key: Option<&str>, body: Value) -> (u16, Value) {
         let headers: Vec<(&str, &str)> = key.map(|k| ("x-zfocus-control", k)).into_iter().collect();
         self.call("POST", path, &headers, &body.to_string())
     }
 
-    fn piezo(&self) -> (f64, f64) {
+    pub(crate) fn piezo(&self) -> (f64, f64) {
         let (code, s) = self.get("/api/status");
         assert_eq!(code, 200, "{s}");
         let p = s["axes"]
@@ -87,7 +98,7 @@ impl Service {
         )
     }
 
-    fn telemetry(&self, query: &str) -> tungstenite::WebSocket<TcpStream> {
+    pub(crate) fn telemetry(&self, query: &str) -> tungstenite::WebSocket<TcpStream> {
         let stream = TcpStream::connect(&self.address).expect("connect");
         stream
             .set_read_timeout(Some(Duration::from_secs(10)))
@@ -98,7 +109,7 @@ impl Service {
     }
 
     /// Sends SIGTERM and waits for the exit; the exit code and stderr.
-    fn terminate(mut self) -> (Option<i32>, String) {
+    pub(crate) fn terminate(mut self) -> (Option<i32>, String) {
         let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
         nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM).expect("SIGTERM");
         let deadline = Instant::now() + Duration::from_secs(20);
@@ -200,7 +211,7 @@ fn dechunk(mut s: &str) -> String {
 
 /// Reads telemetry until `until` holds for a frame message or `max` frames passed; the
 /// frames read.
-fn frames_until(
+pub(crate) fn frames_until(
     ws: &mut tungstenite::WebSocket<TcpStream>,
     max: usize,
     mut until: impl FnMut(&Value) -> bool,
