@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Fetches ONNX Runtime 1.31.1's shared library for `zfocus --backend onnxruntime`
-# (builds with `--features onnxruntime`) into target/onnxruntime/, where zfocus looks
-# for it (beside target/debug/ and target/release/). The library ships inside the
+# (builds with `--features onnxruntime`) into target/onnxruntime/ ($CARGO_TARGET_DIR's,
+# when it is set), where zfocus looks for it (beside target/debug/ and target/release/). The library ships inside the
 # `onnxruntime` wheel on PyPI; a wheel is a zip, so no Python packages are installed.
 # Usage: bash scripts/fetch-onnxruntime.sh [DEST_DIR]
 set -euo pipefail
 cd "$(dirname "$0")/.."
-dest="${1:-target/onnxruntime}"
+dest="${1:-${CARGO_TARGET_DIR:-target}/onnxruntime}"
 lib="libonnxruntime.so.1.31.1"
 if [ -f "$dest/$lib" ]; then
     echo "$dest/$lib is already there"
