@@ -270,13 +270,18 @@ impl Failures {
     }
 
     /// A frame failed with `e`: the event when due, the stage's events, and `Err` (the
-    /// loop's end) once `max` failed in a row.
+    /// loop's end) once `max` failed in a row. A frame interrupted by a signal is not
+    /// counted (the loop ends at its next look).
     pub fn failed(
         &mut self,
         e: &str,
         stage: &mut SerialStage,
         shared: &Shared,
     ) -> Result<(), String> {
+        if crate::interrupt::requested().is_some() {
+            // A frame cut short by Ctrl-C or SIGTERM did not fail: the loop ends next.
+            return Ok(());
+        }
         self.count += 1;
         if self.count == 1 || self.count % self.every == 0 {
             publish_event(

@@ -505,6 +505,7 @@ fn serve_locks_the_two_process_rig_through_the_api() {
     let (exit, log) = svc.terminate();
     assert_eq!(exit, Some(143), "{log}");
     assert!(log.contains("focus lock released"), "{log}");
+    assert!(!log.contains("FrameFailed"), "a frame failed: {log}");
     drop(server);
     sim.shutdown();
 }

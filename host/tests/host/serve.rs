@@ -617,6 +617,7 @@ fn serve_answers_every_endpoint_and_refuses_without_effect() {
     drop(ws);
     let (exit, log) = svc.terminate();
     assert_eq!(exit, Some(143), "{log}");
+    assert!(!log.contains("FrameFailed"), "a frame failed: {log}");
     assert!(log.contains("frame loop ended (SIGTERM received)"), "{log}");
 }
 
@@ -778,6 +779,7 @@ fn serve_runs_the_pipette_servo() {
     drop(ws);
     let (exit, log) = svc.terminate();
     assert_eq!(exit, Some(143), "{log}");
+    assert!(!log.contains("FrameFailed"), "a frame failed: {log}");
 }
 
 /// A token: required on every request; beyond loopback without one, serve refuses to start.
