@@ -199,14 +199,7 @@ fn validate(a: &ServeArgs) -> anyhow::Result<()> {
             a.scene
         );
     }
-    let fps = a.fps();
-    if !(fps.is_finite() && zfocus::serve::FPS_RANGE.contains(&fps)) {
-        bail!(
-            "--fps {fps}: the frame loop runs at {}..={} frames/s",
-            zfocus::serve::FPS_RANGE.start(),
-            zfocus::serve::FPS_RANGE.end()
-        );
-    }
+    check_fps(a)?;
     if a.pipette() {
         if a.model.is_some() {
             bail!(
@@ -277,6 +270,22 @@ fn validate_live(a: &ServeArgs) -> anyhow::Result<()> {
             bail!("{flag} describes the simulated rig; on --port the object and the link are real");
         }
     }
+    let fps = check_fps(a)?;
+    check_token(a)?;
+    #[cfg(not(feature = "genicam"))]
+    {
+        let _ = fps;
+        bail!(crate::cli::common::genicam::NOT_BUILT);
+    }
+    #[cfg(feature = "genicam")]
+    {
+        crate::cli::common::genicam::settings(&a.rig.genicam, a.rig.genicam.frame_rate(fps))?;
+        Ok(())
+    }
+}
+
+/// The frame rate, within the loop's range.
+fn check_fps(a: &ServeArgs) -> anyhow::Result<f64> {
     let fps = a.fps();
     if !(fps.is_finite() && zfocus::serve::FPS_RANGE.contains(&fps)) {
         bail!(
@@ -285,14 +294,7 @@ fn validate_live(a: &ServeArgs) -> anyhow::Result<()> {
             zfocus::serve::FPS_RANGE.end()
         );
     }
-    check_token(a)?;
-    #[cfg(not(feature = "genicam"))]
-    bail!(crate::cli::common::genicam::NOT_BUILT);
-    #[cfg(feature = "genicam")]
-    {
-        crate::cli::common::genicam::settings(&a.rig.genicam, a.rig.genicam.frame_rate(fps))?;
-        Ok(())
-    }
+    Ok(fps)
 }
 
 /// A token beyond loopback, and a token worth the name.
@@ -516,6 +518,17 @@ fn rig_thread(
         Ok(Box::new(move |shared: &Shared, jobs| l.run(shared, jobs))
             as Box<dyn FnOnce(&Shared, _) -> String + '_>)
     })();
+    start(frame_loop, jobs, &ready, &shared)
+}
+
+/// Reports the built frame loop ready (or why it is not), waits for the server, runs
+/// the loop until the service ends; its last line for the log.
+fn start(
+    frame_loop: anyhow::Result<impl FnOnce(&Shared, Jobs) -> String>,
+    jobs: Jobs,
+    ready: &std::sync::mpsc::Sender<Result<(), String>>,
+    shared: &std::sync::mpsc::Receiver<Arc<Shared>>,
+) -> String {
     let frame_loop = match frame_loop {
         Ok(f) => f,
         Err(e) => {

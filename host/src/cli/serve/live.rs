@@ -51,22 +51,12 @@ pub(super) fn rig_thread(
         )
         .map_err(|e| anyhow::anyhow!("{}", e.error))
     })();
-    let frame_loop = match built {
-        Ok(l) => l,
-        Err(e) => {
-            let _ = ready.send(Err(format!("{e:#}")));
-            return "the frame loop did not start".into();
-        }
-    };
-    let _ = ready.send(Ok(()));
-    let Ok(shared) = shared.recv() else {
-        return "the server did not start".into();
-    };
-    let line = frame_loop.run(&shared, jobs);
-    shared
-        .ending
-        .store(true, std::sync::atomic::Ordering::SeqCst);
-    line
+    super::start(
+        built.map(|l| move |shared: &Shared, jobs| l.run(shared, jobs)),
+        jobs,
+        &ready,
+        &shared,
+    )
 }
 
 /// Without live-camera support: validation refuses `--port` first, so this only says so.
