@@ -84,6 +84,14 @@ pub enum SimError {
     /// The rig thread has stopped (it panicked or was shut down).
     #[error("the simulated rig's thread has stopped")]
     RigStopped,
+    /// The vendor devices asked for cannot be emulated together on one rig.
+    #[error("cannot emulate [{devices}] on one rig: {problem}")]
+    DeviceSet {
+        /// The devices given, as the CLI spells them, comma-separated.
+        devices: String,
+        /// What is wrong with the list, and what would work.
+        problem: String,
+    },
     /// The rig is an emulated vendor device: it has no zfocus controller to ask.
     #[error(
         "this rig emulates a vendor controller: it has no zfocus controller status or focus state"

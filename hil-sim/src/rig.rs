@@ -1,11 +1,13 @@
-//! [`SimRig`]: the simulated rig on its own thread, reached through a real pty.
+//! [`SimRig`]: the simulated rig on its own thread, reached through real ptys.
 //!
-//! The thread owns the engine (controller, peripherals, plant, faulty link) and the
-//! pty master. It waits in one `ppoll` on the master and on a wake-up socket, feeds the
-//! host's bytes to the engine at the present controller time, runs the engine to the
-//! clock's time, and writes the engine's output to the master. The handle talks to the
-//! thread through a channel and that socket. This module owns the thread and its loop;
-//! the physics and the controller stay in `engine`.
+//! The thread owns the engine (controller or emulated devices, peripherals, plant, faulty
+//! links) and one pty master per port of the engine: one for the zfocus controller, one
+//! per device of an emulated composite rig (a PI piezo controller and a Sutter manipulator
+//! on one plant). It waits in one `ppoll` on every master and on a wake-up socket, feeds
+//! each port's host bytes to the engine at the present controller time, runs the engine
+//! to the clock's time, and writes each port's output to its own master. The handle talks
+//! to the thread through a channel and that socket. This module owns the thread and its
+//! loop; the physics, the controller and the devices stay in `engine` and `emulate`.
 
 use std::io::{Read, Write};
 use std::os::fd::AsRawFd;
@@ -44,7 +46,7 @@ const REAL_TIME_MAX_WAIT: WallDuration = WallDuration::from_millis(20);
 /// Stepped mode: longest idle wait (the pty and the control channel wake it anyway).
 const STEPPED_MAX_WAIT: WallDuration = WallDuration::from_millis(100);
 
-/// Output the host has not read yet, kept before the oldest bytes are dropped.
+/// Output the host has not read yet, kept per port before the oldest bytes are dropped.
 const OUTBOX_LIMIT: usize = 64 * 1024;
 
 /// A snapshot of the rig, taken in the rig thread.
@@ -53,38 +55,51 @@ pub(crate) struct Snapshot {
     pub(crate) truth: PlantTruth,
     /// The zfocus controller's status and focus state; none on an emulated vendor device.
     pub(crate) controller: Option<(Status, zfocus_protocol::FocusState)>,
+    /// The link's counters, summed over every port (one port: that port's).
     pub(crate) link: SimLinkStats,
 }
 
-/// What the rig thread runs: the zfocus controller's [`Engine`] or an emulated vendor
-/// device ([`crate::emulate::DeviceEngine`]), each advanced event by event in controller time.
+/// What the rig thread runs: the zfocus controller's [`Engine`] or emulated vendor devices
+/// ([`crate::emulate::DeviceEngine`]), each advanced event by event in controller time.
+///
+/// An engine has [`RigEngine::ports`] serial ports, numbered from 0, each behind its own
+/// pty: the zfocus controller has one, a composite rig of vendor devices one per device.
+/// A port number out of range is ignored (no bytes, no outbox).
 pub(crate) trait RigEngine {
+    /// How many serial ports the engine has (at least one).
+    fn ports(&self) -> usize;
     /// Controller time simulated so far.
     fn now(&self) -> Instant;
-    /// Bytes from the host, sent now.
-    fn receive(&mut self, bytes: &[u8]);
+    /// Bytes from the host on `port`, sent now.
+    fn receive(&mut self, port: usize, bytes: &[u8]);
     /// Runs every event up to `until`; false if it stopped early after `budget` events.
     fn run_until(&mut self, until: Instant, budget: usize) -> bool;
     /// The earliest time something happens, if anything is pending.
     fn next_event(&self) -> Option<Instant>;
-    /// Bytes waiting to be written to the host.
-    fn outbox(&mut self) -> &mut Vec<u8>;
-    /// Whether every byte for the host has been written.
+    /// Bytes waiting to be written to the host on `port`.
+    fn outbox(&mut self, port: usize) -> Option<&mut Vec<u8>>;
+    /// Whether every byte for the host, on every port, has been written.
     fn outbox_is_empty(&self) -> bool;
-    /// Counts bytes the host never read.
-    fn count_overflow(&mut self, bytes: usize);
+    /// Counts bytes the host on `port` never read.
+    fn count_overflow(&mut self, port: usize, bytes: usize);
     /// The state now.
     fn snapshot(&mut self) -> Snapshot;
     /// Makes the DAC or sensor bus fail (or recover); a no-op where there is none.
     fn set_bus_faults(&mut self, faults: BusFaults);
 }
 
+/// The zfocus controller has one port, 0.
 impl RigEngine for Engine {
+    fn ports(&self) -> usize {
+        1
+    }
     fn now(&self) -> Instant {
         Engine::now(self)
     }
-    fn receive(&mut self, bytes: &[u8]) {
-        Engine::receive(self, bytes);
+    fn receive(&mut self, port: usize, bytes: &[u8]) {
+        if port == 0 {
+            Engine::receive(self, bytes);
+        }
     }
     fn run_until(&mut self, until: Instant, budget: usize) -> bool {
         Engine::run_until(self, until, budget)
@@ -92,14 +107,20 @@ impl RigEngine for Engine {
     fn next_event(&self) -> Option<Instant> {
         Engine::next_event(self)
     }
-    fn outbox(&mut self) -> &mut Vec<u8> {
-        Engine::outbox(self)
+    fn outbox(&mut self, port: usize) -> Option<&mut Vec<u8>> {
+        if port == 0 {
+            Some(Engine::outbox(self))
+        } else {
+            None
+        }
     }
     fn outbox_is_empty(&self) -> bool {
         Engine::outbox_is_empty(self)
     }
-    fn count_overflow(&mut self, bytes: usize) {
-        Engine::count_overflow(self, bytes);
+    fn count_overflow(&mut self, port: usize, bytes: usize) {
+        if port == 0 {
+            Engine::count_overflow(self, bytes);
+        }
     }
     fn snapshot(&mut self) -> Snapshot {
         Snapshot {
@@ -127,12 +148,14 @@ enum Control {
 }
 
 /// A simulated rig: the real controller on simulated peripherals, on its own thread,
-/// behind a pseudo-terminal the host opens by [`SimRig::port_path`].
+/// behind a pseudo-terminal the host opens by [`SimRig::port_path`]; or emulated vendor
+/// devices on one plant, each behind its own pseudo-terminal ([`SimRig::port_paths`]).
 ///
-/// Dropping it (or [`SimRig::shutdown`]) stops the thread and closes the pty.
+/// Dropping it (or [`SimRig::shutdown`]) stops the thread and closes the ptys.
 #[derive(Debug)]
 pub struct SimRig {
-    path: String,
+    /// One pty slave path per port, in port order; never empty.
+    paths: Vec<String>,
     /// The rig's clock, also handed out by [`SimRig::clock`].
     time: RigClock,
     thread: Option<JoinHandle<()>>,
@@ -219,8 +242,8 @@ impl RigClock {
 }
 
 impl SimRig {
-    /// Validates `config`, creates the pty, starts the rig thread and boots the rig
-    /// (in simulated time); returns once the port is ready for a host.
+    /// Validates `config`, starts the rig thread, boots the rig (in simulated time) and
+    /// creates the pty; returns once the port is ready for a host.
     pub fn spawn(config: SimConfig) -> Result<SimRig, SimError> {
         config.validate()?;
         let mode = config.clock;
@@ -231,13 +254,12 @@ impl SimRig {
         })
     }
 
-    /// Creates the pty and starts the rig thread on the engine `make` builds there.
+    /// Starts the rig thread on the engine `make` builds there, and creates one pty per
+    /// port of that engine (at least one).
     pub(crate) fn start<E: RigEngine>(
         mode: ClockMode,
         make: impl FnOnce() -> Result<E, SimError> + Send + 'static,
     ) -> Result<SimRig, SimError> {
-        let pty = Pty::open()?;
-        let path = pty.path().to_owned();
         let (wake, wake_rx) = UnixStream::pair().map_err(|source| SimError::Io {
             doing: "creating the rig's wake-up socket",
             source,
@@ -258,8 +280,15 @@ impl SimRig {
             .name("zfocus-sim-rig".into())
             .spawn(move || {
                 let _running = thread_running;
-                let engine = match make() {
-                    Ok(engine) => engine,
+                // The ptys are made after the engine, which knows how many ports it has.
+                let made = make().and_then(|engine| {
+                    let ptys = (0..engine.ports().max(1))
+                        .map(|_| Pty::open())
+                        .collect::<Result<Vec<_>, _>>()?;
+                    Ok((engine, ptys))
+                });
+                let (engine, ptys) = match made {
+                    Ok(made) => made,
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
                         return;
@@ -267,11 +296,12 @@ impl SimRig {
                 };
                 thread_now.store(engine.now().as_micros(), Ordering::Release);
                 let clock = Clock::new(mode, engine.now());
-                let _ = ready_tx.send(Ok(clock));
+                let paths = ptys.iter().map(|p| p.path().to_owned()).collect();
+                let _ = ready_tx.send(Ok((clock, paths)));
                 RigLoop {
                     engine,
                     clock,
-                    pty,
+                    ptys,
                     wake: wake_rx,
                     control: control_rx,
                     now_us: thread_now,
@@ -284,9 +314,9 @@ impl SimRig {
                 source,
             })?;
         match ready_rx.recv() {
-            Ok(Ok(clock)) => {
+            Ok(Ok((clock, paths))) => {
                 let rig = SimRig {
-                    path,
+                    paths,
                     time: RigClock {
                         mode,
                         control,
@@ -313,9 +343,16 @@ impl SimRig {
         }
     }
 
-    /// Path of the serial port to open, e.g. `/dev/pts/3`.
+    /// Path of the serial port to open, e.g. `/dev/pts/3`: the zfocus controller's, or the
+    /// first emulated device's (see [`SimRig::port_paths`]).
     pub fn port_path(&self) -> &str {
-        &self.path
+        self.paths.first().map_or("", String::as_str)
+    }
+
+    /// Path of every serial port, in port order: the zfocus controller's one, or one per
+    /// emulated device in the order the devices were given ([`SimRig::emulate_kinds`]).
+    pub fn port_paths(&self) -> &[String] {
+        &self.paths
     }
 
     /// The clock the rig runs on.
@@ -385,7 +422,8 @@ impl SimRig {
             .ok_or(SimError::NoController)
     }
 
-    /// Counters of the simulated link.
+    /// Counters of the simulated link; on a rig of several emulated devices, summed over
+    /// their links (bytes, drops, frames of every port together).
     pub fn link_stats(&self) -> Result<SimLinkStats, SimError> {
         self.snapshot().map(|s| s.link)
     }
@@ -395,7 +433,7 @@ impl SimRig {
         self.send(Control::SetBusFaults(faults))
     }
 
-    /// Stops the rig thread and closes the pty (also done on drop).
+    /// Stops the rig thread and closes the ptys (also done on drop).
     pub fn shutdown(mut self) {
         self.stop();
     }
@@ -436,7 +474,8 @@ impl Drop for SimRig {
 struct RigLoop<E> {
     engine: E,
     clock: Clock,
-    pty: Pty,
+    /// One pty per port, port `i` at index `i`.
+    ptys: Vec<Pty>,
     wake: UnixStream,
     control: mpsc::Receiver<Control>,
     now_us: Arc<AtomicU64>,
@@ -479,29 +518,38 @@ impl<E: RigEngine> RigLoop<E> {
         self.engine.run_until(target, EVENT_BUDGET);
     }
 
-    /// Reads what the host sent (handled at the present controller time) and writes
-    /// what the controller sent.
+    /// Reads what the hosts sent on every port, in port order (handled at the present
+    /// controller time), and writes what each port sent back.
     fn serve_pty(&mut self) {
-        loop {
-            match self.pty.read_available(&mut self.read_buf) {
-                Ok(0) | Err(_) => break,
-                Ok(n) => self.engine.receive(&self.read_buf[..n]),
+        for (port, pty) in self.ptys.iter_mut().enumerate() {
+            loop {
+                match pty.read_available(&mut self.read_buf) {
+                    Ok(0) | Err(_) => break,
+                    Ok(n) => {
+                        let bytes = self.read_buf.get(..n).unwrap_or(&[]);
+                        self.engine.receive(port, bytes);
+                    }
+                }
             }
         }
         self.flush();
     }
 
     fn flush(&mut self) {
-        let outbox = self.engine.outbox();
-        if outbox.is_empty() {
-            return;
-        }
-        let written = self.pty.write_some(outbox).unwrap_or(0);
-        outbox.drain(..written);
-        let excess = outbox.len().saturating_sub(OUTBOX_LIMIT);
-        if excess > 0 {
-            outbox.drain(..excess);
-            self.engine.count_overflow(excess);
+        for (port, pty) in self.ptys.iter_mut().enumerate() {
+            let Some(outbox) = self.engine.outbox(port) else {
+                continue;
+            };
+            if outbox.is_empty() {
+                continue;
+            }
+            let written = pty.write_some(outbox).unwrap_or(0).min(outbox.len());
+            outbox.drain(..written);
+            let excess = outbox.len().saturating_sub(OUTBOX_LIMIT);
+            if excess > 0 {
+                outbox.drain(..excess);
+                self.engine.count_overflow(port, excess);
+            }
         }
     }
 
@@ -549,18 +597,25 @@ impl<E: RigEngine> RigLoop<E> {
         }
     }
 
-    /// Waits until the host sends, the handle calls, or `timeout` passes.
+    /// Waits until a host sends on any port, the handle calls, or `timeout` passes.
     fn wait(&mut self, timeout: WallDuration) {
         if timeout.is_zero() {
             return;
         }
-        let mut fds = [
-            PollFd::new(self.pty.master_fd(), PollFlags::POLLIN),
-            PollFd::new(self.wake.as_raw_fd(), PollFlags::POLLIN),
-        ];
+        // Every master, then the wake-up socket.
+        let mut fds: Vec<PollFd> = self
+            .ptys
+            .iter()
+            .map(|p| PollFd::new(p.master_fd(), PollFlags::POLLIN))
+            .chain([PollFd::new(self.wake.as_raw_fd(), PollFlags::POLLIN)])
+            .collect();
         let ready = nix::poll::ppoll(&mut fds, Some(TimeSpec::from(timeout)), None);
         let hangup = PollFlags::POLLHUP | PollFlags::POLLERR | PollFlags::POLLNVAL;
-        if ready.is_ok() && fds[0].revents().is_some_and(|r| r.intersects(hangup)) {
+        let hung_up = fds
+            .iter()
+            .take(self.ptys.len())
+            .any(|fd| fd.revents().is_some_and(|r| r.intersects(hangup)));
+        if ready.is_ok() && hung_up {
             // Cannot happen while the slave is held open; never spin if it does.
             std::thread::sleep(timeout);
         }

@@ -47,6 +47,15 @@ impl VendorKind {
         }
     }
 
+    /// The baud rate its driver opens the port at.
+    pub fn baud(self) -> u32 {
+        match self {
+            VendorKind::PiGcs => crate::vendor::PiGcsConfig::default().baud,
+            VendorKind::Mp285 => crate::vendor::Mp285Config::new(0.0, 1.0).baud,
+            VendorKind::Mpc200 => crate::vendor::Mpc200Config::default().baud,
+        }
+    }
+
     /// The axis this kind of controller drives in a zfocus rig.
     pub fn axis(self) -> Axis {
         match self {

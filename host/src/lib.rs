@@ -21,6 +21,10 @@
 //! | [`clock`] | the time a stage driver waits in (wall clock; the rig's in `sim`) | - |
 //! | [`link`] | bytes, frames and retries on the port | `interrupt` |
 //! | [`stage`] | the `Stage` trait in host units; what answers mean; one driver over the link, its waits on a `Clock` | `clock`, `link`, `units`, `interrupt` |
+//! | [`vendor`] | PI GCS 2 and Sutter MP-285/MPC-200 drivers behind the `Stage` trait | `clock`, `link`, `stage`, `units` |
+//! | [`host_loop`] | the firmware's filter and focus lock run in the host, for a rig without a zfocus controller | `stage` |
+//! | [`composite`] | a rig of vendor controllers, one per axis, as one stage (and its host loop) | `autofocus`, `clock`, `host_loop`, `interrupt`, `stage`, `vendor` |
+//! | [`rig_file`] | rig files (`--rig FILE`): the devices of a rig, merged with the command line | `composite`, `infile` |
 //! | [`stage_json`] | the JSON shapes of the stage's answers (`stage --json`, the service) | `stage` |
 //! | [`frames`] | pixels, image files, frame sources | `fit`, `infile`, `outfile`, `table` |
 //! | [`camera`] | the seam between the loops and a camera they trigger; live GenICam cameras (`camera::genicam`, feature `genicam`, over aravis), their pixel formats and their clocks on the controller's | `frames`, `fit`, `rng` (tests), `stage` |
@@ -54,6 +58,7 @@ pub mod link;
 pub mod outfile;
 pub mod replay;
 pub mod report;
+pub mod rig_file;
 pub mod rng;
 pub mod serve;
 pub mod servo;

@@ -1,4 +1,5 @@
-//! `zfocus-sim`: the simulated rig as a stand-alone process behind a pseudo-terminal.
+//! `zfocus-sim`: the simulated rig as a stand-alone process behind a pseudo-terminal (or,
+//! emulating a composite rig of vendor controllers, one pseudo-terminal per controller).
 
 use std::io::Write;
 use std::process::ExitCode;
@@ -6,7 +7,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 use nix::sys::signal::{SigSet, Signal};
 use zfocus_hil_sim::camera::Trajectory;
-use zfocus_hil_sim::emulate::DeviceKind;
+use zfocus_hil_sim::emulate::{self, DeviceKind};
 use zfocus_hil_sim::{BootState, ClockMode, FaultRates, LinkFaults, SimConfig, SimError, SimRig};
 
 /// The zfocus simulated rig: the real controller firmware on a simulated piezo and
@@ -22,6 +23,9 @@ struct Cli {
 enum Cmd {
     /// Create the pty, print `port: /dev/pts/N` on stdout and run the rig in real time.
     ///
+    /// With two --emulate devices, each has its own pty, and the lines are `port: P1`
+    /// (the first device's, for parsers that read one port), then `port KIND: P` for
+    /// each device in the order given, e.g. `port pi-e709: P1` and `port mp285: P2`.
     /// Runs until interrupted (Ctrl-C, SIGINT or SIGTERM), or, with --exit-on-eof,
     /// until standard input is closed. Point a host at the printed path, e.g.
     /// `zfocus stage --port /dev/pts/N status`.
@@ -39,9 +43,12 @@ struct ServeArgs {
     /// Emulate a vendor controller instead of the zfocus one, byte for byte at its baud
     /// rate, on the same plant: pi-e709 (PI E-709 piezo controller, GCS 2, 115200 baud, the
     /// piezo), mp285 (Sutter MP-285, 9600 baud, the manipulator's z) or mpc200 (Sutter
-    /// MPC-200/325, 128000 baud, the manipulator's z). The link faults apply as usual.
-    #[arg(long, value_name = "KIND")]
-    emulate: Option<String>,
+    /// MPC-200/325, 128000 baud, the manipulator's z). A composite rig of two, one per
+    /// axis, each behind its own pty on the one plant: a comma list (`--emulate
+    /// pi-e709,mp285`) or the flag given twice (`--emulate pi-e709 --emulate mp285`).
+    /// The link faults apply to every device's line as usual.
+    #[arg(long, value_name = "KIND[,KIND]", value_delimiter = ',')]
+    emulate: Vec<String>,
     /// Probability that a byte has one bit flipped, each direction, in 0..=1 (0.01 = 1%).
     #[arg(long, default_value_t = 0.0, value_name = "RATE")]
     corrupt: f64,
@@ -116,8 +123,16 @@ enum ServeError {
     #[error("{0}")]
     Camera(String),
     /// An unknown --emulate kind.
-    #[error("--emulate {0}: unknown device; expected pi-e709, mp285 or mpc200")]
+    #[error("--emulate {0:?}: unknown device; expected pi-e709, mp285 or mpc200")]
     Emulate(String),
+    /// --emulate devices that cannot share one rig.
+    #[error("--emulate {list}: {source}")]
+    EmulateSet {
+        /// The devices as given, comma-separated.
+        list: String,
+        /// Why they cannot share the rig.
+        source: SimError,
+    },
     /// --fresh with --emulate.
     #[error("--fresh boots the zfocus controller unhomed; it has no meaning with --emulate")]
     EmulateFresh,
@@ -158,6 +173,46 @@ impl ServeArgs {
         config.validate()?;
         Ok(config)
     }
+
+    /// The --emulate devices, in the order given, checked to fit on one rig; empty for
+    /// the zfocus controller.
+    fn devices(&self) -> Result<Vec<DeviceKind>, ServeError> {
+        let kinds = self
+            .emulate
+            .iter()
+            .map(|name| {
+                let name = name.trim();
+                DeviceKind::from_name(name).ok_or_else(|| ServeError::Emulate(name.to_owned()))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        if kinds.is_empty() {
+            return Ok(kinds);
+        }
+        if self.fresh {
+            return Err(ServeError::EmulateFresh);
+        }
+        emulate::check_devices(&kinds).map_err(|source| ServeError::EmulateSet {
+            list: self.emulate.join(","),
+            source,
+        })?;
+        Ok(kinds)
+    }
+}
+
+/// The lines `serve` prints for the rig's ports: `port: P` for one, and for several the
+/// first's `port: P1` (what a one-port parser reads), then `port KIND: P` for each.
+fn port_lines(kinds: &[DeviceKind], paths: &[String]) -> Vec<String> {
+    let first = paths.first().map_or("", String::as_str);
+    let mut lines = vec![format!("port: {first}")];
+    if kinds.len() > 1 {
+        lines.extend(
+            kinds
+                .iter()
+                .zip(paths)
+                .map(|(kind, path)| format!("port {}: {path}", kind.name())),
+        );
+    }
+    lines
 }
 
 fn main() -> ExitCode {
@@ -175,6 +230,7 @@ fn main() -> ExitCode {
 
 fn serve(args: &ServeArgs) -> Result<(), ServeError> {
     let config = args.to_config()?;
+    let devices = args.devices()?;
     let plan = camera_plan(args)?;
     #[cfg(not(feature = "genicam"))]
     if plan.is_some() {
@@ -195,22 +251,19 @@ fn serve(args: &ServeArgs) -> Result<(), ServeError> {
         source: e.into(),
     })?;
 
-    let rig = match &args.emulate {
-        None => SimRig::spawn(config)?,
-        Some(name) => {
-            let kind =
-                DeviceKind::from_name(name).ok_or_else(|| ServeError::Emulate(name.clone()))?;
-            if args.fresh {
-                return Err(ServeError::EmulateFresh);
-            }
-            SimRig::emulate_kind(config, kind)?
-        }
+    let rig = if devices.is_empty() {
+        SimRig::spawn(config)?
+    } else {
+        SimRig::emulate_kinds(config, &devices)?
     };
     let mut out = std::io::stdout().lock();
-    let printed = writeln!(out, "port: {}", rig.port_path()).and_then(|()| out.flush());
+    let printed = port_lines(&devices, rig.port_paths())
+        .iter()
+        .try_for_each(|line| writeln!(out, "{line}"))
+        .and_then(|()| out.flush());
     drop(out);
     printed.map_err(|source| SimError::Io {
-        doing: "printing the port path",
+        doing: "printing the port paths",
         source,
     })?;
 
@@ -229,6 +282,7 @@ fn serve(args: &ServeArgs) -> Result<(), ServeError> {
         source: e.into(),
     })?;
     let now = rig.now();
+    // Summed over every device's line on a composite rig.
     if let Ok(link) = rig.link_stats() {
         eprintln!(
             "zfocus-sim: {signal:?} at controller time {now}; to controller: {} bytes ({} dropped, {} corrupted); to host: {} bytes ({} dropped, {} corrupted)",
@@ -411,5 +465,75 @@ mod tests {
             .unwrap_err();
         assert!(err.to_string().contains("--max-delay-us"), "{err}");
         assert!(Cli::try_parse_from(["zfocus-sim", "serve", "--drop", "lots"]).is_err());
+    }
+
+    #[test]
+    fn emulate_takes_a_comma_list_or_the_flag_twice_in_order() {
+        use DeviceKind::*;
+        assert!(parse(&[]).devices().unwrap().is_empty());
+        assert_eq!(parse(&["--emulate", "mp285"]).devices().unwrap(), [Mp285]);
+        assert_eq!(
+            parse(&["--emulate", "pi-e709,mp285"]).devices().unwrap(),
+            [PiE709, Mp285]
+        );
+        assert_eq!(
+            parse(&["--emulate", "mpc200", "--emulate", "pi-e709"])
+                .devices()
+                .unwrap(),
+            [Mpc200, PiE709]
+        );
+    }
+
+    #[test]
+    fn emulate_errors_name_the_unknown_device_or_the_refused_pair() {
+        let msg = parse(&["--emulate", "pi-e709,e727"])
+            .devices()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.starts_with("--emulate \"e727\": unknown device"),
+            "{msg}"
+        );
+        let msg = parse(&["--emulate", "mp285,mpc200"])
+            .devices()
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.starts_with("--emulate mp285,mpc200: cannot emulate"),
+            "{msg}"
+        );
+        assert!(msg.contains("would both drive the manipulator"), "{msg}");
+        let msg = parse(&["--emulate", "pi-e709", "--emulate", "pi-e709"])
+            .devices()
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("both drive the piezo"), "{msg}");
+        let msg = parse(&["--emulate", "pi-e709,mp285,mpc200"])
+            .devices()
+            .unwrap_err()
+            .to_string();
+        assert!(msg.contains("3 devices given"), "{msg}");
+        assert!(matches!(
+            parse(&["--fresh", "--emulate", "mp285"]).devices(),
+            Err(ServeError::EmulateFresh)
+        ));
+    }
+
+    #[test]
+    fn one_port_prints_one_line_and_two_print_the_first_then_each_by_kind() {
+        let paths = ["/dev/pts/4".to_string(), "/dev/pts/5".to_string()];
+        assert_eq!(port_lines(&[], &paths[..1]), ["port: /dev/pts/4"]);
+        assert_eq!(
+            port_lines(&[DeviceKind::Mp285], &paths[..1]),
+            ["port: /dev/pts/4"]
+        );
+        assert_eq!(
+            port_lines(&[DeviceKind::PiE709, DeviceKind::Mp285], &paths),
+            [
+                "port: /dev/pts/4",
+                "port pi-e709: /dev/pts/4",
+                "port mp285: /dev/pts/5"
+            ]
+        );
     }
 }

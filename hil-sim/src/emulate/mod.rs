@@ -9,9 +9,15 @@
 //! its last byte has left. At 9600 baud an MP-285 move (`m` + 12 bytes + CR) takes 14.6 ms
 //! to send; the host feels that as it would on the bench.
 //!
-//! This module owns the device trait and the line timing; each protocol lives in its own
-//! module and owns nothing but its device's state. Devices never read a clock: the caller
-//! passes the time of every call, so a device's run is deterministic.
+//! A rig may emulate one device, or a lab's composite rig of two on one plant, each behind
+//! its own pty ([`SimRig::emulate_kinds`]): a PI E-709 on the piezo and a Sutter MP-285 or
+//! MPC-200 on the manipulator's z, so one camera sees what both drivers did. Two devices
+//! must drive different axes ([`check_devices`]).
+//!
+//! This module owns the device trait, the line timing and which devices may share a rig;
+//! each protocol lives in its own module and owns nothing but its device's state. Devices
+//! never read a clock: the caller passes the time of every call, so a device's run is
+//! deterministic.
 
 mod engine;
 pub mod mp285;
@@ -21,6 +27,7 @@ pub mod pi_gcs;
 use std::collections::VecDeque;
 
 use zfocus_firmware::{Duration, Instant};
+use zfocus_protocol::Axis;
 
 use crate::config::SimConfig;
 use crate::error::SimError;
@@ -88,6 +95,14 @@ impl DeviceKind {
         Self::ALL.into_iter().find(|k| k.name() == name)
     }
 
+    /// The plant axis the device drives: the piezo (PI) or the manipulator's z (Sutter).
+    pub fn axis(self) -> Axis {
+        match self {
+            DeviceKind::PiE709 => Axis::Piezo,
+            DeviceKind::Mp285 | DeviceKind::Mpc200 => Axis::Manipulator,
+        }
+    }
+
     /// The device at power-up with its default configuration, on `plant` at `now`.
     pub fn build(self, plant: &mut Plant, now: Instant) -> Box<dyn Device> {
         match self {
@@ -108,6 +123,46 @@ impl DeviceKind {
     }
 }
 
+/// The most devices one rig emulates: one per plant axis.
+pub const MAX_DEVICES: usize = 2;
+
+/// Checks that `kinds` can be emulated together on one rig: one or two devices, no two on
+/// the same axis (one piezo controller, one manipulator controller).
+pub fn check_devices(kinds: &[DeviceKind]) -> Result<(), SimError> {
+    let refuse = |problem: String| SimError::DeviceSet {
+        devices: kinds.iter().map(|k| k.name()).collect::<Vec<_>>().join(","),
+        problem,
+    };
+    if kinds.is_empty() {
+        return Err(refuse(
+            "no device given; name one, or a piezo controller and a manipulator controller, \
+             e.g. pi-e709,mp285"
+                .into(),
+        ));
+    }
+    if kinds.len() > MAX_DEVICES {
+        return Err(refuse(format!(
+            "{} devices given, but the plant has {MAX_DEVICES} axes; give at most one piezo \
+             controller (pi-e709) and one manipulator controller (mp285 or mpc200)",
+            kinds.len()
+        )));
+    }
+    for (i, a) in kinds.iter().enumerate() {
+        if let Some(b) = kinds.iter().skip(i + 1).find(|b| b.axis() == a.axis()) {
+            let (axis, other) = match a.axis() {
+                Axis::Piezo => ("the piezo", "a manipulator controller (mp285 or mpc200)"),
+                Axis::Manipulator => ("the manipulator", "the piezo controller (pi-e709)"),
+            };
+            return Err(refuse(format!(
+                "{} and {} would both drive {axis}; keep one of them, and pair it with {other}",
+                a.name(),
+                b.name()
+            )));
+        }
+    }
+    Ok(())
+}
+
 impl SimRig {
     /// Starts an emulated vendor `device` behind a pty: `make` builds it on `config.plant`
     /// at time 0, on `config.clock`, behind `config.link_faults` (seeded by `config.seed`).
@@ -122,9 +177,31 @@ impl SimRig {
         SimRig::start(mode, move || Ok(DeviceEngine::new(&config, make)))
     }
 
-    /// [`SimRig::emulate`] with the `kind` of device at its defaults.
+    /// [`SimRig::emulate`] with the `kind` of device at its defaults: the one-device case
+    /// of [`SimRig::emulate_kinds`].
     pub fn emulate_kind(config: SimConfig, kind: DeviceKind) -> Result<SimRig, SimError> {
-        SimRig::emulate(config, move |plant, now| kind.build(plant, now))
+        SimRig::emulate_kinds(config, &[kind])
+    }
+
+    /// Starts one emulated device of each of `kinds`, at its defaults, all on one plant
+    /// built from `config.plant` at time 0, each behind its own pty ([`SimRig::port_paths`],
+    /// in the order of `kinds`; [`SimRig::port_path`] is the first's). Each device has its
+    /// own line timing and its own pair of injectors at `config.link_faults`, seeded from
+    /// `config.seed` and the device's place in `kinds` (the first device's seeds are those
+    /// of a one-device rig). [`SimRig::link_stats`] sums the links' counters.
+    ///
+    /// Refuses, before any thread starts, a list [`check_devices`] refuses (empty, more
+    /// than two devices, or two on one axis) and an invalid `config`.
+    pub fn emulate_kinds(config: SimConfig, kinds: &[DeviceKind]) -> Result<SimRig, SimError> {
+        check_devices(kinds)?;
+        config.validate()?;
+        let kinds = kinds.to_vec();
+        let mode = config.clock;
+        SimRig::start(mode, move || {
+            Ok(DeviceEngine::with_devices(&config, |plant, now| {
+                kinds.iter().map(|k| k.build(plant, now)).collect()
+            }))
+        })
     }
 }
 
@@ -287,5 +364,71 @@ mod tests {
             assert_eq!(DeviceKind::from_name(k.name()), Some(k));
         }
         assert_eq!(DeviceKind::from_name("e709"), None);
+    }
+
+    /// The refusal's problem, or none if `kinds` can share a rig.
+    fn refusal(kinds: &[DeviceKind]) -> Option<(String, String)> {
+        match check_devices(kinds) {
+            Ok(()) => None,
+            Err(SimError::DeviceSet { devices, problem }) => Some((devices, problem)),
+            Err(e) => panic!("unexpected error {e}"),
+        }
+    }
+
+    #[test]
+    fn one_device_per_axis_may_share_a_rig_in_either_order() {
+        use DeviceKind::*;
+        for ok in [
+            &[PiE709][..],
+            &[Mp285],
+            &[Mpc200],
+            &[PiE709, Mp285],
+            &[PiE709, Mpc200],
+            &[Mp285, PiE709],
+            &[Mpc200, PiE709],
+        ] {
+            assert_eq!(refusal(ok), None, "{ok:?}");
+        }
+    }
+
+    #[test]
+    fn an_empty_list_too_many_devices_or_two_on_one_axis_are_refused_by_name() {
+        use DeviceKind::*;
+        let (devices, problem) = refusal(&[]).unwrap();
+        assert_eq!(devices, "");
+        assert!(problem.contains("no device"), "{problem}");
+        let (devices, problem) = refusal(&[PiE709, Mp285, Mpc200]).unwrap();
+        assert_eq!(devices, "pi-e709,mp285,mpc200");
+        assert!(problem.starts_with("3 devices"), "{problem}");
+        let (devices, problem) = refusal(&[PiE709, PiE709]).unwrap();
+        assert_eq!(devices, "pi-e709,pi-e709");
+        assert!(problem.contains("both drive the piezo"), "{problem}");
+        let (_, problem) = refusal(&[Mp285, Mpc200]).unwrap();
+        assert!(
+            problem.starts_with("mp285 and mpc200 would both drive the manipulator"),
+            "{problem}"
+        );
+        assert!(refusal(&[Mpc200, Mpc200]).is_some());
+        let shown = check_devices(&[Mp285, Mp285]).unwrap_err().to_string();
+        assert!(
+            shown.starts_with("cannot emulate [mp285,mp285] on one rig: "),
+            "{shown}"
+        );
+    }
+
+    #[test]
+    fn emulate_kinds_refuses_a_bad_list_or_config_before_starting_anything() {
+        for kinds in [&[][..], &[DeviceKind::Mp285, DeviceKind::Mpc200]] {
+            assert!(matches!(
+                SimRig::emulate_kinds(SimConfig::stepped(), kinds),
+                Err(SimError::DeviceSet { .. })
+            ));
+        }
+        let mut config = SimConfig::stepped();
+        config.plant.sensor_noise_nm_rms = -1.0;
+        assert!(matches!(
+            SimRig::emulate_kinds(config, &[DeviceKind::PiE709, DeviceKind::Mp285]),
+            Err(SimError::InvalidPlant { .. })
+        ));
     }
 }

@@ -132,6 +132,7 @@ fn servo_plan(a: &DemoArgs) -> RigServoPlan {
         roi_offset_um: None,
         options: ServoOptions::with_floor(SERVO_FOCUS_UM - 150.0),
         seed: a.seed,
+        manipulator: None,
     }
 }
 

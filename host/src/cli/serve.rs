@@ -153,9 +153,9 @@ pub struct ServeArgs {
 
 /// Runs `zfocus serve`: 0 when it ended on request, 130 / 143 on SIGINT / SIGTERM (the
 /// rig stopped first), 1 on a failure, `usage` on a bad command line.
-pub fn main(a: ServeArgs, usage: u8) -> ExitCode {
+pub fn main(mut a: ServeArgs, usage: u8) -> ExitCode {
     use crate::cli::common::print_error;
-    if let Err(e) = validate(&a) {
+    if let Err(e) = a.rig.apply_rig_file(a.sim).and_then(|()| validate(&a)) {
         print_error(&format!("{e:#}"), false);
         return ExitCode::from(usage);
     }

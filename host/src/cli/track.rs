@@ -141,8 +141,12 @@ const MAX_LOCK_TRAVEL_UM: f64 = 12_000.0;
 
 /// Runs `zfocus track`; returns the exit code.
 pub fn main_track(args: TrackArgs, usage: u8) -> ExitCode {
-    let args = args.resolved();
-    if let Err(e) = validate_track(&args) {
+    let mut args = args.resolved();
+    if let Err(e) = args
+        .rig
+        .apply_rig_file(args.sim)
+        .and_then(|()| validate_track(&args))
+    {
         print_error(&format!("{e:#}"), args.json);
         return ExitCode::from(usage);
     }

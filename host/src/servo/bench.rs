@@ -79,6 +79,10 @@ pub struct ServoBench {
     /// The lowest position any run commanded, relative to the floor, um (>= 0: never
     /// below it).
     pub lowest_above_floor_um: f64,
+    /// Median time of a run on the stage's clock, s (a slow serial link shows here).
+    pub time_median_s: f64,
+    /// Longest run on the stage's clock, s.
+    pub time_max_s: f64,
     /// Every run.
     pub outcomes: Vec<ServoOutcome>,
 }
@@ -113,6 +117,7 @@ where
         .map(|o| o.final_defocus_um.map_or(f64::INFINITY, f64::abs))
         .collect();
     let frames: Vec<f64> = outcomes.iter().map(|o| o.frames as f64).collect();
+    let times: Vec<f64> = outcomes.iter().map(|o| o.elapsed_s).collect();
     let ok = |o: &ServoOutcome| o.final_defocus_um.is_some_and(|d| d.abs() <= SUCCESS_UM);
     let successes = outcomes.iter().filter(|o| ok(o)).count();
     let q = crate::autofocus::bench::quantile;
@@ -135,6 +140,8 @@ where
             .iter()
             .map(|o| o.lowest_um - o.floor_um)
             .fold(f64::INFINITY, f64::min),
+        time_median_s: q(&times, 0.5),
+        time_max_s: times.iter().copied().fold(0.0, f64::max),
         outcomes,
     })
 }

@@ -26,6 +26,7 @@ pub use zfocus_hil_sim::camera::{
     frame_seed, BitDepth, CameraConfig, CameraError, Microscope, PipetteParams, RandomWalk, Scene,
     SceneRenderer, Trajectory, MAX_DEFOCUS_UM,
 };
+pub use zfocus_hil_sim::emulate::DeviceKind;
 pub use zfocus_hil_sim::{
     BootState, ClockMode, FaultRates, LinkFaults, RigClock, SimConfig, SimError, SimRig,
 };
@@ -161,6 +162,78 @@ impl SimSession {
     /// Stops the rig thread and closes the pty (also done on drop).
     pub fn shutdown(self) {
         self.rig.shutdown();
+    }
+}
+
+/// A simulated rig of emulated vendor controllers (issue 22): a PI E-709 on the piezo
+/// and a Sutter MP-285 or MPC-200 on the manipulator, each behind its own pty, all on
+/// one plant (so one camera sees both axes), and the [`CompositeStage`] that drives them
+/// with the host's drivers, waiting on the rig's clock.
+///
+/// [`CompositeStage`]: crate::composite::CompositeStage
+#[derive(Debug)]
+pub struct EmulatedSession {
+    rig: SimRig,
+    kinds: Vec<DeviceKind>,
+}
+
+impl EmulatedSession {
+    /// Starts the devices `kinds` (one per axis; see [`SimRig::emulate_kinds`]).
+    pub fn spawn(config: SimConfig, kinds: &[DeviceKind]) -> Result<EmulatedSession, SimError> {
+        Ok(EmulatedSession {
+            rig: SimRig::emulate_kinds(config, kinds)?,
+            kinds: kinds.to_vec(),
+        })
+    }
+
+    /// The rig, for its truth, its clock and its camera.
+    pub fn rig(&self) -> &SimRig {
+        &self.rig
+    }
+
+    /// The emulated devices, in the order of their ports.
+    pub fn kinds(&self) -> &[DeviceKind] {
+        &self.kinds
+    }
+
+    /// The driver's spec of each device (`pi-gcs:/dev/pts/N`, ...), in port order.
+    pub fn specs(&self) -> Vec<crate::composite::DeviceSpec> {
+        self.kinds
+            .iter()
+            .zip(self.rig.port_paths())
+            .map(|(&kind, path)| crate::composite::DeviceSpec {
+                kind: vendor_kind(kind),
+                path: path.clone(),
+            })
+            .collect()
+    }
+
+    /// The composite stage over every device, on the rig's own clock (the time base of
+    /// its camera's frame stamps, as the host loop needs).
+    pub fn stage(&self) -> Result<crate::composite::CompositeStage, StageError> {
+        let (mut piezo, mut manipulator) = (None, None);
+        for spec in self.specs() {
+            let device = spec.open(Box::new(SimClock::absolute(&self.rig)))?;
+            match spec.kind.axis() {
+                zfocus_protocol::Axis::Piezo => piezo = Some(device),
+                zfocus_protocol::Axis::Manipulator => manipulator = Some(device),
+            }
+        }
+        crate::composite::CompositeStage::with_clock(
+            piezo,
+            manipulator,
+            Box::new(SimClock::absolute(&self.rig)),
+        )
+    }
+}
+
+/// The host's driver for an emulated device.
+pub fn vendor_kind(kind: DeviceKind) -> crate::composite::VendorKind {
+    use crate::composite::VendorKind;
+    match kind {
+        DeviceKind::PiE709 => VendorKind::PiGcs,
+        DeviceKind::Mp285 => VendorKind::Mp285,
+        DeviceKind::Mpc200 => VendorKind::Mpc200,
     }
 }
 

@@ -253,7 +253,7 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
         "--json",
     ]);
     assert!(json_of(&o)["error"].as_str().unwrap().contains(
-        "calibrate --port needs --camera: gige[:ID] (a live GenICam camera) or sim:SCENE"
+        "calibrate --port/--piezo needs --camera: gige[:ID] (a live GenICam camera) or sim:SCENE"
     ));
 
     // A model from the whole 256x256 frame refuses a 128x128 ROI; a file that is no model.
@@ -402,4 +402,77 @@ fn calibrate_sweeps_a_controller_on_a_serial_port() {
         .as_str()
         .unwrap()
         .contains("needs --camera"));
+}
+
+#[test]
+fn calibrate_sweeps_an_emulated_pi_piezo_named_in_a_rig_file() {
+    // Issue 22: a PI E-709 (GCS 2 at 115200 baud, byte for byte) named by a rig file;
+    // the sweep goes through the host's PI driver, labelled where `POS?` says.
+    let rig = zfocus_hil_sim::SimRig::emulate_kind(
+        zfocus_hil_sim::SimConfig::default(),
+        zfocus_hil_sim::emulate::DeviceKind::PiE709,
+    )
+    .unwrap();
+    let dir = Scratch::new("cal-pi");
+    let model = dir.path("m.json");
+    let rig_file = dir.path("rig.toml");
+    std::fs::write(
+        &rig_file,
+        format!(
+            "# the lab's rig\npiezo = \"pi-gcs:{}\"\ncamera = \"sim:platform-a\"\n",
+            rig.port_path()
+        ),
+    )
+    .unwrap();
+    let o = zfocus(&[
+        "calibrate",
+        "--rig",
+        &rig_file,
+        "--z-from-um",
+        "-1",
+        "--z-to-um",
+        "1",
+        "--step-um",
+        "0.1",
+        "--folds",
+        "3",
+        "--out",
+        &model,
+        "--json",
+    ]);
+    assert!(
+        o.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v = json_of(&o);
+    assert_eq!(v["fit"]["samples"], 21);
+    let source = v["source"].as_str().unwrap();
+    assert!(
+        source.contains(&format!("pi-gcs:{}", rig.port_path())),
+        "{source}"
+    );
+    let file: Value = serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
+    let z = file["gp"]["training"]["targets"].as_array().unwrap();
+    for (i, t) in z.iter().enumerate() {
+        let want = -1.0 + 0.1 * i as f64;
+        assert!((t.as_f64().unwrap() - want).abs() < 0.01, "step {i}: {t}");
+    }
+    // The PI's servo held the last target, 51 um.
+    let truth = rig.truth();
+    assert!(
+        (truth.piezo_nm - 51_000.0).abs() < 10.0,
+        "{}",
+        truth.piezo_nm
+    );
+
+    // A rig file that names only a manipulator gives the sweep nothing to move.
+    std::fs::write(&rig_file, "manipulator = \"mp285:/dev/null\"\n").unwrap();
+    let o = zfocus(&["calibrate", "--rig", &rig_file, "--out", &model, "--json"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(json_of(&o)["error"]
+        .as_str()
+        .unwrap()
+        .contains("names no piezo controller"));
 }

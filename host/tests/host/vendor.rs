@@ -513,3 +513,55 @@ fn a_signal_on_a_vendor_move_stops_the_device_before_exit() {
         );
     }
 }
+
+#[test]
+fn the_servo_runs_on_an_emulated_mpc200_through_the_command_line() {
+    // `servo --sim --emulate mpc200`: the simulated rig's manipulator on an emulated
+    // Sutter MPC-200 (128000 baud), driven by the host's driver. The same start on the
+    // zfocus rig takes 5 frames and ends at +2.76 um (the same classifier and frames).
+    let o = crate::support::zfocus(&[
+        "servo",
+        "--sim",
+        "--emulate",
+        "mpc200",
+        "--start-um",
+        "-80",
+        "--roi-offset-um",
+        "-14.7",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", crate::support::stderr(&o));
+    let v = crate::support::one_json_object(&o);
+    let rig = v["rig"].as_str().expect("rig");
+    assert!(
+        rig.contains("mpc200 (128000 baud; the loop runs in the host)"),
+        "{rig}"
+    );
+    let out = &v["outcome"];
+    assert_eq!(out["converged"], true);
+    assert_eq!(out["frames"], 5);
+    let d = out["final_defocus_um"].as_f64().expect("true defocus");
+    assert!(d.abs() <= 5.0, "{d}");
+    assert!(out["lowest_um"].as_f64().unwrap() >= out["floor_um"].as_f64().unwrap());
+    // On the host's clock the run took the MPC-200's serial time, and some: above the
+    // four frames' 0.4 s at 10 frames/s.
+    let t = out["elapsed_s"].as_f64().unwrap();
+    assert!((0.4..2.0).contains(&t), "{t}");
+
+    // The servo moves the manipulator: a piezo controller is refused by name.
+    let o = crate::support::zfocus(&[
+        "servo",
+        "--sim",
+        "--emulate",
+        "pi-e709",
+        "--start-um",
+        "10",
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = crate::support::one_json_object(&o)["error"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    assert!(e.contains("the PI E-709 drives the piezo"), "{e}");
+}

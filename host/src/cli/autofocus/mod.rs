@@ -346,7 +346,11 @@ pub fn main(args: AutofocusArgs, usage: u8) -> ExitCode {
     run_command(
         args.run.json,
         usage,
-        || validate(&args),
+        || {
+            let mut a = args.clone();
+            a.rig.apply_rig_file(a.sim)?;
+            validate(&a)
+        },
         |c| match &c.live {
             Some(l) => live::execute(c, l),
             None => execute(c).map(|()| true),

@@ -23,7 +23,7 @@ pub(super) fn validate(genicam: &GenicamArgs, fps: Option<f64>) -> anyhow::Resul
 
 #[cfg(not(feature = "genicam"))]
 pub(super) fn sweep(
-    _: &str,
+    _: &super::Controller,
     _: Option<&str>,
     _: &GenicamArgs,
     _: Option<f64>,
@@ -35,7 +35,7 @@ pub(super) fn sweep(
 /// The sweep: `positions` are offsets from the piezo's present position, um.
 #[cfg(feature = "genicam")]
 pub(super) fn sweep(
-    port: &str,
+    port: &super::Controller,
     camera: Option<&str>,
     genicam: &GenicamArgs,
     fps: Option<f64>,
@@ -44,11 +44,10 @@ pub(super) fn sweep(
     use anyhow::Context as _;
     use zfocus::calibrate::{sweep, Label, SweepPlan};
     use zfocus::camera::genicam::GenicamCamera;
-    use zfocus::{Axis, Stage as _};
+    use zfocus::Axis;
 
     let settings = crate::cli::common::genicam::settings(genicam, fps)?;
-    let mut stage =
-        zfocus::SerialStage::open(port).with_context(|| format!("cannot open {port}"))?;
+    let mut stage = port.open()?;
     let status = stage.status()?;
     let piezo = status
         .axis(Axis::Piezo)
@@ -83,16 +82,16 @@ pub(super) fn sweep(
     // Ctrl-C, SIGTERM or a failed step stop the piezo this sweep moved (common::stopping).
     let _critical = zfocus::interrupt::Critical::enter();
     let bar = crate::cli::common::progress(positions.len(), "sweep");
-    let swept = sweep(&mut stage, &mut cam, &plan, |_| bar.inc(1)).map_err(anyhow::Error::from);
+    let swept = sweep(stage.as_mut(), &mut cam, &plan, |_| bar.inc(1)).map_err(anyhow::Error::from);
     bar.finish_and_clear();
     cam.stop();
-    let swept = crate::cli::common::stopping(&mut stage, swept)?;
+    let swept = crate::cli::common::stopping(stage.as_mut(), swept)?;
     let c = cam.counters();
     Ok(Sweep {
         frames: swept.frames,
         z_um: swept.z_um,
         what: format!(
-            "piezo sweep of the controller on {port} about {centre_um:.3} um with camera {} ({} frames; stream: {} incomplete dropped, {} never arrived)",
+            "piezo sweep of {port} about {centre_um:.3} um with camera {} ({} frames; stream: {} incomplete dropped, {} never arrived)",
             camera.map_or_else(|| "gige".to_owned(), |id| format!("gige:{id}")),
             positions.len(),
             c.incomplete,

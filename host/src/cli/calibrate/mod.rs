@@ -45,6 +45,11 @@ Where the stack comes from:
   --sim --scene platform-a --z-from-um -3 --z-to-um 3 --step-um 0.01
         sweeps the simulated rig's piezo over that defocus range (through the real
         controller over its pseudo-terminal) and renders a frame at each step.
+  --port PATH --camera gige[:ID]   sweeps a controller's piezo about where it is,
+        with a live camera (--camera sim:SCENE: the simulated camera, rendering
+        where the controller says the piezo is).
+  --piezo pi-gcs:PATH --camera ...   the same on a PI piezo controller (GCS 2).
+  --rig FILE   the controller and the camera from a rig file (README, Rig files).
 
 Features: --features auto (paper 1's rule: the two measures with the highest
 variance after min-max scaling; where a runner-up is within 5 % of the second, a
@@ -57,7 +62,8 @@ Where in each frame: the whole frame (default), --roi x,y,w,h, or --track
 Examples:
   zfocus sim stack --scene platform-a --z-from-um -3 --z-to-um 3 --step-um 0.01 --out stack.tif
   zfocus calibrate --stack stack.tif --features all --out model.json --report report/
-  zfocus calibrate --sim --scene platform-a --z-from-um -3 --z-to-um 3 --step-um 0.006 --out model.json --json";
+  zfocus calibrate --sim --scene platform-a --z-from-um -3 --z-to-um 3 --step-um 0.006 --out model.json --json
+  zfocus calibrate --piezo pi-gcs:/dev/ttyUSB0 --camera gige --out model.json";
 
 /// `zfocus calibrate`: the command line.
 #[derive(Debug, Clone, Args)]
@@ -77,11 +83,19 @@ pub struct CalibrateArgs {
     /// A controller's serial port: sweep its piezo through the Stage trait.
     #[arg(long, value_name = "PATH")]
     pub port: Option<String>,
-    /// The camera of a --port sweep: gige or gige:ID (a live GenICam camera, the
-    /// `genicam` build; the sweep is about the piezo's present position, each frame
+    /// Instead of --port: a vendor piezo controller, pi-gcs:PATH (PI E-709, E-727, E-753
+    /// over GCS 2), swept the same way.
+    #[arg(long, value_name = "KIND:PATH", conflicts_with_all = ["sim", "port", "stack"])]
+    pub piezo: Option<String>,
+    /// A rig file naming the controller and the camera (see README "Rig files"); flags
+    /// given here win over it.
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["sim", "stack"])]
+    pub rig: Option<PathBuf>,
+    /// The camera of a --port (or --piezo) sweep: gige or gige:ID (a live GenICam camera,
+    /// the `genicam` build; the sweep is about the piezo's present position, each frame
     /// labelled with the controller's settled position), or sim:SCENE (the simulated
     /// camera, rendering at the position the controller reports).
-    #[arg(long, value_name = "CAMERA", requires = "port")]
+    #[arg(long, value_name = "CAMERA")]
     pub camera: Option<String>,
     /// With --camera gige: its settings.
     #[command(flatten)]
@@ -161,13 +175,13 @@ enum Source {
         roll_deg: f64,
     },
     Port {
-        port: String,
+        port: Controller,
         scene: String,
         positions: Vec<f64>,
         seed: u64,
     },
     Live {
-        port: String,
+        port: Controller,
         camera: Option<String>,
         genicam: crate::cli::common::genicam::GenicamArgs,
         fps: Option<f64>,
@@ -175,12 +189,68 @@ enum Source {
     },
 }
 
+/// The controller a sweep moves: a zfocus controller on a port (`--port`), or a vendor
+/// piezo controller (`--piezo`).
+#[derive(Debug, Clone)]
+pub(super) enum Controller {
+    Port(String),
+    Piezo(zfocus::composite::DeviceSpec),
+}
+
+impl Controller {
+    /// Opens it, on the wall clock.
+    #[cfg_attr(not(any(feature = "sim", feature = "genicam")), allow(dead_code))]
+    fn open(&self) -> anyhow::Result<Box<dyn zfocus::stage::StageSession>> {
+        Ok(match self {
+            Controller::Port(port) => Box::new(
+                zfocus::SerialStage::open(port).with_context(|| format!("cannot open {port}"))?,
+            ),
+            Controller::Piezo(spec) => Box::new(
+                zfocus::composite::CompositeStage::open(Some(spec), None)
+                    .with_context(|| format!("cannot open {spec}"))?,
+            ),
+        })
+    }
+}
+
+impl std::fmt::Display for Controller {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Controller::Port(port) => write!(f, "the controller on {port}"),
+            Controller::Piezo(spec) => write!(f, "the vendor controller {spec}"),
+        }
+    }
+}
+
 /// The plots `calibrate --report` writes.
 const CALIBRATE_REPORT: &[&str] = &["focus_measures", "gpr_fit", "residuals"];
 /// Most frames a calibration takes (the fit is O(n^3)).
 const MAX_FRAMES: usize = zfocus::depth::gp::MAX_TRAINING_SAMPLES;
 
-fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
+fn validate_calibrate(mut a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
+    if let Some(path) = &a.rig {
+        let file = zfocus::rig_file::RigFile::read(path)?;
+        let mut manipulator = None;
+        file.fill(&mut a.port, &mut a.piezo, &mut manipulator, &mut a.camera);
+        if a.port.is_none() && a.piezo.is_none() {
+            bail!(
+                "calibrate sweeps the piezo: the rig file {} names no piezo controller (nor a zfocus controller's port)",
+                path.display()
+            );
+        }
+    }
+    let controller = match (&a.port, &a.piezo) {
+        (Some(_), Some(_)) => bail!("--piezo names a vendor controller; it excludes --port"),
+        (Some(port), None) => Some(Controller::Port(port.clone())),
+        (None, Some(spec)) => Some(Controller::Piezo(
+            zfocus::composite::DeviceSpec::parse(spec, zfocus::Axis::Piezo)
+                .map_err(|e| anyhow::anyhow!("--piezo: {e}"))?,
+        )),
+        (None, None) => None,
+    };
+    if a.camera.is_some() && controller.is_none() {
+        bail!("--camera is the camera of a controller's sweep: it needs --port PATH or --piezo KIND:PATH");
+    }
     let features: FeatureChoice = a
         .features
         .parse()
@@ -212,7 +282,7 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
             })?,
         };
         Source::Stack { path, z }
-    } else if let Some(port) = &a.port {
+    } else if let Some(port) = &controller {
         match a.camera.as_deref() {
             Some(c) if c == "gige" || c.starts_with("gige:") => {
                 let camera = crate::cli::common::genicam::gige_id(c)?;
@@ -233,7 +303,7 @@ fn validate_calibrate(a: CalibrateArgs) -> anyhow::Result<CalibrateConfig> {
                          camera list`) or sim:SCENE (the simulated camera on this stage)"
                     ),
                     None => bail!(
-                        "calibrate --port needs --camera: gige[:ID] (a live GenICam camera) or \
+                        "calibrate --port/--piezo needs --camera: gige[:ID] (a live GenICam camera) or \
                          sim:SCENE (the simulated camera on this stage); or record the stack with \
                          your acquisition software and run `zfocus calibrate --stack stack.tif --z z.csv`"
                     ),
@@ -427,19 +497,25 @@ fn sim_sweep(
 /// piezo is), with the simulated camera rendering each frame there (the object in focus
 /// at the sweep's centre, 50 um).
 #[cfg(feature = "sim")]
-fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::Result<Sweep> {
+fn port_sweep(
+    port: &Controller,
+    scene: &str,
+    positions: &[f64],
+    seed: u64,
+) -> anyhow::Result<Sweep> {
     use std::cell::RefCell;
     use std::rc::Rc;
     use zfocus::sim::camera::{
         renderer_for, Mount, SimCamera, SimCameraConfig, StageSample, StageTruth, StageTruthError,
     };
     use zfocus::sim::{Scene, Trajectory};
-    use zfocus::{Axis, AxisSelect, SerialStage, Stage, StageInfo, StageStatus};
+    use zfocus::stage::StageSession;
+    use zfocus::{Axis, AxisSelect, Stage, StageInfo, StageStatus};
 
     /// The one stage, shared by the sweep (which moves it) and the camera (which renders
     /// where the controller reports the axes).
     #[derive(Clone)]
-    struct Shared(Rc<RefCell<SerialStage>>);
+    struct Shared(Rc<RefCell<Box<dyn StageSession>>>);
     impl StageTruth for Shared {
         fn sample(&mut self, t_s: f64) -> Result<StageSample, StageTruthError> {
             let s = self.0.borrow_mut().status()?;
@@ -492,9 +568,7 @@ fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::
         );
     }
     let renderer = renderer_for(scene_v).context("cannot set up the simulated camera")?;
-    let stage = Shared(Rc::new(RefCell::new(
-        SerialStage::open(port).with_context(|| format!("cannot open {port}"))?,
-    )));
+    let stage = Shared(Rc::new(RefCell::new(port.open()?)));
     let centre_um = 50.0;
     let mut camera = SimCamera::new(
         renderer,
@@ -523,19 +597,19 @@ fn port_sweep(port: &str, scene: &str, positions: &[f64], seed: u64) -> anyhow::
     let swept =
         sweep(&mut stage.clone(), &mut camera, &plan, |_| bar.inc(1)).map_err(anyhow::Error::from);
     bar.finish_and_clear();
-    let swept = crate::cli::common::stopping(&mut *stage.0.borrow_mut(), swept)?;
+    let swept = crate::cli::common::stopping(stage.0.borrow_mut().as_mut(), swept)?;
     Ok(Sweep {
         frames: swept.frames,
         z_um: swept.z_um,
         what: format!(
-            "piezo sweep of the controller on {port} with the simulated {scene} camera, {} frames",
+            "piezo sweep of {port} with the simulated {scene} camera, {} frames",
             positions.len()
         ),
     })
 }
 
 #[cfg(not(feature = "sim"))]
-fn port_sweep(_: &str, _: &str, _: &[f64], _: u64) -> anyhow::Result<Sweep> {
+fn port_sweep(_: &Controller, _: &str, _: &[f64], _: u64) -> anyhow::Result<Sweep> {
     bail!("this zfocus was built without the simulated camera (feature `sim`)")
 }
 

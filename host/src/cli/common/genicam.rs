@@ -44,6 +44,11 @@ pub struct LiveRigArgs {
     /// mpc200:PATH (Sutter).
     #[arg(long, value_name = "KIND:PATH")]
     pub manipulator: Option<String>,
+    /// A rig file naming the controllers and the camera (see README "Rig files"):
+    /// `port = "PATH"`, or `piezo = "KIND:PATH"` and `manipulator = "KIND:PATH"`, and
+    /// `camera = "gige[:ID]"`. Flags given here win over it, key by key.
+    #[arg(long = "rig", value_name = "FILE")]
+    pub rig_file: Option<std::path::PathBuf>,
     /// With --port (or --piezo/--manipulator): the live camera, gige (the only GenICam
     /// camera found) or gige:ID (see `zfocus camera list`).
     #[arg(long, value_name = "gige[:ID]")]
@@ -54,6 +59,28 @@ pub struct LiveRigArgs {
 }
 
 impl LiveRigArgs {
+    /// Fills in what `--rig FILE` names and no flag did (refused with `--sim`, whose rig
+    /// is the simulated one).
+    pub fn apply_rig_file(&mut self, sim: bool) -> anyhow::Result<()> {
+        let Some(path) = &self.rig_file else {
+            return Ok(());
+        };
+        if sim {
+            anyhow::bail!(
+                "--rig {} names a real rig; it excludes --sim",
+                path.display()
+            );
+        }
+        let file = zfocus::rig_file::RigFile::read(path)?;
+        file.fill(
+            &mut self.port,
+            &mut self.piezo,
+            &mut self.manipulator,
+            &mut self.camera,
+        );
+        Ok(())
+    }
+
     /// Whether vendor controllers were named (`--piezo`, `--manipulator`).
     pub fn vendor(&self) -> bool {
         self.piezo.is_some() || self.manipulator.is_some()

@@ -3,7 +3,8 @@
 //! `genicam` build), from where the manipulator is. The servo is the library's
 //! ([`zfocus::servo::servo`]); the tip's true defocus is unknown here, so success is the
 //! servo's own rule (the verifying frame in the central class) and the true defocus is
-//! reported as unknown.
+//! reported as unknown. With `--manipulator mp285:PATH|mpc200:PATH` instead of `--port`
+//! the manipulator is a Sutter controller driven from the host.
 
 use anyhow::bail;
 
@@ -14,6 +15,8 @@ use crate::cli::common::genicam::gige_id;
 #[cfg_attr(not(feature = "genicam"), allow(dead_code))]
 pub struct Live {
     port: String,
+    /// A Sutter controller (`--manipulator`) instead of a zfocus one on `port`.
+    manipulator: Option<zfocus::composite::DeviceSpec>,
     camera: Option<String>,
     settings: crate::cli::common::genicam::GenicamArgs,
     fps: Option<f64>,
@@ -22,7 +25,22 @@ pub struct Live {
 /// Checks a `--port` run's arguments before anything is opened: the floor and the
 /// region offset must be given (the simulated rig's defaults come from its known focus).
 pub fn validate(a: &ServoArgs) -> anyhow::Result<Live> {
-    let port = a.rig.port.clone().unwrap_or_default();
+    let manipulator = match crate::cli::stage::config::vendor_target(
+        a.rig.piezo.as_deref(),
+        a.rig.manipulator.as_deref(),
+    )? {
+        Some(crate::cli::stage::config::Target::Vendor { piezo, manipulator }) => {
+            if piezo.is_some() {
+                bail!("the servo moves only the manipulator: drop --piezo (it would not be used)");
+            }
+            manipulator
+        }
+        _ => None,
+    };
+    let port = match &manipulator {
+        Some(m) => m.to_string(),
+        None => a.rig.port.clone().unwrap_or_default(),
+    };
     let Some(camera) = a.rig.camera.as_deref() else {
         bail!("servo --port needs --camera gige[:ID]: the live camera that sees the pipette (see `zfocus camera list`)");
     };
@@ -45,6 +63,7 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Live> {
     }
     let live = Live {
         port,
+        manipulator,
         camera,
         settings: a.rig.genicam.clone(),
         fps: a.fps,
@@ -70,17 +89,44 @@ pub fn execute(_: &super::Config, _: &Live) -> anyhow::Result<bool> {
 #[cfg(feature = "genicam")]
 pub fn execute(c: &super::Config, live: &Live) -> anyhow::Result<bool> {
     use anyhow::Context as _;
-    use zfocus::camera::genicam::GenicamCamera;
     use zfocus::cnn::Classifier;
-    use zfocus::servo::check_classifier;
-    use zfocus::{Axis, Stage as _};
 
     let settings = crate::cli::common::genicam::settings(&live.settings, live.fps)?;
-    let mut classifier = Classifier::load_from(&c.model, c.backend)
+    let classifier = Classifier::load_from(&c.model, c.backend)
         .with_context(|| format!("cannot load the depth classifier {}", c.model))?;
     let port = &live.port;
-    let mut stage =
-        zfocus::SerialStage::open(port).with_context(|| format!("cannot open {port}"))?;
+    match &live.manipulator {
+        None => {
+            let mut stage =
+                zfocus::SerialStage::open(port).with_context(|| format!("cannot open {port}"))?;
+            let rig = format!("the controller on {port}");
+            execute_on(c, live, settings, classifier, &mut stage, &rig)
+        }
+        Some(m) => {
+            let mut stage = zfocus::composite::CompositeStage::open(None, Some(m))
+                .with_context(|| format!("cannot open {port}"))?;
+            let rig = format!("vendor controller {m} (the loop runs in the host)");
+            execute_on(c, live, settings, classifier, &mut stage, &rig)
+        }
+    }
+}
+
+/// The run on an open stage: a zfocus controller, or a vendor manipulator controller.
+#[cfg(feature = "genicam")]
+fn execute_on<S: zfocus::stage::StageSession>(
+    c: &super::Config,
+    live: &Live,
+    settings: zfocus::camera::genicam::GenicamSettings,
+    mut classifier: zfocus::cnn::Classifier,
+    stage: &mut S,
+    rig: &str,
+) -> anyhow::Result<bool> {
+    use anyhow::Context as _;
+    use zfocus::camera::genicam::GenicamCamera;
+    use zfocus::servo::check_classifier;
+    use zfocus::Axis;
+
+    let port = &live.port;
     let status = stage.status()?;
     let m = status
         .axis(Axis::Manipulator)
@@ -108,11 +154,18 @@ pub fn execute(c: &super::Config, live: &Live) -> anyhow::Result<bool> {
         .with_context(|| format!("the depth classifier {}", c.model))?;
     // Ctrl-C, SIGTERM or a failed step: the manipulator stops (common::stopping).
     let _critical = zfocus::interrupt::Critical::enter();
-    let outcome = zfocus::servo::servo(&mut stage, &mut camera, &mut classifier, &options)
+    let outcome = zfocus::servo::servo(stage, &mut camera, &mut classifier, &options)
         .map_err(anyhow::Error::from);
     camera.stop();
-    let outcome = crate::cli::common::stopping(&mut stage, outcome)?;
+    let outcome = crate::cli::common::stopping(stage, outcome)?;
     let backend = classifier.backend().describe();
-    super::print_outcome(c, &backend, options.roi_peak_offset_um, false, &outcome);
+    super::print_outcome(
+        c,
+        rig,
+        &backend,
+        options.roi_peak_offset_um,
+        false,
+        &outcome,
+    );
     Ok(outcome.converged)
 }

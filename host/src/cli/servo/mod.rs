@@ -37,7 +37,13 @@ the serial port moves the manipulator (homed first) and the live camera sees the
 pipette; the servo starts where the manipulator is, --floor-um and --roi-offset-um
 must be given (their defaults come from the simulated rig's known focus), and the
 tip's true defocus is unknown, so it is reported as unknown (`null` in --json).
-Ctrl-C or SIGTERM stops the manipulator and exits 130.
+Ctrl-C or SIGTERM stops the manipulator and exits 130. A Sutter manipulator controller
+instead of a zfocus one: --manipulator mp285:PATH or mpc200:PATH (the servo then runs
+in the host; a vendor controller has no zfocus watchdog).
+
+--sim --emulate mp285|mpc200: the simulated rig's manipulator on an emulated Sutter
+controller, byte for byte at its baud rate (9600 or 128000), driven by the host's
+driver: the same runs, with the time each takes over the slower link.
 
 Safety: the tip is never sent below --floor-um (the dish bottom; default 150 um below
 the focal plane): such a move is refused before anything moves and the run stops.
@@ -62,7 +68,9 @@ Examples:
   zfocus servo --sim --start-um 110
   zfocus servo --sim --start-um -80 --json
   zfocus servo --sim --bench --runs 20 --seed 3
-  zfocus servo --port /dev/ttyACM0 --camera gige --floor-um 12350 --roi-offset-um -14.7";
+  zfocus servo --sim --emulate mp285 --bench --runs 20 --seed 3
+  zfocus servo --port /dev/ttyACM0 --camera gige --floor-um 12350 --roi-offset-um -14.7
+  zfocus servo --manipulator mp285:/dev/ttyUSB0 --camera gige --floor-um 12350 --roi-offset-um -14.7";
 
 /// `zfocus servo`: the command line.
 #[derive(Debug, Clone, Args)]
@@ -70,6 +78,11 @@ pub struct ServoArgs {
     /// Run on the simulated rig.
     #[arg(long, conflicts_with = "port")]
     pub sim: bool,
+    /// With --sim: the manipulator on an emulated Sutter controller instead of the
+    /// zfocus one, byte for byte at its baud rate and driven from the host: mp285 (9600
+    /// baud) or mpc200 (128000 baud).
+    #[arg(long, value_name = "KIND", requires = "sim")]
+    pub emulate: Option<String>,
     /// A real rig: --port PATH --camera gige[:ID] and the camera's settings.
     #[command(flatten)]
     pub rig: crate::cli::common::genicam::LiveRigArgs,
@@ -140,8 +153,17 @@ const MAX_START_UM: f64 = 120.0;
 
 /// Checks the command line into a [`Config`].
 pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
-    a.rig.no_vendor("servo")?;
     let live = a.rig.select(a.sim, "servo", "", || live::validate(a))?;
+    let manipulator = match a.emulate.as_deref() {
+        None => None,
+        Some(name) => match zfocus::sim::DeviceKind::from_name(name) {
+            Some(zfocus::sim::DeviceKind::PiE709) => bail!(
+                "--emulate pi-e709: the PI E-709 drives the piezo; the servo moves the manipulator: mp285 or mpc200"
+            ),
+            Some(kind) => Some(kind),
+            None => bail!("--emulate {name}: unknown device; expected mp285 or mpc200"),
+        },
+    };
     if !(a.focus_at_um.is_finite() && (200.0..=24_800.0).contains(&a.focus_at_um)) {
         bail!(
             "--focus-at-um {} must lie in 200..=24800 um (the manipulator's 25 mm travel, with room for the floor and the starts)",
@@ -206,6 +228,7 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Config> {
             roi_offset_um,
             options,
             seed: a.run.seed,
+            manipulator,
         },
         bench: a.run.bench,
         model,
@@ -221,7 +244,11 @@ pub fn main(args: ServoArgs, usage: u8) -> ExitCode {
     run_command(
         args.run.json,
         usage,
-        || validate(&args),
+        || {
+            let mut a = args.clone();
+            a.rig.apply_rig_file(a.sim)?;
+            validate(&a)
+        },
         |c| match &c.live {
             Some(l) => live::execute(c, l),
             None => execute(c),
@@ -273,7 +300,15 @@ fn execute(c: &Config) -> anyhow::Result<bool> {
         Ok(true)
     } else {
         let o = &r.bench.outcomes[0];
-        print_outcome(c, &r.backend, r.roi_offset_um, r.roi_offset_measured, o);
+        let rig = sim_rig_name(&c.plan);
+        print_outcome(
+            c,
+            &rig,
+            &r.backend,
+            r.roi_offset_um,
+            r.roi_offset_measured,
+            o,
+        );
         Ok(o.converged)
     }
 }
@@ -282,10 +317,23 @@ fn opt_um(v: Option<f64>) -> String {
     v.map_or("-".into(), |v| format!("{v:+.2} um"))
 }
 
-/// Prints one run (the classifier's `backend`, the region offset used and whether it
-/// was measured).
+/// The simulated rig `plan` runs on, as the reports name it.
+fn sim_rig_name(plan: &RigServoPlan) -> String {
+    match plan.manipulator {
+        None => "the simulated rig (zfocus controller)".to_owned(),
+        Some(kind) => format!(
+            "the simulated rig with an emulated {} ({} baud; the loop runs in the host)",
+            kind.name(),
+            zfocus::sim::vendor_kind(kind).baud()
+        ),
+    }
+}
+
+/// Prints one run on `rig` (the classifier's `backend`, the region offset used and
+/// whether it was measured).
 fn print_outcome(
     c: &Config,
+    rig: &str,
     backend: &str,
     roi_offset_um: f64,
     roi_offset_measured: bool,
@@ -294,11 +342,12 @@ fn print_outcome(
     if c.json {
         println!(
             "{}",
-            json!({"backend": backend, "roi_offset_um": roi_offset_um,
+            json!({"rig": rig, "backend": backend, "roi_offset_um": roi_offset_um,
                    "roi_offset_measured": roi_offset_measured, "outcome": o})
         );
         return;
     }
+    println!("rig: {rig}");
     println!("classifier: {} on {backend}", c.model);
     println!(
         "{:>5} {:<7} {:>11} {:>10} {:>8} {:>6} {:>12} {:>12}",
@@ -347,14 +396,17 @@ fn print_bench(c: &Config, r: &RigServo) {
     if c.json {
         println!(
             "{}",
-            json!({"seed": c.seed, "success_um": SUCCESS_UM, "backend": r.backend,
-                   "roi_offset_um": r.roi_offset_um, "bench": b})
+            json!({"seed": c.seed, "success_um": SUCCESS_UM, "rig": sim_rig_name(&c.plan),
+                   "backend": r.backend, "roi_offset_um": r.roi_offset_um, "bench": b})
         );
         return;
     }
     println!(
-        "{} servo runs from seeded starts in +-{MAX_START_UM} um (seed {}), {}; success: |tip defocus| <= {SUCCESS_UM} um",
-        b.runs, c.seed, r.backend
+        "{} servo runs from seeded starts in +-{MAX_START_UM} um (seed {}) on {}, {}; success: |tip defocus| <= {SUCCESS_UM} um",
+        b.runs,
+        c.seed,
+        sim_rig_name(&c.plan),
+        r.backend
     );
     println!(
         "success {:.0}% ({} of {}), {} within 5 frames; frames median {} max {}",
@@ -368,6 +420,10 @@ fn print_bench(c: &Config, r: &RigServo) {
     println!(
         "final |defocus|: median {:.2} um, p90 {:.2} um, max {:.2} um; lowest position {:.1} um above the floor",
         b.error_median_um, b.error_p90_um, b.error_max_um, b.lowest_above_floor_um
+    );
+    println!(
+        "time per run on the rig's clock: median {:.2} s, max {:.2} s",
+        b.time_median_s, b.time_max_s
     );
     for s in &b.stops {
         println!("  stopped: {s}");

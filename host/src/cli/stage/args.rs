@@ -55,6 +55,11 @@ pub struct StageArgs {
     #[arg(long, global = true, value_name = "KIND:PATH")]
     pub manipulator: Option<String>,
 
+    /// A rig file naming the controllers (see README "Rig files"): `port = "PATH"`, or
+    /// `piezo = "KIND:PATH"` and `manipulator = "KIND:PATH"`. Flags win over it.
+    #[arg(long = "rig", global = true, value_name = "FILE")]
+    pub rig_file: Option<std::path::PathBuf>,
+
     /// Print exactly one JSON object on stdout, errors too ({"error": "..."}).
     #[arg(long, global = true)]
     pub json: bool,

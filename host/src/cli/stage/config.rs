@@ -104,6 +104,12 @@ pub enum ConfigError {
         "--sim and --port exclude each other: pass one (without --port the simulated rig is used)"
     )]
     SimAndPort,
+    /// A `--rig FILE` that cannot be used (its reason, with the file).
+    #[error("{0}")]
+    RigFile(String),
+    /// --rig with --sim.
+    #[error("--rig names a real rig; it excludes --sim")]
+    RigAndSim,
     /// --piezo or --manipulator with --sim or --port.
     #[error("--piezo and --manipulator name vendor controllers; they exclude --sim and --port")]
     VendorAndPort,
@@ -156,7 +162,22 @@ pub fn vendor_target(
 }
 
 /// Checks parsed arguments and turns them into a [`StageConfig`].
-pub fn validate(args: StageArgs) -> Result<StageConfig, ConfigError> {
+pub fn validate(mut args: StageArgs) -> Result<StageConfig, ConfigError> {
+    if let Some(path) = &args.rig_file {
+        if args.sim {
+            return Err(ConfigError::RigAndSim);
+        }
+        let file = zfocus::rig_file::RigFile::read(path)
+            .map_err(|e| ConfigError::RigFile(e.to_string()))?;
+        // `stage` has no camera; the file's is not used.
+        let mut camera = None;
+        file.fill(
+            &mut args.port,
+            &mut args.piezo,
+            &mut args.manipulator,
+            &mut camera,
+        );
+    }
     let vendor = vendor_target(args.piezo.as_deref(), args.manipulator.as_deref())?;
     let target = match (vendor, args.sim, args.port) {
         (Some(_), true, _) | (Some(_), _, Some(_)) => return Err(ConfigError::VendorAndPort),
