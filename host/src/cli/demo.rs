@@ -25,7 +25,8 @@ use zfocus::report::{Chart, Series};
 use zfocus::servo::{ServoOptions, ServoOutcome};
 use zfocus::sim::rig::{RigCamera, RigCameraConfig};
 use zfocus::sim::servo::RigServoPlan;
-use zfocus::{Axis, AxisSelect, Stage as _};
+use zfocus::sim::DeviceKind;
+use zfocus::{Axis, AxisSelect};
 
 use crate::cli::common::run_command;
 
@@ -45,8 +46,13 @@ peripherals behind a pseudo-terminal, and the physically based camera), in one r
 It prints a table as it goes and writes --out (default demo-report/): summary.json,
 autofocus.csv, lock.csv, servo.csv and plots (PNG and SVG) of each part.
 
-Example:
+--emulate pi-e709,mp285: the same on a lab's own stages, emulated byte for byte at
+their baud rates: a PI E-709 piezo controller for parts 1-3 and a Sutter MP-285 (or
+mpc200) for part 4, driven by the host's drivers, the filter and the lock in the host.
+
+Examples:
   zfocus demo
+  zfocus demo --emulate pi-e709,mp285 --out /tmp/zfocus-demo-vendor
   zfocus demo --out /tmp/zfocus-demo --seed 2 --json";
 
 /// `zfocus demo`: the command line.
@@ -55,6 +61,12 @@ pub struct DemoArgs {
     /// Run on the simulated rig (the default, and so far the only rig with a camera).
     #[arg(long)]
     pub sim: bool,
+    /// Vendor controllers emulated byte for byte instead of the zfocus controller, the
+    /// loops then running in the host: pi-e709 (the piezo: parts 1-3), mp285 or mpc200
+    /// (the manipulator: part 4), comma-separated, e.g. pi-e709,mp285. An axis not
+    /// named stays on the zfocus controller.
+    #[arg(long, value_name = "KINDS", value_delimiter = ',')]
+    pub emulate: Vec<String>,
     /// The report folder (created if missing); report files already in it are refused
     /// unless --force.
     #[arg(long, value_name = "DIR", default_value = "demo-report")]
@@ -96,6 +108,7 @@ pub fn main(args: DemoArgs, usage: u8) -> ExitCode {
             if args.out.as_os_str().is_empty() {
                 bail!("--out must name a folder");
             }
+            emulated(&args)?;
             let mut names = vec!["summary.json".to_owned()];
             names.extend(["autofocus.csv", "lock.csv", "servo.csv"].map(String::from));
             names.extend(crate::cli::common::report_files(&[
@@ -125,43 +138,51 @@ macro_rules! say {
 /// library's default options, the floor 150 um below focus, the region offset measured.
 const SERVO_FOCUS_UM: f64 = 12_500.0;
 
-fn servo_plan(a: &DemoArgs) -> RigServoPlan {
+/// The emulated devices `--emulate` names: the piezo's and the manipulator's (either
+/// `None`: the zfocus controller).
+fn emulated(a: &DemoArgs) -> anyhow::Result<(Option<DeviceKind>, Option<DeviceKind>)> {
+    let mut kinds = Vec::new();
+    for name in &a.emulate {
+        let kind = DeviceKind::from_name(name.trim()).ok_or_else(|| {
+            anyhow::anyhow!("--emulate {name}: unknown device; expected pi-e709, mp285 or mpc200")
+        })?;
+        kinds.push(kind);
+    }
+    if !kinds.is_empty() {
+        zfocus::sim::check_devices(&kinds)
+            .map_err(|e| anyhow::anyhow!("--emulate {}: {e}", a.emulate.join(",")))?;
+    }
+    let piezo = kinds.iter().copied().find(|&k| k == DeviceKind::PiE709);
+    let manipulator = kinds.iter().copied().find(|&k| k != DeviceKind::PiE709);
+    Ok((piezo, manipulator))
+}
+
+fn servo_plan(a: &DemoArgs, manipulator: Option<DeviceKind>) -> RigServoPlan {
     RigServoPlan {
         starts_um: vec![SERVO_START_UM],
         focus_at_um: SERVO_FOCUS_UM,
         roi_offset_um: None,
         options: ServoOptions::with_floor(SERVO_FOCUS_UM - 150.0),
         seed: a.seed,
-        manipulator: None,
+        manipulator,
     }
 }
 
-fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
+/// Parts 1-3 on the platform: calibration, autofocus, the lock under drift, on `stage`
+/// (a zfocus controller, or an emulated PI piezo controller with the loop in the host).
+fn platform_parts<S: zfocus::stage::Stage + zfocus::autofocus::FocusLockStage>(
+    a: &DemoArgs,
+    rig: &zfocus::sim::SimRig,
+    stage: &mut S,
+) -> anyhow::Result<Platform> {
     use zfocus::sim::{Scene, Trajectory};
-    use zfocus::sim::{SimConfig, SimSession};
 
-    let started = Instant::now();
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create the report folder {}", a.out.display()))?;
     let platform = Scene::by_name("platform-a")?;
-    let sim = SimSession::spawn(SimConfig {
-        seed: a.seed,
-        ..SimConfig::stepped()
-    })
-    .context("cannot start the simulated rig")?;
-    let rig = sim.rig();
-    let mut stage = sim.stage().context("cannot open the rig's port")?;
     let cam_config = RigCameraConfig {
         focus_um: FOCUS_UM,
         fps: 50.0,
         seed: a.seed,
     };
-    say!(
-        a,
-        "zfocus demo on the simulated rig ({}), report in {}",
-        rig.port_path(),
-        a.out.display()
-    );
 
     // 1. Calibration.
     let t = Instant::now();
@@ -172,7 +193,7 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
         step_um: 0.02,
         scene: Some("platform-a".into()),
     };
-    let model = calibrate_sweep(&mut stage, &mut camera, Axis::Piezo, &sweep)
+    let model = calibrate_sweep(stage, &mut camera, Axis::Piezo, &sweep)
         .context("calibrating the GPR on platform-a")?;
     let estimator = DepthEstimator::new(model)?;
     let features = estimator.model().features().join(", ");
@@ -203,7 +224,7 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
     for s in &strategies {
         stage.move_to(Axis::Piezo, FOCUS_UM + START_UM)?;
         stage.wait_settled(AxisSelect::One(Axis::Piezo), 5.0)?;
-        let o = run(&mut stage, &mut camera, Some(&estimator), fc, s)
+        let o = run(stage, &mut camera, Some(&estimator), fc, s)
             .with_context(|| format!("autofocus by {}", s.name()))?;
         let first = outcomes.first().map_or(o.frames, |f| f.frames).max(1);
         say!(
@@ -234,7 +255,7 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
         drift.clone(),
     )?;
     let frames = (LOCK_S * LOCK_FPS).round() as usize;
-    let focuser = Focuser::new(&mut stage, &mut camera, Some(&estimator), fc)?;
+    let focuser = Focuser::new(stage, &mut camera, Some(&estimator), fc)?;
     let rows = hold(focuser, 0.0, frames).context("holding the focus lock")?;
     drop(camera);
     let settle_s = 1.0;
@@ -255,22 +276,105 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
         100.0 * locked_share,
         t.elapsed().as_secs_f64()
     );
-    drop(stage);
-    sim.shutdown();
+    Ok(Platform {
+        estimator,
+        outcomes,
+        rows,
+        drift,
+        lock_rms,
+        drift_rms,
+        locked_share,
+        settle_s,
+    })
+}
+
+/// What the platform parts (1-3) measured.
+struct Platform {
+    estimator: DepthEstimator,
+    outcomes: Vec<Outcome>,
+    rows: Vec<HoldRow>,
+    drift: zfocus::sim::Trajectory,
+    lock_rms: f64,
+    drift_rms: f64,
+    locked_share: f64,
+    settle_s: f64,
+}
+
+fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
+    use zfocus::sim::{EmulatedSession, SimConfig, SimSession};
+
+    let started = Instant::now();
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create the report folder {}", a.out.display()))?;
+    let (piezo_device, manipulator_device) = emulated(a)?;
+    let config = SimConfig {
+        seed: a.seed,
+        ..SimConfig::stepped()
+    };
+    let (platform, platform_rig) = match piezo_device {
+        None => {
+            let sim = SimSession::spawn(config).context("cannot start the simulated rig")?;
+            let mut stage = sim.stage().context("cannot open the rig's port")?;
+            let on = format!("the zfocus controller on {}", sim.port_path());
+            say!(
+                a,
+                "zfocus demo on the simulated rig ({on}), report in {}",
+                a.out.display()
+            );
+            let p = platform_parts(a, sim.rig(), &mut stage)?;
+            drop(stage);
+            sim.shutdown();
+            (p, on)
+        }
+        Some(kind) => {
+            let sim =
+                EmulatedSession::spawn(config, &[kind]).context("cannot start the emulated rig")?;
+            let mut stage = sim.stage().context("cannot open the emulated controller")?;
+            let on = format!(
+                "an emulated {} ({}; filter and lock in the host)",
+                kind.name(),
+                stage.describe()
+            );
+            say!(
+                a,
+                "zfocus demo on the simulated rig with {on}, report in {}",
+                a.out.display()
+            );
+            let p = platform_parts(a, sim.rig(), &mut stage)?;
+            drop(stage);
+            sim.shutdown();
+            (p, on)
+        }
+    };
+    let Platform {
+        estimator,
+        outcomes,
+        rows,
+        drift,
+        lock_rms,
+        drift_rms,
+        locked_share,
+        settle_s,
+    } = platform;
 
     // 4. The pipette.
     let t = Instant::now();
     let mut classifier = Classifier::load_from(servo_model, a.backend)
         .with_context(|| format!("cannot load the depth classifier {servo_model}"))?;
     let backend = classifier.backend().describe();
-    let servo = zfocus::sim::servo::run_on_rig(&servo_plan(a), &mut classifier, |_, _| ())
+    let plan = servo_plan(a, manipulator_device);
+    let servo_rig = match manipulator_device {
+        None => "the zfocus controller".to_owned(),
+        Some(kind) => format!("an emulated {} (the servo in the host)", kind.name()),
+    };
+    let servo = zfocus::sim::servo::run_on_rig(&plan, &mut classifier, |_, _| ())
         .with_context(|| format!("the depth classifier {servo_model}"))?;
     let Some(so) = servo.bench.outcomes.first() else {
         bail!("the servo made no run");
     };
     say!(
         a,
-        "\n4. pipette servo from {SERVO_START_UM:+} um ({}; region offset {:.1} um, measured):",
+        "\n4. pipette servo from {SERVO_START_UM:+} um on {servo_rig} ({}; region offset {:.1} um, measured):",
         backend,
         servo.roi_offset_um
     );
@@ -314,6 +418,7 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
     let files = write_report(&a.out, &outcomes, &rows, &drift, so)?;
     let summary = json!({
         "seed": a.seed,
+        "rig": {"platform": platform_rig, "servo": servo_rig},
         "calibration": {"scene": "platform-a", "frames": 301, "features": estimator.model().features()},
         "autofocus": outcomes.iter().map(|o| json!({
             "strategy": o.strategy, "frames": o.frames, "travel_um": o.travel_um,

@@ -26,7 +26,7 @@ pub use zfocus_hil_sim::camera::{
     frame_seed, BitDepth, CameraConfig, CameraError, Microscope, PipetteParams, RandomWalk, Scene,
     SceneRenderer, Trajectory, MAX_DEFOCUS_UM,
 };
-pub use zfocus_hil_sim::emulate::DeviceKind;
+pub use zfocus_hil_sim::emulate::{check_devices, DeviceKind};
 pub use zfocus_hil_sim::{
     BootState, ClockMode, FaultRates, LinkFaults, RigClock, SimConfig, SimError, SimRig,
 };
@@ -189,6 +189,11 @@ impl EmulatedSession {
     /// The rig, for its truth, its clock and its camera.
     pub fn rig(&self) -> &SimRig {
         &self.rig
+    }
+
+    /// Stops the rig thread and closes the ptys (also done on drop).
+    pub fn shutdown(self) {
+        self.rig.shutdown();
     }
 
     /// The emulated devices, in the order of their ports.

@@ -5,12 +5,53 @@ use crate::support::{one_json_object, stderr, zfocus, Scratch};
 
 #[test]
 fn demo_tells_the_whole_story_and_writes_its_report() {
+    let v = demo_checked("demo-test", &[]);
+    assert!(v["rig"]["platform"]
+        .as_str()
+        .expect("rig")
+        .starts_with("the zfocus controller on /dev/pts/"));
+    assert_eq!(v["rig"]["servo"], "the zfocus controller");
+}
+
+#[test]
+fn demo_tells_the_same_story_on_emulated_vendor_controllers() {
+    // Issue 22: a PI E-709 for the platform, a Sutter MP-285 for the pipette, emulated
+    // byte for byte; the same thresholds hold with the loops in the host.
+    let v = demo_checked("demo-vendor", &["--emulate", "pi-e709,mp285"]);
+    let platform = v["rig"]["platform"].as_str().expect("rig");
+    assert!(
+        platform.starts_with("an emulated pi-e709 (piezo pi-gcs:/dev/pts/")
+            && platform.ends_with("; filter and lock in the host)"),
+        "{platform}"
+    );
+    assert_eq!(
+        v["rig"]["servo"],
+        "an emulated mp285 (the servo in the host)"
+    );
+    let out = zfocus(&[
+        "demo",
+        "--emulate",
+        "mp285,mpc200",
+        "--out",
+        "/nonexistent/x",
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(
+        stderr(&out).contains("would both drive the manipulator"),
+        "{}",
+        stderr(&out)
+    );
+}
+
+/// Runs the demo with `extra` arguments into a fresh folder under `name`, checks its
+/// figures and its report, and returns its summary.
+fn demo_checked(name: &str, extra: &[&str]) -> serde_json::Value {
     // The demo makes its --out folder itself.
-    let scratch = Scratch::new("demo-test");
+    let scratch = Scratch::new(name);
     let dir = scratch.join("report");
     let model =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/pipette-depth.onnx");
-    let out = zfocus(&[
+    let mut args = vec![
         "demo",
         "--out",
         dir.to_str().expect("utf-8 path"),
@@ -19,7 +60,9 @@ fn demo_tells_the_whole_story_and_writes_its_report() {
         "--backend",
         "tract",
         "--json",
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let out = zfocus(&args);
     assert!(out.status.success(), "{}", stderr(&out));
     let v = one_json_object(&out);
     let af = v["autofocus"].as_array().expect("autofocus runs");
@@ -70,6 +113,7 @@ fn demo_tells_the_whole_story_and_writes_its_report() {
     }
     let lock_csv = std::fs::read_to_string(dir.join("lock.csv")).expect("lock.csv");
     assert_eq!(lock_csv.lines().count(), 401);
+    v
 }
 
 #[test]
