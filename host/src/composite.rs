@@ -15,7 +15,9 @@
 use std::time::Duration;
 
 use zfocus_firmware::Instant;
-use zfocus_protocol::{FocusState, MeasurementKind, Rejection};
+use zfocus_protocol::{
+    ErrorCode, FilterTuning, FocusState, LockTuning, MeasurementKind, Rejection,
+};
 
 use crate::autofocus::FocusLockStage;
 use crate::clock::{Clock, WallClock};
@@ -199,6 +201,8 @@ pub struct CompositeStage {
     started: [bool; 2],
     /// The filter and the lock, in the host (made with the piezo's limits on first use).
     host_loop: Option<HostLoop>,
+    /// The host loop's tuning (the controller's defaults unless retuned).
+    tuning: (FilterTuning, LockTuning),
 }
 
 fn slot(axis: Axis) -> usize {
@@ -246,6 +250,10 @@ impl CompositeStage {
             clock,
             started: [false; 2],
             host_loop: None,
+            tuning: (
+                zfocus_firmware::default_filter_tuning(),
+                zfocus_firmware::default_lock_tuning(),
+            ),
         })
     }
 
@@ -388,7 +396,8 @@ impl CompositeStage {
                 .copied()
                 .ok_or(StageError::NoSuchAxis { axis: Axis::Piezo })?;
             let status = piezo.stage.status()?;
-            let mut l = HostLoop::new((axis.min_um, axis.max_um));
+            let mut l =
+                HostLoop::with_tuning((axis.min_um, axis.max_um), self.tuning.0, self.tuning.1);
             if let Some(a) = status.axis(Axis::Piezo) {
                 l.observe(now, a.target_um);
             }
@@ -403,6 +412,51 @@ impl CompositeStage {
             .as_mut()
             .ok_or(StageError::NoSuchAxis { axis: Axis::Piezo })?;
         Ok((l, piezo.stage.as_mut(), now))
+    }
+
+    /// Retunes the host's depth filter, checked as the zfocus controller checks it (the
+    /// filter restarts at the next measurement). Refused while the lock is engaged.
+    pub fn set_filter_tuning(&mut self, t: FilterTuning) -> Result<(), StageError> {
+        zfocus_firmware::validate_filter_tuning(&t).map_err(|field| StageError::Refused {
+            action: "filter tuning".to_owned(),
+            axis: None,
+            code: ErrorCode::InvalidTuning { field },
+        })?;
+        self.retune("filter tuning")?;
+        self.tuning.0 = t;
+        Ok(())
+    }
+
+    /// Retunes the host's focus lock, checked as the zfocus controller checks it. Offload
+    /// to the manipulator is a zfocus controller's (its stepper runs beside the lock):
+    /// here it is refused. Refused while the lock is engaged.
+    pub fn set_lock_tuning(&mut self, t: LockTuning) -> Result<(), StageError> {
+        let refused = |field| StageError::Refused {
+            action: "lock tuning".to_owned(),
+            axis: None,
+            code: ErrorCode::InvalidTuning { field },
+        };
+        zfocus_firmware::validate_lock_tuning(&t).map_err(refused)?;
+        if t.offload_band_nm != 0 {
+            return Err(refused(zfocus_protocol::TuningField::OffloadBand));
+        }
+        self.retune("lock tuning")?;
+        self.tuning.1 = t;
+        Ok(())
+    }
+
+    /// Drops the host loop so that it is made again with new tuning; refused while it
+    /// holds the focus.
+    fn retune(&mut self, action: &str) -> Result<(), StageError> {
+        if self.host_loop.as_ref().is_some_and(HostLoop::is_engaged) {
+            return Err(StageError::Refused {
+                action: action.to_owned(),
+                axis: None,
+                code: ErrorCode::Busy,
+            });
+        }
+        self.host_loop = None;
+        Ok(())
     }
 
     /// Where the depth filter and the focus lock run on this rig: always the host.

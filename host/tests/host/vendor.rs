@@ -565,3 +565,90 @@ fn the_servo_runs_on_an_emulated_mpc200_through_the_command_line() {
         .to_owned();
     assert!(e.contains("the PI E-709 drives the piezo"), "{e}");
 }
+
+/// Feeds `stage`'s filter 60 noisy measurements of an object moving at 20 um/s, one every
+/// 10 ms of `rig`'s time, and returns the filter's defocus after each, nm.
+fn filtered(stage: &mut dyn zfocus::track::TrackStage, rig: &SimRig) -> Vec<f32> {
+    let mut out = Vec::new();
+    for i in 0..60u32 {
+        stage
+            .pause(WallDuration::from_millis(10))
+            .expect("time passes");
+        let t_us = rig.now().as_micros();
+        // A fixed, deterministic "noise" of +-15 nm.
+        let noise = 0.015 * f64::from(((i * 7919) % 13) as i32 - 6) / 6.0;
+        let value = 0.02 * f64::from(i) + noise;
+        let accepted = stage
+            .measurement(
+                t_us,
+                zfocus_protocol::MeasurementKind::Absolute,
+                value,
+                0.02,
+            )
+            .expect("sent");
+        assert!(accepted.is_ok(), "frame {i}: {accepted:?}");
+        out.push(stage.focus_state().expect("state").defocus_nm);
+    }
+    out
+}
+
+#[test]
+fn the_host_filter_takes_the_controllers_tuning_and_refuses_what_it_refuses() {
+    // Issue 22: `track --piezo ... --process-noise Q` retunes the host's filter as it
+    // retunes a zfocus controller's; the two then give the same estimates.
+    use zfocus::sim::SimSession;
+    let tuned = zfocus_protocol::FilterTuning {
+        process_noise_nm2_per_s3: 1.0e11,
+        ..zfocus_firmware::default_filter_tuning()
+    };
+    let sim = SimSession::stepped().expect("rig");
+    let mut controller = sim.stage().expect("stage");
+    controller
+        .set_filter_tuning(tuned)
+        .expect("controller tuned");
+    let on_controller = filtered(&mut controller, sim.rig());
+
+    let pi = emulator(DeviceKind::PiE709);
+    let mut host = composite(Some(&pi), None);
+    host.set_filter_tuning(tuned).expect("host tuned");
+    let in_host = filtered(&mut host, &pi);
+
+    let pi_default = emulator(DeviceKind::PiE709);
+    let mut default = composite(Some(&pi_default), None);
+    let by_default = filtered(&mut default, &pi_default);
+
+    let worst = on_controller
+        .iter()
+        .zip(&in_host)
+        .map(|(c, h)| (c - h).abs())
+        .fold(0.0f32, f32::max);
+    // Within 1 nm: the controller compensates the piezo's sensed position (0.5 nm RMS of
+    // sensor noise on the zfocus rig), the host its commanded one.
+    assert!(worst <= 1.0, "host and controller differ by {worst} nm");
+    let apart = by_default
+        .iter()
+        .zip(&in_host)
+        .map(|(d, h)| (d - h).abs())
+        .fold(0.0f32, f32::max);
+    assert!(apart >= 8.0, "the tuning changed nothing ({apart} nm)");
+
+    // What the controller refuses, the host refuses: a bad value, offload, and any
+    // retuning while the lock holds the focus.
+    let bad = zfocus_protocol::FilterTuning {
+        process_noise_nm2_per_s3: f32::NAN,
+        ..tuned
+    };
+    let e = host.set_filter_tuning(bad).expect_err("NaN");
+    assert!(matches!(e, StageError::Refused { .. }), "{e}");
+    let offload = zfocus_protocol::LockTuning {
+        offload_band_nm: 10_000,
+        ..zfocus_firmware::default_lock_tuning()
+    };
+    assert!(host.set_lock_tuning(offload).is_err());
+    use zfocus::autofocus::FocusLockStage as _;
+    host.focus_lock(true, 0.0).expect("lock engaged");
+    let e = host.set_filter_tuning(tuned).expect_err("busy");
+    assert!(e.to_string().contains("filter tuning refused"), "{e}");
+    host.focus_lock(false, 0.0).expect("released");
+    host.set_filter_tuning(tuned).expect("free again");
+}

@@ -174,7 +174,8 @@ pub struct TrackArgs {
     /// Platforms: a GPR model from `zfocus calibrate` (default: calibrate first on the rig).
     #[arg(long, value_name = "FILE")]
     pub model: Option<PathBuf>,
-    /// Process noise of the controller's filter, nm^2/s^3.
+    /// Process noise of the depth filter, nm^2/s^3: the controller's, or on vendor
+    /// controllers (--piezo) the host's, checked the same way.
     #[arg(long, value_name = "Q")]
     pub process_noise: Option<f32>,
     /// Factor on the GPR's sigma before it is sent as the measurement's variance:

@@ -21,8 +21,11 @@ pub(super) fn validate(a: &TrackArgs) -> anyhow::Result<()> {
         if piezo.is_none() {
             bail!("track follows the object with the piezo: --piezo pi-gcs:PATH is needed");
         }
-        if a.process_noise.is_some() || super::offload_tuning(a)?.is_some() {
-            bail!("--process-noise and the offload tuning set a zfocus controller's filter and lock; on vendor controllers the host's loop runs with the controller's defaults");
+        if super::offload_tuning(a)?.is_some() {
+            bail!("--offload-band-um hands the piezo's travel to the manipulator beside a zfocus controller's lock; the host's lock on vendor controllers does not offload");
+        }
+        if let Some(q) = a.process_noise {
+            crate::cli::common::trace::tuning(Some(q), None)?;
         }
     }
     gige_id(camera)?;
@@ -159,6 +162,9 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
             let mut stage =
                 zfocus::composite::CompositeStage::open(piezo.as_ref(), manipulator.as_ref())
                     .context("cannot open the vendor controllers")?;
+            if let Some(q) = a.process_noise {
+                stage.set_filter_tuning(crate::cli::common::trace::tuning(Some(q), None)?)?;
+            }
             let on = stage.describe();
             run_on(a, id, settings, est, sigma_scale, frames, &mut stage, &on)
         }
