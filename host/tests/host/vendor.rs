@@ -652,3 +652,65 @@ fn the_host_filter_takes_the_controllers_tuning_and_refuses_what_it_refuses() {
     host.focus_lock(false, 0.0).expect("released");
     host.set_filter_tuning(tuned).expect("free again");
 }
+
+#[test]
+fn a_rig_file_names_both_controllers_of_one_emulated_rig() {
+    // One emulator process, two devices on one plant (zfocus-sim serve --emulate
+    // pi-e709,mp285 does the same), named once in a rig file for every command.
+    let sim = zfocus::sim::EmulatedSession::spawn(
+        zfocus_hil_sim::SimConfig::default(),
+        &[DeviceKind::PiE709, DeviceKind::Mp285],
+    )
+    .expect("emulators");
+    let specs = sim.specs();
+    assert_eq!(specs.len(), 2);
+    let dir = crate::support::Scratch::new("rig-file");
+    let file = dir.path("rig.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "# the lab's rig\npiezo = \"{}\"\nmanipulator = \"{}\"\n",
+            specs[0], specs[1]
+        ),
+    )
+    .expect("rig file");
+    let stage = |args: &[&str]| {
+        let mut all = vec!["stage", "--rig", &file, "--json"];
+        all.extend_from_slice(args);
+        let o = crate::support::zfocus(&all);
+        (o.status.code(), crate::support::one_json_object(&o))
+    };
+    let (code, info) = stage(&["info"]);
+    assert_eq!(code, Some(0), "{info}");
+    assert_eq!(info["axes"].as_array().map(Vec::len), Some(2), "{info}");
+
+    let before = sim.rig().truth();
+    let (code, v) = stage(&["move", "--axis", "piezo", "--to-um", "20"]);
+    assert_eq!(code, Some(0), "{v}");
+    let (code, v) = stage(&["move", "--axis", "manipulator", "--by-um", "100"]);
+    assert_eq!(code, Some(0), "{v}");
+    let after = sim.rig().truth();
+    assert!(
+        (after.piezo_nm - 20_000.0).abs() < 20.0,
+        "{}",
+        after.piezo_nm
+    );
+    let moved = after.manipulator_nm - before.manipulator_nm;
+    assert!((moved - 100_000.0).abs() < 50.0, "{moved}");
+
+    // A flag wins over the file: --manipulator names another (absent) device, so only
+    // that device is tried, and the failure names it.
+    let (code, v) = stage(&["--manipulator", "mpc200:/nonexistent/tty", "status"]);
+    assert_eq!(code, Some(1), "{v}");
+    assert!(
+        v["error"].as_str().unwrap().contains("/nonexistent/tty"),
+        "{v}"
+    );
+    // --sim and a rig file exclude each other.
+    let (code, v) = stage(&["--sim", "status"]);
+    assert_eq!(code, Some(2), "{v}");
+    assert!(
+        v["error"].as_str().unwrap().contains("excludes --sim"),
+        "{v}"
+    );
+}

@@ -284,7 +284,23 @@ fn run(c: &Config) -> anyhow::Result<RigServo> {
             );
         }
     })
-    .with_context(|| format!("the depth classifier {}", c.model))?;
+    .map_err(|e| {
+        // Name the model where the fault is the model's, not the rig's.
+        use zfocus::servo::ServoError;
+        use zfocus::sim::servo::RigServoError;
+        let the_model = matches!(
+            &e,
+            RigServoError::Servo(
+                ServoError::Cnn(_) | ServoError::Misfit(_) | ServoError::NoDepthHead(_)
+            )
+        );
+        let e = anyhow::Error::from(e);
+        if the_model {
+            e.context(format!("the depth classifier {}", c.model))
+        } else {
+            e
+        }
+    })?;
     Ok(RigServo {
         backend: classifier.backend().describe(),
         roi_offset_um: r.roi_offset_um,
