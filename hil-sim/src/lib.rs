@@ -7,8 +7,11 @@
 //! embedded-hal traits (and the firmware's `PositionSensor`) on top of the plant.
 //! `engine` runs the real `zfocus_firmware::Controller` on those peripherals in
 //! controller time, behind the `faults` injectors; `boot` scripts it to a boot state.
-//! `rig` puts the engine on a thread behind the `pty`, driven by the `clock`. Nothing
-//! here reaches into the firmware's internals: only its public API.
+//! `emulate` holds vendor controllers (PI GCS 2, Sutter MP-285 and MPC-200) byte for byte
+//! on the same plant, one or two of them (a piezo's and a manipulator's) per rig.
+//! `rig` puts the engine (the controller's or the devices') on a thread behind one `pty`
+//! per serial port, driven by the `clock`. Nothing here reaches into the firmware's
+//! internals: only its public API.
 
 mod boot;
 pub mod camera;

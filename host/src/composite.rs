@@ -507,6 +507,7 @@ impl Stage for CompositeStage {
     }
 
     fn status(&mut self) -> Result<StageStatus, StageError> {
+        let asked = self.clock.elapsed();
         let mut merged: Option<StageStatus> = None;
         for (axis, d) in self.devices(AxisSelect::All) {
             let status = d.stage.status()?;
@@ -530,8 +531,13 @@ impl Stage for CompositeStage {
             }
         }
         let mut status = merged.ok_or(StageError::NoSuchAxis { axis: Axis::Piezo })?;
-        // One time base for the whole rig: this stage's clock (the host loop's).
-        status.controller_time_s = self.clock.elapsed().as_secs_f64();
+        // One time base for the whole rig: this stage's clock (the host loop's), at the
+        // middle of the queries. A caller that maps its clock onto the rig's from the
+        // round trip (a camera's `sync_controller`) assumes the time was read half-way; read
+        // at the end, a 9600-baud MP-285 (15.8 ms a query) put every frame 8 ms in the
+        // future of the host loop, which refused them all.
+        let answered = self.clock.elapsed();
+        status.controller_time_s = (asked.as_secs_f64() + answered.as_secs_f64()) / 2.0;
         Ok(status)
     }
 
@@ -705,8 +711,9 @@ mod tests {
         axis: Axis,
         log: Arc<Mutex<Vec<String>>>,
         position_um: f64,
-        /// Its waits take 1 s of this clock.
+        /// Its waits take 1 s of this clock, its status queries `query`.
         time: Arc<Mutex<Duration>>,
+        query: Duration,
     }
 
     /// A clock that moves only when a fake axis waits.
@@ -734,6 +741,7 @@ mod tests {
                     log: log.clone(),
                     position_um: 10.0,
                     time: Arc::default(),
+                    query: Duration::ZERO,
                 }),
                 spec: format!("fake:{axis}"),
             }
@@ -768,6 +776,7 @@ mod tests {
             })
         }
         fn status(&mut self) -> Result<StageStatus, StageError> {
+            *self.time.lock().unwrap() += self.query;
             Ok(StageStatus {
                 controller_time_s: 0.0,
                 axes: vec![AxisState {
@@ -948,6 +957,7 @@ mod tests {
                 log: log.clone(),
                 position_um: 0.0,
                 time: time.clone(),
+                query: Duration::ZERO,
             });
             Some(d)
         };
@@ -963,5 +973,36 @@ mod tests {
             ["piezo wait 3", "manipulator wait 2"],
             "the second device waits for what the first left"
         );
+    }
+
+    #[test]
+    fn the_rigs_time_in_a_status_is_read_half_way_through_its_queries() {
+        // A PI answers in 2 ms, an MP-285 in 16 ms: a clock mapped from the round trip
+        // (a camera's sync) takes the time as read at the middle, 9 ms here.
+        let log: Arc<Mutex<Vec<String>>> = Arc::default();
+        let time: Arc<Mutex<Duration>> = Arc::default();
+        let axis = |a, ms| AxisDevice {
+            stage: Box::new(FakeAxis {
+                axis: a,
+                log: log.clone(),
+                position_um: 0.0,
+                time: time.clone(),
+                query: Duration::from_millis(ms),
+            }),
+            spec: format!("fake:{a}"),
+        };
+        let mut s = CompositeStage::with_clock(
+            Some(axis(Axis::Piezo, 2)),
+            Some(axis(Axis::Manipulator, 16)),
+            Box::new(TestClock(time.clone())),
+        )
+        .unwrap();
+        let status = s.status().unwrap();
+        assert!(
+            (status.controller_time_s - 0.009).abs() < 1e-9,
+            "{}",
+            status.controller_time_s
+        );
+        assert_eq!(*time.lock().unwrap(), Duration::from_millis(18));
     }
 }

@@ -348,6 +348,33 @@ fn pose_keyed_models_go_into_one_set() {
     assert!(e.contains("needs --pose"), "{e}");
 }
 
+/// Checks the model at `model` was trained on -1..=1 um in 0.1 um steps (each label
+/// within `label_um`) and that `rig`'s piezo was left at the last, 51 um (within
+/// `piezo_nm`); returns the rig's truth.
+fn swept_minus_1_to_1(
+    model: &str,
+    rig: &zfocus_hil_sim::SimRig,
+    label_um: f64,
+    piezo_nm: f64,
+) -> zfocus_hil_sim::PlantTruth {
+    let file: Value = serde_json::from_str(&std::fs::read_to_string(model).unwrap()).unwrap();
+    let z = file["gp"]["training"]["targets"].as_array().unwrap();
+    for (i, t) in z.iter().enumerate() {
+        let want = -1.0 + 0.1 * i as f64;
+        assert!(
+            (t.as_f64().unwrap() - want).abs() < label_um,
+            "step {i}: {t}"
+        );
+    }
+    let truth = rig.truth();
+    assert!(
+        (truth.piezo_nm - 51_000.0).abs() < piezo_nm,
+        "{}",
+        truth.piezo_nm
+    );
+    truth
+}
+
 #[test]
 fn calibrate_sweeps_a_controller_on_a_serial_port() {
     // A controller on a pty, as `zfocus-sim serve` gives one: the sweep goes through the
@@ -378,19 +405,8 @@ fn calibrate_sweeps_a_controller_on_a_serial_port() {
     let v = json_of(&o);
     assert_eq!(v["fit"]["samples"], 21);
     assert!(v["source"].as_str().unwrap().contains(&port));
-    let file: Value = serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
-    let z = file["gp"]["training"]["targets"].as_array().unwrap();
-    for (i, t) in z.iter().enumerate() {
-        let want = -1.0 + 0.1 * i as f64;
-        assert!((t.as_f64().unwrap() - want).abs() < 0.005, "step {i}: {t}");
-    }
     // The piezo ends where the sweep left it, at 51 um; nothing else moved.
-    let truth = rig.truth();
-    assert!(
-        (truth.piezo_nm - 51_000.0).abs() < 5.0,
-        "{}",
-        truth.piezo_nm
-    );
+    let truth = swept_minus_1_to_1(&model, &rig, 0.005, 5.0);
     assert!(
         (truth.manipulator_nm - 12_500_000.0).abs() < 100.0,
         "{}",
@@ -453,19 +469,8 @@ fn calibrate_sweeps_an_emulated_pi_piezo_named_in_a_rig_file() {
         source.contains(&format!("pi-gcs:{}", rig.port_path())),
         "{source}"
     );
-    let file: Value = serde_json::from_str(&std::fs::read_to_string(&model).unwrap()).unwrap();
-    let z = file["gp"]["training"]["targets"].as_array().unwrap();
-    for (i, t) in z.iter().enumerate() {
-        let want = -1.0 + 0.1 * i as f64;
-        assert!((t.as_f64().unwrap() - want).abs() < 0.01, "step {i}: {t}");
-    }
     // The PI's servo held the last target, 51 um.
-    let truth = rig.truth();
-    assert!(
-        (truth.piezo_nm - 51_000.0).abs() < 10.0,
-        "{}",
-        truth.piezo_nm
-    );
+    swept_minus_1_to_1(&model, &rig, 0.01, 10.0);
 
     // A rig file that names only a manipulator gives the sweep nothing to move.
     std::fs::write(&rig_file, "manipulator = \"mp285:/dev/null\"\n").unwrap();

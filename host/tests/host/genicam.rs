@@ -894,6 +894,45 @@ fn autofocus_runs_on_an_emulated_pi_controller_through_the_live_camera() {
     drop(server);
 }
 
+/// `rig`'s pipette camera (on the manipulator) served on loopback as
+/// `Aravis-Fake-<serial>`.
+fn pipette_camera(rig: &zfocus_hil_sim::SimRig, serial: &str) -> GigeServer {
+    GigeServer::start(
+        rig.clock(),
+        GigeConfig {
+            scene: zfocus::sim::Scene::by_name("pipette").expect("scene"),
+            object: still(),
+            seed: 5,
+            interface: "127.0.0.1".into(),
+            serial: serial.into(),
+            sensor_px: None,
+        },
+    )
+    .expect("the camera serves on loopback")
+}
+
+/// `zfocus servo RIG --floor-um 12350 --roi-offset-um -14.7 --json` (`rig_args` name the
+/// rig and the camera): the run reaches focus, reports the true defocus as unknown, and
+/// leaves `rig`'s tip within 5 um of focus, never below the floor. Returns the JSON.
+fn servo_reaches_focus(rig_args: &[&str], rig: &zfocus_hil_sim::SimRig) -> serde_json::Value {
+    let mut args = vec!["servo"];
+    args.extend_from_slice(rig_args);
+    args.extend_from_slice(&["--floor-um", "12350", "--roi-offset-um", "-14.7", "--json"]);
+    let o = zfocus(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v = one_json_object(&o);
+    let out = &v["outcome"];
+    assert_eq!(out["converged"], true, "{v}");
+    assert!(out["final_defocus_um"].is_null(), "{v}");
+    let tip_um = rig.truth().manipulator_nm / 1000.0 - 12_500.0;
+    assert!(
+        tip_um.abs() <= 5.0,
+        "the tip ended {tip_um:+.2} um from focus: {v}"
+    );
+    assert!(out["lowest_um"].as_f64().unwrap() >= 12_350.0, "{v}");
+    v
+}
+
 /// `servo --port PTY --camera gige`: the pipette served on the manipulator, the tip
 /// 80 um above focus; the servo brings it within 5 um of focus through the live camera,
 /// starting where the manipulator is, and reports the true defocus as unknown. Without
@@ -913,18 +952,7 @@ fn servo_brings_the_served_pipette_into_focus_from_where_the_manipulator_is() {
             .wait_settled(zfocus::AxisSelect::One(zfocus::Axis::Manipulator), 5.0)
             .expect("settle");
     }
-    let server = GigeServer::start(
-        rig.clock(),
-        GigeConfig {
-            scene: zfocus::sim::Scene::by_name("pipette").expect("scene"),
-            object: still(),
-            seed: 5,
-            interface: "127.0.0.1".into(),
-            serial: "SERVO1".into(),
-            sensor_px: None,
-        },
-    )
-    .expect("the camera serves on loopback");
+    let server = pipette_camera(rig, "SERVO1");
     let camera = format!("gige:{}", server.id());
     let before = rig.truth().manipulator_nm;
     for (extra, says) in [
@@ -938,35 +966,68 @@ fn servo_brings_the_served_pipette_into_focus_from_where_the_manipulator_is() {
         assert!(stderr(&o).contains(says), "{extra:?}: {}", stderr(&o));
     }
     assert_eq!(rig.truth().manipulator_nm, before, "a refused run moved");
-    let o = zfocus(&[
-        "servo",
-        "--port",
-        rig.port_path(),
-        "--camera",
-        &camera,
-        "--floor-um",
-        "12350",
-        "--roi-offset-um",
-        "-14.7",
-        "--json",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let v = one_json_object(&o);
-    let out = &v["outcome"];
-    assert_eq!(out["converged"], true, "{v}");
-    assert!(out["final_defocus_um"].is_null(), "{v}");
+    let v = servo_reaches_focus(&["--port", rig.port_path(), "--camera", &camera], rig);
     assert!(
-        (out["start_um"].as_f64().unwrap() - 12_580.0).abs() < 0.1,
+        (v["outcome"]["start_um"].as_f64().unwrap() - 12_580.0).abs() < 0.1,
         "{v}"
     );
-    let tip_um = rig.truth().manipulator_nm / 1000.0 - 12_500.0;
-    assert!(
-        tip_um.abs() <= 5.0,
-        "the tip ended {tip_um:+.2} um from focus: {v}"
-    );
-    assert!(out["lowest_um"].as_f64().unwrap() >= 12_350.0, "{v}");
     drop(server);
     sim.shutdown();
+}
+
+/// Issue 22: the pipette servo on a Sutter MP-285 (emulated at 9600 baud, beside a PI
+/// piezo controller on the same plant), the rig named in a rig file: the servo reaches
+/// focus through the live camera, moving only the manipulator.
+#[test]
+fn servo_runs_on_an_emulated_mp285_named_in_a_rig_file() {
+    use zfocus::Stage as _;
+    use zfocus_hil_sim::emulate::DeviceKind;
+    let _one = one_at_a_time();
+    let sim = zfocus::sim::EmulatedSession::spawn(
+        SimConfig::default(),
+        &[DeviceKind::PiE709, DeviceKind::Mp285],
+    )
+    .expect("emulators");
+    {
+        let mut stage = sim.stage().expect("stage");
+        stage
+            .set_speed(zfocus::Axis::Manipulator, 6_000.0)
+            .expect("speed");
+        stage
+            .move_to(zfocus::Axis::Manipulator, 12_580.0)
+            .expect("move");
+        stage
+            .wait_settled(zfocus::AxisSelect::One(zfocus::Axis::Manipulator), 20.0)
+            .expect("settle");
+    }
+    let rig = sim.rig();
+    let server = pipette_camera(rig, "SERVO2");
+    let specs = sim.specs();
+    let dir = Scratch::new("servo-mp285");
+    let file = dir.path("rig.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "piezo = \"{}\"\nmanipulator = \"{}\"\ncamera = \"gige:{}\"\n",
+            specs[0],
+            specs[1],
+            server.id()
+        ),
+    )
+    .expect("rig file");
+    let piezo_before = rig.truth().piezo_nm;
+    let v = servo_reaches_focus(&["--rig", &file], rig);
+    let on = v["rig"].as_str().unwrap();
+    assert!(
+        on.contains("mp285:") && on.contains("the loop runs in the host"),
+        "{v}"
+    );
+    assert_eq!(rig.truth().piezo_nm, piezo_before, "the piezo moved");
+    // --piezo on the command line is refused by name.
+    let o = zfocus(&["servo", "--rig", &file, "--piezo", &specs[0].to_string()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("drop --piezo"), "{}", stderr(&o));
+    drop(server);
 }
 
 /// `--trigger Software`: the host triggers each frame itself. Frames come only when

@@ -29,12 +29,8 @@ pub fn validate(a: &ServoArgs) -> anyhow::Result<Live> {
         a.rig.piezo.as_deref(),
         a.rig.manipulator.as_deref(),
     )? {
-        Some(crate::cli::stage::config::Target::Vendor { piezo, manipulator }) => {
-            if piezo.is_some() {
-                bail!("the servo moves only the manipulator: drop --piezo (it would not be used)");
-            }
-            manipulator
-        }
+        // The piezo was dropped (refused on the command line, ignored from a rig file).
+        Some(crate::cli::stage::config::Target::Vendor { manipulator, .. }) => manipulator,
         _ => None,
     };
     let port = match &manipulator {

@@ -246,7 +246,12 @@ pub fn main(args: ServoArgs, usage: u8) -> ExitCode {
         usage,
         || {
             let mut a = args.clone();
+            if a.rig.piezo.is_some() {
+                bail!("the servo moves only the manipulator: drop --piezo (it would not be used)");
+            }
             a.rig.apply_rig_file(a.sim)?;
+            // A rig file names the whole rig; its piezo controller is left alone.
+            a.rig.piezo = None;
             validate(&a)
         },
         |c| match &c.live {
