@@ -115,6 +115,25 @@ pub enum TrackError {
     /// needs to order and predict them.
     #[error("the camera's frames carry no controller time; the filter cannot use them")]
     NoControllerTime,
+    /// The run failed with `error`, and what moved on its behalf was stopped (`stop`:
+    /// the lock released, the piezo stopped, or that the stop was not acknowledged).
+    #[error("{error}; {stop}")]
+    Stopped {
+        /// Why the run ended.
+        error: Box<TrackError>,
+        /// What the stop did.
+        stop: crate::stage::StopReport,
+    },
+}
+
+impl TrackError {
+    /// The error that ended the run (inside a [`TrackError::Stopped`]).
+    pub fn cause(&self) -> &TrackError {
+        match self {
+            TrackError::Stopped { error, .. } => error.cause(),
+            other => other,
+        }
+    }
 }
 
 fn rms(e: &[f64]) -> f64 {
@@ -306,11 +325,16 @@ pub fn track<S: TrackStage, C: Camera + ?Sized>(
     est: &mut HybridEstimator,
     o: &TrackOptions,
 ) -> Result<TrackRun, TrackError> {
-    let outcome = run(stage, camera, est, o);
-    if outcome.is_err() {
-        let _ = stage.stop_started();
+    match run(stage, camera, est, o) {
+        Err(error) => match stage.stop_started() {
+            crate::stage::StopReport::NothingStarted => Err(error),
+            stop => Err(TrackError::Stopped {
+                error: Box::new(error),
+                stop,
+            }),
+        },
+        ok => ok,
     }
-    outcome
 }
 
 /// The tracking loop one frame at a time: what [`track`] carries from frame to frame,

@@ -62,12 +62,18 @@ fn platform_camera(rig: &zfocus_hil_sim::SimRig, serial: &str, object: Trajector
 }
 
 /// `zfocus track --port PORT --camera CAMERA --model MODEL --fps 50 --lock --json` for
-/// `duration_s`, in another process, its output piped.
+/// `duration_s`, in another process, its output piped (`port` may also be `--piezo`'s
+/// `pi-gcs:PATH`).
 fn track_with_lock(port: &str, camera: &str, model: &str, duration_s: &str) -> std::process::Child {
+    let rig = if port.starts_with("pi-gcs:") {
+        "--piezo"
+    } else {
+        "--port"
+    };
     Command::new(env!("CARGO_BIN_EXE_zfocus"))
         .args([
             "track",
-            "--port",
+            rig,
             port,
             "--camera",
             camera,
@@ -635,6 +641,62 @@ fn a_camera_lost_mid_track_ends_the_run_and_releases_the_lock() {
         rig.controller_status().expect("status").axes[zfocus::Axis::Piezo.index()].expect("piezo");
     assert!(!piezo.moving, "{piezo:?}");
     sim.shutdown();
+}
+
+/// Issue 22: the camera lost mid-track on a PI piezo controller (no zfocus controller,
+/// no watchdog): the host's lock is released and the piezo stopped (`HLT`) before the
+/// run ends, and the error says so.
+#[test]
+fn a_camera_lost_mid_track_on_a_pi_stops_the_piezo_before_exit() {
+    let _one = one_at_a_time();
+    let pi = zfocus_hil_sim::SimRig::emulate_kind(
+        SimConfig::default(),
+        zfocus_hil_sim::emulate::DeviceKind::PiE709,
+    )
+    .expect("emulator");
+    let server = platform_camera(&pi, "LOST2", Trajectory::sine(0.0, 0.5, 5.0).expect("sine"));
+    let model = track_model_file().to_str().unwrap().to_owned();
+    let camera = format!("gige:{}", server.id());
+    let spec = format!("pi-gcs:{}", pi.port_path());
+    let o = zfocus(&[
+        "stage", "--piezo", &spec, "move", "--axis", "piezo", "--to-um", "50",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut child = track_with_lock(&spec, &camera, &model, "30");
+    // The lock runs in the host: wait until it has held the object for a while.
+    let t0 = Instant::now();
+    while (pi.truth().piezo_nm - 50_000.0).abs() > 600.0 || t0.elapsed() < Duration::from_secs(2) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the piezo never came to the object"
+        );
+        assert!(
+            child.try_wait().expect("try_wait").is_none(),
+            "track ended early"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drop(server);
+    let t_lost = Instant::now();
+    while child.try_wait().expect("try_wait").is_none() {
+        assert!(
+            t_lost.elapsed() < Duration::from_secs(15),
+            "track still running 15 s after the camera went away"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = child.wait_with_output().expect("output");
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let e = one_json_object(&o)["error"].as_str().unwrap().to_owned();
+    assert!(e.contains("Aravis-Fake-LOST2"), "{e}");
+    assert!(
+        e.contains("focus lock released, stop of piezo acknowledged"),
+        "{e}"
+    );
+    // Nothing moves the piezo any more: the object still swings, the piezo does not.
+    let a = pi.truth().piezo_nm;
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(pi.truth().piezo_nm.round(), a.round(), "{e}");
 }
 
 /// A model calibrated on 8-bit frames is refused for a camera set to Mono16 (its focus

@@ -491,7 +491,11 @@ mod library {
             },
         )
         .unwrap_err();
-        assert!(matches!(err, TrackError::NoControllerTime), "{err}");
+        assert!(matches!(err.cause(), TrackError::NoControllerTime), "{err}");
+        assert!(
+            err.to_string().contains("focus lock released"),
+            "the error says the lock was released: {err}"
+        );
         assert!(!stage.motion_started(), "the lock was left engaged");
         assert_eq!(
             stage.focus_state().unwrap().lock,
