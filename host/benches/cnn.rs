@@ -6,7 +6,8 @@
 //! cargo bench -p zfocus --features onnxruntime --bench cnn -- onnxruntime
 //! ```
 //! One engine per process (ort's rule), so each backend is its own run. Prints, per
-//! model: file size, load time, and the median and spread of frames/s over 7 rounds.
+//! model: file size, load time, the median and spread of frames/s over 7 rounds, and of
+//! the preprocessing alone (us per frame).
 
 use std::path::Path;
 use std::time::Instant;
@@ -63,13 +64,28 @@ fn main() {
             })
             .collect();
         rates.sort_by(f64::total_cmp);
+        // The preprocessing alone (issue 23): the crop, block means and eq. (12).
+        let frames = [frame.clone()];
+        let mut prep_us: Vec<f64> = (0..7)
+            .map(|_| {
+                let t = Instant::now();
+                for _ in 0..per_round {
+                    std::hint::black_box(c.preprocess(&frames).expect("preprocess"));
+                }
+                t.elapsed().as_secs_f64() * 1e6 / per_round as f64
+            })
+            .collect();
+        prep_us.sort_by(f64::total_cmp);
         let size_kb = std::fs::metadata(&onnx).map_or(0, |m| m.len()) / 1024;
         println!(
-            "{name:<14} {:<12} {size_kb:>6} KB  load {load_ms:>6.1} ms  {:>7.0} frames/s median (min {:.0}, max {:.0}; 7 rounds of {per_round}, batch 1, 1 thread, incl. preprocessing)",
+            "{name:<14} {:<12} {size_kb:>6} KB  load {load_ms:>6.1} ms  {:>7.0} frames/s median (min {:.0}, max {:.0}; 7 rounds of {per_round}, batch 1, 1 thread, incl. preprocessing); preprocessing alone {:.1} us median (min {:.1}, max {:.1})",
             c.backend().name(),
             rates[3],
             rates[0],
-            rates[6]
+            rates[6],
+            prep_us[3],
+            prep_us[0],
+            prep_us[6]
         );
     }
 }

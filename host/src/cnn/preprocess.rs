@@ -32,40 +32,63 @@ pub fn preprocess_into(frame: &Frame, spec: &InputSpec, out: &mut [f32]) -> Resu
         Pixels::Gray8(_) => 1.0,
         Pixels::Gray16(_) => 255.0 / f64::from(frame.max_value().max(1)),
     };
-    let mut blocks = vec![0.0f64; h * w];
+    // Integer sums, exact, so the input is the same to the bit as summing in f64 (every
+    // partial sum is an integer below 2^53); streaming each row once into column sums keeps
+    // the reduction a memory-bound pass (issue 23: it was 0.7 ms of a 0.9 ms frame).
+    let mut blocks = vec![0u64; h * w];
     match &frame.pixels {
-        Pixels::Gray8(p) => accumulate(p, w0, top, left, b, w, &mut blocks, f64::from),
-        Pixels::Gray16(p) => accumulate(p, w0, top, left, b, w, &mut blocks, f64::from),
+        Pixels::Gray8(p) => block_sums(p, w0, top, left, b, &mut blocks, w),
+        Pixels::Gray16(p) => block_sums(p, w0, top, left, b, &mut blocks, w),
     }
     let per_block = scale / (b * b) as f64;
-    let mean = blocks.iter().sum::<f64>() * per_block / (h * w) as f64;
-    for (o, s) in out.iter_mut().zip(&blocks) {
-        *o = ((s * per_block - mean) / 128.0) as f32;
+    let total: u64 = blocks.iter().sum();
+    let mean = total as f64 * per_block / (h * w) as f64;
+    for (o, &s) in out.iter_mut().zip(&blocks) {
+        *o = ((s as f64 * per_block - mean) / 128.0) as f32;
     }
     Ok(())
 }
 
-/// Sums each `b x b` block of the crop at (`top`, `left`) into `blocks` (`w` per row).
-#[allow(clippy::too_many_arguments)]
-fn accumulate<T: Copy>(
+/// Sums each `b x b` block of the crop at (`top`, `left`) into `blocks` (`w` per row):
+/// each crop row is added into per-column sums (`b` rows of at most 65535 fit a `u32` for
+/// `b` up to 65537), and each block row's column sums are then summed `b` at a time.
+fn block_sums<T: Copy + Into<u32>>(
     pixels: &[T],
     stride: usize,
     top: usize,
     left: usize,
     b: usize,
+    blocks: &mut [u64],
     w: usize,
-    blocks: &mut [f64],
-    value: impl Fn(T) -> f64,
 ) {
-    let h = blocks.len() / w;
-    for by in 0..h {
-        let row_blocks = &mut blocks[by * w..(by + 1) * w];
+    if b > 65_537 {
+        // Column sums that could overflow a u32: sum each block directly.
+        for (i, acc) in blocks.iter_mut().enumerate() {
+            let (by, bx) = (i / w, i % w);
+            *acc = (0..b)
+                .map(|dy| {
+                    let start = (top + by * b + dy) * stride + left + bx * b;
+                    pixels[start..start + b]
+                        .iter()
+                        .map(|&v| u64::from(v.into()))
+                        .sum::<u64>()
+                })
+                .sum();
+        }
+        return;
+    }
+    let width = w * b;
+    let mut cols = vec![0u32; width];
+    for (by, row_blocks) in blocks.chunks_exact_mut(w).enumerate() {
+        cols.fill(0);
         for dy in 0..b {
-            let y = top + by * b + dy;
-            let row = &pixels[y * stride + left..y * stride + left + w * b];
-            for (acc, chunk) in row_blocks.iter_mut().zip(row.chunks_exact(b)) {
-                *acc += chunk.iter().map(|&v| value(v)).sum::<f64>();
+            let start = (top + by * b + dy) * stride + left;
+            for (c, &v) in cols.iter_mut().zip(&pixels[start..start + width]) {
+                *c += v.into();
             }
+        }
+        for (acc, chunk) in row_blocks.iter_mut().zip(cols.chunks_exact(b)) {
+            *acc = chunk.iter().map(|&v| u64::from(v)).sum();
         }
     }
 }
@@ -130,6 +153,66 @@ mod tests {
         preprocess_into(&b, &s, &mut ob).unwrap();
         assert_eq!(oa, ob);
         assert!((oa[1] - 127.5 / 128.0).abs() < 1e-6);
+    }
+
+    /// The reduction as it was first written: each block summed in f64, pixel by pixel.
+    fn reference(frame: &Frame, spec: &InputSpec) -> Vec<f32> {
+        let (w0, h0) = (frame.width_px as usize, frame.height_px as usize);
+        let [ch, cw] = spec.crop;
+        let (top, left) = ((h0 - ch) / 2, (w0 - cw) / 2);
+        let (h, w, b) = (spec.height, spec.width, spec.block);
+        let value = |i: usize| match &frame.pixels {
+            Pixels::Gray8(p) => f64::from(p[i]),
+            Pixels::Gray16(p) => f64::from(p[i]),
+        };
+        let scale = match &frame.pixels {
+            Pixels::Gray8(_) => 1.0,
+            Pixels::Gray16(_) => 255.0 / f64::from(frame.max_value().max(1)),
+        };
+        let mut blocks = vec![0.0f64; h * w];
+        for (i, acc) in blocks.iter_mut().enumerate() {
+            let (by, bx) = (i / w, i % w);
+            for dy in 0..b {
+                for dx in 0..b {
+                    *acc += value((top + by * b + dy) * w0 + left + bx * b + dx);
+                }
+            }
+        }
+        let per_block = scale / (b * b) as f64;
+        let mean = blocks.iter().sum::<f64>() * per_block / (h * w) as f64;
+        blocks
+            .iter()
+            .map(|s| ((s * per_block - mean) / 128.0) as f32)
+            .collect()
+    }
+
+    #[test]
+    fn the_streamed_integer_reduction_is_the_f64_one_to_the_bit() {
+        let mut rng = crate::rng::SplitMix64::new(23);
+        for (w, h, crop, block, deep) in [
+            (800u32, 800u32, [800, 800], 8, false),
+            (811, 803, [800, 800], 8, true),
+            (130, 97, [90, 120], 3, false),
+            (64, 64, [64, 64], 64, true),
+        ] {
+            let n = (w * h) as usize;
+            let pixels = if deep {
+                Pixels::Gray16((0..n).map(|_| (rng.next_u64() % 4096) as u16).collect())
+            } else {
+                Pixels::Gray8((0..n).map(|_| rng.next_u64() as u8).collect())
+            };
+            let f = frame(w, h, pixels, if deep { 12 } else { 8 });
+            let s = spec(crop, block);
+            let mut out = vec![0.0; s.height * s.width];
+            preprocess_into(&f, &s, &mut out).unwrap();
+            let want = reference(&f, &s);
+            assert!(
+                out.iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{w}x{h} crop {crop:?} block {block}"
+            );
+        }
     }
 
     #[test]
