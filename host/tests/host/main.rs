@@ -31,6 +31,7 @@ mod frames;
 mod genicam;
 #[cfg(feature = "sim")]
 mod hybrid;
+mod qemu;
 #[cfg(feature = "sim")]
 mod safety_files;
 #[cfg(feature = "sim")]

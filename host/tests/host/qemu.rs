@@ -1,0 +1,278 @@
+//! Issue 24: the firmware image itself (the NUCLEO board binary built with `--features
+//! qemu`, for Cortex-M4F) under QEMU's netduinoplus2, started by `firmware/board/qemu.sh`
+//! and driven over its pty by the unmodified host: the CLI, the link, raw frames.
+//!
+//! Ignored by default (it needs qemu-system-arm and the image); `.ci/run` installs QEMU,
+//! builds the image and runs it:
+//!
+//! ```sh
+//! (cd firmware/board && cargo build --release --features qemu --target-dir target/qemu)
+//! ZFOCUS_QEMU_ELF=firmware/board/target/qemu/thumbv7em-none-eabihf/release/zfocus-board-nucleo-f446 \
+//!     cargo test -p zfocus --test host qemu:: -- --ignored
+//! ```
+//!
+//! QEMU runs in real time (no `-icount`), so these waits are wall-clock ones.
+
+use std::io::{BufRead as _, BufReader, Read as _, Write as _};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use zfocus_protocol::{
+    encode, Answer, Axis, Command as Wire, Event, FrameDecoder, Reply, Request, ToHost,
+    MAX_FRAME_LEN,
+};
+
+use crate::support::{one_json_object, zfocus};
+
+/// The runner with the image, and the pty it printed; stopped (SIGTERM to its PID) on drop.
+struct Qemu {
+    runner: Child,
+    port: String,
+}
+
+impl Qemu {
+    fn start() -> Qemu {
+        let elf = std::env::var("ZFOCUS_QEMU_ELF").unwrap_or_else(|_| {
+            panic!("set ZFOCUS_QEMU_ELF to the qemu image (see this file's doc; .ci/run builds it)")
+        });
+        let script =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../firmware/board/qemu.sh");
+        let mut runner = Command::new("bash")
+            .arg(script)
+            .args(["--elf", &elf])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("bash firmware/board/qemu.sh");
+        let mut line = String::new();
+        BufReader::new(runner.stdout.take().expect("stdout"))
+            .read_line(&mut line)
+            .expect("the runner's first line");
+        let port = line
+            .strip_prefix("port: ")
+            .unwrap_or_else(|| panic!("expected `port: PATH`, got {line:?}"))
+            .trim()
+            .to_owned();
+        Qemu { runner, port }
+    }
+
+    fn stage(&self, args: &[&str]) -> (Option<i32>, Value) {
+        let mut all = vec!["stage", "--port", &self.port, "--json"];
+        all.extend_from_slice(args);
+        let o = zfocus(&all);
+        (o.status.code(), one_json_object(&o))
+    }
+}
+
+impl Drop for Qemu {
+    fn drop(&mut self) {
+        let _ = nix::sys::signal::kill(
+            nix::unistd::Pid::from_raw(self.runner.id() as i32),
+            nix::sys::signal::Signal::SIGTERM,
+        );
+        let _ = self.runner.wait();
+    }
+}
+
+/// Raw frames over the pty: requests out, replies and events in.
+struct Raw {
+    port: Box<dyn serialport::SerialPort>,
+    decoder: FrameDecoder<MAX_FRAME_LEN>,
+    events: Vec<Event>,
+}
+
+impl Raw {
+    fn open(path: &str) -> Raw {
+        let port = serialport::new(path, 115_200)
+            .timeout(Duration::from_millis(5))
+            .open()
+            .expect("open the image's pty");
+        Raw {
+            port,
+            decoder: FrameDecoder::new(),
+            events: Vec::new(),
+        }
+    }
+
+    fn frame(seq: u16, body: Wire) -> Vec<u8> {
+        encode(&Request { seq, body }).expect("encode").to_vec()
+    }
+
+    fn reply(&mut self, seq: u16) -> Reply {
+        let deadline = Instant::now() + Duration::from_secs(2);
+        let mut buf = [0u8; 256];
+        while Instant::now() < deadline {
+            let n = match self.port.read(&mut buf) {
+                Ok(n) => n,
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => continue,
+                Err(e) => panic!("read: {e}"),
+            };
+            let mut found = None;
+            for msg in self.decoder.feed::<ToHost>(&buf[..n]) {
+                match msg {
+                    Ok(ToHost::Reply(r)) if r.seq == seq => found = Some(r),
+                    Ok(ToHost::Event(e)) => self.events.push(e),
+                    _ => {}
+                }
+            }
+            if let Some(r) = found {
+                return r;
+            }
+        }
+        panic!("no reply to seq {seq} within 2 s");
+    }
+
+    fn call(&mut self, seq: u16, body: Wire) -> Reply {
+        self.port.write_all(&Raw::frame(seq, body)).expect("write");
+        self.reply(seq)
+    }
+
+    fn piezo_nm(&mut self, seq: u16) -> i64 {
+        match self.call(seq, Wire::GetStatus).result {
+            Ok(Answer::Status(s)) => {
+                i64::from(s.axes[Axis::Piezo.index()].expect("piezo").position_nm)
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+}
+
+fn um(v: &Value, axis: &str, field: &str) -> f64 {
+    v["axes"]
+        .as_array()
+        .and_then(|a| a.iter().find(|x| x["axis"] == axis))
+        .and_then(|x| x[field].as_f64())
+        .unwrap_or_else(|| panic!("no {axis}.{field} in {v}"))
+}
+
+#[test]
+#[ignore = "needs qemu-system-arm and the qemu image (ZFOCUS_QEMU_ELF); run by .ci/run"]
+fn the_firmware_image_under_qemu_answers_the_unmodified_host() {
+    let q = Qemu::start();
+
+    // info and status, as on the simulated rig.
+    let (code, info) = q.stage(&["info"]);
+    assert_eq!(code, Some(0), "{info}");
+    assert_eq!(info["axes"].as_array().map(Vec::len), Some(2), "{info}");
+    assert_eq!(info["watchdog_timeout_s"], 1.0, "{info}");
+    let (code, status) = q.stage(&["status"]);
+    assert_eq!(code, Some(0), "{status}");
+
+    // A piezo move settles where it was sent; the DAC's codes are what the sensor reads.
+    let t = Instant::now();
+    let (code, v) = q.stage(&["move", "--axis", "piezo", "--to-um", "42.5"]);
+    assert_eq!(code, Some(0), "{v}");
+    let (_, status) = q.stage(&["status"]);
+    assert!(
+        (um(&status, "piezo", "position_um") - 42.5).abs() < 0.001,
+        "{status}"
+    );
+    eprintln!(
+        "qemu: piezo move to 42.5 um, sent to settled: {:.3} s",
+        t.elapsed().as_secs_f64()
+    );
+
+    // Out of range: refused, nothing moves.
+    let (code, v) = q.stage(&["move", "--axis", "piezo", "--to-um", "150"]);
+    assert_ne!(code, Some(0), "{v}");
+    assert!(v["error"].as_str().unwrap_or("").contains("150"), "{v}");
+    let (_, status) = q.stage(&["status"]);
+    assert!(
+        (um(&status, "piezo", "position_um") - 42.5).abs() < 0.001,
+        "{status}"
+    );
+
+    // Homing finds the low switch of the in-firmware plant.
+    let (code, v) = q.stage(&["home", "--axis", "manipulator", "--timeout-s", "60"]);
+    assert_eq!(code, Some(0), "{v}");
+    let (_, status) = q.stage(&["status"]);
+    let homed = status["axes"]
+        .as_array()
+        .and_then(|a| a.iter().find(|x| x["axis"] == "manipulator"))
+        .map(|x| x["homed"].clone());
+    assert_eq!(homed, Some(Value::Bool(true)), "{status}");
+
+    // A move sent without waiting, then stopped: at rest, short of its target.
+    let (code, v) = q.stage(&[
+        "move",
+        "--axis",
+        "manipulator",
+        "--to-um",
+        "5000",
+        "--no-wait",
+    ]);
+    assert_eq!(code, Some(0), "{v}");
+    std::thread::sleep(Duration::from_millis(300));
+    let (code, v) = q.stage(&["stop"]);
+    assert_eq!(code, Some(0), "{v}");
+    std::thread::sleep(Duration::from_millis(200));
+    let (_, status) = q.stage(&["status"]);
+    let at = um(&status, "manipulator", "position_um");
+    assert!(at > 100.0 && at < 4_000.0, "stopped at {at} um: {status}");
+
+    // Raw frames: a garbage burst, then a request that is answered.
+    let mut raw = Raw::open(&q.port);
+    let mut rng = zfocus::rng::SplitMix64::new(24);
+    let garbage: Vec<u8> = (0..300).map(|_| rng.next_u64() as u8).collect();
+    raw.port.write_all(&garbage).expect("garbage");
+    std::thread::sleep(Duration::from_millis(50));
+    raw.port.write_all(&[0]).expect("frame end");
+    let before = raw.piezo_nm(100);
+    assert!((before - 42_500).abs() <= 1, "{before}");
+
+    // A retransmission (the same seq and bytes) is answered from the reply cache: the move
+    // runs once.
+    let frame = Raw::frame(
+        101,
+        Wire::MoveBy {
+            axis: Axis::Piezo,
+            delta_nm: 1_000,
+        },
+    );
+    raw.port.write_all(&frame).expect("write");
+    let first = raw.reply(101);
+    raw.port.write_all(&frame).expect("write again");
+    let again = raw.reply(101);
+    assert_eq!(first, again);
+    std::thread::sleep(Duration::from_millis(100));
+    let after = raw.piezo_nm(102);
+    assert!(
+        (after - 43_500).abs() <= 1,
+        "moved once: {before} -> {after} nm"
+    );
+
+    // The watchdog: a manipulator move, then a silent host; the controller stops it.
+    let start_um = match raw.call(103, Wire::GetStatus).result {
+        Ok(Answer::Status(s)) => s.axes[Axis::Manipulator.index()].expect("m").position_nm,
+        other => panic!("{other:?}"),
+    };
+    let r = raw.call(
+        104,
+        Wire::MoveBy {
+            axis: Axis::Manipulator,
+            delta_nm: 10_000_000,
+        },
+    );
+    assert!(r.result.is_ok(), "{r:?}");
+    std::thread::sleep(Duration::from_millis(2_500));
+    let status = match raw.call(105, Wire::GetStatus).result {
+        Ok(Answer::Status(s)) => s,
+        other => panic!("{other:?}"),
+    };
+    let m = status.axes[Axis::Manipulator.index()].expect("m");
+    let moved_nm = i64::from(m.position_nm) - i64::from(start_um);
+    assert!(!m.moving, "{m:?}");
+    assert!(
+        moved_nm > 500_000 && moved_nm < 5_000_000,
+        "moved {moved_nm} nm of the 10 mm before the watchdog"
+    );
+    assert!(
+        raw.events
+            .iter()
+            .any(|e| matches!(e, Event::WatchdogStop { .. })),
+        "{:?}",
+        raw.events
+    );
+    drop(raw);
+}
