@@ -8,7 +8,7 @@
 //! ```sh
 //! (cd firmware/board && cargo build --release --features qemu --target-dir target/qemu)
 //! ZFOCUS_QEMU_ELF=firmware/board/target/qemu/thumbv7em-none-eabihf/release/zfocus-board-nucleo-f446 \
-//!     cargo test -p zfocus --test host qemu:: -- --ignored
+//!     cargo test -p zfocus --test host qemu:: -- --ignored --test-threads 1
 //! ```
 //!
 //! QEMU runs in real time (no `-icount`), so these waits are wall-clock ones.
@@ -275,4 +275,93 @@ fn the_firmware_image_under_qemu_answers_the_unmodified_host() {
         raw.events
     );
     drop(raw);
+
+    // The focus lock, fed through the pty.
+    let (locked_after, err_um) = lock_through(&q.port, 45.0);
+    assert!(locked_after.is_some_and(|f| f <= 30), "{locked_after:?}");
+    assert!(err_um < 0.02, "piezo {err_um} um from focus");
+}
+
+/// The focus lock on the controller at `port`, fed through the pty: an object in focus with
+/// the piezo at `focus_um`, its defocus measured from where the controller says the piezo
+/// is (as a camera on the piezo-borne platform would see it), 150 frames 10 ms apart.
+/// Returns the frames until Locked and the piezo's final distance from focus, um.
+fn lock_through(port: &str, focus_um: f64) -> (Option<usize>, f64) {
+    use zfocus::Stage as _;
+    let mut stage = zfocus::SerialStage::open(port).expect("open");
+    // A watchdog stop before is latched until cleared, as on the rig.
+    stage.clear_faults().expect("faults cleared");
+    stage.focus_lock(true, 0.0).expect("lock engaged");
+    let mut locked_after = None;
+    for frame in 0..150 {
+        let s = stage.status().expect("status");
+        let piezo_um = s.axis(zfocus::Axis::Piezo).expect("piezo").position_um;
+        let at_us = (s.controller_time_s * 1e6) as u64;
+        let sent = stage
+            .send_measurement(
+                at_us,
+                zfocus_protocol::MeasurementKind::Absolute,
+                piezo_um - focus_um,
+                0.01,
+            )
+            .expect("measurement");
+        assert!(sent.is_ok(), "frame {frame}: {sent:?}");
+        let fs = stage.focus_state().expect("focus state");
+        if fs.lock == zfocus_protocol::LockPhase::Locked && locked_after.is_none() {
+            locked_after = Some(frame + 1);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let s = stage.status().expect("status");
+    let piezo_um = s.axis(zfocus::Axis::Piezo).expect("piezo").position_um;
+    let fs = stage.focus_state().expect("focus state");
+    assert_eq!(fs.lock, zfocus_protocol::LockPhase::Locked, "{fs:?}");
+    stage.focus_lock(false, 0.0).expect("released");
+    (locked_after, (piezo_um - focus_um).abs())
+}
+
+/// Round trip of a status request (median, p99 of 300, us), and a piezo move to 30 um sent
+/// to settled (s), on the controller at `port`.
+fn link_figures(port: &str) -> (f64, f64, f64) {
+    use zfocus::Stage as _;
+    let mut stage = zfocus::SerialStage::open(port).expect("open");
+    let mut rtt: Vec<f64> = (0..300)
+        .map(|_| {
+            let t = Instant::now();
+            stage.status().expect("status");
+            t.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    rtt.sort_by(f64::total_cmp);
+    let t = Instant::now();
+    stage.move_to(zfocus::Axis::Piezo, 30.0).expect("move");
+    stage
+        .wait_settled(zfocus::AxisSelect::One(zfocus::Axis::Piezo), 5.0)
+        .expect("settled");
+    (rtt[150], rtt[297], t.elapsed().as_secs_f64())
+}
+
+/// The figures side by side: the image under QEMU and the simulated rig (the same
+/// controller code compiled for the host), each in real time.
+#[test]
+#[ignore = "needs qemu-system-arm and the qemu image (ZFOCUS_QEMU_ELF); run by .ci/run"]
+fn the_image_and_the_simulated_rig_side_by_side() {
+    let q = Qemu::start();
+    let rig = zfocus_hil_sim::SimRig::spawn(zfocus_hil_sim::SimConfig::default()).expect("rig");
+    for (name, port) in [
+        ("qemu image", q.port.as_str()),
+        ("simulated rig", rig.port_path()),
+    ] {
+        let (median_us, p99_us, settle_s) = link_figures(port);
+        let (locked_after, err_um) = lock_through(port, 31.0);
+        eprintln!(
+            "{name}: status round trip median {median_us:.0} us, p99 {p99_us:.0} us; piezo move to 30 um settled in {settle_s:.3} s; lock from 30 to 31 um: locked after {locked_after:?} frames, final error {err_um:.4} um"
+        );
+        assert!(
+            locked_after.is_some_and(|f| f <= 30),
+            "{name}: {locked_after:?}"
+        );
+        assert!(err_um < 0.02, "{name}: {err_um} um");
+        assert!(median_us < 5_000.0, "{name}: {median_us} us");
+    }
 }
