@@ -37,8 +37,11 @@ pub fn preprocess_into(frame: &Frame, spec: &InputSpec, out: &mut [f32]) -> Resu
     // the reduction a memory-bound pass (issue 23: it was 0.7 ms of a 0.9 ms frame).
     let mut blocks = vec![0u64; h * w];
     match &frame.pixels {
-        Pixels::Gray8(p) => block_sums(p, w0, top, left, b, &mut blocks, w),
-        Pixels::Gray16(p) => block_sums(p, w0, top, left, b, &mut blocks, w),
+        // 8-bit pixels: `b` rows of at most 255 fit a u16 column sum up to b = 257, and
+        // u16 lanes are twice as many per vector as u32 ones.
+        Pixels::Gray8(p) if b <= 257 => block_sums::<u8, u16>(p, w0, top, left, b, &mut blocks, w),
+        Pixels::Gray8(p) => block_sums::<u8, u32>(p, w0, top, left, b, &mut blocks, w),
+        Pixels::Gray16(p) => block_sums::<u16, u32>(p, w0, top, left, b, &mut blocks, w),
     }
     let per_block = scale / (b * b) as f64;
     let total: u64 = blocks.iter().sum();
@@ -50,9 +53,10 @@ pub fn preprocess_into(frame: &Frame, spec: &InputSpec, out: &mut [f32]) -> Resu
 }
 
 /// Sums each `b x b` block of the crop at (`top`, `left`) into `blocks` (`w` per row):
-/// each crop row is added into per-column sums (`b` rows of at most 65535 fit a `u32` for
-/// `b` up to 65537), and each block row's column sums are then summed `b` at a time.
-fn block_sums<T: Copy + Into<u32>>(
+/// each crop row is added into per-column sums of type `A` (the caller picks one that `b`
+/// rows of the largest pixel fit: u16 for 8-bit pixels up to b = 257, u32 for 16-bit ones
+/// up to b = 65537), and each block row's column sums are then summed `b` at a time.
+fn block_sums<T, A>(
     pixels: &[T],
     stride: usize,
     top: usize,
@@ -60,9 +64,12 @@ fn block_sums<T: Copy + Into<u32>>(
     b: usize,
     blocks: &mut [u64],
     w: usize,
-) {
+) where
+    T: Copy + Into<A> + Into<u64>,
+    A: Copy + Default + std::ops::AddAssign + Into<u64>,
+{
     if b > 65_537 {
-        // Column sums that could overflow a u32: sum each block directly.
+        // Column sums that could overflow: sum each block directly.
         for (i, acc) in blocks.iter_mut().enumerate() {
             let (by, bx) = (i / w, i % w);
             *acc = (0..b)
@@ -70,7 +77,7 @@ fn block_sums<T: Copy + Into<u32>>(
                     let start = (top + by * b + dy) * stride + left + bx * b;
                     pixels[start..start + b]
                         .iter()
-                        .map(|&v| u64::from(v.into()))
+                        .map(|&v| Into::<u64>::into(v))
                         .sum::<u64>()
                 })
                 .sum();
@@ -78,17 +85,17 @@ fn block_sums<T: Copy + Into<u32>>(
         return;
     }
     let width = w * b;
-    let mut cols = vec![0u32; width];
+    let mut cols = vec![A::default(); width];
     for (by, row_blocks) in blocks.chunks_exact_mut(w).enumerate() {
-        cols.fill(0);
+        cols.fill(A::default());
         for dy in 0..b {
             let start = (top + by * b + dy) * stride + left;
             for (c, &v) in cols.iter_mut().zip(&pixels[start..start + width]) {
-                *c += v.into();
+                *c += Into::<A>::into(v);
             }
         }
         for (acc, chunk) in row_blocks.iter_mut().zip(cols.chunks_exact(b)) {
-            *acc = chunk.iter().map(|&v| u64::from(v)).sum();
+            *acc = chunk.iter().map(|&v| Into::<u64>::into(v)).sum();
         }
     }
 }
@@ -194,6 +201,8 @@ mod tests {
             (811, 803, [800, 800], 8, true),
             (130, 97, [90, 120], 3, false),
             (64, 64, [64, 64], 64, true),
+            // 8-bit blocks too tall for u16 column sums.
+            (300, 260, [258, 258], 258, false),
         ] {
             let n = (w * h) as usize;
             let pixels = if deep {
