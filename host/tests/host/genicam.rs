@@ -591,6 +591,23 @@ fn calibrate_sweeps_the_piezo_through_the_live_camera() {
 /// The camera goes away in the middle of `track --port --lock`: the run ends with the
 /// cause named and exit 1, the lock released and the piezo at rest (nothing keeps
 /// moving on measurements that no longer come).
+/// Stops serving the camera under a running `track` (`child`): the run must end within
+/// 15 s, exit 1, and say why; returns its error.
+fn pull_the_camera(server: GigeServer, mut child: std::process::Child) -> String {
+    drop(server);
+    let t_lost = Instant::now();
+    while child.try_wait().expect("try_wait").is_none() {
+        assert!(
+            t_lost.elapsed() < Duration::from_secs(15),
+            "track still running 15 s after the camera went away"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = child.wait_with_output().expect("output");
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    one_json_object(&o)["error"].as_str().unwrap().to_owned()
+}
+
 #[test]
 fn a_camera_lost_mid_track_ends_the_run_and_releases_the_lock() {
     let _one = one_at_a_time();
@@ -618,18 +635,7 @@ fn a_camera_lost_mid_track_ends_the_run_and_releases_the_lock() {
         std::thread::sleep(Duration::from_millis(20));
     }
     std::thread::sleep(Duration::from_millis(500));
-    drop(server);
-    let t_lost = Instant::now();
-    while child.try_wait().expect("try_wait").is_none() {
-        assert!(
-            t_lost.elapsed() < Duration::from_secs(15),
-            "track still running 15 s after the camera went away"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let o = child.wait_with_output().expect("output");
-    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
-    let e = one_json_object(&o)["error"].as_str().unwrap().to_owned();
+    let e = pull_the_camera(server, child);
     assert!(e.contains("Aravis-Fake-LOST1"), "{e}");
     assert!(
         e.contains("no frame within") || e.contains("went away"),
@@ -676,18 +682,7 @@ fn a_camera_lost_mid_track_on_a_pi_stops_the_piezo_before_exit() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
-    drop(server);
-    let t_lost = Instant::now();
-    while child.try_wait().expect("try_wait").is_none() {
-        assert!(
-            t_lost.elapsed() < Duration::from_secs(15),
-            "track still running 15 s after the camera went away"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let o = child.wait_with_output().expect("output");
-    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
-    let e = one_json_object(&o)["error"].as_str().unwrap().to_owned();
+    let e = pull_the_camera(server, child);
     assert!(e.contains("Aravis-Fake-LOST2"), "{e}");
     assert!(
         e.contains("focus lock released, stop of piezo acknowledged"),
