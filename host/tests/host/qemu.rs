@@ -365,3 +365,190 @@ fn the_image_and_the_simulated_rig_side_by_side() {
         assert!(median_us < 5_000.0, "{name}: {median_us} us");
     }
 }
+
+/// `zfocus::track::track` on the image under QEMU: the library's tracking loop with the
+/// focus lock, a camera that renders platform-a at the defocus the controller reports (the
+/// platform rides the piezo, in focus at 50 um), the GPR estimating each frame and the
+/// lock acting on it, all through the pty.
+#[test]
+#[ignore = "needs qemu-system-arm and the qemu image (ZFOCUS_QEMU_ELF); run by .ci/run"]
+fn track_locks_the_image_under_qemu() {
+    use std::cell::RefCell;
+    use std::rc::Rc;
+    use zfocus::autofocus::FocusLockStage;
+    use zfocus::camera::{Camera, CaptureError};
+    use zfocus::frames::Frame;
+    use zfocus::stage::{StageSession, StopReport};
+    use zfocus::track::{track, TrackOptions, TrackStage};
+    use zfocus::{AxisSelect, SerialStage, Stage, StageError, StageInfo, StageStatus};
+
+    /// The one link, shared by the loop (which moves the piezo) and the camera (which
+    /// renders where the controller says the piezo is).
+    #[derive(Clone)]
+    struct Shared(Rc<RefCell<SerialStage>>);
+    impl Stage for Shared {
+        fn info(&mut self) -> Result<StageInfo, StageError> {
+            self.0.borrow_mut().info()
+        }
+        fn status(&mut self) -> Result<StageStatus, StageError> {
+            self.0.borrow_mut().status()
+        }
+        fn move_to(&mut self, a: zfocus::Axis, um: f64) -> Result<(), StageError> {
+            self.0.borrow_mut().move_to(a, um)
+        }
+        fn move_by(&mut self, a: zfocus::Axis, um: f64) -> Result<(), StageError> {
+            self.0.borrow_mut().move_by(a, um)
+        }
+        fn set_speed(&mut self, a: zfocus::Axis, v: f64) -> Result<(), StageError> {
+            self.0.borrow_mut().set_speed(a, v)
+        }
+        fn stop(&mut self, axes: AxisSelect) -> Result<(), StageError> {
+            self.0.borrow_mut().stop(axes)
+        }
+        fn home(&mut self, a: zfocus::Axis) -> Result<(), StageError> {
+            self.0.borrow_mut().home(a)
+        }
+        fn clear_faults(&mut self) -> Result<(), StageError> {
+            self.0.borrow_mut().clear_faults()
+        }
+        fn wait_settled(&mut self, axes: AxisSelect, t: f64) -> Result<StageStatus, StageError> {
+            self.0.borrow_mut().wait_settled(axes, t)
+        }
+    }
+    impl FocusLockStage for Shared {
+        fn focus_lock(&mut self, enable: bool, target_um: f64) -> Result<(), StageError> {
+            self.0.borrow_mut().focus_lock(enable, target_um)
+        }
+        fn send_depth(
+            &mut self,
+            t_us: u64,
+            d_um: f64,
+            s_um: f64,
+        ) -> Result<Result<(), zfocus_protocol::Rejection>, StageError> {
+            self.0.borrow_mut().send_depth(t_us, d_um, s_um)
+        }
+        fn focus_state(&mut self) -> Result<zfocus_protocol::FocusState, StageError> {
+            FocusLockStage::focus_state(&mut *self.0.borrow_mut())
+        }
+    }
+    impl StageSession for Shared {
+        fn elapsed(&self) -> Duration {
+            StageSession::elapsed(&*self.0.borrow())
+        }
+        fn motion_started(&self) -> bool {
+            self.0.borrow().motion_started()
+        }
+        fn stop_started(&mut self) -> StopReport {
+            self.0.borrow_mut().stop_started()
+        }
+    }
+    impl TrackStage for Shared {
+        fn pause(&mut self, d: Duration) -> Result<(), StageError> {
+            TrackStage::pause(&mut *self.0.borrow_mut(), d)
+        }
+        fn measurement(
+            &mut self,
+            t_us: u64,
+            kind: zfocus_protocol::MeasurementKind,
+            v_um: f64,
+            s_um: f64,
+        ) -> Result<Result<(), zfocus_protocol::Rejection>, StageError> {
+            TrackStage::measurement(&mut *self.0.borrow_mut(), t_us, kind, v_um, s_um)
+        }
+        fn retransmissions(&mut self) -> u64 {
+            TrackStage::retransmissions(&mut *self.0.borrow_mut())
+        }
+        fn loop_location(&self) -> &'static str {
+            "controller"
+        }
+    }
+
+    /// Renders platform-a where the controller reports the piezo, stamped with the
+    /// controller's time of that report.
+    struct PlatformCamera {
+        stage: Shared,
+        renderer: zfocus::sim::SceneRenderer,
+        frames: usize,
+    }
+    impl Camera for PlatformCamera {
+        fn capture(&mut self) -> Result<Frame, CaptureError> {
+            let s = self.stage.status().map_err(|e| CaptureError::Stalled {
+                camera: format!("qemu platform camera: {e}"),
+                waited_s: 0.0,
+            })?;
+            let piezo_um = s
+                .axis(zfocus::Axis::Piezo)
+                .map_or(f64::NAN, |a| a.position_um);
+            self.frames += 1;
+            let raw = self
+                .renderer
+                .render(piezo_um - 50.0, None, 7 + self.frames as u64)
+                .map_err(|e| CaptureError::Stalled {
+                    camera: format!("qemu platform camera: {e}"),
+                    waited_s: 0.0,
+                })?;
+            Ok(zfocus::sim::camera::to_frame(
+                raw,
+                self.frames,
+                s.controller_time_s,
+                None,
+            ))
+        }
+        fn controller_time_us(&self, frame: &Frame) -> Option<u64> {
+            Some((frame.timestamp_s * 1e6).round() as u64)
+        }
+    }
+
+    let q = Qemu::start();
+    let stage = Shared(Rc::new(RefCell::new(
+        SerialStage::open(&q.port).expect("open"),
+    )));
+    let mut s = stage.clone();
+    // From 0.6 um off focus.
+    s.move_to(zfocus::Axis::Piezo, 50.6).expect("move");
+    s.wait_settled(AxisSelect::One(zfocus::Axis::Piezo), 5.0)
+        .expect("settled");
+    let mut camera = PlatformCamera {
+        stage: stage.clone(),
+        renderer: zfocus::sim::camera::renderer_for(
+            zfocus::sim::Scene::by_name("platform-a").expect("scene"),
+        )
+        .expect("renderer"),
+        frames: 0,
+    };
+    let mut est = crate::support::platform_gpr_estimator();
+    let t = Instant::now();
+    let run = track(
+        &mut s,
+        &mut camera,
+        &mut est,
+        &TrackOptions {
+            estimator: zfocus::hybrid::Estimator::Gpr,
+            frames: 150,
+            lock_target_um: Some(0.0),
+            latency: Duration::ZERO,
+            keep_estimates: false,
+        },
+    )
+    .expect("track");
+    let status = s.status().expect("status");
+    let piezo_um = status.axis(zfocus::Axis::Piezo).expect("piezo").position_um;
+    let residual = run.estimated_lock_residual_um(0.0);
+    eprintln!(
+        "qemu track: 150 frames in {:.1} s, locked after {:?} frames, {} losses, estimated residual {residual:.4} um, piezo at {piezo_um:.4} um (focus 50)",
+        t.elapsed().as_secs_f64(),
+        run.frames_to_lock,
+        run.lock_losses
+    );
+    assert_eq!(run.lock_losses, 0);
+    assert!(
+        run.frames_to_lock.is_some_and(|f| f <= 20),
+        "{:?}",
+        run.frames_to_lock
+    );
+    assert!(residual < 0.05, "{residual}");
+    assert!(
+        (piezo_um - 50.0).abs() < 0.1,
+        "the piezo ended at {piezo_um} um"
+    );
+}
