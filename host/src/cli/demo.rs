@@ -311,7 +311,7 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
         seed: a.seed,
         ..SimConfig::stepped()
     };
-    let (platform, platform_rig) = match piezo_device {
+    let (p, platform_rig) = match piezo_device {
         None => {
             let sim = SimSession::spawn(config).context("cannot start the simulated rig")?;
             let mut stage = sim.stage().context("cannot open the rig's port")?;
@@ -346,17 +346,6 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
             (p, on)
         }
     };
-    let Platform {
-        estimator,
-        outcomes,
-        rows,
-        drift,
-        lock_rms,
-        drift_rms,
-        locked_share,
-        settle_s,
-    } = platform;
-
     // 4. The pipette.
     let t = Instant::now();
     let mut classifier = Classifier::load_from(servo_model, a.backend)
@@ -415,18 +404,18 @@ fn execute(a: &DemoArgs, servo_model: &ModelSource) -> anyhow::Result<()> {
     );
 
     // The report.
-    let files = write_report(&a.out, &outcomes, &rows, &drift, so)?;
+    let files = write_report(&a.out, &p.outcomes, &p.rows, &p.drift, so)?;
     let summary = json!({
         "seed": a.seed,
         "rig": {"platform": platform_rig, "servo": servo_rig},
-        "calibration": {"scene": "platform-a", "frames": 301, "features": estimator.model().features()},
-        "autofocus": outcomes.iter().map(|o| json!({
+        "calibration": {"scene": "platform-a", "frames": 301, "features": p.estimator.model().features()},
+        "autofocus": p.outcomes.iter().map(|o| json!({
             "strategy": o.strategy, "frames": o.frames, "travel_um": o.travel_um,
             "final_defocus_um": o.final_defocus_um, "converged": o.converged,
             "elapsed_s": o.elapsed_s})).collect::<Vec<_>>(),
-        "lock": {"seconds": LOCK_S, "fps": LOCK_FPS, "frames": rows.len(),
-                 "true_defocus_rms_um": lock_rms, "drift_rms_um": drift_rms,
-                 "locked_share": locked_share, "after_s": settle_s},
+        "lock": {"seconds": LOCK_S, "fps": LOCK_FPS, "frames": p.rows.len(),
+                 "true_defocus_rms_um": p.lock_rms, "drift_rms_um": p.drift_rms,
+                 "locked_share": p.locked_share, "after_s": p.settle_s},
         "servo": {"start_um": SERVO_START_UM, "converged": so.converged, "frames": so.frames,
                   "final_defocus_um": so.final_defocus_um, "lowest_above_floor_um": so.lowest_um - so.floor_um,
                   "roi_offset_um": servo.roi_offset_um, "backend": backend,
