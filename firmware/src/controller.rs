@@ -18,6 +18,7 @@ use crate::focus_lock::{
 };
 use crate::fusion::{DepthFusion, FrameMeasurement};
 use crate::kalman::{default_filter_tuning, validate_filter_tuning};
+use crate::loop_trace::{LoopTrace, StageClock, Tracer};
 use crate::outbound::Outbound;
 use crate::piezo::{Piezo, PiezoConfig, PiezoHw};
 use crate::reply_cache::{ReplyCache, RequestKey};
@@ -119,6 +120,8 @@ pub struct Controller<SPI, SENS, STEP, DIR, EN, LO, HI> {
     drive_target_nm: Option<i64>,
     /// Offload moves the lock started since boot.
     handovers: u32,
+    /// The loop's stage times, when a clock is installed ([`Controller::set_stage_clock`]).
+    tracer: Tracer,
 }
 
 impl<SPI, SENS, STEP, DIR, EN, LO, HI> Controller<SPI, SENS, STEP, DIR, EN, LO, HI>
@@ -157,6 +160,7 @@ where
             lock_events: Deque::new(),
             drive_target_nm: None,
             handovers: 0,
+            tracer: Tracer::default(),
         };
         // An offload this rig cannot do (a band over half the piezo's travel, a speed
         // beyond the manipulator's) is turned off rather than half obeyed.
@@ -174,6 +178,10 @@ where
     /// Feed received bytes (any chunking). Complete requests are executed at `now`; replies queued.
     pub fn handle_bytes(&mut self, bytes: &[u8], now: Instant) {
         for &byte in bytes {
+            // A zero ends a frame (COBS): its decoding happens in this push.
+            if byte == 0 {
+                self.tracer.frame_start();
+            }
             if let Some(outcome) = self.decoder.push::<Request>(byte) {
                 self.on_frame(outcome, now);
             }
@@ -188,7 +196,15 @@ where
         if let Some(change) = self.lock.poll(now) {
             self.on_lock_change(change, now);
         }
-        self.piezo.poll(now);
+        if self.tracer.awaits_dac() {
+            let (before, from) = (self.piezo.setpoint_nm(), self.tracer.ticks());
+            self.piezo.poll(now);
+            if self.piezo.setpoint_nm() != before {
+                self.tracer.dac_written(from, now);
+            }
+        } else {
+            self.piezo.poll(now);
+        }
         if let Some(s) = self.stepper.as_mut() {
             s.poll(now);
         }
@@ -219,6 +235,21 @@ where
     /// The filter and focus-lock state; the same as the GetFocusState answer.
     pub fn focus_state(&self, now: Instant) -> FocusState {
         focus_state_of(&self.fusion, &self.lock, &self.history, now, self.handovers)
+    }
+
+    /// Installs (or, with `None`, removes) the clock the loop's stage times are read
+    /// from; the record starts empty. Without one, no clock is read.
+    pub fn set_stage_clock(&mut self, clock: Option<StageClock>) {
+        self.tracer.set_clock(clock);
+    }
+
+    /// The controller's share of the last two measured frames' way to the piezo (the
+    /// older first): decode, filter and lock ticks, and when the DAC took the lock's new
+    /// target; `None`s without a stage clock or before the first measurements. The older
+    /// one's DAC write has happened by the time the newer frame's measurement arrived
+    /// (the piezo takes a new target at its next update, `update_period_us` later).
+    pub fn loop_traces(&self) -> [Option<LoopTrace>; 2] {
+        self.tracer.last_two()
     }
 
     /// The depth fusion (filter, counters), read-only.
@@ -415,7 +446,11 @@ where
                     value_nm: value_nm as f32,
                     variance_nm2,
                 };
-                self.on_measurement(&m, now)
+                self.tracer.measurement(frame_time_us, now);
+                let target_before = self.piezo.target_nm();
+                let fused = self.on_measurement(&m, now);
+                self.tracer.close(self.piezo.target_nm() != target_before);
+                fused
                     .map(|()| Answer::Ack)
                     .map_err(ErrorCode::MeasurementRejected)
             }
@@ -604,7 +639,10 @@ where
     /// Fuses a measurement; an engaged lock then corrects the piezo (or counts the outlier).
     fn on_measurement(&mut self, m: &FrameMeasurement, now: Instant) -> Result<(), Rejection> {
         self.observe_piezo(now);
-        match self.fusion.fuse(m, &self.history, now) {
+        let filter_start = self.tracer.ticks();
+        let fused = self.fusion.fuse(m, &self.history, now);
+        self.tracer.stage_done(filter_start, false);
+        match fused {
             Ok(()) => {}
             Err(Rejection::Outlier) => {
                 if let Some(change) = self.lock.on_outlier(now) {
@@ -618,6 +656,7 @@ where
             // A faulted piezo cannot re-acquire; the lock stays lost until faults clear.
             return Ok(());
         }
+        let lock_start = self.tracer.ticks();
         let Some(defocus_now_nm) = self.fusion.defocus_at(now, &self.history) else {
             return Ok(());
         };
@@ -643,6 +682,7 @@ where
             }
         }
         self.observe_piezo(now);
+        self.tracer.stage_done(lock_start, true);
         Ok(())
     }
 

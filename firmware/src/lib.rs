@@ -15,6 +15,7 @@ mod focus_lock;
 mod fusion;
 mod kalman;
 mod limits;
+mod loop_trace;
 mod no_pin;
 mod outbound;
 mod piezo;
@@ -43,6 +44,7 @@ pub use kalman::{
     default_filter_tuning, validate_filter_tuning, ConstantVelocity, FilterStats, Innovation,
     Kalman, KalmanFilter, StateModel,
 };
+pub use loop_trace::{LoopTrace, StageClock};
 pub use no_pin::NoPin;
 pub use piezo::{PiezoConfig, PiezoHw};
 pub use sensor::PositionSensor;

@@ -20,6 +20,16 @@ use crate::plant::{BusFaults, Plant, PlantTruth, SharedPlant};
 pub(crate) type SimController =
     Controller<SimSpi, SimSensor, SimPin, SimPin, SimPin, SimSwitch, SimSwitch>;
 
+/// The simulator's stage clock: wall-clock nanoseconds since the first read, wrapping
+/// every 4.3 s (the controller takes differences of reads microseconds apart).
+fn wall_ns() -> u32 {
+    static EPOCH: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+    EPOCH
+        .get_or_init(std::time::Instant::now)
+        .elapsed()
+        .as_nanos() as u32
+}
+
 /// How many times the controller may ask to be polled again at the same instant before
 /// the engine moves it on by a microsecond (a controller bug must not hang the rig).
 const MAX_POLLS_PER_INSTANT: u32 = 16;
@@ -77,7 +87,9 @@ impl Engine {
             limit_high: SimSwitch::new(plant.clone(), LimitSwitch::High),
         };
         let now = Instant::from_micros(0);
-        let controller = Controller::new(config.controller, piezo, Some(stepper), now);
+        let mut controller = Controller::new(config.controller, piezo, Some(stepper), now);
+        // The loop's stage times on the wall clock (`zfocus track --latency`).
+        controller.set_stage_clock(Some(wall_ns));
         Engine {
             controller,
             plant,
@@ -255,6 +267,11 @@ impl Engine {
     }
 
     /// What the controller would answer to `GetFocusState` now.
+    /// The controller's share of the last two measured frames' way to the piezo.
+    pub(crate) fn loop_traces(&self) -> [Option<zfocus_firmware::LoopTrace>; 2] {
+        self.controller.loop_traces()
+    }
+
     pub(crate) fn focus_state(&self) -> zfocus_protocol::FocusState {
         self.sync_plant(self.now);
         self.controller.focus_state(self.now)

@@ -53,8 +53,13 @@ const OUTBOX_LIMIT: usize = 64 * 1024;
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Snapshot {
     pub(crate) truth: PlantTruth,
-    /// The zfocus controller's status and focus state; none on an emulated vendor device.
-    pub(crate) controller: Option<(Status, zfocus_protocol::FocusState)>,
+    /// The zfocus controller's status, focus state and loop trace; none on an emulated
+    /// vendor device.
+    pub(crate) controller: Option<(
+        Status,
+        zfocus_protocol::FocusState,
+        [Option<zfocus_firmware::LoopTrace>; 2],
+    )>,
     /// The link's counters, summed over every port (one port: that port's).
     pub(crate) link: SimLinkStats,
 }
@@ -125,7 +130,7 @@ impl RigEngine for Engine {
     fn snapshot(&mut self) -> Snapshot {
         Snapshot {
             truth: self.truth(),
-            controller: Some((self.status(), self.focus_state())),
+            controller: Some((self.status(), self.focus_state(), self.loop_traces())),
             link: self.link_stats(),
         }
     }
@@ -419,6 +424,17 @@ impl SimRig {
         self.snapshot()?
             .controller
             .map(|c| c.1)
+            .ok_or(SimError::NoController)
+    }
+
+    /// The controller's share of the last two measured frames' way to the piezo, the
+    /// older first (decode, filter, lock and DAC-write times on this machine's wall
+    /// clock in ns, and the controller time of the DAC write), read directly
+    /// ([`zfocus_firmware::Controller::loop_traces`]).
+    pub fn loop_traces(&self) -> Result<[Option<zfocus_firmware::LoopTrace>; 2], SimError> {
+        self.snapshot()?
+            .controller
+            .map(|c| c.2)
             .ok_or(SimError::NoController)
     }
 

@@ -1,5 +1,10 @@
-//! Focus-measure benchmarks (issue 4 target: the eight spatial measures on a
-//! 256 x 256 8-bit frame in <= 50 us on one core).
+//! Focus-measure benchmarks (issue 23 target: the eight spatial measures on a
+//! 256 x 256 8-bit frame in <= 25 us on one core; issue 4's was 50 us). On the
+//! development machine (AMD EPYC with AVX2, two cores, other builds running):
+//! 25-28 us best of 2000 runs and 27-29 us median; the histogram alone
+//! (`entropy`) 17-18 us. `scripts/peer-focus.py` computes the same eight with
+//! OpenCV on one thread on the same frame, the same bits: 164-168 us best,
+//! 174-178 us median.
 //!
 //! `cargo bench -p zfocus --bench focus`. The frame is deterministic (a seeded
 //! LCG: a ramp with a dark disc and noise, like a microscope crop), so runs are
@@ -16,7 +21,7 @@ use criterion::{criterion_group, Criterion};
 use zfocus::rng::Lcg;
 use zfocus::vision::{
     entropy, entropy_map, measure_spatial, FocusMeter, GrayImage, LocateConfig, Roi, RoiTracker,
-    TrackerConfig,
+    SpatialMeasures, TrackerConfig,
 };
 
 const W: usize = 256;
@@ -96,10 +101,32 @@ fn best_of<R>(runs: usize, mut f: impl FnMut() -> R) -> (Duration, Duration) {
     )
 }
 
+/// The frame's checksum and its eight spatial measures, to hold beside those of
+/// `scripts/peer-focus.py` (the same frame, made again there): `f64`'s `Debug` and
+/// Python's `repr` both print the shortest text that reads back to the same bits.
+fn print_measures(px: &[u8], m: &SpatialMeasures) {
+    let checksum: u64 = px.iter().zip(1u64..).map(|(&p, i)| i * u64::from(p)).sum();
+    println!("frame {W} x {H}, checksum {checksum} (sum of (i + 1) * p_i):");
+    let rows = [
+        ("entropy", m.entropy),
+        ("gray_variance", m.gray_variance),
+        ("normalized_variance", m.normalized_variance),
+        ("laplacian_variance", m.laplacian_variance),
+        ("modified_laplacian", m.modified_laplacian),
+        ("tenengrad", m.tenengrad),
+        ("brenner", m.brenner),
+        ("vollath_f4", m.vollath_f4),
+    ];
+    for (name, v) in rows {
+        println!("  {name:<20} {v:?}");
+    }
+}
+
 /// The best-of figures (see the crate doc), with the median of the same runs.
 fn print_best_of() {
     let px = frame_u8();
     let img = GrayImage::new_u8(W, H, &px).unwrap();
+    print_measures(&px, &measure_spatial(&img).unwrap());
     let px16: Vec<u16> = px.iter().map(|&v| u16::from(v) << 4).collect();
     let img16 = GrayImage::new_u16(W, H, &px16).unwrap();
     let mut meter = FocusMeter::new();
@@ -116,7 +143,7 @@ fn print_best_of() {
     line(
         "eight spatial measures, 8-bit",
         best_of(runs, || measure_spatial(&img).unwrap()),
-        " (target <= 50 us)",
+        " (target <= 25 us)",
     );
     line(
         "eight spatial measures, 16-bit",

@@ -381,6 +381,22 @@ pub struct HybridEstimator {
     ranges: std::collections::BTreeMap<String, CalibrationRange>,
     /// Frames whose GPR depth was outside its model's calibration.
     out_of_range: usize,
+    /// The last frame's wall-clock split.
+    timings: EstimateTimings,
+}
+
+/// Where one frame's estimate spent its time, on the host's wall clock
+/// ([`HybridEstimator::last_timings`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct EstimateTimings {
+    /// Locating the object (the ROI tracker; zero without one).
+    pub locate: std::time::Duration,
+    /// The focus measures on the located crop.
+    pub measure: std::time::Duration,
+    /// The CNN (preprocessing and inference; zero when it is not run).
+    pub cnn: std::time::Duration,
+    /// The GPR's depth and sigma, the hybrid's gate and increment.
+    pub estimate: std::time::Duration,
 }
 
 impl fmt::Debug for HybridEstimator {
@@ -460,7 +476,13 @@ impl HybridEstimator {
             gated: 0,
             ranges: std::collections::BTreeMap::new(),
             out_of_range: 0,
+            timings: EstimateTimings::default(),
         })
+    }
+
+    /// Where the last frame's estimate spent its time, on the host's wall clock.
+    pub fn last_timings(&self) -> EstimateTimings {
+        self.timings
     }
 
     /// Checks the classifier (a pose model) and every GPR of the set against `frames`
@@ -621,6 +643,8 @@ impl HybridEstimator {
             want(Estimator::Hybrid),
         );
         let features = self.extractor.measure(frame)?.values;
+        let [locate, measure] = self.extractor.last_split();
+        let cnn_start = std::time::Instant::now();
         let cnn = match self.classifier.as_mut() {
             Some(c) if want_cnn || want_hybrid => {
                 let r = c.classify(frame)?;
@@ -658,6 +682,7 @@ impl HybridEstimator {
             }
             _ => None,
         };
+        let estimate_start = std::time::Instant::now();
         let gpr = match self.gpr_pose.clone() {
             Some(label) if want_gpr => self.predict_checked(&label, &features)?,
             _ => None,
@@ -699,6 +724,16 @@ impl HybridEstimator {
         };
         self.prev = Some(features);
         self.prev_agrees = agrees;
+        self.timings = EstimateTimings {
+            locate,
+            measure,
+            cnn: if cnn.is_some() {
+                estimate_start - cnn_start
+            } else {
+                std::time::Duration::ZERO
+            },
+            estimate: estimate_start.elapsed(),
+        };
         Ok(FrameEstimate {
             cnn,
             gpr: gpr.map(|(p, _)| p),

@@ -54,6 +54,7 @@ pub mod host_loop;
 pub mod hybrid;
 pub mod infile;
 pub mod interrupt;
+pub mod latency;
 pub mod link;
 pub mod outfile;
 pub mod replay;

@@ -98,6 +98,21 @@ pub struct LinkCounters {
     pub unknown_outcomes: u32,
 }
 
+/// Where the last request's time went on the host's wall clock ([`Link::last_timings`]),
+/// for the loop's latency report (`zfocus track --latency`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LinkTimings {
+    /// Encoding the request into its frame (postcard, CRC, COBS).
+    pub encode: Duration,
+    /// Writing it to the port (every try's copies).
+    pub send: Duration,
+    /// From the last write until the reply's bytes were in, less their decoding: the
+    /// wire (or pty), the controller's handling and its reply's way back.
+    pub wait: Duration,
+    /// Decoding what was read (COBS, CRC, postcard), the reply's frame included.
+    pub decode: Duration,
+}
+
 /// What went wrong on the link. Every message names the port and the fix.
 #[derive(Debug, thiserror::Error)]
 pub enum LinkError {
@@ -235,6 +250,8 @@ pub struct Link {
     events: VecDeque<Event>,
     firmware: FirmwareVersion,
     counters: LinkCounters,
+    /// The last request's wall-clock split.
+    timings: LinkTimings,
     /// Whether queries keep retrying after SIGINT/SIGTERM ([`Link::set_patient`]).
     patient: bool,
     /// Whether the request in flight is a query that a signal may cut short.
@@ -279,6 +296,7 @@ impl Link {
                 patch: 0,
             },
             counters: LinkCounters::default(),
+            timings: LinkTimings::default(),
             patient: false,
             abandonable: false,
             signal: crate::interrupt::requested,
@@ -317,6 +335,11 @@ impl Link {
         self.counters
     }
 
+    /// Where the last request's time went, on the host's wall clock.
+    pub fn last_timings(&self) -> LinkTimings {
+        self.timings
+    }
+
     /// Whether queries (status, info, focus state) keep retrying after SIGINT or
     /// SIGTERM. By default they do not: a status poll that a lossy link makes wait
     /// would delay the stop the signal asks for, so after a signal a query gives up
@@ -347,6 +370,8 @@ impl Link {
     fn request_inner(&mut self, body: Command) -> Result<Answer, LinkError> {
         let seq = self.next_seq;
         self.next_seq = self.next_seq.wrapping_add(1);
+        self.timings = LinkTimings::default();
+        let encoding = Instant::now();
         // A Request is at most MAX_PAYLOAD_LEN bytes (asserted by the protocol crate's
         // tests), so this cannot fail; it is still an error rather than a panic.
         let frame = encode(&Request { seq, body }).map_err(|_| LinkError::Io {
@@ -355,6 +380,7 @@ impl Link {
         })?;
         let tries = self.config.tries.max(1);
         let first_send = Instant::now();
+        self.timings.encode = first_send - encoding;
         // A stop goes out twice back to back on each try: one corrupted copy then
         // costs no time-out (the controller's reply cache answers the second copy of
         // the same seq without executing it again).
@@ -537,10 +563,10 @@ impl Link {
     }
 
     fn send_copies(&mut self, frame: &WireFrame, copies: u32) -> Result<(), LinkError> {
-        for _ in 0..copies {
-            self.send(frame)?;
-        }
-        Ok(())
+        let start = Instant::now();
+        let sent = (0..copies).try_for_each(|_| self.send(frame));
+        self.timings.send += start.elapsed();
+        sent
     }
 
     fn send(&mut self, frame: &WireFrame) -> Result<(), LinkError> {
@@ -575,8 +601,12 @@ impl Link {
 
     /// Waits for the reply to `seq` until this try's timeout; `None` if it did not come.
     fn await_reply(&mut self, seq: u16) -> Result<Option<Reply>, LinkError> {
-        let deadline = Instant::now() + self.config.timeout;
-        self.read_until(deadline, Some(seq))
+        let start = Instant::now();
+        let decode_before = self.timings.decode;
+        let reply = self.read_until(start + self.config.timeout, Some(seq));
+        let decoding = self.timings.decode - decode_before;
+        self.timings.wait += start.elapsed().saturating_sub(decoding);
+        reply
     }
 
     /// Reads and decodes until a reply with seq `want` arrives or `deadline` passes.
@@ -623,7 +653,10 @@ impl Link {
                 Err(e) if e.kind() == io::ErrorKind::WouldBlock => continue,
                 Err(e) => return Err(io_error(&path, e)),
             };
-            if let Some(reply) = self.absorb(&buf[..n], want) {
+            let decoding = Instant::now();
+            let reply = self.absorb(&buf[..n], want);
+            self.timings.decode += decoding.elapsed();
+            if let Some(reply) = reply {
                 return Ok(Some(reply));
             }
         }

@@ -16,7 +16,10 @@ use zfocus_protocol::{FocusState, LockPhase, MeasurementKind, Rejection};
 use crate::autofocus::FocusLockStage;
 use crate::camera::{Camera, CaptureError};
 use crate::frames::Frame;
-use crate::hybrid::{Estimator, FrameEstimate, HybridError, HybridEstimator, Kind, RunFrame};
+use crate::hybrid::{
+    EstimateTimings, Estimator, FrameEstimate, HybridError, HybridEstimator, Kind, RunFrame,
+};
+use crate::link::LinkTimings;
 use crate::stage::{SerialStage, Stage, StageError, StageSession};
 
 /// What a tracking run does.
@@ -67,6 +70,30 @@ pub struct TrackRow {
     /// From the frame's exposure to its last measurement leaving the host, s, on the
     /// host's clock (NaN for a camera that cannot say: the simulated ones).
     pub latency_s: f64,
+}
+
+/// Where one frame's way from the host's memory to the controller went, on the host's
+/// wall clock ([`TrackStep::timings`]; `zfocus track --latency`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FrameTimings {
+    /// The frame's exposure time on the controller's clock, µs (what its measurements
+    /// carry, and what the controller's [`zfocus_firmware::LoopTrace`] is keyed by).
+    pub frame_time_us: u64,
+    /// Locate, measure, CNN and estimate.
+    pub estimate: EstimateTimings,
+    /// The frame's measurement requests, summed (encode, send, wait, decode); `None`
+    /// where the stage has no zfocus link (the host runs the filter).
+    pub link: Option<LinkTimings>,
+    /// Measurements sent.
+    pub measurements: u32,
+    /// From the frame being available to the host (the capture returned) until the
+    /// controller's answer to its last measurement was in: the controller has fused it
+    /// and, with the lock engaged, set the piezo's new target. Without `paused`.
+    pub acked: Duration,
+    /// Wall-clock time spent letting [`TrackOptions::latency`] pass on a stepped rig's
+    /// clock (the simulator running its events): a stand-in for compute, not compute, so
+    /// it is left out of `acked`.
+    pub paused: Duration,
 }
 
 /// A finished run: every frame, and what the controller said.
@@ -269,6 +296,10 @@ pub trait TrackStage: Stage + FocusLockStage + StageSession {
     ) -> Result<Result<(), Rejection>, StageError>;
     /// Retransmissions on the zfocus link so far (0 where there is none).
     fn retransmissions(&mut self) -> u64;
+    /// Where the last request's time went on the zfocus link (`None` where there is none).
+    fn link_timings(&mut self) -> Option<LinkTimings> {
+        None
+    }
     /// Where the filter and the lock run: `controller` or `host`.
     fn loop_location(&self) -> &'static str;
 }
@@ -288,6 +319,9 @@ impl TrackStage for SerialStage {
     }
     fn retransmissions(&mut self) -> u64 {
         u64::from(self.link().counters().retransmissions)
+    }
+    fn link_timings(&mut self) -> Option<LinkTimings> {
+        Some(self.link().last_timings())
     }
     fn loop_location(&self) -> &'static str {
         "controller"
@@ -325,7 +359,19 @@ pub fn track<S: TrackStage, C: Camera + ?Sized>(
     est: &mut HybridEstimator,
     o: &TrackOptions,
 ) -> Result<TrackRun, TrackError> {
-    match run(stage, camera, est, o) {
+    track_with(stage, camera, est, o, |_| {})
+}
+
+/// [`track`], handing each frame's step to `each` as it is made (the latency report
+/// reads the simulated controller's stage times there, between frames).
+pub fn track_with<S: TrackStage, C: Camera + ?Sized>(
+    stage: &mut S,
+    camera: &mut C,
+    est: &mut HybridEstimator,
+    o: &TrackOptions,
+    each: impl FnMut(&TrackStep),
+) -> Result<TrackRun, TrackError> {
+    match run(stage, camera, est, o, each) {
         Err(error) => match stage.stop_started() {
             crate::stage::StopReport::NothingStarted => Err(error),
             stop => Err(TrackError::Stopped {
@@ -379,6 +425,8 @@ pub struct TrackStep {
     pub row: TrackRow,
     /// The controller's focus state after the frame's measurements.
     pub focus: FocusState,
+    /// Where the frame's time went on the host's wall clock.
+    pub timings: FrameTimings,
 }
 
 impl Tracker {
@@ -427,14 +475,23 @@ impl Tracker {
     ) -> Result<TrackStep, TrackError> {
         let kind = self.kind;
         let frame = camera.capture()?;
+        let available = std::time::Instant::now();
         let truth = frame.truth;
         let e = est.estimate(&frame)?;
+        let pausing = std::time::Instant::now();
         stage.pause(self.latency)?;
+        let paused = pausing.elapsed();
         let frame_time_us = camera
             .controller_time_us(&frame)
             .ok_or(TrackError::NoControllerTime)?;
         let mut status = "none";
         let mut raw_sigma = f64::NAN;
+        let mut timings = FrameTimings {
+            frame_time_us,
+            estimate: est.last_timings(),
+            paused,
+            ..FrameTimings::default()
+        };
         for m in e.measurements(kind) {
             let wire = match (m.kind, self.prev_time_us) {
                 (Kind::Absolute, _) => {
@@ -450,11 +507,20 @@ impl Tracker {
                 Ok(()) => "fused",
                 Err(why) => why.name(),
             };
+            timings.measurements += 1;
+            if let Some(l) = stage.link_timings() {
+                let sum = timings.link.get_or_insert_with(LinkTimings::default);
+                sum.encode += l.encode;
+                sum.send += l.send;
+                sum.wait += l.wait;
+                sum.decode += l.decode;
+            }
             // One status per frame: the first rejection, else fused.
             if status == "none" || status == "fused" {
                 status = s;
             }
         }
+        timings.acked = available.elapsed().saturating_sub(paused);
         let latency_s = camera
             .since_exposure(&frame)
             .map_or(f64::NAN, |d| d.as_secs_f64());
@@ -515,6 +581,7 @@ impl Tracker {
             estimate: e,
             row,
             focus: fs,
+            timings,
         })
     }
 }
@@ -524,6 +591,7 @@ fn run<S: TrackStage, C: Camera + ?Sized>(
     camera: &mut C,
     est: &mut HybridEstimator,
     o: &TrackOptions,
+    mut each: impl FnMut(&TrackStep),
 ) -> Result<TrackRun, TrackError> {
     let retries_before = stage.retransmissions();
     if let Some(target) = o.lock_target_um {
@@ -534,6 +602,7 @@ fn run<S: TrackStage, C: Camera + ?Sized>(
     let mut run = Vec::with_capacity(if o.keep_estimates { o.frames } else { 0 });
     for _ in 0..o.frames {
         let step = tracker.step(stage, camera, est)?;
+        each(&step);
         if o.keep_estimates {
             run.push(RunFrame {
                 time_s: step.row.time_s,

@@ -1,16 +1,98 @@
-//! Request/reply round trip over the pty against the simulated controller.
+//! Request/reply round trip over the pty against the simulated controller, beside its
+//! peer: a bare pty ping-pong of the same sizes.
 //!
-//! Run: `cargo bench -p zfocus-tests --bench roundtrip`. Prints the median and p99 of
-//! 10,000 requests of each kind (the simulated rig on its stepped clock answers at once,
-//! so this is the host link + pty + decode + controller dispatch cost).
+//! Run: `cargo bench -p zfocus-tests --bench roundtrip`. Prints the median, p99 and max of
+//! 10,000 requests of each kind, each in `ROUNDS` rounds, after the same numbers for the
+//! peer: an echo thread on a pty master (`poll`, `read`, `write`, nothing else) and a
+//! host on the slave that writes a request-sized message and reads a reply-sized one
+//! through `serialport`, as [`zfocus::link::Link`] does. The simulated rig on its
+//! stepped clock answers at once, so the difference between the two is the cost of
+//! the link's framing and bookkeeping, the rig thread's loop and the controller's
+//! dispatch; the peer is the floor the kernel's pty sets.
 
-use std::time::Instant;
+use std::io::{Read, Write};
+use std::os::fd::AsRawFd;
+use std::time::{Duration, Instant};
 
+use nix::poll::{poll, PollFd, PollFlags};
+use serialport::{SerialPort, TTYPort};
 use zfocus::link::{Link, LinkConfig};
 use zfocus_hil_sim::{SimConfig, SimRig};
-use zfocus_protocol::Command;
+use zfocus_protocol::{encode, Command, Reply, Request, ToHost};
 
 const N: usize = 10_000;
+const ROUNDS: usize = 3;
+
+/// Median, p99 and max of `us`.
+fn spread(mut us: Vec<f64>) -> [f64; 3] {
+    us.sort_by(f64::total_cmp);
+    [us[us.len() / 2], us[us.len() * 99 / 100], us[us.len() - 1]]
+}
+
+fn print(name: &str, [median, p99, max]: [f64; 3]) {
+    println!("{name:<40} median {median:6.1} us, p99 {p99:6.1} us, max {max:7.1} us (n = {N})");
+}
+
+/// The peer: `request` bytes out, `reply` bytes back, over a bare pty.
+fn bare_pty(request: usize, reply: usize) -> Vec<[f64; 3]> {
+    let (master, slave) = TTYPort::pair().expect("pty pair");
+    let path = slave.name().expect("slave path");
+    let echo = std::thread::spawn(move || {
+        let mut master = master;
+        let mut buf = [0u8; 256];
+        let answer = vec![0x55u8; reply];
+        let mut got = 0;
+        loop {
+            let mut fds = [PollFd::new(master.as_raw_fd(), PollFlags::POLLIN)];
+            if poll(&mut fds, 1000).unwrap_or(0) == 0 {
+                return;
+            }
+            match master.read(&mut buf) {
+                Ok(0) | Err(_) => return,
+                Ok(n) => got += n,
+            }
+            while got >= request {
+                got -= request;
+                if master.write_all(&answer).is_err() {
+                    return;
+                }
+            }
+        }
+    });
+    let mut host = serialport::new(&path, 115_200)
+        .timeout(Duration::from_millis(500))
+        .open_native()
+        .expect("slave opens");
+    let message = vec![0xAAu8; request];
+    let mut buf = [0u8; 256];
+    let mut once = |host: &mut TTYPort| {
+        host.write_all(&message).expect("write");
+        let mut got = 0;
+        while got < reply {
+            got += host.read(&mut buf).expect("read");
+        }
+    };
+    for _ in 0..200 {
+        once(&mut host);
+    }
+    let rounds = (0..ROUNDS)
+        .map(|_| {
+            spread(
+                (0..N)
+                    .map(|_| {
+                        let t = Instant::now();
+                        once(&mut host);
+                        t.elapsed().as_secs_f64() * 1e6
+                    })
+                    .collect(),
+            )
+        })
+        .collect();
+    drop(host);
+    drop(slave);
+    let _ = echo.join();
+    rounds
+}
 
 fn main() {
     let rig = SimRig::spawn(SimConfig::stepped()).expect("rig starts");
@@ -19,19 +101,39 @@ fn main() {
         ("Heartbeat", Command::Heartbeat),
         ("GetStatus", Command::GetStatus),
     ] {
+        // The peer moves as many bytes as the link does: the request's frame plus the
+        // link's leading 0x00, and the reply's frame.
+        let seq = link.next_seq();
+        let request = encode(&Request { seq, body: cmd }).expect("encodes").len() + 1;
+        let answer = link.request(cmd).expect("answered");
+        let reply = encode(&ToHost::Reply(Reply {
+            seq,
+            result: Ok(answer),
+        }))
+        .expect("encodes")
+        .len();
+        for (round, s) in bare_pty(request, reply).into_iter().enumerate() {
+            print(
+                &format!(
+                    "peer: bare pty {request} B / {reply} B, round {}",
+                    round + 1
+                ),
+                s,
+            );
+        }
         for _ in 0..200 {
             link.request(cmd).expect("warm-up");
         }
-        let mut us: Vec<f64> = Vec::with_capacity(N);
-        for _ in 0..N {
-            let t = Instant::now();
-            link.request(cmd).expect("request answered");
-            us.push(t.elapsed().as_secs_f64() * 1e6);
+        for round in 0..ROUNDS {
+            let us = (0..N)
+                .map(|_| {
+                    let t = Instant::now();
+                    link.request(cmd).expect("request answered");
+                    t.elapsed().as_secs_f64() * 1e6
+                })
+                .collect();
+            print(&format!("zfocus {name}, round {}", round + 1), spread(us));
         }
-        us.sort_by(f64::total_cmp);
-        let median = us[N / 2];
-        let p99 = us[N * 99 / 100];
-        println!("round trip {name:<9} over the pty: median {median:7.1} us, p99 {p99:7.1} us, max {:7.1} us (n = {N})", us[N - 1]);
     }
     let c = link.counters();
     println!("host counters: {c:?}");

@@ -108,6 +108,8 @@ pub struct FeatureExtractor {
     meter: FocusMeter,
     spectral: bool,
     first_size: Option<(u32, u32)>,
+    /// The last frame's wall-clock split: locating the object, measuring it.
+    split: [std::time::Duration; 2],
 }
 
 /// The measures of one frame and where they were taken.
@@ -160,6 +162,7 @@ impl FeatureExtractor {
             meter: FocusMeter::new(),
             spectral,
             first_size: None,
+            split: [std::time::Duration::ZERO; 2],
         }
     }
 
@@ -172,8 +175,15 @@ impl FeatureExtractor {
         }
     }
 
+    /// The last frame's wall-clock time locating the object (the tracker's search and
+    /// crop; zero for a whole frame or a fixed rectangle) and measuring it.
+    pub fn last_split(&self) -> [std::time::Duration; 2] {
+        self.split
+    }
+
     /// Measures `frame`.
     pub fn measure(&mut self, frame: &Frame) -> Result<Measured, CalibrateError> {
+        let start = std::time::Instant::now();
         let index = frame.index;
         let size = (frame.width_px, frame.height_px);
         match self.first_size {
@@ -199,6 +209,7 @@ impl FeatureExtractor {
             }
             _ => (full, full.bounds()),
         };
+        let located = std::time::Instant::now();
         let spatial = crate::vision::measure_spatial(&view).map_err(vision)?;
         let spectral = if self.spectral {
             self.meter.spectral(&view).map_err(vision)?
@@ -206,6 +217,7 @@ impl FeatureExtractor {
             0.0
         };
         let values = spatial.with_spectral(spectral).values();
+        self.split = [located - start, located.elapsed()];
         for (m, v) in FocusMeasure::ALL.iter().zip(values) {
             if !v.is_finite() {
                 return Err(CalibrateError::NonFinite {

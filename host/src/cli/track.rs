@@ -110,6 +110,8 @@ pub struct TrackSummary {
     pub compare: Option<Vec<zfocus::hybrid::EstimatorFigures>>,
     /// `--compare`: RMS of (GPR increment - true change) / its sigma (1: the sigma is right).
     pub increment_z_rms: Option<f64>,
+    /// `--latency`: where each frame's time went, stage by stage.
+    pub latency: Option<zfocus::latency::LatencyReport>,
 }
 
 /// The lock tuning `--offload-band-um` / `--offload-speed-um-per-s` ask for (the other
@@ -174,6 +176,9 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
     }
     if a.rig.camera.is_some() || a.rig.genicam.any() {
         bail!(crate::cli::common::genicam::SETTINGS_ARE_LIVE);
+    }
+    if a.latency && a.family {
+        bail!("--latency reports one run's stages; it does not go with --family");
     }
     let robot = a.scene.starts_with("robot");
     if !(robot || a.scene.starts_with("platform")) {
@@ -532,7 +537,31 @@ pub(crate) fn track_once(
             seed: a.seed,
         },
     );
-    let tracked = zfocus::track::track(
+    // --latency: each frame's host timings, and the controller's record of it, read
+    // after the next frame (by then the piezo's update tick has written the DAC).
+    let mut timed: Vec<(
+        zfocus::track::FrameTimings,
+        Option<zfocus_firmware::LoopTrace>,
+    )> = Vec::with_capacity(if a.latency { n } else { 0 });
+    let mut trace_error = None;
+    let each = |step: &zfocus::track::TrackStep| {
+        if !a.latency {
+            return;
+        }
+        match rig.loop_traces() {
+            Ok(traces) => {
+                if let Some(last) = timed.last_mut() {
+                    last.1 = traces
+                        .into_iter()
+                        .flatten()
+                        .find(|t| t.frame_time_us == last.0.frame_time_us);
+                }
+            }
+            Err(e) => trace_error = Some(e),
+        }
+        timed.push((step.timings, None));
+    };
+    let tracked = zfocus::track::track_with(
         &mut stage,
         &mut camera,
         &mut est,
@@ -543,7 +572,11 @@ pub(crate) fn track_once(
             latency: std::time::Duration::from_micros((a.latency_ms * 1000.0).round() as u64),
             keep_estimates: a.cnn.compare,
         },
+        each,
     )?;
+    if let Some(e) = trace_error {
+        return Err(e).context("cannot read the simulated controller's stage times");
+    }
     drop(camera);
     drop(stage);
     if let (Some(p), false) = (&a.gpr_set, est.calibrated().is_empty()) {
@@ -615,6 +648,9 @@ pub(crate) fn track_once(
         increments_gated: est.increments_gated(),
         compare: compared.clone(),
         increment_z_rms: zfocus::hybrid::increment_z_rms(&tracked.run, &truth),
+        latency: a
+            .latency
+            .then(|| zfocus::latency::LatencyReport::new(&timed)),
     };
     if quiet {
         return Ok(summary);
@@ -781,6 +817,10 @@ pub(crate) fn track_once(
                     summary.saturated_s.unwrap_or(0.0)
                 );
             }
+        }
+        if let Some(l) = &summary.latency {
+            println!("  latency, frame available -> piezo command applied, per stage:");
+            println!("{}", l.table());
         }
         for w in &written {
             println!("wrote {w}");

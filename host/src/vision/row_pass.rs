@@ -21,8 +21,14 @@
 //! the 8-bit pass is [`avx2`], written with explicit intrinsics through
 //! `pulp`'s safe wrappers: 32 centres per step in `i16` lanes, squares summed by
 //! `pmaddwd` into `i32` lanes that spill into `i64` before they could overflow,
-//! and the histogram counted in the same loop (about 40 us for 256 x 256 on the
-//! development machine, against 70-110 us before; the issue-4 target is 50 us).
+//! and the histogram counted in the same loop. For 256 x 256 on the development
+//! machine (AMD EPYC, one core) that is 25-28 us at best and 27-29 us median
+//! (`benches/focus.rs`; OpenCV on one thread, `scripts/peer-focus.py`: 165 us
+//! best, 175 us median), against 70-110 us before issue 4. Of that, the
+//! histogram alone takes 17 us, at the floor of one scalar read-modify-write
+//! per pixel whatever the table layout (see [`Histogram`]); the vector half
+//! alone takes 17-18 us, and the two overlap only in part. So issue 23's
+//! 25 us needs the vector half to do less work, not a faster histogram.
 //! Elsewhere the portable pass below runs: its centre loop does all its
 //! arithmetic in `i16` (every value fits: `|h|, |v| <= 510`,
 //! `|L|, |Gx|, |Gy| <= 1020`) and accumulates products into `i32`, each sum
@@ -217,6 +223,15 @@ fn row_pass_u16_inline(rows: &Rows<u16>) -> Sums {
 /// Eight interleaved histograms of `u32` counts: consecutive pixels go to
 /// different tables, so a run of equal values is not one chain of dependent
 /// read-modify-writes. Merged into `u64` before any table could overflow.
+///
+/// Measured for issue 23 (256 x 256, alone): two tables 22 us, four, eight or
+/// `u16` counts 16-18 us, sixteen 22-23 us, bytes taken from 64-bit words
+/// instead of loaded one by one 17-19 us, and plain increments of consecutive
+/// addresses (no histogram at all) 17-18 us: the count is bound by the
+/// machine's rate of read-modify-writes, about one per cycle, not by the
+/// layout. A table of pixel pairs (65536 `u16` bins, one increment per two
+/// pixels) took 39 us with its reduction, and a flat frame would make its
+/// increments one dependent chain.
 struct Histogram {
     counts: [[u32; 256]; 8],
     total: [u64; 256],

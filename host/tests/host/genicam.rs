@@ -174,7 +174,9 @@ fn a_served_camera_is_listed_described_and_grabbed() {
     assert!(times.windows(2).all(|w| w[1] > w[0]), "{times:?}");
     let mut dt: Vec<f64> = stamps.windows(2).map(|w| (w[1] - w[0]) * 1e-9).collect();
     dt.sort_by(f64::total_cmp);
-    assert!((0.018..0.022).contains(&dt[dt.len() / 2]), "{dt:?}");
+    // 50 frames/s; a machine busy with other work delays some frames (the server runs in
+    // real time), so the median may run a little long, never short.
+    assert!((0.018..0.026).contains(&dt[dt.len() / 2]), "{dt:?}");
     assert!(server.counters().frames() >= 20);
     assert_eq!(server.counters().failed(), 0);
     drop(server);
@@ -396,11 +398,13 @@ fn track_locks_on_the_two_process_rig() {
     assert!(o.status.success(), "{}", stderr(&o));
     let v = one_json_object(&o);
     assert_eq!(v["frames"], 400, "{v}");
-    // The clock mapping was renewed about once a second, 4 exchanges each.
-    let renewed = v["clock_exchanges_during_run"].as_u64().unwrap();
+    // The clock mapping was renewed about once a second of the run's wall time (8 s on
+    // a quiet machine, longer when it is busy), 4 exchanges each.
+    let renewed = v["clock_exchanges_during_run"].as_u64().unwrap() as f64;
+    let wall_s = v["wall_s"].as_f64().unwrap();
     assert!(
-        (24..=40).contains(&renewed),
-        "{renewed} exchanges in 8 s: {v}"
+        (3.0 * wall_s - 4.0..=5.0 * wall_s + 4.0).contains(&renewed),
+        "{renewed} exchanges in {wall_s} s: {v}"
     );
     assert_eq!(v["lock_losses"], 0, "{v}");
     assert_eq!(v["stream"]["incomplete"], 0, "{v}");

@@ -104,6 +104,97 @@ fn the_lock_holds_a_drifting_object_in_focus_over_a_noisy_link() {
     assert!(n <= 1.5 * c, "corrupted link: {n} um vs clean {c} um");
 }
 
+/// Issue 23: `--latency` splits each frame's way from the host to the piezo into its
+/// stages, the simulated controller's included, and the figures add up.
+#[test]
+fn latency_reports_every_stage_from_the_frame_to_the_dac() {
+    let model = crate::support::track_model_file().to_str().unwrap();
+    let o = zfocus(&[
+        "track",
+        "--sim",
+        "--model",
+        model,
+        "--trajectory",
+        "sine",
+        "--amplitude-um",
+        "1",
+        "--period-s",
+        "5",
+        "--start-um",
+        "1",
+        "--duration-s",
+        "2",
+        "--fps",
+        "50",
+        "--lock",
+        "--latency",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let l = &json_of(&o)["summary"]["latency"];
+    assert_eq!(l["frames"], 100, "{l}");
+    // The last frame's DAC write comes after the run: every other frame's record is read.
+    assert_eq!(l["frames_with_controller"], 99, "{l}");
+    let moving = l["frames_moving_the_piezo"].as_u64().unwrap();
+    assert!(
+        moving >= 50,
+        "the lock moved the piezo on {moving} frames of 100: {l}"
+    );
+    let stage = |name: &str| {
+        l["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|s| s["stage"] == name)
+            .unwrap_or_else(|| panic!("no stage {name}: {l}"))
+            .clone()
+    };
+    let median = |name: &str| stage(name)["median_us"].as_f64().unwrap();
+    for name in [
+        "measure",
+        "estimate",
+        "encode",
+        "link",
+        "decode (controller)",
+        "filter",
+        "lock",
+        "decode (host)",
+        "DAC write",
+    ] {
+        let s = stage(name);
+        let (m, p99, max) = (
+            s["median_us"].as_f64().unwrap(),
+            s["p99_us"].as_f64().unwrap(),
+            s["max_us"].as_f64().unwrap(),
+        );
+        assert!(m > 0.0 && m <= p99 && p99 <= max, "{name}: {s}");
+    }
+    assert!(
+        l["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|s| s["stage"] != "cnn"),
+        "the GPR path runs no CNN: {l}"
+    );
+    // The piezo takes the lock's target at its next 100 us update.
+    let tick = stage("update tick");
+    assert!(
+        tick["max_us"].as_f64().unwrap() <= 100.0 && tick["median_us"].as_f64().unwrap() > 0.0,
+        "{tick}"
+    );
+    assert_eq!(stage("update tick")["clock"], "rig");
+    // The host's measure and estimate are inside the time to the controller's answer, and
+    // the applied figure adds the tick and the write to it.
+    let to_ack = l["to_ack"]["median_us"].as_f64().unwrap();
+    assert!(median("measure") + median("estimate") < to_ack, "{l}");
+    let applied = l["applied"]["median_us"].as_f64().unwrap();
+    assert!(
+        applied > to_ack && applied <= l["applied"]["max_us"].as_f64().unwrap(),
+        "{l}"
+    );
+}
+
 #[test]
 fn fuse_runs_the_controller_filter_over_a_csv() {
     let dir = Scratch::new("fuse-cli");
@@ -189,6 +280,10 @@ fn track_refuses_what_it_cannot_do() {
         (
             vec!["track", "--sim", "--corrupt", "0.5", "--json"],
             "--corrupt",
+        ),
+        (
+            vec!["track", "--sim", "--family", "--latency", "--json"],
+            "--latency reports one run",
         ),
         // Issue 20: the offload flags.
         (

@@ -209,6 +209,14 @@ pub struct TrackArgs {
     /// calibration for all, one table (or --json). --duration-s and --seed apply to each.
     #[arg(long)]
     pub family: bool,
+    /// Report where each frame's time goes, from the frame being available to the host
+    /// until the controller has applied the piezo command: locate, measure, CNN,
+    /// estimate, encode, link, the controller's decode, filter and lock (the
+    /// simulated rig's, on this machine's clock), the piezo's update tick and the DAC
+    /// write; median, p99 and max of each (`latency` in --json). For a 10 000-frame
+    /// report at 50 frames/s: --duration-s 200.
+    #[arg(long)]
+    pub latency: bool,
     /// Print one JSON object.
     #[arg(long)]
     pub json: bool,

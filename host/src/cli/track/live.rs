@@ -100,17 +100,8 @@ fn vendor(a: &TrackArgs) -> anyhow::Result<Option<VendorSpecs>> {
     )
 }
 
-/// Median, 99th percentile and largest of `v`, in the same unit (NaN for none).
-#[cfg(any(feature = "genicam", test))]
-fn spread(v: &[f64]) -> [f64; 3] {
-    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    if s.is_empty() {
-        return [f64::NAN; 3];
-    }
-    s.sort_by(f64::total_cmp);
-    let at = |q: f64| s[((s.len() - 1) as f64 * q).round() as usize];
-    [at(0.5), at(0.99), s[s.len() - 1]]
-}
+#[cfg(feature = "genicam")]
+use zfocus::latency::spread;
 
 #[cfg(feature = "genicam")]
 pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
@@ -215,7 +206,9 @@ fn run_on<S: zfocus::track::TrackStage>(
         );
     }
     let started = std::time::Instant::now();
-    let tracked = zfocus::track::track(
+    // --latency: the host's stages; a real controller's are inside the link's wait.
+    let mut timed = Vec::with_capacity(if a.latency { frames } else { 0 });
+    let tracked = zfocus::track::track_with(
         stage,
         &mut camera,
         &mut est,
@@ -226,7 +219,15 @@ fn run_on<S: zfocus::track::TrackStage>(
             latency: std::time::Duration::ZERO,
             keep_estimates: false,
         },
+        |step| {
+            if a.latency {
+                timed.push((step.timings, None));
+            }
+        },
     );
+    let latency = a
+        .latency
+        .then(|| zfocus::latency::LatencyReport::new(&timed));
     let wall_s = started.elapsed().as_secs_f64();
     camera.stop();
     let counters = camera.counters();
@@ -288,6 +289,7 @@ fn run_on<S: zfocus::track::TrackStage>(
                 "invalid": fs.invalid,
                 "sigma_scale": sigma_scale,
                 "latency_ms": {"median": lat_median, "p99": lat_p99, "max": lat_max},
+                "latency": latency,
                 "clock_sync_round_trip_ms": sync_s * 1e3,
                 "clock_exchanges_during_run": tracked.clock_exchanges,
                 "stream": counters,
@@ -319,18 +321,10 @@ fn run_on<S: zfocus::track::TrackStage>(
             "stream: {} complete, {} incomplete dropped, {} never arrived, {} skipped (exposed while the loop was busy)",
             counters.complete, counters.incomplete, counters.missed, counters.skipped
         );
+        if let Some(l) = &latency {
+            println!("latency, frame available -> the controller's answer, per stage (the controller's own stages are inside `link`):");
+            println!("{}", l.table());
+        }
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::spread;
-
-    #[test]
-    fn spread_is_median_p99_and_max_of_the_finite_values() {
-        let v: Vec<f64> = (1..=100).map(f64::from).chain([f64::NAN]).collect();
-        assert_eq!(spread(&v), [51.0, 99.0, 100.0]);
-        assert!(spread(&[f64::NAN]).iter().all(|x| x.is_nan()));
-    }
 }
