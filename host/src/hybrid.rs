@@ -263,7 +263,8 @@ pub struct FrameEstimate {
     /// model for the CNN's pose and none can be calibrated).
     pub increment: Option<IncrementEstimate>,
     /// The frame's nine focus measures on the configured region, in the order of
-    /// [`measure_names`] (NaN where one is not taken). Not in the JSON outputs.
+    /// [`measure_names`] (NaN where one is not taken; all NaN when only the CNN's
+    /// estimate was asked for, which needs none of them). Not in the JSON outputs.
     #[serde(skip)]
     pub measures: [f64; 9],
 }
@@ -642,8 +643,14 @@ impl HybridEstimator {
             want(Estimator::Cnn),
             want(Estimator::Hybrid),
         );
-        let features = self.extractor.measure(frame)?.values;
-        let [locate, measure] = self.extractor.last_split();
+        // The CNN alone needs no focus measures (the robots' nine include an FFT): the
+        // GPR and the hybrid's gate and increments do.
+        let (features, [locate, measure]) = if want_gpr || want_hybrid {
+            let values = self.extractor.measure(frame)?.values;
+            (values, self.extractor.last_split())
+        } else {
+            ([f64::NAN; 9], [std::time::Duration::ZERO; 2])
+        };
         let cnn_start = std::time::Instant::now();
         let cnn = match self.classifier.as_mut() {
             Some(c) if want_cnn || want_hybrid => {

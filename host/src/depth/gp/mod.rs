@@ -170,7 +170,9 @@ impl GpModel {
     /// a sixth of the exact forward substitution at `n = 1000` (see [`VarianceBasis`]
     /// for the guarantee: within `1e-4 sigma_n^2` of the exact variance, falling back to
     /// the exact computation where that cannot be certified). One symmetric
-    /// eigendecomposition of the `n x n` covariance (about 0.3 s at `n = 1000`).
+    /// eigendecomposition of the `n x n` covariance (about 0.3 s at `n = 1000`). A
+    /// spectrum that would need more than half its eigenvectors keeps the exact
+    /// computation, which is then the cheaper ([`GpModel::fast_variance_rank`]).
     pub fn prepare_fast_variance(&mut self) -> Result<(), GprError> {
         let n = self.z.n;
         let c = self.hyper.constant;
@@ -204,11 +206,16 @@ impl GpModel {
             lambda.push(mu + noise);
             u.extend((0..n).map(|r| uu[(r, i)]));
         }
-        self.basis = Some(VarianceBasis { u, lambda });
+        // Each prediction projects k* on every kept eigenvector (`rank * n` products)
+        // where the forward substitution costs `n^2 / 2`: past half the spectrum the
+        // exact variance is the cheaper one (a low noise floor keeps almost all of it:
+        // 589 of 601 for the platforms' 4-feature model, 62 us against 36 us exact).
+        self.basis = (2 * lambda.len() <= n).then_some(VarianceBasis { u, lambda });
         Ok(())
     }
 
-    /// How many eigenvectors the fast variance keeps (`None`: not prepared).
+    /// How many eigenvectors the fast variance keeps (`None`: not prepared, or not worth
+    /// it: it would keep more than half of them, and the exact variance is then cheaper).
     pub fn fast_variance_rank(&self) -> Option<usize> {
         self.basis.as_ref().map(|b| b.lambda.len())
     }
@@ -472,6 +479,26 @@ mod tests {
         FitOptions {
             threads: Some(1),
             ..FitOptions::default()
+        }
+    }
+
+    #[test]
+    fn a_spectrum_that_needs_most_eigenvectors_keeps_the_exact_variance() {
+        // Five periods of a sine on 30 points: the fitted length scale is about the
+        // points' spacing, so the covariance is nearly diagonal and every eigenvalue
+        // counts. Projecting on them all would cost more than the forward substitution.
+        let x: Vec<Vec<f64>> = (0..30).map(|i| vec![f64::from(i) / 29.0]).collect();
+        let y: Vec<f64> = x
+            .iter()
+            .map(|v| (2.0 * std::f64::consts::PI * 5.0 * v[0]).sin())
+            .collect();
+        let exact = GpModel::fit(&x, &y, &single_thread()).unwrap();
+        let mut prepared = exact.clone();
+        prepared.prepare_fast_variance().unwrap();
+        assert_eq!(prepared.fast_variance_rank(), None, "{:?}", exact.hyper);
+        for i in 0..50 {
+            let q = [f64::from(i) / 49.0];
+            assert_eq!(exact.predict(&q).unwrap(), prepared.predict(&q).unwrap());
         }
     }
 
