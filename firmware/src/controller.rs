@@ -196,14 +196,12 @@ where
         if let Some(change) = self.lock.poll(now) {
             self.on_lock_change(change, now);
         }
-        if self.tracer.awaits_dac() {
-            let (before, from) = (self.piezo.setpoint_nm(), self.tracer.ticks());
-            self.piezo.poll(now);
-            if self.piezo.setpoint_nm() != before {
-                self.tracer.dac_written(from, now);
-            }
-        } else {
-            self.piezo.poll(now);
+        // Only a record waiting for its DAC write reads the stage clock here.
+        let traced = self.tracer.awaits_dac().then(|| self.tracer.ticks());
+        let before = self.piezo.setpoint_nm();
+        self.piezo.poll(now);
+        if let Some(from) = traced.filter(|_| self.piezo.setpoint_nm() != before) {
+            self.tracer.dac_written(from, now);
         }
         if let Some(s) = self.stepper.as_mut() {
             s.poll(now);
