@@ -8,7 +8,8 @@
 #
 # ZFOCUS defaults to target/release/zfocus (build it with `cargo build --release`; a
 # debug build measures the debug build). RUNS defaults to 3. Each run's JSON is kept in
-# ${OUT:-target/bench-latency}/ (made if missing; a run's file is replaced, nothing else).
+# ${OUT:-target/bench-latency}/ (made if missing); a run whose file is there already is
+# refused before anything runs (remove the folder, or set OUT to another).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ZFOCUS=${1:-target/release/zfocus}
@@ -23,6 +24,14 @@ if ! [[ "$RUNS" =~ ^[1-9][0-9]*$ ]]; then
   exit 2
 fi
 mkdir -p "$OUT"
+for run in $(seq 1 "$RUNS"); do
+  for name in platform-a-gpr platform-b-gpr robot-a-cnn robot-a-hybrid; do
+    if [[ -e "$OUT/run${run}-${name}.json" ]]; then
+      echo "$OUT/run${run}-${name}.json exists: remove $OUT or set OUT to another folder" >&2
+      exit 2
+    fi
+  done
+done
 for run in $(seq 1 "$RUNS"); do
   for cfg in "platform-a gpr 1" "platform-b gpr 2" "robot-a cnn 1" "robot-a hybrid 1"; do
     read -r scene estimator seed <<<"$cfg"
