@@ -673,7 +673,12 @@ where
             self.on_lock_change(change, now);
         }
         if let Some(target) = target {
-            if self.apply_drive_target(target, now).is_err() {
+            let (before, dac_start) = (self.piezo.setpoint_nm(), self.tracer.ticks());
+            let applied = self.apply_drive_target(target, now);
+            if self.piezo.setpoint_nm() != before {
+                self.tracer.dac_written_with_measurement(dac_start, now);
+            }
+            if applied.is_err() {
                 if let Some(change) = self.lock.lose(now, LostReason::PiezoFault) {
                     self.on_lock_change(change, now);
                 }
@@ -878,7 +883,9 @@ mod tests {
                 position_nm: 50_000
             }]
         );
-        assert_eq!(r.log.last().unwrap().0, 52_000);
+        // The slew's first 100 nm are written with the command: at the target after
+        // 49.9 ms, settled 2 ms later.
+        assert_eq!(r.log.last().unwrap().0, 51_900);
         assert_eq!(
             *r.b.borrow().codes.last().unwrap(),
             code_for_nm(50_000, 100_000)
@@ -1305,18 +1312,19 @@ mod tests {
         let m = r.axis(Axis::Manipulator);
         assert!(!m.moving);
         assert_eq!(m.target_nm, m.position_nm);
-        // 0.1 mm/s for 500 ms: the piezo holds 50 um.
+        // 0.1 mm/s for 500 ms, and the first 10 nm written with the command: the piezo
+        // holds 50.01 um.
         let p = r.axis(Axis::Piezo);
         assert_eq!(
             (p.target_nm, p.position_nm, p.moving),
-            (50_000, 50_000, false)
+            (50_010, 50_010, false)
         );
         assert_eq!(
             r.events(),
             vec![
                 Event::MoveDone {
                     axis: Axis::Piezo,
-                    position_nm: 50_000
+                    position_nm: 50_010
                 },
                 Event::MoveDone {
                     axis: Axis::Manipulator,

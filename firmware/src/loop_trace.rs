@@ -33,6 +33,10 @@ pub struct LoopTrace {
     /// time, and its ticks. `None` while not yet written, or when the lock asked for no
     /// move (disengaged, or the target was the setpoint already).
     pub dac: Option<(Instant, u32)>,
+    /// Whether that write happened while the measurement was handled (the piezo writes a
+    /// move's first step at once): its ticks are then part of `lock_ticks`, and it was
+    /// done before the measurement's answer went out.
+    pub dac_with_measurement: bool,
     /// Whether the lock set a new piezo target from this frame (so a DAC write follows).
     pub moved: bool,
 }
@@ -48,6 +52,8 @@ pub(crate) struct Tracer {
     decode_start: u32,
     /// The trace being filled by the request in progress.
     open: Option<LoopTrace>,
+    /// Whether the request in progress wrote the DAC toward a new target.
+    open_wrote_dac: bool,
 }
 
 impl Tracer {
@@ -101,10 +107,12 @@ impl Tracer {
                     filter_ticks: 0,
                     lock_ticks: 0,
                     dac: None,
+                    dac_with_measurement: false,
                     moved: false,
                 }
             }
         };
+        self.open_wrote_dac = false;
         trace.arrived = now;
         trace.decode_ticks = trace.decode_ticks.wrapping_add(decode);
         self.open = Some(trace);
@@ -127,11 +135,23 @@ impl Tracer {
     pub(crate) fn close(&mut self, moved: bool) {
         if let Some(mut open) = self.open.take() {
             open.moved |= moved;
-            if moved {
+            if moved && !self.open_wrote_dac {
                 open.dac = None;
+                open.dac_with_measurement = false;
             }
             self.last = Some(open);
         }
+    }
+
+    /// The request in progress wrote the DAC at `now` toward the target it set, taking
+    /// the ticks since `from`.
+    pub(crate) fn dac_written_with_measurement(&mut self, from: Option<u32>, now: Instant) {
+        let (Some(from), Some(t), Some(open)) = (from, self.ticks(), self.open.as_mut()) else {
+            return;
+        };
+        open.dac = Some((now, t.wrapping_sub(from)));
+        open.dac_with_measurement = true;
+        self.open_wrote_dac = true;
     }
 
     /// Whether the last record waits for its DAC write.
@@ -218,5 +238,27 @@ mod tests {
         assert_eq!(older.unwrap().frame_time_us, 5);
         assert_eq!(older.unwrap().dac.unwrap().0, Instant::from_micros(200));
         assert_eq!(newer.unwrap().frame_time_us, 6);
+    }
+
+    #[test]
+    fn a_write_with_the_measurement_closes_the_record_at_once() {
+        let mut t = Tracer::default();
+        t.set_clock(Some(clock));
+        t.frame_start();
+        t.measurement(9, Instant::from_micros(500));
+        let d = t.ticks();
+        t.dac_written_with_measurement(d, Instant::from_micros(500));
+        t.close(true);
+        let r = t.last().unwrap();
+        assert!(r.moved && r.dac_with_measurement);
+        assert_eq!(r.dac, Some((Instant::from_micros(500), 10)));
+        assert!(!t.awaits_dac(), "the write is done");
+        // The same frame's increment moves the piezo again but waits for a tick: that
+        // write is the one awaited.
+        t.frame_start();
+        t.measurement(9, Instant::from_micros(510));
+        t.close(true);
+        assert!(t.awaits_dac());
+        assert!(!t.last().unwrap().dac_with_measurement);
     }
 }

@@ -2,7 +2,8 @@
 //!
 //! The setpoint moves toward the target at the axis speed, recomputed every
 //! `update_period_us` from the time since the move started (exact integer
-//! arithmetic, so no rounding accumulates), and each update writes the DAC. A
+//! arithmetic, so no rounding accumulates), and each update writes the DAC; the first
+//! update is written when the move starts, so a move's first step needs no wait. A
 //! move is done when the setpoint equals the target and the sensor has read
 //! within `settle_tolerance_nm` of it for `settle_time_us`. This module owns
 //! the DAC and the sensor; it does not know about the link or the watchdog
@@ -243,14 +244,28 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
         self.target_nm = target_nm;
         self.report_done = true;
         let next = now + self.period();
-        self.motion = if target_nm == self.setpoint_nm {
-            Motion::Settling {
-                in_tolerance_since: None,
-                next_check: next,
-            }
+        let settling = Motion::Settling {
+            in_tolerance_since: None,
+            next_check: next,
+        };
+        if target_nm == self.setpoint_nm {
+            self.motion = settling;
+            return Ok(());
+        }
+        // The slew's first update is written now rather than one update period later
+        // (issue 23: a lock correction reaches the piezo with the measurement, not
+        // `update_period_us` after it). The slew then leads its start by one period, so
+        // each write still moves the setpoint at most `speed x update_period` on.
+        let from_nm = self.setpoint_nm;
+        let first = self.slew_setpoint(from_nm, Duration::from_micros(0));
+        if self.write_setpoint(first).is_err() {
+            return Err(ErrorCode::Hardware);
+        }
+        self.motion = if first == target_nm {
+            settling
         } else {
             Motion::Slewing {
-                from_nm: self.setpoint_nm,
+                from_nm,
                 started: now,
                 next_update: next,
             }
@@ -414,9 +429,13 @@ impl<SPI: SpiDevice, SENS: PositionSensor> Piezo<SPI, SENS> {
         }
     }
 
-    /// The slew-limited setpoint `elapsed` after a slew from `from_nm` started.
+    /// The slew-limited setpoint `elapsed` after a slew from `from_nm` started: the travel
+    /// of `elapsed` plus one update period (the first update is written at the start).
     fn slew_setpoint(&self, from_nm: i32, elapsed: Duration) -> i32 {
-        let travel = u64::from(self.speed_nm_per_s).saturating_mul(elapsed.as_micros()) / 1_000_000;
+        let lead_us = elapsed
+            .as_micros()
+            .saturating_add(u64::from(self.cfg.update_period_us.max(1)));
+        let travel = u64::from(self.speed_nm_per_s).saturating_mul(lead_us) / 1_000_000;
         let distance = i64::from(self.target_nm) - i64::from(from_nm);
         let step = i64::try_from(travel)
             .unwrap_or(i64::MAX)
@@ -558,11 +577,12 @@ mod tests {
         assert_eq!(codes[1], code_for_nm(100, 100_000));
         assert_eq!(codes[250], code_for_nm(25_000, 100_000));
         assert_eq!(*codes.last().unwrap(), 524_288);
-        // At the target at 50 ms; within tolerance from then; settled 2 ms later.
+        // The first 100 nm written with the move: at the target at 49.9 ms; within
+        // tolerance from then; settled 2 ms later.
         assert_eq!(
             events,
             vec![(
-                52_000,
+                51_900,
                 Event::MoveDone {
                     axis: Axis::Piezo,
                     position_nm: 50_000
@@ -597,10 +617,13 @@ mod tests {
     fn retarget_mid_slew_starts_from_present_setpoint() {
         let (mut p, _b) = piezo();
         p.move_to(50_000, Instant::from_micros(0)).unwrap();
-        run(&mut p, 10_000); // 10 ms at 1 mm/s: 10_000 nm
-        assert_eq!(p.setpoint_nm(), 10_000);
+        // 10 ms at 1 mm/s, plus the first update written at the start: 10_100 nm.
+        run(&mut p, 10_000);
+        assert_eq!(p.setpoint_nm(), 10_100);
+        // The retarget writes its first step back at once: 10_000 nm.
         p.move_to(5_000, Instant::from_micros(10_000)).unwrap();
-        run(&mut p, 12_000); // 2 ms back: 8_000 nm
+        assert_eq!(p.setpoint_nm(), 10_000);
+        run(&mut p, 12_000); // 2 ms back plus the first step: 8_000 nm
         assert_eq!(p.setpoint_nm(), 8_000);
         let events = run(&mut p, 40_000);
         assert_eq!(p.setpoint_nm(), 5_000);
@@ -649,16 +672,17 @@ mod tests {
     fn stop_holds_the_present_setpoint() {
         let (mut p, _b) = piezo();
         p.move_to(50_000, Instant::from_micros(0)).unwrap();
+        // 3 ms at 1 mm/s, the first update written at the start: 3_100 nm.
         run(&mut p, 3_000);
         p.stop(Instant::from_micros(3_050));
         let events = run(&mut p, 20_000);
-        assert_eq!(p.setpoint_nm(), 3_000);
-        assert_eq!(p.status().target_nm, 3_000);
+        assert_eq!(p.setpoint_nm(), 3_100);
+        assert_eq!(p.status().target_nm, 3_100);
         assert_eq!(
             events.last().map(|e| e.1),
             Some(Event::MoveDone {
                 axis: Axis::Piezo,
-                position_nm: 3_000
+                position_nm: 3_100
             })
         );
     }
@@ -693,7 +717,8 @@ mod tests {
             )]
         );
         assert_eq!(p.status().fault, Some(Fault::Hardware));
-        assert_eq!(p.status().target_nm, 1_000);
+        // 1 ms at 1 mm/s plus the first update, written at the start.
+        assert_eq!(p.status().target_nm, 1_100);
         assert!(!p.status().moving);
         assert_eq!(
             p.move_to(0, Instant::from_micros(5_000)),
@@ -720,7 +745,8 @@ mod tests {
         run(&mut p, 1_000);
         p.halt_with(Fault::Watchdog);
         assert!(run(&mut p, 10_000).is_empty());
-        assert_eq!(p.status().target_nm, 1_000);
+        // 1 ms at 1 mm/s plus the first update, written at the start.
+        assert_eq!(p.status().target_nm, 1_100);
         assert_eq!(p.status().fault, Some(Fault::Watchdog));
     }
 

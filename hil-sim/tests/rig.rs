@@ -365,11 +365,15 @@ fn injected_dac_bus_failure_latches_a_hardware_fault() {
         sensor: false,
     })
     .unwrap();
-    host.call(Command::MoveTo {
-        axis: Axis::Piezo,
-        position_nm: 10_000,
-    })
-    .unwrap();
+    // The move's first step is written with the command (issue 23), so the failed
+    // write is the command's answer.
+    assert_eq!(
+        host.call(Command::MoveTo {
+            axis: Axis::Piezo,
+            position_nm: 10_000,
+        }),
+        Err(ErrorCode::Hardware)
+    );
     rig.advance(Duration::from_millis(5));
     let truth = rig.truth();
     assert!(truth.spi_errors >= 1, "{truth:?}");

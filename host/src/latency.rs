@@ -8,15 +8,19 @@
 //! reads on the same machine's wall clock: decoding the measurement's frame, the filter,
 //! the lock, and the DAC write toward the lock's new target. The link's own share is the
 //! host's write and wait less the controller's work inside them (the pty both ways and
-//! the rig thread's wake-ups). The one wait that is not compute is the piezo's update tick: the
-//! controller takes a new target at once but writes the DAC at its next setpoint update
-//! (every `update_period_us`, 100 µs), and that wait is measured on the rig's clock.
+//! the rig thread's wake-ups). The piezo writes a move's first step when the lock sets
+//! its target, inside the measurement's request (since issue 23; before, it waited for
+//! its next setpoint update, `update_period_us` = 100 µs later). A write that still
+//! waits for an update tick (a controller that does not write at once) has that wait
+//! measured on the rig's clock.
 //!
 //! So, per frame:
 //! - `to_ack` = frame available -> the controller's answer to its last measurement in
 //!   (wall clock; the controller's decode, filter and lock are inside it);
-//! - `applied` = `to_ack` + the wait for the update tick (rig clock) + the DAC write
-//!   (wall clock): frame available -> piezo command applied, the budget's figure.
+//! - `applied` = frame available -> piezo command applied, the budget's figure: `to_ack`
+//!   when the DAC was written with the measurement (the write came before the answer,
+//!   so this bounds it from above), else `to_ack` + the wait for the update tick (rig
+//!   clock) + the DAC write (wall clock).
 //!
 //! This module owns the arithmetic and the report's shape; the measuring is done where
 //! the time is spent (the estimator, the link, the controller).
@@ -148,9 +152,14 @@ impl LatencyReport {
             col("DAC write", "controller", &|_, c| dac_write(c)),
         ];
         let to_ack = col("frame available -> ack", "host", &|h, _| us(h.acked));
-        let applied = col("frame available -> piezo applied", "host+rig", &|h, c| {
-            us(h.acked) + tick_wait(c) + dac_write(c)
-        });
+        let applied = col(
+            "frame available -> piezo applied",
+            "host+rig",
+            &|h, c| match c {
+                Some(c) if c.dac.is_some() && c.dac_with_measurement => us(h.acked),
+                _ => us(h.acked) + tick_wait(c) + dac_write(c),
+            },
+        );
         let moving = applied.us.iter().filter(|v| v.is_finite()).count();
         LatencyReport {
             frames: frames.len(),
@@ -235,6 +244,7 @@ mod tests {
             filter_ticks: 2000,
             lock_ticks: 3000,
             dac: moved.then(|| (arrived + zfocus_firmware::Duration::from_micros(100), 500)),
+            dac_with_measurement: false,
             moved,
         };
         (host, Some(trace))
@@ -275,6 +285,30 @@ mod tests {
         assert_eq!(applied.median_us, 70.0 + 6.0 + 100.5);
         assert_eq!(applied.max_us, 70.0 + 10.0 + 100.5);
         assert!(r.table().contains("frame available -> piezo applied"));
+    }
+
+    #[test]
+    fn a_dac_write_with_the_measurement_is_applied_by_the_ack() {
+        // Written while the measurement was handled: no update tick, and the write's
+        // ticks are inside the lock's and the ack's.
+        let frames: Vec<_> = (0..=10)
+            .map(|i| {
+                let (h, c) = frame(i, true);
+                let c = c.map(|c| LoopTrace {
+                    dac: Some((c.arrived, 500)),
+                    dac_with_measurement: true,
+                    ..c
+                });
+                (h, c)
+            })
+            .collect();
+        let r = LatencyReport::new(&frames);
+        let stage = |name: &str| r.stages.iter().find(|s| s.stage == name).cloned();
+        assert!(stage("update tick").is_none(), "no frame waited for a tick");
+        assert_eq!(stage("DAC write").unwrap().median_us, 0.5);
+        let applied = r.applied.clone().unwrap();
+        assert_eq!((applied.median_us, applied.max_us), (75.0, 80.0));
+        assert_eq!(r.frames_moving_the_piezo, 11);
     }
 
     #[test]

@@ -180,6 +180,9 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
     if a.latency && a.family {
         bail!("--latency reports one run's stages; it does not go with --family");
     }
+    if a.report.is_some() && a.family {
+        bail!("--report plots one run; with --family, --out DIR writes each trajectory's trace");
+    }
     let robot = a.scene.starts_with("robot");
     if !(robot || a.scene.starts_with("platform")) {
         bail!("--scene {}: track follows the platforms (platform-a, platform-b) and the robots (robot-a, robot-b); the pipette rides the manipulator (see `zfocus servo`)", a.scene);
@@ -291,8 +294,12 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
         a.cnn.cnn_model.as_deref(),
     ];
     let mut outputs = Outputs::new(a.force).inputs(inputs.into_iter().flatten());
-    if let Some(out) = &a.out {
-        outputs.check_file(out)?;
+    match &a.out {
+        Some(dir) if a.family => {
+            outputs.check_files_in(dir, family::file_names(a.lock).iter().map(String::as_str))?
+        }
+        Some(out) => outputs.check_file(out)?,
+        None => {}
     }
     if let Some(dir) = &a.report {
         outputs.check_files_in(dir, report_files(TRACE_REPORT).iter().map(String::as_str))?;
@@ -652,9 +659,7 @@ pub(crate) fn track_once(
             .latency
             .then(|| zfocus::latency::LatencyReport::new(&timed)),
     };
-    if quiet {
-        return Ok(summary);
-    }
+    // The trace is written with or without `quiet` (the family's --out DIR).
     let mut written = Vec::new();
     if let Some(out) = &a.out {
         use std::fmt::Write as _;
@@ -680,6 +685,9 @@ pub(crate) fn track_once(
         }
         write_file(out, &s)?;
         written.push(out.display().to_string());
+    }
+    if quiet {
+        return Ok(summary);
     }
     if let Some(dir) = &a.report {
         let trace: Vec<TraceRow> = rows

@@ -177,22 +177,100 @@ fn latency_reports_every_stage_from_the_frame_to_the_dac() {
             .all(|s| s["stage"] != "cnn"),
         "the GPR path runs no CNN: {l}"
     );
-    // The piezo takes the lock's target at its next 100 us update.
-    let tick = stage("update tick");
+    // The piezo writes the lock's correction while the measurement is handled (issue
+    // 23), not at its next 100 us update: no frame waits for a tick, and the write is
+    // done by the time the answer is in.
     assert!(
-        tick["max_us"].as_f64().unwrap() <= 100.0 && tick["median_us"].as_f64().unwrap() > 0.0,
-        "{tick}"
+        l["stages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|s| s["stage"] != "update tick"),
+        "{l}"
     );
-    assert_eq!(stage("update tick")["clock"], "rig");
+    assert_eq!(stage("DAC write")["clock"], "controller");
     // The host's measure and estimate are inside the time to the controller's answer, and
-    // the applied figure adds the tick and the write to it.
+    // the applied figure is bounded by it.
     let to_ack = l["to_ack"]["median_us"].as_f64().unwrap();
     assert!(median("measure") + median("estimate") < to_ack, "{l}");
     let applied = l["applied"]["median_us"].as_f64().unwrap();
     assert!(
-        applied > to_ack && applied <= l["applied"]["max_us"].as_f64().unwrap(),
+        applied > median("measure") + median("estimate")
+            && applied <= l["to_ack"]["max_us"].as_f64().unwrap(),
         "{l}"
     );
+}
+
+#[test]
+fn the_family_writes_each_trajectory_s_trace_and_keeps_files_that_exist() {
+    let dir = Scratch::new("track-family-out");
+    let model = crate::support::track_model_file().to_str().unwrap();
+    let run = |out: &std::path::Path, extra: &[&str]| {
+        let mut args = vec![
+            "track",
+            "--sim",
+            "--family",
+            "--model",
+            model,
+            "--duration-s",
+            "0.4",
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        zfocus(&args)
+    };
+    // A trace that exists is refused before anything runs, and left as it was.
+    let kept = dir.join("kept");
+    std::fs::create_dir_all(&kept).unwrap();
+    std::fs::write(kept.join("triangle-2.5um-3s.csv"), "mine\n").unwrap();
+    let o = run(&kept, &[]);
+    assert!(!o.status.success());
+    let err = json_of(&o)["error"].as_str().unwrap().to_owned();
+    assert!(
+        err.contains("triangle-2.5um-3s.csv") && err.contains("exists"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(kept.join("triangle-2.5um-3s.csv")).unwrap(),
+        "mine\n"
+    );
+    assert_eq!(std::fs::read_dir(&kept).unwrap().count(), 1);
+    // --report plots one run: refused with the family, not ignored.
+    let o = run(
+        &dir.join("r"),
+        &["--report", dir.join("plots").to_str().unwrap()],
+    );
+    assert!(!o.status.success());
+    assert!(json_of(&o)["error"]
+        .as_str()
+        .unwrap()
+        .contains("--report plots one run"));
+    // A new folder: one trace per row, 20 frames each.
+    let out = dir.join("traces");
+    let o = run(&out, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j = json_of(&o);
+    let rows = j["rows"].as_array().unwrap();
+    let written = j["written"].as_array().unwrap();
+    assert_eq!((rows.len(), written.len()), (13, 13));
+    for name in [
+        "sine-2um-5s.csv",
+        "triangle-1um-2s.csv",
+        "random-walk-0.05um.csv",
+        "steps-up-0.5um-2s.csv",
+        "steps-down-0.5um-2s.csv",
+    ] {
+        let text = std::fs::read_to_string(out.join(name)).unwrap();
+        assert!(text.starts_with("frame,time_s,truth_um,raw_um"), "{name}");
+        assert_eq!(text.lines().count(), 21, "{name}");
+    }
+    // The traces are the rows' runs: the sine's truth climbs from 0 toward 2 um.
+    let sine = std::fs::read_to_string(out.join("sine-2um-5s.csv")).unwrap();
+    let last: Vec<&str> = sine.lines().last().unwrap().split(',').collect();
+    let truth: f64 = last[2].parse().unwrap();
+    assert!(truth > 0.5 && truth < 1.0, "{truth}");
 }
 
 #[test]

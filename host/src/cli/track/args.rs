@@ -190,7 +190,9 @@ pub struct TrackArgs {
     /// Seed of the camera noise (and the random walk).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Per-frame trace CSV; refused if it exists, unless --force.
+    /// Per-frame trace CSV; refused if it exists, unless --force. With --family, a folder
+    /// (made if missing) of one trace per trajectory, named as the table's rows
+    /// (`sine-2um-5s.csv`, `random-walk-0.02um.csv`, ...).
     #[arg(long, value_name = "CSV")]
     pub out: Option<PathBuf>,
     /// Plots (PNG and SVG) into this folder.

@@ -9,6 +9,7 @@
 //! bench binary sees only the library. It is a benchmark: it prints figures and asserts
 //! nothing (the tests of issue 16 assert behaviour).
 
+use anyhow::Context as _;
 use serde::Serialize;
 use serde_json::json;
 
@@ -108,6 +109,41 @@ fn name(m: &Member) -> String {
     }
 }
 
+/// The trace file of `m` in the family's `--out DIR`: the row's name as a file name
+/// (`sine-2um-5s.csv`, `steps-down-0.5um-2s.csv`).
+fn file_name(m: &Member) -> String {
+    let stem = match (m.trajectory, m.steps_um) {
+        (_, Some(s)) => format!(
+            "steps-{}-{}um-{}s",
+            if s < 0.0 { "down" } else { "up" },
+            s.abs(),
+            m.period_s
+        ),
+        (TrajectoryArg::RandomWalk, None) => format!("random-walk-{}um", m.rms_step_um),
+        (TrajectoryArg::Sine, None) => format!("sine-{}um-{}s", m.amplitude_um, m.period_s),
+        (TrajectoryArg::Triangle, None) => {
+            format!("triangle-{}um-{}s", m.amplitude_um, m.period_s)
+        }
+        (TrajectoryArg::Static, None) => "static".into(),
+        (TrajectoryArg::Ramp, None) => format!("ramp-{}um", m.amplitude_um),
+    };
+    format!("{stem}.csv")
+}
+
+fn members(lock: bool) -> &'static [Member] {
+    if lock {
+        &LOCKED
+    } else {
+        &TRACKING
+    }
+}
+
+/// The trace files `--family --out DIR` writes (`lock`: the lock's rows), checked before
+/// the first run.
+pub(super) fn file_names(lock: bool) -> Vec<String> {
+    members(lock).iter().map(file_name).collect()
+}
+
 /// Runs the family (`a.lock`: the lock's rows) and prints the table or one JSON object.
 pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
     if a.scene.starts_with("robot") {
@@ -116,10 +152,14 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
     if !a.json {
         eprintln!("calibrating {} once for the whole family", a.scene);
     }
+    if let Some(dir) = &a.out {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot make the trace folder {}", dir.display()))?;
+    }
     let model = platform_model(a)?;
-    let members: &[Member] = if a.lock { &LOCKED } else { &TRACKING };
     let mut rows = Vec::new();
-    for m in members {
+    let mut written = Vec::new();
+    for m in members(a.lock) {
         let run = TrackArgs {
             trajectory: m.trajectory,
             amplitude_um: m.amplitude_um,
@@ -129,11 +169,12 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
             // Steps start from the focal plane; the rest are centred there.
             start_um: 0.0,
             family: false,
-            out: None,
+            out: a.out.as_ref().map(|d| d.join(file_name(m))),
             report: None,
             ..a.clone()
         };
         let summary = track_once(&run, Some(&model), true)?;
+        written.extend(run.out.map(|p| p.display().to_string()));
         let row = Row {
             name: name(m),
             summary,
@@ -147,7 +188,7 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
         println!(
             "{}",
             json!({"scene": a.scene, "lock": a.lock, "duration_s": a.duration_s, "fps": a.fps,
-                   "seed": a.seed, "rows": rows})
+                   "seed": a.seed, "rows": rows, "written": written})
         );
     } else {
         let ratios: Vec<f64> = rows
@@ -157,6 +198,9 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
         let best = ratios.iter().copied().fold(f64::INFINITY, f64::min);
         let worst = ratios.iter().copied().fold(0.0, f64::max);
         println!("fused / raw: best {best:.2}, worst {worst:.2}");
+        for w in &written {
+            println!("wrote {w}");
+        }
     }
     Ok(())
 }
