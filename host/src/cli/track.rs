@@ -545,7 +545,8 @@ pub(crate) fn track_once(
         },
     );
     // --latency: each frame's host timings, and the controller's record of it, read
-    // after the next frame (by then the piezo's update tick has written the DAC).
+    // after the next frame (by then the DAC write toward the lock's target has happened,
+    // with the measurement or at the piezo's next update tick).
     let mut timed: Vec<(
         zfocus::track::FrameTimings,
         Option<zfocus_firmware::LoopTrace>,

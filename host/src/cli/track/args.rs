@@ -214,8 +214,9 @@ pub struct TrackArgs {
     /// Report where each frame's time goes, from the frame being available to the host
     /// until the controller has applied the piezo command: locate, measure, CNN,
     /// estimate, encode, link, the controller's decode, filter and lock (the
-    /// simulated rig's, on this machine's clock), the piezo's update tick and the DAC
-    /// write; median, p99 and max of each (`latency` in --json). For a 10 000-frame
+    /// simulated rig's, on this machine's clock), the DAC write (with the measurement;
+    /// a write that waited for the piezo's update tick shows that wait); median, p99 and
+    /// max of each (`latency` in --json). For a 10 000-frame
     /// report at 50 frames/s: --duration-s 200.
     #[arg(long)]
     pub latency: bool,
