@@ -739,6 +739,32 @@ mod tests {
     }
 
     #[test]
+    fn a_first_step_that_cannot_be_written_is_the_move_s_answer() {
+        let (mut p, b) = piezo();
+        b.borrow_mut().spi_fail = true;
+        assert_eq!(
+            p.move_to(10_000, Instant::from_micros(0)),
+            Err(ErrorCode::Hardware)
+        );
+        let s = p.status();
+        assert_eq!((s.position_nm, s.target_nm, s.moving), (0, 0, false));
+        assert_eq!(s.fault, Some(Fault::Hardware));
+        assert_eq!(
+            p.take_event(),
+            Some(Event::Fault {
+                axis: Axis::Piezo,
+                fault: Fault::Hardware
+            })
+        );
+        assert_eq!(p.poll_at(), None, "nothing left to run");
+        assert_eq!(
+            b.borrow().codes,
+            vec![0],
+            "only the boot write reached the DAC"
+        );
+    }
+
+    #[test]
     fn halt_latches_without_settling() {
         let (mut p, _b) = piezo();
         p.move_to(10_000, Instant::from_micros(0)).unwrap();
