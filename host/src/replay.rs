@@ -176,6 +176,8 @@ pub struct Fused {
     pub status: &'static str,
     /// True defocus, um, where known.
     pub truth_um: Option<f64>,
+    /// The estimate once the gate's verdict on the frame is settled ([`settle`]), um.
+    pub settled_um: Option<f64>,
 }
 
 /// Figures of a fused run.
@@ -197,6 +199,63 @@ pub struct FuseSummary {
     pub raw_rmse_um: Option<f64>,
     /// RMSE of the fused estimate against truth, um (frames where it exists).
     pub fused_rmse_um: Option<f64>,
+    /// Gate rejections the following frames reversed ([`settle`]: a step, not an outlier).
+    pub reversed: usize,
+    /// RMSE of the settled estimate against truth, um.
+    pub settled_rmse_um: Option<f64>,
+}
+
+/// One frame as [`settle`] reads it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Verdict {
+    /// The frame's measurement, um (NaN if it had none).
+    pub raw_um: f64,
+    /// The filter's estimate after the frame, um (`None` before it started).
+    pub estimate_um: Option<f64>,
+    /// The gate rejected the frame's measurement.
+    pub rejected: bool,
+    /// The filter re-acquired on this frame: it restarted from the run of agreeing gate
+    /// rejections just before it and this frame's measurement.
+    pub reacquired: bool,
+}
+
+/// Each frame's estimate once the gate's verdict on it is settled, and how many verdicts
+/// were reversed: a retrodiction (Bar-Shalom, Li and Kirubarajan 2001, ch. 8.6, the
+/// fixed-lag smoother's idea) of the gate's decisions, whose lag is the run of rejections
+/// the filter needs to re-acquire (one frame with the default `reacquire_after` of 2).
+///
+/// On the frame it arrives, a measurement beyond the gate is either an outlier or the
+/// first frame of a step, and nothing in that one frame tells them apart: the gate
+/// rejects it, which keeps a lone outlier out of the estimate, and the filter's estimate
+/// for that frame is its prediction. The next frames decide. If the filter re-acquires
+/// on them, the rejected run was the object's motion, and each of its frames whose
+/// measurement lies on the run's side of the prediction settles at that measurement;
+/// otherwise the rejection stands and the frame keeps the filter's estimate. Frames the
+/// gate accepted keep the filter's estimate. What the controller acts on is the filter's
+/// estimate on the frame; this one is for the record (`track`, `fuse`), a frame late.
+pub fn settle(frames: &[Verdict]) -> (Vec<Option<f64>>, usize) {
+    let mut out: Vec<Option<f64>> = frames.iter().map(|f| f.estimate_um).collect();
+    let mut reversed = 0;
+    for (i, f) in frames.iter().enumerate() {
+        if !f.reacquired {
+            continue;
+        }
+        let side = |v: &Verdict| match v.estimate_um {
+            Some(e) if v.rejected && v.raw_um.is_finite() => Some(v.raw_um >= e),
+            _ => None,
+        };
+        let Some(run_side) = i.checked_sub(1).and_then(|j| side(&frames[j])) else {
+            continue;
+        };
+        for j in (0..i).rev() {
+            if side(&frames[j]) != Some(run_side) {
+                break;
+            }
+            out[j] = Some(frames[j].raw_um);
+            reversed += 1;
+        }
+    }
+    (out, reversed)
 }
 
 /// Runs the firmware's filter over `rows` with `tuning`; each measurement is
@@ -212,6 +271,7 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
     let stage = RecordedStage { knots: &knots };
     let mut fusion = DepthFusion::new(tuning);
     let mut out = Vec::with_capacity(rows.len());
+    let mut reacquired = Vec::with_capacity(rows.len());
     for r in rows {
         let t = Instant::from_micros(us(r.time_s));
         let sigma_nm = r.sigma_um * 1000.0;
@@ -221,10 +281,12 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
             value_nm: (r.depth_um * 1000.0) as f32,
             variance_nm2: (sigma_nm * sigma_nm) as f32,
         };
+        let before = fusion.filter().stats().reacquisitions;
         let status = match fusion.fuse(&m, &stage, t) {
             Ok(()) => "fused",
             Err(why) => why.name(),
         };
+        reacquired.push(fusion.filter().stats().reacquisitions > before);
         let started = fusion.time().is_some();
         let [d, v] = fusion.filter().state();
         let p = fusion.filter().covariance();
@@ -237,7 +299,22 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
             rate_um_per_s: started.then(|| f64::from(v) / 1000.0),
             status,
             truth_um: r.truth_um,
+            settled_um: None,
         });
+    }
+    let verdicts: Vec<Verdict> = out
+        .iter()
+        .zip(&reacquired)
+        .map(|(f, &reacquired)| Verdict {
+            raw_um: f.raw_um,
+            estimate_um: f.fused_um,
+            rejected: f.status == "outlier",
+            reacquired,
+        })
+        .collect();
+    let (settled, reversed) = settle(&verdicts);
+    for (f, s) in out.iter_mut().zip(settled) {
+        f.settled_um = s;
     }
     let stats = fusion.filter().stats();
     let (mut run, mut longest_rejection_run) = (0usize, 0usize);
@@ -258,6 +335,8 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
         longest_rejection_run,
         raw_rmse_um: rmse(&|f| Some((f.raw_um, f.truth_um?))),
         fused_rmse_um: rmse(&|f| Some((f.fused_um?, f.truth_um?))),
+        reversed,
+        settled_rmse_um: rmse(&|f| Some((f.settled_um?, f.truth_um?))),
     };
     (out, summary)
 }
@@ -345,6 +424,49 @@ mod tests {
         assert_eq!(fused[700].status, "outlier");
         let e = (fused[700].fused_um.unwrap() - fused[700].truth_um.unwrap()).abs();
         assert!(e < 0.2, "the outlier moved the estimate by {e} um");
+        // The next frame agrees with the filter, not with the outlier: the rejection stands
+        // and the settled estimate keeps the filter's.
+        assert_eq!(s.reversed, 0, "{s:?}");
+        assert_eq!(fused[700].settled_um, fused[700].fused_um);
+        assert!(s.settled_rmse_um.unwrap() < 0.7 * s.raw_rmse_um.unwrap(), "{s:?}");
+    }
+
+    #[test]
+    fn settle_reverses_only_the_run_a_reacquisition_confirms() {
+        let v = |raw_um: f64, estimate_um: f64, rejected: bool, reacquired: bool| Verdict {
+            raw_um,
+            estimate_um: Some(estimate_um),
+            rejected,
+            reacquired,
+        };
+        let frames = [
+            v(0.0, 0.0, false, false),
+            // Rejected below the prediction, then two above it: only the two agree with
+            // the re-acquired track.
+            v(-0.9, 0.0, true, false),
+            v(0.5, 0.0, true, false),
+            v(0.52, 0.0, true, false),
+            v(0.51, 0.51, false, true),
+            // A lone rejection the next frame does not confirm.
+            v(2.0, 0.51, true, false),
+            v(0.5, 0.5, false, false),
+            // Re-acquired with nothing rejected just before it (the run is not there).
+            v(0.5, 0.5, false, true),
+        ];
+        let (settled, reversed) = settle(&frames);
+        assert_eq!(reversed, 2);
+        let want = [0.0, 0.0, 0.5, 0.52, 0.51, 0.51, 0.5, 0.5];
+        for (i, (s, w)) in settled.iter().zip(want).enumerate() {
+            assert_eq!(*s, Some(w), "frame {i}");
+        }
+        // Before the filter starts there is nothing to settle on.
+        let none = Verdict {
+            raw_um: 1.0,
+            estimate_um: None,
+            rejected: true,
+            reacquired: false,
+        };
+        assert_eq!(settle(&[none, v(1.0, 1.0, false, true)]), (vec![None, Some(1.0)], 0));
     }
 
     #[test]
@@ -371,6 +493,16 @@ mod tests {
             let e = (f.fused_um.unwrap() - f.truth_um.unwrap()).abs();
             assert!(e < 0.05, "frame {}: error {e} um", f.frame);
         }
+        // The step's first frame is the gate's rejection (the filter's estimate there is
+        // its prediction, 0.5 um off); the re-acquisition on the next frame settles it at
+        // its measurement, and the settled estimate beats the raw one.
+        assert_eq!(fused[100].status, "outlier");
+        assert!((fused[100].fused_um.unwrap() - 0.5).abs() > 0.45, "{:?}", fused[100]);
+        assert!((fused[100].settled_um.unwrap() - 0.5).abs() < 0.05, "{:?}", fused[100]);
+        assert_eq!(s.reversed, 1, "{s:?}");
+        let (raw, settled) = (s.raw_rmse_um.unwrap(), s.settled_rmse_um.unwrap());
+        assert!(s.fused_rmse_um.unwrap() > 2.0 * raw, "{s:?}");
+        assert!(settled < raw, "settled {settled} vs raw {raw}");
     }
 
     #[test]

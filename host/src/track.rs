@@ -70,6 +70,13 @@ pub struct TrackRow {
     /// From the frame's exposure to its last measurement leaving the host, s, on the
     /// host's clock (NaN for a camera that cannot say: the simulated ones).
     pub latency_s: f64,
+    /// The controller's filter re-acquired on this frame (restarted after a run of
+    /// agreeing gate rejections).
+    pub reacquired: bool,
+    /// The estimate once the gate's verdict on the frame is settled, um
+    /// ([`crate::replay::settle`]: a rejection a later re-acquisition confirmed as motion
+    /// settles at the measurement). [`Tracker::step`] gives `fused_um`; the run settles it.
+    pub settled_um: Option<f64>,
 }
 
 /// Where one frame's way from the host's memory to the controller went, on the host's
@@ -111,6 +118,9 @@ pub struct TrackRun {
     pub lost_reasons: Vec<&'static str>,
     /// The longest run of consecutive frames the filter's gate rejected.
     pub longest_rejection_run: usize,
+    /// Gate rejections a later re-acquisition reversed (steps, not outliers;
+    /// [`TrackRow::settled_um`]).
+    pub reversed: usize,
     /// The filter's state after the last frame.
     pub final_state: FocusState,
     /// Status exchanges that renewed the camera's mapping onto the controller's clock
@@ -185,6 +195,16 @@ impl TrackRun {
             .rows
             .iter()
             .filter_map(|r| Some(r.fused_um? - r.truth_um))
+            .collect();
+        (!e.is_empty()).then(|| rms(&e))
+    }
+
+    /// RMSE of the settled estimate ([`TrackRow::settled_um`]) against truth, um.
+    pub fn settled_rmse_um(&self) -> Option<f64> {
+        let e: Vec<f64> = self
+            .rows
+            .iter()
+            .filter_map(|r| Some(r.settled_um? - r.truth_um))
             .collect();
         (!e.is_empty()).then(|| rms(&e))
     }
@@ -393,6 +413,7 @@ pub struct Tracker {
     prev_time_us: Option<u64>,
     last_phase: LockPhase,
     handovers_before: Option<u32>,
+    reacquisitions_before: Option<u32>,
     rejected_run: usize,
     /// Frames stepped.
     pub frames: usize,
@@ -439,6 +460,7 @@ impl Tracker {
             prev_time_us: None,
             last_phase: LockPhase::Idle,
             handovers_before: None,
+            reacquisitions_before: None,
             rejected_run: 0,
             frames: 0,
             frames_to_lock: None,
@@ -551,6 +573,10 @@ impl Tracker {
         let handovers = fs
             .handovers
             .saturating_sub(*self.handovers_before.get_or_insert(fs.handovers));
+        let reacquired = self
+            .reacquisitions_before
+            .replace(fs.reacquisitions)
+            .is_some_and(|before| fs.reacquisitions > before);
         if status == "outlier" {
             self.rejected_run += 1;
             self.longest_rejection_run = self.longest_rejection_run.max(self.rejected_run);
@@ -575,6 +601,8 @@ impl Tracker {
             status,
             lock: crate::autofocus::lock::phase_name(fs.lock),
             latency_s,
+            reacquired,
+            settled_um: fused,
         };
         Ok(TrackStep {
             frame,
@@ -584,6 +612,25 @@ impl Tracker {
             timings,
         })
     }
+}
+
+/// Fills each row's [`TrackRow::settled_um`] ([`crate::replay::settle`]); returns the
+/// gate rejections reversed.
+pub fn settle_rows(rows: &mut [TrackRow]) -> usize {
+    let verdicts: Vec<crate::replay::Verdict> = rows
+        .iter()
+        .map(|r| crate::replay::Verdict {
+            raw_um: r.raw_um,
+            estimate_um: r.fused_um,
+            rejected: r.status == "outlier",
+            reacquired: r.reacquired,
+        })
+        .collect();
+    let (settled, reversed) = crate::replay::settle(&verdicts);
+    for (r, s) in rows.iter_mut().zip(settled) {
+        r.settled_um = s;
+    }
+    reversed
 }
 
 fn run<S: TrackStage, C: Camera + ?Sized>(
@@ -612,6 +659,7 @@ fn run<S: TrackStage, C: Camera + ?Sized>(
         }
         rows.push(step.row);
     }
+    let reversed = settle_rows(&mut rows);
     let final_state = stage.focus_state()?;
     if o.lock_target_um.is_some() {
         stage.focus_lock(false, 0.0)?;
@@ -624,6 +672,7 @@ fn run<S: TrackStage, C: Camera + ?Sized>(
         lock_losses: tracker.lock_losses,
         lost_reasons: tracker.lost_reasons,
         longest_rejection_run: tracker.longest_rejection_run,
+        reversed,
         final_state,
         clock_exchanges: tracker.clock_exchanges,
         retries,

@@ -36,8 +36,11 @@ Input columns (a header, one row per frame, in time order; others are ignored):
   truth_um   optional: the true defocus, for the RMSE figures
   frame      optional: the frame index
 
-Output (--out): frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um
-(status: fused, or why the measurement was rejected: outlier, not_finite, ...).
+Output (--out): frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um,
+settled_um (status: fused, or why the measurement was rejected: outlier, not_finite, ...).
+fused_um is what the controller knew on the frame; settled_um is the estimate once the
+gate's verdict on the frame is settled: a rejection that the filter's re-acquisition on
+the next frames confirmed as motion (a step, not an outlier) settles at its measurement.
 
 Example:
   zfocus analyze --model model.json video.tif --truth video.csv --out depth.csv
@@ -145,17 +148,24 @@ fn print_summary(s: &FuseSummary) {
             "  RMSE against truth: raw {r:.4} um, fused {f:.4} um ({:.2} x raw)",
             f / r
         );
+        if let Some(st) = s.settled_rmse_um {
+            println!(
+                "  settled (rejections reversed by a re-acquisition: {}): {st:.4} um ({:.2} x raw)",
+                s.reversed,
+                st / r
+            );
+        }
     }
 }
 
 fn write_fused(path: &Path, rows: &[Fused]) -> anyhow::Result<()> {
     use std::fmt::Write as _;
     let mut s =
-        String::from("frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um\n");
+        String::from("frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um,settled_um\n");
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{}",
             r.frame,
             r.time_s,
             r.raw_um,
@@ -163,7 +173,8 @@ fn write_fused(path: &Path, rows: &[Fused]) -> anyhow::Result<()> {
             opt(r.fused_sigma_um),
             opt(r.rate_um_per_s),
             r.status,
-            opt(r.truth_um)
+            opt(r.truth_um),
+            opt(r.settled_um)
         );
     }
     write_file(path, &s)

@@ -66,6 +66,14 @@ pub struct TrackSummary {
     pub fused_rmse_um: Option<f64>,
     /// Fused / raw.
     pub fused_over_raw: Option<f64>,
+    /// RMSE of the settled estimate against truth, um: the fused one, except that a gate
+    /// rejection a later re-acquisition confirmed as motion settles at its measurement
+    /// (`zfocus::replay::settle`; a frame late, for the record, not for the controller).
+    pub settled_rmse_um: Option<f64>,
+    /// Settled / raw.
+    pub settled_over_raw: Option<f64>,
+    /// Gate rejections reversed that way.
+    pub reversed: usize,
     /// Measurements fused, outliers, others rejected.
     pub accepted: u32,
     /// Outliers.
@@ -596,12 +604,16 @@ pub(crate) fn track_once(
     let compared = compared.transpose()?;
     let raw_rmse = tracked.raw_rmse_um();
     let fused_rmse = tracked.fused_rmse_um();
+    let settled_rmse = tracked.settled_rmse_um();
     let fs = &tracked.final_state;
     let summary = TrackSummary {
         frames: rows.len(),
         raw_rmse_um: raw_rmse,
         fused_rmse_um: fused_rmse,
         fused_over_raw: fused_rmse.map(|f| f / raw_rmse),
+        settled_rmse_um: settled_rmse,
+        settled_over_raw: settled_rmse.map(|f| f / raw_rmse),
+        reversed: tracked.reversed,
         accepted: fs.accepted,
         outliers: fs.outliers,
         invalid: fs.invalid,
@@ -663,12 +675,12 @@ pub(crate) fn track_once(
     if let Some(out) = &a.out {
         use std::fmt::Write as _;
         let mut s = String::from(
-            "frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,piezo_um,status,lock,manipulator_um\n",
+            "frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,piezo_um,status,lock,manipulator_um,settled_um\n",
         );
         for r in rows {
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{},{}",
+                "{},{},{},{},{},{},{},{},{},{},{},{}",
                 r.frame,
                 r.time_s,
                 r.truth_um,
@@ -679,7 +691,8 @@ pub(crate) fn track_once(
                 r.piezo_um,
                 r.status,
                 r.lock,
-                r.manipulator_um
+                r.manipulator_um,
+                opt(r.settled_um)
             );
         }
         write_file(out, &s)?;
@@ -781,6 +794,13 @@ pub(crate) fn track_once(
             summary.reacquisitions,
             summary.longest_rejection_run
         );
+        if let Some(st) = summary.settled_rmse_um.filter(|_| summary.reversed > 0) {
+            println!(
+                "  settled, a frame late (rejections a re-acquisition reversed: {}): {st:.4} um, {:.2} x raw",
+                summary.reversed,
+                st / raw_rmse
+            );
+        }
         if a.sigma_scale() == "input-noise" {
             println!(
                 "  estimator {kind}; measurement sigma: the model's input-noise sigma (GPR sigma x {:.3} where it has none)",

@@ -220,6 +220,58 @@ fn latency_reports_every_stage_from_the_frame_to_the_dac() {
 }
 
 #[test]
+fn issue16_a_step_s_rejected_frame_settles_at_its_measurement_a_frame_late() {
+    // 0.5 um steps every second: each step's first frame is beyond the gate (a lone jump
+    // is an outlier or a step, and one frame cannot tell), the filter re-acquires on the
+    // next, and that confirms the rejected frame as motion.
+    let dir = Scratch::new("track-steps");
+    let trace = dir.join("steps.csv");
+    let model = crate::support::track_model_file().to_str().unwrap();
+    let o = zfocus(&[
+        "track",
+        "--sim",
+        "--model",
+        model,
+        "--steps-um",
+        "0.5",
+        "--period-s",
+        "2",
+        "--duration-s",
+        "3.5",
+        "--out",
+        trace.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+    let s = &json_of(&o)["summary"];
+    let f = |k: &str| s[k].as_f64().unwrap();
+    assert_eq!((&s["reversed"], &s["reacquisitions"]), (&3.into(), &3.into()), "{s}");
+    assert_eq!(s["longest_rejection_run"], 1, "{s}");
+    // On the frame, the controller's estimate is its prediction, 0.5 um off, three times;
+    // settled, the run beats the raw GPR.
+    assert!(f("fused_over_raw") > 3.0, "{s}");
+    assert!(f("settled_over_raw") <= 1.0, "{s}");
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let mut header = text.lines().next().unwrap().split(',');
+    assert_eq!(header.nth(11), Some("settled_um"));
+    let mut settled_outliers = 0;
+    for line in text.lines().skip(1) {
+        let c: Vec<&str> = line.split(',').collect();
+        let num = |i: usize| c[i].parse::<f64>().unwrap();
+        if c[8] == "outlier" {
+            // truth, raw, fused, settled
+            assert!((num(5) - num(2)).abs() > 0.4, "{line}");
+            assert_eq!(num(11), num(3), "{line}");
+            assert!((num(11) - num(2)).abs() < 0.05, "{line}");
+            settled_outliers += 1;
+        } else {
+            assert_eq!(c[11], c[5], "{line}");
+        }
+    }
+    assert_eq!(settled_outliers, 3);
+}
+
+#[test]
 fn the_family_writes_each_trajectory_s_trace_and_keeps_files_that_exist() {
     let dir = Scratch::new("track-family-out");
     let model = crate::support::track_model_file().to_str().unwrap();
@@ -323,7 +375,7 @@ fn fuse_runs_the_controller_filter_over_a_csv() {
     assert!(fused < 0.7 * raw, "{s}");
     let csv = std::fs::read_to_string(&out).unwrap();
     assert!(csv.starts_with(
-        "frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um\n"
+        "frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um,settled_um\n"
     ));
     assert_eq!(csv.lines().count(), 501);
     // A bad tuning is a usage error; a bad file names its line.

@@ -1,7 +1,8 @@
 //! `zfocus track --family`: the tracking benchmark (issue 16). Every trajectory of a fixed
 //! family runs through the whole loop on the simulated rig (one platform calibration shared
-//! by all), and one row per trajectory reports raw and fused RMSE, fused / raw, the gate's
-//! rejections, the longest run of consecutive rejections and the filter's re-acquisitions;
+//! by all), and one row per trajectory reports raw and fused RMSE, fused / raw, settled /
+//! raw (`zfocus::replay::settle`), the gate's rejections, the longest run of consecutive
+//! rejections and the filter's re-acquisitions;
 //! with `--lock`, the lock's rows report the residual defocus RMS and the lock losses.
 //!
 //! It lives in the command line rather than in `host/benches/` because the loop it runs is
@@ -198,6 +199,14 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
         let best = ratios.iter().copied().fold(f64::INFINITY, f64::min);
         let worst = ratios.iter().copied().fold(0.0, f64::max);
         println!("fused / raw: best {best:.2}, worst {worst:.2}");
+        let settled: Vec<f64> = rows
+            .iter()
+            .filter_map(|r| r.summary.settled_over_raw)
+            .collect();
+        println!(
+            "settled / raw (a frame late: rejections a re-acquisition confirmed as motion settle at their measurement): worst {:.2}",
+            settled.iter().copied().fold(0.0, f64::max)
+        );
         for w in &written {
             println!("wrote {w}");
         }
@@ -208,11 +217,12 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
 fn print_row(r: &Row, lock: bool) {
     let s = &r.summary;
     let mut line = format!(
-        "{:<28} raw {:.4} um  fused {}  fused/raw {}  rejected {:>4}  longest run {:>3}  re-acquired {:>3}",
+        "{:<28} raw {:.4} um  fused {}  fused/raw {}  settled/raw {}  rejected {:>4}  longest run {:>3}  re-acquired {:>3}",
         r.name,
         s.raw_rmse_um,
         s.fused_rmse_um.map_or("-".into(), |f| format!("{f:.4} um")),
         s.fused_over_raw.map_or("-".into(), |f| format!("{f:.2}")),
+        s.settled_over_raw.map_or("-".into(), |f| format!("{f:.2}")),
         s.outliers,
         s.longest_rejection_run,
         s.reacquisitions
