@@ -214,45 +214,44 @@ pub struct Verdict {
     pub estimate_um: Option<f64>,
     /// The gate rejected the frame's measurement.
     pub rejected: bool,
-    /// The filter re-acquired on this frame: it restarted from the run of agreeing gate
-    /// rejections just before it and this frame's measurement.
-    pub reacquired: bool,
 }
 
 /// Each frame's estimate once the gate's verdict on it is settled, and how many verdicts
-/// were reversed: a retrodiction (Bar-Shalom, Li and Kirubarajan 2001, ch. 8.6, the
-/// fixed-lag smoother's idea) of the gate's decisions, whose lag is the run of rejections
-/// the filter needs to re-acquire (one frame with the default `reacquire_after` of 2).
+/// were reversed: a retrodiction of the gate's decisions (the idea of a fixed-lag
+/// smoother, an estimate given a few frames after its own; Bar-Shalom, Li and
+/// Kirubarajan 2001, *Estimation with Applications to Tracking and Navigation*, on
+/// smoothing), whose lag is the run of rejections (one frame at a step).
 ///
 /// On the frame it arrives, a measurement beyond the gate is either an outlier or the
 /// first frame of a step, and nothing in that one frame tells them apart: the gate
 /// rejects it, which keeps a lone outlier out of the estimate, and the filter's estimate
-/// for that frame is its prediction. The next frames decide. If the filter re-acquires
-/// on them, the rejected run was the object's motion, and each of its frames whose
-/// measurement lies on the run's side of the prediction settles at that measurement;
-/// otherwise the rejection stands and the frame keeps the filter's estimate. Frames the
-/// gate accepted keep the filter's estimate. What the controller acts on is the filter's
-/// estimate on the frame; this one is for the record (`track`, `fuse`), a frame late.
+/// for that frame is its prediction. The next frame the gate lets through (fused,
+/// possibly with the manoeuvre's inflated noise, or re-acquired on) decides: if the
+/// filter's estimate there lies nearer the rejected measurement than the rejected frame's
+/// prediction, the object moved (a step, a turn) and the frame settles at its
+/// measurement; otherwise the rejection stands and the frame keeps the filter's estimate
+/// (an outlier). Frames the gate accepted keep the filter's estimate, and so does a run
+/// of rejections that nothing after it decides. What the controller acts on is the
+/// filter's estimate on the frame; this one is for the record (`track`, `fuse`).
 pub fn settle(frames: &[Verdict]) -> (Vec<Option<f64>>, usize) {
     let mut out: Vec<Option<f64>> = frames.iter().map(|f| f.estimate_um).collect();
     let mut reversed = 0;
+    let mut run_start = None;
     for (i, f) in frames.iter().enumerate() {
-        if !f.reacquired {
+        if f.rejected {
+            run_start.get_or_insert(i);
             continue;
         }
-        let side = |v: &Verdict| match v.estimate_um {
-            Some(e) if v.rejected && v.raw_um.is_finite() => Some(v.raw_um >= e),
-            _ => None,
-        };
-        let Some(run_side) = i.checked_sub(1).and_then(|j| side(&frames[j])) else {
+        let (Some(start), Some(next)) = (run_start.take(), f.estimate_um) else {
             continue;
         };
-        for j in (0..i).rev() {
-            if side(&frames[j]) != Some(run_side) {
-                break;
+        for (j, r) in frames.iter().enumerate().take(i).skip(start) {
+            if let Some(e) = r.estimate_um {
+                if r.raw_um.is_finite() && (next - r.raw_um).abs() < (next - e).abs() {
+                    out[j] = Some(r.raw_um);
+                    reversed += 1;
+                }
             }
-            out[j] = Some(frames[j].raw_um);
-            reversed += 1;
         }
     }
     (out, reversed)
@@ -271,7 +270,6 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
     let stage = RecordedStage { knots: &knots };
     let mut fusion = DepthFusion::new(tuning);
     let mut out = Vec::with_capacity(rows.len());
-    let mut reacquired = Vec::with_capacity(rows.len());
     for r in rows {
         let t = Instant::from_micros(us(r.time_s));
         let sigma_nm = r.sigma_um * 1000.0;
@@ -281,12 +279,10 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
             value_nm: (r.depth_um * 1000.0) as f32,
             variance_nm2: (sigma_nm * sigma_nm) as f32,
         };
-        let before = fusion.filter().stats().reacquisitions;
         let status = match fusion.fuse(&m, &stage, t) {
             Ok(()) => "fused",
             Err(why) => why.name(),
         };
-        reacquired.push(fusion.filter().stats().reacquisitions > before);
         let started = fusion.time().is_some();
         let [d, v] = fusion.filter().state();
         let p = fusion.filter().covariance();
@@ -304,12 +300,10 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
     }
     let verdicts: Vec<Verdict> = out
         .iter()
-        .zip(&reacquired)
-        .map(|(f, &reacquired)| Verdict {
+        .map(|f| Verdict {
             raw_um: f.raw_um,
             estimate_um: f.fused_um,
             rejected: f.status == "outlier",
-            reacquired,
         })
         .collect();
     let (settled, reversed) = settle(&verdicts);
@@ -432,30 +426,32 @@ mod tests {
     }
 
     #[test]
-    fn settle_reverses_only_the_run_a_reacquisition_confirms() {
-        let v = |raw_um: f64, estimate_um: f64, rejected: bool, reacquired: bool| Verdict {
+    fn settle_reverses_only_the_rejections_the_next_estimate_confirms() {
+        let v = |raw_um: f64, estimate_um: f64, rejected: bool| Verdict {
             raw_um,
             estimate_um: Some(estimate_um),
             rejected,
-            reacquired,
         };
         let frames = [
-            v(0.0, 0.0, false, false),
-            // Rejected below the prediction, then two above it: only the two agree with
-            // the re-acquired track.
-            v(-0.9, 0.0, true, false),
-            v(0.5, 0.0, true, false),
-            v(0.52, 0.0, true, false),
-            v(0.51, 0.51, false, true),
-            // A lone rejection the next frame does not confirm.
-            v(2.0, 0.51, true, false),
-            v(0.5, 0.5, false, false),
-            // Re-acquired with nothing rejected just before it (the run is not there).
-            v(0.5, 0.5, false, true),
+            v(0.0, 0.0, false),
+            // Rejected below the prediction, then twice above it; the filter then follows
+            // the upper level: the two agree with it, the first does not.
+            v(-0.9, 0.0, true),
+            v(0.5, 0.0, true),
+            v(0.52, 0.0, true),
+            v(0.51, 0.51, false),
+            // A lone rejection the next estimate does not follow: an outlier.
+            v(2.0, 0.51, true),
+            v(0.5, 0.5, false),
+            // A step the filter followed at once on the next frame (no re-acquisition).
+            v(0.7, 0.5, true),
+            v(0.69, 0.66, false),
+            // A run at the end that nothing decides.
+            v(3.0, 0.66, true),
         ];
         let (settled, reversed) = settle(&frames);
-        assert_eq!(reversed, 2);
-        let want = [0.0, 0.0, 0.5, 0.52, 0.51, 0.51, 0.5, 0.5];
+        assert_eq!(reversed, 3);
+        let want = [0.0, 0.0, 0.5, 0.52, 0.51, 0.51, 0.5, 0.7, 0.66, 0.66];
         for (i, (s, w)) in settled.iter().zip(want).enumerate() {
             assert_eq!(*s, Some(w), "frame {i}");
         }
@@ -464,9 +460,8 @@ mod tests {
             raw_um: 1.0,
             estimate_um: None,
             rejected: true,
-            reacquired: false,
         };
-        assert_eq!(settle(&[none, v(1.0, 1.0, false, true)]), (vec![None, Some(1.0)], 0));
+        assert_eq!(settle(&[none, v(1.0, 1.0, false)]), (vec![None, Some(1.0)], 0));
     }
 
     #[test]
@@ -494,7 +489,7 @@ mod tests {
             assert!(e < 0.05, "frame {}: error {e} um", f.frame);
         }
         // The step's first frame is the gate's rejection (the filter's estimate there is
-        // its prediction, 0.5 um off); the re-acquisition on the next frame settles it at
+        // its prediction, 0.5 um off); the filter's estimate on the next frame settles it at
         // its measurement, and the settled estimate beats the raw one.
         assert_eq!(fused[100].status, "outlier");
         assert!((fused[100].fused_um.unwrap() - 0.5).abs() > 0.45, "{:?}", fused[100]);

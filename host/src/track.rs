@@ -70,11 +70,8 @@ pub struct TrackRow {
     /// From the frame's exposure to its last measurement leaving the host, s, on the
     /// host's clock (NaN for a camera that cannot say: the simulated ones).
     pub latency_s: f64,
-    /// The controller's filter re-acquired on this frame (restarted after a run of
-    /// agreeing gate rejections).
-    pub reacquired: bool,
     /// The estimate once the gate's verdict on the frame is settled, um
-    /// ([`crate::replay::settle`]: a rejection a later re-acquisition confirmed as motion
+    /// ([`crate::replay::settle`]: a rejection the next estimate confirmed as motion
     /// settles at the measurement). [`Tracker::step`] gives `fused_um`; the run settles it.
     pub settled_um: Option<f64>,
 }
@@ -118,7 +115,7 @@ pub struct TrackRun {
     pub lost_reasons: Vec<&'static str>,
     /// The longest run of consecutive frames the filter's gate rejected.
     pub longest_rejection_run: usize,
-    /// Gate rejections a later re-acquisition reversed (steps, not outliers;
+    /// Gate rejections the next estimate reversed (steps, not outliers;
     /// [`TrackRow::settled_um`]).
     pub reversed: usize,
     /// The filter's state after the last frame.
@@ -413,7 +410,6 @@ pub struct Tracker {
     prev_time_us: Option<u64>,
     last_phase: LockPhase,
     handovers_before: Option<u32>,
-    reacquisitions_before: Option<u32>,
     rejected_run: usize,
     /// Frames stepped.
     pub frames: usize,
@@ -460,7 +456,6 @@ impl Tracker {
             prev_time_us: None,
             last_phase: LockPhase::Idle,
             handovers_before: None,
-            reacquisitions_before: None,
             rejected_run: 0,
             frames: 0,
             frames_to_lock: None,
@@ -573,10 +568,6 @@ impl Tracker {
         let handovers = fs
             .handovers
             .saturating_sub(*self.handovers_before.get_or_insert(fs.handovers));
-        let reacquired = self
-            .reacquisitions_before
-            .replace(fs.reacquisitions)
-            .is_some_and(|before| fs.reacquisitions > before);
         if status == "outlier" {
             self.rejected_run += 1;
             self.longest_rejection_run = self.longest_rejection_run.max(self.rejected_run);
@@ -601,7 +592,6 @@ impl Tracker {
             status,
             lock: crate::autofocus::lock::phase_name(fs.lock),
             latency_s,
-            reacquired,
             settled_um: fused,
         };
         Ok(TrackStep {
@@ -623,7 +613,6 @@ pub fn settle_rows(rows: &mut [TrackRow]) -> usize {
             raw_um: r.raw_um,
             estimate_um: r.fused_um,
             rejected: r.status == "outlier",
-            reacquired: r.reacquired,
         })
         .collect();
     let (settled, reversed) = crate::replay::settle(&verdicts);

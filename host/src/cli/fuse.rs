@@ -39,8 +39,9 @@ Input columns (a header, one row per frame, in time order; others are ignored):
 Output (--out): frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um,
 settled_um (status: fused, or why the measurement was rejected: outlier, not_finite, ...).
 fused_um is what the controller knew on the frame; settled_um is the estimate once the
-gate's verdict on the frame is settled: a rejection that the filter's re-acquisition on
-the next frames confirmed as motion (a step, not an outlier) settles at its measurement.
+gate's verdict on the frame is settled: a rejection that the filter's estimate on the
+next frame it accepts confirmed as motion (a step, not an outlier) settles at its
+measurement.
 
 Example:
   zfocus analyze --model model.json video.tif --truth video.csv --out depth.csv

@@ -67,7 +67,7 @@ pub struct TrackSummary {
     /// Fused / raw.
     pub fused_over_raw: Option<f64>,
     /// RMSE of the settled estimate against truth, um: the fused one, except that a gate
-    /// rejection a later re-acquisition confirmed as motion settles at its measurement
+    /// rejection the next frame's estimate confirmed as motion settles at its measurement
     /// (`zfocus::replay::settle`; a frame late, for the record, not for the controller).
     pub settled_rmse_um: Option<f64>,
     /// Settled / raw.
@@ -796,7 +796,7 @@ pub(crate) fn track_once(
         );
         if let Some(st) = summary.settled_rmse_um.filter(|_| summary.reversed > 0) {
             println!(
-                "  settled, a frame late (rejections a re-acquisition reversed: {}): {st:.4} um, {:.2} x raw",
+                "  settled, a frame late (rejections the next estimate reversed: {}): {st:.4} um, {:.2} x raw",
                 summary.reversed,
                 st / raw_rmse
             );

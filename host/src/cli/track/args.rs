@@ -67,7 +67,7 @@ piezo_um,status,lock,manipulator_um,settled_um (raw_sigma_um is the scaled sigma
 sent; for cnn and hybrid raw_um is the CNN's depth; piezo_um is the focus drive: the piezo
 plus the manipulator's travel since the start; fused_um is what the controller knew on the
 frame, settled_um the estimate once the gate's verdict is settled: a rejection that the
-re-acquisition on the next frames confirmed as motion, a step, settles at its measurement).
+filter's estimate on the next frame confirmed as motion, a step, settles at its measurement).
 
 On a real rig (--port PATH --camera gige[:ID], the `genicam` build): the controller on
 the port, the live camera's frames, and --model FILE (a GPR calibrated on this camera

@@ -204,7 +204,7 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
             .filter_map(|r| r.summary.settled_over_raw)
             .collect();
         println!(
-            "settled / raw (a frame late: rejections a re-acquisition confirmed as motion settle at their measurement): worst {:.2}",
+            "settled / raw (a frame late: rejections the next estimate confirmed as motion settle at their measurement): worst {:.2}",
             settled.iter().copied().fold(0.0, f64::max)
         );
         for w in &written {
