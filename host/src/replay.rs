@@ -422,7 +422,10 @@ mod tests {
         // and the settled estimate keeps the filter's.
         assert_eq!(s.reversed, 0, "{s:?}");
         assert_eq!(fused[700].settled_um, fused[700].fused_um);
-        assert!(s.settled_rmse_um.unwrap() < 0.7 * s.raw_rmse_um.unwrap(), "{s:?}");
+        assert!(
+            s.settled_rmse_um.unwrap() < 0.7 * s.raw_rmse_um.unwrap(),
+            "{s:?}"
+        );
     }
 
     #[test]
@@ -461,7 +464,10 @@ mod tests {
             estimate_um: None,
             rejected: true,
         };
-        assert_eq!(settle(&[none, v(1.0, 1.0, false)]), (vec![None, Some(1.0)], 0));
+        assert_eq!(
+            settle(&[none, v(1.0, 1.0, false)]),
+            (vec![None, Some(1.0)], 0)
+        );
     }
 
     #[test]
@@ -492,8 +498,16 @@ mod tests {
         // its prediction, 0.5 um off); the filter's estimate on the next frame settles it at
         // its measurement, and the settled estimate beats the raw one.
         assert_eq!(fused[100].status, "outlier");
-        assert!((fused[100].fused_um.unwrap() - 0.5).abs() > 0.45, "{:?}", fused[100]);
-        assert!((fused[100].settled_um.unwrap() - 0.5).abs() < 0.05, "{:?}", fused[100]);
+        assert!(
+            (fused[100].fused_um.unwrap() - 0.5).abs() > 0.45,
+            "{:?}",
+            fused[100]
+        );
+        assert!(
+            (fused[100].settled_um.unwrap() - 0.5).abs() < 0.05,
+            "{:?}",
+            fused[100]
+        );
         assert_eq!(s.reversed, 1, "{s:?}");
         let (raw, settled) = (s.raw_rmse_um.unwrap(), s.settled_rmse_um.unwrap());
         assert!(s.fused_rmse_um.unwrap() > 2.0 * raw, "{s:?}");

@@ -161,8 +161,9 @@ fn print_summary(s: &FuseSummary) {
 
 fn write_fused(path: &Path, rows: &[Fused]) -> anyhow::Result<()> {
     use std::fmt::Write as _;
-    let mut s =
-        String::from("frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um,settled_um\n");
+    let mut s = String::from(
+        "frame,time_s,raw_um,fused_um,fused_sigma_um,rate_um_per_s,status,truth_um,settled_um\n",
+    );
     for r in rows {
         let _ = writeln!(
             s,

@@ -285,10 +285,22 @@ fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
             bail!("--steps-um replaces --trajectory; give one of them");
         }
     }
-    let reach = a.start_um.abs() + a.amplitude_um + a.drift_um_per_s.abs() * a.duration_s;
+    if let Some(step) = a.steps_um {
+        if !(step.is_finite() && step != 0.0 && step.abs() <= 10.0) {
+            bail!("--steps-um {step} must be a non-zero height within +-10 um");
+        }
+    }
+    // The farthest the motion itself goes from focus: a square wave between --start-um and
+    // --start-um + UM, a still object at --start-um, the rest --amplitude-um about it.
+    let excursion = match (a.steps_um, a.trajectory) {
+        (Some(step), _) => a.start_um.abs().max((a.start_um + step).abs()),
+        (None, crate::cli::common::TrajectoryArg::Static) => a.start_um.abs(),
+        (None, _) => a.start_um.abs() + a.amplitude_um,
+    };
+    let reach = excursion + a.drift_um_per_s.abs() * a.duration_s;
     let limit = if robot { 4.5 } else { 3.0 };
     if !a.lock && reach > limit {
-        bail!("the object would reach {reach:.2} um of defocus; the calibration covers +-{} um, so keep |--start-um| + amplitude + |drift| x duration <= {limit} (or use --lock)", if robot { 5 } else { 3 });
+        bail!("the object would reach {reach:.2} um of defocus; the calibration covers +-{} um, so keep its reach (|--start-um| + amplitude; with --steps-um, the farther of --start-um and --start-um + UM) + |drift| x duration <= {limit} (or use --lock)", if robot { 5 } else { 3 });
     }
     // The lock follows with the piezo (100 um) and hands large motion over to the
     // manipulator (25 mm, parked at mid-travel by the rig's boot).

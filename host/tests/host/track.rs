@@ -245,7 +245,11 @@ fn issue16_a_step_s_rejected_frame_settles_at_its_measurement_a_frame_late() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
     let s = &json_of(&o)["summary"];
     let f = |k: &str| s[k].as_f64().unwrap();
-    assert_eq!((&s["reversed"], &s["reacquisitions"]), (&3.into(), &3.into()), "{s}");
+    assert_eq!(
+        (&s["reversed"], &s["reacquisitions"]),
+        (&3.into(), &3.into()),
+        "{s}"
+    );
     assert_eq!(s["longest_rejection_run"], 1, "{s}");
     // On the frame, the controller's estimate is its prediction, 0.5 um off, three times;
     // settled, the run beats the raw GPR.
@@ -269,6 +273,22 @@ fn issue16_a_step_s_rejected_frame_settles_at_its_measurement_a_frame_late() {
         }
     }
     assert_eq!(settled_outliers, 3);
+    // From -1.5 um the square wave stays within -1.5..-1.0 um: run, not refused (the
+    // default --amplitude-um 2 is not the steps' reach).
+    let o = zfocus(&[
+        "track",
+        "--sim",
+        "--model",
+        model,
+        "--steps-um",
+        "0.5",
+        "--start-um",
+        "-1.5",
+        "--duration-s",
+        "0.2",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
 }
 
 #[test]
@@ -526,6 +546,27 @@ fn track_refuses_what_it_cannot_do() {
         (
             vec!["track", "--sim", "--corrupt", "0.5", "--json"],
             "--corrupt",
+        ),
+        // Steps reach the farther of --start-um and --start-um + UM, not the amplitude.
+        (
+            vec![
+                "track",
+                "--sim",
+                "--steps-um",
+                "2",
+                "--start-um",
+                "1.5",
+                "--json",
+            ],
+            "reach 3.50 um",
+        ),
+        (
+            vec!["track", "--sim", "--steps-um", "nan", "--json"],
+            "--steps-um NaN must be a non-zero height",
+        ),
+        (
+            vec!["track", "--sim", "--steps-um", "0", "--json"],
+            "--steps-um 0 must be a non-zero height",
         ),
         (
             vec!["track", "--sim", "--family", "--latency", "--json"],
