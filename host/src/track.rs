@@ -188,20 +188,19 @@ impl TrackRun {
 
     /// RMSE of the controller's fused defocus against truth, um; None if it never ran.
     pub fn fused_rmse_um(&self) -> Option<f64> {
-        let e: Vec<f64> = self
-            .rows
-            .iter()
-            .filter_map(|r| Some(r.fused_um? - r.truth_um))
-            .collect();
-        (!e.is_empty()).then(|| rms(&e))
+        self.rmse_of(|r| r.fused_um)
     }
 
     /// RMSE of the settled estimate ([`TrackRow::settled_um`]) against truth, um.
     pub fn settled_rmse_um(&self) -> Option<f64> {
+        self.rmse_of(|r| r.settled_um)
+    }
+
+    fn rmse_of(&self, estimate: impl Fn(&TrackRow) -> Option<f64>) -> Option<f64> {
         let e: Vec<f64> = self
             .rows
             .iter()
-            .filter_map(|r| Some(r.settled_um? - r.truth_um))
+            .filter_map(|r| Some(estimate(r)? - r.truth_um))
             .collect();
         (!e.is_empty()).then(|| rms(&e))
     }
