@@ -663,6 +663,7 @@ where
         let input = LockInput {
             defocus_now_nm,
             rate_nm_per_s: self.fusion.filter().state()[1],
+            defocus_sigma_nm: libm::sqrtf(self.fusion.filter().covariance()[0][0].max(0.0)),
             drive_setpoint_nm: i64::from(self.piezo.setpoint_nm()) + m,
             drive_target_nm: i64::from(self.piezo.target_nm()) + m,
             min_nm,

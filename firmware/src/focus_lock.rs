@@ -164,6 +164,11 @@ pub struct LockInput {
     pub defocus_now_nm: f32,
     /// Filtered rate of the object's own defocus change, nm/s.
     pub rate_nm_per_s: f32,
+    /// The filter's standard deviation of that defocus, nm. An estimate less certain than
+    /// the lock's tolerance never counts as within it, whatever its value (issue 16: far
+    /// outside its calibration the GPR reports about 0 um, "in focus", with a large
+    /// sigma; the lock must not call that Locked).
+    pub defocus_sigma_nm: f32,
     /// The focus drive's present setpoint, nm (the piezo's, plus the manipulator's position
     /// when the manipulator carries the piezo).
     pub drive_setpoint_nm: i64,
@@ -332,7 +337,9 @@ impl FocusLock {
         // |correction| <= max_step (a u32), so the conversion is exact.
         let wanted = input.drive_target_nm + libm::roundf(correction) as i64;
         let target = wanted.clamp(lo, hi);
-        let within = e.abs() <= t.lock_tolerance_nm as f32;
+        // NaN sigma: not confident.
+        let confident = input.defocus_sigma_nm <= t.lock_tolerance_nm as f32;
+        let within = confident && e.abs() <= t.lock_tolerance_nm as f32;
         let out_of_reach = wanted != target && !within;
         if let LockState::Saturated { .. } = self.state {
             if out_of_reach {
@@ -495,6 +502,7 @@ mod tests {
         LockInput {
             defocus_now_nm,
             rate_nm_per_s: 0.0,
+            defocus_sigma_nm: 5.0,
             drive_setpoint_nm: piezo_nm,
             drive_target_nm: piezo_nm,
             min_nm: 0,
@@ -676,6 +684,48 @@ mod tests {
             }
         }
         (l, targets, lost)
+    }
+
+    #[test]
+    fn issue16_an_estimate_in_focus_but_uncertain_never_locks() {
+        // Far outside the calibration the GPR says about 0 um with a sigma of microns: an
+        // estimate "in focus" that the filter does not believe. The lock neither locks on
+        // it nor counts it within tolerance; once the sigma is below the tolerance, the
+        // same estimate locks in lock_frames frames.
+        let mut l = FocusLock::new(tuning());
+        l.engage(0, at(0));
+        let frames = u64::from(default_lock_tuning().lock_frames);
+        for (k, sigma) in (1..=3 * frames).zip([2_000.0, 150.0, 101.0, f32::NAN].iter().cycle()) {
+            let (_, change) = l.on_fused(
+                at(k * 20_000),
+                LockInput {
+                    defocus_sigma_nm: *sigma,
+                    ..input(0.0, 50_000)
+                },
+            );
+            assert_eq!(change, None, "frame {k}");
+            assert_eq!(l.phase().0, LockPhase::Acquiring, "frame {k}");
+        }
+        let mut locked_at = None;
+        for k in 1..=frames {
+            let (_, change) = l.on_fused(at((3 * frames + k) * 20_000), input(0.0, 50_000));
+            if change == Some(LockChange::Locked) {
+                locked_at = Some(k);
+            }
+        }
+        assert_eq!(locked_at, Some(frames));
+        // Locked, an estimate that turns uncertain counts as outside: lock_frames of them
+        // and the lock is acquiring again.
+        for k in 1..=frames {
+            l.on_fused(
+                at((4 * frames + k) * 20_000),
+                LockInput {
+                    defocus_sigma_nm: 500.0,
+                    ..input(0.0, 50_000)
+                },
+            );
+        }
+        assert_eq!(l.phase().0, LockPhase::Acquiring);
     }
 
     #[test]

@@ -134,6 +134,7 @@ impl HostLoop {
         let input = LockInput {
             defocus_now_nm,
             rate_nm_per_s: self.fusion.filter().state()[1],
+            defocus_sigma_nm: self.fusion.filter().covariance()[0][0].max(0.0).sqrt(),
             drive_setpoint_nm: here,
             drive_target_nm: here,
             min_nm: self.reach_nm.0,

@@ -630,10 +630,19 @@ impl HybridEstimator {
         let picked: Vec<f64> = idx.iter().map(|&i| x[i]).collect();
         let in_range = self.ranges[label].check(m.gp(), &picked, p).in_range();
         let k = scale.for_model(m);
+        // The measurement sigma is calibrated on the model's own residuals, inside its
+        // calibration; beyond it the GP mean flattens to its prior, the gradient with it,
+        // and that sigma falls to its floor (a few nm) however wrong the depth. There the
+        // GP's own sigma, which grows toward the prior's, is the one that knows.
+        let sigma = if in_range {
+            scale.sigma_for(m, &p)
+        } else {
+            p.sigma * k
+        };
         Ok(Some((
             Prediction {
                 mean: p.mean,
-                sigma: scale.sigma_for(m, &p),
+                sigma,
                 sigma_f: p.sigma_f * k,
                 sigma_measurement: None,
             },

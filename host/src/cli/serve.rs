@@ -21,13 +21,14 @@ type Jobs = std::sync::mpsc::Receiver<(
     tokio::sync::oneshot::Sender<zfocus::serve::JobResult>,
 )>;
 
-/// What the frame loop sends the controller: the GPR's depth, its sigma scaled by the
-/// model's cross-validated ratio, from the whole frame (as `track` does).
+/// What the frame loop sends the controller: the GPR's depth from the whole frame, with
+/// the model's measurement sigma (the input-noise sigma; a model without it, its sigma
+/// scaled by the cross-validated ratio), as `track` does on the platforms.
 fn estimator_config() -> zfocus::hybrid::EstimatorConfig {
     zfocus::hybrid::EstimatorConfig {
         estimators: vec![zfocus::hybrid::Estimator::Gpr],
         cnn_depth: zfocus::hybrid::CnnDepth::Mean,
-        sigma_scale: zfocus::hybrid::SigmaScale::Auto,
+        sigma_scale: zfocus::hybrid::SigmaScale::InputNoise,
         increment_sigma_scale: 1.0,
         increment_gate: None,
         gpr_pose: Some("platform".into()),

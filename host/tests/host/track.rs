@@ -292,6 +292,77 @@ fn issue16_a_step_s_rejected_frame_settles_at_its_measurement_a_frame_late() {
 }
 
 #[test]
+fn issue16_the_lock_engaged_beyond_the_calibration_never_claims_focus() {
+    // 13 um off, far outside the model's +-3 um: the GPR says about 0 um. Its depth goes out
+    // with the GP's own sigma (microns), not the input-noise sigma (whose gradient term
+    // vanishes there: a few nm), and the lock does not call an estimate that uncertain
+    // Locked. It is lost with its reason, within its 10 um travel budget.
+    let dir = Scratch::new("track-lock-blind");
+    let model = crate::support::track_model_file().to_str().unwrap();
+    for (start, sigma) in [
+        ("13", "input-noise"),
+        ("-13", "input-noise"),
+        ("13", "auto"),
+    ] {
+        let trace = dir.join(format!("t{start}{sigma}.csv"));
+        let o = zfocus(&[
+            "track",
+            "--sim",
+            "--model",
+            model,
+            "--lock",
+            "--trajectory",
+            "static",
+            "--start-um",
+            start,
+            "--sigma-scale",
+            sigma,
+            "--duration-s",
+            "6",
+            "--out",
+            trace.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+        let s = &json_of(&o)["summary"];
+        assert_eq!(
+            s["frames_to_lock"],
+            serde_json::Value::Null,
+            "{start} {sigma}: {s}"
+        );
+        assert_eq!(s["lock_losses"], 1, "{start} {sigma}: {s}");
+        let reason = s["lost_reasons"][0].as_str().unwrap();
+        assert!(["travel", "diverging"].contains(&reason), "{s}");
+        let text = std::fs::read_to_string(&trace).unwrap();
+        let rows: Vec<Vec<f64>> = text
+            .lines()
+            .skip(1)
+            .map(|l| {
+                l.split(',')
+                    .map(|v| v.parse().unwrap_or(f64::NAN))
+                    .collect()
+            })
+            .collect();
+        // The first frame's sigma sent: the GP's, beyond a micron.
+        assert!(
+            rows[0][4] > 1.0,
+            "{start} {sigma}: sigma sent {}",
+            rows[0][4]
+        );
+        for (i, l) in text.lines().skip(1).enumerate() {
+            assert!(!l.contains(",locked,"), "{start} {sigma}: frame {i} {l}");
+        }
+        // Moved at most the travel budget (10 um) plus one correction from the start.
+        let start: f64 = start.parse().unwrap();
+        let moved = rows
+            .iter()
+            .map(|r| (r[2] - start).abs())
+            .fold(0.0, f64::max);
+        assert!(moved <= 10.2, "{start} {sigma}: moved {moved} um");
+    }
+}
+
+#[test]
 fn the_family_writes_each_trajectory_s_trace_and_keeps_files_that_exist() {
     let dir = Scratch::new("track-family-out");
     let model = crate::support::track_model_file().to_str().unwrap();
