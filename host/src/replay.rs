@@ -199,7 +199,7 @@ pub struct FuseSummary {
     pub raw_rmse_um: Option<f64>,
     /// RMSE of the fused estimate against truth, um (frames where it exists).
     pub fused_rmse_um: Option<f64>,
-    /// Gate rejections the following frames reversed ([`settle`]: a step, not an outlier).
+    /// Gate rejections the next estimate reversed ([`settle`]: a step, not an outlier).
     pub reversed: usize,
     /// RMSE of the settled estimate against truth, um.
     pub settled_rmse_um: Option<f64>,
@@ -212,15 +212,24 @@ pub struct Verdict {
     pub raw_um: f64,
     /// The filter's estimate after the frame, um (`None` before it started).
     pub estimate_um: Option<f64>,
-    /// The gate rejected the frame's measurement.
-    pub rejected: bool,
+    /// The filter did not follow the frame's measurement: the gate rejected it, or it went
+    /// out as one the filter could not trust (`track`'s `out_of_range`: beyond the
+    /// calibration, with the GP's own sigma, ten times over).
+    pub undecided: bool,
 }
+
+/// How many frames back [`settle`] reaches from the frame that decides: the default
+/// `reacquire_after` (a step's rejections are decided within it). Older frames of a long
+/// undecided run (an object out of the calibration for a while, whose depths were
+/// guesses) keep the filter's estimate.
+pub const SETTLE_LAG_FRAMES: usize = 2;
 
 /// Each frame's estimate once the gate's verdict on it is settled, and how many verdicts
 /// were reversed: a retrodiction of the gate's decisions (the idea of a fixed-lag
 /// smoother, an estimate given a few frames after its own; Bar-Shalom, Li and
 /// Kirubarajan 2001, *Estimation with Applications to Tracking and Navigation*, on
-/// smoothing), whose lag is the run of rejections (one frame at a step).
+/// smoothing), whose lag is the run of rejections (one frame at a step), at most
+/// [`SETTLE_LAG_FRAMES`].
 ///
 /// On the frame it arrives, a measurement beyond the gate is either an outlier or the
 /// first frame of a step, and nothing in that one frame tells them apart: the gate
@@ -230,22 +239,26 @@ pub struct Verdict {
 /// filter's estimate there lies nearer the rejected measurement than the rejected frame's
 /// prediction, the object moved (a step, a turn) and the frame settles at its
 /// measurement; otherwise the rejection stands and the frame keeps the filter's estimate
-/// (an outlier). Frames the gate accepted keep the filter's estimate, and so does a run
-/// of rejections that nothing after it decides. What the controller acts on is the
+/// (an outlier). A frame the filter could not trust ([`Verdict::undecided`] without a
+/// rejection: `track`'s out-of-range frames, whose sigma keeps them from moving the
+/// estimate) waits for the same decision, with the run it belongs to. Frames the gate
+/// accepted keep the filter's estimate, and so does a run that nothing after it
+/// decides. What the controller acts on is the
 /// filter's estimate on the frame; this one is for the record (`track`, `fuse`).
 pub fn settle(frames: &[Verdict]) -> (Vec<Option<f64>>, usize) {
     let mut out: Vec<Option<f64>> = frames.iter().map(|f| f.estimate_um).collect();
     let mut reversed = 0;
     let mut run_start = None;
     for (i, f) in frames.iter().enumerate() {
-        if f.rejected {
+        if f.undecided {
             run_start.get_or_insert(i);
             continue;
         }
         let (Some(start), Some(next)) = (run_start.take(), f.estimate_um) else {
             continue;
         };
-        for (j, r) in frames.iter().enumerate().take(i).skip(start) {
+        let from = start.max(i.saturating_sub(SETTLE_LAG_FRAMES));
+        for (j, r) in frames.iter().enumerate().take(i).skip(from) {
             if let Some(e) = r.estimate_um {
                 if r.raw_um.is_finite() && (next - r.raw_um).abs() < (next - e).abs() {
                     out[j] = Some(r.raw_um);
@@ -303,7 +316,7 @@ pub fn fuse(rows: &[Recorded], tuning: FilterTuning) -> (Vec<Fused>, FuseSummary
         .map(|f| Verdict {
             raw_um: f.raw_um,
             estimate_um: f.fused_um,
-            rejected: f.status == "outlier",
+            undecided: f.status == "outlier",
         })
         .collect();
     let (settled, reversed) = settle(&verdicts);
@@ -430,10 +443,10 @@ mod tests {
 
     #[test]
     fn settle_reverses_only_the_rejections_the_next_estimate_confirms() {
-        let v = |raw_um: f64, estimate_um: f64, rejected: bool| Verdict {
+        let v = |raw_um: f64, estimate_um: f64, undecided: bool| Verdict {
             raw_um,
             estimate_um: Some(estimate_um),
-            rejected,
+            undecided,
         };
         let frames = [
             v(0.0, 0.0, false),
@@ -449,12 +462,22 @@ mod tests {
             // A step the filter followed at once on the next frame (no re-acquisition).
             v(0.7, 0.5, true),
             v(0.69, 0.66, false),
+            // Four undecided frames whose measurements all agree with what decides them:
+            // only the last SETTLE_LAG_FRAMES are reached.
+            v(1.0, 0.66, true),
+            v(1.0, 0.66, true),
+            v(1.0, 0.66, true),
+            v(1.0, 0.66, true),
+            v(1.0, 1.0, false),
             // A run at the end that nothing decides.
-            v(3.0, 0.66, true),
+            v(3.0, 1.0, true),
         ];
         let (settled, reversed) = settle(&frames);
-        assert_eq!(reversed, 3);
-        let want = [0.0, 0.0, 0.5, 0.52, 0.51, 0.51, 0.5, 0.7, 0.66, 0.66];
+        assert_eq!(SETTLE_LAG_FRAMES, 2);
+        assert_eq!(reversed, 5);
+        let want = [
+            0.0, 0.0, 0.5, 0.52, 0.51, 0.51, 0.5, 0.7, 0.66, 0.66, 0.66, 1.0, 1.0, 1.0, 1.0,
+        ];
         for (i, (s, w)) in settled.iter().zip(want).enumerate() {
             assert_eq!(*s, Some(w), "frame {i}");
         }
@@ -462,7 +485,7 @@ mod tests {
         let none = Verdict {
             raw_um: 1.0,
             estimate_um: None,
-            rejected: true,
+            undecided: true,
         };
         assert_eq!(
             settle(&[none, v(1.0, 1.0, false)]),

@@ -63,7 +63,9 @@ pub struct TrackRow {
     pub manipulator_um: f64,
     /// Offload moves the controller's lock had started by this frame, since the run began.
     pub handovers: u32,
-    /// "fused", "none" (nothing sent) or the filter's first rejection's name.
+    /// "fused", "none" (nothing sent), the filter's first rejection's name, or
+    /// [`OUT_OF_RANGE`] (fused, but outside the model's calibration: sent with the GP's
+    /// own sigma times [`crate::hybrid::OUT_OF_RANGE_SIGMA_FACTOR`]).
     pub status: &'static str,
     /// The lock's phase after the frame: idle, acquiring, locked, saturated or lost.
     pub lock: &'static str,
@@ -115,8 +117,8 @@ pub struct TrackRun {
     pub lost_reasons: Vec<&'static str>,
     /// The longest run of consecutive frames the filter's gate rejected.
     pub longest_rejection_run: usize,
-    /// Gate rejections the next estimate reversed (steps, not outliers;
-    /// [`TrackRow::settled_um`]).
+    /// Undecided frames (gate rejections, out-of-range depths) the next estimate confirmed:
+    /// steps, not outliers ([`TrackRow::settled_um`]).
     pub reversed: usize,
     /// The filter's state after the last frame.
     pub final_state: FocusState,
@@ -536,6 +538,10 @@ impl Tracker {
                 status = s;
             }
         }
+        // Fused, but sent as a depth the GPR could not vouch for (issue 16).
+        if status == "fused" && kind == Estimator::Gpr && e.gpr_in_range == Some(false) {
+            status = OUT_OF_RANGE;
+        }
         timings.acked = available.elapsed().saturating_sub(paused);
         let latency_s = camera
             .since_exposure(&frame)
@@ -603,15 +609,19 @@ impl Tracker {
     }
 }
 
+/// [`TrackRow::status`] of a frame whose GPR depth lay outside its model's calibration and
+/// went to the filter as a measurement it could not trust.
+pub const OUT_OF_RANGE: &str = "out_of_range";
+
 /// Fills each row's [`TrackRow::settled_um`] ([`crate::replay::settle`]); returns the
-/// gate rejections reversed.
+/// frames settled at their measurement.
 pub fn settle_rows(rows: &mut [TrackRow]) -> usize {
     let verdicts: Vec<crate::replay::Verdict> = rows
         .iter()
         .map(|r| crate::replay::Verdict {
             raw_um: r.raw_um,
             estimate_um: r.fused_um,
-            rejected: r.status == "outlier",
+            undecided: r.status == "outlier" || r.status == OUT_OF_RANGE,
         })
         .collect();
     let (settled, reversed) = crate::replay::settle(&verdicts);

@@ -151,7 +151,7 @@ fn print_summary(s: &FuseSummary) {
         );
         if let Some(st) = s.settled_rmse_um {
             println!(
-                "  settled (rejections reversed by a re-acquisition: {}): {st:.4} um ({:.2} x raw)",
+                "  settled (rejections the next estimate reversed: {}): {st:.4} um ({:.2} x raw)",
                 s.reversed,
                 st / r
             );

@@ -72,7 +72,8 @@ pub struct TrackSummary {
     pub settled_rmse_um: Option<f64>,
     /// Settled / raw.
     pub settled_over_raw: Option<f64>,
-    /// Gate rejections reversed that way.
+    /// Frames settled that way (gate rejections, and out-of-range depths, that the next
+    /// estimate confirmed).
     pub reversed: usize,
     /// Measurements fused, outliers, others rejected.
     pub accepted: u32,
@@ -808,7 +809,7 @@ pub(crate) fn track_once(
         );
         if let Some(st) = summary.settled_rmse_um.filter(|_| summary.reversed > 0) {
             println!(
-                "  settled, a frame late (rejections the next estimate reversed: {}): {st:.4} um, {:.2} x raw",
+                "  settled, a frame late (rejected or out-of-range frames the next estimate confirmed: {}): {st:.4} um, {:.2} x raw",
                 summary.reversed,
                 st / raw_rmse
             );
