@@ -65,7 +65,9 @@ limit), the piezo holding at its limit until the object comes back.
 Output (--out): frame,time_s,truth_um,raw_um,raw_sigma_um,fused_um,fused_sigma_um,
 piezo_um,status,lock,manipulator_um,settled_um (raw_sigma_um is the scaled sigma that was
 sent; for cnn and hybrid raw_um is the CNN's depth; piezo_um is the focus drive: the piezo
-plus the manipulator's travel since the start; fused_um is what the controller knew on the
+plus the manipulator's travel since the start; status is fused, the filter's rejection
+(outlier, ...) or out_of_range, a depth from beyond the model's calibration, sent with the
+GP's own sigma ten times over; fused_um is what the controller knew on the
 frame, settled_um the estimate once the gate's verdict is settled: a rejection that the
 filter's estimate on the next frame confirmed as motion, a step, settles at its measurement).
 
