@@ -723,6 +723,7 @@ pub(crate) fn track_once(
                 raw_um: r.raw_um,
                 fused_um: r.fused_um,
                 fused_sigma_um: r.fused_sigma_um,
+                settled_um: r.settled_um,
             })
             .collect();
         for p in trace_plots(dir, &trace)? {

@@ -154,6 +154,8 @@ pub struct TraceRow {
     pub fused_um: Option<f64>,
     /// Its standard deviation.
     pub fused_sigma_um: Option<f64>,
+    /// The settled depth (`zfocus::replay::settle`), a frame late.
+    pub settled_um: Option<f64>,
 }
 
 impl TraceRow {
@@ -165,11 +167,13 @@ impl TraceRow {
             raw_um: f.raw_um,
             fused_um: f.fused_um,
             fused_sigma_um: f.fused_sigma_um,
+            settled_um: f.settled_um,
         }
     }
 }
 
-/// Depth against time (truth, raw, fused with +-2 sigma) and residual histograms.
+/// Depth against time (truth, raw, fused with +-2 sigma, and the settled depth where it
+/// differs) and residual histograms.
 pub fn trace_plots(dir: &Path, rows: &[TraceRow]) -> anyhow::Result<Vec<PathBuf>> {
     let mut series = Vec::new();
     if rows.iter().any(|r| r.truth_um.is_some()) {
@@ -194,6 +198,17 @@ pub fn trace_plots(dir: &Path, rows: &[TraceRow]) -> anyhow::Result<Vec<PathBuf>
             .collect(),
         mark: Mark::Line,
     });
+    // Where a frame's verdict was reversed: what the record says a frame later.
+    if rows.iter().any(|r| r.settled_um != r.fused_um) {
+        series.push(Series {
+            name: "settled (a frame late)".into(),
+            points: rows
+                .iter()
+                .filter_map(|r| Some((r.time_s, r.settled_um?)))
+                .collect(),
+            mark: Mark::Line,
+        });
+    }
     let band = Band {
         name: "fused +-2 sigma".into(),
         points: rows
