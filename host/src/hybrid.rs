@@ -558,7 +558,8 @@ impl HybridEstimator {
         self.missing
     }
 
-    /// Frames whose `gpr` depth lay outside its model's calibration (not sent).
+    /// Frames whose `gpr` depth lay outside its model's calibration (sent, if at all, as
+    /// untrusted: the GP's own sigma times [`OUT_OF_RANGE_SIGMA_FACTOR`]).
     pub fn frames_out_of_range(&self) -> usize {
         self.out_of_range
     }

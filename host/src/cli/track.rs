@@ -120,6 +120,9 @@ pub struct TrackSummary {
     pub calibrated_poses: Vec<String>,
     /// Robots: frames whose CNN pose had no GPR (no increment sent).
     pub frames_without_gpr: usize,
+    /// Frames whose GPR depth lay outside its model's calibration: the estimator could not
+    /// see (`status` `out_of_range` in `--out` with the gpr estimator).
+    pub frames_out_of_range: usize,
     /// Robots: increments dropped by `--increment-gate`.
     pub increments_gated: usize,
     /// `--compare`: the three estimators replayed through the filter on the same frames.
@@ -676,6 +679,7 @@ pub(crate) fn track_once(
         gpr_pose: robot.then(|| gpr_pose.clone()),
         calibrated_poses: est.calibrated().iter().map(|k| k.label()).collect(),
         frames_without_gpr: est.frames_without_gpr(),
+        frames_out_of_range: est.frames_out_of_range(),
         increments_gated: est.increments_gated(),
         compare: compared.clone(),
         increment_z_rms: zfocus::hybrid::increment_z_rms(&tracked.run, &truth),
@@ -808,6 +812,12 @@ pub(crate) fn track_once(
             summary.reacquisitions,
             summary.longest_rejection_run
         );
+        if summary.frames_out_of_range > 0 {
+            println!(
+                "  {} of {} frames beyond the model's calibration: their depths went out untrusted",
+                summary.frames_out_of_range, summary.frames
+            );
+        }
         if let Some(st) = summary.settled_rmse_um.filter(|_| summary.reversed > 0) {
             println!(
                 "  settled, a frame late (rejected or out-of-range frames the next estimate confirmed: {}): {st:.4} um, {:.2} x raw",

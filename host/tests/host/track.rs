@@ -333,6 +333,8 @@ fn issue16_the_lock_engaged_beyond_the_calibration_never_claims_focus() {
         assert_eq!(s["lock_losses"], 1, "{start} {sigma}: {s}");
         let reason = s["lost_reasons"][0].as_str().unwrap();
         assert!(["travel", "diverging"].contains(&reason), "{s}");
+        // It says it could not see: most frames were beyond the calibration.
+        assert!(s["frames_out_of_range"].as_u64().unwrap() > 150, "{s}");
         let text = std::fs::read_to_string(&trace).unwrap();
         let rows: Vec<Vec<f64>> = text
             .lines()
@@ -352,6 +354,10 @@ fn issue16_the_lock_engaged_beyond_the_calibration_never_claims_focus() {
         for (i, l) in text.lines().skip(1).enumerate() {
             assert!(!l.contains(",locked,"), "{start} {sigma}: frame {i} {l}");
         }
+        assert!(
+            text.lines().nth(1).unwrap().contains(",out_of_range,"),
+            "{text:.300}"
+        );
         // Moved at most the travel budget (10 um) plus one correction from the start.
         let start: f64 = start.parse().unwrap();
         let moved = rows
