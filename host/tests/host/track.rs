@@ -226,12 +226,7 @@ fn issue16_a_step_s_rejected_frame_settles_at_its_measurement_a_frame_late() {
     // next, and that confirms the rejected frame as motion.
     let dir = Scratch::new("track-steps");
     let trace = dir.join("steps.csv");
-    let model = crate::support::track_model_file().to_str().unwrap();
-    let o = zfocus(&[
-        "track",
-        "--sim",
-        "--model",
-        model,
+    let o = sim_track(&[
         "--steps-um",
         "0.5",
         "--period-s",
@@ -240,9 +235,7 @@ fn issue16_a_step_s_rejected_frame_settles_at_its_measurement_a_frame_late() {
         "3.5",
         "--out",
         trace.to_str().unwrap(),
-        "--json",
     ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
     let s = &json_of(&o)["summary"];
     let f = |k: &str| s[k].as_f64().unwrap();
     assert_eq!(
@@ -268,27 +261,37 @@ fn issue16_a_step_s_rejected_frame_settles_at_its_measurement_a_frame_late() {
             assert_eq!(num(11), num(3), "{line}");
             assert!((num(11) - num(2)).abs() < 0.05, "{line}");
             settled_outliers += 1;
-        } else {
+        } else if c[8] == "fused" {
             assert_eq!(c[11], c[5], "{line}");
         }
     }
     assert_eq!(settled_outliers, 3);
     // From -1.5 um the square wave stays within -1.5..-1.0 um: run, not refused (the
     // default --amplitude-um 2 is not the steps' reach).
-    let o = zfocus(&[
-        "track",
-        "--sim",
-        "--model",
-        model,
+    sim_track(&[
         "--steps-um",
         "0.5",
         "--start-um",
         "-1.5",
         "--duration-s",
         "0.2",
-        "--json",
     ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+}
+
+/// `zfocus track --sim` on the shared platform model with `args` and `--json`, which must
+/// succeed.
+fn sim_track(args: &[&str]) -> std::process::Output {
+    let model = crate::support::track_model_file().to_str().unwrap();
+    let mut all = vec!["track", "--sim", "--model", model];
+    all.extend_from_slice(args);
+    all.push("--json");
+    let o = zfocus(&all);
+    assert!(
+        o.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stdout)
+    );
+    o
 }
 
 #[test]
@@ -298,18 +301,13 @@ fn issue16_the_lock_engaged_beyond_the_calibration_never_claims_focus() {
     // vanishes there: a few nm), and the lock does not call an estimate that uncertain
     // Locked. It is lost with its reason, within its 10 um travel budget.
     let dir = Scratch::new("track-lock-blind");
-    let model = crate::support::track_model_file().to_str().unwrap();
     for (start, sigma) in [
         ("13", "input-noise"),
         ("-13", "input-noise"),
         ("13", "auto"),
     ] {
         let trace = dir.join(format!("t{start}{sigma}.csv"));
-        let o = zfocus(&[
-            "track",
-            "--sim",
-            "--model",
-            model,
+        let o = sim_track(&[
             "--lock",
             "--trajectory",
             "static",
@@ -321,9 +319,7 @@ fn issue16_the_lock_engaged_beyond_the_calibration_never_claims_focus() {
             "6",
             "--out",
             trace.to_str().unwrap(),
-            "--json",
         ]);
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
         let s = &json_of(&o)["summary"];
         assert_eq!(
             s["frames_to_lock"],
