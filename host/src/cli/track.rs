@@ -789,13 +789,26 @@ pub(crate) fn track_once(
             })
         );
     } else {
+        use crate::cli::common::TrajectoryArg;
+        let motion = match (a.steps_um, a.trajectory) {
+            (Some(step), _) => format!(
+                "steps of {step:+} um from {} um every {} s",
+                a.start_um,
+                a.period_s / 2.0
+            ),
+            (None, TrajectoryArg::Static) => format!("still at {} um", a.start_um),
+            (None, TrajectoryArg::RandomWalk) => {
+                format!(
+                    "random walk {} um/frame within {} +- {} um",
+                    a.rms_step_um, a.start_um, a.amplitude_um
+                )
+            }
+            (None, t) => format!("{t:?}, {} um, {} s", a.amplitude_um, a.period_s),
+        };
         println!(
-            "tracked {} frames of {} ({:?}, {} um, {} s) at {} frames/s{}",
+            "tracked {} frames of {} ({motion}) at {} frames/s{}",
             summary.frames,
             a.scene,
-            a.trajectory,
-            a.amplitude_um,
-            a.period_s,
             a.fps,
             if a.lock { ", focus lock on" } else { "" }
         );

@@ -184,8 +184,10 @@ fn a_served_camera_is_listed_described_and_grabbed() {
 }
 
 /// A frame rate the camera accepts as a setting but cannot keep: 40 frames/s asked of
-/// a 2048 x 2048 Mono16 sensor, which the served camera exposes at most about 10 times
-/// a second (it renders, then sends 5600 packets). `grab` measures the camera's own
+/// a 2048 x 2048 Mono16 sensor, which the served camera exposes 10-20 times a second on
+/// this machine, as fast as it renders and then sends 5600 packets (how fast that is
+/// depends on the machine, so the test asks only that it falls short of the asked rate
+/// by more than `grab`'s 10 % margin). `grab` measures the camera's own
 /// rate from its exposures and says so, beside the frames it did get.
 #[test]
 fn grab_says_when_the_camera_cannot_keep_the_asked_rate() {
@@ -231,7 +233,7 @@ fn grab_says_when_the_camera_cannot_keep_the_asked_rate() {
     let g = one_json_object(&o);
     assert_eq!(g["rate_not_reached"], true, "{g}");
     let got = g["camera_frames_per_s"].as_f64().unwrap();
-    assert!(got < 20.0, "{g}");
+    assert!(got > 0.0 && got < 0.9 * 40.0, "{g}");
     assert_eq!(g["frames"], 6, "{g}");
     drop(server);
     sim.shutdown();
