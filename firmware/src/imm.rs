@@ -319,18 +319,14 @@ impl Imm {
             self.rejected = None;
             return result;
         }
-        let run = match RejectedRun::next(
-            self.rejected,
+        let Some(run) = RejectedRun::advance(
+            &mut self.rejected,
             z_nm,
             r_nm2,
             z_nm >= predicted[0],
             self.tuning.reacquire_after,
-        ) {
-            Ok(waiting) => {
-                self.rejected = Some(waiting);
-                return result;
-            }
-            Err(due) => due,
+        ) else {
+            return result;
         };
         let dt = run.span_s();
         let (x, p) = if dt.is_finite() && dt > 0.0 {

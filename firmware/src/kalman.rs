@@ -308,6 +308,25 @@ impl RejectedRun {
         Err(run)
     }
 
+    /// [`RejectedRun::next`] on the filter's present run in `slot`: `None` while the run
+    /// keeps waiting (`slot` holds it, with this measurement as its last); `Some(run)`
+    /// when the run is due for a restart (`slot` left as it was, for the caller to clear).
+    pub(crate) fn advance(
+        slot: &mut Option<Self>,
+        z_nm: f32,
+        r_nm2: f32,
+        above: bool,
+        reacquire_after: u8,
+    ) -> Option<Self> {
+        match Self::next(*slot, z_nm, r_nm2, above, reacquire_after) {
+            Ok(waiting) => {
+                *slot = Some(waiting);
+                None
+            }
+            Err(due) => Some(due),
+        }
+    }
+
     /// Seconds between the run's earlier measurement and the latest (0 for a run of one).
     pub(crate) fn span_s(&self) -> f32 {
         if self.count >= 2 {
@@ -473,18 +492,14 @@ impl<const N: usize, M: StateModel<N>> Kalman<N, M> {
             self.rejected = None;
             return result;
         }
-        let run = match RejectedRun::next(
-            self.rejected,
+        let Some(run) = RejectedRun::advance(
+            &mut self.rejected,
             z_nm,
             r_nm2,
             z_nm >= predicted,
             self.tuning.reacquire_after,
-        ) {
-            Ok(waiting) => {
-                self.rejected = Some(waiting);
-                return result;
-            }
-            Err(due) => due,
+        ) else {
+            return result;
         };
         // Re-acquire from the last two rejected measurements (one if the run is a single
         // measurement or no time passed between them).
