@@ -41,7 +41,9 @@ use zfocus_protocol::{FilterTuning, MeasurementKind};
 
 use crate::calibrate::{measure_names, CalibrateError, FeatureExtractor, Region};
 use crate::cnn::{Classifier, CnnError, Quantity};
-use crate::depth::{CalibrationRange, DepthModel, GprError, ModelSet, Prediction, RangeOptions};
+use crate::depth::{
+    CalibrationRange, DepthModel, GprError, LazyCheck, ModelSet, Prediction, RangeOptions,
+};
 use crate::fit::{FrameSpec, Misfit, ModelKind};
 use crate::frames::Frame;
 use crate::replay::RecordedStage;
@@ -283,8 +285,8 @@ pub struct IncrementEstimate {
 pub struct FrameEstimate {
     /// The CNN's depth level and pose.
     pub cnn: Option<CnnEstimate>,
-    /// The fixed pose's GPR depth (mean, sigma x scale), um.
-    pub gpr: Option<Prediction>,
+    /// The fixed pose's GPR depth, um.
+    pub gpr: Option<GprDepth>,
     /// Whether that depth lies within its model's calibration (issue 16): one that does
     /// not goes to the controller with its sigma times [`OUT_OF_RANGE_SIGMA_FACTOR`].
     pub gpr_in_range: Option<bool>,
@@ -296,6 +298,19 @@ pub struct FrameEstimate {
     /// estimate was asked for, which needs none of them). Not in the JSON outputs.
     #[serde(skip)]
     pub measures: [f64; 9],
+}
+
+/// A GPR's depth as the controller gets it, um.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GprDepth {
+    /// Predictive mean (eq. 9).
+    pub mean: f64,
+    /// The sigma it is sent with ([`SigmaScale`]; inside the calibration), um.
+    pub sigma: f64,
+    /// The latent sigma (eq. 9's `sigma_f`) times the sigma scale; `None` where it was not
+    /// computed: a depth inside its calibration sent with the measurement sigma, which
+    /// needs only a bound on it (`CalibrationRange::predict_lazily`).
+    pub sigma_f: Option<f64>,
 }
 
 /// What one measurement measures.
@@ -605,19 +620,20 @@ impl HybridEstimator {
         Ok(self.set.get(label).ok())
     }
 
-    fn predict(&mut self, label: &str, x: &[f64]) -> Result<Option<Prediction>, HybridError> {
+    fn predict(&mut self, label: &str, x: &[f64]) -> Result<Option<GprDepth>, HybridError> {
         Ok(self.predict_checked(label, x)?.map(|(p, _)| p))
     }
 
     /// The pose model's depth, sigma scaled, and whether it lies within the model's
-    /// calibration ([`CalibrationRange`], checked on the unscaled prediction).
+    /// calibration ([`CalibrationRange`], checked on the unscaled prediction). With the
+    /// measurement sigma, a depth inside the calibration needs no latent variance, and
+    /// none is computed ([`CalibrationRange::predict_lazily`]).
     fn predict_checked(
         &mut self,
         label: &str,
         x: &[f64],
-    ) -> Result<Option<(Prediction, bool)>, HybridError> {
+    ) -> Result<Option<(GprDepth, bool)>, HybridError> {
         let scale = self.config.sigma_scale;
-        let names = self.names.clone();
         if self.model(label)?.is_none() {
             return Ok(None);
         }
@@ -626,11 +642,30 @@ impl HybridEstimator {
             let r = CalibrationRange::new(m.gp(), RangeOptions::default())?;
             self.ranges.insert(label.to_owned(), r);
         }
-        let idx = m.feature_indices(&names)?;
-        let p = m.predict_indexed(&idx, x)?;
-        let picked: Vec<f64> = idx.iter().map(|&i| x[i]).collect();
-        let in_range = self.ranges[label].check(m.gp(), &picked, p).in_range();
+        let range = &self.ranges[label];
+        let picked = m.pick(&m.feature_indices(&self.names)?, x)?;
         let k = scale.for_model(m);
+        let checked = if scale == SigmaScale::InputNoise {
+            range.predict_lazily(m.gp(), &picked)?
+        } else {
+            LazyCheck::Checked(range.predict(m.gp(), &picked)?)
+        };
+        let c = match checked {
+            LazyCheck::InRange {
+                mean,
+                sigma_measurement: Some(sigma),
+            } => {
+                let depth = GprDepth {
+                    mean,
+                    sigma,
+                    sigma_f: None,
+                };
+                return Ok(Some((depth, true)));
+            }
+            LazyCheck::InRange { .. } => range.predict(m.gp(), &picked)?,
+            LazyCheck::Checked(c) => c,
+        };
+        let (p, in_range) = (c.prediction, c.in_range());
         // The measurement sigma is calibrated on the model's own residuals, inside its
         // calibration; beyond it the GP mean flattens to its prior, the gradient with it,
         // and that sigma falls to its floor (a few nm) however wrong the depth. There the
@@ -641,11 +676,10 @@ impl HybridEstimator {
             p.sigma * k
         };
         Ok(Some((
-            Prediction {
+            GprDepth {
                 mean: p.mean,
                 sigma,
-                sigma_f: p.sigma_f * k,
-                sigma_measurement: None,
+                sigma_f: Some(p.sigma_f * k),
             },
             in_range,
         )))
@@ -987,11 +1021,10 @@ mod tests {
                 },
                 confidence: 1.0,
             }),
-            gpr: Some(Prediction {
+            gpr: Some(GprDepth {
                 mean: gpr,
                 sigma: 0.05,
-                sigma_f: 0.05,
-                sigma_measurement: None,
+                sigma_f: Some(0.05),
             }),
             gpr_in_range: Some(true),
             increment: inc.map(|v| IncrementEstimate {

@@ -45,10 +45,10 @@ mod vector;
 
 pub use cv::{cross_validate, kfold_indices, CvReport, CvSummary};
 pub use features::{select_columns, FeatureChoice};
-pub use gp::{FitOptions, FitReport, GpModel, MeasurementNoise, Prediction};
+pub use gp::{Bounded, FitOptions, FitReport, GpModel, MeasurementNoise, Prediction};
 pub use kernel::{HyperBounds, Hyperparameters};
 pub use model::{DepthModel, ModelSet};
-pub use range::{CalibrationRange, CheckedPrediction, OutOfRange, RangeOptions};
+pub use range::{CalibrationRange, CheckedPrediction, LazyCheck, OutOfRange, RangeOptions};
 pub use scaling::{MinMaxScaler, Standardiser};
 
 /// Everything that can go wrong fitting, loading or applying a depth model.

@@ -334,6 +334,12 @@ impl DepthModel {
     /// at `idx` (from [`feature_indices`](Self::feature_indices)); as
     /// [`predict`](Self::predict), with the measurement sigma.
     pub fn predict_indexed(&self, idx: &[usize], all: &[f64]) -> Result<Prediction, GprError> {
+        self.gp.predict(&self.pick(idx, all)?)
+    }
+
+    /// The model's inputs, in its order, from a full measurement vector: the features at
+    /// `idx` (from [`feature_indices`](Self::feature_indices)).
+    pub fn pick(&self, idx: &[usize], all: &[f64]) -> Result<Vec<f64>, GprError> {
         if idx.len() != self.features.len() {
             return Err(GprError::LengthMismatch {
                 what: "feature indices for the model's inputs",
@@ -350,7 +356,7 @@ impl DepthModel {
             })?;
             x.push(*v);
         }
-        self.gp.predict(&x)
+        Ok(x)
     }
 
     /// The change of depth between two full measurement vectors (this frame's and an

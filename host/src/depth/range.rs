@@ -19,7 +19,7 @@
 
 use serde::Serialize;
 
-use super::gp::{GpModel, Prediction};
+use super::gp::{Bounded, GpModel, Prediction};
 use super::GprError;
 
 /// How strict the check is.
@@ -170,32 +170,43 @@ impl CalibrationRange {
 
     /// Checks the query `x` (model feature order) and its prediction `p` from `gp`.
     pub fn check(&self, gp: &GpModel, x: &[f64], p: Prediction) -> CheckedPrediction {
-        let m = self.options.margin;
-        let scaled = gp.scaler().transform(x);
-        let out_of_range = if let Some((index, &s)) = scaled
-            .iter()
-            .enumerate()
-            .find(|(_, &s)| !(s >= -m && s <= 1.0 + m))
-        {
-            Some(OutOfRange::Feature { index, scaled: s })
-        } else if p.sigma_f > self.options.sigma_factor * self.in_range_sigma_f {
-            Some(OutOfRange::Uncertain {
-                sigma_f: p.sigma_f,
-                bound: self.options.sigma_factor * self.in_range_sigma_f,
-            })
-        } else {
-            let pad = m * (self.target_hi - self.target_lo);
-            let (lo, hi) = (self.target_lo - pad, self.target_hi + pad);
-            (!(p.mean >= lo && p.mean <= hi)).then_some(OutOfRange::Target {
-                mean: p.mean,
-                lo,
-                hi,
-            })
-        };
+        let out_of_range = self
+            .feature_outside(gp, x)
+            .or_else(|| self.uncertain(p.sigma_f))
+            .or_else(|| self.target_outside(p.mean));
         CheckedPrediction {
             prediction: p,
             out_of_range,
         }
+    }
+
+    /// Check 1: the first feature outside the calibration's box.
+    fn feature_outside(&self, gp: &GpModel, x: &[f64]) -> Option<OutOfRange> {
+        let m = self.options.margin;
+        let scaled = gp.scaler().transform(x);
+        scaled
+            .iter()
+            .enumerate()
+            .find(|(_, &s)| !(s >= -m && s <= 1.0 + m))
+            .map(|(index, &s)| OutOfRange::Feature { index, scaled: s })
+    }
+
+    /// The largest latent sigma check 2 allows, target units.
+    fn sigma_f_bound(&self) -> f64 {
+        self.options.sigma_factor * self.in_range_sigma_f
+    }
+
+    /// Check 2, on a latent sigma.
+    fn uncertain(&self, sigma_f: f64) -> Option<OutOfRange> {
+        let bound = self.sigma_f_bound();
+        (sigma_f > bound).then_some(OutOfRange::Uncertain { sigma_f, bound })
+    }
+
+    /// Check 3, on a mean.
+    fn target_outside(&self, mean: f64) -> Option<OutOfRange> {
+        let pad = self.options.margin * (self.target_hi - self.target_lo);
+        let (lo, hi) = (self.target_lo - pad, self.target_hi + pad);
+        (!(mean >= lo && mean <= hi)).then_some(OutOfRange::Target { mean, lo, hi })
     }
 
     /// Predicts at `x` and checks it.
@@ -203,6 +214,46 @@ impl CalibrationRange {
         let p = gp.predict(x)?;
         Ok(self.check(gp, x, p))
     }
+
+    /// [`predict`](Self::predict) without eq. 9's variance where the check can do without
+    /// it (issue 23: it is most of a prediction's cost, and a filter fed the measurement
+    /// sigma has no other use for it): a query inside the box whose latent sigma
+    /// [`GpModel::predict_bounded`] certifies within check 2's bound, and whose mean
+    /// passes check 3, is in range, and only its mean and measurement sigma are computed.
+    /// Every other query gets the whole [`predict`](Self::predict) and the same verdict,
+    /// so the two never disagree on whether a query is in range.
+    pub fn predict_lazily(&self, gp: &GpModel, x: &[f64]) -> Result<LazyCheck, GprError> {
+        if self.feature_outside(gp, x).is_none() {
+            if let Bounded::Within {
+                mean,
+                sigma_measurement,
+            } = gp.predict_bounded(x, self.sigma_f_bound())?
+            {
+                if self.target_outside(mean).is_none() {
+                    return Ok(LazyCheck::InRange {
+                        mean,
+                        sigma_measurement,
+                    });
+                }
+            }
+        }
+        // Out of range (or not certified): the caller needs the whole prediction.
+        Ok(LazyCheck::Checked(self.predict(gp, x)?))
+    }
+}
+
+/// What [`CalibrationRange::predict_lazily`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LazyCheck {
+    /// Inside the calibration, without the variance.
+    InRange {
+        /// Predictive mean, target units.
+        mean: f64,
+        /// As [`Prediction::sigma_measurement`].
+        sigma_measurement: Option<f64>,
+    },
+    /// The whole prediction and its verdict.
+    Checked(CheckedPrediction),
 }
 
 #[cfg(test)]
@@ -258,6 +309,50 @@ mod tests {
             matches!(off.out_of_range, Some(OutOfRange::Uncertain { .. })),
             "{off:?}"
         );
+    }
+
+    #[test]
+    fn the_lazy_check_gives_every_query_the_same_verdict() {
+        let gp = sweep();
+        let r = CalibrationRange::new(&gp, RangeOptions::default()).unwrap();
+        let feat = |z: f64| [(-z * z / 4.0f64).exp(), z / (1.0 + z * z)];
+        let mut queries: Vec<[f64; 2]> = (0..=120)
+            .map(|i| feat(-3.6 + 0.06 * f64::from(i)))
+            .collect();
+        // Off the curve inside the box, beyond the box, and a mean beyond the targets.
+        queries.extend([
+            [0.5, -0.5],
+            [0.2, 0.45],
+            [-2.0, 0.0],
+            [0.02, -0.31],
+            [0.02, 0.31],
+        ]);
+        let mut lazy = 0;
+        for (i, x) in queries.iter().enumerate() {
+            let whole = r.predict(&gp, x).unwrap();
+            match r.predict_lazily(&gp, x).unwrap() {
+                LazyCheck::InRange {
+                    mean,
+                    sigma_measurement,
+                } => {
+                    assert!(whole.in_range(), "query {i} {x:?}: {whole:?}");
+                    assert_eq!(mean.to_bits(), whole.prediction.mean.to_bits());
+                    assert_eq!(sigma_measurement, whole.prediction.sigma_measurement);
+                    lazy += 1;
+                }
+                LazyCheck::Checked(c) => assert_eq!(c, whole, "query {i} {x:?}"),
+            }
+        }
+        // Most queries inside the calibration need no variance.
+        let inside = queries
+            .iter()
+            .filter(|x| r.predict(&gp, *x).unwrap().in_range())
+            .count();
+        assert!(
+            lazy * 10 >= inside * 8,
+            "{lazy} of {inside} in range without the variance"
+        );
+        assert!(inside < queries.len());
     }
 
     #[test]

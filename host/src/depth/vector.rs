@@ -167,7 +167,7 @@ pub(crate) fn weighted_offset_sum(a: &[f64], b: &[f64], z: &[f64], z0: f64) -> f
 }
 
 /// `x` rounded up to a multiple of [`LANES`].
-pub(crate) fn round_up(x: usize) -> usize {
+pub(crate) const fn round_up(x: usize) -> usize {
     x.div_ceil(LANES) * LANES
 }
 

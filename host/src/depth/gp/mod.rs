@@ -16,7 +16,10 @@
 //! the mean is `k*^T alpha` and the variance `k(x*, x*) - v^T v` with
 //! `v = L^-1 k*`. The model keeps `alpha`, `L` packed by rows and the training
 //! inputs divided by their length scales, by feature, so a mean costs `n`
-//! kernel evaluations and a sigma one triangular solve.
+//! kernel evaluations and a sigma one triangular solve. A caller that needs only to
+//! know the latent sigma is below a limit (the calibration-range check, when the filter
+//! is sent the measurement sigma) gets that from an upper bound over the query's 48
+//! neighbours in depth ([`GpModel::predict_bounded`], the `local` module): a tenth of the cost.
 //!
 //! Measurement sigma. A model fitted here also carries a calibration of how the noise of
 //! the query's own features moves the mean ([`MeasurementNoise`], [`measurement`]): the
@@ -41,11 +44,13 @@ use super::GprError;
 
 mod file;
 mod fit;
+mod local;
 pub mod measurement;
 
 pub(crate) use file::GpModelFile;
 use fit::Workspace;
 pub use fit::{workspace_bytes, FitOptions, FitReport, MAX_TRAINING_SAMPLES, NOISE_FLOOR_LIMIT};
+use local::LocalVariance;
 pub use measurement::MeasurementNoise;
 
 /// One prediction (eq. 9), in target units.
@@ -76,6 +81,20 @@ impl Prediction {
     pub fn filter_sigma(&self) -> f64 {
         self.sigma_measurement.unwrap_or(self.sigma)
     }
+}
+
+/// What [`GpModel::predict_bounded`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Bounded {
+    /// The latent sigma is certainly within the limit; its value was not computed.
+    Within {
+        /// Predictive mean, target units (bit for bit [`Prediction::mean`]).
+        mean: f64,
+        /// As [`Prediction::sigma_measurement`].
+        sigma_measurement: Option<f64>,
+    },
+    /// It could not be certified: the whole prediction.
+    Exact(Prediction),
 }
 
 /// Queries per block of [`GpModel::predict_batch`].
@@ -128,6 +147,9 @@ pub struct GpModel {
     /// The leading eigenvectors of `K`, for fast predictive variances (built on request
     /// by [`GpModel::prepare_fast_variance`]).
     basis: Option<VarianceBasis>,
+    /// Windows of neighbouring training points, for a cheap upper bound on the latent
+    /// variance ([`GpModel::predict_bounded`]).
+    local: Option<LocalVariance>,
     /// The calibration of the measurement sigma (`None`: files from before it).
     measurement: Option<MeasurementNoise>,
 }
@@ -181,6 +203,7 @@ impl GpModel {
         let z = ws.z.clone();
         let inv_length = hyper.length_scales.iter().map(|l| 1.0 / l).collect();
         drop(ws);
+        let local = LocalVariance::new(&z, &train_y, hyper.constant, hyper.noise_level);
         Ok(GpModel {
             scaler,
             target,
@@ -195,6 +218,7 @@ impl GpModel {
             alpha_c,
             l_rows,
             basis: None,
+            local,
             measurement: None,
         })
     }
@@ -409,15 +433,20 @@ impl GpModel {
     /// Predictive mean and standard deviations (eq. 9), in target units.
     pub fn predict(&self, x: &[f64]) -> Result<Prediction, GprError> {
         self.check_query(x)?;
-        let n = self.z.n;
         let mut q = vec![0.0; self.dim()];
         self.query_point(x, &mut q);
         // k* padded with zeros to whole blocks for the forward substitution.
         let mut k = vec![0.0; self.l_rows.padded_len()];
+        kernel::rbf_cross(self.hyper.constant, &self.z, &q, &mut k[..self.z.n]);
+        let sigma_measurement = self.sigma_measurement(&q, &k[..self.z.n]);
+        Ok(self.predict_from(&mut k, sigma_measurement))
+    }
+
+    /// [`predict`](Self::predict) from the query's cross-covariances `k` (padded to
+    /// [`LowerRows::padded_len`] with zeros; overwritten) and its measurement sigma.
+    fn predict_from(&self, k: &mut [f64], sigma_measurement: Option<f64>) -> Prediction {
+        let n = self.z.n;
         let c = self.hyper.constant;
-        kernel::rbf_cross(c, &self.z, &q, &mut k[..n]);
-        // Before the solve overwrites k.
-        let sigma_measurement = self.sigma_measurement(&q, &k[..n]);
         let fast = self.basis.as_ref().and_then(|b| {
             let (explained, captured) = project_rows(&b.u, &b.lambda, &k[..n]);
             let noise = self.hyper.noise_level;
@@ -427,17 +456,52 @@ impl GpModel {
         });
         let (mean_std, explained) = match fast {
             Some(v) => v,
-            None => solve_for_sigma(&self.alpha, &self.l_rows, &mut k),
+            None => solve_for_sigma(&self.alpha, &self.l_rows, k),
         };
         // Rounding can push the difference below zero near the data.
         let var_f = (c - explained).max(0.0);
         let s = self.target.std;
-        Ok(Prediction {
+        Prediction {
             mean: self.target.inverse(mean_std),
             sigma: (var_f + self.hyper.noise_level).sqrt() * s,
             sigma_f: var_f.sqrt() * s,
             sigma_measurement,
-        })
+        }
+    }
+
+    /// The prediction, unless its latent sigma is certainly at most `sigma_f_limit`
+    /// (target units): then only the mean and the measurement sigma, without eq. 9's
+    /// variance. The certificate is the `local` module's upper bound on the variance, from the
+    /// training points nearest the query in depth (`48^2 / 2` products against the
+    /// forward substitution's `n^2 / 2`), with room for the fast variance's tolerance and
+    /// for rounding: whatever [`predict`](Self::predict) would have said of the
+    /// comparison, this says too, and where the bound cannot certify it (off the
+    /// calibration's curve, or a sigma near the limit) it gives that whole prediction.
+    pub fn predict_bounded(&self, x: &[f64], sigma_f_limit: f64) -> Result<Bounded, GprError> {
+        self.check_query(x)?;
+        let n = self.z.n;
+        let c = self.hyper.constant;
+        let mut q = vec![0.0; self.dim()];
+        self.query_point(x, &mut q);
+        let mut k = vec![0.0; self.l_rows.padded_len()];
+        kernel::rbf_cross(c, &self.z, &q, &mut k[..n]);
+        let sigma_measurement = self.sigma_measurement(&q, &k[..n]);
+        if let Some(local) = &self.local {
+            // The same bits as predict's mean, on either of its paths.
+            let mean = self.target.inverse(dot_simd(&self.alpha, &k[..n]));
+            let bound = local.upper_bound(c, mean, &k[..n]);
+            let noise = self.hyper.noise_level;
+            // predict's fast variance may exceed the exact one by its tolerance.
+            let slack = 1.01 * VarianceBasis::TOLERANCE * noise + 1e-10 * c;
+            let limit = sigma_f_limit / self.target.std;
+            if bound + slack <= limit * limit {
+                return Ok(Bounded::Within {
+                    mean,
+                    sigma_measurement,
+                });
+            }
+        }
+        Ok(Bounded::Exact(self.predict_from(&mut k, sigma_measurement)))
     }
 
     /// The change `f(x1) - f(x2)` between two queries from their joint posterior (eq. 9 with
@@ -897,6 +961,105 @@ mod tests {
         // Far outside, k* vanishes: both give the prior variance.
         let far = [40.0, -40.0];
         assert_eq!(fast.predict(&far).unwrap(), exact.predict(&far).unwrap());
+    }
+
+    /// Queries for the bound's tests: on the calibration's curve with its own feature noise
+    /// and three times it, and anywhere in its box (mostly off the curve).
+    fn bound_queries(m: &GpModel, sd: f64, seed: u64) -> Vec<Vec<f64>> {
+        let mut r = SplitMix64::new(seed);
+        let mut out = Vec::new();
+        for i in 0..600 {
+            let z = -3.0 + 6.0 * r.next_f64();
+            out.push(match i % 3 {
+                0 => focus_features(z, sd, &mut r),
+                1 => focus_features(z, 3.0 * sd, &mut r),
+                _ => (0..m.dim())
+                    .map(|j| m.scaler.min[j] + (m.scaler.max[j] - m.scaler.min[j]) * r.next_f64())
+                    .collect(),
+            });
+        }
+        out
+    }
+
+    #[test]
+    fn the_local_bound_never_falls_below_the_exact_latent_variance() {
+        let (m, sd) = calibrated();
+        let local = m.local.as_ref().unwrap();
+        let (n, c) = (m.z.n, m.hyper.constant);
+        let (mut tight, mut on_curve) = (0, 0);
+        for (i, x) in bound_queries(m, *sd, 31).iter().enumerate() {
+            let p = m.predict(x).unwrap();
+            let var_f = (p.sigma_f / m.target.std).powi(2);
+            let mut q = vec![0.0; m.dim()];
+            m.query_point(x, &mut q);
+            let mut k = vec![0.0; n];
+            kernel::rbf_cross(c, &m.z, &q, &mut k);
+            let bound = local.upper_bound(c, p.mean, &k);
+            assert!(
+                bound >= var_f - 1e-12 * c,
+                "query {i}: bound {bound} < {var_f}"
+            );
+            if i % 3 == 0 {
+                on_curve += 1;
+                tight += usize::from(bound <= 2.0 * var_f);
+            }
+        }
+        // On the curve the 48 neighbours in depth know nearly all the rest do.
+        assert!(
+            tight * 10 >= on_curve * 8,
+            "{tight} of {on_curve} within 2 x"
+        );
+    }
+
+    #[test]
+    fn a_bounded_prediction_certifies_only_what_the_whole_one_confirms() {
+        let (m, sd) = calibrated();
+        let mut fast = m.clone();
+        fast.prepare_fast_variance().unwrap();
+        assert!(fast.fast_variance_rank().is_some());
+        // CalibrationRange's bound: 3 x the largest latent sigma between neighbours.
+        let (x, _) = m.training_set();
+        let largest = x
+            .windows(2)
+            .map(|w| {
+                let mid: Vec<f64> = w[0].iter().zip(&w[1]).map(|(a, b)| 0.5 * (a + b)).collect();
+                m.predict(&mid).unwrap().sigma_f
+            })
+            .fold(0.0, f64::max);
+        let limit = 3.0 * largest;
+        for model in [m, &fast] {
+            let (mut certified, mut below) = (0, 0);
+            for (i, x) in bound_queries(m, *sd, 32).iter().enumerate() {
+                let p = model.predict(x).unwrap();
+                below += usize::from(i % 3 == 0 && p.sigma_f <= limit);
+                match model.predict_bounded(x, limit).unwrap() {
+                    Bounded::Within {
+                        mean,
+                        sigma_measurement,
+                    } => {
+                        assert!(p.sigma_f <= limit, "query {i}: {p:?} certified");
+                        assert_eq!(mean.to_bits(), p.mean.to_bits(), "query {i}");
+                        assert_eq!(sigma_measurement, p.sigma_measurement);
+                        certified += usize::from(i % 3 == 0);
+                    }
+                    Bounded::Exact(e) => assert_eq!(e, p, "query {i}"),
+                }
+            }
+            assert!(
+                certified * 10 >= below * 9,
+                "{certified} of {below} on-curve queries within the limit certified"
+            );
+        }
+        // A limit nothing meets certifies nothing.
+        let q = focus_features(0.3, *sd, &mut SplitMix64::new(3));
+        assert!(matches!(
+            m.predict_bounded(&q, 0.0).unwrap(),
+            Bounded::Exact(_)
+        ));
+        assert!(matches!(
+            m.predict_bounded(&[f64::NAN, 0.0, 0.0, 0.0], 1.0),
+            Err(GprError::NonFinite { .. })
+        ));
     }
 
     #[test]
