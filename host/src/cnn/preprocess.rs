@@ -36,12 +36,19 @@ pub fn preprocess_into(frame: &Frame, spec: &InputSpec, out: &mut [f32]) -> Resu
     // partial sum is an integer below 2^53); streaming each row once into column sums keeps
     // the reduction a memory-bound pass (issue 23: it was 0.7 ms of a 0.9 ms frame).
     let mut blocks = vec![0u64; h * w];
+    let crop = Crop {
+        stride: w0,
+        top,
+        left,
+        b,
+        w,
+    };
     match &frame.pixels {
         // 8-bit pixels: `b` rows of at most 255 fit a u16 column sum up to b = 257, and
         // u16 lanes are twice as many per vector as u32 ones.
-        Pixels::Gray8(p) if b <= 257 => block_sums::<u8, u16>(p, w0, top, left, b, &mut blocks, w),
-        Pixels::Gray8(p) => block_sums::<u8, u32>(p, w0, top, left, b, &mut blocks, w),
-        Pixels::Gray16(p) => block_sums::<u16, u32>(p, w0, top, left, b, &mut blocks, w),
+        Pixels::Gray8(p) if b <= 257 => dispatch::<u8, u16>(p, crop, &mut blocks),
+        Pixels::Gray8(p) => dispatch::<u8, u32>(p, crop, &mut blocks),
+        Pixels::Gray16(p) => dispatch::<u16, u32>(p, crop, &mut blocks),
     }
     let per_block = scale / (b * b) as f64;
     let total: u64 = blocks.iter().sum();
@@ -52,22 +59,68 @@ pub fn preprocess_into(frame: &Frame, spec: &InputSpec, out: &mut [f32]) -> Resu
     Ok(())
 }
 
-/// Sums each `b x b` block of the crop at (`top`, `left`) into `blocks` (`w` per row):
-/// each crop row is added into per-column sums of type `A` (the caller picks one that `b`
-/// rows of the largest pixel fit: u16 for 8-bit pixels up to b = 257, u32 for 16-bit ones
-/// up to b = 65537), and each block row's column sums are then summed `b` at a time.
-fn block_sums<T, A>(
-    pixels: &[T],
+/// Where the blocks lie: the frame's row stride, the crop's top-left corner, the block
+/// side and the blocks per row.
+#[derive(Clone, Copy)]
+struct Crop {
     stride: usize,
     top: usize,
     left: usize,
     b: usize,
-    blocks: &mut [u64],
     w: usize,
-) where
+}
+
+/// [`block_sums`] compiled for the best vector unit the CPU has (`pulp` checks it at run
+/// time; AVX2 here): its column sums then take 16 pixels per instruction instead of
+/// baseline x86-64's 8, and the frame is still read once.
+fn dispatch<T, A>(pixels: &[T], crop: Crop, blocks: &mut [u64])
+where
     T: Copy + Into<A> + Into<u64>,
-    A: Copy + Default + std::ops::AddAssign + Into<u64>,
+    A: Copy + Default + std::ops::AddAssign + Into<u64> + Into<u32>,
 {
+    struct Op<'a, T, A> {
+        pixels: &'a [T],
+        crop: Crop,
+        blocks: &'a mut [u64],
+        _sum: std::marker::PhantomData<A>,
+    }
+    impl<T, A> pulp::WithSimd for Op<'_, T, A>
+    where
+        T: Copy + Into<A> + Into<u64>,
+        A: Copy + Default + std::ops::AddAssign + Into<u64> + Into<u32>,
+    {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _simd: S) {
+            block_sums::<T, A>(self.pixels, self.crop, self.blocks);
+        }
+    }
+    pulp::Arch::new().dispatch(Op {
+        pixels,
+        crop,
+        blocks,
+        _sum: std::marker::PhantomData::<A>,
+    });
+}
+
+/// Sums each `b x b` block of the crop into `blocks` (`w` per row): each crop row is
+/// added into per-column sums of type `A` (the caller picks one that `b` rows of the
+/// largest pixel fit: u16 for 8-bit pixels up to b = 257, u32 for 16-bit ones up to
+/// b = 65537), and each block row's column sums are then summed `b` at a time, in `u32`
+/// where `b` of them fit (every 8-bit block up to b = 4104).
+#[inline(always)]
+fn block_sums<T, A>(pixels: &[T], crop: Crop, blocks: &mut [u64])
+where
+    T: Copy + Into<A> + Into<u64>,
+    A: Copy + Default + std::ops::AddAssign + Into<u64> + Into<u32>,
+{
+    let Crop {
+        stride,
+        top,
+        left,
+        b,
+        w,
+    } = crop;
     if b > 65_537 {
         // Column sums that could overflow: sum each block directly.
         for (i, acc) in blocks.iter_mut().enumerate() {
@@ -84,6 +137,10 @@ fn block_sums<T, A>(
         }
         return;
     }
+    // Whether b column sums of b pixels each fit a u32: the block's largest sum,
+    // b^2 (2^bits - 1), below 2^32.
+    let bits = 8 * std::mem::size_of::<T>() as u32;
+    let small = (b as u64) * (b as u64) * ((1u64 << bits) - 1) <= u64::from(u32::MAX);
     let width = w * b;
     let mut cols = vec![A::default(); width];
     for (by, row_blocks) in blocks.chunks_exact_mut(w).enumerate() {
@@ -95,7 +152,11 @@ fn block_sums<T, A>(
             }
         }
         for (acc, chunk) in row_blocks.iter_mut().zip(cols.chunks_exact(b)) {
-            *acc = chunk.iter().map(|&v| Into::<u64>::into(v)).sum();
+            *acc = if small {
+                u64::from(chunk.iter().map(|&v| Into::<u32>::into(v)).sum::<u32>())
+            } else {
+                chunk.iter().map(|&v| Into::<u64>::into(v)).sum()
+            };
         }
     }
 }
