@@ -1,6 +1,8 @@
 //! Gaussian-process depth regression benchmarks (issue 4 targets: fit with
 //! n = 1000, d = 4 in <= 3 s with several starts; prediction with n = 1000:
-//! mean <= 15 us, mean + sigma <= 100 us).
+//! mean <= 15 us, mean + sigma <= 100 us). `mean_sigma_bounded` is the range check's
+//! question (issue 23): the mean, the measurement sigma and whether the latent sigma is
+//! within a limit, without eq. 9's variance where 48 neighbours certify it.
 //!
 //! `cargo bench -p zfocus --bench gpr` (add `-- fit_unscreened` for the fit
 //! without screening, which takes a few minutes). The data are a seeded
@@ -70,6 +72,37 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             i = (i + 1) % q.len();
             model.predict(black_box(&q[i])).unwrap()
+        })
+    });
+    // The range check's question (issue 23): is the latent sigma within 3 x the largest
+    // between neighbouring training points? Answered from 48 neighbours where it can be.
+    let (tx, _) = model.training_set();
+    let largest = tx
+        .windows(2)
+        .map(|w| {
+            let mid: Vec<f64> = w[0].iter().zip(&w[1]).map(|(a, b)| 0.5 * (a + b)).collect();
+            model.predict(&mid).unwrap().sigma_f
+        })
+        .fold(0.0, f64::max);
+    let certified = q
+        .iter()
+        .filter(|x| {
+            matches!(
+                model.predict_bounded(&x[..], 3.0 * largest).unwrap(),
+                zfocus::depth::Bounded::Within { .. }
+            )
+        })
+        .count();
+    println!(
+        "bounded: {certified} of {} queries certified within 3 x the in-range latent sigma",
+        q.len()
+    );
+    g.bench_function("mean_sigma_bounded", |b| {
+        b.iter(|| {
+            i = (i + 1) % q.len();
+            model
+                .predict_bounded(black_box(&q[i]), 3.0 * largest)
+                .unwrap()
         })
     });
     g.bench_function("mean_sigma_batch64", |b| {
