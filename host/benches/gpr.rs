@@ -76,14 +76,9 @@ fn bench(c: &mut Criterion) {
     });
     // The range check's question (issue 23): is the latent sigma within 3 x the largest
     // between neighbouring training points? Answered from 48 neighbours where it can be.
-    let (tx, _) = model.training_set();
-    let largest = tx
-        .windows(2)
-        .map(|w| {
-            let mid: Vec<f64> = w[0].iter().zip(&w[1]).map(|(a, b)| 0.5 * (a + b)).collect();
-            model.predict(&mid).unwrap().sigma_f
-        })
-        .fold(0.0, f64::max);
+    let largest = zfocus::depth::CalibrationRange::new(&model, Default::default())
+        .unwrap()
+        .in_range_sigma_f();
     let certified = q
         .iter()
         .filter(|x| {

@@ -1018,14 +1018,9 @@ mod tests {
         fast.prepare_fast_variance().unwrap();
         assert!(fast.fast_variance_rank().is_some());
         // CalibrationRange's bound: 3 x the largest latent sigma between neighbours.
-        let (x, _) = m.training_set();
-        let largest = x
-            .windows(2)
-            .map(|w| {
-                let mid: Vec<f64> = w[0].iter().zip(&w[1]).map(|(a, b)| 0.5 * (a + b)).collect();
-                m.predict(&mid).unwrap().sigma_f
-            })
-            .fold(0.0, f64::max);
+        let largest = crate::depth::CalibrationRange::new(m, Default::default())
+            .unwrap()
+            .in_range_sigma_f();
         let limit = 3.0 * largest;
         for model in [m, &fast] {
             let (mut certified, mut below) = (0, 0);
