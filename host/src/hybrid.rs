@@ -305,7 +305,8 @@ pub struct FrameEstimate {
 pub struct GprDepth {
     /// Predictive mean (eq. 9).
     pub mean: f64,
-    /// The sigma it is sent with ([`SigmaScale`]; inside the calibration), um.
+    /// Its sigma, um: as [`SigmaScale`] says inside the calibration; beyond it the GP's
+    /// own sigma times the scale, which goes out times [`OUT_OF_RANGE_SIGMA_FACTOR`].
     pub sigma: f64,
     /// The latent sigma (eq. 9's `sigma_f`) times the sigma scale; `None` where it was not
     /// computed: a depth inside its calibration sent with the measurement sigma, which
