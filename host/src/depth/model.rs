@@ -347,16 +347,15 @@ impl DepthModel {
                 found: idx.len(),
             });
         }
-        let mut x = Vec::with_capacity(idx.len());
-        for &i in idx {
-            let v = all.get(i).ok_or(GprError::LengthMismatch {
-                what: "measurements for the feature indices",
-                expected: i + 1,
-                found: all.len(),
-            })?;
-            x.push(*v);
-        }
-        Ok(x)
+        idx.iter()
+            .map(|&i| {
+                all.get(i).copied().ok_or(GprError::LengthMismatch {
+                    what: "measurements for the feature indices",
+                    expected: i + 1,
+                    found: all.len(),
+                })
+            })
+            .collect()
     }
 
     /// The change of depth between two full measurement vectors (this frame's and an
@@ -367,25 +366,8 @@ impl DepthModel {
         now: &[f64],
         before: &[f64],
     ) -> Result<Prediction, GprError> {
-        let pick = |all: &[f64]| -> Result<Vec<f64>, GprError> {
-            if idx.len() != self.features.len() {
-                return Err(GprError::LengthMismatch {
-                    what: "feature indices for the model's inputs",
-                    expected: self.features.len(),
-                    found: idx.len(),
-                });
-            }
-            idx.iter()
-                .map(|&i| {
-                    all.get(i).copied().ok_or(GprError::LengthMismatch {
-                        what: "measurements for the feature indices",
-                        expected: i + 1,
-                        found: all.len(),
-                    })
-                })
-                .collect()
-        };
-        self.gp.predict_difference(&pick(now)?, &pick(before)?)
+        self.gp
+            .predict_difference(&self.pick(idx, now)?, &self.pick(idx, before)?)
     }
 
     /// The model file as JSON.
