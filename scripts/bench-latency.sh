@@ -10,13 +10,20 @@
 # debug build measures the debug build). RUNS defaults to 3. Each run's JSON is kept in
 # ${OUT:-target/bench-latency}/ (made if missing); a run whose file is there already is
 # refused before anything runs (remove the folder, or set OUT to another).
+# BUSY_POLL_US (default 0) is passed to `track --busy-poll-us`: the host and the simulated
+# controller read the pty without sleeping for up to that long while they wait.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ZFOCUS=${1:-target/release/zfocus}
 RUNS=${2:-3}
 OUT=${OUT:-target/bench-latency}
+BUSY_POLL_US=${BUSY_POLL_US:-0}
 if [[ ! -x "$ZFOCUS" ]]; then
   echo "no zfocus at $ZFOCUS: cargo build --release (or pass the binary)" >&2
+  exit 2
+fi
+if ! [[ "$BUSY_POLL_US" =~ ^[0-9]+$ ]]; then
+  echo "BUSY_POLL_US must be a whole number of microseconds, not '$BUSY_POLL_US'" >&2
   exit 2
 fi
 if ! [[ "$RUNS" =~ ^[1-9][0-9]*$ ]]; then
@@ -38,7 +45,7 @@ for run in $(seq 1 "$RUNS"); do
     file="$OUT/run${run}-${scene}-${estimator}.json"
     "$ZFOCUS" track --sim --scene "$scene" --estimator "$estimator" --seed "$seed" \
       --trajectory sine --amplitude-um 1 --period-s 5 --duration-s 200 --lock --latency \
-      --json > "$file"
+      --busy-poll-us "$BUSY_POLL_US" --json > "$file"
     python3 - "$file" "$run" "$scene" "$estimator" <<'PY'
 import json, sys
 path, run, scene, estimator = sys.argv[1:]

@@ -35,6 +35,12 @@ pub struct SimConfig {
     pub plant: PlantConfig,
     /// State when the port is handed out.
     pub boot: BootState,
+    /// How long the rig thread keeps looking at its ports, without sleeping, before it
+    /// waits in `poll` for the next byte. Zero (the default) never spins. A spinning
+    /// thread answers a request without the wake-up of a sleeping one (on this kind of
+    /// machine most of a pty round trip), at the cost of a busy core for this long after
+    /// every byte: for latency benchmarks and for a rig with a core to spare.
+    pub busy_poll: std::time::Duration,
 }
 
 impl Default for SimConfig {
@@ -52,6 +58,7 @@ impl Default for SimConfig {
             controller,
             plant: PlantConfig::default_rig(),
             boot: BootState::HomedAtMid,
+            busy_poll: std::time::Duration::ZERO,
         }
     }
 }

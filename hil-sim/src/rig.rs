@@ -252,7 +252,8 @@ impl SimRig {
     pub fn spawn(config: SimConfig) -> Result<SimRig, SimError> {
         config.validate()?;
         let mode = config.clock;
-        Self::start(mode, move || {
+        let busy_poll = config.busy_poll;
+        Self::start(mode, busy_poll, move || {
             let mut engine = Engine::new(&config);
             boot(&mut engine, &config)?;
             Ok(engine)
@@ -263,6 +264,7 @@ impl SimRig {
     /// port of that engine (at least one).
     pub(crate) fn start<E: RigEngine>(
         mode: ClockMode,
+        busy_poll: WallDuration,
         make: impl FnOnce() -> Result<E, SimError> + Send + 'static,
     ) -> Result<SimRig, SimError> {
         let (wake, wake_rx) = UnixStream::pair().map_err(|source| SimError::Io {
@@ -311,6 +313,7 @@ impl SimRig {
                     control: control_rx,
                     now_us: thread_now,
                     read_buf: [0; 512],
+                    busy_poll,
                 }
                 .run();
             })
@@ -496,6 +499,8 @@ struct RigLoop<E> {
     control: mpsc::Receiver<Control>,
     now_us: Arc<AtomicU64>,
     read_buf: [u8; 512],
+    /// [`SimConfig::busy_poll`].
+    busy_poll: WallDuration,
 }
 
 impl<E: RigEngine> RigLoop<E> {
@@ -625,7 +630,7 @@ impl<E: RigEngine> RigLoop<E> {
             .map(|p| PollFd::new(p.master_fd(), PollFlags::POLLIN))
             .chain([PollFd::new(self.wake.as_raw_fd(), PollFlags::POLLIN)])
             .collect();
-        let ready = nix::poll::ppoll(&mut fds, Some(TimeSpec::from(timeout)), None);
+        let ready = spin_then_poll(&mut fds, self.busy_poll.min(timeout), timeout);
         let hangup = PollFlags::POLLHUP | PollFlags::POLLERR | PollFlags::POLLNVAL;
         let hung_up = fds
             .iter()
@@ -640,6 +645,30 @@ impl<E: RigEngine> RigLoop<E> {
     }
 }
 
+/// `ppoll` on `fds`: first without sleeping, again and again for up to `spin`, then
+/// sleeping for what is left of `timeout`.
+fn spin_then_poll(
+    fds: &mut [PollFd],
+    spin: WallDuration,
+    timeout: WallDuration,
+) -> nix::Result<nix::libc::c_int> {
+    let start = std::time::Instant::now();
+    if !spin.is_zero() {
+        loop {
+            match nix::poll::ppoll(fds, Some(TimeSpec::from(WallDuration::ZERO)), None) {
+                Ok(0) => {}
+                other => return other,
+            }
+            if start.elapsed() >= spin {
+                break;
+            }
+            std::hint::spin_loop();
+        }
+    }
+    let left = timeout.saturating_sub(start.elapsed());
+    nix::poll::ppoll(fds, Some(TimeSpec::from(left)), None)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -650,6 +679,36 @@ mod tests {
     #[test]
     fn the_handle_can_be_shared_between_threads() {
         assert_send_sync::<SimRig>();
+    }
+
+    #[test]
+    fn a_spinning_wait_sees_a_byte_at_once_and_keeps_its_timeout_without_one() {
+        let (mut tx, rx) = UnixStream::pair().unwrap();
+        let fd = || [PollFd::new(rx.as_raw_fd(), PollFlags::POLLIN)];
+        for (spin, timeout) in [(10, 30), (50, 30), (0, 30)] {
+            let (spin, timeout) = (
+                WallDuration::from_millis(spin),
+                WallDuration::from_millis(timeout),
+            );
+            let started = std::time::Instant::now();
+            let mut fds = fd();
+            assert_eq!(spin_then_poll(&mut fds, spin.min(timeout), timeout), Ok(0));
+            let waited = started.elapsed();
+            assert!(
+                waited >= timeout && waited < timeout * 20,
+                "spin {spin:?}, timeout {timeout:?}: {waited:?}"
+            );
+        }
+        tx.write_all(&[1]).unwrap();
+        for spin in [0, 10] {
+            let mut fds = fd();
+            let started = std::time::Instant::now();
+            let spin = WallDuration::from_millis(spin);
+            let ready = spin_then_poll(&mut fds, spin, WallDuration::from_secs(5));
+            assert_eq!(ready, Ok(1));
+            assert!(fds[0].revents().unwrap().contains(PollFlags::POLLIN));
+            assert!(started.elapsed() < WallDuration::from_secs(1));
+        }
     }
 
     #[test]

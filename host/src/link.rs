@@ -49,6 +49,12 @@ pub struct LinkConfig {
     /// executes it twice. Longer than the controller's watchdog (1 s), so that when it
     /// runs out the link is dead and the watchdog has stopped every axis.
     pub resolve_for: Duration,
+    /// How long a wait for a reply keeps reading the port without sleeping before it
+    /// sleeps in `poll` for the rest of its timeout. Zero (the default) never spins. A
+    /// reply that comes within it is read without the wake-up of a sleeping thread, at
+    /// the cost of a busy core while it waits: for a loop whose latency matters more
+    /// than a core (`track --busy-poll-us`).
+    pub busy_poll: Duration,
 }
 
 /// Default [`LinkConfig::resolve_for`].
@@ -62,6 +68,7 @@ impl Default for LinkConfig {
             timeout: Duration::from_millis(100),
             tries: 5,
             resolve_for: RESOLVE_FOR,
+            busy_poll: Duration::ZERO,
         }
     }
 }
@@ -73,6 +80,7 @@ impl LinkConfig {
             timeout,
             tries,
             resolve_for: RESOLVE_FOR,
+            busy_poll: Duration::ZERO,
         }
     }
 }
@@ -616,10 +624,31 @@ impl Link {
         want: Option<u16>,
     ) -> Result<Option<Reply>, LinkError> {
         let mut buf = [0u8; 256];
+        // Only a Unix descriptor can be read without waiting ([`Link::read_now`]).
+        let spin = if cfg!(unix) {
+            self.config.busy_poll
+        } else {
+            Duration::ZERO
+        };
+        let spin_until = Instant::now() + spin;
         loop {
             let now = Instant::now();
             if now >= deadline {
                 return Ok(None);
+            }
+            if now < spin_until {
+                match self.read_now(&mut buf)? {
+                    Some(n) => {
+                        let decoding = Instant::now();
+                        let reply = self.absorb(&buf[..n], want);
+                        self.timings.decode += decoding.elapsed();
+                        if reply.is_some() {
+                            return Ok(reply);
+                        }
+                    }
+                    None => std::hint::spin_loop(),
+                }
+                continue;
             }
             let path = self.path.clone();
             // A query a signal may cut short looks for the signal every few ms instead
@@ -660,6 +689,26 @@ impl Link {
                 return Ok(Some(reply));
             }
         }
+    }
+
+    /// Reads what the port holds without waiting: `None` if nothing is there yet.
+    #[cfg(unix)]
+    fn read_now(&mut self, buf: &mut [u8]) -> Result<Option<usize>, LinkError> {
+        use std::os::fd::AsRawFd as _;
+        let path = self.path.clone();
+        let fd = self.port()?.as_raw_fd();
+        match nix::unistd::read(fd, buf) {
+            Ok(0) => Err(LinkError::Disconnected { path }),
+            Ok(n) => Ok(Some(n)),
+            Err(nix::errno::Errno::EAGAIN | nix::errno::Errno::EINTR) => Ok(None),
+            Err(e) => Err(io_error(&path, e.into())),
+        }
+    }
+
+    /// Without a non-blocking descriptor to read, there is nothing to spin on.
+    #[cfg(not(unix))]
+    fn read_now(&mut self, _buf: &mut [u8]) -> Result<Option<usize>, LinkError> {
+        Ok(None)
     }
 
     /// Decodes `bytes`, queueing events; returns the reply with seq `want` if one completes.
@@ -953,6 +1002,7 @@ mod tests {
             timeout: Duration::from_millis(100),
             tries: 3,
             resolve_for: Duration::from_millis(600),
+            busy_poll: Duration::ZERO,
         }
     }
 
@@ -1088,6 +1138,54 @@ mod tests {
         let err = link.request(Command::GetStatus).expect_err("silent");
         assert!(matches!(err, LinkError::NoAnswer { .. }), "{err:?}");
         assert_eq!(link.counters().unknown_outcomes, 0);
+    }
+
+    #[test]
+    fn a_busy_polling_link_reads_the_same_answers_and_keeps_its_timeouts() {
+        // The same exchange sleeping and spinning: 20 answered heartbeats, then a status
+        // query the fake never answers. A spin longer than a whole try ends with the try.
+        let exchange = |busy_poll: Duration| {
+            let fake = FakeController::spawn(|req| match req.body {
+                Command::GetStatus => vec![],
+                _ => vec![Outgoing::Msg(healthy_answer(req))],
+            });
+            let config = LinkConfig {
+                busy_poll,
+                ..fast()
+            };
+            let mut link = Link::open_with(fake.path(), config).expect("open");
+            for _ in 0..20 {
+                assert!(matches!(
+                    link.request(Command::Heartbeat).expect("answered"),
+                    Answer::Ack
+                ));
+            }
+            let started = Instant::now();
+            let err = link.request(Command::GetStatus).expect_err("silent");
+            let waited = started.elapsed();
+            assert!(matches!(err, LinkError::NoAnswer { .. }), "{err:?}");
+            // 3 tries of 100 ms each.
+            assert!(
+                waited >= Duration::from_millis(300) && waited < Duration::from_millis(1500),
+                "{waited:?}"
+            );
+            let statuses = fake
+                .received()
+                .iter()
+                .filter(|r| r.body == Command::GetStatus)
+                .count();
+            (link.counters(), statuses)
+        };
+        let (sleeping, sent) = exchange(Duration::ZERO);
+        let (spinning, sent_spinning) = exchange(Duration::from_secs(5));
+        assert_eq!(spinning, sleeping);
+        assert_eq!(sent_spinning, sent);
+        assert_eq!(
+            (spinning.replies, spinning.bad_frames),
+            (21, 0),
+            "{spinning:?}"
+        );
+        assert!(sent >= 3, "{sent}");
     }
 
     #[test]

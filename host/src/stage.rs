@@ -946,6 +946,7 @@ mod tests {
             timeout: Duration::from_millis(200),
             tries: 3,
             resolve_for: Duration::from_millis(600),
+            busy_poll: Duration::ZERO,
         };
         SerialStage::new(Link::open_with(fake.path(), config).expect("open"))
     }

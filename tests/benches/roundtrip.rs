@@ -9,6 +9,11 @@
 //! stepped clock answers at once, so the difference between the two is the cost of
 //! the link's framing and bookkeeping, the rig thread's loop and the controller's
 //! dispatch; the peer is the floor the kernel's pty sets.
+//!
+//! Each is measured twice: sleeping in `poll` until the bytes come (the default), then
+//! busy-polling ([`SimConfig::busy_poll`], [`LinkConfig::busy_poll`]; the peer with
+//! non-blocking reads on both ends), which takes the wake-up of a sleeping thread out
+//! of each direction.
 
 use std::io::{Read, Write};
 use std::os::fd::AsRawFd;
@@ -33,8 +38,10 @@ fn print(name: &str, [median, p99, max]: [f64; 3]) {
     println!("{name:<40} median {median:6.1} us, p99 {p99:6.1} us, max {max:7.1} us (n = {N})");
 }
 
-/// The peer: `request` bytes out, `reply` bytes back, over a bare pty.
-fn bare_pty(request: usize, reply: usize) -> Vec<[f64; 3]> {
+/// The peer: `request` bytes out, `reply` bytes back, over a bare pty. With `spin`,
+/// both ends read without sleeping (the echo with non-blocking reads, the host with a
+/// zero timeout), as the rig and the link do with `busy_poll`.
+fn bare_pty(request: usize, reply: usize, spin: bool) -> Vec<[f64; 3]> {
     let (master, slave) = TTYPort::pair().expect("pty pair");
     let path = slave.name().expect("slave path");
     let echo = std::thread::spawn(move || {
@@ -42,11 +49,18 @@ fn bare_pty(request: usize, reply: usize) -> Vec<[f64; 3]> {
         let mut buf = [0u8; 256];
         let answer = vec![0x55u8; reply];
         let mut got = 0;
+        let mut idle = Instant::now();
         loop {
             let mut fds = [PollFd::new(master.as_raw_fd(), PollFlags::POLLIN)];
-            if poll(&mut fds, 1000).unwrap_or(0) == 0 {
+            let wait = if spin { 0 } else { 1000 };
+            if poll(&mut fds, wait).unwrap_or(0) == 0 {
+                if spin && idle.elapsed() < Duration::from_secs(1) {
+                    std::hint::spin_loop();
+                    continue;
+                }
                 return;
             }
+            idle = Instant::now();
             match master.read(&mut buf) {
                 Ok(0) | Err(_) => return,
                 Ok(n) => got += n,
@@ -65,11 +79,18 @@ fn bare_pty(request: usize, reply: usize) -> Vec<[f64; 3]> {
         .expect("slave opens");
     let message = vec![0xAAu8; request];
     let mut buf = [0u8; 256];
+    if spin {
+        host.set_timeout(Duration::ZERO).expect("zero timeout");
+    }
     let mut once = |host: &mut TTYPort| {
         host.write_all(&message).expect("write");
         let mut got = 0;
         while got < reply {
-            got += host.read(&mut buf).expect("read");
+            match host.read(&mut buf) {
+                Ok(n) => got += n,
+                Err(e) if spin && e.kind() == std::io::ErrorKind::TimedOut => {}
+                Err(e) => panic!("read: {e}"),
+            }
         }
     };
     for _ in 0..200 {
@@ -94,9 +115,29 @@ fn bare_pty(request: usize, reply: usize) -> Vec<[f64; 3]> {
     rounds
 }
 
+/// How long both ends spin in the busy-polling rounds.
+const BUSY_POLL: Duration = Duration::from_millis(2);
+
 fn main() {
-    let rig = SimRig::spawn(SimConfig::stepped()).expect("rig starts");
-    let mut link = Link::open_with(rig.port_path(), LinkConfig::default()).expect("link opens");
+    for spin in [false, true] {
+        rounds(spin);
+    }
+}
+
+/// The peer's and zfocus's rounds, sleeping in `poll` or busy-polling.
+fn rounds(spin: bool) {
+    let busy_poll = if spin { BUSY_POLL } else { Duration::ZERO };
+    let how = if spin { "busy-poll" } else { "poll" };
+    let rig = SimRig::spawn(SimConfig {
+        busy_poll,
+        ..SimConfig::stepped()
+    })
+    .expect("rig starts");
+    let config = LinkConfig {
+        busy_poll,
+        ..LinkConfig::default()
+    };
+    let mut link = Link::open_with(rig.port_path(), config).expect("link opens");
     for (name, cmd) in [
         ("Heartbeat", Command::Heartbeat),
         ("GetStatus", Command::GetStatus),
@@ -112,10 +153,10 @@ fn main() {
         }))
         .expect("encodes")
         .len();
-        for (round, s) in bare_pty(request, reply).into_iter().enumerate() {
+        for (round, s) in bare_pty(request, reply, spin).into_iter().enumerate() {
             print(
                 &format!(
-                    "peer: bare pty {request} B / {reply} B, round {}",
+                    "peer: bare pty {request} B / {reply} B, {how}, round {}",
                     round + 1
                 ),
                 s,
@@ -132,9 +173,12 @@ fn main() {
                     t.elapsed().as_secs_f64() * 1e6
                 })
                 .collect();
-            print(&format!("zfocus {name}, round {}", round + 1), spread(us));
+            print(
+                &format!("zfocus {name}, {how}, round {}", round + 1),
+                spread(us),
+            );
         }
     }
     let c = link.counters();
-    println!("host counters: {c:?}");
+    println!("host counters ({how}): {c:?}");
 }

@@ -174,7 +174,9 @@ impl SimRig {
     ) -> Result<SimRig, SimError> {
         config.validate()?;
         let mode = config.clock;
-        SimRig::start(mode, move || Ok(DeviceEngine::new(&config, make)))
+        SimRig::start(mode, config.busy_poll, move || {
+            Ok(DeviceEngine::new(&config, make))
+        })
     }
 
     /// [`SimRig::emulate`] with the `kind` of device at its defaults: the one-device case
@@ -197,7 +199,7 @@ impl SimRig {
         config.validate()?;
         let kinds = kinds.to_vec();
         let mode = config.clock;
-        SimRig::start(mode, move || {
+        SimRig::start(mode, config.busy_poll, move || {
             Ok(DeviceEngine::with_devices(&config, |plant, now| {
                 kinds.iter().map(|k| k.build(plant, now)).collect()
             }))

@@ -160,6 +160,10 @@ pub(crate) fn offload_tuning(a: &TrackArgs) -> anyhow::Result<Option<zfocus_prot
 /// 25 mm, less a margin for the piezo's share.
 const MAX_LOCK_TRAVEL_UM: f64 = 12_000.0;
 
+/// Longest `--busy-poll-us`: 10 ms, far beyond any answer, so that a typo cannot keep a
+/// core busy for seconds per request.
+const MAX_BUSY_POLL_US: u32 = 10_000;
+
 /// Runs `zfocus track`; returns the exit code.
 pub fn main_track(args: TrackArgs, usage: u8) -> ExitCode {
     let mut args = args.resolved();
@@ -181,6 +185,15 @@ pub fn main_track(args: TrackArgs, usage: u8) -> ExitCode {
 }
 
 fn validate_track(a: &TrackArgs) -> anyhow::Result<()> {
+    if a.busy_poll_us > MAX_BUSY_POLL_US {
+        bail!(
+            "--busy-poll-us {} is too long: at most {MAX_BUSY_POLL_US} (a reply takes tens to hundreds of us)",
+            a.busy_poll_us
+        );
+    }
+    if a.busy_poll_us > 0 && a.rig.vendor() {
+        bail!("--busy-poll-us is for the zfocus controller's link (--sim or --port); the vendor controllers' links do not busy-poll");
+    }
     if a.rig.vendor() && (a.rig.port.is_some() || a.sim) {
         bail!("--piezo and --manipulator name vendor controllers; they exclude --sim and --port");
     }
@@ -476,8 +489,10 @@ pub(crate) fn track_once(
     }
 
     let renderer = renderer_for(scene).context("cannot set up the simulated camera")?;
+    let busy_poll = std::time::Duration::from_micros(a.busy_poll_us.into());
     let config = SimConfig {
         seed: a.seed,
+        busy_poll,
         link_faults: zfocus::sim::LinkFaults::both(zfocus::sim::FaultRates {
             corrupt: a.corrupt,
             ..zfocus::sim::FaultRates::NONE
@@ -491,10 +506,10 @@ pub(crate) fn track_once(
     // 80 B focus-state reply arrives damaged 55 % of the time: 10 tries would fail one
     // request in 400 (0.55^10), 40 tries one in 10^10.
     let mut stage = sim
-        .stage_with(zfocus::LinkConfig::with(
-            std::time::Duration::from_millis(20),
-            40,
-        ))
+        .stage_with(zfocus::LinkConfig {
+            busy_poll,
+            ..zfocus::LinkConfig::with(std::time::Duration::from_millis(20), 40)
+        })
         .context("cannot open the rig's port")?;
     if let Some(t) = requested_tuning(a.process_noise, &a.filter_model, a.lock)? {
         stage.set_filter_tuning(t)?;

@@ -219,6 +219,53 @@ fn latency_reports_every_stage_from_the_frame_to_the_dac() {
     );
 }
 
+/// Issue 23: `--busy-poll-us` changes how the link waits, never what it carries: the same
+/// seed gives the same trace and the same figures, the link is still timed, and no
+/// request was sent twice.
+#[test]
+fn busy_polling_the_link_changes_its_timing_not_the_run() {
+    let dir = Scratch::new("track-busy-poll");
+    let run = |busy: &str, name: &str| {
+        let trace = dir.join(name);
+        let o = sim_track(&[
+            "--trajectory",
+            "sine",
+            "--amplitude-um",
+            "1",
+            "--period-s",
+            "5",
+            "--duration-s",
+            "2",
+            "--lock",
+            "--latency",
+            "--busy-poll-us",
+            busy,
+            "--out",
+            trace.to_str().unwrap(),
+        ]);
+        let mut summary = json_of(&o)["summary"].clone();
+        let latency = summary.as_object_mut().unwrap().remove("latency").unwrap();
+        (std::fs::read(&trace).unwrap(), summary, latency)
+    };
+    let (sleeping, s0, _) = run("0", "sleeping.csv");
+    let (spinning, s1, l1) = run("2000", "spinning.csv");
+    assert_eq!(sleeping.len(), spinning.len());
+    assert!(sleeping == spinning, "the traces differ");
+    assert_eq!(s0, s1);
+    assert_eq!(s1["frames"], 100);
+    assert_eq!(s1["retries"], 0, "{s1}");
+    assert_eq!(l1["frames"], 100, "{l1}");
+    let link = l1["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["stage"] == "link")
+        .unwrap()["median_us"]
+        .as_f64()
+        .unwrap();
+    assert!(link > 0.0 && link < 2000.0, "link {link} us");
+}
+
 #[test]
 fn issue16_a_step_s_rejected_frame_settles_at_its_measurement_a_frame_late() {
     // 0.5 um steps every second: each step's first frame is beyond the gate (a lone jump
@@ -644,6 +691,21 @@ fn track_refuses_what_it_cannot_do() {
         (
             vec!["track", "--sim", "--family", "--latency", "--json"],
             "--latency reports one run",
+        ),
+        (
+            vec!["track", "--sim", "--busy-poll-us", "10001", "--json"],
+            "--busy-poll-us 10001 is too long: at most 10000",
+        ),
+        (
+            vec![
+                "track",
+                "--piezo",
+                "pi-gcs:/dev/null",
+                "--busy-poll-us",
+                "100",
+                "--json",
+            ],
+            "the vendor controllers' links do not busy-poll",
         ),
         // Issue 20: the offload flags.
         (

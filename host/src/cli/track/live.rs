@@ -136,8 +136,13 @@ pub(super) fn run(a: &TrackArgs) -> anyhow::Result<()> {
         crate::cli::common::trace::requested_tuning(a.process_noise, &a.filter_model, a.lock)?;
     match vendor(a)? {
         None => {
-            let mut stage =
-                zfocus::SerialStage::open(port).with_context(|| format!("cannot open {port}"))?;
+            let config = zfocus::LinkConfig {
+                busy_poll: std::time::Duration::from_micros(a.busy_poll_us.into()),
+                ..zfocus::LinkConfig::default()
+            };
+            let link = zfocus::Link::open_with(port, config)
+                .with_context(|| format!("cannot open {port}"))?;
+            let mut stage = zfocus::SerialStage::new(link);
             if let Some(t) = tuning {
                 stage.set_filter_tuning(t)?;
             }
