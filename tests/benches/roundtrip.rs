@@ -10,10 +10,11 @@
 //! the link's framing and bookkeeping, the rig thread's loop and the controller's
 //! dispatch; the peer is the floor the kernel's pty sets.
 //!
-//! Each is measured twice: sleeping in `poll` until the bytes come (the default), then
-//! busy-polling ([`SimConfig::busy_poll`], [`LinkConfig::busy_poll`]; the peer with
-//! non-blocking reads on both ends), which takes the wake-up of a sleeping thread out
-//! of each direction.
+//! Each is measured three ways ([`Spin`]): both ends sleeping in `poll` until the
+//! bytes come (the default); the host busy-polling for its answer
+//! ([`LinkConfig::busy_poll`], what `track --busy-poll-us` does); and both ends
+//! busy-polling (the rig too, [`SimConfig::busy_poll`]). Each end that spins takes the
+//! wake-up of a sleeping thread out of its direction; what is left is the pty's own.
 
 use std::io::{Read, Write};
 use std::os::fd::AsRawFd;
@@ -38,10 +39,30 @@ fn print(name: &str, [median, p99, max]: [f64; 3]) {
     println!("{name:<40} median {median:6.1} us, p99 {p99:6.1} us, max {max:7.1} us (n = {N})");
 }
 
-/// The peer: `request` bytes out, `reply` bytes back, over a bare pty. With `spin`,
-/// both ends read without sleeping (the echo with non-blocking reads, the host with a
-/// zero timeout), as the rig and the link do with `busy_poll`.
-fn bare_pty(request: usize, reply: usize, spin: bool) -> Vec<[f64; 3]> {
+/// Which ends read without sleeping.
+#[derive(Clone, Copy, PartialEq)]
+enum Spin {
+    Neither,
+    Host,
+    Both,
+}
+
+impl Spin {
+    fn name(self) -> &'static str {
+        match self {
+            Spin::Neither => "poll",
+            Spin::Host => "host busy-polls",
+            Spin::Both => "both busy-poll",
+        }
+    }
+}
+
+/// The peer: `request` bytes out, `reply` bytes back, over a bare pty. An end that
+/// spins reads without sleeping (the echo with non-blocking reads, the host with a zero
+/// timeout), as the rig and the link do with `busy_poll`.
+fn bare_pty(request: usize, reply: usize, spin: Spin) -> Vec<[f64; 3]> {
+    let echo_spins = spin == Spin::Both;
+    let host_spins = spin != Spin::Neither;
     let (master, slave) = TTYPort::pair().expect("pty pair");
     let path = slave.name().expect("slave path");
     let echo = std::thread::spawn(move || {
@@ -52,9 +73,9 @@ fn bare_pty(request: usize, reply: usize, spin: bool) -> Vec<[f64; 3]> {
         let mut idle = Instant::now();
         loop {
             let mut fds = [PollFd::new(master.as_raw_fd(), PollFlags::POLLIN)];
-            let wait = if spin { 0 } else { 1000 };
+            let wait = if echo_spins { 0 } else { 1000 };
             if poll(&mut fds, wait).unwrap_or(0) == 0 {
-                if spin && idle.elapsed() < Duration::from_secs(1) {
+                if echo_spins && idle.elapsed() < Duration::from_secs(1) {
                     std::hint::spin_loop();
                     continue;
                 }
@@ -79,7 +100,7 @@ fn bare_pty(request: usize, reply: usize, spin: bool) -> Vec<[f64; 3]> {
         .expect("slave opens");
     let message = vec![0xAAu8; request];
     let mut buf = [0u8; 256];
-    if spin {
+    if host_spins {
         host.set_timeout(Duration::ZERO).expect("zero timeout");
     }
     let mut once = |host: &mut TTYPort| {
@@ -88,7 +109,7 @@ fn bare_pty(request: usize, reply: usize, spin: bool) -> Vec<[f64; 3]> {
         while got < reply {
             match host.read(&mut buf) {
                 Ok(n) => got += n,
-                Err(e) if spin && e.kind() == std::io::ErrorKind::TimedOut => {}
+                Err(e) if host_spins && e.kind() == std::io::ErrorKind::TimedOut => {}
                 Err(e) => panic!("read: {e}"),
             }
         }
@@ -115,26 +136,33 @@ fn bare_pty(request: usize, reply: usize, spin: bool) -> Vec<[f64; 3]> {
     rounds
 }
 
-/// How long both ends spin in the busy-polling rounds.
+/// How long an end that spins does so before it sleeps.
 const BUSY_POLL: Duration = Duration::from_millis(2);
 
 fn main() {
-    for spin in [false, true] {
+    for spin in [Spin::Neither, Spin::Host, Spin::Both] {
         rounds(spin);
     }
 }
 
-/// The peer's and zfocus's rounds, sleeping in `poll` or busy-polling.
-fn rounds(spin: bool) {
-    let busy_poll = if spin { BUSY_POLL } else { Duration::ZERO };
-    let how = if spin { "busy-poll" } else { "poll" };
+/// The peer's and zfocus's rounds with `spin`.
+fn rounds(spin: Spin) {
+    let how = spin.name();
     let rig = SimRig::spawn(SimConfig {
-        busy_poll,
+        busy_poll: if spin == Spin::Both {
+            BUSY_POLL
+        } else {
+            Duration::ZERO
+        },
         ..SimConfig::stepped()
     })
     .expect("rig starts");
     let config = LinkConfig {
-        busy_poll,
+        busy_poll: if spin == Spin::Neither {
+            Duration::ZERO
+        } else {
+            BUSY_POLL
+        },
         ..LinkConfig::default()
     };
     let mut link = Link::open_with(rig.port_path(), config).expect("link opens");

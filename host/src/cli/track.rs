@@ -489,10 +489,12 @@ pub(crate) fn track_once(
     }
 
     let renderer = renderer_for(scene).context("cannot set up the simulated camera")?;
+    // Only the host spins: the simulated controller sleeps until the bytes come, as a
+    // spinning rig thread would take a core from the host's measures and the camera
+    // (its p99 went from 0.5 to 2.2 ms when both spun).
     let busy_poll = std::time::Duration::from_micros(a.busy_poll_us.into());
     let config = SimConfig {
         seed: a.seed,
-        busy_poll,
         link_faults: zfocus::sim::LinkFaults::both(zfocus::sim::FaultRates {
             corrupt: a.corrupt,
             ..zfocus::sim::FaultRates::NONE

@@ -231,12 +231,12 @@ pub struct TrackArgs {
     /// report at 50 frames/s: --duration-s 200.
     #[arg(long)]
     pub latency: bool,
-    /// Busy-poll the link for up to US microseconds: the host keeps reading the port
-    /// without sleeping while it waits for each answer (and, with --sim, the simulated
-    /// controller does the same for each request) before it sleeps in poll. On this
-    /// kind of machine about half a pty round trip is the wake-up of a sleeping thread;
-    /// this removes it, at the cost of a busy core while it waits. 0 (the default)
-    /// never spins; at most 10000.
+    /// Busy-poll the link for up to US microseconds: while it waits for each answer,
+    /// the host keeps reading the port without sleeping, then sleeps in poll for the
+    /// rest of the try. An answer that comes within US is read without the wake-up of
+    /// a sleeping thread (on a virtual machine, a large part of a pty round trip), at
+    /// the cost of a busy core while it waits. 0 (the default) never spins; at most
+    /// 10000.
     #[arg(long, value_name = "US", default_value_t = 0)]
     pub busy_poll_us: u32,
     /// Print one JSON object.
