@@ -646,6 +646,8 @@ impl Link {
                             return Ok(reply);
                         }
                     }
+                    // A query a signal may cut short gives up while it spins too.
+                    None if self.abandonable && (self.signal)().is_some() => return Ok(None),
                     None => std::hint::spin_loop(),
                 }
                 continue;
@@ -1315,6 +1317,31 @@ mod tests {
             ),
             "{err:?}"
         );
+    }
+
+    /// A busy-polling wait looks for the signal too: a query whose try would spin for
+    /// 2 s gives up at once.
+    #[test]
+    fn after_a_signal_a_busy_polling_query_gives_up_at_once() {
+        let fake = FakeController::spawn(|req| match req.body {
+            Command::Hello { .. } => vec![Outgoing::Msg(healthy_answer(req))],
+            _ => vec![],
+        });
+        let config = LinkConfig {
+            timeout: Duration::from_secs(2),
+            busy_poll: Duration::from_secs(5),
+            ..fast()
+        };
+        let mut link = Link::open_with(fake.path(), config).expect("open");
+        link.signal = || Some(2);
+        let started = Instant::now();
+        let err = link.request(Command::GetStatus).expect_err("silent");
+        assert!(
+            matches!(err, LinkError::NoAnswer { after_tries: 1, .. }),
+            "{err:?}"
+        );
+        let waited = started.elapsed();
+        assert!(waited < Duration::from_secs(1), "{waited:?}");
     }
 
     /// After a signal a query gives up at once (one try, not the 5-6 of

@@ -32,6 +32,10 @@ enum Cmd {
     Serve(ServeArgs),
 }
 
+/// Longest `--busy-poll-us`: 10 ms, far beyond any request's way over the pty, so that
+/// a typo cannot keep a core busy for seconds after every byte.
+const MAX_BUSY_POLL_US: u32 = 10_000;
+
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// Seed of every random source (sensor noise, link faults): same seed, same noise.
@@ -61,6 +65,13 @@ struct ServeArgs {
     /// Longest delay of a delayed byte, microseconds.
     #[arg(long, default_value_t = 2_000, value_name = "US")]
     max_delay_us: u64,
+    /// Busy-poll the ports for up to US microseconds: after each wake-up the rig thread
+    /// keeps looking at them without sleeping, so a request that comes within US is
+    /// read without the wake-up of a sleeping thread (with `zfocus track
+    /// --busy-poll-us` on the host, both ends spin: the pty's own floor). Costs a busy
+    /// core for that long after every byte. 0 (the default) never spins; at most 10000.
+    #[arg(long, default_value_t = 0, value_name = "US")]
+    busy_poll_us: u32,
     /// Also stop when standard input reaches end of file (for a parent process that
     /// holds a pipe to the rig). Off by default: with stdin closed or /dev/null the
     /// rig would stop at once.
@@ -116,6 +127,9 @@ enum ServeError {
         /// The delay rate.
         rate: f64,
     },
+    /// --busy-poll-us beyond its limit.
+    #[error("--busy-poll-us {0} is too long: at most {MAX_BUSY_POLL_US} (a request takes tens to hundreds of us to arrive)")]
+    BusyPoll(u32),
     /// The rig failed.
     #[error(transparent)]
     Sim(#[from] SimError),
@@ -153,6 +167,9 @@ impl ServeArgs {
         if self.delay > 0.0 && self.max_delay_us == 0 {
             return Err(ServeError::ZeroDelay { rate: self.delay });
         }
+        if self.busy_poll_us > MAX_BUSY_POLL_US {
+            return Err(ServeError::BusyPoll(self.busy_poll_us));
+        }
         let rates = FaultRates {
             drop: self.drop,
             corrupt: self.corrupt,
@@ -168,6 +185,7 @@ impl ServeArgs {
             } else {
                 BootState::HomedAtMid
             },
+            busy_poll: std::time::Duration::from_micros(self.busy_poll_us.into()),
             ..SimConfig::default()
         };
         config.validate()?;
@@ -437,6 +455,21 @@ mod tests {
         assert_eq!(c.boot, BootState::HomedAtMid);
         assert_eq!(c.clock, ClockMode::RealTime);
         assert!(c.link_faults.to_controller.is_none() && c.link_faults.to_host.is_none());
+        assert_eq!(c.busy_poll, std::time::Duration::ZERO);
+    }
+
+    #[test]
+    fn busy_poll_is_given_in_microseconds_and_bounded() {
+        let c = parse(&["--busy-poll-us", "250"]).to_config().unwrap();
+        assert_eq!(c.busy_poll, std::time::Duration::from_micros(250));
+        let c = parse(&["--busy-poll-us", "10000"]).to_config().unwrap();
+        assert_eq!(c.busy_poll, std::time::Duration::from_millis(10));
+        let msg = parse(&["--busy-poll-us", "10001"])
+            .to_config()
+            .unwrap_err()
+            .to_string();
+        assert!(msg.starts_with("--busy-poll-us 10001 is too long"), "{msg}");
+        assert!(Cli::try_parse_from(["zfocus-sim", "serve", "--busy-poll-us", "-1"]).is_err());
     }
 
     #[test]
