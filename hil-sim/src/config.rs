@@ -37,9 +37,11 @@ pub struct SimConfig {
     pub boot: BootState,
     /// How long the rig thread keeps looking at its ports, without sleeping, before it
     /// waits in `poll` for the next byte. Zero (the default) never spins. A spinning
-    /// thread answers a request without the wake-up of a sleeping one (on this kind of
-    /// machine most of a pty round trip), at the cost of a busy core for this long after
-    /// every byte: for latency benchmarks and for a rig with a core to spare.
+    /// thread answers a request without the wake-up of a sleeping one (with the host
+    /// spinning too, more than half of a pty round trip on a virtual machine), at the cost of a busy core for this long after
+    /// every wake-up of the rig thread (each byte, each call of the handle, and on the
+    /// real-time clock at least every 20 ms: an idle `zfocus-sim serve` with 1 ms spins
+    /// about 5-8 % of a core): for latency benchmarks and for a rig with a core to spare.
     pub busy_poll: std::time::Duration,
 }
 

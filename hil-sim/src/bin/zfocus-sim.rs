@@ -69,7 +69,9 @@ struct ServeArgs {
     /// keeps looking at them without sleeping, so a request that comes within US is
     /// read without the wake-up of a sleeping thread (with `zfocus track
     /// --busy-poll-us` on the host, both ends spin: the pty's own floor). Costs a busy
-    /// core for that long after every byte. 0 (the default) never spins; at most 10000.
+    /// core for that long after every wake-up: each request, and at least every 20 ms
+    /// (idle, 1000 spins about 5-8 % of a core). 0 (the default) never spins; at most
+    /// 10000.
     #[arg(long, default_value_t = 0, value_name = "US")]
     busy_poll_us: u32,
     /// Also stop when standard input reaches end of file (for a parent process that
