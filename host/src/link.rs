@@ -703,6 +703,9 @@ impl Link {
             Ok(0) => Err(LinkError::Disconnected { path }),
             Ok(n) => Ok(Some(n)),
             Err(nix::errno::Errno::EAGAIN | nix::errno::Errno::EINTR) => Ok(None),
+            // A terminal whose other end closed (a pty's master, an unplugged adapter)
+            // reads EIO where serialport's poll sees the hang-up: the same error.
+            Err(nix::errno::Errno::EIO) => Err(LinkError::Disconnected { path }),
             Err(e) => Err(io_error(&path, e.into())),
         }
     }
@@ -1598,6 +1601,37 @@ mod tests {
             ),
             "{err:?}"
         );
+    }
+
+    /// The cable pulled while the link waits for an answer is a hang-up, sleeping or
+    /// busy-polling.
+    #[test]
+    fn a_hang_up_during_the_wait_is_reported_sleeping_or_spinning() {
+        for busy_poll in [Duration::ZERO, Duration::from_secs(5)] {
+            let fake = FakeController::spawn(|req| match req.body {
+                Command::Hello { .. } => vec![Outgoing::Msg(healthy_answer(req))],
+                _ => vec![],
+            });
+            let config = LinkConfig {
+                timeout: Duration::from_secs(2),
+                busy_poll,
+                ..fast()
+            };
+            let mut link = Link::open_with(fake.path(), config).expect("open");
+            let pulled = std::thread::spawn(move || {
+                let mut fake = fake;
+                std::thread::sleep(Duration::from_millis(100));
+                fake.hang_up();
+            });
+            let started = Instant::now();
+            let err = link.request(Command::GetStatus).expect_err("hung up");
+            pulled.join().unwrap();
+            assert!(
+                matches!(err, LinkError::Disconnected { .. }),
+                "busy_poll {busy_poll:?}: {err:?}"
+            );
+            assert!(started.elapsed() < Duration::from_secs(2), "{busy_poll:?}");
+        }
     }
 
     #[test]
