@@ -636,53 +636,23 @@ impl Link {
             if now >= deadline {
                 return Ok(None);
             }
-            if now < spin_until {
+            let n = if now < spin_until {
                 match self.read_now(&mut buf)? {
-                    Some(n) => {
-                        let decoding = Instant::now();
-                        let reply = self.absorb(&buf[..n], want);
-                        self.timings.decode += decoding.elapsed();
-                        if reply.is_some() {
-                            return Ok(reply);
-                        }
-                    }
+                    Some(n) => n,
                     // A query a signal may cut short gives up while it spins too.
                     None if self.abandonable && (self.signal)().is_some() => return Ok(None),
-                    None => std::hint::spin_loop(),
-                }
-                continue;
-            }
-            let path = self.path.clone();
-            // A query a signal may cut short looks for the signal every few ms instead
-            // of waiting out its whole time-out ([`Link::set_patient`]).
-            let until = if self.abandonable {
-                deadline.min(now + ABANDON_CHECK)
-            } else {
-                deadline
-            };
-            let port = self.port()?;
-            // A chunk may end mid-frame; the decoder keeps the partial frame for the
-            // next read (or the next request).
-            port.set_timeout(until - now)
-                .map_err(|e| io_error(&path, e.into()))?;
-            let n = match port.read(&mut buf) {
-                Ok(0) => {
-                    return Err(LinkError::Disconnected { path });
-                }
-                Ok(n) => n,
-                Err(e) if e.kind() == io::ErrorKind::TimedOut && until < deadline => {
-                    if (self.signal)().is_some() {
-                        return Ok(None);
+                    None => {
+                        std::hint::spin_loop();
+                        continue;
                     }
-                    continue;
                 }
-                Err(e) if e.kind() == io::ErrorKind::TimedOut => return Ok(None),
-                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                // The port said it had bytes, then had none: another process reading
-                // the same port took them (the fd is non-blocking, so this returns
-                // instead of waiting for ever). Wait on until the deadline.
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => continue,
-                Err(e) => return Err(io_error(&path, e)),
+            } else {
+                match self.read_sleeping(&mut buf, now, deadline)? {
+                    Some(n) => n,
+                    None if Instant::now() >= deadline => return Ok(None),
+                    None if self.abandonable && (self.signal)().is_some() => return Ok(None),
+                    None => continue,
+                }
             };
             let decoding = Instant::now();
             let reply = self.absorb(&buf[..n], want);
@@ -693,20 +663,65 @@ impl Link {
         }
     }
 
+    /// Waits in the port's `poll` for bytes until `deadline` (a query a signal may cut
+    /// short, until the next look for the signal) and reads them; `None` if that wait
+    /// ended with none.
+    fn read_sleeping(
+        &mut self,
+        buf: &mut [u8],
+        now: Instant,
+        deadline: Instant,
+    ) -> Result<Option<usize>, LinkError> {
+        let path = self.path.clone();
+        // A query a signal may cut short looks for the signal every few ms instead
+        // of waiting out its whole time-out ([`Link::set_patient`]).
+        let until = if self.abandonable {
+            deadline.min(now + ABANDON_CHECK)
+        } else {
+            deadline
+        };
+        let port = self.port()?;
+        // A chunk may end mid-frame; the decoder keeps the partial frame for the
+        // next read (or the next request).
+        port.set_timeout(until - now)
+            .map_err(|e| io_error(&path, e.into()))?;
+        match port.read(buf) {
+            Ok(0) => Err(LinkError::Disconnected { path }),
+            Ok(n) => Ok(Some(n)),
+            // Timed out or interrupted; or WouldBlock: the port said it had bytes, then
+            // had none, because another process reading the same port took them (the fd
+            // is non-blocking, so this returns instead of waiting for ever). The caller
+            // waits on until its deadline.
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::TimedOut
+                        | io::ErrorKind::Interrupted
+                        | io::ErrorKind::WouldBlock
+                ) =>
+            {
+                Ok(None)
+            }
+            Err(e) => Err(io_error(&path, e)),
+        }
+    }
+
     /// Reads what the port holds without waiting: `None` if nothing is there yet.
     #[cfg(unix)]
     fn read_now(&mut self, buf: &mut [u8]) -> Result<Option<usize>, LinkError> {
         use std::os::fd::AsRawFd as _;
-        let path = self.path.clone();
         let fd = self.port()?.as_raw_fd();
+        // The path is cloned only for an error: this runs on every turn of the spin.
         match nix::unistd::read(fd, buf) {
-            Ok(0) => Err(LinkError::Disconnected { path }),
-            Ok(n) => Ok(Some(n)),
+            Ok(n) if n > 0 => Ok(Some(n)),
             Err(nix::errno::Errno::EAGAIN | nix::errno::Errno::EINTR) => Ok(None),
-            // A terminal whose other end closed (a pty's master, an unplugged adapter)
-            // reads EIO where serialport's poll sees the hang-up: the same error.
-            Err(nix::errno::Errno::EIO) => Err(LinkError::Disconnected { path }),
-            Err(e) => Err(io_error(&path, e.into())),
+            // End of file, or a terminal whose other end closed (a pty's master, an
+            // unplugged adapter), which reads EIO where serialport's poll sees the
+            // hang-up: the same error.
+            Ok(_) | Err(nix::errno::Errno::EIO) => Err(LinkError::Disconnected {
+                path: self.path.clone(),
+            }),
+            Err(e) => Err(io_error(&self.path, e.into())),
         }
     }
 
